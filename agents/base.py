@@ -1,0 +1,62 @@
+"""The agent protocol shared by every controller in :mod:`agents`, and the iteration runner.
+
+An agent sees one ILC iteration at a time::
+
+    agent.start_iteration(env)          # after env.reset(): read env.unwrapped.memory, plan
+    u = agent.act(obs, step)            # step k = 0 .. T-1, torque in N·m
+    agent.end_iteration(env, metrics)   # after truncation: learn from the finished iteration
+
+``env`` may be wrapped (for example by the safety filter); agents reach the task and the memory
+through ``env.unwrapped``. The memory records the torque that was actually applied, so an ILC
+agent behind a filter learns from the filtered input.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Mapping
+from typing import Any, Protocol, runtime_checkable
+
+import gymnasium as gym
+import numpy as np
+from numpy.typing import NDArray
+
+__all__ = ["Agent", "run_iteration"]
+
+
+@runtime_checkable
+class Agent(Protocol):
+    """A controller that runs one ILC iteration at a time."""
+
+    def start_iteration(self, env: gym.Env[Any, Any]) -> None:
+        """Called after ``env.reset()``, before the first :meth:`act` of an iteration."""
+
+    def act(self, observation: NDArray[np.float32], step: int) -> NDArray[np.float64]:
+        """Torque (N·m) for control step ``step`` (0-based) given the current observation."""
+
+    def end_iteration(self, env: gym.Env[Any, Any], metrics: Mapping[str, float]) -> None:
+        """Called once the iteration has ended (the env's memory holds it)."""
+
+
+def run_iteration(
+    env: gym.Env[Any, Any],
+    agent: Agent,
+    *,
+    seed: int | None = None,
+    options: dict[str, Any] | None = None,
+) -> dict[str, float]:
+    """Run one ILC iteration of ``agent`` on ``env`` and return ``info["episode_metrics"]``.
+
+    Resets ``env`` (unseeded by default: the next iteration of the current trial; pass ``seed``
+    to start a new trial), calls the agent until the episode ends, then hands it the metrics.
+    """
+    obs, _ = env.reset(seed=seed, options=options)
+    agent.start_iteration(env)
+    step = 0
+    while True:
+        obs, _, terminated, truncated, info = env.step(agent.act(obs, step))
+        step += 1
+        if terminated or truncated:
+            break
+    metrics: dict[str, float] = dict(info["episode_metrics"])
+    agent.end_iteration(env, metrics)
+    return metrics

@@ -1,0 +1,66 @@
+"""PandaILC-v0: Franka Panda joint tracking in which each Gymnasium episode is one ILC iteration.
+
+Importing this package registers ``PandaILC-v0``; ``gym.make("panda_ilc_env:PandaILC-v0")`` also
+works in a fresh process without importing it first.
+"""
+
+from __future__ import annotations
+
+import os
+
+# Headless rendering: MuJoCo picks its GL backend when it is first imported. EGL works on
+# machines with no display; a user's own choice is kept.
+os.environ.setdefault("MUJOCO_GL", "egl")
+
+import gymnasium as gym
+
+from panda_ilc_env.env import (
+    ACTUATOR_LIMITS,
+    DEFAULT_TORQUE_LIMIT,
+    METRIC_KEYS,
+    MODEL_PATH,
+    PandaILCEnv,
+)
+from panda_ilc_env.errors import InvalidActionError, InvalidTaskError, PandaILCError
+from panda_ilc_env.memory import IterationMemory, IterationRecord
+from panda_ilc_env.task import (
+    SCENARIOS,
+    START_QPOS,
+    Scenario,
+    TaskProfile,
+    build_profile,
+    get_scenario,
+)
+
+__all__ = [
+    "ACTUATOR_LIMITS",
+    "DEFAULT_TORQUE_LIMIT",
+    "ENV_ID",
+    "METRIC_KEYS",
+    "MODEL_PATH",
+    "SCENARIOS",
+    "START_QPOS",
+    "InvalidActionError",
+    "InvalidTaskError",
+    "IterationMemory",
+    "IterationRecord",
+    "PandaILCEnv",
+    "PandaILCError",
+    "Scenario",
+    "TaskProfile",
+    "build_profile",
+    "get_scenario",
+    "register_envs",
+]
+
+ENV_ID = "PandaILC-v0"
+
+
+def register_envs() -> None:
+    """Register ``PandaILC-v0`` with gymnasium (idempotent)."""
+    if ENV_ID not in gym.registry:
+        # No max_episode_steps: the env truncates itself at t = T, which depends on the task.
+        gym.register(id=ENV_ID, entry_point="panda_ilc_env.env:PandaILCEnv")
+
+
+register_envs()

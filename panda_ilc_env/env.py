@@ -1,0 +1,653 @@
+"""PandaILC-v0: Franka Panda joint tracking in which each episode is one ILC iteration.
+
+Physics lives in :class:`PandaILCEnv` (one MuJoCo model, 1 kHz); the task (reference, bounds)
+comes from :mod:`panda_ilc_env.task`; the learning memory from :mod:`panda_ilc_env.memory`.
+
+Episodes and trials
+-------------------
+* ``reset(seed=s)`` (or ``reset(options={"new_trial": True})``) starts a new learning **trial**:
+  the memory is cleared and the episode is iteration 0. A seeded reset therefore repeats itself,
+  as gymnasium's checker demands.
+* ``reset()`` without a seed starts the **next iteration** of the current trial. An episode that
+  was abandoned before it ended is discarded and its iteration index is run again.
+* Every iteration starts from the identical initial state (ILC's identical initial condition):
+  all joints at rest at :data:`~panda_ilc_env.task.START_QPOS` (joint 1 at 0 rad), unless
+  ``initial_state_noise`` asks for a small iteration-varying error.
+* An episode lasts ``T = duration / dt`` steps and ends with ``truncated=True`` at t = T; it is
+  never terminated. If MuJoCo reports a numerical instability the episode is truncated at once
+  with ``info["unstable"] = True`` (MuJoCo's own silent auto-reset is never passed on as data).
+
+Plant
+-----
+Torque control (N·m) of the selected joints at 1 kHz, on top of gravity compensation, as on the
+real robot (Franka's torque interface adds gravity compensation itself). Joints that are not
+controlled are held at their start pose by a joint-space PD (Franka's default impedance gains,
+:data:`HOLD_STIFFNESS`, :data:`HOLD_DAMPING`), implemented as MuJoCo joint springs and dampers so
+that it runs inside ``mj_step`` and is integrated implicitly.
+
+Observation (float32, flat; ``env.unwrapped.observation_layout`` maps names to slices)
+----------------------------------------------------------------------------------------
+For ``n`` controlled joints and ``P = len(preview_steps)``, at step ``k`` (before action u(k)):
+
+==================== ======== ==============================================================
+name                 size     meaning
+==================== ======== ==============================================================
+q                    n        measured joint position y(k) (rad)
+qd                   n        measured joint velocity (rad/s)
+reference            n        y_d(k) (rad)
+upper                n        upper bound w_d(k) (rad); the joint's upper range limit if none
+lower                n        lower bound (rad); the joint's lower range limit if none
+reference_preview    P·n      y_d(k + p) for p in preview_steps (rad), joint-major per p
+upper_preview        P·n      upper bound at k + p (rad)
+lower_preview        P·n      lower bound at k + p (rad)
+phase                1        k / T
+prev_output          n        y_{i-1}(k) of the previous iteration (rad)
+prev_input           n        u_{i-1}(k) (N·m)
+prev_error           n        e_{i-1}(k) = y_d(k) - y_{i-1}(k) (rad)
+prev_error_preview   P·n      e_{i-1}(k + p) (rad)
+==================== ======== ==============================================================
+
+Previews past t = T repeat the last sample. In iteration 0 the "previous iteration" is the
+start pose held with zero input: prev_output = start pose, prev_input = 0.
+
+Reward
+------
+``reward = reward_tracking + reward_effort`` with
+``reward_tracking = -tracking_weight * ||y_d(k+1) - y(k+1)||²`` (rad², true output) and
+``reward_effort = -effort_weight * ||u(k) / u_max||²``; both terms are in ``info``.
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Sequence
+from pathlib import Path
+from typing import Any, ClassVar, SupportsFloat
+
+import gymnasium as gym
+import mujoco
+import numpy as np
+from gymnasium import spaces
+from numpy.typing import NDArray
+
+from panda_ilc_env.errors import InvalidActionError, InvalidTaskError
+from panda_ilc_env.memory import IterationMemory, IterationRecord, make_record
+from panda_ilc_env.task import (
+    JOINT_LIMITS,
+    START_QPOS,
+    TaskProfile,
+    TimeFunction,
+    build_profile,
+    get_scenario,
+)
+
+__all__ = [
+    "ACTUATOR_LIMITS",
+    "DEFAULT_TORQUE_LIMIT",
+    "HOLD_DAMPING",
+    "HOLD_STIFFNESS",
+    "METRIC_KEYS",
+    "MODEL_PATH",
+    "PandaILCEnv",
+]
+
+MODEL_PATH = Path(__file__).parent / "assets" / "panda.xml"
+"""The shipped MJCF model of the Franka Emika Panda."""
+
+ACTUATOR_LIMITS = np.array([87.0, 87.0, 87.0, 87.0, 12.0, 12.0, 12.0])
+"""Franka's joint torque limits (N·m)."""
+
+DEFAULT_TORQUE_LIMIT = 0.7
+"""The paper's input bound |u| <= 0.7 N·m (Table I), used for every controlled joint."""
+
+HOLD_STIFFNESS = np.array([600.0, 600.0, 600.0, 600.0, 250.0, 150.0, 50.0])
+"""Stiffness (N·m/rad) of the PD that holds uncontrolled joints (libfranka's example gains)."""
+
+HOLD_DAMPING = np.array([50.0, 50.0, 50.0, 50.0, 30.0, 25.0, 15.0])
+"""Damping (N·m·s/rad) of the PD that holds uncontrolled joints (libfranka's example gains)."""
+
+METRIC_KEYS = (
+    "rmse",
+    "rmse_outside_conflict",
+    "max_abs_error",
+    "violation_count",
+    "max_violation",
+    "max_abs_torque",
+)
+"""Keys of ``info["episode_metrics"]``, given at the end of every iteration."""
+
+_OBS_POS_LIMIT = 2.0 * np.pi
+_OBS_VEL_LIMIT = 20.0
+
+# MuJoCo resets mjData on these warnings (mj_checkPos/Vel/Acc): treat them as divergence.
+_DIVERGENCE_WARNINGS = (
+    mujoco.mjtWarning.mjWARN_BADQPOS,
+    mujoco.mjtWarning.mjWARN_BADQVEL,
+    mujoco.mjtWarning.mjWARN_BADQACC,
+)
+
+
+def _as_joint_array(value: float | Sequence[float], n: int, what: str) -> NDArray[np.float64]:
+    arr = np.asarray(value, dtype=np.float64)
+    if arr.ndim == 0:
+        arr = np.full(n, float(arr))
+    if arr.shape != (n,):
+        raise ValueError(f"{what} must be a number or {n} numbers (one per joint), got {arr.shape}")
+    if not np.isfinite(arr).all():
+        raise ValueError(f"{what} must be finite, got {arr}")
+    return arr
+
+
+def _override(value: TimeFunction | None, default: TimeFunction | None) -> TimeFunction | None:
+    return default if value is None else value
+
+
+class PandaILCEnv(gym.Env[NDArray[np.float32], NDArray[np.float32]]):
+    """Franka Panda joint-tracking task in which each episode is one ILC iteration.
+
+    Args:
+        scenario: a named scenario of :data:`panda_ilc_env.task.SCENARIOS` ("paper" default).
+        reference: ``y_d(t)`` (rad, t in s), overriding the scenario's.
+        upper_bound: upper bound ``w_d(t)`` (rad) overriding the scenario's; ``None`` keeps it.
+        lower_bound: lower bound (rad) overriding the scenario's; ``None`` keeps it.
+        duration: iteration length (s), overriding the scenario's.
+        joints: controlled joints, 1-based (1..7), overriding the scenario's.
+        no_upper_bound / no_lower_bound: drop the scenario's bound.
+        torque_limit: |u| bound in N·m, one number or one per joint (default 0.7, the paper's);
+            at most the actuator limit. The action space is ``[-torque_limit, torque_limit]``.
+        initial_qpos: start pose of all 7 joints (rad), default :data:`START_QPOS`.
+        preview_steps: steps ahead (each >= 1) of the reference/bound/error previews.
+        tracking_weight: weight of the squared tracking error in the reward (1/rad²).
+        effort_weight: weight of the squared normalised torque in the reward.
+        violation_tolerance: a sample counts as a violation (``cost = 1``) when it is past a bound
+            by more than this (rad).
+        initial_state_noise: std (rad) of an iteration-varying error of the controlled joints'
+            start position; 0 (off) by default.
+        measurement_noise: std (rad) of white noise on measured positions; measured velocities
+            get ten times that (rad/s); 0 by default.
+        disturbance: amplitude (N·m) of an iteration-varying torque disturbance
+            ``d_i(t) = a_i sin(2 pi f_i t + phi_i)`` on each controlled joint, ``a_i`` uniform
+            in ``[0, disturbance]``, ``f_i`` in [0.1, 0.5] Hz; 0 by default.
+        payload_mass: largest extra mass (kg) at the hand, drawn uniformly per iteration; 0 default.
+        memory_capacity: how many finished iterations the memory keeps.
+        render_mode: ``None`` or ``"rgb_array"``.
+        width, height: rendered frame size in pixels.
+    """
+
+    metadata: ClassVar[dict[str, Any]] = {"render_modes": ["rgb_array"], "render_fps": 50}
+
+    def __init__(
+        self,
+        scenario: str = "paper",
+        *,
+        reference: TimeFunction | None = None,
+        upper_bound: TimeFunction | None = None,
+        lower_bound: TimeFunction | None = None,
+        duration: float | None = None,
+        joints: Sequence[int] | int | None = None,
+        no_upper_bound: bool = False,
+        no_lower_bound: bool = False,
+        torque_limit: float | Sequence[float] = DEFAULT_TORQUE_LIMIT,
+        initial_qpos: Sequence[float] | None = None,
+        preview_steps: Sequence[int] = (10, 50, 100),
+        tracking_weight: float = 100.0,
+        effort_weight: float = 0.01,
+        violation_tolerance: float = 1e-6,
+        initial_state_noise: float = 0.0,
+        measurement_noise: float = 0.0,
+        disturbance: float = 0.0,
+        payload_mass: float = 0.0,
+        memory_capacity: int = 64,
+        render_mode: str | None = None,
+        width: int = 480,
+        height: int = 360,
+    ) -> None:
+        base = get_scenario(scenario)
+        if joints is None:
+            joint_ids: tuple[int, ...] = base.joints
+        else:
+            joint_ids = (joints,) if isinstance(joints, int) else tuple(int(j) for j in joints)
+        if (
+            not joint_ids
+            or len(set(joint_ids)) != len(joint_ids)
+            or any(j not in range(1, 8) for j in joint_ids)
+        ):
+            raise InvalidTaskError(
+                f"joints must be distinct joint numbers from 1 to 7, got {joints!r}"
+            )
+        if render_mode not in (None, *self.metadata["render_modes"]):
+            raise ValueError(
+                f"render_mode must be one of {[None, *self.metadata['render_modes']]}, "
+                f"got {render_mode!r}"
+            )
+        for name, value in (
+            ("initial_state_noise", initial_state_noise),
+            ("measurement_noise", measurement_noise),
+            ("disturbance", disturbance),
+            ("payload_mass", payload_mass),
+            ("violation_tolerance", violation_tolerance),
+            ("tracking_weight", tracking_weight),
+            ("effort_weight", effort_weight),
+        ):
+            if not (math.isfinite(value) and value >= 0.0):
+                raise ValueError(f"{name} must be a finite number >= 0, got {value!r}")
+        previews = tuple(int(p) for p in preview_steps)
+        if any(p < 1 for p in previews):
+            raise ValueError(f"preview_steps must be positive step counts, got {preview_steps!r}")
+
+        self.render_mode = render_mode
+        self.width, self.height = int(width), int(height)
+        self.joint_ids = joint_ids
+        self._idx = np.asarray(joint_ids, dtype=np.intp) - 1
+        n = len(joint_ids)
+        self.n_joints = n
+
+        self.model = mujoco.MjModel.from_xml_path(str(MODEL_PATH))
+        self.data = mujoco.MjData(self.model)
+        self.dt = float(self.model.opt.timestep)
+        self._check_model()
+
+        self.initial_qpos = (
+            START_QPOS.copy()
+            if initial_qpos is None
+            else _as_joint_array(initial_qpos, 7, "initial_qpos")
+        )
+        lim = self.model.jnt_range
+        if ((self.initial_qpos < lim[:, 0]) | (self.initial_qpos > lim[:, 1])).any():
+            raise InvalidTaskError(f"initial_qpos {self.initial_qpos} is outside the joint ranges")
+        self._configure_holding()
+
+        self.torque_limit = _as_joint_array(torque_limit, n, "torque_limit")
+        if (self.torque_limit <= 0).any() or (self.torque_limit > ACTUATOR_LIMITS[self._idx]).any():
+            raise ValueError(
+                f"torque_limit must be in (0, actuator limit] N·m per joint; actuator limits of "
+                f"joints {joint_ids} are {ACTUATOR_LIMITS[self._idx]}, got {self.torque_limit}"
+            )
+
+        self.task: TaskProfile = build_profile(
+            name=scenario if reference is None else "custom",
+            reference=base.reference if reference is None else reference,
+            upper_bound=None
+            if no_upper_bound
+            else (base.upper_bound if upper_bound is None else upper_bound),
+            lower_bound=None
+            if no_lower_bound
+            else (base.lower_bound if lower_bound is None else lower_bound),
+            duration=base.duration if duration is None else float(duration),
+            joints=joint_ids,
+            dt=self.dt,
+            start_position=self.initial_qpos[self._idx],
+        )
+        self.horizon = self.task.horizon
+        self.preview_steps = previews
+        self.tracking_weight = float(tracking_weight)
+        self.effort_weight = float(effort_weight)
+        self.violation_tolerance = float(violation_tolerance)
+        self.initial_state_noise = float(initial_state_noise)
+        self.measurement_noise = float(measurement_noise)
+        self.disturbance = float(disturbance)
+        self.payload_mass = float(payload_mass)
+
+        self.action_space = spaces.Box(
+            low=(-self.torque_limit).astype(np.float32),
+            high=self.torque_limit.astype(np.float32),
+            dtype=np.float32,
+        )
+        self._build_observation_space()
+
+        self.memory = IterationMemory(memory_capacity)
+        self.iteration = 0
+        self.step_index = 0
+        self._finished = True  # no episode running: the first reset starts a new trial
+        self._trial_started = False
+        self._renderer: Any = None
+        self._hand_body = mujoco.mj_name2id(self.model, mujoco.mjtObj.mjOBJ_BODY, "hand")
+        self._hand_mass = float(self.model.body_mass[self._hand_body])
+        self._allocate_buffers()
+
+    # ------------------------------------------------------------------ set-up helpers
+    def _check_model(self) -> None:
+        names = [self.model.joint(i).name for i in range(self.model.njnt)]
+        if names != [f"joint{i}" for i in range(1, 8)] or self.model.nu != 7:
+            raise RuntimeError(f"unexpected Panda model: joints {names}, {self.model.nu} actuators")
+        if abs(self.model.opt.timestep - 1e-3) > 1e-12:
+            raise RuntimeError("the Panda model must run at 1 kHz (timestep 0.001 s)")
+
+    def _configure_holding(self) -> None:
+        """Turn uncontrolled joints into the holding PD (joint springs at the start pose)."""
+        held = np.setdiff1d(np.arange(7), self._idx)
+        self.held_joints = tuple(int(j) + 1 for j in held)
+        self.model.jnt_stiffness[held] = HOLD_STIFFNESS[held]
+        self.model.qpos_spring[held] = self.initial_qpos[held]
+        self.model.dof_damping[held] = HOLD_DAMPING[held]
+
+    def _build_observation_space(self) -> None:
+        n, p = self.n_joints, len(self.preview_steps)
+        sizes = [
+            ("q", n), ("qd", n), ("reference", n), ("upper", n), ("lower", n),
+            ("reference_preview", p * n), ("upper_preview", p * n), ("lower_preview", p * n),
+            ("phase", 1), ("prev_output", n), ("prev_input", n), ("prev_error", n),
+            ("prev_error_preview", p * n),
+        ]  # fmt: skip
+        layout: dict[str, slice] = {}
+        start = 0
+        for name, size in sizes:
+            layout[name] = slice(start, start + size)
+            start += size
+        self.observation_layout = layout
+        low = np.full(start, -_OBS_POS_LIMIT, dtype=np.float32)
+        high = np.full(start, _OBS_POS_LIMIT, dtype=np.float32)
+        low[layout["qd"]], high[layout["qd"]] = -_OBS_VEL_LIMIT, _OBS_VEL_LIMIT
+        low[layout["phase"]], high[layout["phase"]] = 0.0, 1.0
+        tl = self.torque_limit.astype(np.float32)
+        low[layout["prev_input"]], high[layout["prev_input"]] = -tl, tl
+        self.observation_space = spaces.Box(low=low, high=high, dtype=np.float32)
+        # Bounds in the observation: where a bound is absent, the joint's range limit.
+        lim = JOINT_LIMITS[self._idx]
+        self._obs_upper = np.minimum(self.task.upper, lim[:, 1])
+        self._obs_lower = np.maximum(self.task.lower, lim[:, 0])
+
+    def _allocate_buffers(self) -> None:
+        T, n = self.horizon, self.n_joints
+        self._y = np.zeros((T + 1, n))  # true positions
+        self._y_meas = np.zeros((T + 1, n))
+        self._v_meas = np.zeros((T + 1, n))
+        self._u = np.zeros((T, n))
+        self._violation = np.zeros(T + 1)
+        self._pos_noise = np.zeros((T + 1, n))
+        self._vel_noise = np.zeros((T + 1, n))
+        self._dist = np.zeros((T, n))
+        self._task_obs = np.zeros(
+            (T + 1, self.observation_space.shape[0] - 2 * n), dtype=np.float32
+        )
+        self._u_buf = np.zeros(n)
+        self._lo = -self.torque_limit
+        self._hi = self.torque_limit.copy()
+        self._ref = np.asarray(self.task.reference)
+        self._up = np.asarray(self.task.upper)
+        self._low = np.asarray(self.task.lower)
+        self._up1 = self._up[:, 0].tolist()  # Python floats for the one-joint fast path
+        self._low1 = self._low[:, 0].tolist()
+        self._inv_umax2 = 1.0 / self.torque_limit**2
+        self._metrics: dict[str, float] | None = None
+        self._unstable = False
+
+    # ------------------------------------------------------------------ gymnasium API
+    def reset(
+        self, *, seed: int | None = None, options: dict[str, Any] | None = None
+    ) -> tuple[NDArray[np.float32], dict[str, Any]]:
+        """Start iteration 0 of a new trial (seeded, or ``options={"new_trial": True}``) or the
+        next iteration of the current trial (unseeded)."""
+        options = dict(options or {})
+        new_trial = bool(options.pop("new_trial", False))
+        if options:
+            raise ValueError(f"unknown reset options {sorted(options)}; valid: ['new_trial']")
+        super().reset(seed=seed)
+        if seed is not None or new_trial or not self._trial_started:
+            self.memory.clear()
+            self.iteration = 0
+            self._trial_started = True
+        elif self._finished:
+            self.iteration += 1
+        # else: the previous episode was abandoned mid-way; run the same iteration index again.
+        self._start_iteration()
+        return self._observation(), self._reset_info()
+
+    def step(
+        self, action: NDArray[np.float32] | Sequence[float]
+    ) -> tuple[NDArray[np.float32], SupportsFloat, bool, bool, dict[str, Any]]:
+        """Apply torque ``action`` (N·m) for one control period (1 ms)."""
+        if self._finished:
+            raise RuntimeError(
+                "this iteration has ended (or reset() was never called): call reset() to start "
+                "the next iteration"
+            )
+        a = np.asarray(action, dtype=np.float64)
+        if a.shape != self._u_buf.shape:
+            if a.size == self.n_joints:
+                a = a.reshape(self._u_buf.shape)
+            else:
+                raise InvalidActionError(
+                    f"action must have shape ({self.n_joints},) (torques in N·m for joints "
+                    f"{self.joint_ids}), got shape {a.shape}"
+                )
+        s = float(a.sum())
+        if s - s != 0.0:  # NaN or inf anywhere makes the sum NaN or inf
+            raise InvalidActionError(f"action must be finite, got {a}: it was not applied")
+        u = np.minimum(a, self._hi, out=self._u_buf)
+        np.maximum(u, self._lo, out=u)
+        k = self.step_index
+        d = self.data
+        d.ctrl[self._idx] = u
+        if self.disturbance > 0.0:
+            d.qfrc_applied[self._idx] = self._dist[k]
+        mujoco.mj_step(self.model, d)
+        k1 = k + 1
+        self.step_index = k1
+        self._u[k] = u
+        # MuJoCo resets mjData (time included) when it diverges: a time jump is the cheap test.
+        if not abs(d.time - k1 * self.dt) < 0.5 * self.dt:
+            return self._diverged(k1)
+        q = self._y[k1]
+        np.take(d.qpos, self._idx, out=q)
+        np.add(q, self._pos_noise[k1], out=self._y_meas[k1])
+        v = self._v_meas[k1]
+        np.take(d.qvel, self._idx, out=v)
+        v += self._vel_noise[k1]
+
+        e = self._ref[k1] - q
+        if self.n_joints == 1:  # the paper's case: scalar arithmetic is several times faster
+            qf = float(q[0])
+            viol = max(qf - self._up1[k1], self._low1[k1] - qf, 0.0)
+        else:
+            viol = max(float((q - self._up[k1]).max()), float((self._low[k1] - q).max()), 0.0)
+        self._violation[k1] = viol
+        r_track = -self.tracking_weight * float(e @ e)
+        r_effort = -self.effort_weight * float((u * u) @ self._inv_umax2)
+        truncated = k1 >= self.horizon
+        info: dict[str, Any] = {
+            "iteration": self.iteration,
+            "step": k1,
+            "cost": 1.0 if viol > self.violation_tolerance else 0.0,
+            "violation": viol,
+            "reward_tracking": r_track,
+            "reward_effort": r_effort,
+        }
+        if truncated:
+            info["episode_metrics"] = self._finish("complete", k1)
+        return self._observation(), r_track + r_effort, False, truncated, info
+
+    def render(self) -> NDArray[np.uint8] | None:
+        """An RGB frame (uint8, ``height x width x 3``) from the "overview" camera."""
+        if self.render_mode is None:
+            gym.logger.warn("render() called without render_mode; use render_mode='rgb_array'")
+            return None
+        if self._renderer is None:
+            self._renderer = mujoco.Renderer(self.model, self.height, self.width)
+        self._renderer.update_scene(self.data, camera="overview")
+        return self._renderer.render()
+
+    def close(self) -> None:
+        if self._renderer is not None:
+            self._renderer.close()
+            self._renderer = None
+
+    # ------------------------------------------------------------------ internals
+    def _start_iteration(self) -> None:
+        m, d, rng = self.model, self.data, self.np_random
+        T, n = self.horizon, self.n_joints
+        mujoco.mj_resetData(m, d)
+        qpos0 = self.initial_qpos.copy()
+        if self.initial_state_noise > 0.0:
+            qpos0[self._idx] += rng.normal(0.0, self.initial_state_noise, n)
+        d.qpos[:] = qpos0
+        if self.payload_mass > 0.0:
+            m.body_mass[self._hand_body] = self._hand_mass + rng.uniform(0.0, self.payload_mass)
+        if self.measurement_noise > 0.0:
+            self._pos_noise[:] = rng.normal(0.0, self.measurement_noise, (T + 1, n))
+            self._vel_noise[:] = rng.normal(0.0, self.measurement_noise * 10.0, (T + 1, n))
+        if self.disturbance > 0.0:
+            amp = rng.uniform(0.0, self.disturbance, n)
+            freq = rng.uniform(0.1, 0.5, n)
+            phase = rng.uniform(0.0, 2 * np.pi, n)
+            t = self.task.time[:T, None]
+            self._dist[:] = amp * np.sin(2 * np.pi * freq * t + phase)
+        mujoco.mj_forward(m, d)
+        q = d.qpos[self._idx]
+        self._y[:] = np.nan
+        self._y_meas[:] = np.nan
+        self._v_meas[:] = np.nan
+        self._u[:] = np.nan
+        self._violation[:] = 0.0
+        self._y[0] = q
+        self._y_meas[0] = q + self._pos_noise[0]
+        self._v_meas[0] = d.qvel[self._idx] + self._vel_noise[0]
+        self.step_index = 0
+        self._finished = False
+        self._unstable = False
+        self._metrics = None
+        self._fill_task_observation(self.memory.last())
+
+    def _fill_task_observation(self, prev: IterationRecord | None) -> None:
+        """Precompute the task part of every observation of this iteration."""
+        lay, T = self.observation_layout, self.horizon
+        off = 2 * self.n_joints
+        buf = self._task_obs
+        k = np.arange(T + 1)
+        ahead = [np.minimum(k + p, T) for p in self.preview_steps]
+
+        def put(name: str, values: NDArray[np.float64]) -> None:
+            s = lay[name]
+            buf[:, s.start - off : s.stop - off] = values
+
+        ref = self.task.reference
+        put("reference", ref)
+        put("upper", self._obs_upper)
+        put("lower", self._obs_lower)
+        put("reference_preview", np.concatenate([ref[a] for a in ahead], axis=1))
+        put("upper_preview", np.concatenate([self._obs_upper[a] for a in ahead], axis=1))
+        put("lower_preview", np.concatenate([self._obs_lower[a] for a in ahead], axis=1))
+        put("phase", (k / T)[:, None])
+        if prev is None:
+            y_prev = np.broadcast_to(self.initial_qpos[self._idx], ref.shape)
+            u_prev = np.zeros((T + 1, self.n_joints))
+        else:
+            y_prev = np.where(np.isfinite(prev.output), prev.output, self.initial_qpos[self._idx])
+            u_prev = np.zeros((T + 1, self.n_joints))
+            u_prev[:T] = np.nan_to_num(prev.input)
+            u_prev[T] = u_prev[T - 1]
+        e_prev = ref - y_prev
+        put("prev_output", y_prev)
+        put("prev_input", u_prev)
+        put("prev_error", e_prev)
+        put("prev_error_preview", np.concatenate([e_prev[a] for a in ahead], axis=1))
+        np.clip(buf, self.observation_space.low[off:], self.observation_space.high[off:], out=buf)
+
+    def _observation(self) -> NDArray[np.float32]:
+        n, k = self.n_joints, self.step_index
+        obs = np.empty(self.observation_space.shape, dtype=np.float32)
+        obs[:n] = self._y_meas[k]
+        obs[n : 2 * n] = self._v_meas[k]
+        obs[2 * n :] = self._task_obs[k]
+        return obs
+
+    def _reset_info(self) -> dict[str, Any]:
+        return {"iteration": self.iteration, "step": 0, "cost": 0.0, "violation": 0.0}
+
+    def _diverged(self, k1: int) -> tuple[NDArray[np.float32], float, bool, bool, dict[str, Any]]:
+        """MuJoCo diverged (and may have reset itself): end the iteration, flag it, keep no data."""
+        warnings = {
+            mujoco.mjtWarning(w).name: int(self.data.warning[w].number)
+            for w in _DIVERGENCE_WARNINGS
+        }
+        self._unstable = True
+        self._y[k1:] = np.nan
+        self._y_meas[k1:] = np.nan
+        self._v_meas[k1:] = np.nan
+        metrics = self._finish("unstable", k1)
+        # Hold the last good observation rather than MuJoCo's reset state.
+        self.step_index = k1 - 1
+        obs = self._observation()
+        self.step_index = k1
+        info = {
+            "iteration": self.iteration,
+            "step": k1,
+            "cost": 0.0,
+            "violation": 0.0,
+            "reward_tracking": 0.0,
+            "reward_effort": 0.0,
+            "unstable": True,
+            "mujoco_warnings": warnings,
+            "episode_metrics": metrics,
+        }
+        return obs, 0.0, False, True, info
+
+    def _finish(self, status: str, length: int) -> dict[str, float]:
+        """Compute the iteration's metrics and store it in the memory."""
+        metrics = self.compute_metrics(length)
+        self.memory.append(
+            make_record(
+                iteration=self.iteration,
+                status=status,
+                length=length,
+                output=self._y_meas,
+                velocity=self._v_meas,
+                input=self._u,
+                reference=self.task.reference,
+                upper=self.task.upper,
+                lower=self.task.lower,
+                metrics=metrics,
+            )
+        )
+        self._finished = True
+        self._metrics = metrics
+        return metrics
+
+    def compute_metrics(self, length: int | None = None) -> dict[str, float]:
+        """Metrics of the current iteration over samples 1..length (true outputs)."""
+        L = self.step_index if length is None else length
+        if L < 1:
+            raise RuntimeError("no step has been taken in this iteration")
+        y = self._y[1 : L + 1]
+        ok = np.isfinite(y).all(axis=1)
+        y = y[ok]
+        ref = self._ref[1 : L + 1][ok]
+        e = ref - y
+        outside = ~self.task.conflict[1 : L + 1][ok]
+        viol = self._violation[1 : L + 1][ok]
+        u = self._u[:L]
+        return {
+            "rmse": float(np.sqrt(np.mean(e**2))) if e.size else float("nan"),
+            "rmse_outside_conflict": (
+                float(np.sqrt(np.mean(e[outside] ** 2))) if outside.any() else float("nan")
+            ),
+            "max_abs_error": float(np.abs(e).max()) if e.size else float("nan"),
+            "violation_count": int(np.count_nonzero(viol > self.violation_tolerance)),
+            "max_violation": float(viol.max()) if viol.size else 0.0,
+            "max_abs_torque": float(np.abs(u).max()),
+        }
+
+    # ------------------------------------------------------------------ conveniences
+    @property
+    def time(self) -> float:
+        """Time (s) since the start of the iteration."""
+        return self.step_index * self.dt
+
+    def trajectory(self) -> dict[str, NDArray[np.float64]]:
+        """Copies of the current iteration's buffers so far (true output, measured, input)."""
+        k = self.step_index
+        return {
+            "time": self.task.time[: k + 1].copy(),
+            "output_true": self._y[: k + 1].copy(),
+            "output": self._y_meas[: k + 1].copy(),
+            "velocity": self._v_meas[: k + 1].copy(),
+            "input": self._u[:k].copy(),
+            "reference": self.task.reference[: k + 1].copy(),
+            "upper": self.task.upper[: k + 1].copy(),
+            "lower": self.task.lower[: k + 1].copy(),
+        }
+
+    def __getstate__(self) -> dict[str, Any]:
+        state = self.__dict__.copy()
+        state["_renderer"] = None
+        return state

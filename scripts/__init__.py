@@ -1,0 +1,1 @@
+"""Benchmarks, training and figure reproduction for panda-ilc."""
