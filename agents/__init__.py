@@ -3,5 +3,13 @@
 from __future__ import annotations
 
 from agents.base import Agent, run_iteration
+from agents.errors import AgentError, InvalidAgentConfigError
+from agents.pd import PDAgent
 
-__all__ = ["Agent", "run_iteration"]
+__all__ = [
+    "Agent",
+    "AgentError",
+    "InvalidAgentConfigError",
+    "PDAgent",
+    "run_iteration",
+]

@@ -1,0 +1,160 @@
+"""The main job: a few ILC iterations of an agent on PandaILC-v0, printed and plotted.
+
+    python -m scripts.demo [--agent pd|ilc|mfipc|mfipc-paper] [--iterations N]
+                           [--scenario paper] [--filter] [--out results/demo.png]
+
+Prints per-iteration RMSE, RMSE outside the conflict window, violation count and largest
+violation, and saves the learning curve and the last iteration's trajectory against the
+reference and the bounds.
+"""
+
+from __future__ import annotations
+
+import argparse
+import sys
+import time
+from collections.abc import Callable, Sequence
+from pathlib import Path
+from typing import Any
+
+import gymnasium as gym
+import numpy as np
+
+import panda_ilc_env
+from agents.base import Agent, run_iteration
+
+__all__ = ["AGENTS", "main", "make_agent", "make_env"]
+
+
+def _pd(env: gym.Env[Any, Any]) -> Agent:
+    from agents.pd import PDAgent
+
+    return PDAgent(env)
+
+
+def _ilc(env: gym.Env[Any, Any]) -> Agent:
+    from agents.ilc import ILCAgent
+
+    return ILCAgent(env)
+
+
+def _mfipc(env: gym.Env[Any, Any]) -> Agent:
+    from agents.mfipc import MFIPCAgent
+
+    return MFIPCAgent(env)
+
+
+def _mfipc_paper(env: gym.Env[Any, Any]) -> Agent:
+    from agents.mfipc import MFIPCAgent
+
+    return MFIPCAgent(env, variant="paper")
+
+
+AGENTS: dict[str, Callable[[gym.Env[Any, Any]], Agent]] = {
+    "pd": _pd,
+    "ilc": _ilc,
+    "mfipc": _mfipc,
+    "mfipc-paper": _mfipc_paper,
+}
+"""Agent name -> factory ``f(env) -> Agent``."""
+
+DEFAULT_AGENT = "pd"
+
+
+def make_env(scenario: str, use_filter: bool) -> gym.Env[Any, Any]:
+    """``PandaILC-v0`` for ``scenario``, behind the DHI-CBF safety filter if ``use_filter``."""
+    env = gym.make(panda_ilc_env.ENV_ID, scenario=scenario)
+    if use_filter:
+        try:
+            from safety_filter import DHICBFSafetyFilter  # type: ignore[attr-defined]
+        except ImportError as exc:
+            raise SystemExit(
+                "--filter needs safety_filter.DHICBFSafetyFilter, which is not available in this "
+                f"checkout ({exc}); run without --filter"
+            ) from None
+        env = DHICBFSafetyFilter(env)
+    return env
+
+
+def make_agent(name: str, env: gym.Env[Any, Any]) -> Agent:
+    """Build the named agent (see :data:`AGENTS`) for ``env``."""
+    try:
+        factory = AGENTS[name]
+    except KeyError:
+        raise SystemExit(f"unknown agent {name!r}; valid: {', '.join(AGENTS)}") from None
+    return factory(env)
+
+
+def _plot(env: gym.Env[Any, Any], history: list[dict[str, float]], title: str, out: Path) -> None:
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    u = env.unwrapped
+    rec = u.memory.last(complete_only=False)
+    task = u.task
+    fig, (ax0, ax1) = plt.subplots(1, 2, figsize=(12, 4.2))
+    it = np.arange(len(history))
+    for key, label in (("rmse", "RMSE"), ("rmse_outside_conflict", "RMSE outside conflict")):
+        ax0.semilogy(it, [max(h[key], 1e-12) for h in history], marker=".", label=label)
+    ax0.set_xlabel("iteration")
+    ax0.set_ylabel("rad")
+    ax0.set_title("learning curve")
+    ax0.grid(True, which="both", alpha=0.3)
+    ax0.legend()
+    t = task.time
+    for j, jid in enumerate(u.joint_ids):
+        ax1.plot(t, task.reference[:, j], "--", lw=1, label=f"y_d joint {jid}")
+        ax1.plot(t, rec.output[:, j], lw=1.2, label=f"y joint {jid}")
+        for bound, name in ((task.upper[:, j], "upper"), (task.lower[:, j], "lower")):
+            if np.isfinite(bound).any():
+                ax1.plot(t, bound, ":", color="k", lw=1, label=f"{name} bound {jid}")
+    ax1.set_xlabel("t (s)")
+    ax1.set_ylabel("rad")
+    ax1.set_title(f"iteration {rec.iteration}")
+    ax1.grid(True, alpha=0.3)
+    ax1.legend(fontsize=7)
+    fig.suptitle(title)
+    fig.tight_layout()
+    out.parent.mkdir(parents=True, exist_ok=True)
+    fig.savefig(out, dpi=120)
+    plt.close(fig)
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+    """Run the demo; returns the process exit code."""
+    p = argparse.ArgumentParser(prog="python -m scripts.demo", description=__doc__.split("\n")[0])
+    p.add_argument("--agent", choices=list(AGENTS), default=DEFAULT_AGENT)
+    p.add_argument("--iterations", type=int, default=10, help="ILC iterations (default 10)")
+    p.add_argument("--scenario", default="paper", choices=sorted(panda_ilc_env.SCENARIOS))
+    p.add_argument("--filter", action="store_true", help="put the DHI-CBF safety filter in front")
+    p.add_argument("--seed", type=int, default=0, help="seed of the trial")
+    p.add_argument("--out", type=Path, default=Path("results/demo.png"))
+    args = p.parse_args(argv)
+    if args.iterations < 1:
+        p.error("--iterations must be at least 1")
+
+    env = make_env(args.scenario, args.filter)
+    agent = make_agent(args.agent, env)
+    filt = " + DHI-CBF filter" if args.filter else ""
+    print(f"{args.agent}{filt} on scenario {args.scenario!r}, {args.iterations} iterations")
+    print(f"{'iter':>4} {'rmse':>11} {'rmse_out':>11} {'viol':>6} {'max_viol':>10} {'|u|max':>7}")
+    history: list[dict[str, float]] = []
+    start = time.perf_counter()
+    for i in range(args.iterations):
+        m = run_iteration(env, agent, seed=args.seed if i == 0 else None)
+        history.append(m)
+        print(
+            f"{i:4d} {m['rmse']:11.3e} {m['rmse_outside_conflict']:11.3e} "
+            f"{int(m['violation_count']):6d} {m['max_violation']:10.2e} {m['max_abs_torque']:7.3f}"
+        )
+    elapsed = time.perf_counter() - start
+    _plot(env, history, f"{args.agent}{filt}, scenario {args.scenario}", args.out)
+    print(f"{args.iterations} iterations in {elapsed:.1f} s; plot saved to {args.out}")
+    env.close()
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
