@@ -21,7 +21,14 @@ from panda_ilc_env.env import (
     MODEL_PATH,
     PandaILCEnv,
 )
-from panda_ilc_env.errors import InvalidActionError, InvalidTaskError, PandaILCError
+from panda_ilc_env.errors import (
+    InvalidActionError,
+    InvalidOptionError,
+    InvalidTaskError,
+    IterationEndedError,
+    PandaILCError,
+    RenderingUnavailableError,
+)
 from panda_ilc_env.memory import IterationMemory, IterationRecord
 from panda_ilc_env.task import (
     SCENARIOS,
@@ -41,11 +48,14 @@ __all__ = [
     "SCENARIOS",
     "START_QPOS",
     "InvalidActionError",
+    "InvalidOptionError",
     "InvalidTaskError",
+    "IterationEndedError",
     "IterationMemory",
     "IterationRecord",
     "PandaILCEnv",
     "PandaILCError",
+    "RenderingUnavailableError",
     "Scenario",
     "TaskProfile",
     "build_profile",

@@ -70,7 +70,13 @@ import numpy as np
 from gymnasium import spaces
 from numpy.typing import NDArray
 
-from panda_ilc_env.errors import InvalidActionError, InvalidTaskError
+from panda_ilc_env.errors import (
+    InvalidActionError,
+    InvalidOptionError,
+    InvalidTaskError,
+    IterationEndedError,
+    RenderingUnavailableError,
+)
 from panda_ilc_env.memory import IterationMemory, IterationRecord, make_record
 from panda_ilc_env.task import (
     JOINT_LIMITS,
@@ -132,9 +138,11 @@ def _as_joint_array(value: float | Sequence[float], n: int, what: str) -> NDArra
     if arr.ndim == 0:
         arr = np.full(n, float(arr))
     if arr.shape != (n,):
-        raise ValueError(f"{what} must be a number or {n} numbers (one per joint), got {arr.shape}")
+        raise InvalidOptionError(
+            f"{what} must be a number or {n} numbers (one per joint), got shape {arr.shape}"
+        )
     if not np.isfinite(arr).all():
-        raise ValueError(f"{what} must be finite, got {arr}")
+        raise InvalidOptionError(f"{what} must be finite, got {arr}")
     return arr
 
 
@@ -216,7 +224,7 @@ class PandaILCEnv(gym.Env[NDArray[np.float32], NDArray[np.float32]]):
                 f"joints must be distinct joint numbers from 1 to 7, got {joints!r}"
             )
         if render_mode not in (None, *self.metadata["render_modes"]):
-            raise ValueError(
+            raise InvalidOptionError(
                 f"render_mode must be one of {[None, *self.metadata['render_modes']]}, "
                 f"got {render_mode!r}"
             )
@@ -230,10 +238,12 @@ class PandaILCEnv(gym.Env[NDArray[np.float32], NDArray[np.float32]]):
             ("effort_weight", effort_weight),
         ):
             if not (math.isfinite(value) and value >= 0.0):
-                raise ValueError(f"{name} must be a finite number >= 0, got {value!r}")
+                raise InvalidOptionError(f"{name} must be a finite number >= 0, got {value!r}")
         previews = tuple(int(p) for p in preview_steps)
         if any(p < 1 for p in previews):
-            raise ValueError(f"preview_steps must be positive step counts, got {preview_steps!r}")
+            raise InvalidOptionError(
+                f"preview_steps must be positive step counts, got {preview_steps!r}"
+            )
 
         self.render_mode = render_mode
         self.width, self.height = int(width), int(height)
@@ -259,7 +269,7 @@ class PandaILCEnv(gym.Env[NDArray[np.float32], NDArray[np.float32]]):
 
         self.torque_limit = _as_joint_array(torque_limit, n, "torque_limit")
         if (self.torque_limit <= 0).any() or (self.torque_limit > ACTUATOR_LIMITS[self._idx]).any():
-            raise ValueError(
+            raise InvalidOptionError(
                 f"torque_limit must be in (0, actuator limit] N·m per joint; actuator limits of "
                 f"joints {joint_ids} are {ACTUATOR_LIMITS[self._idx]}, got {self.torque_limit}"
             )
@@ -303,7 +313,11 @@ class PandaILCEnv(gym.Env[NDArray[np.float32], NDArray[np.float32]]):
         self._renderer: Any = None
         self._hand_body = mujoco.mj_name2id(self.model, mujoco.mjtObj.mjOBJ_BODY, "hand")
         self._hand_mass = float(self.model.body_mass[self._hand_body])
+        self._const_scratch = mujoco.MjData(self.model)  # mj_setConst's workspace
+        self.payload = 0.0
+        """The extra mass (kg) at the hand in the current iteration (0 unless ``payload_mass``)."""
         self._allocate_buffers()
+        self._bind_views()
 
     # ------------------------------------------------------------------ set-up helpers
     def _check_model(self) -> None:
@@ -357,20 +371,38 @@ class PandaILCEnv(gym.Env[NDArray[np.float32], NDArray[np.float32]]):
         self._pos_noise = np.zeros((T + 1, n))
         self._vel_noise = np.zeros((T + 1, n))
         self._dist = np.zeros((T, n))
-        self._task_obs = np.zeros(
-            (T + 1, self.observation_space.shape[0] - 2 * n), dtype=np.float32
-        )
+        # Every observation of the iteration, precomputed at reset except q and qd: a step only
+        # writes y(k+1) and its velocity into row k+1 and returns a copy of that row.
+        self._obs_rows = np.zeros((T + 1, self.observation_space.shape[0]), dtype=np.float32)
         self._u_buf = np.zeros(n)
+        self._e_buf = np.zeros(n)
         self._lo = -self.torque_limit
         self._hi = self.torque_limit.copy()
         self._ref = np.asarray(self.task.reference)
         self._up = np.asarray(self.task.upper)
         self._low = np.asarray(self.task.lower)
-        self._up1 = self._up[:, 0].tolist()  # Python floats for the one-joint fast path
-        self._low1 = self._low[:, 0].tolist()
         self._inv_umax2 = 1.0 / self.torque_limit**2
+        # One-joint fast path (the paper's case): Python floats are several times faster than
+        # numpy scalars, so the per-step lookups are lists and the buffers 1-D views.
+        self._ref1 = self._ref[:, 0].tolist()
+        self._up1 = self._up[:, 0].tolist()
+        self._low1 = self._low[:, 0].tolist()
+        self._hi1 = float(self.torque_limit[0])
+        self._inv_umax2_1 = float(self._inv_umax2[0])
+        self._pn1: list[float] = [0.0] * (T + 1)
+        self._vn1: list[float] = [0.0] * (T + 1)
+        self._dist1: list[float] = [0.0] * T
         self._metrics: dict[str, float] | None = None
         self._unstable = False
+
+    def _bind_views(self) -> None:
+        """Cache views of the MuJoCo buffers used every step (they survive ``mj_resetData``)."""
+        d = self.data
+        self._qpos, self._qvel = d.qpos, d.qvel
+        self._ctrl, self._qfrc = d.ctrl, d.qfrc_applied
+        self._j1 = int(self._idx[0])
+        self._y1, self._ym1, self._vm1 = self._y[:, 0], self._y_meas[:, 0], self._v_meas[:, 0]
+        self._u1 = self._u[:, 0]
 
     # ------------------------------------------------------------------ gymnasium API
     def reset(
@@ -381,7 +413,9 @@ class PandaILCEnv(gym.Env[NDArray[np.float32], NDArray[np.float32]]):
         options = dict(options or {})
         new_trial = bool(options.pop("new_trial", False))
         if options:
-            raise ValueError(f"unknown reset options {sorted(options)}; valid: ['new_trial']")
+            raise InvalidOptionError(
+                f"unknown reset options {sorted(options)}; valid: ['new_trial']"
+            )
         super().reset(seed=seed)
         if seed is not None or new_trial or not self._trial_started:
             self.memory.clear()
@@ -396,54 +430,103 @@ class PandaILCEnv(gym.Env[NDArray[np.float32], NDArray[np.float32]]):
     def step(
         self, action: NDArray[np.float32] | Sequence[float]
     ) -> tuple[NDArray[np.float32], SupportsFloat, bool, bool, dict[str, Any]]:
-        """Apply torque ``action`` (N·m) for one control period (1 ms)."""
+        """Apply torque ``action`` (N·m) for one control period (1 ms).
+
+        Raises:
+            InvalidActionError: (a ValueError) the action does not hold ``n_joints`` finite
+                numbers; nothing is applied and the state is unchanged.
+            IterationEndedError: the iteration has ended (or ``reset`` was never called).
+        """
         if self._finished:
-            raise RuntimeError(
+            raise IterationEndedError(
                 "this iteration has ended (or reset() was never called): call reset() to start "
                 "the next iteration"
             )
-        a = np.asarray(action, dtype=np.float64)
-        if a.shape != self._u_buf.shape:
-            if a.size == self.n_joints:
-                a = a.reshape(self._u_buf.shape)
-            else:
-                raise InvalidActionError(
-                    f"action must have shape ({self.n_joints},) (torques in N·m for joints "
-                    f"{self.joint_ids}), got shape {a.shape}"
-                )
+        try:
+            a = np.asarray(action, dtype=np.float64)
+        except (TypeError, ValueError) as exc:
+            raise InvalidActionError(
+                f"action must be {self.n_joints} torques in N·m, got {action!r} ({exc})"
+            ) from None
+        if a.size != self.n_joints:
+            raise InvalidActionError(
+                f"action must have shape ({self.n_joints},) (torques in N·m for joints "
+                f"{self.joint_ids}), got shape {a.shape}"
+            )
+        if self.n_joints == 1:
+            return self._step1(a.item())
+        return self._step_n(a.reshape(self._u_buf.shape))
+
+    def _step1(self, x: float) -> tuple[NDArray[np.float32], float, bool, bool, dict[str, Any]]:
+        """``step`` for one controlled joint, in Python floats."""
+        if not math.isfinite(x):
+            raise InvalidActionError(f"action must be finite, got [{x}]: it was not applied")
+        hi = self._hi1
+        u = hi if x > hi else (-hi if x < -hi else x)
+        k, d, j = self.step_index, self.data, self._j1
+        self._ctrl[j] = u
+        if self.disturbance > 0.0:
+            self._qfrc[j] = self._dist1[k]
+        mujoco.mj_step(self.model, d)
+        k1 = k + 1
+        self.step_index = k1
+        self._u1[k] = u
+        if self._did_diverge(k1):
+            return self._diverged(k1)
+        q = float(self._qpos[j])
+        ym = q + self._pn1[k1]
+        vm = float(self._qvel[j]) + self._vn1[k1]
+        self._y1[k1] = q
+        self._ym1[k1] = ym
+        self._vm1[k1] = vm
+        e = self._ref1[k1] - q
+        viol = max(q - self._up1[k1], self._low1[k1] - q, 0.0)
+        self._violation[k1] = viol
+        r_track = -self.tracking_weight * (e * e)
+        r_effort = -self.effort_weight * (u * u * self._inv_umax2_1)
+        obs = self._obs_rows[k1]
+        obs[0] = ym
+        obs[1] = vm
+        return self._finish_step(obs.copy(), k1, viol, r_track, r_effort)
+
+    def _step_n(
+        self, a: NDArray[np.float64]
+    ) -> tuple[NDArray[np.float32], float, bool, bool, dict[str, Any]]:
+        """``step`` for several controlled joints, into preallocated buffers."""
         s = float(a.sum())
         if s - s != 0.0:  # NaN or inf anywhere makes the sum NaN or inf
             raise InvalidActionError(f"action must be finite, got {a}: it was not applied")
         u = np.minimum(a, self._hi, out=self._u_buf)
         np.maximum(u, self._lo, out=u)
-        k = self.step_index
-        d = self.data
-        d.ctrl[self._idx] = u
+        k, d, idx, n = self.step_index, self.data, self._idx, self.n_joints
+        self._ctrl[idx] = u
         if self.disturbance > 0.0:
-            d.qfrc_applied[self._idx] = self._dist[k]
+            self._qfrc[idx] = self._dist[k]
         mujoco.mj_step(self.model, d)
         k1 = k + 1
         self.step_index = k1
         self._u[k] = u
-        # MuJoCo resets mjData (time included) when it diverges: a time jump is the cheap test.
-        if not abs(d.time - k1 * self.dt) < 0.5 * self.dt:
+        if self._did_diverge(k1):
             return self._diverged(k1)
         q = self._y[k1]
-        np.take(d.qpos, self._idx, out=q)
-        np.add(q, self._pos_noise[k1], out=self._y_meas[k1])
-        v = self._v_meas[k1]
-        np.take(d.qvel, self._idx, out=v)
-        v += self._vel_noise[k1]
-
-        e = self._ref[k1] - q
-        if self.n_joints == 1:  # the paper's case: scalar arithmetic is several times faster
-            qf = float(q[0])
-            viol = max(qf - self._up1[k1], self._low1[k1] - qf, 0.0)
-        else:
-            viol = max(float((q - self._up[k1]).max()), float((self._low[k1] - q).max()), 0.0)
+        np.take(self._qpos, idx, out=q)
+        ym = np.add(q, self._pos_noise[k1], out=self._y_meas[k1])
+        vm = self._v_meas[k1]
+        np.take(self._qvel, idx, out=vm)
+        vm += self._vel_noise[k1]
+        e = np.subtract(self._ref[k1], q, out=self._e_buf)
+        viol = max(float((q - self._up[k1]).max()), float((self._low[k1] - q).max()), 0.0)
         self._violation[k1] = viol
         r_track = -self.tracking_weight * float(e @ e)
         r_effort = -self.effort_weight * float((u * u) @ self._inv_umax2)
+        obs = self._obs_rows[k1]
+        obs[:n] = ym
+        obs[n : 2 * n] = vm
+        return self._finish_step(obs.copy(), k1, viol, r_track, r_effort)
+
+    def _finish_step(
+        self, obs: NDArray[np.float32], k1: int, viol: float, r_track: float, r_effort: float
+    ) -> tuple[NDArray[np.float32], float, bool, bool, dict[str, Any]]:
         truncated = k1 >= self.horizon
         info: dict[str, Any] = {
             "iteration": self.iteration,
@@ -455,7 +538,19 @@ class PandaILCEnv(gym.Env[NDArray[np.float32], NDArray[np.float32]]):
         }
         if truncated:
             info["episode_metrics"] = self._finish("complete", k1)
-        return self._observation(), r_track + r_effort, False, truncated, info
+        return obs, r_track + r_effort, False, truncated, info
+
+    def _did_diverge(self, k1: int) -> bool:
+        """Whether MuJoCo flagged this step as unstable (it then resets mjData itself)."""
+        # A reset sets the time back to 0 before the step advances it by dt, so a time jump is the
+        # cheap test; in the first step that jump is invisible, so read the warning counters.
+        if abs(self.data.time - k1 * self.dt) >= 0.5 * self.dt:
+            return True
+        return k1 == 1 and self._divergence_warnings() > 0
+
+    def _divergence_warnings(self) -> int:
+        w = self.data.warning
+        return sum(int(w[i].number) for i in _DIVERGENCE_WARNINGS)
 
     def render(self) -> NDArray[np.uint8] | None:
         """An RGB frame (uint8, ``height x width x 3``) from the "overview" camera."""
@@ -463,14 +558,24 @@ class PandaILCEnv(gym.Env[NDArray[np.float32], NDArray[np.float32]]):
             gym.logger.warn("render() called without render_mode; use render_mode='rgb_array'")
             return None
         if self._renderer is None:
-            self._renderer = mujoco.Renderer(self.model, self.height, self.width)
+            try:
+                self._renderer = mujoco.Renderer(self.model, self.height, self.width)
+            except Exception as exc:  # MuJoCo raises FatalError/ImportError/RuntimeError here
+                raise RenderingUnavailableError(
+                    f"could not create an OpenGL context for rendering ({type(exc).__name__}: "
+                    f"{exc}). On a machine without a display set MUJOCO_GL=egl (or osmesa) "
+                    "before mujoco is first imported; importing panda_ilc_env first does that."
+                ) from exc
         self._renderer.update_scene(self.data, camera="overview")
         return self._renderer.render()
 
     def close(self) -> None:
+        """Free the renderer (if one was created) and restore the nominal hand mass."""
         if self._renderer is not None:
             self._renderer.close()
             self._renderer = None
+        if self.payload_mass > 0.0:
+            self._set_payload(0.0)
 
     # ------------------------------------------------------------------ internals
     def _start_iteration(self) -> None:
@@ -482,16 +587,19 @@ class PandaILCEnv(gym.Env[NDArray[np.float32], NDArray[np.float32]]):
             qpos0[self._idx] += rng.normal(0.0, self.initial_state_noise, n)
         d.qpos[:] = qpos0
         if self.payload_mass > 0.0:
-            m.body_mass[self._hand_body] = self._hand_mass + rng.uniform(0.0, self.payload_mass)
+            self._set_payload(float(rng.uniform(0.0, self.payload_mass)))
         if self.measurement_noise > 0.0:
             self._pos_noise[:] = rng.normal(0.0, self.measurement_noise, (T + 1, n))
             self._vel_noise[:] = rng.normal(0.0, self.measurement_noise * 10.0, (T + 1, n))
+            self._pn1 = self._pos_noise[:, 0].tolist()
+            self._vn1 = self._vel_noise[:, 0].tolist()
         if self.disturbance > 0.0:
             amp = rng.uniform(0.0, self.disturbance, n)
             freq = rng.uniform(0.1, 0.5, n)
             phase = rng.uniform(0.0, 2 * np.pi, n)
             t = self.task.time[:T, None]
             self._dist[:] = amp * np.sin(2 * np.pi * freq * t + phase)
+            self._dist1 = self._dist[:, 0].tolist()
         mujoco.mj_forward(m, d)
         q = d.qpos[self._idx]
         self._y[:] = np.nan
@@ -507,12 +615,29 @@ class PandaILCEnv(gym.Env[NDArray[np.float32], NDArray[np.float32]]):
         self._unstable = False
         self._metrics = None
         self._fill_task_observation(self.memory.last())
+        self._obs_rows[0, :n] = self._y_meas[0]
+        self._obs_rows[0, n : 2 * n] = self._v_meas[0]
+
+    def _set_payload(self, mass: float) -> None:
+        """Put ``mass`` kg at the hand's centre of mass, on top of the nominal hand mass.
+
+        The point mass adds no rotational inertia about the hand's centre of mass. MuJoCo's
+        dynamics (inertia, Coriolis, gravity compensation: the payload is compensated too, as
+        when it is entered in Franka's controller) read ``body_mass`` at every step;
+        ``mj_setConst`` (~15 µs) recomputes the constants derived from it (``body_subtreemass``,
+        ``dof_invweight0``) as the compiler would. It leaves ``qpos_spring`` (the holding
+        controller's set-point) alone and works on a scratch ``mjData``.
+        """
+        m = self.model
+        m.body_mass[self._hand_body] = self._hand_mass + mass
+        mujoco.mj_setConst(m, self._const_scratch)
+        self.payload = mass
 
     def _fill_task_observation(self, prev: IterationRecord | None) -> None:
         """Precompute the task part of every observation of this iteration."""
         lay, T = self.observation_layout, self.horizon
         off = 2 * self.n_joints
-        buf = self._task_obs
+        buf = self._obs_rows[:, off:]
         k = np.arange(T + 1)
         ahead = [np.minimum(k + p, T) for p in self.preview_steps]
 
@@ -542,14 +667,11 @@ class PandaILCEnv(gym.Env[NDArray[np.float32], NDArray[np.float32]]):
         put("prev_error", e_prev)
         put("prev_error_preview", np.concatenate([e_prev[a] for a in ahead], axis=1))
         np.clip(buf, self.observation_space.low[off:], self.observation_space.high[off:], out=buf)
+        self._obs_rows[:, :off] = 0.0
 
     def _observation(self) -> NDArray[np.float32]:
-        n, k = self.n_joints, self.step_index
-        obs = np.empty(self.observation_space.shape, dtype=np.float32)
-        obs[:n] = self._y_meas[k]
-        obs[n : 2 * n] = self._v_meas[k]
-        obs[2 * n :] = self._task_obs[k]
-        return obs
+        """A copy of the observation at the current step (rows are filled as the steps run)."""
+        return self._obs_rows[self.step_index].copy()
 
     def _reset_info(self) -> dict[str, Any]:
         return {"iteration": self.iteration, "step": 0, "cost": 0.0, "violation": 0.0}
@@ -566,9 +688,7 @@ class PandaILCEnv(gym.Env[NDArray[np.float32], NDArray[np.float32]]):
         self._v_meas[k1:] = np.nan
         metrics = self._finish("unstable", k1)
         # Hold the last good observation rather than MuJoCo's reset state.
-        self.step_index = k1 - 1
-        obs = self._observation()
-        self.step_index = k1
+        obs = self._obs_rows[k1 - 1].copy()
         info = {
             "iteration": self.iteration,
             "step": k1,
@@ -650,4 +770,10 @@ class PandaILCEnv(gym.Env[NDArray[np.float32], NDArray[np.float32]]):
     def __getstate__(self) -> dict[str, Any]:
         state = self.__dict__.copy()
         state["_renderer"] = None
+        for name in ("_qpos", "_qvel", "_ctrl", "_qfrc", "_y1", "_ym1", "_vm1", "_u1"):
+            del state[name]  # views: rebound to the unpickled arrays in __setstate__
         return state
+
+    def __setstate__(self, state: dict[str, Any]) -> None:
+        self.__dict__.update(state)
+        self._bind_views()

@@ -2,7 +2,14 @@
 
 from __future__ import annotations
 
-__all__ = ["InvalidActionError", "InvalidTaskError", "PandaILCError"]
+__all__ = [
+    "InvalidActionError",
+    "InvalidOptionError",
+    "InvalidTaskError",
+    "IterationEndedError",
+    "PandaILCError",
+    "RenderingUnavailableError",
+]
 
 
 class PandaILCError(Exception):
@@ -13,5 +20,17 @@ class InvalidTaskError(PandaILCError, ValueError):
     """A reference, bound, duration or joint selection that cannot define a task."""
 
 
+class InvalidOptionError(PandaILCError, ValueError):
+    """A constructor argument or ``reset`` option outside its valid range or set of choices."""
+
+
 class InvalidActionError(PandaILCError, ValueError):
     """An action with the wrong shape or a NaN/inf entry; it never reaches MuJoCo."""
+
+
+class IterationEndedError(PandaILCError, RuntimeError):
+    """``step`` was called after the iteration ended (or before the first ``reset``)."""
+
+
+class RenderingUnavailableError(PandaILCError, RuntimeError):
+    """No OpenGL context could be created, or no writer for the requested output is installed."""
