@@ -1,0 +1,61 @@
+"""The ``panda-ilc`` command: ``reproduce`` (the paper's Fig. 3), ``compare`` (the comparison
+table) and ``list`` (which agents and filters can run here).
+
+Each subcommand lives in its own module (:mod:`scripts.reproduce`, :mod:`scripts.compare`),
+imported only when it is used, so ``panda-ilc --help`` stays fast.
+"""
+
+from __future__ import annotations
+
+import argparse
+import sys
+from collections.abc import Sequence
+
+__all__ = ["build_parser", "main"]
+
+
+def _list(args: argparse.Namespace) -> int:
+    from scripts.compare import AGENTS, FILTERS, available
+
+    for title, registry in (("agents", AGENTS), ("filters", FILTERS)):
+        print(f"{title}:")
+        for name, spec in registry.items():
+            ok, why = available(spec)
+            state = "available" if ok else f"not available: {why}"
+            print(f"  {name:<20} {spec.description}  [{state}]")
+    return 0
+
+
+def build_parser() -> argparse.ArgumentParser:
+    """The argument parser of ``panda-ilc`` with its subcommands."""
+    from scripts import compare, reproduce
+
+    parser = argparse.ArgumentParser(
+        prog="panda-ilc", description="Benchmarks and figures of the panda-ilc project."
+    )
+    sub = parser.add_subparsers(dest="command", required=True)
+    p = sub.add_parser(
+        "reproduce",
+        help="the paper's Fig. 3 (trajectory, torque, time per cycle) and the learning curve",
+    )
+    reproduce.add_arguments(p)
+    p.set_defaults(func=reproduce.main)
+    p = sub.add_parser("compare", help="agents x filters x scenarios x seeds comparison table")
+    compare.add_arguments(p)
+    p.set_defaults(func=compare.main)
+    p = sub.add_parser("list", help="the named agents and filters, and whether each can run")
+    p.set_defaults(func=_list)
+    return parser
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+    """Entry point of the ``panda-ilc`` console script; returns the exit status."""
+    argv = list(sys.argv[1:] if argv is None else argv)
+    args = build_parser().parse_args(argv)
+    args.argv = argv
+    status: int = args.func(args)
+    return status
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,373 @@
+"""``panda-ilc reproduce``: the paper's Fig. 3 at the last iteration, and the learning curve.
+
+Runs the proposed scheme (DHI-CBF + MFIPC by default) and the comparator (IL-CBF + the same
+agent) for ``--iterations`` ILC iterations of the default task, as two resumable cells of
+:mod:`scripts.sweep`, then writes to ``--out``:
+
+* ``fig3a_trajectory.png`` / ``fig3a_trajectory.csv``: joint position vs reference and bound;
+* ``fig3b_torque.png`` / ``fig3b_torque.csv``: applied torque with ±u_max;
+* ``fig3c_execution_time.png`` / ``fig3c_execution_time.npz``: agent + filter wall time per
+  control cycle over the last iteration, with the bare env step timed in the same steps;
+* ``learning_curve.png`` / ``learning_curve.csv``: RMSE and violations per iteration;
+* ``claims.json``: the paper's claims as numbers (safety during conflict, riding the bound,
+  recovery after the conflict, time per cycle).
+"""
+
+from __future__ import annotations
+
+import argparse
+import csv
+import io
+import json
+import math
+from collections.abc import Mapping, Sequence
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+from numpy.typing import NDArray
+
+from scripts import plotting
+from scripts.compare import (
+    AGENTS,
+    FILTERS,
+    RMSE_TARGET,
+    available,
+    build_configs,
+    machine_description,
+    run_cell,
+)
+from scripts.sweep import ARRAYS_KEY, run_sweep
+
+__all__ = ["add_arguments", "conflict_claims", "main"]
+
+PAPER_CYCLE_BUDGET_US = 500.0
+"""The paper: "the average calculation time for each control cycle does not exceed 0.5 ms"."""
+
+
+def add_arguments(p: argparse.ArgumentParser) -> None:
+    """The ``reproduce`` command's options."""
+    p.add_argument("--quick", action="store_true", help="5 iterations (about a minute)")
+    p.add_argument("--iterations", type=int, default=None, help="ILC iterations (default 50)")
+    p.add_argument("--agent", default="mfipc", help=f"agent (known: {', '.join(AGENTS)})")
+    p.add_argument("--filter", default="dhi-cbf", help=f"filter (known: {', '.join(FILTERS)})")
+    p.add_argument("--comparator", default="il-cbf", help="the comparator filter")
+    p.add_argument("--scenario", default="paper")
+    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--duration", type=float, default=None, help="iteration length (s)")
+    p.add_argument(
+        "--tolerance",
+        type=float,
+        default=RMSE_TARGET,
+        help="|e| (rad) that counts as recovered after a conflict",
+    )
+    p.add_argument(
+        "--workers",
+        type=int,
+        default=1,
+        help="processes (1 keeps the timings of the two runs comparable)",
+    )
+    p.add_argument("--force", action="store_true", help="recompute stored runs")
+    p.add_argument("--out", type=Path, default=Path("results/reproduce"))
+    p.add_argument("--no-progress", action="store_true")
+
+
+def _label(agent: str, filt: str) -> str:
+    pretty = {"dhi-cbf": "DHI-CBF", "il-cbf": "IL-CBF", "none": "no filter", "oracle": "oracle"}
+    return f"{pretty.get(filt, filt)} + {agent.upper() if agent.startswith('mfipc') else agent}"
+
+
+def conflict_claims(
+    arrays: Mapping[str, NDArray[Any]],
+    *,
+    tolerance: float = RMSE_TARGET,
+    joint: int = 0,
+    violation_tolerance: float = 1e-6,
+) -> dict[str, Any]:
+    """The paper's claims for one run's last iteration, as numbers.
+
+    * safety: violations (samples past a bound by more than ``violation_tolerance``) and the
+      largest violation (rad), inside the conflict windows and overall;
+    * riding the bound: the gap between output and the bound it rides during conflicts (rad):
+      mean, 95th percentile and max, and the RMS of the torque increments there (N·m per step,
+      small = smooth);
+    * recovery: for each conflict end, the time (s) until |e| falls below ``tolerance`` for good
+      (until the next conflict or the end), and the largest |e| in the 1 s after it (rad).
+    """
+    t = np.asarray(arrays["time"])
+    y = np.asarray(arrays["output"])[:, joint]
+    ref = np.asarray(arrays["reference"])[:, joint]
+    up = np.asarray(arrays["upper"])[:, joint]
+    lo = np.asarray(arrays["lower"])[:, joint]
+    u = np.asarray(arrays["input"])[:, joint]
+    conflict = np.asarray(arrays["conflict"]).reshape(len(t), -1)[:, joint]
+    viol = np.maximum(np.maximum(y - up, lo - y), 0.0)
+    viol[~np.isfinite(viol)] = 0.0
+    e = ref - y
+    gap = np.where(ref > up, up - y, y - lo)  # distance to the bound the reference crosses
+    out: dict[str, Any] = {
+        "violations": int(np.count_nonzero(viol > violation_tolerance)),
+        "max_violation_rad": float(viol.max()),
+        "violations_in_conflict": int(np.count_nonzero(viol[conflict] > violation_tolerance)),
+        "rmse_outside_conflict_rad": float(np.sqrt(np.mean(e[1:][~conflict[1:]] ** 2))),
+    }
+    if conflict.any():
+        g = gap[conflict]
+        du = np.diff(u)[conflict[1:-1]] if u.size > 1 else np.zeros(0)
+        out.update(
+            {
+                "gap_to_bound_mean_rad": float(np.mean(g)),
+                "gap_to_bound_p95_rad": float(np.percentile(g, 95)),
+                "gap_to_bound_max_rad": float(np.max(g)),
+                "torque_increment_rms_in_conflict": float(np.sqrt(np.mean(du**2)))
+                if du.size
+                else 0.0,
+            }
+        )
+    mask = conflict.astype(np.int8)
+    edges = np.flatnonzero(np.diff(np.concatenate(([0], mask, [0]))))
+    starts, ends = edges[::2], edges[1::2]
+    dt = float(t[1] - t[0])
+    recov = []
+    for n, k_end in enumerate(ends):
+        stop = starts[n + 1] if n + 1 < len(starts) else len(t)
+        if k_end >= stop:
+            continue
+        bad = np.flatnonzero(np.abs(e[k_end:stop]) > tolerance)
+        settle = (
+            None
+            if bad.size and bad[-1] == stop - k_end - 1
+            else ((bad[-1] + 1) * dt if bad.size else 0.0)
+        )
+        window = e[k_end : min(stop, k_end + round(1.0 / dt))]
+        recov.append(
+            {
+                "conflict_end_s": float(t[k_end]),
+                "recovery_time_s": settle,
+                "max_abs_error_1s_after_rad": float(np.max(np.abs(window))),
+            }
+        )
+    out["recovery"] = recov
+    return out
+
+
+def _cycle_us(arrays: Mapping[str, NDArray[Any]]) -> NDArray[np.float64]:
+    """Agent + filter wall time per cycle (µs): act() plus the filtered step minus the bare step."""
+    act = np.asarray(arrays["act_ns"], dtype=np.float64)
+    over = np.asarray(arrays["step_ns"], dtype=np.float64) - arrays["bare_step_ns"]
+    return (act + over) / 1e3
+
+
+def _write(path: Path, text: str) -> None:
+    path.parent.mkdir(parents=True, exist_ok=True)
+    path.write_text(text)
+
+
+def _csv(path: Path, columns: Mapping[str, Sequence[Any]]) -> None:
+    buf = io.StringIO()
+    w = csv.writer(buf)
+    names = list(columns)
+    w.writerow(names)
+    n = max(len(v) for v in columns.values())
+    for i in range(n):
+        w.writerow(["" if i >= len(columns[k]) else f"{columns[k][i]:.9g}" for k in names])
+    _write(path, buf.getvalue())
+
+
+def main(args: argparse.Namespace) -> int:
+    """Run the two methods, write the figures, their data and the claims; print a summary."""
+    iterations = args.iterations or (5 if args.quick else 50)
+    out: Path = args.out
+    methods = []
+    for filt in (args.filter, args.comparator):
+        if args.agent not in AGENTS or filt not in FILTERS:
+            raise SystemExit(
+                f"unknown agent {args.agent!r} or filter {filt!r}; agents: {', '.join(AGENTS)}; "
+                f"filters: {', '.join(FILTERS)}"
+            )
+        ok_a, why_a = available(AGENTS[args.agent])
+        ok_f, why_f = available(FILTERS[filt])
+        if ok_a and ok_f:
+            methods.append(filt)
+        else:
+            print(f"skipped {_label(args.agent, filt)}: not available: {why_a or why_f}")
+    if not methods:
+        print("nothing to run: none of the requested agent/filter pairs is available")
+        return 1
+    configs = [
+        build_configs(
+            [args.agent],
+            [f],
+            [args.scenario],
+            [args.seed],
+            iterations,
+            duration=args.duration,
+            trajectory=True,
+        )[0]
+        for f in methods
+    ]
+    import functools
+
+    summary = run_sweep(
+        functools.partial(run_cell, show_progress=not args.no_progress and args.workers == 1),
+        configs,
+        out / "cells",
+        workers=args.workers,
+        force=args.force,
+        need_arrays=True,
+        show_progress=not args.no_progress,
+    )
+    runs: dict[str, dict[str, Any]] = {}
+    for o in summary.outcomes:
+        name = _label(o.config["agent"], o.config["filter"])
+        if o.status in ("ok", "cached"):
+            runs[name] = o.result
+        else:
+            print(f"{name}: {o.status}: {o.message}")
+    if not runs:
+        return 1
+    machine = machine_description()
+    arrays = {name: r[ARRAYS_KEY] for name, r in runs.items()}
+    first = next(iter(arrays.values()))
+    t = np.asarray(first["time"])
+    n_joints = np.asarray(first["reference"]).shape[1]
+    plotting.plot_trajectory(
+        out / "fig3a_trajectory.png",
+        t,
+        first["reference"],
+        first["upper"],
+        first["lower"],
+        first["conflict"],
+        {k: a["output"] for k, a in arrays.items()},
+        title=f"Fig. 3(a): scenario {args.scenario!r}, iteration {iterations}",
+    )
+    cols: dict[str, Sequence[Any]] = {"time_s": t}
+    for j in range(n_joints):
+        sfx = f"_j{j}" if n_joints > 1 else ""
+        cols[f"reference{sfx}"] = first["reference"][:, j]
+        cols[f"upper{sfx}"] = first["upper"][:, j]
+        cols[f"lower{sfx}"] = first["lower"][:, j]
+        for k, a in arrays.items():
+            cols[f"y[{k}]{sfx}"] = a["output"][:, j]
+    _csv(out / "fig3a_trajectory.csv", cols)
+    limit = float(np.asarray(first["torque_limit"])[0])
+    plotting.plot_torque(
+        out / "fig3b_torque.png", t, {k: a["input"] for k, a in arrays.items()}, limit
+    )
+    cols = {"time_s": t[:-1]}
+    for k, a in arrays.items():
+        for j in range(n_joints):
+            cols[f"u[{k}]" + (f"_j{j}" if n_joints > 1 else "")] = a["input"][:, j]
+    _csv(out / "fig3b_torque.csv", cols)
+    cycles = {k: _cycle_us(a) for k, a in arrays.items()}
+    bare = float(np.median(np.concatenate([a["bare_step_ns"] for a in arrays.values()]))) / 1e3
+    plotting.plot_execution_time(
+        out / "fig3c_execution_time.png",
+        t,
+        cycles,
+        bare,
+        machine=machine,
+        budget_us=PAPER_CYCLE_BUDGET_US,
+    )
+    np.savez_compressed(
+        out / "fig3c_execution_time.npz",
+        **{f"cycle_us[{k}]": v for k, v in cycles.items()},
+        **{f"act_us[{k}]": a["act_ns"] / 1e3 for k, a in arrays.items()},
+        **{f"bare_step_us[{k}]": a["bare_step_ns"] / 1e3 for k, a in arrays.items()},
+    )
+    plotting.plot_learning_curve(
+        out / "learning_curve.png", {k: r["iterations"] for k, r in runs.items()}
+    )
+    buf = io.StringIO()
+    w = csv.writer(buf)
+    keys = [
+        "rmse",
+        "rmse_outside_conflict",
+        "max_abs_error",
+        "violation_count",
+        "max_violation",
+        "max_abs_torque",
+    ]
+    w.writerow(["method", "iteration", *keys])
+    for k, r in runs.items():
+        for i, m in enumerate(r["iterations"], start=1):
+            w.writerow([k, i, *("" if m.get(c) is None else m.get(c) for c in keys)])
+    _write(out / "learning_curve.csv", buf.getvalue())
+
+    claims: dict[str, Any] = {
+        "command": " ".join(["panda-ilc", *getattr(args, "argv", ["reproduce"])]),
+        "machine": machine,
+        "iterations": iterations,
+        "scenario": args.scenario,
+        "bare_env_step_us_median": bare,
+        "methods": {},
+    }
+    for k, r in runs.items():
+        c = conflict_claims(arrays[k], tolerance=args.tolerance)
+        cyc = cycles[k]
+        bare_k = float(np.median(arrays[k]["bare_step_ns"])) / 1e3
+        c.update(
+            {
+                "summary_all_iterations": r["summary"],
+                "cycle_us_median": float(np.median(cyc)),
+                "cycle_us_mean": float(np.mean(cyc)),
+                "cycle_us_p99": float(np.percentile(cyc, 99)),
+                "cycle_us_max": float(np.max(cyc)),
+                "cycle_over_bare_step_median": float(np.median(cyc)) / bare_k,
+                "bare_env_step_us_median": bare_k,
+                "cycles_over_paper_budget": int(np.count_nonzero(cyc > PAPER_CYCLE_BUDGET_US)),
+            }
+        )
+        claims["methods"][k] = c
+    _write(out / "claims.json", json.dumps(_clean(claims), indent=1))
+    _print_claims(claims, summary.describe(), out)
+    return 0
+
+
+def _clean(x: Any) -> Any:
+    if isinstance(x, dict):
+        return {k: _clean(v) for k, v in x.items()}
+    if isinstance(x, list):
+        return [_clean(v) for v in x]
+    if isinstance(x, float) and not math.isfinite(x):
+        return None
+    return x
+
+
+def _print_claims(claims: Mapping[str, Any], sweep: str, out: Path) -> None:
+    print(
+        f"\nFig. 3 reproduction, scenario {claims['scenario']!r}, iteration "
+        f"{claims['iterations']} ({sweep})"
+    )
+    print(f"machine: {claims['machine']}")
+    for name, c in claims["methods"].items():
+        s = c["summary_all_iterations"]
+        print(f"\n  {name}")
+        print(
+            f"    last iteration: RMSE outside conflict {c['rmse_outside_conflict_rad']:.3e} rad, "
+            f"violations {c['violations']} (max {c['max_violation_rad']:.2e} rad)"
+        )
+        print(
+            f"    all iterations: violations {s['violation_count']} "
+            f"(max {s['max_violation']:.2e} rad), max |u| {s['max_abs_torque']:.3f} N·m, "
+            f"iterations to {RMSE_TARGET:g} rad: {s['iterations_to_target'] or 'never'}"
+        )
+        if "gap_to_bound_mean_rad" in c:
+            print(
+                f"    riding the bound: gap mean {c['gap_to_bound_mean_rad']:.2e} rad, "
+                f"p95 {c['gap_to_bound_p95_rad']:.2e} rad, max {c['gap_to_bound_max_rad']:.2e}"
+            )
+        for r in c["recovery"]:
+            rt = r["recovery_time_s"]
+            print(
+                f"    after the conflict ending at {r['conflict_end_s']:.2f} s: recovered to "
+                f"|e| < tol in {'never' if rt is None else f'{rt:.3f} s'}, max |e| in 1 s "
+                f"{r['max_abs_error_1s_after_rad']:.2e} rad"
+            )
+        print(
+            f"    time per cycle (agent + filter): median {c['cycle_us_median']:.1f} µs "
+            f"= {c['cycle_over_bare_step_median']:.2f}× bare env step "
+            f"({c['bare_env_step_us_median']:.1f} µs), p99 {c['cycle_us_p99']:.1f} µs, "
+            f"{c['cycles_over_paper_budget']} cycles over 500 µs"
+        )
+    print(f"\nfigures and data in {out}/")
