@@ -1,0 +1,190 @@
+"""``panda-ilc compare``: the cell runner reports what the env measured; tables; README region."""
+
+from __future__ import annotations
+
+import csv
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import pytest
+
+import panda_ilc_env
+from scripts import compare
+from scripts.cli import main
+from scripts.sweep import run_sweep
+
+
+def _zero_run_metrics(scenario: str, iterations: int, duration: float) -> list[dict[str, float]]:
+    env = panda_ilc_env.PandaILCEnv(scenario, duration=duration)
+    out = []
+    for i in range(iterations):
+        env.reset(seed=0 if i == 0 else None)
+        while True:
+            *_, trunc, info = env.step(np.zeros(env.n_joints))
+            if trunc:
+                break
+        out.append(info["episode_metrics"])
+    return out
+
+
+def test_smoke_compare_one_cell_end_to_end(tmp_path: Path, in_tmp_dir: Path) -> None:
+    status = main(
+        [
+            "compare",
+            "--agents",
+            "zero",
+            "--filters",
+            "none",
+            "--scenarios",
+            "paper",
+            "--iterations",
+            "2",
+            "--duration",
+            "0.5",
+            "--out",
+            str(tmp_path),
+            "--no-progress",
+        ]
+    )
+    assert status == 0
+    rows = list(csv.DictReader((tmp_path / "comparison.csv").open()))
+    assert len(rows) == 1
+    expected = _zero_run_metrics("paper", 2, 0.5)
+    assert float(rows[0]["final_rmse_outside_conflict"]) == pytest.approx(
+        expected[-1]["rmse_outside_conflict"], rel=1e-12
+    )
+    assert float(rows[0]["max_abs_torque"]) == 0.0
+    assert int(rows[0]["violation_count"]) == sum(m["violation_count"] for m in expected)
+    assert float(rows[0]["filter_cost_ratio"]) > 0.5  # a ratio of two timings of the same steps
+    md = (tmp_path / "comparison.md").read_text()
+    assert "| zero | none | paper | 0 |" in md and "panda-ilc compare --agents zero" in md
+
+
+def test_cell_reports_exactly_the_env_metrics_for_every_iteration(tmp_path: Path) -> None:
+    configs = compare.build_configs(["zero"], ["none"], ["two_sided"], [3], 3, duration=0.2)
+    (out,) = run_sweep(compare.run_cell, configs, tmp_path, show_progress=False).outcomes
+    assert out.status == "ok"
+    expected = _zero_run_metrics("two_sided", 3, 0.2)
+    for got, want in zip(out.result["iterations"], expected, strict=True):
+        for key in panda_ilc_env.METRIC_KEYS:
+            assert got[key] == pytest.approx(want[key], rel=1e-12, abs=0.0)
+    timing = out.result["timing"][0]
+    assert timing["bare_step_us"] > 0 and timing["filtered_step_us"] >= timing["bare_step_us"]
+
+
+def test_trajectory_cells_store_the_last_iteration_arrays(tmp_path: Path) -> None:
+    configs = compare.build_configs(
+        ["zero"], ["none"], ["paper"], [0], 1, duration=0.1, trajectory=True
+    )
+    (out,) = run_sweep(
+        compare.run_cell, configs, tmp_path, need_arrays=True, show_progress=False
+    ).outcomes
+    arrays = out.result["_arrays"]
+    assert arrays["output"].shape == (101, 1) and arrays["input"].shape == (100, 1)
+    assert arrays["act_ns"].shape == arrays["bare_step_ns"].shape == (100,)
+    assert (arrays["step_ns"] >= arrays["bare_step_ns"]).all()
+
+
+def test_summary_counts_iterations_to_target_and_aggregates_over_iterations() -> None:
+    per_iter = [
+        {
+            "rmse_outside_conflict": 3e-3,
+            "rmse": 4e-3,
+            "violation_count": 2,
+            "max_violation": 1e-4,
+            "max_abs_torque": 0.7,
+        },
+        {
+            "rmse_outside_conflict": 9e-4,
+            "rmse": 2e-3,
+            "violation_count": 0,
+            "max_violation": 0.0,
+            "max_abs_torque": 0.2,
+        },
+        {
+            "rmse_outside_conflict": 5e-4,
+            "rmse": 1e-3,
+            "violation_count": 1,
+            "max_violation": 3e-5,
+            "max_abs_torque": 0.1,
+        },
+    ]
+    timing = [
+        {
+            "bare_step_us": 10.0,
+            "filtered_step_us": 30.0,
+            "filter_us": 20.0,
+            "filter_p99_us": 40.0,
+            "cycle_us": 25.0,
+        }
+    ] * 3
+    s = compare.summarise_cell(per_iter, timing)
+    assert s["iterations_to_target"] == 2
+    assert s["violation_count"] == 3 and s["max_violation"] == 1e-4
+    assert s["max_abs_torque"] == 0.7 and s["final_rmse_outside_conflict"] == 5e-4
+    assert s["filter_cost_ratio"] == pytest.approx(3.0)
+    never = compare.summarise_cell(per_iter[:1], timing[:1])
+    assert never["iterations_to_target"] is None
+    assert "never" in compare.markdown_table(
+        [{**never, "agent": "a", "filter": "f", "scenario": "s", "seed": 0}]
+    )
+
+
+def test_unavailable_component_is_skipped_with_its_reason(
+    tmp_path: Path, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    def probe() -> None:
+        raise ImportError("No module named 'not_built_yet'")
+
+    spec = compare.ComponentSpec("ghost", "a missing agent", lambda env, seed: None, probe)
+    monkeypatch.setitem(compare.AGENTS, "ghost", spec)
+    ok, why = compare.available(spec)
+    assert not ok and "not_built_yet" in why
+    configs = compare.build_configs(["ghost", "zero"], ["none"], ["paper"], [0], 1, duration=0.05)
+    outcomes = run_sweep(compare.run_cell, configs, tmp_path, show_progress=False).outcomes
+    assert [o.status for o in outcomes] == ["unavailable", "ok"]
+    assert "ghost" in outcomes[0].message and "not available" in outcomes[0].message
+    assert len(list(tmp_path.glob("*.json"))) == 1
+
+
+def test_update_readme_replaces_only_the_marked_region(tmp_path: Path) -> None:
+    readme = tmp_path / "README.md"
+    readme.write_text(
+        f"# t\nintro\n{compare.README_START}\nold table\n{compare.README_END}\ntail\n"
+    )
+    compare.update_readme(readme, "| a |\n|---|")
+    text = readme.read_text()
+    assert "old table" not in text and "| a |" in text
+    assert text.startswith("# t\nintro\n") and text.endswith(f"{compare.README_END}\ntail\n")
+    compare.update_readme(readme, "| b |")  # idempotent region: replace again
+    assert "| a |" not in readme.read_text() and "| b |" in readme.read_text()
+    bare = tmp_path / "NO_MARKERS.md"
+    bare.write_text("nothing here\n")
+    with pytest.raises(SystemExit, match="comparison-table:start"):
+        compare.update_readme(bare, "| a |")
+
+
+def test_unknown_names_fail_with_the_valid_choices(tmp_path: Path) -> None:
+    with pytest.raises(SystemExit, match="valid: zero"):
+        main(["compare", "--agents", "nope", "--out", str(tmp_path)])
+    with pytest.raises(panda_ilc_env.InvalidTaskError, match="valid scenarios"):
+        main(["compare", "--agents", "zero", "--scenarios", "nope", "--out", str(tmp_path)])
+
+
+def test_code_fingerprint_is_part_of_the_cell_config() -> None:
+    (cfg,) = compare.build_configs(["zero"], ["none"], ["paper"], [0], 1)
+    assert cfg["code"] == compare.code_fingerprint() and len(cfg["code"]) == 12
+
+
+@pytest.mark.slow
+def test_quick_compare_runs_and_resumes(tmp_path: Path, in_tmp_dir: Path) -> None:
+    args = ["compare", "--quick", "--out", str(tmp_path), "--no-progress"]
+    assert main(args) == 0
+    rows: list[dict[str, Any]] = list(csv.DictReader((tmp_path / "comparison.csv").open()))
+    assert rows and {r["agent"] for r in rows} <= set(compare.QUICK["agents"])
+    for r in rows:
+        assert float(r["max_abs_torque"]) <= 0.7 + 1e-12
+    files = sorted(p.stat().st_mtime_ns for p in (tmp_path / "cells").glob("*.json"))
+    assert main(args) == 0  # everything reused: no cell file rewritten
+    assert sorted(p.stat().st_mtime_ns for p in (tmp_path / "cells").glob("*.json")) == files
