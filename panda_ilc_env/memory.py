@@ -7,10 +7,12 @@ the stored record itself (no copy is needed because nobody can write to it).
 
 from __future__ import annotations
 
+import dataclasses
 from collections import deque
 from collections.abc import Iterator, Mapping
 from dataclasses import dataclass
 from types import MappingProxyType
+from typing import Any
 
 import numpy as np
 from numpy.typing import NDArray
@@ -53,6 +55,21 @@ class IterationRecord:
     @property
     def complete(self) -> bool:
         return self.status == "complete"
+
+    def __reduce__(self) -> tuple[Any, tuple[Any, ...]]:
+        # MappingProxyType does not pickle, and unpickled arrays would come back writeable.
+        fields = {f.name: getattr(self, f.name) for f in dataclasses.fields(self)}
+        fields["metrics"] = dict(self.metrics)
+        return (_restore_record, (fields,))
+
+
+def _restore_record(fields: dict[str, Any]) -> IterationRecord:
+    """Rebuild a pickled record, read-only again."""
+    for value in fields.values():
+        if isinstance(value, np.ndarray):
+            value.flags.writeable = False
+    fields["metrics"] = MappingProxyType(dict(fields["metrics"]))
+    return IterationRecord(**fields)
 
 
 def _frozen(a: NDArray[np.float64]) -> NDArray[np.float64]:
@@ -140,6 +157,15 @@ class IterationMemory:
             if rec.complete or not complete_only:
                 return rec
         return None
+
+    def __getstate__(self) -> dict[str, Any]:
+        state = self.__dict__.copy()
+        state["_metrics"] = [dict(m) for m in self._metrics]  # MappingProxyType does not pickle
+        return state
+
+    def __setstate__(self, state: dict[str, Any]) -> None:
+        self.__dict__.update(state)
+        self._metrics = [MappingProxyType(m) for m in self._metrics]
 
     @property
     def metrics_history(self) -> tuple[Mapping[str, float], ...]:

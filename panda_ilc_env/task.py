@@ -91,6 +91,13 @@ class TaskProfile:
     def n_joints(self) -> int:
         return len(self.joints)
 
+    def __setstate__(self, state: dict[str, object]) -> None:
+        # Unpickled arrays come back writeable; the profile is read-only by contract.
+        for value in state.values():
+            if isinstance(value, np.ndarray):
+                value.flags.writeable = False
+        self.__dict__.update(state)
+
     @property
     def has_upper(self) -> NDArray[np.bool_]:
         """Per joint: whether an upper bound is given anywhere."""

@@ -1,0 +1,236 @@
+"""Trial/iteration semantics, the learning memory, reward terms, info and episode metrics."""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+import pytest
+from hypothesis import given, settings
+from hypothesis import strategies as st
+
+import panda_ilc_env
+from panda_ilc_env import METRIC_KEYS, InvalidOptionError, IterationEndedError
+
+
+def _run(env: panda_ilc_env.PandaILCEnv, torque: float = 0.2) -> dict:
+    """Run the current iteration to its end with a constant torque; return the last info."""
+    while True:
+        *_, truncated, info = env.step(np.full(env.n_joints, torque, dtype=np.float32))
+        if truncated:
+            return info
+
+
+def test_seeded_reset_repeats_itself(make_env) -> None:
+    env = make_env(measurement_noise=1e-3, initial_state_noise=1e-3)
+    obs_a, info_a = env.reset(seed=7)
+    _run(env)
+    env.reset()
+    obs_b, info_b = env.reset(seed=7)
+    assert np.array_equal(obs_a, obs_b)
+    assert info_a == info_b and info_b["iteration"] == 0
+    assert len(env.memory) == 0
+
+
+def test_unseeded_reset_advances_the_iteration(make_env) -> None:
+    env = make_env()
+    _, info = env.reset(seed=0)
+    seen = [info["iteration"]]
+    for _ in range(3):
+        last = _run(env)
+        assert last["iteration"] == seen[-1]
+        _, info = env.reset()
+        seen.append(info["iteration"])
+    assert seen == [0, 1, 2, 3]
+    assert [r.iteration for r in env.memory] == [0, 1, 2]
+    assert len(env.memory.metrics_history) == 3
+
+
+def test_new_trial_option_clears_the_memory(make_env) -> None:
+    env = make_env()
+    env.reset(seed=0)
+    _run(env)
+    env.reset()
+    _, info = env.reset(options={"new_trial": True})
+    assert info["iteration"] == 0 and len(env.memory) == 0
+
+
+def test_first_unseeded_reset_starts_a_trial(make_env) -> None:
+    env = make_env()
+    _, info = env.reset()
+    assert info["iteration"] == 0
+
+
+def test_abandoned_episode_reruns_the_same_iteration(make_env) -> None:
+    env = make_env()
+    env.reset(seed=0)
+    _run(env)
+    _, info = env.reset()
+    assert info["iteration"] == 1
+    for _ in range(10):
+        env.step(np.array([0.5], dtype=np.float32))
+    _, info = env.reset()  # iteration 1 abandoned after 10 of 50 steps
+    assert info["iteration"] == 1
+    assert [r.iteration for r in env.memory] == [0]
+    last = _run(env)
+    assert last["iteration"] == 1
+    assert [r.iteration for r in env.memory] == [0, 1]
+
+
+def test_step_after_the_end_raises(make_env) -> None:
+    env = make_env()
+    with pytest.raises(IterationEndedError, match="reset"):
+        env.step(np.zeros(1, dtype=np.float32))
+    env.reset(seed=0)
+    _run(env)
+    with pytest.raises(IterationEndedError):
+        env.step(np.zeros(1, dtype=np.float32))
+
+
+def test_unknown_reset_option_lists_the_valid_ones(make_env) -> None:
+    env = make_env()
+    with pytest.raises(InvalidOptionError, match="new_trial"):
+        env.reset(options={"new_trail": True})
+
+
+def test_memory_holds_read_only_copies(make_env) -> None:
+    env = make_env()
+    env.reset(seed=0)
+    _run(env, torque=0.3)
+    rec = env.memory.last()
+    assert rec is not None and rec.complete and rec.length == env.horizon
+    for name in ("output", "velocity", "input", "reference", "upper", "lower", "error"):
+        arr = getattr(rec, name)
+        assert not arr.flags.writeable, name
+        with pytest.raises(ValueError):
+            arr[0] = 1.0
+    with pytest.raises(TypeError):
+        rec.metrics["rmse"] = 0.0  # type: ignore[index]
+    # Copies, not views of the env's buffers: the next iteration does not change the record.
+    before = rec.output.copy()
+    env.reset()
+    _run(env, torque=-0.3)
+    assert np.array_equal(env.memory[0].output, before)
+    assert not np.array_equal(env.memory[1].output, before)
+    assert np.allclose(rec.input, np.float32(0.3))
+    assert np.array_equal(rec.error, rec.reference - rec.output)
+
+
+def test_previous_iteration_appears_in_the_observation(make_env) -> None:
+    env = make_env()
+    lay = env.observation_layout
+    obs0, _ = env.reset(seed=0)
+    # Iteration 0: the "previous iteration" is the start pose held with zero input.
+    assert obs0[lay["prev_input"]] == pytest.approx(0.0)
+    assert obs0[lay["prev_output"]] == pytest.approx(0.0)
+    _run(env, torque=0.4)
+    rec = env.memory.last()
+    obs, _ = env.reset()
+    for k in range(20):
+        assert obs[lay["prev_output"]][0] == np.float32(rec.output[k, 0])
+        assert obs[lay["prev_input"]][0] == np.float32(rec.input[k, 0])
+        assert obs[lay["prev_error"]][0] == np.float32(rec.error[k, 0])
+        assert obs[lay["phase"]][0] == np.float32(k / env.horizon)
+        obs, *_ = env.step(np.zeros(1, dtype=np.float32))
+
+
+def test_observation_fields_at_step_k(make_env) -> None:
+    env = make_env(duration=0.2, preview_steps=(10, 50))
+    lay = env.observation_layout
+    obs, _ = env.reset(seed=0)
+    task = env.task
+    for _ in range(30):
+        obs, *_ = env.step(np.array([0.7], dtype=np.float32))
+    k = env.step_index
+    assert obs[lay["q"]][0] == np.float32(env.data.qpos[0])
+    assert obs[lay["qd"]][0] == np.float32(env.data.qvel[0])
+    assert obs[lay["reference"]][0] == np.float32(task.reference[k, 0])
+    assert obs[lay["upper"]][0] == np.float32(task.upper[k, 0])
+    assert obs[lay["reference_preview"]].tolist() == pytest.approx(
+        [task.reference[k + 10, 0], task.reference[k + 50, 0]], rel=1e-6
+    )
+    # No lower bound in the paper scenario: the joint's range limit stands in for it.
+    assert obs[lay["lower"]][0] == np.float32(-2.8973)
+
+
+@settings(max_examples=25, deadline=None)
+@given(
+    torques=st.lists(
+        st.floats(-5.0, 5.0, allow_nan=False, allow_subnormal=False), min_size=1, max_size=20
+    )
+)
+def test_reward_terms_sum_to_the_reward_and_inputs_are_clipped(torques: list[float]) -> None:
+    env = panda_ilc_env.PandaILCEnv(duration=0.05)
+    env.reset(seed=0)
+    for tau in torques:
+        _obs, reward, _, _, info = env.step(np.array([tau], dtype=np.float32))
+        assert reward == info["reward_tracking"] + info["reward_effort"]
+        assert info["reward_tracking"] <= 0.0 and info["reward_effort"] <= 0.0
+        applied = float(np.clip(np.float32(tau), -0.7, 0.7))
+        assert env.trajectory()["input"][-1, 0] == pytest.approx(applied, abs=1e-7)
+        e = env.task.reference[env.step_index, 0] - env.data.qpos[0]
+        assert info["reward_tracking"] == pytest.approx(-env.tracking_weight * e * e, rel=1e-12)
+        assert info["reward_effort"] == pytest.approx(
+            -env.effort_weight * (applied / 0.7) ** 2, rel=1e-6
+        )
+
+
+def test_reward_sum_for_several_joints(make_env) -> None:
+    env = make_env(scenario="multi_joint")
+    env.reset(seed=0)
+    rng = np.random.default_rng(0)
+    for _ in range(30):
+        _, reward, _, _, info = env.step(rng.uniform(-1, 1, 2).astype(np.float32))
+        assert reward == info["reward_tracking"] + info["reward_effort"]
+
+
+def test_info_on_every_step(make_env) -> None:
+    env = make_env()
+    _, info = env.reset(seed=0)
+    assert info == {"iteration": 0, "step": 0, "cost": 0.0, "violation": 0.0}
+    for k in range(1, env.horizon + 1):
+        _, _, terminated, truncated, info = env.step(np.zeros(1, dtype=np.float32))
+        assert not terminated
+        assert truncated == (k == env.horizon)
+        assert info["step"] == k and info["iteration"] == 0
+        assert info["cost"] in (0.0, 1.0) and info["violation"] >= 0.0
+        assert ("episode_metrics" in info) == truncated
+
+
+def test_cost_and_violation_follow_the_bound(make_env) -> None:
+    # The bound sits 0.01 rad above the start; 0.7 N·m pushes joint 1 through it.
+    env = make_env(duration=0.5, reference=0.0, upper_bound=0.01)
+    env.reset(seed=0)
+    costs, viols = [], []
+    while True:
+        _, _, _, truncated, info = env.step(np.array([0.7], dtype=np.float32))
+        costs.append(info["cost"])
+        viols.append(info["violation"])
+        if truncated:
+            break
+    y = env.memory.last().output[1:, 0]
+    expected = np.maximum(y - 0.01, 0.0)
+    assert np.allclose(viols, expected, rtol=0, atol=1e-15)
+    assert costs == [1.0 if v > env.violation_tolerance else 0.0 for v in viols]
+    assert 0 < sum(costs) < len(costs)
+    m = info["episode_metrics"]
+    assert m["violation_count"] == sum(costs)
+    assert m["max_violation"] == pytest.approx(max(viols))
+
+
+def test_episode_metrics_keys_and_values(make_env) -> None:
+    env = make_env(duration=1.0)
+    env.reset(seed=0)
+    info = _run(env, torque=0.1)
+    m = info["episode_metrics"]
+    assert tuple(m) == METRIC_KEYS and len(m) == 6
+    rec = env.memory.last()
+    e = (rec.reference - rec.output)[1:, 0]  # no measurement noise: measured = true output
+    outside = ~env.task.conflict[1:, 0]
+    assert m["rmse"] == pytest.approx(math.sqrt(np.mean(e**2)))
+    assert m["rmse_outside_conflict"] == pytest.approx(math.sqrt(np.mean(e[outside] ** 2)))
+    assert m["max_abs_error"] == pytest.approx(np.abs(e).max())
+    assert m["max_abs_torque"] == pytest.approx(0.1, abs=1e-7)
+    assert m["violation_count"] == 0 and m["max_violation"] == 0.0
+    assert dict(rec.metrics) == m
+    assert isinstance(m["violation_count"], int)
