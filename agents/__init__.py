@@ -3,13 +3,22 @@
 from __future__ import annotations
 
 from agents.base import Agent, run_iteration
+from agents.callable import CallableAgent
 from agents.errors import AgentError, InvalidAgentConfigError
+from agents.ilc import ILCAgent
+from agents.mfipc import MFIPCAgent
 from agents.pd import PDAgent
+from agents.sb3 import PolicyAgent, SB3Agent
 
 __all__ = [
     "Agent",
     "AgentError",
+    "CallableAgent",
+    "ILCAgent",
     "InvalidAgentConfigError",
+    "MFIPCAgent",
     "PDAgent",
+    "PolicyAgent",
+    "SB3Agent",
     "run_iteration",
 ]

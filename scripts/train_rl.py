@@ -1,0 +1,282 @@
+"""Train a Stable-Baselines3 agent (PPO, SAC or TD3) on PandaILC-v0, raw or behind the filter.
+
+    python -m scripts.train_rl --algo sac --filter none --timesteps 30000 --seed 0 --out DIR
+
+Decisions are taken every ``--repeat`` plant steps (default 20 = 50 Hz) through
+:class:`panda_ilc_env.wrappers.DecisionRate`; the safety filter (``--filter dhi-cbf``) runs under
+it at 1 kHz. Actions are in [-1, 1]; observations are tracking-error features normalised by
+VecNormalize (its statistics are saved). ``DIR`` receives ``model.zip``, ``vecnormalize.pkl``,
+``config.json`` (all arguments, the exact command, package versions, steps done, wall time) and
+``logs/`` (SB3's CSV ``progress.csv`` and TensorBoard events). Load the result with
+``agents.SB3Agent.load(DIR)``.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import platform
+import shlex
+import sys
+import time
+from collections.abc import Sequence
+from importlib import metadata
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from agents.sb3 import (
+    ALGORITHMS,
+    CONFIG_NAME,
+    FILTERS,
+    MODEL_NAME,
+    NORMALIZER_NAME,
+    RLEnvConfig,
+    algorithm_class,
+    make_rl_env,
+)
+
+__all__ = ["build_parser", "main", "train"]
+
+_VERSIONED = (
+    "stable-baselines3",
+    "torch",
+    "gymnasium",
+    "mujoco",
+    "numpy",
+    "proxsuite",
+    "panda-ilc",
+)
+
+
+def build_parser() -> argparse.ArgumentParser:
+    """The command-line interface."""
+    p = argparse.ArgumentParser(
+        prog="python -m scripts.train_rl", description=__doc__.split("\n\n")[0]
+    )
+    p.add_argument("--algo", choices=ALGORITHMS, required=True)
+    p.add_argument("--filter", choices=FILTERS, default="none")
+    p.add_argument("--timesteps", type=int, required=True, help="decisions (agent steps)")
+    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--repeat", type=int, default=20, help="plant steps (1 ms) per decision")
+    p.add_argument("--n-envs", type=int, default=1)
+    p.add_argument("--subproc", action="store_true", help="SubprocVecEnv instead of Dummy")
+    p.add_argument("--out", type=Path, required=True)
+    p.add_argument("--scenario", default="paper")
+    p.add_argument("--duration", type=float, default=None, help="iteration length (s)")
+    p.add_argument("--net-arch", default="64,64", help="hidden layer sizes, comma-separated")
+    p.add_argument("--gamma", type=float, default=0.99)
+    p.add_argument("--learning-rate", type=float, default=3e-4)
+    p.add_argument("--buffer-size", type=int, default=200_000, help="SAC/TD3 replay size")
+    p.add_argument("--learning-starts", type=int, default=1000, help="SAC/TD3 random steps")
+    p.add_argument("--n-steps", type=int, default=1000, help="PPO rollout per env")
+    p.add_argument(
+        "--log-std-init",
+        type=float,
+        default=-1.0,
+        help="PPO: initial log std of the Gaussian policy (in [-1, 1] action units)",
+    )
+    p.add_argument(
+        "--action-noise",
+        type=float,
+        default=0.1,
+        help="TD3: std of Gaussian exploration noise (in [-1, 1] action units)",
+    )
+    p.add_argument("--raw-obs", action="store_true", help="raw observation, no features")
+    p.add_argument("--no-normalize", action="store_true", help="no VecNormalize")
+    p.add_argument(
+        "--max-minutes",
+        type=float,
+        default=None,
+        help="stop early after this wall-clock time (recorded in the config)",
+    )
+    p.add_argument("--no-progress", action="store_true", help="no progress bar")
+    p.add_argument("--verbose", type=int, default=0)
+    return p
+
+
+def _versions() -> dict[str, str]:
+    out = {"python": platform.python_version()}
+    for name in _VERSIONED:
+        try:
+            out[name] = metadata.version(name)
+        except metadata.PackageNotFoundError:
+            out[name] = "not installed"
+    return out
+
+
+def _make_callbacks(max_minutes: float | None) -> list[Any]:
+    from stable_baselines3.common.callbacks import BaseCallback
+
+    class IterationMetrics(BaseCallback):  # type: ignore[misc]
+        """Log each finished iteration's env metrics (rmse, violations, ...) under ``ilc/``."""
+
+        def _on_step(self) -> bool:
+            for info in self.locals.get("infos", ()):
+                m = info.get("episode_metrics")
+                if m:
+                    for key, value in m.items():
+                        self.logger.record_mean(f"ilc/{key}", float(value))
+            return True
+
+    class WallClock(BaseCallback):  # type: ignore[misc]
+        """Stop training once ``limit`` seconds of wall time have passed."""
+
+        def __init__(self, limit: float) -> None:
+            super().__init__()
+            self.limit = limit
+            self.start = time.perf_counter()
+            self.stopped = False
+
+        def _on_training_start(self) -> None:
+            self.start = time.perf_counter()
+
+        def _on_step(self) -> bool:
+            if time.perf_counter() - self.start > self.limit:
+                self.stopped = True
+                return False
+            return True
+
+    callbacks: list[Any] = [IterationMetrics()]
+    if max_minutes is not None:
+        callbacks.append(WallClock(60.0 * max_minutes))
+    return callbacks
+
+
+def train(
+    args: argparse.Namespace, argv: Sequence[str] | None = None
+) -> tuple[Any, dict[str, Any]]:
+    """Train per ``args``, write the checkpoint to ``args.out``; return the model and config."""
+    import torch
+    from stable_baselines3.common.callbacks import CallbackList
+    from stable_baselines3.common.env_util import make_vec_env
+    from stable_baselines3.common.logger import configure
+    from stable_baselines3.common.utils import set_random_seed
+    from stable_baselines3.common.vec_env import DummyVecEnv, SubprocVecEnv, VecNormalize
+
+    if args.timesteps < 1 or args.n_envs < 1:
+        raise SystemExit("--timesteps and --n-envs must be >= 1")
+    # Two cores shared by several processes: one intra-op thread per process (the subprocess
+    # workers are pure MuJoCo/numpy and do not use torch).
+    torch.set_num_threads(1)
+    set_random_seed(args.seed)
+
+    env_kwargs: dict[str, Any] = {}
+    if args.duration is not None:
+        env_kwargs["duration"] = args.duration
+    env_cfg = RLEnvConfig(
+        scenario=args.scenario,
+        env_kwargs=env_kwargs,
+        filter=args.filter,
+        repeat=args.repeat,
+        features=not args.raw_obs,
+    )
+    vec_cls = SubprocVecEnv if args.subproc else DummyVecEnv
+    venv = make_vec_env(
+        make_rl_env,
+        n_envs=args.n_envs,
+        seed=args.seed,
+        vec_env_cls=vec_cls,
+        env_kwargs={"config": env_cfg},
+    )
+    normalize = not args.no_normalize
+    if normalize:
+        venv = VecNormalize(venv, norm_obs=True, norm_reward=True, gamma=args.gamma)
+
+    probe = make_rl_env(env_cfg)
+    base_space = probe.unwrapped.action_space
+    torque_low = np.asarray(base_space.low, dtype=np.float64)
+    torque_high = np.asarray(base_space.high, dtype=np.float64)
+    probe.close()
+
+    arch = [int(s) for s in str(args.net_arch).split(",") if s.strip()]
+    algo_cls = algorithm_class(args.algo)
+    kwargs: dict[str, Any] = {
+        "gamma": args.gamma,
+        "learning_rate": args.learning_rate,
+        "seed": args.seed,
+        "device": "cpu",
+        "verbose": args.verbose,
+    }
+    if args.algo == "ppo":
+        # SB3's default log std 0 means torque noise of +-u_max every decision, which throws
+        # the joint radians away from a reference that needs ~0.2 u_max: start at std e^-1.
+        kwargs.update(
+            n_steps=args.n_steps,
+            batch_size=min(100, args.n_steps * args.n_envs),
+            policy_kwargs={"net_arch": arch, "log_std_init": args.log_std_init},
+        )
+    else:
+        kwargs.update(
+            buffer_size=args.buffer_size,
+            learning_starts=args.learning_starts,
+            policy_kwargs={"net_arch": arch},
+        )
+    if args.algo == "td3":
+        from stable_baselines3.common.noise import NormalActionNoise
+
+        n_act = int(np.prod(venv.action_space.shape))
+        # SB3's TD3 explores with no noise unless given some.
+        kwargs["action_noise"] = NormalActionNoise(
+            np.zeros(n_act), np.full(n_act, args.action_noise)
+        )
+    model = algo_cls("MlpPolicy", venv, **kwargs)
+    out: Path = args.out
+    out.mkdir(parents=True, exist_ok=True)
+    model.set_logger(configure(str(out / "logs"), ["stdout", "csv", "tensorboard"]))
+
+    callbacks = _make_callbacks(args.max_minutes)
+    t0 = time.perf_counter()
+    model.learn(
+        total_timesteps=args.timesteps,
+        callback=CallbackList(callbacks),
+        progress_bar=not args.no_progress,
+    )
+    wall = time.perf_counter() - t0
+
+    model.save(str(out / MODEL_NAME))
+    if normalize:
+        assert isinstance(venv, VecNormalize)  # internal invariant, not user input
+        venv.save(str(out / NORMALIZER_NAME))
+    stopped = any(getattr(c, "stopped", False) for c in callbacks)
+    cmd = argv if argv is not None else sys.argv[1:]
+    config: dict[str, Any] = {
+        "algo": args.algo,
+        "command": "python -m scripts.train_rl " + " ".join(shlex.quote(a) for a in cmd),
+        "args": {k: (str(v) if isinstance(v, Path) else v) for k, v in vars(args).items()},
+        "env": env_cfg.to_dict(),
+        "normalize": normalize,
+        "torque_low": torque_low.tolist(),
+        "torque_high": torque_high.tolist(),
+        "hyperparameters": {
+            k: (repr(v) if k == "action_noise" else v)
+            for k, v in kwargs.items()
+            if k not in ("verbose", "device")
+        },
+        "timesteps_done": int(model.num_timesteps),
+        "plant_steps_done": int(model.num_timesteps) * args.repeat,
+        "stopped_by_wall_clock": stopped,
+        "wall_time_s": round(wall, 1),
+        "torch_threads": torch.get_num_threads(),
+        "versions": _versions(),
+        "machine": f"{platform.machine()}, {platform.system()}",
+    }
+    (out / CONFIG_NAME).write_text(json.dumps(config, indent=2) + "\n")
+    venv.close()
+    return model, config
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+    """Entry point."""
+    args = build_parser().parse_args(argv)
+    _, config = train(args, argv)
+    print(
+        f"saved {args.out}: {config['timesteps_done']} decisions "
+        f"({config['plant_steps_done']} plant steps) in {config['wall_time_s']} s"
+    )
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())

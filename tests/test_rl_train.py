@@ -1,0 +1,113 @@
+"""Tiny training runs of scripts.train_rl: checkpoint contents, reload, identical predictions."""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+import gymnasium as gym
+import numpy as np
+import pytest
+
+import panda_ilc_env  # noqa: F401  (registers PandaILC-v0)
+from agents.base import run_iteration
+from agents.sb3 import CheckpointError, SB3Agent, make_rl_env
+from scripts.train_rl import build_parser, train
+
+_TINY = ["--duration", "0.5", "--repeat", "10", "--no-progress", "--seed", "3"]
+
+
+def _train(tmp: Path, algo: str, *extra: str):
+    argv = ["--algo", algo, "--timesteps", "300", "--out", str(tmp / algo), *_TINY, *extra]
+    if algo != "ppo":
+        argv += ["--learning-starts", "100"]
+    else:
+        argv += ["--n-steps", "100"]
+    return train(build_parser().parse_args(argv), argv)
+
+
+def _replay_training_chain(agent: SB3Agent, seed: int) -> tuple[np.ndarray, dict]:
+    """Run the training wrapper chain in evaluation mode (frozen stats, mean action)."""
+    env = make_rl_env(agent.config)
+    obs, _ = env.reset(seed=seed)
+    while True:
+        x = agent.normalizer.normalize_obs(obs) if agent.normalizer is not None else obs
+        a, _ = agent.model.predict(x, deterministic=True)
+        obs, _, te, tr, info = env.step(a)
+        if te or tr:
+            return env.unwrapped.memory.last().input.copy(), info["episode_metrics"]
+
+
+@pytest.mark.parametrize("algo", ["ppo", "sac", "td3"])
+def test_tiny_training_saves_reloads_and_predicts_identically(tmp_path: Path, algo: str) -> None:
+    model, config = _train(tmp_path, algo)
+    out = tmp_path / algo
+    for name in ("model.zip", "config.json", "vecnormalize.pkl", "logs/progress.csv"):
+        assert (out / name).is_file(), name
+    assert any((out / "logs").glob("events.out.tfevents*"))
+    saved = json.loads((out / "config.json").read_text())
+    assert saved == json.loads(json.dumps(config))
+    assert saved["algo"] == algo and saved["args"]["seed"] == 3
+    assert saved["timesteps_done"] >= 300
+    assert saved["versions"]["stable-baselines3"] != "not installed"
+    assert saved["command"].startswith("python -m scripts.train_rl --algo " + algo)
+
+    agent = SB3Agent.load(out)
+    assert agent.algorithm == algo and agent.repeat == 10
+    rng = np.random.default_rng(0)
+    x = rng.normal(size=(64, *model.observation_space.shape)).astype(np.float32)
+    a0, _ = model.predict(x, deterministic=True)
+    a1, _ = agent.model.predict(x, deterministic=True)
+    np.testing.assert_array_equal(a0, a1)
+    # The reloaded model is a different object with the same weights.
+    assert agent.model is not model
+
+
+def test_agent_on_1khz_env_equals_training_chain(tmp_path: Path) -> None:
+    _train(tmp_path, "td3")
+    agent = SB3Agent.load(tmp_path / "td3")
+    u_chain, m_chain = _replay_training_chain(agent, seed=5)
+    env = gym.make("PandaILC-v0", duration=0.5)
+    metrics = run_iteration(env, agent, seed=5)
+    u_agent = env.unwrapped.memory.last().input
+    np.testing.assert_array_equal(u_agent, u_chain)
+    assert metrics == m_chain
+    # held for `repeat` steps: 50 decisions of 10 identical torques
+    assert agent.decisions == 50
+    blocks = u_agent.reshape(50, 10)
+    assert (blocks == blocks[:, :1]).all()
+    assert np.unique(blocks[:, 0]).size > 1  # the policy's decisions do vary
+
+
+def test_load_errors_are_clear(tmp_path: Path) -> None:
+    with pytest.raises(CheckpointError, match=r"model\.zip"):
+        SB3Agent.load(tmp_path)
+    _train(tmp_path, "ppo")
+    agent = SB3Agent.load(tmp_path / "ppo" / "model.zip")  # the zip path works too
+    env = gym.make("PandaILC-v0", scenario="multi_joint", duration=0.5)
+    env.reset(seed=0)
+    with pytest.raises(CheckpointError, match="joint"):
+        agent.start_iteration(env)
+    cfg = json.loads((tmp_path / "ppo" / "config.json").read_text())
+    cfg["algo"] = "dqn"
+    (tmp_path / "ppo" / "config.json").write_text(json.dumps(cfg))
+    with pytest.raises(CheckpointError, match="ppo, sac, td3"):
+        SB3Agent.load(tmp_path / "ppo")
+
+
+def test_training_with_filter(tmp_path: Path) -> None:
+    try:
+        from safety_filter import DHICBFSafetyFilter  # noqa: F401
+    except ImportError as exc:
+        pytest.skip(f"safety_filter.DHICBFSafetyFilter is not importable yet: {exc}")
+    _, config = _train(tmp_path, "sac", "--filter", "dhi-cbf")
+    assert config["env"]["filter"] == "dhi-cbf"
+    agent = SB3Agent.load(tmp_path / "sac")
+    from agents.sb3 import wrap_filter
+
+    # The filter sits under the decision rate in training; the agent behind the same filter at
+    # 1 kHz applies exactly the torques of the training chain.
+    u_chain, _ = _replay_training_chain(agent, seed=1)
+    env = wrap_filter(gym.make("PandaILC-v0", duration=0.5), "dhi-cbf", {})
+    run_iteration(env, agent, seed=1)
+    np.testing.assert_array_equal(env.unwrapped.memory.last().input, u_chain)
