@@ -58,7 +58,7 @@ def plot_trajectory(
 ) -> None:
     """Fig. 3(a): joint position (rad) of each method against the reference and the bound(s)."""
     plt = _pyplot()
-    fig, (ax, axz) = plt.subplots(2, 1, figsize=(8, 6.5), height_ratios=(2, 1), sharex=True)
+    fig, (ax, axz) = plt.subplots(2, 1, figsize=(8, 6.5), height_ratios=(2, 1))
     for a in (ax, axz):
         _shade_conflicts(a, time, conflict)
         a.plot(time, reference[:, joint], "k--", lw=1.2, label="reference $y_d$")
@@ -71,18 +71,19 @@ def plot_trajectory(
     ax.set_ylabel("joint position (rad)")
     ax.set_title(title or "Fig. 3(a): trajectory under a time-varying bound")
     ax.legend(loc="best", fontsize=8)
-    # Zoom on the bound: the interesting part (riding the bound, leaving it) is millimetric.
-    mask = np.asarray(conflict).reshape(len(time), -1).any(axis=1)
+    # Zoom on the bound during the conflict: riding the bound is a sub-millimetre-scale affair.
+    mask = np.asarray(conflict).reshape(len(time), -1)[:, joint]
     if mask.any():
         idx = np.flatnonzero(mask)
-        lo = max(idx[0] - int(0.1 * len(time)), 0)
-        hi = min(idx[-1] + int(0.1 * len(time)), len(time) - 1)
-        vals = [np.asarray(y)[lo:hi, joint] for y in outputs.values()]
-        bound = upper[lo:hi, joint]
-        finite = np.concatenate([*vals, bound[np.isfinite(bound)]])
+        margin = round(0.5 / float(time[1] - time[0]))
+        lo, hi = max(idx[0] - margin, 0), min(idx[-1] + margin, len(time) - 1)
+        ref_bound = np.where(
+            reference[:, joint] > upper[:, joint], upper[:, joint], lower[:, joint]
+        )
+        b = ref_bound[idx]
+        span = max(float(b.max() - b.min()), 1e-3)
         axz.set_xlim(time[lo], time[hi])
-        pad = 0.1 * (finite.max() - finite.min()) + 1e-4
-        axz.set_ylim(finite.min() - pad, finite.max() + pad)
+        axz.set_ylim(float(b.min()) - 2.0 * span, float(b.max()) + 1.0 * span)
     axz.set_xlabel("time (s)")
     axz.set_ylabel("zoom (rad)")
     fig.tight_layout()
@@ -144,8 +145,9 @@ def plot_execution_time(
             alpha=0.5,
             label=f"{name}: median {med:.0f} µs = {med / bare_step_us:.1f}× bare step",
         )
-        top = np.percentile(c_us, 99.9)
-        axh.hist(np.clip(c_us, None, top), bins=80, color=c, alpha=0.6, label=name)
+        pos = c_us[c_us > 0]
+        bins = np.geomspace(max(pos.min(), 0.1), pos.max() * 1.01, 80) if pos.size else 10
+        axh.hist(pos, bins=bins, color=c, alpha=0.6, label=name)
     for a in (ax,):
         a.axhline(budget_us, color="r", ls="--", lw=1.0, label=f"paper: {budget_us:.0f} µs")
         a.axhline(
@@ -156,6 +158,7 @@ def plot_execution_time(
     ax.set_ylabel("agent + filter time per cycle (µs)")
     ax.set_title("Fig. 3(c): execution time per control cycle")
     ax.legend(loc="upper right", fontsize=7, markerscale=8)
+    axh.set_xscale("log")
     axh.set_xlabel("µs per cycle")
     axh.set_ylabel("cycles")
     axh.set_yscale("log")

@@ -39,7 +39,7 @@ from scripts.compare import (
 )
 from scripts.sweep import ARRAYS_KEY, run_sweep
 
-__all__ = ["add_arguments", "conflict_claims", "main"]
+__all__ = ["add_arguments", "claims_markdown", "conflict_claims", "main"]
 
 PAPER_CYCLE_BUDGET_US = 500.0
 """The paper: "the average calculation time for each control cycle does not exceed 0.5 ms"."""
@@ -320,8 +320,98 @@ def main(args: argparse.Namespace) -> int:
         )
         claims["methods"][k] = c
     _write(out / "claims.json", json.dumps(_clean(claims), indent=1))
+    _write(out / "figures.md", claims_markdown(claims, args.tolerance))
     _print_claims(claims, summary.describe(), out)
     return 0
+
+
+def _g(x: Any, fmt: str = ".2e", none: str = "n/a") -> str:
+    return none if x is None else format(x, fmt)
+
+
+def claims_markdown(claims: Mapping[str, Any], tolerance: float) -> str:
+    """The figures (relative links) and the paper's claims against what was measured."""
+    lines = [
+        f"Produced by `{claims['command']}` on {claims['machine']}; "
+        f"iteration {claims['iterations']} of scenario `{claims['scenario']}`.",
+        "",
+        "![Fig. 3(a)](fig3a_trajectory.png)",
+        "![Fig. 3(b)](fig3b_torque.png)",
+        "![Fig. 3(c)](fig3c_execution_time.png)",
+        "![learning curve](learning_curve.png)",
+        "",
+        "| claim (paper) | measure | " + " | ".join(claims["methods"]) + " |",
+        "|---|---|" + "---|" * len(claims["methods"]),
+    ]
+    ms = list(claims["methods"].values())
+
+    def row(claim: str, what: str, cells: list[str]) -> None:
+        lines.append(f"| {claim} | {what} | " + " | ".join(cells) + " |")
+
+    row(
+        "safety kept during conflict",
+        "violations in conflict, last iteration",
+        [str(m["violations_in_conflict"]) for m in ms],
+    )
+    row(
+        "",
+        "violations / max (rad), all iterations",
+        [
+            f"{m['summary_all_iterations']['violation_count']} / "
+            f"{_g(m['summary_all_iterations']['max_violation'])}"
+            for m in ms
+        ],
+    )
+    row(
+        "smooth riding of the bound",
+        "gap to bound in conflict: mean / max (rad)",
+        [f"{_g(m.get('gap_to_bound_mean_rad'))} / {_g(m.get('gap_to_bound_max_rad'))}" for m in ms],
+    )
+    row(
+        "",
+        "RMS torque increment in conflict (N·m/step)",
+        [_g(m.get("torque_increment_rms_in_conflict")) for m in ms],
+    )
+    row(
+        "faster recovery than IL-CBF",
+        f"time to abs(e) < {tolerance:g} rad after conflict (s)",
+        [
+            ", ".join(_g(r["recovery_time_s"], ".3f", "never") for r in m["recovery"]) or "n/a"
+            for m in ms
+        ],
+    )
+    row(
+        "",
+        "max abs(e) in the 1 s after the conflict (rad)",
+        [
+            ", ".join(_g(r["max_abs_error_1s_after_rad"]) for r in m["recovery"]) or "n/a"
+            for m in ms
+        ],
+    )
+    row(
+        "tracking",
+        "RMSE outside conflict, last iteration (rad)",
+        [_g(m["rmse_outside_conflict_rad"]) for m in ms],
+    )
+    row(
+        "≤ 0.5 ms per control cycle",
+        "agent + filter per cycle: median / p99 (µs)",
+        [f"{m['cycle_us_median']:.1f} / {m['cycle_us_p99']:.1f}" for m in ms],
+    )
+    row(
+        "",
+        "median cycle / median bare env step (same run)",
+        [
+            f"{m['cycle_over_bare_step_median']:.2f} (bare {m['bare_env_step_us_median']:.1f} µs)"
+            for m in ms
+        ],
+    )
+    row(
+        "torque inside its bounds",
+        "max abs u, all iterations (N·m)",
+        [f"{m['summary_all_iterations']['max_abs_torque']:.3f}" for m in ms],
+    )
+    return "\n".join(lines) + "\n"
 
 
 def _clean(x: Any) -> Any:
