@@ -1,0 +1,174 @@
+"""Barrier functions of the DHI-CBF (paper eq. 26) written as affine functions of the decision u.
+
+``Γ_0 = Θ(y)`` is ``w_d - y`` for an upper bound and ``y - w_l`` for a lower one (eq. 5), one
+constraint *row* per bound per joint. The recursion ``Γ_j = ΔΓ_{j-1} + α_j(Γ_{j-1})`` (eq. 26) is
+evaluated on a short list of *nodes*: values of ``Γ_0`` at neighbouring samples (time axis) or
+iterations (iteration axis), each an affine function ``a·u + b`` of the current input. Which
+nodes exist and how Δ combines them is the *form*:
+
+``"backward"`` (the reading that works, ``reading="predictive"``)
+    nodes ``h(k+1), h(k), …, h(k+1-m)``; for ``j < m`` the state-based backward difference
+    ``Γ_j(n) = (Γ_{j-1}(n) - Γ_{j-1}(n-1))/τ + α_j Γ_{j-1}(n)`` (known at step k from measured
+    data) and the enforced ``Γ_m(k) = (Γ_{m-1}(k+1) - Γ_{m-1}(k))/τ + α_m Γ_{m-1}(k)``, where
+    only ``h(k+1)`` depends on u(k). ``τ = dt`` (Δ is a rate; α in 1/s).
+``"forward"`` (``reading="time"``, eq. 26 as printed)
+    nodes ``h(k), h(k+1), …, h(k+m)``, ``Γ_j(n) = Γ_{j-1}(n+1) - Γ_{j-1}(n) + α_j Γ_{j-1}(n)``
+    (``τ = 1``: α per sample).
+``"iteration"`` (``reading="iteration"``, Definition 3 / eq. 7)
+    nodes ``h_i(k+1), h_{i-1}(k+1), …, h_{i-m}(k+1)``,
+    ``Γ_{j,i} = Γ_{j-1,i} - Γ_{j-1,i-1} + α_j Γ_{j-1,i-1}`` (the backward difference that is
+    enforceable at iteration i).
+
+Constant α make Γ_m a fixed linear combination of the nodes (:func:`node_coefficients`, built
+once); a callable class-K α is linearised at the nominal input each step (first-order Taylor in
+u, exact for constants).
+"""
+
+from __future__ import annotations
+
+from collections.abc import Callable, Sequence
+from typing import Literal
+
+import numpy as np
+from numpy.typing import NDArray
+
+from safety_filter.errors import ConfigurationError
+
+__all__ = [
+    "FORMS",
+    "Alpha",
+    "Form",
+    "evaluate_affine",
+    "node_coefficients",
+    "normalize_alphas",
+    "record_nodes",
+]
+
+Alpha = float | Callable[[NDArray[np.float64]], NDArray[np.float64]]
+"""A class-K function: a constant gain (``α(r) = c·r``) or a vectorised callable."""
+
+Form = Literal["backward", "forward", "iteration"]
+FORMS: tuple[str, ...] = ("backward", "forward", "iteration")
+
+_FD_STEP = 1e-7  # finite-difference step (in Γ units) for the derivative of a callable α
+
+
+def normalize_alphas(alpha: Alpha | Sequence[Alpha], order: int) -> tuple[Alpha, ...]:
+    """Return ``order`` class-K functions from one value (repeated) or one per order.
+
+    Raises:
+        ConfigurationError: wrong order, wrong count, or a constant that is not positive/finite.
+    """
+    if not isinstance(order, int | np.integer) or order not in (1, 2, 3):
+        raise ConfigurationError(f"order must be 1, 2 or 3, got {order!r}")
+    if callable(alpha) or np.isscalar(alpha):
+        alphas: list[Alpha] = [alpha] * order  # type: ignore[list-item]
+    else:
+        alphas = list(alpha)  # type: ignore[arg-type]
+        if len(alphas) != order:
+            raise ConfigurationError(
+                f"alpha must be one class-K function or {order} of them (one per order), got "
+                f"{len(alphas)}"
+            )
+    out: list[Alpha] = []
+    for a in alphas:
+        if callable(a):
+            out.append(a)
+            continue
+        try:
+            v = float(a)
+        except (TypeError, ValueError):
+            raise ConfigurationError(
+                f"alpha entries must be positive numbers or callables, got {a!r}"
+            ) from None
+        if not (np.isfinite(v) and v > 0.0):
+            raise ConfigurationError(f"alpha constants must be finite and > 0, got {a!r}")
+        out.append(v)
+    return tuple(out)
+
+
+def _steps(form: str, j: int, m: int, n_nodes: int) -> tuple[slice, slice, slice]:
+    """(hi, lo, alpha-argument) node slices of ``Γ_j`` from ``Γ_{j-1}``."""
+    length = n_nodes - j
+    if form == "backward":
+        if j < m:
+            return slice(0, length), slice(1, length + 1), slice(0, length)
+        return slice(0, 1), slice(1, 2), slice(1, 2)
+    if form == "forward":
+        return slice(1, length + 1), slice(0, length), slice(0, length)
+    if form == "iteration":
+        return slice(0, length), slice(1, length + 1), slice(1, length + 1)
+    raise ConfigurationError(f"unknown barrier form {form!r}; valid forms: {', '.join(FORMS)}")
+
+
+def record_nodes(form: str) -> int:
+    """Index of the node at which ``Γ_0 … Γ_{m-1}`` are reported for step k."""
+    return 1 if form == "backward" else 0
+
+
+def _apply_alpha(
+    alpha: Alpha, a: NDArray[np.float64], b: NDArray[np.float64], u_lin: NDArray[np.float64]
+) -> tuple[NDArray[np.float64], NDArray[np.float64]]:
+    if not callable(alpha):
+        return alpha * a, alpha * b
+    # Linearise α(a·u + b) at u = u_lin: α(g0) + α'(g0)·a·(u - u_lin).
+    g0 = b + a @ u_lin
+    f0 = np.asarray(alpha(g0), dtype=np.float64)
+    d = (np.asarray(alpha(g0 + _FD_STEP), dtype=np.float64) - f0) / _FD_STEP
+    if not (np.isfinite(f0).all() and np.isfinite(d).all()):
+        raise ConfigurationError("a callable alpha returned NaN/inf; it must be finite")
+    da = d[..., None] * a
+    return da, f0 - da @ u_lin
+
+
+def evaluate_affine(
+    form: str,
+    alphas: Sequence[Alpha],
+    tau: float,
+    node_a: NDArray[np.float64],
+    node_b: NDArray[np.float64],
+    u_lin: NDArray[np.float64],
+) -> tuple[NDArray[np.float64], NDArray[np.float64], list[tuple[NDArray[np.float64], ...]]]:
+    """Evaluate the eq.-26 recursion on affine nodes.
+
+    Args:
+        form: "backward", "forward" or "iteration" (see the module docstring).
+        alphas: the m class-K functions.
+        tau: the Δ scale (dt in s for a rate, 1 for a per-sample difference).
+        node_a: ``(N, R, n)`` u-coefficients of ``Γ_0`` at the N = m+1 nodes, R rows.
+        node_b: ``(N, R)`` constant parts.
+        u_lin: ``(n,)`` linearisation point of callable α (N·m).
+
+    Returns:
+        ``(A, b, levels)``: ``Γ_m = A @ u + b`` per row (``A`` is ``(R, n)``), and for
+        ``j = 0 … m-1`` the affine pair of ``Γ_j`` at the record node.
+    """
+    m = len(alphas)
+    n_nodes = node_a.shape[0]
+    ga, gb = node_a, node_b
+    rec = record_nodes(form)
+    levels: list[tuple[NDArray[np.float64], ...]] = []
+    for j in range(1, m + 1):
+        levels.append((ga[rec], gb[rec]))
+        hi, lo, al = _steps(form, j, m, n_nodes)
+        aa, ab = _apply_alpha(alphas[j - 1], ga[al], gb[al], u_lin)
+        ga = (ga[hi] - ga[lo]) / tau + aa
+        gb = (gb[hi] - gb[lo]) / tau + ab
+        if form == "backward" and j == m:
+            rec = 0
+    return ga[0], gb[0], levels
+
+
+def node_coefficients(form: str, alphas: Sequence[float], tau: float) -> NDArray[np.float64]:
+    """For constant α: the ``(m+1, m+1)`` matrix whose row j gives ``Γ_j`` (at the record node;
+    the last row is the enforced ``Γ_m``) as a linear combination of the m+1 node values."""
+    m = len(alphas)
+    if any(callable(a) for a in alphas):
+        raise ConfigurationError("node_coefficients needs constant alphas")
+    n_nodes = m + 1
+    eye = np.eye(n_nodes)[:, :, None]  # node p -> unit "u-coefficient" e_p
+    a, _b, levels = evaluate_affine(
+        form, alphas, tau, eye, np.zeros((n_nodes, n_nodes)), np.zeros(1)
+    )
+    rows = [lv[0][:, 0] for lv in levels] + [a[:, 0]]
+    return np.array(rows)

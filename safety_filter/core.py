@@ -1,0 +1,498 @@
+"""The DHI-CBF safety filter without gymnasium: one call per control step.
+
+::
+
+    f = DHICBFFilter(n_joints=1, dt=1e-3, u_min=-0.7, u_max=0.7)   # safe default reading
+    f.start_iteration(upper=w_d, lower=None)                       # (T+1, n) rad, or (n,) constants
+    for k in range(T):
+        u, rec = f.filter(k, nominal, position, velocity)          # N·m, FilterRecord
+        robot.apply(u)
+    f.end_iteration()
+
+Readings (``reading=``), all built on eq. 26 and the QP of eq. 30:
+
+``"predictive"`` (default; the reading that works on a torque-driven joint)
+    eq. 26 along time with Δ a rate (α in 1/s), the lower orders as state-based backward
+    differences (known from measured data), the enforced ``Γ_m(k)`` through the one-step
+    prediction of y(k+1) by :class:`~safety_filter.data_model.AccelerationDataModel`.
+``"time"`` (paper-literal)
+    eq. 26 as printed: forward differences along the sample index, α per sample, ``y(k+1) …
+    y(k+m)`` predicted by eq. 3 / eq. 17 (:class:`~safety_filter.data_model.IterationDataModel`)
+    with the input held.
+``"iteration"``
+    Δ along iterations (Definition 3, eq. 7): ``Γ_{j,i}(k+1) = Γ_{j-1,i} - Γ_{j-1,i-1} +
+    α_j Γ_{j-1,i-1}``, with ``h_i(k+1)`` predicted by eq. 3 and earlier iterations recorded.
+
+Model-free: the filter sees only the measurements passed to :meth:`DHICBFFilter.filter`, the
+bounds, time and what it recorded itself.
+"""
+
+from __future__ import annotations
+
+from collections import deque
+from collections.abc import Sequence
+from dataclasses import dataclass
+from typing import Any
+
+import numpy as np
+from numpy.typing import NDArray
+
+from safety_filter.barrier import Alpha, evaluate_affine, node_coefficients, normalize_alphas
+from safety_filter.data_model import AccelerationDataModel, IterationDataModel
+from safety_filter.errors import ConfigurationError, InvalidMeasurementError, InvalidNominalError
+from safety_filter.qp import ProxQPSolver, QPSolution, solve_separable
+
+__all__ = [
+    "DEFAULT_ALPHA",
+    "PAPER_ALPHA",
+    "READINGS",
+    "SOLVERS",
+    "DHICBFFilter",
+    "FilterRecord",
+]
+
+READINGS: tuple[str, ...] = ("predictive", "time", "iteration")
+SOLVERS: tuple[str, ...] = ("auto", "exact", "proxsuite")
+
+PAPER_ALPHA: tuple[float, float] = (0.4, 0.35)
+"""Table I: α_1 = 0.4, α_2 = 0.35 (per sample in the literal reading)."""
+
+DEFAULT_ALPHA: dict[str, tuple[float, ...]] = {
+    "predictive": (3.0, 3.0),
+    "time": PAPER_ALPHA,
+    "iteration": PAPER_ALPHA,
+}
+"""Default class-K gains per reading: per second for "predictive", per sample / per iteration for
+the literal readings (the paper's values). See docs/method_filter.md for the choice."""
+
+_FORM = {"predictive": "backward", "time": "forward", "iteration": "iteration"}
+
+
+@dataclass(frozen=True)
+class FilterRecord:
+    """What the filter did at one step.
+
+    Attributes:
+        nominal: Ξ (N·m), the incoming action.
+        applied: the safe input (N·m).
+        correction: ``applied - nominal`` (N·m).
+        gammas: ``(m+1, 2, n)``: Γ_0 … Γ_{m-1} at step k and the enforced Γ_m at the applied
+            input, row 0 the upper bounds, row 1 the lower ones (NaN where there is no bound).
+            Γ_0 in rad; Γ_j in rad/s^j ("predictive") or rad (literal readings).
+        active: ``(2, n)`` whether each constraint is binding.
+        status: "optimal", "unconstrained" or "infeasible" (see ``QPSolution``).
+        fallback: True when the max-min fallback was applied (barrier and torque bounds conflict).
+        solver: "exact", "proxsuite" or "exact-diag".
+    """
+
+    nominal: NDArray[np.float64]
+    applied: NDArray[np.float64]
+    correction: NDArray[np.float64]
+    gammas: NDArray[np.float64]
+    active: NDArray[np.bool_]
+    status: str
+    fallback: bool
+    solver: str
+
+    def as_info(self) -> dict[str, Any]:
+        """The record as the ``info["safety_filter"]`` dict of the wrapper."""
+        return {
+            "nominal": self.nominal,
+            "applied": self.applied,
+            "correction": self.correction,
+            "gamma": self.gammas,
+            "active": self.active,
+            "status": self.status,
+            "fallback": self.fallback,
+            "solver": self.solver,
+        }
+
+
+def _as_vector(value: Any, n: int, what: str, error: type[Exception]) -> NDArray[np.float64]:
+    try:
+        arr = np.asarray(value, dtype=np.float64)
+    except (TypeError, ValueError) as exc:
+        raise error(f"{what} must be {n} numbers, got {value!r} ({exc})") from None
+    if arr.shape != (n,):
+        if arr.size == n and arr.ndim <= 2:
+            arr = arr.reshape(n)
+        else:
+            raise error(f"{what} must have shape ({n},), got shape {arr.shape}")
+    if not np.isfinite(arr).all():
+        raise error(f"{what} must be finite, got {arr}")
+    return arr
+
+
+def _bounds_array(
+    value: Any, n: int, horizon: int | None, what: str, fill: float
+) -> NDArray[np.float64]:
+    if value is None:
+        arr = np.full((1 if horizon is None else horizon + 1, n), fill)
+    else:
+        arr = np.array(value, dtype=np.float64)
+        if arr.ndim == 0 or arr.shape == (n,):
+            arr = np.broadcast_to(arr, (1 if horizon is None else horizon + 1, n)).copy()
+        elif arr.ndim == 1 and n == 1:
+            arr = arr[:, None]
+        if (
+            arr.ndim != 2
+            or arr.shape[1] != n
+            or (horizon is not None and arr.shape[0] != horizon + 1)
+        ):
+            expect = f"(T+1, {n})" if horizon is None else f"({horizon + 1}, {n})"
+            raise ConfigurationError(
+                f"{what} must be None, a number, ({n},) constants or an array {expect}; got "
+                f"shape {arr.shape}"
+            )
+    if np.isnan(arr).any():
+        raise ConfigurationError(f"{what} contains NaN (use +inf/-inf for 'no bound')")
+    if (fill > 0 and np.isneginf(arr).any()) or (fill < 0 and np.isposinf(arr).any()):
+        raise ConfigurationError(f"{what} has an infinity of the wrong sign")
+    return arr
+
+
+class DHICBFFilter:
+    """Discrete high-order iterative CBF safety filter (paper eqs. 26-30), gymnasium-free.
+
+    Args:
+        n_joints: number of controlled joints n.
+        dt: control period (s).
+        u_min, u_max: input box (N·m), a number or one per joint.
+        order: m in {1, 2, 3} (relative degree of the barrier; the paper uses 2).
+        alpha: class-K functions α_1 … α_m: constants or vectorised callables; one value is used
+            for every order. ``None`` takes :data:`DEFAULT_ALPHA` of the reading.
+        reading: "predictive" (default, safe), "time" (paper-literal) or "iteration".
+        solver: "auto" (closed form for separable rows, proxsuite for coupled ones), "exact" or
+            "proxsuite" (forces the QP solver, for comparison).
+        model_options: keyword arguments of
+            :class:`~safety_filter.data_model.AccelerationDataModel` ("predictive").
+        ppd_options: keyword arguments of :class:`~safety_filter.data_model.PPDEstimator`
+            (literal readings).
+        proxsuite_max_iter: iteration cap of proxsuite.
+    """
+
+    def __init__(
+        self,
+        n_joints: int,
+        dt: float,
+        u_min: float | Sequence[float],
+        u_max: float | Sequence[float],
+        *,
+        order: int = 2,
+        alpha: Alpha | Sequence[Alpha] | None = None,
+        reading: str = "predictive",
+        solver: str = "auto",
+        model_options: dict[str, Any] | None = None,
+        ppd_options: dict[str, float] | None = None,
+        proxsuite_max_iter: int = 100,
+    ) -> None:
+        if reading not in READINGS:
+            raise ConfigurationError(
+                f"unknown reading {reading!r}; valid readings: {', '.join(READINGS)}"
+            )
+        if solver not in SOLVERS:
+            raise ConfigurationError(
+                f"unknown solver {solver!r}; valid solvers: {', '.join(SOLVERS)}"
+            )
+        if not (isinstance(n_joints, int | np.integer) and n_joints >= 1):
+            raise ConfigurationError(f"n_joints must be a positive integer, got {n_joints!r}")
+        if not (np.isfinite(dt) and dt > 0):
+            raise ConfigurationError(f"dt must be a positive number of seconds, got {dt!r}")
+        n = int(n_joints)
+        self.n, self.dt, self.reading, self.solver_choice = n, float(dt), reading, solver
+        self.u_min = _as_vector(np.broadcast_to(u_min, (n,)), n, "u_min", ConfigurationError)
+        self.u_max = _as_vector(np.broadcast_to(u_max, (n,)), n, "u_max", ConfigurationError)
+        if not (self.u_min < self.u_max).all():
+            raise ConfigurationError(
+                f"need u_min < u_max per joint, got {self.u_min}, {self.u_max}"
+            )
+        if alpha is None:
+            alpha = DEFAULT_ALPHA[reading][0] if order != 2 else DEFAULT_ALPHA[reading]
+        self.order = int(order) if isinstance(order, int | np.integer) else order
+        self.alphas = normalize_alphas(alpha, order)  # validates the order too
+        self.form = _FORM[reading]
+        self.tau = self.dt if reading == "predictive" else 1.0
+        self._constant = not any(callable(a) for a in self.alphas)
+        self._coef = (
+            node_coefficients(self.form, self.alphas, self.tau)  # type: ignore[arg-type]
+            if self._constant
+            else None
+        )
+        self.model_options = dict(model_options or {})
+        self.ppd_options = dict(ppd_options or {})
+        self.proxsuite_max_iter = int(proxsuite_max_iter)
+        self.model = AccelerationDataModel(n, self.dt, **self.model_options)
+        self.iteration_model: IterationDataModel | None = None
+        self._prox: ProxQPSolver | None = None
+        self._iter_y: deque[NDArray[np.float64]] = deque(maxlen=3)  # outputs of past iterations
+        self.iteration = -1
+        self.horizon: int | None = None
+        self._running = False
+
+    # ------------------------------------------------------------------ iteration life cycle
+    def start_iteration(
+        self, upper: Any = None, lower: Any = None, horizon: int | None = None
+    ) -> None:
+        """Begin an iteration with bounds over it.
+
+        Args:
+            upper: upper bound w_d (rad): None, a number, ``(n,)`` constants, or ``(T+1, n)``
+                samples at t_k = k·dt (+inf where none).
+            lower: lower bound w_l (rad), same forms (-inf where none).
+            horizon: T; needed with constant bounds for the "time"/"iteration" readings (they
+                store whole iterations), otherwise taken from the bound arrays.
+        """
+        n = self.n
+        shapes = [np.shape(b) for b in (upper, lower) if b is not None and np.ndim(b) == 2]
+        if horizon is None and shapes:
+            horizon = shapes[0][0] - 1
+        if horizon is None and self.reading != "predictive":
+            raise ConfigurationError(
+                f"reading {self.reading!r} stores whole iterations: give bound arrays (T+1, n) "
+                "or horizon=T"
+            )
+        if self.horizon is not None and horizon is not None and horizon != self.horizon:
+            if self.reading != "predictive":
+                raise ConfigurationError(
+                    f"horizon changed from {self.horizon} to {horizon}; the iteration-domain "
+                    "readings need the same T in every iteration"
+                )
+        self.horizon = horizon
+        self.upper = _bounds_array(upper, n, horizon, "upper", np.inf)
+        self.lower = _bounds_array(lower, n, horizon, "lower", -np.inf)
+        if (self.lower > self.upper).any():
+            raise ConfigurationError(
+                "lower bound above upper bound somewhere: the safe set is empty"
+            )
+        self._nb = self.upper.shape[0]
+        self.iteration += 1
+        self._running = True
+        self._k_last = -1
+        self._u_last: NDArray[np.float64] | None = None
+        self._y_hist: deque[NDArray[np.float64]] = deque(maxlen=max(self.order, 1))
+        self.model.start_iteration()
+        if horizon is not None:
+            self._traj_y = np.full((horizon + 1, n), np.nan)
+            self._traj_u = np.full((horizon, n), np.nan)
+        if self.reading != "predictive" and self.iteration_model is None:
+            self.iteration_model = IterationDataModel(horizon, n, **self.ppd_options)  # type: ignore[arg-type]
+
+    def end_iteration(self) -> None:
+        """Finish the iteration: store what was measured and applied (for the iteration-domain
+        data model and barrier)."""
+        if not self._running:
+            raise RuntimeError("end_iteration() without start_iteration()")
+        self._running = False
+        if self.horizon is None:
+            return
+        y = self._traj_y.copy()
+        last = np.flatnonzero(np.isfinite(y).all(axis=1))
+        if last.size:  # hold the last measurement to the end (an abandoned iteration)
+            y[last[-1] + 1 :] = y[last[-1]]
+        self._iter_y.appendleft(y)
+        if self.iteration_model is not None:
+            u = np.nan_to_num(self._traj_u, nan=0.0)
+            self.iteration_model.end_iteration(y, u)
+
+    # ------------------------------------------------------------------ helpers
+    def _bound_at(self, idx: NDArray[np.intp]) -> tuple[NDArray[np.float64], NDArray[np.float64]]:
+        i = np.clip(idx, 0, self._nb - 1)
+        return self.upper[i], self.lower[i]
+
+    def _check(
+        self, k: int, nominal: Any, position: Any, velocity: Any
+    ) -> tuple[NDArray[np.float64], ...]:
+        if not self._running:
+            raise RuntimeError("call start_iteration() before filter()")
+        if k != self._k_last + 1:
+            raise ConfigurationError(
+                f"steps must be consecutive: expected k={self._k_last + 1}, got {k}"
+            )
+        if self.horizon is not None and k >= self.horizon:
+            raise ConfigurationError(f"step k={k} is past the horizon T={self.horizon}")
+        n = self.n
+        u_nom = _as_vector(nominal, n, "nominal action", InvalidNominalError)
+        y = _as_vector(position, n, "position", InvalidMeasurementError)
+        if velocity is None:
+            v = (y - self._y_hist[0]) / self.dt if self._y_hist else np.zeros(n)
+        else:
+            v = _as_vector(velocity, n, "velocity", InvalidMeasurementError)
+        return u_nom, y, v
+
+    # ------------------------------------------------------------------ the control step
+    def filter(
+        self, k: int, nominal: Any, position: Any, velocity: Any = None
+    ) -> tuple[NDArray[np.float64], FilterRecord]:
+        """Filter the nominal input of control step k.
+
+        Args:
+            k: step index in the iteration (0, 1, … consecutively).
+            nominal: Ξ(k) (N·m), shape (n,).
+            position: measured y(k) (rad), shape (n,).
+            velocity: measured joint velocity (rad/s), or None (then the backward difference of
+                positions; at k = 0 the joint is taken at rest).
+
+        Returns:
+            ``(u, record)``: the safe input (N·m, finite, inside the box) and the record.
+
+        Raises:
+            InvalidNominalError: nominal with the wrong shape or NaN/inf.
+            InvalidMeasurementError: position/velocity with the wrong shape or NaN/inf.
+        """
+        u_nom, y, v = self._check(k, nominal, position, velocity)
+        self.model.observe(y, v, self._u_last)
+        if self.horizon is not None:
+            self._traj_y[k] = y
+        if self.reading == "predictive":
+            node_y0, node_g, measured = self._nodes_predictive(k, y, v)
+        elif self.reading == "time":
+            node_y0, node_g, measured = self._nodes_time(k, y)
+        else:
+            node_y0, node_g, measured = self._nodes_iteration(k, y)
+        sol, gammas = self._solve(k, u_nom, node_y0, node_g, measured)
+        u = sol.u
+        if self.reading == "predictive":
+            g = node_g[0]
+            self.model.remember(node_y0[0] + (g @ u if g.ndim == 2 else g * u))
+        self._y_hist.appendleft(y)
+        self._u_last = u
+        self._k_last = k
+        if self.horizon is not None:
+            self._traj_u[k] = u
+        rec = FilterRecord(
+            nominal=u_nom,
+            applied=u,
+            correction=u - u_nom,
+            gammas=gammas,
+            active=sol.active,
+            status=sol.status,
+            fallback=sol.fallback,
+            solver=sol.solver,
+        )
+        return u, rec
+
+    # Each _nodes_* returns, for the m+1 nodes of the barrier form: y0 (N, n) and g (N, n) or
+    # (N, n, n) so that the predicted output at node p is y0[p] + g[p]·u (g = 0 for measured
+    # nodes), plus h of measured nodes (N, 2, n) (NaN at predicted nodes) and the node time
+    # indices used for the bounds.
+    def _predict_next(
+        self, y: NDArray[np.float64], v: NDArray[np.float64]
+    ) -> tuple[NDArray[np.float64], NDArray[np.float64]]:
+        """ŷ(k+1) = y0 + g·u with the data model (the oracle overrides this)."""
+        return self.model.predict()
+
+    def _nodes_predictive(
+        self, k: int, y: NDArray[np.float64], v: NDArray[np.float64]
+    ) -> tuple[Any, ...]:
+        m, _n = self.order, self.n
+        y0, g = self._predict_next(y, v)
+        past = [y]
+        for j in range(1, m):
+            # before the first sample: extrapolate back with the first velocity (rest: constant)
+            past.append(self._y_hist[j - 1] if j - 1 < len(self._y_hist) else y - j * self.dt * v)
+        ys = np.vstack([y0[None], np.array(past)])  # (m+1, n): k+1, k, ..., k+1-m
+        gs = np.zeros((m + 1, *g.shape))
+        gs[0] = g
+        idx = k + 1 - np.arange(m + 1)
+        return ys, gs, idx
+
+    def _nodes_time(self, k: int, y: NDArray[np.float64]) -> tuple[Any, ...]:
+        assert self.iteration_model is not None
+        self.iteration_model.start_iteration(y if k == 0 else self._traj_y[0])
+        m = self.order
+        ys = np.empty((m + 1, self.n))
+        gs = np.zeros((m + 1, self.n))
+        ys[0] = y
+        for p in range(1, m + 1):
+            ys[p], gs[p] = self.iteration_model.predict(k, p)
+        idx = k + np.arange(m + 1)
+        return ys, gs, idx
+
+    def _nodes_iteration(self, k: int, y: NDArray[np.float64]) -> tuple[Any, ...]:
+        assert self.iteration_model is not None
+        self.iteration_model.start_iteration(y if k == 0 else self._traj_y[0])
+        m = self.order
+        ys = np.empty((m + 1, self.n))
+        gs = np.zeros((m + 1, self.n))
+        ys[0], gs[0] = self.iteration_model.predict(k, 1)
+        for p in range(1, m + 1):
+            # iteration i-p at k+1; before the first iteration: the start pose at rest
+            ys[p] = self._iter_y[p - 1][k + 1] if p - 1 < len(self._iter_y) else self._traj_y[0]
+        idx = np.full(m + 1, k + 1)
+        return ys, gs, idx
+
+    def _solve(
+        self,
+        k: int,
+        u_nom: NDArray[np.float64],
+        ys: NDArray[np.float64],
+        gs: NDArray[np.float64],
+        idx: NDArray[np.intp],
+    ) -> tuple[QPSolution, NDArray[np.float64]]:
+        n, m = self.n, self.order
+        up, lo = self._bound_at(idx)  # (m+1, n)
+        enabled = np.stack([np.isfinite(up).all(axis=0), np.isfinite(lo).all(axis=0)])
+        upf = np.where(np.isfinite(up), up, 0.0)
+        lof = np.where(np.isfinite(lo), lo, 0.0)
+        margin = self.model.margin if self.reading == "predictive" else 0.0
+        pred = (gs != 0).reshape(m + 1, -1).any(axis=1)  # nodes that depend on u
+        # Node h as affine in u: h_up = upf - (ys + gs u) - margin, h_lo = ys + gs u - lof - margin
+        hb = np.stack([upf - ys, ys - lof], axis=1)  # (m+1, 2, n)
+        hb[pred] -= margin
+        coupled = gs.ndim == 3
+        if self._constant:
+            coef = self._coef  # (m+1, m+1)
+            assert coef is not None
+            b = np.tensordot(coef[-1], hb, axes=1)  # (2, n)
+            gsum = np.tensordot(coef[-1], gs, axes=1)  # (n,) or (n, n)
+            a = np.stack([-gsum, gsum])  # (2, n) or (2, n, n)
+        else:
+            a, b = self._affine_callable(u_nom, hb, gs, coupled)
+        use_prox = self.solver_choice == "proxsuite" or (
+            coupled and self.solver_choice == "auto" and n > 1
+        )
+        if use_prox:
+            if self._prox is None:
+                self._prox = ProxQPSolver(n, max_iter=self.proxsuite_max_iter)
+            a3 = a if coupled else a[:, :, None] * np.eye(n)[None]
+            sol = self._prox.solve(u_nom, a3, b, self.u_min, self.u_max, enabled)
+        else:
+            # coupled with n == 1 (or solver="exact"): the diagonal is the row (approximation
+            # for n > 1, reported by the solver name)
+            ad = a[:, np.arange(n), np.arange(n)] if coupled else a
+            sol = solve_separable(u_nom, ad, b, self.u_min, self.u_max, enabled)
+        u = sol.u
+        # Record Γ_0..Γ_{m-1} at step k and Γ_m at the applied input.
+        gu = gs @ u if coupled else gs * u
+        h = np.stack([upf - ys - gu, ys + gu - lof], axis=1)
+        if self._constant:
+            assert self._coef is not None
+            gam = np.tensordot(self._coef, h, axes=1)
+        else:
+            hf = h.reshape(m + 1, 2 * n)
+            _, _, levels = evaluate_affine(
+                self.form, self.alphas, self.tau, np.zeros((*hf.shape, 1)), hf, np.zeros(1)
+            )
+            gam = np.array([lv[1].reshape(2, n) for lv in levels] + [h[0]])
+        gam[-1] = sol.residual  # Γ_m at the applied input, robustness margin included
+        gam = np.where(enabled[None], gam, np.nan)
+        return sol, gam
+
+    def _affine_callable(
+        self,
+        u_nom: NDArray[np.float64],
+        hb: NDArray[np.float64],
+        gs: NDArray[np.float64],
+        coupled: bool,
+    ) -> tuple[NDArray[np.float64], NDArray[np.float64]]:
+        """Γ_m affine in u for callable α (linearised at the clipped nominal)."""
+        n, m = self.n, self.order
+        g3 = gs if coupled else gs[:, :, None] * np.eye(n)[None]  # (N, n, n)
+        node_a = np.concatenate([-g3, g3], axis=1)  # (N, 2n, n)
+        node_b = hb.reshape(m + 1, 2 * n)
+        u_lin = np.clip(u_nom, self.u_min, self.u_max)
+        a, b, _ = evaluate_affine(self.form, self.alphas, self.tau, node_a, node_b, u_lin)
+        a = a.reshape(2, n, n)
+        if not coupled:
+            a = a[:, np.arange(n), np.arange(n)]
+        return a, b.reshape(2, n)

@@ -1,0 +1,220 @@
+"""Data models that make the barrier affine in u, built only from data the filter records itself.
+
+Model-free means: measured positions (rad) and velocities (rad/s), the torques the filter applied
+(N·m), time, the bounds, and what it recorded in earlier steps and iterations. Nothing here sees
+a dynamics model.
+
+* :class:`PPDEstimator` and :class:`IterationDataModel`: the paper's eq. 3,
+  ``y_i(k+1) = y_{i-1}(k+1) + Ψ_i(k) Δu_i(k)`` along the iteration axis, with Ψ estimated by
+  eq. 17 (and the reset of eq. 22) from the two previous iterations.
+* :class:`AccelerationDataModel`: the time-domain model of the reading that works,
+  ``y(k+1) = y(k) + dt·v(k) + dt²·(b·u(k) + c(k))`` (the semi-implicit Euler step of a torque-driven
+  joint: torque sets the acceleration). ``b`` (rad/s² per N·m) is identified online by recursive
+  least squares on differenced data ``Δa = b·Δu``, starting from a prior; ``c`` (rad/s², friction,
+  damping, coupling, disturbance) is the last step's residual ``a(k-1) - b·u(k-1)``; the measured
+  one-step prediction error sets a robustness margin.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+from numpy.typing import NDArray
+
+from safety_filter.errors import ConfigurationError
+
+__all__ = ["AccelerationDataModel", "IterationDataModel", "PPDEstimator"]
+
+
+class PPDEstimator:
+    """Pseudo-partial-derivative estimate Ψ(k) per time index and joint (paper eq. 17, eq. 22).
+
+    ``Ψ_i(k) = Ψ_{i-1}(k) + η Δu/(μ + Δu²) · (Δy(k+1) - Ψ_{i-1}(k) Δu)``, Δ between the two
+    previous iterations; reset to ``psi_initial`` where ``|Ψ| ≤ φ`` or ``|Δu| ≤ φ``.
+
+    Args:
+        horizon: T (steps per iteration).
+        n_joints: n.
+        psi_initial: Ψ_1 (rad per N·m); the paper's Table I: 0.1.
+        eta, mu: step size and regulariser of eq. 17 (paper: 0.65, 0.1).
+        phi: reset threshold φ of eq. 22 (the paper gives no value).
+    """
+
+    def __init__(
+        self,
+        horizon: int,
+        n_joints: int,
+        *,
+        psi_initial: float = 0.1,
+        eta: float = 0.65,
+        mu: float = 0.1,
+        phi: float = 1e-5,
+    ) -> None:
+        if not (psi_initial > 0 and eta > 0 and mu > 0 and phi >= 0):
+            raise ConfigurationError(
+                "PPD settings must satisfy psi_initial > 0, eta > 0, mu > 0, phi >= 0; got "
+                f"{psi_initial}, {eta}, {mu}, {phi}"
+            )
+        self.psi_initial = float(psi_initial)
+        self.eta, self.mu, self.phi = float(eta), float(mu), float(phi)
+        self.psi = np.full((horizon, n_joints), self.psi_initial)
+
+    def update(
+        self,
+        y_prev: NDArray[np.float64],
+        u_prev: NDArray[np.float64],
+        y_prev2: NDArray[np.float64],
+        u_prev2: NDArray[np.float64],
+    ) -> None:
+        """One iteration of eq. 17 from iterations i-1 (``*_prev``) and i-2 (``*_prev2``);
+        outputs ``(T+1, n)`` rad, inputs ``(T, n)`` N·m."""
+        du = u_prev - u_prev2
+        dy = y_prev[1:] - y_prev2[1:]
+        psi = self.psi + self.eta * du / (self.mu + du * du) * (dy - self.psi * du)
+        reset = (np.abs(psi) <= self.phi) | (np.abs(du) <= self.phi) | ~np.isfinite(psi)
+        psi[reset] = self.psi_initial
+        self.psi = psi
+
+
+class IterationDataModel:
+    """Eq. 3: predicts ``y_i(k+j)`` from iteration i-1 with ``Ψ`` from :class:`PPDEstimator`.
+
+    ``y_i(k+j) = y_{i-1}(k+j) + Ψ(k+j-1)·(u - u_{i-1}(k+j-1))``, the current input u held over
+    the j steps (the only reading of eq. 3 that makes a j-step prediction affine in u(k)).
+    """
+
+    def __init__(self, horizon: int, n_joints: int, **ppd: float) -> None:
+        self.horizon, self.n = int(horizon), int(n_joints)
+        self.ppd = PPDEstimator(horizon, n_joints, **ppd)
+        self.y_prev: NDArray[np.float64] | None = None
+        self.u_prev: NDArray[np.float64] | None = None
+        self._older: tuple[NDArray[np.float64], NDArray[np.float64]] | None = None
+
+    def start_iteration(self, y0: NDArray[np.float64]) -> None:
+        """Before the first iteration the "previous iteration" is the start pose held at rest."""
+        if self.y_prev is None:
+            self.y_prev = np.broadcast_to(y0, (self.horizon + 1, self.n)).copy()
+            self.u_prev = np.zeros((self.horizon, self.n))
+
+    def end_iteration(self, y: NDArray[np.float64], u: NDArray[np.float64]) -> None:
+        """Store the finished iteration (measured outputs, applied inputs) and run eq. 17."""
+        assert self.y_prev is not None and self.u_prev is not None  # set by start_iteration
+        y = np.where(np.isfinite(y), y, self.y_prev)
+        u = np.where(np.isfinite(u), u, self.u_prev)
+        self.ppd.update(y, u, self.y_prev, self.u_prev)
+        self._older = (self.y_prev, self.u_prev)
+        self.y_prev, self.u_prev = y.copy(), u.copy()
+
+    def predict(self, k: int, j: int) -> tuple[NDArray[np.float64], NDArray[np.float64]]:
+        """``(y0, g)`` with ``ŷ_i(k+j) = y0 + g·u`` (rad, rad per N·m), shape ``(n,)`` each."""
+        assert self.y_prev is not None and self.u_prev is not None
+        kk = min(k + j, self.horizon)
+        ku = min(k + j - 1, self.horizon - 1)
+        g = self.ppd.psi[ku]
+        return self.y_prev[kk] - g * self.u_prev[ku], g
+
+
+class AccelerationDataModel:
+    """``ŷ(k+1) = y(k) + dt·v(k) + dt²·(b̂·u(k) + ĉ)`` per joint, from measured data only.
+
+    Args:
+        n_joints: n.
+        dt: control period (s).
+        b_prior: prior input gain b (rad/s² per N·m), one value or one per joint; a low prior
+            is conservative (the filter then brakes harder than needed).
+        b_range: identified b is clamped to ``[b_range[0]·b_prior, b_range[1]·b_prior]``.
+        forgetting: RLS forgetting factor per update.
+        margin_gain: the margin on ŷ(k+1) is ``margin_gain`` times the recent largest one-step
+            prediction error (rad).
+        margin_decay: per-step decay of that running maximum.
+        identify: identify b online (else b = b_prior).
+    """
+
+    def __init__(
+        self,
+        n_joints: int,
+        dt: float,
+        *,
+        b_prior: float | NDArray[np.float64] = 1.0,
+        b_range: tuple[float, float] = (0.2, 20.0),
+        forgetting: float = 0.999,
+        margin_gain: float = 2.0,
+        margin_decay: float = 0.999,
+        identify: bool = True,
+    ) -> None:
+        prior = np.broadcast_to(np.asarray(b_prior, dtype=np.float64), (n_joints,)).copy()
+        if not (np.isfinite(prior).all() and (prior > 0).all()):
+            raise ConfigurationError(f"b_prior must be finite and > 0, got {b_prior!r}")
+        if not (0 < b_range[0] <= 1.0 <= b_range[1]):
+            raise ConfigurationError(f"b_range must satisfy 0 < lo <= 1 <= hi, got {b_range!r}")
+        if not (0 < forgetting <= 1 and margin_gain >= 0 and 0 <= margin_decay <= 1):
+            raise ConfigurationError(
+                "need 0 < forgetting <= 1, margin_gain >= 0, 0 <= margin_decay <= 1"
+            )
+        self.n, self.dt = int(n_joints), float(dt)
+        self.b_prior = prior
+        self.b_lo, self.b_hi = prior * b_range[0], prior * b_range[1]
+        self.forgetting = float(forgetting)
+        self.margin_gain, self.margin_decay = float(margin_gain), float(margin_decay)
+        self.identify = bool(identify)
+        self.b = prior.copy()
+        self._p = np.full(n_joints, 10.0 / prior**2)  # RLS covariance of b (per joint)
+        self.max_error = 0.0
+        self.start_iteration()
+
+    def start_iteration(self) -> None:
+        """Forget the within-iteration state (b̂ and the error statistics are kept)."""
+        n = self.n
+        self.c = np.zeros(n)
+        self._y = np.full(n, np.nan)
+        self._v = np.full(n, np.nan)
+        self._a_prev = np.full(n, np.nan)
+        self._u_prev = np.full(n, np.nan)
+        self._pred = np.full(n, np.nan)
+
+    @property
+    def margin(self) -> float:
+        """Robustness margin (rad) subtracted from every predicted ``h(k+1)``."""
+        return self.margin_gain * self.max_error
+
+    def observe(
+        self, y: NDArray[np.float64], v: NDArray[np.float64], u_applied: NDArray[np.float64] | None
+    ) -> None:
+        """Measurement y(k), v(k) after ``u_applied`` = u(k-1) (None at the first step)."""
+        self.max_error *= self.margin_decay
+        if u_applied is not None and np.isfinite(self._y).all():
+            err = float(np.abs(y - self._pred).max())
+            if np.isfinite(err):
+                self.max_error = max(self.max_error, err)
+            a = (v - self._v) / self.dt
+            if self.identify and np.isfinite(self._a_prev).all():
+                self._rls(a - self._a_prev, u_applied - self._u_prev, v)
+            self.c = a - self.b * u_applied
+            self._a_prev = a
+            self._u_prev = u_applied.copy()
+        self._y = y.copy()
+        self._v = v.copy()
+
+    def _rls(
+        self, da: NDArray[np.float64], du: NDArray[np.float64], v: NDArray[np.float64]
+    ) -> None:
+        # Dry friction makes a stuck joint's Δa = 0 whatever Δu: learn only while it moves.
+        ok = (np.abs(du) > 1e-3) & (np.abs(v) > 1e-3) & (np.abs(self._v) > 1e-3)
+        if not ok.any():
+            return
+        lam = self.forgetting
+        p = self._p
+        gain = p * du / (lam + du * p * du)
+        b_new = np.clip(self.b + gain * (da - self.b * du), self.b_lo, self.b_hi)
+        p_new = (p - gain * du * p) / lam
+        self.b = np.where(ok, b_new, self.b)
+        self._p = np.where(ok, np.minimum(p_new, 1e3 / self.b_prior**2), p)
+
+    def predict(self) -> tuple[NDArray[np.float64], NDArray[np.float64]]:
+        """``(y0, g)`` with ``ŷ(k+1) = y0 + g·u``; call after :meth:`observe`."""
+        dt = self.dt
+        y0 = self._y + dt * self._v + dt * dt * self.c
+        return y0, dt * dt * self.b
+
+    def remember(self, y_pred: NDArray[np.float64]) -> None:
+        """The prediction of y(k+1) for the input actually applied (for the error statistics)."""
+        self._pred = y_pred

@@ -1,0 +1,182 @@
+"""The QP of eq. 30: ``min ½‖u - Ξ‖²`` s.t. ``A u + b ≥ 0`` (one Γ_m row per bound per joint) and
+``u_min ≤ u ≤ u_max``.
+
+Two solvers, and a fallback when the rows and the box cannot both hold:
+
+* :func:`solve_separable` -- exact closed form when every row involves one joint only (the
+  data-driven models are diagonal): per joint the feasible set is an interval, the answer is
+  the nominal clipped to it. Infeasible joints get the input in the box that maximises their
+  worst row (a 1-D max-min of lines: a box end or the crossing of the upper and lower rows).
+* :class:`ProxQPSolver` -- proxsuite's dense backend for coupled rows (the oracle), built once
+  and updated each step. proxsuite 0.8.0 returns inaccurate points with default settings and
+  never reports infeasibility on these problems (it runs to ``max_iter``), so the gap check is
+  on, iterations are capped, and every returned point is verified against the constraints; a
+  point that fails falls back to the separable max-min on the diagonal of ``A``.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+import proxsuite
+from numpy.typing import NDArray
+
+__all__ = ["FEAS_TOL", "ProxQPSolver", "QPSolution", "maxmin_separable", "solve_separable"]
+
+FEAS_TOL = 1e-9
+"""Tolerance of the constraint check on normalised rows (|a| = 1, so in N·m)."""
+
+
+@dataclass(frozen=True)
+class QPSolution:
+    """Result of one filter QP.
+
+    Attributes:
+        u: the input to apply (N·m), finite and inside the box.
+        status: "optimal" (all constraints hold), "infeasible" (max-min fallback applied) or
+            "unconstrained" (no active row).
+        active: per row, whether the constraint is binding at ``u``.
+        residual: per row, ``A u + b`` (≥ 0 means satisfied), in the rows' own units.
+        solver: "exact" (closed form), "proxsuite" or "exact-diag" (fallback after proxsuite).
+        fallback: True when the rows could not all be satisfied inside the box.
+        iterations: proxsuite iterations (0 for the closed form).
+    """
+
+    u: NDArray[np.float64]
+    status: str
+    active: NDArray[np.bool_]
+    residual: NDArray[np.float64]
+    solver: str
+    fallback: bool
+    iterations: int = 0
+
+
+def maxmin_separable(
+    a: NDArray[np.float64],
+    b: NDArray[np.float64],
+    u_min: NDArray[np.float64],
+    u_max: NDArray[np.float64],
+) -> NDArray[np.float64]:
+    """Per joint, the u in ``[u_min, u_max]`` that maximises ``min(a[0]u + b[0], a[1]u + b[1])``.
+
+    ``a``, ``b``: ``(2, n)`` (row 0 the upper-bound row, row 1 the lower-bound row of each joint;
+    a disabled row has ``b = +inf``). The maximiser of a concave piecewise-linear function on an
+    interval is a box end or the crossing of the two lines.
+    """
+    with np.errstate(divide="ignore", invalid="ignore"):
+        x = (b[1] - b[0]) / (a[0] - a[1])
+    x = np.where(np.isfinite(x), x, u_min)
+    cands = np.stack([u_min, u_max, np.minimum(np.maximum(x, u_min), u_max)])  # (3, n)
+    with np.errstate(invalid="ignore"):
+        vals = np.minimum(a[0] * cands + b[0], a[1] * cands + b[1])
+    vals = np.where(np.isnan(vals), np.inf, vals)
+    best = np.argmax(vals, axis=0)
+    return cands[best, np.arange(cands.shape[1])]
+
+
+def solve_separable(
+    nominal: NDArray[np.float64],
+    a: NDArray[np.float64],
+    b: NDArray[np.float64],
+    u_min: NDArray[np.float64],
+    u_max: NDArray[np.float64],
+    enabled: NDArray[np.bool_],
+) -> QPSolution:
+    """Exact solution of the QP when each row involves one joint: ``a[r, j]·u[j] + b[r, j] ≥ 0``.
+
+    Args:
+        nominal: Ξ (N·m), shape (n,).
+        a, b: row coefficients, shape (2, n): row 0 the upper-bound rows, row 1 the lower ones.
+        u_min, u_max: the box (N·m), shape (n,).
+        enabled: (2, n) rows to enforce (a missing bound disables its row).
+    """
+    with np.errstate(divide="ignore", invalid="ignore"):
+        x = -b / a
+    pos = enabled & (a > 0)
+    neg = enabled & (a < 0)
+    lo = np.maximum(u_min, np.where(pos, x, -np.inf).max(axis=0))
+    hi = np.minimum(u_max, np.where(neg, x, np.inf).min(axis=0))
+    flat_bad = (enabled & (a == 0) & (b < 0)).any(axis=0)  # violated whatever u is
+    infeasible = (lo > hi) | flat_bad
+    u = np.minimum(np.maximum(nominal, lo), hi)
+    fallback = bool(infeasible.any())
+    if fallback:
+        mm = maxmin_separable(a, np.where(enabled, b, np.inf), u_min, u_max)
+        u = np.where(infeasible, mm, u)
+    u = np.minimum(np.maximum(u, u_min), u_max)
+    residual = np.where(enabled, a * u + b, np.inf)
+    scale = np.maximum(np.abs(a), 1e-300)
+    active = enabled & (residual <= 1e-9 * scale + 1e-12 * np.abs(b))
+    status = "infeasible" if fallback else ("optimal" if active.any() else "unconstrained")
+    return QPSolution(u, status, active, residual, "exact", fallback)
+
+
+class ProxQPSolver:
+    """proxsuite dense QP for coupled rows ``A u + b ≥ 0`` with the box, built once.
+
+    Args:
+        n: number of inputs (the QP has 2n barrier rows: an upper and a lower one per joint).
+        max_iter: iteration cap (proxsuite never reports infeasibility here; it runs to the cap).
+        eps_abs: absolute tolerance.
+    """
+
+    def __init__(self, n: int, *, max_iter: int = 200, eps_abs: float = 1e-9) -> None:
+        self.n, self.n_rows = int(n), 2 * int(n)
+        self._qp = proxsuite.proxqp.dense.QP(self.n, 0, self.n_rows, True)
+        s = self._qp.settings
+        s.eps_abs = eps_abs
+        s.eps_rel = 0.0
+        s.max_iter = int(max_iter)
+        s.check_duality_gap = True
+        s.verbose = False
+        s.initial_guess = proxsuite.proxqp.InitialGuess.NO_INITIAL_GUESS
+        self._initialised = False
+        self._h = np.eye(self.n)
+
+    def solve(
+        self,
+        nominal: NDArray[np.float64],
+        a: NDArray[np.float64],
+        b: NDArray[np.float64],
+        u_min: NDArray[np.float64],
+        u_max: NDArray[np.float64],
+        enabled: NDArray[np.bool_],
+    ) -> QPSolution:
+        """Solve with rows ``a`` ``(2, n, n)`` (row [r, j] is the constraint of bound r of joint
+        j, a vector over all inputs), ``b`` ``(2, n)``; rows not ``enabled`` are relaxed."""
+        n = self.n
+        a2 = a.reshape(2 * n, n)
+        b2 = b.reshape(2 * n)
+        en = enabled.reshape(2 * n)
+        norm = np.linalg.norm(a2, axis=1)
+        ok = en & (norm > 0)
+        scale = np.where(ok, norm, 1.0)
+        c = np.where(ok[:, None], a2 / scale[:, None], 0.0)
+        lower = np.where(ok, -np.where(ok, b2, 0.0) / scale, -1e20)
+        upper = np.full(self.n_rows, 1e20)
+        g = -np.asarray(nominal, dtype=np.float64)
+        if not self._initialised:
+            self._qp.init(self._h, g, None, None, c, lower, upper, u_min, u_max)
+            self._initialised = True
+        else:
+            self._qp.update(g=g, C=c, l=lower, u=upper, l_box=u_min, u_box=u_max)
+        self._qp.solve()
+        res = self._qp.results
+        x = np.asarray(res.x, dtype=np.float64).copy()
+        iters = int(res.info.iter)
+        solved = res.info.status == proxsuite.proxqp.PROXQP_SOLVED and np.isfinite(x).all()
+        flat_bad = bool((en & (norm == 0) & (b2 < 0)).any())
+        if solved and not flat_bad:
+            x = np.minimum(np.maximum(x, u_min), u_max)
+            slack = np.where(ok, c @ x - lower, np.inf)
+            if slack.min() >= -FEAS_TOL * 100:
+                residual = np.where(en, a2 @ x + b2, np.inf).reshape(2, n)
+                active = (ok & (slack <= 1e-7)).reshape(2, n)
+                status = "optimal" if active.any() else "unconstrained"
+                return QPSolution(x, status, active, residual, "proxsuite", False, iters)
+        # Not solved or not verified: the closed form on the diagonal of the coupling.
+        diag = np.arange(n)
+        fb = solve_separable(nominal, a[:, diag, diag], b, u_min, u_max, enabled)
+        residual = np.where(enabled, a @ fb.u + b, np.inf)
+        return QPSolution(fb.u, "infeasible", fb.active, residual, "exact-diag", True, iters)

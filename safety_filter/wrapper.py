@@ -1,0 +1,153 @@
+"""Gymnasium wrappers that put a safety filter between any policy and PandaILC-v0.
+
+``DHICBFSafetyFilter(env)`` filters every action with :class:`~safety_filter.core.DHICBFFilter`
+(safe "predictive" reading by default); :class:`SafetyFilterWrapper` does the same for any core
+with the same interface (the IL-CBF comparator, the privileged oracle). The measurement is read
+from the observation (``q``, ``qd``), the bounds from ``env.unwrapped.task``; the safe action goes
+to ``env.step`` and ``info["safety_filter"]`` says what the filter did. Wall-clock timings are kept
+out of ``info`` (determinism) and exposed by :meth:`SafetyFilterWrapper.timing_stats`.
+"""
+
+from __future__ import annotations
+
+import time
+from collections.abc import Callable, Sequence
+from typing import Any, SupportsFloat
+
+import gymnasium as gym
+import numpy as np
+from gymnasium import spaces
+from numpy.typing import NDArray
+
+from safety_filter.barrier import Alpha
+from safety_filter.core import DHICBFFilter
+from safety_filter.errors import ConfigurationError
+
+__all__ = ["DHICBFSafetyFilter", "SafetyFilterWrapper"]
+
+CoreFactory = Callable[[gym.Env[Any, Any]], Any]
+
+
+class SafetyFilterWrapper(gym.Wrapper[Any, Any, Any, Any]):
+    """Filter every action of ``env`` through a safety-filter core.
+
+    Args:
+        env: a PandaILC-v0 environment (possibly wrapped); its action space must be a Box.
+        core_factory: builds the core from the *unwrapped* env, lazily at the first reset (so
+            the wrapper pickles for vector envs before the core exists). The core must offer
+            ``start_iteration(upper, lower)``, ``filter(k, nominal, position, velocity)`` ->
+            ``(u, record)`` with ``record.as_info()``, and ``end_iteration()``.
+    """
+
+    def __init__(self, env: gym.Env[Any, Any], core_factory: CoreFactory) -> None:
+        super().__init__(env)
+        if not isinstance(env.action_space, spaces.Box):
+            raise ConfigurationError(
+                f"the safety filter needs a Box action space (torques), got {env.action_space}"
+            )
+        base = env.unwrapped
+        for attr in ("observation_layout", "task", "dt"):
+            if not hasattr(base, attr):
+                raise ConfigurationError(
+                    f"the wrapped env has no {attr!r}: the safety filter needs a PandaILC-v0 env"
+                )
+        self._factory = core_factory
+        self.core: Any = None
+        lay = base.observation_layout
+        self._q, self._qd = lay["q"], lay["qd"]
+        self._obs: NDArray[Any] | None = None
+        self._k = 0
+        self._in_iteration = False
+        self._times: list[float] = []
+
+    def reset(
+        self, *, seed: int | None = None, options: dict[str, Any] | None = None
+    ) -> tuple[Any, dict[str, Any]]:
+        """Reset the env and start a filter iteration (a new trial also resets the filter)."""
+        obs, info = self.env.reset(seed=seed, options=options)
+        base = self.env.unwrapped
+        if self.core is None or getattr(base, "iteration", None) == 0:
+            self.core = self._factory(base)
+        elif self._in_iteration:
+            self.core.end_iteration()  # abandoned mid-way: close it so the core stays consistent
+        self.core.start_iteration(base.task.upper, base.task.lower)
+        self._in_iteration = True
+        self._obs = obs
+        self._k = 0
+        return obs, info
+
+    def step(self, action: Any) -> tuple[Any, SupportsFloat, bool, bool, dict[str, Any]]:
+        """Filter ``action`` (N·m) and step the env with the safe input."""
+        if self._obs is None or not self._in_iteration:
+            raise RuntimeError("call reset() before step()")
+        obs = self._obs
+        t0 = time.perf_counter()
+        u, rec = self.core.filter(self._k, action, obs[self._q], obs[self._qd])
+        self._times.append(time.perf_counter() - t0)
+        obs, reward, terminated, truncated, info = self.env.step(u)
+        info["safety_filter"] = rec.as_info()
+        self._k += 1
+        self._obs = obs
+        if terminated or truncated:
+            self.core.end_iteration()
+            self._in_iteration = False
+        return obs, reward, terminated, truncated, info
+
+    def timing_stats(self, reset: bool = False) -> dict[str, float]:
+        """Per-step filter wall time so far: count, median, p99, max (µs)."""
+        t = np.asarray(self._times) * 1e6
+        out = {
+            "count": float(t.size),
+            "median_us": float(np.median(t)) if t.size else float("nan"),
+            "p99_us": float(np.percentile(t, 99)) if t.size else float("nan"),
+            "max_us": float(t.max()) if t.size else float("nan"),
+        }
+        if reset:
+            self._times = []
+        return out
+
+    def __getstate__(self) -> dict[str, Any]:
+        state = self.__dict__.copy()
+        state["_times"] = []
+        return state
+
+
+class _DHICBFFactory:
+    """Picklable factory of :class:`DHICBFFilter` from an unwrapped PandaILC-v0 env."""
+
+    def __init__(self, **kwargs: Any) -> None:
+        self.kwargs = kwargs
+
+    def __call__(self, base: Any) -> DHICBFFilter:
+        tl = np.asarray(base.torque_limit, dtype=np.float64)
+        return DHICBFFilter(base.n_joints, base.dt, -tl, tl, **self.kwargs)
+
+
+class DHICBFSafetyFilter(SafetyFilterWrapper):
+    """The DHI-CBF safety filter as a gymnasium wrapper (paper defaults: m = 2, |u| ≤ 0.7 N·m).
+
+    Args:
+        env: a PandaILC-v0 env; the box is the env's action space.
+        order: m (1, 2 or 3).
+        alpha: class-K functions; None takes the reading's default
+            (:data:`~safety_filter.core.DEFAULT_ALPHA`).
+        reading: "predictive" (default, safe), "time" (paper-literal, unsafe on this plant) or
+            "iteration".
+        **kwargs: further :class:`~safety_filter.core.DHICBFFilter` options (solver,
+            model_options, ppd_options, proxsuite_max_iter).
+    """
+
+    def __init__(
+        self,
+        env: gym.Env[Any, Any],
+        *,
+        order: int = 2,
+        alpha: Alpha | Sequence[Alpha] | None = None,
+        reading: str = "predictive",
+        **kwargs: Any,
+    ) -> None:
+        factory = _DHICBFFactory(order=order, alpha=alpha, reading=reading, **kwargs)
+        base = env.unwrapped
+        # Validate the options now (not at the first reset) so mistakes surface here.
+        factory(base)
+        super().__init__(env, factory)
