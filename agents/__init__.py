@@ -8,7 +8,6 @@ from agents.errors import AgentError, InvalidAgentConfigError
 from agents.ilc import ILCAgent
 from agents.mfipc import MFIPCAgent
 from agents.pd import PDAgent
-from agents.sb3 import PolicyAgent, SB3Agent
 
 __all__ = [
     "Agent",
@@ -18,7 +17,5 @@ __all__ = [
     "InvalidAgentConfigError",
     "MFIPCAgent",
     "PDAgent",
-    "PolicyAgent",
-    "SB3Agent",
     "run_iteration",
 ]

@@ -13,7 +13,7 @@ from numpy.typing import NDArray
 from agents.errors import InvalidAgentConfigError
 from agents.plant import joint_inertia, reference_velocity
 
-__all__ = ["PDAgent", "pd_gains"]
+__all__ = ["PDAgent", "PDFeedback", "pd_gains"]
 
 
 def pd_gains(
@@ -37,6 +37,53 @@ def _per_joint(value: float | Sequence[float], n: int, name: str) -> NDArray[np.
             f"{name} must be one finite number >= 0 or {n} of them (one per joint), got {value!r}"
         )
     return arr
+
+
+class PDFeedback:
+    """The current-iteration PD law ``kp (y_d - y) + kd (ẏ_d - ẏ)`` (N·m, unclipped).
+
+    Shared by :class:`PDAgent` and by the learning agents that run a stabilising feedback loop
+    under their iteration-domain feedforward.
+    """
+
+    def __init__(
+        self,
+        env: gym.Env[Any, Any],
+        kp: float | Sequence[float] | None = None,
+        kd: float | Sequence[float] | None = None,
+        *,
+        bandwidth: float = 12.0,
+        damping_ratio: float = 1.0,
+        velocity_feedforward: bool = True,
+    ) -> None:
+        u = env.unwrapped
+        n = u.n_joints
+        kp0, kd0 = pd_gains(joint_inertia(env), bandwidth, damping_ratio)
+        self.kp = kp0 if kp is None else _per_joint(kp, n, "kp")
+        self.kd = kd0 if kd is None else _per_joint(kd, n, "kd")
+        self.bandwidth = float(bandwidth)
+        self.damping_ratio = float(damping_ratio)
+        self.velocity_feedforward = bool(velocity_feedforward)
+        lay = u.observation_layout
+        self._q, self._qd = lay["q"], lay["qd"]
+        self.reference = np.asarray(u.task.reference, dtype=np.float64)
+        vref = reference_velocity(env)
+        self.reference_velocity = vref if self.velocity_feedforward else np.zeros_like(vref)
+
+    def __call__(self, observation: NDArray[np.float32], step: int) -> NDArray[np.float64]:
+        """Feedback torque (N·m) at ``step`` from the measured q, qd in ``observation``."""
+        q = observation[self._q]
+        qd = observation[self._qd]
+        return self.kp * (self.reference[step] - q) + self.kd * (self.reference_velocity[step] - qd)
+
+    def on_record(
+        self, output: NDArray[np.float64], velocity: NDArray[np.float64]
+    ) -> NDArray[np.float64]:
+        """The feedback (N·m, shape ``(T, n)``) the law gave along a recorded iteration."""
+        T = output.shape[0] - 1
+        return self.kp * (self.reference[:T] - output[:T]) + self.kd * (
+            self.reference_velocity[:T] - velocity[:T]
+        )
 
 
 class PDAgent:
@@ -63,18 +110,16 @@ class PDAgent:
         damping_ratio: float = 1.0,
         velocity_feedforward: bool = True,
     ) -> None:
-        u = env.unwrapped
-        n = u.n_joints
-        kp0, kd0 = pd_gains(joint_inertia(env), bandwidth, damping_ratio)
-        self.kp = kp0 if kp is None else _per_joint(kp, n, "kp")
-        self.kd = kd0 if kd is None else _per_joint(kd, n, "kd")
-        self.velocity_feedforward = bool(velocity_feedforward)
-        lay = u.observation_layout
-        self._q, self._qd = lay["q"], lay["qd"]
-        self._ref = np.asarray(u.task.reference, dtype=np.float64)
-        vref = reference_velocity(env)
-        self._vref = vref if self.velocity_feedforward else np.zeros_like(vref)
-        self._hi = np.asarray(u.torque_limit, dtype=np.float64)
+        self.feedback = PDFeedback(
+            env,
+            kp,
+            kd,
+            bandwidth=bandwidth,
+            damping_ratio=damping_ratio,
+            velocity_feedforward=velocity_feedforward,
+        )
+        self.kp, self.kd = self.feedback.kp, self.feedback.kd
+        self._hi = np.asarray(env.unwrapped.torque_limit, dtype=np.float64)
         self._lo = -self._hi
 
     def start_iteration(self, env: gym.Env[Any, Any]) -> None:
@@ -82,10 +127,7 @@ class PDAgent:
 
     def act(self, observation: NDArray[np.float32], step: int) -> NDArray[np.float64]:
         """PD torque (N·m) at step ``step`` from the measured q, qd in ``observation``."""
-        q = observation[self._q]
-        qd = observation[self._qd]
-        u = self.kp * (self._ref[step] - q) + self.kd * (self._vref[step] - qd)
-        return np.clip(u, self._lo, self._hi)
+        return np.clip(self.feedback(observation, step), self._lo, self._hi)
 
     def end_iteration(self, env: gym.Env[Any, Any], metrics: Mapping[str, float]) -> None:
         """Nothing to learn."""

@@ -58,7 +58,7 @@ AGENTS: dict[str, Callable[[gym.Env[Any, Any]], Agent]] = {
 }
 """Agent name -> factory ``f(env) -> Agent``."""
 
-DEFAULT_AGENT = "pd"
+DEFAULT_AGENT = "mfipc"
 
 
 def make_env(scenario: str, use_filter: bool) -> gym.Env[Any, Any]:

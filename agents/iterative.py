@@ -1,0 +1,157 @@
+"""Common machinery of the iteration-domain learners (MFIPC, classical ILC).
+
+A learner plans a feedforward ``u_ff,i(k)`` for a whole iteration in :meth:`start_iteration`
+from the env's memory; :meth:`act` is then a table lookup, plus an optional current-iteration
+PD loop (:class:`agents.pd.PDFeedback`). The learner's update starts from the feedforward that
+was *actually* realised: the applied torque the memory recorded (after the env's clipping and any
+safety filter) minus the agent's own feedback; a sample the filter cut back is learned as cut
+back, so filter and learner do not fight.
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Mapping
+from typing import Any
+
+import gymnasium as gym
+import numpy as np
+from numpy.typing import NDArray
+
+from agents.errors import InvalidAgentConfigError
+from agents.pd import PDFeedback
+from agents.plant import joint_inertia
+from agents.qfilter import ZeroPhaseLowPass
+
+__all__ = ["IterativeFeedforwardAgent", "default_lead_steps", "monotone_band_hz"]
+
+
+def default_lead_steps(bandwidth: float, damping_ratio: float, dt: float) -> int:
+    """Phase lead (steps) = the low-frequency delay ``2ζ/ω_n`` (s) of the PD loop.
+
+    ``1 / (J s² + kd s + kp)`` has phase ``≈ -ω · kd/kp = -ω · 2ζ/ω_n`` at low frequency; learning
+    from ``e(k + L)`` with that ``L`` cancels it, so the update is in phase with its effect.
+    """
+    return max(1, round(2.0 * damping_ratio / bandwidth / dt))
+
+
+def monotone_band_hz(
+    inertia: NDArray[np.float64], kp: NDArray[np.float64], kd: NDArray[np.float64], lead_s: float
+) -> float:
+    """Lowest frequency (Hz) where the nominal lead-compensated loop leaves ±90° of phase.
+
+    Below it ``e^{jωL} / (J (jω)² + kd jω + kp)`` has a positive real part, so a small enough
+    learning gain contracts the error at every such frequency (monotone learning); above it the
+    Q-filter must cut. Damping and friction are left out (model-free: only J is used, as for the
+    PD gains); the smallest band over the joints is returned.
+    """
+    w = np.linspace(1e-3, 2000.0, 200_000)[:, None]
+    ps = 1.0 / (inertia * (1j * w) ** 2 + kd * 1j * w + kp)
+    bad = np.real(np.exp(1j * w * lead_s) * ps) <= 0.0
+    first = np.argmax(bad, axis=0)
+    first = np.where(bad.any(axis=0), first, w.shape[0] - 1)
+    return float(w[first.min(), 0] / (2.0 * math.pi))
+
+
+class IterativeFeedforwardAgent:
+    """Planned feedforward + optional PD feedback; subclasses implement :meth:`plan_next`.
+
+    Args:
+        env: the (possibly filtered) PandaILC env.
+        lead: phase lead ``L`` in control steps (``None``: :func:`default_lead_steps`).
+        feedback: run the current-iteration PD loop.
+        bandwidth, damping_ratio: ``ω_n`` (rad/s), ``ζ`` of the PD loop
+            (:func:`agents.pd.pd_gains`).
+        q_cutoff: Q-filter cutoff (Hz); ``"auto"`` = :func:`monotone_band_hz`, ``None`` = none.
+    """
+
+    def __init__(
+        self,
+        env: gym.Env[Any, Any],
+        *,
+        lead: int | None,
+        feedback: bool,
+        bandwidth: float = 12.0,
+        damping_ratio: float = 1.0,
+        q_cutoff: float | str | None = "auto",
+    ) -> None:
+        u = env.unwrapped
+        self.dt = float(u.dt)
+        self.horizon_steps = int(u.horizon)
+        self.n_joints = int(u.n_joints)
+        self.inertia = joint_inertia(env)
+        self.pd = PDFeedback(env, bandwidth=bandwidth, damping_ratio=damping_ratio)
+        self.use_feedback = bool(feedback)
+        if lead is None:
+            lead = default_lead_steps(bandwidth, damping_ratio, self.dt)
+        if not (isinstance(lead, (int, np.integer)) and 1 <= lead < self.horizon_steps):
+            raise InvalidAgentConfigError(
+                f"lead must be an integer number of steps in [1, {self.horizon_steps - 1}], "
+                f"got {lead!r}"
+            )
+        self.lead = int(lead)
+        if q_cutoff == "auto":
+            q_cutoff = monotone_band_hz(self.inertia, self.pd.kp, self.pd.kd, self.lead * self.dt)
+        if isinstance(q_cutoff, str):
+            raise InvalidAgentConfigError(
+                f"q_cutoff must be a frequency in Hz, 'auto' or None, got {q_cutoff!r}"
+            )
+        self.q_filter = None if q_cutoff is None else ZeroPhaseLowPass(float(q_cutoff), self.dt)
+        self._hi = np.asarray(u.torque_limit, dtype=np.float64)
+        self._lo = -self._hi
+        T, n = self.horizon_steps, self.n_joints
+        self.ahead = np.minimum(np.arange(T) + self.lead, T)
+        self.plan = np.zeros((T, n))
+        self._fb_log = np.zeros((T, n))
+        self._fb_iteration = -1
+        self._learned_from = -1
+        self.update_count = 0
+
+    # ------------------------------------------------------------------ to override
+    def new_trial(self) -> None:
+        """Forget everything learned (a new trial starts with iteration 0)."""
+        self.plan = np.zeros((self.horizon_steps, self.n_joints))
+
+    def plan_next(self, rec: Any, base: NDArray[np.float64]) -> NDArray[np.float64]:
+        """The next feedforward (N·m, ``(T, n)``, before Q-filter and clipping) from the finished
+        iteration ``rec`` and the feedforward ``base`` that was realised in it."""
+        raise NotImplementedError
+
+    # ------------------------------------------------------------------ helpers
+    def realised_feedforward(self, rec: Any) -> NDArray[np.float64]:
+        """Applied torque of ``rec`` minus this agent's feedback in it (N·m, ``(T, n)``)."""
+        applied = np.array(rec.input, dtype=np.float64)
+        if not self.use_feedback:
+            return applied
+        if self._fb_iteration == rec.iteration:
+            return applied - self._fb_log
+        # Not run by this agent (or its log is gone): recompute the feedback from the record.
+        return applied - self.pd.on_record(rec.output, rec.velocity)
+
+    # ------------------------------------------------------------------ protocol
+    def start_iteration(self, env: gym.Env[Any, Any]) -> None:
+        """Plan this iteration's feedforward from the env's memory (vectorised over time)."""
+        u = env.unwrapped
+        rec = u.memory.last()
+        if u.iteration == 0 or rec is None:
+            self.new_trial()
+            self._learned_from = -1
+        elif rec.iteration != self._learned_from:  # else: an abandoned iteration is re-run
+            plan = self.plan_next(rec, self.realised_feedforward(rec))
+            if self.q_filter is not None:
+                plan = self.q_filter(plan)
+            self.plan = np.clip(plan, self._lo, self._hi)
+            self._learned_from = rec.iteration
+            self.update_count += 1
+        self._fb_iteration = int(u.iteration)
+
+    def act(self, observation: NDArray[np.float32], step: int) -> NDArray[np.float64]:
+        """Planned feedforward at ``step`` (N·m), plus the PD feedback if enabled, clipped."""
+        if not self.use_feedback:
+            return self.plan[step]
+        fb = self.pd(observation, step)
+        self._fb_log[step] = fb
+        return np.clip(self.plan[step] + fb, self._lo, self._hi)
+
+    def end_iteration(self, env: gym.Env[Any, Any], metrics: Mapping[str, float]) -> None:
+        """Nothing: learning happens in :meth:`start_iteration`, from the env's memory."""
