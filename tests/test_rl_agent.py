@@ -1,0 +1,94 @@
+"""PolicyAgent: any callable policy at a lower decision rate, run by run_iteration at 1 kHz."""
+
+from __future__ import annotations
+
+import gymnasium as gym
+import numpy as np
+import pytest
+
+import panda_ilc_env  # noqa: F401  (registers PandaILC-v0)
+from agents import PolicyAgent, run_iteration
+from agents.sb3 import CheckpointError, RLEnvConfig, make_rl_env
+
+
+def _pd_policy(features: np.ndarray) -> np.ndarray:
+    """A PD law on the feature vector: error (rad/0.05) and its slope (rad/s/0.2) terms."""
+    e, qd, slope = features[0], features[4], features[5]
+    return np.array([np.clip(0.5 * e + 0.3 * (slope - qd), -1.0, 1.0)])
+
+
+def test_callable_policy_holds_and_tracks() -> None:
+    env = gym.make("PandaILC-v0", scenario="no_conflict", duration=2.0)
+    calls: list[int] = []
+
+    def policy(x: np.ndarray) -> np.ndarray:
+        calls.append(1)
+        return _pd_policy(x)
+
+    agent = PolicyAgent(policy, repeat=25, torque_low=-0.7, torque_high=0.7)
+    m = run_iteration(env, agent, seed=0)
+    u = env.unwrapped.memory.last().input[:, 0]
+    assert len(calls) == agent.decisions == 2000 // 25
+    assert (u.reshape(-1, 25) == u.reshape(-1, 25)[:, :1]).all()
+    assert np.abs(u).max() <= 0.7
+    zero = PolicyAgent(lambda x: np.zeros(1), repeat=25, torque_low=-0.7, torque_high=0.7)
+    m0 = run_iteration(env, zero, seed=0)
+    assert m["rmse"] < 0.5 * m0["rmse"]  # the feedback does track better than doing nothing
+
+
+def test_policy_agent_equals_wrapper_chain() -> None:
+    cfg = RLEnvConfig(scenario="two_sided", env_kwargs={"duration": 1.0}, repeat=20)
+    chain = make_rl_env(cfg)
+    obs, _ = chain.reset(seed=0)
+    while True:
+        obs, _, te, tr, _ = chain.step(_pd_policy(obs))
+        if te or tr:
+            break
+    env = gym.make("PandaILC-v0", scenario="two_sided", duration=1.0)
+    # NormalizedAction maps onto the env's float32 action box: use the same numbers.
+    box = env.action_space
+    agent = PolicyAgent(_pd_policy, repeat=20, torque_low=box.low, torque_high=box.high)
+    run_iteration(env, agent, seed=0)
+    np.testing.assert_array_equal(
+        env.unwrapped.memory.last().input, chain.unwrapped.memory.last().input
+    )
+
+
+def test_raw_observation_policy_and_size_check() -> None:
+    env = gym.make("PandaILC-v0", duration=0.1)
+    n_obs = env.observation_space.shape[0]
+    seen: list[int] = []
+
+    def policy(x: np.ndarray) -> np.ndarray:
+        seen.append(x.size)
+        return np.zeros(1)
+
+    agent = PolicyAgent(policy, repeat=10, torque_low=-0.7, torque_high=0.7, features=False)
+    run_iteration(env, agent, seed=0)
+    assert set(seen) == {n_obs}
+    bad = PolicyAgent(policy, repeat=10, torque_low=-0.7, torque_high=0.7, obs_size=3)
+    env.reset(seed=0)
+    with pytest.raises(CheckpointError, match="expects 3 inputs"):
+        bad.start_iteration(env)
+
+
+@pytest.mark.parametrize(
+    ("kwargs", "match"),
+    [
+        ({"repeat": 0}, "repeat"),
+        ({"repeat": 5, "torque_low": 0.7, "torque_high": -0.7}, "below"),
+    ],
+)
+def test_policy_agent_bad_config(kwargs: dict, match: str) -> None:
+    full = {"torque_low": -0.7, "torque_high": 0.7, **kwargs}
+    with pytest.raises(ValueError, match=match):
+        PolicyAgent(lambda x: x, **full)
+
+
+def test_env_config_rejects_unknown_filter_and_keys() -> None:
+    with pytest.raises(CheckpointError, match="none, dhi-cbf"):
+        RLEnvConfig(filter="shield")
+    with pytest.raises(CheckpointError, match="unknown env config keys"):
+        RLEnvConfig.from_dict({"scenario": "paper", "colour": "red"})
+    cfg = RLEnvConfig(scenario="two_sided", env_kwargs={"duration": 1.0}, repeat=5)
+    assert RLEnvConfig.from_dict(cfg.to_dict()) == cfg
