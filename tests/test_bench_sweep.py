@@ -151,3 +151,23 @@ def test_ray_without_ray_installed_is_a_clear_error(tmp_path: Path) -> None:
 def test_workers_must_be_positive(tmp_path: Path) -> None:
     with pytest.raises(ValueError, match="workers must be >= 1"):
         sweep.run_sweep(Counter(), _configs(), tmp_path, workers=0)
+
+
+@pytest.mark.slow
+@pytest.mark.skipif(importlib.util.find_spec("ray") is None, reason="needs the [sweep] extra")
+def test_ray_gives_the_same_results_as_one_process(tmp_path: Path) -> None:
+    import ray
+
+    configs = build_configs(["zero"], ["none"], ["paper", "two_sided"], [0], 2, duration=0.05)
+    one = sweep.run_sweep(run_cell, configs, tmp_path / "one", show_progress=False)
+    ray.init(num_cpus=2, include_dashboard=False, log_to_driver=False)
+    try:
+        on_ray = sweep.run_sweep(
+            run_cell, configs, tmp_path / "ray", use_ray=True, show_progress=False
+        )
+    finally:
+        ray.shutdown()
+    assert [o.status for o in on_ray.outcomes] == ["ok", "ok"]
+    for a, b in zip(one.outcomes, on_ray.outcomes, strict=True):
+        assert a.result["iterations"] == b.result["iterations"]
+    assert sweep.load_cell(tmp_path / "ray", configs[1]) is not None
