@@ -29,6 +29,7 @@ bounds, time and what it recorded itself.
 
 from __future__ import annotations
 
+import math
 from collections import deque
 from collections.abc import Sequence
 from dataclasses import dataclass
@@ -121,6 +122,19 @@ def _as_vector(value: Any, n: int, what: str, error: type[Exception]) -> NDArray
     if not np.isfinite(arr).all():
         raise error(f"{what} must be finite, got {arr}")
     return arr
+
+
+def _scalar(value: Any, what: str, error: type[Exception]) -> float:
+    """One finite float from a number or a one-element array (the one-joint fast path)."""
+    if type(value) is np.ndarray and value.size == 1 and value.ndim <= 2:
+        x = float(value.flat[0])
+    elif isinstance(value, float | int | np.floating | np.integer) and not isinstance(value, bool):
+        x = float(value)
+    else:
+        x = float(_as_vector(value, 1, what, error)[0])
+    if not math.isfinite(x):
+        raise error(f"{what} must be finite, got {value!r}")
+    return x
 
 
 def _bounds_array(
@@ -276,6 +290,48 @@ class DHICBFFilter:
             self._traj_u = np.full((horizon, n), np.nan)
         if self.reading != "predictive" and self.iteration_model is None:
             self.iteration_model = IterationDataModel(horizon, n, **self.ppd_options)  # type: ignore[arg-type]
+        self._fast = self._fast_eligible()
+        if self._fast:
+            self._prepare_fast()
+
+    def _fast_eligible(self) -> bool:
+        """The predictive reading with constant α and a diagonal data model has a closed form
+        that needs no QP assembly at all (the common case; several times faster)."""
+        return (
+            self.reading == "predictive"
+            and self._constant
+            and self.solver_choice != "proxsuite"
+            and type(self)._predict_next is DHICBFFilter._predict_next
+        )
+
+    def _prepare_fast(self) -> None:
+        """Per iteration: the bound part of every Γ_j row, ``Σ_p C[j, p] w(k+1-p)``, for all k."""
+        coef = self._coef
+        assert coef is not None
+        m, nb = self.order, self._nb
+        ks = np.arange(nb)
+        wu = np.zeros((m + 1, nb, self.n))
+        wl = np.zeros((m + 1, nb, self.n))
+        en_u = np.ones((nb, self.n), dtype=bool)
+        en_l = np.ones((nb, self.n), dtype=bool)
+        for p in range(m + 1):
+            up, lo = self._bound_at(ks + 1 - p)
+            en_u &= np.isfinite(up)
+            en_l &= np.isfinite(lo)
+            wu += coef[:, p, None, None] * np.where(np.isfinite(up), up, 0.0)[None]
+            wl += coef[:, p, None, None] * np.where(np.isfinite(lo), lo, 0.0)[None]
+        self._wu = np.where(en_u[None], wu, np.inf)
+        self._wl = np.where(en_l[None], wl, -np.inf)
+        self._c0 = float(coef[-1, 0])
+        self._cpast = coef[:, 1:]  # (m+1, m): weights of y(k), ..., y(k+1-m)
+        self._yh = np.zeros((m, self.n))
+        self._enabled_fast = np.stack([en_u, en_l], axis=1)  # (nb, 2, n)
+        if self.n == 1:
+            self._wu1 = [row[:, 0].tolist() for row in self._wu]
+            self._wl1 = [row[:, 0].tolist() for row in self._wl]
+            self._cp1 = self._cpast.tolist()
+            self._yh1 = [0.0] * m
+            self._umin1, self._umax1 = float(self.u_min[0]), float(self.u_max[0])
 
     def end_iteration(self) -> None:
         """Finish the iteration: store what was measured and applied (for the iteration-domain
@@ -339,8 +395,12 @@ class DHICBFFilter:
             InvalidNominalError: nominal with the wrong shape or NaN/inf.
             InvalidMeasurementError: position/velocity with the wrong shape or NaN/inf.
         """
+        if self._fast and self.n == 1:
+            return self._filter_fast1(k, nominal, position, velocity)
         u_nom, y, v = self._check(k, nominal, position, velocity)
         self.model.observe(y, v, self._u_last)
+        if self._fast:
+            return self._filter_fast(k, u_nom, y, v)
         if self.horizon is not None:
             self._traj_y[k] = y
         if self.reading == "predictive":
@@ -370,6 +430,148 @@ class DHICBFFilter:
             solver=sol.solver,
         )
         return u, rec
+
+    def _filter_fast(
+        self, k: int, u_nom: NDArray[np.float64], y: NDArray[np.float64], v: NDArray[np.float64]
+    ) -> tuple[NDArray[np.float64], FilterRecord]:
+        """Closed form of the predictive reading: per joint ``-c0·g·u + b_U ≥ 0`` and
+        ``c0·g·u + b_L ≥ 0`` with ``b = ±(Σ_p C_p w - Σ_p C_p y) - c0·margin``."""
+        yh = self._yh
+        if k == 0:
+            for j in range(yh.shape[0]):
+                yh[j] = y - j * self.dt * v  # before the first sample: at the first velocity
+        else:
+            yh[1:] = yh[:-1].copy()
+            yh[0] = y
+        y0, g = self.model.predict()
+        c0 = self._c0
+        ki = k if k < self._nb else self._nb - 1
+        past = self._cpast @ yh  # (m+1, n)
+        s = c0 * y0 + past[-1]
+        cm = c0 * self.model.margin
+        b_u = self._wu[-1, ki] - s - cm
+        b_l = s - self._wl[-1, ki] - cm
+        cg = c0 * g
+        hi = np.minimum(self.u_max, b_u / cg)
+        lo = np.maximum(self.u_min, -b_l / cg)
+        infeasible = lo > hi
+        if infeasible.any():
+            with np.errstate(invalid="ignore"):
+                cross = (b_u - b_l) / (2.0 * cg)  # the max-min of the two rows
+            cross = np.where(np.isnan(cross), self.u_min, cross)
+            best = np.minimum(np.maximum(cross, self.u_min), self.u_max)
+            u = np.where(infeasible, best, np.minimum(np.maximum(u_nom, lo), hi))
+            fallback, status = True, "infeasible"
+        else:
+            u = np.minimum(np.maximum(u_nom, lo), hi)
+            fallback = False
+            status = ""
+        r_u = b_u - cg * u
+        r_l = b_l + cg * u
+        en = self._enabled_fast[ki]
+        active = np.stack([r_u <= 1e-9 * cg, r_l <= 1e-9 * cg]) & en
+        if not status:
+            status = "optimal" if active.any() else "unconstrained"
+        gam = np.empty((self.order + 1, 2, self.n))
+        gam[:, 0] = self._wu[:, ki] - past
+        gam[:, 1] = past - self._wl[:, ki]
+        gam[-1, 0] = r_u
+        gam[-1, 1] = r_l
+        gam[:, ~en] = np.nan
+        self.model.remember(y0 + g * u)
+        self._y_hist.appendleft(y)
+        self._u_last = u
+        self._k_last = k
+        if self.horizon is not None:
+            self._traj_y[k] = y
+            self._traj_u[k] = u
+        rec = FilterRecord(u_nom, u, u - u_nom, gam, active, status, fallback, "exact")
+        return u, rec
+
+    def _filter_fast1(
+        self, k: int, nominal: Any, position: Any, velocity: Any
+    ) -> tuple[NDArray[np.float64], FilterRecord]:
+        """:meth:`_filter_fast` for one joint on Python floats (same equations)."""
+        if not self._running:
+            raise RuntimeError("call start_iteration() before filter()")
+        if k != self._k_last + 1 or (self.horizon is not None and k >= self.horizon):
+            self._check(k, nominal, position, velocity)  # raises the detailed error
+        un = _scalar(nominal, "nominal action", InvalidNominalError)
+        y = _scalar(position, "position", InvalidMeasurementError)
+        yh = self._yh1
+        if velocity is None:
+            v = (y - yh[0]) / self.dt if k > 0 else 0.0
+        else:
+            v = _scalar(velocity, "velocity", InvalidMeasurementError)
+        model = self.model
+        model.observe1(y, v, None if k == 0 else self._u_last1)
+        m = len(yh)
+        if k == 0:
+            for j in range(m):
+                yh[j] = y - j * self.dt * v
+        else:
+            yh.insert(0, y)
+            yh.pop()
+        y0, g = model.predict1()
+        c0 = self._c0
+        ki = k if k < self._nb else self._nb - 1
+        cp = self._cp1
+        past = [sum(c * yy for c, yy in zip(row, yh, strict=True)) for row in cp]
+        s = c0 * y0 + past[-1]
+        cm = c0 * model.max_error * model.margin_gain
+        wu, wl = self._wu1, self._wl1
+        b_u = wu[-1][ki] - s - cm
+        b_l = s - wl[-1][ki] - cm
+        cg = c0 * g
+        hi = min(self._umax1, b_u / cg)
+        lo = max(self._umin1, -b_l / cg)
+        if lo > hi:
+            cross = (b_u - b_l) / (2.0 * cg)  # the max-min of the two rows
+            if cross != cross:
+                cross = self._umin1
+            u = min(max(cross, self._umin1), self._umax1)
+            fallback, status = True, "infeasible"
+        else:
+            u = min(max(un, lo), hi)
+            fallback, status = False, ""
+        r_u = b_u - cg * u
+        r_l = b_l + cg * u
+        en_u = b_u != math.inf
+        en_l = b_l != math.inf
+        act_u = en_u and r_u <= 1e-9 * cg
+        act_l = en_l and r_l <= 1e-9 * cg
+        if not status:
+            status = "optimal" if (act_u or act_l) else "unconstrained"
+        nan = math.nan
+        gam = np.array(
+            [
+                [
+                    [wu[j][ki] - past[j] if en_u else nan],
+                    [past[j] - wl[j][ki] if en_l else nan],
+                ]
+                for j in range(m)
+            ]
+            + [[[r_u if en_u else nan], [r_l if en_l else nan]]]
+        )
+        model._pred1 = y0 + g * u
+        self._u_last1 = u
+        self._k_last = k
+        ua = np.array([u])
+        self._u_last = ua
+        if self.horizon is not None:
+            self._traj_y[k, 0] = y
+            self._traj_u[k, 0] = u
+        rec = FilterRecord(
+            np.array([un]),
+            ua,
+            np.array([u - un]),
+            gam,
+            np.array([[act_u], [act_l]]),
+            status,
+            fallback,
+            "exact",
+        )
+        return ua, rec
 
     # Each _nodes_* returns, for the m+1 nodes of the barrier form: y0 (N, n) and g (N, n) or
     # (N, n, n) so that the predicted output at node p is y0[p] + g[p]·u (g = 0 for measured

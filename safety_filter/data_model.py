@@ -17,6 +17,8 @@ a dynamics model.
 
 from __future__ import annotations
 
+import math
+
 import numpy as np
 from numpy.typing import NDArray
 
@@ -156,15 +158,33 @@ class AccelerationDataModel:
         self.forgetting = float(forgetting)
         self.margin_gain, self.margin_decay = float(margin_gain), float(margin_decay)
         self.identify = bool(identify)
-        self.b = prior.copy()
+        self._b = prior.copy()
         self._p = np.full(n_joints, 10.0 / prior**2)  # RLS covariance of b (per joint)
         self.max_error = 0.0
+        # One joint: the same model on Python floats (numpy calls cost ~1 µs each at n = 1).
+        self._scalar = self.n == 1
+        if self._scalar:
+            self._b1, self._p1 = float(prior[0]), float(self._p[0])
+            self._blo1, self._bhi1 = float(self.b_lo[0]), float(self.b_hi[0])
+            self._pmax1 = 1e3 / float(prior[0]) ** 2
         self.start_iteration()
+
+    @property
+    def b(self) -> NDArray[np.float64]:
+        """Identified input gain b̂ (rad/s² per N·m), per joint."""
+        return np.array([self._b1]) if self._scalar else self._b
+
+    @property
+    def c(self) -> NDArray[np.float64]:
+        """Residual acceleration ĉ (rad/s²) used for the next prediction, per joint."""
+        return np.array([self._c1]) if self._scalar else self._c
 
     def start_iteration(self) -> None:
         """Forget the within-iteration state (b̂ and the error statistics are kept)."""
         n = self.n
-        self.c = np.zeros(n)
+        self._c = np.zeros(n)
+        self._c1 = 0.0
+        self._y1 = self._v1 = self._a1 = self._u1 = self._pred1 = math.nan
         self._y = np.full(n, np.nan)
         self._v = np.full(n, np.nan)
         self._a_prev = np.full(n, np.nan)
@@ -180,6 +200,11 @@ class AccelerationDataModel:
         self, y: NDArray[np.float64], v: NDArray[np.float64], u_applied: NDArray[np.float64] | None
     ) -> None:
         """Measurement y(k), v(k) after ``u_applied`` = u(k-1) (None at the first step)."""
+        if self._scalar:
+            self.observe1(
+                float(y[0]), float(v[0]), None if u_applied is None else float(u_applied[0])
+            )
+            return
         self.max_error *= self.margin_decay
         if u_applied is not None and np.isfinite(self._y).all():
             err = float(np.abs(y - self._pred).max())
@@ -188,7 +213,7 @@ class AccelerationDataModel:
             a = (v - self._v) / self.dt
             if self.identify and np.isfinite(self._a_prev).all():
                 self._rls(a - self._a_prev, u_applied - self._u_prev, v)
-            self.c = a - self.b * u_applied
+            self._c = a - self._b * u_applied
             self._a_prev = a
             self._u_prev = u_applied.copy()
         self._y = y.copy()
@@ -204,17 +229,50 @@ class AccelerationDataModel:
         lam = self.forgetting
         p = self._p
         gain = p * du / (lam + du * p * du)
-        b_new = np.clip(self.b + gain * (da - self.b * du), self.b_lo, self.b_hi)
+        b_new = np.clip(self._b + gain * (da - self._b * du), self.b_lo, self.b_hi)
         p_new = (p - gain * du * p) / lam
-        self.b = np.where(ok, b_new, self.b)
+        self._b = np.where(ok, b_new, self._b)
         self._p = np.where(ok, np.minimum(p_new, 1e3 / self.b_prior**2), p)
 
     def predict(self) -> tuple[NDArray[np.float64], NDArray[np.float64]]:
         """``(y0, g)`` with ``ŷ(k+1) = y0 + g·u``; call after :meth:`observe`."""
+        if self._scalar:
+            y0, g = self.predict1()
+            return np.array([y0]), np.array([g])
         dt = self.dt
-        y0 = self._y + dt * self._v + dt * dt * self.c
-        return y0, dt * dt * self.b
+        y0 = self._y + dt * self._v + dt * dt * self._c
+        return y0, dt * dt * self._b
 
     def remember(self, y_pred: NDArray[np.float64]) -> None:
         """The prediction of y(k+1) for the input actually applied (for the error statistics)."""
+        if self._scalar:
+            self._pred1 = float(y_pred[0])
         self._pred = y_pred
+
+    # ---- one joint, Python floats: the same equations as observe/_rls/predict
+    def observe1(self, y: float, v: float, u: float | None) -> None:
+        """:meth:`observe` for one joint."""
+        self.max_error *= self.margin_decay
+        if u is not None and self._y1 == self._y1:  # not NaN: a previous sample exists
+            err = abs(y - self._pred1)
+            if err == err and err > self.max_error:
+                self.max_error = err
+            a = (v - self._v1) / self.dt
+            if self.identify and self._a1 == self._a1:
+                du = u - self._u1
+                if abs(du) > 1e-3 and abs(v) > 1e-3 and abs(self._v1) > 1e-3:
+                    lam, p = self.forgetting, self._p1
+                    gain = p * du / (lam + du * p * du)
+                    b = self._b1 + gain * (a - self._a1 - self._b1 * du)
+                    self._b1 = min(max(b, self._blo1), self._bhi1)
+                    self._p1 = min((p - gain * du * p) / lam, self._pmax1)
+            self._c1 = a - self._b1 * u
+            self._a1 = a
+            self._u1 = u
+        self._y1 = y
+        self._v1 = v
+
+    def predict1(self) -> tuple[float, float]:
+        """:meth:`predict` for one joint: ``(y0, g)`` floats."""
+        dt = self.dt
+        return self._y1 + dt * self._v1 + dt * dt * self._c1, dt * dt * self._b1
