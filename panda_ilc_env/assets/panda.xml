@@ -25,6 +25,9 @@
   <visual>
     <headlight ambient="0.35 0.35 0.35" diffuse="0.5 0.5 0.5" specular="0.1 0.1 0.1"/>
     <global offwidth="640" offheight="480"/>
+    <!-- [OURS] 1024 px shadow map (MuJoCo's default 4096): headless software (EGL/llvmpipe)
+         rendering takes about half as long per frame, at 480x360 frames it looks the same. -->
+    <quality shadowsize="1024"/>
   </visual>
 
   <default>
