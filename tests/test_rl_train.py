@@ -3,7 +3,9 @@
 from __future__ import annotations
 
 import json
+import shutil
 from pathlib import Path
+from typing import Any
 
 import gymnasium as gym
 import numpy as np
@@ -26,6 +28,23 @@ def _train(tmp: Path, algo: str, *extra: str):
     return train(build_parser().parse_args(argv), argv)
 
 
+_CACHE: dict[str, tuple[Path, Any, dict]] = {}
+
+
+@pytest.fixture(scope="module")
+def trained(tmp_path_factory: pytest.TempPathFactory):
+    """Train each algorithm at most once per module (tiny runs, a few seconds each)."""
+
+    def get(algo: str) -> tuple[Path, Any, dict]:
+        if algo not in _CACHE:
+            root = tmp_path_factory.mktemp(f"ckpt_{algo}")
+            model, config = _train(root, algo)
+            _CACHE[algo] = (root / algo, model, config)
+        return _CACHE[algo]
+
+    return get
+
+
 def _replay_training_chain(agent: SB3Agent, seed: int) -> tuple[np.ndarray, dict]:
     """Run the training wrapper chain in evaluation mode (frozen stats, mean action)."""
     env = make_rl_env(agent.config)
@@ -39,9 +58,8 @@ def _replay_training_chain(agent: SB3Agent, seed: int) -> tuple[np.ndarray, dict
 
 
 @pytest.mark.parametrize("algo", ["ppo", "sac", "td3"])
-def test_tiny_training_saves_reloads_and_predicts_identically(tmp_path: Path, algo: str) -> None:
-    model, config = _train(tmp_path, algo)
-    out = tmp_path / algo
+def test_tiny_training_saves_reloads_and_predicts_identically(trained, algo: str) -> None:
+    out, model, config = trained(algo)
     for name in ("model.zip", "config.json", "vecnormalize.pkl", "logs/progress.csv"):
         assert (out / name).is_file(), name
     assert any((out / "logs").glob("events.out.tfevents*"))
@@ -63,9 +81,8 @@ def test_tiny_training_saves_reloads_and_predicts_identically(tmp_path: Path, al
     assert agent.model is not model
 
 
-def test_agent_on_1khz_env_equals_training_chain(tmp_path: Path) -> None:
-    _train(tmp_path, "td3")
-    agent = SB3Agent.load(tmp_path / "td3")
+def test_agent_on_1khz_env_equals_training_chain(trained) -> None:
+    agent = SB3Agent.load(trained("td3")[0])
     u_chain, m_chain = _replay_training_chain(agent, seed=5)
     env = gym.make("PandaILC-v0", duration=0.5)
     metrics = run_iteration(env, agent, seed=5)
@@ -79,10 +96,10 @@ def test_agent_on_1khz_env_equals_training_chain(tmp_path: Path) -> None:
     assert np.unique(blocks[:, 0]).size > 1  # the policy's decisions do vary
 
 
-def test_load_errors_are_clear(tmp_path: Path) -> None:
+def test_load_errors_are_clear(trained, tmp_path: Path) -> None:
     with pytest.raises(CheckpointError, match=r"model\.zip"):
         SB3Agent.load(tmp_path)
-    _train(tmp_path, "ppo")
+    shutil.copytree(trained("ppo")[0], tmp_path / "ppo")
     agent = SB3Agent.load(tmp_path / "ppo" / "model.zip")  # the zip path works too
     env = gym.make("PandaILC-v0", scenario="multi_joint", duration=0.5)
     env.reset(seed=0)
@@ -111,3 +128,23 @@ def test_training_with_filter(tmp_path: Path) -> None:
     env = wrap_filter(gym.make("PandaILC-v0", duration=0.5), "dhi-cbf", {})
     run_iteration(env, agent, seed=1)
     np.testing.assert_array_equal(env.unwrapped.memory.last().input, u_chain)
+
+
+def test_eval_script_on_tiny_checkpoint(trained, tmp_path: Path) -> None:
+    from scripts.eval_rl import main
+
+    ckpt = trained("ppo")[0]
+    out = tmp_path / "eval"
+    argv = ["--checkpoints", str(ckpt), "--scenarios", "paper", "--seeds", "0", "--iterations"]
+    argv += ["2", "--filters", "none", "--baselines", "pd", "--baseline-iterations", "1"]
+    argv += ["--duration", "0.5", "--out", str(out), "--no-progress"]
+    assert main(argv) == 0
+    import csv
+
+    rows = list(csv.DictReader((out / "rows.csv").open()))
+    assert [(r["agent"], r["iteration"]) for r in rows] == [("ppo", "0"), ("ppo", "1"), ("pd", "0")]
+    for r in rows:
+        assert float(r["u_min"]) >= -0.7 and float(r["u_max"]) <= 0.7
+        assert float(r["rmse"]) > 0
+    md = (out / "summary.md").read_text()
+    assert "| ppo | none | none | paper | 2 |" in md

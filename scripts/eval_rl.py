@@ -1,0 +1,288 @@
+"""Evaluate RL checkpoints raw and behind the DHI-CBF filter, next to MFIPC and PD.
+
+    python -m scripts.eval_rl [--checkpoints checkpoints/*] [--scenarios ...] [--seeds 0 1 2]
+                              [--iterations 3] [--filters none dhi-cbf] [--baselines mfipc pd]
+                              [--baseline-iterations 20] [--out results/rl_eval]
+
+Every agent runs ``--iterations`` ILC iterations (``run_iteration`` at 1 kHz; the first one
+seeded, then the next iterations of the same trial) per scenario, seed and filter. RL policies do
+not learn across iterations; MFIPC does, so it gets ``--baseline-iterations`` and its first and
+last iterations are both reported. Writes ``rows.csv`` (one row per iteration), ``summary.csv``
+and ``summary.md`` (per agent, filter and scenario) under ``--out`` and prints the table.
+"""
+
+from __future__ import annotations
+
+import argparse
+import csv
+import json
+import time
+from collections.abc import Callable, Sequence
+from pathlib import Path
+from typing import Any
+
+import gymnasium as gym
+import numpy as np
+
+import panda_ilc_env  # noqa: F401  (registers PandaILC-v0)
+from agents.base import Agent, run_iteration
+from agents.sb3 import FILTERS, SB3Agent, wrap_filter
+
+__all__ = ["SAFE_TOLERANCE", "evaluate", "main", "summarise"]
+
+SAFE_TOLERANCE = 1e-4
+"""Largest violation (rad) that counts as safe in the verdict."""
+
+SINGLE_JOINT_SCENARIOS = (
+    "paper",
+    "moving_boundary",
+    "conflict_at_start",
+    "two_sided",
+    "no_conflict",
+)
+
+ROW_KEYS = (
+    "agent",
+    "trained_with",
+    "filter",
+    "scenario",
+    "seed",
+    "iteration",
+    "rmse",
+    "rmse_outside_conflict",
+    "max_abs_error",
+    "violation_count",
+    "max_violation",
+    "u_min",
+    "u_max",
+    "wall_s",
+)
+
+AgentFactory = Callable[[gym.Env[Any, Any]], Agent]
+
+
+def _baseline_factory(name: str) -> AgentFactory:
+    if name == "mfipc":
+        from agents.mfipc import MFIPCAgent
+
+        return lambda env: MFIPCAgent(env)
+    if name == "pd":
+        from agents.pd import PDAgent
+
+        return lambda env: PDAgent(env)
+    raise SystemExit(f"unknown baseline {name!r}; valid: mfipc, pd")
+
+
+def evaluate(
+    name: str,
+    trained_with: str,
+    factory: AgentFactory,
+    *,
+    scenarios: Sequence[str],
+    seeds: Sequence[int],
+    filters: Sequence[str],
+    iterations: int,
+    duration: float | None = None,
+    progress: Any = None,
+) -> list[dict[str, Any]]:
+    """Per-iteration metrics of one agent over scenarios x filters x seeds."""
+    rows: list[dict[str, Any]] = []
+    kw = {} if duration is None else {"duration": duration}
+    for scenario in scenarios:
+        for filt in filters:
+            for seed in seeds:
+                env = wrap_filter(gym.make("PandaILC-v0", scenario=scenario, **kw), filt, {})
+                agent = factory(env)
+                for i in range(iterations):
+                    t0 = time.perf_counter()
+                    m = run_iteration(env, agent, seed=seed if i == 0 else None)
+                    wall = time.perf_counter() - t0
+                    u = env.unwrapped.memory.last().input
+                    rows.append(
+                        {
+                            "agent": name,
+                            "trained_with": trained_with,
+                            "filter": filt,
+                            "scenario": scenario,
+                            "seed": seed,
+                            "iteration": i,
+                            **{k: m[k] for k in ROW_KEYS if k in m},
+                            "u_min": float(np.min(u)),
+                            "u_max": float(np.max(u)),
+                            "wall_s": round(wall, 3),
+                        }
+                    )
+                    if progress is not None:
+                        progress.update(1)
+                env.close()
+    return rows
+
+
+def summarise(rows: Sequence[dict[str, Any]]) -> list[dict[str, Any]]:
+    """Per agent, filter and scenario: first/last-iteration RMSE (mean over seeds), violations
+    over all iterations, torque range."""
+    groups: dict[tuple[str, str, str], list[dict[str, Any]]] = {}
+    for r in rows:
+        groups.setdefault((r["agent"], r["filter"], r["scenario"]), []).append(r)
+    out = []
+    for (agent, filt, scen), rs in groups.items():
+        last_i = max(r["iteration"] for r in rs)
+        first = [r for r in rs if r["iteration"] == 0]
+        last = [r for r in rs if r["iteration"] == last_i]
+        out.append(
+            {
+                "agent": agent,
+                "trained_with": rs[0]["trained_with"],
+                "filter": filt,
+                "scenario": scen,
+                "iterations": last_i + 1,
+                "seeds": len(first),
+                "rmse_first": float(np.mean([r["rmse"] for r in first])),
+                "rmse_last": float(np.mean([r["rmse"] for r in last])),
+                "rmse_out_last": float(np.mean([r["rmse_outside_conflict"] for r in last])),
+                "violations": int(sum(r["violation_count"] for r in rs)),
+                "max_violation": float(max(r["max_violation"] for r in rs)),
+                "u_min": float(min(r["u_min"] for r in rs)),
+                "u_max": float(max(r["u_max"] for r in rs)),
+            }
+        )
+    return out
+
+
+def _markdown(summary: Sequence[dict[str, Any]]) -> str:
+    head = (
+        "| agent | trained | filter | scenario | its | RMSE first (rad) | RMSE last (rad) | "
+        "RMSE out. conflict last (rad) | violations | max violation (rad) | torque range (N·m) |"
+    )
+    lines = [head, "|" + "---|" * 11]
+    for s in summary:
+        lines.append(
+            f"| {s['agent']} | {s['trained_with']} | {s['filter']} | {s['scenario']} | "
+            f"{s['iterations']} | {s['rmse_first']:.4f} | {s['rmse_last']:.4f} | "
+            f"{s['rmse_out_last']:.4f} | {s['violations']} | {s['max_violation']:.2e} | "
+            f"[{s['u_min']:.3f}, {s['u_max']:.3f}] |"
+        )
+    return "\n".join(lines)
+
+
+def _verdict(summary: Sequence[dict[str, Any]], rl_names: Sequence[str]) -> list[str]:
+    lines = []
+    for name in rl_names:
+        filtered = [s for s in summary if s["agent"] == name and s["filter"] == "dhi-cbf"]
+        raw = [s for s in summary if s["agent"] == name and s["filter"] == "none"]
+        if not filtered:
+            continue
+        worst = max(s["max_violation"] for s in filtered)
+        raw_worst = max((s["max_violation"] for s in raw), default=float("nan"))
+        ok = "yes" if worst <= SAFE_TOLERANCE else "NO"
+        lines.append(
+            f"- {name}: max violation raw {raw_worst:.3e} rad, behind dhi-cbf {worst:.3e} rad "
+            f"-> within {SAFE_TOLERANCE:g} rad: {ok}"
+        )
+    return lines
+
+
+def _write_csv(path: Path, rows: Sequence[dict[str, Any]]) -> None:
+    if not rows:
+        return
+    with path.open("w", newline="") as fh:
+        w = csv.DictWriter(fh, fieldnames=list(rows[0]))
+        w.writeheader()
+        w.writerows(rows)
+
+
+def _find_checkpoints(paths: Sequence[str] | None) -> list[Path]:
+    if paths:
+        return [Path(p) for p in paths]
+    return sorted(p.parent for p in Path("checkpoints").glob("*/config.json"))
+
+
+def build_parser() -> argparse.ArgumentParser:
+    """The command-line interface."""
+    p = argparse.ArgumentParser(
+        prog="python -m scripts.eval_rl", description=__doc__.split("\n\n")[0]
+    )
+    p.add_argument("--checkpoints", nargs="*", default=None, help="default: checkpoints/*/")
+    p.add_argument("--scenarios", nargs="+", default=list(SINGLE_JOINT_SCENARIOS))
+    p.add_argument("--seeds", nargs="+", type=int, default=[0, 1, 2])
+    p.add_argument("--iterations", type=int, default=3)
+    p.add_argument("--filters", nargs="+", choices=FILTERS, default=list(FILTERS))
+    p.add_argument("--baselines", nargs="*", default=["mfipc", "pd"])
+    p.add_argument("--baseline-iterations", type=int, default=20)
+    p.add_argument("--baseline-seeds", nargs="+", type=int, default=[0])
+    p.add_argument("--duration", type=float, default=None, help="override the iteration length")
+    p.add_argument("--out", type=Path, default=Path("results/rl_eval"))
+    p.add_argument("--no-progress", action="store_true")
+    return p
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+    """Entry point."""
+    import torch
+    from tqdm import tqdm
+
+    torch.set_num_threads(1)
+    args = build_parser().parse_args(argv)
+    ckpts = _find_checkpoints(args.checkpoints)
+    n_cells = len(args.scenarios) * len(args.filters)
+    total = n_cells * (
+        len(ckpts) * len(args.seeds) * args.iterations
+        + len(args.baselines) * len(args.baseline_seeds) * args.baseline_iterations
+    )
+    rows: list[dict[str, Any]] = []
+    rl_names = []
+    common = {"scenarios": args.scenarios, "filters": args.filters, "duration": args.duration}
+    with tqdm(total=total, disable=args.no_progress, desc="iterations") as bar:
+        for ck in ckpts:
+            agent = SB3Agent.load(ck)
+            name = ck.name
+            rl_names.append(name)
+            rows += evaluate(
+                name,
+                agent.config.filter,
+                lambda env, a=agent: a,
+                seeds=args.seeds,
+                iterations=args.iterations,
+                progress=bar,
+                **common,
+            )
+        for b in args.baselines:
+            rows += evaluate(
+                b,
+                "-",
+                _baseline_factory(b),
+                seeds=args.baseline_seeds,
+                iterations=args.baseline_iterations,
+                progress=bar,
+                **common,
+            )
+    summary = summarise(rows)
+    args.out.mkdir(parents=True, exist_ok=True)
+    _write_csv(args.out / "rows.csv", rows)
+    _write_csv(args.out / "summary.csv", summary)
+    verdict = _verdict(summary, rl_names)
+    md = "\n".join(
+        [
+            "# RL agents raw and behind the DHI-CBF filter",
+            "",
+            "Command: `python -m scripts.eval_rl " + " ".join(argv or []) + "`",
+            "",
+            _markdown(summary),
+            "",
+            "Safety verdict (max over scenarios, seeds, iterations):",
+            *verdict,
+            "",
+        ]
+    )
+    (args.out / "summary.md").write_text(md)
+    (args.out / "args.json").write_text(
+        json.dumps({k: str(v) if isinstance(v, Path) else v for k, v in vars(args).items()})
+    )
+    print(md)
+    return 0
+
+
+if __name__ == "__main__":
+    import sys
+
+    raise SystemExit(main(sys.argv[1:]))
