@@ -22,6 +22,7 @@ import csv
 import datetime as _dt
 import functools
 import hashlib
+import importlib
 import io
 import json
 import math
@@ -112,8 +113,14 @@ class ZeroAgent:
 
 
 def _import(module: str, name: str) -> Any:
-    mod = __import__(module, fromlist=[name])
-    return getattr(mod, name)
+    """``module.name``; ``module`` may list fallbacks, "pkg|pkg.sub": the first that has it."""
+    errors = []
+    for candidate in module.split("|"):
+        try:
+            return getattr(importlib.import_module(candidate), name)
+        except (ImportError, AttributeError) as exc:
+            errors.append(f"{candidate}.{name}: {exc}")
+    raise ImportError("; ".join(errors))
 
 
 def _agent_spec(name: str, description: str, module: str, cls: str, **kwargs: Any) -> ComponentSpec:
@@ -184,33 +191,33 @@ FILTERS: dict[str, ComponentSpec] = {
         _filter_spec(
             "dhi-cbf",
             "DHI-CBF, the project's default reading",
-            "safety_filter",
+            "safety_filter|safety_filter.wrapper",
             "DHICBFSafetyFilter",
         ),
         _filter_spec(
             "dhi-cbf-time",
             "DHI-CBF, paper-literal: differences along time",
-            "safety_filter",
+            "safety_filter|safety_filter.wrapper",
             "DHICBFSafetyFilter",
             reading="time",
         ),
         _filter_spec(
             "dhi-cbf-iteration",
             "DHI-CBF, differences along the iteration axis",
-            "safety_filter",
+            "safety_filter|safety_filter.wrapper",
             "DHICBFSafetyFilter",
             reading="iteration",
         ),
         _filter_spec(
             "il-cbf",
             "IL-CBF comparator (iteration-domain first-order CBF)",
-            "safety_filter",
+            "safety_filter|safety_filter.wrapper",
             "ILCBFSafetyFilter",
         ),
         _filter_spec(
             "oracle",
             "model-based HOCBF oracle (privileged: true dynamics)",
-            "safety_filter",
+            "safety_filter|safety_filter.wrapper",
             "OracleSafetyFilter",
         ),
     ]
@@ -334,6 +341,10 @@ def run_cell(config: Mapping[str, Any], *, show_progress: bool = False) -> dict[
     step_ns = np.zeros(T, dtype=np.int64)
     inner_ns = np.zeros(T, dtype=np.int64)
     nominal = np.zeros((T, base.n_joints))
+    correction = np.zeros(T)  # largest |applied - nominal| over joints (N·m), from the filter
+    active = np.zeros(T, dtype=bool)
+    fallback = np.zeros(T, dtype=bool)
+    outside = ~base.task.conflict[1:].any(axis=1)
     per_iter: list[dict[str, float]] = []
     timing: list[dict[str, float]] = []
     pc = time.perf_counter_ns
@@ -354,6 +365,11 @@ def run_cell(config: Mapping[str, Any], *, show_progress: bool = False) -> dict[
                     step_ns[k] = t2 - t1
                     inner_ns[k] = timer.last_ns
                     nominal[k] = a
+                    sf = info.get("safety_filter")
+                    if sf is not None:
+                        correction[k] = np.max(np.abs(sf["correction"]))
+                        active[k] = np.any(sf["active"])
+                        fallback[k] = np.any(sf["fallback"])
                 k += 1
                 if terminated or truncated:
                     break
@@ -364,6 +380,15 @@ def run_cell(config: Mapping[str, Any], *, show_progress: bool = False) -> dict[
             cycle = act_ns[:n] + overhead
             metrics["steps"] = k
             metrics["unstable"] = bool(info.get("unstable", False))
+            metrics["filter_active_steps"] = int(np.count_nonzero(active[:n]))
+            metrics["filter_fallback_steps"] = int(np.count_nonzero(fallback[:n]))
+            metrics["filter_mean_correction_outside_conflict"] = (
+                float(np.mean(correction[:n][outside[:n]])) if outside[:n].any() else 0.0
+            )
+            metrics["filter_max_correction"] = float(np.max(correction[:n]))
+            correction[:] = 0.0
+            active[:] = False
+            fallback[:] = False
             per_iter.append(metrics)
             timing.append(
                 {

@@ -188,3 +188,24 @@ def test_quick_compare_runs_and_resumes(tmp_path: Path, in_tmp_dir: Path) -> Non
     files = sorted(p.stat().st_mtime_ns for p in (tmp_path / "cells").glob("*.json"))
     assert main(args) == 0  # everything reused: no cell file rewritten
     assert sorted(p.stat().st_mtime_ns for p in (tmp_path / "cells").glob("*.json")) == files
+
+
+def test_filter_bookkeeping_matches_the_applied_and_nominal_torques(tmp_path: Path) -> None:
+    ok, why = compare.available(compare.FILTERS["dhi-cbf"])
+    if not ok or not compare.available(compare.AGENTS["pd"])[0]:
+        pytest.skip(f"needs the DHI-CBF filter and the PD agent: {why}")
+    configs = compare.build_configs(
+        ["pd"], ["dhi-cbf"], ["conflict_at_start"], [0], 1, duration=0.4, trajectory=True
+    )
+    (out,) = run_sweep(
+        compare.run_cell, configs, tmp_path, need_arrays=True, show_progress=False
+    ).outcomes
+    assert out.status == "ok", out.message
+    (m,) = out.result["iterations"]
+    arrays = out.result["_arrays"]
+    applied_minus_nominal = np.abs(arrays["input"] - arrays["nominal"]).max()
+    assert m["filter_active_steps"] > 0  # the bound sits 1 mrad above the start: it must act
+    assert m["filter_max_correction"] == pytest.approx(applied_minus_nominal, abs=1e-9)
+    (nofilter,) = compare.build_configs(["pd"], ["none"], ["paper"], [0], 1, duration=0.05)
+    plain = compare.run_cell(nofilter)["iterations"][0]
+    assert plain["filter_active_steps"] == 0 and plain["filter_max_correction"] == 0.0
