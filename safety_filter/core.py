@@ -183,6 +183,8 @@ class DHICBFFilter:
         ppd_options: keyword arguments of :class:`~safety_filter.data_model.PPDEstimator`
             (literal readings).
         proxsuite_max_iter: iteration cap of proxsuite.
+        margin_cap: largest robustness margin (rad) by which the bounds are tightened
+            ("predictive"; see :meth:`bound_margin`).
     """
 
     def __init__(
@@ -199,6 +201,7 @@ class DHICBFFilter:
         model_options: dict[str, Any] | None = None,
         ppd_options: dict[str, float] | None = None,
         proxsuite_max_iter: int = 100,
+        margin_cap: float = 2e-3,
     ) -> None:
         if reading not in READINGS:
             raise ConfigurationError(
@@ -235,6 +238,11 @@ class DHICBFFilter:
         self.model_options = dict(model_options or {})
         self.ppd_options = dict(ppd_options or {})
         self.proxsuite_max_iter = int(proxsuite_max_iter)
+        if not (np.isfinite(margin_cap) and margin_cap >= 0):
+            raise ConfigurationError(
+                f"margin_cap must be a finite number >= 0 rad, got {margin_cap}"
+            )
+        self.margin_cap = float(margin_cap)
         self.model = AccelerationDataModel(n, self.dt, **self.model_options)
         self.iteration_model: IterationDataModel | None = None
         self._prox: ProxQPSolver | None = None
@@ -294,6 +302,17 @@ class DHICBFFilter:
         if self._fast:
             self._prepare_fast()
 
+    def bound_margin(self) -> float:
+        """Robustness margin (rad) by which both bounds are tightened.
+
+        A one-step prediction error ε of y(k+1) is a velocity error ε/dt the next step corrects;
+        through ``Γ_1 = ḣ + α_1 h`` it moves h by about ε/(dt·α_1). The margin is that, from the
+        data model's recent largest error (times its ``margin_gain``), capped at
+        ``margin_cap``."""
+        a1 = self.alphas[0]
+        slope = float(a1(np.array(1.0))) if callable(a1) else a1
+        return min(self.margin_cap, self.model.margin / (self.dt * max(slope, 1e-12)))
+
     def _fast_eligible(self) -> bool:
         """The predictive reading with constant α and a diagonal data model has a closed form
         that needs no QP assembly at all (the common case; several times faster)."""
@@ -323,6 +342,7 @@ class DHICBFFilter:
         self._wu = np.where(en_u[None], wu, np.inf)
         self._wl = np.where(en_l[None], wl, -np.inf)
         self._c0 = float(coef[-1, 0])
+        self._csum = float(coef[-1].sum())  # = α_1 ⋯ α_m: Γ_m of a constant shift of h
         self._cpast = coef[:, 1:]  # (m+1, m): weights of y(k), ..., y(k+1-m)
         self._yh = np.zeros((m, self.n))
         self._enabled_fast = np.stack([en_u, en_l], axis=1)  # (nb, 2, n)
@@ -435,7 +455,7 @@ class DHICBFFilter:
         self, k: int, u_nom: NDArray[np.float64], y: NDArray[np.float64], v: NDArray[np.float64]
     ) -> tuple[NDArray[np.float64], FilterRecord]:
         """Closed form of the predictive reading: per joint ``-c0·g·u + b_U ≥ 0`` and
-        ``c0·g·u + b_L ≥ 0`` with ``b = ±(Σ_p C_p w - Σ_p C_p y) - c0·margin``."""
+        ``c0·g·u + b_L ≥ 0`` with ``b = ±(Σ_p C_p w - Σ_p C_p y) - (Π α)·margin``."""
         yh = self._yh
         if k == 0:
             for j in range(yh.shape[0]):
@@ -448,7 +468,7 @@ class DHICBFFilter:
         ki = k if k < self._nb else self._nb - 1
         past = self._cpast @ yh  # (m+1, n)
         s = c0 * y0 + past[-1]
-        cm = c0 * self.model.margin
+        cm = self._csum * self.bound_margin()
         b_u = self._wu[-1, ki] - s - cm
         b_l = s - self._wl[-1, ki] - cm
         cg = c0 * g
@@ -518,7 +538,7 @@ class DHICBFFilter:
         cp = self._cp1
         past = [sum(c * yy for c, yy in zip(row, yh, strict=True)) for row in cp]
         s = c0 * y0 + past[-1]
-        cm = c0 * model.max_error * model.margin_gain
+        cm = self._csum * self.bound_margin()
         wu, wl = self._wu1, self._wl1
         b_u = wu[-1][ki] - s - cm
         b_l = s - wl[-1][ki] - cm
@@ -636,11 +656,9 @@ class DHICBFFilter:
         enabled = np.stack([np.isfinite(up).all(axis=0), np.isfinite(lo).all(axis=0)])
         upf = np.where(np.isfinite(up), up, 0.0)
         lof = np.where(np.isfinite(lo), lo, 0.0)
-        margin = self.model.margin if self.reading == "predictive" else 0.0
-        pred = (gs != 0).reshape(m + 1, -1).any(axis=1)  # nodes that depend on u
+        margin = self.bound_margin() if self.reading == "predictive" else 0.0
         # Node h as affine in u: h_up = upf - (ys + gs u) - margin, h_lo = ys + gs u - lof - margin
-        hb = np.stack([upf - ys, ys - lof], axis=1)  # (m+1, 2, n)
-        hb[pred] -= margin
+        hb = np.stack([upf - ys, ys - lof], axis=1) - margin  # (m+1, 2, n)
         coupled = gs.ndim == 3
         if self._constant:
             coef = self._coef  # (m+1, m+1)

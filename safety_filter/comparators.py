@@ -1,0 +1,149 @@
+"""Comparators of the DHI-CBF filter: the paper's IL-CBF and a privileged model-based oracle.
+
+* :class:`ILCBFFilter` -- the iteration-domain first-order CBF of Definition 3 / eq. 7, our
+  reading of the paper's comparator (its ref. [17] could not be identified):
+  ``Θ(y_i(k+1)) - Θ(y_{i-1}(k+1)) ≥ -α Θ(y_{i-1}(k+1))`` enforced at step k of iteration i, with
+  ``y_i(k+1)`` predicted by eq. 3 / eq. 17. It is :class:`~safety_filter.core.DHICBFFilter` with
+  ``reading="iteration"`` and ``order=1``.
+* :class:`OracleHOCBFFilter` -- PRIVILEGED: the same barrier as the "predictive" reading, but
+  the one-step map from u(k) to y(k+1) is computed exactly from the true MuJoCo dynamics (it
+  steps copies of the simulator's state). It is the yardstick for how close the data-driven
+  filter gets; a real robot cannot run it.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Sequence
+from typing import Any
+
+import mujoco
+import numpy as np
+from numpy.typing import NDArray
+
+from safety_filter.barrier import Alpha
+from safety_filter.core import DHICBFFilter
+
+__all__ = ["ILCBFFactory", "ILCBFFilter", "OracleFactory", "OracleHOCBFFilter"]
+
+
+class ILCBFFilter(DHICBFFilter):
+    """IL-CBF (Definition 3, eq. 7): first-order CBF along the iteration axis, α = 0.4 default.
+
+    Args:
+        n_joints, dt, u_min, u_max: as :class:`~safety_filter.core.DHICBFFilter`.
+        alpha: the class-K function of eq. 7 (constant or callable; α(r) < r needs α < 1).
+        **kwargs: other :class:`~safety_filter.core.DHICBFFilter` options (ppd_options, solver).
+    """
+
+    def __init__(
+        self,
+        n_joints: int,
+        dt: float,
+        u_min: float | Sequence[float],
+        u_max: float | Sequence[float],
+        *,
+        alpha: Alpha = 0.4,
+        **kwargs: Any,
+    ) -> None:
+        super().__init__(
+            n_joints, dt, u_min, u_max, order=1, alpha=alpha, reading="iteration", **kwargs
+        )
+
+
+class OracleHOCBFFilter(DHICBFFilter):
+    """PRIVILEGED model-based discrete-time HOCBF: the "predictive" barrier with the exact
+    one-step map ``y(k+1) = y0 + G u`` from MuJoCo (G by finite differences of copies of the
+    live state, so inertial coupling between joints is included and the QP is coupled).
+
+    Args:
+        model, data: the simulator's MjModel and the *live* MjData (read, never written).
+        joint_ids: controlled joints, 1-based.
+        delta: finite-difference step (N·m); dry friction makes the map only piecewise affine,
+            the difference is taken around the clipped nominal.
+        **kwargs: :class:`~safety_filter.core.DHICBFFilter` options (n_joints, dt, box, order,
+            alpha...).
+    """
+
+    def __init__(
+        self,
+        model: mujoco.MjModel,
+        data: mujoco.MjData,
+        joint_ids: Sequence[int],
+        *,
+        delta: float = 0.05,
+        **kwargs: Any,
+    ) -> None:
+        kwargs.setdefault("reading", "predictive")
+        super().__init__(**kwargs)
+        self._m, self._live = model, data
+        self._scratch = mujoco.MjData(model)
+        self._idx = np.asarray(joint_ids, dtype=np.intp) - 1
+        self.delta = float(delta)
+        self._u_lin = np.zeros(self.n)
+
+    def filter(
+        self, k: int, nominal: Any, position: Any, velocity: Any = None
+    ) -> tuple[NDArray[np.float64], Any]:
+        """As :meth:`DHICBFFilter.filter`; the nominal sets the linearisation point."""
+        try:
+            self._u_lin = np.clip(np.asarray(nominal, dtype=np.float64), self.u_min, self.u_max)
+            self._u_lin = self._u_lin.reshape(self.n)
+        except ValueError:
+            self._u_lin = np.zeros(self.n)
+        if not np.isfinite(self._u_lin).all():
+            self._u_lin = np.zeros(self.n)
+        return super().filter(k, nominal, position, velocity)
+
+    def _step_with(self, u: NDArray[np.float64]) -> NDArray[np.float64]:
+        m, s = self._m, self._scratch
+        mujoco.mj_copyData(s, m, self._live)
+        s.ctrl[self._idx] = u
+        mujoco.mj_step(m, s)
+        return s.qpos[self._idx].copy()
+
+    def _predict_next(
+        self, y: NDArray[np.float64], v: NDArray[np.float64]
+    ) -> tuple[NDArray[np.float64], NDArray[np.float64]]:
+        u0 = self._u_lin
+        y_base = self._step_with(u0)
+        n = self.n
+        g = np.empty((n, n))
+        for j in range(n):
+            du = self.delta if u0[j] + self.delta <= self.u_max[j] else -self.delta
+            u1 = u0.copy()
+            u1[j] += du
+            g[:, j] = (self._step_with(u1) - y_base) / du
+        # Predict from the measured y(k) (what the barrier history uses) plus the exact increment.
+        y0 = y + (y_base - self._live.qpos[self._idx]) - g @ u0
+        return y0, g
+
+
+class ILCBFFactory:
+    """Picklable factory of :class:`ILCBFFilter` from an unwrapped PandaILC-v0 env."""
+
+    def __init__(self, **kwargs: Any) -> None:
+        self.kwargs = kwargs
+
+    def __call__(self, base: Any) -> ILCBFFilter:
+        tl = np.asarray(base.torque_limit, dtype=np.float64)
+        return ILCBFFilter(base.n_joints, base.dt, -tl, tl, **self.kwargs)
+
+
+class OracleFactory:
+    """Picklable factory of :class:`OracleHOCBFFilter` (privileged) from an unwrapped env."""
+
+    def __init__(self, **kwargs: Any) -> None:
+        self.kwargs = kwargs
+
+    def __call__(self, base: Any) -> OracleHOCBFFilter:
+        tl = np.asarray(base.torque_limit, dtype=np.float64)
+        return OracleHOCBFFilter(
+            base.model,
+            base.data,
+            base.joint_ids,
+            n_joints=base.n_joints,
+            dt=base.dt,
+            u_min=-tl,
+            u_max=tl,
+            **self.kwargs,
+        )

@@ -1,0 +1,300 @@
+"""Benchmark of the safety filters: safety, conservativeness and cost.
+
+Safety: for every reading (paper-literal time axis, iteration axis, predictive = ours, IL-CBF,
+privileged oracle, and no filter), scenario and bound-ignoring nominal policy (PD tracker of the
+reference, bang-bang toward the bound, seeded uniform random), run ``--iterations`` ILC
+iterations from a seeded reset and count samples past a bound (> 1e-6 rad, the env's tolerance,
+and > 1e-4 rad, the target), the largest violation (rad), the largest |u| / u_max, fallbacks,
+the mean |correction| outside conflict windows (N·m) and the mean gap to the bound in the
+conflict (rad; 0 = riding the boundary).
+
+Cost: median wall time of a bare env step and of a filtered step (wrapper included), measured
+interleaved in the same run, for one joint (paper) and seven (seven_joints); p99 of the filter
+alone on infeasible inputs for both solvers.
+
+Usage::
+
+    python -m scripts.bench_filter                 # everything, 50 iterations (slow)
+    python -m scripts.bench_filter --quick         # 3 iterations, cost included
+    python -m scripts.bench_filter --iterations 5 --readings predictive oracle
+
+Writes ``results/bench_filter.csv`` and ``results/bench_filter.md`` (``--out`` to change).
+"""
+
+from __future__ import annotations
+
+import argparse
+import csv
+import time
+from collections.abc import Callable, Sequence
+from pathlib import Path
+from typing import Any
+
+import gymnasium as gym
+import numpy as np
+
+import panda_ilc_env  # noqa: F401  (registers PandaILC-v0)
+from safety_filter import DHICBFFilter, DHICBFSafetyFilter, SafetyFilterWrapper
+from safety_filter.comparators import ILCBFFactory, OracleFactory
+
+__all__ = ["POLICIES", "READINGS", "SCENARIOS", "cost_benchmark", "main", "safety_cell"]
+
+SCENARIOS = (
+    "paper",
+    "moving_boundary",
+    "conflict_at_start",
+    "two_sided",
+    "multi_joint",
+    "seven_joints",
+    "no_conflict",
+)
+READINGS = ("none", "time", "iteration", "predictive", "ilcbf", "oracle")
+POLICIES = ("pd", "bang", "random")
+
+
+def make_env(scenario: str, reading: str) -> gym.Env[Any, Any]:
+    env = gym.make("PandaILC-v0", scenario=scenario)
+    if reading == "none":
+        return env
+    if reading in ("time", "iteration", "predictive"):
+        return DHICBFSafetyFilter(env, reading=reading)
+    if reading == "ilcbf":
+        return SafetyFilterWrapper(env, ILCBFFactory())
+    if reading == "oracle":
+        return SafetyFilterWrapper(env, OracleFactory())
+    raise ValueError(f"unknown reading {reading!r}; valid: {READINGS}")
+
+
+def make_policy(name: str, env: gym.Env[Any, Any], seed: int) -> Callable[[Any, int], Any]:
+    """A nominal policy that ignores the bounds (N·m)."""
+    base = env.unwrapped
+    lay = base.observation_layout
+    task = base.task
+    umax = np.asarray(base.torque_limit, dtype=np.float64)
+    if name == "pd":
+        kp, kd = 20.0, 2.0
+
+        def pd(obs: Any, k: int) -> Any:
+            return kp * (task.reference[k] - obs[lay["q"]]) - kd * obs[lay["qd"]]
+
+        return pd
+    if name == "bang":
+        up, lo = task.upper, task.lower
+        mid = np.where(np.isfinite(up) & np.isfinite(lo), 0.5 * (up + lo), 0.0)
+        toward_up = np.isfinite(up) & (~np.isfinite(lo) | (task.reference >= mid))
+        sign = np.where(toward_up, 1.0, -1.0)
+
+        def bang(obs: Any, k: int) -> Any:
+            return sign[k] * umax
+
+        return bang
+    if name == "random":
+        rng = np.random.default_rng(seed)
+
+        def rand(obs: Any, k: int) -> Any:
+            return rng.uniform(-umax, umax)
+
+        return rand
+    raise ValueError(f"unknown policy {name!r}; valid: {POLICIES}")
+
+
+def safety_cell(
+    scenario: str, reading: str, policy: str, iterations: int, seed: int = 0
+) -> dict[str, Any]:
+    """Run ``iterations`` iterations of one cell and return its metrics."""
+    env = make_env(scenario, reading)
+    base = env.unwrapped
+    umax = np.asarray(base.torque_limit, dtype=np.float64)
+    act = make_policy(policy, env, seed)
+    conflict = base.task.conflict.any(axis=1)
+    n_viol6 = n_viol4 = n_fb = 0
+    max_viol = 0.0
+    max_u = 0.0
+    corr_out: list[float] = []
+    gap_conf: list[float] = []
+    first_iter_viol = 0.0
+    t0 = time.perf_counter()
+    for it in range(iterations):
+        obs, _ = env.reset(seed=seed) if it == 0 else env.reset()
+        for k in range(base.horizon):
+            obs, _, term, trunc, info = env.step(act(obs, k))
+            v = info["violation"]
+            if v > 1e-6:
+                n_viol6 += 1
+            if v > 1e-4:
+                n_viol4 += 1
+            if v > max_viol:
+                max_viol = v
+            if it == 0 and v > first_iter_viol:
+                first_iter_viol = v
+            sf = info.get("safety_filter")
+            if sf is not None:
+                n_fb += sf["fallback"]
+                if not conflict[k]:
+                    corr_out.append(float(np.abs(sf["correction"]).mean()))
+            if term or trunc:
+                break
+        rec = base.memory.last(complete_only=False)
+        u = np.abs(rec.input) / umax
+        max_u = max(max_u, float(np.nanmax(u)))
+        if conflict.any():
+            y = rec.output[conflict]
+            gap = np.minimum(
+                np.where(np.isfinite(rec.upper[conflict]), rec.upper[conflict] - y, np.inf),
+                np.where(np.isfinite(rec.lower[conflict]), y - rec.lower[conflict], np.inf),
+            ).min(axis=1)
+            gap_conf.append(float(np.mean(np.maximum(gap, 0.0))))
+    wall = time.perf_counter() - t0
+    return {
+        "scenario": scenario,
+        "reading": reading,
+        "policy": policy,
+        "iterations": iterations,
+        "viol_gt_1e-6": n_viol6,
+        "viol_gt_1e-4": n_viol4,
+        "max_violation": max_viol,
+        "max_violation_iter0": first_iter_viol,
+        "max_abs_u_over_umax": max_u,
+        "fallback_steps": n_fb,
+        "mean_corr_outside": float(np.mean(corr_out)) if corr_out else float("nan"),
+        "mean_gap_in_conflict": float(np.mean(gap_conf)) if gap_conf else float("nan"),
+        "wall_s": wall,
+    }
+
+
+def _timed_steps(env: gym.Env[Any, Any], steps: int, seed: int) -> np.ndarray:
+    base = env.unwrapped
+    rng = np.random.default_rng(seed)
+    umax = np.asarray(base.torque_limit)
+    t = np.empty(steps)
+    env.reset(seed=seed)
+    for i in range(steps):
+        a = rng.uniform(-umax, umax)
+        t0 = time.perf_counter()
+        _, _, term, trunc, _ = env.step(a)
+        t[i] = time.perf_counter() - t0
+        if term or trunc:
+            _obs, _ = env.reset()
+    return t
+
+
+def cost_benchmark(rounds: int = 10, steps: int = 2000) -> list[dict[str, Any]]:
+    """Bare vs filtered step time (medians, same run, interleaved rounds) and p99 on
+    infeasible inputs."""
+    rows: list[dict[str, Any]] = []
+    for scenario in ("paper", "seven_joints"):
+        bare_env = gym.make("PandaILC-v0", scenario=scenario)
+        filt_env = DHICBFSafetyFilter(gym.make("PandaILC-v0", scenario=scenario))
+        bare, filt = [], []
+        for r in range(rounds):
+            bare.append(_timed_steps(bare_env, steps, r))
+            filt.append(_timed_steps(filt_env, steps, r))
+        mb = float(np.median(np.concatenate(bare)) * 1e6)
+        mf = float(np.median(np.concatenate(filt)) * 1e6)
+        rows.append(
+            {
+                "case": f"{scenario}: filtered/bare step",
+                "bare_median_us": mb,
+                "filtered_median_us": mf,
+                "ratio": mf / mb,
+                "filter_p99_us": filt_env.timing_stats()["p99_us"],
+            }
+        )
+    # Infeasible inputs: the joint past the bound and moving away from the safe set.
+    for n, solver in ((1, "auto"), (1, "proxsuite"), (7, "auto"), (7, "proxsuite")):
+        f = DHICBFFilter(n, 1e-3, -0.7, 0.7, solver=solver)
+        T = 5000
+        f.start_iteration(np.full((T + 1, n), 0.1), np.full((T + 1, n), -0.1))
+        rng = np.random.default_rng(0)
+        t = np.empty(T)
+        fb = 0
+        for k in range(T):
+            y = rng.choice([-1.0, 1.0], n) * rng.uniform(0.1, 0.2, n)
+            v = np.sign(y) * rng.uniform(0.5, 2.0, n)
+            t0 = time.perf_counter()
+            u, rec = f.filter(k, rng.uniform(-0.7, 0.7, n), y, v)
+            t[k] = time.perf_counter() - t0
+            fb += rec.fallback
+            if not (np.isfinite(u).all() and (np.abs(u) <= 0.7).all()):
+                raise RuntimeError("filter output outside the box")
+        rows.append(
+            {
+                "case": f"infeasible inputs, n={n}, solver={solver}",
+                "bare_median_us": float("nan"),
+                "filtered_median_us": float(np.median(t) * 1e6),
+                "ratio": float("nan"),
+                "filter_p99_us": float(np.percentile(t, 99) * 1e6),
+                "fallback_fraction": fb / T,
+            }
+        )
+    return rows
+
+
+def _md_table(rows: Sequence[dict[str, Any]]) -> str:
+    if not rows:
+        return ""
+    keys = list(rows[0].keys())
+    for r in rows:
+        for k in r:
+            if k not in keys:
+                keys.append(k)
+
+    def fmt(v: Any) -> str:
+        if isinstance(v, float):
+            return f"{v:.3g}"
+        return str(v)
+
+    lines = ["| " + " | ".join(keys) + " |", "|" + "---|" * len(keys)]
+    lines += ["| " + " | ".join(fmt(r.get(k, "")) for k in keys) + " |" for r in rows]
+    return "\n".join(lines)
+
+
+def main(argv: Sequence[str] | None = None) -> None:
+    p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawTextHelpFormatter)
+    p.add_argument("--iterations", type=int, default=50)
+    p.add_argument("--quick", action="store_true", help="3 iterations per cell")
+    p.add_argument("--readings", nargs="+", default=list(READINGS), choices=READINGS)
+    p.add_argument("--scenarios", nargs="+", default=list(SCENARIOS), choices=SCENARIOS)
+    p.add_argument("--policies", nargs="+", default=list(POLICIES), choices=POLICIES)
+    p.add_argument("--no-cost", action="store_true")
+    p.add_argument("--no-safety", action="store_true")
+    p.add_argument("--out", default="results")
+    a = p.parse_args(argv)
+    iters = 3 if a.quick else a.iterations
+    out = Path(a.out)
+    out.mkdir(parents=True, exist_ok=True)
+    rows: list[dict[str, Any]] = []
+    if not a.no_safety:
+        for sc in a.scenarios:
+            for rd in a.readings:
+                for po in a.policies:
+                    r = safety_cell(sc, rd, po, iters)
+                    rows.append(r)
+                    print(
+                        f"{sc:18s} {rd:10s} {po:6s} viol>1e-4={r['viol_gt_1e-4']:6d} "
+                        f"max={r['max_violation']:.2e} fb={r['fallback_steps']} "
+                        f"gap={r['mean_gap_in_conflict']:.4f} ({r['wall_s']:.0f} s)",
+                        flush=True,
+                    )
+        with open(out / "bench_filter.csv", "w", newline="") as fh:
+            w = csv.DictWriter(fh, fieldnames=list(rows[0].keys()))
+            w.writeheader()
+            w.writerows(rows)
+    cost = [] if a.no_cost else cost_benchmark()
+    if cost:
+        with open(out / "bench_filter_cost.csv", "w", newline="") as fh:
+            keys = sorted({k for r in cost for k in r})
+            w = csv.DictWriter(fh, fieldnames=keys)
+            w.writeheader()
+            w.writerows(cost)
+    md = ["# Safety-filter benchmark", "", f"iterations per cell: {iters}", ""]
+    if rows:
+        md += ["## Safety", "", _md_table(rows), ""]
+    if cost:
+        md += ["## Cost (medians in the same run)", "", _md_table(cost), ""]
+    (out / "bench_filter.md").write_text("\n".join(md))
+    print("\n".join(md))
+
+
+if __name__ == "__main__":
+    main()
