@@ -192,6 +192,9 @@ def plot_learning_curve(
     ax.set_ylabel("RMSE (rad)")
     ax.set_title("Learning curve")
     ax.legend(fontsize=7)
+    from matplotlib.ticker import MaxNLocator
+
+    axv.xaxis.set_major_locator(MaxNLocator(integer=True))
     axv.set_xlabel("iteration")
     axv.set_ylabel("violations (samples)")
     axv.legend(fontsize=7)

@@ -73,7 +73,14 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
 
 
 def _label(agent: str, filt: str) -> str:
-    pretty = {"dhi-cbf": "DHI-CBF", "il-cbf": "IL-CBF", "none": "no filter", "oracle": "oracle"}
+    pretty = {
+        "dhi-cbf": "DHI-CBF",
+        "dhi-cbf-time": "DHI-CBF (time, literal)",
+        "dhi-cbf-iteration": "DHI-CBF (iteration)",
+        "il-cbf": "IL-CBF",
+        "none": "no filter",
+        "oracle": "oracle (privileged)",
+    }
     return f"{pretty.get(filt, filt)} + {agent.upper() if agent.startswith('mfipc') else agent}"
 
 
