@@ -139,6 +139,20 @@ def _filter_spec(
     return ComponentSpec(name, description, build, lambda: _import(module, cls) and None)
 
 
+def _core_filter_spec(name: str, description: str, factory: str) -> ComponentSpec:
+    """A filter core of :mod:`safety_filter.comparators` behind the generic wrapper."""
+
+    def build(env: Any, seed: int) -> Any:
+        wrapper = _import("safety_filter|safety_filter.wrapper", "SafetyFilterWrapper")
+        return wrapper(env, _import("safety_filter|safety_filter.comparators", factory)())
+
+    def probe() -> None:
+        _import("safety_filter|safety_filter.wrapper", "SafetyFilterWrapper")
+        _import("safety_filter|safety_filter.comparators", factory)
+
+    return ComponentSpec(name, description, build, probe)
+
+
 def _no_filter(env: Any, seed: int) -> Any:
     return env
 
@@ -208,17 +222,11 @@ FILTERS: dict[str, ComponentSpec] = {
             "DHICBFSafetyFilter",
             reading="iteration",
         ),
-        _filter_spec(
-            "il-cbf",
-            "IL-CBF comparator (iteration-domain first-order CBF)",
-            "safety_filter|safety_filter.wrapper",
-            "ILCBFSafetyFilter",
+        _core_filter_spec(
+            "il-cbf", "IL-CBF comparator (iteration-domain first-order CBF)", "ILCBFFactory"
         ),
-        _filter_spec(
-            "oracle",
-            "model-based HOCBF oracle (privileged: true dynamics)",
-            "safety_filter|safety_filter.wrapper",
-            "OracleSafetyFilter",
+        _core_filter_spec(
+            "oracle", "model-based HOCBF oracle (privileged: true dynamics)", "OracleFactory"
         ),
     ]
 }
