@@ -57,6 +57,7 @@ __all__ = [
     "available",
     "build_configs",
     "code_fingerprint",
+    "git_describe",
     "machine_description",
     "main",
     "markdown_table",
@@ -261,10 +262,36 @@ def code_fingerprint() -> str:
     h.update(Path(__file__).read_bytes())
     ckpt = REPO_ROOT / "checkpoints"
     for path in sorted(ckpt.rglob("*")) if ckpt.is_dir() else []:
-        if path.is_file():
+        # The checkpoint itself, not the training logs that grow while a run is going.
+        if path.is_file() and path.suffix in (".zip", ".json", ".pkl") and "logs" not in path.parts:
             h.update(path.relative_to(REPO_ROOT).as_posix().encode())
             h.update(path.read_bytes())
     return h.hexdigest()[:12]
+
+
+def git_describe() -> str:
+    """Short commit of the working tree, with "+dirty" when it has uncommitted changes."""
+    import subprocess
+
+    try:
+        head = subprocess.run(
+            ["git", "rev-parse", "--short", "HEAD"],
+            cwd=REPO_ROOT,
+            capture_output=True,
+            text=True,
+            timeout=10,
+            check=True,
+        ).stdout.strip()
+        dirty = subprocess.run(
+            ["git", "status", "--porcelain", "--untracked-files=no"],
+            cwd=REPO_ROOT,
+            capture_output=True,
+            text=True,
+            timeout=10,
+        ).stdout
+    except (OSError, subprocess.SubprocessError):
+        return "unknown"
+    return head + ("+dirty" if dirty.strip() else "")
 
 
 def machine_description() -> str:
@@ -705,7 +732,8 @@ def main(args: argparse.Namespace) -> int:
     machine = machine_description()
     command = " ".join(["panda-ilc", *getattr(args, "argv", ["compare"])])
     note = (
-        f"Produced by `{command}` ({summary.describe()}) on {machine}. Filter cost: median "
+        f"Produced by `{command}` ({summary.describe()}) on {machine}, code {git_describe()} "
+        f"(fingerprint {configs[0]['code'] if configs else '-'}). Filter cost: median "
         f"filtered env step / median bare env step, timed in the same steps. Env noise: "
         f"{args.noise}."
     )

@@ -34,6 +34,7 @@ from scripts.compare import (
     RMSE_TARGET,
     available,
     build_configs,
+    git_describe,
     machine_description,
     run_cell,
 )
@@ -304,6 +305,7 @@ def main(args: argparse.Namespace) -> int:
     claims: dict[str, Any] = {
         "command": " ".join(["panda-ilc", *getattr(args, "argv", ["reproduce"])]),
         "machine": machine,
+        "code": git_describe(),
         "iterations": iterations,
         "scenario": args.scenario,
         "bare_env_step_us_median": bare,
@@ -339,7 +341,7 @@ def _g(x: Any, fmt: str = ".2e", none: str = "n/a") -> str:
 def claims_markdown(claims: Mapping[str, Any], tolerance: float) -> str:
     """The figures (relative links) and the paper's claims against what was measured."""
     lines = [
-        f"Produced by `{claims['command']}` on {claims['machine']}; "
+        f"Produced by `{claims['command']}` on {claims['machine']}, code {claims['code']}; "
         f"iteration {claims['iterations']} of scenario `{claims['scenario']}`.",
         "",
         "![Fig. 3(a)](fig3a_trajectory.png)",
