@@ -60,6 +60,7 @@ Reward
 from __future__ import annotations
 
 import math
+import operator
 from collections.abc import Sequence
 from pathlib import Path
 from typing import Any, ClassVar, SupportsFloat
@@ -384,6 +385,8 @@ class PandaILCEnv(gym.Env[NDArray[np.float32], NDArray[np.float32]]):
         self._inv_umax2 = 1.0 / self.torque_limit**2
         # One-joint fast path (the paper's case): Python floats are several times faster than
         # numpy scalars, so the per-step lookups are lists and the buffers 1-D views.
+        self._up_rows = self._up.tolist()  # for the several-joint violation test
+        self._low_rows = self._low.tolist()
         self._ref1 = self._ref[:, 0].tolist()
         self._up1 = self._up[:, 0].tolist()
         self._low1 = self._low[:, 0].tolist()
@@ -403,6 +406,12 @@ class PandaILCEnv(gym.Env[NDArray[np.float32], NDArray[np.float32]]):
         self._j1 = int(self._idx[0])
         self._y1, self._ym1, self._vm1 = self._y[:, 0], self._y_meas[:, 0], self._v_meas[:, 0]
         self._u1 = self._u[:, 0]
+        idx = self._idx
+        # Consecutive joints (e.g. all seven): slice views copy several times faster than take().
+        self._contiguous = bool(np.all(np.diff(idx) == 1))
+        sel = slice(int(idx[0]), int(idx[-1]) + 1) if self._contiguous else idx
+        self._q_view = d.qpos[sel] if self._contiguous else None
+        self._v_view = d.qvel[sel] if self._contiguous else None
 
     # ------------------------------------------------------------------ gymnasium API
     def reset(
@@ -442,20 +451,28 @@ class PandaILCEnv(gym.Env[NDArray[np.float32], NDArray[np.float32]]):
                 "this iteration has ended (or reset() was never called): call reset() to start "
                 "the next iteration"
             )
-        try:
-            a = np.asarray(action, dtype=np.float64)
-        except (TypeError, ValueError) as exc:
-            raise InvalidActionError(
-                f"action must be {self.n_joints} torques in N·m, got {action!r} ({exc})"
-            ) from None
-        if a.size != self.n_joints:
-            raise InvalidActionError(
-                f"action must have shape ({self.n_joints},) (torques in N·m for joints "
-                f"{self.joint_ids}), got shape {a.shape}"
-            )
+        if (
+            type(action) is np.ndarray
+            and action.shape == self._u_buf.shape
+            and action.dtype.kind == "f"
+        ):
+            a = action  # what policies hand over: no conversion needed (saves ~1 µs)
+        else:
+            try:
+                a = np.asarray(action, dtype=np.float64)
+            except (TypeError, ValueError) as exc:
+                raise InvalidActionError(
+                    f"action must be {self.n_joints} torques in N·m, got {action!r} ({exc})"
+                ) from None
+            if a.size != self.n_joints:
+                raise InvalidActionError(
+                    f"action must have shape ({self.n_joints},) (torques in N·m for joints "
+                    f"{self.joint_ids}), got shape {a.shape}"
+                )
+            a = a.reshape(self._u_buf.shape)
         if self.n_joints == 1:
-            return self._step1(a.item())
-        return self._step_n(a.reshape(self._u_buf.shape))
+            return self._step1(float(a[0]))
+        return self._step_n(a)
 
     def _step1(self, x: float) -> tuple[NDArray[np.float32], float, bool, bool, dict[str, Any]]:
         """``step`` for one controlled joint, in Python floats."""
@@ -490,11 +507,14 @@ class PandaILCEnv(gym.Env[NDArray[np.float32], NDArray[np.float32]]):
         return self._finish_step(obs.copy(), k1, viol, r_track, r_effort)
 
     def _step_n(
-        self, a: NDArray[np.float64]
+        self, a: NDArray[np.floating[Any]]
     ) -> tuple[NDArray[np.float32], float, bool, bool, dict[str, Any]]:
-        """``step`` for several controlled joints, into preallocated buffers."""
-        s = float(a.sum())
-        if s - s != 0.0:  # NaN or inf anywhere makes the sum NaN or inf
+        """``step`` for several controlled joints, into preallocated buffers.
+
+        Tiny numpy reductions cost ~1 µs each, so the finite test and the violation use Python
+        floats; the rest are ufuncs writing into preallocated buffers.
+        """
+        if not all(map(math.isfinite, a.tolist())):
             raise InvalidActionError(f"action must be finite, got {a}: it was not applied")
         u = np.minimum(a, self._hi, out=self._u_buf)
         np.maximum(u, self._lo, out=u)
@@ -508,17 +528,28 @@ class PandaILCEnv(gym.Env[NDArray[np.float32], NDArray[np.float32]]):
         self._u[k] = u
         if self._did_diverge(k1):
             return self._diverged(k1)
-        q = self._y[k1]
-        np.take(self._qpos, idx, out=q)
-        ym = np.add(q, self._pos_noise[k1], out=self._y_meas[k1])
-        vm = self._v_meas[k1]
-        np.take(self._qvel, idx, out=vm)
-        vm += self._vel_noise[k1]
+        q, ym, vm = self._y[k1], self._y_meas[k1], self._v_meas[k1]
+        if self._contiguous:
+            q[:] = self._q_view
+            vm[:] = self._v_view
+        else:
+            self._qpos.take(idx, out=q)
+            self._qvel.take(idx, out=vm)
+        if self.measurement_noise > 0.0:
+            np.add(q, self._pos_noise[k1], out=ym)
+            vm += self._vel_noise[k1]
+        else:
+            ym[:] = q
         e = np.subtract(self._ref[k1], q, out=self._e_buf)
-        viol = max(float((q - self._up[k1]).max()), float((self._low[k1] - q).max()), 0.0)
+        qs = q.tolist()
+        viol = max(
+            max(map(operator.sub, qs, self._up_rows[k1])),
+            max(map(operator.sub, self._low_rows[k1], qs)),
+            0.0,
+        )
         self._violation[k1] = viol
-        r_track = -self.tracking_weight * float(e @ e)
-        r_effort = -self.effort_weight * float((u * u) @ self._inv_umax2)
+        r_track = -self.tracking_weight * float(np.dot(e, e))
+        r_effort = -self.effort_weight * float(np.dot(u * u, self._inv_umax2))
         obs = self._obs_rows[k1]
         obs[:n] = ym
         obs[n : 2 * n] = vm
