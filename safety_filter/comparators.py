@@ -104,7 +104,9 @@ class OracleHOCBFFilter(DHICBFFilter):
     def _predict_next(
         self, y: NDArray[np.float64], v: NDArray[np.float64]
     ) -> tuple[NDArray[np.float64], NDArray[np.float64]]:
-        u0 = self._u_lin
+        # Linearise at the previous applied input when there is one: riding a bound the safe
+        # input changes little from step to step, the nominal may be far from it.
+        u0 = self._u_lin if self._u_last is None or self._k_last < 0 else self._u_last
         y_base = self._step_with(u0)
         n = self.n
         g = np.empty((n, n))

@@ -147,7 +147,6 @@ class DHICBFSafetyFilter(SafetyFilterWrapper):
         **kwargs: Any,
     ) -> None:
         factory = _DHICBFFactory(order=order, alpha=alpha, reading=reading, **kwargs)
-        base = env.unwrapped
-        # Validate the options now (not at the first reset) so mistakes surface here.
-        factory(base)
         super().__init__(env, factory)
+        # Validate the options now (not at the first reset) so mistakes surface here.
+        factory(env.unwrapped)

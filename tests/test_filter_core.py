@@ -1,0 +1,220 @@
+"""Core safety-filter tests: invariance on an exact plant, the QP, pass-through, bad input."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+from hypothesis import HealthCheck, assume, given, settings
+from hypothesis import strategies as st
+
+from safety_filter import (
+    ConfigurationError,
+    DHICBFFilter,
+    InvalidMeasurementError,
+    InvalidNominalError,
+)
+from safety_filter.barrier import node_coefficients
+from safety_filter.qp import ProxQPSolver, solve_separable
+
+DT = 1e-3
+
+
+def run_double_integrator(
+    f: DHICBFFilter, y0: float, v0: float, b: float, nominal: list[float], c: float = 0.0
+) -> tuple[np.ndarray, np.ndarray, list[bool]]:
+    """Semi-implicit Euler double integrator y'' = b u + c: the predictive model is exact."""
+    y, v = np.array([y0]), np.array([v0])
+    ys, us, fbs = [y0], [], []
+    for k, un in enumerate(nominal):
+        u, rec = f.filter(k, np.array([un]), y, v)
+        v = v + DT * (b * u + c)
+        y = y + DT * v
+        ys.append(float(y[0]))
+        us.append(float(u[0]))
+        fbs.append(rec.fallback)
+    return np.array(ys), np.array(us), fbs
+
+
+@settings(max_examples=40, deadline=None, suppress_health_check=[HealthCheck.too_slow])
+@given(
+    y0=st.floats(-0.25, 0.09),
+    v0=st.floats(-0.3, 0.3),
+    b=st.floats(0.5, 5.0),
+    nominal=st.lists(st.floats(-3.0, 3.0), min_size=50, max_size=400),
+    order=st.sampled_from([2, 3]),
+)
+def test_forward_invariance_on_exact_plant(y0, v0, b, nominal, order):
+    upper, lower, a1 = 0.1, -0.3, 3.0
+    # Start inside C_0 ∩ C_1 for both rows (Γ_1 = ḣ + α_1 h ≥ 0).
+    assume(-v0 + a1 * (upper - y0) >= 0 and v0 + a1 * (y0 - lower) >= 0)
+    f = DHICBFFilter(
+        1, DT, -0.7, 0.7, order=order, alpha=a1, model_options={"b_prior": b, "identify": False}
+    )
+    T = len(nominal)
+    f.start_iteration(np.full((T + 1, 1), upper), np.full((T + 1, 1), lower))
+    ys, us, fbs = run_double_integrator(f, y0, v0, b, nominal)
+    assert np.all(np.abs(us) <= 0.7)
+    assume(not any(fbs))  # the theorem holds while the QP is feasible
+    assert ys.max() <= upper + 1e-9
+    assert ys.min() >= lower - 1e-9
+
+
+def test_infeasible_start_uses_fallback_and_brakes():
+    # Moving fast toward a near bound: no admissible input satisfies Γ_2 ≥ 0.
+    b = 1.0
+    f = DHICBFFilter(1, DT, -0.7, 0.7, model_options={"b_prior": b, "identify": False})
+    f.start_iteration(np.full((101, 1), 0.1), None)
+    u, rec = f.filter(0, np.array([0.7]), np.array([0.09]), np.array([1.0]))
+    assert rec.fallback and rec.status == "infeasible"
+    assert u[0] == pytest.approx(-0.7)  # the input that best restores safety: full braking
+    assert np.isfinite(rec.gammas[-1, 0, 0]) and np.isnan(rec.gammas[-1, 1, 0])
+
+
+def test_fast_and_general_paths_agree():
+    rng = np.random.default_rng(3)
+    nominal = list(rng.uniform(-1.5, 1.5, 300))
+    out = []
+    for fast in (True, False):
+        f = DHICBFFilter(1, DT, -0.7, 0.7, model_options={"b_prior": 2.0, "identify": False})
+        if not fast:
+            f._fast_eligible = lambda: False  # type: ignore[method-assign]
+        f.start_iteration(np.full((301, 1), 0.02), np.full((301, 1), -0.02))
+        out.append(run_double_integrator(f, 0.0, 0.0, 2.0, nominal, c=0.0)[1])
+    assert np.max(np.abs(out[0] - out[1])) < 1e-9
+
+
+@given(
+    nominal=st.lists(st.floats(-2, 2), min_size=3, max_size=3),
+    a=st.lists(st.floats(0.1, 5.0), min_size=6, max_size=6),
+    b=st.lists(st.floats(-1.0, 3.0), min_size=6, max_size=6),
+)
+@settings(max_examples=60, deadline=None)
+def test_closed_form_matches_proxsuite(nominal, a, b):
+    n = 3
+    aa = np.array(a).reshape(2, n) * np.array([[-1.0], [1.0]])  # upper rows push u down
+    bb = np.array(b).reshape(2, n)
+    umin, umax = np.full(n, -0.7), np.full(n, 0.7)
+    en = np.ones((2, n), dtype=bool)
+    exact = solve_separable(np.array(nominal), aa, bb, umin, umax, en)
+    assume(not exact.fallback)
+    a3 = aa[:, :, None] * np.eye(n)[None]
+    prox = ProxQPSolver(n).solve(np.array(nominal), a3, bb, umin, umax, en)
+    assert prox.solver == "proxsuite" and not prox.fallback
+    assert np.max(np.abs(prox.u - exact.u)) < 1e-5
+    assert (exact.residual >= -1e-12).all()
+
+
+def test_proxsuite_infeasible_is_capped_and_verified():
+    n = 2
+    aa = np.array([[-1.0, -1.0], [1.0, 1.0]])
+    bb = np.array([[-5.0, 0.0], [0.0, 0.0]])  # joint 0 upper row needs u <= -5: impossible
+    a3 = aa[:, :, None] * np.eye(n)[None]
+    sol = ProxQPSolver(n, max_iter=50).solve(
+        np.zeros(n), a3, bb, np.full(n, -0.7), np.full(n, 0.7), np.ones((2, n), bool)
+    )
+    assert sol.fallback and sol.solver == "exact-diag"
+    assert sol.u[0] == pytest.approx(-0.7)  # max-min of -u-5 and u: crossing -2.5, clipped
+    assert np.all(np.abs(sol.u) <= 0.7)
+
+
+def test_safe_nominal_passes_unchanged():
+    f = DHICBFFilter(1, DT, -0.7, 0.7, model_options={"b_prior": 1.0, "identify": False})
+    T = 500
+    f.start_iteration(np.full((T + 1, 1), 1.0), np.full((T + 1, 1), -1.0))
+    _, us, _ = run_double_integrator(f, 0.0, 0.0, 1.0, [0.1 * np.sin(0.01 * k) for k in range(T)])
+    assert np.max(np.abs(us - [0.1 * np.sin(0.01 * k) for k in range(T)])) <= 1e-9
+
+
+def test_literal_forward_reading_inverts_the_input_sign():
+    # Γ_2 = h(k+2) - (2 - α1 - α2) h(k+1) + ...: with eq. 3 (u held over both steps) the input
+    # enters through h(k+1) + h(k+2) with weight 1 - (2 - α1 - α2) = α1 + α2 - 1 < 0 for the
+    # paper's α: pushing toward the bound *raises* Γ_2 (docs/method_filter.md).
+    c = node_coefficients("forward", (0.4, 0.35), 1.0)[-1]
+    assert c[1] + c[2] == pytest.approx(0.4 + 0.35 - 1.0)
+    assert c[1] + c[2] < 0
+
+
+@pytest.mark.parametrize(
+    "kwargs",
+    [
+        {"reading": "bogus"},
+        {"order": 4},
+        {"order": 0},
+        {"alpha": -1.0},
+        {"alpha": (1.0, 2.0, 3.0)},
+        {"alpha": float("nan")},
+        {"solver": "cvxpy"},
+        {"margin_cap": -1.0},
+    ],
+)
+def test_bad_configuration(kwargs):
+    with pytest.raises(ConfigurationError):
+        DHICBFFilter(1, DT, -0.7, 0.7, **kwargs)
+
+
+def test_bad_configuration_lists_valid_choices():
+    with pytest.raises(ConfigurationError, match="predictive, time, iteration"):
+        DHICBFFilter(1, DT, -0.7, 0.7, reading="x")
+
+
+@pytest.mark.parametrize("n", [1, 2])
+@pytest.mark.parametrize("bad", [float("nan"), float("inf"), "wrong-shape", None, "text"], ids=str)
+def test_bad_nominal(n, bad):
+    f = DHICBFFilter(n, DT, -0.7, 0.7)
+    f.start_iteration(np.full((11, n), 0.1), None)
+    if bad == "wrong-shape":
+        bad = np.zeros(n + 2)
+    elif isinstance(bad, float):
+        bad = np.full(n, bad)
+    with pytest.raises(InvalidNominalError):
+        f.filter(0, bad, np.zeros(n), np.zeros(n))
+
+
+@pytest.mark.parametrize("n", [1, 3])
+def test_bad_measurement(n):
+    f = DHICBFFilter(n, DT, -0.7, 0.7)
+    f.start_iteration(np.full((11, n), 0.1), None)
+    with pytest.raises(InvalidMeasurementError):
+        f.filter(0, np.zeros(n), np.full(n, np.nan), np.zeros(n))
+    with pytest.raises(InvalidMeasurementError):
+        f.filter(0, np.zeros(n), np.zeros(n), np.full(n, np.inf))
+
+
+def test_bad_bounds_and_steps():
+    f = DHICBFFilter(2, DT, -0.7, 0.7)
+    with pytest.raises(ConfigurationError):
+        f.start_iteration(np.zeros((11, 3)), None)
+    with pytest.raises(ConfigurationError):
+        f.start_iteration(np.full((11, 2), -1.0), np.full((11, 2), 1.0))
+    with pytest.raises(ConfigurationError):
+        f.start_iteration(np.full((11, 2), np.nan), None)
+    f.start_iteration(np.full((11, 2), 1.0), None)
+    with pytest.raises(ConfigurationError, match="consecutive"):
+        f.filter(3, np.zeros(2), np.zeros(2), np.zeros(2))
+    with pytest.raises(ConfigurationError):
+        DHICBFFilter(1, DT, -0.7, 0.7, reading="iteration").start_iteration(0.1, None)
+
+
+@pytest.mark.parametrize("reading", ["time", "iteration"])
+def test_literal_readings_output_stays_in_box(reading):
+    f = DHICBFFilter(1, DT, -0.7, 0.7, reading=reading)
+    rng = np.random.default_rng(0)
+    for _ in range(3):
+        f.start_iteration(np.full((101, 1), 0.05), np.full((101, 1), -0.05))
+        y, v = np.zeros(1), np.zeros(1)
+        for k in range(100):
+            u, _ = f.filter(k, rng.uniform(-5, 5, 1), y, v)
+            assert np.isfinite(u).all() and abs(u[0]) <= 0.7
+            v = v + DT * 1.5 * u
+            y = y + DT * v
+        f.end_iteration()
+
+
+def test_callable_alpha_matches_constant():
+    outs = []
+    for alpha in ((3.0, 3.0), (lambda r: 3.0 * r, lambda r: 3.0 * r)):
+        f = DHICBFFilter(1, DT, -0.7, 0.7, alpha=alpha, model_options={"identify": False})
+        f.start_iteration(np.full((201, 1), 0.01), None)
+        outs.append(run_double_integrator(f, 0.0, 0.0, 1.0, [0.7] * 200)[1])
+    assert np.max(np.abs(outs[0] - outs[1])) < 1e-6
+    assert outs[0].min() < 0.7  # the constraint did act
