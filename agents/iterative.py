@@ -140,7 +140,10 @@ class IterativeFeedforwardAgent:
             plan = self.plan_next(rec, self.realised_feedforward(rec))
             if self.q_filter is not None:
                 plan = self.q_filter(plan)
-            self.plan = np.clip(plan, self._lo, self._hi)
+            # With feedback the planned feedforward may exceed the torque box: where the filter
+            # held the output, base = applied - feedback is what makes the *total* request equal
+            # the safe torque. Only the total is clipped (in act).
+            self.plan = plan if self.use_feedback else np.clip(plan, self._lo, self._hi)
             self._learned_from = rec.iteration
             self.update_count += 1
         self._fb_iteration = int(u.iteration)

@@ -19,9 +19,13 @@ __all__ = ["joint_inertia", "reference_velocity"]
 def joint_inertia(env: gym.Env[Any, Any]) -> NDArray[np.float64]:
     """Joint-space inertia (kg·m², diagonal) of the controlled joints at the start pose.
 
-    Computed on a scratch ``MjData`` so the running simulation is not touched.
+    Computed on a scratch ``MjData`` so the running simulation is not touched. An env that is not
+    MuJoCo-based (a test plant, a real robot's adapter) may expose ``joint_inertia`` instead.
     """
     u = env.unwrapped
+    given = getattr(u, "joint_inertia", None)
+    if given is not None:
+        return np.asarray(given, dtype=np.float64).reshape(u.n_joints).copy()
     model = u.model
     data = mujoco.MjData(model)
     data.qpos[:] = u.initial_qpos
