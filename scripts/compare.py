@@ -476,12 +476,20 @@ def summarise_cell(
 ) -> dict[str, Any]:
     """The comparison-table fields of one cell from its per-iteration metrics and timings.
 
-    ``iterations_to_target`` counts iterations (1 = the first) until ``rmse_outside_conflict``
-    first reaches :data:`RMSE_TARGET`; None means never. The filter cost is the median over
-    iterations of (median filtered step / median bare step), both timed in the same steps.
+    ``iterations_to_target`` is the iteration (1 = the first) from which
+    ``rmse_outside_conflict`` stays at or below :data:`RMSE_TARGET` to the last iteration; None
+    means never (including runs that touch the target and then leave it). The filter cost is
+    the median over iterations of (median filtered step / median bare step), both timed in the
+    same steps.
     """
     rmse = [_finite(m.get("rmse_outside_conflict")) for m in per_iter]
-    reach = next((i + 1 for i, r in enumerate(rmse) if r <= RMSE_TARGET), None)
+    # Reached = at or below the target from that iteration on: a run that touches the target
+    # once and then diverges has not learned it.
+    reach = None
+    for i in range(len(rmse) - 1, -1, -1):
+        if not rmse[i] <= RMSE_TARGET:
+            break
+        reach = i + 1
     ratios = [
         _finite(t["filtered_step_us"]) / _finite(t["bare_step_us"])
         for t in timing

@@ -126,6 +126,8 @@ def test_summary_counts_iterations_to_target_and_aggregates_over_iterations() ->
     assert s["filter_cost_ratio"] == pytest.approx(3.0)
     never = compare.summarise_cell(per_iter[:1], timing[:1])
     assert never["iterations_to_target"] is None
+    left = compare.summarise_cell([per_iter[1], per_iter[0]], timing[:2])
+    assert left["iterations_to_target"] is None  # touched the target, then left it
     assert "never" in compare.markdown_table(
         [{**never, "agent": "a", "filter": "f", "scenario": "s", "seed": 0}]
     )
