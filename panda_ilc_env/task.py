@@ -255,8 +255,10 @@ def build_profile(
 # --------------------------------------------------------------------------------------------
 # Named scenarios. Module-level functions (not lambdas) so that environments pickle.
 # The default reference 0.25 (1 - cos(2 pi t / 10)) rad peaks at 0.5 rad with at most
-# 0.157 rad/s and 0.099 rad/s^2: about 0.14 N·m of inertial torque on joint 1 (1.37 kg·m²
-# with armature) plus ~0.07 N·m of damping and friction, well inside the paper's 0.7 N·m.
+# 0.157 rad/s and 0.099 rad/s^2: about 0.062 N·m of inertial torque on joint 1 (0.63 kg·m²
+# with armature, measured with mj_fullM at the start pose) plus at most 0.016 N·m of damping and
+# 0.05 N·m of friction, i.e. <= 0.13 N·m, well inside the paper's 0.7 N·m (0.19 N·m even with
+# the 1.27 kg·m²). A PD tracker needs 0.127 N·m (tests/test_env_physics.py).
 # --------------------------------------------------------------------------------------------
 
 _OMEGA = 2.0 * np.pi / 10.0

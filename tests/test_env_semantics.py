@@ -234,3 +234,37 @@ def test_episode_metrics_keys_and_values(make_env) -> None:
     assert m["violation_count"] == 0 and m["max_violation"] == 0.0
     assert dict(rec.metrics) == m
     assert isinstance(m["violation_count"], int)
+
+
+def test_task_functions_are_sampled_once_not_per_step() -> None:
+    calls = {"reference": 0, "upper": 0}
+
+    def reference(t):
+        calls["reference"] += 1
+        return 0.1 * (1 - np.cos(t))
+
+    def upper(t):
+        calls["upper"] += 1
+        return 0.05 + 0 * t
+
+    env = panda_ilc_env.PandaILCEnv(duration=0.05, reference=reference, upper_bound=upper)
+    assert calls == {"reference": 1, "upper": 1}
+    env.reset(seed=0)
+    _run(env)
+    env.reset()
+    _run(env)
+    assert calls == {"reference": 1, "upper": 1}
+
+
+def test_memory_capacity_drops_the_oldest_but_keeps_all_metrics(make_env) -> None:
+    env = make_env(memory_capacity=2)
+    env.reset(seed=0)
+    for i in range(4):
+        if i:
+            env.reset()
+        _run(env)
+    assert [r.iteration for r in env.memory] == [2, 3]
+    assert len(env.memory.metrics_history) == 4
+    with pytest.raises(KeyError, match="not in memory"):
+        env.memory[0]
+    assert env.memory[-1].iteration == 3 and env.memory[2].iteration == 2
