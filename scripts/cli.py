@@ -53,7 +53,15 @@ def main(argv: Sequence[str] | None = None) -> int:
     argv = list(sys.argv[1:] if argv is None else argv)
     args = build_parser().parse_args(argv)
     args.argv = argv
-    status: int = args.func(args)
+    try:
+        status: int = args.func(args)
+    except KeyboardInterrupt:
+        # Every finished cell is already on disk: say so instead of printing a traceback.
+        print(
+            "\ninterrupted: finished cells are kept; rerun the same command to resume",
+            file=sys.stderr,
+        )
+        return 130
     return status
 
 
