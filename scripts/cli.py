@@ -11,6 +11,8 @@ import argparse
 import sys
 from collections.abc import Sequence
 
+from scripts.sweep import SweepError
+
 __all__ = ["build_parser", "main"]
 
 
@@ -55,6 +57,9 @@ def main(argv: Sequence[str] | None = None) -> int:
     args.argv = argv
     try:
         status: int = args.func(args)
+    except SweepError as exc:
+        print(f"panda-ilc: {exc}", file=sys.stderr)
+        return 2
     except KeyboardInterrupt:
         # Every finished cell is already on disk: say so instead of printing a traceback.
         print(

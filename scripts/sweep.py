@@ -285,6 +285,7 @@ def run_sweep(
     """
     if workers < 1:
         raise ValueError(f"workers must be >= 1, got {workers}")
+    ray = _ray_module() if use_ray else None  # fail before any work if Ray is missing
     out = Path(out_dir)
     out.mkdir(parents=True, exist_ok=True)
     t0 = time.perf_counter()
@@ -312,8 +313,7 @@ def run_sweep(
             on_result(outcomes[key])
 
     with progress(len(todo), "cells", enabled=show_progress and bool(todo)) as bar:
-        if use_ray:
-            ray = _ray_module()
+        if ray is not None:
             if not ray.is_initialized():
                 ray.init(address=ray_address, ignore_reinit_error=True)
             remote = ray.remote(_guarded)

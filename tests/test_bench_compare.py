@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import csv
+import importlib.util
 from pathlib import Path
 from typing import Any
 
@@ -211,3 +212,13 @@ def test_filter_bookkeeping_matches_the_applied_and_nominal_torques(tmp_path: Pa
     (nofilter,) = compare.build_configs(["pd"], ["none"], ["paper"], [0], 1, duration=0.05)
     plain = compare.run_cell(nofilter)["iterations"][0]
     assert plain["filter_active_steps"] == 0 and plain["filter_max_correction"] == 0.0
+
+
+@pytest.mark.skipif(importlib.util.find_spec("ray") is not None, reason="ray is installed")
+def test_cli_ray_without_ray_is_a_clear_error_not_a_traceback(
+    tmp_path: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
+    args = ["compare", "--agents", "zero", "--filters", "none", "--scenarios", "paper"]
+    assert main([*args, "--ray", "--out", str(tmp_path), "--no-progress"]) == 2
+    assert "pip install 'panda-ilc[sweep]'" in capsys.readouterr().err
+    assert not list(tmp_path.rglob("*.json"))
