@@ -193,7 +193,9 @@ AGENTS: dict[str, ComponentSpec] = {
         _agent_spec(
             "mfipc", "MFIPC, the variant that converges on this plant", "agents", "MFIPCAgent"
         ),
-        _agent_spec("ilc", "classical PD-type ILC with a Q-filter", "agents", "ILCAgent"),
+        _agent_spec(
+            "ilc", "classical P-type ILC (phase lead, zero-phase Q-filter)", "agents", "ILCAgent"
+        ),
         *_checkpoint_agents(),
     ]
 }
