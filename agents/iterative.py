@@ -106,6 +106,7 @@ class IterativeFeedforwardAgent:
         self._fb_iteration = -1
         self._learned_from = -1
         self.update_count = 0
+        self._refresh_fast_path()
 
     # ------------------------------------------------------------------ to override
     def new_trial(self) -> None:
@@ -147,11 +148,33 @@ class IterativeFeedforwardAgent:
             self._learned_from = rec.iteration
             self.update_count += 1
         self._fb_iteration = int(u.iteration)
+        self._refresh_fast_path()
+
+    def _refresh_fast_path(self) -> None:
+        # One joint (the paper's case): Python floats are several times faster than tiny arrays.
+        self._fast = self.use_feedback and self.n_joints == 1
+        if self._fast:
+            pd = self.pd
+            self._f_plan = self.plan[:, 0].tolist()
+            self._f_ref = pd.reference[:, 0].tolist()
+            self._f_vref = pd.reference_velocity[:, 0].tolist()
+            self._f_gains = (float(pd.kp[0]), float(pd.kd[0]), float(self._hi[0]))
+            self._f_iq = self.pd._q.start
+            self._f_iqd = self.pd._qd.start
+            self._f_log = self._fb_log[:, 0]
 
     def act(self, observation: NDArray[np.float32], step: int) -> NDArray[np.float64]:
         """Planned feedforward at ``step`` (N·m), plus the PD feedback if enabled, clipped."""
         if not self.use_feedback:
             return self.plan[step]
+        if self._fast:
+            kp, kd, hi = self._f_gains
+            fb = kp * (self._f_ref[step] - float(observation[self._f_iq])) + kd * (
+                self._f_vref[step] - float(observation[self._f_iqd])
+            )
+            self._f_log[step] = fb
+            u = self._f_plan[step] + fb
+            return np.array([hi if u > hi else (-hi if u < -hi else u)])
         fb = self.pd(observation, step)
         self._fb_log[step] = fb
         return np.clip(self.plan[step] + fb, self._lo, self._hi)

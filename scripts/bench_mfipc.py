@@ -1,0 +1,325 @@
+"""Benchmark of the learning agents: cost of MFIPC, and learning curves of every agent.
+
+Cost (medians, same run): per-step ``act()`` of each agent, per-iteration update
+(``start_iteration`` that learns), and the wall time of a full ``--iterations`` run of MFIPC on
+the default scenario without the filter (and with it, unless ``--no-filter``).
+
+Curves: for each agent (paper-literal MFIPC, MFIPC with lead = the default, classical ILC, PD) and
+each of ``--scenarios``, with and without the DHI-CBF safety filter, ``--iterations`` ILC
+iterations from a seeded reset. Per iteration: the env's metrics plus, clearly labelled,
+
+* ``rmse_outside_settled``: RMSE outside the conflict window excluding ``--settle`` s on either
+  side of it (where the filter brakes before the bound and where the output leaves it),
+* ``overshoot``: after a conflict on an upper (lower) bound ends, the largest amount (rad) by which
+  the output goes below (above) the reference within 1 s: 0 = no overshoot,
+* ``bound_gap``: mean distance (rad) of the output from the active bound during the conflict
+  (0 = riding the boundary).
+
+Usage::
+
+    python -m scripts.bench_mfipc                       # 50 iterations, filter on and off
+    python -m scripts.bench_mfipc --quick               # 5 iterations, paper scenario only
+    python -m scripts.bench_mfipc --no-filter --scenarios paper two_sided multi_joint
+
+Writes ``results/bench_mfipc_curves.csv``, ``results/bench_mfipc_cost.csv`` and
+``results/bench_mfipc.md`` (``--out`` to change the directory) and prints the tables.
+"""
+
+from __future__ import annotations
+
+import argparse
+import csv
+import statistics
+import time
+from collections.abc import Callable, Sequence
+from concurrent.futures import ProcessPoolExecutor
+from pathlib import Path
+from typing import Any
+
+import gymnasium as gym
+import numpy as np
+
+import panda_ilc_env
+from agents import ILCAgent, MFIPCAgent, PDAgent, run_iteration
+from agents.base import Agent
+
+__all__ = ["AGENTS", "cost_benchmark", "curve", "extra_metrics", "main"]
+
+AGENTS: dict[str, Callable[[gym.Env[Any, Any]], Agent]] = {
+    "mfipc-paper": lambda env: MFIPCAgent(env, variant="paper"),
+    "mfipc": lambda env: MFIPCAgent(env),
+    "ilc": lambda env: ILCAgent(env),
+    "pd": lambda env: PDAgent(env),
+}
+"""Agents compared: name -> factory."""
+
+
+def _make_env(scenario: str, use_filter: bool, alpha: float | None = None) -> gym.Env[Any, Any]:
+    env = gym.make(panda_ilc_env.ENV_ID, scenario=scenario)
+    if use_filter:
+        from safety_filter import DHICBFSafetyFilter
+
+        env = DHICBFSafetyFilter(env, alpha=None if alpha is None else (alpha, alpha))
+    return env
+
+
+def extra_metrics(env: gym.Env[Any, Any], settle: float) -> dict[str, float]:
+    """``rmse_outside_settled``, ``overshoot`` and ``bound_gap`` of the last iteration (rad)."""
+    u = env.unwrapped
+    rec = u.memory.last(complete_only=False)
+    task = u.task
+    y, r = np.asarray(rec.output), np.asarray(task.reference)
+    up, low = np.asarray(task.upper), np.asarray(task.lower)
+    above, below = r > up, r < low
+    conflict = above | below
+    n_settle = round(settle / task.dt)
+    near = conflict.copy()
+    for j in range(conflict.shape[1]):
+        if conflict[:, j].any():
+            edges = np.flatnonzero(np.diff(conflict[:, j].astype(np.int8)) != 0)
+            for k in edges:
+                near[max(0, k - n_settle) : k + n_settle + 2, j] = True
+    e = r - y
+    keep = ~near
+    settled = float(np.sqrt(np.mean(e[keep] ** 2))) if keep.any() else float("nan")
+    overshoot = 0.0
+    one_s = round(1.0 / task.dt)
+    for j in range(conflict.shape[1]):
+        for mask, sign in ((above[:, j], 1.0), (below[:, j], -1.0)):
+            ends = np.flatnonzero(mask[:-1] & ~mask[1:])
+            for k in ends:
+                window = sign * e[k + 1 : k + 1 + one_s, j]
+                if window.size:
+                    overshoot = max(overshoot, float(window.max()))
+    gaps = []
+    for j in range(conflict.shape[1]):
+        if above[:, j].any():
+            gaps.append(up[above[:, j], j] - y[above[:, j], j])
+        if below[:, j].any():
+            gaps.append(y[below[:, j], j] - low[below[:, j], j])
+    gap = float(np.mean(np.concatenate(gaps))) if gaps else float("nan")
+    return {"rmse_outside_settled": settled, "overshoot": overshoot, "bound_gap": gap}
+
+
+def curve(args: tuple[str, str, bool, int, float, int, float | None]) -> list[dict[str, Any]]:
+    """One learning curve: ``(agent, scenario, filter, iterations, settle, seed, alpha)``."""
+    name, scenario, use_filter, iterations, settle, seed, alpha = args
+    env = _make_env(scenario, use_filter, alpha)
+    agent = AGENTS[name](env)
+    rows = []
+    for i in range(iterations):
+        t0 = time.perf_counter()
+        m = run_iteration(env, agent, seed=seed if i == 0 else None)
+        wall = time.perf_counter() - t0
+        row: dict[str, Any] = {
+            "agent": name,
+            "scenario": scenario,
+            "filter": (f"alpha={alpha:g}" if alpha is not None else "default")
+            if use_filter
+            else "off",
+            "iteration": i,
+            **m,
+            **extra_metrics(env, settle),
+            "torque_limit": float(np.max(env.unwrapped.torque_limit)),
+            "wall_s": wall,
+        }
+        rows.append(row)
+    env.close()
+    return rows
+
+
+def _median_time(fn: Callable[[], Any], repeats: int) -> float:
+    samples = []
+    for _ in range(repeats):
+        t0 = time.perf_counter()
+        fn()
+        samples.append(time.perf_counter() - t0)
+    return statistics.median(samples)
+
+
+def cost_benchmark(
+    iterations: int, with_filter: bool, alpha: float | None = None
+) -> list[dict[str, Any]]:
+    """Median per-call cost of act() and of the learning update, and full-run wall times."""
+    rows: list[dict[str, Any]] = []
+    env = _make_env("paper", False)
+    for name, factory in AGENTS.items():
+        agent = factory(env)
+        run_iteration(env, agent, seed=0)
+        run_iteration(env, agent)
+        run_iteration(env, agent)
+        obs, _ = env.reset()
+        agent.start_iteration(env)
+        T = env.unwrapped.horizon
+
+        def acts(agent: Agent = agent, obs: Any = obs, batch: int = 2000) -> None:
+            for k in range(batch):
+                agent.act(obs, k)
+
+        per_act = _median_time(acts, 15) / 2000
+        rec = env.unwrapped.memory.last()
+        update = float("nan")
+        if hasattr(agent, "plan_next"):
+            # plan_next + Q-filter on the latest record: what start_iteration does once.
+            saved = {k: v for k, v in vars(agent).items()}
+
+            def learn(agent: Any = agent, rec: Any = rec) -> None:
+                plan = agent.plan_next(rec, agent.realised_feedforward(rec))
+                if agent.q_filter is not None:
+                    agent.q_filter(plan)
+
+            update = _median_time(learn, 15)
+            vars(agent).update(saved)
+        rows.append(
+            {"what": f"{name}: act() per step", "median_s": per_act, "steps": T, "note": ""}
+        )
+        rows.append(
+            {"what": f"{name}: learning update per iteration", "median_s": update, "steps": T,
+             "note": "plan_next + Q-filter, all T samples"}
+        )  # fmt: skip
+    for use_filter in (False, True) if with_filter else (False,):
+        e = _make_env("paper", use_filter, alpha)
+        agent = MFIPCAgent(e)
+        t0 = time.perf_counter()
+        for i in range(iterations):
+            run_iteration(e, agent, seed=0 if i == 0 else None)
+        wall = time.perf_counter() - t0
+        rows.append(
+            {"what": f"mfipc: {iterations}-iteration run, paper scenario"
+             + (" + DHI-CBF filter" if use_filter else ""),
+             "median_s": wall, "steps": iterations * T, "note": "total wall time"}
+        )  # fmt: skip
+        e.close()
+    env.close()
+    return rows
+
+
+def _write_csv(path: Path, rows: list[dict[str, Any]]) -> None:
+    path.parent.mkdir(parents=True, exist_ok=True)
+    keys: list[str] = []
+    for r in rows:
+        keys += [k for k in r if k not in keys]
+    with path.open("w", newline="") as fh:
+        w = csv.DictWriter(fh, fieldnames=keys)
+        w.writeheader()
+        w.writerows(rows)
+
+
+def _summary(rows: list[dict[str, Any]], marks: Sequence[int]) -> list[dict[str, Any]]:
+    out = []
+    keys = sorted({(r["scenario"], r["filter"], r["agent"]) for r in rows})
+    for scenario, filt, name in keys:
+        c = [r for r in rows if (r["scenario"], r["filter"], r["agent"]) == (scenario, filt, name)]
+        c.sort(key=lambda r: r["iteration"])
+        last = c[-1]
+        ro = [r["rmse_outside_conflict"] for r in c]
+        rises = sum(1 for i in range(5, len(ro)) if ro[i] > 1.02 * ro[i - 1])
+        row = {"scenario": scenario, "filter": filt, "agent": name}
+        for m in marks:
+            if m < len(c):
+                row[f"rmse_out@{m}"] = c[m]["rmse_outside_conflict"]
+        row.update(
+            {
+                "iters": len(c),
+                "rmse_out_settled(last)": last["rmse_outside_settled"],
+                "rises>2%(it>=5)": rises,
+                "overshoot(last)": last["overshoot"],
+                "bound_gap(last)": last["bound_gap"],
+                "violations(last)": int(last["violation_count"]),
+                "max_viol(all)": max(r["max_violation"] for r in c),
+                "max|u|(all)": max(r["max_abs_torque"] for r in c),
+                "s/iter": statistics.median(r["wall_s"] for r in c),
+            }
+        )
+        out.append(row)
+    return out
+
+
+def _markdown(rows: list[dict[str, Any]]) -> str:
+    if not rows:
+        return ""
+    keys = list(rows[0])
+    for r in rows:
+        keys += [k for k in r if k not in keys]
+
+    def fmt(v: Any) -> str:
+        if isinstance(v, float):
+            return f"{v:.3g}" if abs(v) >= 1e-3 or v == 0 else f"{v:.2e}"
+        return str(v)
+
+    lines = ["| " + " | ".join(keys) + " |", "|" + "---|" * len(keys)]
+    lines += ["| " + " | ".join(fmt(r.get(k, "")) for k in keys) + " |" for r in rows]
+    return "\n".join(lines)
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+    """Run the benchmark; returns the exit code."""
+    p = argparse.ArgumentParser(prog="python -m scripts.bench_mfipc", description=__doc__)
+    p.add_argument("--iterations", type=int, default=50)
+    p.add_argument("--scenarios", nargs="+", default=["paper"])
+    p.add_argument("--agents", nargs="+", default=list(AGENTS), choices=list(AGENTS))
+    p.add_argument("--no-filter", action="store_true", help="skip the filtered runs")
+    p.add_argument("--filter-only", action="store_true", help="skip the unfiltered runs")
+    p.add_argument("--no-cost", action="store_true", help="skip the cost benchmark")
+    p.add_argument(
+        "--filter-alpha", type=float, default=None, help="filter class-K gains (1/s), both orders"
+    )
+    p.add_argument("--settle", type=float, default=0.2, help="s excluded around conflicts")
+    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--jobs", type=int, default=1, help="worker processes for the curves")
+    p.add_argument("--quick", action="store_true", help="5 iterations, paper scenario")
+    p.add_argument("--out", type=Path, default=Path("results"))
+    a = p.parse_args(argv)
+    if a.quick:
+        a.iterations, a.scenarios = 5, ["paper"]
+    filters = [
+        f for f in (False, True) if not (f and a.no_filter) and not (not f and a.filter_only)
+    ]
+    if any(filters):
+        try:
+            from safety_filter import DHICBFSafetyFilter  # noqa: F401
+        except ImportError:
+            print("safety_filter.DHICBFSafetyFilter is not available: filtered runs skipped")
+            filters = [f for f in filters if not f]
+
+    if not a.no_cost:
+        cost = cost_benchmark(a.iterations, with_filter=any(filters), alpha=a.filter_alpha)
+        _write_csv(a.out / "bench_mfipc_cost.csv", cost)
+        print(_markdown(cost))
+    else:
+        cost = []
+    jobs = [
+        (name, sc, f, a.iterations, a.settle, a.seed, a.filter_alpha)
+        for f in filters
+        for sc in a.scenarios
+        for name in a.agents
+    ]
+    rows: list[dict[str, Any]] = []
+    if a.jobs > 1:
+        with ProcessPoolExecutor(a.jobs) as pool:
+            for r in pool.map(curve, jobs):
+                rows += r
+    else:
+        for job in jobs:
+            rows += curve(job)
+            print(f"done {job[0]} {job[1]} filter={job[2]}", flush=True)
+    _write_csv(a.out / "bench_mfipc_curves.csv", rows)
+    marks = [m for m in (0, 1, 5, 10, 20, 49) if m < a.iterations] + [a.iterations - 1]
+    summary = _summary(rows, sorted(set(marks)))
+    text = (
+        "# bench_mfipc\n\n`python -m scripts.bench_mfipc "
+        + " ".join(argv if argv is not None else __import__("sys").argv[1:])
+        + "`\n\n## Cost (medians)\n\n"
+        + _markdown(cost)
+        + "\n\n## Learning (rmse_out = RMSE outside the conflict window, rad)\n\n"
+        + _markdown(summary)
+        + "\n"
+    )
+    (a.out / "bench_mfipc.md").write_text(text)
+    print(_markdown(summary))
+    print(f"wrote {a.out / 'bench_mfipc.md'}")
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
