@@ -353,6 +353,7 @@ def run_cell(config: Mapping[str, Any], *, show_progress: bool = False) -> dict[
     """
     import panda_ilc_env
 
+    started = time.perf_counter()
     agent_spec = _lookup(AGENTS, config["agent"], "agent")
     filter_spec = _lookup(FILTERS, config["filter"], "filter")
     for spec, what in ((agent_spec, "agent"), (filter_spec, "filter")):
@@ -445,6 +446,7 @@ def run_cell(config: Mapping[str, Any], *, show_progress: bool = False) -> dict[
         "timing": timing,
         "summary": summarise_cell(per_iter, timing),
         "machine": machine_description(),
+        "cell_seconds": time.perf_counter() - started,
         "finished_utc": _dt.datetime.now(_dt.timezone.utc).isoformat(timespec="seconds"),
     }
     if config.get("trajectory"):
@@ -541,6 +543,7 @@ def table_rows(outcomes: Sequence[CellOutcome]) -> list[dict[str, Any]]:
         row["bare_step_us"] = s.get("bare_step_us")
         row["filter_p99_us"] = s.get("filter_p99_us")
         row["unstable_iterations"] = s.get("unstable_iterations")
+        row["cell_seconds"] = o.result.get("cell_seconds")
         rows.append(row)
     return rows
 
