@@ -382,7 +382,7 @@ def run_cell(config: Mapping[str, Any], *, show_progress: bool = False) -> dict[
     correction = np.zeros(T)  # largest |applied - nominal| over joints (N·m), from the filter
     active = np.zeros(T, dtype=bool)
     fallback = np.zeros(T, dtype=bool)
-    outside = ~base.task.conflict[1:].any(axis=1)
+    outside = np.asarray(~np.asarray(base.task.conflict[1:]).any(axis=1), dtype=bool)
     per_iter: list[dict[str, float]] = []
     timing: list[dict[str, float]] = []
     pc = time.perf_counter_ns
@@ -601,14 +601,14 @@ def update_readme(readme: Path, block: str) -> None:
 
 
 # --------------------------------------------------------------------------- command line
-QUICK = {
+QUICK: dict[str, Any] = {
     "agents": ["pd", "mfipc"],
     "filters": ["none", "dhi-cbf", "il-cbf"],
     "scenarios": ["paper"],
     "seeds": [0],
     "iterations": 5,
 }
-FULL = {
+FULL: dict[str, Any] = {
     "agents": [
         "mfipc-paper",
         "mfipc",

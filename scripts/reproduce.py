@@ -20,7 +20,7 @@ import csv
 import io
 import json
 import math
-from collections.abc import Mapping, Sequence
+from collections.abc import Mapping
 from pathlib import Path
 from typing import Any
 
@@ -171,7 +171,7 @@ def _write(path: Path, text: str) -> None:
     path.write_text(text)
 
 
-def _csv(path: Path, columns: Mapping[str, Sequence[Any]]) -> None:
+def _csv(path: Path, columns: Mapping[str, Any]) -> None:
     buf = io.StringIO()
     w = csv.writer(buf)
     names = list(columns)
@@ -249,7 +249,7 @@ def main(args: argparse.Namespace) -> int:
         {k: a["output"] for k, a in arrays.items()},
         title=f"Fig. 3(a): scenario {args.scenario!r}, iteration {iterations}",
     )
-    cols: dict[str, Sequence[Any]] = {"time_s": t}
+    cols: dict[str, Any] = {"time_s": t}
     for j in range(n_joints):
         sfx = f"_j{j}" if n_joints > 1 else ""
         cols[f"reference{sfx}"] = first["reference"][:, j]
@@ -279,7 +279,7 @@ def main(args: argparse.Namespace) -> int:
     )
     np.savez_compressed(
         out / "fig3c_execution_time.npz",
-        **{f"cycle_us[{k}]": v for k, v in cycles.items()},
+        **{f"cycle_us[{k}]": v for k, v in cycles.items()},  # type: ignore[arg-type]
         **{f"act_us[{k}]": a["act_ns"] / 1e3 for k, a in arrays.items()},
         **{f"bare_step_us[{k}]": a["bare_step_ns"] / 1e3 for k, a in arrays.items()},
     )

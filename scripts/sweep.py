@@ -122,7 +122,7 @@ def write_cell(out_dir: Path, config: Mapping[str, Any], result: Mapping[str, An
     arrays = body.pop(ARRAYS_KEY, None)
     if arrays:
         buf = io.BytesIO()
-        np.savez_compressed(buf, **{k: np.asarray(v) for k, v in arrays.items()})
+        np.savez_compressed(buf, **{k: np.asarray(v) for k, v in arrays.items()})  # type: ignore[arg-type]
         _atomic_write_bytes(npz_path, buf.getvalue())
     record = {
         "key": cell_key(config),
