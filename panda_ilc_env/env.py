@@ -63,7 +63,7 @@ import math
 import operator
 from collections.abc import Sequence
 from pathlib import Path
-from typing import Any, ClassVar, SupportsFloat
+from typing import Any, SupportsFloat
 
 import gymnasium as gym
 import mujoco
@@ -183,7 +183,7 @@ class PandaILCEnv(gym.Env[NDArray[np.float32], NDArray[np.float32]]):
         width, height: rendered frame size in pixels.
     """
 
-    metadata: ClassVar[dict[str, Any]] = {"render_modes": ["rgb_array"], "render_fps": 50}
+    metadata: dict[str, Any] = {"render_modes": ["rgb_array"], "render_fps": 50}  # noqa: RUF012
 
     def __init__(
         self,
@@ -356,7 +356,8 @@ class PandaILCEnv(gym.Env[NDArray[np.float32], NDArray[np.float32]]):
         low[layout["phase"]], high[layout["phase"]] = 0.0, 1.0
         tl = self.torque_limit.astype(np.float32)
         low[layout["prev_input"]], high[layout["prev_input"]] = -tl, tl
-        self.observation_space = spaces.Box(low=low, high=high, dtype=np.float32)
+        self._obs_box = spaces.Box(low=low, high=high, dtype=np.float32)
+        self.observation_space = self._obs_box
         # Bounds in the observation: where a bound is absent, the joint's range limit.
         lim = JOINT_LIMITS[self._idx]
         self._obs_upper = np.minimum(self.task.upper, lim[:, 1])
@@ -374,7 +375,7 @@ class PandaILCEnv(gym.Env[NDArray[np.float32], NDArray[np.float32]]):
         self._dist = np.zeros((T, n))
         # Every observation of the iteration, precomputed at reset except q and qd: a step only
         # writes y(k+1) and its velocity into row k+1 and returns a copy of that row.
-        self._obs_rows = np.zeros((T + 1, self.observation_space.shape[0]), dtype=np.float32)
+        self._obs_rows = np.zeros((T + 1, self._obs_box.shape[0]), dtype=np.float32)
         self._u_buf = np.zeros(n)
         self._e_buf = np.zeros(n)
         self._lo = -self.torque_limit
@@ -697,7 +698,7 @@ class PandaILCEnv(gym.Env[NDArray[np.float32], NDArray[np.float32]]):
         put("prev_input", u_prev)
         put("prev_error", e_prev)
         put("prev_error_preview", np.concatenate([e_prev[a] for a in ahead], axis=1))
-        np.clip(buf, self.observation_space.low[off:], self.observation_space.high[off:], out=buf)
+        np.clip(buf, self._obs_box.low[off:], self._obs_box.high[off:], out=buf)
         self._obs_rows[:, :off] = 0.0
 
     def _observation(self) -> NDArray[np.float32]:

@@ -82,7 +82,7 @@ def _act(policy: Policy | Any | None, n: int) -> Callable[[NDArray[np.float32], 
         return lambda obs, k: zero
     act = getattr(policy, "act", None)
     if callable(act):
-        return act  # type: ignore[no-any-return]
+        return act
     if callable(policy):
         return policy
     raise InvalidOptionError(
@@ -110,15 +110,17 @@ def collect_iteration_frames(
     """
     if every < 1:
         raise InvalidOptionError(f"every must be a positive number of steps, got {every}")
-    base = env.unwrapped
+    base: Any = env.unwrapped  # a PandaILCEnv (or any env with MuJoCo model/data and dt)
     act = _act(policy, int(base.action_space.shape[0]))
     recorder = FrameRecorder(base.model, width=width, height=height)
     obs, _ = env.reset(seed=seed)
-    if hasattr(policy, "start_iteration"):
-        policy.start_iteration(env)
+    start_hook = getattr(policy, "start_iteration", None)
+    if callable(start_hook):
+        start_hook(env)
     frames = [recorder.frame(base.data)]
     times = [0.0]
-    step, info = 0, {}
+    step = 0
+    info: dict[str, Any] = {}
     try:
         while True:
             obs, _, terminated, truncated, info = env.step(act(obs, step))
@@ -131,8 +133,9 @@ def collect_iteration_frames(
                 break
     finally:
         recorder.close()
-    if hasattr(policy, "end_iteration") and "episode_metrics" in info:
-        policy.end_iteration(env, dict(info["episode_metrics"]))
+    end_hook = getattr(policy, "end_iteration", None)
+    if callable(end_hook) and "episode_metrics" in info:
+        end_hook(env, dict(info["episode_metrics"]))
     return frames, np.asarray(times)
 
 
@@ -220,6 +223,6 @@ def record_iteration(
     )
     if suffix in VIDEO_SUFFIXES:
         return write_video(frames, path, fps=fps)
-    base = env.unwrapped
+    base: Any = env.unwrapped
     title = f"{base.task.name}: iteration {base.iteration}"
-    return write_image_strip(frames, path, times=times, columns=columns, title=title)
+    return write_image_strip(frames, path, times=times.tolist(), columns=columns, title=title)

@@ -101,12 +101,12 @@ class TaskProfile:
     @property
     def has_upper(self) -> NDArray[np.bool_]:
         """Per joint: whether an upper bound is given anywhere."""
-        return np.isfinite(self.upper).any(axis=0)
+        return np.asarray(np.isfinite(self.upper).any(axis=0))
 
     @property
     def has_lower(self) -> NDArray[np.bool_]:
         """Per joint: whether a lower bound is given anywhere."""
-        return np.isfinite(self.lower).any(axis=0)
+        return np.asarray(np.isfinite(self.lower).any(axis=0))
 
     def conflict_windows(self) -> list[tuple[float, float]]:
         """Time intervals (s) in which any joint's reference is outside its bounds."""
