@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import os
+import subprocess
 import sys
 
 import gymnasium as gym
@@ -127,3 +129,22 @@ def test_recorder_is_lazy() -> None:
     rec = FrameRecorder(model)
     assert rec._renderer is None
     rec.close()  # nothing to free
+
+
+def test_render_without_an_opengl_backend_explains_the_fix() -> None:
+    code = (
+        "import numpy as np, panda_ilc_env\n"
+        "from panda_ilc_env import RenderingUnavailableError\n"
+        "env = panda_ilc_env.PandaILCEnv(duration=0.05, render_mode='rgb_array')\n"
+        "env.reset(seed=0)\n"
+        "try:\n"
+        "    env.render()\n"
+        "except RenderingUnavailableError as exc:\n"
+        "    print('MUJOCO_GL=egl' in str(exc))\n"
+    )
+    env = {**os.environ, "MUJOCO_GL": "disable"}
+    out = subprocess.run(
+        [sys.executable, "-c", code], capture_output=True, text=True, env=env, timeout=120
+    )
+    assert out.returncode == 0, out.stderr
+    assert out.stdout.strip() == "True"
