@@ -15,7 +15,10 @@ Episodes and trials
   ``initial_state_noise`` asks for a small iteration-varying error.
 * An episode lasts ``T = duration / dt`` steps and ends with ``truncated=True`` at t = T; it is
   never terminated. If MuJoCo reports a numerical instability the episode is truncated at once
-  with ``info["unstable"] = True`` (MuJoCo's own silent auto-reset is never passed on as data).
+  with ``info["unstable"] = True`` and ``info["mujoco_warnings"]`` (MuJoCo's own silent
+  auto-reset is never passed on as data; the last good observation is returned).
+* Bad actions (NaN/inf, wrong size) raise :class:`~panda_ilc_env.errors.InvalidActionError`
+  before anything reaches MuJoCo; the state is unchanged and the episode can go on.
 
 Plant
 -----
@@ -177,7 +180,9 @@ class PandaILCEnv(gym.Env[NDArray[np.float32], NDArray[np.float32]]):
         disturbance: amplitude (N·m) of an iteration-varying torque disturbance
             ``d_i(t) = a_i sin(2 pi f_i t + phi_i)`` on each controlled joint, ``a_i`` uniform
             in ``[0, disturbance]``, ``f_i`` in [0.1, 0.5] Hz; 0 by default.
-        payload_mass: largest extra mass (kg) at the hand, drawn uniformly per iteration; 0 default.
+        payload_mass: largest extra mass (kg) at the hand's centre of mass, drawn uniformly per
+            iteration from the nominal mass (never cumulative; :attr:`payload` holds the draw);
+            gravity-compensated like the arm, so it changes the inertia only; 0 by default.
         memory_capacity: how many finished iterations the memory keeps.
         render_mode: ``None`` or ``"rgb_array"``.
         width, height: rendered frame size in pixels.
