@@ -292,6 +292,7 @@ class DHICBFFilter:
         self._k_last = -1
         self._u_last: NDArray[np.float64] | None = None
         self._y_hist: deque[NDArray[np.float64]] = deque(maxlen=max(self.order, 1))
+        self._v_hist: deque[NDArray[np.float64]] = deque(maxlen=max(self.order, 1))
         self.model.start_iteration()
         if horizon is not None:
             self._traj_y = np.full((horizon + 1, n), np.nan)
@@ -345,12 +346,15 @@ class DHICBFFilter:
         self._csum = float(coef[-1].sum())  # = α_1 ⋯ α_m: Γ_m of a constant shift of h
         self._cpast = coef[:, 1:]  # (m+1, m): weights of y(k), ..., y(k+1-m)
         self._yh = np.zeros((m, self.n))
+        self._vh = np.zeros((m, self.n))
         self._enabled_fast = np.stack([en_u, en_l], axis=1)  # (nb, 2, n)
         if self.n == 1:
             self._wu1 = [row[:, 0].tolist() for row in self._wu]
             self._wl1 = [row[:, 0].tolist() for row in self._wl]
             self._cp1 = self._cpast.tolist()
             self._yh1 = [0.0] * m
+            self._vh1 = [0.0] * m
+            self._y_prev1 = 0.0
             self._umin1, self._umax1 = float(self.u_min[0]), float(self.u_max[0])
 
     def end_iteration(self) -> None:
@@ -456,13 +460,17 @@ class DHICBFFilter:
     ) -> tuple[NDArray[np.float64], FilterRecord]:
         """Closed form of the predictive reading: per joint ``-c0·g·u + b_U ≥ 0`` and
         ``c0·g·u + b_L ≥ 0`` with ``b = ±(Σ_p C_p w - Σ_p C_p y) - (Π α)·margin``."""
-        yh = self._yh
+        yh, vh = self._yh, self._vh
         if k == 0:
-            for j in range(yh.shape[0]):
-                yh[j] = y - j * self.dt * v  # before the first sample: at the first velocity
+            vh[:] = v  # before the first sample: at the first velocity
         else:
-            yh[1:] = yh[:-1].copy()
-            yh[0] = y
+            vh[1:] = vh[:-1].copy()
+            vh[0] = v
+        # Past positions from measured velocities, y(k-j) = y(k-j+1) - dt v(k-j+1): exact for the
+        # semi-implicit Euler step and far less noisy than differences of quantised positions.
+        yh[0] = y
+        for j in range(1, yh.shape[0]):
+            yh[j] = yh[j - 1] - self.dt * vh[j - 1]
         y0, g = self.model.predict()
         c0 = self._c0
         ki = k if k < self._nb else self._nb - 1
@@ -518,20 +526,24 @@ class DHICBFFilter:
             self._check(k, nominal, position, velocity)  # raises the detailed error
         un = _scalar(nominal, "nominal action", InvalidNominalError)
         y = _scalar(position, "position", InvalidMeasurementError)
-        yh = self._yh1
+        yh, vh = self._yh1, self._vh1
         if velocity is None:
-            v = (y - yh[0]) / self.dt if k > 0 else 0.0
+            v = (y - self._y_prev1) / self.dt if k > 0 else 0.0
         else:
             v = _scalar(velocity, "velocity", InvalidMeasurementError)
+        self._y_prev1 = y
         model = self.model
         model.observe1(y, v, None if k == 0 else self._u_last1)
         m = len(yh)
         if k == 0:
             for j in range(m):
-                yh[j] = y - j * self.dt * v
+                vh[j] = v
         else:
-            yh.insert(0, y)
-            yh.pop()
+            vh.insert(0, v)
+            vh.pop()
+        yh[0] = y
+        for j in range(1, m):
+            yh[j] = yh[j - 1] - self.dt * vh[j - 1]
         y0, g = model.predict1()
         c0 = self._c0
         ki = k if k < self._nb else self._nb - 1
@@ -608,10 +620,13 @@ class DHICBFFilter:
     ) -> tuple[Any, ...]:
         m, _n = self.order, self.n
         y0, g = self._predict_next(y, v)
+        self._v_hist.appendleft(v)
         past = [y]
         for j in range(1, m):
-            # before the first sample: extrapolate back with the first velocity (rest: constant)
-            past.append(self._y_hist[j - 1] if j - 1 < len(self._y_hist) else y - j * self.dt * v)
+            # y(k-j) from measured velocities (see _filter_fast); before the first sample: at
+            # the first velocity
+            vj = self._v_hist[j - 1] if j - 1 < len(self._v_hist) else self._v_hist[-1]
+            past.append(past[-1] - self.dt * vj)
         ys = np.vstack([y0[None], np.array(past)])  # (m+1, n): k+1, k, ..., k+1-m
         gs = np.zeros((m + 1, *g.shape))
         gs[0] = g
