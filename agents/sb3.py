@@ -199,7 +199,7 @@ class PolicyAgent:
 
     def start_iteration(self, env: gym.Env[Any, Any]) -> None:
         """Check the env fits the policy and forget the held torque."""
-        u = env.unwrapped
+        u: Any = env.unwrapped
         n = int(u.n_joints)
         if self.torque_low.size not in (1, n):
             raise CheckpointError(

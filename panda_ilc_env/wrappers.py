@@ -174,7 +174,7 @@ class FeatureMap:
     @classmethod
     def from_env(cls, env: gym.Env[Any, Any]) -> FeatureMap:
         """The feature map of a (possibly wrapped) PandaILC env."""
-        u = env.unwrapped
+        u: Any = env.unwrapped
         return cls(u.observation_layout, u.n_joints, u.torque_limit, tuple(u.preview_steps), u.dt)
 
     def __call__(self, obs: NDArray[np.floating[Any]]) -> NDArray[np.float32]:
