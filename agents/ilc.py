@@ -49,6 +49,7 @@ class ILCAgent(IterativeFeedforwardAgent):
         feedback: run the current-iteration PD loop (default True).
         bandwidth, damping_ratio: ``ω_n`` (rad/s), ``ζ`` of that loop.
         q_cutoff: Q-filter cutoff (Hz); ``"auto"``: :func:`agents.iterative.monotone_band_hz`.
+        target: ``"desired"`` (y_d, default) or ``"safe"`` (y_d clipped into the bounds).
     """
 
     def __init__(
@@ -63,6 +64,7 @@ class ILCAgent(IterativeFeedforwardAgent):
         bandwidth: float = 12.0,
         damping_ratio: float = 1.0,
         q_cutoff: float | str | None = "auto",
+        target: str = "desired",
     ) -> None:
         if not (math.isfinite(learning_rate) and 0.0 < learning_rate < 2.0):
             raise InvalidAgentConfigError(f"learning_rate must be in (0, 2), got {learning_rate!r}")
@@ -73,6 +75,7 @@ class ILCAgent(IterativeFeedforwardAgent):
             bandwidth=bandwidth,
             damping_ratio=damping_ratio,
             q_cutoff=q_cutoff,
+            target=target,
         )
         n = self.n_joints
         self.gain_p = learning_rate * self.pd.kp if gain_p is None else _gain(gain_p, n, "gain_p")
@@ -80,7 +83,7 @@ class ILCAgent(IterativeFeedforwardAgent):
 
     def plan_next(self, rec: Any, base: NDArray[np.float64]) -> NDArray[np.float64]:
         """``u_ff + γ_p e(k+L) + γ_d ė(k+L)`` from the finished iteration (before Q)."""
-        e = np.asarray(rec.error, dtype=np.float64)
+        e = self.target_output - np.asarray(rec.output, dtype=np.float64)
         step = self.gain_p * e[self.ahead]
         if self.gain_d.any():
             e_dot = np.gradient(e, self.dt, axis=0)

@@ -63,6 +63,9 @@ class IterativeFeedforwardAgent:
         bandwidth, damping_ratio: ``ω_n`` (rad/s), ``ζ`` of the PD loop
             (:func:`agents.pd.pd_gains`).
         q_cutoff: Q-filter cutoff (Hz); ``"auto"`` = :func:`monotone_band_hz`, ``None`` = none.
+        target: ``"desired"`` (learn and track y_d, default) or ``"safe"`` (y_d clipped into
+            the bounds: the learner rides the boundary itself, see
+            :func:`agents.plant.tracking_target`).
     """
 
     def __init__(
@@ -74,13 +77,16 @@ class IterativeFeedforwardAgent:
         bandwidth: float = 12.0,
         damping_ratio: float = 1.0,
         q_cutoff: float | str | None = "auto",
+        target: str = "desired",
     ) -> None:
         u = env.unwrapped
         self.dt = float(u.dt)
         self.horizon_steps = int(u.horizon)
         self.n_joints = int(u.n_joints)
         self.inertia = joint_inertia(env)
-        self.pd = PDFeedback(env, bandwidth=bandwidth, damping_ratio=damping_ratio)
+        self.pd = PDFeedback(env, bandwidth=bandwidth, damping_ratio=damping_ratio, target=target)
+        self.target = target
+        self.target_output = self.pd.reference  # (T + 1, n): what the learner drives y to
         self.use_feedback = bool(feedback)
         if lead is None:
             lead = default_lead_steps(bandwidth, damping_ratio, self.dt)

@@ -84,6 +84,7 @@ class MFIPCAgent(IterativeFeedforwardAgent):
             :func:`agents.pd.pd_gains`).
         q_cutoff: Q-filter cutoff (Hz), ``None`` for none, ``"auto"`` (default): none for
             "paper", :func:`agents.iterative.monotone_band_hz` for "lead".
+        target: ``"desired"`` (y_d, default) or ``"safe"`` (y_d clipped into the bounds).
     """
 
     def __init__(
@@ -108,6 +109,7 @@ class MFIPCAgent(IterativeFeedforwardAgent):
         bandwidth: float = 12.0,
         damping_ratio: float = 1.0,
         q_cutoff: float | Literal["auto"] | None = "auto",
+        target: str = "desired",
     ) -> None:
         _check(variant in VARIANTS, f"variant must be one of {VARIANTS}, got {variant!r}")
         paper = variant == "paper"
@@ -158,6 +160,7 @@ class MFIPCAgent(IterativeFeedforwardAgent):
             bandwidth=bandwidth,
             damping_ratio=damping_ratio,
             q_cutoff=q_cutoff,
+            target=target,
         )
         self.variant = variant
         self.N = int(prediction_horizon)
@@ -211,7 +214,7 @@ class MFIPCAgent(IterativeFeedforwardAgent):
         # Ψ̂_i and the AR predictions Ψ̂_{i+1..i+N-1} (19) make A (9).
         preds = ar_predict(self.psi_history, self.theta, self.N - 1)
         self.psi_prediction = np.concatenate([self.psi_history[:1], preds], axis=0)
-        error = np.asarray(rec.reference, dtype=np.float64)[self.ahead] - y_ahead
+        error = self.target_output[self.ahead] - y_ahead
         if self.control_law == "simplified":
             step = control_increment(self.psi_prediction, error, self.rho, self.lam)  # (14)
         else:

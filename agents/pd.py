@@ -11,7 +11,7 @@ import numpy as np
 from numpy.typing import NDArray
 
 from agents.errors import InvalidAgentConfigError
-from agents.plant import joint_inertia, reference_velocity
+from agents.plant import joint_inertia, reference_velocity, tracking_target
 
 __all__ = ["PDAgent", "PDFeedback", "pd_gains"]
 
@@ -55,6 +55,7 @@ class PDFeedback:
         bandwidth: float = 12.0,
         damping_ratio: float = 1.0,
         velocity_feedforward: bool = True,
+        target: str = "desired",
     ) -> None:
         u = env.unwrapped
         n = u.n_joints
@@ -66,8 +67,9 @@ class PDFeedback:
         self.velocity_feedforward = bool(velocity_feedforward)
         lay = u.observation_layout
         self._q, self._qd = lay["q"], lay["qd"]
-        self.reference = np.asarray(u.task.reference, dtype=np.float64)
-        vref = reference_velocity(env)
+        self.target = target
+        self.reference = tracking_target(env, target)
+        vref = reference_velocity(env, target)
         self.reference_velocity = vref if self.velocity_feedforward else np.zeros_like(vref)
 
     def __call__(self, observation: NDArray[np.float32], step: int) -> NDArray[np.float64]:
@@ -98,6 +100,7 @@ class PDAgent:
         damping_ratio: closed-loop damping ratio for default gains.
         velocity_feedforward: use the reference velocity ẏ_d in the D term (else ẏ_d = 0, which
             adds a lag error of about ``kd/kp · ẏ_d``).
+        target: ``"desired"`` (track y_d) or ``"safe"`` (y_d clipped into the bounds).
     """
 
     def __init__(
@@ -109,6 +112,7 @@ class PDAgent:
         bandwidth: float = 12.0,
         damping_ratio: float = 1.0,
         velocity_feedforward: bool = True,
+        target: str = "desired",
     ) -> None:
         self.feedback = PDFeedback(
             env,
@@ -117,6 +121,7 @@ class PDAgent:
             bandwidth=bandwidth,
             damping_ratio=damping_ratio,
             velocity_feedforward=velocity_feedforward,
+            target=target,
         )
         self.kp, self.kd = self.feedback.kp, self.feedback.kd
         self._hi = np.asarray(env.unwrapped.torque_limit, dtype=np.float64)

@@ -13,7 +13,12 @@ import mujoco
 import numpy as np
 from numpy.typing import NDArray
 
-__all__ = ["joint_inertia", "reference_velocity"]
+from agents.errors import InvalidAgentConfigError
+
+__all__ = ["TARGETS", "joint_inertia", "reference_velocity", "tracking_target"]
+
+TARGETS = ("desired", "safe")
+"""What a tracker follows: the desired output y_d, or y_d clipped into the safe set."""
 
 
 def joint_inertia(env: gym.Env[Any, Any]) -> NDArray[np.float64]:
@@ -36,7 +41,22 @@ def joint_inertia(env: gym.Env[Any, Any]) -> NDArray[np.float64]:
     return np.diag(full)[idx].copy()
 
 
-def reference_velocity(env: gym.Env[Any, Any]) -> NDArray[np.float64]:
-    """Velocity of the reference (rad/s), shape ``(T + 1, n)``, by central differences."""
+def tracking_target(env: gym.Env[Any, Any], target: str = "desired") -> NDArray[np.float64]:
+    """The output (rad, ``(T + 1, n)``) a tracker follows.
+
+    ``"desired"``: the reference y_d. ``"safe"``: y_d clipped into ``[lower, upper]``, i.e. the
+    bound where the two conflict, so the tracker rides the boundary itself instead of pushing
+    against a safety filter.
+    """
+    if target not in TARGETS:
+        raise InvalidAgentConfigError(f"target must be one of {TARGETS}, got {target!r}")
     task = env.unwrapped.task
-    return np.gradient(np.asarray(task.reference), task.dt, axis=0)
+    ref = np.asarray(task.reference, dtype=np.float64)
+    if target == "safe":
+        ref = np.clip(ref, np.asarray(task.lower), np.asarray(task.upper))
+    return ref
+
+
+def reference_velocity(env: gym.Env[Any, Any], target: str = "desired") -> NDArray[np.float64]:
+    """Velocity (rad/s) of :func:`tracking_target`, shape ``(T + 1, n)``, central differences."""
+    return np.gradient(tracking_target(env, target), env.unwrapped.task.dt, axis=0)

@@ -160,3 +160,15 @@ def test_demo_runs_and_saves_a_plot(tmp_path: Path, monkeypatch: pytest.MonkeyPa
     out = tmp_path / "demo.png"
     assert demo.main(["--agent", "pd", "--iterations", "1", "--out", str(out)]) == 0
     assert out.stat().st_size > 10_000
+
+
+def test_safe_target_is_the_reference_clipped_into_the_bounds() -> None:
+    env = gym.make("PandaILC-v0", duration=1.0, reference=lambda t: 0.2 * np.sin(np.pi * t) ** 2,
+                   upper_bound=0.1, lower_bound=-0.05)  # fmt: skip
+    ref = np.asarray(env.unwrapped.task.reference)
+    safe = MFIPCAgent(env, target="safe")
+    np.testing.assert_array_equal(safe.target_output, np.clip(ref, -0.05, 0.1))
+    np.testing.assert_array_equal(MFIPCAgent(env).target_output, ref)
+    assert ILCAgent(env, target="safe").pd.reference.max() == pytest.approx(0.1)
+    with pytest.raises(InvalidAgentConfigError, match=r"target must be one of \('desired'"):
+        PDAgent(env, target="bound")
