@@ -94,7 +94,7 @@ def _plot(env: gym.Env[Any, Any], history: list[dict[str, float]], title: str, o
     u = env.unwrapped
     rec = u.memory.last(complete_only=False)
     task = u.task
-    fig, (ax0, ax1) = plt.subplots(1, 2, figsize=(12, 4.2))
+    fig, (ax0, ax1, ax2) = plt.subplots(1, 3, figsize=(16, 4.2))
     it = np.arange(len(history))
     for key, label in (("rmse", "RMSE"), ("rmse_outside_conflict", "RMSE outside conflict")):
         ax0.semilogy(it, [max(h[key], 1e-12) for h in history], marker=".", label=label)
@@ -115,6 +115,18 @@ def _plot(env: gym.Env[Any, Any], history: list[dict[str, float]], title: str, o
     ax1.set_title(f"iteration {rec.iteration}")
     ax1.grid(True, alpha=0.3)
     ax1.legend(fontsize=7)
+    err = np.abs(np.asarray(task.reference) - np.asarray(rec.output))
+    for j, jid in enumerate(u.joint_ids):
+        ax2.semilogy(t, np.maximum(err[:, j], 1e-9), lw=0.8, label=f"joint {jid}")
+    conflict = np.asarray(task.conflict).any(axis=1)
+    if conflict.any():
+        ax2.fill_between(t, 1e-9, 1.0, where=conflict, color="0.85", label="conflict")
+    ax2.set_ylim(1e-9, 1.0)
+    ax2.set_xlabel("t (s)")
+    ax2.set_ylabel("|y_d - y| (rad)")
+    ax2.set_title(f"tracking error, iteration {rec.iteration}")
+    ax2.grid(True, which="both", alpha=0.3)
+    ax2.legend(fontsize=7)
     fig.suptitle(title)
     fig.tight_layout()
     out.parent.mkdir(parents=True, exist_ok=True)
