@@ -32,8 +32,7 @@ from __future__ import annotations
 import math
 from collections import deque
 from collections.abc import Sequence
-from dataclasses import dataclass
-from typing import Any
+from typing import Any, NamedTuple
 
 import numpy as np
 from numpy.typing import NDArray
@@ -69,8 +68,7 @@ the literal readings (the paper's values). See docs/method_filter.md for the cho
 _FORM = {"predictive": "backward", "time": "forward", "iteration": "iteration"}
 
 
-@dataclass(frozen=True)
-class FilterRecord:
+class FilterRecord(NamedTuple):
     """What the filter did at one step.
 
     Attributes:
@@ -111,7 +109,7 @@ class FilterRecord:
 
 def _as_vector(value: Any, n: int, what: str, error: type[Exception]) -> NDArray[np.float64]:
     try:
-        arr = np.asarray(value, dtype=np.float64)
+        arr = np.array(value, dtype=np.float64)  # a copy: the caller may reuse its buffer
     except (TypeError, ValueError) as exc:
         raise error(f"{what} must be {n} numbers, got {value!r} ({exc})") from None
     if arr.shape != (n,):
@@ -119,7 +117,8 @@ def _as_vector(value: Any, n: int, what: str, error: type[Exception]) -> NDArray
             arr = arr.reshape(n)
         else:
             raise error(f"{what} must have shape ({n},), got shape {arr.shape}")
-    if not np.isfinite(arr).all():
+    total = float(arr.sum())
+    if total - total != 0.0 and not np.isfinite(arr).all():  # NaN/inf make the sum NaN/inf
         raise error(f"{what} must be finite, got {arr}")
     return arr
 
@@ -200,7 +199,7 @@ class DHICBFFilter:
         solver: str = "auto",
         model_options: dict[str, Any] | None = None,
         ppd_options: dict[str, float] | None = None,
-        proxsuite_max_iter: int = 100,
+        proxsuite_max_iter: int = 50,
         margin_cap: float = 2e-3,
     ) -> None:
         if reading not in READINGS:
@@ -348,6 +347,7 @@ class DHICBFFilter:
         self._yh = np.zeros((m, self.n))
         self._vh = np.zeros((m, self.n))
         self._enabled_fast = np.stack([en_u, en_l], axis=1)  # (nb, 2, n)
+        self._nan_fast = np.where(self._enabled_fast, 0.0, np.nan)
         if self.n == 1:
             self._wu1 = [row[:, 0].tolist() for row in self._wu]
             self._wl1 = [row[:, 0].tolist() for row in self._wl]
@@ -461,15 +461,19 @@ class DHICBFFilter:
         """Closed form of the predictive reading: per joint ``-c0·g·u + b_U ≥ 0`` and
         ``c0·g·u + b_L ≥ 0`` with ``b = ±(Σ_p C_p w - Σ_p C_p y) - (Π α)·margin``."""
         yh, vh = self._yh, self._vh
-        if k == 0:
-            vh[:] = v  # before the first sample: at the first velocity
+        m = yh.shape[0]
+        if m > 2:
+            if k == 0:
+                vh[:] = v  # before the first sample: at the first velocity
+            else:
+                vh[1:] = vh[:-1].copy()
+                vh[0] = v
         else:
-            vh[1:] = vh[:-1].copy()
             vh[0] = v
         # Past positions from measured velocities, y(k-j) = y(k-j+1) - dt v(k-j+1): exact for the
         # semi-implicit Euler step and far less noisy than differences of quantised positions.
         yh[0] = y
-        for j in range(1, yh.shape[0]):
+        for j in range(1, m):
             yh[j] = yh[j - 1] - self.dt * vh[j - 1]
         y0, g = self.model.predict()
         c0 = self._c0
@@ -477,16 +481,17 @@ class DHICBFFilter:
         past = self._cpast @ yh  # (m+1, n)
         s = c0 * y0 + past[-1]
         cm = self._csum * self.bound_margin()
-        b_u = self._wu[-1, ki] - s - cm
-        b_l = s - self._wl[-1, ki] - cm
+        b_u = self._wu[-1, ki] - (s + cm)
+        b_l = s - (self._wl[-1, ki] + cm)
         cg = c0 * g
-        hi = np.minimum(self.u_max, b_u / cg)
-        lo = np.maximum(self.u_min, -b_l / cg)
+        icg = 1.0 / cg
+        hi = np.minimum(self.u_max, b_u * icg)
+        lo = np.maximum(self.u_min, b_l * -icg)
         infeasible = lo > hi
         if infeasible.any():
-            with np.errstate(invalid="ignore"):
-                cross = (b_u - b_l) / (2.0 * cg)  # the max-min of the two rows
-            cross = np.where(np.isnan(cross), self.u_min, cross)
+            cross = (b_u - b_l) * (0.5 * icg)  # the max-min of the two rows
+            if np.isnan(cross).any():  # inf - inf: both rows absent (then never infeasible)
+                cross = np.where(np.isnan(cross), self.u_min, cross)
             best = np.minimum(np.maximum(cross, self.u_min), self.u_max)
             u = np.where(infeasible, best, np.minimum(np.maximum(u_nom, lo), hi))
             fallback, status = True, "infeasible"
@@ -494,19 +499,18 @@ class DHICBFFilter:
             u = np.minimum(np.maximum(u_nom, lo), hi)
             fallback = False
             status = ""
-        r_u = b_u - cg * u
-        r_l = b_l + cg * u
-        en = self._enabled_fast[ki]
-        active = np.stack([r_u <= 1e-9 * cg, r_l <= 1e-9 * cg]) & en
+        gam = np.empty((self.order + 1, 2, self.n))
+        np.subtract(self._wu[:, ki], past, out=gam[:, 0])
+        np.subtract(past, self._wl[:, ki], out=gam[:, 1])
+        cgu = cg * u
+        r = gam[-1]
+        np.subtract(b_u, cgu, out=r[0])
+        np.add(b_l, cgu, out=r[1])
+        active = (r <= 1e-9 * cg) & self._enabled_fast[ki]
+        gam += self._nan_fast[ki]  # NaN where a bound is absent
         if not status:
             status = "optimal" if active.any() else "unconstrained"
-        gam = np.empty((self.order + 1, 2, self.n))
-        gam[:, 0] = self._wu[:, ki] - past
-        gam[:, 1] = past - self._wl[:, ki]
-        gam[-1, 0] = r_u
-        gam[-1, 1] = r_l
-        gam[:, ~en] = np.nan
-        self.model.remember(y0 + g * u)
+        self.model._pred = y0 + g * u
         self._y_hist.appendleft(y)
         self._u_last = u
         self._k_last = k
@@ -575,16 +579,13 @@ class DHICBFFilter:
         if not status:
             status = "optimal" if (act_u or act_l) else "unconstrained"
         nan = math.nan
-        gam = np.array(
-            [
-                [
-                    [wu[j][ki] - past[j] if en_u else nan],
-                    [past[j] - wl[j][ki] if en_l else nan],
-                ]
-                for j in range(m)
-            ]
-            + [[[r_u if en_u else nan], [r_l if en_l else nan]]]
-        )
+        flat = []
+        for j in range(m):
+            flat.append(wu[j][ki] - past[j] if en_u else nan)
+            flat.append(past[j] - wl[j][ki] if en_l else nan)
+        flat.append(r_u if en_u else nan)
+        flat.append(r_l if en_l else nan)
+        gam = np.array(flat).reshape(m + 1, 2, 1)
         model._pred1 = y0 + g * u
         self._u_last1 = u
         self._k_last = k
@@ -598,7 +599,7 @@ class DHICBFFilter:
             ua,
             np.array([u - un]),
             gam,
-            np.array([[act_u], [act_l]]),
+            np.array([act_u, act_l]).reshape(2, 1),
             status,
             fallback,
             "exact",

@@ -9,8 +9,9 @@ a dynamics model.
   eq. 17 (and the reset of eq. 22) from the two previous iterations.
 * :class:`AccelerationDataModel`: the time-domain model of the reading that works,
   ``y(k+1) = y(k) + dt·v(k) + dt²·(b·u(k) + c(k))`` (the semi-implicit Euler step of a torque-driven
-  joint: torque sets the acceleration). ``b`` (rad/s² per N·m) is identified online by recursive
-  least squares on differenced data ``Δa = b·Δu``, starting from a prior; ``c`` (rad/s², friction,
+  joint: torque sets the acceleration). ``b`` (rad/s² per N·m) is identified online by
+  exponentially weighted least squares on differenced data ``Δa = b·Δu``, regularised toward a
+  prior; ``c`` (rad/s², friction,
   damping, coupling, disturbance) is the last step's residual ``a(k-1) - b·u(k-1)``; the measured
   one-step prediction error sets a robustness margin.
 """
@@ -124,7 +125,10 @@ class AccelerationDataModel:
         b_prior: prior input gain b (rad/s² per N·m), one value or one per joint; a low prior
             is conservative (the filter then brakes harder than needed).
         b_range: identified b is clamped to ``[b_range[0]·b_prior, b_range[1]·b_prior]``.
-        forgetting: RLS forgetting factor per update.
+        forgetting: per-step forgetting factor of the least-squares estimate of b.
+        prior_weight: weight (N·m)² of the prior in that estimate (ridge toward ``b_prior``).
+        batch: joints > 1 update b every ``batch`` steps from buffered data (same estimate,
+            fewer numpy calls per step).
         margin_gain: the margin on ŷ(k+1) is ``margin_gain`` times the recent largest one-step
             prediction error (rad).
         margin_decay: per-step decay of that running maximum.
@@ -139,6 +143,8 @@ class AccelerationDataModel:
         b_prior: float | NDArray[np.float64] = 1.0,
         b_range: tuple[float, float] = (0.2, 20.0),
         forgetting: float = 0.999,
+        prior_weight: float = 0.1,
+        batch: int = 10,
         margin_gain: float = 2.0,
         margin_decay: float = 0.999,
         identify: bool = True,
@@ -153,20 +159,34 @@ class AccelerationDataModel:
                 "need 0 < forgetting <= 1, margin_gain >= 0, 0 <= margin_decay <= 1"
             )
         self.n, self.dt = int(n_joints), float(dt)
+        self._inv_dt = 1.0 / self.dt
+        self._dt2 = self.dt * self.dt
         self.b_prior = prior
         self.b_lo, self.b_hi = prior * b_range[0], prior * b_range[1]
         self.forgetting = float(forgetting)
         self.margin_gain, self.margin_decay = float(margin_gain), float(margin_decay)
         self.identify = bool(identify)
+        if not (prior_weight > 0 and int(batch) >= 1):
+            raise ConfigurationError(
+                f"need prior_weight > 0 and batch >= 1, got {prior_weight}, {batch}"
+            )
+        self.prior_weight = float(prior_weight)
         self._b = prior.copy()
-        self._p = np.full(n_joints, 10.0 / prior**2)  # RLS covariance of b (per joint)
+        # Sufficient statistics of the weighted least squares: Σ λ^age Δu², Σ λ^age Δu Δa.
+        self._sxx = np.zeros(n_joints)
+        self._sxy = np.zeros(n_joints)
+        self.batch = int(batch)
+        self._buf = np.zeros((3, self.batch, n_joints))  # du, da, moving mask
+        self._nbuf = 0
+        self._decay = self.forgetting ** np.arange(self.batch - 1, -1, -1)[:, None]
         self.max_error = 0.0
         # One joint: the same model on Python floats (numpy calls cost ~1 µs each at n = 1).
         self._scalar = self.n == 1
         if self._scalar:
-            self._b1, self._p1 = float(prior[0]), float(self._p[0])
+            self._b1 = float(prior[0])
+            self._sxx1 = self._sxy1 = 0.0
             self._blo1, self._bhi1 = float(self.b_lo[0]), float(self.b_hi[0])
-            self._pmax1 = 1e3 / float(prior[0]) ** 2
+            self._b_prior1 = float(prior[0])
         self.start_iteration()
 
     @property
@@ -190,6 +210,7 @@ class AccelerationDataModel:
         self._a_prev = np.full(n, np.nan)
         self._u_prev = np.full(n, np.nan)
         self._pred = np.full(n, np.nan)
+        self._has_prev = self._has_a = False
 
     @property
     def margin(self) -> float:
@@ -206,42 +227,53 @@ class AccelerationDataModel:
             )
             return
         self.max_error *= self.margin_decay
-        if u_applied is not None and np.isfinite(self._y).all():
+        if u_applied is not None and self._has_prev:
             err = float(np.abs(y - self._pred).max())
-            if np.isfinite(err):
-                self.max_error = max(self.max_error, err)
-            a = (v - self._v) / self.dt
-            if self.identify and np.isfinite(self._a_prev).all():
-                self._rls(a - self._a_prev, u_applied - self._u_prev, v)
+            if err == err and err > self.max_error:  # NaN-safe
+                self.max_error = err
+            a = (v - self._v) * self._inv_dt
+            av = np.abs(v)
+            if self.identify and self._has_a:
+                self._rls(a - self._a_prev, u_applied - self._u_prev, av)
             self._c = a - self._b * u_applied
             self._a_prev = a
-            self._u_prev = u_applied.copy()
-        self._y = y.copy()
-        self._v = v.copy()
+            self._u_prev = u_applied  # the callers hand over fresh arrays: no copies needed
+            self._av = av
+            self._has_a = True
+        else:
+            self._av = np.abs(v)
+        self._y = y
+        self._v = v
+        self._has_prev = True
 
     def _rls(
-        self, da: NDArray[np.float64], du: NDArray[np.float64], v: NDArray[np.float64]
+        self, da: NDArray[np.float64], du: NDArray[np.float64], av: NDArray[np.float64]
     ) -> None:
+        buf, i = self._buf, self._nbuf
+        buf[0, i] = du
+        buf[1, i] = da
         # Dry friction makes a stuck joint's Δa = 0 whatever Δu: learn only while it moves.
-        ok = (np.abs(du) > 1e-3) & (np.abs(v) > 1e-3) & (np.abs(self._v) > 1e-3)
-        if not ok.any():
+        np.minimum(av, self._av, out=buf[2, i])
+        self._nbuf = i = i + 1
+        if i < self.batch:
             return
-        lam = self.forgetting
-        p = self._p
-        gain = p * du / (lam + du * p * du)
-        b_new = np.clip(self._b + gain * (da - self._b * du), self.b_lo, self.b_hi)
-        p_new = (p - gain * du * p) / lam
-        self._b = np.where(ok, b_new, self._b)
-        self._p = np.where(ok, np.minimum(p_new, 1e3 / self.b_prior**2), p)
+        self._nbuf = 0
+        du_b, da_b, mv = buf
+        w = self._decay * ((np.abs(du_b) > 1e-3) & (mv > 1e-3))
+        lam_n = self.forgetting**self.batch
+        self._sxx = lam_n * self._sxx + (w * du_b * du_b).sum(axis=0)
+        self._sxy = lam_n * self._sxy + (w * du_b * da_b).sum(axis=0)
+        r = self.prior_weight
+        b = (self._sxy + r * self.b_prior) / (self._sxx + r)
+        self._b = np.minimum(np.maximum(b, self.b_lo), self.b_hi)
 
     def predict(self) -> tuple[NDArray[np.float64], NDArray[np.float64]]:
         """``(y0, g)`` with ``ŷ(k+1) = y0 + g·u``; call after :meth:`observe`."""
         if self._scalar:
             y0, g = self.predict1()
             return np.array([y0]), np.array([g])
-        dt = self.dt
-        y0 = self._y + dt * self._v + dt * dt * self._c
-        return y0, dt * dt * self._b
+        y0 = self._y + self.dt * self._v + self._dt2 * self._c
+        return y0, self._dt2 * self._b
 
     def remember(self, y_pred: NDArray[np.float64]) -> None:
         """The prediction of y(k+1) for the input actually applied (for the error statistics)."""
@@ -260,12 +292,15 @@ class AccelerationDataModel:
             a = (v - self._v1) / self.dt
             if self.identify and self._a1 == self._a1:
                 du = u - self._u1
+                lam = self.forgetting
+                self._sxx1 *= lam
+                self._sxy1 *= lam
                 if abs(du) > 1e-3 and abs(v) > 1e-3 and abs(self._v1) > 1e-3:
-                    lam, p = self.forgetting, self._p1
-                    gain = p * du / (lam + du * p * du)
-                    b = self._b1 + gain * (a - self._a1 - self._b1 * du)
-                    self._b1 = min(max(b, self._blo1), self._bhi1)
-                    self._p1 = min((p - gain * du * p) / lam, self._pmax1)
+                    self._sxx1 += du * du
+                    self._sxy1 += du * (a - self._a1)
+                r = self.prior_weight
+                b = (self._sxy1 + r * self._b_prior1) / (self._sxx1 + r)
+                self._b1 = min(max(b, self._blo1), self._bhi1)
             self._c1 = a - self._b1 * u
             self._a1 = a
             self._u1 = u

@@ -118,16 +118,20 @@ class ProxQPSolver:
     Args:
         n: number of inputs (the QP has 2n barrier rows: an upper and a lower one per joint).
         max_iter: iteration cap (proxsuite never reports infeasibility here; it runs to the cap).
+        max_iter_in: cap of the inner (proximal) iterations.
         eps_abs: absolute tolerance.
     """
 
-    def __init__(self, n: int, *, max_iter: int = 200, eps_abs: float = 1e-9) -> None:
+    def __init__(
+        self, n: int, *, max_iter: int = 50, max_iter_in: int = 20, eps_abs: float = 1e-9
+    ) -> None:
         self.n, self.n_rows = int(n), 2 * int(n)
         self._qp = proxsuite.proxqp.dense.QP(self.n, 0, self.n_rows, True)
         s = self._qp.settings
         s.eps_abs = eps_abs
         s.eps_rel = 0.0
         s.max_iter = int(max_iter)
+        s.max_iter_in = int(max_iter_in)
         s.check_duality_gap = True
         s.verbose = False
         s.initial_guess = proxsuite.proxqp.InitialGuess.NO_INITIAL_GUESS
@@ -149,6 +153,11 @@ class ProxQPSolver:
         a2 = a.reshape(2 * n, n)
         b2 = b.reshape(2 * n)
         en = enabled.reshape(2 * n)
+        # A row that cannot hold anywhere in the box makes the QP infeasible; proxsuite would
+        # only find out after max_iter iterations (milliseconds), so check it exactly first.
+        best_row = b2 + np.maximum(a2 * u_min, a2 * u_max).sum(axis=1)
+        if (en & (best_row < 0)).any():
+            return self._fallback(nominal, a, b, u_min, u_max, enabled, 0)
         norm = np.linalg.norm(a2, axis=1)
         ok = en & (norm > 0)
         scale = np.where(ok, norm, 1.0)
@@ -175,8 +184,21 @@ class ProxQPSolver:
                 active = (ok & (slack <= 1e-7)).reshape(2, n)
                 status = "optimal" if active.any() else "unconstrained"
                 return QPSolution(x, status, active, residual, "proxsuite", False, iters)
-        # Not solved or not verified: the closed form on the diagonal of the coupling.
-        diag = np.arange(n)
+        return self._fallback(nominal, a, b, u_min, u_max, enabled, iters)
+
+    def _fallback(
+        self,
+        nominal: NDArray[np.float64],
+        a: NDArray[np.float64],
+        b: NDArray[np.float64],
+        u_min: NDArray[np.float64],
+        u_max: NDArray[np.float64],
+        enabled: NDArray[np.bool_],
+        iters: int,
+    ) -> QPSolution:
+        """Not solved, not verified or infeasible: the closed form (max-min when infeasible) on
+        the diagonal of the coupled rows."""
+        diag = np.arange(self.n)
         fb = solve_separable(nominal, a[:, diag, diag], b, u_min, u_max, enabled)
         residual = np.where(enabled, a @ fb.u + b, np.inf)
         return QPSolution(fb.u, "infeasible", fb.active, residual, "exact-diag", True, iters)

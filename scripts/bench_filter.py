@@ -10,7 +10,8 @@ conflict (rad; 0 = riding the boundary).
 
 Cost: median wall time of a bare env step and of a filtered step (wrapper included), measured
 interleaved in the same run, for one joint (paper) and seven (seven_joints); p99 of the filter
-alone on infeasible inputs for both solvers.
+alone on infeasible inputs for both solvers, in wall time and in thread CPU time (on a shared
+machine the wall-clock p99 is set by the scheduler's time slices, not by the filter).
 
 Usage::
 
@@ -207,13 +208,17 @@ def cost_benchmark(rounds: int = 10, steps: int = 2000) -> list[dict[str, Any]]:
         f.start_iteration(np.full((T + 1, n), 0.1), np.full((T + 1, n), -0.1))
         rng = np.random.default_rng(0)
         t = np.empty(T)
+        tc = np.empty(T)
         fb = 0
         for k in range(T):
             y = rng.choice([-1.0, 1.0], n) * rng.uniform(0.1, 0.2, n)
             v = np.sign(y) * rng.uniform(0.5, 2.0, n)
+            nom = rng.uniform(-0.7, 0.7, n)
+            c0 = time.thread_time_ns()
             t0 = time.perf_counter()
-            u, rec = f.filter(k, rng.uniform(-0.7, 0.7, n), y, v)
+            u, rec = f.filter(k, nom, y, v)
             t[k] = time.perf_counter() - t0
+            tc[k] = (time.thread_time_ns() - c0) * 1e-9
             fb += rec.fallback
             if not (np.isfinite(u).all() and (np.abs(u) <= 0.7).all()):
                 raise RuntimeError("filter output outside the box")
@@ -224,6 +229,8 @@ def cost_benchmark(rounds: int = 10, steps: int = 2000) -> list[dict[str, Any]]:
                 "filtered_median_us": float(np.median(t) * 1e6),
                 "ratio": float("nan"),
                 "filter_p99_us": float(np.percentile(t, 99) * 1e6),
+                "filter_cpu_p99_us": float(np.percentile(tc, 99) * 1e6),
+                "filter_cpu_max_us": float(tc.max() * 1e6),
                 "fallback_fraction": fb / T,
             }
         )

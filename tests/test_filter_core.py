@@ -218,3 +218,27 @@ def test_callable_alpha_matches_constant():
         outs.append(run_double_integrator(f, 0.0, 0.0, 1.0, [0.7] * 200)[1])
     assert np.max(np.abs(outs[0] - outs[1])) < 1e-6
     assert outs[0].min() < 0.7  # the constraint did act
+
+
+@pytest.mark.parametrize("n", [1, 2])
+def test_input_gain_is_identified_from_data(n):
+    # Exact double integrator with b = 2.5 (prior 1.0) plus a constant residual acceleration.
+    from safety_filter.data_model import AccelerationDataModel
+
+    b_true, c_true = 2.5, -0.3
+    model = AccelerationDataModel(n, DT, b_prior=1.0)
+    rng = np.random.default_rng(0)
+    y, v, u_prev = np.zeros(n), np.full(n, 0.05), None
+    for _ in range(3000):
+        model.observe(y, v, u_prev)
+        u = rng.uniform(-0.7, 0.7, n)
+        v = v + DT * (b_true * u + c_true)
+        y = y + DT * v
+        u_prev = u
+    np.testing.assert_allclose(model.b, b_true, rtol=0.05)
+    # and the one-step prediction is then accurate to a small fraction of dt²·b·u
+    model.observe(y, v, u_prev)
+    y0, g = model.predict()
+    u = np.full(n, 0.3)
+    v1 = v + DT * (b_true * u + c_true)
+    assert np.max(np.abs(y0 + g * u - (y + DT * v1))) < 0.05 * DT * DT * b_true
