@@ -128,14 +128,20 @@ def plot_execution_time(
     cycle_us: Mapping[str, NDArray[np.float64]],
     bare_step_us: float,
     *,
+    bare_by_method: Mapping[str, float] | None = None,
     machine: str = "",
     budget_us: float = 500.0,
 ) -> None:
-    """Fig. 3(c): agent + filter wall time per control cycle (µs): over time and its histogram."""
+    """Fig. 3(c): agent + filter wall time per control cycle (µs): over time and its histogram.
+
+    ``bare_step_us`` (the dotted line) is the median bare env step over all runs;
+    ``bare_by_method`` gives each run's own, timed in the same steps, for its ratio.
+    """
     plt = _pyplot()
     fig, (ax, axh) = plt.subplots(1, 2, figsize=(10, 3.8), width_ratios=(2, 1))
     for (name, c_us), c in zip(cycle_us.items(), _COLORS, strict=False):
         med = float(np.median(c_us))
+        bare = (bare_by_method or {}).get(name, bare_step_us)
         ax.plot(
             time[: len(c_us)],
             c_us,
@@ -143,7 +149,7 @@ def plot_execution_time(
             ms=1.0,
             color=c,
             alpha=0.5,
-            label=f"{name}: median {med:.0f} µs = {med / bare_step_us:.1f}× bare step",
+            label=f"{name}: median {med:.0f} µs = {med / bare:.2f}× its bare step",
         )
         pos = c_us[c_us > 0]
         bins = np.geomspace(max(pos.min(), 0.1), pos.max() * 1.01, 80) if pos.size else 10

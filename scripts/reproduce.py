@@ -274,6 +274,7 @@ def main(args: argparse.Namespace) -> int:
         t,
         cycles,
         bare,
+        bare_by_method={k: float(np.median(a["bare_step_ns"])) / 1e3 for k, a in arrays.items()},
         machine=machine,
         budget_us=PAPER_CYCLE_BUDGET_US,
     )
