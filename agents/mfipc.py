@@ -72,9 +72,12 @@ class MFIPCAgent(IterativeFeedforwardAgent):
         eta: PPD step ``η`` in (0, 2) (Table I: 0.65).
         rho: control step ``ρ`` in (0, 1] (Table I: 0.7).
         mu: PPD change weight ``μ > 0`` in (N·m)² (Table I: 0.1).
-        psi_init: ``Ψ̂_1`` in rad/(N·m); default 0.1 (Table I) for "paper", ``1/kp`` for "lead".
-        lam: input weight ``λ > 0`` in rad²/(N·m)² (not in the paper); default ``Ψ̂_1²``.
-        delta: AR-update regulariser ``δ`` in (0, 1] (not in the paper); default ``Ψ̂_1²``.
+        psi_init: ``Ψ̂_1`` in rad/(N·m), one or one per joint; default 0.1 (Table I) for
+            "paper", ``1/kp`` of each joint for "lead".
+        lam: input weight ``λ > 0`` in rad²/(N·m)² (not in the paper); default ``Ψ̂_1²`` (per
+            joint).
+        delta: AR-update regulariser ``δ`` in (0, 1] (not in the paper); default
+            ``min(1, Ψ̂_1²)`` (per joint).
         reset_threshold: ``φ > 0`` of reset (22) (not in the paper); default 1e-5.
         theta_bound: ``M > 0`` of reset (24) (not in the paper); default ``10 ||θ_1||``.
         control_law: ``"simplified"`` (eq. 14, with ρ; default) or ``"full"`` (eq. 13).
@@ -98,7 +101,7 @@ class MFIPCAgent(IterativeFeedforwardAgent):
         eta: float = 0.65,
         rho: float = 0.7,
         mu: float = 0.1,
-        psi_init: float | None = None,
+        psi_init: float | Sequence[float] | None = None,
         lam: float | None = None,
         delta: float | None = None,
         reset_threshold: float = 1e-5,
@@ -142,7 +145,11 @@ class MFIPCAgent(IterativeFeedforwardAgent):
             _finite_pos(reset_threshold), f"reset_threshold must be > 0, got {reset_threshold!r}"
         )
         if psi_init is not None:
-            _check(_finite_pos(psi_init), f"psi_init must be > 0 rad/(N·m), got {psi_init!r}")
+            p0 = np.asarray(psi_init, dtype=np.float64)
+            _check(
+                p0.ndim <= 1 and p0.size >= 1 and bool(np.isfinite(p0).all() and (p0 > 0).all()),
+                f"psi_init must be > 0 rad/(N·m) (one or one per joint), got {psi_init!r}",
+            )
         if lam is not None:
             _check(_finite_pos(lam), f"lam (λ) must be > 0, got {lam!r}")
         if delta is not None:
@@ -167,12 +174,20 @@ class MFIPCAgent(IterativeFeedforwardAgent):
         self.n_p = int(n_p)
         self.theta_init = th.copy()
         self.eta, self.rho, self.mu = float(eta), float(rho), float(mu)
+        n = self.n_joints
         if psi_init is None:
-            # "lead": the static gain of the PD loop from input torque to output, 1/kp.
-            psi_init = 0.1 if paper else float(np.mean(1.0 / self.pd.kp))
-        self.psi_init = float(psi_init)
-        self.lam = self.psi_init**2 if lam is None else float(lam)
-        self.delta = min(1.0, self.psi_init**2) if delta is None else float(delta)
+            # "lead": the static gain of each joint's PD loop from input torque to output, 1/kp.
+            psi_init = 0.1 if paper else 1.0 / self.pd.kp
+        p0 = np.asarray(psi_init, dtype=np.float64)
+        _check(
+            p0.size in (1, n),
+            f"psi_init must be one number or {n} (one per joint), got {p0.size} values",
+        )
+        self.psi_init = np.broadcast_to(p0.reshape(-1), (n,)).copy()
+        self.lam = self.psi_init**2 if lam is None else np.full(n, float(lam))
+        self.delta = (
+            np.minimum(1.0, self.psi_init**2) if delta is None else np.full(n, float(delta))
+        )
         self.reset_threshold = float(reset_threshold)
         self.theta_bound = (
             10.0 * float(np.linalg.norm(th)) if theta_bound is None else float(theta_bound)
@@ -185,9 +200,9 @@ class MFIPCAgent(IterativeFeedforwardAgent):
         super().new_trial()
         T, n = self.horizon_steps, self.n_joints
         # Iteration-domain memories, newest first: Ψ̂_{i-1}, Ψ̂_{i-2}, ... and θ(k) per sample.
-        self.psi_history = np.full((self.n_p, T, n), self.psi_init)
+        self.psi_history = np.broadcast_to(self.psi_init, (self.n_p, T, n)).copy()
         self.theta = np.broadcast_to(self.theta_init[:, None, None], (self.n_p, T, n)).copy()
-        self.psi_prediction = np.full((self.N, T, n), self.psi_init)
+        self.psi_prediction = np.broadcast_to(self.psi_init, (self.N, T, n)).copy()
         self._prev_base: NDArray[np.float64] | None = None
         self._prev_output: NDArray[np.float64] | None = None
         self.reset_fraction = 0.0

@@ -69,7 +69,9 @@ def ar_predict(history: Array, theta: Array, steps: int) -> Array:
     return np.stack(out) if out else np.empty((0, *history.shape[1:]))
 
 
-def ar_coefficient_update(theta: Array, target: Array, regressor: Array, delta: float) -> Array:
+def ar_coefficient_update(
+    theta: Array, target: Array, regressor: Array, delta: float | Array
+) -> Array:
     """Eqs. (20)/(23), read as the normalised-LMS update of the AR coefficients:
 
     ``θ_i = θ_{i-1} + Φ̂ / (δ + ||Φ̂||²) · (Ψ̂_i - θ_{i-1}ᵀ Φ̂)``, with the regressor
@@ -98,7 +100,7 @@ def prediction_matrix(psi: Array) -> Array:
     return a
 
 
-def control_increment(psi: Array, error: Array, rho: float, lam: float) -> Array:
+def control_increment(psi: Array, error: Array, rho: float, lam: float | Array) -> Array:
     """Eqs. (14)-(15): the first element of ``ΔU_N = ρ Aᵀ E e / (||A||² + λ)``.
 
     ``||A||²`` is read as the squared Frobenius norm (a scalar: the paper's ``+ λI`` cannot be
@@ -113,11 +115,13 @@ def control_increment(psi: Array, error: Array, rho: float, lam: float) -> Array
     return rho * n * psi[0] * error / (norm2 + lam)
 
 
-def control_increment_full(psi: Array, error: Array, lam: float) -> Array:
-    """Eq. (13): the first element of ``ΔU_N = (AᵀA + λI)⁻¹ Aᵀ E e`` at every sample."""
+def control_increment_full(psi: Array, error: Array, lam: float | Array) -> Array:
+    """Eq. (13): the first element of ``ΔU_N = (AᵀA + λI)⁻¹ Aᵀ E e`` at every sample.
+
+    ``lam`` is a number or broadcasts against the trailing axes of ``psi`` (one per joint)."""
     a = prediction_matrix(psi)  # (..., N, N)
     n = a.shape[-1]
-    ata = np.swapaxes(a, -1, -2) @ a + lam * np.eye(n)
+    ata = np.swapaxes(a, -1, -2) @ a + np.asarray(lam)[..., None, None] * np.eye(n)
     rhs = np.sum(a, axis=-2)  # Aᵀ E: column sums
     sol = np.linalg.solve(ata, rhs[..., None])[..., 0]
     return sol[..., 0] * error

@@ -45,6 +45,7 @@ def env() -> Any:
         ({"control_law": "exact"}, "control_law must be 'simplified'"),
         ({"lead": 0}, r"lead must be an integer number of steps in \[1, 499\]"),
         ({"psi_init": -0.1}, "psi_init must be > 0"),
+        ({"psi_init": [0.1, 0.2]}, r"psi_init must be one number or 1 \(one per joint\)"),
         ({"theta_bound": 0.0}, r"theta_bound \(M\) must be > 0"),
         ({"reset_threshold": 0.0}, "reset_threshold must be > 0"),
         ({"q_cutoff": 600.0}, "below the Nyquist frequency 500.0 Hz"),
@@ -92,13 +93,13 @@ def test_table_one_defaults_and_derived_choices(env: Any) -> None:
     paper = MFIPCAgent(env, variant="paper")
     assert (paper.N, paper.n_p, paper.eta, paper.rho, paper.mu) == (3, 3, 0.65, 0.7, 0.1)
     np.testing.assert_array_equal(paper.theta_init, [0.6, 0.4, 0.4])
-    assert paper.psi_init == 0.1 and paper.lead == 1
-    assert paper.lam == pytest.approx(0.01) and paper.delta == pytest.approx(0.01)
+    assert paper.lead == 1
+    np.testing.assert_allclose([paper.psi_init, paper.lam, paper.delta], [[0.1], [0.01], [0.01]])
     assert paper.q_filter is None and not paper.use_feedback
     lead = MFIPCAgent(env)
     kp = float(lead.pd.kp[0])
     assert kp == pytest.approx(0.627 * 144.0, rel=0.01)  # J ω_n² with J = 0.627 kg·m²
-    assert lead.psi_init == pytest.approx(1.0 / kp)
+    np.testing.assert_allclose(lead.psi_init, [1.0 / kp])
     assert lead.lead == 167 and lead.use_feedback
     assert lead.q_filter is not None and lead.q_filter.cutoff_hz == pytest.approx(3.55, abs=0.05)
 

@@ -230,7 +230,10 @@ def test_agents_on_a_multi_joint_panda() -> None:
         "PandaILC-v0", scenario="multi_joint", duration=2.0, no_upper_bound=True,
         no_lower_bound=True,
     )  # fmt: skip
-    agent = ILCAgent(env)
-    curve = [run_iteration(env, agent, seed=0 if i == 0 else None)["rmse"] for i in range(6)]
-    assert curve[-1] < curve[0] / 4.0, curve
-    assert agent.plan.shape == (2000, 2)
+    for agent in (ILCAgent(env), MFIPCAgent(env)):
+        curve = [run_iteration(env, agent, seed=0 if i == 0 else None)["rmse"] for i in range(6)]
+        assert curve[-1] < curve[0] / 4.0, curve
+        assert agent.plan.shape == (2000, 2)
+    # Each joint's PPD starts at its own loop gain 1/kp (joint 1 and joint 4 differ).
+    np.testing.assert_allclose(agent.psi_init, 1.0 / agent.pd.kp)
+    assert agent.psi_init[0] != agent.psi_init[1]
