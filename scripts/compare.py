@@ -194,7 +194,21 @@ AGENTS: dict[str, ComponentSpec] = {
             "mfipc", "MFIPC, the variant that converges on this plant", "agents", "MFIPCAgent"
         ),
         _agent_spec(
+            "mfipc-safe",
+            "MFIPC (converging variant) learning y_d clipped into the bounds",
+            "agents",
+            "MFIPCAgent",
+            target="safe",
+        ),
+        _agent_spec(
             "ilc", "classical P-type ILC (phase lead, zero-phase Q-filter)", "agents", "ILCAgent"
+        ),
+        _agent_spec(
+            "ilc-safe",
+            "classical P-type ILC learning y_d clipped into the bounds",
+            "agents",
+            "ILCAgent",
+            target="safe",
         ),
         *_checkpoint_agents(),
     ]
@@ -388,59 +402,69 @@ def run_cell(config: Mapping[str, Any], *, show_progress: bool = False) -> dict[
     pc = time.perf_counter_ns
     label = f"{config['agent']}/{config['filter']}/{config['scenario']}/s{seed}"
     with progress(iterations, label, enabled=show_progress, leave=False) as bar:
-        for i in range(iterations):
-            obs, _ = env.reset(seed=seed if i == 0 else None)
-            agent.start_iteration(env)
-            k = 0
-            while True:
-                t0 = pc()
-                a = agent.act(obs, k)
-                t1 = pc()
-                obs, _, terminated, truncated, info = env.step(a)
-                t2 = pc()
-                if k < T:
-                    act_ns[k] = t1 - t0
-                    step_ns[k] = t2 - t1
-                    inner_ns[k] = timer.last_ns
-                    nominal[k] = a
-                    sf = info.get("safety_filter")
-                    if sf is not None:
-                        correction[k] = np.max(np.abs(sf["correction"]))
-                        active[k] = np.any(sf["active"])
-                        fallback[k] = np.any(sf["fallback"])
-                k += 1
-                if terminated or truncated:
-                    break
-            metrics = dict(info["episode_metrics"])
-            agent.end_iteration(env, metrics)
-            n = min(k, T)
-            overhead = step_ns[:n] - inner_ns[:n]
-            cycle = act_ns[:n] + overhead
-            metrics["steps"] = k
-            metrics["unstable"] = bool(info.get("unstable", False))
-            metrics["filter_active_steps"] = int(np.count_nonzero(active[:n]))
-            metrics["filter_fallback_steps"] = int(np.count_nonzero(fallback[:n]))
-            metrics["filter_mean_correction_outside_conflict"] = (
-                float(np.mean(correction[:n][outside[:n]])) if outside[:n].any() else 0.0
-            )
-            metrics["filter_max_correction"] = float(np.max(correction[:n]))
-            correction[:] = 0.0
-            active[:] = False
-            fallback[:] = False
-            per_iter.append(metrics)
-            timing.append(
-                {
-                    "bare_step_us": _median(inner_ns[:n]) / 1e3,
-                    "filtered_step_us": _median(step_ns[:n]) / 1e3,
-                    "filter_us": _median(overhead) / 1e3,
-                    "filter_p99_us": float(np.percentile(overhead, 99)) / 1e3,
-                    "act_us": _median(act_ns[:n]) / 1e3,
-                    "cycle_us": _median(cycle) / 1e3,
-                    "cycle_p99_us": float(np.percentile(cycle, 99)) / 1e3,
-                }
-            )
-            bar.update()
-            bar.set_postfix_str(f"rmse {metrics['rmse_outside_conflict']:.2e}")
+        i = k = 0
+        try:
+            for i in range(iterations):
+                obs, _ = env.reset(seed=seed if i == 0 else None)
+                agent.start_iteration(env)
+                k = 0
+                while True:
+                    t0 = pc()
+                    a = agent.act(obs, k)
+                    t1 = pc()
+                    obs, _, terminated, truncated, info = env.step(a)
+                    t2 = pc()
+                    if k < T:
+                        act_ns[k] = t1 - t0
+                        step_ns[k] = t2 - t1
+                        inner_ns[k] = timer.last_ns
+                        nominal[k] = a
+                        sf = info.get("safety_filter")
+                        if sf is not None:
+                            correction[k] = np.max(np.abs(sf["correction"]))
+                            active[k] = np.any(sf["active"])
+                            fallback[k] = np.any(sf["fallback"])
+                    k += 1
+                    if terminated or truncated:
+                        break
+                metrics = dict(info["episode_metrics"])
+                agent.end_iteration(env, metrics)
+                n = min(k, T)
+                overhead = step_ns[:n] - inner_ns[:n]
+                cycle = act_ns[:n] + overhead
+                metrics["steps"] = k
+                metrics["unstable"] = bool(info.get("unstable", False))
+                metrics["filter_active_steps"] = int(np.count_nonzero(active[:n]))
+                metrics["filter_fallback_steps"] = int(np.count_nonzero(fallback[:n]))
+                metrics["filter_mean_correction_outside_conflict"] = (
+                    float(np.mean(correction[:n][outside[:n]])) if outside[:n].any() else 0.0
+                )
+                metrics["filter_max_correction"] = float(np.max(correction[:n]))
+                correction[:] = 0.0
+                active[:] = False
+                fallback[:] = False
+                per_iter.append(metrics)
+                timing.append(
+                    {
+                        "bare_step_us": _median(inner_ns[:n]) / 1e3,
+                        "filtered_step_us": _median(step_ns[:n]) / 1e3,
+                        "filter_us": _median(overhead) / 1e3,
+                        "filter_p99_us": float(np.percentile(overhead, 99)) / 1e3,
+                        "act_us": _median(act_ns[:n]) / 1e3,
+                        "cycle_us": _median(cycle) / 1e3,
+                        "cycle_p99_us": float(np.percentile(cycle, 99)) / 1e3,
+                    }
+                )
+                bar.update()
+                bar.set_postfix_str(f"rmse {metrics['rmse_outside_conflict']:.2e}")
+        except (ValueError, TypeError) as exc:
+            if i == 0 and k == 0:  # failed before its first step: it does not fit this task
+                raise CellUnavailable(
+                    f"{config['agent']} + {config['filter']} cannot run on scenario "
+                    f"{config['scenario']!r}: {type(exc).__name__}: {exc}"
+                ) from exc
+            raise
+
     result: dict[str, Any] = {
         "iterations": per_iter,
         "timing": timing,
@@ -612,7 +636,9 @@ FULL: dict[str, Any] = {
     "agents": [
         "mfipc-paper",
         "mfipc",
+        "mfipc-safe",
         "ilc",
+        "ilc-safe",
         "pd",
         *[n for n in AGENTS if n.startswith("rl-")],
     ],
@@ -642,6 +668,11 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--ray", action="store_true", help="run cells on Ray (pip install .[sweep])")
     p.add_argument("--ray-address", default=None, help="Ray cluster address (default: local)")
     p.add_argument("--force", action="store_true", help="recompute cells that are stored")
+    p.add_argument(
+        "--table-only",
+        action="store_true",
+        help="compute nothing: tabulate the cells already stored (e.g. while a sweep runs)",
+    )
     p.add_argument("--out", type=Path, default=Path("results/compare"))
     p.add_argument(
         "--update-readme",
@@ -739,6 +770,7 @@ def main(args: argparse.Namespace) -> int:
         ray_address=args.ray_address,
         force=args.force,
         show_progress=not args.no_progress,
+        compute=not args.table_only,
     )
     rows = table_rows(summary.outcomes)
     table = markdown_table(rows)

@@ -169,7 +169,8 @@ def load_cell(
 
 @dataclass
 class CellOutcome:
-    """What happened to one cell: ``status`` is "cached", "ok", "unavailable" or "error"."""
+    """What happened to one cell: ``status`` is "cached", "ok", "unavailable", "error" or
+    "missing" (not stored and not computed: ``run_sweep(compute=False)``)."""
 
     config: dict[str, Any]
     status: str
@@ -197,7 +198,9 @@ class SweepSummary:
         return (
             f"{len(self.outcomes)} cells: {self.count('ok')} computed, "
             f"{self.count('cached')} reused from disk, {self.count('unavailable')} not available, "
-            f"{self.count('error')} failed, in {self.seconds:.1f} s"
+            f"{self.count('error')} failed"
+            + (f", {self.count('missing')} not computed yet" if self.count("missing") else "")
+            + f", in {self.seconds:.1f} s"
         )
 
 
@@ -267,6 +270,7 @@ def run_sweep(
     force: bool = False,
     need_arrays: bool = False,
     show_progress: bool = True,
+    compute: bool = True,
     on_result: Callable[[CellOutcome], None] | None = None,
 ) -> SweepSummary:
     """Run every cell of ``configs`` that has no valid stored result, storing each as it ends.
@@ -281,11 +285,13 @@ def run_sweep(
         force: recompute even the cells that are stored.
         need_arrays: a stored cell counts as finished only if its NPZ loads.
         show_progress: draw a progress bar.
+        compute: False = only collect the stored cells; the others are reported as "missing"
+            (a table of a sweep that is still running or was interrupted).
         on_result: called with each outcome as soon as it is known (cached cells first).
     """
     if workers < 1:
         raise ValueError(f"workers must be >= 1, got {workers}")
-    ray = _ray_module() if use_ray else None  # fail before any work if Ray is missing
+    ray = _ray_module() if use_ray and compute else None  # fail before any work if missing
     out = Path(out_dir)
     out.mkdir(parents=True, exist_ok=True)
     t0 = time.perf_counter()
@@ -300,6 +306,8 @@ def run_sweep(
             outcomes[key] = CellOutcome(cfg, "cached", stored)
             if on_result:
                 on_result(outcomes[key])
+        elif not compute:
+            outcomes[key] = CellOutcome(cfg, "missing", message="not computed yet")
         else:
             todo.append((key, cfg))
 

@@ -171,3 +171,13 @@ def test_ray_gives_the_same_results_as_one_process(tmp_path: Path) -> None:
     for a, b in zip(one.outcomes, on_ray.outcomes, strict=True):
         assert a.result["iterations"] == b.result["iterations"]
     assert sweep.load_cell(tmp_path / "ray", configs[1]) is not None
+
+
+def test_compute_false_tabulates_stored_cells_and_runs_nothing(tmp_path: Path) -> None:
+    fn = Counter()
+    sweep.run_sweep(fn, _configs()[:2], tmp_path, show_progress=False)
+    fn.ran.clear()
+    out = sweep.run_sweep(fn, _configs(), tmp_path, compute=False, show_progress=False)
+    assert fn.ran == []
+    assert [o.status for o in out.outcomes] == ["cached", "cached", "missing"]
+    assert "1 not computed yet" in out.describe()
