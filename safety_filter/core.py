@@ -65,6 +65,17 @@ DEFAULT_ALPHA: dict[str, tuple[float, ...]] = {
 """Default class-K gains per reading: per second for "predictive", per sample / per iteration for
 the literal readings (the paper's values). See docs/method_filter.md for the choice."""
 
+
+def _read_only(a: NDArray[np.bool_]) -> NDArray[np.bool_]:
+    a.flags.writeable = False
+    return a
+
+
+# The four possible "active" records of one joint, shared (read-only) by every step.
+_ACTIVE1 = {
+    (u, lo): _read_only(np.array([[u], [lo]])) for u in (False, True) for lo in (False, True)
+}
+
 _FORM = {"predictive": "backward", "time": "forward", "iteration": "iteration"}
 
 
@@ -126,7 +137,7 @@ def _as_vector(value: Any, n: int, what: str, error: type[Exception]) -> NDArray
 def _scalar(value: Any, what: str, error: type[Exception]) -> float:
     """One finite float from a number or a one-element array (the one-joint fast path)."""
     if type(value) is np.ndarray and value.size == 1 and value.ndim <= 2:
-        x = float(value.flat[0])
+        x = float(value.item())
     elif isinstance(value, float | int | np.floating | np.integer) and not isinstance(value, bool):
         x = float(value)
     else:
@@ -356,6 +367,8 @@ class DHICBFFilter:
             self._vh1 = [0.0] * m
             self._y_prev1 = 0.0
             self._umin1, self._umax1 = float(self.u_min[0]), float(self.u_max[0])
+            a1 = self.alphas[0]
+            self._imargin = 1.0 / (self.dt * max(float(a1), 1e-12))  # constant α here
 
     def end_iteration(self) -> None:
         """Finish the iteration: store what was measured and applied (for the iteration-domain
@@ -552,9 +565,13 @@ class DHICBFFilter:
         c0 = self._c0
         ki = k if k < self._nb else self._nb - 1
         cp = self._cp1
-        past = [sum(c * yy for c, yy in zip(row, yh, strict=True)) for row in cp]
+        if m == 2:
+            y_0, y_1 = yh
+            past = [r[0] * y_0 + r[1] * y_1 for r in cp]
+        else:
+            past = [sum(c * yy for c, yy in zip(row, yh, strict=True)) for row in cp]
         s = c0 * y0 + past[-1]
-        cm = self._csum * self.bound_margin()
+        cm = self._csum * min(self.margin_cap, model.margin_gain * model.max_error * self._imargin)
         wu, wl = self._wu1, self._wl1
         b_u = wu[-1][ki] - s - cm
         b_l = s - wl[-1][ki] - cm
@@ -578,31 +595,30 @@ class DHICBFFilter:
         act_l = en_l and r_l <= 1e-9 * cg
         if not status:
             status = "optimal" if (act_u or act_l) else "unconstrained"
+        # One buffer for every array of the record (array construction dominates at n = 1).
         nan = math.nan
-        flat = []
+        buf = np.empty(3 + 2 * (m + 1))
+        buf[0] = un
+        buf[1] = u
+        buf[2] = u - un
+        i = 3
         for j in range(m):
-            flat.append(wu[j][ki] - past[j] if en_u else nan)
-            flat.append(past[j] - wl[j][ki] if en_l else nan)
-        flat.append(r_u if en_u else nan)
-        flat.append(r_l if en_l else nan)
-        gam = np.array(flat).reshape(m + 1, 2, 1)
+            buf[i] = wu[j][ki] - past[j] if en_u else nan
+            buf[i + 1] = past[j] - wl[j][ki] if en_l else nan
+            i += 2
+        buf[i] = r_u if en_u else nan
+        buf[i + 1] = r_l if en_l else nan
+        gam = buf[3:].reshape(m + 1, 2, 1)
         model._pred1 = y0 + g * u
         self._u_last1 = u
         self._k_last = k
-        ua = np.array([u])
+        ua = buf[1:2]
         self._u_last = ua
         if self.horizon is not None:
             self._traj_y[k, 0] = y
             self._traj_u[k, 0] = u
         rec = FilterRecord(
-            np.array([un]),
-            ua,
-            np.array([u - un]),
-            gam,
-            np.array([act_u, act_l]).reshape(2, 1),
-            status,
-            fallback,
-            "exact",
+            buf[0:1], ua, buf[2:3], gam, _ACTIVE1[act_u, act_l], status, fallback, "exact"
         )
         return ua, rec
 
