@@ -79,7 +79,7 @@ class IterativeFeedforwardAgent:
         q_cutoff: float | str | None = "auto",
         target: str = "desired",
     ) -> None:
-        u = env.unwrapped
+        u: Any = env.unwrapped
         self.dt = float(u.dt)
         self.horizon_steps = int(u.horizon)
         self.n_joints = int(u.n_joints)
@@ -138,7 +138,7 @@ class IterativeFeedforwardAgent:
     # ------------------------------------------------------------------ protocol
     def start_iteration(self, env: gym.Env[Any, Any]) -> None:
         """Plan this iteration's feedforward from the env's memory (vectorised over time)."""
-        u = env.unwrapped
+        u: Any = env.unwrapped
         rec = u.memory.last()
         if u.iteration == 0 or rec is None:
             self.new_trial()

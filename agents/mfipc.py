@@ -175,10 +175,9 @@ class MFIPCAgent(IterativeFeedforwardAgent):
         self.theta_init = th.copy()
         self.eta, self.rho, self.mu = float(eta), float(rho), float(mu)
         n = self.n_joints
-        if psi_init is None:
-            # "lead": the static gain of each joint's PD loop from input torque to output, 1/kp.
-            psi_init = 0.1 if paper else 1.0 / self.pd.kp
-        p0 = np.asarray(psi_init, dtype=np.float64)
+        # "lead": the static gain of each joint's PD loop from input torque to output, 1/kp.
+        default_psi = np.array([0.1]) if paper else 1.0 / self.pd.kp
+        p0 = default_psi if psi_init is None else np.asarray(psi_init, dtype=np.float64)
         _check(
             p0.size in (1, n),
             f"psi_init must be one number or {n} (one per joint), got {p0.size} values",

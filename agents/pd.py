@@ -11,7 +11,7 @@ import numpy as np
 from numpy.typing import NDArray
 
 from agents.errors import InvalidAgentConfigError
-from agents.plant import joint_inertia, reference_velocity, tracking_target
+from agents.plant import base_env, joint_inertia, reference_velocity, tracking_target
 
 __all__ = ["PDAgent", "PDFeedback", "pd_gains"]
 
@@ -57,7 +57,7 @@ class PDFeedback:
         velocity_feedforward: bool = True,
         target: str = "desired",
     ) -> None:
-        u = env.unwrapped
+        u: Any = env.unwrapped
         n = u.n_joints
         kp0, kd0 = pd_gains(joint_inertia(env), bandwidth, damping_ratio)
         self.kp = kp0 if kp is None else _per_joint(kp, n, "kp")
@@ -124,7 +124,7 @@ class PDAgent:
             target=target,
         )
         self.kp, self.kd = self.feedback.kp, self.feedback.kd
-        self._hi = np.asarray(env.unwrapped.torque_limit, dtype=np.float64)
+        self._hi = np.asarray(base_env(env).torque_limit, dtype=np.float64)
         self._lo = -self._hi
 
     def start_iteration(self, env: gym.Env[Any, Any]) -> None:

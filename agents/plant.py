@@ -15,10 +15,15 @@ from numpy.typing import NDArray
 
 from agents.errors import InvalidAgentConfigError
 
-__all__ = ["TARGETS", "joint_inertia", "reference_velocity", "tracking_target"]
+__all__ = ["TARGETS", "base_env", "joint_inertia", "reference_velocity", "tracking_target"]
 
 TARGETS = ("desired", "safe")
 """What a tracker follows: the desired output y_d, or y_d clipped into the safe set."""
+
+
+def base_env(env: gym.Env[Any, Any]) -> Any:
+    """The innermost env (``env.unwrapped``), typed loosely: agents read PandaILC attributes."""
+    return env.unwrapped
 
 
 def joint_inertia(env: gym.Env[Any, Any]) -> NDArray[np.float64]:
@@ -27,7 +32,7 @@ def joint_inertia(env: gym.Env[Any, Any]) -> NDArray[np.float64]:
     Computed on a scratch ``MjData`` so the running simulation is not touched. An env that is not
     MuJoCo-based (a test plant, a real robot's adapter) may expose ``joint_inertia`` instead.
     """
-    u = env.unwrapped
+    u: Any = env.unwrapped
     given = getattr(u, "joint_inertia", None)
     if given is not None:
         return np.asarray(given, dtype=np.float64).reshape(u.n_joints).copy()
@@ -50,7 +55,7 @@ def tracking_target(env: gym.Env[Any, Any], target: str = "desired") -> NDArray[
     """
     if target not in TARGETS:
         raise InvalidAgentConfigError(f"target must be one of {TARGETS}, got {target!r}")
-    task = env.unwrapped.task
+    task = base_env(env).task
     ref = np.asarray(task.reference, dtype=np.float64)
     if target == "safe":
         ref = np.clip(ref, np.asarray(task.lower), np.asarray(task.upper))
@@ -59,4 +64,4 @@ def tracking_target(env: gym.Env[Any, Any], target: str = "desired") -> NDArray[
 
 def reference_velocity(env: gym.Env[Any, Any], target: str = "desired") -> NDArray[np.float64]:
     """Velocity (rad/s) of :func:`tracking_target`, shape ``(T + 1, n)``, central differences."""
-    return np.gradient(tracking_target(env, target), env.unwrapped.task.dt, axis=0)
+    return np.gradient(tracking_target(env, target), base_env(env).task.dt, axis=0)

@@ -46,11 +46,12 @@ class ZeroPhaseLowPass:
 
     def gain(self, n_fft: int) -> NDArray[np.float64]:
         """Filter magnitude at the ``rfft`` frequencies of an ``n_fft``-sample signal."""
-        g = self._gain_cache.get(n_fft)
-        if g is None:
-            f = np.fft.rfftfreq(n_fft, self.dt)
-            g = 1.0 / (1.0 + (f / self.cutoff_hz) ** (2 * self.order))
-            self._gain_cache[n_fft] = g
+        cached = self._gain_cache.get(n_fft)
+        if cached is not None:
+            return cached
+        f = np.fft.rfftfreq(n_fft, self.dt)
+        g = np.asarray(1.0 / (1.0 + (f / self.cutoff_hz) ** (2 * self.order)), dtype=np.float64)
+        self._gain_cache[n_fft] = g
         return g
 
     def __call__(self, x: NDArray[np.float64]) -> NDArray[np.float64]:

@@ -42,6 +42,7 @@ import numpy as np
 import panda_ilc_env
 from agents import ILCAgent, MFIPCAgent, PDAgent, run_iteration
 from agents.base import Agent
+from agents.plant import base_env
 
 __all__ = ["AGENTS", "cost_benchmark", "curve", "extra_metrics", "main"]
 
@@ -65,7 +66,7 @@ def _make_env(scenario: str, use_filter: bool, alpha: float | None = None) -> gy
 
 def extra_metrics(env: gym.Env[Any, Any], settle: float) -> dict[str, float]:
     """``rmse_outside_settled``, ``overshoot`` and ``bound_gap`` of the last iteration (rad)."""
-    u = env.unwrapped
+    u: Any = env.unwrapped
     rec = u.memory.last(complete_only=False)
     task = u.task
     y, r = np.asarray(rec.output), np.asarray(task.reference)
@@ -120,7 +121,7 @@ def curve(args: tuple[str, str, bool, int, float, int, float | None]) -> list[di
             "iteration": i,
             **m,
             **extra_metrics(env, settle),
-            "torque_limit": float(np.max(env.unwrapped.torque_limit)),
+            "torque_limit": float(np.max(base_env(env).torque_limit)),
             "wall_s": wall,
         }
         rows.append(row)
@@ -150,14 +151,14 @@ def cost_benchmark(
         run_iteration(env, agent)
         obs, _ = env.reset()
         agent.start_iteration(env)
-        T = env.unwrapped.horizon
+        T = base_env(env).horizon
 
         def acts(agent: Agent = agent, obs: Any = obs, batch: int = 2000) -> None:
             for k in range(batch):
                 agent.act(obs, k)
 
         per_act = _median_time(acts, 15) / 2000
-        rec = env.unwrapped.memory.last()
+        rec = base_env(env).memory.last()
         update = float("nan")
         if hasattr(agent, "plan_next"):
             # plan_next + Q-filter on the latest record: what start_iteration does once.

@@ -66,7 +66,7 @@ def make_env(scenario: str, use_filter: bool) -> gym.Env[Any, Any]:
     env = gym.make(panda_ilc_env.ENV_ID, scenario=scenario)
     if use_filter:
         try:
-            from safety_filter import DHICBFSafetyFilter  # type: ignore[attr-defined]
+            from safety_filter import DHICBFSafetyFilter
         except ImportError as exc:
             raise SystemExit(
                 "--filter needs safety_filter.DHICBFSafetyFilter, which is not available in this "
@@ -91,7 +91,7 @@ def _plot(env: gym.Env[Any, Any], history: list[dict[str, float]], title: str, o
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
-    u = env.unwrapped
+    u: Any = env.unwrapped
     rec = u.memory.last(complete_only=False)
     task = u.task
     fig, (ax0, ax1, ax2) = plt.subplots(1, 3, figsize=(16, 4.2))
