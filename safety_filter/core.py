@@ -359,6 +359,16 @@ class DHICBFFilter:
         self._vh = np.zeros((m, self.n))
         self._enabled_fast = np.stack([en_u, en_l], axis=1)  # (nb, 2, n)
         self._nan_fast = np.where(self._enabled_fast, 0.0, np.nan)
+        self._k2 = None
+        if m == 2 and self.n > 1:
+            # Order 2: past positions y(k), y(k) - dt v(k), the prediction y0 and the row sum s
+            # are all linear in (y, v, ĉ): one matrix product per step.
+            c0, dt, pc = self._c0, self.dt, self._cpast
+            rows = [[pc[j, 0] + pc[j, 1], -dt * pc[j, 1], 0.0] for j in range(m + 1)]
+            rows.append([c0 + pc[m, 0] + pc[m, 1], c0 * dt - dt * pc[m, 1], c0 * dt * dt])
+            rows.append([1.0, dt, dt * dt])
+            self._k2 = np.array(rows)
+            self._z = np.zeros((3, self.n))
         if self.n == 1:
             self._wu1 = [row[:, 0].tolist() for row in self._wu]
             self._wl1 = [row[:, 0].tolist() for row in self._wl]
@@ -473,6 +483,8 @@ class DHICBFFilter:
     ) -> tuple[NDArray[np.float64], FilterRecord]:
         """Closed form of the predictive reading: per joint ``-c0·g·u + b_U ≥ 0`` and
         ``c0·g·u + b_L ≥ 0`` with ``b = ±(Σ_p C_p w - Σ_p C_p y) - (Π α)·margin``."""
+        if self._k2 is not None:
+            return self._filter_fast2(k, u_nom, y, v)
         yh, vh = self._yh, self._vh
         m = yh.shape[0]
         if m > 2:
@@ -524,6 +536,60 @@ class DHICBFFilter:
         if not status:
             status = "optimal" if active.any() else "unconstrained"
         self.model._pred = y0 + g * u
+        self._y_hist.appendleft(y)
+        self._u_last = u
+        self._k_last = k
+        if self.horizon is not None:
+            self._traj_y[k] = y
+            self._traj_u[k] = u
+        rec = FilterRecord(u_nom, u, u - u_nom, gam, active, status, fallback, "exact")
+        return u, rec
+
+    def _filter_fast2(
+        self, k: int, u_nom: NDArray[np.float64], y: NDArray[np.float64], v: NDArray[np.float64]
+    ) -> tuple[NDArray[np.float64], FilterRecord]:
+        """:meth:`_filter_fast` for order 2 and several joints with one matrix product (the
+        same equations; fewer numpy calls)."""
+        z = self._z
+        z[0] = y
+        z[1] = v
+        z[2] = self.model._c
+        res = self._k2 @ z  # rows: past_0, past_1, past_2, s, y0
+        past = res[:3]
+        s = res[3]
+        ki = k if k < self._nb else self._nb - 1
+        cm = self._csum * self.bound_margin()
+        b_u = self._wu[-1, ki] - (s + cm)
+        b_l = s - (self._wl[-1, ki] + cm)
+        g = self.model._dt2 * self.model._b
+        cg = self._c0 * g
+        icg = 1.0 / cg
+        hi = np.minimum(self.u_max, b_u * icg)
+        lo = np.maximum(self.u_min, b_l * -icg)
+        infeasible = lo > hi
+        if infeasible.any():
+            cross = (b_u - b_l) * (0.5 * icg)  # the max-min of the two rows
+            if np.isnan(cross).any():  # inf - inf: both rows absent (then never infeasible)
+                cross = np.where(np.isnan(cross), self.u_min, cross)
+            best = np.minimum(np.maximum(cross, self.u_min), self.u_max)
+            u = np.where(infeasible, best, np.minimum(np.maximum(u_nom, lo), hi))
+            fallback, status = True, "infeasible"
+        else:
+            u = np.minimum(np.maximum(u_nom, lo), hi)
+            fallback = False
+            status = ""
+        gam = np.empty((3, 2, self.n))
+        np.subtract(self._wu[:, ki], past, out=gam[:, 0])
+        np.subtract(past, self._wl[:, ki], out=gam[:, 1])
+        cgu = cg * u
+        r = gam[-1]
+        np.subtract(b_u, cgu, out=r[0])
+        np.add(b_l, cgu, out=r[1])
+        active = r <= 1e-9 * cg  # absent rows have r = +inf: never active
+        gam += self._nan_fast[ki]  # NaN where a bound is absent
+        if not status:
+            status = "optimal" if active.any() else "unconstrained"
+        self.model._pred = res[4] + g * u
         self._y_hist.appendleft(y)
         self._u_last = u
         self._k_last = k

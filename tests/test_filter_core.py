@@ -242,3 +242,28 @@ def test_input_gain_is_identified_from_data(n):
     u = np.full(n, 0.3)
     v1 = v + DT * (b_true * u + c_true)
     assert np.max(np.abs(y0 + g * u - (y + DT * v1))) < 0.05 * DT * DT * b_true
+
+
+@pytest.mark.parametrize("order", [2, 3])
+def test_multi_joint_fast_path_matches_general_path(order):
+    n, T = 3, 300
+    rng = np.random.default_rng(5)
+    nominal = rng.uniform(-1.5, 1.5, (T, n))
+    b = np.array([1.0, 2.0, 4.0])
+    outs = []
+    for fast in (True, False):
+        f = DHICBFFilter(
+            n, DT, -0.7, 0.7, order=order, model_options={"b_prior": b, "identify": False}
+        )
+        if not fast:
+            f._fast_eligible = lambda: False  # type: ignore[method-assign]
+        f.start_iteration(np.full((T + 1, n), 0.01), np.full((T + 1, n), [-0.01, -np.inf, -0.02]))
+        y, v, us = np.zeros(n), np.zeros(n), []
+        for k in range(T):
+            u, rec = f.filter(k, nominal[k], y, v)
+            us.append(u)
+            v = v + DT * b * u
+            y = y + DT * v
+        outs.append((np.array(us), rec.gammas))
+    assert np.max(np.abs(outs[0][0] - outs[1][0])) < 1e-9
+    np.testing.assert_allclose(outs[0][1], outs[1][1], rtol=1e-6, atol=1e-9)
