@@ -414,6 +414,25 @@ class DHICBFFilter:
         if self.horizon is not None and k >= self.horizon:
             raise ConfigurationError(f"step k={k} is past the horizon T={self.horizon}")
         n = self.n
+        shape = (n,)
+        if (
+            velocity is not None
+            and type(nominal) is np.ndarray
+            and type(position) is np.ndarray
+            and type(velocity) is np.ndarray
+            and nominal.shape == shape
+            and position.shape == shape
+            and velocity.shape == shape
+        ):
+            # The common case in one conversion and one finiteness test (a fresh copy each).
+            try:
+                both = np.array((nominal, position, velocity), dtype=np.float64)
+            except (TypeError, ValueError):
+                both = None  # the per-argument checks below name the bad one
+            if both is not None:
+                total = float(both.sum())
+                if total - total == 0.0:
+                    return both[0], both[1], both[2]
         u_nom = _as_vector(nominal, n, "nominal action", InvalidNominalError)
         y = _as_vector(position, n, "position", InvalidMeasurementError)
         if velocity is None:

@@ -267,3 +267,11 @@ def test_multi_joint_fast_path_matches_general_path(order):
         outs.append((np.array(us), rec.gammas))
     assert np.max(np.abs(outs[0][0] - outs[1][0])) < 1e-9
     np.testing.assert_allclose(outs[0][1], outs[1][1], rtol=1e-6, atol=1e-9)
+
+
+@pytest.mark.parametrize("n", [1, 3])
+def test_non_numeric_nominal_array(n):
+    f = DHICBFFilter(n, DT, -0.7, 0.7)
+    f.start_iteration(np.full((11, n), 0.1), None)
+    with pytest.raises(InvalidNominalError):
+        f.filter(0, np.array(["a"] * n, dtype=object), np.zeros(n), np.zeros(n))
