@@ -136,7 +136,12 @@ def _as_vector(value: Any, n: int, what: str, error: type[Exception]) -> NDArray
 
 def _scalar(value: Any, what: str, error: type[Exception]) -> float:
     """One finite float from a number or a one-element array (the one-joint fast path)."""
-    if type(value) is np.ndarray and value.size == 1 and value.ndim <= 2:
+    if (
+        type(value) is np.ndarray
+        and value.size == 1
+        and value.ndim <= 2
+        and value.dtype.kind in "fiu"
+    ):
         x = float(value.item())
     elif isinstance(value, float | int | np.floating | np.integer) and not isinstance(value, bool):
         x = float(value)
