@@ -237,6 +237,41 @@ def cost_benchmark(rounds: int = 10, steps: int = 2000) -> list[dict[str, Any]]:
     return rows
 
 
+def ride_figure(path: Path, scenario: str = "paper", policy: str = "pd") -> None:
+    """Output, bound and reference of one iteration with no filter, ours and the oracle, and
+    the applied torque (the paper's Fig. 3a/3b)."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    fig, (ax, axu) = plt.subplots(2, 1, figsize=(8, 6), sharex=True)
+    task = None
+    for reading, style in (("none", ":"), ("predictive", "-"), ("oracle", "--")):
+        env = make_env(scenario, reading)
+        act = make_policy(policy, env, 0)
+        obs, _ = env.reset(seed=0)
+        base = env.unwrapped
+        for k in range(base.horizon):
+            obs, *_ = env.step(act(obs, k))
+        tr = base.trajectory()
+        task = base.task
+        ax.plot(tr["time"], tr["output_true"][:, 0], style, label=f"y ({reading})")
+        axu.plot(tr["time"][:-1], tr["input"][:, 0], style, label=reading)
+    assert task is not None
+    ax.plot(task.time, task.reference[:, 0], "k", lw=0.8, label="reference")
+    ax.plot(task.time, task.upper[:, 0], "r", lw=1.2, label="bound")
+    ax.set_ylabel("joint 1 (rad)")
+    ax.legend(fontsize=8)
+    axu.set_ylabel("torque (N·m)")
+    axu.set_xlabel("t (s)")
+    axu.legend(fontsize=8)
+    fig.suptitle(f"{scenario}, nominal {policy}: DHI-CBF filter (predictive) vs oracle")
+    fig.tight_layout()
+    fig.savefig(path, dpi=120)
+    plt.close(fig)
+
+
 def _md_table(rows: Sequence[dict[str, Any]]) -> str:
     if not rows:
         return ""
@@ -265,6 +300,7 @@ def main(argv: Sequence[str] | None = None) -> None:
     p.add_argument("--policies", nargs="+", default=list(POLICIES), choices=POLICIES)
     p.add_argument("--no-cost", action="store_true")
     p.add_argument("--no-safety", action="store_true")
+    p.add_argument("--figure", action="store_true", help="also draw results/filter_ride.png")
     p.add_argument("--out", default="results")
     a = p.parse_args(argv)
     iters = 3 if a.quick else a.iterations
@@ -299,6 +335,9 @@ def main(argv: Sequence[str] | None = None) -> None:
         md += ["## Safety", "", _md_table(rows), ""]
     if cost:
         md += ["## Cost (medians in the same run)", "", _md_table(cost), ""]
+    if a.figure:
+        ride_figure(out / "filter_ride.png")
+        md += ["![filter ride](filter_ride.png)", ""]
     (out / "bench_filter.md").write_text("\n".join(md))
     print("\n".join(md))
 
