@@ -18,7 +18,7 @@ from typing import Any
 
 import mujoco
 import numpy as np
-from numpy.typing import NDArray
+from numpy.typing import ArrayLike, NDArray
 
 from safety_filter.barrier import Alpha
 from safety_filter.core import DHICBFFilter
@@ -39,8 +39,8 @@ class ILCBFFilter(DHICBFFilter):
         self,
         n_joints: int,
         dt: float,
-        u_min: float | Sequence[float],
-        u_max: float | Sequence[float],
+        u_min: ArrayLike,
+        u_max: ArrayLike,
         *,
         alpha: Alpha = 0.4,
         **kwargs: Any,

@@ -35,7 +35,7 @@ from collections.abc import Sequence
 from typing import Any, NamedTuple
 
 import numpy as np
-from numpy.typing import NDArray
+from numpy.typing import ArrayLike, NDArray
 
 from safety_filter.barrier import Alpha, evaluate_affine, node_coefficients, normalize_alphas
 from safety_filter.data_model import AccelerationDataModel, IterationDataModel
@@ -206,8 +206,8 @@ class DHICBFFilter:
         self,
         n_joints: int,
         dt: float,
-        u_min: float | Sequence[float],
-        u_max: float | Sequence[float],
+        u_min: ArrayLike,
+        u_max: ArrayLike,
         *,
         order: int = 2,
         alpha: Alpha | Sequence[Alpha] | None = None,
@@ -306,6 +306,7 @@ class DHICBFFilter:
         self._running = True
         self._k_last = -1
         self._u_last: NDArray[np.float64] | None = None
+        self._u_last1 = 0.0
         self._y_hist: deque[NDArray[np.float64]] = deque(maxlen=max(self.order, 1))
         self._v_hist: deque[NDArray[np.float64]] = deque(maxlen=max(self.order, 1))
         self.model.start_iteration()
@@ -364,7 +365,7 @@ class DHICBFFilter:
         self._vh = np.zeros((m, self.n))
         self._enabled_fast = np.stack([en_u, en_l], axis=1)  # (nb, 2, n)
         self._nan_fast = np.where(self._enabled_fast, 0.0, np.nan)
-        self._k2 = None
+        self._k2: NDArray[np.float64] | None = None
         if m == 2 and self.n > 1:
             # Order 2: past positions y(k), y(k) - dt v(k), the prediction y0 and the row sum s
             # are all linear in (y, v, ĉ): one matrix product per step.
@@ -383,7 +384,7 @@ class DHICBFFilter:
             self._y_prev1 = 0.0
             self._umin1, self._umax1 = float(self.u_min[0]), float(self.u_max[0])
             a1 = self.alphas[0]
-            self._imargin = 1.0 / (self.dt * max(float(a1), 1e-12))  # constant α here
+            self._imargin = 1.0 / (self.dt * max(float(a1), 1e-12))  # type: ignore[arg-type]
 
     def end_iteration(self) -> None:
         """Finish the iteration: store what was measured and applied (for the iteration-domain
@@ -578,7 +579,9 @@ class DHICBFFilter:
         z[0] = y
         z[1] = v
         z[2] = self.model._c
-        res = self._k2 @ z  # rows: past_0, past_1, past_2, s, y0
+        k2 = self._k2
+        assert k2 is not None  # set by _prepare_fast for order 2 and n > 1
+        res = k2 @ z  # rows: past_0, past_1, past_2, s, y0
         past = res[:3]
         s = res[3]
         ki = k if k < self._nb else self._nb - 1

@@ -270,8 +270,8 @@ class AccelerationDataModel:
     def predict(self) -> tuple[NDArray[np.float64], NDArray[np.float64]]:
         """``(y0, g)`` with ``ŷ(k+1) = y0 + g·u``; call after :meth:`observe`."""
         if self._scalar:
-            y0, g = self.predict1()
-            return np.array([y0]), np.array([g])
+            y1, g1 = self.predict1()
+            return np.array([y1]), np.array([g1])
         y0 = self._y + self.dt * self._v + self._dt2 * self._c
         return y0, self._dt2 * self._b
 

@@ -45,7 +45,7 @@ class SafetyFilterWrapper(gym.Wrapper[Any, Any, Any, Any]):
             raise ConfigurationError(
                 f"the safety filter needs a Box action space (torques), got {env.action_space}"
             )
-        base = env.unwrapped
+        base: Any = env.unwrapped
         for attr in ("observation_layout", "task", "dt"):
             if not hasattr(base, attr):
                 raise ConfigurationError(
@@ -65,7 +65,7 @@ class SafetyFilterWrapper(gym.Wrapper[Any, Any, Any, Any]):
     ) -> tuple[Any, dict[str, Any]]:
         """Reset the env and start a filter iteration (a new trial also resets the filter)."""
         obs, info = self.env.reset(seed=seed, options=options)
-        base = self.env.unwrapped
+        base: Any = self.env.unwrapped
         if self.core is None or getattr(base, "iteration", None) == 0:
             self.core = self._factory(base)
         elif self._in_iteration:
