@@ -51,7 +51,9 @@ prev_error_preview   P·n      e_{i-1}(k + p) (rad)
 ==================== ======== ==============================================================
 
 Previews past t = T repeat the last sample. In iteration 0 the "previous iteration" is the
-start pose held with zero input: prev_output = start pose, prev_input = 0.
+start pose held with zero input: prev_output = start pose, prev_input = 0. Every entry lies in
+``observation_space``: q and qd are clipped to +-2 pi rad and +-20 rad/s there (reachable only
+with torque limits far above the paper's 0.7 N·m); the memory keeps the unclipped measurement.
 
 Reward
 ------
@@ -128,6 +130,9 @@ METRIC_KEYS = (
 
 _OBS_POS_LIMIT = 2.0 * np.pi
 _OBS_VEL_LIMIT = 20.0
+# float32 of the limits: a clipped entry must compare <= the (float32) observation box.
+_P32 = float(np.float32(_OBS_POS_LIMIT))
+_V32 = float(np.float32(_OBS_VEL_LIMIT))
 
 # MuJoCo resets mjData on these warnings (mj_checkPos/Vel/Acc): treat them as divergence.
 _DIVERGENCE_WARNINGS = (
@@ -383,6 +388,10 @@ class PandaILCEnv(gym.Env[NDArray[np.float32], NDArray[np.float32]]):
         self._obs_rows = np.zeros((T + 1, self._obs_box.shape[0]), dtype=np.float32)
         self._u_buf = np.zeros(n)
         self._e_buf = np.zeros(n)
+        self._sq_buf = np.zeros(n)
+        # Box of the measured part (q, qd) of an observation row (float32, as the rows).
+        self._head_lo = self._obs_box.low[: 2 * n].copy()
+        self._head_hi = self._obs_box.high[: 2 * n].copy()
         self._lo = -self.torque_limit
         self._hi = self.torque_limit.copy()
         self._ref = np.asarray(self.task.reference)
@@ -508,8 +517,9 @@ class PandaILCEnv(gym.Env[NDArray[np.float32], NDArray[np.float32]]):
         r_track = -self.tracking_weight * (e * e)
         r_effort = -self.effort_weight * (u * u * self._inv_umax2_1)
         obs = self._obs_rows[k1]
-        obs[0] = ym
-        obs[1] = vm
+        # Clipped into the observation box; the conditional keeps the common case to two tests.
+        obs[0] = ym if -_P32 <= ym <= _P32 else math.copysign(_P32, ym)
+        obs[1] = vm if -_V32 <= vm <= _V32 else math.copysign(_V32, vm)
         return self._finish_step(obs.copy(), k1, viol, r_track, r_effort)
 
     def _step_n(
@@ -555,10 +565,15 @@ class PandaILCEnv(gym.Env[NDArray[np.float32], NDArray[np.float32]]):
         )
         self._violation[k1] = viol
         r_track = -self.tracking_weight * float(np.dot(e, e))
-        r_effort = -self.effort_weight * float(np.dot(u * u, self._inv_umax2))
+        r_effort = -self.effort_weight * float(
+            np.dot(np.multiply(u, u, out=self._sq_buf), self._inv_umax2)
+        )
         obs = self._obs_rows[k1]
         obs[:n] = ym
         obs[n : 2 * n] = vm
+        head = obs[: 2 * n]
+        np.minimum(head, self._head_hi, out=head)  # into the observation box (see the docstring)
+        np.maximum(head, self._head_lo, out=head)
         return self._finish_step(obs.copy(), k1, viol, r_track, r_effort)
 
     def _finish_step(
@@ -654,6 +669,8 @@ class PandaILCEnv(gym.Env[NDArray[np.float32], NDArray[np.float32]]):
         self._fill_task_observation(self.memory.last())
         self._obs_rows[0, :n] = self._y_meas[0]
         self._obs_rows[0, n : 2 * n] = self._v_meas[0]
+        head = self._obs_rows[0, : 2 * n]
+        np.clip(head, self._head_lo, self._head_hi, out=head)
 
     def _set_payload(self, mass: float) -> None:
         """Put ``mass`` kg at the hand's centre of mass, on top of the nominal hand mass.

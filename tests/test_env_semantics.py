@@ -268,3 +268,89 @@ def test_memory_capacity_drops_the_oldest_but_keeps_all_metrics(make_env) -> Non
     with pytest.raises(KeyError, match="not in memory"):
         env.memory[0]
     assert env.memory[-1].iteration == 3 and env.memory[2].iteration == 2
+
+
+def test_rmse_outside_conflict_leaves_out_exactly_the_conflict_samples(make_env) -> None:
+    # y_d rises linearly from 0 to 0.01 rad in 0.1 s; the bound 0.004 rad is crossed at 40 ms, so
+    # samples 41..100 are in conflict. Zero torque keeps y = 0, so e = y_d is known in closed form.
+    env = make_env(duration=0.1, reference=lambda t: 0.1 * t, upper_bound=0.004)
+    env.reset(seed=0)
+    m = _run(env, torque=0.0)["episode_metrics"]
+    t = np.arange(1, 101) * 1e-3
+    e = 0.1 * t
+    inside = 0.1 * t <= 0.004
+    assert inside.sum() == 40 and env.task.conflict[1:, 0].tolist() == (~inside).tolist()
+    assert m["rmse"] == pytest.approx(math.sqrt(np.mean(e**2)), rel=1e-9)
+    assert m["rmse_outside_conflict"] == pytest.approx(math.sqrt(np.mean(e[inside] ** 2)), rel=1e-9)
+    assert m["rmse_outside_conflict"] < 0.5 * m["rmse"]
+    assert m["violation_count"] == 0  # y stays at 0: the reference, not the output, conflicts
+
+
+def test_rmse_outside_conflict_is_per_joint_with_several_joints(make_env) -> None:
+    # Joint 1's reference crosses its bound, joint 4's never does: joint 4's samples all count.
+    q4 = panda_ilc_env.START_QPOS[3]
+    env = make_env(
+        duration=0.1,
+        joints=(1, 4),
+        reference=lambda t: np.stack([0.1 * t, q4 + 0.1 * t], axis=1),
+        upper_bound=[0.004, q4 + 1.0],
+    )
+    env.reset(seed=0)
+    m = _run(env, torque=0.0)["episode_metrics"]
+    rec = env.memory.last()
+    e = (rec.reference - rec.output)[1:]
+    inside = ~env.task.conflict[1:]
+    assert inside[:, 1].all() and inside[:, 0].sum() == 40
+    assert m["rmse_outside_conflict"] == pytest.approx(
+        math.sqrt(np.mean(e[inside] ** 2)), rel=1e-12
+    )
+    assert m["rmse"] == pytest.approx(math.sqrt(np.mean(e**2)), rel=1e-12)
+
+
+@pytest.mark.parametrize("k0", [0, 7, 30])
+def test_u_k_acts_first_on_y_k_plus_1(make_env, k0: int) -> None:
+    # A single torque pulse at step k0: y(0..k0) stay at rest, y(k0+1) moves, obs k holds y(k).
+    env = make_env(no_upper_bound=True)
+    obs, _ = env.reset(seed=0)
+    q_obs = [float(obs[env.observation_layout["q"]][0])]
+    while True:
+        u = 0.7 if env.step_index == k0 else 0.0
+        obs, *_, truncated, _ = env.step(np.array([u], dtype=np.float32))
+        q_obs.append(float(obs[env.observation_layout["q"]][0]))
+        if truncated:
+            break
+    rec = env.memory.last()
+    assert np.flatnonzero(rec.input[:, 0]).tolist() == [k0]
+    # At rest up to k0 (1e-21 rad drift from the held joints' coupling); the pulse then moves
+    # y(k0+1) by about dt²·(0.7 - 0.05 friction)/0.63 kg·m² ≈ 1.0e-6 rad.
+    assert np.abs(rec.output[: k0 + 1, 0]).max() < 1e-15
+    assert rec.output[k0 + 1, 0] > 5e-7 and rec.velocity[k0 + 1, 0] > 5e-4
+    assert np.allclose(q_obs, rec.output[:, 0].astype(np.float32), rtol=0, atol=0)
+
+
+@pytest.mark.parametrize("joints", [(1,), (1, 4)])
+def test_observations_stay_in_the_space_beyond_the_paper_torque(make_env, joints) -> None:
+    # 80 N·m drives joint 1 past 20 rad/s before its range stop; the observation is clipped to the
+    # box while the memory keeps the measured velocity.
+    n = len(joints)
+    env = make_env(
+        duration=0.3,
+        joints=joints,
+        reference=panda_ilc_env.START_QPOS[np.asarray(joints) - 1],
+        no_upper_bound=True,
+        torque_limit=80.0,
+    )
+    env.reset(seed=0)
+    lay = env.observation_layout
+    qd_obs = []
+    while True:
+        obs, *_, truncated, _ = env.step(np.array([80.0] + [0.0] * (n - 1), dtype=np.float32))
+        assert env.observation_space.contains(obs)
+        qd_obs.append(obs[lay["qd"]][0])
+        if truncated:
+            break
+    v = env.memory.last().velocity[1:, 0]
+    assert v.max() > 20.0
+    fast = v > 20.0
+    assert np.all(np.asarray(qd_obs)[fast] == np.float32(20.0))
+    assert np.allclose(np.asarray(qd_obs)[~fast], v[~fast], rtol=1e-6)
