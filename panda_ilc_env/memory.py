@@ -17,6 +17,8 @@ from typing import Any
 import numpy as np
 from numpy.typing import NDArray
 
+from panda_ilc_env.errors import InvalidOptionError
+
 __all__ = ["IterationMemory", "IterationRecord"]
 
 
@@ -54,6 +56,7 @@ class IterationRecord:
 
     @property
     def complete(self) -> bool:
+        """Whether the iteration ran to t = T (not cut short by a divergence)."""
         return self.status == "complete"
 
     def __reduce__(self) -> tuple[Any, tuple[Any, ...]]:
@@ -120,17 +123,21 @@ class IterationMemory:
     """
 
     def __init__(self, capacity: int = 64) -> None:
-        if capacity < 1:
-            raise ValueError(f"memory capacity must be at least 1 iteration, got {capacity}")
+        if isinstance(capacity, bool) or not isinstance(capacity, int | np.integer) or capacity < 1:
+            raise InvalidOptionError(
+                f"memory_capacity must be an integer >= 1 (iterations), got {capacity!r}"
+            )
         self.capacity = int(capacity)
         self._records: deque[IterationRecord] = deque(maxlen=self.capacity)
         self._metrics: list[Mapping[str, float]] = []
 
     def clear(self) -> None:
+        """Forget every record and metric (a new trial)."""
         self._records.clear()
         self._metrics.clear()
 
     def append(self, record: IterationRecord) -> None:
+        """Store a finished iteration (the oldest is dropped beyond ``capacity``)."""
         self._records.append(record)
         self._metrics.append(record.metrics)
 

@@ -89,6 +89,7 @@ class TaskProfile:
 
     @property
     def n_joints(self) -> int:
+        """Number of controlled joints."""
         return len(self.joints)
 
     def __setstate__(self, state: dict[str, object]) -> None:

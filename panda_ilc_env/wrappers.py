@@ -22,6 +22,8 @@ import numpy as np
 from gymnasium import spaces
 from numpy.typing import NDArray
 
+from panda_ilc_env.errors import InvalidOptionError
+
 __all__ = [
     "FEATURE_SCALES",
     "DecisionRate",
@@ -60,7 +62,9 @@ class DecisionRate(gym.Wrapper[Any, Any, Any, Any]):
 
     def __init__(self, env: gym.Env[Any, Any], repeat: int = 20) -> None:
         if isinstance(repeat, bool) or not isinstance(repeat, int | np.integer) or repeat < 1:
-            raise ValueError(f"repeat must be an integer >= 1 (plant steps), got {repeat!r}")
+            raise InvalidOptionError(
+                f"repeat must be an integer >= 1 (plant steps), got {repeat!r}"
+            )
         super().__init__(env)
         self.repeat = int(repeat)
 

@@ -186,3 +186,9 @@ def test_custom_functions_constants_and_arrays_all_work(make_env) -> None:
     assert np.allclose(env.task.reference[:, 0], 0.1 * np.sin(2 * np.pi * t))
     assert np.all(env.task.upper == 0.05) and np.all(env.task.lower == -0.2)
     assert env.task.conflict[:, 0].tolist() == (0.1 * np.sin(2 * np.pi * t) > 0.05).tolist()
+
+
+@pytest.mark.parametrize("capacity", [0, -1, 2.5, "3", True])
+def test_memory_capacity_is_validated(capacity) -> None:
+    with pytest.raises(InvalidOptionError, match="memory_capacity"):
+        panda_ilc_env.PandaILCEnv(duration=0.05, memory_capacity=capacity)
