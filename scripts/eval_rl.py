@@ -192,7 +192,7 @@ def _write_csv(path: Path, rows: Sequence[dict[str, Any]]) -> None:
 
 
 def _find_checkpoints(paths: Sequence[str] | None) -> list[Path]:
-    if paths:
+    if paths is not None:  # an explicit empty list means "no checkpoints"
         return [Path(p) for p in paths]
     return sorted(p.parent for p in Path("checkpoints").glob("*/config.json"))
 
@@ -212,8 +212,33 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--baseline-seeds", nargs="+", type=int, default=[0])
     p.add_argument("--duration", type=float, default=None, help="override the iteration length")
     p.add_argument("--out", type=Path, default=Path("results/rl_eval"))
+    p.add_argument(
+        "--merge",
+        nargs="+",
+        type=Path,
+        default=None,
+        help="only combine the rows.csv of earlier (e.g. parallel) runs into one summary",
+    )
     p.add_argument("--no-progress", action="store_true")
     return p
+
+
+_INT_KEYS = ("seed", "iteration", "violation_count")
+_STR_KEYS = ("agent", "trained_with", "filter", "scenario")
+
+
+def _read_rows(paths: Sequence[Path]) -> list[dict[str, Any]]:
+    rows: list[dict[str, Any]] = []
+    for path in paths:
+        with path.open(newline="") as fh:
+            for r in csv.DictReader(fh):
+                rows.append(
+                    {
+                        k: (v if k in _STR_KEYS else int(v) if k in _INT_KEYS else float(v))
+                        for k, v in r.items()
+                    }
+                )
+    return rows
 
 
 def main(argv: Sequence[str] | None = None) -> int:
@@ -230,8 +255,12 @@ def main(argv: Sequence[str] | None = None) -> int:
         + len(args.baselines) * len(args.baseline_seeds) * args.baseline_iterations
     )
     rows: list[dict[str, Any]] = []
-    rl_names = []
+    rl_names: list[str] = []
     common = {"scenarios": args.scenarios, "filters": args.filters, "duration": args.duration}
+    if args.merge:
+        rows = _read_rows(args.merge)
+        rl_names = sorted({r["agent"] for r in rows if r["trained_with"] != "-"})
+        ckpts, args.baselines, total = [], [], 0
     with tqdm(total=total, disable=args.no_progress, desc="iterations") as bar:
         for ck in ckpts:
             agent = SB3Agent.load(ck)
