@@ -53,12 +53,12 @@ READINGS = ("none", "time", "iteration", "predictive", "ilcbf", "oracle")
 POLICIES = ("pd", "bang", "random")
 
 
-def make_env(scenario: str, reading: str) -> gym.Env[Any, Any]:
+def make_env(scenario: str, reading: str, alpha: Any = None) -> gym.Env[Any, Any]:
     env = gym.make("PandaILC-v0", scenario=scenario)
     if reading == "none":
         return env
     if reading in ("time", "iteration", "predictive"):
-        return DHICBFSafetyFilter(env, reading=reading)
+        return DHICBFSafetyFilter(env, reading=reading, alpha=alpha)
     if reading == "ilcbf":
         return SafetyFilterWrapper(env, ILCBFFactory())
     if reading == "oracle":
@@ -100,10 +100,10 @@ def make_policy(name: str, env: gym.Env[Any, Any], seed: int) -> Callable[[Any, 
 
 
 def safety_cell(
-    scenario: str, reading: str, policy: str, iterations: int, seed: int = 0
+    scenario: str, reading: str, policy: str, iterations: int, seed: int = 0, alpha: Any = None
 ) -> dict[str, Any]:
     """Run ``iterations`` iterations of one cell and return its metrics."""
-    env = make_env(scenario, reading)
+    env = make_env(scenario, reading, alpha)
     base = env.unwrapped
     umax = np.asarray(base.torque_limit, dtype=np.float64)
     act = make_policy(policy, env, seed)
@@ -300,6 +300,11 @@ def main(argv: Sequence[str] | None = None) -> None:
     p.add_argument("--policies", nargs="+", default=list(POLICIES), choices=POLICIES)
     p.add_argument("--no-cost", action="store_true")
     p.add_argument("--no-safety", action="store_true")
+    p.add_argument(
+        "--alpha-sweep",
+        action="store_true",
+        help="sweep α (1/s) of the predictive reading on paper and moving_boundary",
+    )
     p.add_argument("--figure", action="store_true", help="also draw results/filter_ride.png")
     p.add_argument("--out", default="results")
     a = p.parse_args(argv)
@@ -307,6 +312,26 @@ def main(argv: Sequence[str] | None = None) -> None:
     out = Path(a.out)
     out.mkdir(parents=True, exist_ok=True)
     rows: list[dict[str, Any]] = []
+    if a.alpha_sweep:
+        sweep = []
+        for alpha in ((0.4, 0.35), (1.0, 1.0), (3.0, 3.0), (5.0, 5.0), (10.0, 10.0), (30.0, 30.0)):
+            for sc in ("paper", "moving_boundary"):
+                for po in ("pd", "bang"):
+                    r = safety_cell(sc, "predictive", po, iters, alpha=alpha)
+                    r["alpha"] = str(alpha)
+                    sweep.append(r)
+                    print(
+                        alpha,
+                        sc,
+                        po,
+                        r["viol_gt_1e-6"],
+                        r["max_violation"],
+                        r["fallback_steps"],
+                        r["mean_gap_in_conflict"],
+                        flush=True,
+                    )
+        (out / "alpha_sweep.md").write_text(_md_table(sweep))
+        return
     if not a.no_safety:
         for sc in a.scenarios:
             for rd in a.readings:
