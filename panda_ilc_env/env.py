@@ -285,8 +285,14 @@ class PandaILCEnv(gym.Env[NDArray[np.float32], NDArray[np.float32]]):
                 f"joints {joint_ids} are {ACTUATOR_LIMITS[self._idx]}, got {self.torque_limit}"
             )
 
+        bounds_changed = (
+            upper_bound is not None or lower_bound is not None or no_upper_bound or no_lower_bound
+        )
         self.task: TaskProfile = build_profile(
-            name=scenario if reference is None else "custom",
+            # The label must not claim a named scenario whose task was changed.
+            name="custom"
+            if reference is not None
+            else (f"{scenario} (custom bounds)" if bounds_changed else scenario),
             reference=base.reference if reference is None else reference,
             upper_bound=None
             if no_upper_bound

@@ -354,3 +354,11 @@ def test_observations_stay_in_the_space_beyond_the_paper_torque(make_env, joints
     fast = v > 20.0
     assert np.all(np.asarray(qd_obs)[fast] == np.float32(20.0))
     assert np.allclose(np.asarray(qd_obs)[~fast], v[~fast], rtol=1e-6)
+
+
+def test_task_name_says_when_the_scenario_was_changed(make_env) -> None:
+    assert make_env().task.name == "paper"
+    assert make_env(duration=0.1).task.name == "paper"  # same task, shorter
+    assert make_env(no_upper_bound=True).task.name == "paper (custom bounds)"
+    assert make_env(scenario="two_sided", upper_bound=0.2).task.name == "two_sided (custom bounds)"
+    assert make_env(reference=0.0).task.name == "custom"
