@@ -131,3 +131,19 @@ def test_full_iteration_pass_through_without_conflict():
         obs, _, _, trunc, info = env.step(np.clip(a, -0.7, 0.7))
         worst = max(worst, float(np.abs(info["safety_filter"]["correction"]).max()))
     assert trunc and worst <= 1e-9
+
+
+def test_reset_mid_iteration_and_next_iteration():
+    env = DHICBFSafetyFilter(gym.make("PandaILC-v0", scenario="two_sided", duration=0.05))
+    env.reset(seed=0)
+    for _ in range(10):
+        env.step(np.array([0.7], dtype=np.float32))
+    env.reset()  # abandoned mid-way: the same iteration index runs again
+    core = env.core
+    for _ in range(50):
+        _, _, _, trunc, info = env.step(np.array([0.7], dtype=np.float32))
+    assert trunc and info["iteration"] == 0
+    env.reset()  # next iteration: same core (it keeps what it identified)
+    assert env.core is core and env.unwrapped.iteration == 1
+    env.reset(seed=1)  # new trial: a fresh core
+    assert env.core is not core
