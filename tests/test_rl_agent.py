@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+from pathlib import Path
+
 import gymnasium as gym
 import numpy as np
 import pytest
@@ -92,3 +94,25 @@ def test_env_config_rejects_unknown_filter_and_keys() -> None:
         RLEnvConfig.from_dict({"scenario": "paper", "colour": "red"})
     cfg = RLEnvConfig(scenario="two_sided", env_kwargs={"duration": 1.0}, repeat=5)
     assert RLEnvConfig.from_dict(cfg.to_dict()) == cfg
+
+
+_CHECKPOINTS = sorted(
+    p.parent for p in (Path(__file__).parents[1] / "checkpoints").glob("*/config.json")
+)
+
+
+@pytest.mark.skipif(not _CHECKPOINTS, reason="no committed checkpoints under checkpoints/")
+@pytest.mark.parametrize("path", _CHECKPOINTS, ids=[p.name for p in _CHECKPOINTS])
+def test_committed_checkpoints_load_and_run(path: Path) -> None:
+    from agents import SB3Agent
+
+    agent = SB3Agent.load(path)
+    meta = agent.metadata
+    assert meta["command"].startswith("python -m scripts.train_rl --algo " + meta["algo"])
+    assert (path / "model.zip").stat().st_size < 2_000_000
+    env = gym.make("PandaILC-v0", duration=0.5)
+    m = run_iteration(env, agent, seed=0)
+    u = env.unwrapped.memory.last().input
+    assert agent.decisions == 500 // agent.repeat
+    assert np.isfinite(u).all() and np.abs(u).max() <= 0.7 + 1e-6
+    assert np.isfinite(m["rmse"])
