@@ -84,6 +84,8 @@ def test_holding_controller_while_joint1_tracks() -> None:
     m = info["episode_metrics"]
     assert m["rmse_outside_conflict"] < 0.05
     assert np.abs(env.memory.last().output[:, 0]).max() > 0.45
+    # Feasibility of the paper reference (task.py): it needs <= 0.13 N·m; this PD used 0.127.
+    assert m["max_abs_torque"] < 0.2
 
 
 def test_holding_controller_at_full_torque() -> None:
