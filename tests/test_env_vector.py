@@ -43,15 +43,28 @@ def test_sb3_vec_envs_advance_the_iteration_once_per_episode(kind: str) -> None:
         venv.seed(0)
         venv.reset()
         ended: list[list[int]] = [[], []]
+        got: list[np.ndarray] = []
         # SB3 resets a finished env inside the same step: T steps per iteration.
         for _ in range(EPISODES * T):
             _, rewards, dones, infos = venv.step(np.full((2, 1), 0.1, dtype=np.float32))
-            assert rewards.dtype == np.float32 or rewards.dtype == np.float64
+            got.append(rewards)
             for i in np.flatnonzero(dones):
                 ended[i].append(infos[i]["iteration"])
                 assert infos[i]["TimeLimit.truncated"]
                 assert set(infos[i]["episode_metrics"]) == set(panda_ilc_env.METRIC_KEYS)
         assert ended == [[0, 1, 2], [0, 1, 2]]
+        # Each sub-env's rewards are those of a plain env run alone (no noise: seed-independent).
+        alone = panda_ilc_env.PandaILCEnv(duration=0.05)
+        alone.reset(seed=0)
+        want = []
+        for it in range(EPISODES):
+            if it:
+                alone.reset()
+            for _ in range(T):
+                want.append(alone.step(np.full(1, 0.1, dtype=np.float32))[1])
+        np.testing.assert_allclose(
+            np.asarray(got), np.repeat(np.asarray(want)[:, None], 2, 1), rtol=1e-6
+        )
         # After the last done the next iteration (3) has already been started by the auto-reset.
         assert venv.get_attr("iteration") == [EPISODES, EPISODES]
         assert venv.get_attr("step_index") == [0, 0]
