@@ -44,15 +44,20 @@ from agents import ILCAgent, MFIPCAgent, PDAgent, run_iteration
 from agents.base import Agent
 from agents.plant import base_env
 
-__all__ = ["AGENTS", "cost_benchmark", "curve", "extra_metrics", "main"]
+__all__ = ["AGENTS", "DEFAULT_AGENTS", "cost_benchmark", "curve", "extra_metrics", "main"]
 
 AGENTS: dict[str, Callable[[gym.Env[Any, Any]], Agent]] = {
     "mfipc-paper": lambda env: MFIPCAgent(env, variant="paper"),
     "mfipc": lambda env: MFIPCAgent(env),
     "ilc": lambda env: ILCAgent(env),
     "pd": lambda env: PDAgent(env),
+    # Ablations cited in docs/method_mfipc.md:
+    "mfipc-ff": lambda env: MFIPCAgent(env, feedback=False),  # lead without the PD loop
+    "mfipc-safe": lambda env: MFIPCAgent(env, target="safe"),  # track y_d clipped to bounds
 }
-"""Agents compared: name -> factory."""
+"""Agents compared: name -> factory (the default run uses the first four)."""
+
+DEFAULT_AGENTS = ("mfipc-paper", "mfipc", "ilc", "pd")
 
 
 def _make_env(scenario: str, use_filter: bool, alpha: float | None = None) -> gym.Env[Any, Any]:
@@ -144,8 +149,8 @@ def cost_benchmark(
     """Median per-call cost of act() and of the learning update, and full-run wall times."""
     rows: list[dict[str, Any]] = []
     env = _make_env("paper", False)
-    for name, factory in AGENTS.items():
-        agent = factory(env)
+    for name in DEFAULT_AGENTS:
+        agent = AGENTS[name](env)
         run_iteration(env, agent, seed=0)
         run_iteration(env, agent)
         run_iteration(env, agent)
@@ -258,7 +263,7 @@ def main(argv: Sequence[str] | None = None) -> int:
     p = argparse.ArgumentParser(prog="python -m scripts.bench_mfipc", description=__doc__)
     p.add_argument("--iterations", type=int, default=50)
     p.add_argument("--scenarios", nargs="+", default=["paper"])
-    p.add_argument("--agents", nargs="+", default=list(AGENTS), choices=list(AGENTS))
+    p.add_argument("--agents", nargs="+", default=list(DEFAULT_AGENTS), choices=list(AGENTS))
     p.add_argument("--no-filter", action="store_true", help="skip the filtered runs")
     p.add_argument("--filter-only", action="store_true", help="skip the unfiltered runs")
     p.add_argument("--no-cost", action="store_true", help="skip the cost benchmark")
