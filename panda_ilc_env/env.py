@@ -81,9 +81,9 @@ from panda_ilc_env.errors import (
     InvalidOptionError,
     InvalidTaskError,
     IterationEndedError,
-    RenderingUnavailableError,
 )
 from panda_ilc_env.memory import IterationMemory, IterationRecord, make_record
+from panda_ilc_env.rendering import FrameRecorder
 from panda_ilc_env.task import (
     JOINT_LIMITS,
     START_QPOS,
@@ -327,7 +327,7 @@ class PandaILCEnv(gym.Env[NDArray[np.float32], NDArray[np.float32]]):
         self.step_index = 0
         self._finished = True  # no episode running: the first reset starts a new trial
         self._trial_started = False
-        self._renderer: Any = None
+        self._renderer: FrameRecorder | None = None  # created by the first render()
         self._hand_body = mujoco.mj_name2id(self.model, mujoco.mjtObj.mjOBJ_BODY, "hand")
         self._hand_mass = float(self.model.body_mass[self._hand_body])
         self._const_scratch = mujoco.MjData(self.model)  # mj_setConst's workspace
@@ -611,21 +611,17 @@ class PandaILCEnv(gym.Env[NDArray[np.float32], NDArray[np.float32]]):
         return sum(int(w[i].number) for i in _DIVERGENCE_WARNINGS)
 
     def render(self) -> NDArray[np.uint8] | None:
-        """An RGB frame (uint8, ``height x width x 3``) from the "overview" camera."""
+        """An RGB frame (uint8, ``height x width x 3``) from the "overview" camera.
+
+        Raises:
+            RenderingUnavailableError: no OpenGL context (the message gives the fix).
+        """
         if self.render_mode is None:
             gym.logger.warn("render() called without render_mode; use render_mode='rgb_array'")
             return None
         if self._renderer is None:
-            try:
-                self._renderer = mujoco.Renderer(self.model, self.height, self.width)
-            except Exception as exc:  # MuJoCo raises FatalError/ImportError/RuntimeError here
-                raise RenderingUnavailableError(
-                    f"could not create an OpenGL context for rendering ({type(exc).__name__}: "
-                    f"{exc}). On a machine without a display set MUJOCO_GL=egl (or osmesa) "
-                    "before mujoco is first imported; importing panda_ilc_env first does that."
-                ) from exc
-        self._renderer.update_scene(self.data, camera="overview")
-        return self._renderer.render()
+            self._renderer = FrameRecorder(self.model, width=self.width, height=self.height)
+        return self._renderer.frame(self.data)
 
     def close(self) -> None:
         """Free the renderer (if one was created) and restore the nominal hand mass."""

@@ -64,7 +64,8 @@ class FrameRecorder:
             except Exception as exc:  # FatalError/ImportError/RuntimeError/ValueError by platform
                 raise RenderingUnavailableError(
                     f"could not create a MuJoCo renderer ({type(exc).__name__}: {exc}). Without a "
-                    "display set MUJOCO_GL=egl (or osmesa) before mujoco is first imported."
+                    "display set MUJOCO_GL=egl (or osmesa) before mujoco is first imported; "
+                    "importing panda_ilc_env first does that."
                 ) from exc
         self._renderer.update_scene(data, camera=self.camera)
         return self._renderer.render()
