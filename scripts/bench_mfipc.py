@@ -9,7 +9,8 @@ each of ``--scenarios``, with and without the DHI-CBF safety filter, ``--iterati
 iterations from a seeded reset. Per iteration: the env's metrics plus, clearly labelled,
 
 * ``rmse_outside_settled``: RMSE outside the conflict window excluding ``--settle`` s on either
-  side of it (where the filter brakes before the bound and where the output leaves it),
+  side of it (where the filter brakes before the bound and where the output leaves it); computed
+  from the *measured* output, so with ``--env measurement_noise=...`` it includes the noise,
 * ``overshoot``: after a conflict on an upper (lower) bound ends, the largest amount (rad) by which
   the output goes below (above) the reference within 1 s: 0 = no overshoot,
 * ``bound_gap``: mean distance (rad) of the output from the active bound during the conflict
@@ -44,7 +45,15 @@ from agents import ILCAgent, MFIPCAgent, PDAgent, run_iteration
 from agents.base import Agent
 from agents.plant import base_env
 
-__all__ = ["AGENTS", "DEFAULT_AGENTS", "cost_benchmark", "curve", "extra_metrics", "main"]
+__all__ = [
+    "AGENTS",
+    "DEFAULT_AGENTS",
+    "ENV_OPTIONS",
+    "cost_benchmark",
+    "curve",
+    "extra_metrics",
+    "main",
+]
 
 AGENTS: dict[str, Callable[[gym.Env[Any, Any]], Agent]] = {
     "mfipc-paper": lambda env: MFIPCAgent(env, variant="paper"),
@@ -60,8 +69,12 @@ AGENTS: dict[str, Callable[[gym.Env[Any, Any]], Agent]] = {
 DEFAULT_AGENTS = ("mfipc-paper", "mfipc", "ilc", "pd")
 
 
+ENV_OPTIONS: dict[str, float] = {}
+"""Extra ``PandaILC-v0`` keyword arguments (``--env key=value``), e.g. measurement_noise."""
+
+
 def _make_env(scenario: str, use_filter: bool, alpha: float | None = None) -> gym.Env[Any, Any]:
-    env = gym.make(panda_ilc_env.ENV_ID, scenario=scenario)
+    env = gym.make(panda_ilc_env.ENV_ID, scenario=scenario, **ENV_OPTIONS)
     if use_filter:
         from safety_filter import DHICBFSafetyFilter
 
@@ -270,6 +283,13 @@ def main(argv: Sequence[str] | None = None) -> int:
     p.add_argument(
         "--filter-alpha", type=float, default=None, help="filter class-K gains (1/s), both orders"
     )
+    p.add_argument(
+        "--env",
+        nargs="*",
+        default=[],
+        metavar="KEY=VALUE",
+        help="extra numeric env options, e.g. measurement_noise=1e-4 disturbance=0.02",
+    )
     p.add_argument("--settle", type=float, default=0.2, help="s excluded around conflicts")
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--jobs", type=int, default=1, help="worker processes for the curves")
@@ -278,6 +298,13 @@ def main(argv: Sequence[str] | None = None) -> int:
     a = p.parse_args(argv)
     if a.quick:
         a.iterations, a.scenarios = 5, ["paper"]
+    for item in a.env:
+        key, sep, value = item.partition("=")
+        if not sep:
+            p.error(f"--env takes KEY=VALUE pairs, got {item!r}")
+        ENV_OPTIONS[key] = float(value)
+    if a.env and a.jobs > 1:
+        p.error("--env works with --jobs 1 only (worker processes do not see the options)")
     filters = [
         f for f in (False, True) if not (f and a.no_filter) and not (not f and a.filter_only)
     ]
