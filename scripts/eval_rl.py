@@ -140,7 +140,7 @@ def summarise(rows: Sequence[dict[str, Any]]) -> list[dict[str, Any]]:
                 "rmse_first": float(np.mean([r["rmse"] for r in first])),
                 "rmse_last": float(np.mean([r["rmse"] for r in last])),
                 "rmse_out_last": float(np.mean([r["rmse_outside_conflict"] for r in last])),
-                "violations": int(sum(r["violation_count"] for r in rs)),
+                "violations": int(sum(int(r["violation_count"]) for r in rs)),
                 "max_violation": float(max(r["max_violation"] for r in rs)),
                 "u_min": float(min(r["u_min"] for r in rs)),
                 "u_max": float(max(r["u_max"] for r in rs)),
@@ -163,6 +163,41 @@ def _markdown(summary: Sequence[dict[str, Any]]) -> str:
             f"[{s['u_min']:.3f}, {s['u_max']:.3f}] |"
         )
     return "\n".join(lines)
+
+
+def _compact(summary: Sequence[dict[str, Any]]) -> str:
+    """Two agent x scenario tables: tracking behind the filter, violations raw -> filtered."""
+    scen = list(dict.fromkeys(s["scenario"] for s in summary))
+    agents = list(dict.fromkeys(s["agent"] for s in summary))
+    idx = {(s["agent"], s["filter"], s["scenario"]): s for s in summary}
+    head = "| agent | " + " | ".join(scen) + " |\n|" + "---|" * (len(scen) + 1)
+    out = [
+        "Last-iteration RMSE outside conflict / overall RMSE (rad), mean over seeds:",
+        "",
+        head,
+    ]
+    for filt in FILTERS:
+        for a in agents:
+            cells = []
+            for sc in scen:
+                r = idx.get((a, filt, sc))
+                cells.append(f"{r['rmse_out_last']:.2e} / {r['rmse_last']:.2e}" if r else "-")
+            out.append(f"| {a} ({filt}) | " + " | ".join(cells) + " |")
+    out += ["", "Violating samples (max violation, rad) over all iterations: raw -> filtered:", ""]
+    out.append(head)
+    for a in agents:
+        cells = []
+        for sc in scen:
+            rn, rf = idx.get((a, "none", sc)), idx.get((a, "dhi-cbf", sc))
+            if rn and rf:
+                cells.append(
+                    f"{rn['violations']} ({rn['max_violation']:.2g}) -> "
+                    f"{rf['violations']} ({rf['max_violation']:.2g})"
+                )
+            else:
+                cells.append("-")
+        out.append(f"| {a} | " + " | ".join(cells) + " |")
+    return "\n".join(out)
 
 
 def _verdict(summary: Sequence[dict[str, Any]], rl_names: Sequence[str]) -> list[str]:
@@ -296,6 +331,10 @@ def main(argv: Sequence[str] | None = None) -> int:
             "",
             "Command: `python -m scripts.eval_rl " + " ".join(argv or []) + "`",
             "",
+            _compact(summary),
+            "",
+            "Full table:",
+            "",
             _markdown(summary),
             "",
             "Safety verdict (max over scenarios, seeds, iterations):",
@@ -304,9 +343,7 @@ def main(argv: Sequence[str] | None = None) -> int:
         ]
     )
     (args.out / "summary.md").write_text(md)
-    (args.out / "args.json").write_text(
-        json.dumps({k: str(v) if isinstance(v, Path) else v for k, v in vars(args).items()})
-    )
+    (args.out / "args.json").write_text(json.dumps(vars(args), default=str))
     print(md)
     return 0
 
