@@ -148,3 +148,16 @@ def test_eval_script_on_tiny_checkpoint(trained, tmp_path: Path) -> None:
         assert float(r["rmse"]) > 0
     md = (out / "summary.md").read_text()
     assert "| ppo | none | none | paper | 2 |" in md
+
+
+def test_subproc_vec_env_training(tmp_path: Path) -> None:
+    argv = ["--algo", "ppo", "--timesteps", "200", "--n-steps", "50", "--n-envs", "2"]
+    argv += ["--subproc", "--out", str(tmp_path / "sub"), *_TINY]
+    model, config = train(build_parser().parse_args(argv), argv)
+    from stable_baselines3.common.vec_env import SubprocVecEnv, VecNormalize
+
+    venv = model.get_env()
+    assert isinstance(venv, VecNormalize) and isinstance(venv.venv, SubprocVecEnv)
+    assert config["args"]["n_envs"] == 2 and config["timesteps_done"] >= 200
+    assert config["torch_threads"] == 1
+    assert SB3Agent.load(tmp_path / "sub").repeat == 10
