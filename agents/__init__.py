@@ -8,6 +8,7 @@ from agents.errors import AgentError, InvalidAgentConfigError
 from agents.ilc import ILCAgent
 from agents.mfipc import MFIPCAgent
 from agents.pd import PDAgent
+from agents.sb3 import PolicyAgent, SB3Agent
 
 __all__ = [
     "Agent",
@@ -17,5 +18,7 @@ __all__ = [
     "InvalidAgentConfigError",
     "MFIPCAgent",
     "PDAgent",
+    "PolicyAgent",
+    "SB3Agent",
     "run_iteration",
 ]
