@@ -760,6 +760,7 @@ def main(args: argparse.Namespace) -> int:
         env_kwargs=NOISE_PRESETS[args.noise],
     )
     inner_bars = not args.no_progress and args.workers == 1 and not args.ray
+    code_at_start = git_describe()  # the commit the cells run with, not the one at the end
     out: Path = args.out
     summary = run_sweep(
         functools.partial(run_cell, show_progress=inner_bars),
@@ -777,7 +778,7 @@ def main(args: argparse.Namespace) -> int:
     machine = machine_description()
     command = " ".join(["panda-ilc", *getattr(args, "argv", ["compare"])])
     note = (
-        f"Produced by `{command}` ({summary.describe()}) on {machine}, code {git_describe()} "
+        f"Produced by `{command}` ({summary.describe()}) on {machine}, code {code_at_start} "
         f"(fingerprint {configs[0]['code'] if configs else '-'}). Filter cost: median "
         f"filtered env step / median bare env step, timed in the same steps. Env noise: "
         f"{args.noise}."

@@ -216,6 +216,8 @@ def main(args: argparse.Namespace) -> int:
     ]
     import functools
 
+    code_at_start = git_describe()  # the commit the runs use, not the one at the end
+
     summary = run_sweep(
         functools.partial(run_cell, show_progress=not args.no_progress and args.workers == 1),
         configs,
@@ -306,7 +308,7 @@ def main(args: argparse.Namespace) -> int:
     claims: dict[str, Any] = {
         "command": " ".join(["panda-ilc", *getattr(args, "argv", ["reproduce"])]),
         "machine": machine,
-        "code": git_describe(),
+        "code": code_at_start,
         "iterations": iterations,
         "scenario": args.scenario,
         "bare_env_step_us_median": bare,
