@@ -37,18 +37,89 @@ from safety_filter.errors import ConfigurationError
 __all__ = [
     "FORMS",
     "Alpha",
+    "BrakingClassK",
     "Form",
+    "braking_alpha",
+    "braking_inverse",
     "evaluate_affine",
     "node_coefficients",
     "normalize_alphas",
     "record_nodes",
 ]
 
-Alpha = float | Callable[[NDArray[np.float64]], NDArray[np.float64]]
-"""A class-K function: a constant gain (``α(r) = c·r``) or a vectorised callable."""
 
 Form = Literal["backward", "forward", "iteration"]
 FORMS: tuple[str, ...] = ("backward", "forward", "iteration")
+
+
+class BrakingClassK:
+    """Braking-curve class-K function ``α_1(h) = sign(h)·sqrt(2·a·|h|)`` (rad/s), first order.
+
+    On ``Γ_1 = ḣ + α_1(h) = 0`` the joint approaches the bound on its stopping curve (speed
+    ``sqrt(2 a h)``), and ``Γ_2 ≥ 0`` then asks for a relative deceleration of exactly ``a``: the
+    QP stays feasible while ``a`` is below the deceleration the torque box gives, and braking
+    starts only where it has to. The predictive reading enforces it exactly (no linearisation:
+    ``Γ_2`` is monotone in ``h(k+1)``, so ``Γ_2 ≥ 0`` is inverted in closed form).
+
+    Args:
+        fraction: ``a = fraction · a_avail`` with ``a_avail = b̂·|u_lim| − |ĉ|_max`` per joint and
+            bound direction, from the identified data model, frozen for each iteration.
+        floor: smallest deceleration used (rad/s²), also when ``a_avail`` is tiny.
+        deceleration: a fixed ``a`` (rad/s²) instead of the data-driven one (None = data-driven).
+    """
+
+    __slots__ = ("deceleration", "floor", "fraction")
+
+    def __init__(
+        self, fraction: float = 0.5, floor: float = 0.05, deceleration: float | None = None
+    ) -> None:
+        for name, val in (("fraction", fraction), ("floor", floor)):
+            if not (isinstance(val, int | float) and np.isfinite(val) and val > 0):
+                raise ConfigurationError(f"BrakingClassK {name} must be a number > 0, got {val!r}")
+        if fraction > 1:
+            raise ConfigurationError(f"BrakingClassK fraction must be in (0, 1], got {fraction}")
+        if deceleration is not None and not (
+            isinstance(deceleration, int | float) and np.isfinite(deceleration) and deceleration > 0
+        ):
+            raise ConfigurationError(
+                f"BrakingClassK deceleration must be None (data-driven) or > 0 rad/s², got "
+                f"{deceleration!r}"
+            )
+        self.fraction, self.floor = float(fraction), float(floor)
+        self.deceleration = None if deceleration is None else float(deceleration)
+
+    def __repr__(self) -> str:
+        return (
+            f"BrakingClassK(fraction={self.fraction}, floor={self.floor}, "
+            f"deceleration={self.deceleration})"
+        )
+
+    def __eq__(self, other: object) -> bool:
+        return isinstance(other, BrakingClassK) and repr(self) == repr(other)
+
+    def __hash__(self) -> int:
+        return hash(repr(self))
+
+
+Alpha = float | Callable[[NDArray[np.float64]], NDArray[np.float64]] | BrakingClassK
+"""A class-K function: a constant gain (``α(r) = c·r``), a vectorised callable, or (first order
+of the predictive reading only) a :class:`BrakingClassK`."""
+
+
+def braking_alpha(h: NDArray[np.float64], a: NDArray[np.float64]) -> NDArray[np.float64]:
+    """``sign(h)·sqrt(2 a |h|)`` (rad/s) for h in rad, a in rad/s²."""
+    return np.sign(h) * np.sqrt(2.0 * a * np.abs(h))
+
+
+def braking_inverse(
+    q: NDArray[np.float64], a: NDArray[np.float64], dt: float
+) -> NDArray[np.float64]:
+    """The h solving ``h/dt + sign(h)·sqrt(2 a |h|) = q`` (the map is strictly increasing)."""
+    aq = np.abs(q)
+    r = np.sqrt(2.0 * a)
+    s = 2.0 * aq / (r + np.sqrt(2.0 * a + 4.0 * aq / dt))  # sqrt|h|, cancellation-free root
+    return np.sign(q) * s * s
+
 
 _FD_STEP = 1e-7  # finite-difference step (in Γ units) for the derivative of a callable α
 
@@ -61,6 +132,11 @@ def normalize_alphas(alpha: Alpha | Sequence[Alpha], order: int) -> tuple[Alpha,
     """
     if not isinstance(order, int | np.integer) or order not in (1, 2, 3):
         raise ConfigurationError(f"order must be 1, 2 or 3, got {order!r}")
+    if isinstance(alpha, str) or isinstance(alpha, BrakingClassK):
+        raise ConfigurationError(
+            f"alpha={alpha!r}: the braking class-K function is for the first order only; give "
+            '("braking", α_2) or (BrakingClassK(...), α_2)'
+        )
     if callable(alpha) or np.isscalar(alpha):
         alphas: list[Alpha] = [alpha] * order  # type: ignore[list-item]
     else:
@@ -71,7 +147,17 @@ def normalize_alphas(alpha: Alpha | Sequence[Alpha], order: int) -> tuple[Alpha,
                 f"{len(alphas)}"
             )
     out: list[Alpha] = []
-    for a in alphas:
+    for j, a in enumerate(alphas):
+        if isinstance(a, str) and a == "braking":
+            a = BrakingClassK()
+        if isinstance(a, BrakingClassK):
+            if j != 0 or order != 2:
+                raise ConfigurationError(
+                    "the braking class-K function is supported as α_1 of order 2 only "
+                    f"(got it as α_{j + 1} with order={order})"
+                )
+            out.append(a)
+            continue
         if callable(a):
             out.append(a)
             continue
@@ -79,7 +165,8 @@ def normalize_alphas(alpha: Alpha | Sequence[Alpha], order: int) -> tuple[Alpha,
             v = float(a)
         except (TypeError, ValueError):
             raise ConfigurationError(
-                f"alpha entries must be positive numbers or callables, got {a!r}"
+                f'alpha entries must be positive numbers, callables, "braking" or '
+                f"BrakingClassK (as α_1), got {a!r}"
             ) from None
         if not (np.isfinite(v) and v > 0.0):
             raise ConfigurationError(f"alpha constants must be finite and > 0, got {a!r}")

@@ -29,6 +29,7 @@ bounds, time and what it recorded itself.
 
 from __future__ import annotations
 
+import inspect
 import math
 from collections import deque
 from collections.abc import Sequence
@@ -37,12 +38,21 @@ from typing import Any, NamedTuple
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
-from safety_filter.barrier import Alpha, evaluate_affine, node_coefficients, normalize_alphas
-from safety_filter.data_model import AccelerationDataModel, IterationDataModel
+from safety_filter.barrier import (
+    Alpha,
+    BrakingClassK,
+    braking_alpha,
+    braking_inverse,
+    evaluate_affine,
+    node_coefficients,
+    normalize_alphas,
+)
+from safety_filter.data_model import AccelerationDataModel, IterationDataModel, PPDEstimator
 from safety_filter.errors import ConfigurationError, InvalidMeasurementError, InvalidNominalError
 from safety_filter.qp import ProxQPSolver, QPSolution, solve_separable
 
 __all__ = [
+    "CONSTANT_ALPHA",
     "DEFAULT_ALPHA",
     "PAPER_ALPHA",
     "READINGS",
@@ -57,13 +67,18 @@ SOLVERS: tuple[str, ...] = ("auto", "exact", "proxsuite")
 PAPER_ALPHA: tuple[float, float] = (0.4, 0.35)
 """Table I: α_1 = 0.4, α_2 = 0.35 (per sample in the literal reading)."""
 
-DEFAULT_ALPHA: dict[str, tuple[float, ...]] = {
-    "predictive": (3.0, 3.0),
+CONSTANT_ALPHA: tuple[float, float] = (3.0, 3.0)
+"""The largest constant gains (1/s) of the predictive reading that kept every tested nominal
+safe; the predictive default for orders 1 and 3 (the braking curve is defined for order 2)."""
+
+DEFAULT_ALPHA: dict[str, tuple[Any, ...]] = {
+    "predictive": (BrakingClassK(), 30.0),
     "time": PAPER_ALPHA,
     "iteration": PAPER_ALPHA,
 }
-"""Default class-K gains per reading: per second for "predictive", per sample / per iteration for
-the literal readings (the paper's values). See docs/method_filter.md for the choice."""
+"""Default class-K functions per reading: for "predictive" (order 2) the data-driven braking
+curve ``α_1(h) = sqrt(2 a h)`` and α_2 = 30/s; per sample / per iteration for the literal
+readings (the paper's values). See docs/method_filter.md for the choice."""
 
 
 def _read_only(a: NDArray[np.bool_]) -> NDArray[np.bool_]:
@@ -180,6 +195,22 @@ def _bounds_array(
     return arr
 
 
+def _checked_options(options: Any, cls: type, what: str) -> dict[str, Any]:
+    """A copy of the keyword options of ``cls``; unknown keys raise, listing the valid ones."""
+    if options is None:
+        return {}
+    if not isinstance(options, dict):
+        raise ConfigurationError(f"{what} must be a dict or None, got {options!r}")
+    params = inspect.signature(cls.__init__).parameters
+    valid = [p.name for p in params.values() if p.kind is inspect.Parameter.KEYWORD_ONLY]
+    bad = sorted(set(options) - set(valid))
+    if bad:
+        raise ConfigurationError(
+            f"unknown {what} key(s) {', '.join(map(repr, bad))}; valid keys: {', '.join(valid)}"
+        )
+    return dict(options)
+
+
 class DHICBFFilter:
     """Discrete high-order iterative CBF safety filter (paper eqs. 26-30), gymnasium-free.
 
@@ -239,19 +270,38 @@ class DHICBFFilter:
                 f"need u_min < u_max per joint, got {self.u_min}, {self.u_max}"
             )
         if alpha is None:
-            alpha = DEFAULT_ALPHA[reading][0] if order != 2 else DEFAULT_ALPHA[reading]
+            if order == 2:
+                alpha = DEFAULT_ALPHA[reading]
+            else:
+                alpha = CONSTANT_ALPHA[0] if reading == "predictive" else DEFAULT_ALPHA[reading][0]
         self.order = int(order) if isinstance(order, int | np.integer) else order
         self.alphas = normalize_alphas(alpha, order)  # validates the order too
         self.form = _FORM[reading]
         self.tau = self.dt if reading == "predictive" else 1.0
-        self._constant = not any(callable(a) for a in self.alphas)
+        self._braking = isinstance(self.alphas[0], BrakingClassK)
+        if self._braking and reading != "predictive":
+            raise ConfigurationError(
+                f"the braking class-K function needs reading='predictive' (Δ as a rate), got "
+                f"{reading!r}"
+            )
+        self._decel = np.full((2, n), np.nan)  # braking deceleration a (rad/s²), per iteration
+        self._constant = not self._braking and not any(callable(a) for a in self.alphas)
         self._coef = (
             node_coefficients(self.form, self.alphas, self.tau)  # type: ignore[arg-type]
             if self._constant
             else None
         )
-        self.model_options = dict(model_options or {})
-        self.ppd_options = dict(ppd_options or {})
+        self.model_options = _checked_options(model_options, AccelerationDataModel, "model_options")
+        self.ppd_options = _checked_options(ppd_options, PPDEstimator, "ppd_options")
+        PPDEstimator(1, 1, **self.ppd_options)  # validates the values now, not at the first reset
+        if not (
+            isinstance(proxsuite_max_iter, int | np.integer)
+            and not isinstance(proxsuite_max_iter, bool)
+            and proxsuite_max_iter >= 1
+        ):
+            raise ConfigurationError(
+                f"proxsuite_max_iter must be an integer >= 1, got {proxsuite_max_iter!r}"
+            )
         self.proxsuite_max_iter = int(proxsuite_max_iter)
         if not (np.isfinite(margin_cap) and margin_cap >= 0):
             raise ConfigurationError(
@@ -265,6 +315,7 @@ class DHICBFFilter:
         self.iteration = -1
         self.horizon: int | None = None
         self._running = False
+        self._fast = self._brake1 = False
 
     # ------------------------------------------------------------------ iteration life cycle
     def start_iteration(
@@ -318,6 +369,8 @@ class DHICBFFilter:
         self._fast = self._fast_eligible()
         if self._fast:
             self._prepare_fast()
+        if self._braking:
+            self._prepare_braking()
 
     def bound_margin(self) -> float:
         """Robustness margin (rad) by which both bounds are tightened.
@@ -327,8 +380,76 @@ class DHICBFFilter:
         data model's recent largest error (times its ``margin_gain``), capped at
         ``margin_cap``."""
         a1 = self.alphas[0]
-        slope = float(a1(np.array(1.0))) if callable(a1) else a1
+        if isinstance(a1, BrakingClassK):
+            # Through Γ_1 = ḣ + sqrt(2 a h) a velocity error δv = e/dt moves the stopping point
+            # by δv²/(2a); the position error e itself adds to that.
+            e = self.model.margin
+            a = float(np.nanmin(self._decel)) if np.isfinite(self._decel).any() else a1.floor
+            return min(self.margin_cap, e + (e / self.dt) ** 2 / (2.0 * a))
+        slope = float(a1(np.array(1.0))) if callable(a1) else float(a1)
         return min(self.margin_cap, self.model.margin / (self.dt * max(slope, 1e-12)))
+
+    def braking_deceleration(self) -> NDArray[np.float64]:
+        """The braking barrier's deceleration a (rad/s²) of this iteration, ``(2, n)``: row 0 away
+        from the upper bounds, row 1 away from the lower ones (NaN before the first
+        iteration or without the braking class-K function)."""
+        return self._decel.copy()
+
+    def _prepare_braking(self) -> None:
+        """Per iteration: the braking deceleration from the identified model, and the bounds as
+        ``bw = [w_d, -w_l]`` so that ``h = bw - sgn·y`` for both rows."""
+        br = self.alphas[0]
+        assert isinstance(br, BrakingClassK)
+        if br.deceleration is not None:
+            dec = np.full((2, self.n), br.deceleration)
+        else:
+            # a_avail = b̂·|u_lim| - |ĉ|_max per bound direction: the torque that brakes away from
+            # the upper bound is u_min, from the lower one u_max.
+            b, c = self.model.b, self.model.residual_max
+            avail = np.stack([b * -self.u_min - c, b * self.u_max - c])
+            dec = np.maximum(br.fraction * avail, br.floor)
+        self._decel = dec
+        a2 = self.alphas[1]
+        self._a2_const = None if callable(a2) else float(a2)  # type: ignore[arg-type]
+        up, lo = self.upper, self.lower
+        nb = self._nb
+        ks = np.arange(nb)
+        en = np.ones((nb, 2, self.n), dtype=bool)
+        for d in (-1, 0, 1):
+            i = np.clip(ks + d, 0, nb - 1)
+            en[:, 0] &= np.isfinite(up[i])
+            en[:, 1] &= np.isfinite(lo[i])
+        self._ben = en
+        self._bw = np.stack(
+            [np.where(np.isfinite(up), up, 0.0), np.where(np.isfinite(lo), -lo, 0.0)], axis=1
+        )
+        self._sgn = np.array([[1.0], [-1.0]])
+        self._brake1 = (
+            self.n == 1
+            and self._a2_const is not None
+            and self.solver_choice != "proxsuite"
+            and type(self)._predict_next is DHICBFFilter._predict_next
+        )
+        # Fast path (diagonal data model, constant α_2): per-k bound terms precomputed.
+        kp = np.clip(ks - 1, 0, nb - 1)
+        self._ddw = np.where(en, (self._bw - self._bw[kp]) / self.dt, 0.0)  # -(h_k - h_p)/dt part
+        self._r2a = np.sqrt(2.0 * dec)
+        self._nan_brake = np.where(en, 0.0, np.nan)
+        self._two_a = 2.0 * dec
+        self._inv2amin = 1.0 / (2.0 * float(dec.min()))
+        self._brake_fast = (
+            self._a2_const is not None
+            and self.solver_choice != "proxsuite"
+            and type(self)._predict_next is DHICBFFilter._predict_next
+        )
+        if self._brake1:
+            self._bu1 = self._bw[:, 0, 0].tolist()
+            self._bl1 = (-self._bw[:, 1, 0]).tolist()
+            self._enu1 = en[:, 0, 0].tolist()
+            self._enl1 = en[:, 1, 0].tolist()
+            self._decu1, self._decl1 = float(dec[0, 0]), float(dec[1, 0])
+            self._umin1, self._umax1 = float(self.u_min[0]), float(self.u_max[0])
+            self._y_prev1 = 0.0
 
     def _fast_eligible(self) -> bool:
         """The predictive reading with constant α and a diagonal data model has a closed form
@@ -403,6 +524,16 @@ class DHICBFFilter:
             u = np.nan_to_num(self._traj_u, nan=0.0)
             self.iteration_model.end_iteration(y, u)
 
+    def abandon_iteration(self) -> None:
+        """Drop the running iteration (e.g. the env was reset mid-episode and will run the same
+        iteration index again): nothing of it is stored for the iteration-domain data model or
+        barrier, and the iteration counter is rolled back. What the time-domain data model
+        identified (b̂, error statistics) is kept: it is measured data, not an iteration."""
+        if not self._running:
+            raise RuntimeError("abandon_iteration() without start_iteration()")
+        self._running = False
+        self.iteration -= 1
+
     # ------------------------------------------------------------------ helpers
     def _bound_at(self, idx: NDArray[np.intp]) -> tuple[NDArray[np.float64], NDArray[np.float64]]:
         i = np.clip(idx, 0, self._nb - 1)
@@ -469,10 +600,16 @@ class DHICBFFilter:
         """
         if self._fast and self.n == 1:
             return self._filter_fast1(k, nominal, position, velocity)
+        if self._braking and self._brake1:
+            return self._filter_brake1(k, nominal, position, velocity)
         u_nom, y, v = self._check(k, nominal, position, velocity)
         self.model.observe(y, v, self._u_last)
         if self._fast:
             return self._filter_fast(k, u_nom, y, v)
+        if self._braking:
+            if self._brake_fast:
+                return self._filter_brake_fast(k, u_nom, y, v)
+            return self._filter_brake(k, u_nom, y, v)
         if self.horizon is not None:
             self._traj_y[k] = y
         if self.reading == "predictive":
@@ -502,6 +639,240 @@ class DHICBFFilter:
             solver=sol.solver,
         )
         return u, rec
+
+    def _brake_rhs(
+        self, h_k: NDArray[np.float64], h_p: NDArray[np.float64]
+    ) -> tuple[NDArray[np.float64], NDArray[np.float64]]:
+        """``(Γ_1(k), h*)``: Γ_2(k) ≥ 0 ⟺ h(k+1) ≥ h*, because
+        ``Γ_2 = (Γ_1(k+1) - Γ_1(k))/dt + α_2 Γ_1(k)`` with ``Γ_1(k+1) = (h(k+1) - h(k))/dt +
+        α_1(h(k+1))`` is strictly increasing in h(k+1): the nonlinear α_1 is enforced exactly."""
+        dt, dec = self.dt, self._decel
+        g1 = (h_k - h_p) / dt + braking_alpha(h_k, dec)
+        if self._a2_const is not None:
+            rhs = g1 * (1.0 - self._a2_const * dt)
+        else:
+            rhs = g1 - dt * np.asarray(self.alphas[1](g1), dtype=np.float64)  # type: ignore[operator]
+        with np.errstate(invalid="ignore"):
+            return g1, braking_inverse(rhs + h_k / dt, dec, dt)
+
+    def _filter_brake(
+        self, k: int, u_nom: NDArray[np.float64], y: NDArray[np.float64], v: NDArray[np.float64]
+    ) -> tuple[NDArray[np.float64], FilterRecord]:
+        """The predictive reading with the braking α_1: one row ``h(k+1) ≥ h*`` per bound,
+        affine in u through the one-step prediction (diagonal, or coupled for the oracle)."""
+        dt, nb, sg, bw = self.dt, self._nb, self._sgn, self._bw
+        y0, g = self._predict_next(y, v)
+        coupled = g.ndim == 2
+        ki = k if k < nb else nb - 1
+        kn = k + 1 if k + 1 < nb else nb - 1
+        kp = min(max(k - 1, 0), nb - 1)
+        mg = self.bound_margin()
+        # y(k-1) = y(k) - dt v(k): exact for the semi-implicit Euler step (see _filter_fast)
+        h_k = bw[ki] - sg * y - mg
+        h_p = bw[kp] - sg * (y - dt * v) - mg
+        g1, hstar = self._brake_rhs(h_k, h_p)
+        en = self._ben[ki]
+        b = np.where(en, bw[kn] - mg - sg * y0 - hstar, np.inf)
+        a = -sg[:, :, None] * g[None] if coupled else -sg * g
+        use_prox = self.solver_choice == "proxsuite" or (
+            coupled and self.solver_choice == "auto" and self.n > 1
+        )
+        if use_prox:
+            if self._prox is None:
+                self._prox = ProxQPSolver(self.n, max_iter=self.proxsuite_max_iter)
+            a3 = a if coupled else a[:, :, None] * np.eye(self.n)[None]
+            sol = self._prox.solve(u_nom, a3, np.where(en, b, 0.0), self.u_min, self.u_max, en)
+        else:
+            ad = a[:, np.arange(self.n), np.arange(self.n)] if coupled else a
+            sol = solve_separable(u_nom, ad, b, self.u_min, self.u_max, en)
+        u = sol.u
+        pred = y0 + (g @ u if coupled else g * u)
+        h1 = bw[kn] - sg * pred - mg
+        g1n = (h1 - h_k) / dt + braking_alpha(h1, self._decel)
+        a2g1 = (
+            self._a2_const * g1
+            if self._a2_const is not None
+            else np.asarray(self.alphas[1](g1), dtype=np.float64)  # type: ignore[operator]
+        )
+        gam = np.stack([h_k + mg, g1, (g1n - g1) / dt + a2g1])
+        gam = np.where(en[None], gam, np.nan)
+        self.model.remember(pred)
+        self._y_hist.appendleft(y)
+        self._u_last = u
+        self._k_last = k
+        if self.horizon is not None:
+            self._traj_y[k] = y
+            self._traj_u[k] = u
+        rec = FilterRecord(
+            u_nom, u, u - u_nom, gam, sol.active, sol.status, sol.fallback, sol.solver
+        )
+        return u, rec
+
+    def _filter_brake_fast(
+        self, k: int, u_nom: NDArray[np.float64], y: NDArray[np.float64], v: NDArray[np.float64]
+    ) -> tuple[NDArray[np.float64], FilterRecord]:
+        """:meth:`_filter_brake` for the diagonal data model and constant α_2, several joints:
+        the same equations with the bound terms precomputed per iteration (fewer numpy calls)."""
+        model = self.model
+        inv_dt, nb, sg = model._inv_dt, self._nb, self._sgn
+        ki = k if k < nb else nb - 1
+        kn = k + 1 if k + 1 < nb else nb - 1
+        e = model.margin_gain * model.max_error
+        mg = min(self.margin_cap, e + (e * inv_dt) ** 2 * self._inv2amin)
+        y0 = model._y + self.dt * model._v + model._dt2 * model._c
+        g = model._dt2 * model._b
+        h_k = self._bw[ki] - (sg * y + mg)
+        r2a = self._r2a
+        # Γ_1(k) = (h(k) - h(k-1))/dt + α_1(h(k)), h(k-1) from y(k) - dt v(k)
+        g1 = self._ddw[ki] - sg * v + np.copysign(r2a * np.sqrt(np.abs(h_k)), h_k)
+        q = g1 * (1.0 - self._a2_const * self.dt) + h_k * inv_dt  # type: ignore[operator]
+        aq = np.abs(q)
+        den = r2a + np.sqrt(self._two_a + (4.0 * inv_dt) * aq)
+        hstar = np.copysign(4.0 * q * q / (den * den), q)
+        en = self._ben[ki]
+        wn = self._bw[kn] - mg
+        b = np.where(en, wn - sg * y0 - hstar, np.inf)  # rows: b - sgn·g·u ≥ 0
+        lim = b / g
+        hi = np.minimum(self.u_max, lim[0])
+        lo = np.maximum(self.u_min, -lim[1])
+        infeasible = lo > hi
+        if infeasible.any():
+            cross = (b[0] - b[1]) * (0.5 / g)  # the max-min of the two rows
+            cross = np.where(en[0] & en[1], cross, np.where(en[0], self.u_min, self.u_max))
+            best = np.minimum(np.maximum(cross, self.u_min), self.u_max)
+            u = np.where(infeasible, best, np.minimum(np.maximum(u_nom, lo), hi))
+            fallback, status = True, "infeasible"
+        else:
+            u = np.minimum(np.maximum(u_nom, lo), hi)
+            fallback, status = False, ""
+        gu = g * u
+        pred = y0 + gu
+        res = b - sg * gu  # h(k+1) - h* per row (rad)
+        active = res <= 1e-9 * g + 1e-12 * np.abs(b)
+        if not status:
+            status = "optimal" if active.any() else "unconstrained"
+        h1 = wn - sg * pred
+        g1n = (h1 - h_k) * inv_dt + np.copysign(r2a * np.sqrt(np.abs(h1)), h1)
+        gam = np.empty((3, 2, self.n))
+        gam[0] = h_k + mg
+        gam[1] = g1
+        gam[2] = (g1n - g1) * inv_dt + self._a2_const * g1  # type: ignore[operator]
+        gam += self._nan_brake[ki]
+        model._pred = pred
+        self._y_hist.appendleft(y)
+        self._u_last = u
+        self._k_last = k
+        if self.horizon is not None:
+            self._traj_y[k] = y
+            self._traj_u[k] = u
+        rec = FilterRecord(u_nom, u, u - u_nom, gam, active, status, fallback, "exact")
+        return u, rec
+
+    def _filter_brake1(
+        self, k: int, nominal: Any, position: Any, velocity: Any
+    ) -> tuple[NDArray[np.float64], FilterRecord]:
+        """:meth:`_filter_brake` for one joint on Python floats (same equations)."""
+        if not self._running:
+            raise RuntimeError("call start_iteration() before filter()")
+        if k != self._k_last + 1 or (self.horizon is not None and k >= self.horizon):
+            self._check(k, nominal, position, velocity)  # raises the detailed error
+        un = _scalar(nominal, "nominal action", InvalidNominalError)
+        y = _scalar(position, "position", InvalidMeasurementError)
+        dt = self.dt
+        if velocity is None:
+            v = (y - self._y_prev1) / dt if k > 0 else 0.0
+        else:
+            v = _scalar(velocity, "velocity", InvalidMeasurementError)
+        self._y_prev1 = y
+        model = self.model
+        model.observe1(y, v, None if k == 0 else self._u_last1)
+        y0, g = model.predict1()
+        nb = self._nb
+        ki = k if k < nb else nb - 1
+        kn = k + 1 if k + 1 < nb else nb - 1
+        kp = min(max(k - 1, 0), nb - 1)
+        e = model.margin_gain * model.max_error
+        mg = min(self.margin_cap, e + (e / dt) ** 2 / (2.0 * min(self._decu1, self._decl1)))
+        yp = y - dt * v
+        c2 = 1.0 - self._a2_const * dt  # type: ignore[operator]
+        sqrt = math.sqrt
+        hi, lo = self._umax1, self._umin1
+        en_u, en_l = self._enu1[ki], self._enl1[ki]
+        nan = math.nan
+        g0u = g1u = g2u = g0l = g1l = g2l = nan
+        b_u = b_l = math.inf
+        if en_u:
+            a = self._decu1
+            wu = self._bu1
+            hk = wu[ki] - y - mg
+            hp = wu[kp] - yp - mg
+            g1u = (hk - hp) / dt + (sqrt(2.0 * a * hk) if hk >= 0 else -sqrt(-2.0 * a * hk))
+            q = g1u * c2 + hk / dt
+            aq = abs(q)
+            r = 2.0 * aq / (sqrt(2.0 * a) + sqrt(2.0 * a + 4.0 * aq / dt))
+            b_u = wu[kn] - mg - y0 - (r * r if q >= 0 else -r * r)
+            hi = min(hi, b_u / g)
+            g0u = hk + mg
+        if en_l:
+            a = self._decl1
+            wl = self._bl1
+            hkl = y - wl[ki] - mg
+            hpl = yp - wl[kp] - mg
+            g1l = (hkl - hpl) / dt + (sqrt(2.0 * a * hkl) if hkl >= 0 else -sqrt(-2.0 * a * hkl))
+            q = g1l * c2 + hkl / dt
+            aq = abs(q)
+            r = 2.0 * aq / (sqrt(2.0 * a) + sqrt(2.0 * a + 4.0 * aq / dt))
+            b_l = y0 - wl[kn] - mg - (r * r if q >= 0 else -r * r)
+            lo = max(lo, -b_l / g)
+            g0l = hkl + mg
+        if lo > hi:
+            # max-min of the two rows over the box (a missing row never makes it infeasible)
+            if en_u and en_l:
+                cross = (b_u - b_l) / (2.0 * g)
+            else:
+                cross = self._umin1 if en_u else self._umax1
+            u = min(max(cross, self._umin1), self._umax1)
+            fallback, status = True, "infeasible"
+        else:
+            u = min(max(un, lo), hi)
+            fallback, status = False, ""
+        pred = y0 + g * u
+        act_u = act_l = False
+        a2 = self._a2_const
+        if en_u:
+            h1 = self._bu1[kn] - pred - mg
+            a = self._decu1
+            g1n = (h1 - (g0u - mg)) / dt + (sqrt(2.0 * a * h1) if h1 >= 0 else -sqrt(-2.0 * a * h1))
+            g2u = (g1n - g1u) / dt + a2 * g1u  # type: ignore[operator]
+            act_u = b_u - g * u <= 1e-9 * g + 1e-12 * abs(b_u)
+        if en_l:
+            h1 = pred - self._bl1[kn] - mg
+            a = self._decl1
+            g1n = (h1 - (g0l - mg)) / dt + (sqrt(2.0 * a * h1) if h1 >= 0 else -sqrt(-2.0 * a * h1))
+            g2l = (g1n - g1l) / dt + a2 * g1l  # type: ignore[operator]
+            act_l = b_l + g * u <= 1e-9 * g + 1e-12 * abs(b_l)
+        if not status:
+            status = "optimal" if (act_u or act_l) else "unconstrained"
+        buf = np.array([un, u, u - un, g0u, g0l, g1u, g1l, g2u, g2l])
+        model._pred1 = pred
+        self._u_last1 = u
+        self._k_last = k
+        ua = buf[1:2]
+        self._u_last = ua
+        if self.horizon is not None:
+            self._traj_y[k, 0] = y
+            self._traj_u[k, 0] = u
+        rec = FilterRecord(
+            buf[0:1],
+            ua,
+            buf[2:3],
+            buf[3:].reshape(3, 2, 1),
+            _ACTIVE1[act_u, act_l],
+            status,
+            fallback,
+            "exact",
+        )
+        return ua, rec
 
     def _filter_fast(
         self, k: int, u_nom: NDArray[np.float64], y: NDArray[np.float64], v: NDArray[np.float64]

@@ -100,7 +100,8 @@ class IterationDataModel:
 
     def end_iteration(self, y: NDArray[np.float64], u: NDArray[np.float64]) -> None:
         """Store the finished iteration (measured outputs, applied inputs) and run eq. 17."""
-        assert self.y_prev is not None and self.u_prev is not None  # set by start_iteration
+        if self.y_prev is None or self.u_prev is None:
+            raise RuntimeError("IterationDataModel.end_iteration() before start_iteration()")
         y = np.where(np.isfinite(y), y, self.y_prev)
         u = np.where(np.isfinite(u), u, self.u_prev)
         self.ppd.update(y, u, self.y_prev, self.u_prev)
@@ -109,7 +110,8 @@ class IterationDataModel:
 
     def predict(self, k: int, j: int) -> tuple[NDArray[np.float64], NDArray[np.float64]]:
         """``(y0, g)`` with ``ŷ_i(k+j) = y0 + g·u`` (rad, rad per N·m), shape ``(n,)`` each."""
-        assert self.y_prev is not None and self.u_prev is not None
+        if self.y_prev is None or self.u_prev is None:
+            raise RuntimeError("IterationDataModel.predict() before start_iteration()")
         kk = min(k + j, self.horizon)
         ku = min(k + j - 1, self.horizon - 1)
         g = self.ppd.psi[ku]
@@ -132,6 +134,8 @@ class AccelerationDataModel:
         margin_gain: the margin on ŷ(k+1) is ``margin_gain`` times the recent largest one-step
             prediction error (rad).
         margin_decay: per-step decay of that running maximum.
+        residual_decay: per-step decay of the running maximum of |ĉ| (rad/s²) that bounds the
+            deceleration the braking barrier may ask for (:attr:`residual_max`).
         identify: identify b online (else b = b_prior).
     """
 
@@ -147,6 +151,7 @@ class AccelerationDataModel:
         batch: int = 10,
         margin_gain: float = 2.0,
         margin_decay: float = 0.999,
+        residual_decay: float = 0.9999,
         identify: bool = True,
     ) -> None:
         prior = np.broadcast_to(np.asarray(b_prior, dtype=np.float64), (n_joints,)).copy()
@@ -154,10 +159,19 @@ class AccelerationDataModel:
             raise ConfigurationError(f"b_prior must be finite and > 0, got {b_prior!r}")
         if not (0 < b_range[0] <= 1.0 <= b_range[1]):
             raise ConfigurationError(f"b_range must satisfy 0 < lo <= 1 <= hi, got {b_range!r}")
-        if not (0 < forgetting <= 1 and margin_gain >= 0 and 0 <= margin_decay <= 1):
+        if not (
+            0 < forgetting <= 1
+            and margin_gain >= 0
+            and 0 <= margin_decay <= 1
+            and 0 <= residual_decay <= 1
+        ):
             raise ConfigurationError(
-                "need 0 < forgetting <= 1, margin_gain >= 0, 0 <= margin_decay <= 1"
+                "need 0 < forgetting <= 1, margin_gain >= 0, 0 <= margin_decay <= 1, "
+                "0 <= residual_decay <= 1"
             )
+        self.residual_decay = float(residual_decay)
+        self._cmax = np.zeros(n_joints)
+        self._cmax1 = 0.0
         self.n, self.dt = int(n_joints), float(dt)
         self._inv_dt = 1.0 / self.dt
         self._dt2 = self.dt * self.dt
@@ -193,6 +207,12 @@ class AccelerationDataModel:
     def b(self) -> NDArray[np.float64]:
         """Identified input gain b̂ (rad/s² per N·m), per joint."""
         return np.array([self._b1]) if self._scalar else self._b
+
+    @property
+    def residual_max(self) -> NDArray[np.float64]:
+        """Running maximum of |ĉ| (rad/s², ~10 s memory), per joint: what the box must overcome
+        besides the inertia when braking."""
+        return np.array([self._cmax1]) if self._scalar else self._cmax
 
     @property
     def c(self) -> NDArray[np.float64]:
@@ -236,6 +256,7 @@ class AccelerationDataModel:
             if self.identify and self._has_a:
                 self._rls(a - self._a_prev, u_applied - self._u_prev, av)
             self._c = a - self._b * u_applied
+            self._cmax = np.maximum(self._cmax * self.residual_decay, np.abs(self._c))
             self._a_prev = a
             self._u_prev = u_applied  # the callers hand over fresh arrays: no copies needed
             self._av = av
@@ -301,7 +322,9 @@ class AccelerationDataModel:
                 r = self.prior_weight
                 b = (self._sxy1 + r * self._b_prior1) / (self._sxx1 + r)
                 self._b1 = min(max(b, self._blo1), self._bhi1)
-            self._c1 = a - self._b1 * u
+            c1 = self._c1 = a - self._b1 * u
+            cm = self._cmax1 * self.residual_decay
+            self._cmax1 = cm if cm > abs(c1) else abs(c1)
             self._a1 = a
             self._u1 = u
         self._y1 = y

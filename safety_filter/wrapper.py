@@ -39,6 +39,9 @@ class SafetyFilterWrapper(gym.Wrapper[Any, Any, Any, Any]):
             ``(u, record)`` with ``record.as_info()``, and ``end_iteration()``.
     """
 
+    TIMING_WINDOW: int = 100_000
+    """Steps kept for :meth:`timing_stats` (800 kB)."""
+
     def __init__(self, env: gym.Env[Any, Any], core_factory: CoreFactory) -> None:
         super().__init__(env)
         if not isinstance(env.action_space, spaces.Box):
@@ -58,7 +61,9 @@ class SafetyFilterWrapper(gym.Wrapper[Any, Any, Any, Any]):
         self._obs: NDArray[Any] | None = None
         self._k = 0
         self._in_iteration = False
-        self._times: list[float] = []
+        self._iteration_started = -1
+        self._times = np.zeros(self.TIMING_WINDOW)
+        self._n_times = 0
 
     def reset(
         self, *, seed: int | None = None, options: dict[str, Any] | None = None
@@ -66,12 +71,19 @@ class SafetyFilterWrapper(gym.Wrapper[Any, Any, Any, Any]):
         """Reset the env and start a filter iteration (a new trial also resets the filter)."""
         obs, info = self.env.reset(seed=seed, options=options)
         base: Any = self.env.unwrapped
-        if self.core is None or getattr(base, "iteration", None) == 0:
+        env_it = getattr(base, "iteration", None)
+        if self.core is None or env_it == 0:
             self.core = self._factory(base)
         elif self._in_iteration:
-            self.core.end_iteration()  # abandoned mid-way: close it so the core stays consistent
+            if env_it == self._iteration_started and hasattr(self.core, "abandon_iteration"):
+                # Abandoned mid-way: the env discards it and runs the same index again, so the
+                # filter drops it too (no eq.-17 update on a partial run, same counter).
+                self.core.abandon_iteration()
+            else:
+                self.core.end_iteration()
         self.core.start_iteration(base.task.upper, base.task.lower)
         self._in_iteration = True
+        self._iteration_started = env_it
         self._obs = obs
         self._k = 0
         return obs, info
@@ -83,7 +95,8 @@ class SafetyFilterWrapper(gym.Wrapper[Any, Any, Any, Any]):
         obs = self._obs
         t0 = time.perf_counter()
         u, rec = self.core.filter(self._k, action, obs[self._q], obs[self._qd])
-        self._times.append(time.perf_counter() - t0)
+        self._times[self._n_times % self.TIMING_WINDOW] = time.perf_counter() - t0
+        self._n_times += 1
         obs, reward, terminated, truncated, info = self.env.step(u)
         info["safety_filter"] = rec.as_info()
         self._k += 1
@@ -94,22 +107,29 @@ class SafetyFilterWrapper(gym.Wrapper[Any, Any, Any, Any]):
         return obs, reward, terminated, truncated, info
 
     def timing_stats(self, reset: bool = False) -> dict[str, float]:
-        """Per-step filter wall time so far: count, median, p99, max (µs)."""
-        t = np.asarray(self._times) * 1e6
+        """Per-step filter wall time: count (all steps so far), median, p99, max (µs) over the
+        last :attr:`TIMING_WINDOW` steps (a fixed ring buffer: memory does not grow with RL
+        training)."""
+        t = self._times[: min(self._n_times, self.TIMING_WINDOW)] * 1e6
         out = {
-            "count": float(t.size),
+            "count": float(self._n_times),
             "median_us": float(np.median(t)) if t.size else float("nan"),
             "p99_us": float(np.percentile(t, 99)) if t.size else float("nan"),
             "max_us": float(t.max()) if t.size else float("nan"),
         }
         if reset:
-            self._times = []
+            self._n_times = 0
         return out
 
     def __getstate__(self) -> dict[str, Any]:
         state = self.__dict__.copy()
-        state["_times"] = []
+        state["_times"] = None  # timings are per process; the ring is rebuilt on unpickling
         return state
+
+    def __setstate__(self, state: dict[str, Any]) -> None:
+        self.__dict__.update(state)
+        self._times = np.zeros(self.TIMING_WINDOW)
+        self._n_times = 0
 
 
 class _DHICBFFactory:
