@@ -471,6 +471,7 @@ def run_cell(config: Mapping[str, Any], *, show_progress: bool = False) -> dict[
         "summary": summarise_cell(per_iter, timing),
         "machine": machine_description(),
         "cell_seconds": time.perf_counter() - started,
+        "git": git_describe(),
         "finished_utc": _dt.datetime.now(_dt.timezone.utc).isoformat(timespec="seconds"),
     }
     if config.get("trajectory"):
@@ -669,6 +670,13 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--ray-address", default=None, help="Ray cluster address (default: local)")
     p.add_argument("--force", action="store_true", help="recompute cells that are stored")
     p.add_argument(
+        "--code",
+        default=None,
+        metavar="FINGERPRINT",
+        help="with --table-only: tabulate the cells stored under this code fingerprint (quoted "
+        "under every table) instead of the current code's",
+    )
+    p.add_argument(
         "--table-only",
         action="store_true",
         help="compute nothing: tabulate the cells already stored (e.g. while a sweep runs)",
@@ -696,9 +704,13 @@ def build_configs(
     duration: float | None = None,
     env_kwargs: Mapping[str, float] | None = None,
     trajectory: bool = False,
+    code: str | None = None,
 ) -> list[dict[str, Any]]:
-    """The cell configs of a grid, in table order (scenario, agent, filter, seed)."""
-    code = code_fingerprint()
+    """The cell configs of a grid, in table order (scenario, agent, filter, seed).
+
+    ``code`` is the source fingerprint to key the cells with (default: the current code's).
+    """
+    code = code or code_fingerprint()
     return [
         {
             "agent": a,
@@ -739,6 +751,10 @@ def _resolve(args: argparse.Namespace) -> dict[str, Any]:
 
 def main(args: argparse.Namespace) -> int:
     """Run the comparison grid, write the CSV/markdown tables, print a summary."""
+    if getattr(args, "code", None) and not args.table_only:
+        raise SystemExit(
+            "--code only goes with --table-only: cells are computed with the current code"
+        )
     grid = _resolve(args)
     skipped = []
     for names, registry, what in (
@@ -758,6 +774,7 @@ def main(args: argparse.Namespace) -> int:
         grid["iterations"],
         duration=args.duration,
         env_kwargs=NOISE_PRESETS[args.noise],
+        code=args.code,
     )
     inner_bars = not args.no_progress and args.workers == 1 and not args.ray
     code_at_start = git_describe()  # the commit the cells run with, not the one at the end
@@ -775,10 +792,14 @@ def main(args: argparse.Namespace) -> int:
     )
     rows = table_rows(summary.outcomes)
     table = markdown_table(rows)
+    recorded = sorted({str(o.result["git"]) for o in summary.outcomes if "git" in o.result})
+    commits = ", ".join(recorded) if recorded else code_at_start
+    if args.table_only and not recorded:
+        commits = "as recorded when the cells were computed"
     machine = machine_description()
     command = " ".join(["panda-ilc", *getattr(args, "argv", ["compare"])])
     note = (
-        f"Produced by `{command}` ({summary.describe()}) on {machine}, code {code_at_start} "
+        f"Produced by `{command}` ({summary.describe()}) on {machine}, code {commits} "
         f"(fingerprint {configs[0]['code'] if configs else '-'}). Filter cost: median "
         f"filtered env step / median bare env step, timed in the same steps. Env noise: "
         f"{args.noise}."

@@ -222,3 +222,32 @@ def test_cli_ray_without_ray_is_a_clear_error_not_a_traceback(
     assert main([*args, "--ray", "--out", str(tmp_path), "--no-progress"]) == 2
     assert "pip install 'panda-ilc[sweep]'" in capsys.readouterr().err
     assert not list(tmp_path.rglob("*.json"))
+
+
+def test_table_only_with_code_tabulates_cells_of_an_earlier_code_version(tmp_path: Path) -> None:
+    base = [
+        "compare",
+        "--agents",
+        "zero",
+        "--filters",
+        "none",
+        "--scenarios",
+        "paper",
+        "--iterations",
+        "1",
+        "--duration",
+        "0.05",
+        "--out",
+        str(tmp_path),
+        "--no-progress",
+    ]
+    old = "0123456789ab"
+    (cfg,) = compare.build_configs(["zero"], ["none"], ["paper"], [0], 1, duration=0.05, code=old)
+    run_sweep(compare.run_cell, [cfg], tmp_path / "cells", show_progress=False)
+    assert main([*base, "--table-only"]) == 0  # current code: that cell is not found
+    assert not list(csv.DictReader((tmp_path / "comparison.csv").open()))
+    assert main([*base, "--table-only", "--code", old]) == 0
+    (row,) = csv.DictReader((tmp_path / "comparison.csv").open())
+    assert row["agent"] == "zero" and old in (tmp_path / "comparison.md").read_text()
+    with pytest.raises(SystemExit, match="--code only goes with --table-only"):
+        main([*base, "--code", old])
