@@ -37,6 +37,7 @@ import numpy as np
 import panda_ilc_env  # noqa: F401  (registers PandaILC-v0)
 from safety_filter import DHICBFFilter, DHICBFSafetyFilter, SafetyFilterWrapper
 from safety_filter.comparators import ILCBFFactory, OracleFactory
+from safety_filter.core import CONSTANT_ALPHA
 
 __all__ = ["POLICIES", "READINGS", "SCENARIOS", "cost_benchmark", "main", "safety_cell"]
 
@@ -49,8 +50,13 @@ SCENARIOS = (
     "seven_joints",
     "no_conflict",
 )
-READINGS = ("none", "time", "iteration", "predictive", "ilcbf", "oracle")
-POLICIES = ("pd", "bang", "random")
+READINGS = ("none", "time", "iteration", "predictive", "predictive_const", "ilcbf", "oracle")
+"""``predictive_const``: the predictive reading with the constant α = (3, 3)/s (the previous
+default), for comparison with the braking-curve default."""
+POLICIES = ("pd", "bang", "random", "pdagent")
+"""``pd``: a soft PD (kp = 20, kd = 2); ``pdagent``: agents.PDAgent with its defaults (the
+stiff tracker the learners are compared with); ``bang``: full torque toward the bound;
+``random``: seeded uniform in the box."""
 
 
 def make_env(scenario: str, reading: str, alpha: Any = None) -> gym.Env[Any, Any]:
@@ -59,6 +65,8 @@ def make_env(scenario: str, reading: str, alpha: Any = None) -> gym.Env[Any, Any
         return env
     if reading in ("time", "iteration", "predictive"):
         return DHICBFSafetyFilter(env, reading=reading, alpha=alpha)
+    if reading == "predictive_const":
+        return DHICBFSafetyFilter(env, reading="predictive", alpha=alpha or CONSTANT_ALPHA)
     if reading == "ilcbf":
         return SafetyFilterWrapper(env, ILCBFFactory())
     if reading == "oracle":
@@ -89,6 +97,17 @@ def make_policy(name: str, env: gym.Env[Any, Any], seed: int) -> Callable[[Any, 
             return sign[k] * umax
 
         return bang
+    if name == "pdagent":
+        from agents import PDAgent
+
+        agent = PDAgent(env)
+
+        def pda(obs: Any, k: int) -> Any:
+            if k == 0:
+                agent.start_iteration(env)
+            return agent.act(obs, k)
+
+        return pda
     if name == "random":
         rng = np.random.default_rng(seed)
 
@@ -114,6 +133,7 @@ def safety_cell(
     corr_out: list[float] = []
     gap_conf: list[float] = []
     first_iter_viol = 0.0
+    rmse_out: list[float] = []
     t0 = time.perf_counter()
     for it in range(iterations):
         obs, _ = env.reset(seed=seed) if it == 0 else env.reset()
@@ -135,6 +155,8 @@ def safety_cell(
                     corr_out.append(float(np.abs(sf["correction"]).mean()))
             if term or trunc:
                 break
+        if "episode_metrics" in info:
+            rmse_out.append(float(info["episode_metrics"]["rmse_outside_conflict"]))
         rec = base.memory.last(complete_only=False)
         u = np.abs(rec.input) / umax
         max_u = max(max_u, float(np.nanmax(u)))
@@ -146,6 +168,13 @@ def safety_cell(
             ).min(axis=1)
             gap_conf.append(float(np.mean(np.maximum(gap, 0.0))))
     wall = time.perf_counter() - t0
+    core = getattr(env, "core", None)
+    model = getattr(core, "model", None)
+    b_hat = "" if model is None else " ".join(f"{x:.3f}" for x in model.b)
+    decel = ""
+    if core is not None and hasattr(core, "braking_deceleration"):
+        d = core.braking_deceleration()
+        decel = "" if np.isnan(d).all() else " ".join(f"{x:.3f}" for x in d[0])
     return {
         "scenario": scenario,
         "reading": reading,
@@ -159,6 +188,10 @@ def safety_cell(
         "fallback_steps": n_fb,
         "mean_corr_outside": float(np.mean(corr_out)) if corr_out else float("nan"),
         "mean_gap_in_conflict": float(np.mean(gap_conf)) if gap_conf else float("nan"),
+        "rmse_out_first": rmse_out[0] if rmse_out else float("nan"),
+        "rmse_out_last": rmse_out[-1] if rmse_out else float("nan"),
+        "b_hat_last": b_hat,
+        "decel_last": decel,
         "wall_s": wall,
     }
 
@@ -295,9 +328,14 @@ def main(argv: Sequence[str] | None = None) -> None:
     p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawTextHelpFormatter)
     p.add_argument("--iterations", type=int, default=50)
     p.add_argument("--quick", action="store_true", help="3 iterations per cell")
-    p.add_argument("--readings", nargs="+", default=list(READINGS), choices=READINGS)
+    p.add_argument(
+        "--readings",
+        nargs="+",
+        default=[r for r in READINGS if r != "predictive_const"],
+        choices=READINGS,
+    )
     p.add_argument("--scenarios", nargs="+", default=list(SCENARIOS), choices=SCENARIOS)
-    p.add_argument("--policies", nargs="+", default=list(POLICIES), choices=POLICIES)
+    p.add_argument("--policies", nargs="+", default=["pd", "bang", "random"], choices=POLICIES)
     p.add_argument("--no-cost", action="store_true")
     p.add_argument("--no-safety", action="store_true")
     p.add_argument(
@@ -339,9 +377,11 @@ def main(argv: Sequence[str] | None = None) -> None:
                     r = safety_cell(sc, rd, po, iters)
                     rows.append(r)
                     print(
-                        f"{sc:18s} {rd:10s} {po:6s} viol>1e-4={r['viol_gt_1e-4']:6d} "
-                        f"max={r['max_violation']:.2e} fb={r['fallback_steps']} "
-                        f"gap={r['mean_gap_in_conflict']:.4f} ({r['wall_s']:.0f} s)",
+                        f"{sc:18s} {rd:16s} {po:7s} viol>1e-6={r['viol_gt_1e-6']:6d} "
+                        f"viol>1e-4={r['viol_gt_1e-4']:6d} max={r['max_violation']:.2e} "
+                        f"fb={r['fallback_steps']} corr_out={r['mean_corr_outside']:.4f} "
+                        f"gap={r['mean_gap_in_conflict']:.4f} rmse_out={r['rmse_out_last']:.2e} "
+                        f"b={r['b_hat_last']} a={r['decel_last']} ({r['wall_s']:.0f} s)",
                         flush=True,
                     )
         with open(out / "bench_filter.csv", "w", newline="") as fh:
