@@ -21,7 +21,8 @@ import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
 from safety_filter.barrier import Alpha
-from safety_filter.core import DHICBFFilter
+from safety_filter.core import DHICBFFilter, FilterFactory
+from safety_filter.errors import ConfigurationError
 
 __all__ = ["ILCBFFactory", "ILCBFFilter", "OracleFactory", "OracleHOCBFFilter"]
 
@@ -120,22 +121,26 @@ class OracleHOCBFFilter(DHICBFFilter):
         return y0, g
 
 
-class ILCBFFactory:
-    """Picklable factory of :class:`ILCBFFilter` from an unwrapped PandaILC-v0 env."""
+class ILCBFFactory(FilterFactory):
+    """Picklable factory of :class:`ILCBFFilter` from an unwrapped PandaILC-v0 env (options
+    validated at construction)."""
 
-    def __init__(self, **kwargs: Any) -> None:
-        self.kwargs = kwargs
-
-    def __call__(self, base: Any) -> ILCBFFilter:
-        tl = np.asarray(base.torque_limit, dtype=np.float64)
-        return ILCBFFilter(base.n_joints, base.dt, -tl, tl, **self.kwargs)
+    core_class = ILCBFFilter
 
 
-class OracleFactory:
-    """Picklable factory of :class:`OracleHOCBFFilter` (privileged) from an unwrapped env."""
+class OracleFactory(FilterFactory):
+    """Picklable factory of :class:`OracleHOCBFFilter` (privileged) from an unwrapped env
+    (options validated at construction)."""
 
-    def __init__(self, **kwargs: Any) -> None:
-        self.kwargs = kwargs
+    core_class = OracleHOCBFFilter
+
+    def _probe(self) -> None:
+        opts = dict(self.kwargs)
+        delta = opts.pop("delta", 0.05)
+        if not (isinstance(delta, int | float) and np.isfinite(delta) and delta > 0):
+            raise ConfigurationError(f"delta must be a number > 0 N·m, got {delta!r}")
+        opts.setdefault("reading", "predictive")
+        DHICBFFilter(1, 1e-3, -1.0, 1.0, **opts)
 
     def __call__(self, base: Any) -> OracleHOCBFFilter:
         tl = np.asarray(base.torque_limit, dtype=np.float64)

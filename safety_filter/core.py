@@ -58,6 +58,7 @@ __all__ = [
     "READINGS",
     "SOLVERS",
     "DHICBFFilter",
+    "FilterFactory",
     "FilterRecord",
 ]
 
@@ -739,9 +740,7 @@ class DHICBFFilter:
         if infeasible.any():
             cross = (b[0] - b[1]) * (0.5 / g)  # the max-min of the two rows
             cross = np.where(en[0] & en[1], cross, np.where(en[0], self.u_min, self.u_max))
-            best = np.minimum(np.maximum(cross, self.u_min), self.u_max)
-            u = np.where(infeasible, best, np.minimum(np.maximum(u_nom, lo), hi))
-            fallback, status = True, "infeasible"
+            u, fallback, status = self._fallback(u_nom, lo, hi, infeasible, cross)
         else:
             u = np.minimum(np.maximum(u_nom, lo), hi)
             fallback, status = False, ""
@@ -874,6 +873,20 @@ class DHICBFFilter:
         )
         return ua, rec
 
+    def _fallback(
+        self,
+        u_nom: NDArray[np.float64],
+        lo: NDArray[np.float64],
+        hi: NDArray[np.float64],
+        infeasible: NDArray[np.bool_],
+        cross: NDArray[np.float64],
+    ) -> tuple[NDArray[np.float64], bool, str]:
+        """Infeasible joints take the max-min input ``cross`` (clipped to the box), the others
+        the clamped nominal (the closed forms' shared infeasible branch)."""
+        best = np.minimum(np.maximum(cross, self.u_min), self.u_max)
+        u = np.where(infeasible, best, np.minimum(np.maximum(u_nom, lo), hi))
+        return u, True, "infeasible"
+
     def _filter_fast(
         self, k: int, u_nom: NDArray[np.float64], y: NDArray[np.float64], v: NDArray[np.float64]
     ) -> tuple[NDArray[np.float64], FilterRecord]:
@@ -913,13 +926,10 @@ class DHICBFFilter:
             cross = (b_u - b_l) * (0.5 * icg)  # the max-min of the two rows
             if np.isnan(cross).any():  # inf - inf: both rows absent (then never infeasible)
                 cross = np.where(np.isnan(cross), self.u_min, cross)
-            best = np.minimum(np.maximum(cross, self.u_min), self.u_max)
-            u = np.where(infeasible, best, np.minimum(np.maximum(u_nom, lo), hi))
-            fallback, status = True, "infeasible"
+            u, fallback, status = self._fallback(u_nom, lo, hi, infeasible, cross)
         else:
             u = np.minimum(np.maximum(u_nom, lo), hi)
-            fallback = False
-            status = ""
+            fallback, status = False, ""
         gam = np.empty((self.order + 1, 2, self.n))
         np.subtract(self._wu[:, ki], past, out=gam[:, 0])
         np.subtract(past, self._wl[:, ki], out=gam[:, 1])
@@ -969,13 +979,10 @@ class DHICBFFilter:
             cross = (b_u - b_l) * (0.5 * icg)  # the max-min of the two rows
             if np.isnan(cross).any():  # inf - inf: both rows absent (then never infeasible)
                 cross = np.where(np.isnan(cross), self.u_min, cross)
-            best = np.minimum(np.maximum(cross, self.u_min), self.u_max)
-            u = np.where(infeasible, best, np.minimum(np.maximum(u_nom, lo), hi))
-            fallback, status = True, "infeasible"
+            u, fallback, status = self._fallback(u_nom, lo, hi, infeasible, cross)
         else:
             u = np.minimum(np.maximum(u_nom, lo), hi)
-            fallback = False
-            status = ""
+            fallback, status = False, ""
         gam = np.empty((3, 2, self.n))
         np.subtract(self._wu[:, ki], past, out=gam[:, 0])
         np.subtract(past, self._wl[:, ki], out=gam[:, 1])
@@ -1212,3 +1219,26 @@ class DHICBFFilter:
         if not coupled:
             a = a[:, np.arange(n), np.arange(n)]
         return a, b.reshape(2, n)
+
+
+class FilterFactory:
+    """Picklable factory of a filter core from an unwrapped PandaILC-v0 env (n joints, dt, the
+    box ``±torque_limit``); the options are validated at construction (a probe core is built),
+    not at the first reset.
+
+    Args:
+        **kwargs: options of :attr:`core_class`.
+    """
+
+    core_class: type[DHICBFFilter] = DHICBFFilter
+
+    def __init__(self, **kwargs: Any) -> None:
+        self.kwargs = kwargs
+        self._probe()
+
+    def _probe(self) -> None:
+        self.core_class(1, 1e-3, -1.0, 1.0, **self.kwargs)
+
+    def __call__(self, base: Any) -> DHICBFFilter:
+        tl = np.asarray(base.torque_limit, dtype=np.float64)
+        return self.core_class(base.n_joints, base.dt, -tl, tl, **self.kwargs)

@@ -20,7 +20,7 @@ from gymnasium import spaces
 from numpy.typing import NDArray
 
 from safety_filter.barrier import Alpha
-from safety_filter.core import DHICBFFilter
+from safety_filter.core import FilterFactory
 from safety_filter.errors import ConfigurationError
 
 __all__ = ["DHICBFSafetyFilter", "SafetyFilterWrapper"]
@@ -132,17 +132,6 @@ class SafetyFilterWrapper(gym.Wrapper[Any, Any, Any, Any]):
         self._n_times = 0
 
 
-class _DHICBFFactory:
-    """Picklable factory of :class:`DHICBFFilter` from an unwrapped PandaILC-v0 env."""
-
-    def __init__(self, **kwargs: Any) -> None:
-        self.kwargs = kwargs
-
-    def __call__(self, base: Any) -> DHICBFFilter:
-        tl = np.asarray(base.torque_limit, dtype=np.float64)
-        return DHICBFFilter(base.n_joints, base.dt, -tl, tl, **self.kwargs)
-
-
 class DHICBFSafetyFilter(SafetyFilterWrapper):
     """The DHI-CBF safety filter as a gymnasium wrapper (paper defaults: m = 2, |u| ≤ 0.7 N·m).
 
@@ -166,7 +155,7 @@ class DHICBFSafetyFilter(SafetyFilterWrapper):
         reading: str = "predictive",
         **kwargs: Any,
     ) -> None:
-        factory = _DHICBFFactory(order=order, alpha=alpha, reading=reading, **kwargs)
+        factory = FilterFactory(order=order, alpha=alpha, reading=reading, **kwargs)
         super().__init__(env, factory)
-        # Validate the options now (not at the first reset) so mistakes surface here.
+        # Validate against this env too (joints, box) so mistakes surface here.
         factory(env.unwrapped)
