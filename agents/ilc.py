@@ -19,21 +19,12 @@ import gymnasium as gym
 import numpy as np
 from numpy.typing import NDArray
 
+from agents.config import per_joint
 from agents.errors import InvalidAgentConfigError
+from agents.identification import INERTIA_PRIOR
 from agents.iterative import IterativeFeedforwardAgent
 
 __all__ = ["ILCAgent"]
-
-
-def _gain(value: float | Sequence[float], n: int, name: str) -> NDArray[np.float64]:
-    arr = np.asarray(value, dtype=np.float64)
-    if arr.ndim == 0:
-        arr = np.full(n, float(arr))
-    if arr.shape != (n,) or not np.isfinite(arr).all() or (arr < 0).any():
-        raise InvalidAgentConfigError(
-            f"{name} must be one finite number >= 0 or {n} of them (one per joint), got {value!r}"
-        )
-    return arr
 
 
 class ILCAgent(IterativeFeedforwardAgent):
@@ -50,6 +41,8 @@ class ILCAgent(IterativeFeedforwardAgent):
         bandwidth, damping_ratio: ``ω_n`` (rad/s), ``ζ`` of that loop.
         q_cutoff: Q-filter cutoff (Hz); ``"auto"``: :func:`agents.iterative.monotone_band_hz`.
         target: ``"desired"`` (y_d, default) or ``"safe"`` (y_d clipped into the bounds).
+        inertia, inertia_prior: where J (kg·m²) comes from (see
+            :class:`agents.iterative.IterativeFeedforwardAgent`); the default ``γ_p`` follows it.
     """
 
     def __init__(
@@ -65,6 +58,8 @@ class ILCAgent(IterativeFeedforwardAgent):
         damping_ratio: float = 1.0,
         q_cutoff: float | str | None = "auto",
         target: str = "desired",
+        inertia: float | Sequence[float] | str = "identify",
+        inertia_prior: float | Sequence[float] = INERTIA_PRIOR,
     ) -> None:
         if not (math.isfinite(learning_rate) and 0.0 < learning_rate < 2.0):
             raise InvalidAgentConfigError(f"learning_rate must be in (0, 2), got {learning_rate!r}")
@@ -76,10 +71,19 @@ class ILCAgent(IterativeFeedforwardAgent):
             damping_ratio=damping_ratio,
             q_cutoff=q_cutoff,
             target=target,
+            inertia=inertia,
+            inertia_prior=inertia_prior,
         )
         n = self.n_joints
-        self.gain_p = learning_rate * self.pd.kp if gain_p is None else _gain(gain_p, n, "gain_p")
-        self.gain_d = _gain(gain_d, n, "gain_d")
+        self.learning_rate = float(learning_rate)
+        self._gain_p_given = None if gain_p is None else per_joint(gain_p, n, "gain_p")
+        self.gain_d = per_joint(gain_d, n, "gain_d")
+        self.on_inertia_changed()
+
+    def on_inertia_changed(self) -> None:
+        """The default ``γ_p = learning_rate · kp`` follows the PD gains (and so the inertia)."""
+        given = self._gain_p_given
+        self.gain_p = self.learning_rate * self.pd.kp if given is None else given
 
     def plan_next(self, rec: Any, base: NDArray[np.float64]) -> NDArray[np.float64]:
         """``u_ff + γ_p e(k+L) + γ_d ė(k+L)`` from the finished iteration (before Q)."""

@@ -11,7 +11,7 @@ back, so filter and learner do not fight.
 from __future__ import annotations
 
 import math
-from collections.abc import Mapping
+from collections.abc import Mapping, Sequence
 from typing import Any
 
 import gymnasium as gym
@@ -19,8 +19,8 @@ import numpy as np
 from numpy.typing import NDArray
 
 from agents.errors import InvalidAgentConfigError
+from agents.identification import INERTIA_PRIOR, InertiaSource, JointDynamicsEstimate
 from agents.pd import PDFeedback
-from agents.plant import joint_inertia
 from agents.qfilter import ZeroPhaseLowPass
 
 __all__ = ["IterativeFeedforwardAgent", "default_lead_steps", "monotone_band_hz"]
@@ -42,8 +42,9 @@ def monotone_band_hz(
 
     Below it ``e^{jωL} / (J (jω)² + kd jω + kp)`` has a positive real part, so a small enough
     learning gain contracts the error at every such frequency (monotone learning); above it the
-    Q-filter must cut. Damping and friction are left out (model-free: only J is used, as for the
-    PD gains); the smallest band over the joints is returned.
+    Q-filter must cut. Damping and friction are left out (only the identified or given J is
+    used, as for the PD gains); the smallest band over the joints is returned. With the default
+    gains ``kp = J ω_n²``, ``kd = 2ζJω_n`` J cancels: the band depends on ω_n, ζ and L only.
     """
     w = np.linspace(1e-3, 2000.0, 200_000)[:, None]
     ps = 1.0 / (inertia * (1j * w) ** 2 + kd * 1j * w + kp)
@@ -66,6 +67,11 @@ class IterativeFeedforwardAgent:
         target: ``"desired"`` (learn and track y_d, default) or ``"safe"`` (y_d clipped into
             the bounds: the learner rides the boundary itself, see
             :func:`agents.plant.tracking_target`).
+        inertia: ``"identify"`` (default): gains from ``inertia_prior`` in iteration 0, then from
+            the inertia identified from iteration 0's data
+            (:class:`agents.identification.InertiaSource`); or the known J (kg·m², one or per
+            joint).
+        inertia_prior: iteration-0 guess of J (kg·m²) for ``"identify"``.
     """
 
     def __init__(
@@ -78,13 +84,21 @@ class IterativeFeedforwardAgent:
         damping_ratio: float = 1.0,
         q_cutoff: float | str | None = "auto",
         target: str = "desired",
+        inertia: float | Sequence[float] | str = "identify",
+        inertia_prior: float | Sequence[float] = INERTIA_PRIOR,
     ) -> None:
         u: Any = env.unwrapped
         self.dt = float(u.dt)
         self.horizon_steps = int(u.horizon)
         self.n_joints = int(u.n_joints)
-        self.inertia = joint_inertia(env)
-        self.pd = PDFeedback(env, bandwidth=bandwidth, damping_ratio=damping_ratio, target=target)
+        self.inertia_source = InertiaSource(inertia, inertia_prior, self.n_joints)
+        self.pd = PDFeedback(
+            env,
+            inertia=self.inertia_source.current,
+            bandwidth=bandwidth,
+            damping_ratio=damping_ratio,
+            target=target,
+        )
         self.target = target
         self.target_output = self.pd.reference  # (T + 1, n): what the learner drives y to
         self.use_feedback = bool(feedback)
@@ -96,13 +110,15 @@ class IterativeFeedforwardAgent:
                 f"got {lead!r}"
             )
         self.lead = int(lead)
-        if q_cutoff == "auto":
-            q_cutoff = monotone_band_hz(self.inertia, self.pd.kp, self.pd.kd, self.lead * self.dt)
-        if isinstance(q_cutoff, str):
+        if isinstance(q_cutoff, str) and q_cutoff != "auto":
             raise InvalidAgentConfigError(
                 f"q_cutoff must be a frequency in Hz, 'auto' or None, got {q_cutoff!r}"
             )
-        self.q_filter = None if q_cutoff is None else ZeroPhaseLowPass(float(q_cutoff), self.dt)
+        self._q_auto = q_cutoff == "auto"
+        self.q_filter: ZeroPhaseLowPass | None = None
+        if isinstance(q_cutoff, (int, float)):
+            self.q_filter = ZeroPhaseLowPass(float(q_cutoff), self.dt)
+        self._apply_inertia(hook=False)
         self._hi = np.asarray(u.torque_limit, dtype=np.float64)
         self._lo = -self._hi
         T, n = self.horizon_steps, self.n_joints
@@ -114,7 +130,34 @@ class IterativeFeedforwardAgent:
         self.update_count = 0
         self._refresh_fast_path()
 
+    # ------------------------------------------------------------------ inertia
+    @property
+    def inertia(self) -> NDArray[np.float64]:
+        """The joint inertia (kg·m²) the current gains, Q-band and derived constants use."""
+        return self.inertia_source.current
+
+    @property
+    def identification(self) -> JointDynamicsEstimate | None:
+        """The estimate from iteration 0 of this trial (``None`` before it, or if J was given)."""
+        return self.inertia_source.estimate
+
+    def _apply_inertia(self, hook: bool = True) -> None:
+        self.pd.set_inertia(self.inertia)
+        if self._q_auto:
+            band = monotone_band_hz(self.inertia, self.pd.kp, self.pd.kd, self.lead * self.dt)
+            self.q_filter = ZeroPhaseLowPass(band, self.dt)
+        if hook:
+            self.on_inertia_changed()
+
+    def _identify(self, rec: Any) -> None:
+        if self.inertia_source.update(rec, self.dt):
+            self._apply_inertia()
+            self._refresh_fast_path()
+
     # ------------------------------------------------------------------ to override
+    def on_inertia_changed(self) -> None:
+        """Re-derive the subclass's constants that follow the inertia (gains, Ψ̂_1, ...)."""
+
     def new_trial(self) -> None:
         """Forget everything learned (a new trial starts with iteration 0)."""
         self.plan = np.zeros((self.horizon_steps, self.n_joints))
@@ -132,7 +175,8 @@ class IterativeFeedforwardAgent:
             return applied
         if self._fb_iteration == rec.iteration:
             return applied - self._fb_log
-        # Not run by this agent (or its log is gone): recompute the feedback from the record.
+        # Not run by this agent (or its log is gone): recompute the feedback from the record
+        # (with the current gains: exact unless the record predates the identification).
         return applied - self.pd.on_record(rec.output, rec.velocity)
 
     # ------------------------------------------------------------------ protocol
@@ -141,9 +185,13 @@ class IterativeFeedforwardAgent:
         u: Any = env.unwrapped
         rec = u.memory.last()
         if u.iteration == 0 or rec is None:
+            if self.inertia_source.identify:
+                self.inertia_source.reset()  # a new trial starts from the prior again
+                self._apply_inertia()
             self.new_trial()
             self._learned_from = -1
         elif rec.iteration != self._learned_from:  # else: an abandoned iteration is re-run
+            self._identify(rec)  # no-op unless end_iteration was skipped
             plan = self.plan_next(rec, self.realised_feedforward(rec))
             if self.q_filter is not None:
                 plan = self.q_filter(plan)
@@ -186,4 +234,9 @@ class IterativeFeedforwardAgent:
         return np.clip(self.plan[step] + fb, self._lo, self._hi)
 
     def end_iteration(self, env: gym.Env[Any, Any], metrics: Mapping[str, float]) -> None:
-        """Nothing: learning happens in :meth:`start_iteration`, from the env's memory."""
+        """After iteration 0 of a trial: identify the inertia and re-derive what follows from it.
+
+        The learning itself happens in :meth:`start_iteration`, from the env's memory.
+        """
+        u: Any = env.unwrapped
+        self._identify(u.memory.last())

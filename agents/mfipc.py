@@ -32,6 +32,7 @@ import numpy as np
 from numpy.typing import NDArray
 
 from agents.errors import InvalidAgentConfigError
+from agents.identification import INERTIA_PRIOR
 from agents.iterative import IterativeFeedforwardAgent
 from agents.mfipc_equations import (
     ar_coefficient_update,
@@ -88,6 +89,11 @@ class MFIPCAgent(IterativeFeedforwardAgent):
         q_cutoff: Q-filter cutoff (Hz), ``None`` for none, ``"auto"`` (default): none for
             "paper", :func:`agents.iterative.monotone_band_hz` for "lead".
         target: ``"desired"`` (y_d, default) or ``"safe"`` (y_d clipped into the bounds).
+        inertia: ``"identify"`` (default): the PD gains, ``Ψ̂_1 = 1/kp``, λ and δ come from
+            ``inertia_prior`` in iteration 0 and from the inertia identified from iteration 0's
+            data afterwards; or the known J (kg·m², one or per joint). Unused by "paper" (no PD
+            loop, Ψ̂_1 = 0.1).
+        inertia_prior: iteration-0 guess of J (kg·m²) for ``"identify"``.
     """
 
     def __init__(
@@ -113,6 +119,8 @@ class MFIPCAgent(IterativeFeedforwardAgent):
         damping_ratio: float = 1.0,
         q_cutoff: float | Literal["auto"] | None = "auto",
         target: str = "desired",
+        inertia: float | Sequence[float] | str = "identify",
+        inertia_prior: float | Sequence[float] = INERTIA_PRIOR,
     ) -> None:
         _check(variant in VARIANTS, f"variant must be one of {VARIANTS}, got {variant!r}")
         paper = variant == "paper"
@@ -168,31 +176,55 @@ class MFIPCAgent(IterativeFeedforwardAgent):
             damping_ratio=damping_ratio,
             q_cutoff=q_cutoff,
             target=target,
+            inertia=inertia,
+            inertia_prior=inertia_prior,
         )
         self.variant = variant
         self.N = int(prediction_horizon)
         self.n_p = int(n_p)
         self.theta_init = th.copy()
         self.eta, self.rho, self.mu = float(eta), float(rho), float(mu)
-        n = self.n_joints
-        # "lead": the static gain of each joint's PD loop from input torque to output, 1/kp.
-        default_psi = np.array([0.1]) if paper else 1.0 / self.pd.kp
-        p0 = default_psi if psi_init is None else np.asarray(psi_init, dtype=np.float64)
-        _check(
-            p0.size in (1, n),
-            f"psi_init must be one number or {n} (one per joint), got {p0.size} values",
-        )
-        self.psi_init = np.broadcast_to(p0.reshape(-1), (n,)).copy()
-        self.lam = self.psi_init**2 if lam is None else np.full(n, float(lam))
-        self.delta = (
-            np.minimum(1.0, self.psi_init**2) if delta is None else np.full(n, float(delta))
-        )
+        self._psi_given = None if psi_init is None else np.asarray(psi_init, dtype=np.float64)
+        if self._psi_given is not None:
+            _check(
+                self._psi_given.size in (1, self.n_joints),
+                f"psi_init must be one number or {self.n_joints} (one per joint), got "
+                f"{self._psi_given.size} values",
+            )
+        self._lam_given, self._delta_given = lam, delta
+        self._set_psi_constants()
         self.reset_threshold = float(reset_threshold)
         self.theta_bound = (
             10.0 * float(np.linalg.norm(th)) if theta_bound is None else float(theta_bound)
         )
         self.control_law = control_law
         self.new_trial()
+
+    def _set_psi_constants(self) -> None:
+        n = self.n_joints
+        # "lead": the static gain of each joint's PD loop from input torque to output, 1/kp.
+        default_psi = np.array([0.1]) if self.variant == "paper" else 1.0 / self.pd.kp
+        p0 = default_psi if self._psi_given is None else self._psi_given
+        self.psi_init = np.broadcast_to(p0.reshape(-1), (n,)).copy()
+        lam, delta = self._lam_given, self._delta_given
+        self.lam = self.psi_init**2 if lam is None else np.full(n, float(lam))
+        self.delta = (
+            np.minimum(1.0, self.psi_init**2) if delta is None else np.full(n, float(delta))
+        )
+
+    def on_inertia_changed(self) -> None:
+        """``Ψ̂_1 = 1/kp`` (and λ, δ) follow the identified inertia; the PPD memory restarts.
+
+        Identification happens after iteration 0, before any PPD update (17), so restarting the
+        PPD and AR memories from the new ``Ψ̂_1`` loses nothing. The PD gains changed between
+        the iteration just finished and the next one, so the output difference of those two
+        iterations is not caused by the input difference alone: that pair is not used by (17).
+        """
+        self._set_psi_constants()
+        T, n = self.horizon_steps, self.n_joints
+        self.psi_history = np.broadcast_to(self.psi_init, (self.n_p, T, n)).copy()
+        self.psi_prediction = np.broadcast_to(self.psi_init, (self.N, T, n)).copy()
+        self._skip_ppd_update = True
 
     def new_trial(self) -> None:
         """Back to ``Ψ̂_1``, ``θ_1`` and a zero feedforward."""
@@ -204,6 +236,7 @@ class MFIPCAgent(IterativeFeedforwardAgent):
         self.psi_prediction = np.broadcast_to(self.psi_init, (self.N, T, n)).copy()
         self._prev_base: NDArray[np.float64] | None = None
         self._prev_output: NDArray[np.float64] | None = None
+        self._skip_ppd_update = False
         self.reset_fraction = 0.0
         self.theta_reset_fraction = 0.0
 
@@ -233,6 +266,8 @@ class MFIPCAgent(IterativeFeedforwardAgent):
             step = control_increment(self.psi_prediction, error, self.rho, self.lam)  # (14)
         else:
             step = control_increment_full(self.psi_prediction, error, self.lam)  # (13)
-        self._prev_base = base
-        self._prev_output = y
+        # A record made under gains that have since changed is not paired with the next one.
+        old_gains, self._skip_ppd_update = self._skip_ppd_update, False
+        self._prev_base = None if old_gains else base
+        self._prev_output = None if old_gains else y
         return base + step  # (15)/(25)

@@ -10,8 +10,10 @@ import gymnasium as gym
 import numpy as np
 from numpy.typing import NDArray
 
+from agents.config import per_joint
 from agents.errors import InvalidAgentConfigError
-from agents.plant import base_env, joint_inertia, reference_velocity, tracking_target
+from agents.identification import INERTIA_PRIOR, InertiaSource
+from agents.plant import base_env, reference_velocity, tracking_target
 
 __all__ = ["PDAgent", "PDFeedback", "pd_gains"]
 
@@ -28,22 +30,12 @@ def pd_gains(
     return inertia * bandwidth**2, 2.0 * damping_ratio * inertia * bandwidth
 
 
-def _per_joint(value: float | Sequence[float], n: int, name: str) -> NDArray[np.float64]:
-    arr = np.asarray(value, dtype=np.float64)
-    if arr.ndim == 0:
-        arr = np.full(n, float(arr))
-    if arr.shape != (n,) or not np.isfinite(arr).all() or (arr < 0).any():
-        raise InvalidAgentConfigError(
-            f"{name} must be one finite number >= 0 or {n} of them (one per joint), got {value!r}"
-        )
-    return arr
-
-
 class PDFeedback:
     """The current-iteration PD law ``kp (y_d - y) + kd (ẏ_d - ẏ)`` (N·m, unclipped).
 
     Shared by :class:`PDAgent` and by the learning agents that run a stabilising feedback loop
-    under their iteration-domain feedforward.
+    under their iteration-domain feedforward. Gains not given explicitly follow the joint
+    inertia ``inertia`` (kg·m²) through :func:`pd_gains`; :meth:`set_inertia` re-derives them.
     """
 
     def __init__(
@@ -52,6 +44,7 @@ class PDFeedback:
         kp: float | Sequence[float] | None = None,
         kd: float | Sequence[float] | None = None,
         *,
+        inertia: float | Sequence[float] | NDArray[np.float64] = INERTIA_PRIOR,
         bandwidth: float = 12.0,
         damping_ratio: float = 1.0,
         velocity_feedforward: bool = True,
@@ -59,11 +52,11 @@ class PDFeedback:
     ) -> None:
         u: Any = env.unwrapped
         n = u.n_joints
-        kp0, kd0 = pd_gains(joint_inertia(env), bandwidth, damping_ratio)
-        self.kp = kp0 if kp is None else _per_joint(kp, n, "kp")
-        self.kd = kd0 if kd is None else _per_joint(kd, n, "kd")
         self.bandwidth = float(bandwidth)
         self.damping_ratio = float(damping_ratio)
+        self._kp_given = None if kp is None else per_joint(kp, n, "kp")
+        self._kd_given = None if kd is None else per_joint(kd, n, "kd")
+        self.set_inertia(per_joint(inertia, n, "inertia", positive=True))
         self.velocity_feedforward = bool(velocity_feedforward)
         lay = u.observation_layout
         self._q, self._qd = lay["q"], lay["qd"]
@@ -71,6 +64,13 @@ class PDFeedback:
         self.reference = tracking_target(env, target)
         vref = reference_velocity(env, target)
         self.reference_velocity = vref if self.velocity_feedforward else np.zeros_like(vref)
+
+    def set_inertia(self, inertia: NDArray[np.float64]) -> None:
+        """Re-derive the gains that were not given explicitly from ``inertia`` (kg·m²)."""
+        self.inertia = np.asarray(inertia, dtype=np.float64).copy()
+        kp0, kd0 = pd_gains(self.inertia, self.bandwidth, self.damping_ratio)
+        self.kp = kp0 if self._kp_given is None else self._kp_given
+        self.kd = kd0 if self._kd_given is None else self._kd_given
 
     def __call__(self, observation: NDArray[np.float32], step: int) -> NDArray[np.float64]:
         """Feedback torque (N·m) at ``step`` from the measured q, qd in ``observation``."""
@@ -91,10 +91,17 @@ class PDFeedback:
 class PDAgent:
     """``u = kp (y_d - y) + kd (ẏ_d - ẏ)``, clipped to the action space (N·m).
 
+    It does not learn the task, but its default gains need the joint inertia: with
+    ``inertia="identify"`` iteration 0 runs on gains from ``inertia_prior`` and every later
+    iteration of the trial on gains from the inertia identified from iteration 0's data
+    (:class:`agents.identification.InertiaSource`).
+
     Args:
         env: the (possibly wrapped) PandaILC env.
         kp: position gain (N·m/rad), one or one per joint; default from ``bandwidth``.
         kd: velocity gain (N·m·s/rad); default from ``bandwidth`` and ``damping_ratio``.
+        inertia: ``"identify"`` (default) or the known joint inertia (kg·m², one or per joint).
+        inertia_prior: iteration-0 guess of the inertia (kg·m²) for ``"identify"``.
         bandwidth: closed-loop natural frequency (rad/s) used for default gains. 12 rad/s
             (about 2 Hz) puts the 0.7 N·m saturation at ~7 mrad of error on joint 1.
         damping_ratio: closed-loop damping ratio for default gains.
@@ -113,11 +120,17 @@ class PDAgent:
         damping_ratio: float = 1.0,
         velocity_feedforward: bool = True,
         target: str = "desired",
+        inertia: float | Sequence[float] | str = "identify",
+        inertia_prior: float | Sequence[float] = INERTIA_PRIOR,
     ) -> None:
+        u: Any = env.unwrapped
+        self.dt = float(u.dt)
+        self.inertia_source = InertiaSource(inertia, inertia_prior, int(u.n_joints))
         self.feedback = PDFeedback(
             env,
             kp,
             kd,
+            inertia=self.inertia_source.current,
             bandwidth=bandwidth,
             damping_ratio=damping_ratio,
             velocity_feedforward=velocity_feedforward,
@@ -127,12 +140,29 @@ class PDAgent:
         self._hi = np.asarray(base_env(env).torque_limit, dtype=np.float64)
         self._lo = -self._hi
 
+    @property
+    def inertia(self) -> NDArray[np.float64]:
+        """The joint inertia (kg·m²) the current gains are designed for."""
+        return self.inertia_source.current
+
+    def _set_gains(self) -> None:
+        self.feedback.set_inertia(self.inertia_source.current)
+        self.kp, self.kd = self.feedback.kp, self.feedback.kd
+
     def start_iteration(self, env: gym.Env[Any, Any]) -> None:
-        """Nothing to plan: PD has no memory."""
+        """A new trial goes back to the prior gains; otherwise identify if still pending."""
+        u: Any = env.unwrapped
+        if u.iteration == 0:
+            self.inertia_source.reset()
+            self._set_gains()
+        elif self.inertia_source.update(u.memory.last(), self.dt):
+            self._set_gains()
 
     def act(self, observation: NDArray[np.float32], step: int) -> NDArray[np.float64]:
         """PD torque (N·m) at step ``step`` from the measured q, qd in ``observation``."""
         return np.clip(self.feedback(observation, step), self._lo, self._hi)
 
     def end_iteration(self, env: gym.Env[Any, Any], metrics: Mapping[str, float]) -> None:
-        """Nothing to learn."""
+        """After iteration 0: identify the inertia and re-derive the gains (nothing else)."""
+        if self.inertia_source.update(base_env(env).memory.last(), self.dt):
+            self._set_gains()

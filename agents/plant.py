@@ -1,7 +1,7 @@
-"""Plant facts that agents derive their default gains from (no model is used for learning).
+"""What the agents read from the task: the output they track and its velocity.
 
-Gains are set from the joint-space inertia at the start pose so that a default works on any joint
-of the Panda (joint 1 has 0.63 kg·m², joint 7 about 0.11 kg·m², armature included).
+Nothing here touches the simulator's model: the joint inertia the gains need is identified from
+data (:mod:`agents.identification`).
 """
 
 from __future__ import annotations
@@ -9,13 +9,12 @@ from __future__ import annotations
 from typing import Any
 
 import gymnasium as gym
-import mujoco
 import numpy as np
 from numpy.typing import NDArray
 
 from agents.errors import InvalidAgentConfigError
 
-__all__ = ["TARGETS", "base_env", "joint_inertia", "reference_velocity", "tracking_target"]
+__all__ = ["TARGETS", "base_env", "reference_velocity", "tracking_target"]
 
 TARGETS = ("desired", "safe")
 """What a tracker follows: the desired output y_d, or y_d clipped into the safe set."""
@@ -24,26 +23,6 @@ TARGETS = ("desired", "safe")
 def base_env(env: gym.Env[Any, Any]) -> Any:
     """The innermost env (``env.unwrapped``), typed loosely: agents read PandaILC attributes."""
     return env.unwrapped
-
-
-def joint_inertia(env: gym.Env[Any, Any]) -> NDArray[np.float64]:
-    """Joint-space inertia (kg·m², diagonal) of the controlled joints at the start pose.
-
-    Computed on a scratch ``MjData`` so the running simulation is not touched. An env that is not
-    MuJoCo-based (a test plant, a real robot's adapter) may expose ``joint_inertia`` instead.
-    """
-    u: Any = env.unwrapped
-    given = getattr(u, "joint_inertia", None)
-    if given is not None:
-        return np.asarray(given, dtype=np.float64).reshape(u.n_joints).copy()
-    model = u.model
-    data = mujoco.MjData(model)
-    data.qpos[:] = u.initial_qpos
-    mujoco.mj_forward(model, data)
-    full = np.zeros((model.nv, model.nv))
-    mujoco.mj_fullM(model, data, full)
-    idx = np.asarray(u.joint_ids) - 1
-    return np.diag(full)[idx].copy()
 
 
 def tracking_target(env: gym.Env[Any, Any], target: str = "desired") -> NDArray[np.float64]:

@@ -50,6 +50,9 @@ def env() -> Any:
         ({"reset_threshold": 0.0}, "reset_threshold must be > 0"),
         ({"q_cutoff": 600.0}, "below the Nyquist frequency 500.0 Hz"),
         ({"bandwidth": -1.0}, "bandwidth must be a positive rad/s value"),
+        ({"inertia": "guess"}, "inertia must be 'identify' or a joint inertia in kg·m²"),
+        ({"inertia": 0.0}, r"inertia must be one finite number > 0 or 1 of them"),
+        ({"inertia_prior": -1.0}, r"inertia_prior must be one finite number > 0"),
     ],
 )
 def test_bad_mfipc_configuration_fails_at_construction(
@@ -97,11 +100,18 @@ def test_table_one_defaults_and_derived_choices(env: Any) -> None:
     np.testing.assert_allclose([paper.psi_init, paper.lam, paper.delta], [[0.1], [0.01], [0.01]])
     assert paper.q_filter is None and not paper.use_feedback
     lead = MFIPCAgent(env)
-    kp = float(lead.pd.kp[0])
-    assert kp == pytest.approx(0.627 * 144.0, rel=0.01)  # J ω_n² with J = 0.627 kg·m²
-    np.testing.assert_allclose(lead.psi_init, [1.0 / kp])
+    # Before any data: gains from the 1 kg·m² prior (J ω_n²), Ψ̂_1 = 1/kp.
+    assert float(lead.pd.kp[0]) == pytest.approx(144.0)
+    np.testing.assert_allclose(lead.psi_init, [1.0 / 144.0])
     assert lead.lead == 167 and lead.use_feedback
     assert lead.q_filter is not None and lead.q_filter.cutoff_hz == pytest.approx(3.55, abs=0.05)
+    run_iteration(env, lead, seed=0)
+    kp = float(lead.pd.kp[0])
+    # identified J ≈ 0.627 kg·m² (within 10 %: this iteration is only 0.5 s long)
+    assert kp == pytest.approx(0.627 * 144.0, rel=0.1)
+    np.testing.assert_allclose(lead.psi_init, [1.0 / kp])
+    np.testing.assert_allclose(lead.lam, [1.0 / kp**2])
+    assert lead.q_filter.cutoff_hz == pytest.approx(3.55, abs=0.05)  # J cancels in the band
 
 
 def test_every_agent_follows_the_protocol(env: Any) -> None:

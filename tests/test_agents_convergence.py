@@ -17,13 +17,14 @@ from panda_ilc_env.memory import IterationMemory, make_record
 class LinearJointEnv(gym.Env[np.ndarray, np.ndarray]):
     """``J v̇ = u - b v``, ``ẏ = v`` by semi-implicit Euler at ``dt``: a damped double integrator.
 
-    Exposes the attributes the agents read from ``env.unwrapped`` (task, memory, horizon, ...).
-    The input that tracks ``y_d`` exactly is known in closed form (:meth:`perfect_input`).
+    Exposes the attributes the agents read from ``env.unwrapped`` (task, memory, horizon, ...),
+    but not the plant: the inertia is private, so the agents have to identify it. The input that
+    tracks ``y_d`` exactly is known in closed form (:meth:`perfect_input`).
     """
 
     def __init__(self, duration: float = 2.0, dt: float = 1e-3, inertia: float = 0.63) -> None:
         self.dt, self.horizon, self.n_joints = dt, round(duration / dt), 1
-        self.joint_ids, self.joint_inertia, self.damping = (1,), np.array([inertia]), 0.1
+        self.joint_ids, self._inertia, self.damping = (1,), inertia, 0.1
         self.torque_limit = np.array([0.7])
         T = self.horizon
         t = np.arange(T + 1) * dt
@@ -45,7 +46,7 @@ class LinearJointEnv(gym.Env[np.ndarray, np.ndarray]):
     def perfect_input(self) -> np.ndarray:
         y = self.task.reference[:, 0]
         v = np.concatenate([[0.0], np.diff(y) / self.dt])
-        u = self.joint_inertia[0] * np.diff(v) / self.dt + self.damping * v[:-1]
+        u = self._inertia * np.diff(v) / self.dt + self.damping * v[:-1]
         return u[:, None]
 
     def reset(self, *, seed: int | None = None, options: dict[str, Any] | None = None) -> Any:
@@ -65,7 +66,7 @@ class LinearJointEnv(gym.Env[np.ndarray, np.ndarray]):
 
     def step(self, action: Any) -> Any:
         u = float(np.clip(np.asarray(action, dtype=np.float64).reshape(-1)[0], -0.7, 0.7))
-        k, J, b, dt = self.k, self.joint_inertia[0], self.damping, self.dt
+        k, J, b, dt = self.k, self._inertia, self.damping, self.dt
         self._u[k] = u
         self._v[k + 1] = self._v[k] + dt * (u - b * self._v[k]) / J
         self._y[k + 1] = self._y[k] + dt * self._v[k + 1]
@@ -107,22 +108,27 @@ def _assert_monotone(curve: list[float], start: int, tol: float = 1.02) -> None:
 def test_learners_converge_monotonically_to_the_known_input(make_agent: Any) -> None:
     env = LinearJointEnv()
     agent = make_agent(env)
-    curve = _curve(env, agent, 25)
-    pd_error = curve[0]  # iteration 0 is the PD loop alone (zero feedforward)
-    assert curve[-1] < pd_error / 100.0, curve
+    curve = _curve(env, agent, 30)
+    applied = env.memory.last().input
+    # The reference: PD alone on the gains identified from iteration 0 (the same data, so the
+    # same estimate); a learner's iteration 0 ran on the stiffer prior gains.
+    pd_curve = _curve(env, PDAgent(env), 2)
+    assert agent.inertia == pytest.approx([0.63], rel=1e-3)
+    assert curve[-1] < pd_curve[1] / 100.0, (curve, pd_curve)
+    # Iteration 1 switches to the identified (softer) gains, so monotone from iteration 2 on.
     _assert_monotone(curve, start=1)
     # The learned feedforward approaches the closed-form perfect input (the feedback fades).
     u_star = env.perfect_input()
-    applied = env.memory.last().input
     mid = slice(100, env.horizon - 100)  # the Q-filter keeps the end values; compare inside
     assert np.abs(applied[mid] - u_star[mid]).max() < 0.02 * np.abs(u_star).max()
 
 
 def test_learning_rate_is_about_what_the_design_predicts() -> None:
-    # ILC with γ = 0.5 kp on the PD loop: low-frequency error halves per iteration.
+    # ILC with γ = 0.5 kp on the PD loop: low-frequency error halves per iteration (measured
+    # from iteration 2 on: iteration 1 is the first on the identified gains).
     env = LinearJointEnv()
-    curve = _curve(env, ILCAgent(env), 6)
-    ratios = np.array(curve[2:6]) / np.array(curve[1:5])
+    curve = _curve(env, ILCAgent(env), 7)
+    ratios = np.array(curve[3:7]) / np.array(curve[2:6])
     assert (ratios > 0.3).all() and (ratios < 0.7).all(), ratios
 
 
@@ -135,10 +141,13 @@ def test_paper_variant_does_not_converge_on_a_double_integrator() -> None:
 
 
 def test_feedforward_only_lead_variant_is_not_monotone() -> None:
-    # Phase lead alone cannot fix a double integrator (phase -180° at low frequency).
+    # Phase lead alone cannot fix a double integrator (phase -180° at low frequency): the error
+    # rises (by more than 2 %) at some iteration, the first one included.
     env = LinearJointEnv()
     curve = _curve(env, MFIPCAgent(env, feedback=False), 10)
-    assert max(curve[1:]) > curve[0] or min(curve) > 0.1 * curve[0], curve
+    rises = [i for i in range(1, len(curve)) if curve[i] > 1.02 * curve[i - 1]]
+    assert rises, curve
+    assert curve[1] > curve[0], curve
 
 
 def test_learning_is_deterministic_under_a_seed() -> None:
@@ -177,7 +186,7 @@ def _plan_peaks(variant: str, naive: bool) -> tuple[list[float], Any]:
     if naive:  # a learner that integrates its own plan instead of what was applied
         agent.realised_feedforward = lambda rec: agent.plan.copy()  # type: ignore[method-assign]
     peaks = []
-    for i in range(12):
+    for i in range(20):
         run_iteration(env, agent, seed=0 if i == 0 else None)
         peaks.append(float(agent.plan.max()))
     return peaks, env
@@ -186,7 +195,8 @@ def _plan_peaks(variant: str, naive: bool) -> tuple[list[float], Any]:
 @pytest.mark.parametrize("variant", ["lead", "paper"])
 def test_learning_from_the_applied_input_does_not_wind_up(variant: str) -> None:
     peaks, env = _plan_peaks(variant, naive=False)
-    # Each update restarts from the applied (clamped) torque, so the plan settles.
+    # Each update restarts from the applied (clamped) torque, so the plan settles (after a
+    # transient while the gains switch from the prior to the identified inertia).
     assert abs(peaks[-1] - peaks[-4]) < 0.01, peaks
     assert env.unwrapped.memory.last().input.max() <= 0.05 + 1e-12
     if variant == "paper":
@@ -200,8 +210,14 @@ def test_the_wind_up_check_catches_a_learner_that_ignores_the_filter() -> None:
 
 def test_pd_agent_tracks_and_does_not_learn() -> None:
     env = LinearJointEnv()
-    curve = _curve(env, PDAgent(env), 3)
-    assert curve[0] < 5e-3 and curve[0] == curve[1] == curve[2]
+    agent = PDAgent(env)
+    curve = _curve(env, agent, 3)
+    # Iteration 0 on the prior gains, then the identified ones, and nothing changes after that.
+    assert curve[1] < 5e-3 and curve[1] == curve[2] and curve[0] != curve[1]
+    assert agent.inertia == pytest.approx([0.63], rel=1e-3)
+    known = PDAgent(env, inertia=0.63)
+    fixed = _curve(env, known, 2)
+    assert fixed[0] == fixed[1] == pytest.approx(curve[2], rel=1e-9)
 
 
 # ------------------------------------------------------------------ the Panda itself
@@ -231,8 +247,8 @@ def test_agents_on_a_multi_joint_panda() -> None:
         no_lower_bound=True,
     )  # fmt: skip
     for agent in (ILCAgent(env), MFIPCAgent(env)):
-        curve = [run_iteration(env, agent, seed=0 if i == 0 else None)["rmse"] for i in range(6)]
-        assert curve[-1] < curve[0] / 4.0, curve
+        curve = [run_iteration(env, agent, seed=0 if i == 0 else None)["rmse"] for i in range(7)]
+        assert curve[-1] < curve[1] / 4.0, curve  # from the first iteration on identified gains
         assert agent.plan.shape == (2000, 2)
     # Each joint's PPD starts at its own loop gain 1/kp (joint 1 and joint 4 differ).
     np.testing.assert_allclose(agent.psi_init, 1.0 / agent.pd.kp)
