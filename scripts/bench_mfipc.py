@@ -16,6 +16,10 @@ iterations from a seeded reset. Per iteration: the env's metrics plus, clearly l
 * ``bound_gap``: mean distance (rad) of the output from the active bound during the conflict
   (0 = riding the boundary).
 
+Identification (``--identification``): per scenario and joint, the inertia the agents identify
+from iteration 0 (:mod:`agents.identification`) against the true joint-space inertia at the start
+pose read from the MuJoCo model (the bench may read the model; the agents never do).
+
 Usage::
 
     python -m scripts.bench_mfipc                       # 50 iterations, filter on and off
@@ -52,6 +56,7 @@ __all__ = [
     "cost_benchmark",
     "curve",
     "extra_metrics",
+    "identification_table",
     "main",
 ]
 
@@ -144,6 +149,48 @@ def curve(args: tuple[str, str, bool, int, float, int, float | None]) -> list[di
         }
         rows.append(row)
     env.close()
+    return rows
+
+
+def _true_inertia(env: gym.Env[Any, Any]) -> np.ndarray:
+    import mujoco
+
+    u: Any = env.unwrapped
+    data = mujoco.MjData(u.model)
+    data.qpos[:] = u.initial_qpos
+    mujoco.mj_forward(u.model, data)
+    full = np.zeros((u.model.nv, u.model.nv))
+    mujoco.mj_fullM(u.model, data, full)
+    return np.diag(full)[np.asarray(u.joint_ids) - 1]
+
+
+def identification_table(scenarios: Sequence[str], seed: int = 0) -> list[dict[str, Any]]:
+    """Identified vs true inertia per scenario and joint (iteration 0 of the default MFIPC)."""
+    rows: list[dict[str, Any]] = []
+    for scenario in scenarios:
+        env = _make_env(scenario, False)
+        agent = MFIPCAgent(env)
+        run_iteration(env, agent, seed=seed)
+        est = agent.identification
+        truth = _true_inertia(env)
+        if est is None:
+            raise RuntimeError("MFIPCAgent(env) did not identify the inertia after iteration 0")
+        for j, jid in enumerate(base_env(env).joint_ids):
+            rows.append(
+                {
+                    "scenario": scenario,
+                    "joint": jid,
+                    "J_true": float(truth[j]),
+                    "J_identified": float(est.estimate[j]),
+                    "ratio": float(est.estimate[j] / truth[j]),
+                    "rel_std_err": float(est.relative_error[j]),
+                    "b": float(est.damping[j]),
+                    "c": float(est.friction[j]),
+                    "J_used": float(est.inertia[j]),
+                    "status": est.reasons[j],
+                }
+            )
+        env.close()
     return rows
 
 
@@ -294,6 +341,11 @@ def main(argv: Sequence[str] | None = None) -> int:
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--jobs", type=int, default=1, help="worker processes for the curves")
     p.add_argument("--quick", action="store_true", help="5 iterations, paper scenario")
+    p.add_argument(
+        "--identification",
+        action="store_true",
+        help="only the identified-vs-true inertia table of --scenarios (then exit)",
+    )
     p.add_argument("--out", type=Path, default=Path("results"))
     a = p.parse_args(argv)
     if a.quick:
@@ -305,6 +357,12 @@ def main(argv: Sequence[str] | None = None) -> int:
         ENV_OPTIONS[key] = float(value)
     if a.env and a.jobs > 1:
         p.error("--env works with --jobs 1 only (worker processes do not see the options)")
+    if a.identification:
+        ident = identification_table(a.scenarios, a.seed)
+        _write_csv(a.out / "bench_mfipc_identification.csv", ident)
+        (a.out / "bench_mfipc_identification.md").write_text(_markdown(ident) + "\n")
+        print(_markdown(ident))
+        return 0
     filters = [
         f for f in (False, True) if not (f and a.no_filter) and not (not f and a.filter_only)
     ]

@@ -40,3 +40,11 @@ def test_benchmark_smoke_run(tmp_path: Path) -> None:
     text = (tmp_path / "bench_mfipc.md").read_text()
     assert "| paper | off | mfipc |" in text and "| paper | off | pd |" in text
     assert (tmp_path / "bench_mfipc_curves.csv").read_text().count("\n") == 5  # header + 4
+
+
+def test_identification_table_compares_with_the_true_inertia(tmp_path: Path) -> None:
+    assert main(["--identification", "--scenarios", "paper", "--out", str(tmp_path)]) == 0
+    text = (tmp_path / "bench_mfipc_identification.md").read_text()
+    row = next(line for line in text.splitlines() if line.startswith("| paper | 1 |"))
+    ratio = float(row.split("|")[5])
+    assert abs(ratio - 1.0) < 0.05 and "| ok |" in row
