@@ -53,27 +53,36 @@ FORMS: tuple[str, ...] = ("backward", "forward", "iteration")
 
 
 class BrakingClassK:
-    """Braking-curve class-K function ``α_1(h) = sign(h)·sqrt(2·a·|h|)`` (rad/s), first order.
+    """Braking-curve class-K function for the first order (rad/s of h in rad):
+    ``α_1(h) = sqrt(2 a (h + h_0)) - sqrt(2 a h_0)`` for h ≥ 0 (odd for h < 0), with
+    ``h_0 = a / (2 κ²)`` so that its slope at the bound is ``κ`` (``slope``, 1/s).
 
-    On ``Γ_1 = ḣ + α_1(h) = 0`` the joint approaches the bound on its stopping curve (speed
-    ``sqrt(2 a h)``), and ``Γ_2 ≥ 0`` then asks for a relative deceleration of exactly ``a``: the
-    QP stays feasible while ``a`` is below the deceleration the torque box gives, and braking
-    starts only where it has to. The predictive reading enforces it exactly (no linearisation:
-    ``Γ_2`` is monotone in ``h(k+1)``, so ``Γ_2 ≥ 0`` is inverted in closed form).
+    Far from the bound α_1 ≈ sqrt(2 a h): on ``Γ_1 = ḣ + α_1(h) = 0`` the joint approaches on its
+    stopping curve, and ``Γ_2 ≥ 0`` asks for a relative deceleration ``a·(1 - sqrt(h_0/(h +
+    h_0))) ≤ a``: the QP stays feasible while ``a`` is below the deceleration the torque box gives,
+    and braking starts only where it has to. Near the bound α_1 ≈ κ h: a finite slope (the plain
+    sqrt has an infinite one, and with an input gain identified 1.6× too low it made the input
+    chatter between ±0.2 N·m while riding the bound). The predictive reading enforces it exactly
+    (``Γ_2`` is monotone in ``h(k+1)``, so ``Γ_2 ≥ 0`` is inverted in closed form).
 
     Args:
         fraction: ``a = fraction · a_avail`` with ``a_avail = b̂·|u_lim| − |ĉ|_max`` per joint and
             bound direction, from the identified data model, frozen for each iteration.
         floor: smallest deceleration used (rad/s²), also when ``a_avail`` is tiny.
+        slope: κ, the slope of α_1 at the bound (1/s).
         deceleration: a fixed ``a`` (rad/s²) instead of the data-driven one (None = data-driven).
     """
 
-    __slots__ = ("deceleration", "floor", "fraction")
+    __slots__ = ("deceleration", "floor", "fraction", "slope")
 
     def __init__(
-        self, fraction: float = 0.5, floor: float = 0.05, deceleration: float | None = None
+        self,
+        fraction: float = 0.5,
+        floor: float = 0.05,
+        slope: float = 30.0,
+        deceleration: float | None = None,
     ) -> None:
-        for name, val in (("fraction", fraction), ("floor", floor)):
+        for name, val in (("fraction", fraction), ("floor", floor), ("slope", slope)):
             if not (isinstance(val, int | float) and np.isfinite(val) and val > 0):
                 raise ConfigurationError(f"BrakingClassK {name} must be a number > 0, got {val!r}")
         if fraction > 1:
@@ -85,12 +94,16 @@ class BrakingClassK:
                 f"BrakingClassK deceleration must be None (data-driven) or > 0 rad/s², got "
                 f"{deceleration!r}"
             )
-        self.fraction, self.floor = float(fraction), float(floor)
+        self.fraction, self.floor, self.slope = float(fraction), float(floor), float(slope)
         self.deceleration = None if deceleration is None else float(deceleration)
+
+    def offset(self, a: NDArray[np.float64]) -> NDArray[np.float64]:
+        """``h_0 = a / (2 κ²)`` (rad) for the deceleration a (rad/s²)."""
+        return a / (2.0 * self.slope * self.slope)
 
     def __repr__(self) -> str:
         return (
-            f"BrakingClassK(fraction={self.fraction}, floor={self.floor}, "
+            f"BrakingClassK(fraction={self.fraction}, floor={self.floor}, slope={self.slope}, "
             f"deceleration={self.deceleration})"
         )
 
@@ -106,19 +119,22 @@ Alpha = float | Callable[[NDArray[np.float64]], NDArray[np.float64]] | BrakingCl
 of the predictive reading only) a :class:`BrakingClassK`."""
 
 
-def braking_alpha(h: NDArray[np.float64], a: NDArray[np.float64]) -> NDArray[np.float64]:
-    """``sign(h)·sqrt(2 a |h|)`` (rad/s) for h in rad, a in rad/s²."""
-    return np.sign(h) * np.sqrt(2.0 * a * np.abs(h))
+def braking_alpha(
+    h: NDArray[np.float64], a: NDArray[np.float64], h0: NDArray[np.float64]
+) -> NDArray[np.float64]:
+    """``sign(h)·(sqrt(2 a (|h| + h_0)) - sqrt(2 a h_0))`` (rad/s) for h, h_0 in rad, a in
+    rad/s²."""
+    return np.sign(h) * (np.sqrt(2.0 * a * (np.abs(h) + h0)) - np.sqrt(2.0 * a * h0))
 
 
 def braking_inverse(
-    q: NDArray[np.float64], a: NDArray[np.float64], dt: float
+    q: NDArray[np.float64], a: NDArray[np.float64], h0: NDArray[np.float64], dt: float
 ) -> NDArray[np.float64]:
-    """The h solving ``h/dt + sign(h)·sqrt(2 a |h|) = q`` (the map is strictly increasing)."""
-    aq = np.abs(q)
-    r = np.sqrt(2.0 * a)
-    s = 2.0 * aq / (r + np.sqrt(2.0 * a + 4.0 * aq / dt))  # sqrt|h|, cancellation-free root
-    return np.sign(q) * s * s
+    """The h solving ``h/dt + braking_alpha(h) = q`` (the map is strictly increasing)."""
+    qq = np.abs(q) + np.sqrt(2.0 * a * h0) + h0 / dt
+    # s = sqrt(|h| + h_0) solves s²/dt + sqrt(2a) s = qq: the cancellation-free root
+    s = 2.0 * qq / (np.sqrt(2.0 * a) + np.sqrt(2.0 * a + 4.0 * qq / dt))
+    return np.sign(q) * (s * s - h0)
 
 
 _FD_STEP = 1e-7  # finite-difference step (in Γ units) for the derivative of a callable α

@@ -196,6 +196,20 @@ def _bounds_array(
     return arr
 
 
+def _alpha1(h: float, p: tuple[float, ...]) -> float:
+    """The braking α_1(h) on floats; ``p = (2a, h_0, c0, sqrt(2a), c0 + h_0/dt)``."""
+    if h >= 0:
+        return math.sqrt(p[0] * (h + p[1])) - p[2]
+    return p[2] - math.sqrt(p[0] * (p[1] - h))
+
+
+def _inverse1(q: float, p: tuple[float, ...], dt: float) -> float:
+    """:func:`~safety_filter.barrier.braking_inverse` on floats."""
+    qq = abs(q) + p[4]
+    s = 2.0 * qq / (p[3] + math.sqrt(p[0] + 4.0 * qq / dt))
+    return s * s - p[1] if q >= 0 else p[1] - s * s
+
+
 def _checked_options(options: Any, cls: type, what: str) -> dict[str, Any]:
     """A copy of the keyword options of ``cls``; unknown keys raise, listing the valid ones."""
     if options is None:
@@ -382,11 +396,8 @@ class DHICBFFilter:
         ``margin_cap``."""
         a1 = self.alphas[0]
         if isinstance(a1, BrakingClassK):
-            # Through Γ_1 = ḣ + sqrt(2 a h) a velocity error δv = e/dt moves the stopping point
-            # by δv²/(2a); the position error e itself adds to that.
-            e = self.model.margin
-            a = float(np.nanmin(self._decel)) if np.isfinite(self._decel).any() else a1.floor
-            return min(self.margin_cap, e + (e / self.dt) ** 2 / (2.0 * a))
+            # the error acts near the bound, where α_1 ≈ κ h
+            return min(self.margin_cap, self.model.margin / (self.dt * a1.slope))
         slope = float(a1(np.array(1.0))) if callable(a1) else float(a1)
         return min(self.margin_cap, self.model.margin / (self.dt * max(slope, 1e-12)))
 
@@ -434,10 +445,14 @@ class DHICBFFilter:
         # Fast path (diagonal data model, constant α_2): per-k bound terms precomputed.
         kp = np.clip(ks - 1, 0, nb - 1)
         self._ddw = np.where(en, (self._bw - self._bw[kp]) / self.dt, 0.0)  # -(h_k - h_p)/dt part
+        h0 = br.offset(dec)
+        self._h0 = h0
         self._r2a = np.sqrt(2.0 * dec)
-        self._nan_brake = np.where(en, 0.0, np.nan)
         self._two_a = 2.0 * dec
-        self._inv2amin = 1.0 / (2.0 * float(dec.min()))
+        self._c0 = np.sqrt(2.0 * dec * h0)  # α_1(h) = sqrt(2a(h + h_0)) - c0
+        self._qoff = self._c0 + h0 / self.dt
+        self._imargin = 1.0 / (self.dt * br.slope)
+        self._nan_brake = np.where(en, 0.0, np.nan)
         self._brake_fast = (
             self._a2_const is not None
             and self.solver_choice != "proxsuite"
@@ -448,7 +463,17 @@ class DHICBFFilter:
             self._bl1 = (-self._bw[:, 1, 0]).tolist()
             self._enu1 = en[:, 0, 0].tolist()
             self._enl1 = en[:, 1, 0].tolist()
-            self._decu1, self._decl1 = float(dec[0, 0]), float(dec[1, 0])
+            # per row: (2a, h_0, c0, sqrt(2a), c0 + h_0/dt) of the braking α_1
+            self._pu1, self._pl1 = (
+                (
+                    float(self._two_a[r, 0]),
+                    float(h0[r, 0]),
+                    float(self._c0[r, 0]),
+                    float(self._r2a[r, 0]),
+                    float(self._qoff[r, 0]),
+                )
+                for r in (0, 1)
+            )
             self._umin1, self._umax1 = float(self.u_min[0]), float(self.u_max[0])
             self._y_prev1 = 0.0
 
@@ -648,13 +673,13 @@ class DHICBFFilter:
         ``Γ_2 = (Γ_1(k+1) - Γ_1(k))/dt + α_2 Γ_1(k)`` with ``Γ_1(k+1) = (h(k+1) - h(k))/dt +
         α_1(h(k+1))`` is strictly increasing in h(k+1): the nonlinear α_1 is enforced exactly."""
         dt, dec = self.dt, self._decel
-        g1 = (h_k - h_p) / dt + braking_alpha(h_k, dec)
+        g1 = (h_k - h_p) / dt + braking_alpha(h_k, dec, self._h0)
         if self._a2_const is not None:
             rhs = g1 * (1.0 - self._a2_const * dt)
         else:
             rhs = g1 - dt * np.asarray(self.alphas[1](g1), dtype=np.float64)  # type: ignore[operator]
         with np.errstate(invalid="ignore"):
-            return g1, braking_inverse(rhs + h_k / dt, dec, dt)
+            return g1, braking_inverse(rhs + h_k / dt, dec, self._h0, dt)
 
     def _filter_brake(
         self, k: int, u_nom: NDArray[np.float64], y: NDArray[np.float64], v: NDArray[np.float64]
@@ -689,7 +714,7 @@ class DHICBFFilter:
         u = sol.u
         pred = y0 + (g @ u if coupled else g * u)
         h1 = bw[kn] - sg * pred - mg
-        g1n = (h1 - h_k) / dt + braking_alpha(h1, self._decel)
+        g1n = (h1 - h_k) / dt + braking_alpha(h1, self._decel, self._h0)
         a2g1 = (
             self._a2_const * g1
             if self._a2_const is not None
@@ -718,18 +743,18 @@ class DHICBFFilter:
         inv_dt, nb, sg = model._inv_dt, self._nb, self._sgn
         ki = k if k < nb else nb - 1
         kn = k + 1 if k + 1 < nb else nb - 1
-        e = model.margin_gain * model.max_error
-        mg = min(self.margin_cap, e + (e * inv_dt) ** 2 * self._inv2amin)
+        mg = min(self.margin_cap, model.margin_gain * model.max_error * self._imargin)
         y0 = model._y + self.dt * model._v + model._dt2 * model._c
         g = model._dt2 * model._b
         h_k = self._bw[ki] - (sg * y + mg)
-        r2a = self._r2a
+        r2a, two_a, h0, c0 = self._r2a, self._two_a, self._h0, self._c0
         # Γ_1(k) = (h(k) - h(k-1))/dt + α_1(h(k)), h(k-1) from y(k) - dt v(k)
-        g1 = self._ddw[ki] - sg * v + np.copysign(r2a * np.sqrt(np.abs(h_k)), h_k)
+        g1 = self._ddw[ki] - sg * v + np.copysign(np.sqrt(two_a * (np.abs(h_k) + h0)) - c0, h_k)
         q = g1 * (1.0 - self._a2_const * self.dt) + h_k * inv_dt  # type: ignore[operator]
-        aq = np.abs(q)
-        den = r2a + np.sqrt(self._two_a + (4.0 * inv_dt) * aq)
-        hstar = np.copysign(4.0 * q * q / (den * den), q)
+        qq = np.abs(q) + self._qoff
+        den = r2a + np.sqrt(two_a + (4.0 * inv_dt) * qq)
+        sq = 2.0 * qq / den
+        hstar = np.copysign(sq * sq - h0, q)
         en = self._ben[ki]
         wn = self._bw[kn] - mg
         b = np.where(en, wn - sg * y0 - hstar, np.inf)  # rows: b - sgn·g·u ≥ 0
@@ -751,7 +776,7 @@ class DHICBFFilter:
         if not status:
             status = "optimal" if active.any() else "unconstrained"
         h1 = wn - sg * pred
-        g1n = (h1 - h_k) * inv_dt + np.copysign(r2a * np.sqrt(np.abs(h1)), h1)
+        g1n = (h1 - h_k) * inv_dt + np.copysign(np.sqrt(two_a * (np.abs(h1) + h0)) - c0, h1)
         gam = np.empty((3, 2, self.n))
         gam[0] = h_k + mg
         gam[1] = g1
@@ -790,38 +815,28 @@ class DHICBFFilter:
         ki = k if k < nb else nb - 1
         kn = k + 1 if k + 1 < nb else nb - 1
         kp = min(max(k - 1, 0), nb - 1)
-        e = model.margin_gain * model.max_error
-        mg = min(self.margin_cap, e + (e / dt) ** 2 / (2.0 * min(self._decu1, self._decl1)))
+        mg = min(self.margin_cap, model.margin_gain * model.max_error * self._imargin)
         yp = y - dt * v
         c2 = 1.0 - self._a2_const * dt  # type: ignore[operator]
-        sqrt = math.sqrt
         hi, lo = self._umax1, self._umin1
         en_u, en_l = self._enu1[ki], self._enl1[ki]
         nan = math.nan
         g0u = g1u = g2u = g0l = g1l = g2l = nan
         b_u = b_l = math.inf
         if en_u:
-            a = self._decu1
+            pu = self._pu1
             wu = self._bu1
             hk = wu[ki] - y - mg
-            hp = wu[kp] - yp - mg
-            g1u = (hk - hp) / dt + (sqrt(2.0 * a * hk) if hk >= 0 else -sqrt(-2.0 * a * hk))
-            q = g1u * c2 + hk / dt
-            aq = abs(q)
-            r = 2.0 * aq / (sqrt(2.0 * a) + sqrt(2.0 * a + 4.0 * aq / dt))
-            b_u = wu[kn] - mg - y0 - (r * r if q >= 0 else -r * r)
+            g1u = (hk - (wu[kp] - yp - mg)) / dt + _alpha1(hk, pu)
+            b_u = wu[kn] - mg - y0 - _inverse1(g1u * c2 + hk / dt, pu, dt)
             hi = min(hi, b_u / g)
             g0u = hk + mg
         if en_l:
-            a = self._decl1
+            pl = self._pl1
             wl = self._bl1
             hkl = y - wl[ki] - mg
-            hpl = yp - wl[kp] - mg
-            g1l = (hkl - hpl) / dt + (sqrt(2.0 * a * hkl) if hkl >= 0 else -sqrt(-2.0 * a * hkl))
-            q = g1l * c2 + hkl / dt
-            aq = abs(q)
-            r = 2.0 * aq / (sqrt(2.0 * a) + sqrt(2.0 * a + 4.0 * aq / dt))
-            b_l = y0 - wl[kn] - mg - (r * r if q >= 0 else -r * r)
+            g1l = (hkl - (yp - wl[kp] - mg)) / dt + _alpha1(hkl, pl)
+            b_l = y0 - wl[kn] - mg - _inverse1(g1l * c2 + hkl / dt, pl, dt)
             lo = max(lo, -b_l / g)
             g0l = hkl + mg
         if lo > hi:
@@ -840,14 +855,12 @@ class DHICBFFilter:
         a2 = self._a2_const
         if en_u:
             h1 = self._bu1[kn] - pred - mg
-            a = self._decu1
-            g1n = (h1 - (g0u - mg)) / dt + (sqrt(2.0 * a * h1) if h1 >= 0 else -sqrt(-2.0 * a * h1))
+            g1n = (h1 - (g0u - mg)) / dt + _alpha1(h1, self._pu1)
             g2u = (g1n - g1u) / dt + a2 * g1u  # type: ignore[operator]
             act_u = b_u - g * u <= 1e-9 * g + 1e-12 * abs(b_u)
         if en_l:
             h1 = pred - self._bl1[kn] - mg
-            a = self._decl1
-            g1n = (h1 - (g0l - mg)) / dt + (sqrt(2.0 * a * h1) if h1 >= 0 else -sqrt(-2.0 * a * h1))
+            g1n = (h1 - (g0l - mg)) / dt + _alpha1(h1, self._pl1)
             g2l = (g1n - g1l) / dt + a2 * g1l  # type: ignore[operator]
             act_l = b_l + g * u <= 1e-9 * g + 1e-12 * abs(b_l)
         if not status:

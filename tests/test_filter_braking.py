@@ -1,0 +1,192 @@
+"""The braking-curve class-K default: exact inversion, invariance, data-driven deceleration,
+fast paths, and the fast-nominal case that the constant α = (3, 3)/s let through."""
+
+from __future__ import annotations
+
+import gymnasium as gym
+import numpy as np
+import pytest
+from hypothesis import HealthCheck, assume, given, settings
+from hypothesis import strategies as st
+
+import panda_ilc_env  # noqa: F401
+from safety_filter import ConfigurationError, DHICBFFilter, DHICBFSafetyFilter
+from safety_filter.barrier import BrakingClassK, braking_alpha, braking_inverse
+from safety_filter.core import CONSTANT_ALPHA
+
+DT = 1e-3
+
+
+@given(q=st.floats(-1e4, 1e4), a=st.floats(0.01, 20.0), slope=st.floats(1.0, 1000.0))
+def test_braking_inverse_solves_the_implicit_equation(q, a, slope):
+    h0 = BrakingClassK(slope=slope).offset(np.array(a))
+    h = braking_inverse(np.array(q), np.array(a), h0, DT)
+    back = h / DT + braking_alpha(h, np.array(a), h0)
+    assert abs(float(back) - q) <= 1e-9 * max(1.0, abs(q))
+
+
+def test_braking_alpha_shape():
+    a, h0 = np.array(0.5), BrakingClassK(slope=30.0).offset(np.array(0.5))
+    h = np.array([1e-7, 0.5])
+    alpha = braking_alpha(h, a, h0)
+    assert alpha[0] / h[0] == pytest.approx(30.0, rel=1e-4)  # slope κ at the bound
+    assert alpha[1] == pytest.approx(np.sqrt(2 * 0.5 * 0.5), rel=0.03)  # stopping curve far away
+    assert braking_alpha(-h, a, h0) == pytest.approx(-alpha)  # odd: extended class K
+
+
+def _double_integrator(f, y0, v0, b, c, nominal, upper, lower):
+    """Semi-implicit Euler ``y'' = b u + c`` (the predictive model is exact on it)."""
+    T = len(nominal)
+    f.start_iteration(np.full((T + 1, 1), upper), np.full((T + 1, 1), lower))
+    y, v = y0, v0
+    ys, fbs = [y0], []
+    for k, un in enumerate(nominal):
+        u, rec = f.filter(k, np.array([un]), np.array([y]), np.array([v]))
+        v = v + DT * (b * float(u[0]) + c)
+        y = y + DT * v
+        ys.append(y)
+        fbs.append(rec.fallback)
+    return np.array(ys), fbs
+
+
+@settings(max_examples=40, deadline=None, suppress_health_check=[HealthCheck.too_slow])
+@given(
+    y0=st.floats(-0.25, 0.09),
+    v0=st.floats(-0.5, 0.5),
+    b=st.floats(0.5, 5.0),
+    frac=st.floats(0.1, 0.9),
+    nominal=st.lists(st.floats(-3.0, 3.0), min_size=50, max_size=600),
+)
+def test_braking_barrier_is_invariant_and_feasible_on_exact_plant(y0, v0, b, frac, nominal):
+    # a below the available deceleration b·0.7: the QP must stay feasible, and the bounds hold.
+    upper, lower, a = 0.1, -0.3, frac * b * 0.7
+    # Start inside C_0 ∩ C_1 of both rows: |v| toward a bound ≤ its stopping-curve speed.
+    assume(v0 <= np.sqrt(2 * a * (upper - y0)) and -v0 <= np.sqrt(2 * a * (y0 - lower)))
+    f = DHICBFFilter(
+        1,
+        DT,
+        -0.7,
+        0.7,
+        alpha=(BrakingClassK(deceleration=a), 30.0),
+        model_options={"b_prior": b, "identify": False},
+    )
+    ys, fbs = _double_integrator(f, y0, v0, b, 0.0, nominal, upper, lower)
+    assert not any(fbs)
+    assert ys.max() <= upper + 1e-9
+    assert ys.min() >= lower - 1e-9
+
+
+def test_bang_bang_rides_the_bound_without_chattering():
+    # Full torque into the bound from 0.5 rad below on a double integrator (b = 1.6, a
+    # friction-like c) that the filter must identify (prior b̂ = 1): the output stops on the
+    # bound (gap < 0.1 mrad), crosses it by less than the env's 1e-6 rad tolerance, and the
+    # torque settles on the holding value instead of switching between the box ends.
+    b, c = 1.6, -0.05
+    f = DHICBFFilter(1, DT, -0.7, 0.7, model_options={"b_prior": 1.0})
+    T = 4000
+    ys, fbs = _double_integrator(f, -0.5, 0.0, b, c, [0.7] * T, 0.0, -np.inf)
+    us = np.array([f._traj_u[k, 0] for k in range(T)])
+    assert ys.max() <= 1e-6 and not any(fbs)
+    assert -ys[-1] < 1e-4
+    tail = us[-1000:]
+    assert np.abs(np.diff(tail)).max() < 1e-3  # no bang-bang chattering on the bound
+    assert abs(tail.mean() - (-c / b)) < 0.01  # holds the bound with u = -c/b
+
+
+def test_deceleration_is_data_driven():
+    f = DHICBFFilter(1, DT, -0.7, 0.7, model_options={"b_prior": 1.0})
+    # Iteration 0: the prior b̂ = 1 and no residual yet: a = 0.5 · 1.0 · 0.7.
+    nominal = list(np.random.default_rng(0).uniform(-0.7, 0.7, 3000))
+    _double_integrator(f, -0.5, 0.0, 2.0, 0.1, nominal, 0.0, -1.0)
+    assert f.braking_deceleration() == pytest.approx(np.full((2, 1), 0.35))
+    f.end_iteration()
+    b_hat, c_max = f.model.b[0], f.model.residual_max[0]
+    assert b_hat == pytest.approx(2.0, rel=0.05)  # identified from the data
+    _double_integrator(f, -0.5, 0.0, 2.0, 0.1, [0.0] * 10, 0.0, -1.0)
+    assert f.braking_deceleration() == pytest.approx(np.full((2, 1), 0.5 * (b_hat * 0.7 - c_max)))
+
+
+def test_deceleration_floor_and_fraction():
+    f = DHICBFFilter(1, DT, -0.7, 0.7, alpha=(BrakingClassK(fraction=0.2, floor=0.3), 30.0))
+    f.start_iteration(0.1, -0.1)
+    assert f.braking_deceleration() == pytest.approx(np.full((2, 1), 0.3))  # 0.2·0.7 < floor
+
+
+@pytest.mark.parametrize(
+    "alpha",
+    [BrakingClassK(), ("braking", "braking"), (3.0, BrakingClassK()), "braking"],
+)
+def test_braking_only_as_first_order_of_two(alpha):
+    with pytest.raises(ConfigurationError, match=r"first order|α_1"):
+        DHICBFFilter(1, DT, -0.7, 0.7, alpha=alpha)
+
+
+def test_braking_needs_the_predictive_reading():
+    with pytest.raises(ConfigurationError, match="predictive"):
+        DHICBFFilter(1, DT, -0.7, 0.7, alpha=("braking", 0.35), reading="time", order=2)
+
+
+@pytest.mark.parametrize(
+    "kwargs",
+    [{"fraction": 0.0}, {"fraction": 1.5}, {"floor": -1.0}, {"deceleration": float("nan")}],
+)
+def test_braking_options_validated(kwargs):
+    with pytest.raises(ConfigurationError):
+        BrakingClassK(**kwargs)
+
+
+@pytest.mark.parametrize("n", [1, 3])
+def test_fast_and_general_braking_paths_agree(n):
+    rng = np.random.default_rng(n)
+    T = 1500
+    up = 0.05 + 0.02 * np.sin(np.arange(T + 1) * 0.004)[:, None] * np.ones(n)
+    lo = np.full((T + 1, n), -0.08)
+    fast = DHICBFFilter(n, DT, -0.7, 0.7)
+    slow = DHICBFFilter(n, DT, -0.7, 0.7)
+    for f in (fast, slow):
+        f.start_iteration(up, lo)
+    slow._brake1 = slow._brake_fast = False  # force the general (QP-assembling) path
+    y, v = np.zeros(n), np.zeros(n)
+    active = 0
+    for k in range(T):
+        nom = rng.uniform(-0.7, 0.7, n) + 0.5
+        u1, r1 = fast.filter(k, nom, y, v)
+        u2, r2 = slow.filter(k, nom, y, v)
+        np.testing.assert_allclose(u1, u2, rtol=0, atol=1e-9)  # N·m
+        np.testing.assert_allclose(r1.gammas, r2.gammas, rtol=1e-9, atol=1e-9)
+        assert r1.status == r2.status and r1.fallback == r2.fallback
+        np.testing.assert_array_equal(r1.active, r2.active)
+        active += int(r1.active.any())
+        v = v + DT * (1.5 * u1 - 0.02)
+        y = y + DT * v
+    assert active > 100  # the comparison covered the constrained case
+
+
+def test_fast_nominal_toward_a_moving_bound():
+    """Synthetic reproduction of the td3_raw / moving_boundary miss: full torque toward a bound
+    that starts 2 rad above and comes down at 0.5 rad/s. The constant α = (3, 3)/s lets the joint
+    build up speed and then cannot brake in the box (mrad violations, many fallbacks); the
+    braking curve starts braking where it has to and keeps the bound."""
+
+    def run(alpha):
+        env = DHICBFSafetyFilter(
+            gym.make(
+                "PandaILC-v0",
+                upper_bound=lambda t: 2.0 - 0.5 * t,
+                lower_bound=-np.inf,
+                reference=0.0,
+                duration=3.0,
+            ),
+            alpha=alpha,
+        )
+        env.reset(seed=0)
+        viol = []
+        for _ in range(env.unwrapped.horizon):
+            _, _, _, _, info = env.step(np.array([0.7], dtype=np.float32))
+            viol.append(info["violation"])
+        return np.array(viol)
+
+    const = run(CONSTANT_ALPHA)
+    braking = run(None)
+    assert const.max() > 1e-3  # the case is real: the old default misses it
+    assert braking.max() <= 1e-6
