@@ -60,14 +60,16 @@ def _double_integrator(f, y0, v0, b, c, nominal, upper, lower):
 def test_braking_barrier_is_invariant_and_feasible_on_exact_plant(y0, v0, b, frac, nominal):
     # a below the available deceleration b·0.7: the QP must stay feasible, and the bounds hold.
     upper, lower, a = 0.1, -0.3, frac * b * 0.7
-    # Start inside C_0 ∩ C_1 of both rows: |v| toward a bound ≤ its stopping-curve speed.
-    assume(v0 <= np.sqrt(2 * a * (upper - y0)) and -v0 <= np.sqrt(2 * a * (y0 - lower)))
+    # Start inside C_0 ∩ C_1 of both rows: speed toward a bound ≤ α_1(distance to it).
+    br = BrakingClassK(deceleration=a)
+    a1 = lambda h: float(braking_alpha(np.array(h), np.array(a), br.offset(np.array(a))))  # noqa: E731
+    assume(v0 <= a1(upper - y0) and -v0 <= a1(y0 - lower))
     f = DHICBFFilter(
         1,
         DT,
         -0.7,
         0.7,
-        alpha=(BrakingClassK(deceleration=a), 30.0),
+        alpha=(br, 30.0),
         model_options={"b_prior": b, "identify": False},
     )
     ys, fbs = _double_integrator(f, y0, v0, b, 0.0, nominal, upper, lower)
