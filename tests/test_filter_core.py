@@ -145,6 +145,12 @@ def test_literal_forward_reading_inverts_the_input_sign():
         {"alpha": float("nan")},
         {"solver": "cvxpy"},
         {"margin_cap": -1.0},
+        {"proxsuite_max_iter": -5},
+        {"proxsuite_max_iter": 0.5},
+        {"proxsuite_max_iter": 0},
+        {"ppd_options": {"eta": -1.0}},
+        {"model_options": {"b_prior": 0.0}},
+        {"model_options": [("b_prior", 1.0)]},
     ],
 )
 def test_bad_configuration(kwargs):
@@ -155,6 +161,12 @@ def test_bad_configuration(kwargs):
 def test_bad_configuration_lists_valid_choices():
     with pytest.raises(ConfigurationError, match="predictive, time, iteration"):
         DHICBFFilter(1, DT, -0.7, 0.7, reading="x")
+    # unknown option keys: a ConfigurationError naming the valid keys, at construction (the
+    # literal readings build their PPD estimator only at the first start_iteration)
+    with pytest.raises(ConfigurationError, match="valid keys: b_prior, b_range"):
+        DHICBFFilter(1, DT, -0.7, 0.7, model_options={"bprior": 1.0})
+    with pytest.raises(ConfigurationError, match="valid keys: psi_initial, eta, mu, phi"):
+        DHICBFFilter(1, DT, -0.7, 0.7, reading="time", ppd_options={"psi": 0.1})
 
 
 @pytest.mark.parametrize("n", [1, 2])

@@ -72,26 +72,98 @@ def test_bad_option_fails_at_construction():
         DHICBFSafetyFilter(gym.make("PandaILC-v0"), reading="nope")
 
 
+def _bang_infos(env: gym.Env, steps: int) -> list[dict]:
+    out = []
+    for _ in range(steps):
+        _, _, _, _, info = env.step(np.array([0.7], dtype=np.float32))
+        out.append(info)
+    return out
+
+
 def test_pickle_roundtrip_before_and_after_reset():
-    env = DHICBFSafetyFilter(gym.make("PandaILC-v0"))
+    # A pickled wrapper (before the core exists, and mid-iteration) runs the same filter: the
+    # applied inputs of a seeded bang-bang iteration match the original's exactly.
+    env = DHICBFSafetyFilter(gym.make("PandaILC-v0", scenario="conflict_at_start", duration=0.5))
     env2 = pickle.loads(pickle.dumps(env))
     env.reset(seed=0)
+    ref = [i["safety_filter"]["applied"] for i in _bang_infos(env, 500)]
+    env.reset(seed=0)
+    _bang_infos(env, 100)
     env3 = pickle.loads(pickle.dumps(env))
-    for e in (env2, env3):
-        e.reset(seed=0)
-        _, _, _, _, info = e.step(np.array([0.1]))
-        assert "safety_filter" in info
+    rest = [i["safety_filter"]["applied"] for i in _bang_infos(env3, 400)]
+    np.testing.assert_array_equal(np.array(rest), np.array(ref[100:]))
+    env2.reset(seed=0)
+    again = [i["safety_filter"]["applied"] for i in _bang_infos(env2, 500)]
+    np.testing.assert_array_equal(np.array(again), np.array(ref))
+    assert np.abs(np.array(ref) - 0.7).max() > 0.1  # the filter acted (not a pass-through)
+    assert env3.timing_stats()["count"] == 400
 
 
 def test_make_vec_with_wrapper():
+    # Each sub-env of a vector env gets its own filter, identical to a single wrapped env.
     envs = gym.make_vec(
-        "PandaILC-v0", num_envs=2, vectorization_mode="sync", wrappers=[DHICBFSafetyFilter]
+        "PandaILC-v0",
+        num_envs=2,
+        vectorization_mode="sync",
+        wrappers=[DHICBFSafetyFilter],
+        scenario="conflict_at_start",
     )
+    single = DHICBFSafetyFilter(gym.make("PandaILC-v0", scenario="conflict_at_start"))
     envs.reset(seed=0)
-    for _ in range(5):
+    single.reset(seed=0)
+    for _ in range(300):
         _, _, _, _, infos = envs.step(np.full((2, 1), 0.7, dtype=np.float32))
-    assert "safety_filter" in infos
+        _, _, _, _, info = single.step(np.array([0.7], dtype=np.float32))
+    applied = np.asarray(infos["safety_filter"]["applied"]).reshape(2)
+    assert applied == pytest.approx(np.full(2, info["safety_filter"]["applied"][0]), abs=1e-12)
+    assert applied[0] < 0.7 - 1e-3  # braking at the bound
     envs.close()
+
+
+def test_env_receives_exactly_the_applied_action():
+    env = DHICBFSafetyFilter(gym.make("PandaILC-v0", scenario="conflict_at_start", duration=1.0))
+    env.reset(seed=0)
+    infos = _bang_infos(env, env.unwrapped.horizon)
+    applied = np.array([i["safety_filter"]["applied"] for i in infos])
+    recorded = env.unwrapped.memory.last().input
+    np.testing.assert_array_equal(recorded, applied.astype(recorded.dtype))
+    assert np.ptp(applied) > 0.1
+
+
+def test_filter_iteration_count_follows_the_env():
+    # An abandoned episode is run again under the same index by the env: the filter drops it
+    # too (no eq.-17 update on a partial run) and keeps the same count.
+    env = DHICBFSafetyFilter(
+        gym.make("PandaILC-v0", scenario="two_sided", duration=0.05), reading="iteration"
+    )
+    env.reset(seed=0)
+    _bang_infos(env, 50)  # iteration 0 complete
+    for partial in (10, 20):
+        env.reset()
+        _bang_infos(env, partial)  # iteration 1 abandoned
+        assert env.core.iteration == env.unwrapped.iteration == 1
+    psi_before = env.core.iteration_model.ppd.psi.copy()
+    y_stored = len(env.core._iter_y)
+    env.reset()
+    assert env.core.iteration == env.unwrapped.iteration == 1
+    assert len(env.core._iter_y) == y_stored == 1  # only iteration 0 was stored
+    np.testing.assert_array_equal(env.core.iteration_model.ppd.psi, psi_before)
+    assert "episode_metrics" in _bang_infos(env, 50)[-1]  # iteration 1 complete
+    assert not np.array_equal(env.core.iteration_model.ppd.psi, psi_before)  # eq. 17 ran
+    env.reset()
+    assert env.core.iteration == env.unwrapped.iteration == 2
+
+
+def test_timing_buffer_is_bounded():
+    env = DHICBFSafetyFilter(gym.make("PandaILC-v0", duration=0.05))
+    env.TIMING_WINDOW = 30  # instance override: the ring is rebuilt at construction only
+    env._times = np.zeros(30)
+    env.reset(seed=0)
+    for _ in range(3):
+        _bang_infos(env, 50)
+        env.reset()
+    st = env.timing_stats()
+    assert st["count"] == 150 and env._times.size == 30 and st["median_us"] > 0
 
 
 def test_sb3_dummy_vec_env():
@@ -106,9 +178,28 @@ def test_sb3_dummy_vec_env():
 
 @pytest.mark.parametrize("factory", [ILCBFFactory(), OracleFactory()], ids=["ilcbf", "oracle"])
 def test_comparators_wrap_the_same_way(factory):
-    env = SafetyFilterWrapper(gym.make("PandaILC-v0"), factory)
-    infos = _run(env, 100, 0)
-    assert all(np.abs(i["safety_filter"]["applied"]).max() <= 0.7 for i in infos)
+    # Full torque into the bound that starts 1 mrad above the joint: each comparator acts
+    # (its applied input differs from the nominal), stays in the box, and the env receives it.
+    env = SafetyFilterWrapper(
+        gym.make("PandaILC-v0", scenario="conflict_at_start", duration=0.3), factory
+    )
+    env.reset(seed=0)
+    infos = _bang_infos(env, env.unwrapped.horizon)
+    applied = np.array([i["safety_filter"]["applied"] for i in infos])
+    assert np.abs(applied).max() <= 0.7
+    assert np.abs(applied - 0.7).max() > 0.1
+    np.testing.assert_array_equal(env.unwrapped.memory.last().input, applied.astype(np.float64))
+
+
+def test_comparator_factories_validate_at_construction():
+    with pytest.raises(ConfigurationError, match="valid keys"):
+        ILCBFFactory(ppd_options={"etaa": 0.5})
+    with pytest.raises(ConfigurationError):
+        ILCBFFactory(alpha=-1.0)
+    with pytest.raises(ConfigurationError, match="delta"):
+        OracleFactory(delta=0.0)
+    with pytest.raises(ConfigurationError, match="reading"):
+        OracleFactory(reading="nope")
 
 
 def test_oracle_is_safe_under_bang_bang():
