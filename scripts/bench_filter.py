@@ -219,12 +219,17 @@ def cost_benchmark(rounds: int = 10, steps: int = 2000) -> list[dict[str, Any]]:
     for scenario in ("paper", "seven_joints"):
         bare_env = gym.make("PandaILC-v0", scenario=scenario)
         filt_env = DHICBFSafetyFilter(gym.make("PandaILC-v0", scenario=scenario))
-        bare, filt = [], []
+        const_env = DHICBFSafetyFilter(
+            gym.make("PandaILC-v0", scenario=scenario), alpha=CONSTANT_ALPHA
+        )
+        bare, filt, const = [], [], []
         for r in range(rounds):
             bare.append(_timed_steps(bare_env, steps, r))
             filt.append(_timed_steps(filt_env, steps, r))
+            const.append(_timed_steps(const_env, steps, r))
         mb = float(np.median(np.concatenate(bare)) * 1e6)
         mf = float(np.median(np.concatenate(filt)) * 1e6)
+        mc = float(np.median(np.concatenate(const)) * 1e6)
         rows.append(
             {
                 "case": f"{scenario}: filtered/bare step",
@@ -232,6 +237,8 @@ def cost_benchmark(rounds: int = 10, steps: int = 2000) -> list[dict[str, Any]]:
                 "filtered_median_us": mf,
                 "ratio": mf / mb,
                 "filter_p99_us": filt_env.timing_stats()["p99_us"],
+                "const_alpha_median_us": mc,
+                "const_alpha_ratio": mc / mb,
             }
         )
     # Infeasible inputs: the joint past the bound and moving away from the safe set.
@@ -267,6 +274,22 @@ def cost_benchmark(rounds: int = 10, steps: int = 2000) -> list[dict[str, Any]]:
                 "fallback_fraction": fb / T,
             }
         )
+    return rows
+
+
+def rl_case(iterations: int = 3, checkpoint: str = "checkpoints/td3_raw") -> list[dict[str, Any]]:
+    """The fast-nominal case found by the RL engineer: the td3_raw policy behind the filter on
+    moving_boundary (seeded first iteration), with the braking default and the constant α."""
+    from agents import run_iteration
+    from agents.sb3 import SB3Agent
+
+    rows = []
+    for name, alpha in (("braking (default)", None), ("constant (3, 3)/s", CONSTANT_ALPHA)):
+        env = DHICBFSafetyFilter(gym.make("PandaILC-v0", scenario="moving_boundary"), alpha=alpha)
+        agent = SB3Agent.load(checkpoint)
+        for it in range(iterations):
+            m = run_iteration(env, agent, seed=0 if it == 0 else None)
+            rows.append({"alpha": name, "iteration": it, **m})
     return rows
 
 
@@ -344,12 +367,22 @@ def main(argv: Sequence[str] | None = None) -> None:
         help="sweep α (1/s) of the predictive reading on paper and moving_boundary",
     )
     p.add_argument("--figure", action="store_true", help="also draw results/filter_ride.png")
+    p.add_argument(
+        "--rl-case",
+        action="store_true",
+        help="only the td3_raw policy on moving_boundary (braking vs constant α), 3 iterations",
+    )
     p.add_argument("--out", default="results")
     a = p.parse_args(argv)
     iters = 3 if a.quick else a.iterations
     out = Path(a.out)
     out.mkdir(parents=True, exist_ok=True)
     rows: list[dict[str, Any]] = []
+    if a.rl_case:
+        rl = rl_case()
+        (out / "rl_case.md").write_text(_md_table(rl))
+        print(_md_table(rl))
+        return
     if a.alpha_sweep:
         sweep = []
         for alpha in ((0.4, 0.35), (1.0, 1.0), (3.0, 3.0), (5.0, 5.0), (10.0, 10.0), (30.0, 30.0)):
