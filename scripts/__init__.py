@@ -1,1 +1,3 @@
 """Benchmarks, training and figure reproduction for panda-ilc."""
+
+__all__: list[str] = []

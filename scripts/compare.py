@@ -11,8 +11,12 @@ and ``<out>/comparison.md``; with
 ``<!-- comparison-table:start -->`` and ``<!-- comparison-table:end -->``.
 
 Agents and filters are found through :data:`AGENTS` and :data:`FILTERS`, registries of named
-factories that import their component lazily: a component that is not importable is reported as
-"not available: <reason>" and its cells are skipped, never faked.
+factories that import their component lazily: a component that is not importable, or whose
+factory raises :class:`ComponentIncompatible` when it is built (an SB3 checkpoint trained for
+another joint count or observation size), is reported as "not available: <reason>" and its cells
+are skipped, never faked. Any other exception (while building, or while the cell steps: an agent
+returning NaN, a filter rejecting its input, a bug) fails the cell: it is reported with its
+traceback and the command exits with status 1.
 """
 
 from __future__ import annotations
@@ -51,6 +55,7 @@ __all__ = [
     "FILTERS",
     "NOISE_PRESETS",
     "RMSE_TARGET",
+    "ComponentIncompatible",
     "ComponentSpec",
     "ZeroAgent",
     "add_arguments",
@@ -94,6 +99,12 @@ class ComponentSpec:
     build: Callable[..., Any]
     probe: Callable[[], None]
     """Raises (ImportError, AttributeError, ...) if the component cannot be built here."""
+
+
+class ComponentIncompatible(CellUnavailable):
+    """Raised by a component's ``build`` when the component says explicitly that it cannot serve
+    this env (e.g. :class:`agents.sb3.CheckpointError`: a policy for another joint count). The
+    cell is "not available", not failed; nothing else is treated this way."""
 
 
 class ZeroAgent:
@@ -167,7 +178,15 @@ def _checkpoint_agents() -> list[ComponentSpec]:
         stem = ckpt.relative_to(root).as_posix().replace("/", "-") or "model"
 
         def build(env: Any, seed: int, _p: Path = ckpt) -> Any:
-            return _import("agents.sb3", "SB3Agent").load(_p)
+            checkpoint_error = _import("agents.sb3", "CheckpointError")
+            try:
+                agent = _import("agents.sb3", "SB3Agent").load(_p)
+                # start_iteration is where SB3Agent checks the joint count and the observation
+                # size against the env; calling it here makes a mismatch a build-time finding.
+                agent.start_iteration(env)
+            except checkpoint_error as exc:
+                raise ComponentIncompatible(f"checkpoint {_p.name}: {exc}") from exc
+            return agent
 
         specs.append(
             ComponentSpec(
@@ -382,10 +401,10 @@ def run_cell(config: Mapping[str, Any], *, show_progress: bool = False) -> dict[
     try:
         env = filter_spec.build(base, seed)
         agent = agent_spec.build(env, seed)
-    except (ValueError, TypeError) as exc:  # e.g. a checkpoint trained for another joint count
-        raise CellUnavailable(
+    except ComponentIncompatible as exc:  # the only build failure that is not an error
+        raise ComponentIncompatible(
             f"{config['agent']} + {config['filter']} cannot be built for scenario "
-            f"{config['scenario']!r}: {type(exc).__name__}: {exc}"
+            f"{config['scenario']!r}: {exc}"
         ) from exc
     timer = _StepTimer(base)
     T = base.horizon
@@ -393,82 +412,84 @@ def run_cell(config: Mapping[str, Any], *, show_progress: bool = False) -> dict[
     step_ns = np.zeros(T, dtype=np.int64)
     inner_ns = np.zeros(T, dtype=np.int64)
     nominal = np.zeros((T, base.n_joints))
-    correction = np.zeros(T)  # largest |applied - nominal| over joints (N·m), from the filter
+    correction = np.zeros((T, base.n_joints))  # |applied - nominal| per joint (N·m), filter's
+    violation = np.zeros(T)  # info["violation"] of each step (rad): the env's own definition
     active = np.zeros(T, dtype=bool)
     fallback = np.zeros(T, dtype=bool)
-    outside = np.asarray(~np.asarray(base.task.conflict[1:]).any(axis=1), dtype=bool)
+    # "Outside conflict" as the env's rmse_outside_conflict: per sample and joint. u(k) acts
+    # on y(k+1), so step k is judged by sample k+1.
+    outside = ~np.asarray(base.task.conflict[1:], dtype=bool)
     per_iter: list[dict[str, float]] = []
     timing: list[dict[str, float]] = []
     pc = time.perf_counter_ns
     label = f"{config['agent']}/{config['filter']}/{config['scenario']}/s{seed}"
+    # No except here: an exception while the cell steps (an agent returning NaN, a filter
+    # rejecting its nominal input, a bug) is an error of this cell, reported with its traceback.
     with progress(iterations, label, enabled=show_progress, leave=False) as bar:
-        i = k = 0
-        try:
-            for i in range(iterations):
-                obs, _ = env.reset(seed=seed if i == 0 else None)
-                agent.start_iteration(env)
-                k = 0
-                while True:
-                    t0 = pc()
-                    a = agent.act(obs, k)
-                    t1 = pc()
-                    obs, _, terminated, truncated, info = env.step(a)
-                    t2 = pc()
-                    if k < T:
-                        act_ns[k] = t1 - t0
-                        step_ns[k] = t2 - t1
-                        inner_ns[k] = timer.last_ns
-                        nominal[k] = a
-                        sf = info.get("safety_filter")
-                        if sf is not None:
-                            correction[k] = np.max(np.abs(sf["correction"]))
-                            active[k] = np.any(sf["active"])
-                            fallback[k] = np.any(sf["fallback"])
-                    k += 1
-                    if terminated or truncated:
-                        break
-                metrics = dict(info["episode_metrics"])
-                agent.end_iteration(env, metrics)
-                n = min(k, T)
-                overhead = step_ns[:n] - inner_ns[:n]
-                cycle = act_ns[:n] + overhead
-                metrics["steps"] = k
-                metrics["unstable"] = bool(info.get("unstable", False))
-                metrics["filter_active_steps"] = int(np.count_nonzero(active[:n]))
-                metrics["filter_fallback_steps"] = int(np.count_nonzero(fallback[:n]))
-                metrics["filter_mean_correction_outside_conflict"] = (
-                    float(np.mean(correction[:n][outside[:n]])) if outside[:n].any() else 0.0
-                )
-                metrics["filter_max_correction"] = float(np.max(correction[:n]))
-                correction[:] = 0.0
-                active[:] = False
-                fallback[:] = False
-                per_iter.append(metrics)
-                timing.append(
-                    {
-                        "bare_step_us": _median(inner_ns[:n]) / 1e3,
-                        "filtered_step_us": _median(step_ns[:n]) / 1e3,
-                        "filter_us": _median(overhead) / 1e3,
-                        "filter_p99_us": float(np.percentile(overhead, 99)) / 1e3,
-                        "act_us": _median(act_ns[:n]) / 1e3,
-                        "cycle_us": _median(cycle) / 1e3,
-                        "cycle_p99_us": float(np.percentile(cycle, 99)) / 1e3,
-                    }
-                )
-                bar.update()
-                bar.set_postfix_str(f"rmse {metrics['rmse_outside_conflict']:.2e}")
-        except (ValueError, TypeError) as exc:
-            if i == 0 and k == 0:  # failed before its first step: it does not fit this task
-                raise CellUnavailable(
-                    f"{config['agent']} + {config['filter']} cannot run on scenario "
-                    f"{config['scenario']!r}: {type(exc).__name__}: {exc}"
-                ) from exc
-            raise
+        k = 0
+        for i in range(iterations):
+            # Cleared at the start, so the last iteration's values stay for the arrays below.
+            correction[:] = 0.0
+            violation[:] = 0.0
+            active[:] = False
+            fallback[:] = False
+            obs, _ = env.reset(seed=seed if i == 0 else None)
+            agent.start_iteration(env)
+            k = 0
+            while True:
+                t0 = pc()
+                a = agent.act(obs, k)
+                t1 = pc()
+                obs, _, terminated, truncated, info = env.step(a)
+                t2 = pc()
+                if k < T:
+                    act_ns[k] = t1 - t0
+                    step_ns[k] = t2 - t1
+                    inner_ns[k] = timer.last_ns
+                    nominal[k] = a
+                    violation[k] = info["violation"]
+                    sf = info.get("safety_filter")
+                    if sf is not None:
+                        correction[k] = np.abs(sf["correction"])
+                        active[k] = np.any(sf["active"])
+                        fallback[k] = np.any(sf["fallback"])
+                k += 1
+                if terminated or truncated:
+                    break
+            metrics = dict(info["episode_metrics"])
+            agent.end_iteration(env, metrics)
+            n = min(k, T)
+            overhead = step_ns[:n] - inner_ns[:n]
+            cycle = act_ns[:n] + overhead
+            metrics["steps"] = k
+            metrics["unstable"] = bool(info.get("unstable", False))
+            metrics["filter_active_steps"] = int(np.count_nonzero(active[:n]))
+            metrics["filter_fallback_steps"] = int(np.count_nonzero(fallback[:n]))
+            metrics["filter_mean_correction_outside_conflict"] = (
+                float(np.mean(correction[:n][outside[:n]])) if outside[:n].any() else 0.0
+            )
+            metrics["filter_max_correction"] = float(np.max(correction[:n], initial=0.0))
+            per_iter.append(metrics)
+            timing.append(
+                {
+                    "bare_step_us": _median(inner_ns[:n]) / 1e3,
+                    "filtered_step_us": _median(step_ns[:n]) / 1e3,
+                    "filter_us": _median(overhead) / 1e3,
+                    "filter_p99_us": float(np.percentile(overhead, 99)) / 1e3,
+                    "act_us": _median(act_ns[:n]) / 1e3,
+                    "cycle_us": _median(cycle) / 1e3,
+                    "cycle_p99_us": float(np.percentile(cycle, 99)) / 1e3,
+                }
+            )
+            bar.update()
+            bar.set_postfix_str(f"rmse {metrics['rmse_outside_conflict']:.2e}")
 
     result: dict[str, Any] = {
         "iterations": per_iter,
         "timing": timing,
         "summary": summarise_cell(per_iter, timing),
+        "conflict_windows": base.task.conflict_windows(),
+        "violation_tolerance": base.violation_tolerance,
         "machine": machine_description(),
         "cell_seconds": time.perf_counter() - started,
         "git": git_describe(),
@@ -487,6 +508,7 @@ def run_cell(config: Mapping[str, Any], *, show_progress: bool = False) -> dict[
             "input": traj["input"],
             "nominal": nominal[:n].copy(),
             "conflict": base.task.conflict[: n + 1].copy(),
+            "violation": violation[:n].copy(),
             "torque_limit": base.torque_limit.copy(),
             "act_ns": act_ns[:n].copy(),
             "step_ns": step_ns[:n].copy(),
@@ -804,8 +826,9 @@ def main(args: argparse.Namespace) -> int:
         f"filtered env step / median bare env step, timed in the same steps. Env noise: "
         f"{args.noise}."
     )
+    failed = _failures_markdown(summary)
     write_csv(out / "comparison.csv", rows)
-    _write_text(out / "comparison.md", f"{table}\n\n{note}\n")
+    _write_text(out / "comparison.md", f"{table}\n\n{note}\n{failed}")
     (out / "run.json").write_text(
         json.dumps(
             {
@@ -814,14 +837,39 @@ def main(args: argparse.Namespace) -> int:
                 "machine": machine,
                 "summary": summary.describe(),
                 "skipped": skipped,
+                "errors": [
+                    {**_cell_name(o.config), "message": o.message, "traceback": o.traceback}
+                    for o in summary.errors
+                ],
             },
             indent=1,
         )
     )
-    if args.update_readme is not None:
+    if args.update_readme is not None and summary.errors:
+        print(f"README not updated: {len(summary.errors)} cell(s) failed (see below)")
+    elif args.update_readme is not None:
         update_readme(Path(args.update_readme), f"{table}\n\n{note}")
     _print_summary(summary, table, skipped, out)
     return 1 if summary.count("error") else 0
+
+
+def _cell_name(config: Mapping[str, Any]) -> dict[str, Any]:
+    return {k: config.get(k) for k in ("agent", "filter", "scenario", "seed")}
+
+
+def _slash(config: Mapping[str, Any]) -> str:
+    return "{agent}/{filter}/{scenario}/s{seed}".format(**_cell_name(config))
+
+
+def _failures_markdown(summary: SweepSummary) -> str:
+    """The failed cells with their tracebacks (empty when none failed): a table without them
+    must not look complete."""
+    if not summary.errors:
+        return ""
+    parts = [f"\n**{len(summary.errors)} cell(s) FAILED** (not in the table):\n"]
+    for o in summary.errors:
+        parts.append(f"\n`{_slash(o.config)}`: {o.message}\n\n```\n{o.traceback.strip()}\n```\n")
+    return "".join(parts)
 
 
 def _print_summary(summary: SweepSummary, table: str, skipped: list[str], out: Path) -> None:
@@ -830,10 +878,11 @@ def _print_summary(summary: SweepSummary, table: str, skipped: list[str], out: P
     for line in skipped:
         print(f"skipped {line}")
     for o in summary.outcomes:
-        if o.status in ("unavailable", "error"):
-            c = o.config
-            print(
-                f"{o.status}: {c['agent']}/{c['filter']}/{c['scenario']}/s{c['seed']}: {o.message}"
-            )
+        if o.status == "unavailable":
+            print(f"unavailable: {_slash(o.config)}: {o.message}")
+    for o in summary.errors:
+        print(f"\nFAILED: {_slash(o.config)}: {o.message}\n{o.traceback.rstrip()}")
     print(summary.describe())
+    if summary.errors:
+        print(f"{len(summary.errors)} cell(s) FAILED (tracebacks above and in {out / 'run.json'})")
     print(f"results: {out / 'comparison.csv'}, {out / 'comparison.md'}, cells in {out / 'cells'}")

@@ -26,6 +26,7 @@ import re
 import sys
 import tempfile
 import time
+import traceback
 from collections.abc import Callable, Iterator, Mapping, Sequence
 from concurrent.futures import FIRST_COMPLETED, Future, ProcessPoolExecutor, wait
 from dataclasses import dataclass, field
@@ -177,6 +178,8 @@ class CellOutcome:
     result: dict[str, Any] = field(default_factory=dict)
     message: str = ""
     seconds: float = 0.0
+    traceback: str = ""
+    """For "error": the formatted traceback of the exception the cell raised (from the worker)."""
 
 
 @dataclass
@@ -187,11 +190,18 @@ class SweepSummary:
     seconds: float
 
     def count(self, status: str) -> int:
+        """Number of cells whose outcome has this status ("ok", "cached", "error", ...)."""
         return sum(o.status == status for o in self.outcomes)
 
     @property
     def computed(self) -> int:
+        """Number of cells computed in this sweep (not reused from disk)."""
         return self.count("ok")
+
+    @property
+    def errors(self) -> list[CellOutcome]:
+        """The cells that raised, in input order (each with its traceback)."""
+        return [o for o in self.outcomes if o.status == "error"]
 
     def describe(self) -> str:
         """One line: how many cells ran, were reused, are unavailable or failed."""
@@ -205,19 +215,31 @@ class SweepSummary:
 
 
 class CellUnavailable(Exception):
-    """Raised by a cell function when a component it needs is not importable (yet)."""
+    """Raised by a cell function when a component it needs is not importable (yet), or says
+    explicitly, when it is built, that it cannot serve this cell. Never for errors while the
+    cell runs: those are "error" outcomes with their traceback."""
 
 
-def _guarded(fn: CellFn, config: dict[str, Any]) -> tuple[str, dict[str, Any], str, float]:
-    """Run one cell, turning exceptions into a status so one bad cell never stops a sweep."""
+_Guarded = tuple[str, dict[str, Any], str, float, str]
+
+
+def _guarded(fn: CellFn, config: dict[str, Any]) -> _Guarded:
+    """Run one cell, turning exceptions into a status so one bad cell never stops a sweep:
+    (status, result, message, seconds, traceback)."""
     t0 = time.perf_counter()
     try:
         result = fn(config)
     except CellUnavailable as exc:
-        return "unavailable", {}, str(exc), time.perf_counter() - t0
+        return "unavailable", {}, str(exc), time.perf_counter() - t0, ""
     except Exception as exc:
-        return "error", {}, f"{type(exc).__name__}: {exc}", time.perf_counter() - t0
-    return "ok", result, "", time.perf_counter() - t0
+        return (
+            "error",
+            {},
+            f"{type(exc).__name__}: {exc}",
+            time.perf_counter() - t0,
+            traceback.format_exc(),
+        )
+    return "ok", result, "", time.perf_counter() - t0, ""
 
 
 class _NullBar:
@@ -312,11 +334,17 @@ def run_sweep(
             todo.append((key, cfg))
 
     def finish(
-        key: str, cfg: dict[str, Any], status: str, res: dict[str, Any], msg: str, secs: float
+        key: str,
+        cfg: dict[str, Any],
+        status: str,
+        res: dict[str, Any],
+        msg: str,
+        secs: float,
+        tb: str = "",
     ) -> None:
         if status == "ok":
             write_cell(out, cfg, res)
-        outcomes[key] = CellOutcome(cfg, status, res, msg, secs)
+        outcomes[key] = CellOutcome(cfg, status, res, msg, secs, tb)
         if on_result:
             on_result(outcomes[key])
 
@@ -348,7 +376,8 @@ def run_sweep(
                         try:
                             finish(key, cfg, *fut.result())
                         except Exception as exc:  # a worker died (e.g. killed): report, go on
-                            finish(key, cfg, "error", {}, f"worker failed: {exc!r}", 0.0)
+                            tb = "".join(traceback.format_exception(exc))
+                            finish(key, cfg, "error", {}, f"worker failed: {exc!r}", 0.0, tb)
                         bar.update()
     ordered = [outcomes[k] for k in unique]
     return SweepSummary(ordered, time.perf_counter() - t0)

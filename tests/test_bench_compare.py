@@ -57,7 +57,9 @@ def test_smoke_compare_one_cell_end_to_end(tmp_path: Path, in_tmp_dir: Path) -> 
     )
     assert float(rows[0]["max_abs_torque"]) == 0.0
     assert int(rows[0]["violation_count"]) == sum(m["violation_count"] for m in expected)
-    assert float(rows[0]["filter_cost_ratio"]) > 0.5  # a ratio of two timings of the same steps
+    # A ratio of two timings: only that it was measured (speed is for the benchmark scripts).
+    assert np.isfinite(float(rows[0]["filter_cost_ratio"]))
+    assert float(rows[0]["filter_cost_ratio"]) > 0
     md = (tmp_path / "comparison.md").read_text()
     assert "| zero | none | paper | 0 |" in md and "panda-ilc compare --agents zero" in md
 
@@ -70,8 +72,9 @@ def test_cell_reports_exactly_the_env_metrics_for_every_iteration(tmp_path: Path
     for got, want in zip(out.result["iterations"], expected, strict=True):
         for key in panda_ilc_env.METRIC_KEYS:
             assert got[key] == pytest.approx(want[key], rel=1e-12, abs=0.0)
-    timing = out.result["timing"][0]
-    assert timing["bare_step_us"] > 0 and timing["filtered_step_us"] >= timing["bare_step_us"]
+    for timing in out.result["timing"]:
+        for key in ("bare_step_us", "filtered_step_us", "act_us", "cycle_us"):
+            assert np.isfinite(timing[key]) and timing[key] > 0, key
 
 
 def test_trajectory_cells_store_the_last_iteration_arrays(tmp_path: Path) -> None:
@@ -84,7 +87,10 @@ def test_trajectory_cells_store_the_last_iteration_arrays(tmp_path: Path) -> Non
     arrays = out.result["_arrays"]
     assert arrays["output"].shape == (101, 1) and arrays["input"].shape == (100, 1)
     assert arrays["act_ns"].shape == arrays["bare_step_ns"].shape == (100,)
+    # Not a speed claim: the outer timer encloses the inner one by construction (the shim is
+    # inside the step), so this holds for every sample whatever the load.
     assert (arrays["step_ns"] >= arrays["bare_step_ns"]).all()
+    assert (arrays["bare_step_ns"] > 0).all()
 
 
 def test_summary_counts_iterations_to_target_and_aggregates_over_iterations() -> None:
