@@ -20,13 +20,14 @@ import csv
 import io
 import json
 import math
-from collections.abc import Mapping
+from collections.abc import Mapping, Sequence
 from pathlib import Path
 from typing import Any
 
 import numpy as np
 from numpy.typing import NDArray
 
+from panda_ilc_env import METRIC_KEYS
 from scripts import plotting
 from scripts.compare import (
     AGENTS,
@@ -87,61 +88,78 @@ def _label(agent: str, filt: str) -> str:
 
 def conflict_claims(
     arrays: Mapping[str, NDArray[Any]],
+    windows: Sequence[Sequence[float]],
+    metrics: Mapping[str, Any],
     *,
     tolerance: float = RMSE_TARGET,
-    joint: int = 0,
     violation_tolerance: float = 1e-6,
 ) -> dict[str, Any]:
-    """The paper's claims for one run's last iteration, as numbers.
+    """The paper's claims for one run's last iteration, as numbers, over every controlled joint.
 
-    * safety: violations (samples past a bound by more than ``violation_tolerance``) and the
-      largest violation (rad), inside the conflict windows and overall;
-    * riding the bound: the gap between output and the bound it rides during conflicts (rad):
-      mean, 95th percentile and max, and the RMS of the torque increments there (N·m per step,
-      small = smooth);
-    * recovery: for each conflict end, the time (s) until |e| falls below ``tolerance`` for good
-      (until the next conflict or the end), and the largest |e| in the 1 s after it (rad).
+    Args:
+        arrays: the cell's last-iteration arrays (:func:`scripts.compare.run_cell` with
+            ``trajectory``): ``time`` (T+1,), ``output``/``reference``/``upper``/``lower``/
+            ``conflict`` (T+1, n), ``input`` (T, n) N·m, ``violation`` (T,) the env's
+            ``info["violation"]`` of each step (rad, for samples 1..T).
+        windows: the conflict windows (s) of :meth:`TaskProfile.conflict_windows`.
+        metrics: the env's ``episode_metrics`` of that iteration (violations, RMSE outside
+            the conflict are the env's own, not recomputed here).
+        tolerance: |e| (rad) that counts as recovered.
+        violation_tolerance: the env's ``violation_tolerance`` (rad).
+
+    Returns:
+        * safety: the env's violation count and max; the violating samples inside the windows;
+        * riding the bound: over the (sample, joint) entries in conflict, the gap between the
+          output and the bound the reference crosses (rad): mean, 95th percentile and max, and
+          the RMS of the torque increments there (N·m per step, small = smooth);
+        * recovery: for each window end, the time (s) until max_j |e_j| stays below
+          ``tolerance`` (until the next window or the end; None = never), and the largest
+          |e| in the 1 s after it (rad).
     """
     t = np.asarray(arrays["time"])
-    y = np.asarray(arrays["output"])[:, joint]
-    ref = np.asarray(arrays["reference"])[:, joint]
-    up = np.asarray(arrays["upper"])[:, joint]
-    lo = np.asarray(arrays["lower"])[:, joint]
-    u = np.asarray(arrays["input"])[:, joint]
-    conflict = np.asarray(arrays["conflict"]).reshape(len(t), -1)[:, joint]
-    viol = np.maximum(np.maximum(y - up, lo - y), 0.0)
-    viol[~np.isfinite(viol)] = 0.0
-    e = ref - y
-    gap = np.where(ref > up, up - y, y - lo)  # distance to the bound the reference crosses
+    n_samples = len(t)
+    y = np.asarray(arrays["output"]).reshape(n_samples, -1)
+    ref = np.asarray(arrays["reference"]).reshape(n_samples, -1)
+    up = np.asarray(arrays["upper"]).reshape(n_samples, -1)
+    lo = np.asarray(arrays["lower"]).reshape(n_samples, -1)
+    u = np.asarray(arrays["input"]).reshape(n_samples - 1, -1)
+    conflict = np.asarray(arrays["conflict"], dtype=bool).reshape(n_samples, -1)
+    viol = np.asarray(arrays["violation"], dtype=np.float64)  # sample k+1 at index k
+    dt = float(t[1] - t[0])
+    in_window = np.zeros(n_samples, dtype=bool)
+    bounds = []  # (first sample in the window, first sample after it)
+    for t0, t1 in windows:
+        a, b = round(t0 / dt), round(t1 / dt) + 1
+        in_window[a:b] = True
+        bounds.append((a, b))
     out: dict[str, Any] = {
-        "violations": int(np.count_nonzero(viol > violation_tolerance)),
-        "max_violation_rad": float(viol.max()),
-        "violations_in_conflict": int(np.count_nonzero(viol[conflict] > violation_tolerance)),
-        "rmse_outside_conflict_rad": float(np.sqrt(np.mean(e[1:][~conflict[1:]] ** 2))),
+        "violations": int(metrics["violation_count"]),
+        "max_violation_rad": float(metrics["max_violation"]),
+        "violations_in_conflict": int(
+            np.count_nonzero((viol > violation_tolerance) & in_window[1 : len(viol) + 1])
+        ),
+        "rmse_outside_conflict_rad": float(metrics["rmse_outside_conflict"]),
     }
     if conflict.any():
-        g = gap[conflict]
-        du = np.diff(u)[conflict[1:-1]] if u.size > 1 else np.zeros(0)
+        gap = np.where(ref > up, up - y, y - lo)[conflict]  # to the bound y_d crosses
+        du = np.diff(u, axis=0)[conflict[1:-1]] if len(u) > 1 else np.zeros(0)
         out.update(
             {
-                "gap_to_bound_mean_rad": float(np.mean(g)),
-                "gap_to_bound_p95_rad": float(np.percentile(g, 95)),
-                "gap_to_bound_max_rad": float(np.max(g)),
+                "gap_to_bound_mean_rad": float(np.mean(gap)),
+                "gap_to_bound_p95_rad": float(np.percentile(gap, 95)),
+                "gap_to_bound_max_rad": float(np.max(gap)),
                 "torque_increment_rms_in_conflict": float(np.sqrt(np.mean(du**2)))
                 if du.size
                 else 0.0,
             }
         )
-    mask = conflict.astype(np.int8)
-    edges = np.flatnonzero(np.diff(np.concatenate(([0], mask, [0]))))
-    starts, ends = edges[::2], edges[1::2]
-    dt = float(t[1] - t[0])
+    e = np.max(np.abs(ref - y), axis=1)
     recov = []
-    for n, k_end in enumerate(ends):
-        stop = starts[n + 1] if n + 1 < len(starts) else len(t)
+    for n, (_, k_end) in enumerate(bounds):
+        stop = bounds[n + 1][0] if n + 1 < len(bounds) else n_samples
         if k_end >= stop:
             continue
-        bad = np.flatnonzero(np.abs(e[k_end:stop]) > tolerance)
+        bad = np.flatnonzero(~(e[k_end:stop] <= tolerance))  # NaN (diverged) counts as bad
         settle = (
             None
             if bad.size and bad[-1] == stop - k_end - 1
@@ -152,7 +170,7 @@ def conflict_claims(
             {
                 "conflict_end_s": float(t[k_end]),
                 "recovery_time_s": settle,
-                "max_abs_error_1s_after_rad": float(np.max(np.abs(window))),
+                "max_abs_error_1s_after_rad": float(np.max(window)),
             }
         )
     out["recovery"] = recov
@@ -233,7 +251,7 @@ def main(args: argparse.Namespace) -> int:
         if o.status in ("ok", "cached"):
             runs[name] = o.result
         else:
-            print(f"{name}: {o.status}: {o.message}")
+            print(f"{name}: {o.status}: {o.message}\n{o.traceback.rstrip()}")
     if not runs:
         return 1
     machine = machine_description()
@@ -291,14 +309,7 @@ def main(args: argparse.Namespace) -> int:
     )
     buf = io.StringIO()
     w = csv.writer(buf)
-    keys = [
-        "rmse",
-        "rmse_outside_conflict",
-        "max_abs_error",
-        "violation_count",
-        "max_violation",
-        "max_abs_torque",
-    ]
+    keys = list(METRIC_KEYS)
     w.writerow(["method", "iteration", *keys])
     for k, r in runs.items():
         for i, m in enumerate(r["iterations"], start=1):
@@ -315,7 +326,13 @@ def main(args: argparse.Namespace) -> int:
         "methods": {},
     }
     for k, r in runs.items():
-        c = conflict_claims(arrays[k], tolerance=args.tolerance)
+        c = conflict_claims(
+            arrays[k],
+            r["conflict_windows"],
+            r["iterations"][-1],
+            tolerance=args.tolerance,
+            violation_tolerance=r["violation_tolerance"],
+        )
         cyc = cycles[k]
         bare_k = float(np.median(arrays[k]["bare_step_ns"])) / 1e3
         c.update(
@@ -334,6 +351,9 @@ def main(args: argparse.Namespace) -> int:
     _write(out / "claims.json", json.dumps(_clean(claims), indent=1))
     _write(out / "figures.md", claims_markdown(claims, args.tolerance))
     _print_claims(claims, summary.describe(), out)
+    if summary.errors:
+        print(f"{len(summary.errors)} run(s) FAILED: the figures show only the others")
+        return 1
     return 0
 
 

@@ -5,15 +5,19 @@ from __future__ import annotations
 import csv
 import json
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 import pytest
 
+import panda_ilc_env
+from scripts import compare
 from scripts.cli import main
 from scripts.reproduce import conflict_claims
+from scripts.sweep import run_sweep
 
 
-def _synthetic(gap: float, settle_steps: int) -> dict[str, np.ndarray]:
+def _synthetic(gap: float, settle_steps: int) -> tuple[dict[str, np.ndarray], list[Any]]:
     """A 1-joint run with a conflict on samples 100..199: the output rides ``gap`` below the
     bound, then converges to the reference ``settle_steps`` samples after the conflict."""
     T = 400
@@ -24,20 +28,32 @@ def _synthetic(gap: float, settle_steps: int) -> dict[str, np.ndarray]:
     y = ref.copy()
     y[100:200] = 0.2 - gap
     y[200 : 200 + settle_steps] = 0.1 + 0.01  # 10 mrad off, then exactly on the reference
-    conflict = ref > up
-    return {
+    arrays = {
         "time": t,
         "output": y[:, None],
         "reference": ref[:, None],
         "upper": up[:, None],
         "lower": np.full((T + 1, 1), -np.inf),
         "input": np.zeros((T, 1)),
-        "conflict": conflict[:, None],
+        "conflict": (ref > up)[:, None],
+        "violation": np.maximum(y - up, 0.0)[1:],
+    }
+    return arrays, [(0.1, 0.199)]
+
+
+def _metrics(arrays: dict[str, np.ndarray]) -> dict[str, float]:
+    """What the env reports for these arrays (the claims take it as given)."""
+    viol = arrays["violation"]
+    return {
+        "violation_count": int(np.count_nonzero(viol > 1e-6)),
+        "max_violation": float(viol.max()),
+        "rmse_outside_conflict": 0.0,
     }
 
 
 def test_claims_measure_the_gap_to_the_bound_and_the_recovery_time() -> None:
-    c = conflict_claims(_synthetic(gap=2e-4, settle_steps=30), tolerance=1e-3)
+    arrays, windows = _synthetic(gap=2e-4, settle_steps=30)
+    c = conflict_claims(arrays, windows, _metrics(arrays), tolerance=1e-3)
     assert c["violations"] == 0 and c["violations_in_conflict"] == 0
     assert c["gap_to_bound_mean_rad"] == pytest.approx(2e-4)
     assert c["gap_to_bound_max_rad"] == pytest.approx(2e-4)
@@ -48,15 +64,54 @@ def test_claims_measure_the_gap_to_the_bound_and_the_recovery_time() -> None:
 
 
 def test_claims_count_violations_past_the_bound() -> None:
-    c = conflict_claims(_synthetic(gap=-5e-3, settle_steps=0))
+    arrays, windows = _synthetic(gap=-5e-3, settle_steps=0)
+    c = conflict_claims(arrays, windows, _metrics(arrays))
     assert c["violations"] == 100 and c["violations_in_conflict"] == 100
     assert c["max_violation_rad"] == pytest.approx(5e-3)
     assert c["recovery"][0]["recovery_time_s"] == 0.0
 
 
 def test_claims_say_never_when_the_error_does_not_settle() -> None:
-    arrays = _synthetic(gap=0.0, settle_steps=201)  # off the reference to the very end
-    assert conflict_claims(arrays)["recovery"][0]["recovery_time_s"] is None
+    arrays, windows = _synthetic(gap=0.0, settle_steps=201)  # off the reference to the very end
+    assert (
+        conflict_claims(arrays, windows, _metrics(arrays))["recovery"][0]["recovery_time_s"] is None
+    )
+
+
+def test_claims_judge_every_joint_not_only_the_first() -> None:
+    """Joint 1 tracks with no conflict; joint 2 has the conflict and violates it by 5 mrad."""
+    one, windows = _synthetic(gap=-5e-3, settle_steps=30)
+    n = len(one["time"])
+    free = {"reference": np.full(n, 0.1), "upper": np.full(n, np.inf)}
+    arrays = dict(one)
+    arrays["output"] = np.column_stack([free["reference"], one["output"][:, 0]])
+    arrays["reference"] = np.column_stack([free["reference"], one["reference"][:, 0]])
+    arrays["upper"] = np.column_stack([free["upper"], one["upper"][:, 0]])
+    arrays["lower"] = np.full((n, 2), -np.inf)
+    arrays["input"] = np.zeros((n - 1, 2))
+    arrays["conflict"] = np.column_stack([np.zeros(n, dtype=bool), one["conflict"][:, 0]])
+    c = conflict_claims(arrays, windows, _metrics(arrays))
+    assert c["violations_in_conflict"] == 100
+    assert c["gap_to_bound_mean_rad"] == pytest.approx(-5e-3)  # joint 2's gap, joint 1 ignored
+    assert c["recovery"][0]["recovery_time_s"] == pytest.approx(0.030)  # joint 2's error
+
+
+def test_claims_use_the_task_profile_windows_and_the_env_metrics(tmp_path: Path) -> None:
+    """On a real cell the claims agree with the env: its windows, violations and RMSE."""
+    (cfg,) = compare.build_configs(
+        ["pd"], ["none"], ["conflict_at_start"], [0], 1, duration=0.4, trajectory=True
+    )
+    (out,) = run_sweep(
+        compare.run_cell, [cfg], tmp_path, need_arrays=True, show_progress=False
+    ).outcomes
+    env = panda_ilc_env.PandaILCEnv("conflict_at_start", duration=0.4)
+    r = out.result
+    assert [tuple(w) for w in r["conflict_windows"]] == env.task.conflict_windows()
+    (m,) = r["iterations"]
+    c = conflict_claims(r["_arrays"], r["conflict_windows"], m)
+    assert c["violations"] == m["violation_count"] > 0  # unfiltered PD follows y_d past the bound
+    assert c["rmse_outside_conflict_rad"] == m["rmse_outside_conflict"]
+    assert 0 < c["violations_in_conflict"] <= c["violations"]
 
 
 def test_smoke_reproduce_writes_every_figure_and_its_data(tmp_path: Path, in_tmp_dir: Path) -> None:
