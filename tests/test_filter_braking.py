@@ -95,6 +95,17 @@ def test_bang_bang_rides_the_bound_without_chattering():
     assert abs(tail.mean() - (-c / b)) < 0.01  # holds the bound with u = -c/b
 
 
+def test_plain_sqrt_chatters_on_the_bound():
+    # Why α_1 has a finite slope κ at the bound: with κ → ∞ (the plain sqrt(2 a h)) the same
+    # ride as above switches the input by ~0.3 N·m every step.
+    f = DHICBFFilter(
+        1, DT, -0.7, 0.7, alpha=(BrakingClassK(slope=1e6), 30.0), model_options={"b_prior": 1.0}
+    )
+    T = 4000
+    _double_integrator(f, -0.5, 0.0, 1.6, -0.05, [0.7] * T, 0.0, -np.inf)
+    assert np.abs(np.diff(f._traj_u[T - 1000 : T, 0])).max() > 0.1
+
+
 def test_deceleration_is_data_driven():
     f = DHICBFFilter(1, DT, -0.7, 0.7, model_options={"b_prior": 1.0})
     # Iteration 0: the prior b̂ = 1 and no residual yet: a = 0.5 · 1.0 · 0.7.
