@@ -70,6 +70,7 @@ __all__ = [
     "summarise_cell",
     "table_rows",
     "update_readme",
+    "write_csv",
 ]
 
 REPO_ROOT = Path(__file__).resolve().parent.parent
