@@ -11,6 +11,9 @@ iterations from a seeded reset. Per iteration: the env's metrics plus, clearly l
 * ``rmse_outside_settled``: RMSE outside the conflict window excluding ``--settle`` s on either
   side of it (where the filter brakes before the bound and where the output leaves it); computed
   from the *measured* output, so with ``--env measurement_noise=...`` it includes the noise,
+* ``pre_conflict_share`` / ``pre_conflict_max_error``: the share of the squared error outside
+  the window that lies in the ``--settle`` s before a conflict starts (where a filter brakes),
+  and the largest |error| (rad) there,
 * ``overshoot``: after a conflict on an upper (lower) bound ends, the largest amount (rad) by which
   the output goes below (above) the reference within 1 s: 0 = no overshoot,
 * ``bound_gap``: mean distance (rad) of the output from the active bound during the conflict
@@ -106,6 +109,16 @@ def extra_metrics(env: gym.Env[Any, Any], settle: float) -> dict[str, float]:
     e = r - y
     keep = ~near
     settled = float(np.sqrt(np.mean(e[keep] ** 2))) if keep.any() else float("nan")
+    # Where the error outside the window sits: the ``settle`` s before each conflict starts.
+    before = np.zeros_like(conflict)
+    for j in range(conflict.shape[1]):
+        starts = np.flatnonzero(~conflict[:-1, j] & conflict[1:, j]) + 1
+        for k in starts:
+            before[max(0, k - n_settle) : k, j] = True
+    outside = ~conflict
+    total = float(np.sum(e[outside] ** 2))
+    pre_share = float(np.sum(e[before & outside] ** 2)) / total if total > 0 else float("nan")
+    pre_max = float(np.abs(e[before]).max()) if before.any() else float("nan")
     overshoot = 0.0
     one_s = round(1.0 / task.dt)
     for j in range(conflict.shape[1]):
@@ -122,7 +135,13 @@ def extra_metrics(env: gym.Env[Any, Any], settle: float) -> dict[str, float]:
         if below[:, j].any():
             gaps.append(y[below[:, j], j] - low[below[:, j], j])
     gap = float(np.mean(np.concatenate(gaps))) if gaps else float("nan")
-    return {"rmse_outside_settled": settled, "overshoot": overshoot, "bound_gap": gap}
+    return {
+        "rmse_outside_settled": settled,
+        "pre_conflict_share": pre_share,
+        "pre_conflict_max_error": pre_max,
+        "overshoot": overshoot,
+        "bound_gap": gap,
+    }
 
 
 def curve(args: tuple[str, str, bool, int, float, int, float | None]) -> list[dict[str, Any]]:
@@ -288,6 +307,8 @@ def _summary(rows: list[dict[str, Any]], marks: Sequence[int]) -> list[dict[str,
             {
                 "iters": len(c),
                 "rmse_out_settled(last)": last["rmse_outside_settled"],
+                "pre_share(last)": last["pre_conflict_share"],
+                "pre_max|e|(last)": last["pre_conflict_max_error"],
                 "rises>2%(it>=5)": rises,
                 "overshoot(last)": last["overshoot"],
                 "bound_gap(last)": last["bound_gap"],

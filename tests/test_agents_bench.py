@@ -32,6 +32,10 @@ def test_extra_metrics_on_a_hand_made_trajectory() -> None:
     assert m["overshoot"] == pytest.approx(0.03)
     # The 200 ms either side of the window are dropped: only the 1 cm offset remains.
     assert m["rmse_outside_settled"] == pytest.approx(0.01)
+    # Before the conflict only the 1 cm offset: 200 of the 2001 outside samples carry a share
+    # 200·1e-4 / (1901·1e-4 + 100·9e-4) of the squared error.
+    assert m["pre_conflict_share"] == pytest.approx(200e-4 / (1901e-4 + 100 * 9e-4))
+    assert m["pre_conflict_max_error"] == pytest.approx(0.01)
 
 
 def test_benchmark_smoke_run(tmp_path: Path) -> None:
