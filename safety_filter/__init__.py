@@ -6,7 +6,15 @@ without gymnasium (one call per control step). See docs/method_filter.md for the
 
 from __future__ import annotations
 
-from safety_filter.core import DEFAULT_ALPHA, PAPER_ALPHA, READINGS, DHICBFFilter, FilterRecord
+from safety_filter.barrier import BrakingClassK
+from safety_filter.core import (
+    CONSTANT_ALPHA,
+    DEFAULT_ALPHA,
+    PAPER_ALPHA,
+    READINGS,
+    DHICBFFilter,
+    FilterRecord,
+)
 from safety_filter.errors import (
     ConfigurationError,
     InvalidMeasurementError,
@@ -17,9 +25,11 @@ from safety_filter.qp import QPSolution
 from safety_filter.wrapper import DHICBFSafetyFilter, SafetyFilterWrapper
 
 __all__ = [
+    "CONSTANT_ALPHA",
     "DEFAULT_ALPHA",
     "PAPER_ALPHA",
     "READINGS",
+    "BrakingClassK",
     "ConfigurationError",
     "DHICBFFilter",
     "DHICBFSafetyFilter",
