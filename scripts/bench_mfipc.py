@@ -50,6 +50,7 @@ import numpy as np
 import panda_ilc_env
 from agents import ILCAgent, MFIPCAgent, PDAgent, run_iteration
 from agents.base import Agent
+from agents.identification import INERTIA_PRIOR
 from agents.plant import base_env
 
 __all__ = [
@@ -71,6 +72,7 @@ AGENTS: dict[str, Callable[[gym.Env[Any, Any]], Agent]] = {
     # Ablations cited in docs/method_mfipc.md:
     "mfipc-ff": lambda env: MFIPCAgent(env, feedback=False),  # lead without the PD loop
     "mfipc-safe": lambda env: MFIPCAgent(env, target="safe"),  # track y_d clipped to bounds
+    "pd-fixed": lambda env: PDAgent(env, inertia=INERTIA_PRIOR),  # prior's gains, no identification
 }
 """Agents compared: name -> factory (the default run uses the first four)."""
 
@@ -81,13 +83,32 @@ ENV_OPTIONS: dict[str, float] = {}
 """Extra ``PandaILC-v0`` keyword arguments (``--env key=value``), e.g. measurement_noise."""
 
 
+BRAKING_OPTIONS: dict[str, float] = {}
+"""``BrakingClassK`` keyword arguments (``--filter-braking key=value``): the filter then uses
+``alpha = (BrakingClassK(**options), α_2 of its default)``."""
+
+
 def _make_env(scenario: str, use_filter: bool, alpha: float | None = None) -> gym.Env[Any, Any]:
     env = gym.make(panda_ilc_env.ENV_ID, scenario=scenario, **ENV_OPTIONS)
     if use_filter:
         from safety_filter import DHICBFSafetyFilter
 
-        env = DHICBFSafetyFilter(env, alpha=None if alpha is None else (alpha, alpha))
+        alphas: Any = None if alpha is None else (alpha, alpha)
+        if BRAKING_OPTIONS:
+            from safety_filter import DEFAULT_ALPHA
+            from safety_filter.barrier import BrakingClassK
+
+            alphas = (BrakingClassK(**BRAKING_OPTIONS), DEFAULT_ALPHA["predictive"][1])
+        env = DHICBFSafetyFilter(env, alpha=alphas)
     return env
+
+
+def _filter_label(use_filter: bool, alpha: float | None) -> str:
+    if not use_filter:
+        return "off"
+    if BRAKING_OPTIONS:
+        return "braking(" + ",".join(f"{k}={v:g}" for k, v in BRAKING_OPTIONS.items()) + ")"
+    return f"alpha={alpha:g}" if alpha is not None else "default"
 
 
 def extra_metrics(env: gym.Env[Any, Any], settle: float) -> dict[str, float]:
@@ -157,9 +178,7 @@ def curve(args: tuple[str, str, bool, int, float, int, float | None]) -> list[di
         row: dict[str, Any] = {
             "agent": name,
             "scenario": scenario,
-            "filter": (f"alpha={alpha:g}" if alpha is not None else "default")
-            if use_filter
-            else "off",
+            "filter": _filter_label(use_filter, alpha),
             "iteration": i,
             **m,
             **extra_metrics(env, settle),
@@ -358,6 +377,13 @@ def main(argv: Sequence[str] | None = None) -> int:
         metavar="KEY=VALUE",
         help="extra numeric env options, e.g. measurement_noise=1e-4 disturbance=0.02",
     )
+    p.add_argument(
+        "--filter-braking",
+        nargs="*",
+        default=[],
+        metavar="KEY=VALUE",
+        help="BrakingClassK options for the filter's α_1, e.g. fraction=1.0 or deceleration=1.0",
+    )
     p.add_argument("--settle", type=float, default=0.2, help="s excluded around conflicts")
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--jobs", type=int, default=1, help="worker processes for the curves")
@@ -376,8 +402,16 @@ def main(argv: Sequence[str] | None = None) -> int:
         if not sep:
             p.error(f"--env takes KEY=VALUE pairs, got {item!r}")
         ENV_OPTIONS[key] = float(value)
-    if a.env and a.jobs > 1:
-        p.error("--env works with --jobs 1 only (worker processes do not see the options)")
+    for item in a.filter_braking:
+        key, sep, value = item.partition("=")
+        if not sep:
+            p.error(f"--filter-braking takes KEY=VALUE pairs, got {item!r}")
+        BRAKING_OPTIONS[key] = float(value)
+    if (a.env or a.filter_braking) and a.jobs > 1:
+        p.error(
+            "--env and --filter-braking work with --jobs 1 only (worker processes do not see "
+            "the options)"
+        )
     if a.identification:
         ident = identification_table(a.scenarios, a.seed)
         _write_csv(a.out / "bench_mfipc_identification.csv", ident)
