@@ -12,7 +12,7 @@ from numpy.typing import NDArray
 
 from agents.config import per_joint
 from agents.errors import InvalidAgentConfigError
-from agents.identification import INERTIA_PRIOR, InertiaSource
+from agents.identification import INERTIA_PRIOR, InertiaSource, JointDynamicsEstimate
 from agents.plant import base_env, reference_velocity, tracking_target
 
 __all__ = ["PDAgent", "PDFeedback", "pd_gains"]
@@ -144,6 +144,11 @@ class PDAgent:
     def inertia(self) -> NDArray[np.float64]:
         """The joint inertia (kg·m²) the current gains are designed for."""
         return self.inertia_source.current
+
+    @property
+    def identification(self) -> JointDynamicsEstimate | None:
+        """The estimate from iteration 0 of this trial (``None`` before it, or if J was given)."""
+        return self.inertia_source.estimate
 
     def _set_gains(self) -> None:
         self.feedback.set_inertia(self.inertia_source.current)

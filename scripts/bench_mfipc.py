@@ -89,7 +89,8 @@ BRAKING_OPTIONS: dict[str, float] = {}
 
 
 def _make_env(scenario: str, use_filter: bool, alpha: float | None = None) -> gym.Env[Any, Any]:
-    env = gym.make(panda_ilc_env.ENV_ID, scenario=scenario, **ENV_OPTIONS)
+    options: dict[str, Any] = dict(ENV_OPTIONS)
+    env = gym.make(panda_ilc_env.ENV_ID, scenario=scenario, **options)
     if use_filter:
         from safety_filter import DHICBFSafetyFilter
 

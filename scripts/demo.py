@@ -161,9 +161,10 @@ def main(argv: Sequence[str] | None = None) -> int:
             f"{i:4d} {m['rmse']:11.3e} {m['rmse_outside_conflict']:11.3e} "
             f"{int(m['violation_count']):6d} {m['max_violation']:10.2e} {m['max_abs_torque']:7.3f}"
         )
-        est = getattr(getattr(agent, "inertia_source", None), "estimate", None)
+        est = getattr(agent, "identification", None)
         if i == 0 and est is not None:
-            ids = env.unwrapped.joint_ids
+            base: Any = env.unwrapped
+            ids = base.joint_ids
             joints = ", ".join(
                 f"joint {jid}: {J:.3f} kg·m² ({why})"
                 for jid, J, why in zip(ids, est.inertia, est.reasons, strict=True)
