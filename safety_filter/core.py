@@ -412,15 +412,10 @@ class DHICBFFilter:
         ``bw = [w_d, -w_l]`` so that ``h = bw - sgn·y`` for both rows."""
         br = self.alphas[0]
         assert isinstance(br, BrakingClassK)
-        if br.deceleration is not None:
-            dec = np.full((2, self.n), br.deceleration)
-        else:
-            # a_avail = b̂·|u_lim| - |ĉ|_max per bound direction: the torque that brakes away from
-            # the upper bound is u_min, from the lower one u_max.
-            b, c = self.model.b, self.model.residual_max
-            avail = np.stack([b * -self.u_min - c, b * self.u_max - c])
-            dec = np.maximum(br.fraction * avail, br.floor)
-        self._decel = dec
+        # a_avail = b̂·|u_lim| - |ĉ|_max per bound direction: the torque that brakes away from
+        # the upper bound is u_min, from the lower one u_max.
+        self._ulim = np.stack([-self.u_min, self.u_max])
+        self._brk = br
         a2 = self.alphas[1]
         self._a2_const = None if callable(a2) else float(a2)  # type: ignore[arg-type]
         up, lo = self.upper, self.lower
@@ -445,12 +440,6 @@ class DHICBFFilter:
         # Fast path (diagonal data model, constant α_2): per-k bound terms precomputed.
         kp = np.clip(ks - 1, 0, nb - 1)
         self._ddw = np.where(en, (self._bw - self._bw[kp]) / self.dt, 0.0)  # -(h_k - h_p)/dt part
-        h0 = br.offset(dec)
-        self._h0 = h0
-        self._r2a = np.sqrt(2.0 * dec)
-        self._two_a = 2.0 * dec
-        self._c0 = np.sqrt(2.0 * dec * h0)  # α_1(h) = sqrt(2a(h + h_0)) - c0
-        self._qoff = self._c0 + h0 / self.dt
         self._imargin = 1.0 / (self.dt * br.slope)
         self._nan_brake = np.where(en, 0.0, np.nan)
         self._brake_fast = (
@@ -463,6 +452,36 @@ class DHICBFFilter:
             self._bl1 = (-self._bw[:, 1, 0]).tolist()
             self._enu1 = en[:, 0, 0].tolist()
             self._enl1 = en[:, 1, 0].tolist()
+            self._ulim1 = (float(self._ulim[0, 0]), float(self._ulim[1, 0]))
+            self._umin1, self._umax1 = float(self.u_min[0]), float(self.u_max[0])
+            self._y_prev1 = 0.0
+        if br.deceleration is not None:
+            self._set_decel(np.full((2, self.n), br.deceleration))
+        else:
+            self._set_decel(self._decel_estimate())
+
+    def _decel_estimate(self) -> NDArray[np.float64]:
+        br = self._brk
+        m = self.model
+        return np.maximum(br.fraction * (self._ulim * m.b - m.residual_max), br.floor)
+
+    def _shrink_decel(self) -> None:
+        """Within an iteration a may only decrease: when the data show less authority than at
+        the start (|ĉ| grows, e.g. coupling from other joints in iteration 0), the barrier
+        tightens at once; it is relaxed only at the next iteration's start."""
+        new = self._decel_estimate()
+        if (new < self._decel).any():
+            self._set_decel(np.minimum(new, self._decel))
+
+    def _set_decel(self, dec: NDArray[np.float64]) -> None:
+        self._decel = dec
+        h0 = self._brk.offset(dec)
+        self._h0 = h0
+        self._r2a = np.sqrt(2.0 * dec)
+        self._two_a = 2.0 * dec
+        self._c0 = np.sqrt(2.0 * dec * h0)  # α_1(h) = sqrt(2a(h + h_0)) - c0
+        self._qoff = self._c0 + h0 / self.dt
+        if self._brake1:
             # per row: (2a, h_0, c0, sqrt(2a), c0 + h_0/dt) of the braking α_1
             self._pu1, self._pl1 = (
                 (
@@ -474,8 +493,6 @@ class DHICBFFilter:
                 )
                 for r in (0, 1)
             )
-            self._umin1, self._umax1 = float(self.u_min[0]), float(self.u_max[0])
-            self._y_prev1 = 0.0
 
     def _fast_eligible(self) -> bool:
         """The predictive reading with constant α and a diagonal data model has a closed form
@@ -687,6 +704,8 @@ class DHICBFFilter:
         """The predictive reading with the braking α_1: one row ``h(k+1) ≥ h*`` per bound,
         affine in u through the one-step prediction (diagonal, or coupled for the oracle)."""
         dt, nb, sg, bw = self.dt, self._nb, self._sgn, self._bw
+        if self._brk.deceleration is None:
+            self._shrink_decel()
         y0, g = self._predict_next(y, v)
         coupled = g.ndim == 2
         ki = k if k < nb else nb - 1
@@ -740,6 +759,8 @@ class DHICBFFilter:
         """:meth:`_filter_brake` for the diagonal data model and constant α_2, several joints:
         the same equations with the bound terms precomputed per iteration (fewer numpy calls)."""
         model = self.model
+        if self._brk.deceleration is None:
+            self._shrink_decel()
         inv_dt, nb, sg = model._inv_dt, self._nb, self._sgn
         ki = k if k < nb else nb - 1
         kn = k + 1 if k + 1 < nb else nb - 1
@@ -810,6 +831,14 @@ class DHICBFFilter:
         self._y_prev1 = y
         model = self.model
         model.observe1(y, v, None if k == 0 else self._u_last1)
+        br = self._brk
+        if br.deceleration is None:
+            cm, b1 = model._cmax1, model._b1
+            fl, fr = br.floor, br.fraction
+            au = max(fr * (b1 * self._ulim1[0] - cm), fl)
+            al = max(fr * (b1 * self._ulim1[1] - cm), fl)
+            if au < self._pu1[0] * 0.5 or al < self._pl1[0] * 0.5:
+                self._shrink_decel()
         y0, g = model.predict1()
         nb = self._nb
         ki = k if k < nb else nb - 1
