@@ -108,14 +108,25 @@ def test_plain_sqrt_chatters_on_the_bound():
 
 def test_deceleration_is_data_driven():
     f = DHICBFFilter(1, DT, -0.7, 0.7, model_options={"b_prior": 1.0})
-    # Iteration 0: the prior b̂ = 1 and no residual yet: a = 0.5 · 1.0 · 0.7.
     nominal = list(np.random.default_rng(0).uniform(-0.7, 0.7, 3000))
-    _double_integrator(f, -0.5, 0.0, 2.0, 0.1, nominal, 0.0, -1.0)
+    # Iteration 0 starts from the prior b̂ = 1 and no residual yet: a = 0.5 · 1.0 · 0.7.
+    f.start_iteration(0.0, -1.0)
     assert f.braking_deceleration() == pytest.approx(np.full((2, 1), 0.35))
+    f.end_iteration()
+    decs = []
+    T = len(nominal)
+    f.start_iteration(np.zeros((T + 1, 1)), np.full((T + 1, 1), -1.0))
+    y, v = -0.5, 0.0
+    for k, un in enumerate(nominal):
+        u, _ = f.filter(k, np.array([un]), np.array([y]), np.array([v]))
+        v += DT * (2.0 * float(u[0]) + 0.1)
+        y += DT * v
+        decs.append(f.braking_deceleration()[0, 0])
+    assert np.all(np.diff(decs) <= 0)  # within an iteration a only shrinks
     f.end_iteration()
     b_hat, c_max = f.model.b[0], f.model.residual_max[0]
     assert b_hat == pytest.approx(2.0, rel=0.05)  # identified from the data
-    _double_integrator(f, -0.5, 0.0, 2.0, 0.1, [0.0] * 10, 0.0, -1.0)
+    f.start_iteration(0.0, -1.0)  # the next iteration starts from the identified model
     assert f.braking_deceleration() == pytest.approx(np.full((2, 1), 0.5 * (b_hat * 0.7 - c_max)))
 
 
