@@ -463,7 +463,7 @@ class DHICBFFilter:
     def _decel_estimate(self) -> NDArray[np.float64]:
         br = self._brk
         m = self.model
-        return np.maximum(br.fraction * (self._ulim * m.b - m.residual_max), br.floor)
+        return np.maximum(br.fraction * (self._ulim * m.b - m.residual_signed_max), br.floor)
 
     def _shrink_decel(self) -> None:
         """Within an iteration a may only decrease: when the data show less authority than at
@@ -833,10 +833,10 @@ class DHICBFFilter:
         model.observe1(y, v, None if k == 0 else self._u_last1)
         br = self._brk
         if br.deceleration is None:
-            cm, b1 = model._cmax1, model._b1
+            b1 = model._b1
             fl, fr = br.floor, br.fraction
-            au = max(fr * (b1 * self._ulim1[0] - cm), fl)
-            al = max(fr * (b1 * self._ulim1[1] - cm), fl)
+            au = max(fr * (b1 * self._ulim1[0] - model._cup1), fl)
+            al = max(fr * (b1 * self._ulim1[1] - model._clo1), fl)
             if au < self._pu1[0] * 0.5 or al < self._pl1[0] * 0.5:
                 self._shrink_decel()
         y0, g = model.predict1()

@@ -172,6 +172,11 @@ class AccelerationDataModel:
         self.residual_decay = float(residual_decay)
         self._cmax = np.zeros(n_joints)
         self._cmax1 = 0.0
+        # running maxima of +ĉ and -ĉ (what works against braking away from an upper / a lower
+        # bound)
+        self._cup = np.zeros(n_joints)
+        self._clo = np.zeros(n_joints)
+        self._cup1 = self._clo1 = 0.0
         self.n, self.dt = int(n_joints), float(dt)
         self._inv_dt = 1.0 / self.dt
         self._dt2 = self.dt * self.dt
@@ -215,6 +220,15 @@ class AccelerationDataModel:
         return np.array([self._cmax1]) if self._scalar else self._cmax
 
     @property
+    def residual_signed_max(self) -> NDArray[np.float64]:
+        """``(2, n)``: running maxima (≥ 0, same memory as :attr:`residual_max`) of +ĉ and of
+        -ĉ (rad/s²): the residual acceleration toward an upper / a lower bound, which the box
+        must overcome when braking away from it."""
+        if self._scalar:
+            return np.array([[self._cup1], [self._clo1]])
+        return np.stack([self._cup, self._clo])
+
+    @property
     def c(self) -> NDArray[np.float64]:
         """Residual acceleration ĉ (rad/s²) used for the next prediction, per joint."""
         return np.array([self._c1]) if self._scalar else self._c
@@ -256,7 +270,10 @@ class AccelerationDataModel:
             if self.identify and self._has_a:
                 self._rls(a - self._a_prev, u_applied - self._u_prev, av)
             self._c = a - self._b * u_applied
-            self._cmax = np.maximum(self._cmax * self.residual_decay, np.abs(self._c))
+            d = self.residual_decay
+            self._cmax = np.maximum(self._cmax * d, np.abs(self._c))
+            self._cup = np.maximum(self._cup * d, self._c)
+            self._clo = np.maximum(self._clo * d, -self._c)
             self._a_prev = a
             self._u_prev = u_applied  # the callers hand over fresh arrays: no copies needed
             self._av = av
@@ -323,8 +340,13 @@ class AccelerationDataModel:
                 b = (self._sxy1 + r * self._b_prior1) / (self._sxx1 + r)
                 self._b1 = min(max(b, self._blo1), self._bhi1)
             c1 = self._c1 = a - self._b1 * u
-            cm = self._cmax1 * self.residual_decay
+            d = self.residual_decay
+            cm = self._cmax1 * d
             self._cmax1 = cm if cm > abs(c1) else abs(c1)
+            cm = self._cup1 * d
+            self._cup1 = cm if cm > c1 else c1
+            cm = self._clo1 * d
+            self._clo1 = cm if cm > -c1 else -c1
             self._a1 = a
             self._u1 = u
         self._y1 = y

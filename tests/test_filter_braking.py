@@ -124,10 +124,12 @@ def test_deceleration_is_data_driven():
         decs.append(f.braking_deceleration()[0, 0])
     assert np.all(np.diff(decs) <= 0)  # within an iteration a only shrinks
     f.end_iteration()
-    b_hat, c_max = f.model.b[0], f.model.residual_max[0]
+    b_hat, c_up_lo = f.model.b[0], f.model.residual_signed_max[:, 0]
     assert b_hat == pytest.approx(2.0, rel=0.05)  # identified from the data
+    assert c_up_lo[0] >= 0.1 - 1e-6  # at least the constant push toward the upper bound
     f.start_iteration(0.0, -1.0)  # the next iteration starts from the identified model
-    assert f.braking_deceleration() == pytest.approx(np.full((2, 1), 0.5 * (b_hat * 0.7 - c_max)))
+    expect = 0.5 * (b_hat * 0.7 - c_up_lo)
+    assert f.braking_deceleration()[:, 0] == pytest.approx(expect)
 
 
 def test_deceleration_floor_and_fraction():
