@@ -469,7 +469,11 @@ class DHICBFFilter:
         """Within an iteration a may only decrease: when the data show less authority than at
         the start (|ĉ| grows, e.g. coupling from other joints in iteration 0), the barrier
         tightens at once; it is relaxed only at the next iteration's start."""
-        new = self._decel_estimate()
+        br, m = self._brk, self.model
+        if self.n == 1:
+            new = self._decel_estimate()
+        else:  # the same from the model's arrays, without copies (once per step)
+            new = np.maximum(br.fraction * (self._ulim * m._b - m._cul), br.floor)
         if (new < self._decel).any():
             self._set_decel(np.minimum(new, self._decel))
 
@@ -837,7 +841,7 @@ class DHICBFFilter:
             fl, fr = br.floor, br.fraction
             au = max(fr * (b1 * self._ulim1[0] - model._cup1), fl)
             al = max(fr * (b1 * self._ulim1[1] - model._clo1), fl)
-            if au < self._pu1[0] * 0.5 or al < self._pl1[0] * 0.5:
+            if au < self._pu1[0] * 0.5 or al < self._pl1[0] * 0.5:  # _pu1[0] = 2a
                 self._shrink_decel()
         y0, g = model.predict1()
         nb = self._nb

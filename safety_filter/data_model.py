@@ -174,8 +174,8 @@ class AccelerationDataModel:
         self._cmax1 = 0.0
         # running maxima of +ĉ and -ĉ (what works against braking away from an upper / a lower
         # bound)
-        self._cup = np.zeros(n_joints)
-        self._clo = np.zeros(n_joints)
+        self._cul = np.zeros((2, n_joints))
+        self._sgn = np.array([[1.0], [-1.0]])
         self._cup1 = self._clo1 = 0.0
         self.n, self.dt = int(n_joints), float(dt)
         self._inv_dt = 1.0 / self.dt
@@ -226,7 +226,7 @@ class AccelerationDataModel:
         must overcome when braking away from it."""
         if self._scalar:
             return np.array([[self._cup1], [self._clo1]])
-        return np.stack([self._cup, self._clo])
+        return self._cul.copy()
 
     @property
     def c(self) -> NDArray[np.float64]:
@@ -272,8 +272,8 @@ class AccelerationDataModel:
             self._c = a - self._b * u_applied
             d = self.residual_decay
             self._cmax = np.maximum(self._cmax * d, np.abs(self._c))
-            self._cup = np.maximum(self._cup * d, self._c)
-            self._clo = np.maximum(self._clo * d, -self._c)
+            self._cul *= d
+            np.maximum(self._cul, self._sgn * self._c, out=self._cul)
             self._a_prev = a
             self._u_prev = u_applied  # the callers hand over fresh arrays: no copies needed
             self._av = av
