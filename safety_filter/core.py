@@ -92,6 +92,11 @@ _ACTIVE1 = {
     (u, lo): _read_only(np.array([[u], [lo]])) for u in (False, True) for lo in (False, True)
 }
 
+# Direct ufunc reductions: ndarray.min()/.any() go through a Python wrapper that costs more
+# than the reduction itself on (2, n) arrays.
+_MIN = np.minimum.reduce
+_ANY = np.logical_or.reduce
+
 _FORM = {"predictive": "backward", "time": "forward", "iteration": "iteration"}
 
 
@@ -442,6 +447,10 @@ class DHICBFFilter:
         self._ddw = np.where(en, (self._bw - self._bw[kp]) / self.dt, 0.0)  # -(h_k - h_p)/dt part
         self._imargin = 1.0 / (self.dt * br.slope)
         self._nan_brake = np.where(en, 0.0, np.nan)
+        self._ben_all = en.reshape(nb, -1).all(axis=1).tolist()
+        if self._a2_const is not None:
+            self._c2 = 1.0 - self._a2_const * self.dt
+        self._four_inv_dt = 4.0 * self.model._inv_dt
         self._brake_fast = (
             self._a2_const is not None
             and self.solver_choice != "proxsuite"
@@ -474,7 +483,7 @@ class DHICBFFilter:
             new = self._decel_estimate()
         else:  # the same from the model's arrays, without copies (once per step)
             new = np.maximum(br.fraction * (self._ulim * m._b - m._cul), br.floor)
-        if (new < self._decel).any():
+        if _ANY(new < self._decel, axis=None):
             self._set_decel(np.minimum(new, self._decel))
 
     def _set_decel(self, dec: NDArray[np.float64]) -> None:
@@ -761,7 +770,9 @@ class DHICBFFilter:
         self, k: int, u_nom: NDArray[np.float64], y: NDArray[np.float64], v: NDArray[np.float64]
     ) -> tuple[NDArray[np.float64], FilterRecord]:
         """:meth:`_filter_brake` for the diagonal data model and constant α_2, several joints:
-        the same equations with the bound terms precomputed per iteration (fewer numpy calls)."""
+        the same equations with the bound terms precomputed per iteration, and the odd extension
+        of α_1 evaluated only when some h ≤ 0 (on these (2, n) arrays each numpy call costs far
+        more than its arithmetic: the step's cost is its number of calls)."""
         model = self.model
         if self._brk.deceleration is None:
             self._shrink_decel()
@@ -769,25 +780,33 @@ class DHICBFFilter:
         ki = k if k < nb else nb - 1
         kn = k + 1 if k + 1 < nb else nb - 1
         mg = min(self.margin_cap, model.margin_gain * model.max_error * self._imargin)
-        y0 = model._y + self.dt * model._v + model._dt2 * model._c
-        g = model._dt2 * model._b
+        dt2 = model._dt2
+        y0 = y + self.dt * v + dt2 * model._c  # model._y is y (observe ran)
+        g = dt2 * model._b
         h_k = self._bw[ki] - (sg * y + mg)
-        r2a, two_a, h0, c0 = self._r2a, self._two_a, self._h0, self._c0
+        two_a, h0, c0 = self._two_a, self._h0, self._c0
         # Γ_1(k) = (h(k) - h(k-1))/dt + α_1(h(k)), h(k-1) from y(k) - dt v(k)
-        g1 = self._ddw[ki] - sg * v + np.copysign(np.sqrt(two_a * (np.abs(h_k) + h0)) - c0, h_k)
-        q = g1 * (1.0 - self._a2_const * self.dt) + h_k * inv_dt  # type: ignore[operator]
+        if _MIN(h_k, axis=None) > 0.0:  # inside the safe set: α_1 without the odd extension
+            al = np.sqrt(two_a * (h_k + h0)) - c0
+        else:
+            al = np.copysign(np.sqrt(two_a * (np.abs(h_k) + h0)) - c0, h_k)
+        g1 = self._ddw[ki] - sg * v + al
+        q = g1 * self._c2 + h_k * inv_dt
         qq = np.abs(q) + self._qoff
-        den = r2a + np.sqrt(two_a + (4.0 * inv_dt) * qq)
-        sq = 2.0 * qq / den
+        sq = 2.0 * qq / (self._r2a + np.sqrt(two_a + self._four_inv_dt * qq))
         hstar = np.copysign(sq * sq - h0, q)
-        en = self._ben[ki]
         wn = self._bw[kn] - mg
-        b = np.where(en, wn - sg * y0 - hstar, np.inf)  # rows: b - sgn·g·u ≥ 0
-        lim = b / g
+        sgg = sg * g  # (2, n): row r of the constraint is b_r - sgg_r·u ≥ 0
+        b = wn - sg * y0 - hstar
+        all_en = self._ben_all[ki]
+        if not all_en:
+            b = np.where(self._ben[ki], b, np.inf)
+        lim = b / sgg  # row 0: u ≤ lim_0, row 1: u ≥ lim_1
         hi = np.minimum(self.u_max, lim[0])
-        lo = np.maximum(self.u_min, -lim[1])
+        lo = np.maximum(self.u_min, lim[1])
         infeasible = lo > hi
-        if infeasible.any():
+        if _ANY(infeasible, axis=None):
+            en = self._ben[ki]
             cross = (b[0] - b[1]) * (0.5 / g)  # the max-min of the two rows
             cross = np.where(en[0] & en[1], cross, np.where(en[0], self.u_min, self.u_max))
             u, fallback, status = self._fallback(u_nom, lo, hi, infeasible, cross)
@@ -796,17 +815,24 @@ class DHICBFFilter:
             fallback, status = False, ""
         gu = g * u
         pred = y0 + gu
-        res = b - sg * gu  # h(k+1) - h* per row (rad)
+        res = b - sgg * u  # h(k+1) - h* per row (rad)
         active = res <= 1e-9 * g + 1e-12 * np.abs(b)
         if not status:
-            status = "optimal" if active.any() else "unconstrained"
+            status = "optimal" if _ANY(active, axis=None) else "unconstrained"
         h1 = wn - sg * pred
-        g1n = (h1 - h_k) * inv_dt + np.copysign(np.sqrt(two_a * (np.abs(h1) + h0)) - c0, h1)
         gam = np.empty((3, 2, self.n))
-        gam[0] = h_k + mg
+        np.add(h_k, mg, out=gam[0])
+        g1n = (h1 - h_k) * inv_dt
+        if _MIN(h1, axis=None) > 0.0:
+            g1n += np.sqrt(two_a * (h1 + h0)) - c0
+        else:
+            g1n += np.copysign(np.sqrt(two_a * (np.abs(h1) + h0)) - c0, h1)
         gam[1] = g1
-        gam[2] = (g1n - g1) * inv_dt + self._a2_const * g1  # type: ignore[operator]
-        gam += self._nan_brake[ki]
+        g1n -= g1
+        g1n *= inv_dt
+        np.add(g1n, self._a2_const * g1, out=gam[2])  # type: ignore[operator]
+        if not all_en:
+            gam += self._nan_brake[ki]
         model._pred = pred
         self._y_hist.appendleft(y)
         self._u_last = u
