@@ -448,9 +448,16 @@ class DHICBFFilter:
         self._imargin = 1.0 / (self.dt * br.slope)
         self._nan_brake = np.where(en, 0.0, np.nan)
         self._ben_all = en.reshape(nb, -1).all(axis=1).tolist()
+        self._b_ref: NDArray[np.float64] | None = None
+        self._refresh_gain()
+        full = np.ones((2, self.n))
         if self._a2_const is not None:
-            self._c2 = 1.0 - self._a2_const * self.dt
-        self._four_inv_dt = 4.0 * self.model._inv_dt
+            self._c2 = full * (1.0 - self._a2_const * self.dt)
+            self._a2_full = full * self._a2_const
+        self._inv_dt2 = full * self.model._inv_dt
+        self._four_inv_dt = full * (4.0 * self.model._inv_dt)
+        self._e12 = full * 1e-12
+        self._kconst = np.ones((2, self.n)) * np.array([[self.dt], [self.model._dt2]])
         self._brake_fast = (
             self._a2_const is not None
             and self.solver_choice != "proxsuite"
@@ -482,9 +489,26 @@ class DHICBFFilter:
         if self.n == 1:
             new = self._decel_estimate()
         else:  # the same from the model's arrays, without copies (once per step)
-            new = np.maximum(br.fraction * (self._ulim * m._b - m._cul), br.floor)
+            self._refresh_gain()
+            x = br.fraction * (self._ulim_b - m._cul)
+            # max(x, floor) < a needs x < a: the maximum only when that can happen
+            if not _ANY(x < self._decel, axis=None):
+                return
+            new = np.maximum(x, br.floor)
         if _ANY(new < self._decel, axis=None):
             self._set_decel(np.minimum(new, self._decel))
+
+    def _refresh_gain(self) -> None:
+        """The per-step terms that depend on b̂ only, recomputed when the data model replaces
+        its b̂ array (once per identification batch, not every step)."""
+        b = self.model._b
+        if b is not self._b_ref:
+            self._b_ref = b
+            self._ulim_b = self._ulim * b
+            g = self.model._dt2 * b
+            self._g_b = g
+            self._sgg_b = self._sgn * g
+            self._tol_b = 1e-9 * g
 
     def _set_decel(self, dec: NDArray[np.float64]) -> None:
         self._decel = dec
@@ -776,13 +800,15 @@ class DHICBFFilter:
         model = self.model
         if self._brk.deceleration is None:
             self._shrink_decel()
-        inv_dt, nb, sg = model._inv_dt, self._nb, self._sgn
+        nb, sg = self._nb, self._sgn
+        # (2, n) constants: a numpy call with a Python-float operand costs 1.5x one without
+        inv_dt, kc = self._inv_dt2, self._kconst
         ki = k if k < nb else nb - 1
         kn = k + 1 if k + 1 < nb else nb - 1
         mg = min(self.margin_cap, model.margin_gain * model.max_error * self._imargin)
-        dt2 = model._dt2
-        y0 = y + self.dt * v + dt2 * model._c  # model._y is y (observe ran)
-        g = dt2 * model._b
+        self._refresh_gain()
+        y0 = y + kc[0] * v + kc[1] * model._c  # model._y is y (observe ran)
+        g, sgg = self._g_b, self._sgg_b  # row r of the constraint is b_r - sgg_r·u ≥ 0
         h_k = self._bw[ki] - (sg * y + mg)
         two_a, h0, c0 = self._two_a, self._h0, self._c0
         # Γ_1(k) = (h(k) - h(k-1))/dt + α_1(h(k)), h(k-1) from y(k) - dt v(k)
@@ -790,13 +816,13 @@ class DHICBFFilter:
             al = np.sqrt(two_a * (h_k + h0)) - c0
         else:
             al = np.copysign(np.sqrt(two_a * (np.abs(h_k) + h0)) - c0, h_k)
-        g1 = self._ddw[ki] - sg * v + al
+        gam = np.empty((3, 2, self.n))  # the record's Γ_0, Γ_1, Γ_2, filled in place
+        g1 = np.add(self._ddw[ki] - sg * v, al, out=gam[1])
         q = g1 * self._c2 + h_k * inv_dt
         qq = np.abs(q) + self._qoff
-        sq = 2.0 * qq / (self._r2a + np.sqrt(two_a + self._four_inv_dt * qq))
+        sq = (qq + qq) / (self._r2a + np.sqrt(two_a + self._four_inv_dt * qq))  # 2qq exact
         hstar = np.copysign(sq * sq - h0, q)
         wn = self._bw[kn] - mg
-        sgg = sg * g  # (2, n): row r of the constraint is b_r - sgg_r·u ≥ 0
         b = wn - sg * y0 - hstar
         all_en = self._ben_all[ki]
         if not all_en:
@@ -816,21 +842,19 @@ class DHICBFFilter:
         gu = g * u
         pred = y0 + gu
         res = b - sgg * u  # h(k+1) - h* per row (rad)
-        active = res <= 1e-9 * g + 1e-12 * np.abs(b)
+        active = res <= self._tol_b + self._e12 * np.abs(b)
         if not status:
             status = "optimal" if _ANY(active, axis=None) else "unconstrained"
         h1 = wn - sg * pred
-        gam = np.empty((3, 2, self.n))
         np.add(h_k, mg, out=gam[0])
         g1n = (h1 - h_k) * inv_dt
         if _MIN(h1, axis=None) > 0.0:
             g1n += np.sqrt(two_a * (h1 + h0)) - c0
         else:
             g1n += np.copysign(np.sqrt(two_a * (np.abs(h1) + h0)) - c0, h1)
-        gam[1] = g1
         g1n -= g1
         g1n *= inv_dt
-        np.add(g1n, self._a2_const * g1, out=gam[2])  # type: ignore[operator]
+        np.add(g1n, self._a2_full * g1, out=gam[2])
         if not all_en:
             gam += self._nan_brake[ki]
         model._pred = pred
