@@ -457,7 +457,9 @@ class DHICBFFilter:
         self._inv_dt2 = full * self.model._inv_dt
         self._four_inv_dt = full * (4.0 * self.model._inv_dt)
         self._e12 = full * 1e-12
-        self._kconst = np.ones((2, self.n)) * np.array([[self.dt], [self.model._dt2]])
+        self._dt_n = np.full(self.n, self.dt)
+        self._dt2_n = np.full(self.n, self.model._dt2)
+        self._fraction_full = full * br.fraction
         self._brake_fast = (
             self._a2_const is not None
             and self.solver_choice != "proxsuite"
@@ -490,7 +492,7 @@ class DHICBFFilter:
             new = self._decel_estimate()
         else:  # the same from the model's arrays, without copies (once per step)
             self._refresh_gain()
-            x = br.fraction * (self._ulim_b - m._cul)
+            x = self._fraction_full * (self._ulim_b - m._cul)
             # max(x, floor) < a needs x < a: the maximum only when that can happen
             if not _ANY(x < self._decel, axis=None):
                 return
@@ -802,12 +804,12 @@ class DHICBFFilter:
             self._shrink_decel()
         nb, sg = self._nb, self._sgn
         # (2, n) constants: a numpy call with a Python-float operand costs 1.5x one without
-        inv_dt, kc = self._inv_dt2, self._kconst
+        inv_dt = self._inv_dt2
         ki = k if k < nb else nb - 1
         kn = k + 1 if k + 1 < nb else nb - 1
         mg = min(self.margin_cap, model.margin_gain * model.max_error * self._imargin)
         self._refresh_gain()
-        y0 = y + kc[0] * v + kc[1] * model._c  # model._y is y (observe ran)
+        y0 = y + self._dt_n * v + self._dt2_n * model._c  # model._y is y (observe ran)
         g, sgg = self._g_b, self._sgg_b  # row r of the constraint is b_r - sgg_r·u ≥ 0
         h_k = self._bw[ki] - (sg * y + mg)
         two_a, h0, c0 = self._two_a, self._h0, self._c0
