@@ -25,6 +25,8 @@ from numpy.typing import NDArray
 
 from safety_filter.errors import ConfigurationError
 
+_MAX = np.maximum.reduce  # ndarray.max() without its Python-level wrapper
+
 __all__ = ["AccelerationDataModel", "IterationDataModel", "PPDEstimator"]
 
 
@@ -170,7 +172,6 @@ class AccelerationDataModel:
                 "0 <= residual_decay <= 1"
             )
         self.residual_decay = float(residual_decay)
-        self._cmax = np.zeros(n_joints)
         self._cmax1 = 0.0
         # running maxima of +ĉ and -ĉ (what works against braking away from an upper / a lower
         # bound)
@@ -198,6 +199,16 @@ class AccelerationDataModel:
         self._buf = np.zeros((3, self.batch, n_joints))  # du, da, moving mask
         self._nbuf = 0
         self._decay = self.forgetting ** np.arange(self.batch - 1, -1, -1)[:, None]
+        self._batch_views()
+        self._au_buf = np.zeros((2, 2, n_joints))  # double buffer of (u(k-1), a(k-1))
+        self._au_prev = self._au_buf[1]
+        self._av_buf = np.zeros((2, n_joints))  # double buffer of |v(k)|
+        self._av = self._av_buf[1]
+        self._flip = 0
+        self._e_buf = np.zeros(n_joints)
+        self._sc_buf = np.zeros((2, n_joints))
+        self._inv_dt_n = np.full(n_joints, self._inv_dt)
+        self._rdecay_2n = np.full((2, n_joints), self.residual_decay)
         self.max_error = 0.0
         # One joint: the same model on Python floats (numpy calls cost ~1 µs each at n = 1).
         self._scalar = self.n == 1
@@ -208,6 +219,16 @@ class AccelerationDataModel:
             self._b_prior1 = float(prior[0])
         self.start_iteration()
 
+    def _batch_views(self) -> None:
+        # per-step views of the batch buffer for observe() (no indexing per step)
+        self._buf_du_da = [self._buf[:2, i] for i in range(self.batch)]
+        self._buf_mv = [self._buf[2, i] for i in range(self.batch)]
+
+    def __setstate__(self, state: dict[str, object]) -> None:
+        # pickling and deepcopy copy views as separate arrays: point them at the buffer again
+        self.__dict__.update(state)
+        self._batch_views()
+
     @property
     def b(self) -> NDArray[np.float64]:
         """Identified input gain b̂ (rad/s² per N·m), per joint."""
@@ -217,7 +238,10 @@ class AccelerationDataModel:
     def residual_max(self) -> NDArray[np.float64]:
         """Running maximum of |ĉ| (rad/s², ~10 s memory), per joint: what the box must overcome
         besides the inertia when braking."""
-        return np.array([self._cmax1]) if self._scalar else self._cmax
+        if self._scalar:
+            return np.array([self._cmax1])
+        # max(λ·max(p, m), |c|) = max(λp, c, λm, -c): the two signed maxima hold the unsigned one
+        return np.maximum(self._cul[0], self._cul[1])
 
     @property
     def residual_signed_max(self) -> NDArray[np.float64]:
@@ -241,8 +265,6 @@ class AccelerationDataModel:
         self._y1 = self._v1 = self._a1 = self._u1 = self._pred1 = math.nan
         self._y = np.full(n, np.nan)
         self._v = np.full(n, np.nan)
-        self._a_prev = np.full(n, np.nan)
-        self._u_prev = np.full(n, np.nan)
         self._pred = np.full(n, np.nan)
         self._has_prev = self._has_a = False
 
@@ -260,49 +282,56 @@ class AccelerationDataModel:
                 float(y[0]), float(v[0]), None if u_applied is None else float(u_applied[0])
             )
             return
+        # On these (n,) arrays each numpy call costs far more than its arithmetic: results go
+        # to preallocated (double) buffers and the scalars are (n,) arrays (a Python-float
+        # operand costs 1.5x an array one).
         self.max_error *= self.margin_decay
+        flip = self._flip
+        av = self._av_buf[flip]
+        np.abs(v, out=av)
         if u_applied is not None and self._has_prev:
-            err = float(np.abs(y - self._pred).max())
+            e = self._e_buf
+            np.subtract(y, self._pred, out=e)
+            err = float(_MAX(np.abs(e, out=e)))
             if err == err and err > self.max_error:  # NaN-safe
                 self.max_error = err
-            a = (v - self._v) * self._inv_dt
-            av = np.abs(v)
+            au = self._au_buf[flip]  # rows: u(k-1) (N·m), a(k-1) (rad/s²)
+            au[0] = u_applied
+            a = np.subtract(v, self._v, out=au[1])
+            np.multiply(a, self._inv_dt_n, out=a)
             if self.identify and self._has_a:
-                self._rls(a - self._a_prev, u_applied - self._u_prev, av)
-            self._c = a - self._b * u_applied
-            d = self.residual_decay
-            self._cmax = np.maximum(self._cmax * d, np.abs(self._c))
-            self._cul *= d
-            np.maximum(self._cul, self._sgn * self._c, out=self._cul)
-            self._a_prev = a
-            self._u_prev = u_applied  # the callers hand over fresh arrays: no copies needed
-            self._av = av
+                i = self._nbuf
+                # rows Δu, Δa of the batch buffer in one call
+                np.subtract(au, self._au_prev, out=self._buf_du_da[i])
+                # Dry friction makes a stuck joint's Δa = 0 whatever Δu: learn only while it
+                # moves.
+                np.minimum(av, self._av, out=self._buf_mv[i])
+                self._nbuf = i = i + 1
+                if i == self.batch:
+                    self._nbuf = 0
+                    self._rls_batch()
+            c = self._c = a - self._b * u_applied
+            cul = self._cul
+            np.multiply(cul, self._rdecay_2n, out=cul)
+            np.maximum(cul, np.multiply(self._sgn, c, out=self._sc_buf), out=cul)
+            self._au_prev = au
             self._has_a = True
-        else:
-            self._av = np.abs(v)
+        self._flip = 1 - flip
+        self._av = av
         self._y = y
         self._v = v
         self._has_prev = True
 
-    def _rls(
-        self, da: NDArray[np.float64], du: NDArray[np.float64], av: NDArray[np.float64]
-    ) -> None:
-        buf, i = self._buf, self._nbuf
-        buf[0, i] = du
-        buf[1, i] = da
-        # Dry friction makes a stuck joint's Δa = 0 whatever Δu: learn only while it moves.
-        np.minimum(av, self._av, out=buf[2, i])
-        self._nbuf = i = i + 1
-        if i < self.batch:
-            return
-        self._nbuf = 0
-        du_b, da_b, mv = buf
+    def _rls_batch(self) -> None:
+        """Fold the full batch buffer into the least-squares statistics and update b̂."""
+        du_b, da_b, mv = self._buf
         w = self._decay * ((np.abs(du_b) > 1e-3) & (mv > 1e-3))
         lam_n = self.forgetting**self.batch
         self._sxx = lam_n * self._sxx + (w * du_b * du_b).sum(axis=0)
         self._sxy = lam_n * self._sxy + (w * du_b * da_b).sum(axis=0)
         r = self.prior_weight
         b = (self._sxy + r * self.b_prior) / (self._sxx + r)
+        # a new array (never in place): the filter core caches b̂-terms by identity
         self._b = np.minimum(np.maximum(b, self.b_lo), self.b_hi)
 
     def predict(self) -> tuple[NDArray[np.float64], NDArray[np.float64]]:
@@ -319,7 +348,7 @@ class AccelerationDataModel:
             self._pred1 = float(y_pred[0])
         self._pred = y_pred
 
-    # ---- one joint, Python floats: the same equations as observe/_rls/predict
+    # ---- one joint, Python floats: the same equations as observe/_rls_batch/predict
     def observe1(self, y: float, v: float, u: float | None) -> None:
         """:meth:`observe` for one joint."""
         self.max_error *= self.margin_decay
