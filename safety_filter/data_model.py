@@ -25,8 +25,6 @@ from numpy.typing import NDArray
 
 from safety_filter.errors import ConfigurationError
 
-_MAX = np.maximum.reduce  # ndarray.max() without its Python-level wrapper
-
 __all__ = ["AccelerationDataModel", "IterationDataModel", "PPDEstimator"]
 
 
@@ -176,7 +174,6 @@ class AccelerationDataModel:
         # running maxima of +ĉ and -ĉ (what works against braking away from an upper / a lower
         # bound)
         self._cul = np.zeros((2, n_joints))
-        self._sgn = np.array([[1.0], [-1.0]])
         self._cup1 = self._clo1 = 0.0
         self.n, self.dt = int(n_joints), float(dt)
         self._inv_dt = 1.0 / self.dt
@@ -206,7 +203,7 @@ class AccelerationDataModel:
         self._av = self._av_buf[1]
         self._flip = 0
         self._e_buf = np.zeros(n_joints)
-        self._sc_buf = np.zeros((2, n_joints))
+        self._sc_buf = np.zeros((2, 2, n_joints))  # double buffer of (ĉ, -ĉ)
         self._inv_dt_n = np.full(n_joints, self._inv_dt)
         self._rdecay_2n = np.full((2, n_joints), self.residual_decay)
         self.max_error = 0.0
@@ -255,7 +252,8 @@ class AccelerationDataModel:
     @property
     def c(self) -> NDArray[np.float64]:
         """Residual acceleration ĉ (rad/s²) used for the next prediction, per joint."""
-        return np.array([self._c1]) if self._scalar else self._c
+        # a copy: the model's array is a buffer it overwrites two steps later
+        return np.array([self._c1]) if self._scalar else self._c.copy()
 
     def start_iteration(self) -> None:
         """Forget the within-iteration state (b̂ and the error statistics are kept)."""
@@ -290,10 +288,10 @@ class AccelerationDataModel:
         av = self._av_buf[flip]
         np.abs(v, out=av)
         if u_applied is not None and self._has_prev:
-            e = self._e_buf
-            np.subtract(y, self._pred, out=e)
-            err = float(_MAX(np.abs(e, out=e)))
-            if err == err and err > self.max_error:  # NaN-safe
+            # max |ŷ - y| on Python floats; a NaN anywhere skips the update (as np.max would)
+            el = np.subtract(y, self._pred, out=self._e_buf).tolist()
+            err = max(map(abs, el))
+            if err == err and err > self.max_error and not any(x != x for x in el):
                 self.max_error = err
             au = self._au_buf[flip]  # rows: u(k-1) (N·m), a(k-1) (rad/s²)
             au[0] = u_applied
@@ -310,10 +308,12 @@ class AccelerationDataModel:
                 if i == self.batch:
                     self._nbuf = 0
                     self._rls_batch()
-            c = self._c = a - self._b * u_applied
+            sc = self._sc_buf[flip]  # rows +ĉ, -ĉ
+            c = self._c = np.subtract(a, self._b * u_applied, out=sc[0])
+            np.negative(c, out=sc[1])
             cul = self._cul
             np.multiply(cul, self._rdecay_2n, out=cul)
-            np.maximum(cul, np.multiply(self._sgn, c, out=self._sc_buf), out=cul)
+            np.maximum(cul, sc, out=cul)
             self._au_prev = au
             self._has_a = True
         self._flip = 1 - flip
