@@ -25,6 +25,8 @@ from safety_filter.errors import ConfigurationError
 
 __all__ = ["DHICBFSafetyFilter", "SafetyFilterWrapper"]
 
+_perf_counter = time.perf_counter  # bound once: step() calls it twice per step
+
 CoreFactory = Callable[[gym.Env[Any, Any]], Any]
 
 
@@ -90,16 +92,19 @@ class SafetyFilterWrapper(gym.Wrapper[Any, Any, Any, Any]):
 
     def step(self, action: Any) -> tuple[Any, SupportsFloat, bool, bool, dict[str, Any]]:
         """Filter ``action`` (N·m) and step the env with the safe input."""
-        if self._obs is None or not self._in_iteration:
-            raise RuntimeError("call reset() before step()")
         obs = self._obs
-        t0 = time.perf_counter()
-        u, rec = self.core.filter(self._k, action, obs[self._q], obs[self._qd])
-        self._times[self._n_times % self.TIMING_WINDOW] = time.perf_counter() - t0
-        self._n_times += 1
+        if obs is None or not self._in_iteration:
+            raise RuntimeError("call reset() before step()")
+        k = self._k
+        t0 = _perf_counter()
+        u, rec = self.core.filter(k, action, obs[self._q], obs[self._qd])
+        t1 = _perf_counter()
+        n = self._n_times
+        self._times[n % self.TIMING_WINDOW] = t1 - t0
+        self._n_times = n + 1
         obs, reward, terminated, truncated, info = self.env.step(u)
         info["safety_filter"] = rec.as_info()
-        self._k += 1
+        self._k = k + 1
         self._obs = obs
         if terminated or truncated:
             self.core.end_iteration()
