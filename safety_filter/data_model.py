@@ -193,14 +193,14 @@ class AccelerationDataModel:
         self._sxx = np.zeros(n_joints)
         self._sxy = np.zeros(n_joints)
         self.batch = int(batch)
-        self._buf = np.zeros((3, self.batch, n_joints))  # du, da, moving mask
+        # samples of the batch: rows u(k-1), a(k-1), v(k), and the same one step earlier
+        self._cur = np.zeros((3, self.batch, n_joints))
+        self._prv = np.zeros((3, self.batch, n_joints))
         self._nbuf = 0
         self._decay = self.forgetting ** np.arange(self.batch - 1, -1, -1)[:, None]
         self._batch_views()
-        self._au_buf = np.zeros((2, 2, n_joints))  # double buffer of (u(k-1), a(k-1))
+        self._au_buf = np.zeros((2, 3, n_joints))  # double buffer of (u(k-1), a(k-1), v(k))
         self._au_prev = self._au_buf[1]
-        self._av_buf = np.zeros((2, n_joints))  # double buffer of |v(k)|
-        self._av = self._av_buf[1]
         self._flip = 0
         self._e_buf = np.zeros(n_joints)
         self._sc_buf = np.zeros((2, 2, n_joints))  # double buffer of (ĉ, -ĉ)
@@ -218,8 +218,8 @@ class AccelerationDataModel:
 
     def _batch_views(self) -> None:
         # per-step views of the batch buffer for observe() (no indexing per step)
-        self._buf_du_da = [self._buf[:2, i] for i in range(self.batch)]
-        self._buf_mv = [self._buf[2, i] for i in range(self.batch)]
+        self._cur_i = [self._cur[:, i] for i in range(self.batch)]
+        self._prv_i = [self._prv[:, i] for i in range(self.batch)]
 
     def __setstate__(self, state: dict[str, object]) -> None:
         # pickling and deepcopy copy views as separate arrays: point them at the buffer again
@@ -285,25 +285,22 @@ class AccelerationDataModel:
         # operand costs 1.5x an array one).
         self.max_error *= self.margin_decay
         flip = self._flip
-        av = self._av_buf[flip]
-        np.abs(v, out=av)
+        au = self._au_buf[flip]  # rows: u(k-1) (N·m), a(k-1) (rad/s²), v(k) (rad/s)
+        au[2] = v
         if u_applied is not None and self._has_prev:
             # max |ŷ - y| on Python floats; a NaN anywhere skips the update (as np.max would)
             el = np.subtract(y, self._pred, out=self._e_buf).tolist()
             err = max(map(abs, el))
             if err == err and err > self.max_error and not any(x != x for x in el):
                 self.max_error = err
-            au = self._au_buf[flip]  # rows: u(k-1) (N·m), a(k-1) (rad/s²)
             au[0] = u_applied
             a = np.subtract(v, self._v, out=au[1])
             np.multiply(a, self._inv_dt_n, out=a)
             if self.identify and self._has_a:
                 i = self._nbuf
-                # rows Δu, Δa of the batch buffer in one call
-                np.subtract(au, self._au_prev, out=self._buf_du_da[i])
-                # Dry friction makes a stuck joint's Δa = 0 whatever Δu: learn only while it
-                # moves.
-                np.minimum(av, self._av, out=self._buf_mv[i])
+                # the differences are taken per batch (_rls_batch): two copies per step here
+                self._cur_i[i][...] = au
+                self._prv_i[i][...] = self._au_prev
                 self._nbuf = i = i + 1
                 if i == self.batch:
                     self._nbuf = 0
@@ -314,17 +311,21 @@ class AccelerationDataModel:
             cul = self._cul
             np.multiply(cul, self._rdecay_2n, out=cul)
             np.maximum(cul, sc, out=cul)
-            self._au_prev = au
             self._has_a = True
+        else:  # u(k-1), a(k-1) of the last step that had them
+            au[:2] = self._au_prev[:2]
+        self._au_prev = au
         self._flip = 1 - flip
-        self._av = av
         self._y = y
         self._v = v
         self._has_prev = True
 
     def _rls_batch(self) -> None:
         """Fold the full batch buffer into the least-squares statistics and update b̂."""
-        du_b, da_b, mv = self._buf
+        cur, prv = self._cur, self._prv
+        du_b, da_b = cur[:2] - prv[:2]
+        # Dry friction makes a stuck joint's Δa = 0 whatever Δu: learn only while it moves.
+        mv = np.minimum(np.abs(cur[2]), np.abs(prv[2]))
         w = self._decay * ((np.abs(du_b) > 1e-3) & (mv > 1e-3))
         lam_n = self.forgetting**self.batch
         self._sxx = lam_n * self._sxx + (w * du_b * du_b).sum(axis=0)
