@@ -388,6 +388,7 @@ def run_cell(config: Mapping[str, Any], *, show_progress: bool = False) -> dict[
     import panda_ilc_env
 
     started = time.perf_counter()
+    commit = git_describe()  # at the start: the code this cell imports, not what lands during it
     agent_spec = _lookup(AGENTS, config["agent"], "agent")
     filter_spec = _lookup(FILTERS, config["filter"], "filter")
     for spec, what in ((agent_spec, "agent"), (filter_spec, "filter")):
@@ -493,7 +494,7 @@ def run_cell(config: Mapping[str, Any], *, show_progress: bool = False) -> dict[
         "violation_tolerance": base.violation_tolerance,
         "machine": machine_description(),
         "cell_seconds": time.perf_counter() - started,
-        "git": git_describe(),
+        "git": commit,
         "finished_utc": _dt.datetime.now(_dt.timezone.utc).isoformat(timespec="seconds"),
     }
     if config.get("trajectory"):
