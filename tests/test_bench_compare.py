@@ -186,7 +186,7 @@ def test_code_fingerprint_is_part_of_the_cell_config() -> None:
     assert cfg["code"] == compare.code_fingerprint() and len(cfg["code"]) == 12
 
 
-@pytest.mark.slow
+# Not marked slow: the --quick commands are what CI runs of the benchmarks (issue 6).
 def test_quick_compare_runs_and_resumes(tmp_path: Path, in_tmp_dir: Path) -> None:
     args = ["compare", "--quick", "--out", str(tmp_path), "--no-progress"]
     assert main(args) == 0
