@@ -781,12 +781,7 @@ class DHICBFFilter:
         gam = np.stack([h_k + mg, g1, (g1n - g1) / dt + a2g1])
         gam = np.where(en[None], gam, np.nan)
         self.model.remember(pred)
-        self._y_hist.appendleft(y)
-        self._u_last = u
-        self._k_last = k
-        if self.horizon is not None:
-            self._traj_y[k] = y
-            self._traj_u[k] = u
+        self._remember(k, y, u)
         rec = FilterRecord(
             u_nom, u, u - u_nom, gam, sol.active, sol.status, sol.fallback, sol.solver
         )
@@ -860,12 +855,7 @@ class DHICBFFilter:
         if not all_en:
             gam += self._nan_brake[ki]
         model._pred = pred
-        self._y_hist.appendleft(y)
-        self._u_last = u
-        self._k_last = k
-        if self.horizon is not None:
-            self._traj_y[k] = y
-            self._traj_u[k] = u
+        self._remember(k, y, u)
         rec = FilterRecord(u_nom, u, u - u_nom, gam, active, status, fallback, "exact")
         return u, rec
 
@@ -971,6 +961,15 @@ class DHICBFFilter:
         )
         return ua, rec
 
+    def _remember(self, k: int, y: NDArray[np.float64], u: NDArray[np.float64]) -> None:
+        """Record step k's measured position and applied input: the filter's own data."""
+        self._y_hist.appendleft(y)
+        self._u_last = u
+        self._k_last = k
+        if self.horizon is not None:
+            self._traj_y[k] = y
+            self._traj_u[k] = u
+
     def _fallback(
         self,
         u_nom: NDArray[np.float64],
@@ -1040,12 +1039,7 @@ class DHICBFFilter:
         if not status:
             status = "optimal" if active.any() else "unconstrained"
         self.model._pred = y0 + g * u
-        self._y_hist.appendleft(y)
-        self._u_last = u
-        self._k_last = k
-        if self.horizon is not None:
-            self._traj_y[k] = y
-            self._traj_u[k] = u
+        self._remember(k, y, u)
         rec = FilterRecord(u_nom, u, u - u_nom, gam, active, status, fallback, "exact")
         return u, rec
 
@@ -1093,12 +1087,7 @@ class DHICBFFilter:
         if not status:
             status = "optimal" if active.any() else "unconstrained"
         self.model._pred = res[4] + g * u
-        self._y_hist.appendleft(y)
-        self._u_last = u
-        self._k_last = k
-        if self.horizon is not None:
-            self._traj_y[k] = y
-            self._traj_u[k] = u
+        self._remember(k, y, u)
         rec = FilterRecord(u_nom, u, u - u_nom, gam, active, status, fallback, "exact")
         return u, rec
 
