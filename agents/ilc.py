@@ -23,6 +23,7 @@ from agents.config import per_joint
 from agents.errors import InvalidAgentConfigError
 from agents.identification import INERTIA_PRIOR
 from agents.iterative import IterativeFeedforwardAgent
+from agents.plant import DEFAULT_TARGET_FRACTION
 
 __all__ = ["ILCAgent"]
 
@@ -58,6 +59,7 @@ class ILCAgent(IterativeFeedforwardAgent):
         damping_ratio: float = 1.0,
         q_cutoff: float | str | None = "auto",
         target: str = "desired",
+        target_fraction: float | Sequence[float] = DEFAULT_TARGET_FRACTION,
         inertia: float | Sequence[float] | str = "identify",
         inertia_prior: float | Sequence[float] = INERTIA_PRIOR,
     ) -> None:
@@ -71,6 +73,7 @@ class ILCAgent(IterativeFeedforwardAgent):
             damping_ratio=damping_ratio,
             q_cutoff=q_cutoff,
             target=target,
+            target_fraction=target_fraction,
             inertia=inertia,
             inertia_prior=inertia_prior,
         )

@@ -21,6 +21,7 @@ from numpy.typing import NDArray
 from agents.errors import InvalidAgentConfigError
 from agents.identification import INERTIA_PRIOR, InertiaSource, JointDynamicsEstimate
 from agents.pd import PDFeedback
+from agents.plant import DEFAULT_TARGET_FRACTION
 from agents.qfilter import ZeroPhaseLowPass
 
 __all__ = ["IterativeFeedforwardAgent", "default_lead_steps", "monotone_band_hz"]
@@ -64,9 +65,13 @@ class IterativeFeedforwardAgent:
         bandwidth, damping_ratio: ``ω_n`` (rad/s), ``ζ`` of the PD loop
             (:func:`agents.pd.pd_gains`).
         q_cutoff: Q-filter cutoff (Hz); ``"auto"`` = :func:`monotone_band_hz`, ``None`` = none.
-        target: ``"desired"`` (learn and track y_d, default) or ``"safe"`` (y_d clipped into
-            the bounds: the learner rides the boundary itself, see
-            :func:`agents.plant.tracking_target`).
+        target: ``"desired"`` (learn and track y_d, default), ``"safe"`` (y_d clipped into
+            the bounds: the learner rides the boundary itself) or ``"feasible"`` (the clipped
+            y_d with every corner rounded to a curvature the torque box gives, see
+            :func:`agents.plant.feasible_target`).
+        target_fraction: for ``"feasible"``: fractions ``(entry, exit)`` (or one for both) of
+            the available deceleration :func:`agents.plant.available_deceleration` (from the
+            identified J, friction, damping and the torque box) used by its corners.
         inertia: ``"identify"`` (default): gains from ``inertia_prior`` in iteration 0, then from
             the inertia identified from iteration 0's data
             (:class:`agents.identification.InertiaSource`); or the known J (kg·m², one or per
@@ -84,6 +89,7 @@ class IterativeFeedforwardAgent:
         damping_ratio: float = 1.0,
         q_cutoff: float | str | None = "auto",
         target: str = "desired",
+        target_fraction: float | Sequence[float] = DEFAULT_TARGET_FRACTION,
         inertia: float | Sequence[float] | str = "identify",
         inertia_prior: float | Sequence[float] = INERTIA_PRIOR,
     ) -> None:
@@ -98,9 +104,9 @@ class IterativeFeedforwardAgent:
             bandwidth=bandwidth,
             damping_ratio=damping_ratio,
             target=target,
+            target_fraction=target_fraction,
         )
         self.target = target
-        self.target_output = self.pd.reference  # (T + 1, n): what the learner drives y to
         self.use_feedback = bool(feedback)
         if lead is None:
             lead = default_lead_steps(bandwidth, damping_ratio, self.dt)
@@ -132,6 +138,12 @@ class IterativeFeedforwardAgent:
 
     # ------------------------------------------------------------------ inertia
     @property
+    def target_output(self) -> NDArray[np.float64]:
+        """What the learner drives y to (rad, ``(T + 1, n)``): the PD loop's reference (for
+        ``target="feasible"`` it follows the inertia, like the gains)."""
+        return self.pd.reference
+
+    @property
     def inertia(self) -> NDArray[np.float64]:
         """The joint inertia (kg·m²) the current gains, Q-band and derived constants use."""
         return self.inertia_source.current
@@ -142,7 +154,7 @@ class IterativeFeedforwardAgent:
         return self.inertia_source.estimate
 
     def _apply_inertia(self, hook: bool = True) -> None:
-        self.pd.set_inertia(self.inertia)
+        self.pd.set_inertia(self.inertia, self.inertia_source.estimate)
         if self._q_auto:
             band = monotone_band_hz(self.inertia, self.pd.kp, self.pd.kd, self.lead * self.dt)
             self.q_filter = ZeroPhaseLowPass(band, self.dt)

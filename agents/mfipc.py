@@ -43,6 +43,7 @@ from agents.mfipc_equations import (
     ppd_update,
     theta_reset,
 )
+from agents.plant import DEFAULT_TARGET_FRACTION
 
 __all__ = ["VARIANTS", "MFIPCAgent"]
 
@@ -119,6 +120,7 @@ class MFIPCAgent(IterativeFeedforwardAgent):
         damping_ratio: float = 1.0,
         q_cutoff: float | Literal["auto"] | None = "auto",
         target: str = "desired",
+        target_fraction: float | Sequence[float] = DEFAULT_TARGET_FRACTION,
         inertia: float | Sequence[float] | str = "identify",
         inertia_prior: float | Sequence[float] = INERTIA_PRIOR,
     ) -> None:
@@ -176,6 +178,7 @@ class MFIPCAgent(IterativeFeedforwardAgent):
             damping_ratio=damping_ratio,
             q_cutoff=q_cutoff,
             target=target,
+            target_fraction=target_fraction,
             inertia=inertia,
             inertia_prior=inertia_prior,
         )

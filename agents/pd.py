@@ -13,7 +13,14 @@ from numpy.typing import NDArray
 from agents.config import per_joint
 from agents.errors import InvalidAgentConfigError
 from agents.identification import INERTIA_PRIOR, InertiaSource, JointDynamicsEstimate
-from agents.plant import base_env, reference_velocity, tracking_target
+from agents.plant import (
+    DEFAULT_TARGET_FRACTION,
+    TARGETS,
+    available_deceleration,
+    base_env,
+    target_fractions,
+    tracking_target,
+)
 
 __all__ = ["PDAgent", "PDFeedback", "pd_gains"]
 
@@ -49,6 +56,7 @@ class PDFeedback:
         damping_ratio: float = 1.0,
         velocity_feedforward: bool = True,
         target: str = "desired",
+        target_fraction: float | Sequence[float] = DEFAULT_TARGET_FRACTION,
     ) -> None:
         u: Any = env.unwrapped
         n = u.n_joints
@@ -56,21 +64,49 @@ class PDFeedback:
         self.damping_ratio = float(damping_ratio)
         self._kp_given = None if kp is None else per_joint(kp, n, "kp")
         self._kd_given = None if kd is None else per_joint(kd, n, "kd")
-        self.set_inertia(per_joint(inertia, n, "inertia", positive=True))
+        if target not in TARGETS:
+            raise InvalidAgentConfigError(f"target must be one of {TARGETS}, got {target!r}")
+        self.target = target
+        self.target_fraction = target_fractions(target_fraction)
+        self._env = env
+        self._torque_limit = np.asarray(u.torque_limit, dtype=np.float64)
+        self._desired_speed = np.abs(
+            np.gradient(np.asarray(u.task.reference, dtype=np.float64), u.task.dt, axis=0)
+        ).max(axis=0)
         self.velocity_feedforward = bool(velocity_feedforward)
         lay = u.observation_layout
         self._q, self._qd = lay["q"], lay["qd"]
-        self.target = target
-        self.reference = tracking_target(env, target)
-        vref = reference_velocity(env, target)
-        self.reference_velocity = vref if self.velocity_feedforward else np.zeros_like(vref)
+        self.target_deceleration: NDArray[np.float64] | None = None
+        self.set_inertia(per_joint(inertia, n, "inertia", positive=True))
 
-    def set_inertia(self, inertia: NDArray[np.float64]) -> None:
-        """Re-derive the gains that were not given explicitly from ``inertia`` (kg·m²)."""
+    def set_inertia(self, inertia: NDArray[np.float64], estimate: Any = None) -> None:
+        """Re-derive the gains that were not given explicitly from ``inertia`` (kg·m²), and for
+        ``target="feasible"`` the target's corner decelerations (from the inertia, the torque box
+        and, if ``estimate`` (a :class:`JointDynamicsEstimate`) is given, its friction and
+        damping: :func:`agents.plant.available_deceleration`) and the target itself."""
         self.inertia = np.asarray(inertia, dtype=np.float64).copy()
         kp0, kd0 = pd_gains(self.inertia, self.bandwidth, self.damping_ratio)
         self.kp = kp0 if self._kp_given is None else self._kp_given
         self.kd = kd0 if self._kd_given is None else self._kd_given
+        decel = exit_decel = None
+        if self.target == "feasible":
+            friction = damping = None
+            if estimate is not None:
+                ok = np.asarray(estimate.accepted, dtype=bool)
+                friction = np.where(ok, estimate.friction, 0.0)
+                damping = np.where(ok, estimate.damping, 0.0)
+            avail = available_deceleration(
+                self.inertia, self._torque_limit, friction=friction, damping=damping,
+                speed=self._desired_speed,
+            )  # fmt: skip
+            # A joint the box cannot move (avail 0) gets a tiny a: its corners become very wide.
+            avail = np.maximum(avail, 1e-6)
+            fin, fout = self.target_fraction
+            decel, exit_decel = fin * avail, fout * avail
+            self.target_deceleration = np.stack([decel, exit_decel])
+        self.reference = tracking_target(self._env, self.target, decel, exit_decel)
+        vref = np.gradient(self.reference, float(base_env(self._env).task.dt), axis=0)
+        self.reference_velocity = vref if self.velocity_feedforward else np.zeros_like(vref)
 
     def __call__(self, observation: NDArray[np.float32], step: int) -> NDArray[np.float64]:
         """Feedback torque (N·m) at ``step`` from the measured q, qd in ``observation``."""
@@ -107,7 +143,13 @@ class PDAgent:
         damping_ratio: closed-loop damping ratio for default gains.
         velocity_feedforward: use the reference velocity ẏ_d in the D term (else ẏ_d = 0, which
             adds a lag error of about ``kd/kp · ẏ_d``).
-        target: ``"desired"`` (track y_d) or ``"safe"`` (y_d clipped into the bounds).
+        target: ``"desired"`` (track y_d, default), ``"safe"`` (y_d clipped into the bounds)
+            or ``"feasible"`` (the clipped y_d with corners of bounded curvature,
+            :func:`agents.plant.feasible_target`).
+        target_fraction: for ``"feasible"``: the fractions ``(entry, exit)`` (or one for both)
+            of the available deceleration (:func:`agents.plant.available_deceleration`) used
+            by the corners entering and leaving a bound; default
+            :data:`agents.plant.DEFAULT_TARGET_FRACTION`.
     """
 
     def __init__(
@@ -120,6 +162,7 @@ class PDAgent:
         damping_ratio: float = 1.0,
         velocity_feedforward: bool = True,
         target: str = "desired",
+        target_fraction: float | Sequence[float] = DEFAULT_TARGET_FRACTION,
         inertia: float | Sequence[float] | str = "identify",
         inertia_prior: float | Sequence[float] = INERTIA_PRIOR,
     ) -> None:
@@ -135,6 +178,7 @@ class PDAgent:
             damping_ratio=damping_ratio,
             velocity_feedforward=velocity_feedforward,
             target=target,
+            target_fraction=target_fraction,
         )
         self.kp, self.kd = self.feedback.kp, self.feedback.kd
         self._hi = np.asarray(base_env(env).torque_limit, dtype=np.float64)
@@ -151,7 +195,7 @@ class PDAgent:
         return self.inertia_source.estimate
 
     def _set_gains(self) -> None:
-        self.feedback.set_inertia(self.inertia_source.current)
+        self.feedback.set_inertia(self.inertia_source.current, self.inertia_source.estimate)
         self.kp, self.kd = self.feedback.kp, self.feedback.kd
 
     def start_iteration(self, env: gym.Env[Any, Any]) -> None:
