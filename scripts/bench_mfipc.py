@@ -14,8 +14,18 @@ iterations from a seeded reset. Per iteration: the env's metrics plus, clearly l
 * ``pre_conflict_share`` / ``pre_conflict_max_error``: the share of the squared error outside
   the window that lies in the ``--settle`` s before a conflict starts (where a filter brakes),
   and the largest |error| (rad) there,
-* ``overshoot``: after a conflict on an upper (lower) bound ends, the largest amount (rad) by which
-  the output goes below (above) the reference within 1 s: 0 = no overshoot,
+* ``exit_lead``: after a conflict on an upper (lower) bound ends, the largest amount (rad) by
+  which the output stays below (above) the reference within 1 s, i.e. on the reference's safe
+  side: the corner the output cuts when it leaves the bound (it cannot be 0: see ``exit_floor``),
+* ``overshoot`` (the classic one): after a conflict ends, once the output has reached the
+  reference, the largest excursion (rad) past it, to the far side, within 1 s of the end; 0 if
+  it never reaches it in that second,
+* ``exit_floor``: the physics floor of ``exit_lead``, ``Δv²/(8 a)`` with ``Δv`` the relative
+  speed (rad/s) of the reference and the bound where the conflict ends and ``a`` the
+  deceleration the torque box gives, ``(u_lim − frictionloss) / J`` from the MuJoCo model at
+  the start pose (the bench may read the model; the agents never do): the smallest corner cut
+  of any output that stays inside the bound and rejoins the reference (largest over the
+  conflict ends),
 * ``bound_gap``: mean distance (rad) of the output from the active bound during the conflict
   (0 = riding the boundary).
 
@@ -71,7 +81,15 @@ AGENTS: dict[str, Callable[[gym.Env[Any, Any]], Agent]] = {
     "pd": lambda env: PDAgent(env),
     # Ablations cited in docs/method_mfipc.md:
     "mfipc-ff": lambda env: MFIPCAgent(env, feedback=False),  # lead without the PD loop
+    # The three targets (agents.plant.TARGETS), named explicitly whatever the default is:
+    "mfipc-desired": lambda env: MFIPCAgent(env, target="desired"),
     "mfipc-safe": lambda env: MFIPCAgent(env, target="safe"),  # track y_d clipped to bounds
+    "mfipc-feasible": lambda env: MFIPCAgent(env, target="feasible"),  # corners rounded
+    "ilc-desired": lambda env: ILCAgent(env, target="desired"),
+    "ilc-safe": lambda env: ILCAgent(env, target="safe"),
+    "ilc-feasible": lambda env: ILCAgent(env, target="feasible"),
+    "pd-desired": lambda env: PDAgent(env, target="desired"),
+    "pd-feasible": lambda env: PDAgent(env, target="feasible"),
     "pd-fixed": lambda env: PDAgent(env, inertia=INERTIA_PRIOR),  # prior's gains, no identification
 }
 """Agents compared: name -> factory (the default run uses the first four)."""
@@ -113,7 +131,9 @@ def _filter_label(use_filter: bool, alpha: float | None) -> str:
 
 
 def extra_metrics(env: gym.Env[Any, Any], settle: float) -> dict[str, float]:
-    """``rmse_outside_settled``, ``overshoot`` and ``bound_gap`` of the last iteration (rad)."""
+    """``rmse_outside_settled``, ``pre_conflict_share``, ``pre_conflict_max_error``,
+    ``exit_lead``, ``overshoot`` and ``bound_gap`` of the last iteration (rad; see the module
+    docstring)."""
     u: Any = env.unwrapped
     rec = u.memory.last(complete_only=False)
     task = u.task
@@ -141,15 +161,21 @@ def extra_metrics(env: gym.Env[Any, Any], settle: float) -> dict[str, float]:
     total = float(np.sum(e[outside] ** 2))
     pre_share = float(np.sum(e[before & outside] ** 2)) / total if total > 0 else float("nan")
     pre_max = float(np.abs(e[before]).max()) if before.any() else float("nan")
+    exit_lead = 0.0
     overshoot = 0.0
     one_s = round(1.0 / task.dt)
     for j in range(conflict.shape[1]):
         for mask, sign in ((above[:, j], 1.0), (below[:, j], -1.0)):
             ends = np.flatnonzero(mask[:-1] & ~mask[1:])
             for k in ends:
+                # sign·e > 0: the output is still on the reference's safe side (the corner cut).
                 window = sign * e[k + 1 : k + 1 + one_s, j]
-                if window.size:
-                    overshoot = max(overshoot, float(window.max()))
+                if not window.size:
+                    continue
+                exit_lead = max(exit_lead, float(window.max()))
+                crossed = np.flatnonzero(window <= 0.0)
+                if crossed.size:  # reached the reference: how far it then goes past it
+                    overshoot = max(overshoot, float(-window[crossed[0] :].min()))
     gaps = []
     for j in range(conflict.shape[1]):
         if above[:, j].any():
@@ -161,6 +187,7 @@ def extra_metrics(env: gym.Env[Any, Any], settle: float) -> dict[str, float]:
         "rmse_outside_settled": settled,
         "pre_conflict_share": pre_share,
         "pre_conflict_max_error": pre_max,
+        "exit_lead": exit_lead,
         "overshoot": overshoot,
         "bound_gap": gap,
     }
@@ -171,6 +198,7 @@ def curve(args: tuple[str, str, bool, int, float, int, float | None]) -> list[di
     name, scenario, use_filter, iterations, settle, seed, alpha = args
     env = _make_env(scenario, use_filter, alpha)
     agent = AGENTS[name](env)
+    floor = exit_floor(env)
     rows = []
     for i in range(iterations):
         t0 = time.perf_counter()
@@ -183,6 +211,7 @@ def curve(args: tuple[str, str, bool, int, float, int, float | None]) -> list[di
             "iteration": i,
             **m,
             **extra_metrics(env, settle),
+            "exit_floor": floor,
             "torque_limit": float(np.max(base_env(env).torque_limit)),
             "wall_s": wall,
         }
@@ -201,6 +230,37 @@ def _true_inertia(env: gym.Env[Any, Any]) -> np.ndarray:
     full = np.zeros((u.model.nv, u.model.nv))
     mujoco.mj_fullM(u.model, data, full)
     return np.diag(full)[np.asarray(u.joint_ids) - 1]
+
+
+def exit_floor(env: gym.Env[Any, Any]) -> float:
+    """Physics floor (rad) of ``exit_lead``: the largest ``Δv²/(8 a)`` over the ends of the
+    conflicts, with ``Δv`` the relative speed of reference and bound at the end (rad/s) and
+    ``a = (u_lim − frictionloss − damping·|ẏ_d|) / J`` (rad/s²) from the MuJoCo model at the
+    start pose. A parabola of curvature a is the sharpest turn the torque box allows; leaving
+    the bound with it, tangent to the bound and to the reference, cuts the corner by Δv²/(8a).
+    NaN if no conflict ends before the end of the iteration."""
+    u: Any = env.unwrapped
+    task = u.task
+    r, up, low = (np.asarray(x, dtype=np.float64) for x in (task.reference, task.upper, task.lower))
+    dofs = np.asarray(u.joint_ids) - 1
+    J = _true_inertia(env)
+    speed = np.abs(np.gradient(r, task.dt, axis=0))
+    floor = float("nan")
+    for j in range(r.shape[1]):
+        for mask, bound in ((r[:, j] > up[:, j], up[:, j]), (r[:, j] < low[:, j], low[:, j])):
+            if not mask.any():
+                continue
+            rel = np.gradient(r[:, j] - bound, task.dt)
+            for k in np.flatnonzero(mask[:-1] & ~mask[1:]):
+                room = (
+                    float(u.torque_limit[j])
+                    - float(u.model.dof_frictionloss[dofs[j]])
+                    - float(u.model.dof_damping[dofs[j]]) * float(speed[k, j])
+                )
+                a = max(room, 1e-9) / float(J[j])
+                val = float(rel[k]) ** 2 / (8.0 * a)
+                floor = val if not np.isfinite(floor) else max(floor, val)
+    return floor
 
 
 def identification_table(scenarios: Sequence[str], seed: int = 0) -> list[dict[str, Any]]:
@@ -330,7 +390,9 @@ def _summary(rows: list[dict[str, Any]], marks: Sequence[int]) -> list[dict[str,
                 "pre_share(last)": last["pre_conflict_share"],
                 "pre_max|e|(last)": last["pre_conflict_max_error"],
                 "rises>2%(it>=5)": rises,
+                "exit_lead(last)": last["exit_lead"],
                 "overshoot(last)": last["overshoot"],
+                "exit_floor": last["exit_floor"],
                 "bound_gap(last)": last["bound_gap"],
                 "violations(last)": int(last["violation_count"]),
                 "max_viol(all)": max(r["max_violation"] for r in c),

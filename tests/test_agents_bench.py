@@ -11,11 +11,12 @@ import pytest
 from scripts.bench_mfipc import extra_metrics, main
 
 
-def _fake_env(y: np.ndarray, r: np.ndarray, up: np.ndarray) -> SimpleNamespace:
+def _fake_env(
+    y: np.ndarray, r: np.ndarray, up: np.ndarray, low: np.ndarray | None = None
+) -> SimpleNamespace:
     rec = SimpleNamespace(output=y[:, None])
-    task = SimpleNamespace(
-        dt=1e-3, reference=r[:, None], upper=up[:, None], lower=np.full((r.size, 1), -np.inf)
-    )
+    lower = np.full((r.size, 1), -np.inf) if low is None else low[:, None]
+    task = SimpleNamespace(dt=1e-3, reference=r[:, None], upper=up[:, None], lower=lower)
     memory = SimpleNamespace(last=lambda complete_only=True: rec)
     return SimpleNamespace(unwrapped=SimpleNamespace(memory=memory, task=task))
 
@@ -26,16 +27,57 @@ def test_extra_metrics_on_a_hand_made_trajectory() -> None:
     r[1000:2000] = 1.0  # the reference jumps above the bound for 1 s
     up = np.full(n, 0.5)
     y = np.minimum(r, 0.5) - 0.01  # 1 cm below the bound in the conflict, 1 cm off elsewhere
-    y[2000:2100] = -0.03  # after the conflict: 3 cm below the reference (overshoot)
+    y[2000:2100] = -0.03  # after the conflict: 3 cm below the reference (the corner cut)
     m = extra_metrics(_fake_env(y, r, up), settle=0.2)  # type: ignore[arg-type]
     assert m["bound_gap"] == pytest.approx(0.01)
-    assert m["overshoot"] == pytest.approx(0.03)
+    assert m["exit_lead"] == pytest.approx(0.03)
+    assert m["overshoot"] == 0.0  # the output never reaches the reference: no overshoot
     # The 200 ms either side of the window are dropped: only the 1 cm offset remains.
     assert m["rmse_outside_settled"] == pytest.approx(0.01)
     # Before the conflict only the 1 cm offset: 200 of the 2001 outside samples carry a share
     # 200·1e-4 / (1901·1e-4 + 100·9e-4) of the squared error.
     assert m["pre_conflict_share"] == pytest.approx(200e-4 / (1901e-4 + 100 * 9e-4))
     assert m["pre_conflict_max_error"] == pytest.approx(0.01)
+
+
+def test_exit_lead_and_classic_overshoot_are_told_apart() -> None:
+    n = 4001
+    r = np.zeros(n)
+    r[1000:2000] = 1.0  # conflict on the upper bound 1.0-2.0 s
+    up = np.full(n, 0.5)
+    y = np.minimum(r, 0.5)
+    y[2000:2050] = -0.004  # leaves the bound: 4 mrad short of the reference (safe side) ...
+    y[2050:2100] = 0.002  # ... then passes it by 2 mrad (the classic overshoot) ...
+    y[2100:2200] = -0.001  # ... and a 1 mrad undershoot after the crossing counts for neither
+    y[3100:3200] = 0.05  # more than 1 s after the end: ignored
+    m = extra_metrics(_fake_env(y, r, up), settle=0.2)  # type: ignore[arg-type]
+    assert m["exit_lead"] == pytest.approx(0.004)
+    assert m["overshoot"] == pytest.approx(0.002)
+    # A lower-bound conflict mirrors the signs.
+    m = extra_metrics(_fake_env(-y, -r, np.full(n, np.inf), low=-up), settle=0.2)  # type: ignore[arg-type]
+    assert m["exit_lead"] == pytest.approx(0.004) and m["overshoot"] == pytest.approx(0.002)
+    # Rejoining from the safe side without passing the reference: no overshoot.
+    y2 = np.minimum(r, 0.5)
+    y2[2000:2100] = -np.linspace(0.003, 0.0, 100)
+    m = extra_metrics(_fake_env(y2, r, up), settle=0.2)  # type: ignore[arg-type]
+    assert m["exit_lead"] == pytest.approx(0.003) and m["overshoot"] == 0.0
+
+
+def test_exit_floor_is_the_corner_cut_of_the_sharpest_turn() -> None:
+    import gymnasium as gym
+
+    import panda_ilc_env
+    from scripts.bench_mfipc import _true_inertia, exit_floor
+
+    env = gym.make(panda_ilc_env.ENV_ID)
+    u = env.unwrapped
+    J = float(_true_inertia(env)[0])
+    floor = exit_floor(env)
+    # paper scenario: the reference leaves the bound at about 0.081 rad/s relative speed; a ≈
+    # (0.7 − 0.05 − damping·v) / J ≈ 1.0 rad/s², so the floor is close to 0.8 mrad.
+    a = (0.7 - float(u.model.dof_frictionloss[0])) / J
+    assert 0.0814**2 / (8 * a) * 0.98 < floor < 0.0814**2 / (8 * a) * 1.05
+    env.close()
 
 
 def test_benchmark_smoke_run(tmp_path: Path) -> None:
