@@ -87,10 +87,22 @@ def _read_only(a: NDArray[np.bool_]) -> NDArray[np.bool_]:
     return a
 
 
-# The four possible "active" records of one joint, shared (read-only) by every step.
-_ACTIVE1 = {
-    (u, lo): _read_only(np.array([[u], [lo]])) for u in (False, True) for lo in (False, True)
-}
+# Read-only "active" records of the list paths, shared by every step with the same pattern
+# (an array per step costs more than the rest of a one-joint step).
+_ACTIVE_CACHE: dict[tuple[bool, ...], NDArray[np.bool_]] = {}
+_ACTIVE_CACHE_MAX = 4096
+
+
+def _active_record(flags: list[bool], n: int) -> NDArray[np.bool_]:
+    """The ``(2, n)`` read-only array of ``flags`` (row 0 the upper bounds, row 1 the lower)."""
+    key = tuple(flags)
+    arr = _ACTIVE_CACHE.get(key)
+    if arr is None:
+        arr = _read_only(np.array(flags, dtype=bool).reshape(2, n))
+        if len(_ACTIVE_CACHE) < _ACTIVE_CACHE_MAX:
+            _ACTIVE_CACHE[key] = arr
+    return arr
+
 
 # Direct ufunc reductions: ndarray.min()/.any() go through a Python wrapper that costs more
 # than the reduction itself on (2, n) arrays.
@@ -169,6 +181,29 @@ def _scalar(value: Any, what: str, error: type[Exception]) -> float:
     else:
         x = float(_as_vector(value, 1, what, error)[0])
     if not math.isfinite(x):
+        raise error(f"{what} must be finite, got {value!r}")
+    return x
+
+
+def _floats(value: Any, n: int, what: str, error: type[Exception]) -> list[float]:
+    """n finite numbers as a list of floats (the list paths); raises ``error`` otherwise."""
+    if type(value) is np.ndarray and value.shape == (n,) and value.dtype.kind == "f":
+        x = value.tolist()
+        total = sum(x)
+        if total - total == 0:  # NaN/inf make the sum NaN/inf
+            return x
+    if type(value) is np.ndarray and value.shape == (n,) and value.dtype.kind in "fiu":
+        x = value.astype(np.float64).tolist()
+    elif (
+        n == 1
+        and isinstance(value, float | int | np.floating | np.integer)
+        and not isinstance(value, bool | np.bool_)
+    ):
+        x = [float(value)]
+    else:
+        x = _as_vector(value, n, what, error).tolist()  # raises on a bad shape or type
+    total = sum(x)
+    if total - total != 0 and not all(map(math.isfinite, x)):  # NaN/inf make the sum NaN/inf
         raise error(f"{what} must be finite, got {value!r}")
     return x
 
@@ -335,7 +370,7 @@ class DHICBFFilter:
         self.iteration = -1
         self.horizon: int | None = None
         self._running = False
-        self._fast = self._brake1 = False
+        self._fast = self._brake_list = False
 
     # ------------------------------------------------------------------ iteration life cycle
     def start_iteration(
@@ -436,43 +471,34 @@ class DHICBFFilter:
             [np.where(np.isfinite(up), up, 0.0), np.where(np.isfinite(lo), -lo, 0.0)], axis=1
         )
         self._sgn = np.array([[1.0], [-1.0]])
-        self._brake1 = (
-            self.n == 1
+        # List path (diagonal data model with float state, constant α_2, closed form).
+        self._brake_list = (
+            self.model._lists
             and self._a2_const is not None
             and self.solver_choice != "proxsuite"
             and type(self)._predict_next is DHICBFFilter._predict_next
         )
-        # Fast path (diagonal data model, constant α_2): per-k bound terms precomputed.
-        kp = np.clip(ks - 1, 0, nb - 1)
-        self._ddw = np.where(en, (self._bw - self._bw[kp]) / self.dt, 0.0)  # -(h_k - h_p)/dt part
         self._imargin = 1.0 / (self.dt * br.slope)
-        self._nan_brake = np.where(en, 0.0, np.nan)
-        self._ben_all = en.reshape(nb, -1).all(axis=1).tolist()
-        self._b_ref: NDArray[np.float64] | None = None
-        self._refresh_gain()
-        full = np.ones((2, self.n))
-        if self._a2_const is not None:
-            self._c2 = full * (1.0 - self._a2_const * self.dt)
-            self._a2_full = full * self._a2_const
-        self._inv_dt2 = full * self.model._inv_dt
-        self._four_inv_dt = full * (4.0 * self.model._inv_dt)
-        self._e12 = full * 1e-12
-        self._dt_n = np.full(self.n, self.dt)
-        self._dt2_n = np.full(self.n, self.model._dt2)
-        self._fraction_full = full * br.fraction
-        self._brake_fast = (
-            self._a2_const is not None
-            and self.solver_choice != "proxsuite"
-            and type(self)._predict_next is DHICBFFilter._predict_next
-        )
-        if self._brake1:
-            self._bu1 = self._bw[:, 0, 0].tolist()
-            self._bl1 = (-self._bw[:, 1, 0]).tolist()
-            self._enu1 = en[:, 0, 0].tolist()
-            self._enl1 = en[:, 1, 0].tolist()
-            self._ulim1 = (float(self._ulim[0, 0]), float(self._ulim[1, 0]))
-            self._umin1, self._umax1 = float(self.u_min[0]), float(self.u_max[0])
-            self._y_prev1 = 0.0
+        if self._brake_list:
+            # per k, lists over the joints: w_d, w_l, their rates (rad/s) and which rows exist
+            # (h(k) - h(k-1) = bw(k) - bw(k-1) - sgn·dt·v: the margin cancels)
+            kp = np.clip(ks - 1, 0, nb - 1)
+            dw = np.where(en, (self._bw - self._bw[kp]) / self.dt, 0.0)
+            wu, wl = self._bw[:, 0].tolist(), (-self._bw[:, 1]).tolist()
+            dwu, dwl = dw[:, 0].tolist(), (-dw[:, 1]).tolist()
+            enu, enl = en[:, 0].tolist(), en[:, 1].tolist()
+            # one tuple per k: (w_d(k), w_d(k+1), ẇ_d(k), upper rows, the same for w_l)
+            self._rowsL = [
+                (wu[k], wu[kn], dwu[k], enu[k], wl[k], wl[kn], dwl[k], enl[k])
+                for k, kn in zip(range(nb), [*range(1, nb), nb - 1], strict=True)
+            ]
+            n = self.n
+            self._offsL = (n, 2 * n, 3 * n, 4 * n, 5 * n, 6 * n, 7 * n, 8 * n)
+            self._ulimL = self._ulim.tolist()
+            self._uminL, self._umaxL = self.u_min.tolist(), self.u_max.tolist()
+            self._y_prevL = [0.0] * self.n
+            self._u_lastL: list[float] = [0.0] * self.n
+            self._c2f = 1.0 - self._a2_const * self.dt  # type: ignore[operator]
         if br.deceleration is not None:
             self._set_decel(np.full((2, self.n), br.deceleration))
         else:
@@ -487,30 +513,9 @@ class DHICBFFilter:
         """Within an iteration a may only decrease: when the data show less authority than at
         the start (|ĉ| grows, e.g. coupling from other joints in iteration 0), the barrier
         tightens at once; it is relaxed only at the next iteration's start."""
-        br, m = self._brk, self.model
-        if self.n == 1:
-            new = self._decel_estimate()
-        else:  # the same from the model's arrays, without copies (once per step)
-            self._refresh_gain()
-            x = self._fraction_full * (self._ulim_b - m._cul)
-            # max(x, floor) < a needs x < a: the maximum only when that can happen
-            if not _ANY(x < self._decel, axis=None):
-                return
-            new = np.maximum(x, br.floor)
+        new = self._decel_estimate()
         if _ANY(new < self._decel, axis=None):
             self._set_decel(np.minimum(new, self._decel))
-
-    def _refresh_gain(self) -> None:
-        """The per-step terms that depend on b̂ only, recomputed when the data model replaces
-        its b̂ array (once per identification batch, not every step)."""
-        b = self.model._b
-        if b is not self._b_ref:
-            self._b_ref = b
-            self._ulim_b = self._ulim * b
-            g = self.model._dt2 * b
-            self._g_b = g
-            self._sgg_b = self._sgn * g
-            self._tol_b = 1e-9 * g
 
     def _set_decel(self, dec: NDArray[np.float64]) -> None:
         self._decel = dec
@@ -520,18 +525,12 @@ class DHICBFFilter:
         self._two_a = 2.0 * dec
         self._c0 = np.sqrt(2.0 * dec * h0)  # α_1(h) = sqrt(2a(h + h_0)) - c0
         self._qoff = self._c0 + h0 / self.dt
-        if self._brake1:
-            # per row: (2a, h_0, c0, sqrt(2a), c0 + h_0/dt) of the braking α_1
-            self._pu1, self._pl1 = (
-                (
-                    float(self._two_a[r, 0]),
-                    float(h0[r, 0]),
-                    float(self._c0[r, 0]),
-                    float(self._r2a[r, 0]),
-                    float(self._qoff[r, 0]),
-                )
-                for r in (0, 1)
-            )
+        if self._brake_list:
+            # per row and joint: (2a, h_0, c0, sqrt(2a), c0 + h_0/dt) of the braking α_1
+            terms = (self._two_a, h0, self._c0, self._r2a, self._qoff)
+            flat = list(zip(*(x.ravel().tolist() for x in terms), strict=True))
+            self._pL = [flat[: self.n], flat[self.n :]]
+            self._decL = dec.tolist()
 
     def _fast_eligible(self) -> bool:
         """The predictive reading with constant α and a diagonal data model has a closed form
@@ -680,17 +679,15 @@ class DHICBFFilter:
             InvalidNominalError: nominal with the wrong shape or NaN/inf.
             InvalidMeasurementError: position/velocity with the wrong shape or NaN/inf.
         """
+        if self._braking and self._brake_list:
+            return self._filter_brake_list(k, nominal, position, velocity)
         if self._fast and self.n == 1:
             return self._filter_fast1(k, nominal, position, velocity)
-        if self._braking and self._brake1:
-            return self._filter_brake1(k, nominal, position, velocity)
         u_nom, y, v = self._check(k, nominal, position, velocity)
         self.model.observe(y, v, self._u_last)
         if self._fast:
             return self._filter_fast(k, u_nom, y, v)
         if self._braking:
-            if self._brake_fast:
-                return self._filter_brake_fast(k, u_nom, y, v)
             return self._filter_brake(k, u_nom, y, v)
         if self.horizon is not None:
             self._traj_y[k] = y
@@ -787,174 +784,146 @@ class DHICBFFilter:
         )
         return u, rec
 
-    def _filter_brake_fast(
-        self, k: int, u_nom: NDArray[np.float64], y: NDArray[np.float64], v: NDArray[np.float64]
-    ) -> tuple[NDArray[np.float64], FilterRecord]:
-        """:meth:`_filter_brake` for the diagonal data model and constant α_2, several joints:
-        the same equations with the bound terms precomputed per iteration, and the odd extension
-        of α_1 evaluated only when some h ≤ 0 (on these (2, n) arrays each numpy call costs far
-        more than its arithmetic: the step's cost is its number of calls)."""
-        model = self.model
-        if self._brk.deceleration is None:
-            self._shrink_decel()
-        nb, sg = self._nb, self._sgn
-        # (2, n) constants: a numpy call with a Python-float operand costs 1.5x one without
-        inv_dt = self._inv_dt2
-        ki = k if k < nb else nb - 1
-        kn = k + 1 if k + 1 < nb else nb - 1
-        mg = min(self.margin_cap, model.margin_gain * model.max_error * self._imargin)
-        self._refresh_gain()
-        y0 = y + self._dt_n * v + self._dt2_n * model._c  # model._y is y (observe ran)
-        g, sgg = self._g_b, self._sgg_b  # row r of the constraint is b_r - sgg_r·u ≥ 0
-        h_k = self._bw[ki] - (sg * y + mg)
-        two_a, h0, c0 = self._two_a, self._h0, self._c0
-        # Γ_1(k) = (h(k) - h(k-1))/dt + α_1(h(k)), h(k-1) from y(k) - dt v(k)
-        if _MIN(h_k, axis=None) > 0.0:  # inside the safe set: α_1 without the odd extension
-            al = np.sqrt(two_a * (h_k + h0)) - c0
-        else:
-            al = np.copysign(np.sqrt(two_a * (np.abs(h_k) + h0)) - c0, h_k)
-        gam = np.empty((3, 2, self.n))  # the record's Γ_0, Γ_1, Γ_2, filled in place
-        g1 = np.add(self._ddw[ki] - sg * v, al, out=gam[1])
-        q = g1 * self._c2 + h_k * inv_dt
-        qq = np.abs(q) + self._qoff
-        sq = (qq + qq) / (self._r2a + np.sqrt(two_a + self._four_inv_dt * qq))  # 2qq exact
-        hstar = np.copysign(sq * sq - h0, q)
-        wn = self._bw[kn] - mg
-        b = wn - sg * y0 - hstar
-        all_en = self._ben_all[ki]
-        if not all_en:
-            b = np.where(self._ben[ki], b, np.inf)
-        lim = b / sgg  # row 0: u ≤ lim_0, row 1: u ≥ lim_1
-        hi = np.minimum(self.u_max, lim[0])
-        lo = np.maximum(self.u_min, lim[1])
-        infeasible = lo > hi
-        if _ANY(infeasible, axis=None):
-            en = self._ben[ki]
-            cross = (b[0] - b[1]) * (0.5 / g)  # the max-min of the two rows
-            cross = np.where(en[0] & en[1], cross, np.where(en[0], self.u_min, self.u_max))
-            u, fallback, status = self._fallback(u_nom, lo, hi, infeasible, cross)
-        else:
-            u = np.minimum(np.maximum(u_nom, lo), hi)
-            fallback, status = False, ""
-        gu = g * u
-        pred = y0 + gu
-        res = b - sgg * u  # h(k+1) - h* per row (rad)
-        active = res <= self._tol_b + self._e12 * np.abs(b)
-        if not status:
-            status = "optimal" if _ANY(active, axis=None) else "unconstrained"
-        h1 = wn - sg * pred
-        np.add(h_k, mg, out=gam[0])
-        g1n = (h1 - h_k) * inv_dt
-        if _MIN(h1, axis=None) > 0.0:
-            g1n += np.sqrt(two_a * (h1 + h0)) - c0
-        else:
-            g1n += np.copysign(np.sqrt(two_a * (np.abs(h1) + h0)) - c0, h1)
-        g1n -= g1
-        g1n *= inv_dt
-        np.add(g1n, self._a2_full * g1, out=gam[2])
-        if not all_en:
-            gam += self._nan_brake[ki]
-        model._pred = pred
-        self._remember(k, y, u)
-        rec = FilterRecord(u_nom, u, u - u_nom, gam, active, status, fallback, "exact")
-        return u, rec
-
-    def _filter_brake1(
+    def _filter_brake_list(
         self, k: int, nominal: Any, position: Any, velocity: Any
     ) -> tuple[NDArray[np.float64], FilterRecord]:
-        """:meth:`_filter_brake` for one joint on Python floats (same equations)."""
+        """:meth:`_filter_brake` for the diagonal data model and constant α_2 on Python floats,
+        joint by joint (up to :data:`~safety_filter.data_model.LIST_JOINTS` joints): the same
+        equations and closed form. On arrays this small each numpy call costs more than its
+        arithmetic (the array version of this step made ~80 calls), hence floats, and the upper
+        and lower rows written out rather than looped over."""
         if not self._running:
             raise RuntimeError("call start_iteration() before filter()")
         if k != self._k_last + 1 or (self.horizon is not None and k >= self.horizon):
             self._check(k, nominal, position, velocity)  # raises the detailed error
-        un = _scalar(nominal, "nominal action", InvalidNominalError)
-        y = _scalar(position, "position", InvalidMeasurementError)
-        dt = self.dt
-        if velocity is None:
-            v = (y - self._y_prev1) / dt if k > 0 else 0.0
+        n, dt = self.n, self.dt
+        un = _floats(nominal, n, "nominal action", InvalidNominalError)
+        y = _floats(position, n, "position", InvalidMeasurementError)
+        if velocity is None and k > 0:
+            v = [(a - b) / dt for a, b in zip(y, self._y_prevL, strict=True)]
+        elif velocity is None:
+            v = [0.0] * n
         else:
-            v = _scalar(velocity, "velocity", InvalidMeasurementError)
-        self._y_prev1 = y
+            v = _floats(velocity, n, "velocity", InvalidMeasurementError)
+        self._y_prevL = y
         model = self.model
-        model.observe1(y, v, None if k == 0 else self._u_last1)
+        model.observe_list(y, v, None if k == 0 else self._u_lastL)
+        bm = model._bL
         br = self._brk
         if br.deceleration is None:
-            b1 = model._b1
-            fl, fr = br.floor, br.fraction
-            au = max(fr * (b1 * self._ulim1[0] - model._cup1), fl)
-            al = max(fr * (b1 * self._ulim1[1] - model._clo1), fl)
-            if au < self._pu1[0] * 0.5 or al < self._pl1[0] * 0.5:  # _pu1[0] = 2a
-                self._shrink_decel()
-        y0, g = model.predict1()
+            fr, fl = br.fraction, br.floor
+            dec_u, dec_l = self._decL
+            lim_u, lim_l = self._ulimL
+            cup, clo = model._cupL, model._cloL
+            for j in range(n):  # the available deceleration fell below a: tighten now
+                x = fr * (bm[j] * lim_u[j] - cup[j])
+                z = fr * (bm[j] * lim_l[j] - clo[j])
+                if (x if x > fl else fl) < dec_u[j] or (z if z > fl else fl) < dec_l[j]:
+                    self._shrink_decel()
+                    break
         nb = self._nb
-        ki = k if k < nb else nb - 1
-        kn = k + 1 if k + 1 < nb else nb - 1
-        kp = min(max(k - 1, 0), nb - 1)
+        # (the tuple of k holds k + 1's bounds: past the end, k = nb - 1 is held as before)
+        wu, wun, dwu, enu, wl, wln, dwl, enl = self._rowsL[k if k < nb else nb - 1]
         mg = min(self.margin_cap, model.margin_gain * model.max_error * self._imargin)
-        yp = y - dt * v
-        c2 = 1.0 - self._a2_const * dt  # type: ignore[operator]
-        hi, lo = self._umax1, self._umin1
-        en_u, en_l = self._enu1[ki], self._enl1[ki]
-        nan = math.nan
-        g0u = g1u = g2u = g0l = g1l = g2l = nan
-        b_u = b_l = math.inf
-        if en_u:
-            pu = self._pu1
-            wu = self._bu1
-            hk = wu[ki] - y - mg
-            g1u = (hk - (wu[kp] - yp - mg)) / dt + _alpha1(hk, pu)
-            b_u = wu[kn] - mg - y0 - _inverse1(g1u * c2 + hk / dt, pu, dt)
-            hi = min(hi, b_u / g)
-            g0u = hk + mg
-        if en_l:
-            pl = self._pl1
-            wl = self._bl1
-            hkl = y - wl[ki] - mg
-            g1l = (hkl - (yp - wl[kp] - mg)) / dt + _alpha1(hkl, pl)
-            b_l = y0 - wl[kn] - mg - _inverse1(g1l * c2 + hkl / dt, pl, dt)
-            lo = max(lo, -b_l / g)
-            g0l = hkl + mg
-        if lo > hi:
-            # max-min of the two rows over the box (a missing row never makes it infeasible)
-            if en_u and en_l:
-                cross = (b_u - b_l) / (2.0 * g)
+        idt = 1.0 / dt
+        c2, a2 = self._c2f, self._a2_const
+        dt2, sqrt, inf = model._dt2, math.sqrt, math.inf
+        cm = model._cL
+        umin, umax = self._uminL, self._umaxL
+        pu, pl = self._pL
+        # The whole record in one flat list: nominal, applied, correction, then Γ_0, Γ_1, Γ_2 as
+        # (3, 2, n) (row 0 upper, 1 lower; NaN where no bound); "active" as (2, n).
+        rec_l = un + [math.nan] * (8 * n)
+        o_u, o_c, o_g0u, o_g0l, o_g1u, o_g1l, o_g2u, o_g2l = self._offsL
+        u_out = [0.0] * n
+        act = [False] * (2 * n)
+        pred = [0.0] * n
+        fallback = False
+        for j in range(n):
+            yj, vj = y[j], v[j]
+            g = dt2 * bm[j]
+            y0 = yj + dt * vj + dt2 * cm[j]
+            hi, lo = umax[j], umin[j]
+            b_u = b_l = inf
+            if enu[j]:
+                p0, p1, p2, p3, p4 = pu[j]
+                hu = wu[j] - yj - mg  # h(k), tightened by the margin
+                al = sqrt(p0 * (hu + p1)) - p2 if hu >= 0 else p2 - sqrt(p0 * (p1 - hu))
+                gu = dwu[j] - vj + al  # Γ_1(k)
+                # Γ_2(k) ≥ 0 ⟺ h(k+1) ≥ h* (the braking inverse, see _brake_rhs)
+                q = gu * c2 + hu * idt
+                qq = (q if q >= 0 else -q) + p4
+                sq = (qq + qq) / (p3 + sqrt(p0 + 4.0 * qq * idt))
+                hs_u = sq * sq - p1 if q >= 0 else p1 - sq * sq
+                b_u = wun[j] - mg - y0 - hs_u  # row: b_u - g·u ≥ 0
+                x = b_u / g
+                if x < hi:
+                    hi = x
+            if enl[j]:
+                p0, p1, p2, p3, p4 = pl[j]
+                hl = yj - wl[j] - mg
+                al = sqrt(p0 * (hl + p1)) - p2 if hl >= 0 else p2 - sqrt(p0 * (p1 - hl))
+                gl = vj - dwl[j] + al
+                q = gl * c2 + hl * idt
+                qq = (q if q >= 0 else -q) + p4
+                sq = (qq + qq) / (p3 + sqrt(p0 + 4.0 * qq * idt))
+                hs_l = sq * sq - p1 if q >= 0 else p1 - sq * sq
+                b_l = y0 - wln[j] - mg - hs_l  # row: b_l + g·u ≥ 0
+                x = -b_l / g
+                if x > lo:
+                    lo = x
+            if lo > hi:
+                # max-min of the two rows over the box (a missing row never makes it infeasible)
+                if b_u != inf and b_l != inf:
+                    cross = (b_u - b_l) / (2.0 * g)
+                else:
+                    cross = umin[j] if b_u != inf else umax[j]
+                u = umin[j] if cross < umin[j] else (umax[j] if cross > umax[j] else cross)
+                fallback = True
             else:
-                cross = self._umin1 if en_u else self._umax1
-            u = min(max(cross, self._umin1), self._umax1)
-            fallback, status = True, "infeasible"
+                x = un[j]
+                u = lo if x < lo else (hi if x > hi else x)
+            u_out[j] = rec_l[o_u + j] = u
+            rec_l[o_c + j] = u - un[j]
+            gu_ = g * u
+            pred[j] = y0 + gu_
+            if b_u != inf:
+                p0, p1, p2 = pu[j][:3]
+                h1 = hs_u + (b_u - gu_)  # h(k+1) at the applied input
+                al = sqrt(p0 * (h1 + p1)) - p2 if h1 >= 0 else p2 - sqrt(p0 * (p1 - h1))
+                rec_l[o_g0u + j] = hu + mg
+                rec_l[o_g1u + j] = gu
+                g2 = ((h1 - hu) * idt + al - gu) * idt + a2 * gu  # type: ignore[operator]
+                rec_l[o_g2u + j] = g2
+                act[j] = b_u - gu_ <= 1e-9 * g + 1e-12 * abs(b_u)
+            if b_l != inf:
+                p0, p1, p2 = pl[j][:3]
+                h1 = hs_l + (b_l + gu_)
+                al = sqrt(p0 * (h1 + p1)) - p2 if h1 >= 0 else p2 - sqrt(p0 * (p1 - h1))
+                rec_l[o_g0l + j] = hl + mg
+                rec_l[o_g1l + j] = gl
+                g2 = ((h1 - hl) * idt + al - gl) * idt + a2 * gl  # type: ignore[operator]
+                rec_l[o_g2l + j] = g2
+                act[n + j] = b_l + gu_ <= 1e-9 * g + 1e-12 * abs(b_l)
+        if fallback:
+            status = "infeasible"
         else:
-            u = min(max(un, lo), hi)
-            fallback, status = False, ""
-        pred = y0 + g * u
-        act_u = act_l = False
-        a2 = self._a2_const
-        if en_u:
-            h1 = self._bu1[kn] - pred - mg
-            g1n = (h1 - (g0u - mg)) / dt + _alpha1(h1, self._pu1)
-            g2u = (g1n - g1u) / dt + a2 * g1u  # type: ignore[operator]
-            act_u = b_u - g * u <= 1e-9 * g + 1e-12 * abs(b_u)
-        if en_l:
-            h1 = pred - self._bl1[kn] - mg
-            g1n = (h1 - (g0l - mg)) / dt + _alpha1(h1, self._pl1)
-            g2l = (g1n - g1l) / dt + a2 * g1l  # type: ignore[operator]
-            act_l = b_l + g * u <= 1e-9 * g + 1e-12 * abs(b_l)
-        if not status:
-            status = "optimal" if (act_u or act_l) else "unconstrained"
-        buf = np.array([un, u, u - un, g0u, g0l, g1u, g1l, g2u, g2l])
-        model._pred1 = pred
-        self._u_last1 = u
+            status = "optimal" if True in act else "unconstrained"
+        buf = np.array(rec_l)
+        model._predL = pred
+        self._u_lastL = u_out
         self._k_last = k
-        ua = buf[1:2]
+        ua = buf[n : 2 * n]
         self._u_last = ua
         if self.horizon is not None:
-            self._traj_y[k, 0] = y
-            self._traj_u[k, 0] = u
+            self._traj_y[k] = y
+            self._traj_u[k] = u_out
         rec = FilterRecord(
-            buf[0:1],
+            buf[:n],
             ua,
-            buf[2:3],
-            buf[3:].reshape(3, 2, 1),
-            _ACTIVE1[act_u, act_l],
+            buf[2 * n : 3 * n],
+            buf[3 * n :].reshape(3, 2, n),
+            _active_record(act, n),
             status,
             fallback,
             "exact",
@@ -1038,7 +1007,7 @@ class DHICBFFilter:
         gam += self._nan_fast[ki]  # NaN where a bound is absent
         if not status:
             status = "optimal" if active.any() else "unconstrained"
-        self.model._pred = y0 + g * u
+        self.model.remember(y0 + g * u)
         self._remember(k, y, u)
         rec = FilterRecord(u_nom, u, u - u_nom, gam, active, status, fallback, "exact")
         return u, rec
@@ -1051,7 +1020,7 @@ class DHICBFFilter:
         z = self._z
         z[0] = y
         z[1] = v
-        z[2] = self.model._c
+        z[2] = self.model._cL if self.model._lists else self.model._c
         k2 = self._k2
         assert k2 is not None  # set by _prepare_fast for order 2 and n > 1
         res = k2 @ z  # rows: past_0, past_1, past_2, s, y0
@@ -1061,7 +1030,7 @@ class DHICBFFilter:
         cm = self._csum * self.bound_margin()
         b_u = self._wu[-1, ki] - (s + cm)
         b_l = s - (self._wl[-1, ki] + cm)
-        g = self.model._dt2 * self.model._b
+        g = self.model._dt2 * self.model.b
         cg = self._c0 * g
         icg = 1.0 / cg
         hi = np.minimum(self.u_max, b_u * icg)
@@ -1086,7 +1055,7 @@ class DHICBFFilter:
         gam += self._nan_fast[ki]  # NaN where a bound is absent
         if not status:
             status = "optimal" if active.any() else "unconstrained"
-        self.model._pred = res[4] + g * u
+        self.model.remember(res[4] + g * u)
         self._remember(k, y, u)
         rec = FilterRecord(u_nom, u, u - u_nom, gam, active, status, fallback, "exact")
         return u, rec
@@ -1108,7 +1077,7 @@ class DHICBFFilter:
             v = _scalar(velocity, "velocity", InvalidMeasurementError)
         self._y_prev1 = y
         model = self.model
-        model.observe1(y, v, None if k == 0 else self._u_last1)
+        model.observe_list([y], [v], None if k == 0 else [self._u_last1])
         m = len(yh)
         if k == 0:
             for j in range(m):
@@ -1167,7 +1136,7 @@ class DHICBFFilter:
         buf[i] = r_u if en_u else nan
         buf[i + 1] = r_l if en_l else nan
         gam = buf[3:].reshape(m + 1, 2, 1)
-        model._pred1 = y0 + g * u
+        model._predL = [y0 + g * u]
         self._u_last1 = u
         self._k_last = k
         ua = buf[1:2]
@@ -1175,9 +1144,8 @@ class DHICBFFilter:
         if self.horizon is not None:
             self._traj_y[k, 0] = y
             self._traj_u[k, 0] = u
-        rec = FilterRecord(
-            buf[0:1], ua, buf[2:3], gam, _ACTIVE1[act_u, act_l], status, fallback, "exact"
-        )
+        act = _active_record([act_u, act_l], 1)
+        rec = FilterRecord(buf[0:1], ua, buf[2:3], gam, act, status, fallback, "exact")
         return ua, rec
 
     # Each _nodes_* returns, for the m+1 nodes of the barrier form: y0 (N, n) and g (N, n) or

@@ -25,7 +25,12 @@ from numpy.typing import NDArray
 
 from safety_filter.errors import ConfigurationError
 
-__all__ = ["AccelerationDataModel", "IterationDataModel", "PPDEstimator"]
+__all__ = ["LIST_JOINTS", "AccelerationDataModel", "IterationDataModel", "PPDEstimator"]
+
+LIST_JOINTS = 16
+"""Up to this many joints :class:`AccelerationDataModel` keeps its state in Python lists and
+updates it joint by joint: on arrays this small each numpy call costs far more than its
+arithmetic (about 1 µs against a few tens of ns per float operation)."""
 
 
 class PPDEstimator:
@@ -129,8 +134,8 @@ class AccelerationDataModel:
         b_range: identified b is clamped to ``[b_range[0]·b_prior, b_range[1]·b_prior]``.
         forgetting: per-step forgetting factor of the least-squares estimate of b.
         prior_weight: weight (N·m)² of the prior in that estimate (ridge toward ``b_prior``).
-        batch: joints > 1 update b every ``batch`` steps from buffered data (same estimate,
-            fewer numpy calls per step).
+        batch: above :data:`LIST_JOINTS` joints, b is updated every ``batch`` steps from
+            buffered data (the same sums, fewer numpy calls per step); up to it, every step.
         margin_gain: the margin on ŷ(k+1) is ``margin_gain`` times the recent largest one-step
             prediction error (rad).
         margin_decay: per-step decay of that running maximum.
@@ -170,11 +175,9 @@ class AccelerationDataModel:
                 "0 <= residual_decay <= 1"
             )
         self.residual_decay = float(residual_decay)
-        self._cmax1 = 0.0
         # running maxima of +ĉ and -ĉ (what works against braking away from an upper / a lower
         # bound)
         self._cul = np.zeros((2, n_joints))
-        self._cup1 = self._clo1 = 0.0
         self.n, self.dt = int(n_joints), float(dt)
         self._inv_dt = 1.0 / self.dt
         self._dt2 = self.dt * self.dt
@@ -207,13 +210,16 @@ class AccelerationDataModel:
         self._inv_dt_n = np.full(n_joints, self._inv_dt)
         self._rdecay_2n = np.full((2, n_joints), self.residual_decay)
         self.max_error = 0.0
-        # One joint: the same model on Python floats (numpy calls cost ~1 µs each at n = 1).
-        self._scalar = self.n == 1
-        if self._scalar:
-            self._b1 = float(prior[0])
-            self._sxx1 = self._sxy1 = 0.0
-            self._blo1, self._bhi1 = float(self.b_lo[0]), float(self.b_hi[0])
-            self._b_prior1 = float(prior[0])
+        # Up to LIST_JOINTS joints: the same model on Python floats, joint by joint.
+        self._lists = self.n <= LIST_JOINTS
+        if self._lists:
+            self._bL = prior.tolist()
+            self._sxxL = [0.0] * self.n
+            self._sxyL = [0.0] * self.n
+            self._bloL, self._bhiL = self.b_lo.tolist(), self.b_hi.tolist()
+            self._bpL = prior.tolist()
+            self._cupL = [0.0] * self.n
+            self._cloL = [0.0] * self.n
         self.start_iteration()
 
     def _batch_views(self) -> None:
@@ -229,38 +235,37 @@ class AccelerationDataModel:
     @property
     def b(self) -> NDArray[np.float64]:
         """Identified input gain b̂ (rad/s² per N·m), per joint."""
-        return np.array([self._b1]) if self._scalar else self._b
+        return np.array(self._bL) if self._lists else self._b
 
     @property
     def residual_max(self) -> NDArray[np.float64]:
         """Running maximum of |ĉ| (rad/s², ~10 s memory), per joint: what the box must overcome
         besides the inertia when braking."""
-        if self._scalar:
-            return np.array([self._cmax1])
         # max(λ·max(p, m), |c|) = max(λp, c, λm, -c): the two signed maxima hold the unsigned one
-        return np.maximum(self._cul[0], self._cul[1])
+        return np.max(self.residual_signed_max, axis=0)
 
     @property
     def residual_signed_max(self) -> NDArray[np.float64]:
         """``(2, n)``: running maxima (≥ 0, same memory as :attr:`residual_max`) of +ĉ and of
         -ĉ (rad/s²): the residual acceleration toward an upper / a lower bound, which the box
         must overcome when braking away from it."""
-        if self._scalar:
-            return np.array([[self._cup1], [self._clo1]])
+        if self._lists:
+            return np.array([self._cupL, self._cloL])
         return self._cul.copy()
 
     @property
     def c(self) -> NDArray[np.float64]:
         """Residual acceleration ĉ (rad/s²) used for the next prediction, per joint."""
         # a copy: the model's array is a buffer it overwrites two steps later
-        return np.array([self._c1]) if self._scalar else self._c.copy()
+        return np.array(self._cL) if self._lists else self._c.copy()
 
     def start_iteration(self) -> None:
         """Forget the within-iteration state (b̂ and the error statistics are kept)."""
         n = self.n
         self._c = np.zeros(n)
-        self._c1 = 0.0
-        self._y1 = self._v1 = self._a1 = self._u1 = self._pred1 = math.nan
+        self._cL = [0.0] * n
+        nan_n = [math.nan] * n  # replaced, never mutated in place: one list serves all five
+        self._yL = self._vL = self._aL = self._uL = self._predL = nan_n
         self._y = np.full(n, np.nan)
         self._v = np.full(n, np.nan)
         self._pred = np.full(n, np.nan)
@@ -275,9 +280,9 @@ class AccelerationDataModel:
         self, y: NDArray[np.float64], v: NDArray[np.float64], u_applied: NDArray[np.float64] | None
     ) -> None:
         """Measurement y(k), v(k) after ``u_applied`` = u(k-1) (None at the first step)."""
-        if self._scalar:
-            self.observe1(
-                float(y[0]), float(v[0]), None if u_applied is None else float(u_applied[0])
+        if self._lists:
+            self.observe_list(
+                y.tolist(), v.tolist(), None if u_applied is None else u_applied.tolist()
             )
             return
         # On these (n,) arrays each numpy call costs far more than its arithmetic: results go
@@ -337,52 +342,74 @@ class AccelerationDataModel:
 
     def predict(self) -> tuple[NDArray[np.float64], NDArray[np.float64]]:
         """``(y0, g)`` with ``ŷ(k+1) = y0 + g·u``; call after :meth:`observe`."""
-        if self._scalar:
-            y1, g1 = self.predict1()
-            return np.array([y1]), np.array([g1])
+        if self._lists:
+            dt, dt2 = self.dt, self._dt2
+            yvc = zip(self._yL, self._vL, self._cL, strict=True)
+            y0 = [y + dt * v + dt2 * c for y, v, c in yvc]
+            return np.array(y0), dt2 * np.array(self._bL)
         y0 = self._y + self.dt * self._v + self._dt2 * self._c
         return y0, self._dt2 * self._b
 
     def remember(self, y_pred: NDArray[np.float64]) -> None:
         """The prediction of y(k+1) for the input actually applied (for the error statistics)."""
-        if self._scalar:
-            self._pred1 = float(y_pred[0])
+        if self._lists:
+            self._predL = y_pred.tolist()
         self._pred = y_pred
 
-    # ---- one joint, Python floats: the same equations as observe/_rls_batch/predict
-    def observe1(self, y: float, v: float, u: float | None) -> None:
-        """:meth:`observe` for one joint."""
+    # ---- up to LIST_JOINTS joints, Python floats: the same equations as observe/_rls_batch
+    def observe_list(self, y: list[float], v: list[float], u: list[float] | None) -> None:
+        """:meth:`observe` on lists of floats (the model keeps the lists: pass fresh ones)."""
         self.max_error *= self.margin_decay
-        if u is not None and self._y1 == self._y1:  # not NaN: a previous sample exists
-            err = abs(y - self._pred1)
-            if err == err and err > self.max_error:
+        if u is not None and self._has_prev:
+            n = self.n
+            inv_dt, d = self._inv_dt, self.residual_decay
+            pred, vp, up, ap = self._predL, self._vL, self._uL, self._aL
+            b, cup, clo = self._bL, self._cupL, self._cloL
+            ident = self.identify and self._has_a
+            if ident:
+                lam, r = self.forgetting, self.prior_weight
+                sxx, sxy, bp, blo, bhi = self._sxxL, self._sxyL, self._bpL, self._bloL, self._bhiL
+            err = 0.0
+            a_new = [0.0] * n
+            c = [0.0] * n
+            for j in range(n):  # one pass: a loop per quantity costs more at these sizes
+                e = y[j] - pred[j]
+                if e < 0.0:
+                    e = -e
+                if e > err or e != e:
+                    err = e  # NaN sticks: NaN > x and x > NaN are both false
+                vj, uj = v[j], u[j]
+                aj = a_new[j] = (vj - vp[j]) * inv_dt
+                if ident:
+                    sx = sxx[j] * lam
+                    sy = sxy[j] * lam
+                    du = uj - up[j]
+                    # Dry friction makes a stuck joint's Δa = 0 whatever Δu: learn while it moves.
+                    if abs(du) > 1e-3 and abs(vj) > 1e-3 and abs(vp[j]) > 1e-3:
+                        sx += du * du
+                        sy += du * (aj - ap[j])
+                    sxx[j] = sx
+                    sxy[j] = sy
+                    bj = (sy + r * bp[j]) / (sx + r)
+                    b[j] = bj = blo[j] if bj < blo[j] else (bhi[j] if bj > bhi[j] else bj)
+                else:
+                    bj = b[j]
+                cj = c[j] = aj - bj * uj
+                x = cup[j] * d
+                cup[j] = x if x > cj else cj
+                x = clo[j] * d
+                clo[j] = x if x > -cj else -cj
+            if err > self.max_error:  # a NaN prediction (none yet) leaves it unchanged
                 self.max_error = err
-            a = (v - self._v1) / self.dt
-            if self.identify and self._a1 == self._a1:
-                du = u - self._u1
-                lam = self.forgetting
-                self._sxx1 *= lam
-                self._sxy1 *= lam
-                if abs(du) > 1e-3 and abs(v) > 1e-3 and abs(self._v1) > 1e-3:
-                    self._sxx1 += du * du
-                    self._sxy1 += du * (a - self._a1)
-                r = self.prior_weight
-                b = (self._sxy1 + r * self._b_prior1) / (self._sxx1 + r)
-                self._b1 = min(max(b, self._blo1), self._bhi1)
-            c1 = self._c1 = a - self._b1 * u
-            d = self.residual_decay
-            cm = self._cmax1 * d
-            self._cmax1 = cm if cm > abs(c1) else abs(c1)
-            cm = self._cup1 * d
-            self._cup1 = cm if cm > c1 else c1
-            cm = self._clo1 * d
-            self._clo1 = cm if cm > -c1 else -c1
-            self._a1 = a
-            self._u1 = u
-        self._y1 = y
-        self._v1 = v
+            self._cL = c
+            self._aL = a_new
+            self._uL = u
+            self._has_a = True
+        self._yL = y
+        self._vL = v
+        self._has_prev = True
 
     def predict1(self) -> tuple[float, float]:
-        """:meth:`predict` for one joint: ``(y0, g)`` floats."""
+        """:meth:`predict` of joint 0 as floats ``(y0, g)``."""
         dt = self.dt
-        return self._y1 + dt * self._v1 + dt * dt * self._c1, dt * dt * self._b1
+        return self._yL[0] + dt * self._vL[0] + self._dt2 * self._cL[0], self._dt2 * self._bL[0]

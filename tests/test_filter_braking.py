@@ -161,31 +161,45 @@ def test_braking_options_validated(kwargs):
         BrakingClassK(**kwargs)
 
 
-@pytest.mark.parametrize("n", [1, 3])
+@pytest.mark.parametrize("n", [1, 3, 7])
 def test_fast_and_general_braking_paths_agree(n):
     rng = np.random.default_rng(n)
     T = 1500
     up = 0.05 + 0.02 * np.sin(np.arange(T + 1) * 0.004)[:, None] * np.ones(n)
     lo = np.full((T + 1, n), -0.08)
+    if n > 1:
+        up[:, 1] = np.inf  # a joint with a lower bound only
+        lo[:, 0] = -np.inf  # and one with an upper bound only
     fast = DHICBFFilter(n, DT, -0.7, 0.7)
     slow = DHICBFFilter(n, DT, -0.7, 0.7)
     for f in (fast, slow):
         f.start_iteration(up, lo)
-    slow._brake1 = slow._brake_fast = False  # force the general (QP-assembling) path
+    assert fast._brake_list
+    slow._brake_list = False  # force the general (QP-assembling) array path
     y, v = np.zeros(n), np.zeros(n)
-    active = 0
+    active = fallbacks = 0
     for k in range(T):
-        nom = rng.uniform(-0.7, 0.7, n) + 0.5
+        nom = rng.uniform(-0.7, 0.7, n) + 0.5 * rng.choice([-1.0, 1.0], n)
+        if k % 300 == 150:  # kicked past the bounds: infeasible rows, the fallback
+            v = v + rng.choice([-3.0, 3.0], n)
         u1, r1 = fast.filter(k, nom, y, v)
         u2, r2 = slow.filter(k, nom, y, v)
         np.testing.assert_allclose(u1, u2, rtol=0, atol=1e-9)  # N·m
-        np.testing.assert_allclose(r1.gammas, r2.gammas, rtol=1e-9, atol=1e-9)
+        # the paths round differently; Γ_j carries 1/dt^j (rad/s^j): float noise grows with j
+        for j, tol in enumerate((1e-12, 1e-9, 1e-6)):
+            np.testing.assert_allclose(r1.gammas[j], r2.gammas[j], rtol=1e-9, atol=tol)
+        np.testing.assert_allclose(r1.correction, u1 - nom, rtol=0, atol=1e-15)
+        np.testing.assert_array_equal(r1.nominal, nom)
         assert r1.status == r2.status and r1.fallback == r2.fallback
         np.testing.assert_array_equal(r1.active, r2.active)
+        assert (np.abs(u1) <= 0.7).all()
         active += int(r1.active.any())
+        fallbacks += int(r1.fallback)
         v = v + DT * (1.5 * u1 - 0.02)
         y = y + DT * v
     assert active > 100  # the comparison covered the constrained case
+    assert fallbacks > 0  # and the infeasible one
+    np.testing.assert_allclose(fast.model.b, slow.model.b, rtol=1e-12)
 
 
 def test_fast_nominal_toward_a_moving_bound():
@@ -216,3 +230,36 @@ def test_fast_nominal_toward_a_moving_bound():
     braking = run(None)
     assert const.max() > 1e-3  # the case is real: the old default misses it
     assert braking.max() <= 1e-6
+
+
+def test_list_and_array_data_models_agree():
+    """Up to LIST_JOINTS joints the data model runs on floats and updates b̂ every step; above,
+    on arrays in batches: the same sums, so equal b̂ at every batch boundary."""
+    from safety_filter.data_model import LIST_JOINTS, AccelerationDataModel
+
+    n_big = LIST_JOINTS + 1
+    small = AccelerationDataModel(3, DT, b_prior=1.0)
+    big = AccelerationDataModel(n_big, DT, b_prior=1.0)
+    assert small._lists and not big._lists
+    rng = np.random.default_rng(1)
+    y, v, u_prev = np.zeros(n_big), np.full(n_big, 0.05), None
+    checked = 0
+    for k in range(2001):
+        for m in (small, big):
+            m.observe(y[: m.n], v[: m.n], None if u_prev is None else u_prev[: m.n])
+        y0s, gs = small.predict()
+        y0b, gb = big.predict()
+        u = rng.uniform(-0.7, 0.7, n_big)
+        small.remember(y0s + gs * u[:3])
+        big.remember(y0b + gb * u)
+        if big._nbuf == 0 and k > 2:  # big folded a batch in this step: same b̂, same ĉ
+            np.testing.assert_allclose(small.b, big.b[:3], rtol=1e-9)
+            np.testing.assert_allclose(small.c, big.c[:3], rtol=1e-6, atol=1e-9)  # rad/s²
+            checked += 1
+        v = v + DT * (2.5 * u - 0.3 + 0.1 * np.sin(k * 0.01))
+        y = y + DT * v
+        u_prev = u
+    assert checked > 150
+    np.testing.assert_allclose(small.b, 2.5, rtol=0.05)
+    # (ĉ between boundaries, hence its running maxima, differ: the batch holds an older b̂)
+    assert (small.residual_signed_max >= np.stack([small.c, -small.c]) - 1e-12).all()

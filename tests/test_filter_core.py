@@ -176,7 +176,7 @@ def test_bad_configuration_lists_valid_choices():
         DHICBFFilter(1, DT, -0.7, 0.7, reading="time", ppd_options={"psi": 0.1})
 
 
-@pytest.mark.parametrize("n", [1, 2])
+@pytest.mark.parametrize("n", [1, 2, 7])
 @pytest.mark.parametrize("bad", [float("nan"), float("inf"), "wrong-shape", None, "text"], ids=str)
 def test_bad_nominal(n, bad):
     f = DHICBFFilter(n, DT, -0.7, 0.7)
@@ -189,7 +189,7 @@ def test_bad_nominal(n, bad):
         f.filter(0, bad, np.zeros(n), np.zeros(n))
 
 
-@pytest.mark.parametrize("n", [1, 3])
+@pytest.mark.parametrize("n", [1, 3, 7])
 def test_bad_measurement(n):
     f = DHICBFFilter(n, DT, -0.7, 0.7)
     f.start_iteration(np.full((11, n), 0.1), None)
@@ -294,3 +294,33 @@ def test_non_numeric_nominal_array(n):
     f.start_iteration(np.full((11, n), 0.1), None)
     with pytest.raises(InvalidNominalError):
         f.filter(0, np.array(["a"] * n, dtype=object), np.zeros(n), np.zeros(n))
+
+
+@pytest.mark.parametrize("n", [1, 7])
+def test_input_forms_are_equivalent(n):
+    """float32, int, list and (n, 1) inputs give the float64-array result; velocity=None is the
+    backward difference of the positions (rest at k = 0) on every path."""
+    rng = np.random.default_rng(3)
+    up, lo = np.full((41, n), 0.02), np.full((41, n), -0.02)
+    filters = [DHICBFFilter(n, DT, -0.7, 0.7) for _ in range(5)]
+    for f in filters:
+        f.start_iteration(up, lo)
+    filters[-1]._brake_list = False  # the array path
+    y_prev = np.zeros(n)
+    y = np.zeros(n)
+    for k in range(40):
+        nom = rng.integers(-1, 2, n)  # int N·m, some past the box
+        v = (y - y_prev) / DT if k else np.zeros(n)
+        u_ref, rec_ref = filters[0].filter(k, nom.astype(np.float64), y, v)
+        forms = [
+            (nom.astype(np.float32), y, v),
+            (nom, y, v),
+            (nom.tolist(), y.tolist(), v.tolist()),
+        ]
+        for f, args in zip(filters[1:4], forms, strict=True):
+            u, rec = f.filter(k, *args)
+            np.testing.assert_allclose(u, u_ref, rtol=0, atol=1e-12)
+            assert u.dtype == np.float64 and u.shape == (n,)
+        u_none, _ = filters[4].filter(k, nom.reshape(n, 1), y, None)
+        np.testing.assert_allclose(u_none, u_ref, rtol=0, atol=1e-9)
+        y_prev, y = y, y + DT * (y - y_prev) + DT * DT * 1.5 * u_ref
