@@ -41,7 +41,11 @@ class ILCAgent(IterativeFeedforwardAgent):
         feedback: run the current-iteration PD loop (default True).
         bandwidth, damping_ratio: ``ω_n`` (rad/s), ``ζ`` of that loop.
         q_cutoff: Q-filter cutoff (Hz); ``"auto"``: :func:`agents.iterative.monotone_band_hz`.
-        target: ``"desired"`` (y_d, default) or ``"safe"`` (y_d clipped into the bounds).
+        target: ``"desired"`` (y_d, default), ``"safe"`` (y_d clipped into the bounds) or
+            ``"feasible"`` (the clipped y_d with its corners rounded to a curvature the torque
+            box gives, :func:`agents.plant.feasible_target`).
+        target_fraction, inertial_feedforward: options of the ``"feasible"`` target (see
+            :class:`agents.iterative.IterativeFeedforwardAgent`).
         inertia, inertia_prior: where J (kg·m²) comes from (see
             :class:`agents.iterative.IterativeFeedforwardAgent`); the default ``γ_p`` follows it.
     """
@@ -60,6 +64,7 @@ class ILCAgent(IterativeFeedforwardAgent):
         q_cutoff: float | str | None = "auto",
         target: str = "desired",
         target_fraction: float | Sequence[float] = DEFAULT_TARGET_FRACTION,
+        inertial_feedforward: bool | str = "auto",
         inertia: float | Sequence[float] | str = "identify",
         inertia_prior: float | Sequence[float] = INERTIA_PRIOR,
     ) -> None:
@@ -74,6 +79,7 @@ class ILCAgent(IterativeFeedforwardAgent):
             q_cutoff=q_cutoff,
             target=target,
             target_fraction=target_fraction,
+            inertial_feedforward=inertial_feedforward,
             inertia=inertia,
             inertia_prior=inertia_prior,
         )

@@ -21,10 +21,18 @@ from numpy.typing import NDArray
 from agents.errors import InvalidAgentConfigError
 from agents.identification import INERTIA_PRIOR, InertiaSource, JointDynamicsEstimate
 from agents.pd import PDFeedback
-from agents.plant import DEFAULT_TARGET_FRACTION
+from agents.plant import DEFAULT_TARGET_FRACTION, EXIT
 from agents.qfilter import ZeroPhaseLowPass
 
-__all__ = ["IterativeFeedforwardAgent", "default_lead_steps", "monotone_band_hz"]
+__all__ = [
+    "INERTIAL_FEEDFORWARD",
+    "IterativeFeedforwardAgent",
+    "default_lead_steps",
+    "monotone_band_hz",
+]
+
+INERTIAL_FEEDFORWARD = ("auto", "exit")
+"""String values of ``inertial_feedforward`` (besides True / False)."""
 
 
 def default_lead_steps(bandwidth: float, damping_ratio: float, dt: float) -> int:
@@ -72,6 +80,13 @@ class IterativeFeedforwardAgent:
         target_fraction: for ``"feasible"``: fractions ``(entry, exit)`` (or one for both) of
             the available deceleration :func:`agents.plant.available_deceleration` (from the
             identified J, friction, damping and the torque box) used by its corners.
+        inertial_feedforward: ``True``: add ``J ÿ_target`` (identified or given J) to the
+            planned feedforward, outside the Q-filter (the learner then learns the rest);
+            ``"exit"``: only on the corners where the ``"feasible"`` target leaves a bound
+            (torque pulses of ``J·a`` lasting ``Δv/a`` ≈ 0.1 s, above the Q-filter's band, which
+            the learner alone smooths into a lag and an overshoot; entering a bound the safety
+            filter brakes anyway, docs/method_mfipc.md); ``"auto"`` (default): ``"exit"`` for
+            ``target="feasible"``, else ``False``.
         inertia: ``"identify"`` (default): gains from ``inertia_prior`` in iteration 0, then from
             the inertia identified from iteration 0's data
             (:class:`agents.identification.InertiaSource`); or the known J (kg·m², one or per
@@ -90,10 +105,25 @@ class IterativeFeedforwardAgent:
         q_cutoff: float | str | None = "auto",
         target: str = "desired",
         target_fraction: float | Sequence[float] = DEFAULT_TARGET_FRACTION,
+        inertial_feedforward: bool | str = "auto",
         inertia: float | Sequence[float] | str = "identify",
         inertia_prior: float | Sequence[float] = INERTIA_PRIOR,
     ) -> None:
         u: Any = env.unwrapped
+        if not (
+            isinstance(inertial_feedforward, bool) or inertial_feedforward in INERTIAL_FEEDFORWARD
+        ):
+            raise InvalidAgentConfigError(
+                "inertial_feedforward must be True, False or one of "
+                f"{INERTIAL_FEEDFORWARD}, got {inertial_feedforward!r}"
+            )
+        if inertial_feedforward == "auto":
+            inertial_feedforward = "exit" if target == "feasible" else False
+        if inertial_feedforward == "exit" and target != "feasible":
+            raise InvalidAgentConfigError(
+                "inertial_feedforward='exit' needs target='feasible' (its corners are labelled)"
+            )
+        self.inertial_feedforward: bool | str = inertial_feedforward
         self.dt = float(u.dt)
         self.horizon_steps = int(u.horizon)
         self.n_joints = int(u.n_joints)
@@ -124,6 +154,7 @@ class IterativeFeedforwardAgent:
         self.q_filter: ZeroPhaseLowPass | None = None
         if isinstance(q_cutoff, (int, float)):
             self.q_filter = ZeroPhaseLowPass(float(q_cutoff), self.dt)
+        self.model_feedforward = np.zeros((self.horizon_steps, self.n_joints))
         self._apply_inertia(hook=False)
         self._hi = np.asarray(u.torque_limit, dtype=np.float64)
         self._lo = -self._hi
@@ -158,6 +189,12 @@ class IterativeFeedforwardAgent:
         if self._q_auto:
             band = monotone_band_hz(self.inertia, self.pd.kp, self.pd.kd, self.lead * self.dt)
             self.q_filter = ZeroPhaseLowPass(band, self.dt)
+        if self.inertial_feedforward:
+            ref = self.pd.reference
+            acc = np.gradient(np.gradient(ref, self.dt, axis=0), self.dt, axis=0)
+            if self.inertial_feedforward == "exit" and self.pd.target_corners is not None:
+                acc = np.where(self.pd.target_corners & EXIT, acc, 0.0)
+            self.model_feedforward = self.inertia * acc[: self.horizon_steps]
         if hook:
             self.on_inertia_changed()
 
@@ -171,8 +208,9 @@ class IterativeFeedforwardAgent:
         """Re-derive the subclass's constants that follow the inertia (gains, Ψ̂_1, ...)."""
 
     def new_trial(self) -> None:
-        """Forget everything learned (a new trial starts with iteration 0)."""
-        self.plan = np.zeros((self.horizon_steps, self.n_joints))
+        """Forget everything learned (a new trial starts with iteration 0): the plan is the
+        inertial feedforward (zero unless ``inertial_feedforward``)."""
+        self.plan = self.model_feedforward.copy()
 
     def plan_next(self, rec: Any, base: NDArray[np.float64]) -> NDArray[np.float64]:
         """The next feedforward (N·m, ``(T, n)``, before Q-filter and clipping) from the finished
@@ -206,7 +244,10 @@ class IterativeFeedforwardAgent:
             self._identify(rec)  # no-op unless end_iteration was skipped
             plan = self.plan_next(rec, self.realised_feedforward(rec))
             if self.q_filter is not None:
-                plan = self.q_filter(plan)
+                # The inertial feedforward (zero unless enabled) bypasses the Q-filter.
+                m = self.model_feedforward
+                q = self.q_filter
+                plan = m + q(plan - m) if self.inertial_feedforward else q(plan)
             # With feedback the planned feedforward may exceed the torque box: where the filter
             # held the output, base = applied - feedback is what makes the *total* request equal
             # the safe torque. Only the total is clipped (in act).

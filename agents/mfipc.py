@@ -89,7 +89,11 @@ class MFIPCAgent(IterativeFeedforwardAgent):
             :func:`agents.pd.pd_gains`).
         q_cutoff: Q-filter cutoff (Hz), ``None`` for none, ``"auto"`` (default): none for
             "paper", :func:`agents.iterative.monotone_band_hz` for "lead".
-        target: ``"desired"`` (y_d, default) or ``"safe"`` (y_d clipped into the bounds).
+        target: ``"desired"`` (y_d, default), ``"safe"`` (y_d clipped into the bounds) or
+            ``"feasible"`` (the clipped y_d with its corners rounded to a curvature the torque
+            box gives, :func:`agents.plant.feasible_target`).
+        target_fraction, inertial_feedforward: options of the ``"feasible"`` target (see
+            :class:`agents.iterative.IterativeFeedforwardAgent`).
         inertia: ``"identify"`` (default): the PD gains, ``Ψ̂_1 = 1/kp``, λ and δ come from
             ``inertia_prior`` in iteration 0 and from the inertia identified from iteration 0's
             data afterwards; or the known J (kg·m², one or per joint). Unused by "paper" (no PD
@@ -121,6 +125,7 @@ class MFIPCAgent(IterativeFeedforwardAgent):
         q_cutoff: float | Literal["auto"] | None = "auto",
         target: str = "desired",
         target_fraction: float | Sequence[float] = DEFAULT_TARGET_FRACTION,
+        inertial_feedforward: bool | str = "auto",
         inertia: float | Sequence[float] | str = "identify",
         inertia_prior: float | Sequence[float] = INERTIA_PRIOR,
     ) -> None:
@@ -179,6 +184,7 @@ class MFIPCAgent(IterativeFeedforwardAgent):
             q_cutoff=q_cutoff,
             target=target,
             target_fraction=target_fraction,
+            inertial_feedforward=inertial_feedforward,
             inertia=inertia,
             inertia_prior=inertia_prior,
         )

@@ -77,6 +77,9 @@ class PDFeedback:
         lay = u.observation_layout
         self._q, self._qd = lay["q"], lay["qd"]
         self.target_deceleration: NDArray[np.float64] | None = None
+        """``(2, n)`` corner decelerations (rad/s², rows: entry, exit) of the feasible target."""
+        self.target_corners: NDArray[np.int8] | None = None
+        """:data:`agents.plant.ENTRY` / :data:`agents.plant.EXIT` labels of its corner samples."""
         self.set_inertia(per_joint(inertia, n, "inertia", positive=True))
 
     def set_inertia(self, inertia: NDArray[np.float64], estimate: Any = None) -> None:
@@ -88,7 +91,7 @@ class PDFeedback:
         kp0, kd0 = pd_gains(self.inertia, self.bandwidth, self.damping_ratio)
         self.kp = kp0 if self._kp_given is None else self._kp_given
         self.kd = kd0 if self._kd_given is None else self._kd_given
-        decel = exit_decel = None
+        decel = exit_decel = corners = None
         if self.target == "feasible":
             friction = damping = None
             if estimate is not None:
@@ -104,7 +107,9 @@ class PDFeedback:
             fin, fout = self.target_fraction
             decel, exit_decel = fin * avail, fout * avail
             self.target_deceleration = np.stack([decel, exit_decel])
-        self.reference = tracking_target(self._env, self.target, decel, exit_decel)
+            corners = np.zeros(np.shape(base_env(self._env).task.reference), dtype=np.int8)
+        self.reference = tracking_target(self._env, self.target, decel, exit_decel, corners)
+        self.target_corners = corners
         vref = np.gradient(self.reference, float(base_env(self._env).task.dt), axis=0)
         self.reference_velocity = vref if self.velocity_feedforward else np.zeros_like(vref)
 

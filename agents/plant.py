@@ -21,6 +21,8 @@ from agents.errors import InvalidAgentConfigError
 
 __all__ = [
     "DEFAULT_TARGET_FRACTION",
+    "ENTRY",
+    "EXIT",
     "TARGETS",
     "available_deceleration",
     "base_env",
@@ -123,12 +125,14 @@ def _round_corners_below(
     clipped: NDArray[np.bool_],
     a_entry: float,
     a_exit: float,
+    corners: NDArray[np.int8] | None = None,
 ) -> NDArray[np.float64]:
     """``f`` (the reference clipped to an upper bound) with the corners at the clipped runs
     replaced by parabolas of curvature ``-a`` below it: ``a_entry`` where the bridge enters a
     clipped run, ``a_exit`` where it leaves one. Bridges touching no clipped sample (curvature of
     the reference itself) are left alone. Where an entry and an exit parabola would overlap (a
-    conflict too short for both) the smaller deceleration is used for both."""
+    conflict too short for both) the smaller deceleration is used for both. ``corners`` (if
+    given) is or-ed with :data:`ENTRY` / :data:`EXIT` on the samples of each rounded corner."""
     if not clipped.any() or not math.isfinite(a_entry + a_exit):
         return f.copy()
 
@@ -140,12 +144,15 @@ def _round_corners_below(
                 continue
             enters = not clipped[i]  # starts off the bound: an entry corner is inside
             leaves = not clipped[j]  # ends off the bound: an exit corner is inside
+            label = (ENTRY if not leaves else 0) | (EXIT if leaves else 0)
+            if enters and leaves:
+                label = ENTRY | EXIT
             if kind == "entry" and not leaves:  # entering, or inside a run (both ends on it)
-                out.append((i, j, env))
+                out.append((i, j, env, label))
             elif kind == "exit" and leaves and not enters:
-                out.append((i, j, env))
+                out.append((i, j, env, label))
             elif kind == "all":
-                out.append((i, j, env))
+                out.append((i, j, env, label))
         return out
 
     if a_entry == a_exit:
@@ -163,9 +170,18 @@ def _round_corners_below(
             env, bridges = _bridges_below(t, f, min(a_entry, a_exit))
             chosen = kept(env, bridges, "all")
     g = f.copy()
-    for i, j, env in chosen:
+    for i, j, env, label in chosen:
         g[i + 1 : j] = np.minimum(env[i + 1 : j], f[i + 1 : j])
+        if corners is not None:
+            corners[i : j + 1] |= label
     return g
+
+
+ENTRY = 1
+"""Label (bit) of the samples of a corner entering a bound in :func:`feasible_target`'s
+``corners`` (a bridge inside a clipped run, e.g. under a moving bound, counts as entry)."""
+EXIT = 2
+"""Label (bit) of the samples of a corner leaving a bound."""
 
 
 def feasible_target(
@@ -175,6 +191,7 @@ def feasible_target(
     dt: float,
     deceleration: NDArray[np.float64] | float,
     exit_deceleration: NDArray[np.float64] | float | None = None,
+    corners: NDArray[np.int8] | None = None,
 ) -> NDArray[np.float64]:
     """y_d clipped into ``[lower, upper]`` with every corner rounded off inside the bounds.
 
@@ -192,6 +209,8 @@ def feasible_target(
         reference, lower, upper: ``(T + 1, n)`` arrays (rad); bounds may be ±inf.
         dt: sample period (s).
         deceleration, exit_deceleration: a (rad/s²) > 0 per joint.
+        corners: optional ``(T + 1, n)`` int8 array, filled with the :data:`ENTRY` /
+            :data:`EXIT` bits of the samples of each rounded corner (0 elsewhere).
     """
     ref = np.asarray(reference, dtype=np.float64)
     if ref.ndim == 1:
@@ -210,12 +229,17 @@ def feasible_target(
         )
     t = np.arange(T1, dtype=np.float64) * float(dt)
     out = np.clip(ref, lo, up)
+    if corners is not None:
+        corners[...] = 0
     for j in range(n):
+        lab = None if corners is None else np.zeros(T1, dtype=np.int8)
         above = ref[:, j] > up[:, j]
-        g = _round_corners_below(t, out[:, j], above, float(a_in[j]), float(a_out[j]))
+        g = _round_corners_below(t, out[:, j], above, float(a_in[j]), float(a_out[j]), lab)
         below = ref[:, j] < lo[:, j]
-        g = -_round_corners_below(t, -g, below, float(a_in[j]), float(a_out[j]))
+        g = -_round_corners_below(t, -g, below, float(a_in[j]), float(a_out[j]), lab)
         out[:, j] = g
+        if corners is not None and lab is not None:
+            corners[:, j] = lab
     # A no-op unless a corridor is too narrow for a (then the target is only C⁰ there).
     return np.clip(out, lo, up)
 
@@ -225,6 +249,7 @@ def tracking_target(
     target: str = "desired",
     deceleration: NDArray[np.float64] | float | None = None,
     exit_deceleration: NDArray[np.float64] | float | None = None,
+    corners: NDArray[np.int8] | None = None,
 ) -> NDArray[np.float64]:
     """The output (rad, ``(T + 1, n)``) a tracker follows.
 
@@ -232,7 +257,8 @@ def tracking_target(
     bound where the two conflict, so the tracker rides the boundary itself instead of pushing
     against a safety filter. ``"feasible"``: the clipped y_d with its corners rounded to the
     curvature ``deceleration`` (entering a bound) and ``exit_deceleration`` (leaving it), both
-    rad/s² per joint (:func:`feasible_target`); required for this target.
+    rad/s² per joint (:func:`feasible_target`, which fills ``corners`` if given); required
+    for this target.
     """
     if target not in TARGETS:
         raise InvalidAgentConfigError(f"target must be one of {TARGETS}, got {target!r}")
@@ -247,7 +273,7 @@ def tracking_target(
             )
         ref = feasible_target(
             ref, np.asarray(task.lower), np.asarray(task.upper), float(task.dt), deceleration,
-            exit_deceleration,
+            exit_deceleration, corners,
         )  # fmt: skip
     return ref
 

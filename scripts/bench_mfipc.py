@@ -85,6 +85,12 @@ AGENTS: dict[str, Callable[[gym.Env[Any, Any]], Agent]] = {
     "mfipc-desired": lambda env: MFIPCAgent(env, target="desired"),
     "mfipc-safe": lambda env: MFIPCAgent(env, target="safe"),  # track y_d clipped to bounds
     "mfipc-feasible": lambda env: MFIPCAgent(env, target="feasible"),  # corners rounded
+    "mfipc-feasible-noff": lambda env: MFIPCAgent(
+        env, target="feasible", inertial_feedforward=False
+    ),  # the feasible target without its exit-corner torque pulses
+    "mfipc-feasible-ffall": lambda env: MFIPCAgent(
+        env, target="feasible", inertial_feedforward=True
+    ),  # ... with J·ÿ_target everywhere (entry corners too)
     "ilc-desired": lambda env: ILCAgent(env, target="desired"),
     "ilc-safe": lambda env: ILCAgent(env, target="safe"),
     "ilc-feasible": lambda env: ILCAgent(env, target="feasible"),

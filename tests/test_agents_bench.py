@@ -4,6 +4,7 @@ from __future__ import annotations
 
 from pathlib import Path
 from types import SimpleNamespace
+from typing import Any
 
 import numpy as np
 import pytest
@@ -70,7 +71,7 @@ def test_exit_floor_is_the_corner_cut_of_the_sharpest_turn() -> None:
     from scripts.bench_mfipc import _true_inertia, exit_floor
 
     env = gym.make(panda_ilc_env.ENV_ID)
-    u = env.unwrapped
+    u: Any = env.unwrapped
     J = float(_true_inertia(env)[0])
     floor = exit_floor(env)
     # paper scenario: the reference leaves the bound at about 0.081 rad/s relative speed; a ≈
