@@ -22,7 +22,7 @@ from numpy.typing import NDArray
 from agents.config import per_joint
 from agents.errors import InvalidAgentConfigError
 from agents.identification import INERTIA_PRIOR
-from agents.iterative import IterativeFeedforwardAgent
+from agents.iterative import FEEDFORWARD_CUTOFF, IterativeFeedforwardAgent
 from agents.plant import DEFAULT_TARGET_FRACTION
 
 __all__ = ["ILCAgent"]
@@ -44,7 +44,8 @@ class ILCAgent(IterativeFeedforwardAgent):
         target: ``"desired"`` (y_d, default), ``"safe"`` (y_d clipped into the bounds) or
             ``"feasible"`` (the clipped y_d with its corners rounded to a curvature the torque
             box gives, :func:`agents.plant.feasible_target`).
-        target_fraction, inertial_feedforward: options of the ``"feasible"`` target (see
+        target_fraction, inertial_feedforward, feedforward_cutoff: options of the
+            ``"feasible"`` target (see
             :class:`agents.iterative.IterativeFeedforwardAgent`).
         inertia, inertia_prior: where J (kg·m²) comes from (see
             :class:`agents.iterative.IterativeFeedforwardAgent`); the default ``γ_p`` follows it.
@@ -65,6 +66,7 @@ class ILCAgent(IterativeFeedforwardAgent):
         target: str = "desired",
         target_fraction: float | Sequence[float] = DEFAULT_TARGET_FRACTION,
         inertial_feedforward: bool | str = "auto",
+        feedforward_cutoff: float | None = FEEDFORWARD_CUTOFF,
         inertia: float | Sequence[float] | str = "identify",
         inertia_prior: float | Sequence[float] = INERTIA_PRIOR,
     ) -> None:
@@ -80,6 +82,7 @@ class ILCAgent(IterativeFeedforwardAgent):
             target=target,
             target_fraction=target_fraction,
             inertial_feedforward=inertial_feedforward,
+            feedforward_cutoff=feedforward_cutoff,
             inertia=inertia,
             inertia_prior=inertia_prior,
         )

@@ -25,6 +25,7 @@ from agents.plant import DEFAULT_TARGET_FRACTION, EXIT
 from agents.qfilter import ZeroPhaseLowPass
 
 __all__ = [
+    "FEEDFORWARD_CUTOFF",
     "INERTIAL_FEEDFORWARD",
     "IterativeFeedforwardAgent",
     "default_lead_steps",
@@ -33,6 +34,13 @@ __all__ = [
 
 INERTIAL_FEEDFORWARD = ("auto", "exit")
 """String values of ``inertial_feedforward`` (besides True / False)."""
+
+FEEDFORWARD_CUTOFF = 10.0
+"""Default cutoff (Hz) of the zero-phase low-pass applied to the inertial feedforward: it keeps
+each corner pulse's impulse (J·Δv: unit gain at 0 Hz) and timing (zero phase) and removes the
+torque steps at its edges (a corner of the feasible target lasts Δv/a ≈ 90 ms on the paper
+scenario, its main lobe lies below ~6 Hz). Unfiltered steps excite the safety filter's residual
+estimator, which then brakes earlier (docs/method_mfipc.md, "Readings: the feasible target")."""
 
 
 def default_lead_steps(bandwidth: float, damping_ratio: float, dt: float) -> int:
@@ -87,6 +95,8 @@ class IterativeFeedforwardAgent:
             the learner alone smooths into a lag and an overshoot; entering a bound the safety
             filter brakes anyway, docs/method_mfipc.md); ``"auto"`` (default): ``"exit"`` for
             ``target="feasible"``, else ``False``.
+        feedforward_cutoff: cutoff (Hz) of the zero-phase low-pass smoothing that inertial
+            feedforward (:data:`FEEDFORWARD_CUTOFF`), ``None`` for none.
         inertia: ``"identify"`` (default): gains from ``inertia_prior`` in iteration 0, then from
             the inertia identified from iteration 0's data
             (:class:`agents.identification.InertiaSource`); or the known J (kg·m², one or per
@@ -106,10 +116,14 @@ class IterativeFeedforwardAgent:
         target: str = "desired",
         target_fraction: float | Sequence[float] = DEFAULT_TARGET_FRACTION,
         inertial_feedforward: bool | str = "auto",
+        feedforward_cutoff: float | None = FEEDFORWARD_CUTOFF,
         inertia: float | Sequence[float] | str = "identify",
         inertia_prior: float | Sequence[float] = INERTIA_PRIOR,
     ) -> None:
         u: Any = env.unwrapped
+        self._ff_filter = (
+            None if feedforward_cutoff is None else ZeroPhaseLowPass(feedforward_cutoff, u.dt)
+        )
         if not (
             isinstance(inertial_feedforward, bool) or inertial_feedforward in INERTIAL_FEEDFORWARD
         ):
@@ -194,7 +208,8 @@ class IterativeFeedforwardAgent:
             acc = np.gradient(np.gradient(ref, self.dt, axis=0), self.dt, axis=0)
             if self.inertial_feedforward == "exit" and self.pd.target_corners is not None:
                 acc = np.where(self.pd.target_corners & EXIT, acc, 0.0)
-            self.model_feedforward = self.inertia * acc[: self.horizon_steps]
+            ff = self.inertia * acc[: self.horizon_steps]
+            self.model_feedforward = ff if self._ff_filter is None else self._ff_filter(ff)
         if hook:
             self.on_inertia_changed()
 

@@ -33,7 +33,7 @@ from numpy.typing import NDArray
 
 from agents.errors import InvalidAgentConfigError
 from agents.identification import INERTIA_PRIOR
-from agents.iterative import IterativeFeedforwardAgent
+from agents.iterative import FEEDFORWARD_CUTOFF, IterativeFeedforwardAgent
 from agents.mfipc_equations import (
     ar_coefficient_update,
     ar_predict,
@@ -92,7 +92,8 @@ class MFIPCAgent(IterativeFeedforwardAgent):
         target: ``"desired"`` (y_d, default), ``"safe"`` (y_d clipped into the bounds) or
             ``"feasible"`` (the clipped y_d with its corners rounded to a curvature the torque
             box gives, :func:`agents.plant.feasible_target`).
-        target_fraction, inertial_feedforward: options of the ``"feasible"`` target (see
+        target_fraction, inertial_feedforward, feedforward_cutoff: options of the
+            ``"feasible"`` target (see
             :class:`agents.iterative.IterativeFeedforwardAgent`).
         inertia: ``"identify"`` (default): the PD gains, ``Ψ̂_1 = 1/kp``, λ and δ come from
             ``inertia_prior`` in iteration 0 and from the inertia identified from iteration 0's
@@ -126,6 +127,7 @@ class MFIPCAgent(IterativeFeedforwardAgent):
         target: str = "desired",
         target_fraction: float | Sequence[float] = DEFAULT_TARGET_FRACTION,
         inertial_feedforward: bool | str = "auto",
+        feedforward_cutoff: float | None = FEEDFORWARD_CUTOFF,
         inertia: float | Sequence[float] | str = "identify",
         inertia_prior: float | Sequence[float] = INERTIA_PRIOR,
     ) -> None:
@@ -185,6 +187,7 @@ class MFIPCAgent(IterativeFeedforwardAgent):
             target=target,
             target_fraction=target_fraction,
             inertial_feedforward=inertial_feedforward,
+            feedforward_cutoff=feedforward_cutoff,
             inertia=inertia,
             inertia_prior=inertia_prior,
         )

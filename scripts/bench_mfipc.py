@@ -91,6 +91,9 @@ AGENTS: dict[str, Callable[[gym.Env[Any, Any]], Agent]] = {
     "mfipc-feasible-ffall": lambda env: MFIPCAgent(
         env, target="feasible", inertial_feedforward=True
     ),  # ... with J·ÿ_target everywhere (entry corners too)
+    "mfipc-feasible-raw": lambda env: MFIPCAgent(
+        env, target="feasible", feedforward_cutoff=None
+    ),  # ... with the exit pulses unsmoothed (torque steps)
     "ilc-desired": lambda env: ILCAgent(env, target="desired"),
     "ilc-safe": lambda env: ILCAgent(env, target="safe"),
     "ilc-feasible": lambda env: ILCAgent(env, target="feasible"),

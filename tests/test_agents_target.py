@@ -173,12 +173,23 @@ def test_agents_follow_the_feasible_target_and_rederive_it_from_the_identified_i
     np.testing.assert_allclose(decel[:, 0], [fin * avail[0], fout * avail[0]])
     if est.accepted[0]:
         assert not np.array_equal(before, agent.target_output)
-    # The inertial feedforward sits on the exit corners only (default "exit").
-    ff = agent.model_feedforward[:, 0]
-    corners = agent.pd.target_corners
+    # The inertial feedforward sits on the exit corners only (default "exit"): J·ÿ_target there,
+    # 0 elsewhere; by default smoothed by a zero-phase low-pass that keeps its impulse.
+    raw = MFIPCAgent(env, target="feasible", feedforward_cutoff=None)
+    run_iteration(env, raw, seed=0)
+    run_iteration(env, raw)
+    corners = raw.pd.target_corners
     assert corners is not None
     exit_ = (corners[:-1, 0] & EXIT) != 0
-    assert (ff[~exit_] == 0).all() and np.abs(ff[exit_]).max() > 0
+    assert exit_.any()
+    g = raw.target_output[:, 0]
+    acc = np.gradient(np.gradient(g, task.dt), task.dt)[:-1]
+    ff_raw = raw.model_feedforward[:, 0]
+    np.testing.assert_allclose(ff_raw[exit_], raw.inertia[0] * acc[exit_])
+    assert (ff_raw[~exit_] == 0).all()
+    ff = agent.model_feedforward[:, 0]  # smoothed (identified J within 1 % of raw's)
+    assert ff.sum() == pytest.approx(ff_raw.sum(), rel=0.05)
+    assert np.abs(ff).max() < np.abs(ff_raw).max()
     for other in (ILCAgent(env, target="feasible"), PDAgent(env, target="feasible")):
         ref = other.pd.reference if isinstance(other, ILCAgent) else other.feedback.reference
         assert (ref <= task.upper + 1e-12).all() and (ref >= task.lower - 1e-12).all()
