@@ -95,6 +95,8 @@ class IterativeFeedforwardAgent:
             the learner alone smooths into a lag and an overshoot; entering a bound the safety
             filter brakes anyway, docs/method_mfipc.md); ``"auto"`` (default): ``"exit"`` for
             ``target="feasible"``, else ``False``.
+            It is used only on joints whose inertia is given or was identified (not in iteration
+            0 of ``inertia="identify"``, nor on a joint whose estimate was rejected).
         feedforward_cutoff: cutoff (Hz) of the zero-phase low-pass smoothing that inertial
             feedforward (:data:`FEEDFORWARD_CUTOFF`), ``None`` for none.
         inertia: ``"identify"`` (default): gains from ``inertia_prior`` in iteration 0, then from
@@ -209,7 +211,16 @@ class IterativeFeedforwardAgent:
             if self.inertial_feedforward == "exit" and self.pd.target_corners is not None:
                 acc = np.where(self.pd.target_corners & EXIT, acc, 0.0)
             ff = self.inertia * acc[: self.horizon_steps]
-            self.model_feedforward = ff if self._ff_filter is None else self._ff_filter(ff)
+            ff = ff if self._ff_filter is None else self._ff_filter(ff)
+            # Only with an inertia that is known or identified: the prior is a guess, and a
+            # torque pulse J_prior·ÿ on a joint 5-9× lighter (Panda joints 5-7) shakes the
+            # whole arm in iteration 0, the very iteration the identification learns from.
+            src = self.inertia_source
+            known = np.ones(self.n_joints, dtype=bool)
+            if src.identify:
+                est = src.estimate
+                known = np.zeros_like(known) if est is None else np.asarray(est.accepted, bool)
+            self.model_feedforward = np.where(known, ff, 0.0)
         if hook:
             self.on_inertia_changed()
 

@@ -158,6 +158,10 @@ def test_agents_follow_the_feasible_target_and_rederive_it_from_the_identified_i
     assert decel is not None
     np.testing.assert_allclose(decel[:, 0], [fin * 0.7, fout * 0.7])
     before = agent.target_output.copy()
+    # No inertial feedforward from a guessed inertia: none before the identification ...
+    assert (agent.model_feedforward == 0).all()
+    # ... but from the start when J is given.
+    assert np.abs(MFIPCAgent(env, target="feasible", inertia=0.6).model_feedforward).max() > 0
     run_iteration(env, agent, seed=0)
     run_iteration(env, agent)
     est = agent.identification
