@@ -893,7 +893,7 @@ class DHICBFFilter:
                 al = sqrt(p0 * (h1 + p1)) - p2 if h1 >= 0 else p2 - sqrt(p0 * (p1 - h1))
                 rec_l[o_g0u + j] = hu + mg
                 rec_l[o_g1u + j] = gu
-                g2 = ((h1 - hu) * idt + al - gu) * idt + a2 * gu  # type: ignore[operator]
+                g2 = ((h1 - hu) * idt + al - gu) * idt + a2 * gu
                 rec_l[o_g2u + j] = g2
                 act[j] = b_u - gu_ <= 1e-9 * g + 1e-12 * abs(b_u)
             if b_l != inf:
@@ -902,7 +902,7 @@ class DHICBFFilter:
                 al = sqrt(p0 * (h1 + p1)) - p2 if h1 >= 0 else p2 - sqrt(p0 * (p1 - h1))
                 rec_l[o_g0l + j] = hl + mg
                 rec_l[o_g1l + j] = gl
-                g2 = ((h1 - hl) * idt + al - gl) * idt + a2 * gl  # type: ignore[operator]
+                g2 = ((h1 - hl) * idt + al - gl) * idt + a2 * gl
                 rec_l[o_g2l + j] = g2
                 act[n + j] = b_l + gu_ <= 1e-9 * g + 1e-12 * abs(b_l)
         if fallback:

@@ -345,8 +345,7 @@ class AccelerationDataModel:
         if self._lists:
             dt, dt2 = self.dt, self._dt2
             yvc = zip(self._yL, self._vL, self._cL, strict=True)
-            y0 = [y + dt * v + dt2 * c for y, v, c in yvc]
-            return np.array(y0), dt2 * np.array(self._bL)
+            return np.array([y + dt * v + dt2 * c for y, v, c in yvc]), dt2 * np.array(self._bL)
         y0 = self._y + self.dt * self._v + self._dt2 * self._c
         return y0, self._dt2 * self._b
 
