@@ -320,6 +320,7 @@ def test_input_forms_are_equivalent(n):
         for f, args in zip(filters[1:4], forms, strict=True):
             u, rec = f.filter(k, *args)
             np.testing.assert_allclose(u, u_ref, rtol=0, atol=1e-12)
+            np.testing.assert_allclose(rec.gammas, rec_ref.gammas, rtol=1e-12, atol=1e-9)
             assert u.dtype == np.float64 and u.shape == (n,)
         u_none, _ = filters[4].filter(k, nom.reshape(n, 1), y, None)
         np.testing.assert_allclose(u_none, u_ref, rtol=0, atol=1e-9)
