@@ -302,7 +302,7 @@ def test_input_forms_are_equivalent(n):
     backward difference of the positions (rest at k = 0) on every path."""
     rng = np.random.default_rng(3)
     up, lo = np.full((41, n), 0.02), np.full((41, n), -0.02)
-    filters = [DHICBFFilter(n, DT, -0.7, 0.7) for _ in range(5)]
+    filters = [DHICBFFilter(n, DT, -0.7, 0.7) for _ in range(6)]
     for f in filters:
         f.start_iteration(up, lo)
     filters[-1]._brake_list = False  # the array path
@@ -322,6 +322,7 @@ def test_input_forms_are_equivalent(n):
             np.testing.assert_allclose(u, u_ref, rtol=0, atol=1e-12)
             np.testing.assert_allclose(rec.gammas, rec_ref.gammas, rtol=1e-12, atol=1e-9)
             assert u.dtype == np.float64 and u.shape == (n,)
-        u_none, _ = filters[4].filter(k, nom.reshape(n, 1), y, None)
-        np.testing.assert_allclose(u_none, u_ref, rtol=0, atol=1e-9)
+        for f in filters[4:]:  # list path, array path
+            u_none, _ = f.filter(k, nom.reshape(n, 1), y, None)
+            np.testing.assert_allclose(u_none, u_ref, rtol=0, atol=1e-9)
         y_prev, y = y, y + DT * (y - y_prev) + DT * DT * 1.5 * u_ref
