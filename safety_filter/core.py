@@ -601,6 +601,9 @@ class DHICBFFilter:
         if last.size:  # hold the last measurement to the end (an abandoned iteration)
             y[last[-1] + 1 :] = y[last[-1]]
         self._iter_y.appendleft(y)
+        if self.model.iteration_fit and last.size and last[-1] == self.horizon - 1:
+            # the filter saw y(0) … y(T-1); u(T-1) moved only the unseen y(T)
+            self.last_fit = self.model.refit(self._traj_y[:-1], self._traj_u[:-1])
         if self.iteration_model is not None:
             u = np.nan_to_num(self._traj_u, nan=0.0)
             self.iteration_model.end_iteration(y, u)

@@ -142,6 +142,13 @@ class AccelerationDataModel:
         residual_decay: per-step decay of the running maximum of |ĉ| (rad/s²) that bounds the
             deceleration the braking barrier may ask for (:attr:`residual_max`).
         identify: identify b online (else b = b_prior).
+        iteration_fit: after each complete iteration, also fit b per joint from the whole
+            recorded iteration by windowed integrals (:meth:`refit`); an accepted fit becomes
+            the prior of the per-step estimator. Experimental, off by default: it identifies a
+            single joint well (b̂ within 5 %, later braking), but with coupled joints the
+            diagonal fit over-estimates light joints' authority and measured 0.6 mrad past a
+            bound (seven Panda joints under bang-bang); see docs/method_filter.md.
+        fit_window: window (s) of that fit.
     """
 
     def __init__(
@@ -158,6 +165,8 @@ class AccelerationDataModel:
         margin_decay: float = 0.999,
         residual_decay: float = 0.9999,
         identify: bool = True,
+        iteration_fit: bool = False,
+        fit_window: float = 0.05,
     ) -> None:
         prior = np.broadcast_to(np.asarray(b_prior, dtype=np.float64), (n_joints,)).copy()
         if not (np.isfinite(prior).all() and (prior > 0).all()):
@@ -175,6 +184,9 @@ class AccelerationDataModel:
                 "0 <= residual_decay <= 1"
             )
         self.residual_decay = float(residual_decay)
+        if not (np.isfinite(fit_window) and fit_window > 0):
+            raise ConfigurationError(f"fit_window must be > 0 s, got {fit_window!r}")
+        self.iteration_fit, self.fit_window = bool(iteration_fit), float(fit_window)
         # running maxima of +ĉ and -ĉ (what works against braking away from an upper / a lower
         # bound)
         self._cul = np.zeros((2, n_joints))
@@ -356,6 +368,79 @@ class AccelerationDataModel:
         self._pred = y_pred
 
     # ---- up to LIST_JOINTS joints, Python floats: the same equations as observe/_rls_batch
+    def refit(
+        self, y: NDArray[np.float64], u: NDArray[np.float64], max_relative_error: float = 0.1
+    ) -> NDArray[np.bool_]:
+        """Fit b per joint from one recorded iteration: positions ``y`` (T+1, n) (rad) and the
+        applied inputs ``u`` (T, n) (N·m).
+
+        Velocities are position differences (v(k) = (y(k) - y(k-1))/dt, exact for the
+        semi-implicit Euler step), and over windows of :attr:`fit_window` s the velocity change
+        is regressed on the torque impulse, ∫v and ∫sign(v) (b, viscous and Coulomb terms):
+        integrals carry the information that one-step differences of a smooth input do not. A
+        joint's fit is accepted when b > 0, its relative standard error is below
+        ``max_relative_error`` and it lies in the ``b_range`` box; then it replaces b̂ and the
+        prior of the per-step estimator, whose statistics restart, and the running maxima of ±ĉ
+        are recomputed over the iteration with the new b̂. Returns which joints were accepted.
+        """
+        y = np.asarray(y, dtype=np.float64)
+        u = np.asarray(u, dtype=np.float64)
+        n, dt = self.n, self.dt
+        ok = np.zeros(n, dtype=bool)
+        if y.ndim != 2 or y.shape[1] != n or u.shape != (y.shape[0] - 1, n):
+            raise ConfigurationError(f"refit needs y (T+1, {n}) and u (T, {n})")
+        if not (np.isfinite(y).all() and np.isfinite(u).all()):
+            return ok  # an incomplete record: nothing fitted
+        v = np.diff(y, axis=0) / dt  # v[k - 1] = v(k), k = 1..T
+        W = max(1, round(self.fit_window / dt))
+        # v(k+1) - v(k) = dt·a(k): windows over k = 1..T-1 of a = b·u + residual
+        uu, vv = u[1:], v[:-1]
+        nw = uu.shape[0] // W
+        if nw < 10:
+            return ok
+        starts = np.arange(nw) * W
+        dv = v[starts + W] - v[starts]
+        X = np.stack(
+            [
+                np.add.reduceat(uu[: nw * W], starts, axis=0) * dt,
+                -np.add.reduceat(vv[: nw * W], starts, axis=0) * dt,
+                -np.add.reduceat(np.sign(vv[: nw * W]), starts, axis=0) * dt,
+            ],
+            axis=-1,
+        )  # (nw, n, 3)
+        b_new = self.b.copy()
+        for j in range(n):
+            A = X[:, j]
+            beta, _, rank, _ = np.linalg.lstsq(A, dv[:, j], rcond=None)
+            if rank < 3 or not beta[0] > 0:
+                continue
+            resid = dv[:, j] - A @ beta
+            cov = float(resid @ resid) / max(1, nw - 3) * np.linalg.inv(A.T @ A)
+            rel = float(np.sqrt(max(cov[0, 0], 0.0))) / float(beta[0])
+            if rel < max_relative_error and self.b_lo[j] <= beta[0] <= self.b_hi[j]:
+                ok[j] = True
+                b_new[j] = float(beta[0])
+        if not ok.any():
+            return ok
+        # ĉ over the iteration with the new b̂: the residual the box must overcome
+        a = np.diff(v, axis=0) / dt  # a(k), k = 1..T-1
+        c = a - b_new * u[1:]
+        self.b_prior = np.where(ok, b_new, self.b_prior)
+        if self._lists:
+            for j in np.flatnonzero(ok).tolist():
+                self._bL[j] = self._bpL[j] = float(b_new[j])
+                self._sxxL[j] = self._sxyL[j] = 0.0
+                self._cupL[j] = max(float(c[:, j].max()), 0.0)
+                self._cloL[j] = max(float(-c[:, j].min()), 0.0)
+        else:
+            self._b = np.where(ok, b_new, self._b)
+            self._sxx = np.where(ok, 0.0, self._sxx)
+            self._sxy = np.where(ok, 0.0, self._sxy)
+            self._cul = np.where(
+                ok, np.maximum(np.stack([c.max(axis=0), -c.min(axis=0)]), 0.0), self._cul
+            )
+        return ok
+
     def observe_list(self, y: list[float], v: list[float], u: list[float] | None) -> None:
         """:meth:`observe` on lists of floats (the model keeps the lists: pass fresh ones)."""
         self.max_error *= self.margin_decay

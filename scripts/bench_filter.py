@@ -50,9 +50,19 @@ SCENARIOS = (
     "seven_joints",
     "no_conflict",
 )
-READINGS = ("none", "time", "iteration", "predictive", "predictive_const", "ilcbf", "oracle")
+READINGS = (
+    "none",
+    "time",
+    "iteration",
+    "predictive",
+    "predictive_const",
+    "predictive_fit",
+    "ilcbf",
+    "oracle",
+)
 """``predictive_const``: the predictive reading with the constant α = (3, 3)/s (the previous
-default), for comparison with the braking-curve default."""
+default), for comparison with the braking-curve default; ``predictive_fit``: the default with the
+opt-in per-iteration fit of b̂ (``model_options={"iteration_fit": True}``)."""
 POLICIES = ("pd", "bang", "random", "pdagent")
 """``pd``: a soft PD (kp = 20, kd = 2); ``pdagent``: agents.PDAgent with its defaults (the
 stiff tracker the learners are compared with); ``bang``: full torque toward the bound;
@@ -65,6 +75,8 @@ def make_env(scenario: str, reading: str, alpha: Any = None) -> gym.Env[Any, Any
         return env
     if reading in ("time", "iteration", "predictive"):
         return DHICBFSafetyFilter(env, reading=reading, alpha=alpha)
+    if reading == "predictive_fit":
+        return DHICBFSafetyFilter(env, reading="predictive", model_options={"iteration_fit": True})
     if reading == "predictive_const":
         return DHICBFSafetyFilter(env, reading="predictive", alpha=alpha or CONSTANT_ALPHA)
     if reading == "ilcbf":
@@ -354,7 +366,7 @@ def main(argv: Sequence[str] | None = None) -> None:
     p.add_argument(
         "--readings",
         nargs="+",
-        default=[r for r in READINGS if r != "predictive_const"],
+        default=[r for r in READINGS if r not in ("predictive_const", "predictive_fit")],
         choices=READINGS,
     )
     p.add_argument("--scenarios", nargs="+", default=list(SCENARIOS), choices=SCENARIOS)

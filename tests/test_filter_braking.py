@@ -263,3 +263,54 @@ def test_list_and_array_data_models_agree():
     np.testing.assert_allclose(small.b, 2.5, rtol=0.05)
     # (ĉ between boundaries, hence its running maxima, differ: the batch holds an older b̂)
     assert (small.residual_signed_max >= np.stack([small.c, -small.c]) - 1e-12).all()
+
+
+def _smooth_plant_run(f, T=10_000, b_true=2.5, damping=0.5, coulomb=0.3):
+    """One iteration of a joint with viscous and Coulomb friction driven by a smooth input
+    through the filter (bounds far away): semi-implicit Euler, as MuJoCo steps."""
+    t = np.arange(T) * DT
+    nominal = 0.3 * np.sin(2 * np.pi * 0.5 * t) + 0.1 * np.sin(2 * np.pi * 1.3 * t)
+    f.start_iteration(np.full((T + 1, 1), 10.0), np.full((T + 1, 1), -10.0))
+    y, v = 0.0, 0.0
+    for k in range(T):
+        u, _ = f.filter(k, np.array([nominal[k]]), np.array([y]), np.array([v]))
+        a = b_true * float(u[0]) - damping * v - coulomb * np.sign(v)
+        v = v + DT * a
+        y = y + DT * v
+    f.end_iteration()
+
+
+def test_iteration_fit_identifies_b_from_a_smooth_input():
+    """The per-step estimator cannot see b in a smooth input (Σ Δu² ≈ 1e-7 (N·m)² against a
+    ridge of 0.1): b̂ stays at the prior; the opt-in windowed fit of the recorded iteration finds
+    it, with viscous and Coulomb friction in the data, and the braking deceleration follows."""
+    plain = DHICBFFilter(1, DT, -0.7, 0.7)
+    fitted = DHICBFFilter(1, DT, -0.7, 0.7, model_options={"iteration_fit": True})
+    for f in (plain, fitted):
+        _smooth_plant_run(f)
+    assert plain.model.b[0] == pytest.approx(1.0, abs=0.02)
+    assert fitted.last_fit.tolist() == [True]
+    assert fitted.model.b[0] == pytest.approx(2.5, rel=0.01)
+    for f in (plain, fitted):
+        f.start_iteration(np.full((11, 1), 10.0), None)
+    # a = fraction·(b̂·u_lim - max ĉ): the fitted b̂ and the recomputed residuals (friction)
+    a_fit = fitted.braking_deceleration()[0, 0]
+    assert a_fit == pytest.approx(0.5 * (2.5 * 0.7 - 0.3 - 0.5 * 0.6), abs=0.15)
+    assert a_fit > 1.5 * plain.braking_deceleration()[0, 0]
+
+
+def test_iteration_fit_rejects_what_it_cannot_fit():
+    from safety_filter.data_model import AccelerationDataModel
+
+    m = AccelerationDataModel(2, DT, iteration_fit=True)
+    T = 2000
+    y = np.cumsum(np.full((T + 1, 2), 1e-4), axis=0)
+    assert not m.refit(y, np.zeros((T, 2))).any()  # no input: no excitation
+    y_nan = y.copy()
+    y_nan[5, 0] = np.nan
+    assert not m.refit(y_nan, np.ones((T, 2))).any()  # incomplete record
+    with pytest.raises(ConfigurationError):
+        m.refit(y, np.zeros((T + 3, 2)))
+    with pytest.raises(ConfigurationError):
+        AccelerationDataModel(1, DT, fit_window=0.0)
+    np.testing.assert_array_equal(m.b, [1.0, 1.0])
