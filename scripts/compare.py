@@ -221,6 +221,14 @@ AGENTS: dict[str, ComponentSpec] = {
             target="safe",
         ),
         _agent_spec(
+            "mfipc-feasible",
+            "MFIPC (converging variant) learning the torque-feasible target (clipped y_d, "
+            "rounded corners)",
+            "agents",
+            "MFIPCAgent",
+            target="feasible",
+        ),
+        _agent_spec(
             "ilc", "classical P-type ILC (phase lead, zero-phase Q-filter)", "agents", "ILCAgent"
         ),
         _agent_spec(
@@ -229,6 +237,13 @@ AGENTS: dict[str, ComponentSpec] = {
             "agents",
             "ILCAgent",
             target="safe",
+        ),
+        _agent_spec(
+            "ilc-feasible",
+            "classical P-type ILC learning the torque-feasible target",
+            "agents",
+            "ILCAgent",
+            target="feasible",
         ),
         *_checkpoint_agents(),
     ]
@@ -662,8 +677,10 @@ FULL: dict[str, Any] = {
         "mfipc-paper",
         "mfipc",
         "mfipc-safe",
+        "mfipc-feasible",
         "ilc",
         "ilc-safe",
+        "ilc-feasible",
         "pd",
         *[n for n in AGENTS if n.startswith("rl-")],
     ],
