@@ -41,12 +41,9 @@ class ILCAgent(IterativeFeedforwardAgent):
         feedback: run the current-iteration PD loop (default True).
         bandwidth, damping_ratio: ``ω_n`` (rad/s), ``ζ`` of that loop.
         q_cutoff: Q-filter cutoff (Hz); ``"auto"``: :func:`agents.iterative.monotone_band_hz`.
-        target: ``"desired"`` (y_d, default), ``"safe"`` (y_d clipped into the bounds) or
-            ``"feasible"`` (the clipped y_d with its corners rounded to a curvature the torque
-            box gives, :func:`agents.plant.feasible_target`).
-        target_fraction, inertial_feedforward, feedforward_cutoff: options of the
-            ``"feasible"`` target (see
-            :class:`agents.iterative.IterativeFeedforwardAgent`).
+        target, target_fraction, inertial_feedforward, feedforward_cutoff: what the learner
+            tracks: ``"desired"`` (y_d, default), ``"safe"`` or ``"feasible"``, and the options
+            of the latter (:class:`agents.iterative.IterativeFeedforwardAgent`).
         inertia, inertia_prior: where J (kg·m²) comes from (see
             :class:`agents.iterative.IterativeFeedforwardAgent`); the default ``γ_p`` follows it.
     """

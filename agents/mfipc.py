@@ -89,12 +89,9 @@ class MFIPCAgent(IterativeFeedforwardAgent):
             :func:`agents.pd.pd_gains`).
         q_cutoff: Q-filter cutoff (Hz), ``None`` for none, ``"auto"`` (default): none for
             "paper", :func:`agents.iterative.monotone_band_hz` for "lead".
-        target: ``"desired"`` (y_d, default), ``"safe"`` (y_d clipped into the bounds) or
-            ``"feasible"`` (the clipped y_d with its corners rounded to a curvature the torque
-            box gives, :func:`agents.plant.feasible_target`).
-        target_fraction, inertial_feedforward, feedforward_cutoff: options of the
-            ``"feasible"`` target (see
-            :class:`agents.iterative.IterativeFeedforwardAgent`).
+        target, target_fraction, inertial_feedforward, feedforward_cutoff: what the learner
+            tracks: ``"desired"`` (y_d, default), ``"safe"`` or ``"feasible"``, and the options
+            of the latter (:class:`agents.iterative.IterativeFeedforwardAgent`).
         inertia: ``"identify"`` (default): the PD gains, ``Ψ̂_1 = 1/kp``, λ and δ come from
             ``inertia_prior`` in iteration 0 and from the inertia identified from iteration 0's
             data afterwards; or the known J (kg·m², one or per joint). Unused by "paper" (no PD
