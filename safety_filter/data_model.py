@@ -145,9 +145,9 @@ class AccelerationDataModel:
         iteration_fit: after each complete iteration, also fit b per joint from the whole
             recorded iteration by windowed integrals (:meth:`refit`); an accepted fit becomes
             the prior of the per-step estimator. Experimental, off by default: it identifies a
-            single joint well (b̂ within 5 %, later braking), but with coupled joints the
-            diagonal fit over-estimates light joints' authority and measured 0.6 mrad past a
-            bound (seven Panda joints under bang-bang); see docs/method_filter.md.
+            single joint well (b̂ within 5 %, later braking), but with seven coupled Panda joints
+            under bang-bang on all of them it measured 0.63 mrad past a bound; see
+            docs/method_filter.md.
         fit_window: window (s) of that fit.
     """
 
@@ -376,12 +376,14 @@ class AccelerationDataModel:
 
         Velocities are position differences (v(k) = (y(k) - y(k-1))/dt, exact for the
         semi-implicit Euler step), and over windows of :attr:`fit_window` s the velocity change
-        is regressed on the torque impulse, ∫v and ∫sign(v) (b, viscous and Coulomb terms):
-        integrals carry the information that one-step differences of a smooth input do not. A
-        joint's fit is accepted when b > 0, its relative standard error is below
+        is regressed on the torque impulses of all joints, ∫v and ∫sign(v) (b and the coupling
+        gains, viscous and Coulomb terms): integrals carry the information that one-step
+        differences of a smooth input do not, and the other joints' impulses keep what they
+        did out of b. A joint's fit is accepted when b > 0, its relative standard error is below
         ``max_relative_error`` and it lies in the ``b_range`` box; then it replaces b̂ and the
         prior of the per-step estimator, whose statistics restart, and the running maxima of ±ĉ
-        are recomputed over the iteration with the new b̂. Returns which joints were accepted.
+        are replayed over the iteration with the new b̂ (the same decay as per step). Returns
+        which joints were accepted.
         """
         y = np.asarray(y, dtype=np.float64)
         u = np.asarray(u, dtype=np.float64)
@@ -400,45 +402,46 @@ class AccelerationDataModel:
             return ok
         starts = np.arange(nw) * W
         dv = v[starts + W] - v[starts]
-        X = np.stack(
-            [
-                np.add.reduceat(uu[: nw * W], starts, axis=0) * dt,
-                -np.add.reduceat(vv[: nw * W], starts, axis=0) * dt,
-                -np.add.reduceat(np.sign(vv[: nw * W]), starts, axis=0) * dt,
-            ],
-            axis=-1,
-        )  # (nw, n, 3)
+        # Every joint's torque impulse is a regressor of every joint's Δv: with coupled joints
+        # the others' torques act too, and a fit on the own torque alone credits the joint
+        # with what they did whenever they push together (b̂ too large: unsafe).
+        imp = np.add.reduceat(uu[: nw * W], starts, axis=0) * dt  # (nw, n)
+        vint = -np.add.reduceat(vv[: nw * W], starts, axis=0) * dt
+        sint = -np.add.reduceat(np.sign(vv[: nw * W]), starts, axis=0) * dt
+        p = n + 2
         b_new = self.b.copy()
         for j in range(n):
-            A = X[:, j]
+            A = np.column_stack([imp, vint[:, j], sint[:, j]])
             beta, _, rank, _ = np.linalg.lstsq(A, dv[:, j], rcond=None)
-            if rank < 3 or not beta[0] > 0:
+            if rank < p or not beta[j] > 0 or nw <= 5 * p:
                 continue
             resid = dv[:, j] - A @ beta
-            cov = float(resid @ resid) / max(1, nw - 3) * np.linalg.inv(A.T @ A)
-            rel = float(np.sqrt(max(cov[0, 0], 0.0))) / float(beta[0])
-            if rel < max_relative_error and self.b_lo[j] <= beta[0] <= self.b_hi[j]:
+            cov = float(resid @ resid) / (nw - p) * np.linalg.inv(A.T @ A)
+            rel = float(np.sqrt(max(cov[j, j], 0.0))) / float(beta[j])
+            if rel < max_relative_error and self.b_lo[j] <= beta[j] <= self.b_hi[j]:
                 ok[j] = True
-                b_new[j] = float(beta[0])
+                b_new[j] = float(beta[j])
         if not ok.any():
             return ok
-        # ĉ over the iteration with the new b̂: the residual the box must overcome
+        # ĉ over the iteration with the new b̂, and the running maxima of ±ĉ it would have left
+        # at the end (the same decayed maximum the per-step estimator keeps)
         a = np.diff(v, axis=0) / dt  # a(k), k = 1..T-1
         c = a - b_new * u[1:]
+        decay = self.residual_decay ** np.arange(c.shape[0] - 1, -1, -1)[:, None]
+        c_up = np.maximum((c * decay).max(axis=0), 0.0)
+        c_lo = np.maximum((-c * decay).max(axis=0), 0.0)
         self.b_prior = np.where(ok, b_new, self.b_prior)
         if self._lists:
             for j in np.flatnonzero(ok).tolist():
                 self._bL[j] = self._bpL[j] = float(b_new[j])
                 self._sxxL[j] = self._sxyL[j] = 0.0
-                self._cupL[j] = max(float(c[:, j].max()), 0.0)
-                self._cloL[j] = max(float(-c[:, j].min()), 0.0)
+                self._cupL[j] = float(c_up[j])
+                self._cloL[j] = float(c_lo[j])
         else:
             self._b = np.where(ok, b_new, self._b)
             self._sxx = np.where(ok, 0.0, self._sxx)
             self._sxy = np.where(ok, 0.0, self._sxy)
-            self._cul = np.where(
-                ok, np.maximum(np.stack([c.max(axis=0), -c.min(axis=0)]), 0.0), self._cul
-            )
+            self._cul = np.where(ok, np.stack([c_up, c_lo]), self._cul)
         return ok
 
     def observe_list(self, y: list[float], v: list[float], u: list[float] | None) -> None:
