@@ -979,14 +979,28 @@ class DHICBFFilter:
         for j in range(1, m):
             yh[j] = yh[j - 1] - self.dt * vh[j - 1]
         y0, g = self.model.predict()
-        c0 = self._c0
-        ki = k if k < self._nb else self._nb - 1
         past = self._cpast @ yh  # (m+1, n)
-        s = c0 * y0 + past[-1]
+        s = self._c0 * y0 + past[-1]
+        return self._fast_rows(k, u_nom, y, y0, g, past, s)
+
+    def _fast_rows(
+        self,
+        k: int,
+        u_nom: NDArray[np.float64],
+        y: NDArray[np.float64],
+        y0: NDArray[np.float64],
+        g: NDArray[np.float64],
+        past: NDArray[np.float64],
+        s: NDArray[np.float64],
+    ) -> tuple[NDArray[np.float64], FilterRecord]:
+        """The closed form shared by :meth:`_filter_fast` and :meth:`_filter_fast2`: the rows
+        from the past-position sums ``past`` (m+1, n), their last row's total ``s`` and the
+        prediction ``ŷ(k+1) = y0 + g·u``; the clamp or the max-min fallback; the record."""
+        ki = k if k < self._nb else self._nb - 1
         cm = self._csum * self.bound_margin()
         b_u = self._wu[-1, ki] - (s + cm)
         b_l = s - (self._wl[-1, ki] + cm)
-        cg = c0 * g
+        cg = self._c0 * g
         icg = 1.0 / cg
         hi = np.minimum(self.u_max, b_u * icg)
         lo = np.maximum(self.u_min, b_l * -icg)
@@ -1027,41 +1041,8 @@ class DHICBFFilter:
         k2 = self._k2
         assert k2 is not None  # set by _prepare_fast for order 2 and n > 1
         res = k2 @ z  # rows: past_0, past_1, past_2, s, y0
-        past = res[:3]
-        s = res[3]
-        ki = k if k < self._nb else self._nb - 1
-        cm = self._csum * self.bound_margin()
-        b_u = self._wu[-1, ki] - (s + cm)
-        b_l = s - (self._wl[-1, ki] + cm)
         g = self.model._dt2 * self.model.b
-        cg = self._c0 * g
-        icg = 1.0 / cg
-        hi = np.minimum(self.u_max, b_u * icg)
-        lo = np.maximum(self.u_min, b_l * -icg)
-        infeasible = lo > hi
-        if infeasible.any():
-            cross = (b_u - b_l) * (0.5 * icg)  # the max-min of the two rows
-            if np.isnan(cross).any():  # inf - inf: both rows absent (then never infeasible)
-                cross = np.where(np.isnan(cross), self.u_min, cross)
-            u, fallback, status = self._fallback(u_nom, lo, hi, infeasible, cross)
-        else:
-            u = np.minimum(np.maximum(u_nom, lo), hi)
-            fallback, status = False, ""
-        gam = np.empty((3, 2, self.n))
-        np.subtract(self._wu[:, ki], past, out=gam[:, 0])
-        np.subtract(past, self._wl[:, ki], out=gam[:, 1])
-        cgu = cg * u
-        r = gam[-1]
-        np.subtract(b_u, cgu, out=r[0])
-        np.add(b_l, cgu, out=r[1])
-        active = r <= 1e-9 * cg  # absent rows have r = +inf: never active
-        gam += self._nan_fast[ki]  # NaN where a bound is absent
-        if not status:
-            status = "optimal" if active.any() else "unconstrained"
-        self.model.remember(res[4] + g * u)
-        self._remember(k, y, u)
-        rec = FilterRecord(u_nom, u, u - u_nom, gam, active, status, fallback, "exact")
-        return u, rec
+        return self._fast_rows(k, u_nom, y, res[4], g, res[:3], res[3])
 
     def _filter_fast1(
         self, k: int, nominal: Any, position: Any, velocity: Any
