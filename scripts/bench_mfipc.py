@@ -72,6 +72,7 @@ __all__ = [
     "extra_metrics",
     "identification_table",
     "main",
+    "true_inertia",
 ]
 
 AGENTS: dict[str, Callable[[gym.Env[Any, Any]], Agent]] = {
@@ -229,7 +230,9 @@ def curve(args: tuple[str, str, bool, int, float, int, float | None]) -> list[di
     return rows
 
 
-def _true_inertia(env: gym.Env[Any, Any]) -> np.ndarray:
+def true_inertia(env: gym.Env[Any, Any]) -> np.ndarray:
+    """Diagonal of the joint-space inertia (kg·m²) of the controlled joints at the start pose,
+    read from the MuJoCo model: ground truth for benchmarks and tests (agents never read it)."""
     import mujoco
 
     u: Any = env.unwrapped
@@ -252,7 +255,7 @@ def exit_floor(env: gym.Env[Any, Any]) -> float:
     task = u.task
     r, up, low = (np.asarray(x, dtype=np.float64) for x in (task.reference, task.upper, task.lower))
     dofs = np.asarray(u.joint_ids) - 1
-    J = _true_inertia(env)
+    J = true_inertia(env)
     speed = np.abs(np.gradient(r, task.dt, axis=0))
     floor = float("nan")
     for j in range(r.shape[1]):
@@ -280,7 +283,7 @@ def identification_table(scenarios: Sequence[str], seed: int = 0) -> list[dict[s
         agent = MFIPCAgent(env)
         run_iteration(env, agent, seed=seed)
         est = agent.identification
-        truth = _true_inertia(env)
+        truth = true_inertia(env)
         if est is None:
             raise RuntimeError("MFIPCAgent(env) did not identify the inertia after iteration 0")
         for j, jid in enumerate(base_env(env).joint_ids):

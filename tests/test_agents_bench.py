@@ -68,11 +68,11 @@ def test_exit_floor_is_the_corner_cut_of_the_sharpest_turn() -> None:
     import gymnasium as gym
 
     import panda_ilc_env
-    from scripts.bench_mfipc import _true_inertia, exit_floor
+    from scripts.bench_mfipc import exit_floor, true_inertia
 
     env = gym.make(panda_ilc_env.ENV_ID)
     u: Any = env.unwrapped
-    J = float(_true_inertia(env)[0])
+    J = float(true_inertia(env)[0])
     floor = exit_floor(env)
     # paper scenario: the reference leaves the bound at about 0.081 rad/s relative speed; a ≈
     # (0.7 − 0.05 − damping·v) / J ≈ 1.0 rad/s², so the floor is close to 0.8 mrad.

@@ -9,7 +9,6 @@ from pathlib import Path
 from typing import Any
 
 import gymnasium as gym
-import mujoco
 import numpy as np
 import pytest
 from hypothesis import given, settings
@@ -19,6 +18,7 @@ import agents
 from agents import ILCAgent, MFIPCAgent, PDAgent, run_iteration
 from agents.identification import InertiaSource, identify_joint_dynamics
 from panda_ilc_env import PandaILCEnv
+from scripts.bench_mfipc import true_inertia
 
 DT = 1e-3
 
@@ -100,17 +100,6 @@ def test_inertia_source_prior_then_estimate_then_prior_again() -> None:
 
 
 # ------------------------------------------------------------------ the Panda
-def _true_inertia(env: gym.Env[Any, Any]) -> np.ndarray:
-    """Ground truth for the comparison (the test may read the model; agents may not)."""
-    u: Any = env.unwrapped
-    data = mujoco.MjData(u.model)
-    data.qpos[:] = u.initial_qpos
-    mujoco.mj_forward(u.model, data)
-    full = np.zeros((u.model.nv, u.model.nv))
-    mujoco.mj_fullM(u.model, data, full)
-    return np.diag(full)[np.asarray(u.joint_ids) - 1]
-
-
 @pytest.mark.parametrize("env_kw", [{}, {"measurement_noise": 1e-4}], ids=["clean", "noisy"])
 def test_identified_inertia_of_joint_1_is_close_to_the_truth(env_kw: dict[str, Any]) -> None:
     env = gym.make("PandaILC-v0", scenario="paper", duration=4.0, **env_kw)
@@ -118,7 +107,7 @@ def test_identified_inertia_of_joint_1_is_close_to_the_truth(env_kw: dict[str, A
     run_iteration(env, agent, seed=0)
     est = agent.identification
     assert est is not None and est.accepted[0], est
-    assert est.inertia[0] == pytest.approx(_true_inertia(env)[0], rel=0.05)  # 0.627 kg·m²
+    assert est.inertia[0] == pytest.approx(true_inertia(env)[0], rel=0.05)  # 0.627 kg·m²
     assert est.damping[0] == pytest.approx(0.1, abs=0.03)  # the model's joint damping
     assert est.friction[0] == pytest.approx(0.05, abs=0.01)  # its frictionloss
     np.testing.assert_allclose(agent.pd.kp, est.inertia * 144.0)
