@@ -521,13 +521,11 @@ class DHICBFFilter:
         self._decel = dec
         h0 = self._brk.offset(dec)
         self._h0 = h0
-        self._r2a = np.sqrt(2.0 * dec)
-        self._two_a = 2.0 * dec
-        self._c0 = np.sqrt(2.0 * dec * h0)  # α_1(h) = sqrt(2a(h + h_0)) - c0
-        self._qoff = self._c0 + h0 / self.dt
         if self._brake_list:
-            # per row and joint: (2a, h_0, c0, sqrt(2a), c0 + h_0/dt) of the braking α_1
-            terms = (self._two_a, h0, self._c0, self._r2a, self._qoff)
+            # per row and joint: (2a, h_0, c0, sqrt(2a), c0 + h_0/dt) of the braking
+            # α_1(h) = sqrt(2a(h + h_0)) - c0
+            c0 = np.sqrt(2.0 * dec * h0)
+            terms = (2.0 * dec, h0, c0, np.sqrt(2.0 * dec), c0 + h0 / self.dt)
             flat = list(zip(*(x.ravel().tolist() for x in terms), strict=True))
             self._pL = [flat[: self.n], flat[self.n :]]
             self._decL = dec.tolist()
