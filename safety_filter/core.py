@@ -167,24 +167,6 @@ def _as_vector(value: Any, n: int, what: str, error: type[Exception]) -> NDArray
     return arr
 
 
-def _scalar(value: Any, what: str, error: type[Exception]) -> float:
-    """One finite float from a number or a one-element array (the one-joint fast path)."""
-    if (
-        type(value) is np.ndarray
-        and value.size == 1
-        and value.ndim <= 2
-        and value.dtype.kind in "fiu"
-    ):
-        x = float(value.item())
-    elif isinstance(value, float | int | np.floating | np.integer) and not isinstance(value, bool):
-        x = float(value)
-    else:
-        x = float(_as_vector(value, 1, what, error)[0])
-    if not math.isfinite(x):
-        raise error(f"{what} must be finite, got {value!r}")
-    return x
-
-
 def _floats(value: Any, n: int, what: str, error: type[Exception]) -> list[float]:
     """n finite numbers as a list of floats (the list paths); raises ``error`` otherwise."""
     if type(value) is np.ndarray and value.shape == (n,) and value.dtype.kind == "f":
@@ -1050,13 +1032,13 @@ class DHICBFFilter:
             raise RuntimeError("call start_iteration() before filter()")
         if k != self._k_last + 1 or (self.horizon is not None and k >= self.horizon):
             self._check(k, nominal, position, velocity)  # raises the detailed error
-        un = _scalar(nominal, "nominal action", InvalidNominalError)
-        y = _scalar(position, "position", InvalidMeasurementError)
+        un = _floats(nominal, 1, "nominal action", InvalidNominalError)[0]
+        y = _floats(position, 1, "position", InvalidMeasurementError)[0]
         yh, vh = self._yh1, self._vh1
         if velocity is None:
             v = (y - self._y_prev1) / self.dt if k > 0 else 0.0
         else:
-            v = _scalar(velocity, "velocity", InvalidMeasurementError)
+            v = _floats(velocity, 1, "velocity", InvalidMeasurementError)[0]
         self._y_prev1 = y
         model = self.model
         model.observe_list([y], [v], None if k == 0 else [self._u_last1])

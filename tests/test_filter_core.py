@@ -176,10 +176,11 @@ def test_bad_configuration_lists_valid_choices():
         DHICBFFilter(1, DT, -0.7, 0.7, reading="time", ppd_options={"psi": 0.1})
 
 
+@pytest.mark.parametrize("alpha", [None, (3.0, 3.0)], ids=["braking", "constant"])
 @pytest.mark.parametrize("n", [1, 2, 7])
 @pytest.mark.parametrize("bad", [float("nan"), float("inf"), "wrong-shape", None, "text"], ids=str)
-def test_bad_nominal(n, bad):
-    f = DHICBFFilter(n, DT, -0.7, 0.7)
+def test_bad_nominal(n, bad, alpha):
+    f = DHICBFFilter(n, DT, -0.7, 0.7, alpha=alpha)
     f.start_iteration(np.full((11, n), 0.1), None)
     if bad == "wrong-shape":
         bad = np.zeros(n + 2)
@@ -189,9 +190,10 @@ def test_bad_nominal(n, bad):
         f.filter(0, bad, np.zeros(n), np.zeros(n))
 
 
+@pytest.mark.parametrize("alpha", [None, (3.0, 3.0)], ids=["braking", "constant"])
 @pytest.mark.parametrize("n", [1, 3, 7])
-def test_bad_measurement(n):
-    f = DHICBFFilter(n, DT, -0.7, 0.7)
+def test_bad_measurement(n, alpha):
+    f = DHICBFFilter(n, DT, -0.7, 0.7, alpha=alpha)
     f.start_iteration(np.full((11, n), 0.1), None)
     with pytest.raises(InvalidMeasurementError):
         f.filter(0, np.zeros(n), np.full(n, np.nan), np.zeros(n))
