@@ -1,42 +1,59 @@
 """Model-free safety filters for PandaILC-v0 and for any robot loop (DHI-CBF and comparators).
 
 ``DHICBFSafetyFilter(env)`` wraps a gymnasium env; :class:`DHICBFFilter` is the same filter
-without gymnasium (one call per control step). See docs/method_filter.md for the readings.
+without gymnasium (one call per control step): ``import safety_filter`` needs neither gymnasium
+nor MuJoCo (the wrapper and the MuJoCo oracle are loaded on first use). See
+docs/method_filter.md.
 """
 
 from __future__ import annotations
 
-from safety_filter.barrier import BrakingClassK
+from typing import Any
+
+from safety_filter.barrier import BrakingClassK, BrakingCurve
 from safety_filter.core import (
-    CONSTANT_ALPHA,
-    DEFAULT_ALPHA,
-    PAPER_ALPHA,
-    READINGS,
+    VELOCITY_SOURCES,
     DHICBFFilter,
+    FilterFactory,
     FilterRecord,
+    PlantEstimate,
+    VelocitySource,
 )
 from safety_filter.errors import (
     ConfigurationError,
     InvalidMeasurementError,
     InvalidNominalError,
     SafetyFilterError,
+    SafetyFilterWarning,
 )
 from safety_filter.qp import QPSolution
-from safety_filter.wrapper import DHICBFSafetyFilter, SafetyFilterWrapper
 
 __all__ = [
-    "CONSTANT_ALPHA",
-    "DEFAULT_ALPHA",
-    "PAPER_ALPHA",
-    "READINGS",
+    "VELOCITY_SOURCES",
     "BrakingClassK",
+    "BrakingCurve",
     "ConfigurationError",
     "DHICBFFilter",
     "DHICBFSafetyFilter",
+    "FilterFactory",
     "FilterRecord",
     "InvalidMeasurementError",
     "InvalidNominalError",
+    "PlantEstimate",
     "QPSolution",
     "SafetyFilterError",
+    "SafetyFilterWarning",
     "SafetyFilterWrapper",
+    "VelocitySource",
 ]
+
+_LAZY = {"DHICBFSafetyFilter", "SafetyFilterWrapper"}
+
+
+def __getattr__(name: str) -> Any:
+    # the gymnasium wrappers are imported on first use, so the core works without gymnasium
+    if name in _LAZY:
+        from safety_filter import wrapper
+
+        return getattr(wrapper, name)
+    raise AttributeError(f"module 'safety_filter' has no attribute {name!r}")

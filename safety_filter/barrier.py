@@ -26,8 +26,9 @@ u, exact for constants).
 
 from __future__ import annotations
 
+import math
 from collections.abc import Callable, Sequence
-from typing import Literal
+from typing import Literal, NamedTuple
 
 import numpy as np
 from numpy.typing import NDArray
@@ -38,6 +39,7 @@ __all__ = [
     "FORMS",
     "Alpha",
     "BrakingClassK",
+    "BrakingCurve",
     "Form",
     "braking_alpha",
     "braking_inverse",
@@ -275,3 +277,42 @@ def node_coefficients(form: str, alphas: Sequence[float], tau: float) -> NDArray
     )
     rows = [lv[0][:, 0] for lv in levels] + [a[:, 0]]
     return np.array(rows)
+
+
+class BrakingCurve(NamedTuple):
+    """The braking α_1 of one row with its constants, on floats (the filter's per-step form).
+
+    ``α_1(h) = sqrt(2a(h + h_0)) - sqrt(2a h_0)`` (h ≥ 0, odd for h < 0), ``h_0 = a/(2κ²)``.
+
+    Attributes:
+        a: deceleration (rad/s²) the curve plans with.
+        h0: offset (rad), so that the slope at h = 0 is κ.
+        two_a: 2a.
+        c0: sqrt(2a h_0) = a/κ (rad/s).
+        sqrt_two_a: sqrt(2a).
+    """
+
+    a: float
+    h0: float
+    two_a: float
+    c0: float
+    sqrt_two_a: float
+
+    @classmethod
+    def make(cls, a: float, slope: float) -> BrakingCurve:
+        """The curve for deceleration ``a`` (rad/s², > 0) and slope ``slope`` (1/s) at the bound."""
+        h0 = a / (2.0 * slope * slope)
+        return cls(a, h0, 2.0 * a, math.sqrt(2.0 * a * h0), math.sqrt(2.0 * a))
+
+    def alpha(self, h: float) -> float:
+        """α_1(h) (rad/s) for h in rad."""
+        if h >= 0.0:
+            return math.sqrt(self.two_a * (h + self.h0)) - self.c0
+        return self.c0 - math.sqrt(self.two_a * (self.h0 - h))
+
+    def inverse(self, q: float, dt: float) -> float:
+        """The h solving ``h/dt + α_1(h) = q`` (strictly increasing in h, so unique)."""
+        qq = abs(q) + self.c0 + self.h0 / dt
+        # s = sqrt(|h| + h_0) solves s²/dt + sqrt(2a)·s = qq: the cancellation-free root
+        s = 2.0 * qq / (self.sqrt_two_a + math.sqrt(self.two_a + 4.0 * qq / dt))
+        return s * s - self.h0 if q >= 0.0 else self.h0 - s * s

@@ -2,114 +2,82 @@
 
 ::
 
-    f = DHICBFFilter(n_joints=1, dt=1e-3, u_min=-0.7, u_max=0.7)   # safe default reading
-    f.start_iteration(upper=w_d, lower=None)                       # (T+1, n) rad, or (n,) constants
+    f = DHICBFFilter(n_joints=1, dt=1e-3, u_min=-0.7, u_max=0.7)
+    f.start_iteration(upper=w_d, lower=None, position=q0)      # (T+1, n) rad, or (n,) constants
     for k in range(T):
-        u, rec = f.filter(k, nominal, position, velocity)          # N·m, FilterRecord
+        u, rec = f.filter(k, nominal, position, velocity)      # N·m, FilterRecord
         robot.apply(u)
     f.end_iteration()
 
-Readings (``reading=``), all built on eq. 26 and the QP of eq. 30:
+One step, built from named pieces (docs/method_filter.md):
 
-``"predictive"`` (default; the reading that works on a torque-driven joint)
-    eq. 26 along time with Δ a rate (α in 1/s), the lower orders as state-based backward
-    differences (known from measured data), the enforced ``Γ_m(k)`` through the one-step
-    prediction of y(k+1) by :class:`~safety_filter.data_model.AccelerationDataModel`.
-``"time"`` (paper-literal)
-    eq. 26 as printed: forward differences along the sample index, α per sample, ``y(k+1) …
-    y(k+m)`` predicted by eq. 3 / eq. 17 (:class:`~safety_filter.data_model.IterationDataModel`)
-    with the input held.
-``"iteration"``
-    Δ along iterations (Definition 3, eq. 7): ``Γ_{j,i}(k+1) = Γ_{j-1,i} - Γ_{j-1,i-1} +
-    α_j Γ_{j-1,i-1}``, with ``h_i(k+1)`` predicted by eq. 3 and earlier iterations recorded.
+1. **Sensing** -- the position noise σ from the third differences of the measurements, the
+   encoder resolution from the smallest step seen, a measured velocity's noise from its second
+   differences (:mod:`safety_filter.estimation`).
+2. **State** -- a fixed-gain Kalman observer on (q, v, a) per joint, re-tuned when σ moves; its
+   posterior standard deviations, times ``confidence``, are the margins: the barrier is
+   evaluated at the worst state the data allow.
+3. **Data model** -- the next acceleration is the observed one plus ``b·Δu`` with b in a
+   confidence interval ``[b_lo, b_hi]`` (the incremental, model-free form of the paper's
+   eq. 3 in time), and inputs still in the pipe when the plant applies them late (input delay).
+   b and the residual acceleration are identified from the filter's own record by an
+   output-error regression (:func:`~safety_filter.estimation.identify_gain`), starting from a
+   wide documented prior and refitted every ``refit_interval`` steps.
+4. **Capacity** -- the deceleration the joint can rely on, ``b_lo·|u_lim| − c_max`` per bound,
+   a lower confidence bound; a fraction plans the braking curve α_1, another the envelope.
+5. **Look-ahead** -- the bound replaced by the tightest envelope the joint can follow
+   (:func:`~safety_filter.envelope.upper_envelope`), once per plan.
+6. **Barrier rows** -- eq. 26 with Δ a rate: ``Γ_1 = ḣ + α_1(h)`` (α_1 the braking curve),
+   ``Γ_2(k) = (Γ_1(k+1) − Γ_1(k))/dt + α_2 Γ_1(k) ≥ 0``, monotone in the predicted ``h(k+1)``,
+   so each row is a bound on u in closed form (:class:`~safety_filter.barrier.BrakingCurve`).
+7. **QP** -- eq. 30 separates per joint: the nominal projected on an interval, with the max-min
+   fallback when the rows and the box conflict (:func:`~safety_filter.qp.project_interval`).
 
 Model-free: the filter sees only the measurements passed to :meth:`DHICBFFilter.filter`, the
-bounds, time and what it recorded itself.
+bounds, time and what it sent itself. The paper-literal readings live in
+:mod:`safety_filter.v1`.
 """
 
 from __future__ import annotations
 
-import inspect
+import functools
 import math
-from collections import deque
-from collections.abc import Sequence
-from typing import Any, NamedTuple
+import warnings
+from typing import Any, Literal, NamedTuple
 
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
-from safety_filter.barrier import (
-    Alpha,
-    BrakingClassK,
-    braking_alpha,
-    braking_inverse,
-    evaluate_affine,
-    node_coefficients,
-    normalize_alphas,
+from safety_filter.barrier import BrakingCurve
+from safety_filter.envelope import StartCheck, check_start, upper_envelope
+from safety_filter.errors import (
+    ConfigurationError,
+    InvalidMeasurementError,
+    InvalidNominalError,
+    SafetyFilterWarning,
 )
-from safety_filter.data_model import AccelerationDataModel, IterationDataModel, PPDEstimator
-from safety_filter.errors import ConfigurationError, InvalidMeasurementError, InvalidNominalError
-from safety_filter.qp import ProxQPSolver, QPSolution, solve_separable
+from safety_filter.estimation import (
+    GainEstimate,
+    identify_delay,
+    identify_gain,
+    noise_from_third_difference,
+    observer_gains,
+)
+from safety_filter.qp import project_interval
 
 __all__ = [
-    "CONSTANT_ALPHA",
-    "DEFAULT_ALPHA",
-    "PAPER_ALPHA",
-    "READINGS",
-    "SOLVERS",
+    "VELOCITY_SOURCES",
     "DHICBFFilter",
     "FilterFactory",
     "FilterRecord",
+    "PlantEstimate",
+    "VelocitySource",
 ]
 
-READINGS: tuple[str, ...] = ("predictive", "time", "iteration")
-SOLVERS: tuple[str, ...] = ("auto", "exact", "proxsuite")
+VelocitySource = Literal["auto", "measured", "estimated"]
+VELOCITY_SOURCES: tuple[str, ...] = ("auto", "measured", "estimated")
 
-PAPER_ALPHA: tuple[float, float] = (0.4, 0.35)
-"""Table I: α_1 = 0.4, α_2 = 0.35 (per sample in the literal reading)."""
-
-CONSTANT_ALPHA: tuple[float, float] = (3.0, 3.0)
-"""The largest constant gains (1/s) of the predictive reading that kept every tested nominal
-safe; the predictive default for orders 1 and 3 (the braking curve is defined for order 2)."""
-
-DEFAULT_ALPHA: dict[str, tuple[Any, ...]] = {
-    "predictive": (BrakingClassK(), 30.0),
-    "time": PAPER_ALPHA,
-    "iteration": PAPER_ALPHA,
-}
-"""Default class-K functions per reading: for "predictive" (order 2) the data-driven braking
-curve ``α_1(h) = sqrt(2 a h)`` and α_2 = 30/s; per sample / per iteration for the literal
-readings (the paper's values). See docs/method_filter.md for the choice."""
-
-
-def _read_only(a: NDArray[np.bool_]) -> NDArray[np.bool_]:
-    a.flags.writeable = False
-    return a
-
-
-# Read-only "active" records of the list paths, shared by every step with the same pattern
-# (an array per step costs more than the rest of a one-joint step).
-_ACTIVE_CACHE: dict[tuple[bool, ...], NDArray[np.bool_]] = {}
-_ACTIVE_CACHE_MAX = 4096
-
-
-def _active_record(flags: list[bool], n: int) -> NDArray[np.bool_]:
-    """The ``(2, n)`` read-only array of ``flags`` (row 0 the upper bounds, row 1 the lower)."""
-    key = tuple(flags)
-    arr = _ACTIVE_CACHE.get(key)
-    if arr is None:
-        arr = _read_only(np.array(flags, dtype=bool).reshape(2, n))
-        if len(_ACTIVE_CACHE) < _ACTIVE_CACHE_MAX:
-            _ACTIVE_CACHE[key] = arr
-    return arr
-
-
-# Direct ufunc reductions: ndarray.min()/.any() go through a Python wrapper that costs more
-# than the reduction itself on (2, n) arrays.
-_MIN = np.minimum.reduce
-_ANY = np.logical_or.reduce
-
-_FORM = {"predictive": "backward", "time": "forward", "iteration": "iteration"}
+_STATUS = ("unconstrained", "optimal", "infeasible")
 
 
 class FilterRecord(NamedTuple):
@@ -119,13 +87,13 @@ class FilterRecord(NamedTuple):
         nominal: Ξ (N·m), the incoming action.
         applied: the safe input (N·m).
         correction: ``applied - nominal`` (N·m).
-        gammas: ``(m+1, 2, n)``: Γ_0 … Γ_{m-1} at step k and the enforced Γ_m at the applied
-            input, row 0 the upper bounds, row 1 the lower ones (NaN where there is no bound).
-            Γ_0 in rad; Γ_j in rad/s^j ("predictive") or rad (literal readings).
-        active: ``(2, n)`` whether each constraint is binding.
-        status: "optimal", "unconstrained" or "infeasible" (see ``QPSolution``).
-        fallback: True when the max-min fallback was applied (barrier and torque bounds conflict).
-        solver: "exact", "proxsuite" or "exact-diag".
+        gammas: ``(3, 2, n)``: Γ_0 = h (rad, to the envelope, at the worst-case state), Γ_1
+            (rad/s) and the enforced Γ_2 at the applied input (rad/s²); row 0 the upper bounds,
+            row 1 the lower ones (NaN where there is no bound).
+        active: ``(2, n)`` whether each row binds.
+        status: "optimal" (a row binds), "unconstrained" or "infeasible" (fallback applied).
+        fallback: True when the max-min fallback was applied (barrier and torque box conflict).
+        solver: "exact" (the closed form; every row of this filter is separable).
     """
 
     nominal: NDArray[np.float64]
@@ -151,66 +119,100 @@ class FilterRecord(NamedTuple):
         }
 
 
-def _as_vector(value: Any, n: int, what: str, error: type[Exception]) -> NDArray[np.float64]:
-    try:
-        arr = np.array(value, dtype=np.float64)  # a copy: the caller may reuse its buffer
-    except (TypeError, ValueError) as exc:
-        raise error(f"{what} must be {n} numbers, got {value!r} ({exc})") from None
-    if arr.shape != (n,):
-        if arr.size == n and arr.ndim <= 2:
-            arr = arr.reshape(n)
-        else:
-            raise error(f"{what} must have shape ({n},), got shape {arr.shape}")
-    total = float(arr.sum())
-    if total - total != 0.0 and not np.isfinite(arr).all():  # NaN/inf make the sum NaN/inf
-        raise error(f"{what} must be finite, got {arr}")
-    return arr
+class PlantEstimate(NamedTuple):
+    """What the filter currently relies on, per joint (arrays of shape (n,), or (2, n) per bound:
+    row 0 braking away from the upper bound, row 1 from the lower one).
+
+    Attributes:
+        b: point estimate of the input gain (rad/s² per N·m).
+        b_low, b_high: its confidence interval (the prior range until identified).
+        capacity: deceleration the joint can rely on (rad/s²), (2, n).
+        braking: deceleration the braking curve plans with (rad/s²), (2, n).
+        envelope: curvature the look-ahead envelope allows (rad/s²), (2, n).
+        noise: position noise σ used (rad).
+        resolution: encoder resolution seen (rad; 0 for a continuous sensor).
+        delay: input delay assumed (steps).
+        identified: whether b comes from data (False: the prior).
+    """
+
+    b: NDArray[np.float64]
+    b_low: NDArray[np.float64]
+    b_high: NDArray[np.float64]
+    capacity: NDArray[np.float64]
+    braking: NDArray[np.float64]
+    envelope: NDArray[np.float64]
+    noise: NDArray[np.float64]
+    resolution: NDArray[np.float64]
+    delay: int
+    identified: NDArray[np.bool_]
 
 
-def _floats(value: Any, n: int, what: str, error: type[Exception]) -> list[float]:
-    """n finite numbers as a list of floats (the list paths); raises ``error`` otherwise."""
-    if type(value) is np.ndarray and value.shape == (n,) and value.dtype.kind == "f":
+def _positive(name: str, value: Any, *, upper: float | None = None) -> float:
+    if isinstance(value, bool) or not isinstance(value, int | float | np.integer | np.floating):
+        raise ConfigurationError(f"{name} must be a number, got {value!r}")
+    v = float(value)
+    if not (math.isfinite(v) and v > 0.0) or (upper is not None and v > upper):
+        rng = f"(0, {upper}]" if upper is not None else "> 0"
+        raise ConfigurationError(f"{name} must be a finite number {rng}, got {value!r}")
+    return v
+
+
+def _as_vector(value: Any, n: int, what: str, error: type[Exception]) -> list[float]:
+    """n finite real numbers as floats; anything else raises ``error`` naming the problem."""
+    tv = type(value)
+    if tv is np.ndarray and value.shape == (n,) and value.dtype.kind == "f":
         x = value.tolist()
         total = sum(x)
         if total - total == 0:  # NaN/inf make the sum NaN/inf
-            return x
-    if type(value) is np.ndarray and value.shape == (n,) and value.dtype.kind in "fiu":
-        x = value.astype(np.float64).tolist()
-    elif (
-        n == 1
-        and isinstance(value, float | int | np.floating | np.integer)
-        and not isinstance(value, bool | np.bool_)
-    ):
-        x = [float(value)]
-    else:
-        x = _as_vector(value, n, what, error).tolist()  # raises on a bad shape or type
-    total = sum(x)
-    if total - total != 0 and not all(map(math.isfinite, x)):  # NaN/inf make the sum NaN/inf
+            return x  # type: ignore[no-any-return]
         raise error(f"{what} must be finite, got {value!r}")
-    return x
-
-
-def _bounds_array(
-    value: Any, n: int, horizon: int | None, what: str, fill: float
-) -> NDArray[np.float64]:
-    if value is None:
-        arr = np.full((1 if horizon is None else horizon + 1, n), fill)
+    if n == 1 and tv is float:
+        if value - value == 0:
+            return [value]
+        raise error(f"{what} must be finite, got {value!r}")
+    if isinstance(value, bool | np.bool_ | str | bytes):
+        raise error(f"{what} must be {n} real numbers, got {value!r}")
+    if tv is np.ndarray and value.shape == (n,) and value.dtype.kind in "iu":
+        x = value.tolist()
     else:
-        arr = np.array(value, dtype=np.float64)
-        if arr.ndim == 0 or arr.shape == (n,):
-            arr = np.broadcast_to(arr, (1 if horizon is None else horizon + 1, n)).copy()
-        elif arr.ndim == 1 and n == 1:
-            arr = arr[:, None]
-        if (
-            arr.ndim != 2
-            or arr.shape[1] != n
-            or (horizon is not None and arr.shape[0] != horizon + 1)
-        ):
-            expect = f"(T+1, {n})" if horizon is None else f"({horizon + 1}, {n})"
-            raise ConfigurationError(
-                f"{what} must be None, a number, ({n},) constants or an array {expect}; got "
-                f"shape {arr.shape}"
+        arr = np.asarray(value)
+        if arr.dtype.kind not in "fiu" or arr.dtype == np.bool_:
+            raise error(
+                f"{what} must be {n} real numbers, got {value!r} (dtype {arr.dtype})"
             )
+        if arr.shape != (n,) and not (n == 1 and arr.shape == ()):
+            raise error(f"{what} must have shape ({n},), got shape {arr.shape}")
+        x = arr.reshape(n).tolist()
+    total = sum(x)
+    if total - total != 0:  # NaN/inf make the sum NaN/inf
+        raise error(f"{what} must be finite, got {value!r}")
+    return [float(v) for v in x]
+
+
+def _bounds_array(value: Any, n: int, what: str, fill: float) -> NDArray[np.float64]:
+    """A bound as a (T+1, n) array (or (1, n) for constants)."""
+    if value is None:
+        return np.full((1, n), fill)
+    if isinstance(value, str | bytes | bool):
+        raise ConfigurationError(f"{what} must be None, numbers or an array, got {value!r}")
+    try:
+        arr = np.array(value, dtype=np.float64)
+    except (TypeError, ValueError):
+        raise ConfigurationError(
+            f"{what} must be None, a number, ({n},) constants or an array (T+1, {n}); got "
+            f"{value!r}"
+        ) from None
+    if arr.ndim == 0:
+        arr = np.full((1, n), float(arr))
+    elif arr.shape == (n,) and n > 1:
+        arr = arr[None, :]
+    elif arr.ndim == 1 and n == 1:
+        arr = arr[:, None]
+    if arr.ndim != 2 or arr.shape[1] != n or arr.shape[0] < 1:
+        raise ConfigurationError(
+            f"{what} must be None, a number, ({n},) constants or an array (T+1, {n}); got "
+            f"shape {arr.shape}"
+        )
     if np.isnan(arr).any():
         raise ConfigurationError(f"{what} contains NaN (use +inf/-inf for 'no bound')")
     if (fill > 0 and np.isneginf(arr).any()) or (fill < 0 and np.isposinf(arr).any()):
@@ -218,56 +220,49 @@ def _bounds_array(
     return arr
 
 
-def _alpha1(h: float, p: tuple[float, ...]) -> float:
-    """The braking α_1(h) on floats; ``p = (2a, h_0, c0, sqrt(2a), c0 + h_0/dt)``."""
-    if h >= 0:
-        return math.sqrt(p[0] * (h + p[1])) - p[2]
-    return p[2] - math.sqrt(p[0] * (p[1] - h))
+@functools.lru_cache(maxsize=256)
+def _gains(dt: float, sigma_bucket: int, jerk: float, vel_bucket: int | None) -> Any:
+    # σ on a geometric grid (factor 2^(1/4)): gains change smoothly, the cache stays small
+    sigma = 2.0 ** (sigma_bucket / 4.0)
+    vstd = None if vel_bucket is None else 2.0 ** (vel_bucket / 4.0)
+    return observer_gains(dt, sigma, jerk, vstd)
 
 
-def _inverse1(q: float, p: tuple[float, ...], dt: float) -> float:
-    """:func:`~safety_filter.barrier.braking_inverse` on floats."""
-    qq = abs(q) + p[4]
-    s = 2.0 * qq / (p[3] + math.sqrt(p[0] + 4.0 * qq / dt))
-    return s * s - p[1] if q >= 0 else p[1] - s * s
-
-
-def _checked_options(options: Any, cls: type, what: str) -> dict[str, Any]:
-    """A copy of the keyword options of ``cls``; unknown keys raise, listing the valid ones."""
-    if options is None:
-        return {}
-    if not isinstance(options, dict):
-        raise ConfigurationError(f"{what} must be a dict or None, got {options!r}")
-    params = inspect.signature(cls.__init__).parameters
-    valid = [p.name for p in params.values() if p.kind is inspect.Parameter.KEYWORD_ONLY]
-    bad = sorted(set(options) - set(valid))
-    if bad:
-        raise ConfigurationError(
-            f"unknown {what} key(s) {', '.join(map(repr, bad))}; valid keys: {', '.join(valid)}"
-        )
-    return dict(options)
+def _bucket(x: float) -> int:
+    return math.ceil(4.0 * math.log2(x))  # rounds up: never a smaller σ than measured
 
 
 class DHICBFFilter:
-    """Discrete high-order iterative CBF safety filter (paper eqs. 26-30), gymnasium-free.
+    """Model-free DHI-CBF safety filter (paper eqs. 26-30), safe under noisy, quantised and
+    delayed sensing on plants it was not tuned for; gymnasium-free.
 
     Args:
         n_joints: number of controlled joints n.
         dt: control period (s).
         u_min, u_max: input box (N·m), a number or one per joint.
-        order: m in {1, 2, 3} (relative degree of the barrier; the paper uses 2).
-        alpha: class-K functions α_1 … α_m: constants or vectorised callables; one value is used
-            for every order. ``None`` takes :data:`DEFAULT_ALPHA` of the reading.
-        reading: "predictive" (default, safe), "time" (paper-literal) or "iteration".
-        solver: "auto" (closed form for separable rows, proxsuite for coupled ones), "exact" or
-            "proxsuite" (forces the QP solver, for comparison).
-        model_options: keyword arguments of
-            :class:`~safety_filter.data_model.AccelerationDataModel` ("predictive").
-        ppd_options: keyword arguments of :class:`~safety_filter.data_model.PPDEstimator`
-            (literal readings).
-        proxsuite_max_iter: iteration cap of proxsuite.
-        margin_cap: largest robustness margin (rad) by which the bounds are tightened
-            ("predictive"; see :meth:`bound_margin`).
+        gain_range: prior range of the input gain b = 1/inertia (rad/s² per N·m) before any
+            data; the default covers inertias from 0.01 to 10 kg·m² (0.1x to 10x the 1 kg·m²
+            this filter used to assume, and the light wrist joints).
+        braking_fraction: share of the capacity the braking curve α_1 plans with.
+        envelope_fraction: share of the capacity the look-ahead envelope may use to follow a
+            moving bound (braking + envelope ≤ 1 leaves the rest for model error).
+        slope: κ, the slope of α_1 at the bound (1/s).
+        alpha2: α_2 (1/s), the constant class-K gain of the second order.
+        confidence: standard deviations in every margin and confidence bound.
+        input_delay: steps between sending an input and the plant applying it, or "auto"
+            (estimated from the record in ``0 … max_input_delay``; 0 until estimated).
+        max_input_delay: largest delay "auto" considers (steps).
+        velocity: "measured" (fuse the velocity passed to :meth:`filter`), "estimated" (ignore
+            it: positions only) or "auto" (fuse it when given).
+        noise_prior: position noise (rad) assumed before the data tell (it fades over the first
+            few thousand samples).
+        noise_floor: smallest position noise (rad) ever assumed (float rounding).
+        jerk: standard deviation of the acceleration change per step the observer expects
+            (rad/s² per step); larger tracks faster, smaller filters more.
+        identify: identify b and the residual from data (False: the prior range throughout).
+        refit_interval: steps between two identifications.
+        deceleration_floor: smallest planned deceleration (rad/s²): a joint believed unable to
+            brake is held to creeping speeds, not made a numerical problem.
     """
 
     def __init__(
@@ -277,987 +272,604 @@ class DHICBFFilter:
         u_min: ArrayLike,
         u_max: ArrayLike,
         *,
-        order: int = 2,
-        alpha: Alpha | Sequence[Alpha] | None = None,
-        reading: str = "predictive",
-        solver: str = "auto",
-        model_options: dict[str, Any] | None = None,
-        ppd_options: dict[str, float] | None = None,
-        proxsuite_max_iter: int = 50,
-        margin_cap: float = 2e-3,
+        gain_range: tuple[float, float] = (0.1, 100.0),
+        braking_fraction: float = 0.5,
+        envelope_fraction: float = 0.3,
+        slope: float = 30.0,
+        alpha2: float = 30.0,
+        confidence: float = 3.0,
+        input_delay: int | Literal["auto"] = "auto",
+        max_input_delay: int = 5,
+        velocity: VelocitySource = "auto",
+        noise_prior: float = 1e-4,
+        noise_floor: float = 1e-9,
+        jerk: float = 0.5,
+        identify: bool = True,
+        refit_interval: int = 500,
+        deceleration_floor: float = 1e-3,
     ) -> None:
-        if reading not in READINGS:
-            raise ConfigurationError(
-                f"unknown reading {reading!r}; valid readings: {', '.join(READINGS)}"
-            )
-        if solver not in SOLVERS:
-            raise ConfigurationError(
-                f"unknown solver {solver!r}; valid solvers: {', '.join(SOLVERS)}"
-            )
-        if not (isinstance(n_joints, int | np.integer) and n_joints >= 1):
+        if isinstance(n_joints, bool) or not (
+            isinstance(n_joints, int | np.integer) and n_joints >= 1
+        ):
             raise ConfigurationError(f"n_joints must be a positive integer, got {n_joints!r}")
-        if not (np.isfinite(dt) and dt > 0):
-            raise ConfigurationError(f"dt must be a positive number of seconds, got {dt!r}")
         n = int(n_joints)
-        self.n, self.dt, self.reading, self.solver_choice = n, float(dt), reading, solver
+        self.n = n
+        self.dt = _positive("dt", dt)
         self.u_min = _as_vector(np.broadcast_to(u_min, (n,)), n, "u_min", ConfigurationError)
         self.u_max = _as_vector(np.broadcast_to(u_max, (n,)), n, "u_max", ConfigurationError)
-        if not (self.u_min < self.u_max).all():
+        if not all(lo < hi for lo, hi in zip(self.u_min, self.u_max, strict=True)):
             raise ConfigurationError(
                 f"need u_min < u_max per joint, got {self.u_min}, {self.u_max}"
             )
-        if alpha is None:
-            if order == 2:
-                alpha = DEFAULT_ALPHA[reading]
-            else:
-                alpha = CONSTANT_ALPHA[0] if reading == "predictive" else DEFAULT_ALPHA[reading][0]
-        self.order = int(order) if isinstance(order, int | np.integer) else order
-        self.alphas = normalize_alphas(alpha, order)  # validates the order too
-        self.form = _FORM[reading]
-        self.tau = self.dt if reading == "predictive" else 1.0
-        self._braking = isinstance(self.alphas[0], BrakingClassK)
-        if self._braking and reading != "predictive":
+        try:
+            b_lo, b_hi = (float(x) for x in gain_range)
+        except (TypeError, ValueError):
             raise ConfigurationError(
-                f"the braking class-K function needs reading='predictive' (Δ as a rate), got "
-                f"{reading!r}"
+                f"gain_range must be (low, high) in rad/s² per N·m, got {gain_range!r}"
+            ) from None
+        if not (0.0 < b_lo < b_hi < math.inf):
+            raise ConfigurationError(f"gain_range needs 0 < low < high < inf, got {gain_range!r}")
+        self.gain_range = (b_lo, b_hi)
+        self.braking_fraction = _positive("braking_fraction", braking_fraction, upper=1.0)
+        self.envelope_fraction = _positive("envelope_fraction", envelope_fraction, upper=1.0)
+        if self.braking_fraction + self.envelope_fraction > 1.0:
+            raise ConfigurationError(
+                "braking_fraction + envelope_fraction must be <= 1 (the capacity is shared), "
+                f"got {braking_fraction} + {envelope_fraction}"
             )
-        self._decel = np.full((2, n), np.nan)  # braking deceleration a (rad/s²), per iteration
-        self._constant = not self._braking and not any(callable(a) for a in self.alphas)
-        self._coef = (
-            node_coefficients(self.form, self.alphas, self.tau)  # type: ignore[arg-type]
-            if self._constant
-            else None
-        )
-        self.model_options = _checked_options(model_options, AccelerationDataModel, "model_options")
-        self.ppd_options = _checked_options(ppd_options, PPDEstimator, "ppd_options")
-        PPDEstimator(1, 1, **self.ppd_options)  # validates the values now, not at the first reset
+        self.slope = _positive("slope", slope)
+        self.alpha2 = _positive("alpha2", alpha2, upper=1.0 / self.dt)
+        self.confidence = _positive("confidence", confidence)
         if not (
-            isinstance(proxsuite_max_iter, int | np.integer)
-            and not isinstance(proxsuite_max_iter, bool)
-            and proxsuite_max_iter >= 1
+            input_delay == "auto"
+            or (
+                isinstance(input_delay, int | np.integer)
+                and not isinstance(input_delay, bool)
+                and 0 <= input_delay <= 100
+            )
         ):
             raise ConfigurationError(
-                f"proxsuite_max_iter must be an integer >= 1, got {proxsuite_max_iter!r}"
+                f'input_delay must be "auto" or an integer number of steps in 0…100, got '
+                f"{input_delay!r}"
             )
-        self.proxsuite_max_iter = int(proxsuite_max_iter)
-        if not (np.isfinite(margin_cap) and margin_cap >= 0):
+        if not (
+            isinstance(max_input_delay, int | np.integer)
+            and not isinstance(max_input_delay, bool)
+            and 0 <= max_input_delay <= 100
+        ):
             raise ConfigurationError(
-                f"margin_cap must be a finite number >= 0 rad, got {margin_cap}"
+                f"max_input_delay must be an integer in 0…100, got {max_input_delay!r}"
             )
-        self.margin_cap = float(margin_cap)
-        self.model = AccelerationDataModel(n, self.dt, **self.model_options)
-        self.iteration_model: IterationDataModel | None = None
-        self._prox: ProxQPSolver | None = None
-        self._iter_y: deque[NDArray[np.float64]] = deque(maxlen=3)  # outputs of past iterations
+        self.input_delay = input_delay
+        self.max_input_delay = int(max_input_delay)
+        if velocity not in VELOCITY_SOURCES:
+            raise ConfigurationError(
+                f"unknown velocity source {velocity!r}; valid: {', '.join(VELOCITY_SOURCES)}"
+            )
+        self.velocity = velocity
+        self.noise_prior = _positive("noise_prior", noise_prior)
+        self.noise_floor = _positive("noise_floor", noise_floor)
+        self.jerk = _positive("jerk", jerk)
+        if not isinstance(identify, bool):
+            raise ConfigurationError(f"identify must be True or False, got {identify!r}")
+        self.identify = identify
+        if isinstance(refit_interval, bool) or not (
+            isinstance(refit_interval, int | np.integer) and refit_interval >= 50
+        ):
+            raise ConfigurationError(
+                f"refit_interval must be an integer >= 50 steps, got {refit_interval!r}"
+            )
+        self.refit_interval = int(refit_interval)
+        self.deceleration_floor = _positive("deceleration_floor", deceleration_floor)
+
+        # learned across iterations
+        geo = math.sqrt(b_lo * b_hi)
+        self._b = [geo] * n
+        self._b_lo = [b_lo] * n
+        self._b_hi = [b_hi] * n
+        self._c_up = [0.0] * n  # residual acceleration bounds (rad/s²)
+        self._c_dn = [0.0] * n
+        self._identified = [False] * n
+        self._delay = 0 if input_delay == "auto" else int(input_delay)
+        self._ms = [20.0 * self.noise_prior**2] * n  # mean square of the third difference
+        self._ms_n = [50.0] * n  # pseudo-count of the prior
+        self._vs = [6.0 * (self.noise_prior * 10.0 / self.dt) ** 2] * n
+        self._res = [0.0] * n
+        self._segments: list[list[tuple[NDArray[np.float64], NDArray[np.float64]]]] = [
+            [] for _ in range(n)
+        ]
+        self.last_fit: list[GainEstimate] = []
         self.iteration = -1
-        self.horizon: int | None = None
+        self.start_checks: list[list[StartCheck]] = []
+        self.infeasible_steps = 0
         self._running = False
-        self._fast = self._brake_list = False
 
     # ------------------------------------------------------------------ iteration life cycle
     def start_iteration(
-        self, upper: Any = None, lower: Any = None, horizon: int | None = None
+        self,
+        upper: Any = None,
+        lower: Any = None,
+        position: ArrayLike | None = None,
+        velocity: ArrayLike | None = None,
     ) -> None:
-        """Begin an iteration with bounds over it.
+        """Begin an iteration.
 
         Args:
             upper: upper bound w_d (rad): None, a number, ``(n,)`` constants, or ``(T+1, n)``
                 samples at t_k = k·dt (+inf where none).
             lower: lower bound w_l (rad), same forms (-inf where none).
-            horizon: T; needed with constant bounds for the "time"/"iteration" readings (they
-                store whole iterations), otherwise taken from the bound arrays.
+            position, velocity: the start state (rad, rad/s), when known: the filter then
+                checks that a safe path exists and warns (:class:`SafetyFilterWarning`) with
+                when and by how much it expects the bound to be passed if not
+                (:attr:`start_checks`).
         """
         n = self.n
-        shapes = [np.shape(b) for b in (upper, lower) if b is not None and np.ndim(b) == 2]
-        if horizon is None and shapes:
-            horizon = shapes[0][0] - 1
-        if horizon is None and self.reading != "predictive":
-            raise ConfigurationError(
-                f"reading {self.reading!r} stores whole iterations: give bound arrays (T+1, n) "
-                "or horizon=T"
-            )
-        if self.horizon is not None and horizon is not None and horizon != self.horizon:
-            if self.reading != "predictive":
+        up = _bounds_array(upper, n, "upper", math.inf)
+        lo = _bounds_array(lower, n, "lower", -math.inf)
+        if up.shape[0] != lo.shape[0]:
+            if up.shape[0] == 1:
+                up = np.broadcast_to(up, lo.shape).copy()
+            elif lo.shape[0] == 1:
+                lo = np.broadcast_to(lo, up.shape).copy()
+            else:
                 raise ConfigurationError(
-                    f"horizon changed from {self.horizon} to {horizon}; the iteration-domain "
-                    "readings need the same T in every iteration"
+                    f"upper and lower bounds cover different horizons: {up.shape[0]} and "
+                    f"{lo.shape[0]} samples"
                 )
-        self.horizon = horizon
-        self.upper = _bounds_array(upper, n, horizon, "upper", np.inf)
-        self.lower = _bounds_array(lower, n, horizon, "lower", -np.inf)
-        if (self.lower > self.upper).any():
-            raise ConfigurationError(
-                "lower bound above upper bound somewhere: the safe set is empty"
-            )
-        self._nb = self.upper.shape[0]
+        if (lo > up).any():
+            raise ConfigurationError("lower bound above upper bound somewhere: the safe set is empty")
+        q0 = None if position is None else _as_vector(
+            position, n, "start position", InvalidMeasurementError
+        )
+        v0 = None if velocity is None else _as_vector(
+            velocity, n, "start velocity", InvalidMeasurementError
+        )
+        self._upper, self._lower = up, lo
+        self._last = up.shape[0] - 1
         self.iteration += 1
+        self._k_next = 0
         self._running = True
-        self._k_last = -1
-        self._u_last: NDArray[np.float64] | None = None
-        self._u_last1 = 0.0
-        self._y_hist: deque[NDArray[np.float64]] = deque(maxlen=max(self.order, 1))
-        self._v_hist: deque[NDArray[np.float64]] = deque(maxlen=max(self.order, 1))
-        self.model.start_iteration()
-        if horizon is not None:
-            self._traj_y = np.full((horizon + 1, n), np.nan)
-            self._traj_u = np.full((horizon, n), np.nan)
-        if self.reading != "predictive" and self.iteration_model is None:
-            self.iteration_model = IterationDataModel(horizon, n, **self.ppd_options)  # type: ignore[arg-type]
-        self._fast = self._fast_eligible()
-        if self._fast:
-            self._prepare_fast()
-        if self._braking:
-            self._prepare_braking()
-
-    def bound_margin(self) -> float:
-        """Robustness margin (rad) by which both bounds are tightened.
-
-        A one-step prediction error ε of y(k+1) is a velocity error ε/dt the next step corrects;
-        through ``Γ_1 = ḣ + α_1 h`` it moves h by about ε/(dt·α_1). The margin is that, from the
-        data model's recent largest error (times its ``margin_gain``), capped at
-        ``margin_cap``."""
-        a1 = self.alphas[0]
-        if isinstance(a1, BrakingClassK):
-            # the error acts near the bound, where α_1 ≈ κ h
-            return min(self.margin_cap, self.model.margin / (self.dt * a1.slope))
-        slope = float(a1(np.array(1.0))) if callable(a1) else float(a1)
-        return min(self.margin_cap, self.model.margin / (self.dt * max(slope, 1e-12)))
-
-    def braking_deceleration(self) -> NDArray[np.float64]:
-        """The braking barrier's deceleration a (rad/s²) of this iteration, ``(2, n)``: row 0 away
-        from the upper bounds, row 1 away from the lower ones (NaN before the first
-        iteration or without the braking class-K function)."""
-        return self._decel.copy()
-
-    def _prepare_braking(self) -> None:
-        """Per iteration: the braking deceleration from the identified model, and the bounds as
-        ``bw = [w_d, -w_l]`` so that ``h = bw - sgn·y`` for both rows."""
-        br = self.alphas[0]
-        assert isinstance(br, BrakingClassK)
-        # a_avail = b̂·|u_lim| - |ĉ|_max per bound direction: the torque that brakes away from
-        # the upper bound is u_min, from the lower one u_max.
-        self._ulim = np.stack([-self.u_min, self.u_max])
-        self._brk = br
-        a2 = self.alphas[1]
-        self._a2_const = None if callable(a2) else float(a2)  # type: ignore[arg-type]
-        up, lo = self.upper, self.lower
-        nb = self._nb
-        ks = np.arange(nb)
-        en = np.ones((nb, 2, self.n), dtype=bool)
-        for d in (-1, 0, 1):
-            i = np.clip(ks + d, 0, nb - 1)
-            en[:, 0] &= np.isfinite(up[i])
-            en[:, 1] &= np.isfinite(lo[i])
-        self._ben = en
-        self._bw = np.stack(
-            [np.where(np.isfinite(up), up, 0.0), np.where(np.isfinite(lo), -lo, 0.0)], axis=1
-        )
-        self._sgn = np.array([[1.0], [-1.0]])
-        # List path (diagonal data model with float state, constant α_2, closed form).
-        self._brake_list = (
-            self.model._lists
-            and self._a2_const is not None
-            and self.solver_choice != "proxsuite"
-            and type(self)._predict_next is DHICBFFilter._predict_next
-        )
-        self._imargin = 1.0 / (self.dt * br.slope)
-        if self._brake_list:
-            # per k, lists over the joints: w_d, w_l, their rates (rad/s) and which rows exist
-            # (h(k) - h(k-1) = bw(k) - bw(k-1) - sgn·dt·v: the margin cancels)
-            kp = np.clip(ks - 1, 0, nb - 1)
-            dw = np.where(en, (self._bw - self._bw[kp]) / self.dt, 0.0)
-            wu, wl = self._bw[:, 0].tolist(), (-self._bw[:, 1]).tolist()
-            dwu, dwl = dw[:, 0].tolist(), (-dw[:, 1]).tolist()
-            enu, enl = en[:, 0].tolist(), en[:, 1].tolist()
-            # one tuple per k: (w_d(k), w_d(k+1), ẇ_d(k), upper rows, the same for w_l)
-            self._rowsL = [
-                (wu[k], wu[kn], dwu[k], enu[k], wl[k], wl[kn], dwl[k], enl[k])
-                for k, kn in zip(range(nb), [*range(1, nb), nb - 1], strict=True)
-            ]
-            n = self.n
-            self._offsL = (n, 2 * n, 3 * n, 4 * n, 5 * n, 6 * n, 7 * n, 8 * n)
-            self._ulimL = self._ulim.tolist()
-            self._uminL, self._umaxL = self.u_min.tolist(), self.u_max.tolist()
-            self._y_prevL = [0.0] * self.n
-            self._u_lastL: list[float] = [0.0] * self.n
-            self._c2f = 1.0 - self._a2_const * self.dt  # type: ignore[operator]
-        if br.deceleration is not None:
-            self._set_decel(np.full((2, self.n), br.deceleration))
+        t_cap = up.shape[0] + 1 if up.shape[0] > 1 else 20001
+        if getattr(self, "_rec_cap", 0) != t_cap:
+            self._rec_y = np.full((t_cap, n), np.nan)
+            self._rec_u = np.full((t_cap, n), np.nan)
+            self._rec_cap = t_cap
         else:
-            self._set_decel(self._decel_estimate())
+            self._rec_y.fill(np.nan)
+        self._n_rec = 0
+        # within an iteration, refit only until every joint is identified (the first trial)
+        self._refit_in_iteration = not all(self._identified)
+        d_max = max(self.max_input_delay, self._delay) + 2
+        self._sent = [[0.0] * d_max for _ in range(n)]  # newest first
+        self._hist = [[0.0, 0.0, 0.0] for _ in range(n)]  # y(k-1), y(k-2), y(k-3)
+        self._vhist = [[0.0, 0.0] for _ in range(n)]
+        self._nobs = 0  # steps filtered in this iteration
+        self._plan()
+        self.start_checks = []
+        if q0 is not None:
+            vv = v0 if v0 is not None else [0.0] * n
+            msgs = []
+            for j in range(n):
+                checks = []
+                for row, sign, bound in ((0, 1.0, up[:, j]), (1, -1.0, -lo[:, j])):
+                    c = check_start(bound, sign * q0[j], sign * vv[j], self._cap[row][j], self.dt)
+                    checks.append(c)
+                    if not c.safe:
+                        side = "upper" if row == 0 else "lower"
+                        msgs.append(
+                            f"joint {j}: no safe path under the {side} bound from the start "
+                            f"state with the deceleration relied on "
+                            f"({self._cap[row][j]:.3g} rad/s²): passed by {c.violation:.3g} rad "
+                            f"at t = {c.time:.3f} s; the filter brakes fully to minimise it"
+                        )
+                self.start_checks.append(checks)
+            if msgs:
+                warnings.warn("; ".join(msgs), SafetyFilterWarning, stacklevel=2)
 
-    def _decel_estimate(self) -> NDArray[np.float64]:
-        br = self._brk
-        m = self.model
-        return np.maximum(br.fraction * (self._ulim * m.b - m.residual_signed_max), br.floor)
+    def _plan(self) -> None:
+        """Capacity, braking curves and envelopes for the current estimates."""
+        n, dt = self.n, self.dt
+        cap = [[0.0] * n, [0.0] * n]
+        for j in range(n):
+            blo, bhi = self._b_lo[j], self._b_hi[j]
+            umin, umax = self.u_min[j], self.u_max[j]
+            brake_up = -(blo * umin if umin < 0 else bhi * umin)  # decel from u_min
+            brake_dn = blo * umax if umax > 0 else bhi * umax
+            cap[0][j] = brake_up - max(self._c_up[j], 0.0)
+            cap[1][j] = brake_dn + min(self._c_dn[j], 0.0)
+        floor = self.deceleration_floor
+        self._cap = cap
+        self._curve = [
+            [BrakingCurve.make(max(floor, self.braking_fraction * c), self.slope) for c in row]
+            for row in cap
+        ]
+        self._a_env = [[max(floor, self.envelope_fraction * c) for c in row] for row in cap]
+        up, lo = self._upper, self._lower
+        e_up = np.empty_like(up)
+        e_lo = np.empty_like(lo)
+        for j in range(n):
+            e_up[:, j] = upper_envelope(up[:, j], self._a_env[0][j], dt)
+            e_lo[:, j] = -upper_envelope(-lo[:, j], self._a_env[1][j], dt)
+        self.envelope_upper, self.envelope_lower = e_up, e_lo
+        # per-step tables on Python floats: envelope and its backward slope
+        self._eu = e_up.T.tolist()
+        self._el = e_lo.T.tolist()
 
-    def _shrink_decel(self) -> None:
-        """Within an iteration a may only decrease: when the data show less authority than at
-        the start (|ĉ| grows, e.g. coupling from other joints in iteration 0), the barrier
-        tightens at once; it is relaxed only at the next iteration's start."""
-        new = self._decel_estimate()
-        if _ANY(new < self._decel, axis=None):
-            self._set_decel(np.minimum(new, self._decel))
+        def slope_table(e: NDArray[np.float64]) -> list[list[float]]:
+            with np.errstate(invalid="ignore"):
+                s = np.diff(e, axis=0, prepend=e[:1]) / dt
+            s[~np.isfinite(s)] = 0.0
+            return s.T.tolist()
 
-    def _set_decel(self, dec: NDArray[np.float64]) -> None:
-        self._decel = dec
-        h0 = self._brk.offset(dec)
-        self._h0 = h0
-        if self._brake_list:
-            # per row and joint: (2a, h_0, c0, sqrt(2a), c0 + h_0/dt) of the braking
-            # α_1(h) = sqrt(2a(h + h_0)) - c0
-            c0 = np.sqrt(2.0 * dec * h0)
-            terms = (2.0 * dec, h0, c0, np.sqrt(2.0 * dec), c0 + h0 / self.dt)
-            flat = list(zip(*(x.ravel().tolist() for x in terms), strict=True))
-            self._pL = [flat[: self.n], flat[self.n :]]
-            self._decL = dec.tolist()
-
-    def _fast_eligible(self) -> bool:
-        """The predictive reading with constant α and a diagonal data model has a closed form
-        that needs no QP assembly at all (the common case; several times faster)."""
-        return (
-            self.reading == "predictive"
-            and self._constant
-            and self.solver_choice != "proxsuite"
-            and type(self)._predict_next is DHICBFFilter._predict_next
-        )
-
-    def _prepare_fast(self) -> None:
-        """Per iteration: the bound part of every Γ_j row, ``Σ_p C[j, p] w(k+1-p)``, for all k."""
-        coef = self._coef
-        assert coef is not None
-        m, nb = self.order, self._nb
-        ks = np.arange(nb)
-        wu = np.zeros((m + 1, nb, self.n))
-        wl = np.zeros((m + 1, nb, self.n))
-        en_u = np.ones((nb, self.n), dtype=bool)
-        en_l = np.ones((nb, self.n), dtype=bool)
-        for p in range(m + 1):
-            up, lo = self._bound_at(ks + 1 - p)
-            en_u &= np.isfinite(up)
-            en_l &= np.isfinite(lo)
-            wu += coef[:, p, None, None] * np.where(np.isfinite(up), up, 0.0)[None]
-            wl += coef[:, p, None, None] * np.where(np.isfinite(lo), lo, 0.0)[None]
-        self._wu = np.where(en_u[None], wu, np.inf)
-        self._wl = np.where(en_l[None], wl, -np.inf)
-        self._c0 = float(coef[-1, 0])
-        self._csum = float(coef[-1].sum())  # = α_1 ⋯ α_m: Γ_m of a constant shift of h
-        self._cpast = coef[:, 1:]  # (m+1, m): weights of y(k), ..., y(k+1-m)
-        self._yh = np.zeros((m, self.n))
-        self._vh = np.zeros((m, self.n))
-        self._enabled_fast = np.stack([en_u, en_l], axis=1)  # (nb, 2, n)
-        self._nan_fast = np.where(self._enabled_fast, 0.0, np.nan)
-        self._k2: NDArray[np.float64] | None = None
-        if m == 2 and self.n > 1:
-            # Order 2: past positions y(k), y(k) - dt v(k), the prediction y0 and the row sum s
-            # are all linear in (y, v, ĉ): one matrix product per step.
-            c0, dt, pc = self._c0, self.dt, self._cpast
-            rows = [[pc[j, 0] + pc[j, 1], -dt * pc[j, 1], 0.0] for j in range(m + 1)]
-            rows.append([c0 + pc[m, 0] + pc[m, 1], c0 * dt - dt * pc[m, 1], c0 * dt * dt])
-            rows.append([1.0, dt, dt * dt])
-            self._k2 = np.array(rows)
-            self._z = np.zeros((3, self.n))
-        if self.n == 1:
-            self._wu1 = [row[:, 0].tolist() for row in self._wu]
-            self._wl1 = [row[:, 0].tolist() for row in self._wl]
-            self._cp1 = self._cpast.tolist()
-            self._yh1 = [0.0] * m
-            self._vh1 = [0.0] * m
-            self._y_prev1 = 0.0
-            self._umin1, self._umax1 = float(self.u_min[0]), float(self.u_max[0])
-            a1 = self.alphas[0]
-            self._imargin = 1.0 / (self.dt * max(float(a1), 1e-12))  # type: ignore[arg-type]
+        self._seu = slope_table(e_up)
+        self._sel = slope_table(e_lo)
 
     def end_iteration(self) -> None:
-        """Finish the iteration: store what was measured and applied (for the iteration-domain
-        data model and barrier)."""
+        """Close the iteration: its record joins the identification data."""
         if not self._running:
-            raise RuntimeError("end_iteration() without start_iteration()")
-        self._running = False
-        if self.horizon is None:
             return
-        y = self._traj_y.copy()
-        last = np.flatnonzero(np.isfinite(y).all(axis=1))
-        if last.size:  # hold the last measurement to the end (an abandoned iteration)
-            y[last[-1] + 1 :] = y[last[-1]]
-        self._iter_y.appendleft(y)
-        if self.model.iteration_fit and last.size and last[-1] == self.horizon - 1:
-            # the filter saw y(0) … y(T-1); u(T-1) moved only the unseen y(T)
-            self.last_fit = self.model.refit(self._traj_y[:-1], self._traj_u[:-1])
-        if self.iteration_model is not None:
-            u = np.nan_to_num(self._traj_u, nan=0.0)
-            self.iteration_model.end_iteration(y, u)
+        self._running = False
+        self._store_segment()
+        self._refit()
 
     def abandon_iteration(self) -> None:
-        """Drop the running iteration (e.g. the env was reset mid-episode and will run the same
-        iteration index again): nothing of it is stored for the iteration-domain data model or
-        barrier, and the iteration counter is rolled back. What the time-domain data model
-        identified (b̂, error statistics) is kept: it is measured data, not an iteration."""
-        if not self._running:
-            raise RuntimeError("abandon_iteration() without start_iteration()")
-        self._running = False
-        self.iteration -= 1
+        """Drop a partial iteration (the env re-runs the same index)."""
+        if self._running:
+            self._running = False
+            self.iteration -= 1
 
-    # ------------------------------------------------------------------ helpers
-    def _bound_at(self, idx: NDArray[np.intp]) -> tuple[NDArray[np.float64], NDArray[np.float64]]:
-        i = np.clip(idx, 0, self._nb - 1)
-        return self.upper[i], self.lower[i]
+    def _store_segment(self) -> None:
+        m = self._n_rec
+        if m < 2:
+            return
+        y = self._rec_y[: m + 1].copy()
+        u = self._rec_u[:m].copy()
+        if not np.isfinite(y[m]).all():  # no measurement after the last input: drop it
+            m -= 1
+            y, u = y[: m + 1], u[:m]
+        ok = np.isfinite(y[:m]).all(axis=1) & np.isfinite(u).all(axis=1)
+        if not ok.all():  # a record is contiguous from its start
+            m = int(np.argmin(ok))
+            y, u = y[: m + 1], u[:m]
+        for j in range(self.n):
+            seg = self._segments[j]
+            seg.append((y[:, j], u[:, j]))
+            del seg[:-2]  # the last two iterations are enough and keep the fit current
 
-    def _check(
-        self, k: int, nominal: Any, position: Any, velocity: Any
-    ) -> tuple[NDArray[np.float64], ...]:
-        if not self._running:
-            raise RuntimeError("call start_iteration() before filter()")
-        if k != self._k_last + 1:
-            raise ConfigurationError(
-                f"steps must be consecutive: expected k={self._k_last + 1}, got {k}"
-            )
-        if self.horizon is not None and k >= self.horizon:
-            raise ConfigurationError(f"step k={k} is past the horizon T={self.horizon}")
+    def _refit(self, partial: bool = False) -> None:
+        """Identify b, the residual and the delay from the record; re-plan."""
+        if not self.identify:
+            return
         n = self.n
-        shape = (n,)
+        fits = []
+        changed = False
+        segs_all = []
+        for j in range(n):
+            segs = list(self._segments[j])
+            if partial and self._n_rec > 2:
+                m = self._n_rec
+                segs.append((self._rec_y[: m + 1, j], self._rec_u[:m, j]))
+            segs_all.append(segs)
+        # the delay is searched on whole iterations, in the first three (then kept)
         if (
-            velocity is not None
-            and type(nominal) is np.ndarray
-            and type(position) is np.ndarray
-            and type(velocity) is np.ndarray
-            and nominal.shape == shape
-            and position.shape == shape
-            and velocity.shape == shape
+            self.input_delay == "auto"
+            and self.max_input_delay > 0
+            and not partial
+            and self.iteration < 3
         ):
-            # The common case in one conversion and one finiteness test (a fresh copy each).
-            try:
-                both = np.array((nominal, position, velocity), dtype=np.float64)
-            except (TypeError, ValueError):
-                both = None  # the per-argument checks below name the bad one
-            if both is not None:
-                total = float(both.sum())
-                if total - total == 0.0:
-                    return both[0], both[1], both[2]
-        u_nom = _as_vector(nominal, n, "nominal action", InvalidNominalError)
-        y = _as_vector(position, n, "position", InvalidMeasurementError)
-        if velocity is None:
-            v = (y - self._y_hist[0]) / self.dt if self._y_hist else np.zeros(n)
-        else:
-            v = _as_vector(velocity, n, "velocity", InvalidMeasurementError)
-        return u_nom, y, v
+            votes = []
+            for j in range(n):
+                if segs_all[j]:
+                    d, _ = identify_delay(
+                        segs_all[j][-1:],
+                        self.dt,
+                        self.max_input_delay,
+                        min_motion=self._min_motion(j),
+                        noise=self._sigma(j),
+                    )
+                    if d >= 0:
+                        votes.append(d)
+            if votes:
+                d_new = max(set(votes), key=votes.count)
+                if d_new != self._delay:
+                    self._delay = d_new
+                    changed = True
+        for j in range(n):
+            fit = identify_gain(
+                segs_all[j],
+                self.dt,
+                delay=self._delay,
+                min_motion=self._min_motion(j),
+                noise=self._sigma(j),
+                confidence=self.confidence,
+            )
+            fits.append(fit)
+            if fit.windows < 4 or not math.isfinite(fit.b) or fit.b <= 0.0:
+                continue
+            lo_p, hi_p = self.gain_range
+            k = self.confidence
+            b = min(max(fit.b, lo_p), hi_p)
+            b_lo = min(max(fit.b - k * fit.std, lo_p), b)
+            b_hi = max(min(fit.b + k * fit.std, hi_p), b)
+            self._b[j], self._b_lo[j], self._b_hi[j] = b, b_lo, b_hi
+            self._c_up[j], self._c_dn[j] = fit.c_max, fit.c_min
+            self._identified[j] = True
+            changed = True
+        self.last_fit = fits
+        if changed and hasattr(self, "_upper"):
+            self._plan()
 
-    # ------------------------------------------------------------------ the control step
+    def _min_motion(self, j: int) -> float:
+        return 10.0 * self._sigma(j) + 2.0 * self._res[j]
+
+    def _sigma(self, j: int) -> float:
+        s = noise_from_third_difference(self._ms[j])
+        # a variance estimate from N samples is low by chance about 1/sqrt(N/2) of the time:
+        # 25 % on top keeps it on the safe side after a few hundred samples
+        return max(1.25 * s, self.noise_floor)
+
+    @property
+    def estimate(self) -> PlantEstimate:
+        """What the filter currently relies on (see :class:`PlantEstimate`)."""
+        n = self.n
+        return PlantEstimate(
+            np.array(self._b),
+            np.array(self._b_lo),
+            np.array(self._b_hi),
+            np.array(self._cap) if hasattr(self, "_cap") else np.full((2, n), np.nan),
+            np.array([[c.a for c in row] for row in self._curve])
+            if hasattr(self, "_curve")
+            else np.full((2, n), np.nan),
+            np.array(self._a_env) if hasattr(self, "_a_env") else np.full((2, n), np.nan),
+            np.array([self._sigma(j) for j in range(n)]),
+            np.array(self._res),
+            self._delay,
+            np.array(self._identified),
+        )
+
+    # ------------------------------------------------------------------ one control step
     def filter(
-        self, k: int, nominal: Any, position: Any, velocity: Any = None
+        self,
+        k: int,
+        nominal: ArrayLike,
+        position: ArrayLike,
+        velocity: ArrayLike | None = None,
     ) -> tuple[NDArray[np.float64], FilterRecord]:
-        """Filter the nominal input of control step k.
+        """The safe input for step k.
 
         Args:
-            k: step index in the iteration (0, 1, … consecutively).
-            nominal: Ξ(k) (N·m), shape (n,).
-            position: measured y(k) (rad), shape (n,).
-            velocity: measured joint velocity (rad/s), or None (then the backward difference of
-                positions; at k = 0 the joint is taken at rest).
+            k: step index in the iteration (0, 1, …, consecutive).
+            nominal: Ξ (N·m), the action of any policy, shape (n,).
+            position: measured joint positions y(k) (rad), shape (n,).
+            velocity: measured joint velocities (rad/s), or None (estimated from positions).
 
         Returns:
-            ``(u, record)``: the safe input (N·m, finite, inside the box) and the record.
+            ``(u, record)``: u finite and inside the box, never the unchecked nominal.
 
         Raises:
-            InvalidNominalError: nominal with the wrong shape or NaN/inf.
-            InvalidMeasurementError: position/velocity with the wrong shape or NaN/inf.
+            InvalidNominalError: nominal of the wrong shape/type or not finite.
+            InvalidMeasurementError: measurement of the wrong shape/type or not finite.
+            ConfigurationError: k not an integer.
+            RuntimeError: outside an iteration, or k out of order.
         """
-        if self._braking and self._brake_list:
-            return self._filter_brake_list(k, nominal, position, velocity)
-        if self._fast and self.n == 1:
-            return self._filter_fast1(k, nominal, position, velocity)
-        u_nom, y, v = self._check(k, nominal, position, velocity)
-        self.model.observe(y, v, self._u_last)
-        if self._fast:
-            return self._filter_fast(k, u_nom, y, v)
-        if self._braking:
-            return self._filter_brake(k, u_nom, y, v)
-        if self.horizon is not None:
-            self._traj_y[k] = y
-        if self.reading == "predictive":
-            node_y0, node_g, measured = self._nodes_predictive(k, y, v)
-        elif self.reading == "time":
-            node_y0, node_g, measured = self._nodes_time(k, y)
-        else:
-            node_y0, node_g, measured = self._nodes_iteration(k, y)
-        sol, gammas = self._solve(k, u_nom, node_y0, node_g, measured)
-        u = sol.u
-        if self.reading == "predictive":
-            g = node_g[0]
-            self.model.remember(node_y0[0] + (g @ u if g.ndim == 2 else g * u))
-        self._y_hist.appendleft(y)
-        self._u_last = u
-        self._k_last = k
-        if self.horizon is not None:
-            self._traj_u[k] = u
-        rec = FilterRecord(
-            nominal=u_nom,
-            applied=u,
-            correction=u - u_nom,
-            gammas=gammas,
-            active=sol.active,
-            status=sol.status,
-            fallback=sol.fallback,
-            solver=sol.solver,
-        )
-        return u, rec
-
-    def _brake_rhs(
-        self, h_k: NDArray[np.float64], h_p: NDArray[np.float64]
-    ) -> tuple[NDArray[np.float64], NDArray[np.float64]]:
-        """``(Γ_1(k), h*)``: Γ_2(k) ≥ 0 ⟺ h(k+1) ≥ h*, because
-        ``Γ_2 = (Γ_1(k+1) - Γ_1(k))/dt + α_2 Γ_1(k)`` with ``Γ_1(k+1) = (h(k+1) - h(k))/dt +
-        α_1(h(k+1))`` is strictly increasing in h(k+1): the nonlinear α_1 is enforced exactly."""
-        dt, dec = self.dt, self._decel
-        g1 = (h_k - h_p) / dt + braking_alpha(h_k, dec, self._h0)
-        if self._a2_const is not None:
-            rhs = g1 * (1.0 - self._a2_const * dt)
-        else:
-            rhs = g1 - dt * np.asarray(self.alphas[1](g1), dtype=np.float64)  # type: ignore[operator]
-        with np.errstate(invalid="ignore"):
-            return g1, braking_inverse(rhs + h_k / dt, dec, self._h0, dt)
-
-    def _filter_brake(
-        self, k: int, u_nom: NDArray[np.float64], y: NDArray[np.float64], v: NDArray[np.float64]
-    ) -> tuple[NDArray[np.float64], FilterRecord]:
-        """The predictive reading with the braking α_1: one row ``h(k+1) ≥ h*`` per bound,
-        affine in u through the one-step prediction (diagonal, or coupled for the oracle)."""
-        dt, nb, sg, bw = self.dt, self._nb, self._sgn, self._bw
-        if self._brk.deceleration is None:
-            self._shrink_decel()
-        y0, g = self._predict_next(y, v)
-        coupled = g.ndim == 2
-        ki = k if k < nb else nb - 1
-        kn = k + 1 if k + 1 < nb else nb - 1
-        kp = min(max(k - 1, 0), nb - 1)
-        mg = self.bound_margin()
-        # y(k-1) = y(k) - dt v(k): exact for the semi-implicit Euler step (see _filter_fast)
-        h_k = bw[ki] - sg * y - mg
-        h_p = bw[kp] - sg * (y - dt * v) - mg
-        g1, hstar = self._brake_rhs(h_k, h_p)
-        en = self._ben[ki]
-        b = np.where(en, bw[kn] - mg - sg * y0 - hstar, np.inf)
-        a = -sg[:, :, None] * g[None] if coupled else -sg * g
-        use_prox = self.solver_choice == "proxsuite" or (
-            coupled and self.solver_choice == "auto" and self.n > 1
-        )
-        if use_prox:
-            if self._prox is None:
-                self._prox = ProxQPSolver(self.n, max_iter=self.proxsuite_max_iter)
-            a3 = a if coupled else a[:, :, None] * np.eye(self.n)[None]
-            sol = self._prox.solve(u_nom, a3, np.where(en, b, 0.0), self.u_min, self.u_max, en)
-        else:
-            ad = a[:, np.arange(self.n), np.arange(self.n)] if coupled else a
-            sol = solve_separable(u_nom, ad, b, self.u_min, self.u_max, en)
-        u = sol.u
-        pred = y0 + (g @ u if coupled else g * u)
-        h1 = bw[kn] - sg * pred - mg
-        g1n = (h1 - h_k) / dt + braking_alpha(h1, self._decel, self._h0)
-        a2g1 = (
-            self._a2_const * g1
-            if self._a2_const is not None
-            else np.asarray(self.alphas[1](g1), dtype=np.float64)  # type: ignore[operator]
-        )
-        gam = np.stack([h_k + mg, g1, (g1n - g1) / dt + a2g1])
-        gam = np.where(en[None], gam, np.nan)
-        self.model.remember(pred)
-        self._remember(k, y, u)
-        rec = FilterRecord(
-            u_nom, u, u - u_nom, gam, sol.active, sol.status, sol.fallback, sol.solver
-        )
-        return u, rec
-
-    def _filter_brake_list(
-        self, k: int, nominal: Any, position: Any, velocity: Any
-    ) -> tuple[NDArray[np.float64], FilterRecord]:
-        """:meth:`_filter_brake` for the diagonal data model and constant α_2 on Python floats,
-        joint by joint (up to :data:`~safety_filter.data_model.LIST_JOINTS` joints): the same
-        equations and closed form. On arrays this small each numpy call costs more than its
-        arithmetic (the array version of this step made ~80 calls), hence floats, and the upper
-        and lower rows written out rather than looped over."""
         if not self._running:
             raise RuntimeError("call start_iteration() before filter()")
-        if k != self._k_last + 1 or (self.horizon is not None and k >= self.horizon):
-            self._check(k, nominal, position, velocity)  # raises the detailed error
-        n, dt = self.n, self.dt
-        un = _floats(nominal, n, "nominal action", InvalidNominalError)
-        y = _floats(position, n, "position", InvalidMeasurementError)
-        if velocity is None and k > 0:
-            v = [(a - b) / dt for a, b in zip(y, self._y_prevL, strict=True)]
-        elif velocity is None:
-            v = [0.0] * n
+        if k != self._k_next or isinstance(k, bool) or not isinstance(k, int | np.integer):
+            if isinstance(k, bool) or not isinstance(k, int | np.integer):
+                raise ConfigurationError(f"k must be an integer step index, got {k!r}")
+            raise RuntimeError(f"steps must be consecutive: expected k={self._k_next}, got {k}")
+        n = self.n
+        # every input is checked before anything is absorbed: a bad call changes nothing
+        xi = _as_vector(nominal, n, "nominal", InvalidNominalError)
+        ys = _as_vector(position, n, "position", InvalidMeasurementError)
+        if velocity is not None and self.velocity != "estimated":
+            vs: list[float] | None = _as_vector(velocity, n, "velocity", InvalidMeasurementError)
+        elif velocity is None and self.velocity == "measured":
+            raise InvalidMeasurementError('velocity="measured" needs a velocity every step')
         else:
-            v = _floats(velocity, n, "velocity", InvalidMeasurementError)
-        self._y_prevL = y
-        model = self.model
-        model.observe_list(y, v, None if k == 0 else self._u_lastL)
-        bm = model._bL
-        br = self._brk
-        if br.deceleration is None:
-            fr, fl = br.fraction, br.floor
-            dec_u, dec_l = self._decL
-            lim_u, lim_l = self._ulimL
-            cup, clo = model._cupL, model._cloL
-            for j in range(n):  # the available deceleration fell below a: tighten now
-                x = fr * (bm[j] * lim_u[j] - cup[j])
-                z = fr * (bm[j] * lim_l[j] - clo[j])
-                if (x if x > fl else fl) < dec_u[j] or (z if z > fl else fl) < dec_l[j]:
-                    self._shrink_decel()
-                    break
-        nb = self._nb
-        # (the tuple of k holds k + 1's bounds: past the end, k = nb - 1 is held as before)
-        wu, wun, dwu, enu, wl, wln, dwl, enl = self._rowsL[k if k < nb else nb - 1]
-        mg = min(self.margin_cap, model.margin_gain * model.max_error * self._imargin)
-        idt = 1.0 / dt
-        c2, a2 = self._c2f, self._a2_const
-        dt2, sqrt, inf = model._dt2, math.sqrt, math.inf
-        cm = model._cL
-        umin, umax = self._uminL, self._umaxL
-        pu, pl = self._pL
-        # The whole record in one flat list: nominal, applied, correction, then Γ_0, Γ_1, Γ_2 as
-        # (3, 2, n) (row 0 upper, 1 lower; NaN where no bound); "active" as (2, n).
-        rec_l = un + [math.nan] * (8 * n)
-        o_u, o_c, o_g0u, o_g0l, o_g1u, o_g1l, o_g2u, o_g2l = self._offsL
+            vs = None
+        self._k_next = k + 1
+        if self._nobs == 0:
+            self._init_state(ys, vs)
+        elif (self._nobs & 63) == 0 or self._gain_vel != (vs is not None):
+            self._tune(vs is not None)
+        dt, dt2, a2, alpha2 = self.dt, self.dt * self.dt, 1.0 - self.alpha2 * self.dt, self.alpha2
+        d = self._delay
+        last = self._last
+        i0 = k + d if k + d < last else last
+        i1 = i0 + 1 if i0 + 1 < last else last
+        first = self._nobs == 0
         u_out = [0.0] * n
+        g = [[math.nan] * n for _ in range(6)]
         act = [False] * (2 * n)
-        pred = [0.0] * n
-        fallback = False
+        worst = 0
+        obq, obv, oba = self._obq, self._obv, self._oba
         for j in range(n):
-            yj, vj = y[j], v[j]
-            g = dt2 * bm[j]
-            y0 = yj + dt * vj + dt2 * cm[j]
-            hi, lo = umax[j], umin[j]
-            b_u = b_l = inf
-            if enu[j]:
-                p0, p1, p2, p3, p4 = pu[j]
-                hu = wu[j] - yj - mg  # h(k), tightened by the margin
-                al = sqrt(p0 * (hu + p1)) - p2 if hu >= 0 else p2 - sqrt(p0 * (p1 - hu))
-                gu = dwu[j] - vj + al  # Γ_1(k)
-                # Γ_2(k) ≥ 0 ⟺ h(k+1) ≥ h* (the braking inverse, see _brake_rhs)
-                q = gu * c2 + hu * idt
-                qq = (q if q >= 0 else -q) + p4
-                sq = (qq + qq) / (p3 + sqrt(p0 + 4.0 * qq * idt))
-                hs_u = sq * sq - p1 if q >= 0 else p1 - sq * sq
-                b_u = wun[j] - mg - y0 - hs_u  # row: b_u - g·u ≥ 0
-                x = b_u / g
-                if x < hi:
-                    hi = x
-            if enl[j]:
-                p0, p1, p2, p3, p4 = pl[j]
-                hl = yj - wl[j] - mg
-                al = sqrt(p0 * (hl + p1)) - p2 if hl >= 0 else p2 - sqrt(p0 * (p1 - hl))
-                gl = vj - dwl[j] + al
-                q = gl * c2 + hl * idt
-                qq = (q if q >= 0 else -q) + p4
-                sq = (qq + qq) / (p3 + sqrt(p0 + 4.0 * qq * idt))
-                hs_l = sq * sq - p1 if q >= 0 else p1 - sq * sq
-                b_l = y0 - wln[j] - mg - hs_l  # row: b_l + g·u ≥ 0
-                x = -b_l / g
-                if x > lo:
-                    lo = x
-            if lo > hi:
-                # max-min of the two rows over the box (a missing row never makes it infeasible)
-                if b_u != inf and b_l != inf:
-                    cross = (b_u - b_l) / (2.0 * g)
-                else:
-                    cross = umin[j] if b_u != inf else umax[j]
-                u = umin[j] if cross < umin[j] else (umax[j] if cross > umax[j] else cross)
-                fallback = True
-            else:
-                x = un[j]
-                u = lo if x < lo else (hi if x > hi else x)
-            u_out[j] = rec_l[o_u + j] = u
-            rec_l[o_c + j] = u - un[j]
-            gu_ = g * u
-            pred[j] = y0 + gu_
-            if b_u != inf:
-                p0, p1, p2 = pu[j][:3]
-                h1 = hs_u + (b_u - gu_)  # h(k+1) at the applied input
-                al = sqrt(p0 * (h1 + p1)) - p2 if h1 >= 0 else p2 - sqrt(p0 * (p1 - h1))
-                rec_l[o_g0u + j] = hu + mg
-                rec_l[o_g1u + j] = gu
-                g2 = ((h1 - hu) * idt + al - gu) * idt + a2 * gu
-                rec_l[o_g2u + j] = g2
-                act[j] = b_u - gu_ <= 1e-9 * g + 1e-12 * abs(b_u)
-            if b_l != inf:
-                p0, p1, p2 = pl[j][:3]
-                h1 = hs_l + (b_l + gu_)
-                al = sqrt(p0 * (h1 + p1)) - p2 if h1 >= 0 else p2 - sqrt(p0 * (p1 - h1))
-                rec_l[o_g0l + j] = hl + mg
-                rec_l[o_g1l + j] = gl
-                g2 = ((h1 - hl) * idt + al - gl) * idt + a2 * gl
-                rec_l[o_g2l + j] = g2
-                act[n + j] = b_l + gu_ <= 1e-9 * g + 1e-12 * abs(b_l)
-        if fallback:
-            status = "infeasible"
-        else:
-            status = "optimal" if True in act else "unconstrained"
-        buf = np.array(rec_l)
-        model._predL = pred
-        self._u_lastL = u_out
-        self._k_last = k
-        ua = buf[n : 2 * n]
-        self._u_last = ua
-        if self.horizon is not None:
-            self._traj_y[k] = y
-            self._traj_u[k] = u_out
+            y = ys[j]
+            hist = self._hist[j]
+            sent = self._sent[j]
+            gn = self._gain[j]  # (lq, lv, la, mq, mv) or with velocity gains appended
+            if not first:
+                # 1. sensing: third difference (noise), smallest step (encoder resolution)
+                d3 = y - 3.0 * hist[0] + 3.0 * hist[1] - hist[2]
+                msn = self._ms_n[j]
+                self._ms[j] += (d3 * d3 - self._ms[j]) / (msn + 1.0)
+                if msn < 2000.0:
+                    self._ms_n[j] = msn + 1.0
+                st = y - hist[0]
+                if st != 0.0:
+                    st = -st if st < 0.0 else st
+                    if self._res[j] == 0.0 or st < self._res[j]:
+                        self._res[j] = st
+                hist[2], hist[1], hist[0] = hist[1], hist[0], y
+                # 2. state: predict with the input the plant applied, correct with y (and v)
+                a_ = oba[j] + self._b[j] * (sent[d] - sent[d + 1])
+                v_ = obv[j] + dt * a_
+                q_ = obq[j] + dt * v_
+                nu = y - q_
+                q_ += gn[0] * nu
+                v_ += gn[1] * nu
+                a_ += gn[2] * nu
+                if vs is not None:
+                    vm = vs[j]
+                    vh = self._vhist[j]
+                    d2 = vm - 2.0 * vh[0] + vh[1]
+                    self._vs[j] += (d2 * d2 - self._vs[j]) / (msn + 1.0)
+                    vh[1], vh[0] = vh[0], vm
+                    nv = vm - v_
+                    q_ += gn[6] * nv
+                    v_ += gn[7] * nv
+                    a_ += gn[8] * nv
+                obq[j], obv[j], oba[j] = q_, v_, a_
+            mq, mv, my = gn[3], gn[4], gn[5]
+            blo, bhi = self._b_lo[j], self._b_hi[j]
+            lo_u, hi_u = -math.inf, math.inf
+            pu = pl = None
+            # 3-6. rows at the worst state the data allow, inputs still in the pipe first
+            eu = self._eu[j]
+            e0 = eu[i0]
+            if e0 < math.inf:
+                qh, vh_, ah, up = obq[j] + mq, obv[j] + mv, oba[j], sent[d]
+                if y + my > qh:
+                    qh = y + my
+                for p in range(d - 1, -1, -1):
+                    dd = sent[p] - up
+                    ah += (bhi if dd > 0.0 else blo) * dd
+                    vh_ += dt * ah
+                    qh += dt * vh_
+                    up = sent[p]
+                cv = self._curve[0][j]
+                h = e0 - qh
+                g1 = self._seu[j][i0] - vh_ + cv.alpha(h)
+                base = qh + dt * vh_ + dt2 * ah
+                room = (eu[i1] - cv.inverse(a2 * g1 + h / dt, dt) - base) / dt2
+                hi_u = up + (room / bhi if room >= 0.0 else room / blo)
+                g[0][j], g[2][j] = h, g1
+                pu = (base, up, eu[i1], cv)
+            el = self._el[j]
+            e0 = el[i0]
+            if e0 > -math.inf:
+                ql, vl, al, up = obq[j] - mq, obv[j] - mv, oba[j], sent[d]
+                if y - my < ql:
+                    ql = y - my
+                for p in range(d - 1, -1, -1):
+                    dd = sent[p] - up
+                    al += (blo if dd > 0.0 else bhi) * dd
+                    vl += dt * al
+                    ql += dt * vl
+                    up = sent[p]
+                cv = self._curve[1][j]
+                h = ql - e0
+                g1 = vl - self._sel[j][i0] + cv.alpha(h)
+                base = ql + dt * vl + dt2 * al
+                room = (base - el[i1] - cv.inverse(a2 * g1 + h / dt, dt)) / dt2
+                lo_u = up + (-room / blo if room <= 0.0 else -room / bhi)  # B(Δu) >= -room
+                g[1][j], g[3][j] = h, g1
+                pl = (base, up, el[i1], cv)
+            # 7. QP: the nominal projected on the rows and the box
+            u, code = project_interval(xi[j], lo_u, hi_u, self.u_min[j], self.u_max[j])
+            u_out[j] = u
+            if code:
+                if code > worst:
+                    worst = code
+                act[j] = u >= hi_u - 1e-12 or (code == 2 and lo_u > hi_u)
+                act[n + j] = u <= lo_u + 1e-12 or (code == 2 and lo_u > hi_u)
+            # Γ_2 at the applied input (the record): exact on the same prediction
+            if pu is not None:
+                du = u - pu[1]
+                hn = pu[2] - pu[0] - dt2 * (bhi if du > 0.0 else blo) * du
+                hh, gg = g[0][j], g[2][j]
+                g[4][j] = ((hn - hh) / dt + pu[3].alpha(hn) - gg) / dt + alpha2 * gg
+            if pl is not None:
+                du = u - pl[1]
+                hn = pl[0] + dt2 * (blo if du > 0.0 else bhi) * du - pl[2]
+                hh, gg = g[1][j], g[3][j]
+                g[5][j] = ((hn - hh) / dt + pl[3].alpha(hn) - gg) / dt + alpha2 * gg
+            sent.insert(0, u)
+            sent.pop()
+        # the record for identification
+        i = self._n_rec
+        if i + 1 < self._rec_cap:
+            self._rec_y[i] = ys
+            self._rec_u[i] = u_out
+            self._n_rec = i + 1
+        self._nobs += 1
+        if worst == 2:
+            self.infeasible_steps += 1
+        if self.identify and self._nobs % self.refit_interval == 0 and self._refit_in_iteration:
+            self._rec_y[self._n_rec] = np.nan
+            self._refit(partial=True)
+        applied = np.array(u_out)
+        nom = np.array(xi)
         rec = FilterRecord(
-            buf[:n],
-            ua,
-            buf[2 * n : 3 * n],
-            buf[3 * n :].reshape(3, 2, n),
-            _active_record(act, n),
-            status,
-            fallback,
+            nom,
+            applied,
+            applied - nom,
+            np.array(g).reshape(3, 2, n),
+            np.array(act).reshape(2, n),
+            _STATUS[worst],
+            worst == 2,
             "exact",
         )
-        return ua, rec
+        return applied, rec
 
-    def _remember(self, k: int, y: NDArray[np.float64], u: NDArray[np.float64]) -> None:
-        """Record step k's measured position and applied input: the filter's own data."""
-        self._y_hist.appendleft(y)
-        self._u_last = u
-        self._k_last = k
-        if self.horizon is not None:
-            self._traj_y[k] = y
-            self._traj_u[k] = u
+    def _init_state(self, ys: list[float], vs: list[float] | None) -> None:
+        n = self.n
+        self._obq = list(ys)
+        self._obv = list(vs) if vs is not None else [0.0] * n
+        self._oba = [0.0] * n
+        for j in range(n):
+            self._hist[j] = [ys[j]] * 3
+            if vs is not None:
+                self._vhist[j] = [vs[j]] * 2
+        self._tune(vs is not None)
 
-    def _fallback(
-        self,
-        u_nom: NDArray[np.float64],
-        lo: NDArray[np.float64],
-        hi: NDArray[np.float64],
-        infeasible: NDArray[np.bool_],
-        cross: NDArray[np.float64],
-    ) -> tuple[NDArray[np.float64], bool, str]:
-        """Infeasible joints take the max-min input ``cross`` (clipped to the box), the others
-        the clamped nominal (the closed forms' shared infeasible branch)."""
-        best = np.minimum(np.maximum(cross, self.u_min), self.u_max)
-        u = np.where(infeasible, best, np.minimum(np.maximum(u_nom, lo), hi))
-        return u, True, "infeasible"
+    def _tune(self, with_velocity: bool) -> None:
+        """Observer gains and state margins from the current noise estimates (every 64 steps)."""
+        self._gain_vel = with_velocity
+        kappa = self.confidence
+        gains = []
+        for j in range(self.n):
+            res = self._res[j]
+            # quantisation shows as steps of the resolution: its error is uniform
+            eff = max(self._sigma(j), res / math.sqrt(12.0))
+            vb = None
+            if with_velocity:
+                vb = _bucket(max(1.25 * math.sqrt(self._vs[j] / 6.0), 1e-9))
+            og = _gains(self.dt, _bucket(eff), self.jerk, vb)
+            sq, sv, _ = og.std
+            # margins on the state only: an acceleration error moves the position by dt²·δa
+            # in one step and is corrected the next; the braking capacity keeps a spare
+            # the measurement bounds the position too, whatever the observer's model says
+            row = [*og.position, kappa * sq + 0.5 * res, kappa * sv, kappa * eff + 0.5 * res]
+            if og.velocity is not None:
+                row += list(og.velocity)
+            gains.append(tuple(row))
+        self._gain = gains
 
-    def _filter_fast(
-        self, k: int, u_nom: NDArray[np.float64], y: NDArray[np.float64], v: NDArray[np.float64]
-    ) -> tuple[NDArray[np.float64], FilterRecord]:
-        """Closed form of the predictive reading: per joint ``-c0·g·u + b_U ≥ 0`` and
-        ``c0·g·u + b_L ≥ 0`` with ``b = ±(Σ_p C_p w - Σ_p C_p y) - (Π α)·margin``."""
-        if self._k2 is not None:
-            return self._filter_fast2(k, u_nom, y, v)
-        yh, vh = self._yh, self._vh
-        m = yh.shape[0]
-        if m > 2:
-            if k == 0:
-                vh[:] = v  # before the first sample: at the first velocity
-            else:
-                vh[1:] = vh[:-1].copy()
-                vh[0] = v
-        else:
-            vh[0] = v
-        # Past positions from measured velocities, y(k-j) = y(k-j+1) - dt v(k-j+1): exact for the
-        # semi-implicit Euler step and far less noisy than differences of quantised positions.
-        yh[0] = y
-        for j in range(1, m):
-            yh[j] = yh[j - 1] - self.dt * vh[j - 1]
-        y0, g = self.model.predict()
-        past = self._cpast @ yh  # (m+1, n)
-        s = self._c0 * y0 + past[-1]
-        return self._fast_rows(k, u_nom, y, y0, g, past, s)
-
-    def _fast_rows(
-        self,
-        k: int,
-        u_nom: NDArray[np.float64],
-        y: NDArray[np.float64],
-        y0: NDArray[np.float64],
-        g: NDArray[np.float64],
-        past: NDArray[np.float64],
-        s: NDArray[np.float64],
-    ) -> tuple[NDArray[np.float64], FilterRecord]:
-        """The closed form shared by :meth:`_filter_fast` and :meth:`_filter_fast2`: the rows
-        from the past-position sums ``past`` (m+1, n), their last row's total ``s`` and the
-        prediction ``ŷ(k+1) = y0 + g·u``; the clamp or the max-min fallback; the record."""
-        ki = k if k < self._nb else self._nb - 1
-        cm = self._csum * self.bound_margin()
-        b_u = self._wu[-1, ki] - (s + cm)
-        b_l = s - (self._wl[-1, ki] + cm)
-        cg = self._c0 * g
-        icg = 1.0 / cg
-        hi = np.minimum(self.u_max, b_u * icg)
-        lo = np.maximum(self.u_min, b_l * -icg)
-        infeasible = lo > hi
-        if infeasible.any():
-            cross = (b_u - b_l) * (0.5 * icg)  # the max-min of the two rows
-            if np.isnan(cross).any():  # inf - inf: both rows absent (then never infeasible)
-                cross = np.where(np.isnan(cross), self.u_min, cross)
-            u, fallback, status = self._fallback(u_nom, lo, hi, infeasible, cross)
-        else:
-            u = np.minimum(np.maximum(u_nom, lo), hi)
-            fallback, status = False, ""
-        gam = np.empty((self.order + 1, 2, self.n))
-        np.subtract(self._wu[:, ki], past, out=gam[:, 0])
-        np.subtract(past, self._wl[:, ki], out=gam[:, 1])
-        cgu = cg * u
-        r = gam[-1]
-        np.subtract(b_u, cgu, out=r[0])
-        np.add(b_l, cgu, out=r[1])
-        active = (r <= 1e-9 * cg) & self._enabled_fast[ki]
-        gam += self._nan_fast[ki]  # NaN where a bound is absent
-        if not status:
-            status = "optimal" if active.any() else "unconstrained"
-        self.model.remember(y0 + g * u)
-        self._remember(k, y, u)
-        rec = FilterRecord(u_nom, u, u - u_nom, gam, active, status, fallback, "exact")
-        return u, rec
-
-    def _filter_fast2(
-        self, k: int, u_nom: NDArray[np.float64], y: NDArray[np.float64], v: NDArray[np.float64]
-    ) -> tuple[NDArray[np.float64], FilterRecord]:
-        """:meth:`_filter_fast` for order 2 and several joints with one matrix product (the
-        same equations; fewer numpy calls)."""
-        z = self._z
-        z[0] = y
-        z[1] = v
-        z[2] = self.model._cL if self.model._lists else self.model._c
-        k2 = self._k2
-        assert k2 is not None  # set by _prepare_fast for order 2 and n > 1
-        res = k2 @ z  # rows: past_0, past_1, past_2, s, y0
-        g = self.model._dt2 * self.model.b
-        return self._fast_rows(k, u_nom, y, res[4], g, res[:3], res[3])
-
-    def _filter_fast1(
-        self, k: int, nominal: Any, position: Any, velocity: Any
-    ) -> tuple[NDArray[np.float64], FilterRecord]:
-        """:meth:`_filter_fast` for one joint on Python floats (same equations)."""
-        if not self._running:
-            raise RuntimeError("call start_iteration() before filter()")
-        if k != self._k_last + 1 or (self.horizon is not None and k >= self.horizon):
-            self._check(k, nominal, position, velocity)  # raises the detailed error
-        un = _floats(nominal, 1, "nominal action", InvalidNominalError)[0]
-        y = _floats(position, 1, "position", InvalidMeasurementError)[0]
-        yh, vh = self._yh1, self._vh1
-        if velocity is None:
-            v = (y - self._y_prev1) / self.dt if k > 0 else 0.0
-        else:
-            v = _floats(velocity, 1, "velocity", InvalidMeasurementError)[0]
-        self._y_prev1 = y
-        model = self.model
-        model.observe_list([y], [v], None if k == 0 else [self._u_last1])
-        m = len(yh)
-        if k == 0:
-            for j in range(m):
-                vh[j] = v
-        else:
-            vh.insert(0, v)
-            vh.pop()
-        yh[0] = y
-        for j in range(1, m):
-            yh[j] = yh[j - 1] - self.dt * vh[j - 1]
-        y0, g = model.predict1()
-        c0 = self._c0
-        ki = k if k < self._nb else self._nb - 1
-        cp = self._cp1
-        if m == 2:
-            y_0, y_1 = yh
-            past = [r[0] * y_0 + r[1] * y_1 for r in cp]
-        else:
-            past = [sum(c * yy for c, yy in zip(row, yh, strict=True)) for row in cp]
-        s = c0 * y0 + past[-1]
-        cm = self._csum * min(self.margin_cap, model.margin_gain * model.max_error * self._imargin)
-        wu, wl = self._wu1, self._wl1
-        b_u = wu[-1][ki] - s - cm
-        b_l = s - wl[-1][ki] - cm
-        cg = c0 * g
-        hi = min(self._umax1, b_u / cg)
-        lo = max(self._umin1, -b_l / cg)
-        if lo > hi:
-            cross = (b_u - b_l) / (2.0 * cg)  # the max-min of the two rows
-            if cross != cross:
-                cross = self._umin1
-            u = min(max(cross, self._umin1), self._umax1)
-            fallback, status = True, "infeasible"
-        else:
-            u = min(max(un, lo), hi)
-            fallback, status = False, ""
-        r_u = b_u - cg * u
-        r_l = b_l + cg * u
-        en_u = b_u != math.inf
-        en_l = b_l != math.inf
-        act_u = en_u and r_u <= 1e-9 * cg
-        act_l = en_l and r_l <= 1e-9 * cg
-        if not status:
-            status = "optimal" if (act_u or act_l) else "unconstrained"
-        # One buffer for every array of the record (array construction dominates at n = 1).
-        nan = math.nan
-        buf = np.empty(3 + 2 * (m + 1))
-        buf[0] = un
-        buf[1] = u
-        buf[2] = u - un
-        i = 3
-        for j in range(m):
-            buf[i] = wu[j][ki] - past[j] if en_u else nan
-            buf[i + 1] = past[j] - wl[j][ki] if en_l else nan
-            i += 2
-        buf[i] = r_u if en_u else nan
-        buf[i + 1] = r_l if en_l else nan
-        gam = buf[3:].reshape(m + 1, 2, 1)
-        model._predL = [y0 + g * u]
-        self._u_last1 = u
-        self._k_last = k
-        ua = buf[1:2]
-        self._u_last = ua
-        if self.horizon is not None:
-            self._traj_y[k, 0] = y
-            self._traj_u[k, 0] = u
-        act = _active_record([act_u, act_l], 1)
-        rec = FilterRecord(buf[0:1], ua, buf[2:3], gam, act, status, fallback, "exact")
-        return ua, rec
-
-    # Each _nodes_* returns, for the m+1 nodes of the barrier form: y0 (N, n) and g (N, n) or
-    # (N, n, n) so that the predicted output at node p is y0[p] + g[p]·u (g = 0 for measured
-    # nodes), plus h of measured nodes (N, 2, n) (NaN at predicted nodes) and the node time
-    # indices used for the bounds.
-    def _predict_next(
-        self, y: NDArray[np.float64], v: NDArray[np.float64]
-    ) -> tuple[NDArray[np.float64], NDArray[np.float64]]:
-        """ŷ(k+1) = y0 + g·u with the data model (the oracle overrides this)."""
-        return self.model.predict()
-
-    def _nodes_predictive(
-        self, k: int, y: NDArray[np.float64], v: NDArray[np.float64]
-    ) -> tuple[Any, ...]:
-        m, _n = self.order, self.n
-        y0, g = self._predict_next(y, v)
-        self._v_hist.appendleft(v)
-        past = [y]
-        for j in range(1, m):
-            # y(k-j) from measured velocities (see _filter_fast); before the first sample: at
-            # the first velocity
-            vj = self._v_hist[j - 1] if j - 1 < len(self._v_hist) else self._v_hist[-1]
-            past.append(past[-1] - self.dt * vj)
-        ys = np.vstack([y0[None], np.array(past)])  # (m+1, n): k+1, k, ..., k+1-m
-        gs = np.zeros((m + 1, *g.shape))
-        gs[0] = g
-        idx = k + 1 - np.arange(m + 1)
-        return ys, gs, idx
-
-    def _nodes_time(self, k: int, y: NDArray[np.float64]) -> tuple[Any, ...]:
-        assert self.iteration_model is not None
-        self.iteration_model.start_iteration(y if k == 0 else self._traj_y[0])
-        m = self.order
-        ys = np.empty((m + 1, self.n))
-        gs = np.zeros((m + 1, self.n))
-        ys[0] = y
-        for p in range(1, m + 1):
-            ys[p], gs[p] = self.iteration_model.predict(k, p)
-        idx = k + np.arange(m + 1)
-        return ys, gs, idx
-
-    def _nodes_iteration(self, k: int, y: NDArray[np.float64]) -> tuple[Any, ...]:
-        assert self.iteration_model is not None
-        self.iteration_model.start_iteration(y if k == 0 else self._traj_y[0])
-        m = self.order
-        ys = np.empty((m + 1, self.n))
-        gs = np.zeros((m + 1, self.n))
-        ys[0], gs[0] = self.iteration_model.predict(k, 1)
-        for p in range(1, m + 1):
-            # iteration i-p at k+1; before the first iteration: the start pose at rest
-            ys[p] = self._iter_y[p - 1][k + 1] if p - 1 < len(self._iter_y) else self._traj_y[0]
-        idx = np.full(m + 1, k + 1)
-        return ys, gs, idx
-
-    def _solve(
-        self,
-        k: int,
-        u_nom: NDArray[np.float64],
-        ys: NDArray[np.float64],
-        gs: NDArray[np.float64],
-        idx: NDArray[np.intp],
-    ) -> tuple[QPSolution, NDArray[np.float64]]:
-        n, m = self.n, self.order
-        up, lo = self._bound_at(idx)  # (m+1, n)
-        enabled = np.stack([np.isfinite(up).all(axis=0), np.isfinite(lo).all(axis=0)])
-        upf = np.where(np.isfinite(up), up, 0.0)
-        lof = np.where(np.isfinite(lo), lo, 0.0)
-        margin = self.bound_margin() if self.reading == "predictive" else 0.0
-        # Node h as affine in u: h_up = upf - (ys + gs u) - margin, h_lo = ys + gs u - lof - margin
-        hb = np.stack([upf - ys, ys - lof], axis=1) - margin  # (m+1, 2, n)
-        coupled = gs.ndim == 3
-        if self._constant:
-            coef = self._coef  # (m+1, m+1)
-            assert coef is not None
-            b = np.tensordot(coef[-1], hb, axes=1)  # (2, n)
-            gsum = np.tensordot(coef[-1], gs, axes=1)  # (n,) or (n, n)
-            a = np.stack([-gsum, gsum])  # (2, n) or (2, n, n)
-        else:
-            a, b = self._affine_callable(u_nom, hb, gs, coupled)
-        use_prox = self.solver_choice == "proxsuite" or (
-            coupled and self.solver_choice == "auto" and n > 1
-        )
-        if use_prox:
-            if self._prox is None:
-                self._prox = ProxQPSolver(n, max_iter=self.proxsuite_max_iter)
-            a3 = a if coupled else a[:, :, None] * np.eye(n)[None]
-            sol = self._prox.solve(u_nom, a3, b, self.u_min, self.u_max, enabled)
-        else:
-            # coupled with n == 1 (or solver="exact"): the diagonal is the row (approximation
-            # for n > 1, reported by the solver name)
-            ad = a[:, np.arange(n), np.arange(n)] if coupled else a
-            sol = solve_separable(u_nom, ad, b, self.u_min, self.u_max, enabled)
-        u = sol.u
-        # Record Γ_0..Γ_{m-1} at step k and Γ_m at the applied input.
-        gu = gs @ u if coupled else gs * u
-        h = np.stack([upf - ys - gu, ys + gu - lof], axis=1)
-        if self._constant:
-            assert self._coef is not None
-            gam = np.tensordot(self._coef, h, axes=1)
-        else:
-            hf = h.reshape(m + 1, 2 * n)
-            _, _, levels = evaluate_affine(
-                self.form, self.alphas, self.tau, np.zeros((*hf.shape, 1)), hf, np.zeros(1)
+    def observe_next(self, position: ArrayLike) -> None:
+        """Optional: the measurement after the last step of an iteration (completes the record
+        used for identification; the wrapper passes it)."""
+        if self._n_rec < self._rec_cap:
+            self._rec_y[self._n_rec] = _as_vector(
+                position, self.n, "position", InvalidMeasurementError
             )
-            gam = np.array([lv[1].reshape(2, n) for lv in levels] + [h[0]])
-        gam[-1] = sol.residual  # Γ_m at the applied input, robustness margin included
-        gam = np.where(enabled[None], gam, np.nan)
-        return sol, gam
-
-    def _affine_callable(
-        self,
-        u_nom: NDArray[np.float64],
-        hb: NDArray[np.float64],
-        gs: NDArray[np.float64],
-        coupled: bool,
-    ) -> tuple[NDArray[np.float64], NDArray[np.float64]]:
-        """Γ_m affine in u for callable α (linearised at the clipped nominal)."""
-        n, m = self.n, self.order
-        g3 = gs if coupled else gs[:, :, None] * np.eye(n)[None]  # (N, n, n)
-        node_a = np.concatenate([-g3, g3], axis=1)  # (N, 2n, n)
-        node_b = hb.reshape(m + 1, 2 * n)
-        u_lin = np.clip(u_nom, self.u_min, self.u_max)
-        a, b, _ = evaluate_affine(self.form, self.alphas, self.tau, node_a, node_b, u_lin)
-        a = a.reshape(2, n, n)
-        if not coupled:
-            a = a[:, np.arange(n), np.arange(n)]
-        return a, b.reshape(2, n)
 
 
 class FilterFactory:
     """Picklable factory of a filter core from an unwrapped PandaILC-v0 env (n joints, dt, the
-    box ``±torque_limit``); the options are validated at construction (a probe core is built),
-    not at the first reset.
+    box ``±torque_limit``); options are validated at construction (a probe core is built).
 
     Args:
-        **kwargs: options of :attr:`core_class`.
+        core_class: the core to build (:class:`DHICBFFilter` or a class with its signature).
+        **kwargs: options of the core.
     """
 
-    core_class: type[DHICBFFilter] = DHICBFFilter
-
-    def __init__(self, **kwargs: Any) -> None:
+    def __init__(self, core_class: type = DHICBFFilter, **kwargs: Any) -> None:
+        self.core_class = core_class
         self.kwargs = kwargs
-        self._probe()
-
-    def _probe(self) -> None:
         self.core_class(1, 1e-3, -1.0, 1.0, **self.kwargs)
 
-    def __call__(self, base: Any) -> DHICBFFilter:
+    def __call__(self, base: Any) -> Any:
         tl = np.asarray(base.torque_limit, dtype=np.float64)
         return self.core_class(base.n_joints, base.dt, -tl, tl, **self.kwargs)

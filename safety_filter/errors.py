@@ -7,6 +7,7 @@ __all__ = [
     "InvalidMeasurementError",
     "InvalidNominalError",
     "SafetyFilterError",
+    "SafetyFilterWarning",
 ]
 
 
@@ -25,3 +26,7 @@ class InvalidNominalError(SafetyFilterError, ValueError):
 
 class InvalidMeasurementError(SafetyFilterError, ValueError):
     """A position or velocity measurement with the wrong shape or a NaN/inf entry."""
+
+
+class SafetyFilterWarning(UserWarning):
+    """Something the filter cannot guarantee: e.g. no safe path from the start state."""

@@ -19,10 +19,16 @@ from __future__ import annotations
 from dataclasses import dataclass
 
 import numpy as np
-import proxsuite
 from numpy.typing import NDArray
 
-__all__ = ["FEAS_TOL", "ProxQPSolver", "QPSolution", "maxmin_separable", "solve_separable"]
+__all__ = [
+    "FEAS_TOL",
+    "ProxQPSolver",
+    "QPSolution",
+    "maxmin_separable",
+    "project_interval",
+    "solve_separable",
+]
 
 FEAS_TOL = 1e-9
 """Tolerance of the constraint check on normalised rows (|a| = 1, so in N·m)."""
@@ -125,6 +131,9 @@ class ProxQPSolver:
     def __init__(
         self, n: int, *, max_iter: int = 50, max_iter_in: int = 20, eps_abs: float = 1e-9
     ) -> None:
+        import proxsuite  # only the coupled (oracle) rows need it: the core imports without it
+
+        self._proxsuite = proxsuite
         self.n, self.n_rows = int(n), 2 * int(n)
         self._qp = proxsuite.proxqp.dense.QP(self.n, 0, self.n_rows, True)
         s = self._qp.settings
@@ -174,7 +183,7 @@ class ProxQPSolver:
         res = self._qp.results
         x = np.asarray(res.x, dtype=np.float64).copy()
         iters = int(res.info.iter)
-        solved = res.info.status == proxsuite.proxqp.PROXQP_SOLVED and np.isfinite(x).all()
+        solved = res.info.status == self._proxsuite.proxqp.PROXQP_SOLVED and np.isfinite(x).all()
         flat_bad = bool((en & (norm == 0) & (b2 < 0)).any())
         if solved and not flat_bad:
             x = np.minimum(np.maximum(x, u_min), u_max)
@@ -202,3 +211,29 @@ class ProxQPSolver:
         fb = solve_separable(nominal, a[:, diag, diag], b, u_min, u_max, enabled)
         residual = np.where(enabled, a @ fb.u + b, np.inf)
         return QPSolution(fb.u, "infeasible", fb.active, residual, "exact-diag", True, iters)
+
+
+def project_interval(
+    nominal: float, lo: float, hi: float, u_min: float, u_max: float
+) -> tuple[float, int]:
+    """One joint of the separable QP on floats: Ξ projected on ``[lo, hi] ∩ [u_min, u_max]``.
+
+    ``lo``/``hi`` are the rows' bounds on u (−inf/+inf for a missing row). When the rows and the
+    box leave nothing, the max-min fallback: the box end the violated row asks for (full
+    braking), or the middle of a crossed pair of rows, clipped to the box.
+
+    Returns:
+        ``(u, code)``: code 0 unconstrained, 1 a row binds, 2 infeasible (fallback applied).
+    """
+    top = hi if hi < u_max else u_max
+    bot = lo if lo > u_min else u_min
+    if bot <= top:
+        if nominal > top:
+            return top, 1 if hi < u_max or nominal > u_max else 0
+        if nominal < bot:
+            return bot, 1 if lo > u_min or nominal < u_min else 0
+        return nominal, 0
+    if lo > hi:  # both rows bind and cross: split the difference
+        mid = 0.5 * (lo + hi)
+        return (u_max if mid > u_max else u_min if mid < u_min else mid), 2
+    return (u_min if hi < u_min else u_max), 2

@@ -19,8 +19,7 @@ import numpy as np
 from gymnasium import spaces
 from numpy.typing import NDArray
 
-from safety_filter.barrier import Alpha
-from safety_filter.core import FilterFactory
+from safety_filter.core import DHICBFFilter, FilterFactory
 from safety_filter.errors import ConfigurationError
 
 __all__ = ["DHICBFSafetyFilter", "SafetyFilterWrapper"]
@@ -57,6 +56,7 @@ class SafetyFilterWrapper(gym.Wrapper[Any, Any, Any, Any]):
                     f"the wrapped env has no {attr!r}: the safety filter needs a PandaILC-v0 env"
                 )
         self._factory = core_factory
+        self._pass_state = getattr(core_factory, "core_class", None) is DHICBFFilter
         self.core: Any = None
         lay = base.observation_layout
         self._q, self._qd = lay["q"], lay["qd"]
@@ -83,7 +83,12 @@ class SafetyFilterWrapper(gym.Wrapper[Any, Any, Any, Any]):
                 self.core.abandon_iteration()
             else:
                 self.core.end_iteration()
-        self.core.start_iteration(base.task.upper, base.task.lower)
+        if self._pass_state:
+            self.core.start_iteration(
+                base.task.upper, base.task.lower, position=obs[self._q], velocity=obs[self._qd]
+            )
+        else:
+            self.core.start_iteration(base.task.upper, base.task.lower)
         self._in_iteration = True
         self._iteration_started = env_it
         self._obs = obs
@@ -107,6 +112,8 @@ class SafetyFilterWrapper(gym.Wrapper[Any, Any, Any, Any]):
         self._k = k + 1
         self._obs = obs
         if terminated or truncated:
+            if self._pass_state:
+                self.core.observe_next(obs[self._q])
             self.core.end_iteration()
             self._in_iteration = False
         return obs, reward, terminated, truncated, info
@@ -137,30 +144,40 @@ class SafetyFilterWrapper(gym.Wrapper[Any, Any, Any, Any]):
         self._n_times = 0
 
 
-class DHICBFSafetyFilter(SafetyFilterWrapper):
-    """The DHI-CBF safety filter as a gymnasium wrapper (paper defaults: m = 2, |u| ≤ 0.7 N·m).
+class DHICBFSafetyFilter(SafetyFilterWrapper, gym.utils.RecordConstructorArgs):
+    """The DHI-CBF safety filter as a gymnasium wrapper; the box is the env's action space.
 
     Args:
-        env: a PandaILC-v0 env; the box is the env's action space.
-        order: m (1, 2 or 3).
-        alpha: class-K functions; None takes the reading's default
-            (:data:`~safety_filter.core.DEFAULT_ALPHA`).
-        reading: "predictive" (default, safe), "time" (paper-literal, unsafe on this plant) or
-            "iteration".
-        **kwargs: further :class:`~safety_filter.core.DHICBFFilter` options (solver,
-            model_options, ppd_options, proxsuite_max_iter).
+        env: a PandaILC-v0 env (possibly wrapped).
+        reading: None (default) for :class:`~safety_filter.core.DHICBFFilter`; "time"
+            (paper-literal), "iteration" (Δ along iterations) or "predictive" (the previous
+            design) for :class:`~safety_filter.v1.DHICBFFilterV1`, kept for comparison.
+        **kwargs: options of the chosen core (see their docstrings); unknown ones raise
+            :class:`~safety_filter.errors.ConfigurationError`.
     """
 
     def __init__(
         self,
         env: gym.Env[Any, Any],
         *,
-        order: int = 2,
-        alpha: Alpha | Sequence[Alpha] | None = None,
-        reading: str = "predictive",
+        reading: str | None = None,
         **kwargs: Any,
     ) -> None:
-        factory = FilterFactory(order=order, alpha=alpha, reading=reading, **kwargs)
+        gym.utils.RecordConstructorArgs.__init__(self, reading=reading, **kwargs)
+        if reading is None:
+            try:
+                factory: Any = FilterFactory(DHICBFFilter, **kwargs)
+            except TypeError as exc:
+                raise ConfigurationError(f"DHICBFSafetyFilter: {exc}") from None
+        else:
+            from safety_filter.v1 import READINGS, FilterFactoryV1
+
+            if reading not in READINGS:
+                raise ConfigurationError(
+                    f"unknown reading {reading!r}; valid: None (the default filter), "
+                    + ", ".join(READINGS)
+                )
+            factory = FilterFactoryV1(reading=reading, **kwargs)
         super().__init__(env, factory)
         # Validate against this env too (joints, box) so mistakes surface here.
         factory(env.unwrapped)
