@@ -375,6 +375,7 @@ class DHICBFFilter:
         self._ms_n = [50.0] * n  # pseudo-count of the prior
         self._vs = [6.0 * (self.noise_prior * 10.0 / self.dt) ** 2] * n
         self._res = [0.0] * n
+        self._em = [0.0] * n  # decaying maximum of the unexplained innovation (rad)
         self._segments: list[list[tuple[NDArray[np.float64], NDArray[np.float64]]]] = [
             [] for _ in range(n)
         ]
@@ -707,6 +708,11 @@ class DHICBFFilter:
                 v_ = obv[j] + dt * a_
                 q_ = obq[j] + dt * v_
                 nu = y - q_
+                # model error: the part of the innovation the noise does not explain, as a
+                # decaying maximum (about 1 s of memory)
+                ex = (nu if nu >= 0.0 else -nu) - gn[6]
+                em = self._em[j] * 0.999
+                self._em[j] = ex if ex > em else em
                 q_ += gn[0] * nu
                 v_ += gn[1] * nu
                 a_ += gn[2] * nu
@@ -717,11 +723,14 @@ class DHICBFFilter:
                     self._vs[j] += (d2 * d2 - self._vs[j]) / (msn + 1.0)
                     vh[1], vh[0] = vh[0], vm
                     nv = vm - v_
-                    q_ += gn[6] * nv
-                    v_ += gn[7] * nv
-                    a_ += gn[8] * nv
+                    q_ += gn[7] * nv
+                    v_ += gn[8] * nv
+                    a_ += gn[9] * nv
                 obq[j], obv[j], oba[j] = q_, v_, a_
-            mq, mv, my = gn[3], gn[4], gn[5]
+            em = self._em[j]
+            # a position error e of the one-step prediction is a velocity error of about 2e/dt
+            # for the observer's one-to-two-step lag, and e itself in position
+            mq, mv, my = gn[3] + em, gn[4] + 2.0 * em / dt, gn[5] + em
             blo, bhi = self._b_lo[j], self._b_hi[j]
             lo_u, hi_u = -math.inf, math.inf
             pu = pl = None
@@ -742,7 +751,8 @@ class DHICBFFilter:
                 h = e0 - qh
                 g1 = self._seu[j][i0] - vh_ + cv.alpha(h)
                 base = qh + dt * vh_ + dt2 * ah
-                room = (eu[i1] - cv.inverse(a2 * g1 + h / dt, dt) - base) / dt2
+                # outside the safe set (Γ_1 < 0) return to it at once: Γ_1(k+1) >= 0
+                room = (eu[i1] - cv.inverse((a2 * g1 if g1 > 0.0 else 0.0) + h / dt, dt) - base) / dt2
                 hi_u = up + (room / bhi if room >= 0.0 else room / blo)
                 g[0][j], g[2][j] = h, g1
                 pu = (base, up, eu[i1], cv)
@@ -762,7 +772,7 @@ class DHICBFFilter:
                 h = ql - e0
                 g1 = vl - self._sel[j][i0] + cv.alpha(h)
                 base = ql + dt * vl + dt2 * al
-                room = (base - el[i1] - cv.inverse(a2 * g1 + h / dt, dt)) / dt2
+                room = (base - el[i1] - cv.inverse((a2 * g1 if g1 > 0.0 else 0.0) + h / dt, dt)) / dt2
                 lo_u = up + (-room / blo if room <= 0.0 else -room / bhi)  # B(Δu) >= -room
                 g[1][j], g[3][j] = h, g1
                 pl = (base, up, el[i1], cv)
@@ -842,6 +852,8 @@ class DHICBFFilter:
             # in one step and is corrected the next; the braking capacity keeps a spare
             # the measurement bounds the position too, whatever the observer's model says
             row = [*og.position, kappa * sq + 0.5 * res, kappa * sv, kappa * eff + 0.5 * res]
+            # innovations beyond what the noise explains are model error (index 6)
+            row.append(kappa * eff / math.sqrt(max(1.0 - og.position[0], 1e-12)) + 0.5 * res)
             if og.velocity is not None:
                 row += list(og.velocity)
             gains.append(tuple(row))
