@@ -579,6 +579,9 @@ class DHICBFFilter:
             fit = identify_gain(
                 segs_all[j],
                 self.dt,
+                # short windows while the first trial is still at the prior: an estimate after
+                # one second instead of two (less precise; its wider interval says so)
+                window=200 if partial else 400,
                 delay=self._delay,
                 min_motion=self._min_motion(j),
                 noise=self._sigma(j),

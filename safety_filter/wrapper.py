@@ -174,7 +174,7 @@ class DHICBFSafetyFilter(SafetyFilterWrapper, gym.utils.RecordConstructorArgs):
 
             if reading not in READINGS:
                 raise ConfigurationError(
-                    f"unknown reading {reading!r}; valid: None (the default filter), "
+                    f"unknown reading {reading!r}; valid readings: None (the default filter), "
                     + ", ".join(READINGS)
                 )
             factory = FilterFactoryV1(reading=reading, **kwargs)

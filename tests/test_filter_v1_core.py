@@ -1,4 +1,4 @@
-"""Core safety-filter tests: invariance on an exact plant, the QP, pass-through, bad input."""
+"""The previous filter design (:mod:`safety_filter.v1`), kept for the paper-literal readings: Core safety-filter tests: invariance on an exact plant, the QP, pass-through, bad input."""
 
 from __future__ import annotations
 
@@ -9,10 +9,10 @@ from hypothesis import strategies as st
 
 from safety_filter import (
     ConfigurationError,
-    DHICBFFilter,
     InvalidMeasurementError,
     InvalidNominalError,
 )
+from safety_filter.v1 import DHICBFFilterV1 as DHICBFFilter
 from safety_filter.barrier import node_coefficients
 from safety_filter.qp import ProxQPSolver, solve_separable
 

@@ -1,4 +1,4 @@
-"""The braking-curve class-K default: exact inversion, invariance, data-driven deceleration,
+"""The previous filter design (:mod:`safety_filter.v1`), kept for the paper-literal readings: The braking-curve class-K default: exact inversion, invariance, data-driven deceleration,
 fast paths, and the fast-nominal case that the constant α = (3, 3)/s let through."""
 
 from __future__ import annotations
@@ -10,11 +10,17 @@ from hypothesis import HealthCheck, assume, given, settings
 from hypothesis import strategies as st
 
 import panda_ilc_env  # noqa: F401
-from safety_filter import ConfigurationError, DHICBFFilter, DHICBFSafetyFilter
+from safety_filter import ConfigurationError, DHICBFSafetyFilter
+from safety_filter.v1 import DHICBFFilterV1 as DHICBFFilter
 from safety_filter.barrier import BrakingClassK, braking_alpha, braking_inverse
-from safety_filter.core import CONSTANT_ALPHA
+from safety_filter.v1 import CONSTANT_ALPHA
 
 DT = 1e-3
+
+
+def _v1_wrapper(env, **kwargs):
+    kwargs.setdefault("reading", "predictive")
+    return DHICBFSafetyFilter(env, **kwargs)
 
 
 @given(q=st.floats(-1e4, 1e4), a=st.floats(0.01, 20.0), slope=st.floats(1.0, 1000.0))
@@ -209,7 +215,7 @@ def test_fast_nominal_toward_a_moving_bound():
     braking curve starts braking where it has to and keeps the bound."""
 
     def run(alpha):
-        env = DHICBFSafetyFilter(
+        env = _v1_wrapper(
             gym.make(
                 "PandaILC-v0",
                 upper_bound=lambda t: 2.0 - 0.5 * t,
