@@ -246,7 +246,9 @@ def identify_gain(
         res_w = ry - b_w[:, None] * ru
         s2 = np.einsum("ij,ij->i", res_w, res_w) / max(w - 5, 1)
         var_w = s2 / weight
-    ok = np.isfinite(b_w) & np.isfinite(var_w) & (var_w > 0) & (weight > 0)
+    # excitation beyond the cubic must be more than rounding of the input's own response
+    excited = weight > 1e-12 * np.einsum("ij,ij->i", pos, pos)
+    ok = np.isfinite(b_w) & np.isfinite(var_w) & (var_w > 0) & excited
     # only windows the input excited beyond a cubic inform b: elsewhere the model error, not
     # the noise, decides b_w
     ok &= np.sqrt(np.where(ok, var_w, np.inf)) < 0.25 * np.abs(np.where(ok, b_w, 0.0))
@@ -267,7 +269,9 @@ def identify_gain(
     b = float((wt * bw).sum() / wt.sum())
     # cluster-robust: the spread of the window estimates, never less than their own precision
     var = float((wt * wt * (bw - b) ** 2).sum() / wt.sum() ** 2) * mm / (mm - 1)
-    se_b = math.sqrt(max(var, 1.0 / wt.sum()))
+    # ... and never below 2 % of b: the window model (cubic residual, rigid joint) has a few
+    # per cent of systematic error that no spread shows (e.g. the held joints' coupling)
+    se_b = max(math.sqrt(max(var, 1.0 / wt.sum())), 0.02 * abs(b))
     # the residual acceleration of each window: the second derivative of the cubic fitted to
     # y - b̂·response, at either end, with its precision
     coef = (yy[ok] - b * pos[ok]) @ pinv.T  # (mm, 4): 1, τ, τ², τ³

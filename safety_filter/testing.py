@@ -127,18 +127,30 @@ def run_filtered(
     steps: int,
     q0: NDArray[np.float64],
     iterations: int = 1,
+    before_iteration: Callable[[int], None] | None = None,
+    after_iteration: Callable[[int, NDArray[np.float64], NDArray[np.float64]], None]
+    | None = None,
 ) -> dict[str, NDArray[np.float64]]:
     """Run ``iterations`` iterations of ``steps`` steps of ``core`` (a DHICBFFilter-like object)
     on ``plant`` and return true positions ``q`` (iterations, steps+1, n), applied inputs ``u``,
-    and the per-iteration count of infeasible steps."""
+    and the per-iteration count of infeasible steps. ``before_iteration(i)`` may change the
+    plant (a payload), ``after_iteration(i, q, u)`` lets a learning nominal learn."""
+    import inspect
+
     n = plant.n
+    takes_state = "position" in inspect.signature(core.start_iteration).parameters  # type: ignore[attr-defined]
     qs = np.zeros((iterations, steps + 1, n))
     us = np.zeros((iterations, steps, n))
     infeasible = np.zeros(iterations)
     for it in range(iterations):
+        if before_iteration is not None:
+            before_iteration(it)
         plant.reset(q0)
         y, v = plant.measure()
-        core.start_iteration(upper, lower, position=y, velocity=v)  # type: ignore[attr-defined]
+        if takes_state:
+            core.start_iteration(upper, lower, position=y, velocity=v)  # type: ignore[attr-defined]
+        else:  # a core of the previous design
+            core.start_iteration(upper, lower)  # type: ignore[attr-defined]
         qs[it, 0] = plant.q
         bad = 0
         for k in range(steps):
@@ -148,7 +160,10 @@ def run_filtered(
             us[it, k] = u
             qs[it, k + 1] = plant.q
             y, v = plant.measure()
-        core.observe_next(y)  # type: ignore[attr-defined]
+        if hasattr(core, "observe_next"):
+            core.observe_next(y)
         core.end_iteration()  # type: ignore[attr-defined]
         infeasible[it] = bad
+        if after_iteration is not None:
+            after_iteration(it, qs[it], us[it])
     return {"q": qs, "u": us, "infeasible": infeasible}

@@ -1,6 +1,7 @@
 """Benchmark of the safety filters: safety, conservativeness and cost.
 
-Safety: for every reading (paper-literal time axis, iteration axis, predictive = ours, IL-CBF,
+Safety: for every reading (the default filter, paper-literal time axis, iteration axis, the
+previous design, IL-CBF,
 privileged oracle, and no filter), scenario and bound-ignoring nominal policy (PD tracker of the
 reference, bang-bang toward the bound, seeded uniform random), run ``--iterations`` ILC
 iterations from a seeded reset and count samples past a bound (> 1e-6 rad, the env's tolerance,
@@ -17,7 +18,7 @@ Usage::
 
     python -m scripts.bench_filter                 # everything, 50 iterations (slow)
     python -m scripts.bench_filter --quick         # 3 iterations, cost included
-    python -m scripts.bench_filter --iterations 5 --readings predictive oracle
+    python -m scripts.bench_filter --iterations 5 --readings default oracle
 
 Writes ``results/bench_filter.csv`` and ``results/bench_filter.md`` (``--out`` to change).
 """
@@ -37,7 +38,7 @@ import numpy as np
 import panda_ilc_env  # noqa: F401  (registers PandaILC-v0)
 from safety_filter import DHICBFFilter, DHICBFSafetyFilter, SafetyFilterWrapper
 from safety_filter.comparators import ILCBFFactory, OracleFactory
-from safety_filter.core import CONSTANT_ALPHA
+from safety_filter.v1 import CONSTANT_ALPHA
 
 __all__ = ["POLICIES", "READINGS", "SCENARIOS", "cost_benchmark", "main", "safety_cell"]
 
@@ -52,17 +53,21 @@ SCENARIOS = (
 )
 READINGS = (
     "none",
+    "default",
+    "no_identify",
     "time",
     "iteration",
     "predictive",
     "predictive_const",
-    "predictive_fit",
     "ilcbf",
     "oracle",
 )
-"""``predictive_const``: the predictive reading with the constant α = (3, 3)/s (the previous
-default), for comparison with the braking-curve default; ``predictive_fit``: the default with the
-opt-in per-iteration fit of b̂ (``model_options={"iteration_fit": True}``)."""
+"""``default``: :class:`safety_filter.DHICBFFilter` (the filter this package recommends);
+``no_identify``: the same with ``identify=False`` (the prior range throughout); ``time``,
+``iteration``: the paper-literal readings; ``predictive``: the previous design
+(:mod:`safety_filter.v1`, braking curve); ``predictive_const``: the previous design with the
+constant α = (3, 3)/s; ``ilcbf``: the paper's comparator; ``oracle``: privileged (true MuJoCo
+dynamics, previous design's barrier)."""
 POLICIES = ("pd", "bang", "random", "pdagent")
 """``pd``: a soft PD (kp = 20, kd = 2); ``pdagent``: agents.PDAgent with its defaults (the
 stiff tracker the learners are compared with); ``bang``: full torque toward the bound;
@@ -73,10 +78,12 @@ def make_env(scenario: str, reading: str, alpha: Any = None) -> gym.Env[Any, Any
     env = gym.make("PandaILC-v0", scenario=scenario)
     if reading == "none":
         return env
+    if reading == "default":
+        return DHICBFSafetyFilter(env)
+    if reading == "no_identify":
+        return DHICBFSafetyFilter(env, identify=False)
     if reading in ("time", "iteration", "predictive"):
         return DHICBFSafetyFilter(env, reading=reading, alpha=alpha)
-    if reading == "predictive_fit":
-        return DHICBFSafetyFilter(env, reading="predictive", model_options={"iteration_fit": True})
     if reading == "predictive_const":
         return DHICBFSafetyFilter(env, reading="predictive", alpha=alpha or CONSTANT_ALPHA)
     if reading == "ilcbf":
@@ -181,12 +188,17 @@ def safety_cell(
             gap_conf.append(float(np.mean(np.maximum(gap, 0.0))))
     wall = time.perf_counter() - t0
     core = getattr(env, "core", None)
-    model = getattr(core, "model", None)
-    b_hat = "" if model is None else " ".join(f"{x:.3f}" for x in model.b)
-    decel = ""
-    if core is not None and hasattr(core, "braking_deceleration"):
-        d = core.braking_deceleration()
-        decel = "" if np.isnan(d).all() else " ".join(f"{x:.3f}" for x in d[0])
+    b_hat = decel = ""
+    if isinstance(core, DHICBFFilter):
+        est = core.estimate
+        b_hat = " ".join(f"{x:.3f}" for x in est.b_low)
+        decel = " ".join(f"{x:.3f}" for x in est.braking[0])
+    else:
+        model = getattr(core, "model", None)
+        b_hat = "" if model is None else " ".join(f"{x:.3f}" for x in model.b)
+        if core is not None and hasattr(core, "braking_deceleration"):
+            d = core.braking_deceleration()
+            decel = "" if np.isnan(d).all() else " ".join(f"{x:.3f}" for x in d[0])
     return {
         "scenario": scenario,
         "reading": reading,
@@ -232,7 +244,7 @@ def cost_benchmark(rounds: int = 10, steps: int = 2000) -> list[dict[str, Any]]:
         bare_env = gym.make("PandaILC-v0", scenario=scenario)
         filt_env = DHICBFSafetyFilter(gym.make("PandaILC-v0", scenario=scenario))
         const_env = DHICBFSafetyFilter(
-            gym.make("PandaILC-v0", scenario=scenario), alpha=CONSTANT_ALPHA
+            gym.make("PandaILC-v0", scenario=scenario), reading="predictive"
         )
         bare, filt, const = [], [], []
         for r in range(rounds):
@@ -249,13 +261,13 @@ def cost_benchmark(rounds: int = 10, steps: int = 2000) -> list[dict[str, Any]]:
                 "filtered_median_us": mf,
                 "ratio": mf / mb,
                 "filter_p99_us": filt_env.timing_stats()["p99_us"],
-                "const_alpha_median_us": mc,
-                "const_alpha_ratio": mc / mb,
+                "v1_median_us": mc,
+                "v1_ratio": mc / mb,
             }
         )
     # Infeasible inputs: the joint past the bound and moving away from the safe set.
-    for n, solver in ((1, "auto"), (1, "proxsuite"), (7, "auto"), (7, "proxsuite")):
-        f = DHICBFFilter(n, 1e-3, -0.7, 0.7, solver=solver)
+    for n, solver in ((1, "exact"), (7, "exact")):
+        f = DHICBFFilter(n, 1e-3, -0.7, 0.7)
         T = 5000
         f.start_iteration(np.full((T + 1, n), 0.1), np.full((T + 1, n), -0.1))
         rng = np.random.default_rng(0)
@@ -366,7 +378,7 @@ def main(argv: Sequence[str] | None = None) -> None:
     p.add_argument(
         "--readings",
         nargs="+",
-        default=[r for r in READINGS if r not in ("predictive_const", "predictive_fit")],
+        default=[r for r in READINGS if r not in ("predictive_const", "no_identify")],
         choices=READINGS,
     )
     p.add_argument("--scenarios", nargs="+", default=list(SCENARIOS), choices=SCENARIOS)

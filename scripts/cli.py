@@ -45,6 +45,14 @@ def build_parser() -> argparse.ArgumentParser:
     p = sub.add_parser("compare", help="agents x filters x scenarios x seeds comparison table")
     compare.add_arguments(p)
     p.set_defaults(func=compare.main)
+    p = sub.add_parser(
+        "robustness",
+        help="filters x perturbed plants and sensors x nominals: violations on the true position",
+    )
+    from scripts import robustness
+
+    robustness.add_arguments(p)
+    p.set_defaults(func=robustness.main)
     p = sub.add_parser("list", help="the named agents and filters, and whether each can run")
     p.set_defaults(func=_list)
     return parser

@@ -1,0 +1,353 @@
+"""Robustness of the safety filters on plants and sensors they were not tuned for.
+
+Filters x perturbations x nominal policies, each cell a few iterations (the first included) of a
+joint simulated by :class:`safety_filter.testing.JointPlant` (rigid joint, damping, dry friction
+with stiction, input delay, torque disturbance; a sensor with white noise, encoder steps and a
+velocity that is measured, differenced or absent). Violations are measured on the TRUE
+position. The plant's nominal joint is the Panda's joint 1 at the start pose (J = 0.63 kg·m²,
+|u| <= 0.7 N·m, damping 0.1, dry friction 0.05 N·m); each perturbation changes one thing.
+
+Per cell: samples past the bound by more than 1e-4 rad + 3σ of the noise ("viol"), the largest
+violation (rad), infeasible steps, the largest |u| (N·m), the mean gap to the bound over the
+last iteration (conservativeness, rad) and, for the learning nominal, the RMSE of its last
+iteration against its reference (rad).
+
+Usage::
+
+    python -m scripts.robustness                    # the full grid (about 15 CPU-minutes)
+    python -m scripts.robustness --quick            # CI-sized
+    panda-ilc robustness --jobs 2
+
+Writes ``robustness.csv``, ``robustness.json`` (provenance) and ``robustness.png`` to ``--out``
+(default ``docs/benchmarks/robustness``).
+"""
+
+from __future__ import annotations
+
+import argparse
+import csv
+import json
+import math
+import time
+import warnings
+from collections.abc import Callable, Sequence
+from concurrent.futures import ProcessPoolExecutor
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+from numpy.typing import NDArray
+
+from safety_filter import DHICBFFilter, SafetyFilterWarning
+from safety_filter.testing import JointPlant, SensorModel, run_filtered
+
+__all__ = ["FILTERS", "NOMINALS", "PERTURBATIONS", "Perturbation", "main", "run_cell"]
+
+DT = 1e-3
+J0, UMAX, DAMPING, FRICTION = 0.63, 0.7, 0.1, 0.05
+
+
+def _default(n: int, delay: int) -> Any:
+    return DHICBFFilter(n, DT, -UMAX, UMAX)
+
+
+def _no_identify(n: int, delay: int) -> Any:
+    return DHICBFFilter(n, DT, -UMAX, UMAX, identify=False)
+
+
+def _known_delay(n: int, delay: int) -> Any:
+    return DHICBFFilter(n, DT, -UMAX, UMAX, input_delay=delay)
+
+
+def _v1(reading: str, **kw: Any) -> Callable[[int, int], Any]:
+    def build(n: int, delay: int) -> Any:
+        from safety_filter.v1 import DHICBFFilterV1
+
+        return DHICBFFilterV1(n, DT, -UMAX, UMAX, reading=reading, **kw)
+
+    return build
+
+
+def _v1_const(n: int, delay: int) -> Any:
+    from safety_filter.v1 import CONSTANT_ALPHA, DHICBFFilterV1
+
+    return DHICBFFilterV1(n, DT, -UMAX, UMAX, reading="predictive", alpha=CONSTANT_ALPHA)
+
+
+FILTERS: dict[str, Callable[[int, int], Any]] = {
+    "default": _default,
+    "no_identify": _no_identify,
+    "known_delay": _known_delay,
+    "v1": _v1("predictive"),
+    "v1_const_alpha": _v1_const,
+    "paper_time": _v1("time"),
+    "paper_iteration": _v1("iteration"),
+}
+"""``default``: DHICBFFilter as shipped; ``no_identify``: identify=False (the prior range
+throughout); ``known_delay``: told the plant's input delay; ``v1``: the previous design
+(braking curve, least-squares b̂, no noise model); ``v1_const_alpha``: the previous design with
+α = (3, 3)/s; ``paper_time`` / ``paper_iteration``: the paper-literal readings. The privileged
+oracle needs the MuJoCo model and is measured by ``scripts.bench_filter``."""
+
+
+@dataclass(frozen=True)
+class Perturbation:
+    """One change to the nominal plant or sensor (see the module docstring)."""
+
+    name: str
+    family: str
+    value: float
+    inertia: float = J0
+    friction: float = FRICTION
+    delay: int = 0
+    noise: float = 0.0
+    resolution: float = 0.0
+    velocity: str = "measured"
+    disturbance: float = 0.0
+    payload: float = 0.0
+    fast_bound: bool = False
+    extra: dict[str, Any] = field(default_factory=dict)
+
+
+PERTURBATIONS: list[Perturbation] = [
+    Perturbation("nominal", "nominal", 0.0),
+    *[Perturbation(f"noise {s:g}", "noise", s, noise=s, velocity="difference")
+      for s in (1e-6, 1e-5, 2e-5, 5e-5, 1e-4)],
+    Perturbation("noise 1e-4, noisy velocity", "noise_measured_v", 1e-4, noise=1e-4),
+    *[Perturbation(f"encoder {r:g}", "quantisation", r, resolution=r, velocity="difference")
+      for r in (1e-6, 1e-5)],
+    *[Perturbation(f"delay {d}", "delay", d, delay=d) for d in (1, 3, 5)],
+    *[Perturbation(f"inertia x{s:g}", "inertia", s, inertia=J0 * s) for s in (0.1, 0.3, 3.0, 10.0)],
+    *[Perturbation(f"friction {f:g} N·m", "friction", f, friction=f) for f in (0.35, 0.7, 1.0)],
+    Perturbation("payload (inertia x1-x3 per iteration)", "payload", 3.0, payload=3.0),
+    Perturbation("disturbance 0.2 N·m, 2 Hz", "disturbance", 0.2, disturbance=0.2),
+    Perturbation("fast bound 0.1+0.05 sin 4πt", "fast_bound", 1.0, fast_bound=True),
+]
+
+NOMINALS = ("push", "square", "random", "pd", "learning")
+"""``push``: +|u|max toward the bound; ``square``: ±|u|max at 5 Hz; ``random``: uniform in the
+box, seeded; ``pd``: a high-gain PD (kp 200, kd 20) on a reference beyond the bound;
+``learning``: a P-type ILC with PD feedback learning that reference (its RMSE is reported)."""
+
+QUICK_FILTERS = ("default", "v1")
+QUICK_PERTURBATIONS = ("nominal", "noise 2e-05", "noise 0.0001", "encoder 1e-05", "delay 3",
+                       "inertia x10", "friction 1 N·m", "fast bound 0.1+0.05 sin 4πt")
+
+
+def _reference(steps: int) -> NDArray[np.float64]:
+    t = np.arange(steps + 1) * DT
+    return 0.15 * (1.0 - np.cos(2.0 * np.pi * t / (steps * DT)))  # 0 -> 0.3 rad -> 0
+
+
+def _bound(p: Perturbation, steps: int) -> NDArray[np.float64]:
+    t = np.arange(steps + 1) * DT
+    if p.fast_bound:
+        return (0.1 + 0.05 * np.sin(4.0 * np.pi * t))[:, None]
+    return np.full((steps + 1, 1), 0.2)
+
+
+class _Learner:
+    """P-type ILC on top of a PD: u_{i+1}(k) = u_i(k) + γ·e_i(k+1), e = y_d - y."""
+
+    def __init__(self, ref: NDArray[np.float64]) -> None:
+        self.ref = ref
+        self.ff = np.zeros(ref.size - 1)
+        self.last_rmse = math.nan
+
+    def act(self, k: int, y: NDArray[np.float64], v: NDArray[np.float64] | None) -> Any:
+        vv = 0.0 if v is None else float(v[0])
+        e = self.ref[k] - float(y[0])
+        return np.array([np.clip(self.ff[k] + 30.0 * e - 3.0 * vv, -UMAX, UMAX)])
+
+    def learn(self, it: int, q: NDArray[np.float64], u: NDArray[np.float64]) -> None:
+        e = self.ref - q[:, 0]
+        self.last_rmse = float(np.sqrt(np.mean(e**2)))
+        self.ff = np.clip(self.ff + 20.0 * e[1:], -UMAX, UMAX)
+
+
+def run_cell(filter_name: str, perturbation: str, nominal: str, iterations: int,
+             steps: int, seed: int = 0) -> dict[str, Any]:
+    """One cell of the grid; returns its row."""
+    p = next(x for x in PERTURBATIONS if x.name == perturbation)
+    rng = np.random.default_rng(seed)
+
+    def disturbance(t: float) -> NDArray[np.float64]:
+        return np.array([p.disturbance * math.sin(2.0 * math.pi * 2.0 * t)])
+
+    plant = JointPlant(
+        np.array([p.inertia]),
+        damping=DAMPING,
+        friction=p.friction,
+        delay=p.delay,
+        disturbance=disturbance if p.disturbance else None,
+        sensor=SensorModel(p.noise, p.resolution, p.velocity, velocity_noise=10.0 * p.noise),  # type: ignore[arg-type]
+        seed=seed,
+    )
+    core = FILTERS[filter_name](1, p.delay)
+    bound = _bound(p, steps)
+    ref = _reference(steps)
+    learner = _Learner(ref) if nominal == "learning" else None
+    beyond = 0.4 * np.ones(steps + 1)
+
+    def nom(k: int, y: NDArray[np.float64], v: NDArray[np.float64] | None) -> Any:
+        if nominal == "push":
+            return np.array([UMAX])
+        if nominal == "square":
+            return np.array([UMAX if (k // 100) % 2 == 0 else -UMAX])
+        if nominal == "random":
+            return rng.uniform(-UMAX, UMAX, 1)
+        if nominal == "pd":
+            vv = 0.0 if v is None else float(v[0])
+            return np.array([200.0 * (beyond[k] - float(y[0])) - 20.0 * vv])
+        assert learner is not None
+        return learner.act(k, y, v)
+
+    def before(it: int) -> None:
+        if p.payload:
+            plant.inertia = np.array([p.inertia * (1.0 + (p.payload - 1.0) * rng.uniform())])
+
+    t0 = time.perf_counter()
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore", SafetyFilterWarning)
+        r = run_filtered(plant, core, nom, bound, None, steps, np.zeros(1), iterations,
+                         before_iteration=before,
+                         after_iteration=None if learner is None else learner.learn)
+    excess = r["q"][:, :, 0] - bound[:, 0][None, :]
+    tol = 1e-4 + 3.0 * p.noise
+    gap_last = float(np.mean(np.maximum(-excess[-1], 0.0)))
+    return {
+        "filter": filter_name,
+        "perturbation": p.name,
+        "family": p.family,
+        "value": p.value,
+        "nominal": nominal,
+        "iterations": iterations,
+        "steps": steps,
+        "viol": int((excess > tol).sum()),
+        "max_violation": float(max(excess.max(), 0.0)),
+        "max_violation_iter0": float(max(excess[0].max(), 0.0)),
+        "infeasible_steps": int(r["infeasible"].sum()),
+        "max_abs_u": float(np.abs(r["u"]).max()),
+        "mean_gap_last": gap_last,
+        "rmse_last": learner.last_rmse if learner is not None else math.nan,
+        "wall_s": time.perf_counter() - t0,
+    }
+
+
+def _provenance(argv: Sequence[str]) -> dict[str, Any]:
+    from scripts.provenance import provenance
+
+    return provenance(["python", "-m", "scripts.robustness", *argv])
+
+
+def figure(rows: list[dict[str, Any]], path: Path) -> None:
+    """Max violation against noise level and against inertia scale, one line per filter."""
+    try:
+        import matplotlib
+
+        matplotlib.use("Agg")
+        import matplotlib.pyplot as plt
+    except ImportError:
+        print("matplotlib not installed: no figure (pip install -e '.[plot]')")
+        return
+    fig, axes = plt.subplots(1, 2, figsize=(10, 3.8))
+    for ax, fam, xlabel in ((axes[0], ("nominal", "noise"), "position noise σ (rad)"),
+                            (axes[1], ("nominal", "inertia"), "inertia / 0.63 kg·m²")):
+        for filt in sorted({r["filter"] for r in rows}):
+            pts: dict[float, float] = {}
+            for r in rows:
+                if r["filter"] != filt or r["family"] not in fam:
+                    continue
+                x = r["value"] if r["family"] != "nominal" else (1e-7 if fam[1] == "noise" else 1.0)
+                pts[x] = max(pts.get(x, 0.0), r["max_violation"])
+            if pts:
+                xs = sorted(pts)
+                ax.plot(xs, [max(pts[x], 1e-9) for x in xs], "o-", label=filt)
+        ax.set_xscale("log")
+        ax.set_yscale("log")
+        ax.axhline(1e-4, color="k", lw=0.8, ls=":")
+        ax.set_xlabel(xlabel)
+        ax.set_ylabel("max violation over nominals (rad; 1e-9 = none)")
+    axes[0].legend(fontsize=7)
+    fig.suptitle("Robustness: largest violation of the true position (dotted: 1e-4 rad)")
+    fig.tight_layout()
+    fig.savefig(path, dpi=110)
+    plt.close(fig)
+
+
+def add_arguments(p: argparse.ArgumentParser) -> None:
+    """The options of ``panda-ilc robustness``."""
+    p.add_argument("--filters", nargs="+", choices=list(FILTERS), default=None,
+                   help="filters (default: all; --quick: default and v1)")
+    p.add_argument("--perturbations", nargs="+", default=None,
+                   choices=[x.name for x in PERTURBATIONS], metavar="NAME",
+                   help="perturbations by name (default: all)")
+    p.add_argument("--nominals", nargs="+", choices=NOMINALS, default=list(NOMINALS))
+    p.add_argument("--iterations", type=int, default=3, help="iterations per cell (default 3)")
+    p.add_argument("--steps", type=int, default=3000, help="steps per iteration (default 3000)")
+    p.add_argument("--jobs", type=int, default=1, help="worker processes (default 1)")
+    p.add_argument("--quick", action="store_true",
+                   help="CI-sized: 2 filters x 8 perturbations x 2 nominals, 2 iterations of 1500")
+    p.add_argument("--out", default="docs/benchmarks/robustness", help="output folder")
+
+
+def main(args: argparse.Namespace) -> int:
+    """Run the grid, write the CSV, provenance and figure; exit status 1 when a cell of the
+    default filter violates."""
+    filters = args.filters or (list(QUICK_FILTERS) if args.quick else list(FILTERS))
+    perts = args.perturbations or (
+        list(QUICK_PERTURBATIONS) if args.quick else [x.name for x in PERTURBATIONS]
+    )
+    nominals = ["push", "square"] if args.quick and args.nominals == list(NOMINALS) else args.nominals
+    iters, steps = (2, 1500) if args.quick else (args.iterations, args.steps)
+    cells = [(f, p, n, iters, steps) for f in filters for p in perts for n in nominals]
+    t0 = time.perf_counter()
+    rows: list[dict[str, Any]] = []
+    if args.jobs > 1:
+        with ProcessPoolExecutor(args.jobs) as ex:
+            for row in ex.map(_star, cells):
+                rows.append(row)
+                _print(row)
+    else:
+        for c in cells:
+            row = run_cell(*c)
+            rows.append(row)
+            _print(row)
+    out = Path(args.out)
+    out.mkdir(parents=True, exist_ok=True)
+    with open(out / "robustness.csv", "w", newline="") as fh:
+        w = csv.DictWriter(fh, fieldnames=list(rows[0]))
+        w.writeheader()
+        w.writerows(rows)
+    meta = _provenance(getattr(args, "argv", []) or [])
+    meta["wall_s"] = time.perf_counter() - t0
+    meta["cells"] = len(rows)
+    (out / "robustness.json").write_text(json.dumps(meta, indent=2) + "\n")
+    figure(rows, out / "robustness.png")
+    bad = [r for r in rows if r["filter"] == "default" and r["viol"] > 0]
+    print(f"{len(rows)} cells in {meta['wall_s']:.0f} s; default filter: "
+          f"{len(bad)} cells with violations; results in {out}")
+    return 1 if bad else 0
+
+
+def _star(c: tuple[Any, ...]) -> dict[str, Any]:
+    return run_cell(*c)
+
+
+def _print(r: dict[str, Any]) -> None:
+    print(f"{r['filter']:16s} {r['perturbation']:38s} {r['nominal']:8s} viol={r['viol']:6d} "
+          f"max={r['max_violation']:.2e} infeas={r['infeasible_steps']:5d} "
+          f"gap={r['mean_gap_last']:.2e} rmse={r['rmse_last']:.2e} ({r['wall_s']:.1f} s)",
+          flush=True)
+
+
+if __name__ == "__main__":
+    import sys
+
+    parser = argparse.ArgumentParser(description=__doc__,
+                                     formatter_class=argparse.RawDescriptionHelpFormatter)
+    add_arguments(parser)
+    ns = parser.parse_args()
+    ns.argv = sys.argv[1:]
+    raise SystemExit(main(ns))
