@@ -220,6 +220,21 @@ def _bounds_array(value: Any, n: int, what: str, fill: float) -> NDArray[np.floa
     return arr
 
 
+_ACTIVE: dict[tuple[bool, ...], NDArray[np.bool_]] = {}
+
+
+def _active(flags: list[bool], n: int) -> NDArray[np.bool_]:
+    """The (2, n) read-only "active" array of a pattern, shared by the steps that have it."""
+    key = tuple(flags)
+    arr = _ACTIVE.get(key)
+    if arr is None:
+        arr = np.array(flags, dtype=bool).reshape(2, n)
+        arr.flags.writeable = False
+        if len(_ACTIVE) < 4096:
+            _ACTIVE[key] = arr
+    return arr
+
+
 @functools.lru_cache(maxsize=256)
 def _gains(dt: float, sigma_bucket: int, jerk: float, vel_bucket: int | None) -> Any:
     # σ on a geometric grid (factor 2^(1/4)): gains change smoothly, the cache stays small
@@ -431,13 +446,14 @@ class DHICBFFilter:
         self._k_next = 0
         self._running = True
         t_cap = up.shape[0] + 1 if up.shape[0] > 1 else 20001
+        # the record for identification: flat lists of floats, reused while the horizon is the
+        # same (floats are not tracked by the garbage collector; a row per step would be)
         if getattr(self, "_rec_cap", 0) != t_cap:
-            self._rec_y = np.full((t_cap, n), np.nan)
-            self._rec_u = np.full((t_cap, n), np.nan)
+            self._ry = [math.nan] * (t_cap * n)
+            self._ru = [math.nan] * (t_cap * n)
             self._rec_cap = t_cap
-        else:
-            self._rec_y.fill(np.nan)
         self._n_rec = 0
+        self._has_next = False
         # within an iteration, refit only until every joint is identified (the first trial)
         self._refit_in_iteration = not all(self._identified)
         d_max = max(self.max_input_delay, self._delay) + 2
@@ -519,15 +535,20 @@ class DHICBFFilter:
             self._running = False
             self.iteration -= 1
 
+    def _record(self, m: int) -> tuple[NDArray[np.float64], NDArray[np.float64]]:
+        """Outputs (m+1, n) and inputs (m, n) of the record's first m steps."""
+        n = self.n
+        y = np.array(self._ry[: (m + 1) * n]).reshape(m + 1, n)
+        u = np.array(self._ru[: m * n]).reshape(m, n)
+        return y, u
+
     def _store_segment(self) -> None:
         m = self._n_rec
         if m < 2:
             return
-        y = self._rec_y[: m + 1].copy()
-        u = self._rec_u[:m].copy()
-        if not np.isfinite(y[m]).all():  # no measurement after the last input: drop it
+        if not self._has_next:  # no measurement after the last input: drop that input
             m -= 1
-            y, u = y[: m + 1], u[:m]
+        y, u = self._record(m)
         ok = np.isfinite(y[:m]).all(axis=1) & np.isfinite(u).all(axis=1)
         if not ok.all():  # a record is contiguous from its start
             m = int(np.argmin(ok))
@@ -547,10 +568,12 @@ class DHICBFFilter:
         segs_all = []
         for j in range(n):
             segs = list(self._segments[j])
-            if partial and self._n_rec > 2:
-                m = self._n_rec
-                segs.append((self._rec_y[: m + 1, j], self._rec_u[:m, j]))
             segs_all.append(segs)
+        if partial and self._n_rec > 2:
+            # the current iteration so far (its last output is the measurement of this step)
+            yc, uc = self._record(self._n_rec - 1)
+            for j in range(n):
+                segs_all[j].append((yc[:, j], uc[:, j]))
         # the delay is searched on whole iterations, in the first three (then kept)
         if (
             self.input_delay == "auto"
@@ -803,23 +826,24 @@ class DHICBFFilter:
         # the record for identification
         i = self._n_rec
         if i + 1 < self._rec_cap:
-            self._rec_y[i] = ys
-            self._rec_u[i] = u_out
+            i0r = i * n
+            self._ry[i0r : i0r + n] = ys
+            self._ru[i0r : i0r + n] = u_out
             self._n_rec = i + 1
         self._nobs += 1
         if worst == 2:
             self.infeasible_steps += 1
         if self.identify and self._nobs % self.refit_interval == 0 and self._refit_in_iteration:
-            self._rec_y[self._n_rec] = np.nan
             self._refit(partial=True)
-        applied = np.array(u_out)
-        nom = np.array(xi)
+        flat = np.array([u_out, xi, *g])  # one allocation for the record's numbers
+        applied = flat[0]
+        nom = flat[1]
         rec = FilterRecord(
             nom,
             applied,
             applied - nom,
-            np.array(g).reshape(3, 2, n),
-            np.array(act).reshape(2, n),
+            flat[2:].reshape(3, 2, n),
+            _active(act, n),
             _STATUS[worst],
             worst == 2,
             "exact",
@@ -866,9 +890,11 @@ class DHICBFFilter:
         """Optional: the measurement after the last step of an iteration (completes the record
         used for identification; the wrapper passes it)."""
         if self._n_rec < self._rec_cap:
-            self._rec_y[self._n_rec] = _as_vector(
+            i0r = self._n_rec * self.n
+            self._ry[i0r : i0r + self.n] = _as_vector(
                 position, self.n, "position", InvalidMeasurementError
             )
+            self._has_next = True
 
 
 class FilterFactory:

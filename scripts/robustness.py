@@ -14,7 +14,7 @@ iteration against its reference (rad).
 
 Usage::
 
-    python -m scripts.robustness                    # the full grid (about 15 CPU-minutes)
+    python -m scripts.robustness                    # the full grid (plant family + MuJoCo Panda)
     python -m scripts.robustness --quick            # CI-sized
     panda-ilc robustness --jobs 2
 
@@ -235,6 +235,90 @@ def run_cell(filter_name: str, perturbation: str, nominal: str, iterations: int,
     }
 
 
+MUJOCO_CASES: dict[str, dict[str, Any]] = {
+    "panda nominal": {},
+    "panda realistic preset": {
+        "initial_state_noise": 1e-4, "measurement_noise": 2e-5, "disturbance": 0.01
+    },
+    "panda noise 1e-4": {"measurement_noise": 1e-4},
+    "panda stretched pose (M11 3.5)": {"initial_qpos": [0.0, 1.2, 0.0, -0.3, 0.0, 1.57, 0.785]},
+    "panda payload 3 kg": {"payload_mass": 3.0},
+}
+"""Cells on the shipped MuJoCo Panda (scenario ``paper``): what the plant family cannot show
+(coupling, the real inertia map, the env's own noise model)."""
+
+MUJOCO_FILTERS = ("default", "no_identify", "v1", "paper_time")
+MUJOCO_NOMINALS = ("push", "mfipc")
+
+
+def run_mujoco_cell(filter_name: str, case: str, nominal: str, iterations: int) -> dict[str, Any]:
+    """One cell on PandaILC-v0 (paper scenario): violations of the true joint position."""
+    import gymnasium as gym
+
+    import panda_ilc_env  # noqa: F401
+    from safety_filter import DHICBFSafetyFilter
+
+    kwargs = MUJOCO_CASES[case]
+    env = gym.make("PandaILC-v0", scenario="paper", **kwargs)
+    reading = {"default": None, "no_identify": None, "v1": "predictive", "paper_time": "time"}
+    extra = {"identify": False} if filter_name == "no_identify" else {}
+    env = DHICBFSafetyFilter(env, reading=reading[filter_name], **extra)
+    agent = None
+    if nominal == "mfipc":
+        from agents import MFIPCAgent
+
+        agent = MFIPCAgent(env)
+    noise = float(kwargs.get("measurement_noise", 0.0))
+    tol = 1e-4 + 3.0 * noise
+    n_viol = fb = 0
+    max_v = max_v0 = 0.0
+    max_u = 0.0
+    rmse = math.nan
+    t0 = time.perf_counter()
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore", SafetyFilterWarning)
+        for it in range(iterations):
+            obs, _ = env.reset(seed=0) if it == 0 else env.reset()
+            if agent is not None:
+                agent.start_iteration(env)
+            k = 0
+            while True:
+                a = agent.act(obs, k) if agent is not None else np.array([UMAX])
+                obs, _, term, trunc, info = env.step(a)
+                v = float(info["violation"])
+                n_viol += v > tol
+                max_v = max(max_v, v)
+                if it == 0:
+                    max_v0 = max(max_v0, v)
+                sf = info["safety_filter"]
+                fb += bool(sf["fallback"])
+                max_u = max(max_u, float(np.abs(sf["applied"]).max()))
+                k += 1
+                if term or trunc:
+                    break
+            metrics = dict(info["episode_metrics"])
+            if agent is not None:
+                agent.end_iteration(env, metrics)
+                rmse = float(metrics["rmse_outside_conflict"])
+    return {
+        "filter": filter_name,
+        "perturbation": case,
+        "family": "mujoco",
+        "value": math.nan,
+        "nominal": nominal,
+        "iterations": iterations,
+        "steps": k,
+        "viol": int(n_viol),
+        "max_violation": max_v,
+        "max_violation_iter0": max_v0,
+        "infeasible_steps": fb,
+        "max_abs_u": max_u,
+        "mean_gap_last": math.nan,
+        "rmse_last": rmse,
+        "wall_s": time.perf_counter() - t0,
+    }
+
+
 def _provenance(argv: Sequence[str]) -> dict[str, Any]:
     from scripts.provenance import provenance
 
@@ -289,6 +373,8 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--jobs", type=int, default=1, help="worker processes (default 1)")
     p.add_argument("--quick", action="store_true",
                    help="CI-sized: 2 filters x 8 perturbations x 2 nominals, 2 iterations of 1500")
+    p.add_argument("--mujoco-iterations", type=int, default=3,
+                   help="iterations of the MuJoCo Panda cells (0: skip them; --quick: skipped)")
     p.add_argument("--out", default="docs/benchmarks/robustness", help="output folder")
 
 
@@ -314,6 +400,20 @@ def main(args: argparse.Namespace) -> int:
             row = run_cell(*c)
             rows.append(row)
             _print(row)
+    mj_iters = 0 if args.quick else args.mujoco_iterations
+    if mj_iters > 0:
+        mj_cells = [(f, c, n, mj_iters) for f in MUJOCO_FILTERS for c in MUJOCO_CASES
+                    for n in MUJOCO_NOMINALS]
+        if args.jobs > 1:
+            with ProcessPoolExecutor(args.jobs) as ex:
+                for row in ex.map(_star_mj, mj_cells):
+                    rows.append(row)
+                    _print(row)
+        else:
+            for c in mj_cells:
+                row = run_mujoco_cell(*c)
+                rows.append(row)
+                _print(row)
     out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
     with open(out / "robustness.csv", "w", newline="") as fh:
@@ -333,6 +433,10 @@ def main(args: argparse.Namespace) -> int:
 
 def _star(c: tuple[Any, ...]) -> dict[str, Any]:
     return run_cell(*c)
+
+
+def _star_mj(c: tuple[Any, ...]) -> dict[str, Any]:
+    return run_mujoco_cell(*c)
 
 
 def _print(r: dict[str, Any]) -> None:
