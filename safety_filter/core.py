@@ -40,7 +40,6 @@ bounds, time and what it sent itself. The paper-literal readings live in
 
 from __future__ import annotations
 
-import functools
 import math
 import warnings
 from typing import Any, Literal, NamedTuple
@@ -235,12 +234,25 @@ def _active(flags: list[bool], n: int) -> NDArray[np.bool_]:
     return arr
 
 
-@functools.lru_cache(maxsize=256)
+_GAINS: dict[tuple[float, int, float, int | None], Any] = {}
+
+
 def _gains(dt: float, sigma_bucket: int, jerk: float, vel_bucket: int | None) -> Any:
     # σ on a geometric grid (factor 2^(1/4)): gains change smoothly, the cache stays small
-    sigma = 2.0 ** (sigma_bucket / 4.0)
-    vstd = None if vel_bucket is None else 2.0 ** (vel_bucket / 4.0)
-    return observer_gains(dt, sigma, jerk, vstd)
+    key = (dt, sigma_bucket, jerk, vel_bucket)
+    g = _GAINS.get(key)
+    if g is None:
+        sigma = 2.0 ** (sigma_bucket / 4.0)
+        vstd = None if vel_bucket is None else 2.0 ** (vel_bucket / 4.0)
+        g = observer_gains(dt, sigma, jerk, vstd)
+        if len(_GAINS) < 20000:
+            _GAINS[key] = g
+    return g
+
+
+def _jerk_bucket(x: float) -> float:
+    """``x`` rounded down to the grid 2^(k/2) (rad/s² per step), at least 1e-6."""
+    return 2.0 ** (math.floor(2.0 * math.log2(max(x, 1e-6))) / 2.0)
 
 
 def _bucket(x: float) -> int:
@@ -273,7 +285,9 @@ class DHICBFFilter:
             few thousand samples).
         noise_floor: smallest position noise (rad) ever assumed (float rounding).
         jerk: standard deviation of the acceleration change per step the observer expects
-            (rad/s² per step); larger tracks faster, smaller filters more.
+            (rad/s² per step) at most; larger tracks faster, smaller filters more.
+        input_noise: largest input noise (N·m) the sensor noise may cause through the rows: the
+            observer is slowed (smaller jerk) until its acceleration noise over b̂ is below it.
         identify: identify b and the residual from data (False: the prior range throughout).
         refit_interval: steps between two identifications.
         deceleration_floor: smallest planned deceleration (rad/s²): a joint believed unable to
@@ -299,6 +313,7 @@ class DHICBFFilter:
         noise_prior: float = 1e-4,
         noise_floor: float = 1e-9,
         jerk: float = 0.5,
+        input_noise: float = 0.02,
         identify: bool = True,
         refit_interval: int = 500,
         deceleration_floor: float = 1e-3,
@@ -365,6 +380,7 @@ class DHICBFFilter:
         self.noise_prior = _positive("noise_prior", noise_prior)
         self.noise_floor = _positive("noise_floor", noise_floor)
         self.jerk = _positive("jerk", jerk)
+        self.input_noise = _positive("input_noise", input_noise)
         if not isinstance(identify, bool):
             raise ConfigurationError(f"identify must be True or False, got {identify!r}")
         self.identify = identify
@@ -863,9 +879,12 @@ class DHICBFFilter:
 
     def _tune(self, with_velocity: bool) -> None:
         """Observer gains and state margins from the current noise estimates (every 64 steps)."""
+        changed_source = getattr(self, "_gain_vel", None) != with_velocity
         self._gain_vel = with_velocity
         kappa = self.confidence
         gains = []
+        keys = getattr(self, "_gain_keys", None) or [None] * self.n
+        solved = False
         for j in range(self.n):
             res = self._res[j]
             # quantisation shows as steps of the resolution: its error is uniform
@@ -873,7 +892,33 @@ class DHICBFFilter:
             vb = None
             if with_velocity:
                 vb = _bucket(max(1.25 * math.sqrt(self._vs[j] / 6.0), 1e-9))
-            og = _gains(self.dt, _bucket(eff), self.jerk, vb)
+            sb = _bucket(eff)
+            # the observer's bandwidth: as fast as ``jerk`` allows, but slow enough that its
+            # acceleration noise, seen through the rows as input noise (σ_a / b), stays below
+            # ``input_noise``; σ_a grows as jerk^(5/6), so one probe solve gives the jerk
+            jerk = self.jerk
+            probe = _gains(self.dt, sb, jerk, vb)
+            target = self.input_noise * self._b[j]
+            # (until b is identified b̂ is a guess and the observer must correct it fast)
+            if self._identified[j] and probe.std[2] > target:
+                jerk = _jerk_bucket(jerk * (target / probe.std[2]) ** 1.2)
+            key = (self.dt, sb, jerk, vb)
+            old = keys[j]
+            if (
+                old is not None
+                and not changed_source
+                and key not in _GAINS
+                and solved
+                and key[1] <= old[1]
+                and (vb is None or old[3] is None or vb <= old[3])
+            ):
+                # a smaller noise (less margin) can wait for the next retune: one Riccati solve
+                # per step at most, so no step stalls for several joints at once
+                gains.append(self._gain[j])
+                continue
+            solved = solved or key not in _GAINS
+            keys[j] = key
+            og = _gains(*key)
             sq, sv, _ = og.std
             # margins on the state only: an acceleration error moves the position by dt²·δa
             # in one step and is corrected the next; the braking capacity keeps a spare
@@ -885,6 +930,7 @@ class DHICBFFilter:
                 row += list(og.velocity)
             gains.append(tuple(row))
         self._gain = gains
+        self._gain_keys = keys
 
     def observe_next(self, position: ArrayLike) -> None:
         """Optional: the measurement after the last step of an iteration (completes the record

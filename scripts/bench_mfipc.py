@@ -112,8 +112,8 @@ ENV_OPTIONS: dict[str, float] = {}
 
 
 BRAKING_OPTIONS: dict[str, float] = {}
-"""``BrakingClassK`` keyword arguments (``--filter-braking key=value``): the filter then uses
-``alpha = (BrakingClassK(**options), α_2 of its default)``."""
+""":class:`~safety_filter.DHICBFFilter` keyword arguments (``--filter-option key=value``), e.g.
+``braking_fraction=0.7``."""
 
 
 def _make_env(scenario: str, use_filter: bool, alpha: float | None = None) -> gym.Env[Any, Any]:
@@ -122,13 +122,9 @@ def _make_env(scenario: str, use_filter: bool, alpha: float | None = None) -> gy
     if use_filter:
         from safety_filter import DHICBFSafetyFilter
 
-        alphas: Any = None if alpha is None else (alpha, alpha)
-        if BRAKING_OPTIONS:
-            from safety_filter import DEFAULT_ALPHA
-            from safety_filter.barrier import BrakingClassK
-
-            alphas = (BrakingClassK(**BRAKING_OPTIONS), DEFAULT_ALPHA["predictive"][1])
-        env = DHICBFSafetyFilter(env, alpha=alphas)
+        if alpha is not None:  # constant class-K gains: the previous design's barrier
+            return DHICBFSafetyFilter(env, reading="predictive", alpha=(alpha, alpha))
+        env = DHICBFSafetyFilter(env, **BRAKING_OPTIONS)
     return env
 
 
@@ -136,8 +132,8 @@ def _filter_label(use_filter: bool, alpha: float | None) -> str:
     if not use_filter:
         return "off"
     if BRAKING_OPTIONS:
-        return "braking(" + ",".join(f"{k}={v:g}" for k, v in BRAKING_OPTIONS.items()) + ")"
-    return f"alpha={alpha:g}" if alpha is not None else "default"
+        return "default(" + ",".join(f"{k}={v:g}" for k, v in BRAKING_OPTIONS.items()) + ")"
+    return f"v1 alpha={alpha:g}" if alpha is not None else "default"
 
 
 def extra_metrics(env: gym.Env[Any, Any], settle: float) -> dict[str, float]:
@@ -443,7 +439,10 @@ def main(argv: Sequence[str] | None = None) -> int:
     p.add_argument("--filter-only", action="store_true", help="skip the unfiltered runs")
     p.add_argument("--no-cost", action="store_true", help="skip the cost benchmark")
     p.add_argument(
-        "--filter-alpha", type=float, default=None, help="filter class-K gains (1/s), both orders"
+        "--filter-alpha",
+        type=float,
+        default=None,
+        help="constant class-K gains (1/s), both orders, of the previous filter design",
     )
     p.add_argument(
         "--env",
@@ -453,11 +452,11 @@ def main(argv: Sequence[str] | None = None) -> int:
         help="extra numeric env options, e.g. measurement_noise=1e-4 disturbance=0.02",
     )
     p.add_argument(
-        "--filter-braking",
+        "--filter-option",
         nargs="*",
         default=[],
         metavar="KEY=VALUE",
-        help="BrakingClassK options for the filter's α_1, e.g. fraction=1.0 or deceleration=1.0",
+        help="numeric DHICBFFilter options, e.g. braking_fraction=0.7 confidence=2",
     )
     p.add_argument("--settle", type=float, default=0.2, help="s excluded around conflicts")
     p.add_argument("--seed", type=int, default=0)
@@ -477,14 +476,14 @@ def main(argv: Sequence[str] | None = None) -> int:
         if not sep:
             p.error(f"--env takes KEY=VALUE pairs, got {item!r}")
         ENV_OPTIONS[key] = float(value)
-    for item in a.filter_braking:
+    for item in a.filter_option:
         key, sep, value = item.partition("=")
         if not sep:
-            p.error(f"--filter-braking takes KEY=VALUE pairs, got {item!r}")
+            p.error(f"--filter-option takes KEY=VALUE pairs, got {item!r}")
         BRAKING_OPTIONS[key] = float(value)
-    if (a.env or a.filter_braking) and a.jobs > 1:
+    if (a.env or a.filter_option) and a.jobs > 1:
         p.error(
-            "--env and --filter-braking work with --jobs 1 only (worker processes do not see "
+            "--env and --filter-option work with --jobs 1 only (worker processes do not see "
             "the options)"
         )
     if a.identification:

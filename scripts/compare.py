@@ -256,9 +256,16 @@ FILTERS: dict[str, ComponentSpec] = {
         ComponentSpec("none", "no filter", _no_filter, lambda: None),
         _filter_spec(
             "dhi-cbf",
-            "DHI-CBF, the project's default reading",
+            "DHI-CBF, the project's default filter (safety_filter.DHICBFFilter)",
             "safety_filter|safety_filter.wrapper",
             "DHICBFSafetyFilter",
+        ),
+        _filter_spec(
+            "dhi-cbf-v1",
+            "DHI-CBF, the previous design (braking curve, noiseless model)",
+            "safety_filter|safety_filter.wrapper",
+            "DHICBFSafetyFilter",
+            reading="predictive",
         ),
         _filter_spec(
             "dhi-cbf-time",
