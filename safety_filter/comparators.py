@@ -21,9 +21,9 @@ import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
 from safety_filter.barrier import Alpha
+from safety_filter.errors import ConfigurationError
 from safety_filter.v1 import DHICBFFilterV1 as DHICBFFilter
 from safety_filter.v1 import FilterFactoryV1 as FilterFactory
-from safety_filter.errors import ConfigurationError
 
 __all__ = ["ILCBFFactory", "ILCBFFilter", "OracleFactory", "OracleHOCBFFilter"]
 

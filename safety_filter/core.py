@@ -176,9 +176,7 @@ def _as_vector(value: Any, n: int, what: str, error: type[Exception]) -> list[fl
     else:
         arr = np.asarray(value)
         if arr.dtype.kind not in "fiu" or arr.dtype == np.bool_:
-            raise error(
-                f"{what} must be {n} real numbers, got {value!r} (dtype {arr.dtype})"
-            )
+            raise error(f"{what} must be {n} real numbers, got {value!r} (dtype {arr.dtype})")
         if arr.shape != (n,) and not (n == 1 and arr.shape == ()):
             raise error(f"{what} must have shape ({n},), got shape {arr.shape}")
         x = arr.reshape(n).tolist()
@@ -198,8 +196,7 @@ def _bounds_array(value: Any, n: int, what: str, fill: float) -> NDArray[np.floa
         arr = np.array(value, dtype=np.float64)
     except (TypeError, ValueError):
         raise ConfigurationError(
-            f"{what} must be None, a number, ({n},) constants or an array (T+1, {n}); got "
-            f"{value!r}"
+            f"{what} must be None, a number, ({n},) constants or an array (T+1, {n}); got {value!r}"
         ) from None
     if arr.ndim == 0:
         arr = np.full((1, n), float(arr))
@@ -238,12 +235,12 @@ _GAINS: dict[tuple[float, int, float, int | None], Any] = {}
 
 
 def _gains(dt: float, sigma_bucket: int, jerk: float, vel_bucket: int | None) -> Any:
-    # σ on a geometric grid (factor 2^(1/4)): gains change smoothly, the cache stays small
+    # σ on a geometric grid (factor sqrt 2): gains change smoothly, the cache stays small
     key = (dt, sigma_bucket, jerk, vel_bucket)
     g = _GAINS.get(key)
     if g is None:
-        sigma = 2.0 ** (sigma_bucket / 4.0)
-        vstd = None if vel_bucket is None else 2.0 ** (vel_bucket / 4.0)
+        sigma = 2.0 ** (sigma_bucket / 2.0)
+        vstd = None if vel_bucket is None else 2.0 ** (vel_bucket / 2.0)
         g = observer_gains(dt, sigma, jerk, vstd)
         if len(_GAINS) < 20000:
             _GAINS[key] = g
@@ -251,12 +248,12 @@ def _gains(dt: float, sigma_bucket: int, jerk: float, vel_bucket: int | None) ->
 
 
 def _jerk_bucket(x: float) -> float:
-    """``x`` rounded down to the grid 2^(k/2) (rad/s² per step), at least 1e-6."""
-    return 2.0 ** (math.floor(2.0 * math.log2(max(x, 1e-6))) / 2.0)
+    """``x`` rounded down to the grid 2^k (rad/s² per step), at least 1e-6."""
+    return 2.0 ** math.floor(math.log2(max(x, 1e-6)))
 
 
 def _bucket(x: float) -> int:
-    return math.ceil(4.0 * math.log2(x))  # rounds up: never a smaller σ than measured
+    return math.ceil(2.0 * math.log2(x))  # rounds up: never a smaller σ than measured
 
 
 class DHICBFFilter:
@@ -449,12 +446,18 @@ class DHICBFFilter:
                     f"{lo.shape[0]} samples"
                 )
         if (lo > up).any():
-            raise ConfigurationError("lower bound above upper bound somewhere: the safe set is empty")
-        q0 = None if position is None else _as_vector(
-            position, n, "start position", InvalidMeasurementError
+            raise ConfigurationError(
+                "lower bound above upper bound somewhere: the safe set is empty"
+            )
+        q0 = (
+            None
+            if position is None
+            else _as_vector(position, n, "start position", InvalidMeasurementError)
         )
-        v0 = None if velocity is None else _as_vector(
-            velocity, n, "start velocity", InvalidMeasurementError
+        v0 = (
+            None
+            if velocity is None
+            else _as_vector(velocity, n, "start velocity", InvalidMeasurementError)
         )
         self._upper, self._lower = up, lo
         self._last = up.shape[0] - 1
@@ -727,57 +730,96 @@ class DHICBFFilter:
         act = [False] * (2 * n)
         worst = 0
         obq, obv, oba = self._obq, self._obv, self._oba
+        # the per-joint state as locals: attribute look-ups cost more than the arithmetic
+        (
+            L_ms_n,
+            L_ms,
+            L_res,
+            L_b_lo,
+            L_b_hi,
+            L_b,
+            L_vhist,
+            L_vs,
+            L_em,
+            L_eu,
+            L_seu,
+            L_curve,
+            L_el,
+            L_sel,
+            L_hist,
+            L_sent,
+            L_gain,
+        ) = (
+            self._ms_n,
+            self._ms,
+            self._res,
+            self._b_lo,
+            self._b_hi,
+            self._b,
+            self._vhist,
+            self._vs,
+            self._em,
+            self._eu,
+            self._seu,
+            self._curve,
+            self._el,
+            self._sel,
+            self._hist,
+            self._sent,
+            self._gain,
+        )
+        Lumin, Lumax = self.u_min, self.u_max
         for j in range(n):
             y = ys[j]
-            hist = self._hist[j]
-            sent = self._sent[j]
-            gn = self._gain[j]  # (lq, lv, la, mq, mv) or with velocity gains appended
+            hist = L_hist[j]
+            sent = L_sent[j]
+            gn = L_gain[j]  # (lq, lv, la, mq, mv) or with velocity gains appended
             if not first:
                 # 1. sensing: third difference (noise), smallest step (encoder resolution)
                 d3 = y - 3.0 * hist[0] + 3.0 * hist[1] - hist[2]
-                msn = self._ms_n[j]
-                self._ms[j] += (d3 * d3 - self._ms[j]) / (msn + 1.0)
+                msn = L_ms_n[j]
+                L_ms[j] += (d3 * d3 - L_ms[j]) / (msn + 1.0)
                 if msn < 2000.0:
-                    self._ms_n[j] = msn + 1.0
+                    L_ms_n[j] = msn + 1.0
                 st = y - hist[0]
                 if st != 0.0:
                     st = -st if st < 0.0 else st
-                    if self._res[j] == 0.0 or st < self._res[j]:
-                        self._res[j] = st
+                    if L_res[j] == 0.0 or st < L_res[j]:
+                        L_res[j] = st
                 hist[2], hist[1], hist[0] = hist[1], hist[0], y
                 # 2. state: predict with the input the plant applied, correct with y (and v)
-                a_ = oba[j] + self._b[j] * (sent[d] - sent[d + 1])
+                a_ = oba[j] + L_b[j] * (sent[d] - sent[d + 1])
                 v_ = obv[j] + dt * a_
                 q_ = obq[j] + dt * v_
                 nu = y - q_
                 # model error: the part of the innovation the noise does not explain, as a
                 # decaying maximum (about 1 s of memory)
                 ex = (nu if nu >= 0.0 else -nu) - gn[6]
-                em = self._em[j] * 0.999
-                self._em[j] = ex if ex > em else em
+                em = L_em[j] * 0.999
+                L_em[j] = ex if ex > em else em
                 q_ += gn[0] * nu
                 v_ += gn[1] * nu
                 a_ += gn[2] * nu
                 if vs is not None:
                     vm = vs[j]
-                    vh = self._vhist[j]
+                    vh = L_vhist[j]
                     d2 = vm - 2.0 * vh[0] + vh[1]
-                    self._vs[j] += (d2 * d2 - self._vs[j]) / (msn + 1.0)
+                    L_vs[j] += (d2 * d2 - L_vs[j]) / (msn + 1.0)
                     vh[1], vh[0] = vh[0], vm
                     nv = vm - v_
                     q_ += gn[7] * nv
                     v_ += gn[8] * nv
                     a_ += gn[9] * nv
                 obq[j], obv[j], oba[j] = q_, v_, a_
-            em = self._em[j]
+            em = L_em[j]
             # a position error e of the one-step prediction is a velocity error of about 2e/dt
             # for the observer's one-to-two-step lag, and e itself in position
             mq, mv, my = gn[3] + em, gn[4] + 2.0 * em / dt, gn[5] + em
-            blo, bhi = self._b_lo[j], self._b_hi[j]
+            blo, bhi = L_b_lo[j], L_b_hi[j]
             lo_u, hi_u = -math.inf, math.inf
             pu = pl = None
             # 3-6. rows at the worst state the data allow, inputs still in the pipe first
-            eu = self._eu[j]
+            eu = L_eu[j]
             e0 = eu[i0]
             if e0 < math.inf:
                 qh, vh_, ah, up = obq[j] + mq, obv[j] + mv, oba[j], sent[d]
@@ -789,16 +831,18 @@ class DHICBFFilter:
                     vh_ += dt * ah
                     qh += dt * vh_
                     up = sent[p]
-                cv = self._curve[0][j]
+                cv = L_curve[0][j]
                 h = e0 - qh
-                g1 = self._seu[j][i0] - vh_ + cv.alpha(h)
+                g1 = L_seu[j][i0] - vh_ + cv.alpha(h)
                 base = qh + dt * vh_ + dt2 * ah
                 # outside the safe set (Γ_1 < 0) return to it at once: Γ_1(k+1) >= 0
-                room = (eu[i1] - cv.inverse((a2 * g1 if g1 > 0.0 else 0.0) + h / dt, dt) - base) / dt2
+                room = (
+                    eu[i1] - cv.inverse((a2 * g1 if g1 > 0.0 else 0.0) + h / dt, dt) - base
+                ) / dt2
                 hi_u = up + (room / bhi if room >= 0.0 else room / blo)
                 g[0][j], g[2][j] = h, g1
                 pu = (base, up, eu[i1], cv)
-            el = self._el[j]
+            el = L_el[j]
             e0 = el[i0]
             if e0 > -math.inf:
                 ql, vl, al, up = obq[j] - mq, obv[j] - mv, oba[j], sent[d]
@@ -810,16 +854,18 @@ class DHICBFFilter:
                     vl += dt * al
                     ql += dt * vl
                     up = sent[p]
-                cv = self._curve[1][j]
+                cv = L_curve[1][j]
                 h = ql - e0
-                g1 = vl - self._sel[j][i0] + cv.alpha(h)
+                g1 = vl - L_sel[j][i0] + cv.alpha(h)
                 base = ql + dt * vl + dt2 * al
-                room = (base - el[i1] - cv.inverse((a2 * g1 if g1 > 0.0 else 0.0) + h / dt, dt)) / dt2
+                room = (
+                    base - el[i1] - cv.inverse((a2 * g1 if g1 > 0.0 else 0.0) + h / dt, dt)
+                ) / dt2
                 lo_u = up + (-room / blo if room <= 0.0 else -room / bhi)  # B(Δu) >= -room
                 g[1][j], g[3][j] = h, g1
                 pl = (base, up, el[i1], cv)
             # 7. QP: the nominal projected on the rows and the box
-            u, code = project_interval(xi[j], lo_u, hi_u, self.u_min[j], self.u_max[j])
+            u, code = project_interval(xi[j], lo_u, hi_u, Lumin[j], Lumax[j])
             u_out[j] = u
             if code:
                 if code > worst:

@@ -86,9 +86,7 @@ class StartCheck(NamedTuple):
     violation: float
 
 
-def check_start(
-    w: NDArray[np.float64], q0: float, v0: float, a: float, dt: float
-) -> StartCheck:
+def check_start(w: NDArray[np.float64], q0: float, v0: float, a: float, dt: float) -> StartCheck:
     """Brake at ``a`` (rad/s²) from ``(q0, v0)`` toward an upper bound ``w`` (T+1,) and report the
     largest excess over ``w`` along the way (the joint moves away at ``a`` once stopped, as the
     envelope allows)."""

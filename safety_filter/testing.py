@@ -128,8 +128,7 @@ def run_filtered(
     q0: NDArray[np.float64],
     iterations: int = 1,
     before_iteration: Callable[[int], None] | None = None,
-    after_iteration: Callable[[int, NDArray[np.float64], NDArray[np.float64]], None]
-    | None = None,
+    after_iteration: Callable[[int, NDArray[np.float64], NDArray[np.float64]], None] | None = None,
 ) -> dict[str, NDArray[np.float64]]:
     """Run ``iterations`` iterations of ``steps`` steps of ``core`` (a DHICBFFilter-like object)
     on ``plant`` and return true positions ``q`` (iterations, steps+1, n), applied inputs ``u``,

@@ -11,7 +11,7 @@ out of ``info`` (determinism) and exposed by :meth:`SafetyFilterWrapper.timing_s
 from __future__ import annotations
 
 import time
-from collections.abc import Callable, Sequence
+from collections.abc import Callable
 from typing import Any, SupportsFloat
 
 import gymnasium as gym

@@ -112,11 +112,15 @@ class Perturbation:
 
 PERTURBATIONS: list[Perturbation] = [
     Perturbation("nominal", "nominal", 0.0),
-    *[Perturbation(f"noise {s:g}", "noise", s, noise=s, velocity="difference")
-      for s in (1e-6, 1e-5, 2e-5, 5e-5, 1e-4)],
+    *[
+        Perturbation(f"noise {s:g}", "noise", s, noise=s, velocity="difference")
+        for s in (1e-6, 1e-5, 2e-5, 5e-5, 1e-4)
+    ],
     Perturbation("noise 1e-4, noisy velocity", "noise_measured_v", 1e-4, noise=1e-4),
-    *[Perturbation(f"encoder {r:g}", "quantisation", r, resolution=r, velocity="difference")
-      for r in (1e-6, 1e-5)],
+    *[
+        Perturbation(f"encoder {r:g}", "quantisation", r, resolution=r, velocity="difference")
+        for r in (1e-6, 1e-5)
+    ],
     *[Perturbation(f"delay {d}", "delay", d, delay=d) for d in (1, 3, 5)],
     *[Perturbation(f"inertia x{s:g}", "inertia", s, inertia=J0 * s) for s in (0.1, 0.3, 3.0, 10.0)],
     *[Perturbation(f"friction {f:g} N·m", "friction", f, friction=f) for f in (0.35, 0.7, 1.0)],
@@ -131,8 +135,17 @@ box, seeded; ``pd``: a high-gain PD (kp 200, kd 20) on a reference beyond the bo
 ``learning``: a P-type ILC with PD feedback learning that reference (its RMSE is reported)."""
 
 QUICK_FILTERS = ("default", "v1")
-QUICK_PERTURBATIONS = ("nominal", "noise 2e-05", "noise 0.0001", "encoder 1e-05", "delay 3",
-                       "inertia x10", "friction 1 N·m", "fast bound 0.1+0.05 sin 4πt")
+SLOW_FILTERS = ("paper_time", "paper_iteration")
+QUICK_PERTURBATIONS = (
+    "nominal",
+    "noise 2e-05",
+    "noise 0.0001",
+    "encoder 1e-05",
+    "delay 3",
+    "inertia x10",
+    "friction 1 N·m",
+    "fast bound 0.1+0.05 sin 4πt",
+)
 
 
 def _reference(steps: int) -> NDArray[np.float64]:
@@ -166,8 +179,9 @@ class _Learner:
         self.ff = np.clip(self.ff + 20.0 * e[1:], -UMAX, UMAX)
 
 
-def run_cell(filter_name: str, perturbation: str, nominal: str, iterations: int,
-             steps: int, seed: int = 0) -> dict[str, Any]:
+def run_cell(
+    filter_name: str, perturbation: str, nominal: str, iterations: int, steps: int, seed: int = 0
+) -> dict[str, Any]:
     """One cell of the grid; returns its row."""
     p = next(x for x in PERTURBATIONS if x.name == perturbation)
     rng = np.random.default_rng(seed)
@@ -210,9 +224,18 @@ def run_cell(filter_name: str, perturbation: str, nominal: str, iterations: int,
     t0 = time.perf_counter()
     with warnings.catch_warnings():
         warnings.simplefilter("ignore", SafetyFilterWarning)
-        r = run_filtered(plant, core, nom, bound, None, steps, np.zeros(1), iterations,
-                         before_iteration=before,
-                         after_iteration=None if learner is None else learner.learn)
+        r = run_filtered(
+            plant,
+            core,
+            nom,
+            bound,
+            None,
+            steps,
+            np.zeros(1),
+            iterations,
+            before_iteration=before,
+            after_iteration=None if learner is None else learner.learn,
+        )
     excess = r["q"][:, :, 0] - bound[:, 0][None, :]
     tol = 1e-4 + 3.0 * p.noise
     gap_last = float(np.mean(np.maximum(-excess[-1], 0.0)))
@@ -238,7 +261,9 @@ def run_cell(filter_name: str, perturbation: str, nominal: str, iterations: int,
 MUJOCO_CASES: dict[str, dict[str, Any]] = {
     "panda nominal": {},
     "panda realistic preset": {
-        "initial_state_noise": 1e-4, "measurement_noise": 2e-5, "disturbance": 0.01
+        "initial_state_noise": 1e-4,
+        "measurement_noise": 2e-5,
+        "disturbance": 0.01,
     },
     "panda noise 1e-4": {"measurement_noise": 1e-4},
     "panda stretched pose (M11 3.5)": {"initial_qpos": [0.0, 1.2, 0.0, -0.3, 0.0, 1.57, 0.785]},
@@ -336,8 +361,10 @@ def figure(rows: list[dict[str, Any]], path: Path) -> None:
         print("matplotlib not installed: no figure (pip install -e '.[plot]')")
         return
     fig, axes = plt.subplots(1, 2, figsize=(10, 3.8))
-    for ax, fam, xlabel in ((axes[0], ("nominal", "noise"), "position noise σ (rad)"),
-                            (axes[1], ("nominal", "inertia"), "inertia / 0.63 kg·m²")):
+    for ax, fam, xlabel in (
+        (axes[0], ("nominal", "noise"), "position noise σ (rad)"),
+        (axes[1], ("nominal", "inertia"), "inertia / 0.63 kg·m²"),
+    ):
         for filt in sorted({r["filter"] for r in rows}):
             pts: dict[float, float] = {}
             for r in rows:
@@ -362,19 +389,36 @@ def figure(rows: list[dict[str, Any]], path: Path) -> None:
 
 def add_arguments(p: argparse.ArgumentParser) -> None:
     """The options of ``panda-ilc robustness``."""
-    p.add_argument("--filters", nargs="+", choices=list(FILTERS), default=None,
-                   help="filters (default: all; --quick: default and v1)")
-    p.add_argument("--perturbations", nargs="+", default=None,
-                   choices=[x.name for x in PERTURBATIONS], metavar="NAME",
-                   help="perturbations by name (default: all)")
+    p.add_argument(
+        "--filters",
+        nargs="+",
+        choices=list(FILTERS),
+        default=None,
+        help="filters (default: all; --quick: default and v1)",
+    )
+    p.add_argument(
+        "--perturbations",
+        nargs="+",
+        default=None,
+        choices=[x.name for x in PERTURBATIONS],
+        metavar="NAME",
+        help="perturbations by name (default: all)",
+    )
     p.add_argument("--nominals", nargs="+", choices=NOMINALS, default=list(NOMINALS))
     p.add_argument("--iterations", type=int, default=3, help="iterations per cell (default 3)")
     p.add_argument("--steps", type=int, default=3000, help="steps per iteration (default 3000)")
     p.add_argument("--jobs", type=int, default=1, help="worker processes (default 1)")
-    p.add_argument("--quick", action="store_true",
-                   help="CI-sized: 2 filters x 8 perturbations x 2 nominals, 2 iterations of 1500")
-    p.add_argument("--mujoco-iterations", type=int, default=3,
-                   help="iterations of the MuJoCo Panda cells (0: skip them; --quick: skipped)")
+    p.add_argument(
+        "--quick",
+        action="store_true",
+        help="CI-sized: 2 filters x 8 perturbations x 2 nominals, 2 iterations of 1500",
+    )
+    p.add_argument(
+        "--mujoco-iterations",
+        type=int,
+        default=3,
+        help="iterations of the MuJoCo Panda cells (0: skip them; --quick: skipped)",
+    )
     p.add_argument("--out", default="docs/benchmarks/robustness", help="output folder")
 
 
@@ -385,9 +429,19 @@ def main(args: argparse.Namespace) -> int:
     perts = args.perturbations or (
         list(QUICK_PERTURBATIONS) if args.quick else [x.name for x in PERTURBATIONS]
     )
-    nominals = ["push", "square"] if args.quick and args.nominals == list(NOMINALS) else args.nominals
+    nominals = (
+        ["push", "square"] if args.quick and args.nominals == list(NOMINALS) else args.nominals
+    )
     iters, steps = (2, 1500) if args.quick else (args.iterations, args.steps)
-    cells = [(f, p, n, iters, steps) for f in filters for p in perts for n in nominals]
+    cells = [
+        (f, p, n, iters, steps)
+        for f in filters
+        for p in perts
+        for n in nominals
+        # the paper-literal readings run the general (slow) path of the previous design: one
+        # perturbation per family and two nominals are enough to show how they fail
+        if f not in SLOW_FILTERS or (p in QUICK_PERTURBATIONS and n in ("push", "random"))
+    ]
     t0 = time.perf_counter()
     rows: list[dict[str, Any]] = []
     if args.jobs > 1:
@@ -402,8 +456,12 @@ def main(args: argparse.Namespace) -> int:
             _print(row)
     mj_iters = 0 if args.quick else args.mujoco_iterations
     if mj_iters > 0:
-        mj_cells = [(f, c, n, mj_iters) for f in MUJOCO_FILTERS for c in MUJOCO_CASES
-                    for n in MUJOCO_NOMINALS]
+        mj_cells = [
+            (f, c, n, mj_iters)
+            for f in MUJOCO_FILTERS
+            for c in MUJOCO_CASES
+            for n in MUJOCO_NOMINALS
+        ]
         if args.jobs > 1:
             with ProcessPoolExecutor(args.jobs) as ex:
                 for row in ex.map(_star_mj, mj_cells):
@@ -426,8 +484,10 @@ def main(args: argparse.Namespace) -> int:
     (out / "robustness.json").write_text(json.dumps(meta, indent=2) + "\n")
     figure(rows, out / "robustness.png")
     bad = [r for r in rows if r["filter"] == "default" and r["viol"] > 0]
-    print(f"{len(rows)} cells in {meta['wall_s']:.0f} s; default filter: "
-          f"{len(bad)} cells with violations; results in {out}")
+    print(
+        f"{len(rows)} cells in {meta['wall_s']:.0f} s; default filter: "
+        f"{len(bad)} cells with violations; results in {out}"
+    )
     return 1 if bad else 0
 
 
@@ -440,17 +500,20 @@ def _star_mj(c: tuple[Any, ...]) -> dict[str, Any]:
 
 
 def _print(r: dict[str, Any]) -> None:
-    print(f"{r['filter']:16s} {r['perturbation']:38s} {r['nominal']:8s} viol={r['viol']:6d} "
-          f"max={r['max_violation']:.2e} infeas={r['infeasible_steps']:5d} "
-          f"gap={r['mean_gap_last']:.2e} rmse={r['rmse_last']:.2e} ({r['wall_s']:.1f} s)",
-          flush=True)
+    print(
+        f"{r['filter']:16s} {r['perturbation']:38s} {r['nominal']:8s} viol={r['viol']:6d} "
+        f"max={r['max_violation']:.2e} infeas={r['infeasible_steps']:5d} "
+        f"gap={r['mean_gap_last']:.2e} rmse={r['rmse_last']:.2e} ({r['wall_s']:.1f} s)",
+        flush=True,
+    )
 
 
 if __name__ == "__main__":
     import sys
 
-    parser = argparse.ArgumentParser(description=__doc__,
-                                     formatter_class=argparse.RawDescriptionHelpFormatter)
+    parser = argparse.ArgumentParser(
+        description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter
+    )
     add_arguments(parser)
     ns = parser.parse_args()
     ns.argv = sys.argv[1:]

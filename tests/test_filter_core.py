@@ -209,11 +209,15 @@ def test_bad_nominal_is_refused_and_changes_nothing(n, bad):
     for g in (f, twin):
         g.start_iteration(np.full((11, n), 0.3), None)
         g.filter(0, np.zeros(n), np.zeros(n), np.zeros(n))
-    value = {
-        "shape11": np.zeros((1, 1)),
-        "shape1n": np.zeros((1, n)) if n > 1 else np.zeros((1, 2)),
-        "shapen1": np.zeros((n, 1)) if n > 1 else np.zeros((2, 1)),
-    }.get(bad, bad) if isinstance(bad, str) else bad
+    value = (
+        {
+            "shape11": np.zeros((1, 1)),
+            "shape1n": np.zeros((1, n)) if n > 1 else np.zeros((1, 2)),
+            "shapen1": np.zeros((n, 1)) if n > 1 else np.zeros((2, 1)),
+        }.get(bad, bad)
+        if isinstance(bad, str)
+        else bad
+    )
     if isinstance(value, list) and n > 1:
         value = value * n
     with pytest.raises(InvalidNominalError):
