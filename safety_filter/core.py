@@ -991,7 +991,8 @@ class DHICBFFilter:
 
 class FilterFactory:
     """Picklable factory of a filter core from an unwrapped PandaILC-v0 env (n joints, dt, the
-    box ``±torque_limit``); options are validated at construction (a probe core is built).
+    box ``±torque_limit``, and the env's ``input_delay`` when it has one and none is given);
+    options are validated at construction (a probe core is built).
 
     Args:
         core_class: the core to build (:class:`DHICBFFilter` or a class with its signature).
@@ -1005,4 +1006,15 @@ class FilterFactory:
 
     def __call__(self, base: Any) -> Any:
         tl = np.asarray(base.torque_limit, dtype=np.float64)
-        return self.core_class(base.n_joints, base.dt, -tl, tl, **self.kwargs)
+        kwargs = dict(self.kwargs)
+        # an env that knows its input delay (a robot through libfranka: one cycle) says so
+        delay = getattr(base, "input_delay", None)
+        if (
+            self.core_class is DHICBFFilter
+            and "input_delay" not in kwargs
+            and isinstance(delay, int | np.integer)
+            and not isinstance(delay, bool)
+            and delay > 0
+        ):
+            kwargs["input_delay"] = int(delay)
+        return self.core_class(base.n_joints, base.dt, -tl, tl, **kwargs)
