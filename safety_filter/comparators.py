@@ -5,10 +5,15 @@
   ``Θ(y_i(k+1)) - Θ(y_{i-1}(k+1)) ≥ -α Θ(y_{i-1}(k+1))`` enforced at step k of iteration i, with
   ``y_i(k+1)`` predicted by eq. 3 / eq. 17. It is :class:`~safety_filter.core.DHICBFFilter` with
   ``reading="iteration"`` and ``order=1``.
-* :class:`OracleHOCBFFilter` -- PRIVILEGED: the same barrier as the "predictive" reading, but
-  the one-step map from u(k) to y(k+1) is computed exactly from the true MuJoCo dynamics (it
-  steps copies of the simulator's state). It is the yardstick for how close the data-driven
-  filter gets; a real robot cannot run it.
+* :class:`OracleModel` -- PRIVILEGED: the joint model of the default filter
+  (:class:`~safety_filter.model.JointModel`) read from the simulator: the true state, the true
+  acceleration under the last input, the true input gain (diagonal of M⁻¹) and no margins. The
+  default filter's rows on it (``DHICBFFilter(..., model=OracleModel(...))``,
+  :class:`OracleModelFactory`) are the yardstick of how much the data-driven model costs.
+* :class:`OracleHOCBFFilter` -- PRIVILEGED, on the previous design: the same barrier as the
+  "predictive" reading, but the one-step map from u(k) to y(k+1) is computed exactly from the
+  true MuJoCo dynamics (it steps copies of the simulator's state), coupled rows through
+  proxsuite. A real robot cannot run either oracle.
 """
 
 from __future__ import annotations
@@ -25,7 +30,14 @@ from safety_filter.errors import ConfigurationError
 from safety_filter.v1 import DHICBFFilterV1 as DHICBFFilter
 from safety_filter.v1 import FilterFactoryV1 as FilterFactory
 
-__all__ = ["ILCBFFactory", "ILCBFFilter", "OracleFactory", "OracleHOCBFFilter"]
+__all__ = [
+    "ILCBFFactory",
+    "ILCBFFilter",
+    "OracleFactory",
+    "OracleHOCBFFilter",
+    "OracleModel",
+    "OracleModelFactory",
+]
 
 
 class ILCBFFilter(DHICBFFilter):
@@ -153,5 +165,125 @@ class OracleFactory(FilterFactory):
             dt=base.dt,
             u_min=-tl,
             u_max=tl,
+            **self.kwargs,
+        )
+
+
+class OracleModel:
+    """PRIVILEGED joint model from the live MuJoCo state (a real robot cannot run it).
+
+    Per step: q, v from ``data``; a, the acceleration under the input applied last, from a
+    forward pass of a scratch copy at the current state; b = diag(M⁻¹) of the controlled joints
+    (the instantaneous gain; coupling through the other joints' inputs is left out, as in the
+    default filter's diagonal rows); no margins. The residual bounds of the plan are the largest
+    residual accelerations seen so far (exact, not estimated).
+
+    Args:
+        model, data: the simulator's MjModel and the *live* MjData (read, never written).
+        joint_ids: controlled joints, 1-based.
+    """
+
+    delay = 0
+
+    def __init__(self, model: mujoco.MjModel, data: mujoco.MjData, joint_ids: Sequence[int]):
+        self._m, self._live = model, data
+        self._scratch = mujoco.MjData(model)
+        self._idx = np.asarray(joint_ids, dtype=np.intp) - 1
+        n = self.n = int(self._idx.size)
+        self.q = [0.0] * n
+        self.v = [0.0] * n
+        self.a = [0.0] * n
+        self.margin_q = [0.0] * n
+        self.margin_v = [0.0] * n
+        self.margin_y = [0.0] * n
+        self.b_low = [1.0] * n
+        self.b_high = [1.0] * n
+        self.c_max = [0.0] * n
+        self.c_min = [0.0] * n
+        self._unit = np.zeros((n, model.nv))
+        self._unit[np.arange(n), self._idx] = 1.0
+        self._minv = np.zeros((n, model.nv))
+        self._seen_max = [0.0] * n
+        self._seen_min = [0.0] * n
+        self._gain_from_state()
+
+    def _gain_from_state(self) -> None:
+        m, s = self._m, self._scratch
+        mujoco.mj_copyData(s, m, self._live)
+        mujoco.mj_forward(m, s)
+        mujoco.mj_solveM(m, s, self._minv, self._unit)
+        b = self._minv[np.arange(self.n), self._idx].tolist()
+        self.b_low[:] = b
+        self.b_high[:] = b
+
+    def start_iteration(self, record_length: int) -> None:
+        """Nothing to prepare (the state is read every step)."""
+
+    def observe(self, ys: list[float], vs: list[float] | None, sent: list[list[float]]) -> None:
+        """The true state and the acceleration under the last input, from the simulator."""
+        m, s, live, idx = self._m, self._scratch, self._live, self._idx
+        mujoco.mj_copyData(s, m, live)
+        s.ctrl[idx] = [sj[0] for sj in sent]
+        mujoco.mj_forward(m, s)
+        mujoco.mj_solveM(m, s, self._minv, self._unit)
+        b = self._minv[np.arange(self.n), idx]
+        self.q[:] = live.qpos[idx].tolist()
+        self.v[:] = live.qvel[idx].tolist()
+        acc = s.qacc[idx]
+        self.a[:] = acc.tolist()
+        self.b_low[:] = b.tolist()
+        self.b_high[:] = self.b_low
+        for j in range(self.n):
+            c = float(acc[j]) - float(b[j]) * sent[j][0]
+            self._seen_max[j] = max(self._seen_max[j], c)
+            self._seen_min[j] = min(self._seen_min[j], c)
+
+    def record(self, ys: list[float], u: list[float]) -> bool:
+        """Nothing to learn within an iteration."""
+        return False
+
+    def observe_next(self, ys: list[float]) -> None:
+        """Not needed: the state is read from the simulator."""
+
+    def end_iteration(self) -> bool:
+        """The residual bounds of the next plan: the largest residuals seen."""
+        self.c_max[:] = self._seen_max
+        self.c_min[:] = self._seen_min
+        return True
+
+    def abandon_iteration(self) -> None:
+        """Nothing to drop."""
+
+    def summary(self) -> dict[str, Any]:
+        """b, and no noise (the state is exact)."""
+        return {
+            "b": np.array(self.b_low),
+            "noise": np.zeros(self.n),
+            "resolution": np.zeros(self.n),
+            "identified": np.ones(self.n, dtype=bool),
+        }
+
+
+class OracleModelFactory:
+    """Picklable factory of the default filter on :class:`OracleModel` (privileged) from an
+    unwrapped PandaILC-v0 env; ``kwargs`` are :class:`~safety_filter.core.DHICBFFilter`
+    options."""
+
+    def __init__(self, **kwargs: Any) -> None:
+        from safety_filter.core import DHICBFFilter as Core
+
+        self.kwargs = kwargs
+        Core(1, 1e-3, -1.0, 1.0, **kwargs)  # validates the options now
+
+    def __call__(self, base: Any) -> Any:
+        from safety_filter.core import DHICBFFilter as Core
+
+        tl = np.asarray(base.torque_limit, dtype=np.float64)
+        return Core(
+            base.n_joints,
+            base.dt,
+            -tl,
+            tl,
+            model=OracleModel(base.model, base.data, base.joint_ids),
             **self.kwargs,
         )

@@ -55,13 +55,7 @@ from safety_filter.errors import (
     InvalidNominalError,
     SafetyFilterWarning,
 )
-from safety_filter.estimation import (
-    GainEstimate,
-    identify_delay,
-    identify_gain,
-    noise_from_third_difference,
-    observer_gains,
-)
+from safety_filter.model import DataDrivenModel, JointModel
 from safety_filter.qp import project_interval
 
 __all__ = [
@@ -231,31 +225,6 @@ def _active(flags: list[bool], n: int) -> NDArray[np.bool_]:
     return arr
 
 
-_GAINS: dict[tuple[float, int, float, int | None], Any] = {}
-
-
-def _gains(dt: float, sigma_bucket: int, jerk: float, vel_bucket: int | None) -> Any:
-    # σ on a geometric grid (factor sqrt 2): gains change smoothly, the cache stays small
-    key = (dt, sigma_bucket, jerk, vel_bucket)
-    g = _GAINS.get(key)
-    if g is None:
-        sigma = 2.0 ** (sigma_bucket / 2.0)
-        vstd = None if vel_bucket is None else 2.0 ** (vel_bucket / 2.0)
-        g = observer_gains(dt, sigma, jerk, vstd)
-        if len(_GAINS) < 20000:
-            _GAINS[key] = g
-    return g
-
-
-def _jerk_bucket(x: float) -> float:
-    """``x`` rounded down to the grid 2^k (rad/s² per step), at least 1e-6."""
-    return 2.0 ** math.floor(math.log2(max(x, 1e-6)))
-
-
-def _bucket(x: float) -> int:
-    return math.ceil(2.0 * math.log2(x))  # rounds up: never a smaller σ than measured
-
-
 class DHICBFFilter:
     """Model-free DHI-CBF safety filter (paper eqs. 26-30), safe under noisy, quantised and
     delayed sensing on plants it was not tuned for; gymnasium-free.
@@ -289,6 +258,9 @@ class DHICBFFilter:
         refit_interval: steps between two identifications.
         deceleration_floor: smallest planned deceleration (rad/s²): a joint believed unable to
             brake is held to creeping speeds, not made a numerical problem.
+        model: the joint model the rows are built on (:class:`~safety_filter.model.JointModel`);
+            None builds the data-driven one from the options above (the privileged MuJoCo
+            oracle is :class:`~safety_filter.comparators.OracleModel`).
     """
 
     def __init__(
@@ -314,6 +286,7 @@ class DHICBFFilter:
         identify: bool = True,
         refit_interval: int = 500,
         deceleration_floor: float = 1e-3,
+        model: JointModel | None = None,
     ) -> None:
         if isinstance(n_joints, bool) or not (
             isinstance(n_joints, int | np.integer) and n_joints >= 1
@@ -390,24 +363,26 @@ class DHICBFFilter:
         self.refit_interval = int(refit_interval)
         self.deceleration_floor = _positive("deceleration_floor", deceleration_floor)
 
-        # learned across iterations
-        geo = math.sqrt(b_lo * b_hi)
-        self._b = [geo] * n
-        self._b_lo = [b_lo] * n
-        self._b_hi = [b_hi] * n
-        self._c_up = [0.0] * n  # residual acceleration bounds (rad/s²)
-        self._c_dn = [0.0] * n
-        self._identified = [False] * n
-        self._delay = 0 if input_delay == "auto" else int(input_delay)
-        self._ms = [20.0 * self.noise_prior**2] * n  # mean square of the third difference
-        self._ms_n = [50.0] * n  # pseudo-count of the prior
-        self._vs = [6.0 * (self.noise_prior * 10.0 / self.dt) ** 2] * n
-        self._res = [0.0] * n
-        self._em = [0.0] * n  # decaying maximum of the unexplained innovation (rad)
-        self._segments: list[list[tuple[NDArray[np.float64], NDArray[np.float64]]]] = [
-            [] for _ in range(n)
-        ]
-        self.last_fit: list[GainEstimate] = []
+        self.model: JointModel = (
+            model
+            if model is not None
+            else DataDrivenModel(
+                n,
+                self.dt,
+                gain_range=self.gain_range,
+                confidence=self.confidence,
+                input_delay=input_delay,
+                max_input_delay=self.max_input_delay,
+                noise_prior=self.noise_prior,
+                noise_floor=self.noise_floor,
+                jerk=self.jerk,
+                input_noise=self.input_noise,
+                identify=self.identify,
+                refit_interval=self.refit_interval,
+            )
+        )
+        if getattr(self.model, "n", n) != n:
+            raise ConfigurationError(f"model is for {self.model.n} joints, the filter for {n}")
         self.iteration = -1
         self.start_checks: list[list[StartCheck]] = []
         self.infeasible_steps = 0
@@ -464,22 +439,9 @@ class DHICBFFilter:
         self.iteration += 1
         self._k_next = 0
         self._running = True
-        t_cap = up.shape[0] + 1 if up.shape[0] > 1 else 20001
-        # the record for identification: flat lists of floats, reused while the horizon is the
-        # same (floats are not tracked by the garbage collector; a row per step would be)
-        if getattr(self, "_rec_cap", 0) != t_cap:
-            self._ry = [math.nan] * (t_cap * n)
-            self._ru = [math.nan] * (t_cap * n)
-            self._rec_cap = t_cap
-        self._n_rec = 0
-        self._has_next = False
-        # within an iteration, refit only until every joint is identified (the first trial)
-        self._refit_in_iteration = not all(self._identified)
-        d_max = max(self.max_input_delay, self._delay) + 2
+        self.model.start_iteration(up.shape[0] if up.shape[0] > 1 else 20000)
+        d_max = max(self.max_input_delay, self.model.delay) + 2
         self._sent = [[0.0] * d_max for _ in range(n)]  # newest first
-        self._hist = [[0.0, 0.0, 0.0] for _ in range(n)]  # y(k-1), y(k-2), y(k-3)
-        self._vhist = [[0.0, 0.0] for _ in range(n)]
-        self._nobs = 0  # steps filtered in this iteration
         self._plan()
         self.start_checks = []
         if q0 is not None:
@@ -506,13 +468,14 @@ class DHICBFFilter:
         """Capacity, braking curves and envelopes for the current estimates."""
         n, dt = self.n, self.dt
         cap = [[0.0] * n, [0.0] * n]
+        m = self.model
         for j in range(n):
-            blo, bhi = self._b_lo[j], self._b_hi[j]
+            blo, bhi = m.b_low[j], m.b_high[j]
             umin, umax = self.u_min[j], self.u_max[j]
             brake_up = -(blo * umin if umin < 0 else bhi * umin)  # decel from u_min
             brake_dn = blo * umax if umax > 0 else bhi * umax
-            cap[0][j] = brake_up - max(self._c_up[j], 0.0)
-            cap[1][j] = brake_dn + min(self._c_dn[j], 0.0)
+            cap[0][j] = brake_up - max(m.c_max[j], 0.0)
+            cap[1][j] = brake_dn + min(m.c_min[j], 0.0)
         floor = self.deceleration_floor
         self._cap = cap
         self._curve = [
@@ -545,132 +508,35 @@ class DHICBFFilter:
         if not self._running:
             return
         self._running = False
-        self._store_segment()
-        self._refit()
+        if self.model.end_iteration():
+            self._plan()
 
     def abandon_iteration(self) -> None:
         """Drop a partial iteration (the env re-runs the same index)."""
         if self._running:
             self._running = False
             self.iteration -= 1
-
-    def _record(self, m: int) -> tuple[NDArray[np.float64], NDArray[np.float64]]:
-        """Outputs (m+1, n) and inputs (m, n) of the record's first m steps."""
-        n = self.n
-        y = np.array(self._ry[: (m + 1) * n]).reshape(m + 1, n)
-        u = np.array(self._ru[: m * n]).reshape(m, n)
-        return y, u
-
-    def _store_segment(self) -> None:
-        m = self._n_rec
-        if m < 2:
-            return
-        if not self._has_next:  # no measurement after the last input: drop that input
-            m -= 1
-        y, u = self._record(m)
-        ok = np.isfinite(y[:m]).all(axis=1) & np.isfinite(u).all(axis=1)
-        if not ok.all():  # a record is contiguous from its start
-            m = int(np.argmin(ok))
-            y, u = y[: m + 1], u[:m]
-        for j in range(self.n):
-            seg = self._segments[j]
-            seg.append((y[:, j], u[:, j]))
-            del seg[:-2]  # the last two iterations are enough and keep the fit current
-
-    def _refit(self, partial: bool = False) -> None:
-        """Identify b, the residual and the delay from the record; re-plan."""
-        if not self.identify:
-            return
-        n = self.n
-        fits = []
-        changed = False
-        segs_all = []
-        for j in range(n):
-            segs = list(self._segments[j])
-            segs_all.append(segs)
-        if partial and self._n_rec > 2:
-            # the current iteration so far (its last output is the measurement of this step)
-            yc, uc = self._record(self._n_rec - 1)
-            for j in range(n):
-                segs_all[j].append((yc[:, j], uc[:, j]))
-        # the delay is searched on whole iterations, in the first three (then kept)
-        if (
-            self.input_delay == "auto"
-            and self.max_input_delay > 0
-            and not partial
-            and self.iteration < 3
-        ):
-            votes = []
-            for j in range(n):
-                if segs_all[j]:
-                    d, _ = identify_delay(
-                        segs_all[j][-1:],
-                        self.dt,
-                        self.max_input_delay,
-                        min_motion=self._min_motion(j),
-                        noise=self._sigma(j),
-                    )
-                    if d >= 0:
-                        votes.append(d)
-            if votes:
-                d_new = max(set(votes), key=votes.count)
-                if d_new != self._delay:
-                    self._delay = d_new
-                    changed = True
-        for j in range(n):
-            fit = identify_gain(
-                segs_all[j],
-                self.dt,
-                # short windows while the first trial is still at the prior: an estimate after
-                # one second instead of two (less precise; its wider interval says so)
-                window=200 if partial else 400,
-                delay=self._delay,
-                min_motion=self._min_motion(j),
-                noise=self._sigma(j),
-                confidence=self.confidence,
-            )
-            fits.append(fit)
-            if fit.windows < 4 or not math.isfinite(fit.b) or fit.b <= 0.0:
-                continue
-            lo_p, hi_p = self.gain_range
-            k = self.confidence
-            b = min(max(fit.b, lo_p), hi_p)
-            b_lo = min(max(fit.b - k * fit.std, lo_p), b)
-            b_hi = max(min(fit.b + k * fit.std, hi_p), b)
-            self._b[j], self._b_lo[j], self._b_hi[j] = b, b_lo, b_hi
-            self._c_up[j], self._c_dn[j] = fit.c_max, fit.c_min
-            self._identified[j] = True
-            changed = True
-        self.last_fit = fits
-        if changed and hasattr(self, "_upper"):
-            self._plan()
-
-    def _min_motion(self, j: int) -> float:
-        return 10.0 * self._sigma(j) + 2.0 * self._res[j]
-
-    def _sigma(self, j: int) -> float:
-        s = noise_from_third_difference(self._ms[j])
-        # a variance estimate from N samples is low by chance about 1/sqrt(N/2) of the time:
-        # 25 % on top keeps it on the safe side after a few hundred samples
-        return max(1.25 * s, self.noise_floor)
+            self.model.abandon_iteration()
 
     @property
     def estimate(self) -> PlantEstimate:
         """What the filter currently relies on (see :class:`PlantEstimate`)."""
-        n = self.n
+        n, m = self.n, self.model
+        info = m.summary()
+        nan = np.full((2, n), np.nan)
         return PlantEstimate(
-            np.array(self._b),
-            np.array(self._b_lo),
-            np.array(self._b_hi),
-            np.array(self._cap) if hasattr(self, "_cap") else np.full((2, n), np.nan),
+            np.asarray(info.get("b", np.sqrt(np.array(m.b_low) * np.array(m.b_high)))),
+            np.array(m.b_low),
+            np.array(m.b_high),
+            np.array(self._cap) if hasattr(self, "_cap") else nan,
             np.array([[c.a for c in row] for row in self._curve])
             if hasattr(self, "_curve")
-            else np.full((2, n), np.nan),
-            np.array(self._a_env) if hasattr(self, "_a_env") else np.full((2, n), np.nan),
-            np.array([self._sigma(j) for j in range(n)]),
-            np.array(self._res),
-            self._delay,
-            np.array(self._identified),
+            else nan,
+            np.array(self._a_env) if hasattr(self, "_a_env") else nan,
+            np.asarray(info.get("noise", np.zeros(n))),
+            np.asarray(info.get("resolution", np.zeros(n))),
+            m.delay,
+            np.asarray(info.get("identified", np.ones(n, dtype=bool))),
         )
 
     # ------------------------------------------------------------------ one control step
@@ -715,106 +581,34 @@ class DHICBFFilter:
         else:
             vs = None
         self._k_next = k + 1
-        if self._nobs == 0:
-            self._init_state(ys, vs)
-        elif (self._nobs & 63) == 0 or self._gain_vel != (vs is not None):
-            self._tune(vs is not None)
+        model = self.model
+        model.observe(ys, vs, self._sent)
         dt, dt2, a2, alpha2 = self.dt, self.dt * self.dt, 1.0 - self.alpha2 * self.dt, self.alpha2
-        d = self._delay
+        d = model.delay
         last = self._last
         i0 = k + d if k + d < last else last
         i1 = i0 + 1 if i0 + 1 < last else last
-        first = self._nobs == 0
         u_out = [0.0] * n
         g = [[math.nan] * n for _ in range(6)]
         act = [False] * (2 * n)
         worst = 0
-        obq, obv, oba = self._obq, self._obv, self._oba
-        # the per-joint state as locals: attribute look-ups cost more than the arithmetic
-        (
-            L_ms_n,
-            L_ms,
-            L_res,
-            L_b_lo,
-            L_b_hi,
-            L_b,
-            L_vhist,
-            L_vs,
-            L_em,
-            L_eu,
-            L_seu,
-            L_curve,
-            L_el,
-            L_sel,
-            L_hist,
-            L_sent,
-            L_gain,
-        ) = (
-            self._ms_n,
-            self._ms,
-            self._res,
-            self._b_lo,
-            self._b_hi,
-            self._b,
-            self._vhist,
-            self._vs,
-            self._em,
+        # the model's lists and the plan's tables as locals (look-ups cost more than arithmetic)
+        obq, obv, oba = model.q, model.v, model.a
+        mqs, mvs, mys = model.margin_q, model.margin_v, model.margin_y
+        L_b_lo, L_b_hi = model.b_low, model.b_high
+        L_eu, L_seu, L_el, L_sel, L_curve, L_sent = (
             self._eu,
             self._seu,
-            self._curve,
             self._el,
             self._sel,
-            self._hist,
+            self._curve,
             self._sent,
-            self._gain,
         )
         Lumin, Lumax = self.u_min, self.u_max
         for j in range(n):
             y = ys[j]
-            hist = L_hist[j]
             sent = L_sent[j]
-            gn = L_gain[j]  # (lq, lv, la, mq, mv) or with velocity gains appended
-            if not first:
-                # 1. sensing: third difference (noise), smallest step (encoder resolution)
-                d3 = y - 3.0 * hist[0] + 3.0 * hist[1] - hist[2]
-                msn = L_ms_n[j]
-                L_ms[j] += (d3 * d3 - L_ms[j]) / (msn + 1.0)
-                if msn < 2000.0:
-                    L_ms_n[j] = msn + 1.0
-                st = y - hist[0]
-                if st != 0.0:
-                    st = -st if st < 0.0 else st
-                    if L_res[j] == 0.0 or st < L_res[j]:
-                        L_res[j] = st
-                hist[2], hist[1], hist[0] = hist[1], hist[0], y
-                # 2. state: predict with the input the plant applied, correct with y (and v)
-                a_ = oba[j] + L_b[j] * (sent[d] - sent[d + 1])
-                v_ = obv[j] + dt * a_
-                q_ = obq[j] + dt * v_
-                nu = y - q_
-                # model error: the part of the innovation the noise does not explain, as a
-                # decaying maximum (about 1 s of memory)
-                ex = (nu if nu >= 0.0 else -nu) - gn[6]
-                em = L_em[j] * 0.999
-                L_em[j] = ex if ex > em else em
-                q_ += gn[0] * nu
-                v_ += gn[1] * nu
-                a_ += gn[2] * nu
-                if vs is not None:
-                    vm = vs[j]
-                    vh = L_vhist[j]
-                    d2 = vm - 2.0 * vh[0] + vh[1]
-                    L_vs[j] += (d2 * d2 - L_vs[j]) / (msn + 1.0)
-                    vh[1], vh[0] = vh[0], vm
-                    nv = vm - v_
-                    q_ += gn[7] * nv
-                    v_ += gn[8] * nv
-                    a_ += gn[9] * nv
-                obq[j], obv[j], oba[j] = q_, v_, a_
-            em = L_em[j]
-            # a position error e of the one-step prediction is a velocity error of about 2e/dt
-            # for the observer's one-to-two-step lag, and e itself in position
-            mq, mv, my = gn[3] + em, gn[4] + 2.0 * em / dt, gn[5] + em
+            mq, mv, my = mqs[j], mvs[j], mys[j]
             blo, bhi = L_b_lo[j], L_b_hi[j]
             lo_u, hi_u = -math.inf, math.inf
             pu = pl = None
@@ -885,18 +679,10 @@ class DHICBFFilter:
                 g[5][j] = ((hn - hh) / dt + pl[3].alpha(hn) - gg) / dt + alpha2 * gg
             sent.insert(0, u)
             sent.pop()
-        # the record for identification
-        i = self._n_rec
-        if i + 1 < self._rec_cap:
-            i0r = i * n
-            self._ry[i0r : i0r + n] = ys
-            self._ru[i0r : i0r + n] = u_out
-            self._n_rec = i + 1
-        self._nobs += 1
         if worst == 2:
             self.infeasible_steps += 1
-        if self.identify and self._nobs % self.refit_interval == 0 and self._refit_in_iteration:
-            self._refit(partial=True)
+        if model.record(ys, u_out):
+            self._plan()
         flat = np.array([u_out, xi, *g])  # one allocation for the record's numbers
         applied = flat[0]
         nom = flat[1]
@@ -912,81 +698,10 @@ class DHICBFFilter:
         )
         return applied, rec
 
-    def _init_state(self, ys: list[float], vs: list[float] | None) -> None:
-        n = self.n
-        self._obq = list(ys)
-        self._obv = list(vs) if vs is not None else [0.0] * n
-        self._oba = [0.0] * n
-        for j in range(n):
-            self._hist[j] = [ys[j]] * 3
-            if vs is not None:
-                self._vhist[j] = [vs[j]] * 2
-        self._tune(vs is not None)
-
-    def _tune(self, with_velocity: bool) -> None:
-        """Observer gains and state margins from the current noise estimates (every 64 steps)."""
-        changed_source = getattr(self, "_gain_vel", None) != with_velocity
-        self._gain_vel = with_velocity
-        kappa = self.confidence
-        gains = []
-        keys = getattr(self, "_gain_keys", None) or [None] * self.n
-        solved = False
-        for j in range(self.n):
-            res = self._res[j]
-            # quantisation shows as steps of the resolution: its error is uniform
-            eff = max(self._sigma(j), res / math.sqrt(12.0))
-            vb = None
-            if with_velocity:
-                vb = _bucket(max(1.25 * math.sqrt(self._vs[j] / 6.0), 1e-9))
-            sb = _bucket(eff)
-            # the observer's bandwidth: as fast as ``jerk`` allows, but slow enough that its
-            # acceleration noise, seen through the rows as input noise (σ_a / b), stays below
-            # ``input_noise``; σ_a grows as jerk^(5/6), so one probe solve gives the jerk
-            jerk = self.jerk
-            probe = _gains(self.dt, sb, jerk, vb)
-            target = self.input_noise * self._b[j]
-            # (until b is identified b̂ is a guess and the observer must correct it fast)
-            if self._identified[j] and probe.std[2] > target:
-                jerk = _jerk_bucket(jerk * (target / probe.std[2]) ** 1.2)
-            key = (self.dt, sb, jerk, vb)
-            old = keys[j]
-            if (
-                old is not None
-                and not changed_source
-                and key not in _GAINS
-                and solved
-                and key[1] <= old[1]
-                and (vb is None or old[3] is None or vb <= old[3])
-            ):
-                # a smaller noise (less margin) can wait for the next retune: one Riccati solve
-                # per step at most, so no step stalls for several joints at once
-                gains.append(self._gain[j])
-                continue
-            solved = solved or key not in _GAINS
-            keys[j] = key
-            og = _gains(*key)
-            sq, sv, _ = og.std
-            # margins on the state only: an acceleration error moves the position by dt²·δa
-            # in one step and is corrected the next; the braking capacity keeps a spare
-            # the measurement bounds the position too, whatever the observer's model says
-            row = [*og.position, kappa * sq + 0.5 * res, kappa * sv, kappa * eff + 0.5 * res]
-            # innovations beyond what the noise explains are model error (index 6)
-            row.append(kappa * eff / math.sqrt(max(1.0 - og.position[0], 1e-12)) + 0.5 * res)
-            if og.velocity is not None:
-                row += list(og.velocity)
-            gains.append(tuple(row))
-        self._gain = gains
-        self._gain_keys = keys
-
     def observe_next(self, position: ArrayLike) -> None:
         """Optional: the measurement after the last step of an iteration (completes the record
         used for identification; the wrapper passes it)."""
-        if self._n_rec < self._rec_cap:
-            i0r = self._n_rec * self.n
-            self._ry[i0r : i0r + self.n] = _as_vector(
-                position, self.n, "position", InvalidMeasurementError
-            )
-            self._has_next = True
+        self.model.observe_next(_as_vector(position, self.n, "position", InvalidMeasurementError))
 
 
 class FilterFactory:

@@ -37,7 +37,7 @@ import numpy as np
 
 import panda_ilc_env  # noqa: F401  (registers PandaILC-v0)
 from safety_filter import DHICBFFilter, DHICBFSafetyFilter, SafetyFilterWrapper
-from safety_filter.comparators import ILCBFFactory, OracleFactory
+from safety_filter.comparators import ILCBFFactory, OracleFactory, OracleModelFactory
 from safety_filter.v1 import CONSTANT_ALPHA
 
 __all__ = ["POLICIES", "READINGS", "SCENARIOS", "cost_benchmark", "main", "safety_cell"]
@@ -61,13 +61,15 @@ READINGS = (
     "predictive_const",
     "ilcbf",
     "oracle",
+    "oracle_v1",
 )
 """``default``: :class:`safety_filter.DHICBFFilter` (the filter this package recommends);
 ``no_identify``: the same with ``identify=False`` (the prior range throughout); ``time``,
 ``iteration``: the paper-literal readings; ``predictive``: the previous design
 (:mod:`safety_filter.v1`, braking curve); ``predictive_const``: the previous design with the
-constant α = (3, 3)/s; ``ilcbf``: the paper's comparator; ``oracle``: privileged (true MuJoCo
-dynamics, previous design's barrier)."""
+constant α = (3, 3)/s; ``ilcbf``: the paper's comparator; ``oracle``: privileged, the default
+filter's rows on the true MuJoCo state and gain; ``oracle_v1``: privileged, the previous
+design's coupled rows."""
 POLICIES = ("pd", "bang", "random", "pdagent")
 """``pd``: a soft PD (kp = 20, kd = 2); ``pdagent``: agents.PDAgent with its defaults (the
 stiff tracker the learners are compared with); ``bang``: full torque toward the bound;
@@ -89,6 +91,8 @@ def make_env(scenario: str, reading: str, alpha: Any = None) -> gym.Env[Any, Any
     if reading == "ilcbf":
         return SafetyFilterWrapper(env, ILCBFFactory())
     if reading == "oracle":
+        return SafetyFilterWrapper(env, OracleModelFactory())
+    if reading == "oracle_v1":
         return SafetyFilterWrapper(env, OracleFactory())
     raise ValueError(f"unknown reading {reading!r}; valid: {READINGS}")
 
@@ -378,7 +382,7 @@ def main(argv: Sequence[str] | None = None) -> None:
     p.add_argument(
         "--readings",
         nargs="+",
-        default=[r for r in READINGS if r not in ("predictive_const", "no_identify")],
+        default=[r for r in READINGS if r not in ("predictive_const", "no_identify", "oracle_v1")],
         choices=READINGS,
     )
     p.add_argument("--scenarios", nargs="+", default=list(SCENARIOS), choices=SCENARIOS)

@@ -285,7 +285,14 @@ FILTERS: dict[str, ComponentSpec] = {
             "il-cbf", "IL-CBF comparator (iteration-domain first-order CBF)", "ILCBFFactory"
         ),
         _core_filter_spec(
-            "oracle", "model-based HOCBF oracle (privileged: true dynamics)", "OracleFactory"
+            "oracle",
+            "the default filter on the true MuJoCo state and gain (privileged)",
+            "OracleModelFactory",
+        ),
+        _core_filter_spec(
+            "oracle-v1",
+            "the previous design's coupled HOCBF on the true dynamics (privileged)",
+            "OracleFactory",
         ),
     ]
 }

@@ -272,7 +272,7 @@ MUJOCO_CASES: dict[str, dict[str, Any]] = {
 """Cells on the shipped MuJoCo Panda (scenario ``paper``): what the plant family cannot show
 (coupling, the real inertia map, the env's own noise model)."""
 
-MUJOCO_FILTERS = ("default", "no_identify", "v1", "paper_time")
+MUJOCO_FILTERS = ("default", "no_identify", "oracle", "v1", "paper_time")
 MUJOCO_NOMINALS = ("push", "mfipc")
 
 
@@ -285,9 +285,15 @@ def run_mujoco_cell(filter_name: str, case: str, nominal: str, iterations: int) 
 
     kwargs = MUJOCO_CASES[case]
     env = gym.make("PandaILC-v0", scenario="paper", **kwargs)
-    reading = {"default": None, "no_identify": None, "v1": "predictive", "paper_time": "time"}
-    extra = {"identify": False} if filter_name == "no_identify" else {}
-    env = DHICBFSafetyFilter(env, reading=reading[filter_name], **extra)
+    if filter_name == "oracle":
+        from safety_filter import SafetyFilterWrapper
+        from safety_filter.comparators import OracleModelFactory
+
+        env = SafetyFilterWrapper(env, OracleModelFactory())
+    else:
+        reading = {"default": None, "no_identify": None, "v1": "predictive", "paper_time": "time"}
+        extra = {"identify": False} if filter_name == "no_identify" else {}
+        env = DHICBFSafetyFilter(env, reading=reading[filter_name], **extra)
     agent = None
     if nominal == "mfipc":
         from agents import MFIPCAgent
