@@ -310,3 +310,72 @@ def test_only_the_oracle_touches_mujoco():
                 names.add(node.module.split(".")[0])
         if path.name != "comparators.py":
             assert "mujoco" not in names, path.name
+
+
+def test_oracle_model_is_the_same_core_on_the_true_state():
+    from safety_filter import SafetyFilterWrapper
+    from safety_filter.comparators import OracleModel, OracleModelFactory
+
+    env = SafetyFilterWrapper(gym.make("PandaILC-v0", duration=2.0), OracleModelFactory())
+    env.reset(seed=0)
+    assert isinstance(env.core, DHICBFFilter) and isinstance(env.core.model, OracleModel)
+    worst = 0.0
+    for _ in range(env.unwrapped.horizon):
+        _, _, _, trunc, info = env.step(np.array([0.7]))
+        worst = max(worst, info["violation"])
+    assert trunc and worst <= 1e-6
+    assert env.core.estimate.noise.max() == 0.0
+
+
+def test_a_custom_joint_model_plugs_in():
+    """The rows read only the model's public lists: a known-plant model gives the exact
+    double-integrator filter."""
+    from safety_filter.model import JointModel
+
+    class Known:
+        n, delay = 1, 0
+
+        def __init__(self):
+            self.q, self.v, self.a = [0.0], [0.0], [0.0]
+            self.margin_q = [0.0]
+            self.margin_v = [0.0]
+            self.margin_y = [0.0]
+            self.b_low, self.b_high = [2.0], [2.0]
+            self.c_max, self.c_min = [0.0], [0.0]
+
+        def start_iteration(self, record_length):
+            pass
+
+        def observe(self, ys, vs, sent):
+            self.q[0], self.v[0] = ys[0], vs[0]
+            self.a[0] = 2.0 * sent[0][0]
+
+        def record(self, ys, u):
+            return False
+
+        def observe_next(self, ys):
+            pass
+
+        def end_iteration(self):
+            return False
+
+        def abandon_iteration(self):
+            pass
+
+        def summary(self):
+            return {}
+
+    model: JointModel = Known()
+    f = DHICBFFilter(1, DT, -0.7, 0.7, model=model)
+    plant = JointPlant(np.array([0.5]), damping=0.0, friction=0.0)
+    r = run_filtered(plant, f, _push(0.7), np.full((2001, 1), 0.1), None, 2000, np.zeros(1))
+    assert r["q"][0, :, 0].max() <= 0.1 + 1e-9
+    assert f.estimate.capacity[0, 0] == pytest.approx(1.4)
+
+
+def test_the_envs_known_input_delay_reaches_the_filter():
+    env = gym.make("PandaILC-v0", duration=0.1)
+    env.unwrapped.input_delay = 2  # as a robot env through libfranka reports it
+    wrapped = DHICBFSafetyFilter(env)
+    wrapped.reset(seed=0)
+    assert wrapped.core.model.delay == 2
