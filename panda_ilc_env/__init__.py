@@ -1,7 +1,8 @@
 """PandaILC-v0: Franka Panda joint tracking in which each Gymnasium episode is one ILC iteration.
 
-Importing this package registers ``PandaILC-v0``; ``gym.make("panda_ilc_env:PandaILC-v0")`` also
-works in a fresh process without importing it first.
+Importing this package registers ``PandaILC-v0`` (MuJoCo) and ``PandaILCFranka-v0`` (the same
+task on a Franka through franky, imported only when that env is made);
+``gym.make("panda_ilc_env:PandaILC-v0")`` also works in a fresh process without importing it first.
 """
 
 from __future__ import annotations
@@ -28,6 +29,8 @@ from panda_ilc_env.errors import (
     IterationEndedError,
     PandaILCError,
     RenderingUnavailableError,
+    RobotError,
+    RobotUnavailableError,
 )
 from panda_ilc_env.memory import IterationMemory, IterationRecord
 from panda_ilc_env.task import (
@@ -43,6 +46,7 @@ __all__ = [
     "ACTUATOR_LIMITS",
     "DEFAULT_TORQUE_LIMIT",
     "ENV_ID",
+    "FRANKA_ENV_ID",
     "METRIC_KEYS",
     "MODEL_PATH",
     "SCENARIOS",
@@ -56,6 +60,8 @@ __all__ = [
     "PandaILCEnv",
     "PandaILCError",
     "RenderingUnavailableError",
+    "RobotError",
+    "RobotUnavailableError",
     "Scenario",
     "TaskProfile",
     "build_profile",
@@ -64,13 +70,17 @@ __all__ = [
 ]
 
 ENV_ID = "PandaILC-v0"
+FRANKA_ENV_ID = "PandaILCFranka-v0"
 
 
 def register_envs() -> None:
-    """Register ``PandaILC-v0`` with gymnasium (idempotent)."""
+    """Register ``PandaILC-v0`` and ``PandaILCFranka-v0`` with gymnasium (idempotent)."""
+    # No max_episode_steps: the envs truncate themselves at t = T, which depends on the task.
     if ENV_ID not in gym.registry:
-        # No max_episode_steps: the env truncates itself at t = T, which depends on the task.
         gym.register(id=ENV_ID, entry_point="panda_ilc_env.env:PandaILCEnv")
+    if FRANKA_ENV_ID not in gym.registry:
+        # The entry point is a string, so franky is imported only when this env is made.
+        gym.register(id=FRANKA_ENV_ID, entry_point="panda_ilc_env.franka:PandaILCFrankaEnv")
 
 
 register_envs()

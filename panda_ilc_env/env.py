@@ -540,7 +540,7 @@ class PandaILCEnv(gym.Env[NDArray[np.float32], NDArray[np.float32]]):
             raise InvalidActionError(f"action must be finite, got {a}: it was not applied")
         u = np.minimum(a, self._hi, out=self._u_buf)
         np.maximum(u, self._lo, out=u)
-        k, d, idx, n = self.step_index, self.data, self._idx, self.n_joints
+        k, d, idx = self.step_index, self.data, self._idx
         self._ctrl[idx] = u
         if self.disturbance > 0.0:
             self._qfrc[idx] = self._dist[k]
@@ -550,13 +550,22 @@ class PandaILCEnv(gym.Env[NDArray[np.float32], NDArray[np.float32]]):
         self._u[k] = u
         if self._did_diverge(k1):
             return self._diverged(k1)
-        q, ym, vm = self._y[k1], self._y_meas[k1], self._v_meas[k1]
+        q, vm = self._y[k1], self._v_meas[k1]
         if self._contiguous:
             q[:] = self._q_view
             vm[:] = self._v_view
         else:
             self._qpos.take(idx, out=q)
             self._qvel.take(idx, out=vm)
+        return self._record_n(k1, u)
+
+    def _record_n(
+        self, k1: int, u: NDArray[np.float64]
+    ) -> tuple[NDArray[np.float32], float, bool, bool, dict[str, Any]]:
+        """Sample ``k1`` from the true position ``self._y[k1]`` and the velocity already in
+        ``self._v_meas[k1]``: noise, violation, reward and observation (shared with the robot
+        env, whose plant is not MuJoCo)."""
+        q, ym, vm, n = self._y[k1], self._y_meas[k1], self._v_meas[k1], self.n_joints
         if self.measurement_noise > 0.0:
             np.add(q, self._pos_noise[k1], out=ym)
             vm += self._vel_noise[k1]
@@ -655,7 +664,12 @@ class PandaILCEnv(gym.Env[NDArray[np.float32], NDArray[np.float32]]):
             self._dist[:] = amp * np.sin(2 * np.pi * freq * t + phase)
             self._dist1 = self._dist[:, 0].tolist()
         mujoco.mj_forward(m, d)
-        q = d.qpos[self._idx]
+        self._begin_samples(d.qpos[self._idx], d.qvel[self._idx])
+
+    def _begin_samples(self, q: NDArray[np.float64], v: NDArray[np.float64]) -> None:
+        """Clear the iteration's buffers and put sample 0 (position q in rad, velocity v in
+        rad/s of the controlled joints) in them and in the first observation."""
+        n = self.n_joints
         self._y[:] = np.nan
         self._y_meas[:] = np.nan
         self._v_meas[:] = np.nan
@@ -663,7 +677,7 @@ class PandaILCEnv(gym.Env[NDArray[np.float32], NDArray[np.float32]]):
         self._violation[:] = 0.0
         self._y[0] = q
         self._y_meas[0] = q + self._pos_noise[0]
-        self._v_meas[0] = d.qvel[self._idx] + self._vel_noise[0]
+        self._v_meas[0] = v + self._vel_noise[0]
         self.step_index = 0
         self._finished = False
         self._unstable = False

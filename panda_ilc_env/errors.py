@@ -9,6 +9,8 @@ __all__ = [
     "IterationEndedError",
     "PandaILCError",
     "RenderingUnavailableError",
+    "RobotError",
+    "RobotUnavailableError",
 ]
 
 
@@ -34,3 +36,13 @@ class IterationEndedError(PandaILCError, RuntimeError):
 
 class RenderingUnavailableError(PandaILCError, RuntimeError):
     """No OpenGL context could be created, or no writer for the requested output is installed."""
+
+
+class RobotUnavailableError(PandaILCError, ImportError):
+    """The robot env was asked for but franky is not installed (``pip install
+    'panda-ilc[robot]'``)."""
+
+
+class RobotError(PandaILCError, RuntimeError):
+    """The robot could not be reached, recovered or brought to the start pose (raised by the
+    robot env's constructor and ``reset``; errors during an iteration end it instead)."""

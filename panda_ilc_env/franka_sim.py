@@ -1,0 +1,138 @@
+"""franky-sim's simulated Franka FR3, served on this machine for ``PandaILCFranka-v0``.
+
+:class:`FrankaSimulator` runs franky-sim's MuJoCo FR3 (its own model, not this package's: dry
+friction 1.137 N·m on joints 1-4) behind the libfranka network protocol on a loopback address,
+in a background thread of this process, and records the simulator's **true** joint positions
+(read from its MuJoCo data after every physics step, keyed by the robot time the state carries)
+so that safety can be checked on what the robot did rather than on what the controller saw.
+franky-sim is imported when a simulator is built (``pip install 'panda-ilc[robot]'``).
+"""
+
+from __future__ import annotations
+
+import ipaddress
+import threading
+from collections.abc import Sequence
+from typing import Any
+
+import numpy as np
+from numpy.typing import NDArray
+
+from panda_ilc_env.errors import InvalidOptionError, RobotUnavailableError
+from panda_ilc_env.task import START_QPOS
+
+__all__ = ["SIM_FRICTION", "FrankaSimulator"]
+
+SIM_FRICTION = 1.137
+"""Dry friction (N·m) of joints 1-4 in franky-sim's FR3 model (``frictionloss``)."""
+
+
+def _is_loopback(host: str) -> bool:
+    try:
+        return ipaddress.ip_address(host).is_loopback
+    except ValueError:
+        return False
+
+
+class FrankaSimulator:
+    """franky-sim's FR3 on ``host`` (a loopback address), stepped in a background thread.
+
+    Use as a context manager; ``host`` is what ``PandaILCFranka-v0`` connects to.
+
+    Args:
+        initial_qpos: the simulated arm's pose at start-up (rad, 7 joints).
+        host: a loopback address to serve on (default 127.0.0.1).
+        realtime: ``True`` paces the simulation at (at most) 1 kHz of wall time, ``False`` runs
+            it as fast as the machine allows.
+    """
+
+    def __init__(
+        self,
+        initial_qpos: Sequence[float] | None = None,
+        *,
+        host: str = "127.0.0.1",
+        realtime: bool = True,
+    ) -> None:
+        if not _is_loopback(host):
+            raise InvalidOptionError(
+                f"the simulator serves on a loopback address only (127.x.y.z), got {host!r}"
+            )
+        q0 = START_QPOS if initial_qpos is None else np.asarray(initial_qpos, float)
+        if q0.shape != (7,) or not np.isfinite(q0).all():
+            raise InvalidOptionError(f"initial_qpos must be 7 finite angles (rad), got {q0}")
+        self.host = host
+        self.initial_qpos = q0.copy()
+        self.realtime = bool(realtime)
+        self._lock = threading.Lock()
+        self._times: list[int] = []
+        self._q: list[NDArray[np.float64]] = []
+        self._sim: Any = None
+        self._server: Any = None
+        self._robot: Any = None
+
+    def __enter__(self) -> FrankaSimulator:
+        self.start()
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        self.stop()
+
+    def start(self) -> None:
+        """Build the simulation, bind the server and start stepping it."""
+        try:
+            from franky_sim import SimulationServer
+            from franky_sim.mujoco_simulator import MujocoSimulator
+        except ImportError as exc:
+            raise RobotUnavailableError(
+                f"the simulated robot needs franky-sim: pip install 'panda-ilc[robot]' ({exc})"
+            ) from None
+        sim = MujocoSimulator()
+        sim.init()
+        self._robot = sim.add_robot(initial_q=tuple(self.initial_qpos))
+        server = SimulationServer(sim, hostname_candidates=[self.host])
+        server.init()
+        self._sim, self._server = sim, server
+        self._robot_server = server.robot_servers[0]
+        sim.register_post_step_callback(self._record)
+        server.run_async(True if self.realtime else False)
+
+    def _record(self, sim: Any) -> None:
+        # Runs after each physics step, before the server sends that step's state, whose
+        # robot time (libfranka's) is the server's message counter.
+        ms = int(getattr(self._robot_server, "_FrankaServer__message_id", -1))
+        data, addrs = sim.data, self._robot._qpos_addrs
+        q = np.array([data.qpos[a] for a in addrs])
+        with self._lock:
+            self._times.append(ms)
+            self._q.append(q)
+
+    def true_positions(self) -> tuple[NDArray[np.float64], NDArray[np.float64]]:
+        """Robot time (s) and true joint positions (rad, ``(N, 7)``) of every physics step so far
+        (robot time restarts at 0 on each new connection)."""
+        with self._lock:
+            t = np.asarray(self._times, dtype=np.float64) * 1e-3
+            q = np.asarray(self._q, dtype=np.float64).reshape(-1, 7)
+        return t, q
+
+    def clear_record(self) -> None:
+        """Drop the recorded true positions (they grow by 7 floats per ms)."""
+        with self._lock:
+            self._times.clear()
+            self._q.clear()
+
+    def pause(self) -> None:
+        """Stop stepping and sending states (the robot goes silent, as on a lost link)."""
+        if self._server is not None:
+            self._server.running = False
+            thread = self._server.async_thread
+            if thread is not None:
+                thread.join()
+
+    def stop(self) -> None:
+        """Stop the simulation and close the server."""
+        if self._server is not None:
+            self._server.cleanup()
+            self._server = None
+        if self._sim is not None:
+            self._sim.cleanup()
+            self._sim = None
