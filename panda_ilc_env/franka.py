@@ -66,6 +66,8 @@ DEFAULT_HOST = "127.0.0.1"
 
 FRANKA_ENV_ID = "PandaILCFranka-v0"
 
+_MAX_CUTOFF = 1000.0  # libfranka's kMaxCutoffFrequency (Hz): at or above it, no low-pass
+
 _SIMULATION_ONLY = ("initial_state_noise", "measurement_noise", "disturbance", "payload_mass")
 
 StepResult = tuple[NDArray[np.float32], float, bool, bool, dict[str, Any]]
@@ -98,6 +100,9 @@ class PandaILCFrankaEnv(PandaILCEnv):
         host: the robot's address (default :data:`DEFAULT_HOST`, a simulator on this machine).
         relative_dynamics_factor: speed/acceleration/jerk scale (0, 1] of the reset motion.
         max_delta_tau: franky's torque-rate limit (N·m per 1 ms cycle).
+        cutoff_frequency: cutoff (Hz) of libfranka's first-order low-pass filter on the
+            commanded torque; ``None`` (default) turns it off (libfranka's default, 100 Hz, lags
+            a step by several cycles, which a 1 kHz model of the plant does not expect).
         signal_timeout: franky's torque watchdog (s): the motion fails if no step publishes a
             torque for this long.
         state_timeout: longest wall-clock wait (s) for the next robot state before the
@@ -120,6 +125,7 @@ class PandaILCFrankaEnv(PandaILCEnv):
         host: str = DEFAULT_HOST,
         relative_dynamics_factor: float = 0.1,
         max_delta_tau: float = 1.0,
+        cutoff_frequency: float | None = None,
         signal_timeout: float = 0.05,
         state_timeout: float = 0.2,
         rest_position_tolerance: float = 1e-3,
@@ -152,6 +158,11 @@ class PandaILCFrankaEnv(PandaILCEnv):
         super().__init__(scenario, **task_options)
         self.host = host
         self.max_delta_tau = _positive("max_delta_tau", max_delta_tau)
+        self.cutoff_frequency = (
+            _MAX_CUTOFF
+            if cutoff_frequency is None
+            else min(_positive("cutoff_frequency", cutoff_frequency), _MAX_CUTOFF)
+        )
         self.signal_timeout = _positive("signal_timeout", signal_timeout)
         self.state_timeout = _positive("state_timeout", state_timeout)
         self.rest_position_tolerance = _positive("rest_position_tolerance", rest_position_tolerance)
@@ -316,7 +327,7 @@ class PandaILCFrankaEnv(PandaILCEnv):
             signal_timeout=self.signal_timeout,
             max_delta_tau=self.max_delta_tau,
         )
-        self.robot.move(motion, asynchronous=True)
+        self.robot.move(motion, asynchronous=True, cutoff_frequency=self.cutoff_frequency)
         self._motion = motion
         deadline = time.perf_counter() + self.state_timeout
         while not self.robot.is_in_control:
