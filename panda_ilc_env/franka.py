@@ -182,6 +182,8 @@ class PandaILCFrankaEnv(PandaILCEnv):
         self._late = 0
         self._missed = 0
         self._motion: Any = None
+        self.robot_error: str | None = None
+        """The robot error that ended the current iteration (type: message), else None."""
         self._tau = np.zeros(7)
         self._last_ms = 0
         self._franky = _import_franky()
@@ -196,6 +198,7 @@ class PandaILCFrankaEnv(PandaILCEnv):
     # ------------------------------------------------------------------ reset
     def _start_iteration(self) -> None:
         self._reset_extra: dict[str, Any] = {}
+        self.robot_error = None
         self._end_motion()
         robot, fr = self.robot, self._franky
         try:
@@ -357,6 +360,7 @@ class PandaILCFrankaEnv(PandaILCEnv):
     def _robot_failed(self, k: int, exc: BaseException) -> StepResult:
         """End the iteration after sample ``k`` on a robot error."""
         message = _describe(exc)
+        self.robot_error = message
         self._motion = None
         try:  # leave the robot holding still; the next reset recovers
             if self.robot.is_in_control:

@@ -114,6 +114,28 @@ class FrankaSimulator:
             q = np.asarray(self._q, dtype=np.float64).reshape(-1, 7)
         return t, q
 
+    def true_violation(
+        self, trajectory: dict[str, NDArray[np.float64]], joints: Sequence[int]
+    ) -> tuple[NDArray[np.float64], NDArray[np.float64]]:
+        """How far (rad, > 0 past a bound) the true position of the 1-based ``joints`` went past
+        the bounds of ``trajectory`` (:meth:`PandaILCFrankaEnv.trajectory`) at every physics
+        step between its first and last robot time; returns (robot time s, violation rad).
+
+        A physics step between samples k and k+1 is held to the tighter of their two bounds.
+        """
+        rt = np.asarray(trajectory["robot_time"], dtype=np.float64)
+        last = len(rt) - 1
+        t, q = self.true_positions()
+        inside = (t >= rt[0] - 1e-9) & (t <= rt[-1] + 1e-9)
+        t = t[inside]
+        q = q[inside][:, np.asarray(joints, dtype=np.intp) - 1]
+        k = np.clip(np.searchsorted(rt, t + 1e-9, side="right") - 1, 0, last)
+        k2 = np.minimum(k + 1, last)
+        up, lo = trajectory["upper"], trajectory["lower"]
+        upper = np.minimum(up[k], up[k2])
+        lower = np.maximum(lo[k], lo[k2])
+        return t, np.maximum(q - upper, lower - q).max(axis=1)
+
     def clear_record(self) -> None:
         """Drop the recorded true positions (they grow by 7 floats per ms)."""
         with self._lock:

@@ -1,5 +1,6 @@
 """The ``panda-ilc`` command: ``reproduce`` (the paper's Fig. 3), ``compare`` (the comparison
-table) and ``list`` (which agents and filters can run here).
+table), ``robot`` (filtered iterations on a Franka through franky, or on franky-sim with
+``--sim``) and ``list`` (which agents and filters can run here).
 
 Each subcommand lives in its own module (:mod:`scripts.reproduce`, :mod:`scripts.compare`),
 imported only when it is used, so ``panda-ilc --help`` stays fast.
@@ -30,7 +31,7 @@ def _list(args: argparse.Namespace) -> int:
 
 def build_parser() -> argparse.ArgumentParser:
     """The argument parser of ``panda-ilc`` with its subcommands."""
-    from scripts import compare, reproduce
+    from scripts import compare, reproduce, robot
 
     parser = argparse.ArgumentParser(
         prog="panda-ilc", description="Benchmarks and figures of the panda-ilc project."
@@ -45,6 +46,12 @@ def build_parser() -> argparse.ArgumentParser:
     p = sub.add_parser("compare", help="agents x filters x scenarios x seeds comparison table")
     compare.add_arguments(p)
     p.set_defaults(func=compare.main)
+    p = sub.add_parser(
+        "robot",
+        help="filtered ILC iterations on a Franka via franky (--sim: franky-sim on 127.0.0.1)",
+    )
+    robot.add_arguments(p)
+    p.set_defaults(func=robot.main)
     p = sub.add_parser("list", help="the named agents and filters, and whether each can run")
     p.set_defaults(func=_list)
     return parser

@@ -1,0 +1,349 @@
+"""``panda-ilc robot``: filtered ILC iterations on a Franka through franky (PandaILCFranka-v0).
+
+    panda-ilc robot --sim [--iterations 6] [--push-iterations 1] [--torque-limit 3.0]
+                          [--agent mfipc] [--out results/robot]
+    panda-ilc robot --host IP --upper-bound RAD --torque-limit N·m [--yes] ...
+
+``--sim`` starts franky-sim's FR3 in this process on 127.0.0.1 and runs, behind the default
+DHI-CBF filter, first a constant push toward the upper bound (``--push-fraction`` of the torque
+box) and then a learning agent, and checks every physics step's **true** joint position (the
+simulator's MuJoCo data, not the state the filter saw) against the bounds. It also runs the
+same learning agent on PandaILC-v0 (MuJoCo, no robot) with and without a one-cycle input delay
+(``--delay-check``), which separates the effect of the robot loop's delay from franky-sim's
+friction. ``--host`` runs the same iterations on a real arm after a confirmation prompt, with
+the user's own bound; it has no true-position check (the robot's own state is all there is).
+
+Prints the per-iteration table (RMSE, violations, late cycles, the filter's cost per cycle),
+saves the figure of the demo (``robot.png``) and writes ``robot.json`` (every row, the exact
+command, git commit, clean tree or not, machine, package versions) in ``--out``.
+"""
+
+from __future__ import annotations
+
+import argparse
+import ipaddress
+import json
+import sys
+import time
+from collections.abc import Sequence
+from importlib import metadata
+from pathlib import Path
+from typing import Any
+
+import gymnasium as gym
+import numpy as np
+
+__all__ = ["DEFAULT_TORQUE_LIMIT", "add_arguments", "main"]
+
+DEFAULT_TORQUE_LIMIT = 3.0
+"""Torque box (N·m) of the simulated run: franky-sim's FR3 has 1.137 N·m of dry friction on
+joints 1-4, above the paper's 0.7 N·m (at which joint 1 does not move at all); 3 N·m leaves
+1.9 N·m above friction, about 2.9 rad/s² on joint 1 (≈ 0.65 kg·m² measured at the start pose)."""
+
+TRUE_TOLERANCE = 1e-4
+"""A physics step counts as past a bound when its true position is past it by more than this
+(rad)."""
+
+_PACKAGES = ("numpy", "mujoco", "gymnasium", "proxsuite", "franky-control", "franky-sim", "pin")
+
+
+def add_arguments(p: argparse.ArgumentParser) -> None:
+    """The options of ``panda-ilc robot``."""
+    where = p.add_mutually_exclusive_group(required=True)
+    where.add_argument("--sim", action="store_true", help="franky-sim on 127.0.0.1, in-process")
+    where.add_argument("--host", help="address of a real Franka (asks for confirmation)")
+    p.add_argument("--scenario", default="paper", help="task scenario (default paper)")
+    p.add_argument("--agent", default="mfipc", choices=["mfipc", "ilc", "pd"])
+    p.add_argument("--iterations", type=int, default=6, help="learning-agent iterations")
+    p.add_argument("--push-iterations", type=int, default=1, help="iterations of the constant push")
+    p.add_argument("--push-fraction", type=float, default=0.8, help="push = this x the box")
+    p.add_argument(
+        "--torque-limit",
+        type=float,
+        default=None,
+        help=f"torque box (N·m); default {DEFAULT_TORQUE_LIMIT} with --sim, required with --host",
+    )
+    p.add_argument("--upper-bound", type=float, default=None, help="constant upper bound (rad)")
+    p.add_argument("--lower-bound", type=float, default=None, help="constant lower bound (rad)")
+    p.add_argument("--duration", type=float, default=None, help="iteration length (s)")
+    p.add_argument(
+        "--relative-dynamics-factor", type=float, default=0.2, help="speed of the reset motion"
+    )
+    p.add_argument("--delay-check", action=argparse.BooleanOptionalAction, default=True)
+    p.add_argument("--yes", action="store_true", help="skip the confirmation prompt (--host)")
+    p.add_argument("--out", type=Path, default=Path("results/robot"))
+
+
+def _versions() -> dict[str, str]:
+    import platform
+
+    out = {"python": platform.python_version()}
+    for name in _PACKAGES:
+        try:
+            out[name] = metadata.version(name)
+        except metadata.PackageNotFoundError:
+            out[name] = "not installed"
+    return out
+
+
+def _program() -> str:
+    """How this process was started: the console script or ``python -m scripts.cli``."""
+    return "python -m scripts.cli" if sys.argv[0].endswith("cli.py") else "panda-ilc"
+
+
+def _provenance(argv: Sequence[str]) -> dict[str, Any]:
+    from scripts.compare import git_describe, machine_description
+
+    commit = git_describe()
+    return {
+        "command": f"{_program()} robot " + " ".join(argv),
+        "git_commit": commit.removesuffix("+dirty"),
+        "tree_clean": not commit.endswith("+dirty"),
+        "machine": machine_description(),
+        "versions": _versions(),
+    }
+
+
+def _agent(name: str, env: gym.Env[Any, Any]) -> Any:
+    from scripts.demo import make_agent
+
+    return make_agent(name, env)
+
+
+def _push(env: gym.Env[Any, Any], fraction: float) -> Any:
+    from agents import CallableAgent
+
+    u = np.asarray(env.action_space.high, dtype=np.float64) * fraction
+    return CallableAgent(lambda obs, k: u)
+
+
+def _run_iteration(
+    env: gym.Env[Any, Any], agent: Any, seed: int | None
+) -> tuple[dict[str, float], dict[str, Any]]:
+    """One iteration (as :func:`agents.run_iteration`); the metrics and the last step's info
+    (robot error, cycle counts)."""
+    obs, _ = env.reset(seed=seed)
+    agent.start_iteration(env)
+    k = 0
+    while True:
+        obs, _, terminated, truncated, info = env.step(agent.act(obs, k))
+        k += 1
+        if terminated or truncated:
+            break
+    metrics = dict(info["episode_metrics"])
+    agent.end_iteration(env, metrics)
+    return metrics, info
+
+
+def _row(
+    phase: str,
+    i: int,
+    metrics: dict[str, float],
+    info: dict[str, Any],
+    env: gym.Env[Any, Any],
+    sim: Any,
+    wall: float,
+) -> dict[str, Any]:
+    base: Any = env.unwrapped
+    timing = env.timing_stats(reset=True)  # type: ignore[attr-defined]
+    row: dict[str, Any] = {
+        "phase": phase,
+        "iteration": i,
+        **{k: float(v) for k, v in metrics.items()},
+        "late_cycles": int(info.get("late_cycles", 0)),
+        "missed_cycles": int(info.get("missed_cycles", 0)),
+        "steps": int(info.get("step", 0)),
+        "robot_error": base.robot_error,
+        "filter_median_us": timing["median_us"],
+        "filter_p99_us": timing["p99_us"],
+        "wall_s": wall,
+    }
+    if sim is not None:
+        _, viol = sim.true_violation(base.trajectory(), base.joint_ids)
+        row["true_max_violation"] = float(viol.max()) if viol.size else float("nan")
+        row["true_samples_past_1e-4"] = int(np.count_nonzero(viol > TRUE_TOLERANCE))
+        row["true_samples"] = int(viol.size)
+    return row
+
+
+def _print_header(with_truth: bool) -> None:
+    truth = f" {'true_max':>10} {'true>1e-4':>9}" if with_truth else ""
+    print(
+        f"{'phase':>6} {'it':>3} {'rmse_out':>10} {'viol':>5} {'max_viol':>9}{truth} "
+        f"{'late':>5} {'missed':>6} {'filter µs':>10} {'error'}"
+    )
+
+
+def _print_row(r: dict[str, Any]) -> None:
+    truth = (
+        f" {r['true_max_violation']:10.2e} {r['true_samples_past_1e-4']:9d}"
+        if "true_max_violation" in r
+        else ""
+    )
+    print(
+        f"{r['phase']:>6} {r['iteration']:3d} {r['rmse_outside_conflict']:10.3e} "
+        f"{int(r['violation_count']):5d} {r['max_violation']:9.2e}{truth} {r['late_cycles']:5d} "
+        f"{r['missed_cycles']:6d} {r['filter_median_us']:10.1f} {r['robot_error'] or ''}",
+        flush=True,
+    )
+
+
+def _delay_check(args: argparse.Namespace, torque_limit: float) -> list[dict[str, Any]]:
+    """The learning agent behind the default filter on PandaILC-v0 (MuJoCo), without and with a
+    one-cycle input delay (the action of step k applied at step k+1, as in the robot loop)."""
+    import panda_ilc_env
+    from agents import run_iteration
+    from safety_filter import DHICBFSafetyFilter
+
+    class _OneCycleDelay(gym.Wrapper[Any, Any, Any, Any]):
+        def reset(self, **kw: Any) -> Any:
+            self._prev = np.zeros(self.env.action_space.shape)
+            return self.env.reset(**kw)
+
+        def step(self, action: Any) -> Any:
+            out = self.env.step(self._prev)
+            self._prev = np.asarray(action, dtype=np.float64).copy()
+            return out
+
+    rows = []
+    for delayed in (False, True):
+        inner = gym.make(panda_ilc_env.ENV_ID, scenario=args.scenario, torque_limit=torque_limit)
+        env = DHICBFSafetyFilter(_OneCycleDelay(inner) if delayed else inner)
+        env.reset(seed=0)
+        agent = _agent(args.agent, env)
+        for i in range(args.iterations):
+            m = run_iteration(env, agent)
+            rows.append({"input_delay_cycles": int(delayed), "iteration": i, **m})
+        env.close()
+    return rows
+
+
+def _confirm(args: argparse.Namespace) -> bool:
+    print(
+        f"About to move a real robot at {args.host}: all seven joints go to the start pose, then "
+        f"{args.push_iterations} constant-push and {args.iterations} learning iterations of "
+        f"{args.agent} under torque control, |u| <= {args.torque_limit} N·m, upper bound "
+        f"{args.upper_bound} rad, lower bound {args.lower_bound} rad. The safety filter is a "
+        "software layer under the robot's own limits and reflexes: keep the user stop in hand."
+    )
+    return input("Type 'yes' to go on: ").strip().lower() == "yes"
+
+
+def main(args: argparse.Namespace) -> int:
+    """Run ``panda-ilc robot``; returns the exit status."""
+    import panda_ilc_env
+    from panda_ilc_env.franka_sim import FrankaSimulator
+    from safety_filter import DHICBFSafetyFilter
+
+    argv = list(getattr(args, "argv", []))
+    argv = argv[1:] if argv and argv[0] == "robot" else argv
+    if args.iterations < 1 or args.push_iterations < 0:
+        print("panda-ilc robot: need --iterations >= 1, --push-iterations >= 0", file=sys.stderr)
+        return 2
+    if args.host is not None:
+        try:
+            ipaddress.ip_address(args.host)
+        except ValueError:
+            print(
+                f"panda-ilc robot: --host must be an IP address, got {args.host!r}", file=sys.stderr
+            )
+            return 2
+        if args.torque_limit is None or (args.upper_bound is None and args.lower_bound is None):
+            print(
+                "panda-ilc robot: on a real arm give your own --torque-limit and bound "
+                "(--upper-bound and/or --lower-bound, rad)",
+                file=sys.stderr,
+            )
+            return 2
+        if not args.yes and not _confirm(args):
+            print("not confirmed: nothing was moved")
+            return 1
+    torque_limit = DEFAULT_TORQUE_LIMIT if args.torque_limit is None else args.torque_limit
+    task: dict[str, Any] = {"scenario": args.scenario, "torque_limit": torque_limit}
+    if args.upper_bound is not None:
+        task["upper_bound"] = args.upper_bound
+    if args.lower_bound is not None:
+        task["lower_bound"] = args.lower_bound
+    if args.duration is not None:
+        task["duration"] = args.duration
+    host = "127.0.0.1" if args.sim else args.host
+
+    record: dict[str, Any] = {
+        **_provenance(argv),
+        "host": "franky-sim on 127.0.0.1" if args.sim else "real robot",
+        "task": task,
+        "agent": args.agent,
+        "push_fraction": args.push_fraction,
+        "true_tolerance": TRUE_TOLERANCE,
+    }
+    rows: list[dict[str, Any]] = []
+    history: list[dict[str, float]] = []
+    sim = FrankaSimulator(host=host) if args.sim else None
+    if sim is not None:
+        sim.start()
+    start = time.perf_counter()
+    try:
+        env = DHICBFSafetyFilter(
+            gym.make(
+                panda_ilc_env.FRANKA_ENV_ID,
+                host=host,
+                relative_dynamics_factor=args.relative_dynamics_factor,
+                **task,
+            )
+        )
+        print(
+            f"{args.push_iterations} push + {args.iterations} {args.agent} iterations behind the "
+            f"DHI-CBF filter on {record['host']}, scenario {args.scenario!r}, "
+            f"|u| <= {torque_limit} N·m"
+        )
+        _print_header(sim is not None)
+        phases = [("push", args.push_iterations), (args.agent, args.iterations)]
+        stopped = False
+        for phase, n in phases:
+            if n == 0 or stopped:
+                continue
+            agent = _push(env, args.push_fraction) if phase == "push" else _agent(phase, env)
+            for i in range(n):
+                if sim is not None:
+                    sim.clear_record()
+                t0 = time.perf_counter()
+                # seed 0 on the first: a new trial (memory and filter cleared) per phase
+                metrics, info = _run_iteration(env, agent, 0 if i == 0 else None)
+                row = _row(phase, i, metrics, info, env, sim, time.perf_counter() - t0)
+                rows.append(row)
+                if phase != "push":
+                    history.append(metrics)
+                _print_row(row)
+                if row["robot_error"]:
+                    print("robot error: stopping here")
+                    stopped = True
+                    break
+        if history:
+            from scripts.demo import _plot
+
+            args.out.mkdir(parents=True, exist_ok=True)
+            _plot(
+                env,
+                history,
+                f"{args.agent} + DHI-CBF on {record['host']}, scenario {args.scenario}",
+                args.out / "robot.png",
+            )
+        env.close()
+    finally:
+        if sim is not None:
+            sim.stop()
+    record["rows"] = rows
+    record["wall_s"] = time.perf_counter() - start
+    if args.sim and args.delay_check:
+        print("PandaILC-v0 (MuJoCo) behind the same filter, without and with a one-cycle delay:")
+        record["delay_check"] = _delay_check(args, torque_limit)
+        for r in record["delay_check"]:
+            print(
+                f"  delay {r['input_delay_cycles']} it {r['iteration']:2d} "
+                f"rmse_out {r['rmse_outside_conflict']:.3e} viol {int(r['violation_count']):5d} "
+                f"max {r['max_violation']:.2e}"
+            )
+    args.out.mkdir(parents=True, exist_ok=True)
+    (args.out / "robot.json").write_text(json.dumps(record, indent=1) + "\n")
+    print(f"wrote {args.out / 'robot.json'} and {args.out / 'robot.png'}")
+    return 0
