@@ -195,6 +195,10 @@ class PandaILCEnv(gym.Env[NDArray[np.float32], NDArray[np.float32]]):
 
     metadata: dict[str, Any] = {"render_modes": ["rgb_array"], "render_fps": 50}  # noqa: RUF012
 
+    input_delay: int = 0
+    """Control cycles between a step's action and the first sample it moves: u(k) acts on
+    y(k+1) here (the robot env, :class:`~panda_ilc_env.franka.PandaILCFrankaEnv`, has 1)."""
+
     def __init__(
         self,
         scenario: str = "paper",

@@ -118,6 +118,10 @@ class PandaILCFrankaEnv(PandaILCEnv):
 
     metadata: dict[str, Any] = {"render_modes": []}  # noqa: RUF012
 
+    input_delay: int = 1
+    """u(k) first moves y(k+2): libfranka picks a torque published from this thread up in the
+    cycle after (measured on franky-sim: tests/test_franka.py)."""
+
     def __init__(
         self,
         scenario: str = "paper",

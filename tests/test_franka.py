@@ -257,3 +257,21 @@ def test_cli_robot_host_path_against_the_simulator(sim: Any, tmp_path: Path) -> 
     for key in ("command", "git_commit", "tree_clean", "machine", "versions"):
         assert key in record
     assert panda_ilc_env.FRANKA_ENV_ID == FRANKA_ENV_ID
+
+
+@needs_robot
+def test_input_delay_is_one_cycle(sim: Any) -> None:
+    # A torque step at step 100 first changes the velocity at sample 102, not 101.
+    env = _make(duration=0.15, max_delta_tau=100.0)
+    env.reset(seed=0)
+    for k in range(150):
+        env.step(np.array([0.0 if k < 100 else BOX]))
+    traj = env.unwrapped.trajectory()
+    v, rt = traj["velocity"][:, 0], traj["robot_time"]
+    assert env.unwrapped.input_delay == 1
+    assert np.abs(v[:101]).max() < 1e-4  # at rest, held by friction, before the step
+    first = 101 + int(np.argmax(v[101:] > 1e-4))
+    assert v[first] > 1e-4
+    # Robot time, not the step index: a missed cycle would shift the index, not the delay.
+    assert round((rt[first] - rt[100]) * 1e3) >= 1 + env.unwrapped.input_delay
+    env.close()
