@@ -56,6 +56,12 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--agent", default="mfipc", choices=["mfipc", "ilc", "pd"])
     p.add_argument("--iterations", type=int, default=6, help="learning-agent iterations")
     p.add_argument("--push-iterations", type=int, default=1, help="iterations of the constant push")
+    p.add_argument(
+        "--unfiltered-iterations",
+        type=int,
+        default=0,
+        help="--sim only: then the agent without the filter (it tracks through the bound)",
+    )
     p.add_argument("--push-fraction", type=float, default=0.8, help="push = this x the box")
     p.add_argument(
         "--torque-limit",
@@ -145,7 +151,9 @@ def _row(
     wall: float,
 ) -> dict[str, Any]:
     base: Any = env.unwrapped
-    timing = env.timing_stats(reset=True)  # type: ignore[attr-defined]
+    stats = getattr(env, "timing_stats", None)
+    nan = float("nan")
+    timing = stats(reset=True) if stats is not None else {"median_us": nan, "p99_us": nan}
     row: dict[str, Any] = {
         "phase": phase,
         "iteration": i,
@@ -169,7 +177,7 @@ def _row(
 def _print_header(with_truth: bool) -> None:
     truth = f" {'true_max':>10} {'true>1e-4':>9}" if with_truth else ""
     print(
-        f"{'phase':>6} {'it':>3} {'rmse_out':>10} {'viol':>5} {'max_viol':>9}{truth} "
+        f"{'phase':>14} {'it':>3} {'rmse_out':>10} {'viol':>5} {'max_viol':>9}{truth} "
         f"{'late':>5} {'missed':>6} {'filter µs':>10} {'error'}"
     )
 
@@ -181,7 +189,7 @@ def _print_row(r: dict[str, Any]) -> None:
         else ""
     )
     print(
-        f"{r['phase']:>6} {r['iteration']:3d} {r['rmse_outside_conflict']:10.3e} "
+        f"{r['phase']:>14} {r['iteration']:3d} {r['rmse_outside_conflict']:10.3e} "
         f"{int(r['violation_count']):5d} {r['max_violation']:9.2e}{truth} {r['late_cycles']:5d} "
         f"{r['missed_cycles']:6d} {r['filter_median_us']:10.1f} {r['robot_error'] or ''}",
         flush=True,
@@ -237,8 +245,15 @@ def main(args: argparse.Namespace) -> int:
 
     argv = list(getattr(args, "argv", []))
     argv = argv[1:] if argv and argv[0] == "robot" else argv
-    if args.iterations < 1 or args.push_iterations < 0:
-        print("panda-ilc robot: need --iterations >= 1, --push-iterations >= 0", file=sys.stderr)
+    if args.iterations < 1 or args.push_iterations < 0 or args.unfiltered_iterations < 0:
+        print(
+            "panda-ilc robot: need --iterations >= 1, --push-iterations >= 0 and "
+            "--unfiltered-iterations >= 0",
+            file=sys.stderr,
+        )
+        return 2
+    if args.unfiltered_iterations and not args.sim:
+        print("panda-ilc robot: --unfiltered-iterations is for --sim only", file=sys.stderr)
         return 2
     if args.host is not None:
         try:
@@ -283,51 +298,56 @@ def main(args: argparse.Namespace) -> int:
         sim.start()
     start = time.perf_counter()
     try:
-        env = DHICBFSafetyFilter(
-            gym.make(
-                panda_ilc_env.FRANKA_ENV_ID,
-                host=host,
-                relative_dynamics_factor=args.relative_dynamics_factor,
-                **task,
-            )
+        inner = gym.make(
+            panda_ilc_env.FRANKA_ENV_ID,
+            host=host,
+            relative_dynamics_factor=args.relative_dynamics_factor,
+            **task,
         )
+        env = DHICBFSafetyFilter(inner)
         print(
             f"{args.push_iterations} push + {args.iterations} {args.agent} iterations behind the "
             f"DHI-CBF filter on {record['host']}, scenario {args.scenario!r}, "
             f"|u| <= {torque_limit} N·m"
         )
         _print_header(sim is not None)
-        phases = [("push", args.push_iterations), (args.agent, args.iterations)]
+        phases = [
+            ("push", args.push_iterations, env),
+            (args.agent, args.iterations, env),
+            (f"{args.agent}-nofilter", args.unfiltered_iterations, inner),
+        ]
         stopped = False
-        for phase, n in phases:
+        for phase, n, run_env in phases:
             if n == 0 or stopped:
                 continue
-            agent = _push(env, args.push_fraction) if phase == "push" else _agent(phase, env)
+            agent = (
+                _push(env, args.push_fraction) if phase == "push" else _agent(args.agent, run_env)
+            )
             for i in range(n):
                 if sim is not None:
                     sim.clear_record()
                 t0 = time.perf_counter()
                 # seed 0 on the first: a new trial (memory and filter cleared) per phase
-                metrics, info = _run_iteration(env, agent, 0 if i == 0 else None)
-                row = _row(phase, i, metrics, info, env, sim, time.perf_counter() - t0)
+                metrics, info = _run_iteration(run_env, agent, 0 if i == 0 else None)
+                row = _row(phase, i, metrics, info, run_env, sim, time.perf_counter() - t0)
                 rows.append(row)
-                if phase != "push":
+                if phase == args.agent:
                     history.append(metrics)
                 _print_row(row)
                 if row["robot_error"]:
                     print("robot error: stopping here")
                     stopped = True
                     break
-        if history:
-            from scripts.demo import _plot
+            if phase == args.agent and history:
+                from scripts.demo import _plot
 
-            args.out.mkdir(parents=True, exist_ok=True)
-            _plot(
-                env,
-                history,
-                f"{args.agent} + DHI-CBF on {record['host']}, scenario {args.scenario}",
-                args.out / "robot.png",
-            )
+                args.out.mkdir(parents=True, exist_ok=True)
+                _plot(
+                    env,
+                    history,
+                    f"{args.agent} + DHI-CBF on {record['host']}, scenario {args.scenario}",
+                    args.out / "robot.png",
+                )
         env.close()
     finally:
         if sim is not None:
