@@ -226,6 +226,40 @@ def _delay_check(args: argparse.Namespace, torque_limit: float) -> list[dict[str
     return rows
 
 
+def _step_response(inner: gym.Env[Any, Any], torque: float) -> list[dict[str, Any]]:
+    """A torque step on the first controlled joint (0 for 100 cycles, then ``torque`` N·m),
+    with libfranka's torque low-pass off (the env's default) and at libfranka's 100 Hz default,
+    the rate limit lifted so that only the delay and the low-pass shape the response. Per case:
+    the velocity increments (rad/s per cycle) of the 8 samples after the step and the robot
+    cycles between the step's action and the first sample that moves, minus one (the input
+    delay). Each case is an iteration abandoned after 110 steps."""
+    base: Any = inner.unwrapped
+    saved = (base.cutoff_frequency, base.max_delta_tau)
+    rows = []
+    for cutoff in (None, 100.0):
+        base.cutoff_frequency = 1000.0 if cutoff is None else cutoff
+        base.max_delta_tau = 100.0
+        inner.reset(seed=0)
+        a = np.zeros(base.n_joints)
+        for k in range(110):
+            a[0] = 0.0 if k < 100 else torque
+            inner.step(a)
+        tr = base.trajectory()
+        v, rt = tr["velocity"][:, 0], tr["robot_time"]
+        first = 101 + int(np.argmax(np.abs(v[101:]) > 1e-4))
+        rows.append(
+            {
+                "cutoff_hz": cutoff,
+                "torque": torque,
+                "velocity_increments": np.diff(v[100:109]).tolist(),
+                "robot_cycles": np.round(np.diff(rt[100:109]) * 1e3).astype(int).tolist(),
+                "input_delay_cycles": int(np.rint((rt[first] - rt[100]) * 1e3)) - 1,
+            }
+        )
+    base.cutoff_frequency, base.max_delta_tau = saved
+    return rows
+
+
 def _confirm(args: argparse.Namespace) -> bool:
     print(
         f"About to move a real robot at {args.host}: all seven joints go to the start pose, then "
@@ -347,6 +381,14 @@ def main(args: argparse.Namespace) -> int:
                     history,
                     f"{args.agent} + DHI-CBF on {record['host']}, scenario {args.scenario}",
                     args.out / "robot.png",
+                )
+        if args.sim:
+            record["step_response"] = _step_response(inner, torque_limit)
+            for r in record["step_response"]:
+                inc = ", ".join(f"{x:.2e}" for x in r["velocity_increments"][:5])
+                print(
+                    f"torque step, low-pass {r['cutoff_hz'] or 'off'}: input delay "
+                    f"{r['input_delay_cycles']} cycle(s), velocity increments {inc} rad/s/cycle"
                 )
         env.close()
     finally:
