@@ -275,3 +275,24 @@ def test_input_delay_is_one_cycle(sim: Any) -> None:
     # Robot time, not the step index: a missed cycle would shift the index, not the delay.
     assert round((rt[first] - rt[100]) * 1e3) >= 1 + env.unwrapped.input_delay
     env.close()
+
+
+@needs_robot
+def test_cli_robot_sim_runs_its_own_simulator(tmp_path: Path) -> None:
+    import json
+
+    from scripts.cli import main
+
+    lock_path = Path(tempfile.gettempdir()) / "panda_ilc_franky_sim_127.0.0.1.lock"
+    argv = ["robot", "--sim", "--iterations", "1", "--push-iterations", "0", "--duration", "0.3"]
+    argv += ["--no-delay-check", "--out", str(tmp_path)]
+    with open(lock_path, "w") as lock:
+        fcntl.flock(lock, fcntl.LOCK_EX)
+        try:
+            assert main(argv) == 0
+        finally:
+            fcntl.flock(lock, fcntl.LOCK_UN)
+    record = json.loads((tmp_path / "robot.json").read_text())
+    (row,) = record["rows"]
+    assert row["steps"] == 300 and row["true_samples"] >= 300
+    assert [r["input_delay_cycles"] for r in record["step_response"]] == [1, 1]
