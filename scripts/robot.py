@@ -119,7 +119,8 @@ def _agent(name: str, env: gym.Env[Any, Any]) -> Any:
 def _push(env: gym.Env[Any, Any], fraction: float) -> Any:
     from agents import CallableAgent
 
-    u = np.asarray(env.action_space.high, dtype=np.float64) * fraction
+    box: Any = env.action_space
+    u = np.asarray(box.high, dtype=np.float64) * fraction
     return CallableAgent(lambda obs, k: u)
 
 
@@ -205,7 +206,7 @@ def _delay_check(args: argparse.Namespace, torque_limit: float) -> list[dict[str
 
     class _OneCycleDelay(gym.Wrapper[Any, Any, Any, Any]):
         def reset(self, **kw: Any) -> Any:
-            self._prev = np.zeros(self.env.action_space.shape)
+            self._prev = np.zeros(self.env.action_space.shape or ())
             return self.env.reset(**kw)
 
         def step(self, action: Any) -> Any:
