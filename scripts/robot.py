@@ -8,10 +8,11 @@
 DHI-CBF filter, first a constant push toward the upper bound (``--push-fraction`` of the torque
 box) and then a learning agent, and checks every physics step's **true** joint position (the
 simulator's MuJoCo data, not the state the filter saw) against the bounds. It also runs the
-same learning agent on PandaILC-v0 (MuJoCo, no robot) with and without a one-cycle input delay
-(``--delay-check``), which separates the effect of the robot loop's delay from franky-sim's
-friction. ``--host`` runs the same iterations on a real arm after a confirmation prompt, with
-the user's own bound; it has no true-position check (the robot's own state is all there is).
+push and the learning agent on PandaILC-v0 (MuJoCo, no robot) with and without a one-cycle
+input delay, with this package's friction and with franky-sim's (``--delay-check``), which
+separates the effect of the robot loop's delay from franky-sim's friction. ``--host`` runs the
+same iterations on a real arm after a confirmation prompt, with the user's own bound; it has no
+true-position check (the robot's own state is all there is).
 
 Prints the per-iteration table (RMSE, violations, late cycles, the filter's cost per cycle),
 saves the figure of the demo (``robot.png``) and writes ``robot.json`` (every row, the exact
@@ -197,11 +198,14 @@ def _print_row(r: dict[str, Any]) -> None:
     )
 
 
-def _delay_check(args: argparse.Namespace, torque_limit: float) -> list[dict[str, Any]]:
-    """The learning agent behind the default filter on PandaILC-v0 (MuJoCo), without and with a
-    one-cycle input delay (the action of step k applied at step k+1, as in the robot loop)."""
+def _delay_check(args: argparse.Namespace, task: dict[str, Any]) -> list[dict[str, Any]]:
+    """The constant push and the learning agent behind the default filter on PandaILC-v0
+    (MuJoCo, this package's Panda), with and without a one-cycle input delay (the action of
+    step k applied at step k+1, as in the robot loop) and with the model's own friction or
+    franky-sim's 1.137 N·m on the controlled joints: which of the two breaks what."""
     import panda_ilc_env
     from agents import run_iteration
+    from panda_ilc_env.franka_sim import SIM_FRICTION
     from safety_filter import DHICBFSafetyFilter
 
     class _OneCycleDelay(gym.Wrapper[Any, Any, Any, Any]):
@@ -216,14 +220,19 @@ def _delay_check(args: argparse.Namespace, torque_limit: float) -> list[dict[str
 
     rows = []
     for delayed in (False, True):
-        inner = gym.make(panda_ilc_env.ENV_ID, scenario=args.scenario, torque_limit=torque_limit)
-        env = DHICBFSafetyFilter(_OneCycleDelay(inner) if delayed else inner)
-        env.reset(seed=0)
-        agent = _agent(args.agent, env)
-        for i in range(args.iterations):
-            m = run_iteration(env, agent)
-            rows.append({"input_delay_cycles": int(delayed), "iteration": i, **m})
-        env.close()
+        for friction in (None, SIM_FRICTION):
+            inner = gym.make(panda_ilc_env.ENV_ID, **task)
+            base: Any = inner.unwrapped
+            if friction is not None:
+                base.model.dof_frictionloss[base._idx] = friction
+            env = DHICBFSafetyFilter(_OneCycleDelay(inner) if delayed else inner)
+            case = {"input_delay_cycles": int(delayed), "friction": friction}
+            for phase, n in (("push", args.push_iterations), (args.agent, args.iterations)):
+                agent = _push(env, args.push_fraction) if phase == "push" else _agent(phase, env)
+                for i in range(n):
+                    m = run_iteration(env, agent, seed=0 if i == 0 else None)
+                    rows.append({**case, "phase": phase, "iteration": i, **m})
+            env.close()
     return rows
 
 
@@ -398,14 +407,32 @@ def main(args: argparse.Namespace) -> int:
     record["rows"] = rows
     record["wall_s"] = time.perf_counter() - start
     if args.sim and args.delay_check:
-        print("PandaILC-v0 (MuJoCo) behind the same filter, without and with a one-cycle delay:")
-        record["delay_check"] = _delay_check(args, torque_limit)
-        for r in record["delay_check"]:
-            print(
-                f"  delay {r['input_delay_cycles']} it {r['iteration']:2d} "
-                f"rmse_out {r['rmse_outside_conflict']:.3e} viol {int(r['violation_count']):5d} "
-                f"max {r['max_violation']:.2e}"
-            )
+        print(
+            "PandaILC-v0 (MuJoCo) behind the same filter, without and with a one-cycle input "
+            "delay, with the model's friction and with franky-sim's:"
+        )
+        record["delay_check"] = _delay_check(args, task)
+        cases = sorted(
+            {(r["input_delay_cycles"], r["friction"] or 0.0) for r in record["delay_check"]}
+        )
+        for delay, friction in cases:
+            for phase in ("push", args.agent):
+                sel = [
+                    r
+                    for r in record["delay_check"]
+                    if r["phase"] == phase
+                    and r["input_delay_cycles"] == delay
+                    and (r["friction"] or 0.0) == friction
+                ]
+                if not sel:
+                    continue
+                print(
+                    f"  delay {delay}, friction {friction or 'model'}, {phase:>6}: violations "
+                    f"{[int(r['violation_count']) for r in sel]}, max "
+                    f"{max(r['max_violation'] for r in sel):.2e} rad, rmse_out "
+                    f"{sel[0]['rmse_outside_conflict']:.2e} -> "
+                    f"{sel[-1]['rmse_outside_conflict']:.2e}"
+                )
     args.out.mkdir(parents=True, exist_ok=True)
     (args.out / "robot.json").write_text(json.dumps(record, indent=1) + "\n")
     print(f"wrote {args.out / 'robot.json'} and {args.out / 'robot.png'}")
