@@ -106,7 +106,7 @@ class PandaILCFrankaEnv(PandaILCEnv):
         signal_timeout: franky's torque watchdog (s): the motion fails if no step publishes a
             torque for this long.
         state_timeout: longest wall-clock wait (s) for the next robot state before the
-            iteration is ended as a robot error.
+            iteration is ended as a robot error (in ``reset``: :class:`RobotError`).
         rest_position_tolerance: at rest: every joint within this of the start pose (rad).
         rest_velocity_tolerance: at rest: every joint slower than this (rad/s).
         rest_cycles: at rest: for this many consecutive robot cycles.
@@ -239,13 +239,19 @@ class PandaILCFrankaEnv(PandaILCEnv):
         state = robot.state
         start = last = int(state.time.to_msec())
         run = 0
+        deadline = time.perf_counter() + self.state_timeout
         while True:
             state = robot.state
             now = int(state.time.to_msec())
             if now == last:
+                if time.perf_counter() > deadline:
+                    raise RobotError(
+                        f"no new robot state within {self.state_timeout} s while waiting for rest"
+                    )
                 time.sleep(1e-4)
                 continue
             last = now
+            deadline = time.perf_counter() + self.state_timeout
             q, dq = np.asarray(state.q, float), np.asarray(state.dq, float)
             err = float(np.abs(q - self.initial_qpos).max())
             speed = float(np.abs(dq).max())

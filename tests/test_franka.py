@@ -28,6 +28,7 @@ from panda_ilc_env import (
     InvalidOptionError,
     IterationEndedError,
     PandaILCEnv,
+    RobotError,
 )
 
 HAVE_ROBOT = all(importlib.util.find_spec(m) is not None for m in ("franky", "franky_sim"))
@@ -239,6 +240,10 @@ def test_lost_connection_mid_iteration_ends_it_with_the_error(sim: Any) -> None:
     assert time.perf_counter() - t0 < 3.0
     assert truncated and info["robot_error"]
     assert info["episode_metrics"]["max_abs_torque"] == 0.0
+    t0 = time.perf_counter()
+    with pytest.raises(RobotError):  # still silent: the reset says so instead of hanging
+        env.reset()
+    assert time.perf_counter() - t0 < 30.0
     env.close()
 
 
