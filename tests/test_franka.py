@@ -111,11 +111,15 @@ def test_bad_options_raise_before_connecting(kwargs: dict[str, Any]) -> None:
         PandaILCFrankaEnv(**kwargs)
 
 
-def test_simulator_refuses_a_non_loopback_address() -> None:
+def test_simulator_refuses_a_non_loopback_address_and_a_bad_pose() -> None:
     from panda_ilc_env.franka_sim import FrankaSimulator
 
     with pytest.raises(InvalidOptionError, match="loopback"):
         FrankaSimulator(host="192.0.2.1")  # never bound: rejected in the constructor
+    with pytest.raises(InvalidOptionError, match="loopback"):
+        FrankaSimulator(host="localhost-but-not-an-ip")
+    with pytest.raises(InvalidOptionError, match="7 finite"):
+        FrankaSimulator(initial_qpos=[0.0] * 6)
 
 
 def test_cli_robot_host_needs_ip_and_the_users_bound(capsys: pytest.CaptureFixture[str]) -> None:
@@ -155,7 +159,10 @@ def test_two_filtered_iterations_through_franky(sim: Any) -> None:
     twin_obs, _ = twin.reset(seed=0)
     assert base.observation_layout == twin.observation_layout
     np.testing.assert_array_equal(obs[2:], twin_obs[2:])
+    # "At rest": within the position tolerance of the start pose and under the velocity one.
     assert info["start_error"] <= base.rest_position_tolerance
+    assert abs(obs[base.observation_layout["qd"]][0]) <= base.rest_velocity_tolerance
+    assert info["rest_wait"] >= base.rest_cycles * base.dt - 1e-9
     agent = MFIPCAgent(env)
     for i in range(2):
         sim.clear_record()
