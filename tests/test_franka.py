@@ -312,3 +312,22 @@ def test_cli_robot_sim_runs_its_own_simulator(tmp_path: Path) -> None:
     assert row["steps"] == 300 and row["true_samples"] >= 300
     # One cycle, or two when this thread published late (jitter on a shared machine).
     assert all(r["input_delay_cycles"] in (1, 2) for r in record["step_response"])
+
+
+@needs_robot
+def test_abandoned_iteration_stops_the_motion_and_reruns_its_index(sim: Any) -> None:
+    env = _make(duration=0.2)
+    base = env.unwrapped
+    env.reset(seed=0)
+    for _ in range(50):
+        env.step(np.array([BOX]))  # moving when abandoned
+    assert base.robot.is_in_control
+    _, info = env.reset()  # ramps the torque motion down, back to the start pose, at rest
+    assert info["iteration"] == 0 and "previous_motion_error" not in info
+    assert not base.robot.is_in_control
+    assert info["start_error"] <= base.rest_position_tolerance
+    assert len(base.memory) == 0  # the abandoned iteration is not kept
+    while not env.step(np.zeros(1))[3]:
+        pass
+    assert base.memory.last().iteration == 0 and base.memory.last().complete
+    env.close()
