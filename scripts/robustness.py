@@ -426,11 +426,30 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
         help="iterations of the MuJoCo Panda cells (0: skip them; --quick: skipped)",
     )
     p.add_argument("--out", default="docs/benchmarks/robustness", help="output folder")
+    p.add_argument(
+        "--table",
+        action="store_true",
+        help="print the summary table of OUT/robustness.csv (no run) and redraw the figure",
+    )
 
 
 def main(args: argparse.Namespace) -> int:
     """Run the grid, write the CSV, provenance and figure; exit status 1 when a cell of the
     default filter violates."""
+    if args.table:
+        out = Path(args.out)
+        rows_read = _read_csv(out / "robustness.csv")
+        meta = json.loads((out / "robustness.json").read_text())
+        _write_summary(out, meta, rows_read)
+        figure(
+            [
+                {**r, "value": float(r["value"]), "max_violation": float(r["max_violation"])}
+                for r in rows_read
+            ],
+            out / "robustness.png",
+        )
+        print(summary_table(rows_read))
+        return 0
     filters = args.filters or (list(QUICK_FILTERS) if args.quick else list(FILTERS))
     perts = args.perturbations or (
         list(QUICK_PERTURBATIONS) if args.quick else [x.name for x in PERTURBATIONS]
@@ -489,12 +508,57 @@ def main(args: argparse.Namespace) -> int:
     meta["cells"] = len(rows)
     (out / "robustness.json").write_text(json.dumps(meta, indent=2) + "\n")
     figure(rows, out / "robustness.png")
+    _write_summary(out, meta, rows)
     bad = [r for r in rows if r["filter"] == "default" and r["viol"] > 0]
     print(
         f"{len(rows)} cells in {meta['wall_s']:.0f} s; default filter: "
         f"{len(bad)} cells with violations; results in {out}"
     )
     return 1 if bad else 0
+
+
+def summary_table(rows: list[dict[str, Any]]) -> str:
+    """Markdown: per filter (columns) and perturbation family (rows), the cells with samples past
+    1e-4 rad + 3σ out of those run, and the largest violation (rad)."""
+    filters = [f for f in [*FILTERS, "oracle"] if any(r["filter"] == f for r in rows)]
+    fams: list[str] = []
+    for r in rows:
+        fam = r["perturbation"] if r["family"] == "mujoco" else r["family"]
+        if fam not in fams:
+            fams.append(fam)
+    head = "| perturbation | " + " | ".join(filters) + " |"
+    lines = [head, "|---" * (len(filters) + 1) + "|"]
+    for fam in fams:
+        cells = []
+        for f in filters:
+            sel = [
+                r
+                for r in rows
+                if r["filter"] == f
+                and (r["perturbation"] if r["family"] == "mujoco" else r["family"]) == fam
+            ]
+            if not sel:
+                cells.append("–")
+                continue
+            bad = sum(int(r["viol"]) > 0 for r in sel)
+            worst = max(float(r["max_violation"]) for r in sel)
+            cells.append(f"{bad}/{len(sel)}, {worst:.1e}" if worst > 0 else f"{bad}/{len(sel)}, 0")
+        lines.append(f"| {fam} | " + " | ".join(cells) + " |")
+    return "\n".join(lines)
+
+
+def _write_summary(out: Path, meta: dict[str, Any], rows: list[dict[str, Any]]) -> None:
+    (out / "robustness.md").write_text(
+        f"`{meta['command']}` ({meta['machine']}, commit {meta['commit'][:10]}, clean tree: "
+        f"{meta['clean_tree']}, {meta['wall_s']:.0f} s)\n\n"
+        "cells with samples past 1e-4 rad + 3σ / cells run, largest violation of the true "
+        "position (rad)\n\n" + summary_table(rows) + "\n"
+    )
+
+
+def _read_csv(path: Path) -> list[dict[str, Any]]:
+    with open(path, newline="") as fh:
+        return list(csv.DictReader(fh))
 
 
 def _star(c: tuple[Any, ...]) -> dict[str, Any]:
