@@ -536,6 +536,14 @@ def main(argv: Sequence[str] | None = None) -> int:
         + "\n"
     )
     (a.out / "bench_mfipc.md").write_text(text)
+    import json
+    import sys
+
+    from scripts.provenance import provenance
+
+    args_used = list(argv) if argv is not None else sys.argv[1:]
+    meta = provenance(["python", "-m", "scripts.bench_mfipc", *args_used])
+    (a.out / "meta.json").write_text(json.dumps(meta, indent=2) + "\n")
     print(_markdown(summary))
     print(f"wrote {a.out / 'bench_mfipc.md'}")
     return 0
