@@ -589,108 +589,110 @@ class DHICBFFilter:
         i0 = k + d if k + d < last else last
         i1 = i0 + 1 if i0 + 1 < last else last
         u_out = [0.0] * n
-        g = [[math.nan] * n for _ in range(6)]
+        # the record's numbers in one flat list: u, Ξ, u - Ξ, then Γ_0, Γ_1, Γ_2 (upper row,
+        # lower row)
+        rv = [math.nan] * (9 * n)
+        rv[n : 2 * n] = xi
         act = [False] * (2 * n)
         worst = 0
         # the model's lists and the plan's tables as locals (look-ups cost more than arithmetic)
         obq, obv, oba = model.q, model.v, model.a
         mqs, mvs, mys = model.margin_q, model.margin_v, model.margin_y
         L_b_lo, L_b_hi = model.b_low, model.b_high
-        L_eu, L_seu, L_el, L_sel, L_curve, L_sent = (
-            self._eu,
-            self._seu,
-            self._el,
-            self._sel,
-            self._curve,
-            self._sent,
-        )
+        L_eu, L_seu, L_el, L_sel, L_sent = self._eu, self._seu, self._el, self._sel, self._sent
+        curves_up, curves_lo = self._curve
         Lumin, Lumax = self.u_min, self.u_max
+        n2 = 2 * n
+        n3 = 3 * n
         for j in range(n):
             y = ys[j]
             sent = L_sent[j]
             mq, mv, my = mqs[j], mvs[j], mys[j]
             blo, bhi = L_b_lo[j], L_b_hi[j]
             lo_u, hi_u = -math.inf, math.inf
-            pu = pl = None
+            o = n3 + j  # Γ_0 of the upper row; +n lower, +2n Γ_1, +4n Γ_2
             # 3-6. rows at the worst state the data allow, inputs still in the pipe first
             eu = L_eu[j]
             e0 = eu[i0]
-            if e0 < math.inf:
-                qh, vh_, ah, up = obq[j] + mq, obv[j] + mv, oba[j], sent[d]
+            has_up = e0 < math.inf
+            if has_up:
+                qh, vh_, ah, upu = obq[j] + mq, obv[j] + mv, oba[j], sent[d]
                 if y + my > qh:
                     qh = y + my
                 for p in range(d - 1, -1, -1):
-                    dd = sent[p] - up
+                    dd = sent[p] - upu
                     ah += (bhi if dd > 0.0 else blo) * dd
                     vh_ += dt * ah
                     qh += dt * vh_
-                    up = sent[p]
-                cv = L_curve[0][j]
-                h = e0 - qh
-                g1 = L_seu[j][i0] - vh_ + cv.alpha(h)
-                base = qh + dt * vh_ + dt2 * ah
+                    upu = sent[p]
+                cvu = curves_up[j]
+                hu = e0 - qh
+                g1u = L_seu[j][i0] - vh_ + cvu.alpha(hu)
+                baseu = qh + dt * vh_ + dt2 * ah
+                e1u = eu[i1]
                 # outside the safe set (Γ_1 < 0) return to it at once: Γ_1(k+1) >= 0
                 room = (
-                    eu[i1] - cv.inverse((a2 * g1 if g1 > 0.0 else 0.0) + h / dt, dt) - base
+                    e1u - cvu.inverse((a2 * g1u if g1u > 0.0 else 0.0) + hu / dt, dt) - baseu
                 ) / dt2
-                hi_u = up + (room / bhi if room >= 0.0 else room / blo)
-                g[0][j], g[2][j] = h, g1
-                pu = (base, up, eu[i1], cv)
+                hi_u = upu + (room / bhi if room >= 0.0 else room / blo)
+                rv[o] = hu
+                rv[o + n2] = g1u
             el = L_el[j]
             e0 = el[i0]
-            if e0 > -math.inf:
-                ql, vl, al, up = obq[j] - mq, obv[j] - mv, oba[j], sent[d]
+            has_lo = e0 > -math.inf
+            if has_lo:
+                ql, vl, al, upl = obq[j] - mq, obv[j] - mv, oba[j], sent[d]
                 if y - my < ql:
                     ql = y - my
                 for p in range(d - 1, -1, -1):
-                    dd = sent[p] - up
+                    dd = sent[p] - upl
                     al += (blo if dd > 0.0 else bhi) * dd
                     vl += dt * al
                     ql += dt * vl
-                    up = sent[p]
-                cv = L_curve[1][j]
-                h = ql - e0
-                g1 = vl - L_sel[j][i0] + cv.alpha(h)
-                base = ql + dt * vl + dt2 * al
+                    upl = sent[p]
+                cvl = curves_lo[j]
+                hl = ql - e0
+                g1l = vl - L_sel[j][i0] + cvl.alpha(hl)
+                basel = ql + dt * vl + dt2 * al
+                e1l = el[i1]
                 room = (
-                    base - el[i1] - cv.inverse((a2 * g1 if g1 > 0.0 else 0.0) + h / dt, dt)
+                    basel - e1l - cvl.inverse((a2 * g1l if g1l > 0.0 else 0.0) + hl / dt, dt)
                 ) / dt2
-                lo_u = up + (-room / blo if room <= 0.0 else -room / bhi)  # B(Δu) >= -room
-                g[1][j], g[3][j] = h, g1
-                pl = (base, up, el[i1], cv)
+                lo_u = upl + (-room / blo if room <= 0.0 else -room / bhi)  # B(Δu) >= -room
+                rv[o + n] = hl
+                rv[o + n2 + n] = g1l
             # 7. QP: the nominal projected on the rows and the box
             u, code = project_interval(xi[j], lo_u, hi_u, Lumin[j], Lumax[j])
             u_out[j] = u
+            rv[j] = u
+            rv[n2 + j] = u - xi[j]
             if code:
                 if code > worst:
                     worst = code
                 act[j] = u >= hi_u - 1e-12 or (code == 2 and lo_u > hi_u)
                 act[n + j] = u <= lo_u + 1e-12 or (code == 2 and lo_u > hi_u)
             # Γ_2 at the applied input (the record): exact on the same prediction
-            if pu is not None:
-                du = u - pu[1]
-                hn = pu[2] - pu[0] - dt2 * (bhi if du > 0.0 else blo) * du
-                hh, gg = g[0][j], g[2][j]
-                g[4][j] = ((hn - hh) / dt + pu[3].alpha(hn) - gg) / dt + alpha2 * gg
-            if pl is not None:
-                du = u - pl[1]
-                hn = pl[0] + dt2 * (blo if du > 0.0 else bhi) * du - pl[2]
-                hh, gg = g[1][j], g[3][j]
-                g[5][j] = ((hn - hh) / dt + pl[3].alpha(hn) - gg) / dt + alpha2 * gg
+            if has_up:
+                du = u - upu
+                hn = e1u - baseu - dt2 * (bhi if du > 0.0 else blo) * du
+                rv[o + 2 * n2] = ((hn - hu) / dt + cvu.alpha(hn) - g1u) / dt + alpha2 * g1u
+            if has_lo:
+                du = u - upl
+                hn = basel + dt2 * (blo if du > 0.0 else bhi) * du - e1l
+                rv[o + 2 * n2 + n] = ((hn - hl) / dt + cvl.alpha(hn) - g1l) / dt + alpha2 * g1l
             sent.insert(0, u)
             sent.pop()
         if worst == 2:
             self.infeasible_steps += 1
         if model.record(ys, u_out):
             self._plan()
-        flat = np.array([u_out, xi, *g])  # one allocation for the record's numbers
-        applied = flat[0]
-        nom = flat[1]
+        flat = np.array(rv)  # one allocation for the record's numbers
+        applied = flat[:n]
         rec = FilterRecord(
-            nom,
+            flat[n:n2],
             applied,
-            applied - nom,
-            flat[2:].reshape(3, 2, n),
+            flat[n2:n3],
+            flat[n3:].reshape(3, 2, n),
             _active(act, n),
             _STATUS[worst],
             worst == 2,
