@@ -80,9 +80,10 @@ class FilterRecord(NamedTuple):
         nominal: Ξ (N·m), the incoming action.
         applied: the safe input (N·m).
         correction: ``applied - nominal`` (N·m).
-        gammas: ``(3, 2, n)``: Γ_0 = h (rad, to the envelope, at the worst-case state), Γ_1
-            (rad/s) and the enforced Γ_2 at the applied input (rad/s²); row 0 the upper bounds,
-            row 1 the lower ones (NaN where there is no bound).
+        gammas: ``(m+1, 2, n)``: Γ_0 = h (rad; for the default filter to the envelope, at the
+            worst-case state), Γ_1 … Γ_{m-1} and the enforced Γ_m at the applied input (Γ_j in
+            rad/s^j; per sample in the literal readings of :mod:`safety_filter.v1`); row 0 the
+            upper bounds, row 1 the lower ones (NaN where there is no bound). m = 2 here.
         active: ``(2, n)`` whether each row binds.
         status: "optimal" (a row binds), "unconstrained" or "infeasible" (fallback applied).
         fallback: True when the max-min fallback was applied (barrier and torque box conflict).

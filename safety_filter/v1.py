@@ -38,7 +38,7 @@ import inspect
 import math
 from collections import deque
 from collections.abc import Sequence
-from typing import Any, NamedTuple
+from typing import Any
 
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
@@ -52,6 +52,7 @@ from safety_filter.barrier import (
     node_coefficients,
     normalize_alphas,
 )
+from safety_filter.core import FilterRecord  # the same record as the default filter's
 from safety_filter.data_model import AccelerationDataModel, IterationDataModel, PPDEstimator
 from safety_filter.errors import ConfigurationError, InvalidMeasurementError, InvalidNominalError
 from safety_filter.qp import ProxQPSolver, QPSolution, solve_separable
@@ -115,45 +116,6 @@ _MIN = np.minimum.reduce
 _ANY = np.logical_or.reduce
 
 _FORM = {"predictive": "backward", "time": "forward", "iteration": "iteration"}
-
-
-class FilterRecord(NamedTuple):
-    """What the filter did at one step.
-
-    Attributes:
-        nominal: Ξ (N·m), the incoming action.
-        applied: the safe input (N·m).
-        correction: ``applied - nominal`` (N·m).
-        gammas: ``(m+1, 2, n)``: Γ_0 … Γ_{m-1} at step k and the enforced Γ_m at the applied
-            input, row 0 the upper bounds, row 1 the lower ones (NaN where there is no bound).
-            Γ_0 in rad; Γ_j in rad/s^j ("predictive") or rad (literal readings).
-        active: ``(2, n)`` whether each constraint is binding.
-        status: "optimal", "unconstrained" or "infeasible" (see ``QPSolution``).
-        fallback: True when the max-min fallback was applied (barrier and torque bounds conflict).
-        solver: "exact", "proxsuite" or "exact-diag".
-    """
-
-    nominal: NDArray[np.float64]
-    applied: NDArray[np.float64]
-    correction: NDArray[np.float64]
-    gammas: NDArray[np.float64]
-    active: NDArray[np.bool_]
-    status: str
-    fallback: bool
-    solver: str
-
-    def as_info(self) -> dict[str, Any]:
-        """The record as the ``info["safety_filter"]`` dict of the wrapper."""
-        return {
-            "nominal": self.nominal,
-            "applied": self.applied,
-            "correction": self.correction,
-            "gamma": self.gammas,
-            "active": self.active,
-            "status": self.status,
-            "fallback": self.fallback,
-            "solver": self.solver,
-        }
 
 
 def _as_vector(value: Any, n: int, what: str, error: type[Exception]) -> NDArray[np.float64]:

@@ -468,17 +468,7 @@ def main(args: argparse.Namespace) -> int:
         if f not in SLOW_FILTERS or (p in QUICK_PERTURBATIONS and n in ("push", "random"))
     ]
     t0 = time.perf_counter()
-    rows: list[dict[str, Any]] = []
-    if args.jobs > 1:
-        with ProcessPoolExecutor(args.jobs) as ex:
-            for row in ex.map(_star, cells):
-                rows.append(row)
-                _print(row)
-    else:
-        for c in cells:
-            row = run_cell(*c)
-            rows.append(row)
-            _print(row)
+    rows = _run_all(_star, cells, args.jobs)
     mj_iters = 0 if args.quick else args.mujoco_iterations
     if mj_iters > 0:
         mj_cells = [
@@ -487,16 +477,7 @@ def main(args: argparse.Namespace) -> int:
             for c in MUJOCO_CASES
             for n in MUJOCO_NOMINALS
         ]
-        if args.jobs > 1:
-            with ProcessPoolExecutor(args.jobs) as ex:
-                for row in ex.map(_star_mj, mj_cells):
-                    rows.append(row)
-                    _print(row)
-        else:
-            for c in mj_cells:
-                row = run_mujoco_cell(*c)
-                rows.append(row)
-                _print(row)
+        rows += _run_all(_star_mj, mj_cells, args.jobs)
     out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
     with open(out / "robustness.csv", "w", newline="") as fh:
@@ -559,6 +540,24 @@ def _write_summary(out: Path, meta: dict[str, Any], rows: list[dict[str, Any]]) 
 def _read_csv(path: Path) -> list[dict[str, Any]]:
     with open(path, newline="") as fh:
         return list(csv.DictReader(fh))
+
+
+def _run_all(
+    fn: Callable[[tuple[Any, ...]], dict[str, Any]], cells: list[tuple[Any, ...]], jobs: int
+) -> list[dict[str, Any]]:
+    """Run the cells (in ``jobs`` processes when > 1), printing each row as it comes."""
+    rows: list[dict[str, Any]] = []
+    if jobs > 1:
+        with ProcessPoolExecutor(jobs) as ex:
+            for row in ex.map(fn, cells):
+                rows.append(row)
+                _print(row)
+    else:
+        for c in cells:
+            row = fn(c)
+            rows.append(row)
+            _print(row)
+    return rows
 
 
 def _star(c: tuple[Any, ...]) -> dict[str, Any]:
