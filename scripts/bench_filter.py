@@ -456,6 +456,14 @@ def main(argv: Sequence[str] | None = None) -> None:
             w = csv.DictWriter(fh, fieldnames=keys)
             w.writeheader()
             w.writerows(cost)
+    import json
+    import sys
+
+    from scripts.provenance import provenance
+
+    args_used = list(argv) if argv is not None else sys.argv[1:]
+    meta = provenance(["python", "-m", "scripts.bench_filter", *args_used])
+    (out / "meta.json").write_text(json.dumps(meta, indent=2) + "\n")
     md = ["# Safety-filter benchmark", "", f"iterations per cell: {iters}", ""]
     if rows:
         md += ["## Safety", "", _md_table(rows), ""]
