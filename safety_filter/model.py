@@ -152,7 +152,7 @@ class DataDrivenModel:
         self._ms_n = [50.0] * n  # pseudo-count of the prior
         self._vs = [6.0 * (noise_prior * 10.0 / dt) ** 2] * n
         self._res = [0.0] * n
-        self._em = [0.0] * n  # decaying maximum of the unexplained innovation (rad)
+        self._em = [0.0] * n  # mean square of the unexplained innovation (rad²)
         self._segments: list[list[tuple[NDArray[np.float64], NDArray[np.float64]]]] = [
             [] for _ in range(n)
         ]
@@ -243,11 +243,12 @@ class DataDrivenModel:
                 v_ = obv[j] + dt * a_
                 q_ = obq[j] + dt * v_
                 nu = y - q_
-                # model error: the part of the innovation the noise does not explain, as a
-                # decaying maximum (about 1 s of memory)
+                # model error: the part of the innovation the noise does not explain, as an
+                # exponentially weighted mean square (0.2 s): a persistent error keeps its size,
+                # a single outlier (a late or missed cycle of a robot loop) fades instead of
+                # holding the margins up for a second
                 ex = (nu if nu >= 0.0 else -nu) - gn[6]
-                em = em_l[j] * 0.999
-                em_l[j] = ex if ex > em else em
+                em_l[j] += ((ex * ex if ex > 0.0 else 0.0) - em_l[j]) * 0.005
                 q_ += gn[0] * nu
                 v_ += gn[1] * nu
                 a_ += gn[2] * nu
@@ -262,11 +263,11 @@ class DataDrivenModel:
                     v_ += gn[8] * nv
                     a_ += gn[9] * nv
                 obq[j], obv[j], oba[j] = q_, v_, a_
-            em = em_l[j]
-            # a position error e of the one-step prediction is a velocity error of about 2e/dt
-            # for the observer's one-to-two-step lag, and e itself in position
+            em = self.confidence * math.sqrt(em_l[j])
+            # an unexplained position error e moves the observer's velocity by its gain times e,
+            # and the position by e
             mqs[j] = gn[3] + em
-            mvs[j] = gn[4] + 2.0 * em / dt
+            mvs[j] = gn[4] + gn[1] * em
             mys[j] = gn[5] + em
 
     def record(self, ys: list[float], u: list[float]) -> bool:
