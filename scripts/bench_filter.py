@@ -402,6 +402,13 @@ def main(argv: Sequence[str] | None = None) -> None:
     )
     p.add_argument("--out", default="results")
     a = p.parse_args(argv)
+    import sys
+
+    from scripts.provenance import provenance
+
+    # provenance at the start: the run rewrites its own (tracked) result files
+    args_used = list(argv) if argv is not None else sys.argv[1:]
+    start_meta = provenance(["python", "-m", "scripts.bench_filter", *args_used])
     iters = 3 if a.quick else a.iterations
     out = Path(a.out)
     out.mkdir(parents=True, exist_ok=True)
@@ -457,13 +464,8 @@ def main(argv: Sequence[str] | None = None) -> None:
             w.writeheader()
             w.writerows(cost)
     import json
-    import sys
 
-    from scripts.provenance import provenance
-
-    args_used = list(argv) if argv is not None else sys.argv[1:]
-    meta = provenance(["python", "-m", "scripts.bench_filter", *args_used])
-    (out / "meta.json").write_text(json.dumps(meta, indent=2) + "\n")
+    (out / "meta.json").write_text(json.dumps(start_meta, indent=2) + "\n")
     md = ["# Safety-filter benchmark", "", f"iterations per cell: {iters}", ""]
     if rows:
         md += ["## Safety", "", _md_table(rows), ""]

@@ -469,6 +469,13 @@ def main(argv: Sequence[str] | None = None) -> int:
     )
     p.add_argument("--out", type=Path, default=Path("results"))
     a = p.parse_args(argv)
+    import sys
+
+    from scripts.provenance import provenance
+
+    # provenance at the start: the run rewrites its own (tracked) result files
+    args_used = list(argv) if argv is not None else sys.argv[1:]
+    start_meta = provenance(["python", "-m", "scripts.bench_mfipc", *args_used])
     if a.quick:
         a.iterations, a.scenarios = 5, ["paper"]
     for item in a.env:
@@ -537,13 +544,8 @@ def main(argv: Sequence[str] | None = None) -> int:
     )
     (a.out / "bench_mfipc.md").write_text(text)
     import json
-    import sys
 
-    from scripts.provenance import provenance
-
-    args_used = list(argv) if argv is not None else sys.argv[1:]
-    meta = provenance(["python", "-m", "scripts.bench_mfipc", *args_used])
-    (a.out / "meta.json").write_text(json.dumps(meta, indent=2) + "\n")
+    (a.out / "meta.json").write_text(json.dumps(start_meta, indent=2) + "\n")
     print(_markdown(summary))
     print(f"wrote {a.out / 'bench_mfipc.md'}")
     return 0

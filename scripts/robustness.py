@@ -458,6 +458,8 @@ def main(args: argparse.Namespace) -> int:
         ["push", "square"] if args.quick and args.nominals == list(NOMINALS) else args.nominals
     )
     iters, steps = (2, 1500) if args.quick else (args.iterations, args.steps)
+    # provenance at the start: the run rewrites its own (tracked) result files
+    meta = _provenance(getattr(args, "argv", []) or [])
     cells = [
         (f, p, n, iters, steps)
         for f in filters
@@ -484,7 +486,6 @@ def main(args: argparse.Namespace) -> int:
         w = csv.DictWriter(fh, fieldnames=list(rows[0]))
         w.writeheader()
         w.writerows(rows)
-    meta = _provenance(getattr(args, "argv", []) or [])
     meta["wall_s"] = time.perf_counter() - t0
     meta["cells"] = len(rows)
     (out / "robustness.json").write_text(json.dumps(meta, indent=2) + "\n")
