@@ -32,12 +32,18 @@ from numpy.typing import NDArray
 from panda_ilc_env.env import PandaILCEnv
 from panda_ilc_env.errors import PandaILCError
 from panda_ilc_env.wrappers import (
+    REWARDS,
     DecisionRate,
     FeatureMap,
     NormalizedAction,
+    TaskSampler,
     TrackingFeatures,
+    TrackingReward,
     action_to_torque,
+    random_task,
 )
+
+from agents.residual import FORMULATIONS, ResidualAction, ResidualLaw
 
 __all__ = [
     "ALGORITHMS",
@@ -45,6 +51,8 @@ __all__ = [
     "FILTERS",
     "MODEL_NAME",
     "NORMALIZER_NAME",
+    "TASK_SETS",
+    "TRAIN_SCENARIOS",
     "CheckpointError",
     "PolicyAgent",
     "RLEnvConfig",
@@ -59,6 +67,12 @@ ALGORITHMS = ("ppo", "sac", "td3")
 
 FILTERS = ("none", "dhi-cbf")
 """Safety filters that can sit under the decision-rate wrapper during training."""
+
+TASK_SETS = ("fixed", "mixed")
+"""Training tasks: the config's scenario only, or a mix of library scenarios and random ones."""
+
+TRAIN_SCENARIOS = ("paper", "moving_boundary", "conflict_at_start", "no_conflict")
+"""Library scenarios of the ``"mixed"`` task set (``two_sided`` is kept for evaluation)."""
 
 MODEL_NAME = "model.zip"
 CONFIG_NAME = "config.json"
@@ -93,6 +107,18 @@ class RLEnvConfig:
         repeat: plant steps per decision (1 ms each).
         features: feed :class:`~panda_ilc_env.wrappers.FeatureMap` features (True) or the raw
             observation (False).
+        formulation: what the action is (:data:`agents.residual.FORMULATIONS`): the full
+            torque (``"torque"``), a correction on a PD tracker (``"residual_pd"``) or an
+            ILC-like correction on the previous iteration's torque (``"iteration_residual"``).
+        residual_scale: half-width s of the residual box (None: the formulation's default,
+            :data:`agents.residual.DEFAULT_RESIDUAL_SCALE`); unused for ``"torque"``.
+        reward: ``"env"`` (the env's quadratic reward) or ``"log_error"``
+            (:class:`~panda_ilc_env.wrappers.TrackingReward`).
+        tasks: ``"fixed"`` (``scenario`` only) or ``"mixed"``: each drawn task is, with
+            probability 1/2, one of :data:`TRAIN_SCENARIOS`, else
+            :func:`~panda_ilc_env.wrappers.random_task` (training only; evaluation runs on a
+            named task).
+        iterations_per_task: ILC iterations on each drawn task (``"mixed"`` only).
     """
 
     scenario: str = "paper"
@@ -101,10 +127,32 @@ class RLEnvConfig:
     filter_kwargs: Mapping[str, Any] = field(default_factory=dict)
     repeat: int = 20
     features: bool = True
+    formulation: str = "torque"
+    residual_scale: float | None = None
+    reward: str = "env"
+    tasks: str = "fixed"
+    iterations_per_task: int = 1
 
     def __post_init__(self) -> None:
         if self.filter not in FILTERS:
             raise CheckpointError(f"unknown filter {self.filter!r}; valid: {', '.join(FILTERS)}")
+        for name, value, valid in (
+            ("formulation", self.formulation, FORMULATIONS),
+            ("reward", self.reward, REWARDS),
+            ("tasks", self.tasks, TASK_SETS),
+        ):
+            if value not in valid:
+                raise CheckpointError(f"unknown {name} {value!r}; valid: {', '.join(valid)}")
+        if (
+            isinstance(self.iterations_per_task, bool)
+            or not isinstance(self.iterations_per_task, int)
+            or self.iterations_per_task < 1
+        ):
+            raise CheckpointError(
+                f"iterations_per_task must be an integer >= 1, got {self.iterations_per_task!r}"
+            )
+        if self.residual_scale is not None and not self.residual_scale > 0:
+            raise CheckpointError(f"residual_scale must be > 0, got {self.residual_scale!r}")
         if isinstance(self.repeat, bool) or not isinstance(self.repeat, int) or self.repeat < 1:
             raise CheckpointError(f"repeat must be an integer >= 1, got {self.repeat!r}")
 
@@ -126,6 +174,12 @@ class RLEnvConfig:
             )
         return cls(**dict(data))
 
+    def law(self) -> ResidualLaw | None:
+        """The residual law of the formulation (None for ``"torque"``)."""
+        if self.formulation == "torque":
+            return None
+        return ResidualLaw(self.formulation, self.residual_scale)
+
 
 def wrap_filter(env: gym.Env[Any, Any], name: str, kwargs: Mapping[str, Any]) -> gym.Env[Any, Any]:
     """Put the named safety filter on ``env`` at the plant rate (``"none"`` returns ``env``)."""
@@ -143,10 +197,39 @@ def wrap_filter(env: gym.Env[Any, Any], name: str, kwargs: Mapping[str, Any]) ->
     raise CheckpointError(f"unknown filter {name!r}; valid: {', '.join(FILTERS)}")
 
 
-def make_rl_env(config: RLEnvConfig) -> gym.Env[Any, Any]:
-    """The training env of ``config``: features(normalised action(decision rate(filter(env))))."""
-    env: gym.Env[Any, Any] = PandaILCEnv(config.scenario, **dict(config.env_kwargs))
-    env = wrap_filter(env, config.filter, config.filter_kwargs)
+def _draw_task(config: RLEnvConfig, rng: np.random.Generator) -> gym.Env[Any, Any]:
+    """One filtered env of the ``"mixed"`` task set."""
+    kw = dict(config.env_kwargs)
+    if rng.random() < 0.5:
+        scenario = TRAIN_SCENARIOS[int(rng.integers(len(TRAIN_SCENARIOS)))]
+        env: gym.Env[Any, Any] = PandaILCEnv(scenario, **kw)
+    else:
+        duration = float(kw.pop("duration", 10.0))
+        env = PandaILCEnv("paper", **{**kw, **random_task(rng, duration)})
+    return wrap_filter(env, config.filter, config.filter_kwargs)
+
+
+def make_rl_env(config: RLEnvConfig, seed: int = 0) -> gym.Env[Any, Any]:
+    """The training env of ``config``::
+
+        features(normalised action(decision rate([log-error reward](
+            [residual law](filter(env | task sampler))))))
+
+    ``seed`` seeds the task draws of ``tasks="mixed"`` until the first seeded reset.
+    """
+    env: gym.Env[Any, Any]
+    if config.tasks == "mixed":
+        env = TaskSampler(
+            lambda rng: _draw_task(config, rng), config.iterations_per_task, seed=seed
+        )
+    else:
+        env = PandaILCEnv(config.scenario, **dict(config.env_kwargs))
+        env = wrap_filter(env, config.filter, config.filter_kwargs)
+    law = config.law()
+    if law is not None:
+        env = ResidualAction(env, law)
+    if config.reward == "log_error":
+        env = TrackingReward(env)
     env = DecisionRate(env, config.repeat)
     env = NormalizedAction(env)
     if config.features:
@@ -169,6 +252,9 @@ class PolicyAgent:
         features: whether the policy expects :class:`~panda_ilc_env.wrappers.FeatureMap` input.
         normalize: optional observation normaliser (e.g. ``VecNormalize.normalize_obs``).
         obs_size: the policy's input size, checked against the env at each iteration start.
+        law: a residual law (:class:`agents.residual.ResidualLaw`): the mapped action is then
+            the held residual and the torque is ``law(obs, step, residual)`` at every plant
+            step; ``torque_low`` / ``torque_high`` are the law's box.
     """
 
     def __init__(
@@ -181,6 +267,7 @@ class PolicyAgent:
         features: bool = True,
         normalize: Callable[[NDArray[Any]], NDArray[Any]] | None = None,
         obs_size: int | None = None,
+        law: ResidualLaw | None = None,
     ) -> None:
         if isinstance(repeat, bool) or not isinstance(repeat, int | np.integer) or repeat < 1:
             raise ValueError(f"repeat must be an integer >= 1 (plant steps), got {repeat!r}")
@@ -193,6 +280,7 @@ class PolicyAgent:
         self.features = bool(features)
         self.normalize = normalize
         self.obs_size = obs_size
+        self.law = law
         self._feature_map: FeatureMap | None = None
         self._held: NDArray[np.float64] | None = None
         self.decisions = 0
@@ -220,9 +308,12 @@ class PolicyAgent:
             )
         self._held = None
         self.decisions = 0
+        if self.law is not None:
+            self.law.start(env)
 
     def decide(self, observation: NDArray[np.floating[Any]]) -> NDArray[np.float64]:
-        """Torque (N·m) the policy chooses for this observation (no holding)."""
+        """The mapped action for this observation (no holding): the torque (N·m), or the
+        residual when a ``law`` is set."""
         x: NDArray[Any] = np.asarray(observation)
         if self._feature_map is not None:
             x = self._feature_map(x)
@@ -235,6 +326,8 @@ class PolicyAgent:
         if self._held is None or step % self.repeat == 0:
             self._held = self.decide(observation)
             self.decisions += 1
+        if self.law is not None:
+            return self.law(observation, step, self._held)
         return self._held.copy()
 
     def end_iteration(self, env: gym.Env[Any, Any], metrics: Mapping[str, float]) -> None:
@@ -277,6 +370,7 @@ class SB3Agent(PolicyAgent):
             features=config.features,
             normalize=None if normalizer is None else normalizer.normalize_obs,
             obs_size=int(np.prod(model.observation_space.shape)),
+            law=config.law(),
         )
 
     def _predict(self, x: NDArray[Any]) -> NDArray[Any]:
@@ -309,8 +403,10 @@ class SB3Agent(PolicyAgent):
         try:
             algo = meta["algo"]
             env_cfg = RLEnvConfig.from_dict(meta["env"])
-            low = np.asarray(meta["torque_low"], dtype=np.float64)
-            high = np.asarray(meta["torque_high"], dtype=np.float64)
+            # The box the [-1, 1] action maps onto (the residual's for residual formulations);
+            # older checkpoints only have the torque box, which is the same thing for them.
+            low = np.asarray(meta.get("action_low", meta["torque_low"]), dtype=np.float64)
+            high = np.asarray(meta.get("action_high", meta["torque_high"]), dtype=np.float64)
         except KeyError as exc:
             raise CheckpointError(f"{cfg_path} lacks the key {exc}") from None
         model = algorithm_class(algo).load(str(model_path), device=device)

@@ -14,8 +14,10 @@ env (``agents.SB3Agent``) reproduces exactly what the policy saw and did during 
 
 from __future__ import annotations
 
-from collections.abc import Mapping
-from typing import Any, SupportsFloat
+import math
+from collections.abc import Callable, Mapping
+from dataclasses import dataclass
+from typing import Any, Literal, SupportsFloat
 
 import gymnasium as gym
 import numpy as np
@@ -26,11 +28,19 @@ from panda_ilc_env.errors import InvalidOptionError
 
 __all__ = [
     "FEATURE_SCALES",
+    "LOG_ERROR_SCALE",
+    "REWARDS",
+    "BoundFunction",
+    "CosineReference",
     "DecisionRate",
     "FeatureMap",
     "NormalizedAction",
+    "RewardName",
+    "TaskSampler",
     "TrackingFeatures",
+    "TrackingReward",
     "action_to_torque",
+    "random_task",
 ]
 
 FEATURE_SCALES: Mapping[str, float] = {
@@ -225,3 +235,200 @@ class TrackingFeatures(gym.ObservationWrapper[Any, Any, Any]):
     def observation(self, observation: Any) -> NDArray[np.float32]:
         """Features of the inner observation."""
         return self.feature_map(observation)
+
+
+# --------------------------------------------------------------------------- reward
+RewardName = Literal["env", "log_error"]
+REWARDS: tuple[RewardName, ...] = ("env", "log_error")
+"""Rewards an RL policy can be trained on: the env's own, or :class:`TrackingReward`'s."""
+
+LOG_ERROR_SCALE = 1e-4
+"""e_0 (rad) of the log-error reward: errors well below it cost almost nothing."""
+
+
+class TrackingReward(gym.Wrapper[Any, Any, Any, Any]):
+    """Replace the env's reward by ``-log(1 + ||y_d(k+1) - y(k+1)||² / e_0²)`` per plant step.
+
+    The env's quadratic reward spans seven decades between a 0.5 rad miss and a 1e-4 rad
+    tracker, so once a policy tracks to a few mrad its return barely moves. The log keeps
+    equal reward steps per decade of error. The error comes from the env's own
+    ``info["reward_tracking"] = -tracking_weight ||e||²``; the env's reward stays in
+    ``info["reward_env"]``. Sits at the plant rate, under :class:`DecisionRate`.
+
+    Args:
+        env: the 1 kHz env (possibly filtered or with a residual law on top).
+        scale: e_0 in rad (default :data:`LOG_ERROR_SCALE`).
+    """
+
+    def __init__(self, env: gym.Env[Any, Any], scale: float = LOG_ERROR_SCALE) -> None:
+        if not (math.isfinite(scale) and scale > 0):
+            raise InvalidOptionError(f"scale must be a positive error in rad, got {scale!r}")
+        w = float(env.unwrapped.tracking_weight)  # type: ignore[attr-defined]
+        if w <= 0:
+            raise InvalidOptionError(
+                "TrackingReward reads the error from the env's tracking reward: "
+                f"tracking_weight must be > 0, got {w}"
+            )
+        super().__init__(env)
+        self.scale = float(scale)
+
+    def step(self, action: Any) -> tuple[Any, SupportsFloat, bool, bool, dict[str, Any]]:
+        """One plant step with the log-error reward."""
+        obs, reward, terminated, truncated, info = self.env.step(action)
+        w = float(self.env.unwrapped.tracking_weight)  # type: ignore[attr-defined]
+        e2 = max(0.0, -float(info.get("reward_tracking", 0.0)) / w)
+        info = dict(info)
+        info["reward_env"] = float(reward)
+        return obs, -math.log1p(e2 / self.scale**2), terminated, truncated, info
+
+
+# --------------------------------------------------------------------------- task distribution
+@dataclass(frozen=True)
+class CosineReference:
+    """``y_d(t) = Σ_j c_j (1 - cos(2 π j t / period))`` (rad): starts and ends at rest at 0.
+
+    Attributes:
+        coefficients: ``c_j`` in rad for harmonics j = 1, 2, ...
+        period: s (the iteration length for a reference that returns to the start).
+    """
+
+    coefficients: tuple[float, ...]
+    period: float
+
+    def __call__(self, t: NDArray[np.float64]) -> NDArray[np.float64]:
+        """Reference (rad) at times ``t`` (s)."""
+        w = 2.0 * np.pi / self.period
+        y = np.zeros_like(np.asarray(t, dtype=np.float64))
+        for j, c in enumerate(self.coefficients, start=1):
+            y = y + c * (1.0 - np.cos(j * w * t))
+        return y
+
+
+@dataclass(frozen=True)
+class BoundFunction:
+    """``level + amplitude · sin(2 π t / period + phase)`` (rad, t in s): a bound that may move."""
+
+    level: float
+    amplitude: float = 0.0
+    period: float = 10.0
+    phase: float = 0.0
+
+    def __call__(self, t: NDArray[np.float64]) -> NDArray[np.float64]:
+        """Bound (rad) at times ``t`` (s)."""
+        tt = np.asarray(t, dtype=np.float64)
+        return self.level + self.amplitude * np.sin(2.0 * np.pi * tt / self.period + self.phase)
+
+
+_RANDOM_PEAK = (0.15, 0.5)  # rad: peak |y_d|
+_RANDOM_MAX_SPEED = 0.3  # rad/s
+_RANDOM_MAX_ACCEL = 0.15  # rad/s²: under a third of what 0.7 N·m gives joint 1
+
+
+def random_task(rng: np.random.Generator, duration: float = 10.0) -> dict[str, Any]:
+    """Keyword arguments of ``PandaILCEnv`` for a random smooth single-joint task.
+
+    The reference is a :class:`CosineReference` of 1-3 harmonics over ``duration`` (rest at 0
+    at both ends), peak |y_d| uniform in [0.15, 0.5] rad, scaled down if needed to at most
+    0.3 rad/s and 0.15 rad/s². Each side the reference reaches (beyond 0.05 rad) gets, with
+    probability 0.75, a bound at 70-95 % of the peak on that side, constant or moving by up to
+    0.03 rad, so that the reference crosses it; otherwise that side has no bound.
+    """
+    if not (math.isfinite(duration) and duration > 0):
+        raise InvalidOptionError(f"duration must be positive seconds, got {duration!r}")
+    m = int(rng.integers(1, 4))
+    c = rng.normal(size=m) / np.arange(1, m + 1)
+    ref = CosineReference(tuple(float(x) for x in c), float(duration))
+    t = np.linspace(0.0, duration, 2001)
+    y = ref(t)
+    peak = float(np.abs(y).max())
+    if peak < 1e-9:  # pragma: no cover - a zero draw of every coefficient
+        c, peak = np.array([1.0]), float(np.abs(ref(t)).max() or 1.0)
+    scale = rng.uniform(*_RANDOM_PEAK) / peak
+    v = np.gradient(y, t)
+    a = np.gradient(v, t)
+    scale = min(
+        scale,
+        _RANDOM_MAX_SPEED / max(float(np.abs(v).max()), 1e-12),
+        _RANDOM_MAX_ACCEL / max(float(np.abs(a).max()), 1e-12),
+    )
+    ref = CosineReference(tuple(float(x * scale) for x in c), float(duration))
+    y = ref(t)
+    out: dict[str, Any] = {"reference": ref, "duration": float(duration), "no_upper_bound": True,
+                           "no_lower_bound": True}  # fmt: skip
+    for side, extreme in (("upper", float(y.max())), ("lower", float(y.min()))):
+        if abs(extreme) < 0.05 or rng.random() >= 0.75:
+            continue
+        level = rng.uniform(0.7, 0.95) * extreme
+        # Below the peak at every time (the reference crosses it) and away from the start pose.
+        room = min(0.03, 0.5 * (abs(extreme) - abs(level)), 0.5 * abs(level))
+        amp = float(rng.uniform(0.0, room)) if rng.random() < 0.5 else 0.0
+        bound = BoundFunction(
+            float(level), amp, float(rng.uniform(2.0, 10.0)), float(rng.uniform(0, 2 * np.pi))
+        )
+        out[f"{side}_bound"] = bound
+        out[f"no_{side}_bound"] = False
+    return out
+
+
+class TaskSampler(gym.Wrapper[Any, Any, Any, Any]):
+    """Train on a distribution of tasks: a fresh env every ``iterations_per_task`` iterations.
+
+    ``make_env(rng)`` returns a new (possibly filtered) 1 kHz env for a task drawn with ``rng``;
+    all draws must share the observation and action layout (single-joint tasks of one length
+    do). A seeded ``reset`` re-seeds the draws; every unseeded ``reset`` after
+    ``iterations_per_task`` finished iterations swaps in a new env and starts its first trial
+    (seeded from the same stream), otherwise it starts the next iteration of the current trial.
+    Wrappers above see the current env through ``self.env`` / ``unwrapped``.
+
+    Args:
+        make_env: factory of one task's env from a numpy Generator.
+        iterations_per_task: ILC iterations per drawn task (>= 1).
+        seed: seed of the draws until the first seeded reset.
+    """
+
+    def __init__(
+        self,
+        make_env: Callable[[np.random.Generator], gym.Env[Any, Any]],
+        iterations_per_task: int = 1,
+        seed: int = 0,
+    ) -> None:
+        if (
+            isinstance(iterations_per_task, bool)
+            or not isinstance(iterations_per_task, int | np.integer)
+            or iterations_per_task < 1
+        ):
+            raise InvalidOptionError(
+                f"iterations_per_task must be an integer >= 1, got {iterations_per_task!r}"
+            )
+        self.make_env = make_env
+        self.iterations_per_task = int(iterations_per_task)
+        self._rng = np.random.default_rng(seed)
+        super().__init__(make_env(self._rng))
+        self._done_on_task = 0
+        self.tasks_drawn = 1
+
+    def _swap(self) -> None:
+        self.env.close()
+        self.env = self.make_env(self._rng)
+        self._done_on_task = 0
+        self.tasks_drawn += 1
+
+    def reset(
+        self, *, seed: int | None = None, options: dict[str, Any] | None = None
+    ) -> tuple[Any, dict[str, Any]]:
+        """A seeded reset re-seeds the task draws; see the class docstring for the rest."""
+        if seed is not None:
+            self._rng = np.random.default_rng(seed)
+            self._swap()
+            return self.env.reset(seed=int(self._rng.integers(2**31)), options=options)
+        if self._done_on_task >= self.iterations_per_task:
+            self._swap()
+            return self.env.reset(seed=int(self._rng.integers(2**31)), options=options)
+        return self.env.reset(options=options)
+
+    def step(self, action: Any) -> tuple[Any, SupportsFloat, bool, bool, dict[str, Any]]:
+        """One step of the current task's env; counts finished iterations."""
+        obs, reward, terminated, truncated, info = self.env.step(action)
+        if terminated or truncated:
+            self._done_on_task += 1
+        return obs, reward, terminated, truncated, info

@@ -4,11 +4,16 @@
                               [--iterations 3] [--filters none dhi-cbf] [--baselines mfipc pd]
                               [--baseline-iterations 20] [--out results/rl_eval]
 
+A scenario is a named one of PandaILC-v0 or ``random:<seed>``, the random smooth task
+:func:`panda_ilc_env.wrappers.random_task` draws from ``numpy.random.default_rng(seed)`` (the
+held-out references: training draws come from the training seed's stream).
 Every agent runs ``--iterations`` ILC iterations (``run_iteration`` at 1 kHz; the first one
 seeded, then the next iterations of the same trial) per scenario, seed and filter. RL policies do
 not learn across iterations; MFIPC does, so it gets ``--baseline-iterations`` and its first and
 last iterations are both reported. Writes ``rows.csv`` (one row per iteration), ``summary.csv``
-and ``summary.md`` (per agent, filter and scenario) under ``--out`` and prints the table.
+and ``summary.md`` (per agent, filter and scenario) and ``meta.json`` (the command, git commit,
+clean-tree flag, machine, package versions, each checkpoint's training config) under ``--out``
+and prints the table.
 """
 
 from __future__ import annotations
@@ -27,8 +32,10 @@ import numpy as np
 import panda_ilc_env  # noqa: F401  (registers PandaILC-v0)
 from agents.base import Agent, run_iteration
 from agents.sb3 import FILTERS, SB3Agent, wrap_filter
+from panda_ilc_env.errors import InvalidTaskError
+from panda_ilc_env.wrappers import random_task
 
-__all__ = ["SAFE_TOLERANCE", "evaluate", "main", "summarise"]
+__all__ = ["SAFE_TOLERANCE", "evaluate", "main", "make_eval_env", "provenance", "summarise"]
 
 SAFE_TOLERANCE = 1e-4
 """Largest violation (rad) that counts as safe in the verdict."""
@@ -70,7 +77,41 @@ def _baseline_factory(name: str) -> AgentFactory:
         from agents.pd import PDAgent
 
         return lambda env: PDAgent(env)
-    raise SystemExit(f"unknown baseline {name!r}; valid: mfipc, pd")
+    if name == "ilc":
+        from agents.ilc import ILCAgent
+
+        return lambda env: ILCAgent(env)
+    raise SystemExit(f"unknown baseline {name!r}; valid: mfipc, pd, ilc")
+
+
+def make_eval_env(scenario: str, duration: float | None = None) -> gym.Env[Any, Any]:
+    """The plain 1 kHz env of a named scenario or of ``random:<seed>``."""
+    kw: dict[str, Any] = {} if duration is None else {"duration": duration}
+    if scenario.startswith("random:"):
+        try:
+            seed = int(scenario.split(":", 1)[1])
+        except ValueError:
+            raise InvalidTaskError(
+                f"a random scenario is 'random:<integer seed>', got {scenario!r}"
+            ) from None
+        task = random_task(np.random.default_rng(seed), 10.0 if duration is None else duration)
+        return gym.make("PandaILC-v0", scenario="paper", **task)
+    return gym.make("PandaILC-v0", scenario=scenario, **kw)
+
+
+def provenance(argv: Sequence[str]) -> dict[str, Any]:
+    """Command, git commit, clean-tree flag, machine and package versions of this run."""
+    from scripts.compare import git_describe, machine_description
+    from scripts.train_rl import _versions
+
+    commit = git_describe()
+    return {
+        "command": "python -m scripts.eval_rl " + " ".join(argv),
+        "commit": commit.removesuffix("+dirty"),
+        "clean_tree": not commit.endswith("+dirty") and commit != "unknown",
+        "machine": machine_description(),
+        "versions": _versions(),
+    }
 
 
 def evaluate(
@@ -87,11 +128,10 @@ def evaluate(
 ) -> list[dict[str, Any]]:
     """Per-iteration metrics of one agent over scenarios x filters x seeds."""
     rows: list[dict[str, Any]] = []
-    kw = {} if duration is None else {"duration": duration}
     for scenario in scenarios:
         for filt in filters:
             for seed in seeds:
-                env = wrap_filter(gym.make("PandaILC-v0", scenario=scenario, **kw), filt, {})
+                env = wrap_filter(make_eval_env(scenario, duration), filt, {})
                 agent = factory(env)
                 for i in range(iterations):
                     t0 = time.perf_counter()
@@ -241,6 +281,12 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--scenarios", nargs="+", default=list(SINGLE_JOINT_SCENARIOS))
     p.add_argument("--seeds", nargs="+", type=int, default=[0, 1, 2])
     p.add_argument("--iterations", type=int, default=3)
+    p.add_argument(
+        "--iterations-iteration-residual",
+        type=int,
+        default=None,
+        help="iterations for iteration_residual checkpoints (default: --iterations)",
+    )
     p.add_argument("--filters", nargs="+", choices=FILTERS, default=list(FILTERS))
     p.add_argument("--baselines", nargs="*", default=["mfipc", "pd"])
     p.add_argument("--baseline-iterations", type=int, default=20)
@@ -285,12 +331,14 @@ def main(argv: Sequence[str] | None = None) -> int:
     args = build_parser().parse_args(argv)
     ckpts = _find_checkpoints(args.checkpoints)
     n_cells = len(args.scenarios) * len(args.filters)
+    it_ir = args.iterations_iteration_residual or args.iterations
     total = n_cells * (
-        len(ckpts) * len(args.seeds) * args.iterations
+        len(ckpts) * len(args.seeds) * max(args.iterations, it_ir)
         + len(args.baselines) * len(args.baseline_seeds) * args.baseline_iterations
     )
     rows: list[dict[str, Any]] = []
     rl_names: list[str] = []
+    trained: dict[str, Any] = {}
     common = {"scenarios": args.scenarios, "filters": args.filters, "duration": args.duration}
     if args.merge:
         rows = _read_rows(args.merge)
@@ -301,12 +349,19 @@ def main(argv: Sequence[str] | None = None) -> int:
             agent = SB3Agent.load(ck)
             name = ck.name
             rl_names.append(name)
+            trained[name] = {
+                k: agent.metadata.get(k)
+                for k in ("algo", "command", "training_decisions", "training_iterations",
+                          "timesteps_done", "wall_time_s", "env")
+            }  # fmt: skip
+            trained[name]["seed"] = agent.metadata.get("args", {}).get("seed")
+            ir = agent.config.formulation == "iteration_residual"
             rows += evaluate(
                 name,
                 agent.config.filter,
                 lambda env, a=agent: a,
                 seeds=args.seeds,
-                iterations=args.iterations,
+                iterations=it_ir if ir else args.iterations,
                 progress=bar,
                 **common,
             )
@@ -344,6 +399,8 @@ def main(argv: Sequence[str] | None = None) -> int:
     )
     (args.out / "summary.md").write_text(md)
     (args.out / "args.json").write_text(json.dumps(vars(args), default=str))
+    meta = {**provenance(list(argv or [])), "checkpoints": trained}
+    (args.out / "meta.json").write_text(json.dumps(meta, indent=2, default=str) + "\n")
     print(md)
     return 0
 

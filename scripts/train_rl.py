@@ -1,6 +1,15 @@
 """Train a Stable-Baselines3 agent (PPO, SAC or TD3) on PandaILC-v0, raw or behind the filter.
 
     python -m scripts.train_rl --algo sac --filter none --timesteps 30000 --seed 0 --out DIR
+        [--formulation torque|residual_pd|iteration_residual] [--reward env|log_error]
+        [--tasks fixed|mixed] [--iterations-per-task N]
+
+``--formulation`` says what the action is (:mod:`agents.residual`): the full torque (default,
+the ablation), a held correction on a 1 kHz PD tracker (``residual_pd``, the recommended
+baseline) or an ILC-like correction on the previous iteration's torque
+(``iteration_residual``). ``--reward log_error`` replaces the env's quadratic reward by
+:class:`panda_ilc_env.wrappers.TrackingReward`; ``--tasks mixed`` trains on library scenarios
+and random smooth references (:func:`panda_ilc_env.wrappers.random_task`).
 
 Decisions are taken every ``--repeat`` plant steps (default 20 = 50 Hz) through
 :class:`panda_ilc_env.wrappers.DecisionRate`; the safety filter (``--filter dhi-cbf``) runs under
@@ -26,16 +35,19 @@ from typing import Any
 
 import numpy as np
 
+from agents.residual import FORMULATIONS
 from agents.sb3 import (
     ALGORITHMS,
     CONFIG_NAME,
     FILTERS,
     MODEL_NAME,
     NORMALIZER_NAME,
+    TASK_SETS,
     RLEnvConfig,
     algorithm_class,
     make_rl_env,
 )
+from panda_ilc_env.wrappers import REWARDS, NormalizedAction
 
 __all__ = ["build_parser", "main", "train"]
 
@@ -83,6 +95,16 @@ def build_parser() -> argparse.ArgumentParser:
         default=0.1,
         help="TD3: std of Gaussian exploration noise (in [-1, 1] action units)",
     )
+    p.add_argument("--formulation", choices=FORMULATIONS, default="torque")
+    p.add_argument(
+        "--residual-scale",
+        type=float,
+        default=None,
+        help="half-width of the residual box (N·m for residual_pd, x kp for iteration_residual)",
+    )
+    p.add_argument("--reward", choices=REWARDS, default="env")
+    p.add_argument("--tasks", choices=TASK_SETS, default="fixed")
+    p.add_argument("--iterations-per-task", type=int, default=1, help="with --tasks mixed")
     p.add_argument("--raw-obs", action="store_true", help="raw observation, no features")
     p.add_argument("--no-normalize", action="store_true", help="no VecNormalize")
     p.add_argument(
@@ -110,12 +132,16 @@ def _make_callbacks(max_minutes: float | None) -> list[Any]:
     from stable_baselines3.common.callbacks import BaseCallback
 
     class IterationMetrics(BaseCallback):  # type: ignore[misc]
-        """Log each finished iteration's env metrics (rmse, violations, ...) under ``ilc/``."""
+        """Log each finished iteration's env metrics (rmse, violations, ...) under ``ilc/``
+        and count the iterations (robot time spent practising)."""
+
+        iterations = 0
 
         def _on_step(self) -> bool:
             for info in self.locals.get("infos", ()):
                 m = info.get("episode_metrics")
                 if m:
+                    self.iterations += 1
                     for key, value in m.items():
                         self.logger.record_mean(f"ilc/{key}", float(value))
             return True
@@ -171,6 +197,11 @@ def train(
         filter=args.filter,
         repeat=args.repeat,
         features=not args.raw_obs,
+        formulation=args.formulation,
+        residual_scale=args.residual_scale,
+        reward=args.reward,
+        tasks=args.tasks,
+        iterations_per_task=args.iterations_per_task,
     )
     vec_cls = SubprocVecEnv if args.subproc else DummyVecEnv
     venv = make_vec_env(
@@ -188,6 +219,10 @@ def train(
     base_space = probe.unwrapped.action_space
     torque_low = np.asarray(base_space.low, dtype=np.float64)
     torque_high = np.asarray(base_space.high, dtype=np.float64)
+    w: Any = probe
+    while not isinstance(w, NormalizedAction):
+        w = w.env
+    action_low, action_high = w.torque_low.copy(), w.torque_high.copy()
     probe.close()
 
     arch = [int(s) for s in str(args.net_arch).split(",") if s.strip()]
@@ -249,12 +284,16 @@ def train(
         "normalize": normalize,
         "torque_low": torque_low.tolist(),
         "torque_high": torque_high.tolist(),
+        "action_low": action_low.tolist(),
+        "action_high": action_high.tolist(),
         "hyperparameters": {
             k: (repr(v) if k == "action_noise" else v)
             for k, v in kwargs.items()
             if k not in ("verbose", "device")
         },
         "timesteps_done": int(model.num_timesteps),
+        "training_decisions": int(model.num_timesteps),
+        "training_iterations": int(callbacks[0].iterations),
         "plant_steps_done": int(model.num_timesteps) * args.repeat,
         "stopped_by_wall_clock": stopped,
         "wall_time_s": round(wall, 1),
@@ -273,7 +312,8 @@ def main(argv: Sequence[str] | None = None) -> int:
     _, config = train(args, argv)
     print(
         f"saved {args.out}: {config['timesteps_done']} decisions "
-        f"({config['plant_steps_done']} plant steps) in {config['wall_time_s']} s"
+        f"({config['plant_steps_done']} plant steps, {config['training_iterations']} "
+        f"iterations) in {config['wall_time_s']} s"
     )
     return 0
 

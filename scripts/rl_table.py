@@ -1,0 +1,222 @@
+"""The README's RL table from the result files of ``scripts.eval_rl`` runs.
+
+    python -m scripts.rl_table --runs docs/benchmarks/rl/eval [--out docs/benchmarks/rl/table]
+                               [--update-readme README.md]
+
+Reads each run's ``rows.csv`` and ``meta.json``. Per formulation and algorithm (checkpoints of
+several seeds are one group), filter and task set (``paper``, the training scenario, and
+``held-out``, every other evaluated task, averaged per seed), it reports the mean and the
+spread (min-max) over seeds of the last iteration's RMSE outside the conflict, the training
+decisions and iterations (robot time spent practising, mean over seeds), the worst violation
+over every evaluated iteration, and, for the learning baselines (ILC, MFIPC, PD), the RMSE
+after their iterations and how many iterations they need to reach the best RL group's mean.
+Writes ``table.md``, ``table.csv`` and ``meta.json`` (the inputs' provenance) under ``--out``.
+"""
+
+from __future__ import annotations
+
+import argparse
+import csv
+import json
+from collections import defaultdict
+from collections.abc import Mapping, Sequence
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+__all__ = ["build_table", "main"]
+
+README_START = "<!-- rl-table:start -->"
+README_END = "<!-- rl-table:end -->"
+TRAINING_SCENARIO = "paper"
+
+
+def _read(run: Path) -> tuple[list[dict[str, Any]], dict[str, Any]]:
+    rows = []
+    with (run / "rows.csv").open(newline="") as fh:
+        for r in csv.DictReader(fh):
+            rows.append(r)
+    meta = json.loads((run / "meta.json").read_text())
+    return rows, meta
+
+
+def _group_label(info: Mapping[str, Any]) -> str:
+    env = info.get("env") or {}
+    form = env.get("formulation", "torque")
+    extra = []
+    if env.get("reward", "env") != "log_error":
+        extra.append("env reward")
+    if env.get("tasks", "fixed") != "mixed":
+        extra.append("paper only")
+    if env.get("filter", "none") != "none":
+        extra.append("trained behind filter")
+    tail = f" ({', '.join(extra)})" if extra else ""
+    return f"{form} / {str(info.get('algo', '?')).upper()}{tail}"
+
+
+def build_table(runs: Sequence[Path]) -> tuple[list[dict[str, Any]], dict[str, Any]]:
+    """Rows of the table (one per group x filter x task set) and the inputs' provenance."""
+    per_iter: dict[tuple[str, str, str, str], dict[int, float]] = defaultdict(dict)
+    worst: dict[tuple[str, str], float] = defaultdict(float)
+    info: dict[str, dict[str, Any]] = {}
+    metas = []
+    for run in runs:
+        rows, meta = _read(run)
+        metas.append({"run": str(run), **{k: v for k, v in meta.items() if k != "checkpoints"}})
+        info.update(meta.get("checkpoints", {}))
+        for r in rows:
+            key = (r["agent"], r["filter"], r["scenario"], r["seed"])
+            per_iter[key][int(r["iteration"])] = float(r["rmse_outside_conflict"])
+            wk = (r["agent"], r["filter"])
+            worst[wk] = max(worst[wk], float(r["max_violation"]))
+
+    def curve(agent: str, filt: str, scen: str) -> list[float]:
+        seeds = [k for k in per_iter if k[:3] == (agent, filt, scen)]
+        its = per_iter[seeds[0]]
+        return [float(np.mean([per_iter[s][i] for s in seeds])) for i in sorted(its)]
+
+    scen_of: dict[str, list[str]] = defaultdict(list)
+    filters: list[str] = []
+    for a, f, sc, _ in per_iter:
+        if sc not in scen_of[a]:
+            scen_of[a].append(sc)
+        if f not in filters:
+            filters.append(f)
+    groups: dict[str, list[str]] = defaultdict(list)
+    for name in info:
+        groups[_group_label(info[name])].append(name)
+    baselines = [a for a in scen_of if a not in info]
+
+    out: list[dict[str, Any]] = []
+    for label, names in groups.items():
+        for filt in filters:
+            for tset in ("paper", "held-out"):
+                vals, bests, best_its = [], [], []
+                for n in names:
+                    scens = [
+                        s for s in scen_of[n] if (s == TRAINING_SCENARIO) == (tset == "paper")
+                    ]
+                    if not scens:
+                        continue
+                    curves = np.array([curve(n, filt, s) for s in scens])
+                    c = curves.mean(axis=0)
+                    vals.append(float(c[-1]))
+                    bests.append(float(c.min()))
+                    best_its.append(int(np.argmin(c)))
+                if not vals:
+                    continue
+                out.append(
+                    {
+                        "agent": label,
+                        "filter": filt,
+                        "tasks": tset,
+                        "seeds": len(vals),
+                        "rmse_out_mean": float(np.mean(vals)),
+                        "rmse_out_min": float(np.min(vals)),
+                        "rmse_out_max": float(np.max(vals)),
+                        "best_rmse_out_mean": float(np.mean(bests)),
+                        "best_iteration_mean": float(np.mean(best_its)),
+                        "eval_iterations": len(curve(names[0], filt, scen_of[names[0]][0])),
+                        "training_decisions": float(
+                            np.mean([info[n].get("training_decisions") or 0 for n in names])
+                        ),
+                        "training_iterations": float(
+                            np.mean([info[n].get("training_iterations") or 0 for n in names])
+                        ),
+                        "max_violation": max(worst[(n, filt)] for n in names),
+                        "iterations_to_best_rl": "",
+                    }
+                )
+    for b in baselines:
+        for filt in filters:
+            for tset in ("paper", "held-out"):
+                scens = [s for s in scen_of[b] if (s == TRAINING_SCENARIO) == (tset == "paper")]
+                if not scens:
+                    continue
+                c = np.array([curve(b, filt, s) for s in scens]).mean(axis=0)
+                rl = [r for r in out if r["filter"] == filt and r["tasks"] == tset and r["seeds"]]
+                target = min((r["rmse_out_mean"] for r in rl), default=float("nan"))
+                hit = np.flatnonzero(c <= target)
+                out.append(
+                    {
+                        "agent": b,
+                        "filter": filt,
+                        "tasks": tset,
+                        "seeds": 1,
+                        "rmse_out_mean": float(c[-1]),
+                        "rmse_out_min": float(c[-1]),
+                        "rmse_out_max": float(c[-1]),
+                        "best_rmse_out_mean": float(c.min()),
+                        "best_iteration_mean": float(np.argmin(c)),
+                        "eval_iterations": len(c),
+                        "training_decisions": 0.0,
+                        "training_iterations": 0.0,
+                        "max_violation": worst[(b, filt)],
+                        "iterations_to_best_rl": int(hit[0]) + 1 if hit.size else "never",
+                    }
+                )
+    return out, {"inputs": metas}
+
+
+def _markdown(rows: Sequence[Mapping[str, Any]]) -> str:
+    head = (
+        "| agent | filter | tasks | seeds | RMSE outside conflict, last iteration: mean "
+        "[min, max] (rad) | best iteration's RMSE (at iteration) | evaluated iterations | "
+        "training decisions | training iterations | iterations to the best RL mean | "
+        "max violation (rad) |"
+    )
+    lines = [head, "|" + "---|" * 11]
+    for r in rows:
+        spread = (
+            f" [{r['rmse_out_min']:.2e}, {r['rmse_out_max']:.2e}]" if r["seeds"] > 1 else ""
+        )
+        lines.append(
+            f"| {r['agent']} | {r['filter']} | {r['tasks']} | {r['seeds']} | "
+            f"{r['rmse_out_mean']:.2e}{spread} | {r['best_rmse_out_mean']:.2e} "
+            f"({r['best_iteration_mean'] + 1:.0f}) | {r['eval_iterations']} | "
+            f"{r['training_decisions']:,.0f} | {r['training_iterations']:,.0f} | "
+            f"{r['iterations_to_best_rl'] or '-'} | {r['max_violation']:.1e} |"
+        )
+    return "\n".join(lines)
+
+
+def build_parser() -> argparse.ArgumentParser:
+    """The command-line interface."""
+    p = argparse.ArgumentParser(
+        prog="python -m scripts.rl_table", description=__doc__.split("\n\n")[0]
+    )
+    p.add_argument("--runs", nargs="+", type=Path, required=True)
+    p.add_argument("--out", type=Path, default=Path("docs/benchmarks/rl/table"))
+    p.add_argument("--update-readme", type=Path, default=None)
+    return p
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+    """Entry point."""
+    import sys
+
+    args = build_parser().parse_args(argv)
+    rows, meta = build_table(args.runs)
+    cmd = "python -m scripts.rl_table " + " ".join(sys.argv[1:] if argv is None else argv)
+    md = _markdown(rows) + f"\n\nProduced by `{cmd}` from the runs' result files.\n"
+    args.out.mkdir(parents=True, exist_ok=True)
+    (args.out / "table.md").write_text(md)
+    with (args.out / "table.csv").open("w", newline="") as fh:
+        w = csv.DictWriter(fh, fieldnames=list(rows[0]))
+        w.writeheader()
+        w.writerows(rows)
+    (args.out / "meta.json").write_text(json.dumps({"command": cmd, **meta}, indent=2) + "\n")
+    if args.update_readme is not None:
+        text = args.update_readme.read_text()
+        if README_START not in text or README_END not in text:
+            raise SystemExit(f"{args.update_readme} has no {README_START} ... {README_END} block")
+        pre, rest = text.split(README_START, 1)
+        _, post = rest.split(README_END, 1)
+        args.update_readme.write_text(pre + README_START + "\n" + md + README_END + post)
+    print(md)
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
