@@ -21,6 +21,7 @@ from __future__ import annotations
 import argparse
 import csv
 import json
+import sys
 import time
 from collections.abc import Callable, Sequence
 from pathlib import Path
@@ -329,6 +330,8 @@ def main(argv: Sequence[str] | None = None) -> int:
 
     torch.set_num_threads(1)
     args = build_parser().parse_args(argv)
+    # Before any work: the tree may change while a long run goes on.
+    started = provenance(list(sys.argv[1:] if argv is None else argv))
     ckpts = _find_checkpoints(args.checkpoints)
     n_cells = len(args.scenarios) * len(args.filters)
     it_ir = args.iterations_iteration_residual or args.iterations
@@ -399,13 +402,11 @@ def main(argv: Sequence[str] | None = None) -> int:
     )
     (args.out / "summary.md").write_text(md)
     (args.out / "args.json").write_text(json.dumps(vars(args), default=str))
-    meta = {**provenance(list(argv or [])), "checkpoints": trained}
+    meta = {**started, "checkpoints": trained}
     (args.out / "meta.json").write_text(json.dumps(meta, indent=2, default=str) + "\n")
     print(md)
     return 0
 
 
 if __name__ == "__main__":
-    import sys
-
     raise SystemExit(main(sys.argv[1:]))
