@@ -4,8 +4,8 @@
                                [--update-readme README.md]
 
 Reads each run's ``rows.csv`` and ``meta.json``. Per formulation and algorithm (checkpoints of
-several seeds are one group), filter and task set (``paper``, the training scenario, and
-``held-out``, every other evaluated task, averaged per seed), it reports the mean and the
+several seeds are one group), filter and task set (each named scenario; ``random``: every
+``random:<seed>`` task, averaged per seed), it reports the mean and the
 spread (min-max) over seeds of the last iteration's RMSE outside the conflict, the training
 decisions and iterations (robot time spent practising, mean over seeds), the worst violation
 over every evaluated iteration, and, for the learning baselines (ILC, MFIPC, PD), the RMSE
@@ -41,6 +41,11 @@ def _read(run: Path) -> tuple[list[dict[str, Any]], dict[str, Any]]:
     return rows, meta
 
 
+def task_set(scenario: str) -> str:
+    """``"random"`` for every ``random:<seed>`` task, else the scenario's own name."""
+    return "random" if scenario.startswith("random:") else scenario
+
+
 def _group_label(info: Mapping[str, Any]) -> str:
     env = info.get("env") or {}
     form = env.get("formulation", "torque")
@@ -55,8 +60,18 @@ def _group_label(info: Mapping[str, Any]) -> str:
     return f"{form} / {str(info.get('algo', '?')).upper()}{tail}"
 
 
-def build_table(runs: Sequence[Path]) -> tuple[list[dict[str, Any]], dict[str, Any]]:
-    """Rows of the table (one per group x filter x task set) and the inputs' provenance."""
+RECOMMENDED = "residual_pd / SAC"
+"""The group whose accuracy the baselines' iteration counts refer to."""
+
+
+def build_table(
+    runs: Sequence[Path], reference: str = RECOMMENDED
+) -> tuple[list[dict[str, Any]], dict[str, Any]]:
+    """Rows of the table (one per group x filter x task set) and the inputs' provenance.
+
+    The baselines' ``iterations_to_reference`` is the first iteration (1-based) whose RMSE
+    outside the conflict is at most the ``reference`` group's mean on the same filter and task
+    set ("never" within the evaluated iterations, "" without that group)."""
     per_iter: dict[tuple[str, str, str, str], dict[int, float]] = defaultdict(dict)
     worst: dict[tuple[str, str], float] = defaultdict(float)
     info: dict[str, dict[str, Any]] = {}
@@ -73,6 +88,8 @@ def build_table(runs: Sequence[Path]) -> tuple[list[dict[str, Any]], dict[str, A
 
     def curve(agent: str, filt: str, scen: str) -> list[float]:
         seeds = [k for k in per_iter if k[:3] == (agent, filt, scen)]
+        if not seeds:
+            return []
         its = per_iter[seeds[0]]
         return [float(np.mean([per_iter[s][i] for s in seeds])) for i in sorted(its)]
 
@@ -87,15 +104,19 @@ def build_table(runs: Sequence[Path]) -> tuple[list[dict[str, Any]], dict[str, A
     for name in info:
         groups[_group_label(info[name])].append(name)
     baselines = [a for a in scen_of if a not in info]
+    tsets = list(dict.fromkeys(task_set(sc) for a in scen_of for sc in scen_of[a]))
+    tsets.sort(key=lambda t: (t != TRAINING_SCENARIO, t == "random", t))
 
     out: list[dict[str, Any]] = []
     for label, names in groups.items():
         for filt in filters:
-            for tset in ("paper", "held-out"):
+            for tset in tsets:
                 vals, bests, best_its = [], [], []
                 for n in names:
                     scens = [
-                        s for s in scen_of[n] if (s == TRAINING_SCENARIO) == (tset == "paper")
+                        s
+                        for s in scen_of[n]
+                        if task_set(s) == tset and curve(n, filt, s)
                     ]
                     if not scens:
                         continue
@@ -117,26 +138,34 @@ def build_table(runs: Sequence[Path]) -> tuple[list[dict[str, Any]], dict[str, A
                         "rmse_out_max": float(np.max(vals)),
                         "best_rmse_out_mean": float(np.mean(bests)),
                         "best_iteration_mean": float(np.mean(best_its)),
-                        "eval_iterations": len(curve(names[0], filt, scen_of[names[0]][0])),
+                        "eval_iterations": len(c),
                         "training_decisions": float(
                             np.mean([info[n].get("training_decisions") or 0 for n in names])
                         ),
                         "training_iterations": float(
                             np.mean([info[n].get("training_iterations") or 0 for n in names])
                         ),
-                        "max_violation": max(worst[(n, filt)] for n in names),
-                        "iterations_to_best_rl": "",
+                        "max_violation": max(worst.get((n, filt), 0.0) for n in names),
+                        "iterations_to_reference": "",
                     }
                 )
     for b in baselines:
         for filt in filters:
-            for tset in ("paper", "held-out"):
-                scens = [s for s in scen_of[b] if (s == TRAINING_SCENARIO) == (tset == "paper")]
+            for tset in tsets:
+                scens = [
+                    s
+                    for s in scen_of[b]
+                    if task_set(s) == tset and curve(b, filt, s)
+                ]
                 if not scens:
                     continue
                 c = np.array([curve(b, filt, s) for s in scens]).mean(axis=0)
-                rl = [r for r in out if r["filter"] == filt and r["tasks"] == tset and r["seeds"]]
-                target = min((r["rmse_out_mean"] for r in rl), default=float("nan"))
+                ref = [
+                    r
+                    for r in out
+                    if r["agent"] == reference and r["filter"] == filt and r["tasks"] == tset
+                ]
+                target = ref[0]["rmse_out_mean"] if ref else float("nan")
                 hit = np.flatnonzero(c <= target)
                 out.append(
                     {
@@ -153,17 +182,19 @@ def build_table(runs: Sequence[Path]) -> tuple[list[dict[str, Any]], dict[str, A
                         "training_decisions": 0.0,
                         "training_iterations": 0.0,
                         "max_violation": worst[(b, filt)],
-                        "iterations_to_best_rl": int(hit[0]) + 1 if hit.size else "never",
+                        "iterations_to_reference": (
+                            "" if not ref else int(hit[0]) + 1 if hit.size else "never"
+                        ),
                     }
                 )
     return out, {"inputs": metas}
 
 
-def _markdown(rows: Sequence[Mapping[str, Any]]) -> str:
+def _markdown(rows: Sequence[Mapping[str, Any]], reference: str = RECOMMENDED) -> str:
     head = (
         "| agent | filter | tasks | seeds | RMSE outside conflict, last iteration: mean "
         "[min, max] (rad) | best iteration's RMSE (at iteration) | evaluated iterations | "
-        "training decisions | training iterations | iterations to the best RL mean | "
+        f"training decisions | training iterations | iterations to {reference}'s mean | "
         "max violation (rad) |"
     )
     lines = [head, "|" + "---|" * 11]
@@ -176,7 +207,7 @@ def _markdown(rows: Sequence[Mapping[str, Any]]) -> str:
             f"{r['rmse_out_mean']:.2e}{spread} | {r['best_rmse_out_mean']:.2e} "
             f"({r['best_iteration_mean'] + 1:.0f}) | {r['eval_iterations']} | "
             f"{r['training_decisions']:,.0f} | {r['training_iterations']:,.0f} | "
-            f"{r['iterations_to_best_rl'] or '-'} | {r['max_violation']:.1e} |"
+            f"{r['iterations_to_reference'] or '-'} | {r['max_violation']:.1e} |"
         )
     return "\n".join(lines)
 
@@ -189,6 +220,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--runs", nargs="+", type=Path, required=True)
     p.add_argument("--out", type=Path, default=Path("docs/benchmarks/rl/table"))
     p.add_argument("--update-readme", type=Path, default=None)
+    p.add_argument("--reference", default=RECOMMENDED, help="group label the baselines chase")
     return p
 
 
@@ -197,9 +229,9 @@ def main(argv: Sequence[str] | None = None) -> int:
     import sys
 
     args = build_parser().parse_args(argv)
-    rows, meta = build_table(args.runs)
+    rows, meta = build_table(args.runs, args.reference)
     cmd = "python -m scripts.rl_table " + " ".join(sys.argv[1:] if argv is None else argv)
-    md = _markdown(rows) + f"\n\nProduced by `{cmd}` from the runs' result files.\n"
+    md = _markdown(rows, args.reference) + f"\n\nProduced by `{cmd}` from the runs' result files.\n"
     args.out.mkdir(parents=True, exist_ok=True)
     (args.out / "table.md").write_text(md)
     with (args.out / "table.csv").open("w", newline="") as fh:

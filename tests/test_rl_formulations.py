@@ -263,4 +263,4 @@ def test_eval_and_table_on_tiny_checkpoints(trained, tmp_path: Path) -> None:
     ir = [r for r in rows if r["agent"].startswith("iteration_residual") and r["tasks"] == "paper"]
     assert ir and ir[0]["eval_iterations"] == "2"
     ilc = [r for r in rows if r["agent"] == "ilc"]
-    assert {r["tasks"] for r in ilc} == {"paper", "held-out"}
+    assert {r["tasks"] for r in ilc} == {"paper", "random"}
