@@ -119,6 +119,9 @@ class RLEnvConfig:
             :func:`~panda_ilc_env.wrappers.random_task` (training only; evaluation runs on a
             named task).
         iterations_per_task: ILC iterations on each drawn task (``"mixed"`` only).
+        memory_features: feed the iteration-memory features (``prev_input``, ``prev_error``,
+            its previews); off for a policy trained on first iterations only, which would
+            otherwise see them leave its training distribution on later iterations.
     """
 
     scenario: str = "paper"
@@ -132,6 +135,7 @@ class RLEnvConfig:
     reward: str = "env"
     tasks: str = "fixed"
     iterations_per_task: int = 1
+    memory_features: bool = True
 
     def __post_init__(self) -> None:
         if self.filter not in FILTERS:
@@ -233,7 +237,7 @@ def make_rl_env(config: RLEnvConfig, seed: int = 0) -> gym.Env[Any, Any]:
     env = DecisionRate(env, config.repeat)
     env = NormalizedAction(env)
     if config.features:
-        env = TrackingFeatures(env)
+        env = TrackingFeatures(env, memory=config.memory_features)
     return env
 
 
@@ -250,6 +254,7 @@ class PolicyAgent:
         repeat: plant steps per decision.
         torque_low, torque_high: the torque box (N·m) the actions were trained against.
         features: whether the policy expects :class:`~panda_ilc_env.wrappers.FeatureMap` input.
+        memory_features: whether those features include the iteration memory.
         normalize: optional observation normaliser (e.g. ``VecNormalize.normalize_obs``).
         obs_size: the policy's input size, checked against the env at each iteration start.
         law: a residual law (:class:`agents.residual.ResidualLaw`): the mapped action is then
@@ -268,6 +273,7 @@ class PolicyAgent:
         normalize: Callable[[NDArray[Any]], NDArray[Any]] | None = None,
         obs_size: int | None = None,
         law: ResidualLaw | None = None,
+        memory_features: bool = True,
     ) -> None:
         if isinstance(repeat, bool) or not isinstance(repeat, int | np.integer) or repeat < 1:
             raise ValueError(f"repeat must be an integer >= 1 (plant steps), got {repeat!r}")
@@ -278,6 +284,7 @@ class PolicyAgent:
         if (self.torque_low >= self.torque_high).any():
             raise ValueError(f"torque_low {self.torque_low} must be below torque_high")
         self.features = bool(features)
+        self.memory_features = bool(memory_features)
         self.normalize = normalize
         self.obs_size = obs_size
         self.law = law
@@ -295,7 +302,7 @@ class PolicyAgent:
                 f"(joints {u.joint_ids})"
             )
         if self.features:
-            self._feature_map = FeatureMap.from_env(env)
+            self._feature_map = FeatureMap.from_env(env, self.memory_features)
             size = self._feature_map.size
         else:
             self._feature_map = None
@@ -371,6 +378,7 @@ class SB3Agent(PolicyAgent):
             normalize=None if normalizer is None else normalizer.normalize_obs,
             obs_size=int(np.prod(model.observation_space.shape)),
             law=config.law(),
+            memory_features=config.memory_features,
         )
 
     def _predict(self, x: NDArray[Any]) -> NDArray[Any]:

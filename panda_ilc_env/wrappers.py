@@ -155,7 +155,12 @@ class FeatureMap:
     * ``qd`` (rad/s / 0.2) and the reference's slope over the first preview (rad/s / 0.2),
     * bound margins ``upper - y`` and ``y - lower`` now and at the previews (rad, clipped to
       +-0.5 rad since an absent bound reads as the joint's range limit, then / 0.1),
-    * ``phase`` k/T, ``prev_input`` / u_max, ``prev_error`` and its previews (rad / 0.05).
+    * ``phase`` k/T, and, with ``memory`` (default), the iteration memory: ``prev_input`` /
+      u_max, ``prev_error`` and its previews (rad / 0.05).
+
+    A policy trained on first iterations only (one iteration per task) sees constant memory
+    inputs, which leave its training distribution on later iterations of a trial:
+    ``memory=False`` drops them, so the policy acts the same in every iteration.
 
     Args:
         layout: ``env.unwrapped.observation_layout``.
@@ -163,6 +168,7 @@ class FeatureMap:
         torque_limit: |u| bound per joint (N·m).
         preview_steps: ``env.unwrapped.preview_steps`` (steps ahead of each preview).
         dt: control period (s).
+        memory: include the iteration-memory features.
     """
 
     def __init__(
@@ -172,6 +178,7 @@ class FeatureMap:
         torque_limit: NDArray[np.floating[Any]] | float,
         preview_steps: tuple[int, ...],
         dt: float,
+        memory: bool = True,
     ) -> None:
         self.layout = {k: slice(v.start, v.stop) for k, v in layout.items()}
         self.n = int(n_joints)
@@ -180,16 +187,21 @@ class FeatureMap:
         ).copy()
         self.preview_steps = tuple(int(p) for p in preview_steps)
         self.dt = float(dt)
+        self.memory = bool(memory)
         n, p = self.n, len(self.preview_steps)
         # error, error_preview, qd, ref slope, up/low margin, up/low preview margins, phase,
         # prev_input, prev_error, prev_error_preview
-        self.size = n + p * n + n + n + 2 * n + 2 * p * n + 1 + n + n + p * n
+        self.size = n + p * n + n + n + 2 * n + 2 * p * n + 1
+        if self.memory:
+            self.size += n + n + p * n
 
     @classmethod
-    def from_env(cls, env: gym.Env[Any, Any]) -> FeatureMap:
+    def from_env(cls, env: gym.Env[Any, Any], memory: bool = True) -> FeatureMap:
         """The feature map of a (possibly wrapped) PandaILC env."""
         u: Any = env.unwrapped
-        return cls(u.observation_layout, u.n_joints, u.torque_limit, tuple(u.preview_steps), u.dt)
+        return cls(
+            u.observation_layout, u.n_joints, u.torque_limit, tuple(u.preview_steps), u.dt, memory
+        )
 
     def __call__(self, obs: NDArray[np.floating[Any]]) -> NDArray[np.float32]:
         """Features (float32, shape ``(size,)``) of one observation."""
@@ -216,19 +228,24 @@ class FeatureMap:
             np.clip(o[lay["upper_preview"]] - qp, -clip, clip) / s_m,
             np.clip(qp - o[lay["lower_preview"]], -clip, clip) / s_m,
             o[lay["phase"]],
-            o[lay["prev_input"]] / self.torque_limit,
-            o[lay["prev_error"]] / s_e,
-            o[lay["prev_error_preview"]] / s_e,
         ]
+        if self.memory:
+            parts += [
+                o[lay["prev_input"]] / self.torque_limit,
+                o[lay["prev_error"]] / s_e,
+                o[lay["prev_error_preview"]] / s_e,
+            ]
         return np.concatenate(parts).astype(np.float32)
 
 
 class TrackingFeatures(gym.ObservationWrapper[Any, Any, Any]):
-    """Replace the raw observation by :class:`FeatureMap` features (float32 Box, unbounded)."""
+    """Replace the raw observation by :class:`FeatureMap` features (float32 Box, unbounded).
 
-    def __init__(self, env: gym.Env[Any, Any]) -> None:
+    ``memory`` is :class:`FeatureMap`'s (include the iteration-memory features)."""
+
+    def __init__(self, env: gym.Env[Any, Any], memory: bool = True) -> None:
         super().__init__(env)
-        self.feature_map = FeatureMap.from_env(env)
+        self.feature_map = FeatureMap.from_env(env, memory)
         size = self.feature_map.size
         self.observation_space = spaces.Box(-np.inf, np.inf, shape=(size,), dtype=np.float32)
 

@@ -105,6 +105,11 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--reward", choices=REWARDS, default="env")
     p.add_argument("--tasks", choices=TASK_SETS, default="fixed")
     p.add_argument("--iterations-per-task", type=int, default=1, help="with --tasks mixed")
+    p.add_argument(
+        "--no-memory-features",
+        action="store_true",
+        help="drop the iteration-memory features (for policies trained on first iterations)",
+    )
     p.add_argument("--raw-obs", action="store_true", help="raw observation, no features")
     p.add_argument("--no-normalize", action="store_true", help="no VecNormalize")
     p.add_argument(
@@ -202,6 +207,7 @@ def train(
         reward=args.reward,
         tasks=args.tasks,
         iterations_per_task=args.iterations_per_task,
+        memory_features=not args.no_memory_features,
     )
     vec_cls = SubprocVecEnv if args.subproc else DummyVecEnv
     venv = make_vec_env(

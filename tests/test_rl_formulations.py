@@ -39,6 +39,8 @@ def trained(tmp_path_factory: pytest.TempPathFactory):
             argv = ["--algo", "sac", "--timesteps", "300", "--learning-starts", "100"]
             argv += ["--formulation", form, "--reward", "log_error", "--tasks", "mixed"]
             argv += ["--iterations-per-task", "2", "--out", str(out), *_TINY]
+            if form == "residual_pd":
+                argv.append("--no-memory-features")
             model, config = train(build_parser().parse_args(argv), argv)
             _CACHE[form] = (out, model, config)
         return _CACHE[form]
@@ -93,6 +95,23 @@ def test_agent_on_1khz_env_equals_training_chain(trained, form: str) -> None:
         run_iteration(env, agent, seed=5 if i == 0 else None)
         np.testing.assert_array_equal(env.unwrapped.memory.last().input, chain[i])
     assert agent.decisions == 50
+
+
+def test_policy_without_memory_features_acts_the_same_every_iteration(trained) -> None:
+    agent = SB3Agent.load(trained("residual_pd")[0])
+    assert not agent.config.memory_features
+    env = gym.make("PandaILC-v0", duration=0.5)
+    inputs = []
+    for i in range(3):
+        run_iteration(env, agent, seed=1 if i == 0 else None)
+        inputs.append(env.unwrapped.memory.last().input.copy())
+    np.testing.assert_array_equal(inputs[0], inputs[2])
+    # with memory features, the same kind of policy does change across iterations
+    mem = SB3Agent.load(trained("iteration_residual")[0])
+    run_iteration(env, mem, seed=1)
+    u0 = env.unwrapped.memory.last().input.copy()
+    run_iteration(env, mem)
+    assert not np.array_equal(u0, env.unwrapped.memory.last().input)
 
 
 def test_residual_agent_behind_filter_equals_training_chain(trained) -> None:

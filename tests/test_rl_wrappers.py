@@ -151,3 +151,11 @@ def test_features_multi_joint_sizes() -> None:
     fmap = FeatureMap.from_env(env)
     assert fmap(obs).shape == (fmap.size,)
     assert fmap.size == 2 * (1 + 3 + 1 + 1 + 2 + 6 + 1 + 1 + 3) + 1
+
+
+def test_features_without_memory_drop_the_memory_block() -> None:
+    env = PandaILCEnv("paper", duration=0.1)
+    obs, _ = env.reset(seed=0)
+    full, short = FeatureMap.from_env(env), FeatureMap.from_env(env, memory=False)
+    assert short.size == full.size - (1 + 1 + 3)
+    np.testing.assert_array_equal(short(obs), full(obs)[: short.size])
