@@ -1,0 +1,106 @@
+"""Per-iteration return of the env reward and of the log-error reward for reference controllers.
+
+    python -m scripts.rl_reward_scale [--scenario paper] [--out docs/benchmarks/rl/reward_scale]
+
+Runs one iteration each of zero torque, PD (the fixed-gain PD under the residual formulations,
+:class:`agents.residual.ResidualLaw` with a zero residual), PD with the same law plus a constant
+0.01 N·m offset, and ILC after 20 iterations, on the plain env, and sums per plant step the
+env's ``reward_tracking`` and ``reward_effort`` and the
+:class:`panda_ilc_env.wrappers.TrackingReward` reward. Shows how much each reward separates a
+good tracker from a better one. Writes ``reward_scale.json`` (with provenance) under ``--out``.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import math
+import sys
+from collections.abc import Sequence
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+__all__ = ["main", "returns"]
+
+
+def returns(env: Any, torque_of: Any, seed: int | None = 0) -> dict[str, float]:
+    """Sums over one iteration of the env's reward terms and of the log-error reward."""
+    from panda_ilc_env.wrappers import LOG_ERROR_SCALE
+
+    obs, _ = env.reset(seed=seed)
+    u: Any = env.unwrapped
+    track = effort = log_err = 0.0
+    k = 0
+    while True:
+        obs, _, _, tr, info = env.step(torque_of(obs, k))
+        track += info["reward_tracking"]
+        effort += info["reward_effort"]
+        e2 = -info["reward_tracking"] / u.tracking_weight
+        log_err += -math.log1p(e2 / LOG_ERROR_SCALE**2)
+        k += 1
+        if tr:
+            return {
+                "env_tracking": track,
+                "env_effort": effort,
+                "env_total": track + effort,
+                "log_error": log_err,
+                "rmse_outside_conflict": float(info["episode_metrics"]["rmse_outside_conflict"]),
+            }
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+    """Entry point."""
+    from agents import ILCAgent, run_iteration
+    from agents.residual import ResidualLaw
+    from panda_ilc_env import PandaILCEnv
+    from scripts.eval_rl import provenance
+
+    p = argparse.ArgumentParser(prog="python -m scripts.rl_reward_scale")
+    p.add_argument("--scenario", default="paper")
+    p.add_argument("--out", type=Path, default=Path("docs/benchmarks/rl/reward_scale"))
+    args = p.parse_args(argv)
+    cmd_args = list(sys.argv[1:] if argv is None else argv)
+    meta = provenance(cmd_args)
+    meta["command"] = "python -m scripts.rl_reward_scale " + " ".join(cmd_args)
+
+    env = PandaILCEnv(args.scenario)
+    law = ResidualLaw("residual_pd")
+    out: dict[str, Any] = {}
+    out["zero torque"] = returns(env, lambda o, k: np.zeros(1))
+
+    def pd(offset: float) -> Any:
+        def f(o: Any, k: int) -> Any:
+            if k == 0:
+                law.start(env)
+            return law(o, k, np.array([offset]))
+
+        return f
+
+    out["PD (residual 0)"] = returns(env, pd(0.0))
+    out["PD + 0.01 N·m"] = returns(env, pd(0.01))
+    agent = ILCAgent(env)
+    for i in range(20):
+        run_iteration(env, agent, seed=0 if i == 0 else None)
+
+    def ilc(o: Any, k: int) -> Any:
+        if k == 0:
+            agent.start_iteration(env)
+        return agent.act(o, k)
+
+    out["ILC, iteration 21"] = returns(env, ilc, seed=None)
+    result = {**meta, "scenario": args.scenario, "returns": out}
+    args.out.mkdir(parents=True, exist_ok=True)
+    (args.out / "reward_scale.json").write_text(json.dumps(result, indent=2) + "\n")
+    for name, r in out.items():
+        print(
+            f"{name:>20}: env tracking {r['env_tracking']:.4g}, effort {r['env_effort']:.4g}, "
+            f"log-error {r['log_error']:.4g}, RMSE outside conflict "
+            f"{r['rmse_outside_conflict']:.3g} rad"
+        )
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
