@@ -10,7 +10,8 @@ spread (min-max) over seeds of the last iteration's RMSE outside the conflict, t
 decisions and iterations (robot time spent practising, mean over seeds), the worst violation
 over every evaluated iteration, and, for the learning baselines (ILC, MFIPC, PD), the RMSE
 after their iterations and how many iterations they need to reach the best RL group's mean.
-Writes ``table.md``, ``table.csv`` and ``meta.json`` (the inputs' provenance) under ``--out``.
+Writes ``table.md`` (every column), ``compact.md`` (one line per agent, the README's block),
+``table.csv`` and ``meta.json`` (the inputs' provenance) under ``--out``.
 """
 
 from __future__ import annotations
@@ -62,6 +63,19 @@ def _group_label(info: Mapping[str, Any]) -> str:
 
 RECOMMENDED = "residual_pd / SAC"
 """The group whose accuracy the baselines' iteration counts refer to."""
+
+
+def _decisions(info: Mapping[str, Any]) -> float:
+    return float(info.get("training_decisions") or info.get("timesteps_done") or 0)
+
+
+def _iterations(info: Mapping[str, Any]) -> float:
+    """Counted by the trainer; for older checkpoints, plant steps over the 10 s horizon."""
+    if info.get("training_iterations") is not None:
+        return float(info["training_iterations"])
+    env = info.get("env") or {}
+    duration = float((env.get("env_kwargs") or {}).get("duration") or 10.0)
+    return _decisions(info) * int(env.get("repeat", 20)) * 1e-3 / duration
 
 
 def build_table(
@@ -139,11 +153,9 @@ def build_table(
                         "best_rmse_out_mean": float(np.mean(bests)),
                         "best_iteration_mean": float(np.mean(best_its)),
                         "eval_iterations": len(c),
-                        "training_decisions": float(
-                            np.mean([info[n].get("training_decisions") or 0 for n in names])
-                        ),
+                        "training_decisions": float(np.mean([_decisions(info[n]) for n in names])),
                         "training_iterations": float(
-                            np.mean([info[n].get("training_iterations") or 0 for n in names])
+                            np.mean([_iterations(info[n]) for n in names])
                         ),
                         "max_violation": max(worst.get((n, filt), 0.0) for n in names),
                         "iterations_to_reference": "",
@@ -212,6 +224,46 @@ def _markdown(rows: Sequence[Mapping[str, Any]], reference: str = RECOMMENDED) -
     return "\n".join(lines)
 
 
+def compact(rows: Sequence[Mapping[str, Any]], reference: str = RECOMMENDED) -> str:
+    """One line per agent: the last iteration's RMSE outside the conflict per filter and task
+    set (mean [min, max] over seeds; for baselines also the iterations they need to reach the
+    ``reference`` group's mean), training cost, and the worst violation behind the filter."""
+    agents = list(dict.fromkeys(r["agent"] for r in rows))
+    filters = list(dict.fromkeys(r["filter"] for r in rows))
+    tsets = list(dict.fromkeys(r["tasks"] for r in rows))
+    idx = {(r["agent"], r["filter"], r["tasks"]): r for r in rows}
+    cols = [(f, t) for f in filters for t in tsets]
+    head = (
+        "| agent | seeds | "
+        + " | ".join(f"{'plain' if f == 'none' else f} · {t}" for f, t in cols)
+        + " | training decisions | training iterations | max violation behind the filter (rad) |"
+    )
+    lines = [head, "|" + "---|" * (len(cols) + 5)]
+    for a in agents:
+        cells = []
+        first = next(r for r in rows if r["agent"] == a)
+        for f, t in cols:
+            r = idx.get((a, f, t))
+            if r is None:
+                cells.append("-")
+                continue
+            c = f"{r['rmse_out_mean']:.1e}"
+            if r["seeds"] > 1:
+                c += f" [{r['rmse_out_min']:.1e}, {r['rmse_out_max']:.1e}]"
+            hit = r["iterations_to_reference"]
+            if hit == "never":
+                c += " (never)"
+            elif hit != "":
+                c += f" ({hit} it.)"
+            cells.append(c)
+        filt = [r for r in rows if r["agent"] == a and r["filter"] != "none"]
+        viol = f"{max(r['max_violation'] for r in filt):.1e}" if filt else "-"
+        dec = f"{first['training_decisions']:,.0f}" if first["training_decisions"] else "-"
+        its = f"{first['training_iterations']:,.0f}" if first["training_iterations"] else "-"
+        lines.append(f"| {a} | {first['seeds']} | " + " | ".join(cells) + f" | {dec} | {its} | {viol} |")
+    return "\n".join(lines)
+
+
 def build_parser() -> argparse.ArgumentParser:
     """The command-line interface."""
     p = argparse.ArgumentParser(
@@ -231,9 +283,18 @@ def main(argv: Sequence[str] | None = None) -> int:
     args = build_parser().parse_args(argv)
     rows, meta = build_table(args.runs, args.reference)
     cmd = "python -m scripts.rl_table " + " ".join(sys.argv[1:] if argv is None else argv)
-    md = _markdown(rows, args.reference) + f"\n\nProduced by `{cmd}` from the runs' result files.\n"
+    note = f"\n\nProduced by `{cmd}` from the runs' result files.\n"
+    md = _markdown(rows, args.reference) + note
+    legend = (
+        "\n\nRMSE outside the conflict (rad) at the last evaluated iteration, mean [min, max] "
+        "over seeds; `random` is the mean over the held-out random references. For the "
+        f"baselines, (N it.) is the first iteration at which they are as good as {args.reference}'s "
+        "mean in that column, (never) within the evaluated iterations."
+    )
+    short = compact(rows, args.reference) + legend + note
     args.out.mkdir(parents=True, exist_ok=True)
     (args.out / "table.md").write_text(md)
+    (args.out / "compact.md").write_text(short)
     with (args.out / "table.csv").open("w", newline="") as fh:
         w = csv.DictWriter(fh, fieldnames=list(rows[0]))
         w.writeheader()
@@ -245,8 +306,8 @@ def main(argv: Sequence[str] | None = None) -> int:
             raise SystemExit(f"{args.update_readme} has no {README_START} ... {README_END} block")
         pre, rest = text.split(README_START, 1)
         _, post = rest.split(README_END, 1)
-        args.update_readme.write_text(pre + README_START + "\n" + md + README_END + post)
-    print(md)
+        args.update_readme.write_text(pre + README_START + "\n" + short + README_END + post)
+    print(short)
     return 0
 
 
