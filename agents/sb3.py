@@ -29,6 +29,7 @@ import gymnasium as gym
 import numpy as np
 from numpy.typing import NDArray
 
+from agents.residual import FORMULATIONS, ResidualAction, ResidualLaw
 from panda_ilc_env.env import PandaILCEnv
 from panda_ilc_env.errors import PandaILCError
 from panda_ilc_env.wrappers import (
@@ -42,8 +43,6 @@ from panda_ilc_env.wrappers import (
     action_to_torque,
     random_task,
 )
-
-from agents.residual import FORMULATIONS, ResidualAction, ResidualLaw
 
 __all__ = [
     "ALGORITHMS",

@@ -127,11 +127,7 @@ def build_table(
             for tset in tsets:
                 vals, bests, best_its = [], [], []
                 for n in names:
-                    scens = [
-                        s
-                        for s in scen_of[n]
-                        if task_set(s) == tset and curve(n, filt, s)
-                    ]
+                    scens = [s for s in scen_of[n] if task_set(s) == tset and curve(n, filt, s)]
                     if not scens:
                         continue
                     curves = np.array([curve(n, filt, s) for s in scens])
@@ -164,11 +160,7 @@ def build_table(
     for b in baselines:
         for filt in filters:
             for tset in tsets:
-                scens = [
-                    s
-                    for s in scen_of[b]
-                    if task_set(s) == tset and curve(b, filt, s)
-                ]
+                scens = [s for s in scen_of[b] if task_set(s) == tset and curve(b, filt, s)]
                 if not scens:
                     continue
                 c = np.array([curve(b, filt, s) for s in scens]).mean(axis=0)
@@ -211,9 +203,7 @@ def _markdown(rows: Sequence[Mapping[str, Any]], reference: str = RECOMMENDED) -
     )
     lines = [head, "|" + "---|" * 11]
     for r in rows:
-        spread = (
-            f" [{r['rmse_out_min']:.2e}, {r['rmse_out_max']:.2e}]" if r["seeds"] > 1 else ""
-        )
+        spread = f" [{r['rmse_out_min']:.2e}, {r['rmse_out_max']:.2e}]" if r["seeds"] > 1 else ""
         lines.append(
             f"| {r['agent']} | {r['filter']} | {r['tasks']} | {r['seeds']} | "
             f"{r['rmse_out_mean']:.2e}{spread} | {r['best_rmse_out_mean']:.2e} "
@@ -260,7 +250,9 @@ def compact(rows: Sequence[Mapping[str, Any]], reference: str = RECOMMENDED) -> 
         viol = f"{max(r['max_violation'] for r in filt):.1e}" if filt else "-"
         dec = f"{first['training_decisions']:,.0f}" if first["training_decisions"] else "-"
         its = f"{first['training_iterations']:,.0f}" if first["training_iterations"] else "-"
-        lines.append(f"| {a} | {first['seeds']} | " + " | ".join(cells) + f" | {dec} | {its} | {viol} |")
+        lines.append(
+            f"| {a} | {first['seeds']} | " + " | ".join(cells) + f" | {dec} | {its} | {viol} |"
+        )
     return "\n".join(lines)
 
 
@@ -288,8 +280,8 @@ def main(argv: Sequence[str] | None = None) -> int:
     legend = (
         "\n\nRMSE outside the conflict (rad) at the last evaluated iteration, mean [min, max] "
         "over seeds; `random` is the mean over the held-out random references. For the "
-        f"baselines, (N it.) is the first iteration at which they are as good as {args.reference}'s "
-        "mean in that column, (never) within the evaluated iterations."
+        "baselines, (N it.) is the first iteration at which they are as good as "
+        f"{args.reference}'s mean in that column, (never) within the evaluated iterations."
     )
     short = compact(rows, args.reference) + legend + note
     args.out.mkdir(parents=True, exist_ok=True)

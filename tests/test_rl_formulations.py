@@ -53,7 +53,7 @@ FORMS = ["torque", "residual_pd", "iteration_residual"]
 
 @pytest.mark.parametrize("form", FORMS)
 def test_short_training_saves_reloads_and_predicts_identically(trained, form: str) -> None:
-    out, model, config = trained(form)
+    out, model, _ = trained(form)
     saved = json.loads((out / "config.json").read_text())
     assert saved["env"]["formulation"] == form and saved["env"]["tasks"] == "mixed"
     assert saved["training_decisions"] >= 300
@@ -283,3 +283,30 @@ def test_eval_and_table_on_tiny_checkpoints(trained, tmp_path: Path) -> None:
     assert ir and ir[0]["eval_iterations"] == "2"
     ilc = [r for r in rows if r["agent"] == "ilc"]
     assert {r["tasks"] for r in ilc} == {"paper", "random"}
+
+
+_SHIPPED = sorted(Path(__file__).resolve().parents[1].glob("checkpoints/residual_pd_sac_s*"))
+
+
+@pytest.mark.skipif(len(_SHIPPED) < 3, reason="the residual_pd checkpoints are not shipped")
+def test_shipped_residual_checkpoints_load_offline_and_record_their_training(monkeypatch) -> None:
+    import socket
+
+    def no_network(*args: Any, **kwargs: Any) -> None:
+        raise OSError("network access during checkpoint loading")
+
+    monkeypatch.setattr(socket, "socket", no_network)
+    seeds = set()
+    for path in _SHIPPED:
+        cfg = json.loads((path / "config.json").read_text())
+        assert cfg["command"].startswith("python -m scripts.train_rl ")
+        assert cfg["env"]["formulation"] == "residual_pd" and cfg["env"]["tasks"] == "mixed"
+        assert cfg["training_decisions"] > 0 and cfg["training_iterations"] > 0
+        assert cfg["wall_time_s"] <= 30 * 60 + 60
+        seeds.add(cfg["args"]["seed"])
+        agent = SB3Agent.load(path)
+        env = gym.make("PandaILC-v0", duration=0.5)
+        m = run_iteration(env, agent, seed=0)
+        assert np.abs(env.unwrapped.memory.last().input).max() <= 0.7
+        assert math.isfinite(m["rmse"])
+    assert len(seeds) >= 3
