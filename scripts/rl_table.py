@@ -272,9 +272,13 @@ def main(argv: Sequence[str] | None = None) -> int:
     """Entry point."""
     import sys
 
+    from scripts.eval_rl import provenance
+
     args = build_parser().parse_args(argv)
+    cmd_args = list(sys.argv[1:] if argv is None else argv)
+    started = provenance(cmd_args)  # before the README is rewritten
     rows, meta = build_table(args.runs, args.reference)
-    cmd = "python -m scripts.rl_table " + " ".join(sys.argv[1:] if argv is None else argv)
+    cmd = "python -m scripts.rl_table " + " ".join(cmd_args)
     note = f"\n\nProduced by `{cmd}` from the runs' result files.\n"
     md = _markdown(rows, args.reference) + note
     legend = (
@@ -291,7 +295,8 @@ def main(argv: Sequence[str] | None = None) -> int:
         w = csv.DictWriter(fh, fieldnames=list(rows[0]))
         w.writeheader()
         w.writerows(rows)
-    (args.out / "meta.json").write_text(json.dumps({"command": cmd, **meta}, indent=2) + "\n")
+    started["command"] = cmd
+    (args.out / "meta.json").write_text(json.dumps({**started, **meta}, indent=2) + "\n")
     if args.update_readme is not None:
         text = args.update_readme.read_text()
         if README_START not in text or README_END not in text:
