@@ -7,7 +7,10 @@
 * ``"iteration_residual"``: the previous iteration's realised torque plus the PD plus a learned
   multiple of the previous error ahead, ``u_i(k) = clip(u_{i-1}(k) + PD(k) + a · kp ·
   e_{i-1}(k + p))`` with ``a ∈ [-s, s]`` (dimensionless) and ``p`` the env's longest preview;
-  with a constant ``a`` this is a P-type ILC update with phase lead on top of the PD loop.
+  with a constant ``a`` this is a P-type ILC update with phase lead on top of the PD loop. In
+  iteration 0 of a trial there is no previous iteration to learn from (the env's stand-in is
+  the start pose held, whose "error" is the whole reference), so the learned term is off and
+  the torque is the PD's.
 
 :class:`ResidualLaw` is the per-step arithmetic; :class:`ResidualAction` puts it in the training
 chain (under :class:`~panda_ilc_env.wrappers.DecisionRate`, above the safety filter) and
@@ -76,6 +79,7 @@ class ResidualLaw:
         self.bandwidth = float(bandwidth)
         self.inertia = float(inertia)
         self.pd: PDFeedback | None = None
+        self._learn = False
 
     def action_box(self, n_joints: int) -> spaces.Box:
         """The box [-s, s] per joint that a normalised action in [-1, 1] maps onto."""
@@ -92,6 +96,7 @@ class ResidualLaw:
         last = pe.start + (len(u.preview_steps) - 1) * n  # joint-major per preview
         self._prev_error_ahead = slice(last, last + n)
         self._limit = np.asarray(u.torque_limit, dtype=np.float64)
+        self._learn = int(u.iteration) > 0
 
     def __call__(
         self, observation: NDArray[Any], step: int, action: NDArray[np.floating[Any]]
@@ -103,7 +108,7 @@ class ResidualLaw:
         u = self.pd(observation, step)
         if self.formulation == "residual_pd":
             u = u + a
-        else:
+        elif self._learn:
             obs = np.asarray(observation, dtype=np.float64)
             u = obs[self._prev_input] + u + a * self.pd.kp * obs[self._prev_error_ahead]
         return np.clip(u, -self._limit, self._limit)

@@ -146,9 +146,12 @@ def test_iteration_residual_adds_previous_torque_and_scaled_previous_error() -> 
     env = _zero_chain("iteration_residual")
     law: ResidualLaw = env.law
     env.reset(seed=0)
-    while not env.step(np.zeros(1))[3]:
+    while not env.step(np.array([0.5]))[3]:  # iteration 0: no previous iteration, PD only
         pass
     prev = env.unwrapped.memory.last()
+    ref_env = gym.make("PandaILC-v0", duration=0.5)
+    run_iteration(ref_env, PDAgent(ref_env, inertia=1.0), seed=0)
+    np.testing.assert_array_equal(prev.input, ref_env.unwrapped.memory.last().input)
     env.reset()  # iteration 1 with a constant a = 0.5
     pd1 = []
     k = 0
