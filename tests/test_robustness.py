@@ -42,3 +42,14 @@ def test_committed_summary_matches_the_committed_cells():
     rows = list(csv.DictReader(open(out / "robustness.csv")))
     text = (out / "robustness.md").read_text()
     assert robustness.summary_table(rows) in text
+
+
+def test_fuzz_script_runs_and_records_its_cases(tmp_path):
+    from scripts import fuzz_filter
+
+    out = tmp_path / "fuzz.json"
+    assert fuzz_filter.main(["--seconds", "1", "--seed", "3", "--out", str(out)]) == 0
+    data = json.loads(out.read_text())
+    assert data["cases"] >= 1
+    assert sum(v["cases"] for v in data["by_delay"].values()) == data["cases"]
+    assert data["failures"] == len(data["worst"]) or len(data["worst"]) == 20
