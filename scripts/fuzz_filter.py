@@ -28,7 +28,9 @@ from safety_filter import DHICBFFilter
 from safety_filter.testing import JointPlant, SensorModel, run_filtered
 
 
-def one_case(rng: np.random.Generator, i: int) -> tuple[float, float, dict[str, Any]]:
+def one_case(
+    rng: np.random.Generator, i: int, gain_range: tuple[float, float] | None = None
+) -> tuple[float, float, dict[str, Any]]:
     """Draw and run one case; returns (excess over the bound, tolerance, the case)."""
     n = int(rng.integers(1, 4))
     inertia = 10 ** rng.uniform(-1.5, 1.0, n)
@@ -73,7 +75,8 @@ def one_case(rng: np.random.Generator, i: int) -> tuple[float, float, dict[str, 
             return np.full(n, umax if (k // 100) % 2 == 0 else -umax)
         return rng.uniform(-umax, umax, n)
 
-    core = DHICBFFilter(n, 1e-3, -umax, umax, input_delay=delay)
+    kw = {} if gain_range is None else {"gain_range": gain_range}
+    core = DHICBFFilter(n, 1e-3, -umax, umax, input_delay=delay, **kw)
     r = run_filtered(plant, core, nom, up, lo, steps, np.zeros(n), iterations=2)
     q = r["q"]
     ex = float((q - up[None]).max())
@@ -104,6 +107,14 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--seconds", type=float, default=120.0)
     p.add_argument("--seed", type=int, default=1)
     p.add_argument("--out", default="docs/benchmarks/robustness/fuzz.json")
+    p.add_argument(
+        "--gain-range",
+        nargs=2,
+        type=float,
+        default=None,
+        metavar=("LOW", "HIGH"),
+        help="the filter's gain_range (rad/s² per N·m); default: the filter's default",
+    )
     a = p.parse_args(argv)
     import sys
 
@@ -119,7 +130,8 @@ def main(argv: list[str] | None = None) -> int:
         warnings.simplefilter("ignore")
         while time.time() < end:
             cases += 1
-            ex, tol, case = one_case(rng, cases)
+            gr = None if a.gain_range is None else (a.gain_range[0], a.gain_range[1])
+            ex, tol, case = one_case(rng, cases, gr)
             by_delay[case["delay"]][0] += 1
             if ex > tol:
                 by_delay[case["delay"]][1] += 1
