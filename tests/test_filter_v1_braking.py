@@ -1,4 +1,6 @@
-"""The previous filter design (:mod:`safety_filter.v1`), kept for the paper-literal readings: The braking-curve class-K default: exact inversion, invariance, data-driven deceleration,
+"""The previous filter design (:mod:`safety_filter.v1`, kept for the paper-literal readings).
+
+The braking-curve class-K default: exact inversion, invariance, data-driven deceleration,
 fast paths, and the fast-nominal case that the constant α = (3, 3)/s let through."""
 
 from __future__ import annotations
@@ -11,9 +13,9 @@ from hypothesis import strategies as st
 
 import panda_ilc_env  # noqa: F401
 from safety_filter import ConfigurationError, DHICBFSafetyFilter
-from safety_filter.v1 import DHICBFFilterV1 as DHICBFFilter
 from safety_filter.barrier import BrakingClassK, braking_alpha, braking_inverse
 from safety_filter.v1 import CONSTANT_ALPHA
+from safety_filter.v1 import DHICBFFilterV1 as DHICBFFilter
 
 DT = 1e-3
 

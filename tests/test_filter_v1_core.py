@@ -1,4 +1,6 @@
-"""The previous filter design (:mod:`safety_filter.v1`), kept for the paper-literal readings: Core safety-filter tests: invariance on an exact plant, the QP, pass-through, bad input."""
+"""The previous filter design (:mod:`safety_filter.v1`, kept for the paper-literal readings).
+
+Core safety-filter tests: invariance on an exact plant, the QP, pass-through, bad input."""
 
 from __future__ import annotations
 
@@ -12,9 +14,9 @@ from safety_filter import (
     InvalidMeasurementError,
     InvalidNominalError,
 )
-from safety_filter.v1 import DHICBFFilterV1 as DHICBFFilter
 from safety_filter.barrier import node_coefficients
 from safety_filter.qp import ProxQPSolver, solve_separable
+from safety_filter.v1 import DHICBFFilterV1 as DHICBFFilter
 
 DT = 1e-3
 
