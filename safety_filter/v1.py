@@ -52,7 +52,7 @@ from safety_filter.barrier import (
     node_coefficients,
     normalize_alphas,
 )
-from safety_filter.core import FilterRecord  # the same record as the default filter's
+from safety_filter.core import FilterRecord, _active  # the same record as the default filter's
 from safety_filter.data_model import AccelerationDataModel, IterationDataModel, PPDEstimator
 from safety_filter.errors import ConfigurationError, InvalidMeasurementError, InvalidNominalError
 from safety_filter.qp import ProxQPSolver, QPSolution, solve_separable
@@ -86,28 +86,6 @@ DEFAULT_ALPHA: dict[str, tuple[Any, ...]] = {
 """Default class-K functions per reading: for "predictive" (order 2) the data-driven braking
 curve ``α_1(h) = sqrt(2 a h)`` and α_2 = 30/s; per sample / per iteration for the literal
 readings (the paper's values). See docs/method_filter.md for the choice."""
-
-
-def _read_only(a: NDArray[np.bool_]) -> NDArray[np.bool_]:
-    a.flags.writeable = False
-    return a
-
-
-# Read-only "active" records of the list paths, shared by every step with the same pattern
-# (an array per step costs more than the rest of a one-joint step).
-_ACTIVE_CACHE: dict[tuple[bool, ...], NDArray[np.bool_]] = {}
-_ACTIVE_CACHE_MAX = 4096
-
-
-def _active_record(flags: list[bool], n: int) -> NDArray[np.bool_]:
-    """The ``(2, n)`` read-only array of ``flags`` (row 0 the upper bounds, row 1 the lower)."""
-    key = tuple(flags)
-    arr = _ACTIVE_CACHE.get(key)
-    if arr is None:
-        arr = _read_only(np.array(flags, dtype=bool).reshape(2, n))
-        if len(_ACTIVE_CACHE) < _ACTIVE_CACHE_MAX:
-            _ACTIVE_CACHE[key] = arr
-    return arr
 
 
 # Direct ufunc reductions: ndarray.min()/.any() go through a Python wrapper that costs more
@@ -873,7 +851,7 @@ class DHICBFFilterV1:
             ua,
             buf[2 * n : 3 * n],
             buf[3 * n :].reshape(3, 2, n),
-            _active_record(act, n),
+            _active(act, n),
             status,
             fallback,
             "exact",
@@ -1075,7 +1053,7 @@ class DHICBFFilterV1:
         if self.horizon is not None:
             self._traj_y[k, 0] = y
             self._traj_u[k, 0] = u
-        act = _active_record([act_u, act_l], 1)
+        act = _active([act_u, act_l], 1)
         rec = FilterRecord(buf[0:1], ua, buf[2:3], gam, act, status, fallback, "exact")
         return ua, rec
 
