@@ -27,6 +27,7 @@ from numpy.typing import ArrayLike, NDArray
 
 from safety_filter.barrier import Alpha
 from safety_filter.errors import ConfigurationError
+from safety_filter.model import JointLists
 from safety_filter.v1 import DHICBFFilterV1 as DHICBFFilter
 from safety_filter.v1 import FilterFactoryV1 as FilterFactory
 
@@ -169,7 +170,7 @@ class OracleFactory(FilterFactory):
         )
 
 
-class OracleModel:
+class OracleModel(JointLists):
     """PRIVILEGED joint model from the live MuJoCo state (a real robot cannot run it).
 
     Per step: q, v from ``data``; a, the acceleration under the input applied last, from a
@@ -189,17 +190,8 @@ class OracleModel:
         self._m, self._live = model, data
         self._scratch = mujoco.MjData(model)
         self._idx = np.asarray(joint_ids, dtype=np.intp) - 1
-        n = self.n = int(self._idx.size)
-        self.q = [0.0] * n
-        self.v = [0.0] * n
-        self.a = [0.0] * n
-        self.margin_q = [0.0] * n
-        self.margin_v = [0.0] * n
-        self.margin_y = [0.0] * n
-        self.b_low = [1.0] * n
-        self.b_high = [1.0] * n
-        self.c_max = [0.0] * n
-        self.c_min = [0.0] * n
+        n = int(self._idx.size)
+        JointLists.__init__(self, n, 1.0, 1.0)  # the gain is read from the state below
         self._unit = np.zeros((n, model.nv))
         self._unit[np.arange(n), self._idx] = 1.0
         self._minv = np.zeros((n, model.nv))

@@ -5,9 +5,9 @@ Three pieces, each usable alone, none needing gymnasium or MuJoCo:
 * :func:`observer_gains` -- the steady-state Kalman gain and posterior standard deviations of a
   per-joint observer on ``x = (q, v, a)`` (position rad, velocity rad/s, acceleration rad/s²)
   whose acceleration is a random walk driven by jerk noise. The filter runs it on floats with
-  the gain fixed between noise re-estimates (:meth:`safety_filter.core.DHICBFFilter.filter`).
-* :class:`NoiseMonitor`-style running statistics live in the core's flat state; the formula is
-  :func:`noise_from_third_difference`: the third difference of white position noise of
+  the gain fixed between noise re-estimates (:meth:`safety_filter.model.DataDrivenModel.observe`).
+* :func:`noise_from_third_difference` -- the noise level behind the running statistics of
+  :class:`~safety_filter.model.DataDrivenModel`: the third difference of white position noise of
   standard deviation σ has variance 20 σ², while a trajectory whose acceleration changes
   smoothly contributes only ``dt³·jerk``.
 * :func:`identify_gain` -- the input gain ``b`` (rad/s² per N·m, i.e. 1/inertia) of each joint

@@ -24,7 +24,7 @@ from safety_filter.estimation import (
     observer_gains,
 )
 
-__all__ = ["DataDrivenModel", "JointModel"]
+__all__ = ["DataDrivenModel", "JointLists", "JointModel"]
 
 
 class JointModel(Protocol):
@@ -77,6 +77,29 @@ class JointModel(Protocol):
         """Diagnostics: b, noise, resolution, identified (arrays of n)."""
 
 
+class JointLists:
+    """The public per-joint lists of :class:`JointModel`, for implementations to start from:
+    state and margins at 0, the gain interval ``[b_low, b_high]``, no residual."""
+
+    q: list[float]
+    v: list[float]
+    a: list[float]
+    margin_q: list[float]
+    margin_v: list[float]
+    margin_y: list[float]
+    b_low: list[float]
+    b_high: list[float]
+    c_max: list[float]
+    c_min: list[float]
+
+    def __init__(self, n: int, b_low: float, b_high: float) -> None:
+        self.n = n
+        self.q, self.v, self.a = [0.0] * n, [0.0] * n, [0.0] * n
+        self.margin_q, self.margin_v, self.margin_y = [0.0] * n, [0.0] * n, [0.0] * n
+        self.b_low, self.b_high = [b_low] * n, [b_high] * n
+        self.c_max, self.c_min = [0.0] * n, [0.0] * n
+
+
 _GAINS: dict[tuple[float, int, float, int | None], Any] = {}
 
 
@@ -102,7 +125,7 @@ def _bucket(x: float) -> int:
     return math.ceil(2.0 * math.log2(x))  # rounds up: never a smaller σ than measured
 
 
-class DataDrivenModel:
+class DataDrivenModel(JointLists):
     """The model from the filter's own data (sensing, observer, identification).
 
     Args are those of :class:`~safety_filter.core.DHICBFFilter` of the same names (validated
@@ -126,7 +149,7 @@ class DataDrivenModel:
         identify: bool,
         refit_interval: int,
     ) -> None:
-        self.n, self.dt = n, dt
+        self.dt = dt
         self.gain_range = gain_range
         self.confidence = confidence
         self.input_delay = input_delay
@@ -135,19 +158,10 @@ class DataDrivenModel:
         self.jerk, self.input_noise = jerk, input_noise
         self.identify, self.refit_interval = identify, refit_interval
         b_lo, b_hi = gain_range
+        JointLists.__init__(self, n, b_lo, b_hi)
         self.b = [math.sqrt(b_lo * b_hi)] * n
-        self.b_low = [b_lo] * n
-        self.b_high = [b_hi] * n
-        self.c_max = [0.0] * n
-        self.c_min = [0.0] * n
         self.identified = [False] * n
         self.delay = 0 if input_delay == "auto" else int(input_delay)
-        self.q = [0.0] * n
-        self.v = [0.0] * n
-        self.a = [0.0] * n
-        self.margin_q = [0.0] * n
-        self.margin_v = [0.0] * n
-        self.margin_y = [0.0] * n
         self._ms = [20.0 * noise_prior**2] * n  # mean square of the third difference
         self._ms_n = [50.0] * n  # pseudo-count of the prior
         self._vs = [6.0 * (noise_prior * 10.0 / dt) ** 2] * n
