@@ -81,17 +81,6 @@ class JointLists:
     """The public per-joint lists of :class:`JointModel`, for implementations to start from:
     state and margins at 0, the gain interval ``[b_low, b_high]``, no residual."""
 
-    q: list[float]
-    v: list[float]
-    a: list[float]
-    margin_q: list[float]
-    margin_v: list[float]
-    margin_y: list[float]
-    b_low: list[float]
-    b_high: list[float]
-    c_max: list[float]
-    c_min: list[float]
-
     def __init__(self, n: int, b_low: float, b_high: float) -> None:
         self.n = n
         self.q, self.v, self.a = [0.0] * n, [0.0] * n, [0.0] * n
