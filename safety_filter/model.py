@@ -432,7 +432,9 @@ class DataDrivenModel(JointLists):
                 confidence=k,
             )
             fits.append(fit)
-            if fit.windows < 4 or not math.isfinite(fit.b) or fit.b <= 0.0:
+            # an estimate whose confidence interval reaches zero says nothing about b: its upper
+            # end would replace the prior's with a number the data do not support
+            if fit.windows < 4 or not math.isfinite(fit.b) or fit.b <= k * fit.std:
                 continue
             b = min(max(fit.b, lo_p), hi_p)
             self.b[j] = b

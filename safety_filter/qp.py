@@ -16,6 +16,7 @@ Two solvers, and a fallback when the rows and the box cannot both hold:
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass
 
 import numpy as np
@@ -25,6 +26,7 @@ __all__ = [
     "FEAS_TOL",
     "ProxQPSolver",
     "QPSolution",
+    "balance_rows",
     "maxmin_separable",
     "project_interval",
     "solve_separable",
@@ -214,13 +216,19 @@ class ProxQPSolver:
 
 
 def project_interval(
-    nominal: float, lo: float, hi: float, u_min: float, u_max: float
+    nominal: float,
+    lo: float,
+    hi: float,
+    u_min: float,
+    u_max: float,
+    split: float | None = None,
 ) -> tuple[float, int]:
     """One joint of the separable QP on floats: Ξ projected on ``[lo, hi] ∩ [u_min, u_max]``.
 
     ``lo``/``hi`` are the rows' bounds on u (−inf/+inf for a missing row). When the rows and the
     box leave nothing, the max-min fallback: the box end the violated row asks for (full
-    braking), or the middle of a crossed pair of rows, clipped to the box.
+    braking), or, when the two rows cross, ``split`` (the input that balances their violations,
+    see :func:`balance_rows`; the middle of the pair when None), clipped to the box.
 
     Returns:
         ``(u, code)``: code 0 unconstrained, 1 a row binds, 2 infeasible (fallback applied).
@@ -233,7 +241,39 @@ def project_interval(
         if nominal < bot:
             return bot, 1 if lo > u_min or nominal < u_min else 0
         return nominal, 0
-    if lo > hi:  # both rows bind and cross: split the difference
-        mid = 0.5 * (lo + hi)
+    if lo > hi:  # both rows bind and cross
+        mid = 0.5 * (lo + hi) if split is None else split
         return (u_max if mid > u_max else u_min if mid < u_min else mid), 2
     return (u_min if hi < u_min else u_max), 2
+
+
+def balance_rows(
+    u_ref: float,
+    rooms_up: tuple[float, ...],
+    rooms_low: tuple[float, ...],
+    gains: tuple[float, ...],
+) -> float:
+    """The max-min input of two crossed rows under an uncertain gain.
+
+    For each gain ``b = gains[i]`` (rad/s² per N·m) the upper row asks ``b·(u − u_ref) ≤
+    rooms_up[i]`` and the lower one ``b·(u − u_ref) ≥ −rooms_low[i]`` (rad/s²). Returns the u
+    that maximises the smallest slack over all of them, in rad/s² (the slacks are affine in u, so
+    the optimum is where a falling upper slack meets a rising lower one). The middle of the two
+    rows' bounds on u is not the max-min point: with a wide gain interval it lies far out, and
+    the large input step it sends becomes the next step's worst case on the other side.
+    """
+    best_u, best = u_ref, -math.inf
+    for bu, ru in zip(gains, rooms_up, strict=True):
+        for bl, rl in zip(gains, rooms_low, strict=True):
+            x = (ru - rl) / (bu + bl)  # ru - bu·x == rl + bl·x
+            worst = math.inf
+            for b, r_up, r_low in zip(gains, rooms_up, rooms_low, strict=True):
+                s = r_up - b * x
+                if s < worst:
+                    worst = s
+                s = r_low + b * x
+                if s < worst:
+                    worst = s
+            if worst > best:
+                best, best_u = worst, u_ref + x
+    return best_u

@@ -1,16 +1,19 @@
 """Random plants, sensors, bounds and nominals against the default filter: where it fails.
 
-Each case draws 1-3 joints with inertia 0.03-10 kg·m², a torque box 0.3-5 N·m, damping, dry
-friction up to 1.3x the box, a sinusoidal disturbance up to 0.3x the box, position noise up to
-1e-4 rad, encoder steps up to 1e-5 rad, a measured, differenced or absent velocity, an input
-delay of 0-3 steps (told to the filter), a constant, sinusoidal or two-sided bound and a push,
-square-wave or random nominal, and runs 2 iterations of 2 s
+Each case draws 1-3 joints with inertia 0.03-10 kg·m² (``--inertia``), a torque box 0.3-5 N·m,
+damping, dry friction up to 1.3x the box, a sinusoidal disturbance up to 0.3x the box, position
+noise up to 1e-4 rad, encoder steps up to 1e-5 rad, a measured, differenced or absent velocity,
+an input delay of 0-3 steps (told to the filter), a constant, sinusoidal or two-sided bound and
+a push, square-wave or random nominal, and runs 2 iterations of 2 s
 (:class:`safety_filter.testing.JointPlant`). A case fails when the true position passes a bound
-by more than 1e-4 rad + 3σ + the encoder step.
+by more than 1e-4 rad + 3σ + the encoder step. Each case has its own generator (seed, case
+number): ``--replay`` reruns one.
 
 Usage::
 
-    python -m scripts.fuzz_filter --seconds 120 --seed 1 --out docs/benchmarks/robustness/fuzz.json
+    python -m scripts.fuzz_filter --cases 800 --seed 1 --jobs 2 \
+        --out docs/benchmarks/robustness/fuzz.json
+    python -m scripts.fuzz_filter --replay 1 17   # one case again
 """
 
 from __future__ import annotations
@@ -29,11 +32,17 @@ from safety_filter.testing import JointPlant, SensorModel, run_filtered
 
 
 def one_case(
-    rng: np.random.Generator, i: int, gain_range: tuple[float, float] | None = None
+    seed: int,
+    i: int,
+    gain_range: tuple[float, float] | None = None,
+    inertia_range: tuple[float, float] = (0.03, 10.0),
 ) -> tuple[float, float, dict[str, Any]]:
-    """Draw and run one case; returns (excess over the bound, tolerance, the case)."""
+    """Draw and run case ``i`` of ``seed``; returns (excess over the bound, tolerance, the case).
+
+    Each case draws from its own generator, so ``--replay SEED I`` reruns exactly one case."""
+    rng = np.random.default_rng([seed, i])
     n = int(rng.integers(1, 4))
-    inertia = 10 ** rng.uniform(-1.5, 1.0, n)
+    inertia = 10 ** rng.uniform(np.log10(inertia_range[0]), np.log10(inertia_range[1]), n)
     umax = float(10 ** rng.uniform(-0.5, 0.7))
     noise = float(rng.choice([0, 1e-6, 1e-5, 5e-5, 1e-4]))
     res = float(rng.choice([0, 0, 1e-6, 1e-5]))
@@ -58,13 +67,15 @@ def one_case(
     steps = 2000
     t = np.arange(steps + 1) * 1e-3
     kind = int(rng.integers(0, 3))
+    level = float(rng.uniform(0.02, 0.3))
+    bound_freq = float(rng.uniform(0.2, 3))
+    w = float(rng.uniform(0.02, 0.1))
     if kind == 0:
-        up, lo = np.full((steps + 1, n), rng.uniform(0.02, 0.3)), None
+        up, lo = np.full((steps + 1, n), level), None
     elif kind == 1:
-        up = np.tile((0.1 + 0.05 * np.sin(2 * np.pi * rng.uniform(0.2, 3) * t))[:, None], (1, n))
+        up = np.tile((0.1 + 0.05 * np.sin(2 * np.pi * bound_freq * t))[:, None], (1, n))
         lo = np.full((steps + 1, n), -0.1)
     else:
-        w = rng.uniform(0.02, 0.1)
         up, lo = np.full((steps + 1, n), w), -np.full((steps + 1, n), w)
     nom_kind = int(rng.integers(0, 3))
 
@@ -75,7 +86,7 @@ def one_case(
             return np.full(n, umax if (k // 100) % 2 == 0 else -umax)
         return rng.uniform(-umax, umax, n)
 
-    kw = {} if gain_range is None else {"gain_range": gain_range}
+    kw: dict[str, Any] = {} if gain_range is None else {"gain_range": gain_range}
     core = DHICBFFilter(n, 1e-3, -umax, umax, input_delay=delay, **kw)
     r = run_filtered(plant, core, nom, up, lo, steps, np.zeros(n), iterations=2)
     q = r["q"]
@@ -83,6 +94,8 @@ def one_case(
     if lo is not None:
         ex = max(ex, float((lo[None] - q).max()))
     case = {
+        "seed": seed,
+        "case": i,
         "n": n,
         "inertia": inertia.round(4).tolist(),
         "umax": round(umax, 3),
@@ -94,18 +107,26 @@ def one_case(
         "friction": round(fric, 3),
         "disturbance": [round(amp, 3), round(freq, 2)],
         "bound": ["constant", "sine + lower", "two-sided tube"][kind],
+        "bound_level": round([level, bound_freq, w][kind], 3),
         "nominal": ["push", "square", "random"][nom_kind],
     }
     return ex, 1e-4 + 3 * noise + res, case
 
 
+def _run(args: tuple[Any, ...]) -> tuple[float, float, dict[str, Any]]:
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")
+        return one_case(*args)
+
+
 def main(argv: list[str] | None = None) -> int:
-    """Run cases for ``--seconds``; write the failures and the counts to ``--out``."""
+    """Run ``--cases`` cases; write the failures and the counts to ``--out``."""
     p = argparse.ArgumentParser(
         description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter
     )
-    p.add_argument("--seconds", type=float, default=120.0)
+    p.add_argument("--cases", type=int, default=800, help="number of cases (default 800)")
     p.add_argument("--seed", type=int, default=1)
+    p.add_argument("--jobs", type=int, default=1, help="worker processes")
     p.add_argument("--out", default="docs/benchmarks/robustness/fuzz.json")
     p.add_argument(
         "--gain-range",
@@ -115,7 +136,29 @@ def main(argv: list[str] | None = None) -> int:
         metavar=("LOW", "HIGH"),
         help="the filter's gain_range (rad/s² per N·m); default: the filter's default",
     )
+    p.add_argument(
+        "--replay",
+        nargs=2,
+        type=int,
+        default=None,
+        metavar=("SEED", "CASE"),
+        help="rerun one case (its seed and case number from the result file) and print it",
+    )
+    p.add_argument(
+        "--inertia",
+        nargs=2,
+        type=float,
+        default=(0.03, 10.0),
+        metavar=("LOW", "HIGH"),
+        help="range of the joints' inertia, drawn log-uniformly (kg·m²; default 0.03 10)",
+    )
     a = p.parse_args(argv)
+    gr = None if a.gain_range is None else (a.gain_range[0], a.gain_range[1])
+    ir = (a.inertia[0], a.inertia[1])
+    if a.replay is not None:
+        ex, tol, case = _run((a.replay[0], a.replay[1], gr, ir))
+        print(json.dumps({"excess": ex, "tolerance": tol, **case}))
+        return 0
     import sys
 
     from scripts.provenance import provenance
@@ -123,29 +166,32 @@ def main(argv: list[str] | None = None) -> int:
     meta = provenance(
         ["python", "-m", "scripts.fuzz_filter", *(argv if argv is not None else sys.argv[1:])]
     )
-    rng = np.random.default_rng(a.seed)
-    end = time.time() + a.seconds
-    fails, cases, by_delay = [], 0, {d: [0, 0] for d in range(4)}
-    with warnings.catch_warnings():
-        warnings.simplefilter("ignore")
-        while time.time() < end:
-            cases += 1
-            gr = None if a.gain_range is None else (a.gain_range[0], a.gain_range[1])
-            ex, tol, case = one_case(rng, cases, gr)
-            by_delay[case["delay"]][0] += 1
-            if ex > tol:
-                by_delay[case["delay"]][1] += 1
-                fails.append({"excess": ex, "tolerance": tol, **case})
+    t0 = time.perf_counter()
+    jobs = [(a.seed, i, gr, ir) for i in range(a.cases)]
+    if a.jobs > 1:
+        from multiprocessing import get_context
+
+        with get_context("spawn").Pool(a.jobs) as pool:
+            results = pool.map(_run, jobs, chunksize=4)
+    else:
+        results = [_run(j) for j in jobs]
+    fails, by_delay = [], {d: [0, 0] for d in range(4)}
+    for ex, tol, case in results:
+        by_delay[case["delay"]][0] += 1
+        if ex > tol:
+            by_delay[case["delay"]][1] += 1
+            fails.append({"excess": ex, "tolerance": tol, **case})
     fails.sort(key=lambda f: -f["excess"])
     meta.update(
-        cases=cases,
+        cases=a.cases,
         failures=len(fails),
+        wall_seconds=round(time.perf_counter() - t0, 1),
         by_delay={str(d): {"cases": c, "failures": f} for d, (c, f) in by_delay.items()},
-        worst=fails[:20],
+        worst=fails[:40],
     )
     Path(a.out).parent.mkdir(parents=True, exist_ok=True)
     Path(a.out).write_text(json.dumps(meta, indent=2) + "\n")
-    print(f"{cases} cases, {len(fails)} failures; by delay: {meta['by_delay']}")
+    print(f"{a.cases} cases, {len(fails)} failures; by delay: {meta['by_delay']}")
     return 0
 
 

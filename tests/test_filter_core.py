@@ -379,3 +379,79 @@ def test_the_envs_known_input_delay_reaches_the_filter():
     wrapped = DHICBFSafetyFilter(env)
     wrapped.reset(seed=0)
     assert wrapped.core.model.delay == 2
+
+
+@settings(max_examples=200, deadline=None, derandomize=True)
+@given(
+    u_ref=st.floats(-2.0, 2.0),
+    rooms=st.lists(st.floats(-50.0, 50.0), min_size=4, max_size=4),
+    b_lo=st.floats(0.05, 5.0),
+    ratio=st.floats(1.0, 2000.0),
+)
+def test_balance_rows_is_the_max_min_point(u_ref, rooms, b_lo, ratio):
+    """No input on a fine grid has a larger smallest slack (rad/s²) than the one returned."""
+    from safety_filter.qp import balance_rows
+
+    gains = (b_lo, b_lo * ratio)
+    up, low = (rooms[0], rooms[1]), (rooms[2], rooms[3])
+
+    def smallest(u):
+        return min(
+            min(r - b * (u - u_ref) for r, b in zip(up, gains, strict=True)),
+            min(r + b * (u - u_ref) for r, b in zip(low, gains, strict=True)),
+        )
+
+    u = balance_rows(u_ref, up, low, gains)
+    best = smallest(u)
+    grid = u + np.linspace(-1.0, 1.0, 2001) * max(1.0, abs(u - u_ref))
+    assert max(smallest(x) for x in grid) <= best + 1e-9 * (1 + abs(best))
+
+
+def test_delayed_tube_with_a_wide_prior_does_not_chatter_out():
+    """A light, fast joint in a ±0.05 rad tube, one step of input delay, 1e-4 rad of noise, no
+    velocity sensor, a 1.3 N·m disturbance and a full push, while b is still at its prior
+    (0.1…100): the fallback used to alternate between the box ends (±4.5 N·m) and the joint
+    passed the bound by 0.18 rad."""
+    umax, gap = 4.489, 0.051
+    plant = JointPlant(
+        np.array([0.549]),
+        damping=0.0044,
+        friction=0.218,
+        delay=1,
+        disturbance=lambda t: np.array([1.303 * np.sin(2 * np.pi * 1.32 * t)]),
+        sensor=SensorModel(1e-4, 0.0, "none"),
+        seed=97,
+    )
+    f = DHICBFFilter(1, DT, -umax, umax, input_delay=1)
+    steps = 2000
+    up, lo = np.full((steps + 1, 1), gap), np.full((steps + 1, 1), -gap)
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore", SafetyFilterWarning)
+        r = run_filtered(plant, f, _push(umax), up, lo, steps, np.zeros(1), iterations=2)
+    q = r["q"][:, :, 0]
+    assert q.max() <= gap + 1e-4 + 3e-4 and q.min() >= -gap - 1e-4 - 3e-4, (q.max(), q.min())
+    # no bang-bang between the box ends: the input rarely sits at either end
+    assert np.mean(np.abs(r["u"]) >= umax - 1e-9) < 0.05
+
+
+def test_an_estimate_whose_interval_reaches_zero_is_not_used(monkeypatch):
+    """b̂ = 0.2 ± 0.3 (κ = 3: the interval reaches below zero) must not replace the prior's
+    upper end (a joint 20x lighter than b̂ says would then be pushed at full gain)."""
+    import safety_filter.model as model_mod
+    from safety_filter.estimation import GainEstimate
+
+    monkeypatch.setattr(
+        model_mod, "identify_gain", lambda *a, **k: GainEstimate(0.2, 0.3, 10, 1e-6, 0.0, 0.0)
+    )
+    plant = JointPlant(np.array([1.0]), sensor=SensorModel(1e-6))
+    f = DHICBFFilter(1, DT, -0.7, 0.7, input_delay=0)
+    run_filtered(plant, f, _square(0.7, 100), np.full((1001, 1), 0.5), None, 1000, np.zeros(1))
+    est = f.estimate
+    assert not est.identified[0]
+    assert est.b_high[0] == f.gain_range[1] and est.b_low[0] == f.gain_range[0]
+    # the same fit with a tight interval is used
+    monkeypatch.setattr(
+        model_mod, "identify_gain", lambda *a, **k: GainEstimate(1.0, 0.02, 10, 1e-6, 0.0, 0.0)
+    )
+    run_filtered(plant, f, _square(0.7, 100), np.full((1001, 1), 0.5), None, 1000, np.zeros(1))
+    assert f.estimate.identified[0] and abs(f.estimate.b_high[0] - 1.06) < 1e-9

@@ -48,7 +48,7 @@ def test_fuzz_script_runs_and_records_its_cases(tmp_path):
     from scripts import fuzz_filter
 
     out = tmp_path / "fuzz.json"
-    assert fuzz_filter.main(["--seconds", "1", "--seed", "3", "--out", str(out)]) == 0
+    assert fuzz_filter.main(["--cases", "3", "--seed", "3", "--out", str(out)]) == 0
     data = json.loads(out.read_text())
     assert data["cases"] >= 1
     assert sum(v["cases"] for v in data["by_delay"].values()) == data["cases"]
