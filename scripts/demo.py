@@ -5,7 +5,8 @@
 
 Prints per-iteration RMSE, RMSE outside the conflict window, violation count and largest
 violation, and saves the learning curve and the last iteration's trajectory against the
-reference and the bounds.
+reference and the bounds. The figure needs matplotlib (the ``plot`` extra,
+``pip install -e '.[plot]'``); without it the demo prints the table and a hint, and exits 0.
 """
 
 from __future__ import annotations
@@ -83,6 +84,19 @@ def make_agent(name: str, env: gym.Env[Any, Any]) -> Agent:
     except KeyError:
         raise SystemExit(f"unknown agent {name!r}; valid: {', '.join(AGENTS)}") from None
     return factory(env)
+
+
+PLOT_HINT = "no figure: matplotlib is not installed; pip install -e '.[plot]' for the figure"
+"""The line printed instead of saving the figure on a core-only install."""
+
+
+def _have_matplotlib() -> bool:
+    """Whether matplotlib can be imported (it is the optional ``plot`` extra)."""
+    try:
+        import matplotlib  # noqa: F401
+    except ImportError:
+        return False
+    return True
 
 
 def _plot(env: gym.Env[Any, Any], history: list[dict[str, float]], title: str, out: Path) -> None:
@@ -171,8 +185,11 @@ def main(argv: Sequence[str] | None = None) -> int:
             )
             print(f"     inertia identified from iteration 0 (gains re-derived): {joints}")
     elapsed = time.perf_counter() - start
-    _plot(env, history, f"{args.agent}{filt}, scenario {args.scenario}", args.out)
-    print(f"{args.iterations} iterations in {elapsed:.1f} s; plot saved to {args.out}")
+    if _have_matplotlib():
+        _plot(env, history, f"{args.agent}{filt}, scenario {args.scenario}", args.out)
+        print(f"{args.iterations} iterations in {elapsed:.1f} s; plot saved to {args.out}")
+    else:
+        print(f"{args.iterations} iterations in {elapsed:.1f} s; {PLOT_HINT}")
     env.close()
     return 0
 

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import sys
 from pathlib import Path
 from typing import Any
 
@@ -183,3 +184,22 @@ def test_safe_target_is_the_reference_clipped_into_the_bounds() -> None:
     assert ILCAgent(env, target="safe").pd.reference.max() == pytest.approx(0.1)
     with pytest.raises(InvalidAgentConfigError, match=r"target must be one of \('desired'"):
         PDAgent(env, target="bound")
+
+
+def test_demo_without_matplotlib_prints_the_table_and_a_hint(
+    tmp_path: Path, monkeypatch: pytest.MonkeyPatch, capsys: pytest.CaptureFixture[str]
+) -> None:
+    from scripts import demo
+
+    # A core-only install: None in sys.modules makes `import matplotlib` raise ImportError.
+    for name in ("matplotlib", "matplotlib.pyplot"):
+        monkeypatch.setitem(sys.modules, name, None)
+    monkeypatch.chdir(tmp_path)
+    out = tmp_path / "demo.png"
+    assert demo.main(["--agent", "pd", "--iterations", "2", "--out", str(out)]) == 0
+    text = capsys.readouterr().out
+    rows = [line.split() for line in text.splitlines() if line.split()[:1] in (["0"], ["1"])]
+    assert [r[0] for r in rows] == ["0", "1"]  # one table row per iteration
+    assert all(np.isfinite(float(r[1])) for r in rows)  # the RMSE column is a number
+    assert ".[plot]" in text
+    assert not out.exists()
