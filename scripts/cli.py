@@ -1,6 +1,6 @@
 """The ``panda-ilc`` command: ``reproduce`` (the paper's Fig. 3), ``compare`` (the comparison
 table), ``robot`` (filtered iterations on a Franka through franky, or on franky-sim with
-``--sim``) and ``list`` (which agents and filters can run here).
+``--sim``) and ``list`` (the scenarios, and which agents and filters can run here).
 
 Each subcommand lives in its own module (:mod:`scripts.reproduce`, :mod:`scripts.compare`),
 imported only when it is used, so ``panda-ilc --help`` stays fast.
@@ -18,14 +18,22 @@ __all__ = ["build_parser", "main"]
 
 
 def _list(args: argparse.Namespace) -> int:
+    """Print the scenarios, then every agent and filter with whether it can be built here."""
+    from panda_ilc_env import SCENARIOS
     from scripts.compare import AGENTS, FILTERS, available
 
+    width = max(len(n) for n in (*SCENARIOS, *AGENTS, *FILTERS))
+    print("scenarios:")
+    for name, scenario in SCENARIOS.items():
+        joints = ",".join(str(j) for j in scenario.joints)
+        where = f"joints {joints}, {scenario.duration:g} s"
+        print(f"  {name:<{width}} {scenario.description}  [{where}]")
     for title, registry in (("agents", AGENTS), ("filters", FILTERS)):
         print(f"{title}:")
         for name, spec in registry.items():
             ok, why = available(spec)
             state = "available" if ok else f"not available: {why}"
-            print(f"  {name:<20} {spec.description}  [{state}]")
+            print(f"  {name:<{width}} {spec.description}  [{state}]")
     return 0
 
 
@@ -58,7 +66,9 @@ def build_parser() -> argparse.ArgumentParser:
     )
     robot.add_arguments(p)
     p.set_defaults(func=robot.main)
-    p = sub.add_parser("list", help="the named agents and filters, and whether each can run")
+    p = sub.add_parser(
+        "list", help="the scenarios, the named agents and filters, and whether each can run"
+    )
     p.set_defaults(func=_list)
     return parser
 

@@ -27,6 +27,7 @@ import datetime as _dt
 import functools
 import hashlib
 import importlib
+import importlib.util
 import io
 import json
 import math
@@ -100,6 +101,12 @@ class ComponentSpec:
     build: Callable[..., Any]
     probe: Callable[[], None]
     """Raises (ImportError, AttributeError, ...) if the component cannot be built here."""
+    requires: tuple[str, ...] = ()
+    """Top-level modules of optional dependencies the component imports only when it is built
+    (e.g. ``stable_baselines3``); :func:`available` checks each with ``find_spec``, because the
+    probe's own import is lazy and succeeds without them."""
+    extra: str = ""
+    """The pyproject extra that installs :attr:`requires` (named in the "not available" reason)."""
 
 
 class ComponentIncompatible(CellUnavailable):
@@ -195,6 +202,8 @@ def _checkpoint_agents() -> list[ComponentSpec]:
                 f"SB3 checkpoint {ckpt.relative_to(REPO_ROOT)}",
                 build,
                 lambda: _import("agents.sb3", "SB3Agent") and None,
+                requires=("stable_baselines3",),
+                extra="rl",
             )
         )
     return specs
@@ -300,7 +309,16 @@ FILTERS: dict[str, ComponentSpec] = {
 
 
 def available(spec: ComponentSpec) -> tuple[bool, str]:
-    """Whether a component can be built here, and if not, why (the import error)."""
+    """Whether a component can be built here, and if not, why (the missing optional dependency or
+    the import error)."""
+    for module in spec.requires:
+        try:
+            found = importlib.util.find_spec(module) is not None
+        except (ImportError, ValueError):  # a broken parent package / a module without a spec
+            found = False
+        if not found:
+            hint = f" (pip install -e '.[{spec.extra}]')" if spec.extra else ""
+            return False, f"needs {module}, which is not installed{hint}"
     try:
         spec.probe()
     except Exception as exc:

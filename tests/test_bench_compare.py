@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import csv
 import importlib.util
+import sys
 from pathlib import Path
 from typing import Any
 
@@ -257,3 +258,29 @@ def test_table_only_with_code_tabulates_cells_of_an_earlier_code_version(tmp_pat
     assert row["agent"] == "zero" and old in (tmp_path / "comparison.md").read_text()
     with pytest.raises(SystemExit, match="--code only goes with --table-only"):
         main([*base, "--code", old])
+
+
+def test_list_shows_scenarios_and_marks_rl_agents_unavailable_without_sb3(
+    monkeypatch: pytest.MonkeyPatch, capsys: pytest.CaptureFixture[str]
+) -> None:
+    rl = [n for n in compare.AGENTS if n.startswith("rl-")]
+    assert rl, "the committed checkpoints/ should give rl-* agents"
+    # None in sys.modules: find_spec returns None and `import stable_baselines3` fails, as on a
+    # core-only install (agents.sb3 itself imports SB3 lazily, so it still imports).
+    monkeypatch.setitem(sys.modules, "stable_baselines3", None)
+    assert main(["list"]) == 0
+    lines = {line.split()[0]: line for line in capsys.readouterr().out.splitlines()[1:]}
+    for name in panda_ilc_env.SCENARIOS:
+        assert name in lines
+    for name in rl:
+        assert "not available: needs stable_baselines3" in lines[name]
+        assert "'.[rl]'" in lines[name]
+    assert lines["mfipc"].endswith("[available]")
+    assert lines["dhi-cbf"].endswith("[available]")
+
+
+def test_rl_agents_are_available_when_sb3_is_importable() -> None:
+    if importlib.util.find_spec("stable_baselines3") is None:
+        pytest.skip("stable-baselines3 is not installed here")
+    rl = [s for n, s in compare.AGENTS.items() if n.startswith("rl-")]
+    assert rl and all(compare.available(s) == (True, "") for s in rl)
