@@ -27,7 +27,7 @@ from typing import Any
 import numpy as np
 from numpy.typing import NDArray
 
-from panda_ilc_env import METRIC_KEYS
+from panda_ilc_env import METRIC_KEYS, SCENARIOS
 from scripts import plotting
 from scripts.compare import (
     AGENTS,
@@ -54,8 +54,19 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--agent", default="mfipc", help=f"agent (known: {', '.join(AGENTS)})")
     p.add_argument("--filter", default="dhi-cbf", help=f"filter (known: {', '.join(FILTERS)})")
     p.add_argument("--comparator", default="il-cbf", help="the comparator filter")
-    p.add_argument("--scenario", default="paper")
-    p.add_argument("--seed", type=int, default=0)
+    p.add_argument(
+        "--scenario",
+        default="paper",
+        choices=sorted(SCENARIOS),
+        help="the task (default: paper, the paper's Fig. 3 task; `panda-ilc list` describes each)",
+    )
+    p.add_argument(
+        "--seed",
+        type=int,
+        default=0,
+        help="seed of the trial's first reset (default 0); the env is noise-free here, so only a "
+        "stochastic agent (an SB3 policy) gives different runs for different seeds",
+    )
     p.add_argument("--duration", type=float, default=None, help="iteration length (s)")
     p.add_argument(
         "--tolerance",
@@ -70,7 +81,13 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
         help="processes (1 keeps the timings of the two runs comparable)",
     )
     p.add_argument("--force", action="store_true", help="recompute stored runs")
-    p.add_argument("--out", type=Path, default=Path("results/reproduce"))
+    p.add_argument(
+        "--out",
+        type=Path,
+        default=Path("results/reproduce"),
+        help="directory for the figures, their CSV/NPZ data, claims.json and the stored runs "
+        "(default: results/reproduce; rerunning with the same options reuses the stored runs)",
+    )
     p.add_argument("--no-progress", action="store_true")
 
 

@@ -159,3 +159,24 @@ def test_quick_reproduce(tmp_path: Path, in_tmp_dir: Path) -> None:
     assert claims["iterations"] == 5 and claims["methods"]
     for m in claims["methods"].values():
         assert m["summary_all_iterations"]["max_abs_torque"] <= 0.7 + 1e-12
+
+
+def test_reproduce_help_explains_scenario_seed_and_out(
+    capsys: pytest.CaptureFixture[str],
+) -> None:
+    with pytest.raises(SystemExit) as exc:
+        main(["reproduce", "--help"])
+    assert exc.value.code == 0
+    text = " ".join(capsys.readouterr().out.split())  # argparse wraps lines at the terminal width
+    assert "{" + ",".join(sorted(panda_ilc_env.SCENARIOS)) + "}" in text
+    assert "noise-free" in text  # --seed says when it matters
+    assert "default: results/reproduce" in text
+
+
+def test_reproduce_rejects_an_unknown_scenario_before_running(
+    capsys: pytest.CaptureFixture[str],
+) -> None:
+    with pytest.raises(SystemExit) as exc:
+        main(["reproduce", "--scenario", "papr"])
+    assert exc.value.code == 2
+    assert "invalid choice: 'papr'" in capsys.readouterr().err
