@@ -1,11 +1,13 @@
 """The main job: a few ILC iterations of an agent on PandaILC-v0, printed and plotted.
 
     python -m scripts.demo [--agent pd|ilc|mfipc|mfipc-paper] [--iterations N]
-                           [--scenario paper] [--filter] [--out results/demo.png]
+                           [--scenario paper] [--filter] [--out PATH]
 
 Prints per-iteration RMSE, RMSE outside the conflict window, violation count and largest
 violation, and saves the learning curve and the last iteration's trajectory against the
-reference and the bounds. The figure needs matplotlib (the ``plot`` extra,
+reference and the bounds, with the samples past a bound marked, to ``results/demo.png``
+(``results/demo_filtered.png`` with ``--filter``, so the two runs do not overwrite each
+other). The figure needs matplotlib (the ``plot`` extra,
 ``pip install -e '.[plot]'``); without it the demo prints the table and a hint, and exits 0.
 """
 
@@ -20,11 +22,21 @@ from typing import Any
 
 import gymnasium as gym
 import numpy as np
+from numpy.typing import NDArray
 
 import panda_ilc_env
 from agents.base import Agent, run_iteration
 
-__all__ = ["AGENTS", "main", "make_agent", "make_env"]
+__all__ = [
+    "AGENTS",
+    "default_out",
+    "figure",
+    "filter_label",
+    "main",
+    "make_agent",
+    "make_env",
+    "violation_mask",
+]
 
 
 def _pd(env: gym.Env[Any, Any]) -> Agent:
@@ -60,6 +72,16 @@ AGENTS: dict[str, Callable[[gym.Env[Any, Any]], Agent]] = {
 """Agent name -> factory ``f(env) -> Agent``."""
 
 DEFAULT_AGENT = "mfipc"
+
+
+def default_out(use_filter: bool) -> Path:
+    """Where the figure goes without ``--out``: one file per filter setting."""
+    return Path("results/demo_filtered.png" if use_filter else "results/demo.png")
+
+
+def filter_label(use_filter: bool) -> str:
+    """The filter setting as the figure's title and the header line name it."""
+    return "DHI-CBF filter" if use_filter else "no filter"
 
 
 def make_env(scenario: str, use_filter: bool) -> gym.Env[Any, Any]:
@@ -99,7 +121,23 @@ def _have_matplotlib() -> bool:
     return True
 
 
-def _plot(env: gym.Env[Any, Any], history: list[dict[str, float]], title: str, out: Path) -> None:
+def violation_mask(env: gym.Env[Any, Any]) -> NDArray[np.bool_]:
+    """Samples of the last iteration past a bound by more than the env's violation tolerance
+    (rad), shape ``(T + 1, n)``: the samples the env counts in ``violation_count``.
+
+    Uses the recorded (measured) output; the demo's env is noise-free, so it is the true one.
+    """
+    u: Any = env.unwrapped
+    rec = u.memory.last(complete_only=False)
+    y = np.asarray(rec.output)
+    past = np.maximum(y - np.asarray(rec.upper), np.asarray(rec.lower) - y)
+    with np.errstate(invalid="ignore"):  # NaN samples after a divergence are not violations
+        return np.asarray(past > u.violation_tolerance)
+
+
+def figure(env: gym.Env[Any, Any], history: list[dict[str, float]], title: str) -> Any:
+    """The demo's figure (a matplotlib ``Figure``): learning curve, last iteration's output
+    against reference and bounds with the violating samples marked, and tracking error."""
     import matplotlib
 
     matplotlib.use("Agg")
@@ -118,15 +156,28 @@ def _plot(env: gym.Env[Any, Any], history: list[dict[str, float]], title: str, o
     ax0.grid(True, which="both", alpha=0.3)
     ax0.legend()
     t = task.time
+    past = violation_mask(env)
     for j, jid in enumerate(u.joint_ids):
         ax1.plot(t, task.reference[:, j], "--", lw=1, label=f"y_d joint {jid}")
         ax1.plot(t, rec.output[:, j], lw=1.2, label=f"y joint {jid}")
         for bound, name in ((task.upper[:, j], "upper"), (task.lower[:, j], "lower")):
             if np.isfinite(bound).any():
                 ax1.plot(t, bound, ":", color="k", lw=1, label=f"{name} bound {jid}")
+        if past[:, j].any():
+            # Red dots on the offending samples: without a filter the violations are the point
+            # of the figure, and a thin line a few mrad above a dotted bound hides them.
+            ax1.scatter(
+                t[past[:, j]],
+                rec.output[past[:, j], j],
+                s=4,
+                color="red",
+                zorder=3,
+                label=f"past the bound, joint {jid} ({int(past[:, j].sum())} samples)",
+            )
     ax1.set_xlabel("t (s)")
     ax1.set_ylabel("rad")
-    ax1.set_title(f"iteration {rec.iteration}")
+    n_past = int(past.any(axis=1).sum())
+    ax1.set_title(f"iteration {rec.iteration}: {n_past} samples past a bound")
     ax1.grid(True, alpha=0.3)
     ax1.legend(fontsize=7)
     err = np.abs(np.asarray(task.reference) - np.asarray(rec.output))
@@ -143,6 +194,12 @@ def _plot(env: gym.Env[Any, Any], history: list[dict[str, float]], title: str, o
     ax2.legend(fontsize=7)
     fig.suptitle(title)
     fig.tight_layout()
+    return fig
+
+
+def _save(fig: Any, out: Path) -> None:
+    import matplotlib.pyplot as plt
+
     out.parent.mkdir(parents=True, exist_ok=True)
     fig.savefig(out, dpi=120)
     plt.close(fig)
@@ -156,15 +213,21 @@ def main(argv: Sequence[str] | None = None) -> int:
     p.add_argument("--scenario", default="paper", choices=sorted(panda_ilc_env.SCENARIOS))
     p.add_argument("--filter", action="store_true", help="put the DHI-CBF safety filter in front")
     p.add_argument("--seed", type=int, default=0, help="seed of the trial")
-    p.add_argument("--out", type=Path, default=Path("results/demo.png"))
+    p.add_argument(
+        "--out",
+        type=Path,
+        default=None,
+        help="figure file (default: results/demo.png, or results/demo_filtered.png with --filter)",
+    )
     args = p.parse_args(argv)
     if args.iterations < 1:
         p.error("--iterations must be at least 1")
 
     env = make_env(args.scenario, args.filter)
     agent = make_agent(args.agent, env)
-    filt = " + DHI-CBF filter" if args.filter else ""
-    print(f"{args.agent}{filt} on scenario {args.scenario!r}, {args.iterations} iterations")
+    out: Path = args.out if args.out is not None else default_out(args.filter)
+    title = f"{args.agent}, {filter_label(args.filter)}, scenario {args.scenario}"
+    print(f"{title}, {args.iterations} iterations")
     print(f"{'iter':>4} {'rmse':>11} {'rmse_out':>11} {'viol':>6} {'max_viol':>10} {'|u|max':>7}")
     history: list[dict[str, float]] = []
     start = time.perf_counter()
@@ -186,8 +249,8 @@ def main(argv: Sequence[str] | None = None) -> int:
             print(f"     inertia identified from iteration 0 (gains re-derived): {joints}")
     elapsed = time.perf_counter() - start
     if _have_matplotlib():
-        _plot(env, history, f"{args.agent}{filt}, scenario {args.scenario}", args.out)
-        print(f"{args.iterations} iterations in {elapsed:.1f} s; plot saved to {args.out}")
+        _save(figure(env, history, title), out)
+        print(f"{args.iterations} iterations in {elapsed:.1f} s; plot saved to {out}")
     else:
         print(f"{args.iterations} iterations in {elapsed:.1f} s; {PLOT_HINT}")
     env.close()

@@ -203,3 +203,65 @@ def test_demo_without_matplotlib_prints_the_table_and_a_hint(
     assert all(np.isfinite(float(r[1])) for r in rows)  # the RMSE column is a number
     assert ".[plot]" in text
     assert not out.exists()
+
+
+def test_demo_with_and_without_filter_write_different_files(
+    tmp_path: Path, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    from scripts import demo
+
+    monkeypatch.chdir(tmp_path)
+    assert demo.main(["--agent", "pd", "--iterations", "1"]) == 0
+    assert demo.main(["--agent", "pd", "--iterations", "1", "--filter"]) == 0
+    plain, filtered = tmp_path / "results/demo.png", tmp_path / "results/demo_filtered.png"
+    assert plain.stat().st_size > 10_000 and filtered.stat().st_size > 10_000
+    assert plain.read_bytes() != filtered.read_bytes()
+
+
+@pytest.mark.parametrize(
+    ("flag", "label", "violates"),
+    # PD tracks y_d straight through the paper's bound; the filter keeps it below.
+    [([], "no filter", True), (["--filter"], "DHI-CBF filter", False)],
+)
+def test_demo_figure_names_the_filter_and_marks_the_violations(
+    tmp_path: Path,
+    monkeypatch: pytest.MonkeyPatch,
+    flag: list[str],
+    label: str,
+    violates: bool,
+) -> None:
+    pytest.importorskip("matplotlib")
+    import matplotlib.pyplot as plt
+    from matplotlib.text import Text
+
+    from scripts import demo
+
+    saved: list[Any] = []
+    monkeypatch.setattr(demo, "_save", lambda fig, out: saved.append(fig))
+    metrics: list[dict[str, float]] = []
+    monkeypatch.setattr(demo, "run_iteration", _recording(metrics))
+    monkeypatch.chdir(tmp_path)
+    assert demo.main(["--agent", "pd", "--iterations", "1", *flag]) == 0
+    (fig,) = saved
+    try:
+        count = int(metrics[-1]["violation_count"])
+        assert (count > 0) is violates
+        # The suptitle (Figure.get_suptitle needs matplotlib 3.8; the extra allows 3.7).
+        assert any(label in t.get_text() for t in fig.findobj(Text))
+        ax1 = fig.axes[1]
+        # The figure marks exactly the samples the env counts in violation_count.
+        assert sum(len(c.get_offsets()) for c in ax1.collections) == count
+        assert f"{count} samples past a bound" in ax1.get_title()
+    finally:
+        plt.close(fig)
+
+
+def _recording(metrics: list[dict[str, float]]) -> Any:
+    """``run_iteration`` that also appends each iteration's metrics to ``metrics``."""
+
+    def run(*args: Any, **kwargs: Any) -> dict[str, float]:
+        m = run_iteration(*args, **kwargs)
+        metrics.append(m)
+        return m
+
+    return run
