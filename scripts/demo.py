@@ -35,6 +35,7 @@ __all__ = [
     "main",
     "make_agent",
     "make_env",
+    "save_figure",
     "violation_mask",
 ]
 
@@ -203,6 +204,13 @@ def _save(fig: Any, out: Path) -> None:
     out.parent.mkdir(parents=True, exist_ok=True)
     fig.savefig(out, dpi=120)
     plt.close(fig)
+
+
+def save_figure(
+    env: gym.Env[Any, Any], history: list[dict[str, float]], title: str, out: Path
+) -> None:
+    """Write :func:`figure` to ``out`` (PNG; parent directories are created). Needs matplotlib."""
+    _save(figure(env, history, title), out)
 
 
 def main(argv: Sequence[str] | None = None) -> int:

@@ -383,10 +383,10 @@ def main(args: argparse.Namespace) -> int:
                     stopped = True
                     break
             if phase == args.agent and history:
-                from scripts.demo import _plot
+                from scripts.demo import save_figure
 
                 args.out.mkdir(parents=True, exist_ok=True)
-                _plot(
+                save_figure(
                     env,
                     history,
                     f"{args.agent} + DHI-CBF on {record['host']}, scenario {args.scenario}",
