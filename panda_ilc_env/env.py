@@ -19,6 +19,10 @@ Episodes and trials
   auto-reset is never passed on as data; the last good observation is returned).
 * Bad actions (NaN/inf, wrong size) raise :class:`~panda_ilc_env.errors.InvalidActionError`
   before anything reaches MuJoCo; the state is unchanged and the episode can go on.
+* Finite actions outside the torque box ``action_space`` are clipped into it, without an error
+  or a warning (a policy's exploration noise routinely leaves the box); each step's
+  ``info["action_clipped"]`` says whether it happened and ``info["action_excess"]`` by how
+  much (N·m). The memory and the reward use the applied (clipped) torque.
 
 Plant
 -----
@@ -466,6 +470,12 @@ class PandaILCEnv(gym.Env[NDArray[np.float32], NDArray[np.float32]]):
     ) -> tuple[NDArray[np.float32], SupportsFloat, bool, bool, dict[str, Any]]:
         """Apply torque ``action`` (N·m) for one control period (1 ms).
 
+        A finite action outside ``action_space`` (``|u| <= torque_limit``) is clipped into it
+        silently: no error, no warning. ``info["action_clipped"]`` (bool) says whether this step
+        clipped, ``info["action_excess"]`` (float, N·m) is the largest ``|action - applied|``
+        over the joints (0.0 when the action was inside the box). The memory, the reward and
+        ``episode_metrics["max_abs_torque"]`` all see the applied, clipped torque.
+
         Raises:
             InvalidActionError: (a ValueError) the action does not hold ``n_joints`` finite
                 numbers; nothing is applied and the state is unchanged.
@@ -505,6 +515,7 @@ class PandaILCEnv(gym.Env[NDArray[np.float32], NDArray[np.float32]]):
             raise InvalidActionError(f"action must be finite, got [{x}]: it was not applied")
         hi = self._hi1
         u = hi if x > hi else (-hi if x < -hi else x)
+        clip = abs(x - u)
         k, d, j = self.step_index, self.data, self._j1
         self._ctrl[j] = u
         if self.disturbance > 0.0:
@@ -514,7 +525,7 @@ class PandaILCEnv(gym.Env[NDArray[np.float32], NDArray[np.float32]]):
         self.step_index = k1
         self._u1[k] = u
         if self._did_diverge(k1):
-            return self._diverged(k1)
+            return self._diverged(k1, clip)
         q = float(self._qpos[j])
         ym = q + self._pn1[k1]
         vm = float(self._qvel[j]) + self._vn1[k1]
@@ -530,7 +541,7 @@ class PandaILCEnv(gym.Env[NDArray[np.float32], NDArray[np.float32]]):
         # Clipped into the observation box; the conditional keeps the common case to two tests.
         obs[0] = ym if -_P32 <= ym <= _P32 else math.copysign(_P32, ym)
         obs[1] = vm if -_V32 <= vm <= _V32 else math.copysign(_V32, vm)
-        return self._finish_step(obs.copy(), k1, viol, r_track, r_effort)
+        return self._finish_step(obs.copy(), k1, viol, r_track, r_effort, clip)
 
     def _step_n(
         self, a: NDArray[np.floating[Any]]
@@ -544,6 +555,7 @@ class PandaILCEnv(gym.Env[NDArray[np.float32], NDArray[np.float32]]):
             raise InvalidActionError(f"action must be finite, got {a}: it was not applied")
         u = np.minimum(a, self._hi, out=self._u_buf)
         np.maximum(u, self._lo, out=u)
+        clip = max(map(abs, map(operator.sub, a.tolist(), u.tolist())))
         k, d, idx = self.step_index, self.data, self._idx
         self._ctrl[idx] = u
         if self.disturbance > 0.0:
@@ -553,7 +565,7 @@ class PandaILCEnv(gym.Env[NDArray[np.float32], NDArray[np.float32]]):
         self.step_index = k1
         self._u[k] = u
         if self._did_diverge(k1):
-            return self._diverged(k1)
+            return self._diverged(k1, clip)
         q, vm = self._y[k1], self._v_meas[k1]
         if self._contiguous:
             q[:] = self._q_view
@@ -561,14 +573,14 @@ class PandaILCEnv(gym.Env[NDArray[np.float32], NDArray[np.float32]]):
         else:
             self._qpos.take(idx, out=q)
             self._qvel.take(idx, out=vm)
-        return self._record_n(k1, u)
+        return self._record_n(k1, u, clip)
 
     def _record_n(
-        self, k1: int, u: NDArray[np.float64]
+        self, k1: int, u: NDArray[np.float64], clip: float
     ) -> tuple[NDArray[np.float32], float, bool, bool, dict[str, Any]]:
         """Sample ``k1`` from the true position ``self._y[k1]`` and the velocity already in
         ``self._v_meas[k1]``: noise, violation, reward and observation (shared with the robot
-        env, whose plant is not MuJoCo)."""
+        env, whose plant is not MuJoCo); ``clip`` is the action's excess over the box (N·m)."""
         q, ym, vm, n = self._y[k1], self._y_meas[k1], self._v_meas[k1], self.n_joints
         if self.measurement_noise > 0.0:
             np.add(q, self._pos_noise[k1], out=ym)
@@ -593,10 +605,16 @@ class PandaILCEnv(gym.Env[NDArray[np.float32], NDArray[np.float32]]):
         head = obs[: 2 * n]
         np.minimum(head, self._head_hi, out=head)  # into the observation box (see the docstring)
         np.maximum(head, self._head_lo, out=head)
-        return self._finish_step(obs.copy(), k1, viol, r_track, r_effort)
+        return self._finish_step(obs.copy(), k1, viol, r_track, r_effort, clip)
 
     def _finish_step(
-        self, obs: NDArray[np.float32], k1: int, viol: float, r_track: float, r_effort: float
+        self,
+        obs: NDArray[np.float32],
+        k1: int,
+        viol: float,
+        r_track: float,
+        r_effort: float,
+        clip: float,
     ) -> tuple[NDArray[np.float32], float, bool, bool, dict[str, Any]]:
         truncated = k1 >= self.horizon
         info: dict[str, Any] = {
@@ -606,6 +624,8 @@ class PandaILCEnv(gym.Env[NDArray[np.float32], NDArray[np.float32]]):
             "violation": viol,
             "reward_tracking": r_track,
             "reward_effort": r_effort,
+            "action_clipped": clip > 0.0,
+            "action_excess": clip,
         }
         if truncated:
             info["episode_metrics"] = self._finish("complete", k1)
@@ -750,8 +770,13 @@ class PandaILCEnv(gym.Env[NDArray[np.float32], NDArray[np.float32]]):
     def _reset_info(self) -> dict[str, Any]:
         return {"iteration": self.iteration, "step": 0, "cost": 0.0, "violation": 0.0}
 
-    def _diverged(self, k1: int) -> tuple[NDArray[np.float32], float, bool, bool, dict[str, Any]]:
-        """MuJoCo diverged (and may have reset itself): end the iteration, flag it, keep no data."""
+    def _diverged(
+        self, k1: int, clip: float
+    ) -> tuple[NDArray[np.float32], float, bool, bool, dict[str, Any]]:
+        """MuJoCo diverged (and may have reset itself): end the iteration, flag it, keep no data.
+
+        ``clip`` is the step's action excess over the torque box (N·m), reported as in a normal
+        step."""
         warnings = {
             mujoco.mjtWarning(w).name: int(self.data.warning[w].number)
             for w in _DIVERGENCE_WARNINGS
@@ -770,6 +795,8 @@ class PandaILCEnv(gym.Env[NDArray[np.float32], NDArray[np.float32]]):
             "violation": 0.0,
             "reward_tracking": 0.0,
             "reward_effort": 0.0,
+            "action_clipped": clip > 0.0,
+            "action_excess": clip,
             "unstable": True,
             "mujoco_warnings": warnings,
             "episode_metrics": metrics,

@@ -285,6 +285,7 @@ class PandaILCFrankaEnv(PandaILCEnv):
 
     def _robot_step(self, a: NDArray[np.float64]) -> StepResult:
         u = np.clip(a, self._lo, self._hi)
+        clip = float(np.max(np.abs(a - u)))
         k = self.step_index
         tau = self._tau
         held = self._held
@@ -319,7 +320,7 @@ class PandaILCFrankaEnv(PandaILCEnv):
         self._y[k1] = q[self._idx]
         self._v_meas[k1] = dq[self._idx]
         self._robot_time[k1] = now * 1e-3
-        obs, reward, terminated, truncated, info = self._record_n(k1, u)
+        obs, reward, terminated, truncated, info = self._record_n(k1, u, clip)
         info.update(
             robot_time=now * 1e-3,
             cycle_gap=gap,

@@ -362,3 +362,29 @@ def test_task_name_says_when_the_scenario_was_changed(make_env) -> None:
     assert make_env(no_upper_bound=True).task.name == "paper (custom bounds)"
     assert make_env(scenario="two_sided", upper_bound=0.2).task.name == "two_sided (custom bounds)"
     assert make_env(reference=0.0).task.name == "custom"
+
+
+@pytest.mark.parametrize("scenario", ["paper", "multi_joint"])
+def test_an_action_outside_the_torque_box_is_clipped_and_flagged(make_env, scenario: str) -> None:
+    env = make_env(scenario=scenario)
+    env.reset(seed=0)
+    limit = env.torque_limit
+    n = env.n_joints
+    inside = 0.5 * limit
+    *_, info = env.step(inside)
+    assert info["action_clipped"] is False and info["action_excess"] == 0.0
+    # Joint 0 asks for 3x the limit (clipped by 2x limit), the others for -1.5x (by 0.5x).
+    outside = np.full(n, -1.5) * limit
+    outside[0] = 3.0 * limit[0]
+    *_, info = env.step(outside)
+    assert info["action_clipped"] is True
+    assert info["action_excess"] == pytest.approx(2.0 * limit[0])
+    *_, info = env.step(np.zeros(n))  # the flag is per step, not sticky
+    assert info["action_clipped"] is False
+    while True:
+        *_, truncated, info = env.step(np.zeros(n))
+        if truncated:
+            break
+    u = env.memory.last().input
+    np.testing.assert_array_equal(u[0], inside)
+    np.testing.assert_array_equal(u[1], np.clip(outside, -limit, limit))
