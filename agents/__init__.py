@@ -4,7 +4,7 @@ from __future__ import annotations
 
 from agents.base import Agent, run_iteration
 from agents.callable import CallableAgent
-from agents.errors import AgentError, InvalidAgentConfigError
+from agents.errors import AgentError, InvalidAgentConfigError, UnsupportedEnvError
 from agents.ilc import ILCAgent
 from agents.mfipc import MFIPCAgent
 from agents.pd import PDAgent
@@ -20,5 +20,6 @@ __all__ = [
     "PDAgent",
     "PolicyAgent",
     "SB3Agent",
+    "UnsupportedEnvError",
     "run_iteration",
 ]

@@ -2,7 +2,7 @@
 
 from __future__ import annotations
 
-__all__ = ["AgentError", "InvalidAgentConfigError"]
+__all__ = ["AgentError", "InvalidAgentConfigError", "UnsupportedEnvError"]
 
 
 class AgentError(Exception):
@@ -11,3 +11,8 @@ class AgentError(Exception):
 
 class InvalidAgentConfigError(AgentError, ValueError):
     """A gain, horizon or option that cannot define an agent; the message gives the valid range."""
+
+
+class UnsupportedEnvError(AgentError, TypeError):
+    """An env the agent cannot drive, e.g. a vector env given to an iteration agent (those plan
+    a whole iteration from one env's memory, so they need a single PandaILC env)."""

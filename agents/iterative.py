@@ -21,7 +21,7 @@ from numpy.typing import NDArray
 from agents.errors import InvalidAgentConfigError
 from agents.identification import INERTIA_PRIOR, InertiaSource, JointDynamicsEstimate
 from agents.pd import PDFeedback
-from agents.plant import DEFAULT_TARGET_FRACTION, EXIT
+from agents.plant import DEFAULT_TARGET_FRACTION, EXIT, base_env
 from agents.qfilter import ZeroPhaseLowPass
 
 __all__ = [
@@ -122,7 +122,7 @@ class IterativeFeedforwardAgent:
         inertia: float | Sequence[float] | str = "identify",
         inertia_prior: float | Sequence[float] = INERTIA_PRIOR,
     ) -> None:
-        u: Any = env.unwrapped
+        u: Any = base_env(env)
         self._ff_filter = (
             None if feedforward_cutoff is None else ZeroPhaseLowPass(feedforward_cutoff, u.dt)
         )
@@ -258,7 +258,7 @@ class IterativeFeedforwardAgent:
     # ------------------------------------------------------------------ protocol
     def start_iteration(self, env: gym.Env[Any, Any]) -> None:
         """Plan this iteration's feedforward from the env's memory (vectorised over time)."""
-        u: Any = env.unwrapped
+        u: Any = base_env(env)
         rec = u.memory.last()
         if u.iteration == 0 or rec is None:
             if self.inertia_source.identify:
@@ -317,5 +317,5 @@ class IterativeFeedforwardAgent:
 
         The learning itself happens in :meth:`start_iteration`, from the env's memory.
         """
-        u: Any = env.unwrapped
+        u: Any = base_env(env)
         self._identify(u.memory.last())

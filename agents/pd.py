@@ -58,7 +58,7 @@ class PDFeedback:
         target: str = "desired",
         target_fraction: float | Sequence[float] = DEFAULT_TARGET_FRACTION,
     ) -> None:
-        u: Any = env.unwrapped
+        u: Any = base_env(env)
         n = u.n_joints
         self.bandwidth = float(bandwidth)
         self.damping_ratio = float(damping_ratio)
@@ -171,7 +171,7 @@ class PDAgent:
         inertia: float | Sequence[float] | str = "identify",
         inertia_prior: float | Sequence[float] = INERTIA_PRIOR,
     ) -> None:
-        u: Any = env.unwrapped
+        u: Any = base_env(env)
         self.dt = float(u.dt)
         self.inertia_source = InertiaSource(inertia, inertia_prior, int(u.n_joints))
         self.feedback = PDFeedback(
@@ -205,7 +205,7 @@ class PDAgent:
 
     def start_iteration(self, env: gym.Env[Any, Any]) -> None:
         """A new trial goes back to the prior gains; otherwise identify if still pending."""
-        u: Any = env.unwrapped
+        u: Any = base_env(env)
         if u.iteration == 0:
             self.inertia_source.reset()
             self._set_gains()

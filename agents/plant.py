@@ -17,7 +17,7 @@ import gymnasium as gym
 import numpy as np
 from numpy.typing import NDArray
 
-from agents.errors import InvalidAgentConfigError
+from agents.errors import InvalidAgentConfigError, UnsupportedEnvError
 
 __all__ = [
     "DEFAULT_TARGET_FRACTION",
@@ -46,7 +46,18 @@ nothing but the torque box limits it; 10 % is left to the PD loop for the tracki
 
 
 def base_env(env: gym.Env[Any, Any]) -> Any:
-    """The innermost env (``env.unwrapped``), typed loosely: agents read PandaILC attributes."""
+    """The innermost env (``env.unwrapped``), typed loosely: agents read PandaILC attributes.
+
+    Raises:
+        UnsupportedEnvError: ``env`` is a vector env (its ``unwrapped`` is the vector env
+            itself, which has no single task, memory or ``dt`` to learn from).
+    """
+    if isinstance(env, gym.vector.VectorEnv):
+        raise UnsupportedEnvError(
+            f"{type(env).__name__} is a vector env; the iteration agents (PD, ILC, MFIPC, the "
+            "residual laws) learn from one env's iteration memory and do not support vector "
+            "envs: build one agent per env, e.g. gym.make('PandaILC-v0') for each"
+        )
     return env.unwrapped
 
 

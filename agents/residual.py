@@ -31,6 +31,7 @@ from numpy.typing import NDArray
 from agents.errors import InvalidAgentConfigError
 from agents.identification import INERTIA_PRIOR
 from agents.pd import PDFeedback
+from agents.plant import base_env
 
 __all__ = [
     "DEFAULT_RESIDUAL_SCALE",
@@ -87,7 +88,7 @@ class ResidualLaw:
 
     def start(self, env: gym.Env[Any, Any]) -> None:
         """Build the PD on the current task of ``env`` (call after every reset)."""
-        u: Any = env.unwrapped
+        u: Any = base_env(env)
         self.pd = PDFeedback(env, inertia=self.inertia, bandwidth=self.bandwidth)
         lay = u.observation_layout
         self._prev_input = lay["prev_input"]
@@ -124,7 +125,7 @@ class ResidualAction(gym.Wrapper[Any, Any, Any, Any]):
     def __init__(self, env: gym.Env[Any, Any], law: ResidualLaw) -> None:
         super().__init__(env)
         self.law = law
-        self.action_space = law.action_box(int(env.unwrapped.n_joints))  # type: ignore[attr-defined]
+        self.action_space = law.action_box(int(base_env(env).n_joints))
         self._obs: NDArray[Any] | None = None
         self._k = 0
 

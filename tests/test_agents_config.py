@@ -12,14 +12,17 @@ import pytest
 
 from agents import (
     Agent,
+    AgentError,
     CallableAgent,
     ILCAgent,
     InvalidAgentConfigError,
     MFIPCAgent,
     PDAgent,
+    UnsupportedEnvError,
     run_iteration,
 )
 from agents.qfilter import ZeroPhaseLowPass
+from agents.residual import ResidualLaw
 
 
 @pytest.fixture
@@ -265,3 +268,25 @@ def _recording(metrics: list[dict[str, float]]) -> Any:
         return m
 
     return run
+
+
+@pytest.mark.parametrize(
+    "build",
+    [
+        MFIPCAgent,
+        lambda env: MFIPCAgent(env, variant="paper"),
+        ILCAgent,
+        PDAgent,
+        lambda env: ResidualLaw("residual_pd").start(env),
+    ],
+    ids=["mfipc", "mfipc-paper", "ilc", "pd", "residual-pd"],
+)
+def test_iteration_agents_reject_a_vector_env_with_their_own_error(build: Any) -> None:
+    envs = gym.make_vec("PandaILC-v0", num_envs=2, vectorization_mode="sync", duration=0.05)
+    try:
+        with pytest.raises(UnsupportedEnvError, match="do not support vector envs") as exc:
+            build(envs)
+        assert "SyncVectorEnv" in str(exc.value)
+        assert isinstance(exc.value, AgentError)
+    finally:
+        envs.close()
