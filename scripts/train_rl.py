@@ -265,15 +265,22 @@ def train(
     model = algo_cls("MlpPolicy", venv, **kwargs)
     out: Path = args.out
     out.mkdir(parents=True, exist_ok=True)
-    model.set_logger(configure(str(out / "logs"), ["stdout", "csv", "tensorboard"]))
+    logger = configure(str(out / "logs"), ["stdout", "csv", "tensorboard"])
+    model.set_logger(logger)
 
     callbacks = _make_callbacks(args.max_minutes)
     t0 = time.perf_counter()
-    model.learn(
-        total_timesteps=args.timesteps,
-        callback=CallbackList(callbacks),
-        progress_bar=not args.no_progress,
-    )
+    try:
+        model.learn(
+            total_timesteps=args.timesteps,
+            callback=CallbackList(callbacks),
+            progress_bar=not args.no_progress,
+        )
+    finally:
+        # SB3 never closes a logger it was handed: without this progress.csv and the
+        # TensorBoard event file stay open (a ResourceWarning at exit, a truncated CSV if the
+        # process is killed before the garbage collector runs).
+        logger.close()
     wall = time.perf_counter() - t0
 
     model.save(str(out / MODEL_NAME))

@@ -50,7 +50,7 @@ def test_smoke_compare_one_cell_end_to_end(tmp_path: Path, in_tmp_dir: Path) -> 
         ]
     )
     assert status == 0
-    rows = list(csv.DictReader((tmp_path / "comparison.csv").open()))
+    rows = list(csv.DictReader((tmp_path / "comparison.csv").read_text().splitlines()))
     assert len(rows) == 1
     expected = _zero_run_metrics("paper", 2, 0.5)
     assert float(rows[0]["final_rmse_outside_conflict"]) == pytest.approx(
@@ -191,7 +191,9 @@ def test_code_fingerprint_is_part_of_the_cell_config() -> None:
 def test_quick_compare_runs_and_resumes(tmp_path: Path, in_tmp_dir: Path) -> None:
     args = ["compare", "--quick", "--out", str(tmp_path), "--no-progress"]
     assert main(args) == 0
-    rows: list[dict[str, Any]] = list(csv.DictReader((tmp_path / "comparison.csv").open()))
+    rows: list[dict[str, Any]] = list(
+        csv.DictReader((tmp_path / "comparison.csv").read_text().splitlines())
+    )
     assert rows and {r["agent"] for r in rows} <= set(compare.QUICK["agents"])
     for r in rows:
         assert float(r["max_abs_torque"]) <= 0.7 + 1e-12
@@ -252,9 +254,9 @@ def test_table_only_with_code_tabulates_cells_of_an_earlier_code_version(tmp_pat
     (cfg,) = compare.build_configs(["zero"], ["none"], ["paper"], [0], 1, duration=0.05, code=old)
     run_sweep(compare.run_cell, [cfg], tmp_path / "cells", show_progress=False)
     assert main([*base, "--table-only"]) == 0  # current code: that cell is not found
-    assert not list(csv.DictReader((tmp_path / "comparison.csv").open()))
+    assert not list(csv.DictReader((tmp_path / "comparison.csv").read_text().splitlines()))
     assert main([*base, "--table-only", "--code", old]) == 0
-    (row,) = csv.DictReader((tmp_path / "comparison.csv").open())
+    (row,) = csv.DictReader((tmp_path / "comparison.csv").read_text().splitlines())
     assert row["agent"] == "zero" and old in (tmp_path / "comparison.md").read_text()
     with pytest.raises(SystemExit, match="--code only goes with --table-only"):
         main([*base, "--code", old])

@@ -139,10 +139,12 @@ def test_smoke_reproduce_writes_every_figure_and_its_data(tmp_path: Path, in_tmp
     for stem in ("fig3a_trajectory", "fig3b_torque", "fig3c_execution_time", "learning_curve"):
         png = tmp_path / f"{stem}.png"
         assert png.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
-    rows = list(csv.DictReader((tmp_path / "fig3a_trajectory.csv").open()))
+    rows = list(csv.DictReader((tmp_path / "fig3a_trajectory.csv").read_text().splitlines()))
     assert len(rows) == 401 and "y[no filter + zero]" in rows[0]
-    assert len(list(csv.DictReader((tmp_path / "fig3b_torque.csv").open()))) == 400
-    curve = list(csv.DictReader((tmp_path / "learning_curve.csv").open()))
+    assert (
+        len(list(csv.DictReader((tmp_path / "fig3b_torque.csv").read_text().splitlines()))) == 400
+    )
+    curve = list(csv.DictReader((tmp_path / "learning_curve.csv").read_text().splitlines()))
     assert [r["iteration"] for r in curve] == ["1", "2"]
     with np.load(tmp_path / "fig3c_execution_time.npz") as npz:
         assert npz["cycle_us[no filter + zero]"].shape == (400,)

@@ -281,7 +281,9 @@ def test_eval_and_table_on_tiny_checkpoints(trained, tmp_path: Path) -> None:
                        str(readme)]) == 0  # fmt: skip
     text = readme.read_text()
     assert "old" not in text and "residual_pd / SAC" in text and text.endswith("b\n")
-    rows = list(__import__("csv").DictReader((tmp_path / "t" / "table.csv").open()))
+    rows = list(
+        __import__("csv").DictReader((tmp_path / "t" / "table.csv").read_text().splitlines())
+    )
     ir = [r for r in rows if r["agent"].startswith("iteration_residual") and r["tasks"] == "paper"]
     assert ir and ir[0]["eval_iterations"] == "2"
     ilc = [r for r in rows if r["agent"] == "ilc"]

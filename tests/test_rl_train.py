@@ -141,7 +141,7 @@ def test_eval_script_on_tiny_checkpoint(trained, tmp_path: Path) -> None:
     assert main(argv) == 0
     import csv
 
-    rows = list(csv.DictReader((out / "rows.csv").open()))
+    rows = list(csv.DictReader((out / "rows.csv").read_text().splitlines()))
     assert [(r["agent"], r["iteration"]) for r in rows] == [("ppo", "0"), ("ppo", "1"), ("pd", "0")]
     for r in rows:
         assert float(r["u_min"]) >= -0.7 and float(r["u_max"]) <= 0.7
@@ -161,3 +161,14 @@ def test_subproc_vec_env_training(tmp_path: Path) -> None:
     assert config["args"]["n_envs"] == 2 and config["timesteps_done"] >= 200
     assert config["torch_threads"] == 1
     assert SB3Agent.load(tmp_path / "sub").repeat == 10
+
+
+def test_training_closes_its_log_files(trained) -> None:
+    path, model, _ = trained("ppo")
+    formats = model.logger.output_formats
+    csv_out = [f for f in formats if type(f).__name__ == "CSVOutputFormat"]
+    assert len(csv_out) == 1
+    # Closed, and flushed: the CSV has its header and at least one row of values.
+    assert csv_out[0].file.closed
+    lines = (path / "logs" / "progress.csv").read_text().splitlines()
+    assert len(lines) >= 2 and "time/total_timesteps" in lines[0]
