@@ -40,3 +40,28 @@ def in_tmp_dir(tmp_path: Any, monkeypatch: pytest.MonkeyPatch) -> Any:
     """Run in a temporary directory: MuJoCo writes MUJOCO_LOG.TXT to the cwd on warnings."""
     monkeypatch.chdir(tmp_path)
     return tmp_path
+
+
+def run_recording_actions(
+    env: Any, agent: Any, seed: int | None = None
+) -> tuple[dict[str, float], Any]:
+    """``agents.run_iteration`` that also returns what the agent asked for at each step (before
+    the env clips it into the torque box, and before any filter), shape ``(T, n)``, N·m."""
+    import numpy as np
+
+    from agents.base import run_iteration
+
+    asked: list[Any] = []
+    act = agent.act
+
+    def recording_act(observation: Any, step: int) -> Any:
+        u = act(observation, step)
+        asked.append(np.array(u, dtype=np.float64, copy=True))
+        return u
+
+    agent.act = recording_act
+    try:
+        metrics = run_iteration(env, agent, seed=seed)
+    finally:
+        del agent.act  # back to the class's method
+    return metrics, np.asarray(asked)

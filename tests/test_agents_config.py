@@ -9,6 +9,7 @@ from typing import Any
 import gymnasium as gym
 import numpy as np
 import pytest
+from conftest import run_recording_actions
 
 from agents import (
     Agent,
@@ -128,8 +129,9 @@ def test_every_agent_follows_the_protocol(env: Any) -> None:
     ]
     for agent in agents:
         assert isinstance(agent, Agent)
-        m = run_iteration(env, agent, seed=0)
-        assert m["max_abs_torque"] <= 0.7 + 1e-12
+        m, asked = run_recording_actions(env, agent, seed=0)
+        # What the agent asks for, not the env's record (the env clips into the box anyway).
+        assert np.abs(asked).max() <= 0.7 + 1e-12
         assert set(m) >= {"rmse", "rmse_outside_conflict", "violation_count"}
 
 

@@ -8,6 +8,7 @@ from typing import Any
 import gymnasium as gym
 import numpy as np
 import pytest
+from conftest import run_recording_actions
 from gymnasium import spaces
 
 from agents import ILCAgent, MFIPCAgent, PDAgent, run_iteration
@@ -135,9 +136,18 @@ def test_learning_rate_is_about_what_the_design_predicts() -> None:
 def test_paper_variant_does_not_converge_on_a_double_integrator() -> None:
     # The documented failure of the literal scheme (docs/method_mfipc.md): u(k) paired with
     # y(k+1) and a feedforward-only update on a near-double integrator.
+    # "Does not converge" alone would pass for an agent that does nothing, so: the same plant and
+    # iteration count give the 5x cut to the converging variant, while the literal one updates
+    # every iteration and drives the error up (its documented failure), not merely flat.
     env = LinearJointEnv()
-    curve = _curve(env, MFIPCAgent(env, variant="paper"), 10)
+    paper = MFIPCAgent(env, variant="paper")
+    curve = _curve(env, paper, 10)
+    assert paper.update_count == 9
     assert min(curve[1:]) > 0.2 * curve[0], curve
+    assert max(curve) > 2.0 * curve[0], curve
+    env = LinearJointEnv()
+    lead = _curve(env, MFIPCAgent(env), 10)
+    assert lead[-1] < 0.2 * lead[0], lead
 
 
 def test_feedforward_only_lead_variant_is_not_monotone() -> None:
@@ -232,9 +242,9 @@ def test_mfipc_learns_on_the_panda_with_torque_in_bounds() -> None:
     agent = MFIPCAgent(env)
     curve, peak = [], 0.0
     for i in range(12):
-        m = run_iteration(env, agent, seed=0 if i == 0 else None)
+        m, asked = run_recording_actions(env, agent, seed=0 if i == 0 else None)
         curve.append(m["rmse"])
-        peak = max(peak, m["max_abs_torque"])
+        peak = max(peak, float(np.abs(asked).max()))  # the agent's own output, before the env
     assert curve[-1] < curve[0] / 10.0, curve
     _assert_monotone(curve, start=2, tol=1.05)
     assert peak <= 0.7 + 1e-12

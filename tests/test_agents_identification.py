@@ -11,6 +11,7 @@ from typing import Any
 import gymnasium as gym
 import numpy as np
 import pytest
+from conftest import run_recording_actions
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
@@ -164,8 +165,8 @@ def test_agents_never_read_the_simulator_model(make_agent: Any) -> None:
     env = _ModelHiddenFromAgents(scenario="multi_joint", duration=1.0)
     agent = make_agent(env)
     for i in range(3):  # iteration 0 on the prior, identification, learning
-        m = run_iteration(env, agent, seed=0 if i == 0 else None)
-        assert m["max_abs_torque"] <= 0.7 + 1e-12
+        _, asked = run_recording_actions(env, agent, seed=0 if i == 0 else None)
+        assert np.abs(asked).max() <= 0.7 + 1e-12  # the agent's own output, before the env
 
 
 def test_no_agent_module_imports_mujoco() -> None:

@@ -194,9 +194,9 @@ def test_quick_compare_runs_and_resumes(tmp_path: Path, in_tmp_dir: Path) -> Non
     rows: list[dict[str, Any]] = list(
         csv.DictReader((tmp_path / "comparison.csv").read_text().splitlines())
     )
+    # (No check of max_abs_torque <= 0.7 here: it is the env's clipped record, inside the box
+    # whatever the agents do; the agents' own outputs are checked in tests/test_agents_*.)
     assert rows and {r["agent"] for r in rows} <= set(compare.QUICK["agents"])
-    for r in rows:
-        assert float(r["max_abs_torque"]) <= 0.7 + 1e-12
     files = sorted(p.stat().st_mtime_ns for p in (tmp_path / "cells").glob("*.json"))
     assert main(args) == 0  # everything reused: no cell file rewritten
     assert sorted(p.stat().st_mtime_ns for p in (tmp_path / "cells").glob("*.json")) == files

@@ -158,9 +158,10 @@ def test_smoke_reproduce_writes_every_figure_and_its_data(tmp_path: Path, in_tmp
 def test_quick_reproduce(tmp_path: Path, in_tmp_dir: Path) -> None:
     assert main(["reproduce", "--quick", "--out", str(tmp_path), "--no-progress"]) == 0
     claims = json.loads((tmp_path / "claims.json").read_text())
-    assert claims["iterations"] == 5 and claims["methods"]
-    for m in claims["methods"].values():
-        assert m["summary_all_iterations"]["max_abs_torque"] <= 0.7 + 1e-12
+    # (max_abs_torque is the env's clipped record, inside the box whatever the agent does: not
+    # checked here.) The default run is DHI-CBF + MFIPC and IL-CBF + MFIPC.
+    assert claims["iterations"] == 5
+    assert len(claims["methods"]) == 2
 
 
 def test_reproduce_help_explains_scenario_seed_and_out(

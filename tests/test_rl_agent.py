@@ -7,6 +7,7 @@ from pathlib import Path
 import gymnasium as gym
 import numpy as np
 import pytest
+from conftest import run_recording_actions
 
 import panda_ilc_env  # noqa: F401  (registers PandaILC-v0)
 from agents import PolicyAgent, run_iteration
@@ -111,8 +112,9 @@ def test_committed_checkpoints_load_and_run(path: Path) -> None:
     assert meta["command"].startswith("python -m scripts.train_rl --algo " + meta["algo"])
     assert (path / "model.zip").stat().st_size < 2_000_000
     env = gym.make("PandaILC-v0", duration=0.5)
-    m = run_iteration(env, agent, seed=0)
-    u = env.unwrapped.memory.last().input
+    # The agent's own torques, before the env clips them (the env's record is always in the box).
+    m, u = run_recording_actions(env, agent, seed=0)
     assert agent.decisions == 500 // agent.repeat
+    assert u.shape == (500, 1)
     assert np.isfinite(u).all() and np.abs(u).max() <= 0.7 + 1e-6
     assert np.isfinite(m["rmse"])
