@@ -166,17 +166,19 @@ def test_agents_follow_the_feasible_target_and_rederive_it_from_the_identified_i
     run_iteration(env, agent)
     est = agent.identification
     assert est is not None
-    avail = available_deceleration(
-        agent.inertia, np.array([0.7]),
-        friction=np.where(est.accepted, est.friction, 0.0),
-        damping=np.where(est.accepted, est.damping, 0.0),
-        speed=np.abs(np.gradient(task.reference, task.dt, axis=0)).max(axis=0),
-    )  # fmt: skip
+    # The identification on this noise-free joint is accepted (else the rest proves nothing).
+    assert est.accepted[0], est.reasons
+    # Written out rather than through available_deceleration: the torque left after Coulomb
+    # friction and viscous damping at the reference's top speed, over the identified inertia.
+    top_speed = float(np.abs(np.diff(task.reference[:, 0])).max() / task.dt)
+    room = 0.7 - abs(float(est.friction[0])) - abs(float(est.damping[0])) * top_speed
+    avail = room / float(agent.inertia[0])
+    assert 0 < avail < 0.7 / float(agent.inertia[0])  # friction and damping took their share
     decel = agent.pd.target_deceleration
     assert decel is not None
-    np.testing.assert_allclose(decel[:, 0], [fin * avail[0], fout * avail[0]])
-    if est.accepted[0]:
-        assert not np.array_equal(before, agent.target_output)
+    # np.gradient's centred differences vs the forward ones here: equal to ~1e-4 relative.
+    np.testing.assert_allclose(decel[:, 0], [fin * avail, fout * avail], rtol=1e-3)
+    assert not np.array_equal(before, agent.target_output)
     # The inertial feedforward sits on the exit corners only (default "exit"): J·ÿ_target there,
     # 0 elsewhere; by default smoothed by a zero-phase low-pass that keeps its impulse.
     raw = MFIPCAgent(env, target="feasible", feedforward_cutoff=None)
