@@ -54,7 +54,7 @@ def _metrics(arrays: dict[str, np.ndarray]) -> dict[str, float]:
 def test_claims_measure_the_gap_to_the_bound_and_the_recovery_time() -> None:
     arrays, windows = _synthetic(gap=2e-4, settle_steps=30)
     c = conflict_claims(arrays, windows, _metrics(arrays), tolerance=1e-3)
-    assert c["violations"] == 0 and c["violations_in_conflict"] == 0
+    assert c["violations_in_conflict"] == 0  # computed from the arrays ("violations" is copied)
     assert c["gap_to_bound_mean_rad"] == pytest.approx(2e-4)
     assert c["gap_to_bound_max_rad"] == pytest.approx(2e-4)
     (rec,) = c["recovery"]
@@ -66,8 +66,11 @@ def test_claims_measure_the_gap_to_the_bound_and_the_recovery_time() -> None:
 def test_claims_count_violations_past_the_bound() -> None:
     arrays, windows = _synthetic(gap=-5e-3, settle_steps=0)
     c = conflict_claims(arrays, windows, _metrics(arrays))
-    assert c["violations"] == 100 and c["violations_in_conflict"] == 100
-    assert c["max_violation_rad"] == pytest.approx(5e-3)
+    # Computed by conflict_claims (violations / max_violation_rad are copied from the metrics):
+    # the 100 samples past the bound, 5 mrad above it, all inside the window.
+    assert c["violations_in_conflict"] == 100
+    assert c["gap_to_bound_max_rad"] == pytest.approx(-5e-3)
+    assert c["gap_to_bound_mean_rad"] == pytest.approx(-5e-3)
     assert c["recovery"][0]["recovery_time_s"] == 0.0
 
 
@@ -109,9 +112,10 @@ def test_claims_use_the_task_profile_windows_and_the_env_metrics(tmp_path: Path)
     assert [tuple(w) for w in r["conflict_windows"]] == env.task.conflict_windows()
     (m,) = r["iterations"]
     c = conflict_claims(r["_arrays"], r["conflict_windows"], m)
-    assert c["violations"] == m["violation_count"] > 0  # unfiltered PD follows y_d past the bound
-    assert c["rmse_outside_conflict_rad"] == m["rmse_outside_conflict"]
-    assert 0 < c["violations_in_conflict"] <= c["violations"]
+    # Computed from the arrays: unfiltered PD follows y_d past the bound inside the window, and
+    # those samples are some of the ones the env counted.
+    assert 0 < c["violations_in_conflict"] <= m["violation_count"]
+    assert c["gap_to_bound_mean_rad"] < 0  # on average past the bound it crosses
 
 
 def test_smoke_reproduce_writes_every_figure_and_its_data(tmp_path: Path, in_tmp_dir: Path) -> None:
