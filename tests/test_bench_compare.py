@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import csv
 import importlib.util
+import sys
 from pathlib import Path
 from typing import Any
 
@@ -49,7 +50,7 @@ def test_smoke_compare_one_cell_end_to_end(tmp_path: Path, in_tmp_dir: Path) -> 
         ]
     )
     assert status == 0
-    rows = list(csv.DictReader((tmp_path / "comparison.csv").open()))
+    rows = list(csv.DictReader((tmp_path / "comparison.csv").read_text().splitlines()))
     assert len(rows) == 1
     expected = _zero_run_metrics("paper", 2, 0.5)
     assert float(rows[0]["final_rmse_outside_conflict"]) == pytest.approx(
@@ -190,10 +191,12 @@ def test_code_fingerprint_is_part_of_the_cell_config() -> None:
 def test_quick_compare_runs_and_resumes(tmp_path: Path, in_tmp_dir: Path) -> None:
     args = ["compare", "--quick", "--out", str(tmp_path), "--no-progress"]
     assert main(args) == 0
-    rows: list[dict[str, Any]] = list(csv.DictReader((tmp_path / "comparison.csv").open()))
+    rows: list[dict[str, Any]] = list(
+        csv.DictReader((tmp_path / "comparison.csv").read_text().splitlines())
+    )
+    # (No check of max_abs_torque <= 0.7 here: it is the env's clipped record, inside the box
+    # whatever the agents do; the agents' own outputs are checked in tests/test_agents_*.)
     assert rows and {r["agent"] for r in rows} <= set(compare.QUICK["agents"])
-    for r in rows:
-        assert float(r["max_abs_torque"]) <= 0.7 + 1e-12
     files = sorted(p.stat().st_mtime_ns for p in (tmp_path / "cells").glob("*.json"))
     assert main(args) == 0  # everything reused: no cell file rewritten
     assert sorted(p.stat().st_mtime_ns for p in (tmp_path / "cells").glob("*.json")) == files
@@ -251,9 +254,35 @@ def test_table_only_with_code_tabulates_cells_of_an_earlier_code_version(tmp_pat
     (cfg,) = compare.build_configs(["zero"], ["none"], ["paper"], [0], 1, duration=0.05, code=old)
     run_sweep(compare.run_cell, [cfg], tmp_path / "cells", show_progress=False)
     assert main([*base, "--table-only"]) == 0  # current code: that cell is not found
-    assert not list(csv.DictReader((tmp_path / "comparison.csv").open()))
+    assert not list(csv.DictReader((tmp_path / "comparison.csv").read_text().splitlines()))
     assert main([*base, "--table-only", "--code", old]) == 0
-    (row,) = csv.DictReader((tmp_path / "comparison.csv").open())
+    (row,) = csv.DictReader((tmp_path / "comparison.csv").read_text().splitlines())
     assert row["agent"] == "zero" and old in (tmp_path / "comparison.md").read_text()
     with pytest.raises(SystemExit, match="--code only goes with --table-only"):
         main([*base, "--code", old])
+
+
+def test_list_shows_scenarios_and_marks_rl_agents_unavailable_without_sb3(
+    monkeypatch: pytest.MonkeyPatch, capsys: pytest.CaptureFixture[str]
+) -> None:
+    rl = [n for n in compare.AGENTS if n.startswith("rl-")]
+    assert rl, "the committed checkpoints/ should give rl-* agents"
+    # None in sys.modules: find_spec returns None and `import stable_baselines3` fails, as on a
+    # core-only install (agents.sb3 itself imports SB3 lazily, so it still imports).
+    monkeypatch.setitem(sys.modules, "stable_baselines3", None)
+    assert main(["list"]) == 0
+    lines = {line.split()[0]: line for line in capsys.readouterr().out.splitlines()[1:]}
+    for name in panda_ilc_env.SCENARIOS:
+        assert name in lines
+    for name in rl:
+        assert "not available: needs stable_baselines3" in lines[name]
+        assert "'.[rl]'" in lines[name]
+    assert lines["mfipc"].endswith("[available]")
+    assert lines["dhi-cbf"].endswith("[available]")
+
+
+def test_rl_agents_are_available_when_sb3_is_importable() -> None:
+    if importlib.util.find_spec("stable_baselines3") is None:
+        pytest.skip("stable-baselines3 is not installed here")
+    rl = [s for n, s in compare.AGENTS.items() if n.startswith("rl-")]
+    assert rl and all(compare.available(s) == (True, "") for s in rl)
