@@ -612,101 +612,68 @@ class DHICBFFilter:
             blo, bhi = L_b_lo[j], L_b_hi[j]
             lo_u, hi_u = -math.inf, math.inf
             o = n3 + j  # Γ_0 of the upper row; +n lower, +2n Γ_1, +4n Γ_2
-            # 3. the inputs still in the pipe move the state at k+d linearly in the plant's one
-            # gain b: q = q_0 + b·sq, v = v_0 + b·sv, a = a_0 + b·sa (b-free parts per row below)
-            upu = sent[d]
-            sq = sv = sa = 0.0
-            for p in range(d - 1, -1, -1):
-                sa = sent[p] - upu
-                sv += dt * sa
-                sq += dt * sv
-            piped = sq != 0.0 or sv != 0.0 or sa != 0.0
             u_last = sent[0]  # the new input's change is from the last one sent
-            # 4-6. each row at the worst state the data allow, for both ends of b's interval (the
-            # row is affine in b up to α's curvature, so the ends are the worst cases)
+            # 3-6. each row at the worst state the data allow: the inputs still in the pipe are
+            # replayed first, each change with the gain that is worst for this row (the response
+            # to an input change is not one linear gain under dry friction: a stuck joint gives
+            # none, a moving one b). Outside the safe set (Γ_1 < 0) the row asks for Γ_1(k+1) >= 0
+            # at once when the input acts at the next step; with an input delay that would be a
+            # deadbeat loop through the pipe (it chases the worst case of its own last inputs and
+            # grows), so there it asks for the exponential return Γ_1(k+1) >= (1 - α_2 dt) Γ_1(k)
             eu = L_eu[j]
             e0 = eu[i0]
             has_up = e0 < math.inf
             if has_up:
-                qh, vh_, ah = obq[j] + mq, obv[j] + mv, oba[j]
+                qh, vh_, ah, upu = obq[j] + mq, obv[j] + mv, oba[j], sent[d]
                 if y + my > qh:
                     qh = y + my
-                for _ in range(d):
+                for p in range(d - 1, -1, -1):
+                    dd = sent[p] - upu
+                    ah += (bhi if dd > 0.0 else blo) * dd
                     vh_ += dt * ah
                     qh += dt * vh_
+                    upu = sent[p]
                 cvu = curves_up[j]
-                e1u, s0u = eu[i1], L_seu[j][i0]
-                # b = b_lo first, then b_hi
-                q_ = qh + blo * sq
-                v_ = vh_ + blo * sv
-                hu = e0 - q_
-                g1u = s0u - v_ + cvu.alpha(hu)
-                baseu = q_ + dt * v_ + dt2 * (ah + blo * sa)
-                ru_lo = (e1u - cvu.inverse(a2 * g1u + hu / dt, dt) - baseu) / dt2
-                if piped:
-                    q_ = qh + bhi * sq
-                    v_ = vh_ + bhi * sv
-                    hu2 = e0 - q_
-                    g1u2 = s0u - v_ + cvu.alpha(hu2)
-                    baseu2 = q_ + dt * v_ + dt2 * (ah + bhi * sa)
-                    ru_hi = (e1u - cvu.inverse(a2 * g1u2 + hu2 / dt, dt) - baseu2) / dt2
-                else:
-                    hu2, g1u2, baseu2, ru_hi = hu, g1u, baseu, ru_lo
-                # B·Δu <= room for both ends: a bound on u (the smaller end binds)
-                hi_u = u_last + ru_lo / blo
-                c = u_last + ru_hi / bhi
-                if c < hi_u:
-                    hi_u = c
-                if hu2 < hu:  # the record: the row's worst case
-                    rv[o], rv[o + n2] = hu2, g1u2
-                else:
-                    rv[o], rv[o + n2] = hu, g1u
+                hu = e0 - qh
+                g1u = L_seu[j][i0] - vh_ + cvu.alpha(hu)
+                baseu = qh + dt * vh_ + dt2 * ah
+                e1u = eu[i1]
+                room_u = (
+                    e1u - cvu.inverse((a2 * g1u if g1u > 0.0 or d else 0.0) + hu / dt, dt) - baseu
+                ) / dt2
+                hi_u = u_last + (room_u / bhi if room_u >= 0.0 else room_u / blo)
+                rv[o] = hu
+                rv[o + n2] = g1u
             el = L_el[j]
             e0 = el[i0]
             has_lo = e0 > -math.inf
             if has_lo:
-                ql, vl, al = obq[j] - mq, obv[j] - mv, oba[j]
+                ql, vl, al, upl = obq[j] - mq, obv[j] - mv, oba[j], sent[d]
                 if y - my < ql:
                     ql = y - my
-                for _ in range(d):
+                for p in range(d - 1, -1, -1):
+                    dd = sent[p] - upl
+                    al += (blo if dd > 0.0 else bhi) * dd
                     vl += dt * al
                     ql += dt * vl
+                    upl = sent[p]
                 cvl = curves_lo[j]
-                e1l, s0l = el[i1], L_sel[j][i0]
-                q_ = ql + blo * sq
-                v_ = vl + blo * sv
-                hl = q_ - e0
-                g1l = v_ - s0l + cvl.alpha(hl)
-                basel = q_ + dt * v_ + dt2 * (al + blo * sa)
-                rl_lo = (basel - e1l - cvl.inverse(a2 * g1l + hl / dt, dt)) / dt2
-                if piped:
-                    q_ = ql + bhi * sq
-                    v_ = vl + bhi * sv
-                    hl2 = q_ - e0
-                    g1l2 = v_ - s0l + cvl.alpha(hl2)
-                    basel2 = q_ + dt * v_ + dt2 * (al + bhi * sa)
-                    rl_hi = (basel2 - e1l - cvl.inverse(a2 * g1l2 + hl2 / dt, dt)) / dt2
-                else:
-                    hl2, g1l2, basel2, rl_hi = hl, g1l, basel, rl_lo
-                # B·Δu >= -room for both ends
-                lo_u = u_last - rl_lo / blo
-                c = u_last - rl_hi / bhi
-                if c > lo_u:
-                    lo_u = c
-                if hl2 < hl:
-                    rv[o + n], rv[o + n2 + n] = hl2, g1l2
-                else:
-                    rv[o + n], rv[o + n2 + n] = hl, g1l
+                hl = ql - e0
+                g1l = vl - L_sel[j][i0] + cvl.alpha(hl)
+                basel = ql + dt * vl + dt2 * al
+                e1l = el[i1]
+                room_l = (
+                    basel - e1l - cvl.inverse((a2 * g1l if g1l > 0.0 or d else 0.0) + hl / dt, dt)
+                ) / dt2
+                # B(Δu) >= -room
+                lo_u = u_last + (-room_l / blo if room_l <= 0.0 else -room_l / bhi)
+                rv[o + n] = hl
+                rv[o + n2 + n] = g1l
             # 7. QP: the nominal projected on the rows and the box
-            if lo_u > hi_u:  # only with both rows: the max-min point in rad/s²
-                u, code = project_interval(
-                    xi[j],
-                    lo_u,
-                    hi_u,
-                    Lumin[j],
-                    Lumax[j],
-                    balance_rows(u_last, (ru_lo, ru_hi), (rl_lo, rl_hi), (blo, bhi)),
-                )
+            if lo_u > hi_u:  # only with both rows: their max-min point in rad/s²
+                # each row's slack is min over b in {b_lo, b_hi} of room ∓ b·Δu
+                split = balance_rows(u_last, (room_u, room_u), (room_l, room_l), (blo, bhi))
+                u, code = project_interval(xi[j], lo_u, hi_u, Lumin[j], Lumax[j], split)
             else:
                 u, code = project_interval(xi[j], lo_u, hi_u, Lumin[j], Lumax[j])
             u_out[j] = u
@@ -717,21 +684,14 @@ class DHICBFFilter:
                     worst = code
                 act[j] = u >= hi_u - 1e-12 or (code == 2 and lo_u > hi_u)
                 act[n + j] = u <= lo_u + 1e-12 or (code == 2 and lo_u > hi_u)
-            # Γ_2 at the applied input (the record): exact on the same prediction, the smaller
-            # of the two ends
+            # Γ_2 at the applied input (the record): exact on the same prediction
             du = u - u_last
             if has_up:
-                hn = e1u - baseu - dt2 * blo * du
-                g2 = ((hn - hu) / dt + cvu.alpha(hn) - g1u) / dt + alpha2 * g1u
-                hn = e1u - baseu2 - dt2 * bhi * du
-                g2b = ((hn - hu2) / dt + cvu.alpha(hn) - g1u2) / dt + alpha2 * g1u2
-                rv[o + 2 * n2] = g2 if g2 < g2b else g2b
+                hn = e1u - baseu - dt2 * (bhi if du > 0.0 else blo) * du
+                rv[o + 2 * n2] = ((hn - hu) / dt + cvu.alpha(hn) - g1u) / dt + alpha2 * g1u
             if has_lo:
-                hn = basel + dt2 * blo * du - e1l
-                g2 = ((hn - hl) / dt + cvl.alpha(hn) - g1l) / dt + alpha2 * g1l
-                hn = basel2 + dt2 * bhi * du - e1l
-                g2b = ((hn - hl2) / dt + cvl.alpha(hn) - g1l2) / dt + alpha2 * g1l2
-                rv[o + 2 * n2 + n] = g2 if g2 < g2b else g2b
+                hn = basel + dt2 * (blo if du > 0.0 else bhi) * du - e1l
+                rv[o + 2 * n2 + n] = ((hn - hl) / dt + cvl.alpha(hn) - g1l) / dt + alpha2 * g1l
             sent.insert(0, u)
             sent.pop()
         if worst == 2:
