@@ -1,6 +1,7 @@
 """The ``panda-ilc`` command: ``reproduce`` (the paper's Fig. 3), ``compare`` (the comparison
 table), ``robot`` (filtered iterations on a Franka through franky, or on franky-sim with
-``--sim``) and ``list`` (the scenarios, and which agents and filters can run here).
+``--sim``), ``report`` (the README's results section from the committed result files) and
+``list`` (the scenarios, and which agents and filters can run here).
 
 Each subcommand lives in its own module (:mod:`scripts.reproduce`, :mod:`scripts.compare`),
 imported only when it is used, so ``panda-ilc --help`` stays fast.
@@ -12,6 +13,7 @@ import argparse
 import sys
 from collections.abc import Sequence
 
+from scripts.errors import ReportError
 from scripts.sweep import SweepError
 
 __all__ = ["build_parser", "main"]
@@ -39,7 +41,7 @@ def _list(args: argparse.Namespace) -> int:
 
 def build_parser() -> argparse.ArgumentParser:
     """The argument parser of ``panda-ilc`` with its subcommands."""
-    from scripts import compare, reproduce, robot, robustness
+    from scripts import compare, report, reproduce, robot, robustness
 
     parser = argparse.ArgumentParser(
         prog="panda-ilc", description="Benchmarks and figures of the panda-ilc project."
@@ -67,6 +69,12 @@ def build_parser() -> argparse.ArgumentParser:
     robot.add_arguments(p)
     p.set_defaults(func=robot.main)
     p = sub.add_parser(
+        "report",
+        help="rewrite README.md's results section from docs/benchmarks (--check: only compare)",
+    )
+    report.add_arguments(p)
+    p.set_defaults(func=report.main)
+    p = sub.add_parser(
         "list", help="the scenarios, the named agents and filters, and whether each can run"
     )
     p.set_defaults(func=_list)
@@ -80,7 +88,7 @@ def main(argv: Sequence[str] | None = None) -> int:
     args.argv = argv
     try:
         status: int = args.func(args)
-    except SweepError as exc:
+    except (SweepError, ReportError) as exc:
         print(f"panda-ilc: {exc}", file=sys.stderr)
         return 2
     except KeyboardInterrupt:
