@@ -6,9 +6,9 @@ the number of iterations needed to reach 1e-3 rad (or "never"), the violation co
 (rad) over all iterations, the largest |u| (N·m), and the filter's cost per step as a ratio to a
 bare env step measured in the same run (docs/benchmarks.md says how it is timed). Results go
 to ``<out>/cells/*.json`` (one file per cell, see :mod:`scripts.sweep`), ``<out>/comparison.csv``
-and ``<out>/comparison.md``; with
-``--update-readme`` the markdown table also replaces the README region between
-``<!-- comparison-table:start -->`` and ``<!-- comparison-table:end -->``.
+and ``<out>/comparison.md``. The README's table is rendered from a committed
+``comparison.csv`` by ``panda-ilc report`` (:mod:`scripts.report`), the one writer of the
+README's results section.
 
 Agents and filters are found through :data:`AGENTS` and :data:`FILTERS`, registries of named
 factories that import their component lazily: a component that is not importable, or whose
@@ -70,16 +70,12 @@ __all__ = [
     "run_cell",
     "summarise_cell",
     "table_rows",
-    "update_readme",
     "write_csv",
 ]
 
 REPO_ROOT = Path(__file__).resolve().parent.parent
 RMSE_TARGET = 1e-3
 """The tracking target (rad) of the "iterations to reach" column (issue 4's target)."""
-
-README_START = "<!-- comparison-table:start -->"
-README_END = "<!-- comparison-table:end -->"
 
 NOISE_PRESETS: Mapping[str, Mapping[str, float]] = {
     "none": {},
@@ -684,18 +680,6 @@ def _write_text(path: Path, text: str) -> None:
     os.replace(tmp, path)
 
 
-def update_readme(readme: Path, block: str) -> None:
-    """Replace the text between the comparison-table markers of ``readme`` with ``block``."""
-    text = readme.read_text()
-    start, end = text.find(README_START), text.find(README_END)
-    if start < 0 or end < start:
-        raise SystemExit(
-            f"--update-readme: {readme} has no '{README_START}' ... '{README_END}' region"
-        )
-    head = text[: start + len(README_START)]
-    _write_text(readme, f"{head}\n{block.strip()}\n{text[end:]}")
-
-
 # --------------------------------------------------------------------------- command line
 QUICK: dict[str, Any] = {
     "agents": ["pd", "mfipc"],
@@ -755,15 +739,6 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
         help="compute nothing: tabulate the cells already stored (e.g. while a sweep runs)",
     )
     p.add_argument("--out", type=Path, default=Path("results/compare"))
-    p.add_argument(
-        "--update-readme",
-        nargs="?",
-        const=REPO_ROOT / "README.md",
-        type=Path,
-        default=None,
-        metavar="README",
-        help="rewrite the README's table region",
-    )
     p.add_argument("--no-progress", action="store_true", help="no progress bars")
 
 
@@ -896,10 +871,6 @@ def main(args: argparse.Namespace) -> int:
             indent=1,
         )
     )
-    if args.update_readme is not None and summary.errors:
-        print(f"README not updated: {len(summary.errors)} cell(s) failed (see below)")
-    elif args.update_readme is not None:
-        update_readme(Path(args.update_readme), f"{table}\n\n{note}")
     _print_summary(summary, table, skipped, out)
     return 1 if summary.count("error") else 0
 

@@ -245,9 +245,7 @@ def read_provenance(root: Path, source: Source) -> Provenance:
     commit = meta.get("commit") or meta.get("git_commit") or meta.get("code")
     if source.commits is not None:
         pattern, key = source.commits
-        recorded = sorted(
-            {str(select(load(f), key, str(f))) for f in sorted(root.glob(pattern))}
-        )
+        recorded = sorted({str(select(load(f), key, str(f))) for f in sorted(root.glob(pattern))})
         if recorded:
             commit = ", ".join(recorded)
     clean = meta.get("clean_tree", meta.get("tree_clean"))
@@ -347,8 +345,10 @@ def render(
             if name not in tables:
                 raise ReportError(f"template: unknown table {{{{table:{name}}}}}")
             src, data = source(tables[name].source)
-            text = tables[name].render(data).strip() + "\n\n" + _source_line(
-                src, out.sources[tables[name].source]
+            text = (
+                tables[name].render(data).strip()
+                + "\n\n"
+                + _source_line(src, out.sources[tables[name].source])
             )
         elif kind == "source":
             src, _ = source(name)

@@ -51,12 +51,12 @@ def fixed(decimals: int) -> Callable[[Any], str]:
 
 def count(v: Any) -> str:
     """An integer with thousands separators."""
-    return f"{int(round(float(v))):,}"
+    return f"{round(float(v)):,}"
 
 
-def verdict(test: Callable[[float], bool], yes: str = "holds", no: str = "fails") -> Callable[
-    [Any], str
-]:
+def verdict(
+    test: Callable[[float], bool], yes: str = "holds", no: str = "fails"
+) -> Callable[[Any], str]:
     """``yes`` when ``test(value)``, else ``no``: a verdict that follows the file."""
     return lambda v: yes if test(float(v)) else no
 
@@ -105,8 +105,14 @@ SOURCES: dict[str, Source] = {
 _F: list[Fact] = []
 
 
-def _fact(name: str, source: str, path: tuple[Any, ...], fmt: Callable[[Any], str],
-          agg: str = "one", scale: float = 1.0) -> None:  # fmt: skip
+def _fact(
+    name: str,
+    source: str,
+    path: tuple[Any, ...],
+    fmt: Callable[[Any], str],
+    agg: str = "one",
+    scale: float = 1.0,
+) -> None:
     _F.append(Fact(name, source, path, fmt, agg, scale))
 
 
@@ -130,8 +136,12 @@ for key, method in (("dhi", "DHI-CBF + MFIPC"), ("il", "IL-CBF + MFIPC")):
 _DHI = ("methods", "DHI-CBF + MFIPC")
 _fact("claims.dhi.safety_verdict", "claims", (*_DHI, "violations"), verdict(lambda v: v == 0))
 _fact("claims.dhi.cycle_verdict", "claims", (*_DHI, "cycle_us_median"), verdict(lambda v: v <= 500))
-_fact("claims.dhi.torque_verdict", "claims", (*_DHI, "summary_all_iterations", "max_abs_torque"),
-      verdict(lambda v: v <= 0.7 + 1e-9))  # fmt: skip
+_fact(
+    "claims.dhi.torque_verdict",
+    "claims",
+    (*_DHI, "summary_all_iterations", "max_abs_torque"),
+    verdict(lambda v: v <= 0.7 + 1e-9),
+)
 
 # The robustness grid (robustness/robustness.csv, robustness.json)
 _fact("rob.cells", "robustness_run", ("cells",), count)
@@ -146,27 +156,54 @@ _NOISE = "panda noise 1e-4"
 for filt in ("default", "oracle", "v1"):
     sel = {"filter": filt, "perturbation": _NOISE, "nominal": "mfipc"}
     _fact(f"rob.noise4.mfipc.{filt}", "robustness", (sel, "rmse_last"), sci(2))
-_fact("rob.noise4.iterations", "robustness",
-      ({"filter": "default", "perturbation": _NOISE, "nominal": "mfipc"}, "iterations"), count)  # fmt: skip
-_fact("rob.noise4.push.v1", "robustness",
-      ({"filter": "v1", "perturbation": _NOISE, "nominal": "push"}, "max_violation"), sig(2))  # fmt: skip
+_fact(
+    "rob.noise4.iterations",
+    "robustness",
+    ({"filter": "default", "perturbation": _NOISE, "nominal": "mfipc"}, "iterations"),
+    count,
+)
+_fact(
+    "rob.noise4.push.v1",
+    "robustness",
+    ({"filter": "v1", "perturbation": _NOISE, "nominal": "push"}, "max_violation"),
+    sig(2),
+)
 
 # The filter's cost (filter/cost/bench_filter_cost.csv)
-for key, case in (("paper", "paper: filtered/bare step"), ("seven", "seven_joints: filtered/bare step")):
+for key, case in (
+    ("paper", "paper: filtered/bare step"),
+    ("seven", "seven_joints: filtered/bare step"),
+):
     row = {"case": case}
     _fact(f"cost.{key}.ratio", "cost", (row, "ratio"), fixed(2))
     _fact(f"cost.{key}.bare_us", "cost", (row, "bare_median_us"), sig(3))
     _fact(f"cost.{key}.v1_ratio", "cost", (row, "v1_ratio"), fixed(2))
     _fact(f"cost.{key}.p99_us", "cost", (row, "filter_p99_us"), sig(2))
-_fact("cost.paper.verdict", "cost", ({"case": "paper: filtered/bare step"}, "ratio"),
-      verdict(lambda v: v <= 2.0, "met", "not met"))  # fmt: skip
-_fact("cost.seven.verdict", "cost", ({"case": "seven_joints: filtered/bare step"}, "ratio"),
-      verdict(lambda v: v <= 3.0, "met", "not met"))  # fmt: skip
-_fact("cost.paper.p99_verdict", "cost", ({"case": "paper: filtered/bare step"}, "filter_p99_us"),
-      verdict(lambda v: v <= 50.0, "met", "not met"))  # fmt: skip
+_fact(
+    "cost.paper.verdict",
+    "cost",
+    ({"case": "paper: filtered/bare step"}, "ratio"),
+    verdict(lambda v: v <= 2.0, "met", "not met"),
+)
+_fact(
+    "cost.seven.verdict",
+    "cost",
+    ({"case": "seven_joints: filtered/bare step"}, "ratio"),
+    verdict(lambda v: v <= 3.0, "met", "not met"),
+)
+_fact(
+    "cost.paper.p99_verdict",
+    "cost",
+    ({"case": "paper: filtered/bare step"}, "filter_p99_us"),
+    verdict(lambda v: v <= 50.0, "met", "not met"),
+)
 for n in (1, 7):
-    _fact(f"cost.infeasible{n}.cpu_p99_us", "cost",
-          ({"case": f"infeasible inputs, n={n}, solver=exact"}, "filter_cpu_p99_us"), sig(2))  # fmt: skip
+    _fact(
+        f"cost.infeasible{n}.cpu_p99_us",
+        "cost",
+        ({"case": f"infeasible inputs, n={n}, solver=exact"}, "filter_cpu_p99_us"),
+        sig(2),
+    )
 
 # MFIPC and the baselines behind the default filter (filter/mfipc_50*, per-iteration curves)
 _fact("mfipc50.last_iteration", "mfipc50", ("iteration",), count, "max")
@@ -182,12 +219,28 @@ for scen in ("paper", "moving_boundary", "two_sided"):
             _fact(f"{base}.max_u", "mfipc50", (sel, "max_abs_torque"), fixed(2), "max")
             _fact(f"{base}.exit_lead_mrad", "mfipc50", (sel, "exit_lead"), sig(2), "last", 1e3)
             _fact(f"{base}.overshoot_mrad", "mfipc50", (sel, "overshoot"), sig(2), "last", 1e3)
-            _fact(f"{base}.target", "mfipc50", (sel, "rmse_outside_conflict"),
-                  verdict(lambda v: v <= 1e-3, "met", "not met"), "last")  # fmt: skip
-            _fact(f"{base}.stretch", "mfipc50", (sel, "rmse_outside_conflict"),
-                  verdict(lambda v: v <= 1e-4, "met", "not met"), "last")  # fmt: skip
-_fact("mfipc50.paper.exit_floor_mrad", "mfipc50",
-      ({"agent": "mfipc", "scenario": "paper"}, "exit_floor"), sig(2), "last", 1e3)  # fmt: skip
+            _fact(
+                f"{base}.target",
+                "mfipc50",
+                (sel, "rmse_outside_conflict"),
+                verdict(lambda v: v <= 1e-3, "met", "not met"),
+                "last",
+            )
+            _fact(
+                f"{base}.stretch",
+                "mfipc50",
+                (sel, "rmse_outside_conflict"),
+                verdict(lambda v: v <= 1e-4, "met", "not met"),
+                "last",
+            )
+_fact(
+    "mfipc50.paper.exit_floor_mrad",
+    "mfipc50",
+    ({"agent": "mfipc", "scenario": "paper"}, "exit_floor"),
+    sig(2),
+    "last",
+    1e3,
+)
 for agent in ("mfipc-paper", "mfipc-feasible", "ilc-feasible"):
     sel = {"agent": agent, "scenario": "paper"}
     base = f"variants.{agent}"
@@ -207,19 +260,33 @@ for filt in ("none", "dhi-cbf"):
     for agent in ("pd", "ilc", "mfipc"):
         sel = {"agent": agent, "filter": filt, "tasks": "two_sided" if agent == "pd" else "paper"}
         _fact(f"rl.{agent}.{filt}.{sel['tasks']}", "rl", (sel, "rmse_out_mean"), sci(2))
-_fact("rl.residual.none.paper.range", "rl",
-      ({"agent": _RES, "filter": "none", "tasks": "paper"}, "rmse_out_min"), sci(2))  # fmt: skip
-_fact("rl.residual.none.paper.max", "rl",
-      ({"agent": _RES, "filter": "none", "tasks": "paper"}, "rmse_out_max"), sci(2))  # fmt: skip
-_fact("rl.torque.none.range", "rl", ({"agent": "torque / SAC", "filter": "none"}, "rmse_out_mean"),
-      sig(2), "range")  # fmt: skip
+_fact(
+    "rl.residual.none.paper.range",
+    "rl",
+    ({"agent": _RES, "filter": "none", "tasks": "paper"}, "rmse_out_min"),
+    sci(2),
+)
+_fact(
+    "rl.residual.none.paper.max",
+    "rl",
+    ({"agent": _RES, "filter": "none", "tasks": "paper"}, "rmse_out_max"),
+    sci(2),
+)
+_fact(
+    "rl.torque.none.range",
+    "rl",
+    ({"agent": "torque / SAC", "filter": "none"}, "rmse_out_mean"),
+    sig(2),
+    "range",
+)
 _fact("rl.max_violation_filtered", "rl", ({"filter": "dhi-cbf"}, "max_violation"), sig(2), "max")
 _RET = ("returns",)
 _fact("reward.pd.env", "reward_scale", (*_RET, "PD (residual 0)", "env_total"), sig(3))
 _fact("reward.ilc.env", "reward_scale", (*_RET, "ILC, iteration 21", "env_total"), sig(3))
 _fact("reward.pd.rmse", "reward_scale", (*_RET, "PD (residual 0)", "rmse_outside_conflict"), sci(2))
-_fact("reward.ilc.rmse", "reward_scale",
-      (*_RET, "ILC, iteration 21", "rmse_outside_conflict"), sci(2))  # fmt: skip
+_fact(
+    "reward.ilc.rmse", "reward_scale", (*_RET, "ILC, iteration 21", "rmse_outside_conflict"), sci(2)
+)
 
 # Behind franky (robot/robot.json)
 _fact("robot.torque_limit", "robot", ("task", "torque_limit"), sig(2))
@@ -238,19 +305,50 @@ for phase in ("push", "mfipc", "mfipc-nofilter"):
     if phase != "mfipc-nofilter":
         _fact(f"{base}.filter_median_us", "robot", (*rows, "filter_median_us"), sig(2), "range")
         _fact(f"{base}.filter_p99_us", "robot", (*rows, "filter_p99_us"), sig(3), "range")
-_fact("robot.mfipc.filter_share_pct", "robot",
-      ("rows", {"phase": "mfipc"}, "filter_median_us"), sig(2), "max", 0.1)  # µs of 1000 µs  # fmt: skip
+_fact(
+    "robot.mfipc.filter_share_pct",
+    "robot",
+    ("rows", {"phase": "mfipc"}, "filter_median_us"),
+    sig(2),
+    "max",
+    0.1,
+)
 _MF = ("delay_check", {"phase": "mfipc"})
-_fact("robot.mujoco.first", "robot", (*_MF, {"friction": None, "iteration": 0},
-      "rmse_outside_conflict"), sci(2), "range")  # fmt: skip
-_fact("robot.mujoco.last", "robot", (*_MF, {"friction": None, "iteration": 7},
-      "rmse_outside_conflict"), sci(2), "range")  # fmt: skip
-_fact("robot.mujoco_friction.first", "robot", (*_MF, {"friction": 1.137, "iteration": 0},
-      "rmse_outside_conflict"), sci(2), "range")  # fmt: skip
-_fact("robot.mujoco_friction.last", "robot", (*_MF, {"friction": 1.137, "iteration": 7},
-      "rmse_outside_conflict"), sci(2), "range")  # fmt: skip
-_fact("robot.mujoco.push_max", "robot", ("delay_check", {"phase": "push"}, "max_violation"),
-      sig(2), "max")  # fmt: skip
+_fact(
+    "robot.mujoco.first",
+    "robot",
+    (*_MF, {"friction": None, "iteration": 0}, "rmse_outside_conflict"),
+    sci(2),
+    "range",
+)
+_fact(
+    "robot.mujoco.last",
+    "robot",
+    (*_MF, {"friction": None, "iteration": 7}, "rmse_outside_conflict"),
+    sci(2),
+    "range",
+)
+_fact(
+    "robot.mujoco_friction.first",
+    "robot",
+    (*_MF, {"friction": 1.137, "iteration": 0}, "rmse_outside_conflict"),
+    sci(2),
+    "range",
+)
+_fact(
+    "robot.mujoco_friction.last",
+    "robot",
+    (*_MF, {"friction": 1.137, "iteration": 7}, "rmse_outside_conflict"),
+    sci(2),
+    "range",
+)
+_fact(
+    "robot.mujoco.push_max",
+    "robot",
+    ("delay_check", {"phase": "push"}, "max_violation"),
+    sig(2),
+    "max",
+)
 _fact("robot.mujoco.mfipc_max", "robot", (*_MF, "max_violation"), sci(2), "max")
 
 # The fuzz run (robustness/fuzz*.json)
@@ -278,8 +376,12 @@ def _rl(rows: list[Mapping[str, Any]]) -> str:
     from scripts.rl_table import RECOMMENDED, compact
 
     clean = [
-        {**r, "iterations_to_reference": "" if r["iterations_to_reference"] is None
-         else r["iterations_to_reference"]}  # fmt: skip
+        {
+            **r,
+            "iterations_to_reference": ""
+            if r["iterations_to_reference"] is None
+            else r["iterations_to_reference"],
+        }
         for r in rows
     ]
     legend = (

@@ -1,7 +1,6 @@
 """The README's RL table from the result files of ``scripts.eval_rl`` runs.
 
     python -m scripts.rl_table --runs docs/benchmarks/rl/eval [--out docs/benchmarks/rl/table]
-                               [--update-readme README.md]
 
 Reads each run's ``rows.csv`` and ``meta.json``. Per formulation and algorithm (checkpoints of
 several seeds are one group), filter and task set (each named scenario; ``random``: every
@@ -11,7 +10,8 @@ decisions and iterations (robot time spent practising, mean over seeds), the wor
 over every evaluated iteration, and, for the learning baselines (ILC, MFIPC, PD), the RMSE
 after their iterations and how many iterations they need to reach the best RL group's mean.
 Writes ``table.md`` (every column), ``compact.md`` (one line per agent, the README's block),
-``table.csv`` and ``meta.json`` (the inputs' provenance) under ``--out``.
+``table.csv`` and ``meta.json`` (the inputs' provenance) under ``--out``. The README's block
+is rendered from a committed ``table.csv`` by ``panda-ilc report`` (:mod:`scripts.report`).
 """
 
 from __future__ import annotations
@@ -28,8 +28,6 @@ import numpy as np
 
 __all__ = ["build_table", "main"]
 
-README_START = "<!-- rl-table:start -->"
-README_END = "<!-- rl-table:end -->"
 TRAINING_SCENARIO = "paper"
 
 
@@ -263,7 +261,6 @@ def build_parser() -> argparse.ArgumentParser:
     )
     p.add_argument("--runs", nargs="+", type=Path, required=True)
     p.add_argument("--out", type=Path, default=Path("docs/benchmarks/rl/table"))
-    p.add_argument("--update-readme", type=Path, default=None)
     p.add_argument("--reference", default=RECOMMENDED, help="group label the baselines chase")
     return p
 
@@ -276,7 +273,7 @@ def main(argv: Sequence[str] | None = None) -> int:
 
     args = build_parser().parse_args(argv)
     cmd_args = list(sys.argv[1:] if argv is None else argv)
-    started = provenance(cmd_args)  # before the README is rewritten
+    started = provenance(cmd_args)
     rows, meta = build_table(args.runs, args.reference)
     cmd = "python -m scripts.rl_table " + " ".join(cmd_args)
     note = f"\n\nProduced by `{cmd}` from the runs' result files.\n"
@@ -297,13 +294,6 @@ def main(argv: Sequence[str] | None = None) -> int:
         w.writerows(rows)
     started["command"] = cmd
     (args.out / "meta.json").write_text(json.dumps({**started, **meta}, indent=2) + "\n")
-    if args.update_readme is not None:
-        text = args.update_readme.read_text()
-        if README_START not in text or README_END not in text:
-            raise SystemExit(f"{args.update_readme} has no {README_START} ... {README_END} block")
-        pre, rest = text.split(README_START, 1)
-        _, post = rest.split(README_END, 1)
-        args.update_readme.write_text(pre + README_START + "\n" + short + README_END + post)
     print(short)
     return 0
 

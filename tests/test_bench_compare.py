@@ -158,23 +158,6 @@ def test_unavailable_component_is_skipped_with_its_reason(
     assert len(list(tmp_path.glob("*.json"))) == 1
 
 
-def test_update_readme_replaces_only_the_marked_region(tmp_path: Path) -> None:
-    readme = tmp_path / "README.md"
-    readme.write_text(
-        f"# t\nintro\n{compare.README_START}\nold table\n{compare.README_END}\ntail\n"
-    )
-    compare.update_readme(readme, "| a |\n|---|")
-    text = readme.read_text()
-    assert "old table" not in text and "| a |" in text
-    assert text.startswith("# t\nintro\n") and text.endswith(f"{compare.README_END}\ntail\n")
-    compare.update_readme(readme, "| b |")  # idempotent region: replace again
-    assert "| a |" not in readme.read_text() and "| b |" in readme.read_text()
-    bare = tmp_path / "NO_MARKERS.md"
-    bare.write_text("nothing here\n")
-    with pytest.raises(SystemExit, match="comparison-table:start"):
-        compare.update_readme(bare, "| a |")
-
-
 def test_unknown_names_fail_with_the_valid_choices(tmp_path: Path) -> None:
     with pytest.raises(SystemExit, match="valid: zero"):
         main(["compare", "--agents", "nope", "--out", str(tmp_path)])

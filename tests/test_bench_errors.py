@@ -114,11 +114,9 @@ def test_cli_reports_failed_cells_and_exits_non_zero(
     tmp_path: Path, monkeypatch: pytest.MonkeyPatch, capsys: pytest.CaptureFixture[str]
 ) -> None:
     _register(monkeypatch, compare.AGENTS, "nan0", lambda env, seed: _Agent(env, nan_at=0))
-    readme = tmp_path / "README.md"
-    readme.write_text(f"{compare.README_START}\nold\n{compare.README_END}\n")
     args = ["compare", "--agents", "nan0", "zero", "--filters", "none", "--scenarios", "paper"]
     args += ["--iterations", "1", "--duration", "0.05", "--out", str(tmp_path / "o")]
-    status = main([*args, "--no-progress", "--update-readme", str(readme)])
+    status = main([*args, "--no-progress"])
     assert status == 1
     printed = capsys.readouterr().out
     assert "FAILED: nan0/none/paper/s0: InvalidActionError" in printed
@@ -127,7 +125,6 @@ def test_cli_reports_failed_cells_and_exits_non_zero(
     assert "| zero | none | paper | 0 |" in md and "nan0" in md and "FAILED" in md
     (err,) = json.loads((tmp_path / "o" / "run.json").read_text())["errors"]
     assert err["agent"] == "nan0" and "InvalidActionError" in err["traceback"]
-    assert "old" in readme.read_text()  # a table with failed cells does not reach the README
 
 
 class _ConstantCorrection(gym.Wrapper[Any, Any, Any, Any]):

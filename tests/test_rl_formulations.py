@@ -274,13 +274,8 @@ def test_eval_and_table_on_tiny_checkpoints(trained, tmp_path: Path) -> None:
     for key in ("command", "commit", "clean_tree", "machine", "versions"):
         assert key in meta
     assert meta["checkpoints"]["residual_pd"]["training_iterations"] == 6
-    readme = tmp_path / "README.md"
-    readme.write_text("a\n<!-- rl-table:start -->\nold\n<!-- rl-table:end -->\nb\n")
     assert table_main(["--runs", str(out), "--out", str(tmp_path / "t")]) == 0
-    assert table_main(["--runs", str(out), "--out", str(tmp_path / "t"), "--update-readme",
-                       str(readme)]) == 0  # fmt: skip
-    text = readme.read_text()
-    assert "old" not in text and "residual_pd / SAC" in text and text.endswith("b\n")
+    assert "residual_pd / SAC" in (tmp_path / "t" / "compact.md").read_text()
     rows = list(
         __import__("csv").DictReader((tmp_path / "t" / "table.csv").read_text().splitlines())
     )

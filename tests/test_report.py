@@ -1,0 +1,153 @@
+"""``panda-ilc report``: the README's results section is what the committed result files say."""
+
+from __future__ import annotations
+
+import json
+import re
+import shutil
+from pathlib import Path
+
+import pytest
+
+from scripts import report, report_facts
+from scripts.cli import main
+from scripts.errors import DirtyResultError, ReportError
+
+ROOT = report.REPO_ROOT
+
+
+def _copy(tmp_path: Path) -> Path:
+    """README, template and every result file the registry reads, in a fresh tree."""
+    shutil.copy(ROOT / "README.md", tmp_path / "README.md")
+    (tmp_path / "docs" / "templates").mkdir(parents=True)
+    shutil.copy(ROOT / "docs/templates/results.md", tmp_path / "docs/templates/results.md")
+    files: set[str] = set()
+    for s in report_facts.SOURCES.values():
+        files.update(p for p in (s.path, s.provenance) if p)
+        if s.commits is not None:
+            files.update(str(p.relative_to(ROOT)) for p in ROOT.glob(s.commits[0]))
+    for rel in files:
+        (tmp_path / rel).parent.mkdir(parents=True, exist_ok=True)
+        shutil.copy(ROOT / rel, tmp_path / rel)
+    return tmp_path
+
+
+def test_readme_results_match_the_committed_result_files(
+    capsys: pytest.CaptureFixture[str],
+) -> None:
+    # The CI check. --allow-dirty: several committed results were made from a dirty tree (the
+    # re-runs from a clean commit are pending); the rendered section marks each of them.
+    assert main(["report", "--check", "--allow-dirty"]) == 0, capsys.readouterr().err
+    mismatches, rendered = report.check(ROOT, allow_dirty=True)
+    assert mismatches == []
+    assert len(rendered.facts) > 100
+
+
+def test_the_template_uses_every_table_and_only_registered_facts() -> None:
+    template = (ROOT / "docs/templates/results.md").read_text()
+    used = set(re.findall(r"\{\{\s*([^{}]+?)\s*\}\}", template))
+    facts = {u for u in used if ":" not in u}
+    assert facts and facts <= set(report_facts.FACTS)
+    assert {f"table:{t}" for t in report_facts.TABLES} <= used
+
+
+def test_a_hand_edited_number_fails_the_check_naming_file_and_fact(
+    tmp_path: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
+    root = _copy(tmp_path)
+    readme = root / "README.md"
+    text = readme.read_text()
+    value = report.render(
+        (root / "docs/templates/results.md").read_text(), root=root, allow_dirty=True
+    )
+    shown = next(f for f in value.facts if f[1] == "cost.paper.ratio")[2]
+    edited = text.replace(f"**{shown}×** for one joint", "**9.99×** for one joint", 1)
+    assert edited != text
+    readme.write_text(edited)
+    status = main(["report", "--check", "--allow-dirty", "--root", str(root)])
+    err = capsys.readouterr().err
+    assert status == 1
+    assert "fact 'cost.paper.ratio'" in err
+    assert f"is {shown} in docs/benchmarks/filter/cost/bench_filter_cost.csv" in err
+    assert "the README says 9.99" in err
+    # panda-ilc report rewrites it back, and the check passes again
+    assert main(["report", "--allow-dirty", "--root", str(root)]) == 0
+    assert readme.read_text() == text
+    assert main(["report", "--check", "--allow-dirty", "--root", str(root)]) == 0
+
+
+def test_a_changed_result_file_fails_the_check_until_re_rendered(tmp_path: Path) -> None:
+    root = _copy(tmp_path)
+    fuzz = root / "docs/benchmarks/robustness/fuzz.json"
+    data = json.loads(fuzz.read_text())
+    data["failures"] = 7
+    fuzz.write_text(json.dumps(data))
+    mismatches, _ = report.check(root, allow_dirty=True)
+    assert [f[:3] for m in mismatches for f in m.facts] == [("fuzz.failures", "7", "35")]
+    report.write(root, allow_dirty=True)
+    assert "**7 of" in (root / "README.md").read_text()
+    assert report.check(root, allow_dirty=True)[0] == []
+
+
+def test_a_dirty_result_file_is_refused_without_allow_dirty(
+    tmp_path: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
+    root = _copy(tmp_path)
+    cost = root / "docs/benchmarks/filter/cost/meta.json"
+    meta = json.loads(cost.read_text())
+    assert meta["clean_tree"] is True
+    meta["clean_tree"] = False
+    cost.write_text(json.dumps(meta))
+    template = (root / "docs/templates/results.md").read_text()
+    with pytest.raises(DirtyResultError) as info:
+        report.render(template, root=root)
+    assert "docs/benchmarks/filter/cost/meta.json" in info.value.files
+    assert main(["report", "--check", "--root", str(root)]) == 2
+    assert "docs/benchmarks/filter/cost/meta.json" in capsys.readouterr().err
+    rendered = report.render(template, root=root, allow_dirty=True)
+    assert "**uncommitted changes in the tree**" in rendered.text
+
+
+def test_provenance_reads_the_flags_the_scripts_write(tmp_path: Path) -> None:
+    (tmp_path / "a.json").write_text(json.dumps({"command": "x", "code": "abc1234+dirty"}))
+    (tmp_path / "b.json").write_text(json.dumps({"git_commit": "abc", "tree_clean": True}))
+    a = report.read_provenance(tmp_path, report.Source("a", "a.json"))
+    b = report.read_provenance(tmp_path, report.Source("b", "b.json"))
+    assert a.clean_tree is False and "clean_tree" in a.missing and "machine" in a.missing
+    assert b.clean_tree is True and b.commit == "abc" and "command" in b.missing
+
+
+def test_selectors_aggregate_and_fail_loudly(tmp_path: Path) -> None:
+    (tmp_path / "r.csv").write_text("a,b\n1,2.0\n1,3.0\n2,5.0\n")
+    sources = {"s": report.Source("s", "r.csv")}
+
+    def fact(agg: str) -> dict[str, report.Fact]:
+        return {"x": report.Fact("x", "s", ({"a": 1}, "b"), report_facts.sig(2), agg)}
+
+    def run(agg: str) -> str:
+        return report.render("{{x}}", root=tmp_path, facts=fact(agg), sources=sources,
+                             tables={}).text  # fmt: skip
+
+    assert [run(a) for a in ("sum", "max", "range", "count")] == ["5.0", "3.0", "2.0–3.0", "2.0"]
+    with pytest.raises(ReportError, match="matches 2 values, not one"):
+        run("one")
+    with pytest.raises(ReportError, match="unknown fact"):
+        report.render("{{nope}}", root=tmp_path, facts={}, sources=sources, tables={})
+
+
+def test_the_readme_needs_exactly_one_results_region(tmp_path: Path) -> None:
+    root = _copy(tmp_path)
+    readme = root / "README.md"
+    readme.write_text(readme.read_text().replace(report.MARK_END, ""))
+    with pytest.raises(ReportError, match="results:start"):
+        report.check(root, allow_dirty=True)
+
+
+def test_a_run_with_failed_cells_is_not_rendered(tmp_path: Path) -> None:
+    root = _copy(tmp_path)
+    run = root / "docs/benchmarks/compare/paper_20/run.json"
+    data = json.loads(run.read_text())
+    data["errors"] = [{"agent": "mfipc", "message": "boom"}]
+    run.write_text(json.dumps(data))
+    with pytest.raises(ReportError, match="1 failed cell"):
+        report.check(root, allow_dirty=True)
