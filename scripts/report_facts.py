@@ -96,8 +96,7 @@ SOURCES: dict[str, Source] = {
         ),
         Source("robot", _B + "robot/robot.json"),
         Source("fuzz", _B + "robustness/fuzz.json"),
-        Source("fuzz_default2", _B + "robustness/fuzz_default_seed2.json"),
-        Source("fuzz_gain10", _B + "robustness/fuzz_gain10_seed2.json"),
+        Source("fuzz_light", _B + "robustness/fuzz_light.json"),
     )
 }
 
@@ -352,13 +351,14 @@ _fact(
 _fact("robot.mujoco.mfipc_max", "robot", (*_MF, "max_violation"), sci(2), "max")
 
 # The fuzz run (robustness/fuzz*.json)
-for key in ("fuzz", "fuzz_default2", "fuzz_gain10"):
+for key in ("fuzz", "fuzz_light"):
     _fact(f"{key}.cases", key, ("cases",), count)
     _fact(f"{key}.failures", key, ("failures",), count)
     for d in ("0", "1", "2", "3"):
         _fact(f"{key}.delay{d}.cases", key, ("by_delay", d, "cases"), count)
         _fact(f"{key}.delay{d}.failures", key, ("by_delay", d, "failures"), count)
 _fact("fuzz.worst", "fuzz", ("worst", 0, "excess"), sig(2))
+_fact("fuzz_light.worst", "fuzz_light", ("worst", 0, "excess"), sig(2))
 
 FACTS: dict[str, Fact] = {f.name: f for f in _F}
 if len(FACTS) != len(_F):  # pragma: no cover - a registry typo
