@@ -47,6 +47,7 @@ from typing import Any, Literal, NamedTuple
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
+from safety_filter.backends import Backend, resolve_backend
 from safety_filter.barrier import BrakingCurve
 from safety_filter.envelope import StartCheck, check_start, upper_envelope
 from safety_filter.errors import (
@@ -262,6 +263,10 @@ class DHICBFFilter:
         model: the joint model the rows are built on (:class:`~safety_filter.model.JointModel`);
             None builds the data-driven one from the options above (the privileged MuJoCo
             oracle is :class:`~safety_filter.comparators.OracleModel`).
+        backend: "python" (the reference, on Python floats), "numba" (one compiled call per
+            step, :mod:`safety_filter.kernel`; needs the extra ``panda-ilc[fast]`` and
+            ``model=None``) or "auto" (numba when installed and ``model`` is None, else
+            python); the one in use is :attr:`backend` (:mod:`safety_filter.backends`).
     """
 
     def __init__(
@@ -288,6 +293,7 @@ class DHICBFFilter:
         refit_interval: int = 500,
         deceleration_floor: float = 1e-3,
         model: JointModel | None = None,
+        backend: Backend = "auto",
     ) -> None:
         if isinstance(n_joints, bool) or not (
             isinstance(n_joints, int | np.integer) and n_joints >= 1
@@ -363,11 +369,17 @@ class DHICBFFilter:
             )
         self.refit_interval = int(refit_interval)
         self.deceleration_floor = _positive("deceleration_floor", deceleration_floor)
+        self._backend = resolve_backend(backend, model is None)
+        model_class: type[DataDrivenModel] = DataDrivenModel
+        if self._backend == "numba":
+            from safety_filter.kernel import CompiledModel
+
+            model_class = CompiledModel
 
         self.model: JointModel = (
             model
             if model is not None
-            else DataDrivenModel(
+            else model_class(
                 n,
                 self.dt,
                 gain_range=self.gain_range,
@@ -388,6 +400,16 @@ class DHICBFFilter:
         self.start_checks: list[list[StartCheck]] = []
         self.infeasible_steps = 0
         self._running = False
+        self._compiled: Any = None
+        if self._backend == "numba":
+            from safety_filter.kernel import CompiledStep
+
+            self._compiled = CompiledStep(self)
+
+    @property
+    def backend(self) -> str:
+        """The implementation of :meth:`filter` in use: "python" or "numba" (read-only)."""
+        return self._backend
 
     # ------------------------------------------------------------------ iteration life cycle
     def start_iteration(
@@ -443,6 +465,8 @@ class DHICBFFilter:
         self.model.start_iteration(up.shape[0] if up.shape[0] > 1 else 20000)
         d_max = max(self.max_input_delay, self.model.delay) + 2
         self._sent = [[0.0] * d_max for _ in range(n)]  # newest first
+        if self._compiled is not None:
+            self._compiled.start(d_max)
         self._plan()
         self.start_checks = []
         if q0 is not None:
@@ -491,18 +515,22 @@ class DHICBFFilter:
             e_up[:, j] = upper_envelope(up[:, j], self._a_env[0][j], dt)
             e_lo[:, j] = -upper_envelope(-lo[:, j], self._a_env[1][j], dt)
         self.envelope_upper, self.envelope_lower = e_up, e_lo
-        # per-step tables on Python floats: envelope and its backward slope
-        self._eu = e_up.T.tolist()
-        self._el = e_lo.T.tolist()
 
-        def slope_table(e: NDArray[np.float64]) -> list[list[float]]:
+        def slope_table(e: NDArray[np.float64]) -> NDArray[np.float64]:
             with np.errstate(invalid="ignore"):
                 s = np.diff(e, axis=0, prepend=e[:1]) / dt
             s[~np.isfinite(s)] = 0.0
-            return s.T.tolist()
+            return s
 
-        self._seu = slope_table(e_up)
-        self._sel = slope_table(e_lo)
+        s_up, s_lo = slope_table(e_up), slope_table(e_lo)
+        if self._compiled is not None:  # the kernel reads the arrays
+            self._compiled.plan(e_up, s_up, e_lo, s_lo, self._curve)
+            return
+        # per-step tables on Python floats: envelope and its backward slope
+        self._eu = e_up.T.tolist()
+        self._el = e_lo.T.tolist()
+        self._seu = s_up.T.tolist()
+        self._sel = s_lo.T.tolist()
 
     def end_iteration(self) -> None:
         """Close the iteration: its record joins the identification data."""
@@ -582,6 +610,8 @@ class DHICBFFilter:
         else:
             vs = None
         self._k_next = k + 1
+        if self._compiled is not None:
+            return self._compiled.step(self, k, xi, ys, vs)
         model = self.model
         model.observe(ys, vs, self._sent)
         dt, dt2, a2, alpha2 = self.dt, self.dt * self.dt, 1.0 - self.alpha2 * self.dt, self.alpha2
