@@ -1,0 +1,382 @@
+"""The compiled control step (DHICBFFilter(backend="numba"), safety_filter.kernel) against the
+Python reference: same plants, same iterations, the applied torques and every record field equal
+to ``RTOL`` (relative) / ``ATOL`` (absolute, for values near zero), with identification refits
+inside the iterations. The backend option itself is tested with and without numba."""
+
+from __future__ import annotations
+
+import pickle
+import warnings
+from typing import Any
+
+import numpy as np
+import pytest
+
+from safety_filter import ConfigurationError, DHICBFFilter, SafetyFilterWarning
+from safety_filter import backends as backends_module
+from safety_filter import model as model_module
+from safety_filter.model import DataDrivenModel
+from safety_filter.testing import JointPlant, SensorModel
+
+DT = 1e-3
+RTOL = 1e-9
+"""Stated tolerance of the kernel against the reference (relative). The kernel does the same
+IEEE operations in the same order without fast-math, so in practice the results are identical."""
+ATOL = 1e-12
+
+
+# ---------------------------------------------------------------- the option (numba or not)
+def test_backend_option_is_validated_and_reported():
+    f = DHICBFFilter(1, DT, -1.0, 1.0, backend="python")
+    assert f.backend == "python"
+    with pytest.raises(AttributeError):
+        f.backend = "numba"  # type: ignore[misc]
+    with pytest.raises(ConfigurationError, match="unknown backend"):
+        DHICBFFilter(1, DT, -1.0, 1.0, backend="cuda")  # type: ignore[arg-type]
+    custom = DataDrivenModel(
+        1,
+        DT,
+        gain_range=(0.1, 100.0),
+        confidence=3.0,
+        input_delay=0,
+        max_input_delay=5,
+        noise_prior=1e-4,
+        noise_floor=1e-9,
+        jerk=0.5,
+        input_noise=0.02,
+        identify=True,
+        refit_interval=500,
+    )
+    # "auto" with a model the kernel does not own runs the reference
+    assert DHICBFFilter(1, DT, -1.0, 1.0, model=custom).backend == "python"
+
+
+def test_without_numba_numba_raises_naming_the_extra_and_auto_is_python(monkeypatch):
+    monkeypatch.setattr(backends_module, "numba_available", lambda: False)
+    with pytest.raises(ConfigurationError, match=r"panda-ilc\[fast\]"):
+        DHICBFFilter(1, DT, -1.0, 1.0, backend="numba")
+    assert DHICBFFilter(1, DT, -1.0, 1.0).backend == "python"
+
+
+# ---------------------------------------------------------------- parity (needs numba)
+def _numba() -> Any:
+    return pytest.importorskip(
+        "numba", reason="the compiled backend needs the optional extra panda-ilc[fast] (numba)"
+    )
+
+
+def test_numba_with_a_custom_model_raises():
+    _numba()
+    model = DHICBFFilter(1, DT, -1.0, 1.0, backend="python").model
+    with pytest.raises(ConfigurationError, match="default DataDrivenModel"):
+        DHICBFFilter(1, DT, -1.0, 1.0, model=model, backend="numba")
+    assert DHICBFFilter(1, DT, -1.0, 1.0).backend == "numba"  # "auto" picks it
+
+
+def _close(a: Any, b: Any, what: str) -> None:
+    np.testing.assert_allclose(
+        np.asarray(a, dtype=np.float64),
+        np.asarray(b, dtype=np.float64),
+        rtol=RTOL,
+        atol=ATOL,
+        equal_nan=True,
+        err_msg=what,
+    )
+
+
+def _same_records(rps: list[Any], rns: list[Any]) -> None:
+    """_same_record on every step of a run, stacked (one comparison per field)."""
+    for field in ("nominal", "applied", "correction", "gammas", "active"):
+        a = np.stack([getattr(r, field) for r in rps])
+        b = np.stack([getattr(r, field) for r in rns])
+        if field == "active":
+            assert b.dtype == np.bool_
+            bad = np.flatnonzero((a != b).reshape(len(rps), -1).any(axis=1))
+            assert bad.size == 0, f"active differs first at step {bad[:1]} of the run"
+        else:
+            assert np.array_equal(np.isnan(a), np.isnan(b)), f"NaN pattern of {field}"
+            _close(a, b, field)
+    for field in ("status", "fallback", "solver"):
+        assert [getattr(r, field) for r in rps] == [getattr(r, field) for r in rns], field
+
+
+_MODEL_LISTS = ("q", "v", "a", "margin_q", "margin_v", "margin_y", "b_low", "b_high")
+
+
+def _same_model(mp: Any, mn: Any, where: str) -> None:
+    for name in _MODEL_LISTS:
+        vp, vn = getattr(mp, name), getattr(mn, name)
+        assert isinstance(vn, list), f"model.{name} must stay a list"
+        _close(vp, vn, f"model.{name} at {where}")
+    assert mp.delay == mn.delay, where
+    assert mp.identified == mn.identified, where
+
+
+def _plant(rng: np.random.Generator, n: int, delay: int, velocity: str) -> JointPlant:
+    noise = float(rng.choice([0.0, 1e-6, 2e-5]))
+    resolution = float(rng.choice([0.0, 1e-6, 1e-5]))
+    return JointPlant(
+        rng.uniform(0.3, 3.0, n),
+        damping=rng.uniform(0.0, 0.2, n),
+        friction=rng.uniform(0.0, 0.2, n),
+        delay=delay,
+        sensor=SensorModel(noise, resolution, velocity, velocity_noise=10 * noise),  # type: ignore[arg-type]
+        seed=int(rng.integers(1 << 30)),
+    )
+
+
+def _snapshot(model: Any) -> dict[str, list[float]]:
+    """Copies of the model's public lists (the reference mutates its lists in place)."""
+    out = {}
+    for name in _MODEL_LISTS:
+        value = getattr(model, name)
+        assert isinstance(value, list), f"model.{name} must stay a list"
+        out[name] = list(value)
+    return out
+
+
+def _trace(
+    backend: str,
+    plant: JointPlant,
+    kwargs: dict[str, Any],
+    upper: Any,
+    lower: Any,
+    steps: int,
+    iterations: int,
+    nominal: Any,
+    abandon_at: int | None,
+) -> dict[str, Any]:
+    """Run one filter on a copy of ``plant``: every record, the model's lists every 97 steps
+    and at the end of every iteration."""
+    # the observer gains are cached per process, and whether a re-tune waits depends on what
+    # the cache holds: each run starts from an empty cache, as in a fresh process
+    model_module._GAINS.clear()
+    plant = pickle.loads(pickle.dumps(plant))
+    n = plant.n
+    f = DHICBFFilter(n, DT, -0.7, 0.7, backend=backend, **kwargs)  # type: ignore[arg-type]
+    assert f.backend == backend
+    records, models, checks = [], [], []
+    for it in range(iterations):
+        plant.reset(np.zeros(n))
+        y, v = plant.measure()
+        with warnings.catch_warnings():
+            warnings.simplefilter("ignore", SafetyFilterWarning)
+            f.start_iteration(upper, lower, position=y, velocity=v)
+        checks.append([[c.safe for c in row] for row in f.start_checks])
+        for k in range(steps):
+            u, rec = f.filter(k, nominal(k, y), y, v)
+            assert u is rec.applied
+            records.append(rec)
+            if k % 97 == 0:  # the model's public lists are current whenever they are read
+                models.append(_snapshot(f.model))
+            if abandon_at is not None and it == 0 and k == abandon_at:
+                break
+            plant.step(u)
+            y, v = plant.measure()
+        if abandon_at is not None and it == 0:
+            f.abandon_iteration()
+            continue
+        f.observe_next(y)
+        f.end_iteration()
+        models.append(_snapshot(f.model))
+    return {"filter": f, "records": records, "models": models, "checks": checks}
+
+
+def _run_both(
+    plant: JointPlant,
+    kwargs: dict[str, Any],
+    upper: Any,
+    lower: Any,
+    steps: int,
+    iterations: int,
+    nominal: Any,
+    abandon_at: int | None = None,
+) -> dict[str, Any]:
+    """Run the reference and the kernel on the same plant and compare every step."""
+    args = (plant, kwargs, upper, lower, steps, iterations, nominal, abandon_at)
+    tp, tn = _trace("python", *args), _trace("numba", *args)
+    assert len(tp["records"]) == len(tn["records"]) > 0
+    _same_records(tp["records"], tn["records"])
+    assert len(tp["models"]) == len(tn["models"])
+    for i, (mp, mn) in enumerate(zip(tp["models"], tn["models"], strict=True)):
+        for name in _MODEL_LISTS:
+            _close(mp[name], mn[name], f"model.{name}, snapshot {i}")
+    assert tp["checks"] == tn["checks"]
+    fp, fn = tp["filter"], tn["filter"]
+    assert (fp.model.delay, fp.model.identified) == (fn.model.delay, fn.model.identified)
+    ep, en = fp.estimate, fn.estimate
+    for field in ep._fields:
+        _close(getattr(ep, field), getattr(en, field), f"estimate.{field}")
+    assert fp.infeasible_steps == fn.infeasible_steps
+    assert fp.iteration == fn.iteration
+    return {"python": fp, "numba": fn, "statuses": {r.status for r in tn["records"]}}
+
+
+CASES = [
+    # (seed, joints, plant delay, velocity report, two-sided, moving bound, filter input delay)
+    (0, 1, 0, "measured", False, False, "auto"),
+    (1, 1, 1, "difference", True, False, "auto"),
+    (2, 1, 2, "none", False, True, 2),
+    (3, 1, 3, "measured", True, True, 3),
+    (4, 7, 0, "measured", True, False, "auto"),
+    (5, 7, 1, "none", False, True, 1),
+    (6, 7, 2, "difference", True, True, "auto"),
+    (7, 7, 3, "measured", False, False, 3),
+]
+
+
+@pytest.mark.parametrize(
+    ("seed", "n", "delay", "velocity", "two_sided", "moving", "input_delay"), CASES
+)
+def test_kernel_matches_reference_on_random_plants(
+    seed, n, delay, velocity, two_sided, moving, input_delay
+):
+    _numba()
+    rng = np.random.default_rng(seed)
+    plant = _plant(rng, n, delay, velocity)
+    steps = 2000
+    t = np.arange(steps + 1)[:, None] * DT
+    gap = rng.uniform(0.1, 0.4, n)
+    upper = np.broadcast_to(gap, (steps + 1, n)).copy()
+    if moving:  # a bound that moves in, so the look-ahead envelope differs from it
+        upper = np.maximum(upper - 0.1 * np.clip(t - 0.5, 0.0, None), 0.5 * gap)
+    lower = -np.broadcast_to(gap, (steps + 1, n)) if two_sided else None
+    period = int(rng.integers(150, 300))
+    level = rng.uniform(0.5, 1.0, n)
+
+    def nominal(k: int, y: Any) -> Any:
+        return level if (k // period) % 2 == 0 else -0.8 * level
+
+    r = _run_both(
+        plant,
+        {"input_delay": input_delay, "refit_interval": 400, "max_input_delay": 3},
+        upper,
+        lower,
+        steps,
+        3,
+        nominal,
+    )
+    # the comparison covered identification runs and binding rows (else it proved little)
+    assert len(r["numba"].model.last_fit) == n
+    assert "optimal" in r["statuses"]
+
+
+@pytest.mark.parametrize("n", [1, 3])
+def test_kernel_matches_reference_when_identification_changes_the_plan(n):
+    """Identified inside the first iteration (a partial refit re-plans mid-way) and after it."""
+    _numba()
+    plant = JointPlant(
+        np.linspace(0.63, 1.5, n),
+        damping=0.1,
+        friction=0.05,
+        sensor=SensorModel(1e-6, 0.0, "measured", 1e-5),
+    )
+
+    def nominal(k: int, y: Any) -> Any:
+        return np.full(n, 0.7 if (k // 300) % 2 == 0 else -0.21)
+
+    r = _run_both(plant, {}, np.full((3001, n), 0.5), None, 3000, 2, nominal)
+    fp, fn = r["python"], r["numba"]
+    assert all(fn.model.identified)
+    assert fn.estimate.capacity[0, 0] > 5 * 0.07  # the plan grew from the prior's
+    assert fp.model.b_low == fn.model.b_low
+
+
+def test_kernel_matches_reference_through_conflict_abandon_and_constant_bounds():
+    """An infeasible start (the fallback), a partial iteration abandoned, constant bounds."""
+    _numba()
+    plant = JointPlant(
+        np.array([1.0, 0.5]),
+        damping=0.05,
+        friction=np.array([0.0, 0.3]),
+        delay=1,
+        sensor=SensorModel(1e-5, 0.0, "measured", 1e-4),
+        seed=3,
+    )
+
+    def nominal(k: int, y: Any) -> Any:
+        return np.array([0.7, -0.7]) if (k // 150) % 2 == 0 else np.array([-0.7, 0.7])
+
+    r = _run_both(
+        plant,
+        {"refit_interval": 250},
+        np.array([0.02, 0.05]),
+        np.array([-0.01, -0.05]),
+        1000,
+        3,
+        nominal,
+        abandon_at=400,
+    )
+    assert r["numba"].iteration == 1  # the abandoned one is not counted
+
+
+def test_compiled_model_observe_matches_reference_model():
+    """The kernel's model also implements the JointModel protocol (observe with lists)."""
+    _numba()
+    from safety_filter.kernel import CompiledModel
+
+    kw: dict[str, Any] = {
+        "gain_range": (0.1, 100.0),
+        "confidence": 3.0,
+        "input_delay": 1,
+        "max_input_delay": 3,
+        "noise_prior": 1e-4,
+        "noise_floor": 1e-9,
+        "jerk": 0.5,
+        "input_noise": 0.02,
+        "identify": True,
+        "refit_interval": 100,
+    }
+
+    def run(model_class: type) -> tuple[DHICBFFilter, list[Any]]:
+        model_module._GAINS.clear()  # as in a fresh process (see _trace)
+        f = DHICBFFilter(2, DT, -0.7, 0.7, model=model_class(2, DT, **kw))
+        assert f.backend == "python"
+        rng = np.random.default_rng(0)
+        f.start_iteration(0.1, -0.1)
+        recs = []
+        for k in range(300):
+            y = 1e-4 * rng.standard_normal(2) + 1e-3 * np.sin(0.01 * k)
+            v = rng.standard_normal(2) * 1e-3 if k > 150 else None  # the source changes
+            recs.append(f.filter(k, np.array([0.5, -0.5]), y, v)[1])
+        return f, recs
+
+    fp, rps = run(DataDrivenModel)
+    fc, rcs = run(CompiledModel)
+    _same_records(rps, rcs)
+    _same_model(fp.model, fc.model, "end")
+
+
+def test_wrapper_on_the_env_matches():
+    """DHICBFSafetyFilter(env, backend=...): the same info on PandaILC-v0 (seven joints)."""
+    _numba()
+    import gymnasium as gym
+
+    import panda_ilc_env  # noqa: F401
+    from safety_filter import DHICBFSafetyFilter
+
+    infos = {}
+    for backend in ("python", "numba"):
+        env = DHICBFSafetyFilter(
+            gym.make("PandaILC-v0", scenario="seven_joints", duration=0.3), backend=backend
+        )
+        assert env.core is None or env.core.backend == backend
+        env.reset(seed=0)
+        assert env.core.backend == backend
+        rows = []
+        for it in range(2):
+            if it:
+                env.reset()
+            done = False
+            while not done:
+                _, _, term, trunc, info = env.step(np.full(7, 5.0))
+                rows.append(info["safety_filter"])
+                done = term or trunc
+        infos[backend] = rows
+        env.close()
+    assert len(infos["python"]) == len(infos["numba"]) > 0
+    for k, (a, b) in enumerate(zip(infos["python"], infos["numba"], strict=True)):
+        for key in ("nominal", "applied", "correction", "gamma"):
+            _close(a[key], b[key], f"{key} at {k}")
+        assert np.array_equal(a["active"], b["active"])
+        assert (a["status"], a["fallback"]) == (b["status"], b["fallback"])
