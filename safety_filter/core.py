@@ -26,7 +26,8 @@ One step, built from named pieces (docs/method_filter.md):
 4. **Capacity** -- the deceleration the joint can rely on, ``b_lo·|u_lim| − c_max`` per bound,
    a lower confidence bound; a fraction plans the braking curve α_1, another the envelope.
 5. **Look-ahead** -- the bound replaced by the tightest envelope the joint can follow
-   (:func:`~safety_filter.envelope.upper_envelope`), once per plan.
+   (:func:`~safety_filter.envelope.upper_envelope`), once per plan (reused while the bound and
+   the deceleration are unchanged, :mod:`safety_filter.planning`).
 6. **Barrier rows** -- eq. 26 with Δ a rate: ``Γ_1 = ḣ + α_1(h)`` (α_1 the braking curve),
    ``Γ_2(k) = (Γ_1(k+1) − Γ_1(k))/dt + α_2 Γ_1(k) ≥ 0``, monotone in the predicted ``h(k+1)``,
    so each row is a bound on u in closed form (:class:`~safety_filter.barrier.BrakingCurve`).
@@ -49,7 +50,7 @@ from numpy.typing import ArrayLike, NDArray
 
 from safety_filter.backends import Backend, resolve_backend
 from safety_filter.barrier import BrakingCurve
-from safety_filter.envelope import StartCheck, check_start, upper_envelope
+from safety_filter.envelope import StartCheck, check_start
 from safety_filter.errors import (
     ConfigurationError,
     InvalidMeasurementError,
@@ -57,6 +58,7 @@ from safety_filter.errors import (
     SafetyFilterWarning,
 )
 from safety_filter.model import DataDrivenModel, JointModel
+from safety_filter.planning import EnvelopeCache
 from safety_filter.qp import balance_rows, project_interval
 
 __all__ = [
@@ -400,6 +402,7 @@ class DHICBFFilter:
         self.start_checks: list[list[StartCheck]] = []
         self.infeasible_steps = 0
         self._running = False
+        self._envelopes = EnvelopeCache()  # re-plans reuse what did not change
         self._compiled: Any = None
         if self._backend == "numba":
             from safety_filter.kernel import CompiledStep
@@ -508,13 +511,12 @@ class DHICBFFilter:
             for row in cap
         ]
         self._a_env = [[max(floor, self.envelope_fraction * c) for c in row] for row in cap]
-        up, lo = self._upper, self._lower
-        e_up = np.empty_like(up)
-        e_lo = np.empty_like(lo)
-        for j in range(n):
-            e_up[:, j] = upper_envelope(up[:, j], self._a_env[0][j], dt)
-            e_lo[:, j] = -upper_envelope(-lo[:, j], self._a_env[1][j], dt)
+        e_up, e_lo, changed = self._envelopes.envelopes(self._upper, self._lower, self._a_env, dt)
         self.envelope_upper, self.envelope_lower = e_up, e_lo
+        if not changed and hasattr(self, "_tables_of"):
+            if self._compiled is not None:  # the curves and gains may have moved
+                self._compiled.plan(None, None, None, None, self._curve)
+            return  # the tables of these envelopes are built
 
         def slope_table(e: NDArray[np.float64]) -> NDArray[np.float64]:
             with np.errstate(invalid="ignore"):
@@ -523,6 +525,7 @@ class DHICBFFilter:
             return s
 
         s_up, s_lo = slope_table(e_up), slope_table(e_lo)
+        self._tables_of = e_up
         if self._compiled is not None:  # the kernel reads the arrays
             self._compiled.plan(e_up, s_up, e_lo, s_lo, self._curve)
             return

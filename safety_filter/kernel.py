@@ -561,17 +561,20 @@ class CompiledStep:
 
     def plan(
         self,
-        e_up: NDArray[np.float64],
-        s_up: NDArray[np.float64],
-        e_lo: NDArray[np.float64],
-        s_lo: NDArray[np.float64],
+        e_up: NDArray[np.float64] | None,
+        s_up: NDArray[np.float64] | None,
+        e_lo: NDArray[np.float64] | None,
+        s_lo: NDArray[np.float64] | None,
         curves: list[list[Any]],
     ) -> None:
-        """The plan's tables ((T+1, n) envelopes and slopes, rad and rad/s) and curves."""
-        t = self._tables
-        if t.shape[1] != e_up.shape[0]:
-            t = self._tables = np.empty((4, e_up.shape[0], self.n))
-        t[0], t[1], t[2], t[3] = e_up, s_up, e_lo, s_lo
+        """The plan's tables ((T+1, n) envelopes and slopes, rad and rad/s; None: unchanged),
+        its braking curves and the model's gain interval."""
+        if e_up is not None:
+            assert s_up is not None and e_lo is not None and s_lo is not None
+            t = self._tables
+            if t.shape[1] != e_up.shape[0]:  # else the buffer is reused
+                t = self._tables = np.empty((4, e_up.shape[0], self.n))
+            t[0], t[1], t[2], t[3] = e_up, s_up, e_lo, s_lo
         S = self.model._S
         for row, base in ((0, CU), (1, CL)):
             for j, c in enumerate(curves[row]):

@@ -380,3 +380,22 @@ def test_wrapper_on_the_env_matches():
             _close(a[key], b[key], f"{key} at {k}")
         assert np.array_equal(a["active"], b["active"])
         assert (a["status"], a["fallback"]) == (b["status"], b["fallback"])
+
+
+def test_a_replan_hands_new_gains_to_the_kernel():
+    """A re-plan whose envelopes are reused (constant bound) still moves the kernel's gains."""
+    _numba()
+    gammas: dict[str, Any] = {}
+    for backend, change in (("python", True), ("numba", True), ("numba", False)):
+        model_module._GAINS.clear()
+        f = DHICBFFilter(1, DT, -0.7, 0.7, backend=backend)  # type: ignore[arg-type]
+        f.start_iteration(0.3, None)
+        f.filter(0, np.array([0.7]), np.zeros(1))
+        if change:  # as an identification would
+            f.model.b_low[0], f.model.b_high[0] = 2.0, 2.5
+            f._plan()
+        gammas[f"{backend} {change}"] = np.array(
+            [f.filter(k, np.array([0.7]), np.array([1e-3 * k]))[1].gammas for k in range(1, 20)]
+        )
+    _close(gammas["python True"], gammas["numba True"], "gammas after the re-plan")
+    assert not np.allclose(gammas["numba True"], gammas["numba False"], equal_nan=True)
