@@ -1,0 +1,220 @@
+"""Cost of the whole filtered learning loop against bare ``mj_step`` calls, per filter backend.
+
+The loop every benchmark, sweep and training run here repeats: the MFIPC agent acts, the DHI-CBF
+safety filter (:class:`~safety_filter.DHICBFSafetyFilter`) corrects, PandaILC-v0 (through
+``gym.make``) steps MuJoCo; ``--iterations`` ILC iterations of one trial, each timed whole
+(``env.reset`` with the filter's ``start_iteration``, the agent's learning update, every step,
+``end_iteration`` with the identification). After each iteration the torques it applied are
+replayed by bare ``mujoco.mj_step`` calls on a fresh ``MjData`` of a copy of the env's model
+(``data.ctrl`` written per step, as in ``scripts/bench_env_step.py``), timed the same way, so
+that both share the machine's load. Reported per scenario and backend: the median time per
+iteration of both, the median of the per-iteration ratios loop / bare, the ratio of the totals,
+the filter's median time per step (the wrapper's ``timing_stats``) and the largest difference
+between the replayed and the env's final positions (0: the replay is the same trajectory).
+
+Usage::
+
+    python -m scripts.bench_loop                                  # 50 iterations, both scenarios
+    python -m scripts.bench_loop --iterations 5 --scenarios paper --backends numba
+
+Writes ``results/bench_loop.json`` (``--out``) with the provenance (command, commit, machine,
+package versions including numba).
+"""
+
+from __future__ import annotations
+
+import argparse
+import copy
+import json
+import statistics
+import sys
+import time
+from collections.abc import Sequence
+from importlib import metadata
+from pathlib import Path
+from typing import Any
+
+import gymnasium as gym
+import mujoco
+import numpy as np
+
+import panda_ilc_env
+from agents import MFIPCAgent, run_iteration
+from safety_filter import DHICBFFilter, DHICBFSafetyFilter
+from safety_filter.backends import FAST_EXTRA, numba_available
+
+__all__ = ["BACKENDS", "SCENARIOS", "main", "measure"]
+
+SCENARIOS = ("paper", "seven_joints")
+"""Default scenarios: one joint and seven."""
+BACKENDS = ("python", "numba")
+
+
+def _versions() -> dict[str, str | None]:
+    out: dict[str, str | None] = {}
+    for name in ("numba", "llvmlite"):
+        try:
+            out[name] = metadata.version(name)
+        except metadata.PackageNotFoundError:
+            out[name] = None
+    return out
+
+
+def _warm_numba() -> float:
+    """Load (or compile) the kernels outside the timed loops; seconds it took."""
+    t0 = time.perf_counter()
+    f = DHICBFFilter(1, 1e-3, -1.0, 1.0, backend="numba")
+    f.start_iteration(1.0, -1.0)
+    for k in range(3):
+        f.filter(k, np.zeros(1), np.zeros(1), np.zeros(1))
+    return time.perf_counter() - t0
+
+
+def _bare_replay(
+    model: mujoco.MjModel, qpos0: np.ndarray, idx: np.ndarray, torques: np.ndarray
+) -> tuple[float, np.ndarray]:
+    """Replay ``torques`` (T, n) N·m with bare mj_step on a fresh MjData; (seconds, final qpos of
+    the controlled joints)."""
+    data = mujoco.MjData(model)
+    mujoco.mj_resetData(model, data)
+    data.qpos[:] = qpos0
+    mujoco.mj_forward(model, data)  # as the env's reset does
+    rows = list(torques)  # row views made before the clock starts
+    ctrl, step = data.ctrl, mujoco.mj_step
+    t0 = time.perf_counter()
+    for u in rows:
+        ctrl[idx] = u
+        step(model, data)
+    elapsed = time.perf_counter() - t0
+    return elapsed, data.qpos[idx].copy()
+
+
+def measure(
+    scenario: str,
+    backend: str,
+    iterations: int,
+    duration: float | None = None,
+    seed: int = 0,
+) -> dict[str, Any]:
+    """The filtered MFIPC loop of ``iterations`` iterations on ``scenario`` with the filter on
+    ``backend``, each iteration followed by its bare replay; times in s (per iteration) and µs
+    (per step)."""
+    kwargs: dict[str, Any] = {"scenario": scenario}
+    if duration is not None:
+        kwargs["duration"] = duration
+    env = DHICBFSafetyFilter(gym.make(panda_ilc_env.ENV_ID, **kwargs), backend=backend)
+    base: Any = env.unwrapped
+    model = copy.deepcopy(base.model)  # the bare loop's own copy (holding controller included)
+    idx = np.asarray(base._idx)
+    qpos0 = base.initial_qpos.copy()
+    agent = MFIPCAgent(env)
+    loop_s: list[float] = []
+    bare_s: list[float] = []
+    replay_diff = 0.0
+    steps = 0
+    for i in range(iterations):
+        t0 = time.perf_counter()
+        run_iteration(env, agent, seed=seed if i == 0 else None)
+        loop_s.append(time.perf_counter() - t0)
+        if env.core.backend != backend:  # built at the first reset
+            raise RuntimeError(f"the filter runs on {env.core.backend}, not {backend}")
+        rec = base.memory.last()
+        torques = np.asarray(rec.input[: rec.length], dtype=np.float64)
+        steps = int(rec.length)
+        elapsed, q_end = _bare_replay(model, qpos0, idx, torques)
+        bare_s.append(elapsed)
+        replay_diff = max(replay_diff, float(np.max(np.abs(q_end - rec.output[rec.length]))))
+    filter_us = env.timing_stats()["median_us"]
+    env.close()
+    ratios = [a / b for a, b in zip(loop_s, bare_s, strict=True)]
+    return {
+        "scenario": scenario,
+        "backend": backend,
+        "n_joints": int(base.n_joints),
+        "iterations": iterations,
+        "steps_per_iteration": steps,
+        "loop_s_per_iteration_median": statistics.median(loop_s),
+        "bare_s_per_iteration_median": statistics.median(bare_s),
+        "loop_us_per_step_median": statistics.median(loop_s) / steps * 1e6,
+        "bare_us_per_step_median": statistics.median(bare_s) / steps * 1e6,
+        "ratio_median": statistics.median(ratios),
+        "ratio_total": sum(loop_s) / sum(bare_s),
+        "filter_us_per_step_median": filter_us,
+        "replay_max_abs_diff_rad": replay_diff,
+        "per_iteration": {"loop_s": loop_s, "bare_s": bare_s},
+    }
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+    """Run the benchmark, print the table and write the JSON; returns the exit code."""
+    p = argparse.ArgumentParser(
+        prog="python -m scripts.bench_loop",
+        description=__doc__,
+        formatter_class=argparse.RawDescriptionHelpFormatter,
+    )
+    p.add_argument("--iterations", type=int, default=50)
+    p.add_argument(
+        "--scenarios", nargs="+", default=list(SCENARIOS), choices=sorted(panda_ilc_env.SCENARIOS)
+    )
+    p.add_argument("--backends", nargs="+", default=list(BACKENDS), choices=BACKENDS)
+    p.add_argument("--duration", type=float, default=None, help="iteration length (s) override")
+    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--out", type=Path, default=Path("results") / "bench_loop.json")
+    a = p.parse_args(argv)
+    if a.iterations < 1:
+        p.error("--iterations must be at least 1")
+    from scripts.provenance import provenance
+
+    args_used = list(argv) if argv is not None else sys.argv[1:]
+    meta = provenance(["python", "-m", "scripts.bench_loop", *args_used])
+    meta["versions"].update(_versions())
+    skipped = []
+    backends = list(a.backends)
+    numba_load_s = None
+    if "numba" in backends:
+        if numba_available():
+            numba_load_s = _warm_numba()
+        else:
+            backends.remove("numba")
+            skipped.append(
+                {"backend": "numba", "reason": f"numba is not installed (extra {FAST_EXTRA})"}
+            )
+    results = [
+        measure(s, b, a.iterations, a.duration, a.seed) for s in a.scenarios for b in backends
+    ]
+    out = {
+        "provenance": meta,
+        "settings": {
+            "iterations": a.iterations,
+            "scenarios": a.scenarios,
+            "backends": a.backends,
+            "duration": a.duration,
+            "seed": a.seed,
+            "agent": "MFIPCAgent (defaults)",
+            "filter": "DHICBFSafetyFilter (defaults) over gym.make('PandaILC-v0')",
+        },
+        "numba_load_s": numba_load_s,
+        "skipped": skipped,
+        "results": results,
+    }
+    a.out.parent.mkdir(parents=True, exist_ok=True)
+    a.out.write_text(json.dumps(out, indent=2) + "\n")
+    print(f"{a.iterations} filtered MFIPC iterations vs bare mj_step replays ({meta['machine']})")
+    print(
+        f"{'scenario':<14}{'backend':<8}{'loop µs/step':>13}{'bare µs/step':>13}"
+        f"{'filter µs':>10}{'ratio (median)':>16}{'ratio (total)':>15}"
+    )
+    for r in results:
+        print(
+            f"{r['scenario']:<14}{r['backend']:<8}{r['loop_us_per_step_median']:>13.2f}"
+            f"{r['bare_us_per_step_median']:>13.2f}{r['filter_us_per_step_median']:>10.2f}"
+            f"{r['ratio_median']:>16.2f}{r['ratio_total']:>15.2f}"
+        )
+    for s in skipped:
+        print(f"skipped {s['backend']}: {s['reason']}")
+    print(f"wrote {a.out}")
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())

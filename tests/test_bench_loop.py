@@ -1,0 +1,48 @@
+"""scripts/bench_loop.py on tiny sizes: the JSON it writes, the replay of the same torques, and
+the numba backend skipped with a reason when numba is absent."""
+
+from __future__ import annotations
+
+import json
+import math
+from pathlib import Path
+
+import pytest
+
+from scripts import bench_loop
+
+
+def _run(tmp_path: Path, *extra: str) -> dict:
+    out = tmp_path / "loop.json"
+    code = bench_loop.main(
+        ["--iterations", "2", "--duration", "0.3", "--scenarios", "paper", "--out", str(out),
+         *extra]
+    )  # fmt: skip
+    assert code == 0
+    return json.loads(out.read_text())
+
+
+def test_bench_loop_writes_both_backends_with_provenance(tmp_path: Path) -> None:
+    pytest.importorskip("numba", reason="the numba backend needs panda-ilc[fast] (numba)")
+    data = _run(tmp_path)
+    assert [r["backend"] for r in data["results"]] == ["python", "numba"]
+    for r in data["results"]:
+        assert r["scenario"] == "paper" and r["n_joints"] == 1
+        assert r["steps_per_iteration"] == 300 and len(r["per_iteration"]["loop_s"]) == 2
+        # the bare loop replayed the very trajectory the filtered loop produced
+        assert r["replay_max_abs_diff_rad"] == 0.0
+        assert r["ratio_median"] > 1.0 and math.isfinite(r["ratio_total"])
+        assert r["filter_us_per_step_median"] > 0.0
+    prov = data["provenance"]
+    assert prov["command"].startswith("python -m scripts.bench_loop --iterations 2")
+    assert prov["versions"]["numba"] and prov["versions"]["mujoco"]
+    assert data["numba_load_s"] is not None and data["skipped"] == []
+
+
+def test_bench_loop_without_numba_skips_it_with_the_reason(tmp_path: Path, monkeypatch) -> None:
+    monkeypatch.setattr(bench_loop, "numba_available", lambda: False)
+    data = _run(tmp_path)
+    assert [r["backend"] for r in data["results"]] == ["python"]
+    assert data["skipped"] == [
+        {"backend": "numba", "reason": "numba is not installed (extra panda-ilc[fast])"}
+    ]
