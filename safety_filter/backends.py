@@ -13,10 +13,12 @@ This module does not import numba (importing it costs about half a second): the 
 
 from __future__ import annotations
 
+import importlib
 import importlib.util
+import warnings
 from typing import Literal
 
-from safety_filter.errors import ConfigurationError
+from safety_filter.errors import ConfigurationError, SafetyFilterWarning
 
 __all__ = ["BACKENDS", "FAST_EXTRA", "Backend", "numba_available", "resolve_backend"]
 
@@ -31,6 +33,16 @@ def numba_available() -> bool:
     return importlib.util.find_spec("numba") is not None
 
 
+def _load_kernel() -> str | None:
+    """Import the kernel module (and numba); None when it loads, else the reason it does not
+    (numba installed but broken, e.g. built for another numpy)."""
+    try:
+        importlib.import_module("safety_filter.kernel")
+    except ImportError as exc:
+        return f"{type(exc).__name__}: {exc}"
+    return None
+
+
 def resolve_backend(backend: object, default_model: bool) -> str:
     """The backend a filter runs on: "python" or "numba".
 
@@ -40,8 +52,11 @@ def resolve_backend(backend: object, default_model: bool) -> str:
             kernel implements).
 
     Raises:
-        ConfigurationError: unknown backend; "numba" without numba installed, or with a model
-            the kernel does not implement.
+        ConfigurationError: unknown backend; "numba" without numba installed (or with a numba
+            that fails to import), or with a model the kernel does not implement.
+
+    "auto" with a numba that is installed but fails to import runs python and says why
+    (:class:`~safety_filter.errors.SafetyFilterWarning`).
     """
     if not isinstance(backend, str) or backend not in BACKENDS:
         raise ConfigurationError(f"unknown backend {backend!r}; valid: {', '.join(BACKENDS)}")
@@ -58,5 +73,18 @@ def resolve_backend(backend: object, default_model: bool) -> str:
                 'backend="numba" implements the default DataDrivenModel only (model=None); '
                 'a custom model runs on backend="python"'
             )
+        reason = _load_kernel()
+        if reason is not None:
+            raise ConfigurationError(f'backend="numba": numba is installed but fails: {reason}')
         return "numba"
-    return "numba" if default_model and numba_available() else "python"
+    if not (default_model and numba_available()):
+        return "python"
+    reason = _load_kernel()
+    if reason is not None:
+        warnings.warn(
+            f'backend="auto" runs the Python reference: numba is installed but fails ({reason})',
+            SafetyFilterWarning,
+            stacklevel=3,
+        )
+        return "python"
+    return "numba"

@@ -6,6 +6,7 @@ inside the iterations. The backend option itself is tested with and without numb
 from __future__ import annotations
 
 import pickle
+import sys
 import warnings
 from typing import Any
 
@@ -56,6 +57,18 @@ def test_without_numba_numba_raises_naming_the_extra_and_auto_is_python(monkeypa
     with pytest.raises(ConfigurationError, match=r"panda-ilc\[fast\]"):
         DHICBFFilter(1, DT, -1.0, 1.0, backend="numba")
     assert DHICBFFilter(1, DT, -1.0, 1.0).backend == "python"
+
+
+def test_a_numba_that_fails_to_import_is_an_error_or_the_reference(monkeypatch):
+    """numba installed but broken (e.g. built for another numpy): "numba" is a configuration
+    error saying why, "auto" warns and runs the reference."""
+    monkeypatch.setattr(backends_module, "numba_available", lambda: True)
+    monkeypatch.setitem(sys.modules, "safety_filter.kernel", None)  # import raises ImportError
+    with pytest.raises(ConfigurationError, match="fails"):
+        DHICBFFilter(1, DT, -1.0, 1.0, backend="numba")
+    with pytest.warns(SafetyFilterWarning, match="numba is installed but fails"):
+        f = DHICBFFilter(1, DT, -1.0, 1.0)
+    assert f.backend == "python"
 
 
 # ---------------------------------------------------------------- parity (needs numba)
@@ -399,3 +412,22 @@ def test_a_replan_hands_new_gains_to_the_kernel():
         )
     _close(gammas["python True"], gammas["numba True"], "gammas after the re-plan")
     assert not np.allclose(gammas["numba True"], gammas["numba False"], equal_nan=True)
+
+
+def test_a_pickled_filter_continues_the_iteration_identically():
+    """Vector envs and sweeps pickle the filter: the copy carries the kernel's arrays."""
+    _numba()
+    f = DHICBFFilter(2, DT, -0.7, 0.7, backend="numba", input_delay=1)
+    f.start_iteration(np.array([0.05, 0.2]), -0.2)
+    rng = np.random.default_rng(1)
+    for k in range(150):
+        f.filter(k, np.array([0.7, -0.7]), 1e-4 * rng.standard_normal(2) + 1e-4 * k)
+    g = pickle.loads(pickle.dumps(f))
+    assert g.backend == "numba"
+    for k in range(150, 400):
+        y = 1e-4 * rng.standard_normal(2) + 1e-4 * k
+        _, rf = f.filter(k, np.array([0.7, -0.7]), y)
+        _, rg = g.filter(k, np.array([0.7, -0.7]), y)
+        np.testing.assert_array_equal(rf.gammas, rg.gammas)
+        np.testing.assert_array_equal(rf.applied, rg.applied)
+    assert f.model.q == g.model.q and f.model.margin_q == g.model.margin_q
