@@ -496,6 +496,9 @@ class CompiledModel(DataDrivenModel):
         if self._rec_cap != cap:  # the base class made lists: the kernel writes into arrays
             self._R = np.full((2, self._rec_cap * self.n), math.nan)
         self._ry, self._ru = self._R  # type: ignore[assignment]  # views, read by slice
+        # the histories restart with the iteration, as the base class's lists do (the first
+        # step overwrites the position history, but the velocity one only when a velocity comes)
+        self._S[H0 : VH1 + 1] = 0.0
         # the kernel reads the delay and the refit interval from _I (0: no refit this iteration)
         self._I[I_DELAY] = self.delay
         self._I[I_REFIT] = self.refit_interval if self.identify and self._refit_in_iteration else 0

@@ -138,13 +138,21 @@ def _plant(rng: np.random.Generator, n: int, delay: int, velocity: str) -> Joint
     )
 
 
+_MODEL_STATISTICS = ("_ms", "_ms_n", "_res", "_em", "_vs")
+"""The model's private running statistics (arrays in the kernel's model): compared too, since
+they reach the records only through the observer's gain grid, often invisibly."""
+
+
 def _snapshot(model: Any) -> dict[str, list[float]]:
-    """Copies of the model's public lists (the reference mutates its lists in place)."""
+    """Copies of the model's public lists (the reference mutates its lists in place) and of its
+    running statistics."""
     out = {}
     for name in _MODEL_LISTS:
         value = getattr(model, name)
         assert isinstance(value, list), f"model.{name} must stay a list"
         out[name] = list(value)
+    for name in _MODEL_STATISTICS:
+        out[name] = [float(x) for x in getattr(model, name)]
     return out
 
 
@@ -212,7 +220,7 @@ def _run_both(
     _same_records(tp["records"], tn["records"])
     assert len(tp["models"]) == len(tn["models"])
     for i, (mp, mn) in enumerate(zip(tp["models"], tn["models"], strict=True)):
-        for name in _MODEL_LISTS:
+        for name in mp:
             _close(mp[name], mn[name], f"model.{name}, snapshot {i}")
     assert tp["checks"] == tn["checks"]
     fp, fn = tp["filter"], tn["filter"]
@@ -431,3 +439,26 @@ def test_a_pickled_filter_continues_the_iteration_identically():
         np.testing.assert_array_equal(rf.gammas, rg.gammas)
         np.testing.assert_array_equal(rf.applied, rg.applied)
     assert f.model.q == g.model.q and f.model.margin_q == g.model.margin_q
+
+
+def test_velocity_source_switching_across_iterations_matches():
+    """Velocities in one iteration, none then some in the next (the histories restart)."""
+    _numba()
+    out = {}
+    for backend in ("python", "numba"):
+        model_module._GAINS.clear()
+        f = DHICBFFilter(2, DT, -0.7, 0.7, backend=backend)  # type: ignore[arg-type]
+        rng = np.random.default_rng(2)
+        recs = []
+        for it in range(2):
+            f.start_iteration(0.1, -0.1)
+            for k in range(400):
+                y = 1e-5 * rng.standard_normal(2) + 2e-3 * np.sin(0.01 * k + it)
+                with_v = it == 0 or k >= 200
+                v = 2e-3 * np.cos(0.01 * k + it) * 10.0 + 1e-4 * rng.standard_normal(2)
+                recs.append(f.filter(k, np.array([0.5, -0.5]), y, v if with_v else None)[1])
+            f.end_iteration()
+        out[backend] = (recs, _snapshot(f.model))
+    _same_records(out["python"][0], out["numba"][0])
+    for name, value in out["python"][1].items():
+        _close(value, out["numba"][1][name], f"model.{name}")
