@@ -258,20 +258,11 @@ def step_kernel(
         lo_u = -inf
         hi_u = inf
         o = n3 + j
-        upu = sent[j, d]
-        sq = 0.0
-        sv = 0.0
-        sa = 0.0
-        for p in range(d - 1, -1, -1):
-            sa = sent[j, p] - upu
-            sv += dt * sa
-            sq += dt * sv
-        piped = sq != 0.0 or sv != 0.0 or sa != 0.0
         u_last = sent[j, 0]
-        # upper row
+        # upper row: the pipe replayed with each change's worst gain for this row
         e0 = tables[0, i0, j]
         has_up = e0 < inf
-        ru_lo = ru_hi = hu = hu2 = g1u = g1u2 = baseu = baseu2 = e1u = 0.0
+        room_u = hu = g1u = baseu = e1u = 0.0
         h0u = S[CU, j]
         tau = S[CU + 1, j]
         c0u = S[CU + 2, j]
@@ -280,47 +271,28 @@ def step_kernel(
             qh = S[Q, j] + mq
             vh_ = S[V, j] + mv
             ah = S[A, j]
+            upu = sent[j, d]
             if y + my > qh:
                 qh = y + my
-            for _ in range(d):
+            for p in range(d - 1, -1, -1):
+                dd = sent[j, p] - upu
+                ah += (bhi if dd > 0.0 else blo) * dd
                 vh_ += dt * ah
                 qh += dt * vh_
+                upu = sent[j, p]
+            hu = e0 - qh
+            g1u = tables[1, i0, j] - vh_ + _alpha(hu, h0u, tau, c0u)
+            baseu = qh + dt * vh_ + dt2 * ah
             e1u = tables[0, i1, j]
-            s0u = tables[1, i0, j]
-            q_ = qh + blo * sq
-            v_ = vh_ + blo * sv
-            hu = e0 - q_
-            g1u = s0u - v_ + _alpha(hu, h0u, tau, c0u)
-            baseu = q_ + dt * v_ + dt2 * (ah + blo * sa)
-            ru_lo = (e1u - _inverse(a2 * g1u + hu / dt, h0u, tau, c0u, s2u, dt) - baseu) / dt2
-            if piped:
-                q_ = qh + bhi * sq
-                v_ = vh_ + bhi * sv
-                hu2 = e0 - q_
-                g1u2 = s0u - v_ + _alpha(hu2, h0u, tau, c0u)
-                baseu2 = q_ + dt * v_ + dt2 * (ah + bhi * sa)
-                ru_hi = (
-                    e1u - _inverse(a2 * g1u2 + hu2 / dt, h0u, tau, c0u, s2u, dt) - baseu2
-                ) / dt2
-            else:
-                hu2 = hu
-                g1u2 = g1u
-                baseu2 = baseu
-                ru_hi = ru_lo
-            hi_u = u_last + ru_lo / blo
-            c = u_last + ru_hi / bhi
-            if c < hi_u:
-                hi_u = c
-            if hu2 < hu:
-                out[o] = hu2
-                out[o + n2] = g1u2
-            else:
-                out[o] = hu
-                out[o + n2] = g1u
+            rec = a2 * g1u if (g1u > 0.0 or d > 0) else 0.0
+            room_u = (e1u - _inverse(rec + hu / dt, h0u, tau, c0u, s2u, dt) - baseu) / dt2
+            hi_u = u_last + (room_u / bhi if room_u >= 0.0 else room_u / blo)
+            out[o] = hu
+            out[o + n2] = g1u
         # lower row
         e0 = tables[2, i0, j]
         has_lo = e0 > -inf
-        rl_lo = rl_hi = hl = hl2 = g1l = g1l2 = basel = basel2 = e1l = 0.0
+        room_l = hl = g1l = basel = e1l = 0.0
         h0l = S[CL, j]
         tal = S[CL + 1, j]
         c0l = S[CL + 2, j]
@@ -329,47 +301,28 @@ def step_kernel(
             ql = S[Q, j] - mq
             vl = S[V, j] - mv
             al = S[A, j]
+            upl = sent[j, d]
             if y - my < ql:
                 ql = y - my
-            for _ in range(d):
+            for p in range(d - 1, -1, -1):
+                dd = sent[j, p] - upl
+                al += (blo if dd > 0.0 else bhi) * dd
                 vl += dt * al
                 ql += dt * vl
+                upl = sent[j, p]
+            hl = ql - e0
+            g1l = vl - tables[3, i0, j] + _alpha(hl, h0l, tal, c0l)
+            basel = ql + dt * vl + dt2 * al
             e1l = tables[2, i1, j]
-            s0l = tables[3, i0, j]
-            q_ = ql + blo * sq
-            v_ = vl + blo * sv
-            hl = q_ - e0
-            g1l = v_ - s0l + _alpha(hl, h0l, tal, c0l)
-            basel = q_ + dt * v_ + dt2 * (al + blo * sa)
-            rl_lo = (basel - e1l - _inverse(a2 * g1l + hl / dt, h0l, tal, c0l, s2l, dt)) / dt2
-            if piped:
-                q_ = ql + bhi * sq
-                v_ = vl + bhi * sv
-                hl2 = q_ - e0
-                g1l2 = v_ - s0l + _alpha(hl2, h0l, tal, c0l)
-                basel2 = q_ + dt * v_ + dt2 * (al + bhi * sa)
-                rl_hi = (
-                    basel2 - e1l - _inverse(a2 * g1l2 + hl2 / dt, h0l, tal, c0l, s2l, dt)
-                ) / dt2
-            else:
-                hl2 = hl
-                g1l2 = g1l
-                basel2 = basel
-                rl_hi = rl_lo
-            lo_u = u_last - rl_lo / blo
-            c = u_last - rl_hi / bhi
-            if c > lo_u:
-                lo_u = c
-            if hl2 < hl:
-                out[o + n] = hl2
-                out[o + n2 + n] = g1l2
-            else:
-                out[o + n] = hl
-                out[o + n2 + n] = g1l
+            rec = a2 * g1l if (g1l > 0.0 or d > 0) else 0.0
+            room_l = (basel - e1l - _inverse(rec + hl / dt, h0l, tal, c0l, s2l, dt)) / dt2
+            lo_u = u_last + (-room_l / blo if room_l <= 0.0 else -room_l / bhi)
+            out[o + n] = hl
+            out[o + n2 + n] = g1l
         # QP
         x = xi[j]
         if lo_u > hi_u:
-            split = _balance(u_last, ru_lo, ru_hi, rl_lo, rl_hi, blo, bhi)
+            split = _balance(u_last, room_u, room_u, room_l, room_l, blo, bhi)
             u, code = _project(x, lo_u, hi_u, S[UMIN, j], S[UMAX, j], split, True)
         else:
             u, code = _project(x, lo_u, hi_u, S[UMIN, j], S[UMAX, j], 0.0, False)
@@ -389,17 +342,13 @@ def step_kernel(
                     mask |= 1 << (n + j)
         du = u - u_last
         if has_up:
-            hn = e1u - baseu - dt2 * blo * du
-            g2 = ((hn - hu) / dt + _alpha(hn, h0u, tau, c0u) - g1u) / dt + alpha2 * g1u
-            hn = e1u - baseu2 - dt2 * bhi * du
-            g2b = ((hn - hu2) / dt + _alpha(hn, h0u, tau, c0u) - g1u2) / dt + alpha2 * g1u2
-            out[o + 2 * n2] = g2 if g2 < g2b else g2b
+            hn = e1u - baseu - dt2 * (bhi if du > 0.0 else blo) * du
+            out[o + 2 * n2] = ((hn - hu) / dt + _alpha(hn, h0u, tau, c0u) - g1u) / dt + alpha2 * g1u
         if has_lo:
-            hn = basel + dt2 * blo * du - e1l
-            g2 = ((hn - hl) / dt + _alpha(hn, h0l, tal, c0l) - g1l) / dt + alpha2 * g1l
-            hn = basel2 + dt2 * bhi * du - e1l
-            g2b = ((hn - hl2) / dt + _alpha(hn, h0l, tal, c0l) - g1l2) / dt + alpha2 * g1l2
-            out[o + 2 * n2 + n] = g2 if g2 < g2b else g2b
+            hn = basel + dt2 * (blo if du > 0.0 else bhi) * du - e1l
+            out[o + 2 * n2 + n] = (
+                (hn - hl) / dt + _alpha(hn, h0l, tal, c0l) - g1l
+            ) / dt + alpha2 * g1l
         for p in range(d_max - 1, 0, -1):
             sent[j, p] = sent[j, p - 1]
         sent[j, 0] = u
