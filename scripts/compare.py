@@ -803,6 +803,10 @@ def main(args: argparse.Namespace) -> int:
         raise SystemExit(
             "--code only goes with --table-only: cells are computed with the current code"
         )
+    from scripts.provenance import provenance
+
+    # recorded before any cell is written: the cells' own files would make the tree dirty
+    prov = provenance(["panda-ilc", *getattr(args, "argv", ["compare"])])
     grid = _resolve(args)
     skipped = []
     for names, registry, what in (
@@ -858,6 +862,7 @@ def main(args: argparse.Namespace) -> int:
     (out / "run.json").write_text(
         json.dumps(
             {
+                **prov,
                 "grid": grid,
                 "noise": args.noise,
                 "machine": machine,

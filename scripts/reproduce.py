@@ -252,6 +252,9 @@ def main(args: argparse.Namespace) -> int:
     import functools
 
     code_at_start = git_describe()  # the commit the runs use, not the one at the end
+    from scripts.provenance import provenance
+
+    prov = provenance(["panda-ilc", *getattr(args, "argv", ["reproduce"])])
 
     summary = run_sweep(
         functools.partial(run_cell, show_progress=not args.no_progress and args.workers == 1),
@@ -334,6 +337,7 @@ def main(args: argparse.Namespace) -> int:
     _write(out / "learning_curve.csv", buf.getvalue())
 
     claims: dict[str, Any] = {
+        **prov,
         "command": " ".join(["panda-ilc", *getattr(args, "argv", ["reproduce"])]),
         "machine": machine,
         "code": code_at_start,
