@@ -247,16 +247,20 @@ def cost_benchmark(rounds: int = 10, steps: int = 2000) -> list[dict[str, Any]]:
     for scenario in ("paper", "seven_joints"):
         bare_env = gym.make("PandaILC-v0", scenario=scenario)
         filt_env = DHICBFSafetyFilter(gym.make("PandaILC-v0", scenario=scenario))
+        # the Python reference step beside the default (compiled when the fast extra is in)
+        py_env = DHICBFSafetyFilter(gym.make("PandaILC-v0", scenario=scenario), backend="python")
         const_env = DHICBFSafetyFilter(
             gym.make("PandaILC-v0", scenario=scenario), reading="predictive"
         )
-        bare, filt, const = [], [], []
+        bare, filt, py, const = [], [], [], []
         for r in range(rounds):
             bare.append(_timed_steps(bare_env, steps, r))
             filt.append(_timed_steps(filt_env, steps, r))
+            py.append(_timed_steps(py_env, steps, r))
             const.append(_timed_steps(const_env, steps, r))
         mb = float(np.median(np.concatenate(bare)) * 1e6)
         mf = float(np.median(np.concatenate(filt)) * 1e6)
+        mp = float(np.median(np.concatenate(py)) * 1e6)
         mc = float(np.median(np.concatenate(const)) * 1e6)
         rows.append(
             {
@@ -265,6 +269,10 @@ def cost_benchmark(rounds: int = 10, steps: int = 2000) -> list[dict[str, Any]]:
                 "filtered_median_us": mf,
                 "ratio": mf / mb,
                 "filter_p99_us": filt_env.timing_stats()["p99_us"],
+                "backend": str(getattr(filt_env.core, "backend", "python")),
+                "python_median_us": mp,
+                "python_ratio": mp / mb,
+                "python_filter_p99_us": py_env.timing_stats()["p99_us"],
                 "v1_median_us": mc,
                 "v1_ratio": mc / mb,
             }
@@ -293,6 +301,7 @@ def cost_benchmark(rounds: int = 10, steps: int = 2000) -> list[dict[str, Any]]:
         rows.append(
             {
                 "case": f"infeasible inputs, n={n}, solver={solver}",
+                "backend": f.backend,
                 "bare_median_us": float("nan"),
                 "filtered_median_us": float(np.median(t) * 1e6),
                 "ratio": float("nan"),
