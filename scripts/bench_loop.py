@@ -183,6 +183,7 @@ def main(argv: Sequence[str] | None = None) -> int:
         measure(s, b, a.iterations, a.duration, a.seed) for s in a.scenarios for b in backends
     ]
     out = {
+        **meta,  # at the top level as in the other result files (panda-ilc report reads it)
         "provenance": meta,
         "settings": {
             "iterations": a.iterations,

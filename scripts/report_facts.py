@@ -97,6 +97,7 @@ SOURCES: dict[str, Source] = {
         Source("robot", _B + "robot/robot.json"),
         Source("fuzz", _B + "robustness/fuzz.json"),
         Source("fuzz_light", _B + "robustness/fuzz_light.json"),
+        Source("loop", _B + "filter/loop/bench_loop.json"),
     )
 }
 
@@ -178,6 +179,14 @@ for key, case in (
     _fact(f"cost.{key}.bare_us", "cost", (row, "bare_median_us"), sig(3))
     _fact(f"cost.{key}.v1_ratio", "cost", (row, "v1_ratio"), fixed(2))
     _fact(f"cost.{key}.p99_us", "cost", (row, "filter_p99_us"), sig(2))
+for key, case in (
+    ("paper", "paper: filtered/bare step"),
+    ("seven", "seven_joints: filtered/bare step"),
+):
+    row = {"case": case}
+    _fact(f"cost.{key}.python_ratio", "cost", (row, "python_ratio"), fixed(2))
+    _fact(f"cost.{key}.python_p99_us", "cost", (row, "python_filter_p99_us"), sig(2))
+    _fact(f"cost.{key}.backend", "cost", (row, "backend"), str)
 _fact(
     "cost.paper.verdict",
     "cost",
@@ -203,6 +212,29 @@ for n in (1, 7):
         ({"case": f"infeasible inputs, n={n}, solver=exact"}, "filter_cpu_p99_us"),
         sig(2),
     )
+
+# The whole filtered learning loop against bare mj_step (filter/loop/bench_loop.json)
+for scen, key in (("paper", "paper"), ("seven_joints", "seven")):
+    for backend in ("python", "numba"):
+        row = {"scenario": scen, "backend": backend}
+        _fact(f"loop.{key}.{backend}.ratio", "loop", ("results", row, "ratio_median"), fixed(2))
+        _fact(
+            f"loop.{key}.{backend}.us", "loop", ("results", row, "loop_us_per_step_median"), sig(3)
+        )
+        _fact(
+            f"loop.{key}.{backend}.filter_us",
+            "loop",
+            ("results", row, "filter_us_per_step_median"),
+            sig(2),
+        )
+    _fact(
+        f"loop.{key}.bare_us",
+        "loop",
+        ("results", {"scenario": scen, "backend": "numba"}, "bare_us_per_step_median"),
+        sig(2),
+    )
+_fact("loop.iterations", "loop", ("settings", "iterations"), count)
+_fact("loop.numba", "loop", ("provenance", "versions", "numba"), str)
 
 # MFIPC and the baselines behind the default filter (filter/mfipc_50*, per-iteration curves)
 _fact("mfipc50.last_iteration", "mfipc50", ("iteration",), count, "max")
