@@ -233,6 +233,12 @@ for scen, key in (("paper", "paper"), ("seven_joints", "seven")):
         ("results", {"scenario": scen, "backend": "numba"}, "bare_us_per_step_median"),
         sig(2),
     )
+    _fact(
+        f"loop.{key}.verdict",
+        "loop",
+        ("results", {"scenario": scen, "backend": "numba"}, "ratio_median"),
+        verdict(lambda v, t=2.0 if key == "paper" else 3.0: v <= t, "met", "not met"),
+    )
 _fact("loop.iterations", "loop", ("settings", "iterations"), count)
 _fact("loop.numba", "loop", ("provenance", "versions", "numba"), str)
 
