@@ -650,9 +650,10 @@ class DHICBFFilter:
             # replayed first, each change with the gain that is worst for this row (the response
             # to an input change is not one linear gain under dry friction: a stuck joint gives
             # none, a moving one b). Outside the safe set (Γ_1 < 0) the row asks for Γ_1(k+1) >= 0
-            # at once when the input acts at the next step; with an input delay that would be a
-            # deadbeat loop through the pipe (it chases the worst case of its own last inputs and
-            # grows), so there it asks for the exponential return Γ_1(k+1) >= (1 - α_2 dt) Γ_1(k)
+            # at once when the input acts within a step; with an input delay of two steps or more
+            # that is a deadbeat loop through the pipe (it chases the worst case of its own last
+            # inputs and grows), so there it asks for the exponential return
+            # Γ_1(k+1) >= (1 - α_2 dt) Γ_1(k)
             eu = L_eu[j]
             e0 = eu[i0]
             has_up = e0 < math.inf
@@ -672,7 +673,9 @@ class DHICBFFilter:
                 baseu = qh + dt * vh_ + dt2 * ah
                 e1u = eu[i1]
                 room_u = (
-                    e1u - cvu.inverse((a2 * g1u if g1u > 0.0 or d else 0.0) + hu / dt, dt) - baseu
+                    e1u
+                    - cvu.inverse((a2 * g1u if g1u > 0.0 or d > 1 else 0.0) + hu / dt, dt)
+                    - baseu
                 ) / dt2
                 hi_u = u_last + (room_u / bhi if room_u >= 0.0 else room_u / blo)
                 rv[o] = hu
@@ -696,7 +699,9 @@ class DHICBFFilter:
                 basel = ql + dt * vl + dt2 * al
                 e1l = el[i1]
                 room_l = (
-                    basel - e1l - cvl.inverse((a2 * g1l if g1l > 0.0 or d else 0.0) + hl / dt, dt)
+                    basel
+                    - e1l
+                    - cvl.inverse((a2 * g1l if g1l > 0.0 or d > 1 else 0.0) + hl / dt, dt)
                 ) / dt2
                 # B(Δu) >= -room
                 lo_u = u_last + (-room_l / blo if room_l <= 0.0 else -room_l / bhi)

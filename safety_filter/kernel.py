@@ -284,7 +284,7 @@ def step_kernel(
             g1u = tables[1, i0, j] - vh_ + _alpha(hu, h0u, tau, c0u)
             baseu = qh + dt * vh_ + dt2 * ah
             e1u = tables[0, i1, j]
-            rec = a2 * g1u if (g1u > 0.0 or d > 0) else 0.0
+            rec = a2 * g1u if (g1u > 0.0 or d > 1) else 0.0
             room_u = (e1u - _inverse(rec + hu / dt, h0u, tau, c0u, s2u, dt) - baseu) / dt2
             hi_u = u_last + (room_u / bhi if room_u >= 0.0 else room_u / blo)
             out[o] = hu
@@ -314,7 +314,7 @@ def step_kernel(
             g1l = vl - tables[3, i0, j] + _alpha(hl, h0l, tal, c0l)
             basel = ql + dt * vl + dt2 * al
             e1l = tables[2, i1, j]
-            rec = a2 * g1l if (g1l > 0.0 or d > 0) else 0.0
+            rec = a2 * g1l if (g1l > 0.0 or d > 1) else 0.0
             room_l = (basel - e1l - _inverse(rec + hl / dt, h0l, tal, c0l, s2l, dt)) / dt2
             lo_u = u_last + (-room_l / blo if room_l <= 0.0 else -room_l / bhi)
             out[o + n] = hl
