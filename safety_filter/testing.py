@@ -132,6 +132,7 @@ def run_filtered(
 ) -> dict[str, NDArray[np.float64]]:
     """Run ``iterations`` iterations of ``steps`` steps of ``core`` (a DHICBFFilter-like object)
     on ``plant`` and return true positions ``q`` (iterations, steps+1, n), applied inputs ``u``,
+    the nominals ``nominal``, whether each step was left ``unconstrained`` (iterations, steps)
     and the per-iteration count of infeasible steps. ``before_iteration(i)`` may change the
     plant (a payload), ``after_iteration(i, q, u)`` lets a learning nominal learn."""
     import inspect
@@ -140,6 +141,8 @@ def run_filtered(
     takes_state = "position" in inspect.signature(core.start_iteration).parameters  # type: ignore[attr-defined]
     qs = np.zeros((iterations, steps + 1, n))
     us = np.zeros((iterations, steps, n))
+    noms = np.zeros((iterations, steps, n))
+    unconstrained = np.zeros((iterations, steps), dtype=bool)
     infeasible = np.zeros(iterations)
     for it in range(iterations):
         if before_iteration is not None:
@@ -153,10 +156,13 @@ def run_filtered(
         qs[it, 0] = plant.q
         bad = 0
         for k in range(steps):
-            u, rec = core.filter(k, nominal(k, y, v), y, v)  # type: ignore[attr-defined]
+            xi = nominal(k, y, v)
+            u, rec = core.filter(k, xi, y, v)  # type: ignore[attr-defined]
             bad += rec.fallback
             plant.step(u)
             us[it, k] = u
+            noms[it, k] = xi
+            unconstrained[it, k] = rec.status == "unconstrained"
             qs[it, k + 1] = plant.q
             y, v = plant.measure()
         if hasattr(core, "observe_next"):
@@ -165,4 +171,10 @@ def run_filtered(
         infeasible[it] = bad
         if after_iteration is not None:
             after_iteration(it, qs[it], us[it])
-    return {"q": qs, "u": us, "infeasible": infeasible}
+    return {
+        "q": qs,
+        "u": us,
+        "nominal": noms,
+        "unconstrained": unconstrained,
+        "infeasible": infeasible,
+    }

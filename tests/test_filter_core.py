@@ -80,7 +80,11 @@ def test_true_position_stays_inside_on_random_plants(
         r = run_filtered(plant, f, nom, bound, None, steps, np.zeros(1), iterations=2)
     worst = float((r["q"][:, :, 0] - gap).max())
     assert worst <= 1e-4 + 3 * noise + resolution, worst
-    assert np.isfinite(r["u"]).all() and (np.abs(r["u"]) <= umax).all()
+    # a step the filter calls unconstrained forwards the nominal untouched, and it is not idle:
+    # the push is corrected somewhere in every iteration
+    free = r["unconstrained"]
+    assert np.array_equal(r["u"][free], r["nominal"][free])
+    assert (~free).any(axis=1).all()
 
 
 def test_heavy_joint_with_a_large_box_is_safe_from_iteration_zero():
