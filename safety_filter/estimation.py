@@ -229,7 +229,6 @@ def identify_gain(
     if good.sum() < 3:
         return _NO_ESTIMATE._replace(windows=int(good.sum()))
     yy, ua, umax = yy[good], ua[good], umax[good]
-    moving_up = (vmin_w > v_min)[good]
     w = yy.shape[1]
     # position response to the applied input from rest: semi-implicit Euler, v += dt·u, q += dt·v
     pos = np.cumsum(np.cumsum(ua, axis=1), axis=1) * (dt * dt)
@@ -291,11 +290,6 @@ def identify_gain(
     # capacity, and the rows use the observed acceleration at every step)
     c_max = float(np.percentile(np.maximum(c0, c1) + spread, 90))
     c_min = float(np.percentile(np.minimum(c0, c1) - spread, 10))
-    up = moving_up[ok]
-    if up.all() or not up.any():
-        # the joint was seen moving one way only: dry friction turns with the motion, so the
-        # residual of the other way is unseen; assume it as large, with the other sign
-        c_max, c_min = max(c_max, -c_min), min(c_min, -c_max)
     return GainEstimate(b, se_b, mm, float(np.sqrt(np.mean(res * res))), c_max, c_min)
 
 
