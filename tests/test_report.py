@@ -35,10 +35,9 @@ def _copy(tmp_path: Path) -> Path:
 def test_readme_results_match_the_committed_result_files(
     capsys: pytest.CaptureFixture[str],
 ) -> None:
-    # The CI check. --allow-dirty: several committed results were made from a dirty tree (the
-    # re-runs from a clean commit are pending); the rendered section marks each of them.
-    assert main(["report", "--check", "--allow-dirty"]) == 0, capsys.readouterr().err
-    mismatches, rendered = report.check(ROOT, allow_dirty=True)
+    # The CI check: every result file the README uses was made from a clean commit.
+    assert main(["report", "--check"]) == 0, capsys.readouterr().err
+    mismatches, rendered = report.check(ROOT, allow_dirty=False)
     assert mismatches == []
     assert len(rendered.facts) > 100
 
@@ -80,12 +79,17 @@ def test_a_changed_result_file_fails_the_check_until_re_rendered(tmp_path: Path)
     root = _copy(tmp_path)
     fuzz = root / "docs/benchmarks/robustness/fuzz.json"
     data = json.loads(fuzz.read_text())
-    data["failures"] = 7
+    shown = str(data["failures"])
+    data["failures"] = data["failures"] + 7
     fuzz.write_text(json.dumps(data))
+    changed = str(data["failures"])
     mismatches, _ = report.check(root, allow_dirty=True)
-    assert [f[:3] for m in mismatches for f in m.facts] == [("fuzz.failures", "7", "35")]
+    assert [f[:3] for m in mismatches for f in m.facts] == [("fuzz.failures", changed, shown)]
     report.write(root, allow_dirty=True)
-    assert "**7 of" in (root / "README.md").read_text()
+    assert (
+        f"**{changed}\n  of" in (root / "README.md").read_text()
+        or f"**{changed} of" in (root / "README.md").read_text()
+    )
     assert report.check(root, allow_dirty=True)[0] == []
 
 
