@@ -709,8 +709,7 @@ class DHICBFFilter:
                 rv[o + n2 + n] = g1l
             # 7. QP: the nominal projected on the rows and the box
             if lo_u > hi_u:  # only with both rows: their max-min point in rad/s²
-                # each row's slack is min over b in {b_lo, b_hi} of room ∓ b·Δu
-                split = balance_rows(u_last, (room_u, room_u), (room_l, room_l), (blo, bhi))
+                split = balance_rows(u_last, room_u, room_l, blo, bhi)
                 u, code = project_interval(xi[j], lo_u, hi_u, Lumin[j], Lumax[j], split)
             else:
                 u, code = project_interval(xi[j], lo_u, hi_u, Lumin[j], Lumax[j])

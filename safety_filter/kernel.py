@@ -38,6 +38,7 @@ from numpy.typing import NDArray
 # the package (and so the core) is loaded before this module: the core imports it on demand
 from safety_filter.core import _STATUS, FilterRecord, _active
 from safety_filter.model import DataDrivenModel
+from safety_filter.qp import balance_rows, project_interval
 
 if TYPE_CHECKING:
     from safety_filter.core import DHICBFFilter
@@ -79,52 +80,9 @@ def _inverse(
     return s * s - h0 if q >= 0.0 else h0 - s * s
 
 
-@numba.njit(cache=True, nogil=True)
-def _balance(
-    u_ref: float, ru0: float, ru1: float, rl0: float, rl1: float, b0: float, b1: float
-) -> float:  # pragma: no cover - jitted
-    # qp.balance_rows with two gains, the loops in the reference's order (ties keep the first)
-    best_u = u_ref
-    best = -math.inf
-    for iu in range(2):
-        bu = b0 if iu == 0 else b1
-        ru = ru0 if iu == 0 else ru1
-        for il in range(2):
-            bl = b0 if il == 0 else b1
-            rl = rl0 if il == 0 else rl1
-            x = (ru - rl) / (bu + bl)
-            worst = math.inf
-            for i in range(2):
-                b = b0 if i == 0 else b1
-                s = (ru0 if i == 0 else ru1) - b * x
-                if s < worst:
-                    worst = s
-                s = (rl0 if i == 0 else rl1) + b * x
-                if s < worst:
-                    worst = s
-            if worst > best:
-                best = worst
-                best_u = u_ref + x
-    return best_u
-
-
-@numba.njit(cache=True, nogil=True)
-def _project(
-    nominal: float, lo: float, hi: float, u_min: float, u_max: float, split: float, has_split: bool
-) -> tuple[float, int]:  # pragma: no cover - jitted
-    # qp.project_interval
-    top = hi if hi < u_max else u_max
-    bot = lo if lo > u_min else u_min
-    if bot <= top:
-        if nominal > top:
-            return top, 1 if hi < u_max or nominal > u_max else 0
-        if nominal < bot:
-            return bot, 1 if lo > u_min or nominal < u_min else 0
-        return nominal, 0
-    if lo > hi:
-        mid = split if has_split else 0.5 * (lo + hi)
-        return (u_max if mid > u_max else u_min if mid < u_min else mid), 2
-    return (u_min if hi < u_min else u_max), 2
+# the QP's closed forms are the reference's own functions, compiled
+_balance = numba.njit(cache=True, nogil=True)(balance_rows)
+_project = numba.njit(cache=True, nogil=True)(project_interval)
 
 
 @numba.njit(cache=True, nogil=True)
@@ -322,10 +280,10 @@ def step_kernel(
         # QP
         x = xi[j]
         if lo_u > hi_u:
-            split = _balance(u_last, room_u, room_u, room_l, room_l, blo, bhi)
-            u, code = _project(x, lo_u, hi_u, S[UMIN, j], S[UMAX, j], split, True)
+            split = _balance(u_last, room_u, room_l, blo, bhi)
+            u, code = _project(x, lo_u, hi_u, S[UMIN, j], S[UMAX, j], split)
         else:
-            u, code = _project(x, lo_u, hi_u, S[UMIN, j], S[UMAX, j], 0.0, False)
+            u, code = _project(x, lo_u, hi_u, S[UMIN, j], S[UMAX, j])
         out[j] = u
         out[n2 + j] = u - x
         if code:

@@ -16,7 +16,6 @@ Two solvers, and a fallback when the rows and the box cannot both hold:
 
 from __future__ import annotations
 
-import math
 from dataclasses import dataclass
 
 import numpy as np
@@ -248,32 +247,17 @@ def project_interval(
 
 
 def balance_rows(
-    u_ref: float,
-    rooms_up: tuple[float, ...],
-    rooms_low: tuple[float, ...],
-    gains: tuple[float, ...],
+    u_ref: float, room_up: float, room_low: float, b_low: float, b_high: float
 ) -> float:
-    """The max-min input of two crossed rows under an uncertain gain.
+    """The max-min input of two crossed rows under a gain known to lie in [b_low, b_high].
 
-    For each gain ``b = gains[i]`` (rad/s² per N·m) the upper row asks ``b·(u − u_ref) ≤
-    rooms_up[i]`` and the lower one ``b·(u − u_ref) ≥ −rooms_low[i]`` (rad/s²). Returns the u
-    that maximises the smallest slack over all of them, in rad/s² (the slacks are affine in u, so
-    the optimum is where a falling upper slack meets a rising lower one). The middle of the two
-    rows' bounds on u is not the max-min point: with a wide gain interval it lies far out, and
-    the large input step it sends becomes the next step's worst case on the other side.
+    The upper row asks ``B⁺(u − u_ref) ≤ room_up`` and the lower one ``B⁻(u − u_ref) ≥
+    −room_low`` (rad/s²), where B⁺ takes ``b_high`` for an increase and ``b_low`` for a decrease
+    (the worst case toward the upper bound) and B⁻ the other way round. The upper slack falls
+    and the lower one rises with u, and ``B⁺(Δu) + B⁻(Δu) = (b_low + b_high)·Δu`` on either
+    side of zero, so they are equal, and the smaller of them is largest, at
+    ``u_ref + (room_up − room_low) / (b_low + b_high)``. The middle of the two rows' bounds on u
+    is not that point: with a wide gain interval it lies far out, and the large input step it
+    sends becomes the next step's worst case on the other side.
     """
-    best_u, best = u_ref, -math.inf
-    for bu, ru in zip(gains, rooms_up, strict=True):
-        for bl, rl in zip(gains, rooms_low, strict=True):
-            x = (ru - rl) / (bu + bl)  # ru - bu·x == rl + bl·x
-            worst = math.inf
-            for b, r_up, r_low in zip(gains, rooms_up, rooms_low, strict=True):
-                s = r_up - b * x
-                if s < worst:
-                    worst = s
-                s = r_low + b * x
-                if s < worst:
-                    worst = s
-            if worst > best:
-                best, best_u = worst, u_ref + x
-    return best_u
+    return u_ref + (room_up - room_low) / (b_low + b_high)

@@ -388,24 +388,25 @@ def test_the_envs_known_input_delay_reaches_the_filter():
 @settings(max_examples=200, deadline=None, derandomize=True)
 @given(
     u_ref=st.floats(-2.0, 2.0),
-    rooms=st.lists(st.floats(-50.0, 50.0), min_size=4, max_size=4),
+    rooms=st.lists(st.floats(-50.0, 50.0), min_size=2, max_size=2),
     b_lo=st.floats(0.05, 5.0),
     ratio=st.floats(1.0, 2000.0),
 )
 def test_balance_rows_is_the_max_min_point(u_ref, rooms, b_lo, ratio):
-    """No input on a fine grid has a larger smallest slack (rad/s²) than the one returned."""
+    """No input on a fine grid has a larger smallest slack (rad/s²) than the one returned; each
+    row's slack is its worst case over the gain's two ends, as in the filter's rows."""
     from safety_filter.qp import balance_rows
 
     gains = (b_lo, b_lo * ratio)
-    up, low = (rooms[0], rooms[1]), (rooms[2], rooms[3])
+    up, low = rooms
 
     def smallest(u):
         return min(
-            min(r - b * (u - u_ref) for r, b in zip(up, gains, strict=True)),
-            min(r + b * (u - u_ref) for r, b in zip(low, gains, strict=True)),
+            min(up - b * (u - u_ref) for b in gains),
+            min(low + b * (u - u_ref) for b in gains),
         )
 
-    u = balance_rows(u_ref, up, low, gains)
+    u = balance_rows(u_ref, up, low, *gains)
     best = smallest(u)
     grid = u + np.linspace(-1.0, 1.0, 2001) * max(1.0, abs(u - u_ref))
     assert max(smallest(x) for x in grid) <= best + 1e-9 * (1 + abs(best))
