@@ -513,10 +513,10 @@ class DHICBFFilter:
         self._a_env = [[max(floor, self.envelope_fraction * c) for c in row] for row in cap]
         e_up, e_lo, changed = self._envelopes.envelopes(self._upper, self._lower, self._a_env, dt)
         self.envelope_upper, self.envelope_lower = e_up, e_lo
-        if not changed and hasattr(self, "_tables_of"):
+        if not changed:  # the cache's first answer is always "changed": these tables exist
             if self._compiled is not None:  # the curves and gains may have moved
                 self._compiled.plan(None, None, None, None, self._curve)
-            return  # the tables of these envelopes are built
+            return
 
         def slope_table(e: NDArray[np.float64]) -> NDArray[np.float64]:
             with np.errstate(invalid="ignore"):
@@ -525,7 +525,6 @@ class DHICBFFilter:
             return s
 
         s_up, s_lo = slope_table(e_up), slope_table(e_lo)
-        self._tables_of = e_up
         if self._compiled is not None:  # the kernel reads the arrays
             self._compiled.plan(e_up, s_up, e_lo, s_lo, self._curve)
             return
