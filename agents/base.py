@@ -20,6 +20,9 @@ import gymnasium as gym
 import numpy as np
 from numpy.typing import NDArray
 
+from agents.errors import AgentError
+from agents.loop import LoopBackend, loop_backend, run_fused
+
 __all__ = ["Agent", "run_iteration"]
 
 
@@ -43,14 +46,27 @@ def run_iteration(
     *,
     seed: int | None = None,
     options: dict[str, Any] | None = None,
+    backend: LoopBackend = "auto",
 ) -> dict[str, float]:
     """Run one ILC iteration of ``agent`` on ``env`` and return ``info["episode_metrics"]``.
 
     Resets ``env`` (unseeded by default: the next iteration of the current trial; pass ``seed``
     to start a new trial), calls the agent until the episode ends, then hands it the metrics.
+
+    ``backend``: "auto" (default) runs the iteration as one compiled loop when every component
+    has a compiled part (:mod:`agents.loop`; same numbers, no per-step ``info``), else in
+    Python; "python" always in Python; "numba" compiled or :class:`~agents.errors.AgentError`.
+    :func:`agents.loop.loop_backend` says which path a pair takes.
     """
+    choice = loop_backend(env, agent, backend)
     obs, _ = env.reset(seed=seed, options=options)
     agent.start_iteration(env)
+    if choice.backend == "numba":
+        fused = run_fused(env, agent)
+        if fused is not None:
+            return fused
+        if backend == "numba":
+            raise AgentError("the compiled loop declined this iteration (a component has no stage)")
     step = 0
     while True:
         obs, _, terminated, truncated, info = env.step(agent.act(obs, step))

@@ -20,6 +20,7 @@ from numpy.typing import NDArray
 
 from agents.errors import InvalidAgentConfigError
 from agents.identification import INERTIA_PRIOR, InertiaSource, JointDynamicsEstimate
+from agents.law import PLAN_AND_FEEDBACK, PLAN_ONLY, FeedbackLaw
 from agents.pd import PDFeedback
 from agents.plant import DEFAULT_TARGET_FRACTION, EXIT, base_env
 from agents.qfilter import ZeroPhaseLowPass
@@ -311,6 +312,14 @@ class IterativeFeedforwardAgent:
         fb = self.pd(observation, step)
         self._fb_log[step] = fb
         return np.clip(self.plan[step] + fb, self._lo, self._hi)
+
+    def feedback_law(self) -> FeedbackLaw | None:
+        """This iteration's law (:mod:`agents.law`): the plan, plus the logged PD feedback when
+        enabled; valid after :meth:`start_iteration`. None for a subclass with its own act."""
+        if type(self).act is not IterativeFeedforwardAgent.act:
+            return None
+        mode = PLAN_AND_FEEDBACK if self.use_feedback else PLAN_ONLY
+        return self.pd.law(mode, self.plan, self._fb_log, self._hi)
 
     def end_iteration(self, env: gym.Env[Any, Any], metrics: Mapping[str, float]) -> None:
         """After iteration 0 of a trial: identify the inertia and re-derive what follows from it.

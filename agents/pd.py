@@ -13,6 +13,7 @@ from numpy.typing import NDArray
 from agents.config import per_joint
 from agents.errors import InvalidAgentConfigError
 from agents.identification import INERTIA_PRIOR, InertiaSource, JointDynamicsEstimate
+from agents.law import FEEDBACK_ONLY, FeedbackLaw
 from agents.plant import (
     DEFAULT_TARGET_FRACTION,
     TARGETS,
@@ -119,6 +120,20 @@ class PDFeedback:
         qd = observation[self._qd]
         return self.kp * (self.reference[step] - q) + self.kd * (self.reference_velocity[step] - qd)
 
+    def law(
+        self,
+        mode: int,
+        plan: NDArray[np.float64],
+        log: NDArray[np.float64],
+        torque_limit: NDArray[np.float64],
+    ) -> FeedbackLaw:
+        """This law with a feedforward ``plan`` (N·m) as a :class:`~agents.law.FeedbackLaw`."""
+        cols = [np.arange(s.start, s.stop, dtype=np.intp) for s in (self._q, self._qd)]
+        return FeedbackLaw(
+            mode, plan, self.reference, self.reference_velocity, self.kp, self.kd,
+            torque_limit, log, cols[0], cols[1],
+        )  # fmt: skip
+
     def on_record(
         self, output: NDArray[np.float64], velocity: NDArray[np.float64]
     ) -> NDArray[np.float64]:
@@ -188,6 +203,7 @@ class PDAgent:
         self.kp, self.kd = self.feedback.kp, self.feedback.kd
         self._hi = np.asarray(base_env(env).torque_limit, dtype=np.float64)
         self._lo = -self._hi
+        self._no_plan = np.zeros((1, int(u.n_joints)))
 
     @property
     def inertia(self) -> NDArray[np.float64]:
@@ -215,6 +231,13 @@ class PDAgent:
     def act(self, observation: NDArray[np.float32], step: int) -> NDArray[np.float64]:
         """PD torque (N·m) at step ``step`` from the measured q, qd in ``observation``."""
         return np.clip(self.feedback(observation, step), self._lo, self._hi)
+
+    def feedback_law(self) -> FeedbackLaw | None:
+        """This iteration's law (:mod:`agents.law`): PD feedback, clipped, nothing logged.
+        None for a subclass with its own act."""
+        if type(self).act is not PDAgent.act:
+            return None
+        return self.feedback.law(FEEDBACK_ONLY, self._no_plan, self._no_plan, self._hi)
 
     def end_iteration(self, env: gym.Env[Any, Any], metrics: Mapping[str, float]) -> None:
         """After iteration 0: identify the inertia and re-derive the gains (nothing else)."""

@@ -88,6 +88,7 @@ from panda_ilc_env.errors import (
 )
 from panda_ilc_env.memory import IterationMemory, IterationRecord, make_record
 from panda_ilc_env.rendering import FrameRecorder
+from panda_ilc_env.stage import EnvStage
 from panda_ilc_env.task import (
     JOINT_LIMITS,
     START_QPOS,
@@ -630,6 +631,58 @@ class PandaILCEnv(gym.Env[NDArray[np.float32], NDArray[np.float32]]):
         if truncated:
             info["episode_metrics"] = self._finish("complete", k1)
         return obs, r_track + r_effort, False, truncated, info
+
+    def fusion_stage(self) -> EnvStage | None:
+        """This iteration's buffers and hooks for a compiled control loop (:mod:`agents.loop`),
+        or None when the step is not this class's MuJoCo step (a subclass that overrides it,
+        such as the robot env) or no iteration is running."""
+        if type(self)._step_n is not PandaILCEnv._step_n or self._finished:
+            return None
+        if type(self)._step1 is not PandaILCEnv._step1 or type(self).step is not PandaILCEnv.step:
+            return None
+        lay = self.observation_layout
+        n = self.n_joints
+        return EnvStage(
+            model_address=int(self.model._address),
+            data_address=int(self.data._address),
+            dt=self.dt,
+            horizon=self.horizon,
+            joint_index=self._idx,
+            torque_limit=self._hi,
+            qpos=self._qpos,
+            qvel=self._qvel,
+            ctrl=self._ctrl,
+            qfrc_applied=self._qfrc,
+            disturbance=self._dist,
+            disturbed=self.disturbance > 0.0,
+            position=self._y,
+            measured_position=self._y_meas,
+            measured_velocity=self._v_meas,
+            position_noise=self._pos_noise,
+            velocity_noise=self._vel_noise,
+            noisy=self.measurement_noise > 0.0,
+            upper=self._up,
+            lower=self._low,
+            violation=self._violation,
+            applied=self._u,
+            observation=self._obs_rows,
+            observation_low=self._head_lo,
+            observation_high=self._head_hi,
+            q_columns=np.arange(lay["q"].start, lay["q"].start + n, dtype=np.intp),
+            qd_columns=np.arange(lay["qd"].start, lay["qd"].start + n, dtype=np.intp),
+            resume=self._resume_at,
+            did_diverge=self._did_diverge,
+            diverged=self._diverged_at,
+        )
+
+    def _resume_at(self, k: int) -> None:
+        self.step_index = k
+
+    def _diverged_at(
+        self, k1: int, clip: float
+    ) -> tuple[NDArray[np.float32], float, bool, bool, dict[str, Any]]:
+        self.step_index = k1
+        return self._diverged(k1, clip)
 
     def _did_diverge(self, k1: int) -> bool:
         """Whether MuJoCo flagged this step as unstable (it then resets mjData itself)."""

@@ -43,6 +43,7 @@ from __future__ import annotations
 
 import math
 import warnings
+from collections.abc import Callable
 from typing import Any, Literal, NamedTuple
 
 import numpy as np
@@ -66,6 +67,7 @@ __all__ = [
     "DHICBFFilter",
     "FilterFactory",
     "FilterRecord",
+    "FilterStage",
     "PlantEstimate",
     "VelocitySource",
 ]
@@ -74,6 +76,22 @@ VelocitySource = Literal["auto", "measured", "estimated"]
 VELOCITY_SOURCES: tuple[str, ...] = ("auto", "measured", "estimated")
 
 _STATUS = ("unconstrained", "optimal", "infeasible")
+
+
+class FilterStage(NamedTuple):
+    """The hooks a compiled control loop needs from a filter on the numba backend (see
+    :meth:`DHICBFFilter.fusion_stage`; the step itself is :func:`safety_filter.kernel.step_kernel`)."""
+
+    n: int
+    """Joints."""
+    measured_velocity: bool
+    """Whether the step reads the measured velocity (else it estimates it)."""
+    prepare: Callable[[], tuple[Any, ...]]
+    """Before a run of kernel steps: re-tune when due; the arrays (S, sent, tables, R, iv, C)."""
+    absorb: Callable[[int], None]
+    """After one: the refit / re-plan / re-tune its last step's code asks for (< 0: none ran)."""
+    resume: Callable[[int, int], None]
+    """Hand back at step k with the count of infeasible steps the kernel ran."""
 
 
 class FilterRecord(NamedTuple):
@@ -747,6 +765,31 @@ class DHICBFFilter:
             "exact",
         )
         return applied, rec
+
+    def fusion_stage(self) -> FilterStage | None:
+        """The compiled step's hooks for a compiled control loop (:mod:`agents.loop`) at the
+        start of an iteration, or None (backend "python", or not at step 0 of an iteration).
+
+        The loop calls the kernel's step itself with the velocity as the wrapper passes it
+        (``velocity != "estimated"``: measured, else estimated from positions)."""
+        if self._compiled is None or not self._running or self._k_next != 0:
+            return None
+        if type(self).filter is not DHICBFFilter.filter:  # a subclass with its own step
+            return None
+        compiled = self._compiled
+        has_vs = self.velocity != "estimated"
+
+        def resume(k: int, infeasible: int) -> None:
+            self._k_next = k
+            self.infeasible_steps += infeasible
+
+        return FilterStage(
+            n=self.n,
+            measured_velocity=has_vs,
+            prepare=lambda: compiled.prepare(has_vs),
+            absorb=lambda code: compiled.absorb(self, code),
+            resume=resume,
+        )
 
     def observe_next(self, position: ArrayLike) -> None:
         """Optional: the measurement after the last step of an iteration (completes the record

@@ -497,6 +497,25 @@ class CompiledStep:
         self.model.sync_gains()
         self.model._I[I_DELAY] = self.model.delay
 
+    def prepare(self, has_vs: bool) -> tuple[NDArray[Any], ...]:
+        """Before the next :func:`step_kernel` call: re-tune the observer when due; the
+        kernel's arrays ``(S, sent, tables, R, iv, C)`` as they are now (a re-plan may replace
+        the tables)."""
+        model = self.model
+        if self._tune_next or model._gain_vel != has_vs:  # DataDrivenModel.observe's test
+            model._tune(has_vs)
+        model._I[I_HASVS] = has_vs
+        return model._S, self._sent, self._tables, model._R, model._I, self._C
+
+    def absorb(self, core: DHICBFFilter, code: int) -> None:
+        """After a :func:`step_kernel` call that returned ``code``: the refit (and re-plan) it
+        asks for and whether the next step re-tunes (``code < 0``: no step ran)."""
+        if code < 0:
+            return
+        if code & 1 and self.model._refit(partial=True):
+            core._plan()
+        self._tune_next = code & 2 != 0
+
     def step(
         self,
         core: DHICBFFilter,
@@ -508,21 +527,16 @@ class CompiledStep:
         """One control step on validated inputs; the core's filter() returns its result."""
         model = self.model
         has_vs = vs is not None
-        if self._tune_next or model._gain_vel != has_vs:  # DataDrivenModel.observe's test
-            model._tune(has_vs)
-        S, iv = model._S, model._I
+        S, sent, tables, R, iv, C = self.prepare(has_vs)
         S[XI] = xi
         S[Y] = ys
         if has_vs:
             S[VM] = vs
         iv[I_K] = k
-        iv[I_HASVS] = has_vs
         n = self.n
         flat = np.empty(9 * n)
-        code = step_kernel(S, self._sent, self._tables, model._R, iv, self._C, flat)
-        if code & 1 and model._refit(partial=True):
-            core._plan()
-        self._tune_next = code & 2 != 0
+        code = step_kernel(S, sent, tables, R, iv, C, flat)
+        self.absorb(core, code)
         code >>= 2
         worst = code % 3
         if worst == 2:

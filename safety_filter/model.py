@@ -334,16 +334,18 @@ class DataDrivenModel(JointLists):
             if (
                 old is not None
                 and not changed_source
-                and key not in _GAINS
+                and key != old
                 and solved
                 and key[1] <= old[1]
                 and (vb is None or old[3] is None or vb <= old[3])
             ):
-                # a smaller noise (less margin) can wait for the next retune: one Riccati solve
-                # per step at most, so no step stalls for several joints at once
+                # a smaller noise (less margin) can wait for the next retune: one new gain per
+                # retune at most, so no step stalls for several joints' Riccati solves at once.
+                # Decided on the keys, not on what the process-wide gain cache holds: that would
+                # make a seeded run depend on what ran before it in the same process
                 gains.append(self._gain[j])
                 continue
-            solved = solved or key not in _GAINS
+            solved = solved or key != old
             keys[j] = key
             og = _gains(*key)
             sq, sv, _ = og.std

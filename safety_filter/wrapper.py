@@ -12,21 +12,35 @@ from __future__ import annotations
 
 import time
 from collections.abc import Callable
-from typing import Any, SupportsFloat
+from typing import Any, NamedTuple, SupportsFloat
 
 import gymnasium as gym
 import numpy as np
 from gymnasium import spaces
 from numpy.typing import NDArray
 
-from safety_filter.core import DHICBFFilter, FilterFactory
+from safety_filter.core import DHICBFFilter, FilterFactory, FilterStage
 from safety_filter.errors import ConfigurationError
 
-__all__ = ["DHICBFSafetyFilter", "SafetyFilterWrapper"]
+__all__ = ["DHICBFSafetyFilter", "SafetyFilterWrapper", "WrapperStage"]
 
 _perf_counter = time.perf_counter  # bound once: step() calls it twice per step
 
 CoreFactory = Callable[[gym.Env[Any, Any]], Any]
+
+
+class WrapperStage(NamedTuple):
+    """:meth:`SafetyFilterWrapper.fusion_stage`: the core's stage and the wrapper's hooks."""
+
+    core: FilterStage
+    q_columns: NDArray[np.intp]
+    """(n,) observation columns of the measured position the filter reads."""
+    qd_columns: NDArray[np.intp]
+    """(n,) columns of the measured velocity."""
+    resume: Callable[[int, Any, int], None]
+    """Hand back at step k with observation ``obs`` and the kernel's infeasible-step count."""
+    stepped: Callable[[int, Any, bool], None]
+    """After the env's own step k1 - 1 (its observation, whether the iteration ended)."""
 
 
 class SafetyFilterWrapper(gym.Wrapper[Any, Any, Any, Any]):
@@ -109,14 +123,55 @@ class SafetyFilterWrapper(gym.Wrapper[Any, Any, Any, Any]):
         self._n_times = n + 1
         obs, reward, terminated, truncated, info = self.env.step(u)
         info["safety_filter"] = rec.as_info()
-        self._k = k + 1
+        self._stepped(k + 1, obs, terminated or truncated)
+        return obs, reward, terminated, truncated, info
+
+    def _stepped(self, k1: int, obs: Any, ended: bool) -> None:
+        """The env has taken step k1 - 1 and observes ``obs``; ``ended``: the iteration is over."""
+        self._k = k1
         self._obs = obs
-        if terminated or truncated:
+        if ended:
             if self._pass_state:
                 self.core.observe_next(obs[self._q])
             self.core.end_iteration()
             self._in_iteration = False
-        return obs, reward, terminated, truncated, info
+
+    @property
+    def filter_backend(self) -> str | None:
+        """The implementation of the core's step ("python" or "numba"; None for a core that
+        does not say), known before the first reset builds the core."""
+        if self.core is not None:
+            return getattr(self.core, "backend", None)
+        return getattr(self, "_probe_backend", None)
+
+    def fusion_stage(self) -> WrapperStage | None:
+        """This wrapper's part of a compiled control loop (:mod:`agents.loop`) at the start of an
+        iteration: the core's compiled step and the wrapper's own bookkeeping, or None (a core
+        on the Python backend or of another class, a subclass with its own ``step``).
+
+        The loop's steps are not timed (:meth:`timing_stats` counts the steps this wrapper ran)
+        and carry no ``info``."""
+        if type(self).step is not SafetyFilterWrapper.step or not self._in_iteration or self._k:
+            return None
+        stage_of = getattr(self.core, "fusion_stage", None)
+        core_stage = stage_of() if callable(stage_of) else None
+        if core_stage is None:
+            return None
+        lay = self.env.unwrapped.observation_layout
+        q0, qd0, n = lay["q"].start, lay["qd"].start, core_stage.n
+
+        def resume(k: int, obs: Any, infeasible: int) -> None:
+            core_stage.resume(k, infeasible)
+            self._k = k
+            self._obs = obs
+
+        return WrapperStage(
+            core_stage,
+            np.arange(q0, q0 + n, dtype=np.intp),
+            np.arange(qd0, qd0 + n, dtype=np.intp),
+            resume,
+            self._stepped,
+        )
 
     def timing_stats(self, reset: bool = False) -> dict[str, float]:
         """Per-step filter wall time: count (all steps so far), median, p99, max (µs) over the
@@ -180,4 +235,4 @@ class DHICBFSafetyFilter(SafetyFilterWrapper, gym.utils.RecordConstructorArgs):
             factory = FilterFactoryV1(reading=reading, **kwargs)
         super().__init__(env, factory)
         # Validate against this env too (joints, box) so mistakes surface here.
-        factory(env.unwrapped)
+        self._probe_backend = getattr(factory(env.unwrapped), "backend", None)

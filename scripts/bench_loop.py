@@ -1,4 +1,4 @@
-"""Cost of the whole filtered learning loop against bare ``mj_step`` calls, per filter backend.
+"""Cost of the whole filtered learning loop against bare ``mj_step`` calls, per path.
 
 The loop every benchmark, sweep and training run here repeats: the MFIPC agent acts, the DHI-CBF
 safety filter (:class:`~safety_filter.DHICBFSafetyFilter`) corrects, PandaILC-v0 (through
@@ -7,15 +7,22 @@ safety filter (:class:`~safety_filter.DHICBFSafetyFilter`) corrects, PandaILC-v0
 ``end_iteration`` with the identification). After each iteration the torques it applied are
 replayed by bare ``mujoco.mj_step`` calls on a fresh ``MjData`` of a copy of the env's model
 (``data.ctrl`` written per step, as in ``scripts/bench_env_step.py``), timed the same way, so
-that both share the machine's load. Reported per scenario and backend: the median time per
-iteration of both, the median of the per-iteration ratios loop / bare, the ratio of the totals,
-the filter's median time per step (the wrapper's ``timing_stats``) and the largest difference
-between the replayed and the env's final positions (0: the replay is the same trajectory).
+that both share the machine's load; with numba installed the same torques are also replayed by a
+compiled loop calling MuJoCo's C ``mj_step`` (as the fused path does), the floor of any loop.
+
+Paths (``--backends``): ``python`` (the filter's Python step in run_iteration's Python loop),
+``numba`` (the filter's compiled step in the Python loop), ``fused`` (the whole control step,
+agent law + filter + env + mj_step, in one compiled loop: ``run_iteration(backend="numba")``).
+Reported per scenario and path: the median time per iteration, the median of the per-iteration
+ratios loop / bare (Python ``mj_step``) and loop / compiled bare, the ratio of the totals, the
+filter's median time per step (the wrapper's ``timing_stats``; not measured on the fused path)
+and the largest difference between the replayed and the env's final positions (0: the replays
+are the same trajectory).
 
 Usage::
 
     python -m scripts.bench_loop                                  # 50 iterations, both scenarios
-    python -m scripts.bench_loop --iterations 5 --scenarios paper --backends numba
+    python -m scripts.bench_loop --iterations 5 --scenarios paper --backends fused
 
 Writes ``results/bench_loop.json`` (``--out``) with the provenance (command, commit, machine,
 package versions including numba).
@@ -47,7 +54,11 @@ __all__ = ["BACKENDS", "SCENARIOS", "main", "measure"]
 
 SCENARIOS = ("paper", "seven_joints")
 """Default scenarios: one joint and seven."""
-BACKENDS = ("python", "numba")
+BACKENDS = ("python", "numba", "fused")
+"""The paths timed: ``python`` (the filter's Python step, the Python loop), ``numba`` (the
+filter's compiled step inside the Python loop) and ``fused`` (the whole control step in one
+compiled loop, :mod:`agents.loop`)."""
+_PATHS = {"python": ("python", "python"), "numba": ("numba", "python"), "fused": ("numba", "numba")}
 
 
 def _versions() -> dict[str, str | None]:
@@ -67,6 +78,9 @@ def _warm_numba() -> float:
     f.start_iteration(1.0, -1.0)
     for k in range(3):
         f.filter(k, np.zeros(1), np.zeros(1), np.zeros(1))
+    env = DHICBFSafetyFilter(gym.make(panda_ilc_env.ENV_ID, duration=0.5))
+    run_iteration(env, MFIPCAgent(env), seed=0, backend="numba")  # the fused loop's kernels
+    env.close()
     return time.perf_counter() - t0
 
 
@@ -89,6 +103,41 @@ def _bare_replay(
     return elapsed, data.qpos[idx].copy()
 
 
+def _compiled_replay() -> Any:
+    """The bare replay with mj_step called from compiled code (as the fused loop calls it)."""
+    import numba
+
+    from panda_ilc_env.kernel import physics_step
+
+    @numba.njit(cache=False)
+    def replay(m: int, d: int, ctrl: Any, idx: Any, torques: Any, dt: float, scratch: Any) -> int:
+        bad = 0
+        for k in range(torques.shape[0]):
+            for j in range(idx.shape[0]):
+                ctrl[idx[j]] = torques[k, j]
+            if physics_step(m, d, k + 1, dt, scratch):
+                bad += 1
+        return bad
+
+    return replay
+
+
+def _bare_replay_compiled(
+    replay: Any, model: mujoco.MjModel, qpos0: np.ndarray, idx: np.ndarray, torques: np.ndarray
+) -> tuple[float, np.ndarray]:
+    """:func:`_bare_replay` with the loop and mj_step in compiled code."""
+    data = mujoco.MjData(model)
+    mujoco.mj_resetData(model, data)
+    data.qpos[:] = qpos0
+    mujoco.mj_forward(model, data)
+    tq = np.ascontiguousarray(torques)
+    scratch = np.zeros(1)
+    t0 = time.perf_counter()
+    replay(model._address, data._address, data.ctrl, idx, tq, model.opt.timestep, scratch)
+    elapsed = time.perf_counter() - t0
+    return elapsed, data.qpos[idx].copy()
+
+
 def measure(
     scenario: str,
     backend: str,
@@ -96,40 +145,51 @@ def measure(
     duration: float | None = None,
     seed: int = 0,
 ) -> dict[str, Any]:
-    """The filtered MFIPC loop of ``iterations`` iterations on ``scenario`` with the filter on
-    ``backend``, each iteration followed by its bare replay; times in s (per iteration) and µs
-    (per step)."""
+    """The filtered MFIPC loop of ``iterations`` iterations on ``scenario`` on path ``backend``
+    (:data:`BACKENDS`), each iteration followed by its bare replays (mj_step from Python, and
+    from compiled code when numba is there); times in s (per iteration) and µs (per step)."""
+    filter_backend, loop = _PATHS[backend]
     kwargs: dict[str, Any] = {"scenario": scenario}
     if duration is not None:
         kwargs["duration"] = duration
-    env = DHICBFSafetyFilter(gym.make(panda_ilc_env.ENV_ID, **kwargs), backend=backend)
+    env = DHICBFSafetyFilter(gym.make(panda_ilc_env.ENV_ID, **kwargs), backend=filter_backend)
     base: Any = env.unwrapped
     model = copy.deepcopy(base.model)  # the bare loop's own copy (holding controller included)
-    idx = np.asarray(base._idx)
+    idx = np.asarray(base.joint_ids, dtype=np.intp) - 1
     qpos0 = base.initial_qpos.copy()
     agent = MFIPCAgent(env)
+    replay = _compiled_replay() if numba_available() else None
     loop_s: list[float] = []
     bare_s: list[float] = []
+    cbare_s: list[float] = []
     replay_diff = 0.0
     steps = 0
     for i in range(iterations):
         t0 = time.perf_counter()
-        run_iteration(env, agent, seed=seed if i == 0 else None)
+        run_iteration(env, agent, seed=seed if i == 0 else None, backend=loop)
         loop_s.append(time.perf_counter() - t0)
-        if env.core.backend != backend:  # built at the first reset
-            raise RuntimeError(f"the filter runs on {env.core.backend}, not {backend}")
+        if env.core.backend != filter_backend:  # built at the first reset
+            raise RuntimeError(f"the filter runs on {env.core.backend}, not {filter_backend}")
         rec = base.memory.last()
         torques = np.asarray(rec.input[: rec.length], dtype=np.float64)
         steps = int(rec.length)
         elapsed, q_end = _bare_replay(model, qpos0, idx, torques)
         bare_s.append(elapsed)
         replay_diff = max(replay_diff, float(np.max(np.abs(q_end - rec.output[rec.length]))))
-    filter_us = env.timing_stats()["median_us"]
+        if replay is not None:
+            if i == 0:  # compile outside the clock
+                _bare_replay_compiled(replay, model, qpos0, idx, torques[:2])
+            elapsed, q_end = _bare_replay_compiled(replay, model, qpos0, idx, torques)
+            cbare_s.append(elapsed)
+            replay_diff = max(replay_diff, float(np.max(np.abs(q_end - rec.output[rec.length]))))
+    filter_us = env.timing_stats()["median_us"] if loop == "python" else None
     env.close()
     ratios = [a / b for a, b in zip(loop_s, bare_s, strict=True)]
-    return {
+    out = {
         "scenario": scenario,
         "backend": backend,
+        "filter_backend": filter_backend,
+        "loop_backend": loop,
         "n_joints": int(base.n_joints),
         "iterations": iterations,
         "steps_per_iteration": steps,
@@ -141,8 +201,14 @@ def measure(
         "ratio_total": sum(loop_s) / sum(bare_s),
         "filter_us_per_step_median": filter_us,
         "replay_max_abs_diff_rad": replay_diff,
-        "per_iteration": {"loop_s": loop_s, "bare_s": bare_s},
+        "per_iteration": {"loop_s": loop_s, "bare_s": bare_s, "compiled_bare_s": cbare_s},
     }
+    if cbare_s:
+        out["compiled_bare_us_per_step_median"] = statistics.median(cbare_s) / steps * 1e6
+        out["ratio_to_compiled_bare_median"] = statistics.median(
+            [a / b for a, b in zip(loop_s, cbare_s, strict=True)]
+        )
+    return out
 
 
 def main(argv: Sequence[str] | None = None) -> int:
@@ -171,14 +237,16 @@ def main(argv: Sequence[str] | None = None) -> int:
     skipped = []
     backends = list(a.backends)
     numba_load_s = None
-    if "numba" in backends:
+    if "numba" in backends or "fused" in backends:
         if numba_available():
             numba_load_s = _warm_numba()
         else:
-            backends.remove("numba")
-            skipped.append(
-                {"backend": "numba", "reason": f"numba is not installed (extra {FAST_EXTRA})"}
-            )
+            for b in ("numba", "fused"):
+                if b in backends:
+                    backends.remove(b)
+                    skipped.append(
+                        {"backend": b, "reason": f"numba is not installed (extra {FAST_EXTRA})"}
+                    )
     results = [
         measure(s, b, a.iterations, a.duration, a.seed) for s in a.scenarios for b in backends
     ]
@@ -206,9 +274,10 @@ def main(argv: Sequence[str] | None = None) -> int:
         f"{'filter µs':>10}{'ratio (median)':>16}{'ratio (total)':>15}"
     )
     for r in results:
+        fu = r["filter_us_per_step_median"]
         print(
             f"{r['scenario']:<14}{r['backend']:<8}{r['loop_us_per_step_median']:>13.2f}"
-            f"{r['bare_us_per_step_median']:>13.2f}{r['filter_us_per_step_median']:>10.2f}"
+            f"{r['bare_us_per_step_median']:>13.2f}{'-' if fu is None else f'{fu:.2f}':>10}"
             f"{r['ratio_median']:>16.2f}{r['ratio_total']:>15.2f}"
         )
     for s in skipped:
