@@ -16,33 +16,23 @@ from __future__ import annotations
 import numpy as np
 from numpy.typing import NDArray
 
+# Eqs. (17) and (22) are shared with the safety filter's data model: one implementation, one
+# NaN rule (safety_filter.ppd); re-exported here so the agent's equations stay in one place.
+from safety_filter.ppd import ppd_reset, ppd_reset_mask, ppd_update
+
 __all__ = [
     "ar_coefficient_update",
     "ar_predict",
     "control_increment",
     "control_increment_full",
     "ppd_reset",
+    "ppd_reset_mask",
     "ppd_update",
     "prediction_matrix",
     "theta_reset",
 ]
 
 Array = NDArray[np.float64]
-
-
-def ppd_update(psi_prev: Array, du: Array, dy: Array, eta: float, mu: float) -> Array:
-    """Eq. (17): ``Ψ̂_i = Ψ̂_{i-1} + η Δu / (μ + Δu²) · (Δy - Ψ̂_{i-1} Δu)``.
-
-    ``du = u_{i-1}(k) - u_{i-2}(k)`` (N·m, the applied inputs) and
-    ``dy = y_{i-1}(k + lead) - y_{i-2}(k + lead)`` (rad); PPDs in rad/(N·m).
-    """
-    return psi_prev + eta * du / (mu + du * du) * (dy - psi_prev * du)
-
-
-def ppd_reset(psi: Array, du: Array, psi_init: Array | float, phi: float) -> Array:
-    """Eq. (22): ``Ψ̂_i = Ψ̂_1`` where ``|Ψ̂_i| <= φ`` or ``|Δu| <= φ``, else unchanged."""
-    reset = (np.abs(psi) <= phi) | (np.abs(du) <= phi)
-    return np.where(reset, psi_init, psi)
 
 
 def ar_predict(history: Array, theta: Array, steps: int) -> Array:

@@ -24,6 +24,7 @@ import numpy as np
 from numpy.typing import NDArray
 
 from safety_filter.errors import ConfigurationError
+from safety_filter.ppd import ppd_reset, ppd_update
 
 __all__ = ["LIST_JOINTS", "AccelerationDataModel", "IterationDataModel", "PPDEstimator"]
 
@@ -37,7 +38,8 @@ class PPDEstimator:
     """Pseudo-partial-derivative estimate Ψ(k) per time index and joint (paper eq. 17, eq. 22).
 
     ``Ψ_i(k) = Ψ_{i-1}(k) + η Δu/(μ + Δu²) · (Δy(k+1) - Ψ_{i-1}(k) Δu)``, Δ between the two
-    previous iterations; reset to ``psi_initial`` where ``|Ψ| ≤ φ`` or ``|Δu| ≤ φ``.
+    previous iterations; reset to ``psi_initial`` where ``|Ψ| ≤ φ`` or ``|Δu| ≤ φ`` or Ψ is not
+    finite (:mod:`safety_filter.ppd`, the implementation the MFIPC agent shares).
 
     Args:
         horizon: T (steps per iteration).
@@ -77,10 +79,8 @@ class PPDEstimator:
         outputs ``(T+1, n)`` rad, inputs ``(T, n)`` N·m."""
         du = u_prev - u_prev2
         dy = y_prev[1:] - y_prev2[1:]
-        psi = self.psi + self.eta * du / (self.mu + du * du) * (dy - self.psi * du)
-        reset = (np.abs(psi) <= self.phi) | (np.abs(du) <= self.phi) | ~np.isfinite(psi)
-        psi[reset] = self.psi_initial
-        self.psi = psi
+        psi = ppd_update(self.psi, du, dy, self.eta, self.mu)
+        self.psi = ppd_reset(psi, du, self.psi_initial, self.phi)
 
 
 class IterationDataModel:
