@@ -7,6 +7,7 @@ from agents.callable import CallableAgent
 from agents.errors import AgentError, InvalidAgentConfigError, UnsupportedEnvError
 from agents.ilc import ILCAgent
 from agents.mfipc import MFIPCAgent
+from agents.options import IterativeOptions, PDOptions
 from agents.pd import PDAgent
 from agents.sb3 import PolicyAgent, SB3Agent
 
@@ -16,8 +17,10 @@ __all__ = [
     "CallableAgent",
     "ILCAgent",
     "InvalidAgentConfigError",
+    "IterativeOptions",
     "MFIPCAgent",
     "PDAgent",
+    "PDOptions",
     "PolicyAgent",
     "SB3Agent",
     "UnsupportedEnvError",

@@ -34,6 +34,7 @@ __all__ = [
     "MAX_RELATIVE_ERROR",
     "InertiaSource",
     "JointDynamicsEstimate",
+    "check_inertia_choice",
     "identify_joint_dynamics",
 ]
 
@@ -155,6 +156,16 @@ def identify_joint_dynamics(
     )
 
 
+def check_inertia_choice(inertia: object) -> None:
+    """Raise :class:`InvalidAgentConfigError` if ``inertia`` is a string other than
+    ``"identify"`` (numbers are checked per joint by :class:`InertiaSource`)."""
+    if isinstance(inertia, str) and inertia != "identify":
+        raise InvalidAgentConfigError(
+            "inertia must be 'identify' or a joint inertia in kg·m² (one number or one "
+            f"per joint), got {inertia!r}"
+        )
+
+
 class InertiaSource:
     """The joint inertia an agent designs its gains from.
 
@@ -169,12 +180,8 @@ class InertiaSource:
     def __init__(
         self, inertia: float | Sequence[float] | str, prior: float | Sequence[float], n: int
     ) -> None:
+        check_inertia_choice(inertia)
         if isinstance(inertia, str):
-            if inertia != "identify":
-                raise InvalidAgentConfigError(
-                    "inertia must be 'identify' or a joint inertia in kg·m² (one number or one "
-                    f"per joint), got {inertia!r}"
-                )
             self.identify = True
             self.initial = per_joint(prior, n, "inertia_prior", positive=True)
         else:

@@ -21,9 +21,8 @@ from numpy.typing import NDArray
 
 from agents.config import per_joint
 from agents.errors import InvalidAgentConfigError
-from agents.identification import INERTIA_PRIOR
-from agents.iterative import FEEDFORWARD_CUTOFF, IterativeFeedforwardAgent
-from agents.plant import DEFAULT_TARGET_FRACTION
+from agents.iterative import IterativeFeedforwardAgent
+from agents.options import IterativeOptions
 
 __all__ = ["ILCAgent"]
 
@@ -37,15 +36,11 @@ class ILCAgent(IterativeFeedforwardAgent):
         gain_d: ``γ_d`` in N·m·s/rad; default 0 (P-type).
         learning_rate: fraction of the PD loop's inverse static gain used for the default
             ``γ_p``, in (0, 2).
-        lead: ``L`` (steps); default ``round(2ζ/(ω_n dt))`` (the PD loop's delay).
-        feedback: run the current-iteration PD loop (default True).
-        bandwidth, damping_ratio: ``ω_n`` (rad/s), ``ζ`` of that loop.
-        q_cutoff: Q-filter cutoff (Hz); ``"auto"``: :func:`agents.iterative.monotone_band_hz`.
-        target, target_fraction, inertial_feedforward, feedforward_cutoff: what the learner
-            tracks: ``"desired"`` (y_d, default), ``"safe"`` or ``"feasible"``, and the options
-            of the latter (:class:`agents.iterative.IterativeFeedforwardAgent`).
-        inertia, inertia_prior: where J (kg·m²) comes from (see
-            :class:`agents.iterative.IterativeFeedforwardAgent`); the default ``γ_p`` follows it.
+        options: the shared iterative-agent options (:class:`agents.options.IterativeOptions`:
+            PD loop, target, inertia, lead, Q-filter, inertial feedforward); ``None``: defaults.
+            The default ``γ_p`` follows the loop's ``kp`` (and so the inertia).
+        **overrides: any field of :class:`agents.options.IterativeOptions` by name
+            (``feedback``, ``bandwidth``, ``target``, ...), replacing that field of ``options``.
     """
 
     def __init__(
@@ -55,34 +50,12 @@ class ILCAgent(IterativeFeedforwardAgent):
         gain_d: float | Sequence[float] = 0.0,
         *,
         learning_rate: float = 0.5,
-        lead: int | None = None,
-        feedback: bool = True,
-        bandwidth: float = 12.0,
-        damping_ratio: float = 1.0,
-        q_cutoff: float | str | None = "auto",
-        target: str = "desired",
-        target_fraction: float | Sequence[float] = DEFAULT_TARGET_FRACTION,
-        inertial_feedforward: bool | str = "auto",
-        feedforward_cutoff: float | None = FEEDFORWARD_CUTOFF,
-        inertia: float | Sequence[float] | str = "identify",
-        inertia_prior: float | Sequence[float] = INERTIA_PRIOR,
+        options: IterativeOptions | None = None,
+        **overrides: Any,
     ) -> None:
         if not (math.isfinite(learning_rate) and 0.0 < learning_rate < 2.0):
             raise InvalidAgentConfigError(f"learning_rate must be in (0, 2), got {learning_rate!r}")
-        super().__init__(
-            env,
-            lead=lead,
-            feedback=feedback,
-            bandwidth=bandwidth,
-            damping_ratio=damping_ratio,
-            q_cutoff=q_cutoff,
-            target=target,
-            target_fraction=target_fraction,
-            inertial_feedforward=inertial_feedforward,
-            feedforward_cutoff=feedforward_cutoff,
-            inertia=inertia,
-            inertia_prior=inertia_prior,
-        )
+        super().__init__(env, options, **overrides)
         n = self.n_joints
         self.learning_rate = float(learning_rate)
         self._gain_p_given = None if gain_p is None else per_joint(gain_p, n, "gain_p")

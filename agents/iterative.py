@@ -11,7 +11,7 @@ back, so filter and learner do not fight.
 from __future__ import annotations
 
 import math
-from collections.abc import Mapping, Sequence
+from collections.abc import Mapping
 from typing import Any
 
 import gymnasium as gym
@@ -19,29 +19,20 @@ import numpy as np
 from numpy.typing import NDArray
 
 from agents.errors import InvalidAgentConfigError
-from agents.identification import INERTIA_PRIOR, InertiaSource, JointDynamicsEstimate
+from agents.identification import InertiaSource, JointDynamicsEstimate
+from agents.options import FEEDFORWARD_CUTOFF, INERTIAL_FEEDFORWARD, IterativeOptions, build_options
 from agents.pd import PDFeedback
-from agents.plant import DEFAULT_TARGET_FRACTION, EXIT, base_env
+from agents.plant import EXIT, base_env
 from agents.qfilter import ZeroPhaseLowPass
 
 __all__ = [
     "FEEDFORWARD_CUTOFF",
     "INERTIAL_FEEDFORWARD",
     "IterativeFeedforwardAgent",
+    "IterativeOptions",
     "default_lead_steps",
     "monotone_band_hz",
 ]
-
-INERTIAL_FEEDFORWARD = ("auto", "exit")
-"""String values of ``inertial_feedforward`` (besides True / False)."""
-
-FEEDFORWARD_CUTOFF = 10.0
-"""Default cutoff (Hz) of the zero-phase low-pass applied to the inertial feedforward: it keeps
-each corner pulse's impulse (J·Δv: unit gain at 0 Hz) and timing (zero phase) and removes the
-torque steps at its edges (a corner of the feasible target lasts Δv/a ≈ 90 ms on the paper
-scenario, its main lobe lies below ~6 Hz). Unfiltered steps excite the safety filter's residual
-estimator, which then brakes earlier (docs/method_mfipc.md, "Readings: the feasible target")."""
-
 
 def default_lead_steps(bandwidth: float, damping_ratio: float, dt: float) -> int:
     """Phase lead (steps) = the low-frequency delay ``2ζ/ω_n`` (s) of the PD loop.
@@ -76,96 +67,42 @@ class IterativeFeedforwardAgent:
 
     Args:
         env: the (possibly filtered) PandaILC env.
-        lead: phase lead ``L`` in control steps (``None``: :func:`default_lead_steps`).
-        feedback: run the current-iteration PD loop.
-        bandwidth, damping_ratio: ``ω_n`` (rad/s), ``ζ`` of the PD loop
-            (:func:`agents.pd.pd_gains`).
-        q_cutoff: Q-filter cutoff (Hz); ``"auto"`` = :func:`monotone_band_hz`, ``None`` = none.
-        target: ``"desired"`` (learn and track y_d, default), ``"safe"`` (y_d clipped into
-            the bounds: the learner rides the boundary itself) or ``"feasible"`` (the clipped
-            y_d with every corner rounded to a curvature the torque box gives, see
-            :func:`agents.plant.feasible_target`).
-        target_fraction: for ``"feasible"``: fractions ``(entry, exit)`` (or one for both) of
-            the available deceleration :func:`agents.plant.available_deceleration` (from the
-            identified J, friction, damping and the torque box) used by its corners.
-        inertial_feedforward: ``True``: add ``J ÿ_target`` (identified or given J) to the
-            planned feedforward, outside the Q-filter (the learner then learns the rest);
-            ``"exit"``: only on the corners where the ``"feasible"`` target leaves a bound
-            (torque pulses of ``J·a`` lasting ``Δv/a`` ≈ 0.1 s, above the Q-filter's band, which
-            the learner alone smooths into a lag and an overshoot; entering a bound the safety
-            filter brakes anyway, docs/method_mfipc.md); ``"auto"`` (default): ``"exit"`` for
-            ``target="feasible"``, else ``False``.
-            It is used only on joints whose inertia is given or was identified (not in iteration
-            0 of ``inertia="identify"``, nor on a joint whose estimate was rejected).
-        feedforward_cutoff: cutoff (Hz) of the zero-phase low-pass smoothing that inertial
-            feedforward (:data:`FEEDFORWARD_CUTOFF`), ``None`` for none.
-        inertia: ``"identify"`` (default): gains from ``inertia_prior`` in iteration 0, then from
-            the inertia identified from iteration 0's data
-            (:class:`agents.identification.InertiaSource`); or the known J (kg·m², one or per
-            joint).
-        inertia_prior: iteration-0 guess of J (kg·m²) for ``"identify"``.
+        options: the shared options (:class:`agents.options.IterativeOptions`: the PD loop, the
+            target, the inertia, lead, Q-filter, inertial feedforward); ``None``: the defaults.
+        **overrides: any field of :class:`agents.options.IterativeOptions` by name, replacing
+            that field of ``options``.
     """
 
     def __init__(
         self,
         env: gym.Env[Any, Any],
-        *,
-        lead: int | None,
-        feedback: bool,
-        bandwidth: float = 12.0,
-        damping_ratio: float = 1.0,
-        q_cutoff: float | str | None = "auto",
-        target: str = "desired",
-        target_fraction: float | Sequence[float] = DEFAULT_TARGET_FRACTION,
-        inertial_feedforward: bool | str = "auto",
-        feedforward_cutoff: float | None = FEEDFORWARD_CUTOFF,
-        inertia: float | Sequence[float] | str = "identify",
-        inertia_prior: float | Sequence[float] = INERTIA_PRIOR,
+        options: IterativeOptions | None = None,
+        **overrides: Any,
     ) -> None:
+        opts = build_options(IterativeOptions, options, overrides, type(self).__name__)
+        self.options: IterativeOptions = opts
+        """The options this agent was built from (after the subclass's variant defaults)."""
         u: Any = base_env(env)
-        self._ff_filter = (
-            None if feedforward_cutoff is None else ZeroPhaseLowPass(feedforward_cutoff, u.dt)
-        )
-        if not (
-            isinstance(inertial_feedforward, bool) or inertial_feedforward in INERTIAL_FEEDFORWARD
-        ):
-            raise InvalidAgentConfigError(
-                "inertial_feedforward must be True, False or one of "
-                f"{INERTIAL_FEEDFORWARD}, got {inertial_feedforward!r}"
-            )
-        if inertial_feedforward == "auto":
-            inertial_feedforward = "exit" if target == "feasible" else False
-        if inertial_feedforward == "exit" and target != "feasible":
-            raise InvalidAgentConfigError(
-                "inertial_feedforward='exit' needs target='feasible' (its corners are labelled)"
-            )
-        self.inertial_feedforward: bool | str = inertial_feedforward
+        cutoff = opts.feedforward_cutoff
+        self._ff_filter = None if cutoff is None else ZeroPhaseLowPass(cutoff, u.dt)
+        self.inertial_feedforward: bool | str = opts.resolved_inertial_feedforward()
         self.dt = float(u.dt)
         self.horizon_steps = int(u.horizon)
         self.n_joints = int(u.n_joints)
-        self.inertia_source = InertiaSource(inertia, inertia_prior, self.n_joints)
-        self.pd = PDFeedback(
-            env,
-            inertia=self.inertia_source.current,
-            bandwidth=bandwidth,
-            damping_ratio=damping_ratio,
-            target=target,
-            target_fraction=target_fraction,
-        )
-        self.target = target
-        self.use_feedback = bool(feedback)
+        self.inertia_source = InertiaSource(opts.inertia, opts.inertia_prior, self.n_joints)
+        self.pd = PDFeedback.from_options(env, opts, inertia=self.inertia_source.current)
+        self.target = opts.target
+        self.use_feedback = True if opts.feedback is None else bool(opts.feedback)
+        lead = opts.lead
         if lead is None:
-            lead = default_lead_steps(bandwidth, damping_ratio, self.dt)
-        if not (isinstance(lead, (int, np.integer)) and 1 <= lead < self.horizon_steps):
+            lead = default_lead_steps(opts.bandwidth, opts.damping_ratio, self.dt)
+        if not 1 <= lead < self.horizon_steps:
             raise InvalidAgentConfigError(
                 f"lead must be an integer number of steps in [1, {self.horizon_steps - 1}], "
                 f"got {lead!r}"
             )
         self.lead = int(lead)
-        if isinstance(q_cutoff, str) and q_cutoff != "auto":
-            raise InvalidAgentConfigError(
-                f"q_cutoff must be a frequency in Hz, 'auto' or None, got {q_cutoff!r}"
-            )
+        q_cutoff = opts.q_cutoff
         self._q_auto = q_cutoff == "auto"
         self.q_filter: ZeroPhaseLowPass | None = None
         if isinstance(q_cutoff, (int, float)):
@@ -292,8 +229,8 @@ class IterativeFeedforwardAgent:
             self._f_ref = pd.reference[:, 0].tolist()
             self._f_vref = pd.reference_velocity[:, 0].tolist()
             self._f_gains = (float(pd.kp[0]), float(pd.kd[0]), float(self._hi[0]))
-            self._f_iq = self.pd._q.start
-            self._f_iqd = self.pd._qd.start
+            self._f_iq = pd.q_slice.start
+            self._f_iqd = pd.qd_slice.start
             self._f_log = self._fb_log[:, 0]
 
     def act(self, observation: NDArray[np.float32], step: int) -> NDArray[np.float64]:

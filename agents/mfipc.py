@@ -23,34 +23,43 @@ fight: a clipped sample is learned as clipped (anti-windup along iterations).
 
 from __future__ import annotations
 
+import dataclasses
 import math
 from collections.abc import Sequence
-from typing import Any, Literal
+from typing import Any, Literal, get_args
 
 import gymnasium as gym
 import numpy as np
 from numpy.typing import NDArray
 
 from agents.errors import InvalidAgentConfigError
-from agents.identification import INERTIA_PRIOR
-from agents.iterative import FEEDFORWARD_CUTOFF, IterativeFeedforwardAgent
+from agents.iterative import IterativeFeedforwardAgent
 from agents.mfipc_equations import (
     ar_coefficient_update,
     ar_predict,
     control_increment,
     control_increment_full,
     ppd_reset,
+    ppd_reset_mask,
     ppd_update,
     theta_reset,
 )
-from agents.plant import DEFAULT_TARGET_FRACTION
+from agents.options import IterativeOptions, build_options
 
-__all__ = ["VARIANTS", "MFIPCAgent"]
-
-VARIANTS = ("paper", "lead")
-"""Valid values of ``MFIPCAgent(variant=...)``."""
+__all__ = ["ESTIMATORS", "VARIANTS", "Estimator", "MFIPCAgent", "Variant"]
 
 Variant = Literal["paper", "lead"]
+"""The two readings of the scheme (module docstring)."""
+
+VARIANTS: tuple[str, ...] = get_args(Variant)
+"""Valid values of ``MFIPCAgent(variant=...)``."""
+
+Estimator = Literal["adaptive", "frozen"]
+"""How ``Ψ̂`` evolves along iterations: ``"adaptive"`` by eqs. (17)/(22), ``"frozen"`` not at all
+(``Ψ̂ = Ψ̂_1`` throughout: the ablation without the PPD estimator)."""
+
+ESTIMATORS: tuple[str, ...] = get_args(Estimator)
+"""Valid values of ``MFIPCAgent(estimator=...)``."""
 
 
 def _check(cond: bool, message: str) -> None:
@@ -83,20 +92,21 @@ class MFIPCAgent(IterativeFeedforwardAgent):
         reset_threshold: ``φ > 0`` of reset (22) (not in the paper); default 1e-5.
         theta_bound: ``M > 0`` of reset (24) (not in the paper); default ``10 ||θ_1||``.
         control_law: ``"simplified"`` (eq. 14, with ρ; default) or ``"full"`` (eq. 13).
-        lead: ``L`` in control steps; default 1 ("paper") or ``round(2ζ/(ω_n dt))`` ("lead").
-        feedback: run the current-iteration PD loop; default False ("paper") / True ("lead").
-        bandwidth, damping_ratio: ``ω_n`` (rad/s) and ``ζ`` of that loop (see
-            :func:`agents.pd.pd_gains`).
-        q_cutoff: Q-filter cutoff (Hz), ``None`` for none, ``"auto"`` (default): none for
-            "paper", :func:`agents.iterative.monotone_band_hz` for "lead".
-        target, target_fraction, inertial_feedforward, feedforward_cutoff: what the learner
-            tracks: ``"desired"`` (y_d, default), ``"safe"`` or ``"feasible"``, and the options
-            of the latter (:class:`agents.iterative.IterativeFeedforwardAgent`).
-        inertia: ``"identify"`` (default): the PD gains, ``Ψ̂_1 = 1/kp``, λ and δ come from
-            ``inertia_prior`` in iteration 0 and from the inertia identified from iteration 0's
-            data afterwards; or the known J (kg·m², one or per joint). Unused by "paper" (no PD
-            loop, Ψ̂_1 = 0.1).
-        inertia_prior: iteration-0 guess of J (kg·m²) for ``"identify"``.
+        estimator: ``"adaptive"`` (default): ``Ψ̂`` follows eqs. (17)/(22); ``"frozen"``: the
+            PPD estimator is off and ``Ψ̂_i = Ψ̂_1`` at every iteration of the trial (``Ψ̂_1``
+            as above: with ``inertia="identify"`` it is re-derived once, after iteration 0,
+            like every constant that follows J); the AR update (23)/(24), the predictions
+            (19) and the control law run unchanged on that constant history.
+        options: the shared iterative-agent options (:class:`agents.options.IterativeOptions`:
+            PD loop, target, inertia, lead, Q-filter, inertial feedforward); ``None``: defaults.
+            Its variant-dependent defaults: ``lead`` 1 ("paper") or ``round(2ζ/(ω_n dt))``
+            ("lead"); ``feedback`` False ("paper") / True ("lead"); ``q_cutoff="auto"`` is no
+            Q-filter for "paper". With ``inertia="identify"`` (default) the PD gains,
+            ``Ψ̂_1 = 1/kp``, λ and δ come from ``inertia_prior`` in iteration 0 and from the
+            identified inertia afterwards; "paper" does not use it (no PD loop, Ψ̂_1 = 0.1).
+        **overrides: any field of :class:`agents.options.IterativeOptions` by name
+            (``bandwidth=15.0``, ``target="feasible"``, ...), replacing that field of
+            ``options``.
     """
 
     def __init__(
@@ -116,17 +126,9 @@ class MFIPCAgent(IterativeFeedforwardAgent):
         reset_threshold: float = 1e-5,
         theta_bound: float | None = None,
         control_law: Literal["simplified", "full"] = "simplified",
-        lead: int | None = None,
-        feedback: bool | None = None,
-        bandwidth: float = 12.0,
-        damping_ratio: float = 1.0,
-        q_cutoff: float | Literal["auto"] | None = "auto",
-        target: str = "desired",
-        target_fraction: float | Sequence[float] = DEFAULT_TARGET_FRACTION,
-        inertial_feedforward: bool | str = "auto",
-        feedforward_cutoff: float | None = FEEDFORWARD_CUTOFF,
-        inertia: float | Sequence[float] | str = "identify",
-        inertia_prior: float | Sequence[float] = INERTIA_PRIOR,
+        estimator: Estimator = "adaptive",
+        options: IterativeOptions | None = None,
+        **overrides: Any,
     ) -> None:
         _check(variant in VARIANTS, f"variant must be one of {VARIANTS}, got {variant!r}")
         paper = variant == "paper"
@@ -172,22 +174,19 @@ class MFIPCAgent(IterativeFeedforwardAgent):
             )
         if theta_bound is not None:
             _check(_finite_pos(theta_bound), f"theta_bound (M) must be > 0, got {theta_bound!r}")
-        if q_cutoff == "auto" and paper:
-            q_cutoff = None
-        super().__init__(
-            env,
-            lead=(1 if paper else None) if lead is None else lead,
-            feedback=(not paper) if feedback is None else bool(feedback),
-            bandwidth=bandwidth,
-            damping_ratio=damping_ratio,
-            q_cutoff=q_cutoff,
-            target=target,
-            target_fraction=target_fraction,
-            inertial_feedforward=inertial_feedforward,
-            feedforward_cutoff=feedforward_cutoff,
-            inertia=inertia,
-            inertia_prior=inertia_prior,
+        _check(
+            estimator in ESTIMATORS, f"estimator must be one of {ESTIMATORS}, got {estimator!r}"
         )
+        opts = build_options(IterativeOptions, options, overrides, type(self).__name__)
+        # The variant's defaults for the options left at None / "auto".
+        opts = dataclasses.replace(
+            opts,
+            lead=(1 if paper else None) if opts.lead is None else opts.lead,
+            feedback=(not paper) if opts.feedback is None else opts.feedback,
+            q_cutoff=None if paper and opts.q_cutoff == "auto" else opts.q_cutoff,
+        )
+        super().__init__(env, opts)
+        self.estimator: Estimator = estimator
         self.variant = variant
         self.N = int(prediction_horizon)
         self.n_p = int(n_p)
@@ -256,10 +255,13 @@ class MFIPCAgent(IterativeFeedforwardAgent):
         if self._prev_base is not None and self._prev_output is not None:
             du = base - self._prev_base
             dy = y_ahead - self._prev_output[self.ahead]
-            psi = ppd_update(self.psi_history[0], du, dy, self.eta, self.mu)  # (17)
-            phi = self.reset_threshold
-            self.reset_fraction = float(((np.abs(psi) <= phi) | (np.abs(du) <= phi)).mean())
-            psi = ppd_reset(psi, du, self.psi_init, phi)  # (22)
+            if self.estimator == "adaptive":
+                psi = ppd_update(self.psi_history[0], du, dy, self.eta, self.mu)  # (17)
+                phi = self.reset_threshold
+                self.reset_fraction = float(ppd_reset_mask(psi, du, phi).mean())
+                psi = ppd_reset(psi, du, self.psi_init, phi)  # (22)
+            else:  # "frozen": no PPD estimation, Ψ̂_i = Ψ̂_{i-1} = Ψ̂_1
+                psi = self.psi_history[0].copy()
             theta = ar_coefficient_update(self.theta, psi, self.psi_history, self.delta)  # (23)
             init = self.theta_init[:, None, None]
             self.theta_reset_fraction = float(

@@ -13,6 +13,7 @@ from numpy.typing import NDArray
 from agents.config import per_joint
 from agents.errors import InvalidAgentConfigError
 from agents.identification import INERTIA_PRIOR, InertiaSource, JointDynamicsEstimate
+from agents.options import PDOptions, build_options
 from agents.plant import (
     DEFAULT_TARGET_FRACTION,
     TARGETS,
@@ -22,7 +23,7 @@ from agents.plant import (
     tracking_target,
 )
 
-__all__ = ["PDAgent", "PDFeedback", "pd_gains"]
+__all__ = ["PDAgent", "PDFeedback", "PDOptions", "pd_gains"]
 
 
 def pd_gains(
@@ -82,6 +83,41 @@ class PDFeedback:
         """:data:`agents.plant.ENTRY` / :data:`agents.plant.EXIT` labels of its corner samples."""
         self.set_inertia(per_joint(inertia, n, "inertia", positive=True))
 
+    @classmethod
+    def from_options(
+        cls,
+        env: gym.Env[Any, Any],
+        options: PDOptions,
+        *,
+        inertia: NDArray[np.float64],
+        kp: float | Sequence[float] | None = None,
+        kd: float | Sequence[float] | None = None,
+        velocity_feedforward: bool = True,
+    ) -> PDFeedback:
+        """The loop an agent's :class:`agents.options.PDOptions` describe, with gains for
+        ``inertia`` (kg·m², per joint: the agent's current J, given or identified)."""
+        return cls(
+            env,
+            kp,
+            kd,
+            inertia=inertia,
+            bandwidth=options.bandwidth,
+            damping_ratio=options.damping_ratio,
+            velocity_feedforward=velocity_feedforward,
+            target=options.target,
+            target_fraction=options.target_fraction,
+        )
+
+    @property
+    def q_slice(self) -> slice:
+        """Where the measured joint positions q (rad) lie in the observation vector."""
+        return self._q
+
+    @property
+    def qd_slice(self) -> slice:
+        """Where the measured joint velocities qd (rad/s) lie in the observation vector."""
+        return self._qd
+
     def set_inertia(self, inertia: NDArray[np.float64], estimate: Any = None) -> None:
         """Re-derive the gains that were not given explicitly from ``inertia`` (kg·m²), and for
         ``target="feasible"`` the target's corner decelerations (from the inertia, the torque box
@@ -130,7 +166,7 @@ class PDFeedback:
 
 
 class PDAgent:
-    """``u = kp (y_d - y) + kd (ẏ_d - ẏ)``, clipped to the action space (N·m).
+    """``u = kp (r - y) + kd (ṙ - ẏ)``, clipped to the action space (N·m).
 
     It does not learn the task, but its default gains need the joint inertia: with
     ``inertia="identify"`` iteration 0 runs on gains from ``inertia_prior`` and every later
@@ -141,20 +177,12 @@ class PDAgent:
         env: the (possibly wrapped) PandaILC env.
         kp: position gain (N·m/rad), one or one per joint; default from ``bandwidth``.
         kd: velocity gain (N·m·s/rad); default from ``bandwidth`` and ``damping_ratio``.
-        inertia: ``"identify"`` (default) or the known joint inertia (kg·m², one or per joint).
-        inertia_prior: iteration-0 guess of the inertia (kg·m²) for ``"identify"``.
-        bandwidth: closed-loop natural frequency (rad/s) used for default gains. 12 rad/s
-            (about 2 Hz) puts the 0.7 N·m saturation at ~7 mrad of error on joint 1.
-        damping_ratio: closed-loop damping ratio for default gains.
-        velocity_feedforward: use the reference velocity ẏ_d in the D term (else ẏ_d = 0, which
-            adds a lag error of about ``kd/kp · ẏ_d``).
-        target: ``"desired"`` (track y_d, default), ``"safe"`` (y_d clipped into the bounds)
-            or ``"feasible"`` (the clipped y_d with corners of bounded curvature,
-            :func:`agents.plant.feasible_target`).
-        target_fraction: for ``"feasible"``: the fractions ``(entry, exit)`` (or one for both)
-            of the available deceleration (:func:`agents.plant.available_deceleration`) used
-            by the corners entering and leaving a bound; default
-            :data:`agents.plant.DEFAULT_TARGET_FRACTION`.
+        velocity_feedforward: use the reference velocity ṙ in the D term (else ṙ = 0, which
+            adds a lag error of about ``kd/kp · ṙ``).
+        options: the loop's options (:class:`agents.options.PDOptions`: bandwidth,
+            damping_ratio, target, target_fraction, inertia, inertia_prior); ``None``: defaults.
+        **overrides: any field of :class:`agents.options.PDOptions` by name, replacing that
+            field of ``options``.
     """
 
     def __init__(
@@ -163,27 +191,23 @@ class PDAgent:
         kp: float | Sequence[float] | None = None,
         kd: float | Sequence[float] | None = None,
         *,
-        bandwidth: float = 12.0,
-        damping_ratio: float = 1.0,
         velocity_feedforward: bool = True,
-        target: str = "desired",
-        target_fraction: float | Sequence[float] = DEFAULT_TARGET_FRACTION,
-        inertia: float | Sequence[float] | str = "identify",
-        inertia_prior: float | Sequence[float] = INERTIA_PRIOR,
+        options: PDOptions | None = None,
+        **overrides: Any,
     ) -> None:
+        opts = build_options(PDOptions, options, overrides, type(self).__name__)
+        self.options: PDOptions = opts
+        """The options this agent was built from."""
         u: Any = base_env(env)
         self.dt = float(u.dt)
-        self.inertia_source = InertiaSource(inertia, inertia_prior, int(u.n_joints))
-        self.feedback = PDFeedback(
+        self.inertia_source = InertiaSource(opts.inertia, opts.inertia_prior, int(u.n_joints))
+        self.feedback = PDFeedback.from_options(
             env,
-            kp,
-            kd,
+            opts,
             inertia=self.inertia_source.current,
-            bandwidth=bandwidth,
-            damping_ratio=damping_ratio,
+            kp=kp,
+            kd=kd,
             velocity_feedforward=velocity_feedforward,
-            target=target,
-            target_fraction=target_fraction,
         )
         self.kp, self.kd = self.feedback.kp, self.feedback.kd
         self._hi = np.asarray(base_env(env).torque_limit, dtype=np.float64)

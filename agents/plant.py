@@ -11,7 +11,7 @@ from __future__ import annotations
 import math
 from collections.abc import Sequence
 from itertools import pairwise
-from typing import Any
+from typing import Any, Literal, get_args
 
 import gymnasium as gym
 import numpy as np
@@ -24,6 +24,7 @@ __all__ = [
     "ENTRY",
     "EXIT",
     "TARGETS",
+    "Target",
     "available_deceleration",
     "base_env",
     "feasible_target",
@@ -32,7 +33,10 @@ __all__ = [
     "tracking_target",
 ]
 
-TARGETS = ("desired", "safe", "feasible")
+Target = Literal["desired", "safe", "feasible"]
+"""What a tracker follows (:data:`TARGETS`)."""
+
+TARGETS: tuple[str, ...] = get_args(Target)
 """What a tracker follows: the desired output y_d, y_d clipped into the safe set, or the clipped
 y_d with every corner rounded off to a curvature the torque box can produce
 (:func:`feasible_target`)."""
