@@ -66,12 +66,10 @@ def _fail(message: str) -> None:
 
 
 def _positive(value: object) -> bool:
-    return (
-        isinstance(value, numbers.Real)
-        and not isinstance(value, bool)
-        and math.isfinite(value)
-        and value > 0
-    )
+    if not isinstance(value, numbers.Real) or isinstance(value, bool):
+        return False
+    x = float(value)
+    return math.isfinite(x) and x > 0
 
 
 def _frozen_numbers(value: object) -> object:
@@ -193,7 +191,7 @@ class IterativeOptions(PDOptions):
         ff = self.inertial_feedforward
         if ff == "auto":
             return "exit" if self.target == "feasible" else False
-        return ff  # type: ignore[return-value]
+        return ff
 
 
 OptionsT = TypeVar("OptionsT", bound=PDOptions)
