@@ -32,6 +32,7 @@ __all__ = [
     "IDENTIFICATION_WINDOW",
     "INERTIA_PRIOR",
     "MAX_RELATIVE_ERROR",
+    "InertiaFollower",
     "InertiaSource",
     "JointDynamicsEstimate",
     "check_inertia_choice",
@@ -212,3 +213,20 @@ class InertiaSource:
         changed = not np.array_equal(self.estimate.inertia, self.current)
         self.current = self.estimate.inertia.copy()
         return changed
+
+
+class InertiaFollower:
+    """Mixin of the agents whose gains follow an :class:`InertiaSource` (``self.inertia_source``):
+    the J in use and the estimate behind it, read-only."""
+
+    inertia_source: InertiaSource
+
+    @property
+    def inertia(self) -> NDArray[np.float64]:
+        """The joint inertia (kg·m², per joint) the current gains and derived constants use."""
+        return self.inertia_source.current
+
+    @property
+    def identification(self) -> JointDynamicsEstimate | None:
+        """The estimate from iteration 0 of this trial (``None`` before it, or if J was given)."""
+        return self.inertia_source.estimate

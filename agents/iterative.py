@@ -19,7 +19,7 @@ import numpy as np
 from numpy.typing import NDArray
 
 from agents.errors import InvalidAgentConfigError
-from agents.identification import InertiaSource, JointDynamicsEstimate
+from agents.identification import InertiaFollower, InertiaSource
 from agents.options import FEEDFORWARD_CUTOFF, INERTIAL_FEEDFORWARD, IterativeOptions, build_options
 from agents.pd import PDFeedback
 from agents.plant import EXIT, base_env
@@ -33,6 +33,7 @@ __all__ = [
     "default_lead_steps",
     "monotone_band_hz",
 ]
+
 
 def default_lead_steps(bandwidth: float, damping_ratio: float, dt: float) -> int:
     """Phase lead (steps) = the low-frequency delay ``2ζ/ω_n`` (s) of the PD loop.
@@ -62,7 +63,7 @@ def monotone_band_hz(
     return float(w[first.min(), 0] / (2.0 * math.pi))
 
 
-class IterativeFeedforwardAgent:
+class IterativeFeedforwardAgent(InertiaFollower):
     """Planned feedforward + optional PD feedback; subclasses implement :meth:`plan_next`.
 
     Args:
@@ -126,16 +127,6 @@ class IterativeFeedforwardAgent:
         """What the learner drives y to (rad, ``(T + 1, n)``): the PD loop's reference (for
         ``target="feasible"`` it follows the inertia, like the gains)."""
         return self.pd.reference
-
-    @property
-    def inertia(self) -> NDArray[np.float64]:
-        """The joint inertia (kg·m²) the current gains, Q-band and derived constants use."""
-        return self.inertia_source.current
-
-    @property
-    def identification(self) -> JointDynamicsEstimate | None:
-        """The estimate from iteration 0 of this trial (``None`` before it, or if J was given)."""
-        return self.inertia_source.estimate
 
     def _apply_inertia(self, hook: bool = True) -> None:
         self.pd.set_inertia(self.inertia, self.inertia_source.estimate)

@@ -174,9 +174,7 @@ class MFIPCAgent(IterativeFeedforwardAgent):
             )
         if theta_bound is not None:
             _check(_finite_pos(theta_bound), f"theta_bound (M) must be > 0, got {theta_bound!r}")
-        _check(
-            estimator in ESTIMATORS, f"estimator must be one of {ESTIMATORS}, got {estimator!r}"
-        )
+        _check(estimator in ESTIMATORS, f"estimator must be one of {ESTIMATORS}, got {estimator!r}")
         opts = build_options(IterativeOptions, options, overrides, type(self).__name__)
         # The variant's defaults for the options left at None / "auto".
         opts = dataclasses.replace(

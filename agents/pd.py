@@ -12,7 +12,11 @@ from numpy.typing import NDArray
 
 from agents.config import per_joint
 from agents.errors import InvalidAgentConfigError
-from agents.identification import INERTIA_PRIOR, InertiaSource, JointDynamicsEstimate
+from agents.identification import (
+    INERTIA_PRIOR,
+    InertiaFollower,
+    InertiaSource,
+)
 from agents.options import PDOptions, build_options
 from agents.plant import (
     DEFAULT_TARGET_FRACTION,
@@ -165,7 +169,7 @@ class PDFeedback:
         )
 
 
-class PDAgent:
+class PDAgent(InertiaFollower):
     """``u = kp (r - y) + kd (ṙ - ẏ)``, clipped to the action space (N·m).
 
     It does not learn the task, but its default gains need the joint inertia: with
@@ -212,16 +216,6 @@ class PDAgent:
         self.kp, self.kd = self.feedback.kp, self.feedback.kd
         self._hi = np.asarray(base_env(env).torque_limit, dtype=np.float64)
         self._lo = -self._hi
-
-    @property
-    def inertia(self) -> NDArray[np.float64]:
-        """The joint inertia (kg·m²) the current gains are designed for."""
-        return self.inertia_source.current
-
-    @property
-    def identification(self) -> JointDynamicsEstimate | None:
-        """The estimate from iteration 0 of this trial (``None`` before it, or if J was given)."""
-        return self.inertia_source.estimate
 
     def _set_gains(self) -> None:
         self.feedback.set_inertia(self.inertia_source.current, self.inertia_source.estimate)
