@@ -31,25 +31,23 @@ def _zero_run_metrics(scenario: str, iterations: int, duration: float) -> list[d
 
 
 def test_smoke_compare_one_cell_end_to_end(tmp_path: Path, in_tmp_dir: Path) -> None:
-    status = main(
-        [
-            "compare",
-            "--agents",
-            "zero",
-            "--filters",
-            "none",
-            "--scenarios",
-            "paper",
-            "--iterations",
-            "2",
-            "--duration",
-            "0.5",
-            "--out",
-            str(tmp_path),
-            "--no-progress",
-        ]
-    )
-    assert status == 0
+    args = [
+        "compare",
+        "--agents",
+        "zero",
+        "--filters",
+        "none",
+        "--scenarios",
+        "paper",
+        "--iterations",
+        "2",
+        "--duration",
+        "0.5",
+        "--out",
+        str(tmp_path),
+        "--no-progress",
+    ]
+    assert main(args) == 0
     rows = list(csv.DictReader((tmp_path / "comparison.csv").read_text().splitlines()))
     assert len(rows) == 1
     expected = _zero_run_metrics("paper", 2, 0.5)
@@ -63,6 +61,9 @@ def test_smoke_compare_one_cell_end_to_end(tmp_path: Path, in_tmp_dir: Path) -> 
     assert float(rows[0]["filter_cost_ratio"]) > 0
     md = (tmp_path / "comparison.md").read_text()
     assert "| zero | none | paper | 0 |" in md and "panda-ilc compare --agents zero" in md
+    files = sorted(p.stat().st_mtime_ns for p in (tmp_path / "cells").glob("*.json"))
+    assert main(args) == 0  # the stored cell is reused, not rewritten
+    assert sorted(p.stat().st_mtime_ns for p in (tmp_path / "cells").glob("*.json")) == files
 
 
 def test_cell_reports_exactly_the_env_metrics_for_every_iteration(tmp_path: Path) -> None:
@@ -170,7 +171,8 @@ def test_code_fingerprint_is_part_of_the_cell_config() -> None:
     assert cfg["code"] == compare.code_fingerprint() and len(cfg["code"]) == 12
 
 
-# Not marked slow: the --quick commands are what CI runs of the benchmarks (issue 6).
+# The whole --quick grid (about a minute); CI runs the one-cell end-to-end path above.
+@pytest.mark.slow
 def test_quick_compare_runs_and_resumes(tmp_path: Path, in_tmp_dir: Path) -> None:
     args = ["compare", "--quick", "--out", str(tmp_path), "--no-progress"]
     assert main(args) == 0

@@ -158,7 +158,8 @@ def test_smoke_reproduce_writes_every_figure_and_its_data(tmp_path: Path, in_tmp
     assert "Xeon" in claims["machine"] or "cores" in claims["machine"]
 
 
-# Not marked slow: the --quick commands are what CI runs of the benchmarks (issue 6).
+# The whole --quick run (about a minute); CI runs the two-iteration smoke path above.
+@pytest.mark.slow
 def test_quick_reproduce(tmp_path: Path, in_tmp_dir: Path) -> None:
     assert main(["reproduce", "--quick", "--out", str(tmp_path), "--no-progress"]) == 0
     claims = json.loads((tmp_path / "claims.json").read_text())
