@@ -2,8 +2,8 @@
 
 from __future__ import annotations
 
-from agents.base import Agent, run_iteration
-from agents.callable import CallableAgent
+from agents.base import Agent, StepRecord, run_iteration
+from agents.callable import CallableAgent, ZeroAgent
 from agents.errors import AgentError, InvalidAgentConfigError, UnsupportedEnvError
 from agents.ilc import ILCAgent
 from agents.mfipc import MFIPCAgent
@@ -20,6 +20,8 @@ __all__ = [
     "PDAgent",
     "PolicyAgent",
     "SB3Agent",
+    "StepRecord",
     "UnsupportedEnvError",
+    "ZeroAgent",
     "run_iteration",
 ]

@@ -13,14 +13,14 @@ agent behind a filter learns from the filtered input.
 
 from __future__ import annotations
 
-from collections.abc import Mapping
-from typing import Any, Protocol, runtime_checkable
+from collections.abc import Callable, Mapping
+from typing import Any, NamedTuple, Protocol, SupportsFloat, runtime_checkable
 
 import gymnasium as gym
 import numpy as np
 from numpy.typing import NDArray
 
-__all__ = ["Agent", "run_iteration"]
+__all__ = ["Agent", "StepCallback", "StepRecord", "run_iteration"]
 
 
 @runtime_checkable
@@ -37,26 +37,59 @@ class Agent(Protocol):
         """Called once the iteration has ended (the env's memory holds it)."""
 
 
+class StepRecord(NamedTuple):
+    """What :func:`run_iteration` hands its callback after each env step."""
+
+    step: int
+    """Control step k (0-based) whose action was just applied."""
+    action: Any
+    """The agent's torque (N·m) for step k, as :meth:`Agent.act` returned it (before any filter
+    or clipping)."""
+    observation: Any
+    """The observation after the step."""
+    reward: SupportsFloat
+    terminated: bool
+    truncated: bool
+    info: dict[str, Any]
+
+
+StepCallback = Callable[[StepRecord], None]
+"""Called after every env step of an iteration (the way stable-baselines3 callbacks hook training);
+its return value is ignored."""
+
+
 def run_iteration(
     env: gym.Env[Any, Any],
     agent: Agent,
     *,
     seed: int | None = None,
     options: dict[str, Any] | None = None,
+    callback: StepCallback | None = None,
 ) -> dict[str, float]:
     """Run one ILC iteration of ``agent`` on ``env`` and return ``info["episode_metrics"]``.
 
     Resets ``env`` (unseeded by default: the next iteration of the current trial; pass ``seed``
     to start a new trial), calls the agent until the episode ends, then hands it the metrics.
+    ``callback``, if given, is called with a :class:`StepRecord` after every step.
     """
     obs, _ = env.reset(seed=seed, options=options)
     agent.start_iteration(env)
-    step = 0
-    while True:
-        obs, _, terminated, truncated, info = env.step(agent.act(obs, step))
-        step += 1
-        if terminated or truncated:
-            break
+    info = _steps(env, agent, obs, callback)
     metrics: dict[str, float] = dict(info["episode_metrics"])
     agent.end_iteration(env, metrics)
     return metrics
+
+
+def _steps(
+    env: gym.Env[Any, Any], agent: Agent, obs: Any, callback: StepCallback | None
+) -> dict[str, Any]:
+    """Step ``env`` with ``agent`` from ``obs`` until the episode ends; the last step's info."""
+    step = 0
+    while True:
+        action = agent.act(obs, step)
+        obs, reward, terminated, truncated, info = env.step(action)
+        if callback is not None:
+            callback(StepRecord(step, action, obs, reward, terminated, truncated, info))
+        step += 1
+        if terminated or truncated:
+            return info

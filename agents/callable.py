@@ -1,4 +1,5 @@
-"""Adapter: any callable ``f(observation, step) -> torque`` as an :class:`agents.base.Agent`."""
+"""Adapters: any callable ``f(observation, step) -> torque`` as an :class:`agents.base.Agent`, and
+the zero-torque agent."""
 
 from __future__ import annotations
 
@@ -11,7 +12,7 @@ from numpy.typing import NDArray
 
 from agents.errors import InvalidAgentConfigError
 
-__all__ = ["CallableAgent"]
+__all__ = ["CallableAgent", "ZeroAgent"]
 
 Policy = Callable[[NDArray[np.float32], int], Any]
 
@@ -54,3 +55,21 @@ class CallableAgent:
         """Call ``on_end`` if given."""
         if self.on_end is not None:
             self.on_end(env, metrics)
+
+
+class ZeroAgent:
+    """Applies zero torque at every step: the trivial baseline that needs nothing but the env."""
+
+    def __init__(self, env: gym.Env[Any, Any]) -> None:
+        base: Any = env.unwrapped
+        self._u = np.zeros(base.n_joints)
+
+    def start_iteration(self, env: gym.Env[Any, Any]) -> None:
+        """Nothing to plan."""
+
+    def act(self, observation: NDArray[np.float32], step: int) -> NDArray[np.float64]:
+        """Zero torque (N·m)."""
+        return self._u
+
+    def end_iteration(self, env: gym.Env[Any, Any], metrics: Mapping[str, float]) -> None:
+        """Nothing to learn."""

@@ -2,7 +2,16 @@
 
 from __future__ import annotations
 
-__all__ = ["AgentError", "InvalidAgentConfigError", "UnsupportedEnvError"]
+from collections.abc import Sequence
+
+__all__ = [
+    "AgentError",
+    "ComponentUnavailableError",
+    "IncompatibleComponentError",
+    "InvalidAgentConfigError",
+    "UnknownComponentError",
+    "UnsupportedEnvError",
+]
 
 
 class AgentError(Exception):
@@ -16,3 +25,28 @@ class InvalidAgentConfigError(AgentError, ValueError):
 class UnsupportedEnvError(AgentError, TypeError):
     """An env the agent cannot drive, e.g. a vector env given to an iteration agent (those plan
     a whole iteration from one env's memory, so they need a single PandaILC env)."""
+
+
+class UnknownComponentError(AgentError, LookupError):
+    """A component name (agent, filter, scenario) that the registry does not hold; the message
+    lists the valid names."""
+
+    def __init__(self, kind: str, name: str, valid: Sequence[str]) -> None:
+        self.kind, self.name, self.valid = kind, name, list(valid)
+        super().__init__(f"unknown {kind} {name!r}; valid: {', '.join(self.valid)}")
+
+    def __str__(self) -> str:
+        return str(self.args[0])
+
+    def __reduce__(self) -> tuple[type, tuple[str, str, list[str]]]:
+        return type(self), (self.kind, self.name, self.valid)
+
+
+class ComponentUnavailableError(AgentError, ImportError):
+    """A registered component whose optional dependency is not installed here; the message names
+    it and the extra that installs it."""
+
+
+class IncompatibleComponentError(AgentError):
+    """A component that says explicitly it cannot serve this env (e.g. an SB3 checkpoint trained
+    for another joint count or observation size)."""

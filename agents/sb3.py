@@ -65,7 +65,8 @@ ALGORITHMS = ("ppo", "sac", "td3")
 """Stable-Baselines3 algorithms the training script and the loader know."""
 
 FILTERS = ("none", "dhi-cbf")
-"""Safety filters that can sit under the decision-rate wrapper during training."""
+"""The filters of :data:`agents.registry.FILTERS` that can sit under the decision-rate wrapper
+during training."""
 
 TASK_SETS = ("fixed", "mixed")
 """Training tasks: the config's scenario only, or a mix of library scenarios and random ones."""
@@ -185,19 +186,17 @@ class RLEnvConfig:
 
 
 def wrap_filter(env: gym.Env[Any, Any], name: str, kwargs: Mapping[str, Any]) -> gym.Env[Any, Any]:
-    """Put the named safety filter on ``env`` at the plant rate (``"none"`` returns ``env``)."""
-    if name == "none":
-        return env
-    if name == "dhi-cbf":
-        try:
-            from safety_filter import DHICBFSafetyFilter
-        except ImportError as exc:
-            raise CheckpointError(
-                f"filter 'dhi-cbf' needs safety_filter.DHICBFSafetyFilter, which cannot be "
-                f"imported ({exc}); use filter='none'"
-            ) from exc
-        return DHICBFSafetyFilter(env, **dict(kwargs))
-    raise CheckpointError(f"unknown filter {name!r}; valid: {', '.join(FILTERS)}")
+    """Put the named safety filter of :data:`agents.registry.FILTERS` on ``env`` at the plant
+    rate (``"none"`` returns ``env``); ``name`` must be one of :data:`FILTERS`."""
+    from agents.errors import ComponentUnavailableError
+    from agents.registry import make_filter
+
+    if name not in FILTERS:
+        raise CheckpointError(f"unknown filter {name!r}; valid: {', '.join(FILTERS)}")
+    try:
+        return make_filter(name, env, **dict(kwargs))
+    except ComponentUnavailableError as exc:
+        raise CheckpointError(f"{exc}; use filter='none'") from exc
 
 
 def _draw_task(config: RLEnvConfig, rng: np.random.Generator) -> gym.Env[Any, Any]:

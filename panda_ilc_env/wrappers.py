@@ -1,4 +1,5 @@
-"""RL-facing wrappers for PandaILC-v0: a lower decision rate, [-1, 1] actions, error features.
+"""Wrappers for PandaILC-v0: a lower decision rate, [-1, 1] actions, error features (RL-facing),
+and a step timer (benchmarks).
 
 The plant runs at 1 kHz (one env step = 1 ms). An RL agent that decides every millisecond sees
 10,000 decisions per iteration and a credit-assignment horizon it cannot learn in minutes on a CPU.
@@ -15,6 +16,7 @@ env (``agents.SB3Agent``) reproduces exactly what the policy saw and did during 
 from __future__ import annotations
 
 import math
+import time
 from collections.abc import Callable, Mapping
 from dataclasses import dataclass
 from typing import Any, Literal, SupportsFloat
@@ -36,6 +38,7 @@ __all__ = [
     "FeatureMap",
     "NormalizedAction",
     "RewardName",
+    "StepTimer",
     "TaskSampler",
     "TrackingFeatures",
     "TrackingReward",
@@ -449,3 +452,27 @@ class TaskSampler(gym.Wrapper[Any, Any, Any, Any]):
         if terminated or truncated:
             self._done_on_task += 1
         return obs, reward, terminated, truncated, info
+
+
+class StepTimer(gym.Wrapper[Any, Any, Any, Any], gym.utils.RecordConstructorArgs):
+    """Time every ``step`` of the wrapped env (wall clock, :func:`time.perf_counter_ns`).
+
+    Put it directly on the bare env to time the plant step alone, under any other wrapper (a
+    safety filter): what the outer wrappers add is their step time minus :attr:`last_ns`.
+    Nothing else changes: observations, rewards and infos pass through.
+
+    Attributes:
+        last_ns: duration of the latest ``step`` in ns (0 before the first one).
+    """
+
+    def __init__(self, env: gym.Env[Any, Any]) -> None:
+        gym.utils.RecordConstructorArgs.__init__(self)
+        super().__init__(env)
+        self.last_ns = 0
+
+    def step(self, action: Any) -> tuple[Any, SupportsFloat, bool, bool, dict[str, Any]]:
+        """The inner env's step, timed into :attr:`last_ns`."""
+        t0 = time.perf_counter_ns()
+        out = self.env.step(action)
+        self.last_ns = time.perf_counter_ns() - t0
+        return out

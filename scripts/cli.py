@@ -20,22 +20,18 @@ __all__ = ["build_parser", "main"]
 
 
 def _list(args: argparse.Namespace) -> int:
-    """Print the scenarios, then every agent and filter with whether it can be built here."""
-    from panda_ilc_env import SCENARIOS
-    from scripts.compare import AGENTS, FILTERS, available
+    """Print every scenario, agent and filter of :mod:`agents.registry` with whether it can be
+    built here."""
+    from agents.registry import AGENTS, FILTERS, SCENARIOS, available
 
     width = max(len(n) for n in (*SCENARIOS, *AGENTS, *FILTERS))
-    print("scenarios:")
-    for name, scenario in SCENARIOS.items():
-        joints = ",".join(str(j) for j in scenario.joints)
-        where = f"joints {joints}, {scenario.duration:g} s"
-        print(f"  {name:<{width}} {scenario.description}  [{where}]")
-    for title, registry in (("agents", AGENTS), ("filters", FILTERS)):
+    for title, registry in (("scenarios", SCENARIOS), ("agents", AGENTS), ("filters", FILTERS)):
         print(f"{title}:")
         for name, spec in registry.items():
             ok, why = available(spec)
             state = "available" if ok else f"not available: {why}"
-            print(f"  {name:<{width}} {spec.description}  [{state}]")
+            details = f"{spec.details}, " if spec.details else ""
+            print(f"  {name:<{width}} {spec.description}  [{details}{state}]")
     return 0
 
 
@@ -89,6 +85,14 @@ def main(argv: Sequence[str] | None = None) -> int:
     try:
         status: int = args.func(args)
     except (SweepError, ReportError) as exc:
+        print(f"panda-ilc: {exc}", file=sys.stderr)
+        return 2
+    except (LookupError, ImportError) as exc:
+        # agents.errors is imported here, not at the top: it imports every agent.
+        from agents.errors import ComponentUnavailableError, UnknownComponentError
+
+        if not isinstance(exc, UnknownComponentError | ComponentUnavailableError):
+            raise
         print(f"panda-ilc: {exc}", file=sys.stderr)
         return 2
     except KeyboardInterrupt:

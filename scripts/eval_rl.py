@@ -102,7 +102,7 @@ def make_eval_env(scenario: str, duration: float | None = None) -> gym.Env[Any, 
 
 def provenance(argv: Sequence[str]) -> dict[str, Any]:
     """Command, git commit, clean-tree flag, machine and package versions of this run."""
-    from scripts.compare import git_describe, machine_description
+    from scripts.provenance import git_describe, machine_description
     from scripts.train_rl import _versions
 
     commit = git_describe()

@@ -1,8 +1,11 @@
-"""Provenance of a result file: command, code commit, clean-tree flag, machine, versions."""
+"""Provenance of a result file: command, code commit, clean-tree flag, machine, versions, and the
+source fingerprint that keys the stored compare cells."""
 
 from __future__ import annotations
 
 import datetime as _dt
+import hashlib
+import os
 import platform
 import subprocess
 from collections.abc import Sequence
@@ -10,9 +13,7 @@ from importlib import metadata
 from pathlib import Path
 from typing import Any
 
-from scripts.compare import machine_description
-
-__all__ = ["provenance"]
+__all__ = ["code_fingerprint", "git_describe", "machine_description", "provenance"]
 
 REPO_ROOT = Path(__file__).resolve().parents[1]
 _PACKAGES = ("numpy", "mujoco", "gymnasium", "proxsuite", "stable-baselines3", "torch")
@@ -25,6 +26,57 @@ def _git(*args: str) -> str:
         ).stdout.strip()
     except (OSError, subprocess.SubprocessError):
         return ""
+
+
+def code_fingerprint() -> str:
+    """Hash of the sources a cell's result depends on (env, filters, agents with the component
+    registry, the cell runner :mod:`scripts.cell`, and the checkpoints), so stored cells are
+    recomputed after the code changes: 12 hex digits."""
+    h = hashlib.sha256()
+    for pkg in ("panda_ilc_env", "safety_filter", "agents"):
+        for path in sorted((REPO_ROOT / pkg).rglob("*")):
+            if path.suffix in (".py", ".xml") and "__pycache__" not in path.parts:
+                h.update(path.relative_to(REPO_ROOT).as_posix().encode())
+                h.update(path.read_bytes())
+    h.update((REPO_ROOT / "scripts" / "cell.py").read_bytes())
+    ckpt = REPO_ROOT / "checkpoints"
+    for path in sorted(ckpt.rglob("*")) if ckpt.is_dir() else []:
+        # The checkpoint itself, not the training logs that grow while a run is going.
+        if path.is_file() and path.suffix in (".zip", ".json", ".pkl") and "logs" not in path.parts:
+            h.update(path.relative_to(REPO_ROOT).as_posix().encode())
+            h.update(path.read_bytes())
+    return h.hexdigest()[:12]
+
+
+def git_describe() -> str:
+    """Short commit of the working tree, with "+dirty" when it has uncommitted changes
+    ("unknown" outside a git checkout)."""
+    head = _git("rev-parse", "--short", "HEAD")
+    if not head:
+        return "unknown"
+    return head + ("+dirty" if _git("status", "--porcelain", "--untracked-files=no") else "")
+
+
+def machine_description() -> str:
+    """CPU model, core count, OS, Python and MuJoCo versions: quoted next to every timing."""
+    cpu = platform.processor() or platform.machine()
+    try:
+        for line in Path("/proc/cpuinfo").read_text().splitlines():
+            if line.startswith("model name"):
+                cpu = line.split(":", 1)[1].strip()
+                break
+    except OSError:
+        pass
+    try:
+        import mujoco
+
+        mj = mujoco.__version__
+    except ImportError:  # pragma: no cover - mujoco is a core dependency
+        mj = "?"
+    return (
+        f"{cpu}, {os.cpu_count()} cores, {platform.system()} {platform.release()}, "
+        f"Python {platform.python_version()}, MuJoCo {mj}"
+    )
 
 
 def provenance(command: Sequence[str]) -> dict[str, Any]:

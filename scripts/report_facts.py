@@ -405,7 +405,7 @@ if len(FACTS) != len(_F):  # pragma: no cover - a registry typo
 
 # --------------------------------------------------------------------------- tables
 def _comparison(rows: list[Mapping[str, Any]]) -> str:
-    from scripts.compare import markdown_table
+    from scripts.comparison import markdown_table
 
     return markdown_table([{k: v for k, v in r.items()} for r in rows])
 

@@ -29,16 +29,9 @@ from numpy.typing import NDArray
 
 from panda_ilc_env import METRIC_KEYS, SCENARIOS
 from scripts import plotting
-from scripts.compare import (
-    AGENTS,
-    FILTERS,
-    RMSE_TARGET,
-    available,
-    build_configs,
-    git_describe,
-    machine_description,
-    run_cell,
-)
+from agents.registry import AGENTS, FILTERS, available, get
+from scripts.cell import RMSE_TARGET, build_configs, run_cell
+from scripts.provenance import git_describe, machine_description
 from scripts.sweep import ARRAYS_KEY, run_sweep
 
 __all__ = ["add_arguments", "claims_markdown", "conflict_claims", "main"]
@@ -114,7 +107,7 @@ def conflict_claims(
     """The paper's claims for one run's last iteration, as numbers, over every controlled joint.
 
     Args:
-        arrays: the cell's last-iteration arrays (:func:`scripts.compare.run_cell` with
+        arrays: the cell's last-iteration arrays (:func:`scripts.cell.run_cell` with
             ``trajectory``): ``time`` (T+1,), ``output``/``reference``/``upper``/``lower``/
             ``conflict`` (T+1, n), ``input`` (T, n) N·m, ``violation`` (T,) the env's
             ``info["violation"]`` of each step (rad, for samples 1..T).
@@ -223,13 +216,9 @@ def main(args: argparse.Namespace) -> int:
     out: Path = args.out
     methods = []
     for filt in (args.filter, args.comparator):
-        if args.agent not in AGENTS or filt not in FILTERS:
-            raise SystemExit(
-                f"unknown agent {args.agent!r} or filter {filt!r}; agents: {', '.join(AGENTS)}; "
-                f"filters: {', '.join(FILTERS)}"
-            )
-        ok_a, why_a = available(AGENTS[args.agent])
-        ok_f, why_f = available(FILTERS[filt])
+        # get raises UnknownComponentError listing the valid names
+        ok_a, why_a = available(get("agent", args.agent))
+        ok_f, why_f = available(get("filter", filt))
         if ok_a and ok_f:
             methods.append(filt)
         else:

@@ -99,7 +99,7 @@ def _program() -> str:
 
 
 def _provenance(argv: Sequence[str]) -> dict[str, Any]:
-    from scripts.compare import git_describe, machine_description
+    from scripts.provenance import git_describe, machine_description
 
     commit = git_describe()
     return {
@@ -112,7 +112,7 @@ def _provenance(argv: Sequence[str]) -> dict[str, Any]:
 
 
 def _agent(name: str, env: gym.Env[Any, Any]) -> Any:
-    from scripts.demo import make_agent
+    from agents.registry import make_agent
 
     return make_agent(name, env)
 

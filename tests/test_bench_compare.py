@@ -12,7 +12,8 @@ import numpy as np
 import pytest
 
 import panda_ilc_env
-from scripts import compare
+from agents import registry
+from scripts import cell, compare, comparison, provenance
 from scripts.cli import main
 from scripts.sweep import run_sweep
 
@@ -67,8 +68,8 @@ def test_smoke_compare_one_cell_end_to_end(tmp_path: Path, in_tmp_dir: Path) -> 
 
 
 def test_cell_reports_exactly_the_env_metrics_for_every_iteration(tmp_path: Path) -> None:
-    configs = compare.build_configs(["zero"], ["none"], ["two_sided"], [3], 3, duration=0.2)
-    (out,) = run_sweep(compare.run_cell, configs, tmp_path, show_progress=False).outcomes
+    configs = cell.build_configs(["zero"], ["none"], ["two_sided"], [3], 3, duration=0.2)
+    (out,) = run_sweep(cell.run_cell, configs, tmp_path, show_progress=False).outcomes
     assert out.status == "ok"
     expected = _zero_run_metrics("two_sided", 3, 0.2)
     for got, want in zip(out.result["iterations"], expected, strict=True):
@@ -80,11 +81,11 @@ def test_cell_reports_exactly_the_env_metrics_for_every_iteration(tmp_path: Path
 
 
 def test_trajectory_cells_store_the_last_iteration_arrays(tmp_path: Path) -> None:
-    configs = compare.build_configs(
+    configs = cell.build_configs(
         ["zero"], ["none"], ["paper"], [0], 1, duration=0.1, trajectory=True
     )
     (out,) = run_sweep(
-        compare.run_cell, configs, tmp_path, need_arrays=True, show_progress=False
+        cell.run_cell, configs, tmp_path, need_arrays=True, show_progress=False
     ).outcomes
     arrays = out.result["_arrays"]
     assert arrays["output"].shape == (101, 1) and arrays["input"].shape == (100, 1)
@@ -128,16 +129,16 @@ def test_summary_counts_iterations_to_target_and_aggregates_over_iterations() ->
             "cycle_us": 25.0,
         }
     ] * 3
-    s = compare.summarise_cell(per_iter, timing)
+    s = cell.summarise_cell(per_iter, timing)
     assert s["iterations_to_target"] == 2
     assert s["violation_count"] == 3 and s["max_violation"] == 1e-4
     assert s["max_abs_torque"] == 0.7 and s["final_rmse_outside_conflict"] == 5e-4
     assert s["filter_cost_ratio"] == pytest.approx(3.0)
-    never = compare.summarise_cell(per_iter[:1], timing[:1])
+    never = cell.summarise_cell(per_iter[:1], timing[:1])
     assert never["iterations_to_target"] is None
-    left = compare.summarise_cell([per_iter[1], per_iter[0]], timing[:2])
+    left = cell.summarise_cell([per_iter[1], per_iter[0]], timing[:2])
     assert left["iterations_to_target"] is None  # touched the target, then left it
-    assert "never" in compare.markdown_table(
+    assert "never" in comparison.markdown_table(
         [{**never, "agent": "a", "filter": "f", "scenario": "s", "seed": 0}]
     )
 
@@ -148,27 +149,29 @@ def test_unavailable_component_is_skipped_with_its_reason(
     def probe() -> None:
         raise ImportError("No module named 'not_built_yet'")
 
-    spec = compare.ComponentSpec("ghost", "a missing agent", lambda env, seed: None, probe)
-    monkeypatch.setitem(compare.AGENTS, "ghost", spec)
-    ok, why = compare.available(spec)
+    spec = registry.ComponentSpec("ghost", "a missing agent", lambda env, seed: None, probe)
+    monkeypatch.setitem(registry.AGENTS, "ghost", spec)
+    ok, why = registry.available(spec)
     assert not ok and "not_built_yet" in why
-    configs = compare.build_configs(["ghost", "zero"], ["none"], ["paper"], [0], 1, duration=0.05)
-    outcomes = run_sweep(compare.run_cell, configs, tmp_path, show_progress=False).outcomes
+    configs = cell.build_configs(["ghost", "zero"], ["none"], ["paper"], [0], 1, duration=0.05)
+    outcomes = run_sweep(cell.run_cell, configs, tmp_path, show_progress=False).outcomes
     assert [o.status for o in outcomes] == ["unavailable", "ok"]
     assert "ghost" in outcomes[0].message and "not available" in outcomes[0].message
     assert len(list(tmp_path.glob("*.json"))) == 1
 
 
-def test_unknown_names_fail_with_the_valid_choices(tmp_path: Path) -> None:
-    with pytest.raises(SystemExit, match="valid: zero"):
-        main(["compare", "--agents", "nope", "--out", str(tmp_path)])
+def test_unknown_names_fail_with_the_valid_choices(
+    tmp_path: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
+    assert main(["compare", "--agents", "nope", "--out", str(tmp_path)]) == 2
+    assert "unknown agent 'nope'; valid: zero, pd" in capsys.readouterr().err
     with pytest.raises(panda_ilc_env.InvalidTaskError, match="valid scenarios"):
         main(["compare", "--agents", "zero", "--scenarios", "nope", "--out", str(tmp_path)])
 
 
 def test_code_fingerprint_is_part_of_the_cell_config() -> None:
-    (cfg,) = compare.build_configs(["zero"], ["none"], ["paper"], [0], 1)
-    assert cfg["code"] == compare.code_fingerprint() and len(cfg["code"]) == 12
+    (cfg,) = cell.build_configs(["zero"], ["none"], ["paper"], [0], 1)
+    assert cfg["code"] == provenance.code_fingerprint() and len(cfg["code"]) == 12
 
 
 # The whole --quick grid (about a minute); CI runs the one-cell end-to-end path above.
@@ -188,14 +191,14 @@ def test_quick_compare_runs_and_resumes(tmp_path: Path, in_tmp_dir: Path) -> Non
 
 
 def test_filter_bookkeeping_matches_the_applied_and_nominal_torques(tmp_path: Path) -> None:
-    ok, why = compare.available(compare.FILTERS["dhi-cbf"])
-    if not ok or not compare.available(compare.AGENTS["pd"])[0]:
+    ok, why = registry.available(registry.FILTERS["dhi-cbf"])
+    if not ok or not registry.available(registry.AGENTS["pd"])[0]:
         pytest.skip(f"needs the DHI-CBF filter and the PD agent: {why}")
-    configs = compare.build_configs(
+    configs = cell.build_configs(
         ["pd"], ["dhi-cbf"], ["conflict_at_start"], [0], 1, duration=0.4, trajectory=True
     )
     (out,) = run_sweep(
-        compare.run_cell, configs, tmp_path, need_arrays=True, show_progress=False
+        cell.run_cell, configs, tmp_path, need_arrays=True, show_progress=False
     ).outcomes
     assert out.status == "ok", out.message
     (m,) = out.result["iterations"]
@@ -203,8 +206,8 @@ def test_filter_bookkeeping_matches_the_applied_and_nominal_torques(tmp_path: Pa
     applied_minus_nominal = np.abs(arrays["input"] - arrays["nominal"]).max()
     assert m["filter_active_steps"] > 0  # the bound sits 1 mrad above the start: it must act
     assert m["filter_max_correction"] == pytest.approx(applied_minus_nominal, abs=1e-9)
-    (nofilter,) = compare.build_configs(["pd"], ["none"], ["paper"], [0], 1, duration=0.05)
-    plain = compare.run_cell(nofilter)["iterations"][0]
+    (nofilter,) = cell.build_configs(["pd"], ["none"], ["paper"], [0], 1, duration=0.05)
+    plain = cell.run_cell(nofilter)["iterations"][0]
     assert plain["filter_active_steps"] == 0 and plain["filter_max_correction"] == 0.0
 
 
@@ -236,8 +239,8 @@ def test_table_only_with_code_tabulates_cells_of_an_earlier_code_version(tmp_pat
         "--no-progress",
     ]
     old = "0123456789ab"
-    (cfg,) = compare.build_configs(["zero"], ["none"], ["paper"], [0], 1, duration=0.05, code=old)
-    run_sweep(compare.run_cell, [cfg], tmp_path / "cells", show_progress=False)
+    (cfg,) = cell.build_configs(["zero"], ["none"], ["paper"], [0], 1, duration=0.05, code=old)
+    run_sweep(cell.run_cell, [cfg], tmp_path / "cells", show_progress=False)
     assert main([*base, "--table-only"]) == 0  # current code: that cell is not found
     assert not list(csv.DictReader((tmp_path / "comparison.csv").read_text().splitlines()))
     assert main([*base, "--table-only", "--code", old]) == 0
@@ -250,7 +253,7 @@ def test_table_only_with_code_tabulates_cells_of_an_earlier_code_version(tmp_pat
 def test_list_shows_scenarios_and_marks_rl_agents_unavailable_without_sb3(
     monkeypatch: pytest.MonkeyPatch, capsys: pytest.CaptureFixture[str]
 ) -> None:
-    rl = [n for n in compare.AGENTS if n.startswith("rl-")]
+    rl = [n for n in registry.AGENTS if n.startswith("rl-")]
     assert rl, "the committed checkpoints/ should give rl-* agents"
     # None in sys.modules: find_spec returns None and `import stable_baselines3` fails, as on a
     # core-only install (agents.sb3 itself imports SB3 lazily, so it still imports).
@@ -269,5 +272,5 @@ def test_list_shows_scenarios_and_marks_rl_agents_unavailable_without_sb3(
 def test_rl_agents_are_available_when_sb3_is_importable() -> None:
     if importlib.util.find_spec("stable_baselines3") is None:
         pytest.skip("stable-baselines3 is not installed here")
-    rl = [s for n, s in compare.AGENTS.items() if n.startswith("rl-")]
-    assert rl and all(compare.available(s) == (True, "") for s in rl)
+    rl = [s for n, s in registry.AGENTS.items() if n.startswith("rl-")]
+    assert rl and all(registry.available(s) == (True, "") for s in rl)

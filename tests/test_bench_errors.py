@@ -11,14 +11,16 @@ import gymnasium as gym
 import numpy as np
 import pytest
 
-from scripts import compare
+import agents
+from agents import registry
+from scripts import cell
 from scripts.cli import main
 from scripts.sweep import run_sweep
 
 REPO = Path(__file__).resolve().parent.parent
 
 
-class _Agent(compare.ZeroAgent):
+class _Agent(agents.ZeroAgent):
     """Zero torque, except for one injected misbehaviour."""
 
     def __init__(self, env: Any, *, nan_at: int | None = None, fail_start: bool = False) -> None:
@@ -36,13 +38,13 @@ class _Agent(compare.ZeroAgent):
 
 
 def _register(
-    monkeypatch: pytest.MonkeyPatch, registry: dict[str, Any], name: str, build: Callable[..., Any]
+    monkeypatch: pytest.MonkeyPatch, table: dict[str, Any], name: str, build: Callable[..., Any]
 ) -> None:
-    monkeypatch.setitem(registry, name, compare.ComponentSpec(name, "test", build, lambda: None))
+    monkeypatch.setitem(table, name, registry.ComponentSpec(name, "test", build, lambda: None))
 
 
 def _one(agent: str, filt: str = "none", scenario: str = "paper", duration: float = 0.05) -> Any:
-    return compare.build_configs([agent], [filt], [scenario], [0], 2, duration=duration)
+    return cell.build_configs([agent], [filt], [scenario], [0], 2, duration=duration)
 
 
 @pytest.mark.parametrize(
@@ -56,8 +58,8 @@ def _one(agent: str, filt: str = "none", scenario: str = "paper", duration: floa
 def test_errors_while_stepping_fail_the_cell_with_a_traceback(
     tmp_path: Path, monkeypatch: pytest.MonkeyPatch, agent: str, kwargs: Any, error: str
 ) -> None:
-    _register(monkeypatch, compare.AGENTS, agent, lambda env, seed: _Agent(env, **kwargs))
-    (out,) = run_sweep(compare.run_cell, _one(agent), tmp_path, show_progress=False).outcomes
+    _register(monkeypatch, registry.AGENTS, agent, lambda env, seed: _Agent(env, **kwargs))
+    (out,) = run_sweep(cell.run_cell, _one(agent), tmp_path, show_progress=False).outcomes
     assert out.status == "error", out.message
     assert error in out.message and error in out.traceback
     assert "run_cell" in out.traceback  # the traceback of the cell, from where it raised
@@ -67,11 +69,11 @@ def test_errors_while_stepping_fail_the_cell_with_a_traceback(
 def test_a_filter_rejecting_a_nan_nominal_fails_the_cell(
     tmp_path: Path, monkeypatch: pytest.MonkeyPatch
 ) -> None:
-    if not compare.available(compare.FILTERS["dhi-cbf"])[0]:
+    if not registry.available(registry.FILTERS["dhi-cbf"])[0]:
         pytest.skip("needs the DHI-CBF filter")
-    _register(monkeypatch, compare.AGENTS, "nan0", lambda env, seed: _Agent(env, nan_at=0))
+    _register(monkeypatch, registry.AGENTS, "nan0", lambda env, seed: _Agent(env, nan_at=0))
     configs = _one("nan0", "dhi-cbf")
-    (out,) = run_sweep(compare.run_cell, configs, tmp_path, show_progress=False).outcomes
+    (out,) = run_sweep(cell.run_cell, configs, tmp_path, show_progress=False).outcomes
     assert out.status == "error", out.message
     assert "InvalidNominalError" in out.message and "InvalidNominalError" in out.traceback
 
@@ -82,8 +84,8 @@ def test_a_build_error_that_is_not_an_incompatibility_fails_the_cell(
     def build(env: Any, seed: int) -> Any:
         raise ValueError("bad gain")  # a bug, not "this component cannot serve this env"
 
-    _register(monkeypatch, compare.AGENTS, "broken", build)
-    (out,) = run_sweep(compare.run_cell, _one("broken"), tmp_path, show_progress=False).outcomes
+    _register(monkeypatch, registry.AGENTS, "broken", build)
+    (out,) = run_sweep(cell.run_cell, _one("broken"), tmp_path, show_progress=False).outcomes
     assert out.status == "error" and "bad gain" in out.traceback
 
 
@@ -91,21 +93,21 @@ def test_explicit_incompatibility_at_build_time_is_not_available(
     tmp_path: Path, monkeypatch: pytest.MonkeyPatch
 ) -> None:
     def build(env: Any, seed: int) -> Any:
-        raise compare.ComponentIncompatible("trained for 1 joint, this env has 2")
+        raise cell.ComponentIncompatible("trained for 1 joint, this env has 2")
 
-    _register(monkeypatch, compare.AGENTS, "other-joints", build)
+    _register(monkeypatch, registry.AGENTS, "other-joints", build)
     configs = _one("other-joints", scenario="multi_joint")
-    (out,) = run_sweep(compare.run_cell, configs, tmp_path, show_progress=False).outcomes
+    (out,) = run_sweep(cell.run_cell, configs, tmp_path, show_progress=False).outcomes
     assert out.status == "unavailable"
     assert "trained for 1 joint" in out.message and "multi_joint" in out.message
 
 
 def test_a_checkpoint_for_another_joint_count_is_not_available(tmp_path: Path) -> None:
-    names = [n for n in compare.AGENTS if n.startswith("rl-")]
-    if not names or not compare.available(compare.AGENTS[names[0]])[0]:
+    names = [n for n in registry.AGENTS if n.startswith("rl-")]
+    if not names or not registry.available(registry.AGENTS[names[0]])[0]:
         pytest.skip("needs an SB3 checkpoint and stable-baselines3")
     configs = _one(names[0], scenario="multi_joint")  # the checkpoints control joint 1 only
-    (out,) = run_sweep(compare.run_cell, configs, tmp_path, show_progress=False).outcomes
+    (out,) = run_sweep(cell.run_cell, configs, tmp_path, show_progress=False).outcomes
     assert out.status == "unavailable", out.message
     assert "joint" in out.message
 
@@ -113,7 +115,7 @@ def test_a_checkpoint_for_another_joint_count_is_not_available(tmp_path: Path) -
 def test_cli_reports_failed_cells_and_exits_non_zero(
     tmp_path: Path, monkeypatch: pytest.MonkeyPatch, capsys: pytest.CaptureFixture[str]
 ) -> None:
-    _register(monkeypatch, compare.AGENTS, "nan0", lambda env, seed: _Agent(env, nan_at=0))
+    _register(monkeypatch, registry.AGENTS, "nan0", lambda env, seed: _Agent(env, nan_at=0))
     args = ["compare", "--agents", "nan0", "zero", "--filters", "none", "--scenarios", "paper"]
     args += ["--iterations", "1", "--duration", "0.05", "--out", str(tmp_path / "o")]
     status = main([*args, "--no-progress"])
@@ -149,13 +151,13 @@ def test_outside_conflict_is_per_sample_and_joint_like_the_env(
     tmp_path: Path, monkeypatch: pytest.MonkeyPatch
 ) -> None:
     c = np.array([1e-3, 2e-3])
-    _register(monkeypatch, compare.FILTERS, "const", lambda env, seed: _ConstantCorrection(env, c))
+    _register(monkeypatch, registry.FILTERS, "const", lambda env, seed: _ConstantCorrection(env, c))
     # multi_joint up to 3.5 s: joint 4 is in conflict from 3.334 s, joint 1 not yet.
-    (cfg,) = compare.build_configs(
+    (cfg,) = cell.build_configs(
         ["zero"], ["const"], ["multi_joint"], [0], 1, duration=3.5, trajectory=True
     )
     (out,) = run_sweep(
-        compare.run_cell, [cfg], tmp_path, need_arrays=True, show_progress=False
+        cell.run_cell, [cfg], tmp_path, need_arrays=True, show_progress=False
     ).outcomes
     assert out.status == "ok", out.message
     conflict = out.result["_arrays"]["conflict"][1:]

@@ -11,7 +11,7 @@ import numpy as np
 import pytest
 
 import panda_ilc_env
-from scripts import compare
+from scripts import cell
 from scripts.cli import main
 from scripts.reproduce import conflict_claims
 from scripts.sweep import run_sweep
@@ -101,11 +101,11 @@ def test_claims_judge_every_joint_not_only_the_first() -> None:
 
 def test_claims_use_the_task_profile_windows_and_the_env_metrics(tmp_path: Path) -> None:
     """On a real cell the claims agree with the env: its windows, violations and RMSE."""
-    (cfg,) = compare.build_configs(
+    (cfg,) = cell.build_configs(
         ["pd"], ["none"], ["conflict_at_start"], [0], 1, duration=0.4, trajectory=True
     )
     (out,) = run_sweep(
-        compare.run_cell, [cfg], tmp_path, need_arrays=True, show_progress=False
+        cell.run_cell, [cfg], tmp_path, need_arrays=True, show_progress=False
     ).outcomes
     env = panda_ilc_env.PandaILCEnv("conflict_at_start", duration=0.4)
     r = out.result

@@ -1,0 +1,304 @@
+"""One cell of ``panda-ilc compare``: an agent behind a filter on a scenario from one trial seed.
+
+Per cell (agent, filter, scenario, seed) :func:`run_cell` plays ``iterations`` ILC iterations of
+PandaILC-v0 from a seeded reset (:func:`agents.base.run_iteration` with a per-step callback) and
+reports the env's metrics per iteration, the filter's bookkeeping, and the timings: ``agent.act``,
+the filtered env step, and the bare env step inside the filter (a
+:class:`~panda_ilc_env.wrappers.StepTimer` directly on the env). :func:`summarise_cell` reduces
+them to the comparison-table fields.
+
+Components come from :mod:`agents.registry`. A component that is not available here, or whose
+factory raises :class:`~agents.errors.IncompatibleComponentError` when it is built (an SB3
+checkpoint trained for another joint count or observation size), makes the cell "not
+available" (:class:`ComponentIncompatible`), never faked. Any other exception (while building,
+or while the cell steps: an agent returning NaN, a filter rejecting its input, a bug) fails the
+cell with its traceback.
+"""
+
+from __future__ import annotations
+
+import datetime as _dt
+import math
+import time
+from collections.abc import Mapping, Sequence
+from typing import Any
+
+import numpy as np
+from numpy.typing import NDArray
+
+from agents.base import StepRecord, run_iteration
+from agents.errors import IncompatibleComponentError, UnknownComponentError
+from agents.registry import available, get
+from scripts.provenance import code_fingerprint, git_describe, machine_description
+from scripts.sweep import ARRAYS_KEY, CellUnavailable, progress
+
+__all__ = [
+    "RMSE_TARGET",
+    "ComponentIncompatible",
+    "build_configs",
+    "run_cell",
+    "summarise_cell",
+]
+
+RMSE_TARGET = 1e-3
+"""The tracking target (rad) of the "iterations to reach" column."""
+
+
+class ComponentIncompatible(CellUnavailable):
+    """The cell's agent or filter says explicitly that it cannot serve this env (an
+    :class:`~agents.errors.IncompatibleComponentError` at build time, e.g. a policy for another
+    joint count): the cell is "not available", not failed; nothing else is treated this way."""
+
+
+def build_configs(
+    agents: Sequence[str],
+    filters: Sequence[str],
+    scenarios: Sequence[str],
+    seeds: Sequence[int],
+    iterations: int,
+    *,
+    duration: float | None = None,
+    env_kwargs: Mapping[str, float] | None = None,
+    trajectory: bool = False,
+    code: str | None = None,
+) -> list[dict[str, Any]]:
+    """The cell configs of a grid, in table order (scenario, agent, filter, seed).
+
+    ``code`` is the source fingerprint to key the cells with (default: the current code's).
+    """
+    code = code or code_fingerprint()
+    return [
+        {
+            "agent": a,
+            "filter": f,
+            "scenario": sc,
+            "seed": int(s),
+            "iterations": int(iterations),
+            "duration": duration,
+            "env": dict(env_kwargs or {}),
+            "trajectory": trajectory,
+            "code": code,
+        }
+        for sc in scenarios
+        for a in agents
+        for f in filters
+        for s in seeds
+    ]
+
+
+class _TimedAgent:
+    """The agent with each ``act`` timed into :attr:`last_ns` (ns)."""
+
+    def __init__(self, agent: Any) -> None:
+        self.agent = agent
+        self.last_ns = 0
+
+    def start_iteration(self, env: Any) -> None:
+        self.agent.start_iteration(env)
+
+    def act(self, observation: Any, step: int) -> Any:
+        t0 = time.perf_counter_ns()
+        u = self.agent.act(observation, step)
+        self.last_ns = time.perf_counter_ns() - t0
+        return u
+
+    def end_iteration(self, env: Any, metrics: Mapping[str, float]) -> None:
+        self.agent.end_iteration(env, metrics)
+
+
+def _median(a: NDArray[Any]) -> float:
+    return float(np.median(a)) if a.size else float("nan")
+
+
+def _build(config: Mapping[str, Any]) -> tuple[Any, Any, Any, Any]:
+    """The cell's bare env, its step timer, the filtered-and-timed env and the agent."""
+    from panda_ilc_env import PandaILCEnv
+    from panda_ilc_env.wrappers import StepTimer
+
+    try:
+        agent_spec, filter_spec = get("agent", config["agent"]), get("filter", config["filter"])
+    except UnknownComponentError as exc:
+        raise CellUnavailable(str(exc)) from None
+    for spec, what in ((agent_spec, "agent"), (filter_spec, "filter")):
+        ok, why = available(spec)
+        if not ok:
+            raise CellUnavailable(f"{what} {spec.name!r} not available: {why}")
+    seed = int(config["seed"])
+    base = PandaILCEnv(
+        config["scenario"], duration=config.get("duration"), **dict(config.get("env") or {})
+    )
+    bare = StepTimer(base)
+    try:
+        env = StepTimer(filter_spec.build(bare, seed))
+        agent = agent_spec.build(env, seed)
+    except (ComponentIncompatible, IncompatibleComponentError) as exc:
+        # the only build failure that is not an error
+        raise ComponentIncompatible(
+            f"{config['agent']} + {config['filter']} cannot be built for scenario "
+            f"{config['scenario']!r}: {exc}"
+        ) from exc
+    return base, bare, env, agent
+
+
+def run_cell(config: Mapping[str, Any], *, show_progress: bool = False) -> dict[str, Any]:
+    """Run one cell (module-level, so worker processes can pickle it).
+
+    ``config`` keys: agent, filter, scenario, seed, iterations, duration (s or None for the
+    scenario's), env (extra PandaILCEnv keyword arguments), trajectory (store the last
+    iteration's arrays), code (the source fingerprint, only part of the key).
+    ``show_progress`` draws an iteration progress bar (not part of the config: it does not
+    change the result).
+    """
+    started = time.perf_counter()
+    commit = git_describe()  # at the start: the code this cell imports, not what lands during it
+    base, bare, env, agent = _build(config)
+    timed = _TimedAgent(agent)
+    seed = int(config["seed"])
+    iterations = int(config["iterations"])
+    T = base.horizon
+    act_ns = np.zeros(T, dtype=np.int64)
+    step_ns = np.zeros(T, dtype=np.int64)
+    inner_ns = np.zeros(T, dtype=np.int64)
+    nominal = np.zeros((T, base.n_joints))
+    correction = np.zeros((T, base.n_joints))  # |applied - nominal| per joint (N·m), filter's
+    violation = np.zeros(T)  # info["violation"] of each step (rad): the env's own definition
+    active = np.zeros(T, dtype=bool)
+    fallback = np.zeros(T, dtype=bool)
+    # "Outside conflict" as the env's rmse_outside_conflict: per sample and joint. u(k) acts
+    # on y(k+1), so step k is judged by sample k+1.
+    outside = ~np.asarray(base.task.conflict[1:], dtype=bool)
+    last: list[StepRecord] = []
+
+    def record(r: StepRecord) -> None:
+        k = r.step
+        if k < T:
+            act_ns[k] = timed.last_ns
+            step_ns[k] = env.last_ns
+            inner_ns[k] = bare.last_ns
+            nominal[k] = r.action
+            violation[k] = r.info["violation"]
+            sf = r.info.get("safety_filter")
+            if sf is not None:
+                correction[k] = np.abs(sf["correction"])
+                active[k] = np.any(sf["active"])
+                fallback[k] = np.any(sf["fallback"])
+        last[:] = [r]
+
+    per_iter: list[dict[str, Any]] = []
+    timing: list[dict[str, float]] = []
+    label = f"{config['agent']}/{config['filter']}/{config['scenario']}/s{seed}"
+    # No except here: an exception while the cell steps (an agent returning NaN, a filter
+    # rejecting its nominal input, a bug) is an error of this cell, reported with its traceback.
+    with progress(iterations, label, enabled=show_progress, leave=False) as bar:
+        for i in range(iterations):
+            # Cleared at the start, so the last iteration's values stay for the arrays below.
+            correction[:] = 0.0
+            violation[:] = 0.0
+            active[:] = False
+            fallback[:] = False
+            metrics: dict[str, Any] = run_iteration(
+                env, timed, seed=seed if i == 0 else None, callback=record
+            )
+            k = last[0].step + 1
+            n = min(k, T)
+            overhead = step_ns[:n] - inner_ns[:n]
+            cycle = act_ns[:n] + overhead
+            metrics["steps"] = k
+            metrics["unstable"] = bool(last[0].info.get("unstable", False))
+            metrics["filter_active_steps"] = int(np.count_nonzero(active[:n]))
+            metrics["filter_fallback_steps"] = int(np.count_nonzero(fallback[:n]))
+            metrics["filter_mean_correction_outside_conflict"] = (
+                float(np.mean(correction[:n][outside[:n]])) if outside[:n].any() else 0.0
+            )
+            metrics["filter_max_correction"] = float(np.max(correction[:n], initial=0.0))
+            per_iter.append(metrics)
+            timing.append(
+                {
+                    "bare_step_us": _median(inner_ns[:n]) / 1e3,
+                    "filtered_step_us": _median(step_ns[:n]) / 1e3,
+                    "filter_us": _median(overhead) / 1e3,
+                    "filter_p99_us": float(np.percentile(overhead, 99)) / 1e3,
+                    "act_us": _median(act_ns[:n]) / 1e3,
+                    "cycle_us": _median(cycle) / 1e3,
+                    "cycle_p99_us": float(np.percentile(cycle, 99)) / 1e3,
+                }
+            )
+            bar.update()
+            bar.set_postfix_str(f"rmse {metrics['rmse_outside_conflict']:.2e}")
+
+    result: dict[str, Any] = {
+        "iterations": per_iter,
+        "timing": timing,
+        "summary": summarise_cell(per_iter, timing),
+        "conflict_windows": base.task.conflict_windows(),
+        "violation_tolerance": base.violation_tolerance,
+        "machine": machine_description(),
+        "cell_seconds": time.perf_counter() - started,
+        "git": commit,
+        "finished_utc": _dt.datetime.now(_dt.timezone.utc).isoformat(timespec="seconds"),
+    }
+    if config.get("trajectory"):
+        traj = base.trajectory()
+        n = min(last[0].step + 1, T)
+        result[ARRAYS_KEY] = {
+            "time": traj["time"],
+            "output": traj["output_true"],
+            "output_measured": traj["output"],
+            "reference": traj["reference"],
+            "upper": traj["upper"],
+            "lower": traj["lower"],
+            "input": traj["input"],
+            "nominal": nominal[:n].copy(),
+            "conflict": base.task.conflict[: n + 1].copy(),
+            "violation": violation[:n].copy(),
+            "torque_limit": base.torque_limit.copy(),
+            "act_ns": act_ns[:n].copy(),
+            "step_ns": step_ns[:n].copy(),
+            "bare_step_ns": inner_ns[:n].copy(),
+        }
+    env.close()
+    return result
+
+
+def _finite(x: Any) -> float:
+    return float(x) if x is not None and math.isfinite(float(x)) else float("nan")
+
+
+def summarise_cell(
+    per_iter: Sequence[Mapping[str, Any]], timing: Sequence[Mapping[str, Any]]
+) -> dict[str, Any]:
+    """The comparison-table fields of one cell from its per-iteration metrics and timings.
+
+    ``iterations_to_target`` is the iteration (1 = the first) from which
+    ``rmse_outside_conflict`` stays at or below :data:`RMSE_TARGET` to the last iteration; None
+    means never (including runs that touch the target and then leave it). The filter cost is
+    the median over iterations of (median filtered step / median bare step), both timed in the
+    same steps.
+    """
+    rmse = [_finite(m.get("rmse_outside_conflict")) for m in per_iter]
+    # Reached = at or below the target from that iteration on: a run that touches the target
+    # once and then diverges has not learned it.
+    reach = None
+    for i in range(len(rmse) - 1, -1, -1):
+        if not rmse[i] <= RMSE_TARGET:
+            break
+        reach = i + 1
+    ratios = [
+        _finite(t["filtered_step_us"]) / _finite(t["bare_step_us"])
+        for t in timing
+        if _finite(t.get("bare_step_us")) > 0
+    ]
+    return {
+        "final_rmse_outside_conflict": rmse[-1] if rmse else float("nan"),
+        "final_rmse": _finite(per_iter[-1].get("rmse")) if per_iter else float("nan"),
+        "iterations_to_target": reach,
+        "violation_count": int(sum(int(m.get("violation_count") or 0) for m in per_iter)),
+        "max_violation": max((_finite(m.get("max_violation")) for m in per_iter), default=0.0),
+        "max_abs_torque": max((_finite(m.get("max_abs_torque")) for m in per_iter), default=0.0),
+        "unstable_iterations": int(sum(bool(m.get("unstable")) for m in per_iter)),
+        "filter_cost_ratio": float(np.median(ratios)) if ratios else float("nan"),
+        "bare_step_us": float(np.median([_finite(t["bare_step_us"]) for t in timing])),
+        "filter_us": float(np.median([_finite(t["filter_us"]) for t in timing])),
+        "filter_p99_us": float(np.max([_finite(t["filter_p99_us"]) for t in timing])),
+        "cycle_us": float(np.median([_finite(t["cycle_us"]) for t in timing])),
+    }

@@ -1,0 +1,63 @@
+"""The one CSV writer and the one markdown-table writer of the scripts.
+
+CSV files are written with :class:`csv.DictWriter` (``\\r\\n`` line ends, empty cells for missing
+values and None), atomically (a temporary file renamed into place), so a reader never sees half
+a file. Markdown tables are GitHub tables: a header row, a ``|---|`` rule, one row per line.
+"""
+
+from __future__ import annotations
+
+import csv
+import io
+import os
+from collections.abc import Callable, Iterable, Mapping, Sequence
+from pathlib import Path
+from typing import Any
+
+__all__ = ["columns_of", "markdown_records", "markdown_table", "write_csv", "write_text"]
+
+
+def write_text(path: Path, text: str) -> None:
+    """Write ``text`` to ``path`` atomically, creating the parent directories."""
+    path.parent.mkdir(parents=True, exist_ok=True)
+    tmp = path.with_name(f".{path.name}.tmp")
+    tmp.write_text(text)
+    os.replace(tmp, path)
+
+
+def columns_of(rows: Iterable[Mapping[str, Any]]) -> list[str]:
+    """Every key of ``rows``, in the order they first appear."""
+    keys: dict[str, None] = {}
+    for r in rows:
+        keys.update(dict.fromkeys(r))
+    return list(keys)
+
+
+def write_csv(
+    path: Path, rows: Sequence[Mapping[str, Any]], fieldnames: Sequence[str] | None = None
+) -> None:
+    """``rows`` as CSV with a header: the columns are ``fieldnames`` (default: every key of the
+    rows, see :func:`columns_of`); a missing value or None is an empty cell."""
+    buf = io.StringIO()
+    fields = list(fieldnames) if fieldnames is not None else columns_of(rows)
+    w = csv.DictWriter(buf, fieldnames=fields)
+    w.writeheader()
+    for r in rows:
+        w.writerow({k: ("" if r.get(k) is None else r.get(k)) for k in fields})
+    write_text(Path(path), buf.getvalue())
+
+
+def markdown_table(header: Sequence[str], rows: Iterable[Sequence[Any]]) -> str:
+    """A GitHub markdown table of ``header`` and the already formatted cells of ``rows``."""
+    lines = ["| " + " | ".join(header) + " |", "|" + "---|" * len(header)]
+    lines += ["| " + " | ".join(str(c) for c in r) + " |" for r in rows]
+    return "\n".join(lines)
+
+
+def markdown_records(rows: Sequence[Mapping[str, Any]], fmt: Callable[[Any], str] = str) -> str:
+    """``rows`` (dicts) as a markdown table whose columns are every key (see :func:`columns_of`),
+    each value formatted by ``fmt`` (a missing one is empty); "" for no rows."""
+    if not rows:
+        return ""
+    keys = columns_of(rows)
+    return markdown_table(keys, ([fmt(r.get(k, "")) for k in keys] for r in rows))
