@@ -1,7 +1,7 @@
 """Benchmark of the safety filters: safety, conservativeness and cost.
 
-Safety: for every reading (the default filter, paper-literal time axis, iteration axis, the
-previous design, IL-CBF,
+Safety: for every filter of :data:`FILTERS` (names of :data:`agents.registry.FILTERS`: the
+default filter, the paper-literal time and iteration readings, the previous design, IL-CBF, the
 privileged oracle, and no filter), scenario and bound-ignoring nominal policy (PD tracker of the
 reference, bang-bang toward the bound, seeded uniform random), run ``--iterations`` ILC
 iterations from a seeded reset and count samples past a bound (> 1e-6 rad, the env's tolerance,
@@ -18,7 +18,7 @@ Usage::
 
     python -m scripts.bench_filter                 # everything, 50 iterations (slow)
     python -m scripts.bench_filter --quick         # 3 iterations, cost included
-    python -m scripts.bench_filter --iterations 5 --readings default oracle
+    python -m scripts.bench_filter --iterations 5 --filters dhi-cbf oracle
 
 Writes ``results/bench_filter.csv`` and ``results/bench_filter.md`` (``--out`` to change).
 """
@@ -36,11 +36,11 @@ import gymnasium as gym
 import numpy as np
 
 import panda_ilc_env  # noqa: F401  (registers PandaILC-v0)
-from safety_filter import DHICBFFilter, DHICBFSafetyFilter, SafetyFilterWrapper
-from safety_filter.comparators import ILCBFFactory, OracleFactory, OracleModelFactory
+from agents.registry import make_filter
+from safety_filter import DHICBFFilter
 from safety_filter.v1 import CONSTANT_ALPHA
 
-__all__ = ["POLICIES", "READINGS", "SCENARIOS", "cost_benchmark", "main", "safety_cell"]
+__all__ = ["FILTERS", "POLICIES", "SCENARIOS", "cost_benchmark", "main", "safety_cell"]
 
 SCENARIOS = (
     "paper",
@@ -51,50 +51,36 @@ SCENARIOS = (
     "seven_joints",
     "no_conflict",
 )
-READINGS = (
+FILTERS = (
     "none",
-    "default",
-    "no_identify",
-    "time",
-    "iteration",
-    "predictive",
-    "predictive_const",
-    "ilcbf",
+    "dhi-cbf",
+    "dhi-cbf-no-identify",
+    "dhi-cbf-time",
+    "dhi-cbf-iteration",
+    "dhi-cbf-v1",
+    "dhi-cbf-v1-const",
+    "il-cbf",
     "oracle",
-    "oracle_v1",
+    "oracle-v1",
 )
-"""``default``: :class:`safety_filter.DHICBFFilter` (the filter this package recommends);
-``no_identify``: the same with ``identify=False`` (the prior range throughout); ``time``,
-``iteration``: the paper-literal readings; ``predictive``: the previous design
-(:mod:`safety_filter.v1`, braking curve); ``predictive_const``: the previous design with the
-constant α = (3, 3)/s; ``ilcbf``: the paper's comparator; ``oracle``: privileged, the default
-filter's rows on the true MuJoCo state and gain; ``oracle_v1``: privileged, the previous
-design's coupled rows."""
+"""The filters of :data:`agents.registry.FILTERS` the safety part can run (``--filters``):
+``dhi-cbf`` is the filter this package recommends, ``dhi-cbf-no-identify`` the same with the
+prior range throughout, ``dhi-cbf-time`` / ``dhi-cbf-iteration`` the paper-literal readings,
+``dhi-cbf-v1`` the previous design (braking curve) and ``dhi-cbf-v1-const`` it with the constant
+α = (3, 3)/s, ``il-cbf`` the paper's comparator, ``oracle`` / ``oracle-v1`` privileged."""
+_ABLATIONS = ("dhi-cbf-v1-const", "dhi-cbf-no-identify", "oracle-v1")
 POLICIES = ("pd", "bang", "random", "pdagent")
 """``pd``: a soft PD (kp = 20, kd = 2); ``pdagent``: agents.PDAgent with its defaults (the
 stiff tracker the learners are compared with); ``bang``: full torque toward the bound;
 ``random``: seeded uniform in the box."""
 
 
-def make_env(scenario: str, reading: str, alpha: Any = None) -> gym.Env[Any, Any]:
+def make_env(scenario: str, filter_name: str, alpha: Any = None) -> gym.Env[Any, Any]:
+    """``PandaILC-v0`` of ``scenario`` behind the registry filter ``filter_name``; ``alpha`` (the
+    class-K gains, 1/s) overrides the default of the ``dhi-cbf-time``, ``-iteration`` and ``-v1``
+    readings."""
     env = gym.make("PandaILC-v0", scenario=scenario)
-    if reading == "none":
-        return env
-    if reading == "default":
-        return DHICBFSafetyFilter(env)
-    if reading == "no_identify":
-        return DHICBFSafetyFilter(env, identify=False)
-    if reading in ("time", "iteration", "predictive"):
-        return DHICBFSafetyFilter(env, reading=reading, alpha=alpha)
-    if reading == "predictive_const":
-        return DHICBFSafetyFilter(env, reading="predictive", alpha=alpha or CONSTANT_ALPHA)
-    if reading == "ilcbf":
-        return SafetyFilterWrapper(env, ILCBFFactory())
-    if reading == "oracle":
-        return SafetyFilterWrapper(env, OracleModelFactory())
-    if reading == "oracle_v1":
-        return SafetyFilterWrapper(env, OracleFactory())
-    raise ValueError(f"unknown reading {reading!r}; valid: {READINGS}")
+    return make_filter(filter_name, env, **({} if alpha is None else {"alpha": alpha}))
 
 
 def make_policy(name: str, env: gym.Env[Any, Any], seed: int) -> Callable[[Any, int], Any]:
@@ -142,10 +128,10 @@ def make_policy(name: str, env: gym.Env[Any, Any], seed: int) -> Callable[[Any, 
 
 
 def safety_cell(
-    scenario: str, reading: str, policy: str, iterations: int, seed: int = 0, alpha: Any = None
+    scenario: str, filter_name: str, policy: str, iterations: int, seed: int = 0, alpha: Any = None
 ) -> dict[str, Any]:
     """Run ``iterations`` iterations of one cell and return its metrics."""
-    env = make_env(scenario, reading, alpha)
+    env = make_env(scenario, filter_name, alpha)
     base = env.unwrapped
     umax = np.asarray(base.torque_limit, dtype=np.float64)
     act = make_policy(policy, env, seed)
@@ -205,7 +191,7 @@ def safety_cell(
             decel = "" if np.isnan(d).all() else " ".join(f"{x:.3f}" for x in d[0])
     return {
         "scenario": scenario,
-        "reading": reading,
+        "filter": filter_name,
         "policy": policy,
         "iterations": iterations,
         "viol_gt_1e-6": n_viol6,
@@ -246,12 +232,12 @@ def cost_benchmark(rounds: int = 10, steps: int = 2000) -> list[dict[str, Any]]:
     rows: list[dict[str, Any]] = []
     for scenario in ("paper", "seven_joints"):
         bare_env = gym.make("PandaILC-v0", scenario=scenario)
-        filt_env = DHICBFSafetyFilter(gym.make("PandaILC-v0", scenario=scenario))
+        filt_env = make_filter("dhi-cbf", gym.make("PandaILC-v0", scenario=scenario))
         # the Python reference step beside the default (compiled when the fast extra is in)
-        py_env = DHICBFSafetyFilter(gym.make("PandaILC-v0", scenario=scenario), backend="python")
-        const_env = DHICBFSafetyFilter(
-            gym.make("PandaILC-v0", scenario=scenario), reading="predictive"
+        py_env = make_filter(
+            "dhi-cbf", gym.make("PandaILC-v0", scenario=scenario), backend="python"
         )
+        const_env = make_filter("dhi-cbf-v1", gym.make("PandaILC-v0", scenario=scenario))
         bare, filt, py, const = [], [], [], []
         for r in range(rounds):
             bare.append(_timed_steps(bare_env, steps, r))
@@ -322,7 +308,7 @@ def rl_case(iterations: int = 3, checkpoint: str = "checkpoints/td3_raw") -> lis
 
     rows = []
     for name, alpha in (("braking (default)", None), ("constant (3, 3)/s", CONSTANT_ALPHA)):
-        env = DHICBFSafetyFilter(gym.make("PandaILC-v0", scenario="moving_boundary"), alpha=alpha)
+        env = make_env("moving_boundary", "dhi-cbf", alpha)
         agent = SB3Agent.load(checkpoint)
         for it in range(iterations):
             m = run_iteration(env, agent, seed=0 if it == 0 else None)
@@ -340,7 +326,7 @@ def ride_figure(path: Path, scenario: str = "paper", policy: str = "pd") -> None
 
     fig, (ax, axu) = plt.subplots(2, 1, figsize=(8, 6), sharex=True)
     task = None
-    for reading, style in (("none", ":"), ("predictive", "-"), ("oracle", "--")):
+    for reading, style in (("none", ":"), ("dhi-cbf-v1", "-"), ("oracle", "--")):
         env = make_env(scenario, reading)
         act = make_policy(policy, env, 0)
         obs, _ = env.reset(seed=0)
@@ -389,10 +375,13 @@ def main(argv: Sequence[str] | None = None) -> None:
     p.add_argument("--iterations", type=int, default=50)
     p.add_argument("--quick", action="store_true", help="3 iterations per cell")
     p.add_argument(
-        "--readings",
+        "--filters",
         nargs="+",
-        default=[r for r in READINGS if r not in ("predictive_const", "no_identify", "oracle_v1")],
-        choices=READINGS,
+        default=[
+            f for f in FILTERS if f not in ("dhi-cbf-v1-const", "dhi-cbf-no-identify", "oracle-v1")
+        ],
+        choices=FILTERS,
+        help="filters of `panda-ilc list` to run (default: all but the three ablations)",
     )
     p.add_argument("--scenarios", nargs="+", default=list(SCENARIOS), choices=SCENARIOS)
     p.add_argument("--policies", nargs="+", default=["pd", "bang", "random"], choices=POLICIES)
@@ -432,7 +421,7 @@ def main(argv: Sequence[str] | None = None) -> None:
         for alpha in ((0.4, 0.35), (1.0, 1.0), (3.0, 3.0), (5.0, 5.0), (10.0, 10.0), (30.0, 30.0)):
             for sc in ("paper", "moving_boundary"):
                 for po in ("pd", "bang"):
-                    r = safety_cell(sc, "predictive", po, iters, alpha=alpha)
+                    r = safety_cell(sc, "dhi-cbf-v1", po, iters, alpha=alpha)
                     r["alpha"] = str(alpha)
                     sweep.append(r)
                     print(
@@ -449,7 +438,7 @@ def main(argv: Sequence[str] | None = None) -> None:
         return
     if not a.no_safety:
         for sc in a.scenarios:
-            for rd in a.readings:
+            for rd in a.filters:
                 for po in a.policies:
                     r = safety_cell(sc, rd, po, iters)
                     rows.append(r)

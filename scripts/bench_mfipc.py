@@ -58,13 +58,12 @@ import gymnasium as gym
 import numpy as np
 
 import panda_ilc_env
-from agents import ILCAgent, MFIPCAgent, PDAgent, run_iteration
+from agents import MFIPCAgent, run_iteration
 from agents.base import Agent
-from agents.identification import INERTIA_PRIOR
 from agents.plant import base_env
+from agents.registry import AGENTS, make_agent, make_filter
 
 __all__ = [
-    "AGENTS",
     "DEFAULT_AGENTS",
     "ENV_OPTIONS",
     "cost_benchmark",
@@ -75,36 +74,9 @@ __all__ = [
     "true_inertia",
 ]
 
-AGENTS: dict[str, Callable[[gym.Env[Any, Any]], Agent]] = {
-    "mfipc-paper": lambda env: MFIPCAgent(env, variant="paper"),
-    "mfipc": lambda env: MFIPCAgent(env),
-    "ilc": lambda env: ILCAgent(env),
-    "pd": lambda env: PDAgent(env),
-    # Ablations cited in docs/method_mfipc.md:
-    "mfipc-ff": lambda env: MFIPCAgent(env, feedback=False),  # lead without the PD loop
-    # The three targets (agents.plant.TARGETS), named explicitly whatever the default is:
-    "mfipc-desired": lambda env: MFIPCAgent(env, target="desired"),
-    "mfipc-safe": lambda env: MFIPCAgent(env, target="safe"),  # track y_d clipped to bounds
-    "mfipc-feasible": lambda env: MFIPCAgent(env, target="feasible"),  # corners rounded
-    "mfipc-feasible-noff": lambda env: MFIPCAgent(
-        env, target="feasible", inertial_feedforward=False
-    ),  # the feasible target without its exit-corner torque pulses
-    "mfipc-feasible-ffall": lambda env: MFIPCAgent(
-        env, target="feasible", inertial_feedforward=True
-    ),  # ... with J·ÿ_target everywhere (entry corners too)
-    "mfipc-feasible-raw": lambda env: MFIPCAgent(
-        env, target="feasible", feedforward_cutoff=None
-    ),  # ... with the exit pulses unsmoothed (torque steps)
-    "ilc-desired": lambda env: ILCAgent(env, target="desired"),
-    "ilc-safe": lambda env: ILCAgent(env, target="safe"),
-    "ilc-feasible": lambda env: ILCAgent(env, target="feasible"),
-    "pd-desired": lambda env: PDAgent(env, target="desired"),
-    "pd-feasible": lambda env: PDAgent(env, target="feasible"),
-    "pd-fixed": lambda env: PDAgent(env, inertia=INERTIA_PRIOR),  # prior's gains, no identification
-}
-"""Agents compared: name -> factory (the default run uses the first four)."""
-
 DEFAULT_AGENTS = ("mfipc-paper", "mfipc", "ilc", "pd")
+"""The agents of :data:`agents.registry.AGENTS` the default run compares (``--agents`` takes any
+other, e.g. the ablations ``mfipc-ff`` or ``pd-fixed`` cited in docs/method_mfipc.md)."""
 
 
 ENV_OPTIONS: dict[str, float] = {}
@@ -120,11 +92,9 @@ def _make_env(scenario: str, use_filter: bool, alpha: float | None = None) -> gy
     options: dict[str, Any] = dict(ENV_OPTIONS)
     env = gym.make(panda_ilc_env.ENV_ID, scenario=scenario, **options)
     if use_filter:
-        from safety_filter import DHICBFSafetyFilter
-
         if alpha is not None:  # constant class-K gains: the previous design's barrier
-            return DHICBFSafetyFilter(env, reading="predictive", alpha=(alpha, alpha))
-        env = DHICBFSafetyFilter(env, **BRAKING_OPTIONS)
+            return make_filter("dhi-cbf-v1", env, alpha=(alpha, alpha))
+        env = make_filter("dhi-cbf", env, **BRAKING_OPTIONS)
     return env
 
 
@@ -203,7 +173,7 @@ def curve(args: tuple[str, str, bool, int, float, int, float | None]) -> list[di
     """One learning curve: ``(agent, scenario, filter, iterations, settle, seed, alpha)``."""
     name, scenario, use_filter, iterations, settle, seed, alpha = args
     env = _make_env(scenario, use_filter, alpha)
-    agent = AGENTS[name](env)
+    agent = make_agent(name, env)
     floor = exit_floor(env)
     rows = []
     for i in range(iterations):
@@ -317,7 +287,7 @@ def cost_benchmark(
     rows: list[dict[str, Any]] = []
     env = _make_env("paper", False)
     for name in DEFAULT_AGENTS:
-        agent = AGENTS[name](env)
+        agent = make_agent(name, env)
         run_iteration(env, agent, seed=0)
         run_iteration(env, agent)
         run_iteration(env, agent)

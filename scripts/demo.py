@@ -1,6 +1,6 @@
 """The main job: a few ILC iterations of an agent on PandaILC-v0, printed and plotted.
 
-    python -m scripts.demo [--agent pd|ilc|mfipc|mfipc-paper] [--iterations N]
+    python -m scripts.demo [--agent NAME] [--iterations N]
                            [--scenario paper] [--filter] [--out PATH]
 
 Prints per-iteration RMSE, RMSE outside the conflict window, violation count and largest
@@ -16,7 +16,7 @@ from __future__ import annotations
 import argparse
 import sys
 import time
-from collections.abc import Callable, Sequence
+from collections.abc import Sequence
 from pathlib import Path
 from typing import Any
 
@@ -25,52 +25,20 @@ import numpy as np
 from numpy.typing import NDArray
 
 import panda_ilc_env
-from agents.base import Agent, run_iteration
+from agents.base import run_iteration
+from agents.errors import UnknownComponentError
+from agents.registry import make_agent, make_filter
 
 __all__ = [
-    "AGENTS",
     "default_out",
     "figure",
     "filter_label",
     "main",
-    "make_agent",
     "make_env",
     "save_figure",
     "violation_mask",
 ]
 
-
-def _pd(env: gym.Env[Any, Any]) -> Agent:
-    from agents.pd import PDAgent
-
-    return PDAgent(env)
-
-
-def _ilc(env: gym.Env[Any, Any]) -> Agent:
-    from agents.ilc import ILCAgent
-
-    return ILCAgent(env)
-
-
-def _mfipc(env: gym.Env[Any, Any]) -> Agent:
-    from agents.mfipc import MFIPCAgent
-
-    return MFIPCAgent(env)
-
-
-def _mfipc_paper(env: gym.Env[Any, Any]) -> Agent:
-    from agents.mfipc import MFIPCAgent
-
-    return MFIPCAgent(env, variant="paper")
-
-
-AGENTS: dict[str, Callable[[gym.Env[Any, Any]], Agent]] = {
-    "pd": _pd,
-    "ilc": _ilc,
-    "mfipc": _mfipc,
-    "mfipc-paper": _mfipc_paper,
-}
-"""Agent name -> factory ``f(env) -> Agent``."""
 
 DEFAULT_AGENT = "mfipc"
 
@@ -88,25 +56,7 @@ def filter_label(use_filter: bool) -> str:
 def make_env(scenario: str, use_filter: bool) -> gym.Env[Any, Any]:
     """``PandaILC-v0`` for ``scenario``, behind the DHI-CBF safety filter if ``use_filter``."""
     env = gym.make(panda_ilc_env.ENV_ID, scenario=scenario)
-    if use_filter:
-        try:
-            from safety_filter import DHICBFSafetyFilter
-        except ImportError as exc:
-            raise SystemExit(
-                "--filter needs safety_filter.DHICBFSafetyFilter, which is not available in this "
-                f"checkout ({exc}); run without --filter"
-            ) from None
-        env = DHICBFSafetyFilter(env)
-    return env
-
-
-def make_agent(name: str, env: gym.Env[Any, Any]) -> Agent:
-    """Build the named agent (see :data:`AGENTS`) for ``env``."""
-    try:
-        factory = AGENTS[name]
-    except KeyError:
-        raise SystemExit(f"unknown agent {name!r}; valid: {', '.join(AGENTS)}") from None
-    return factory(env)
+    return make_filter("dhi-cbf", env) if use_filter else env
 
 
 PLOT_HINT = "no figure: matplotlib is not installed; pip install -e '.[plot]' for the figure"
@@ -216,7 +166,11 @@ def save_figure(
 def main(argv: Sequence[str] | None = None) -> int:
     """Run the demo; returns the process exit code."""
     p = argparse.ArgumentParser(prog="python -m scripts.demo", description=__doc__.split("\n")[0])
-    p.add_argument("--agent", choices=list(AGENTS), default=DEFAULT_AGENT)
+    p.add_argument(
+        "--agent",
+        default=DEFAULT_AGENT,
+        help=f"an agent of `panda-ilc list` (default {DEFAULT_AGENT}; pd, ilc, mfipc-paper, ...)",
+    )
     p.add_argument("--iterations", type=int, default=10, help="ILC iterations (default 10)")
     p.add_argument("--scenario", default="paper", choices=sorted(panda_ilc_env.SCENARIOS))
     p.add_argument("--filter", action="store_true", help="put the DHI-CBF safety filter in front")
@@ -232,7 +186,11 @@ def main(argv: Sequence[str] | None = None) -> int:
         p.error("--iterations must be at least 1")
 
     env = make_env(args.scenario, args.filter)
-    agent = make_agent(args.agent, env)
+    try:
+        agent = make_agent(args.agent, env)
+    except UnknownComponentError as exc:
+        env.close()
+        p.error(str(exc))
     out: Path = args.out if args.out is not None else default_out(args.filter)
     title = f"{args.agent}, {filter_label(args.filter)}, scenario {args.scenario}"
     print(f"{title}, {args.iterations} iterations")

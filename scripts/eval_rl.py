@@ -32,6 +32,7 @@ import numpy as np
 
 import panda_ilc_env  # noqa: F401  (registers PandaILC-v0)
 from agents.base import Agent, run_iteration
+from agents.registry import get, make_agent
 from agents.sb3 import FILTERS, SB3Agent, wrap_filter
 from panda_ilc_env.errors import InvalidTaskError
 from panda_ilc_env.wrappers import random_task
@@ -70,19 +71,9 @@ AgentFactory = Callable[[gym.Env[Any, Any]], Agent]
 
 
 def _baseline_factory(name: str) -> AgentFactory:
-    if name == "mfipc":
-        from agents.mfipc import MFIPCAgent
-
-        return lambda env: MFIPCAgent(env)
-    if name == "pd":
-        from agents.pd import PDAgent
-
-        return lambda env: PDAgent(env)
-    if name == "ilc":
-        from agents.ilc import ILCAgent
-
-        return lambda env: ILCAgent(env)
-    raise SystemExit(f"unknown baseline {name!r}; valid: mfipc, pd, ilc")
+    """The registry agent ``name`` as a factory of one env (raises UnknownComponentError now)."""
+    get("agent", name)
+    return lambda env: make_agent(name, env)
 
 
 def make_eval_env(scenario: str, duration: float | None = None) -> gym.Env[Any, Any]:
@@ -289,7 +280,12 @@ def build_parser() -> argparse.ArgumentParser:
         help="iterations for iteration_residual checkpoints (default: --iterations)",
     )
     p.add_argument("--filters", nargs="+", choices=FILTERS, default=list(FILTERS))
-    p.add_argument("--baselines", nargs="*", default=["mfipc", "pd"])
+    p.add_argument(
+        "--baselines",
+        nargs="*",
+        default=["mfipc", "pd"],
+        help="agents of `panda-ilc list` evaluated beside the checkpoints (default mfipc pd)",
+    )
     p.add_argument("--baseline-iterations", type=int, default=20)
     p.add_argument("--baseline-seeds", nargs="+", type=int, default=[0])
     p.add_argument("--duration", type=float, default=None, help="override the iteration length")

@@ -27,9 +27,9 @@ from typing import Any
 import numpy as np
 from numpy.typing import NDArray
 
+from agents.registry import AGENTS, FILTERS, available, get
 from panda_ilc_env import METRIC_KEYS, SCENARIOS
 from scripts import plotting
-from agents.registry import AGENTS, FILTERS, available, get
 from scripts.cell import RMSE_TARGET, build_configs, run_cell
 from scripts.provenance import git_describe, machine_description
 from scripts.sweep import ARRAYS_KEY, run_sweep
