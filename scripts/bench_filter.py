@@ -26,7 +26,6 @@ Writes ``results/bench_filter.csv`` and ``results/bench_filter.md`` (``--out`` t
 from __future__ import annotations
 
 import argparse
-import csv
 import time
 from collections.abc import Callable, Sequence
 from pathlib import Path
@@ -39,6 +38,7 @@ import panda_ilc_env  # noqa: F401  (registers PandaILC-v0)
 from agents.registry import make_filter
 from safety_filter import DHICBFFilter
 from safety_filter.v1 import CONSTANT_ALPHA
+from scripts.tables import columns_of, markdown_records, write_csv
 
 __all__ = ["FILTERS", "POLICIES", "SCENARIOS", "cost_benchmark", "main", "safety_cell"]
 
@@ -351,23 +351,12 @@ def ride_figure(path: Path, scenario: str = "paper", policy: str = "pd") -> None
     plt.close(fig)
 
 
+def _fmt(v: Any) -> str:
+    return f"{v:.3g}" if isinstance(v, float) else str(v)
+
+
 def _md_table(rows: Sequence[dict[str, Any]]) -> str:
-    if not rows:
-        return ""
-    keys = list(rows[0].keys())
-    for r in rows:
-        for k in r:
-            if k not in keys:
-                keys.append(k)
-
-    def fmt(v: Any) -> str:
-        if isinstance(v, float):
-            return f"{v:.3g}"
-        return str(v)
-
-    lines = ["| " + " | ".join(keys) + " |", "|" + "---|" * len(keys)]
-    lines += ["| " + " | ".join(fmt(r.get(k, "")) for k in keys) + " |" for r in rows]
-    return "\n".join(lines)
+    return markdown_records(rows, _fmt)
 
 
 def main(argv: Sequence[str] | None = None) -> None:
@@ -450,17 +439,10 @@ def main(argv: Sequence[str] | None = None) -> None:
                         f"b={r['b_hat_last']} a={r['decel_last']} ({r['wall_s']:.0f} s)",
                         flush=True,
                     )
-        with open(out / "bench_filter.csv", "w", newline="") as fh:
-            w = csv.DictWriter(fh, fieldnames=list(rows[0].keys()))
-            w.writeheader()
-            w.writerows(rows)
+        write_csv(out / "bench_filter.csv", rows)
     cost = [] if a.no_cost else cost_benchmark()
     if cost:
-        with open(out / "bench_filter_cost.csv", "w", newline="") as fh:
-            keys = sorted({k for r in cost for k in r})
-            w = csv.DictWriter(fh, fieldnames=keys)
-            w.writeheader()
-            w.writerows(cost)
+        write_csv(out / "bench_filter_cost.csv", cost, sorted(columns_of(cost)))
     import json
 
     (out / "meta.json").write_text(json.dumps(start_meta, indent=2) + "\n")

@@ -46,7 +46,6 @@ Writes ``results/bench_mfipc_curves.csv``, ``results/bench_mfipc_cost.csv`` and
 from __future__ import annotations
 
 import argparse
-import csv
 import statistics
 import time
 from collections.abc import Callable, Sequence
@@ -62,6 +61,7 @@ from agents import MFIPCAgent, run_iteration
 from agents.base import Agent
 from agents.plant import base_env
 from agents.registry import AGENTS, make_agent, make_filter
+from scripts.tables import markdown_records, write_csv
 
 __all__ = [
     "DEFAULT_AGENTS",
@@ -337,17 +337,6 @@ def cost_benchmark(
     return rows
 
 
-def _write_csv(path: Path, rows: list[dict[str, Any]]) -> None:
-    path.parent.mkdir(parents=True, exist_ok=True)
-    keys: list[str] = []
-    for r in rows:
-        keys += [k for k in r if k not in keys]
-    with path.open("w", newline="") as fh:
-        w = csv.DictWriter(fh, fieldnames=keys)
-        w.writeheader()
-        w.writerows(rows)
-
-
 def _summary(rows: list[dict[str, Any]], marks: Sequence[int]) -> list[dict[str, Any]]:
     out = []
     keys = sorted({(r["scenario"], r["filter"], r["agent"]) for r in rows})
@@ -382,21 +371,14 @@ def _summary(rows: list[dict[str, Any]], marks: Sequence[int]) -> list[dict[str,
     return out
 
 
+def _fmt(v: Any) -> str:
+    if isinstance(v, float):
+        return f"{v:.3g}" if abs(v) >= 1e-3 or v == 0 else f"{v:.2e}"
+    return str(v)
+
+
 def _markdown(rows: list[dict[str, Any]]) -> str:
-    if not rows:
-        return ""
-    keys = list(rows[0])
-    for r in rows:
-        keys += [k for k in r if k not in keys]
-
-    def fmt(v: Any) -> str:
-        if isinstance(v, float):
-            return f"{v:.3g}" if abs(v) >= 1e-3 or v == 0 else f"{v:.2e}"
-        return str(v)
-
-    lines = ["| " + " | ".join(keys) + " |", "|" + "---|" * len(keys)]
-    lines += ["| " + " | ".join(fmt(r.get(k, "")) for k in keys) + " |" for r in rows]
-    return "\n".join(lines)
+    return markdown_records(rows, _fmt)
 
 
 def main(argv: Sequence[str] | None = None) -> int:
@@ -465,7 +447,7 @@ def main(argv: Sequence[str] | None = None) -> int:
         )
     if a.identification:
         ident = identification_table(a.scenarios, a.seed)
-        _write_csv(a.out / "bench_mfipc_identification.csv", ident)
+        write_csv(a.out / "bench_mfipc_identification.csv", ident)
         (a.out / "bench_mfipc_identification.md").write_text(_markdown(ident) + "\n")
         print(_markdown(ident))
         return 0
@@ -481,7 +463,7 @@ def main(argv: Sequence[str] | None = None) -> int:
 
     if not a.no_cost:
         cost = cost_benchmark(a.iterations, with_filter=any(filters), alpha=a.filter_alpha)
-        _write_csv(a.out / "bench_mfipc_cost.csv", cost)
+        write_csv(a.out / "bench_mfipc_cost.csv", cost)
         print(_markdown(cost))
     else:
         cost = []
@@ -500,7 +482,7 @@ def main(argv: Sequence[str] | None = None) -> int:
         for job in jobs:
             rows += curve(job)
             print(f"done {job[0]} {job[1]} filter={job[2]}", flush=True)
-    _write_csv(a.out / "bench_mfipc_curves.csv", rows)
+    write_csv(a.out / "bench_mfipc_curves.csv", rows)
     marks = [m for m in (0, 1, 5, 10, 20, 49) if m < a.iterations] + [a.iterations - 1]
     summary = _summary(rows, sorted(set(marks)))
     text = (

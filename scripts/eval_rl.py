@@ -23,7 +23,7 @@ import csv
 import json
 import sys
 import time
-from collections.abc import Callable, Sequence
+from collections.abc import Callable, Mapping, Sequence
 from pathlib import Path
 from typing import Any
 
@@ -36,6 +36,7 @@ from agents.registry import get, make_agent
 from agents.sb3 import FILTERS, SB3Agent, wrap_filter
 from panda_ilc_env.errors import InvalidTaskError
 from panda_ilc_env.wrappers import random_task
+from scripts.tables import markdown_table, write_csv
 
 __all__ = ["SAFE_TOLERANCE", "evaluate", "main", "make_eval_env", "provenance", "summarise"]
 
@@ -182,19 +183,19 @@ def summarise(rows: Sequence[dict[str, Any]]) -> list[dict[str, Any]]:
 
 
 def _markdown(summary: Sequence[dict[str, Any]]) -> str:
-    head = (
-        "| agent | trained | filter | scenario | its | RMSE first (rad) | RMSE last (rad) | "
-        "RMSE out. conflict last (rad) | violations | max violation (rad) | torque range (N·m) |"
-    )
-    lines = [head, "|" + "---|" * 11]
-    for s in summary:
-        lines.append(
-            f"| {s['agent']} | {s['trained_with']} | {s['filter']} | {s['scenario']} | "
-            f"{s['iterations']} | {s['rmse_first']:.4f} | {s['rmse_last']:.4f} | "
-            f"{s['rmse_out_last']:.4f} | {s['violations']} | {s['max_violation']:.2e} | "
-            f"[{s['u_min']:.3f}, {s['u_max']:.3f}] |"
-        )
-    return "\n".join(lines)
+    header = [
+        "agent", "trained", "filter", "scenario", "its", "RMSE first (rad)", "RMSE last (rad)",
+        "RMSE out. conflict last (rad)", "violations", "max violation (rad)", "torque range (N·m)",
+    ]  # fmt: skip
+    return markdown_table(header, (_summary_cells(s) for s in summary))
+
+
+def _summary_cells(s: Mapping[str, Any]) -> list[Any]:
+    return [
+        s["agent"], s["trained_with"], s["filter"], s["scenario"], s["iterations"],
+        f"{s['rmse_first']:.4f}", f"{s['rmse_last']:.4f}", f"{s['rmse_out_last']:.4f}",
+        s["violations"], f"{s['max_violation']:.2e}", f"[{s['u_min']:.3f}, {s['u_max']:.3f}]",
+    ]  # fmt: skip
 
 
 def _compact(summary: Sequence[dict[str, Any]]) -> str:
@@ -202,21 +203,15 @@ def _compact(summary: Sequence[dict[str, Any]]) -> str:
     scen = list(dict.fromkeys(s["scenario"] for s in summary))
     agents = list(dict.fromkeys(s["agent"] for s in summary))
     idx = {(s["agent"], s["filter"], s["scenario"]): s for s in summary}
-    head = "| agent | " + " | ".join(scen) + " |\n|" + "---|" * (len(scen) + 1)
-    out = [
-        "Last-iteration RMSE outside conflict / overall RMSE (rad), mean over seeds:",
-        "",
-        head,
-    ]
+    tracking = []
     for filt in FILTERS:
         for a in agents:
             cells = []
             for sc in scen:
                 r = idx.get((a, filt, sc))
                 cells.append(f"{r['rmse_out_last']:.2e} / {r['rmse_last']:.2e}" if r else "-")
-            out.append(f"| {a} ({filt}) | " + " | ".join(cells) + " |")
-    out += ["", "Violating samples (max violation, rad) over all iterations: raw -> filtered:", ""]
-    out.append(head)
+            tracking.append([f"{a} ({filt})", *cells])
+    safety = []
     for a in agents:
         cells = []
         for sc in scen:
@@ -228,8 +223,18 @@ def _compact(summary: Sequence[dict[str, Any]]) -> str:
                 )
             else:
                 cells.append("-")
-        out.append(f"| {a} | " + " | ".join(cells) + " |")
-    return "\n".join(out)
+        safety.append([a, *cells])
+    return "\n".join(
+        [
+            "Last-iteration RMSE outside conflict / overall RMSE (rad), mean over seeds:",
+            "",
+            markdown_table(["agent", *scen], tracking),
+            "",
+            "Violating samples (max violation, rad) over all iterations: raw -> filtered:",
+            "",
+            markdown_table(["agent", *scen], safety),
+        ]
+    )
 
 
 def _verdict(summary: Sequence[dict[str, Any]], rl_names: Sequence[str]) -> list[str]:
@@ -247,15 +252,6 @@ def _verdict(summary: Sequence[dict[str, Any]], rl_names: Sequence[str]) -> list
             f"-> within {SAFE_TOLERANCE:g} rad: {ok}"
         )
     return lines
-
-
-def _write_csv(path: Path, rows: Sequence[dict[str, Any]]) -> None:
-    if not rows:
-        return
-    with path.open("w", newline="") as fh:
-        w = csv.DictWriter(fh, fieldnames=list(rows[0]))
-        w.writeheader()
-        w.writerows(rows)
 
 
 def _find_checkpoints(paths: Sequence[str] | None) -> list[Path]:
@@ -376,8 +372,9 @@ def main(argv: Sequence[str] | None = None) -> int:
             )
     summary = summarise(rows)
     args.out.mkdir(parents=True, exist_ok=True)
-    _write_csv(args.out / "rows.csv", rows)
-    _write_csv(args.out / "summary.csv", summary)
+    if rows:
+        write_csv(args.out / "rows.csv", rows)
+        write_csv(args.out / "summary.csv", summary)
     verdict = _verdict(summary, rl_names)
     md = "\n".join(
         [

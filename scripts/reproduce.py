@@ -16,8 +16,6 @@ agent) for ``--iterations`` ILC iterations of the default task, as two resumable
 from __future__ import annotations
 
 import argparse
-import csv
-import io
 import json
 import math
 from collections.abc import Mapping, Sequence
@@ -33,6 +31,7 @@ from scripts import plotting
 from scripts.cell import RMSE_TARGET, build_configs, run_cell
 from scripts.provenance import git_describe, machine_description
 from scripts.sweep import ARRAYS_KEY, run_sweep
+from scripts.tables import markdown_table, write_csv, write_text
 
 __all__ = ["add_arguments", "claims_markdown", "conflict_claims", "main"]
 
@@ -194,20 +193,11 @@ def _cycle_us(arrays: Mapping[str, NDArray[Any]]) -> NDArray[np.float64]:
     return (act + over) / 1e3
 
 
-def _write(path: Path, text: str) -> None:
-    path.parent.mkdir(parents=True, exist_ok=True)
-    path.write_text(text)
-
-
 def _csv(path: Path, columns: Mapping[str, Any]) -> None:
-    buf = io.StringIO()
-    w = csv.writer(buf)
-    names = list(columns)
-    w.writerow(names)
+    """Column arrays side by side (9 significant digits; shorter columns end in empty cells)."""
     n = max(len(v) for v in columns.values())
-    for i in range(n):
-        w.writerow(["" if i >= len(columns[k]) else f"{columns[k][i]:.9g}" for k in names])
-    _write(path, buf.getvalue())
+    rows = [{k: f"{v[i]:.9g}" for k, v in columns.items() if i < len(v)} for i in range(n)]
+    write_csv(path, rows, list(columns))
 
 
 def main(args: argparse.Namespace) -> int:
@@ -316,14 +306,12 @@ def main(args: argparse.Namespace) -> int:
     plotting.plot_learning_curve(
         out / "learning_curve.png", {k: r["iterations"] for k, r in runs.items()}
     )
-    buf = io.StringIO()
-    w = csv.writer(buf)
-    keys = list(METRIC_KEYS)
-    w.writerow(["method", "iteration", *keys])
-    for k, r in runs.items():
-        for i, m in enumerate(r["iterations"], start=1):
-            w.writerow([k, i, *("" if m.get(c) is None else m.get(c) for c in keys)])
-    _write(out / "learning_curve.csv", buf.getvalue())
+    curve = [
+        {"method": k, "iteration": i, **{c: m.get(c) for c in METRIC_KEYS}}
+        for k, r in runs.items()
+        for i, m in enumerate(r["iterations"], start=1)
+    ]
+    write_csv(out / "learning_curve.csv", curve, ["method", "iteration", *METRIC_KEYS])
 
     claims: dict[str, Any] = {
         **prov,
@@ -358,8 +346,8 @@ def main(args: argparse.Namespace) -> int:
             }
         )
         claims["methods"][k] = c
-    _write(out / "claims.json", json.dumps(_clean(claims), indent=1))
-    _write(out / "figures.md", claims_markdown(claims, args.tolerance))
+    write_text(out / "claims.json", json.dumps(_clean(claims), indent=1))
+    write_text(out / "figures.md", claims_markdown(claims, args.tolerance))
     _print_claims(claims, summary.describe(), out)
     if summary.errors:
         print(f"{len(summary.errors)} run(s) FAILED: the figures show only the others")
@@ -382,13 +370,12 @@ def claims_markdown(claims: Mapping[str, Any], tolerance: float) -> str:
         "![Fig. 3(c)](fig3c_execution_time.png)",
         "![learning curve](learning_curve.png)",
         "",
-        "| claim (paper) | measure | " + " | ".join(claims["methods"]) + " |",
-        "|---|---|" + "---|" * len(claims["methods"]),
     ]
     ms = list(claims["methods"].values())
+    rows: list[list[str]] = []
 
     def row(claim: str, what: str, cells: list[str]) -> None:
-        lines.append(f"| {claim} | {what} | " + " | ".join(cells) + " |")
+        rows.append([claim, what, *cells])
 
     row(
         "safety kept during conflict",
@@ -453,6 +440,7 @@ def claims_markdown(claims: Mapping[str, Any], tolerance: float) -> str:
         "max abs u, all iterations (N·m)",
         [f"{m['summary_all_iterations']['max_abs_torque']:.3f}" for m in ms],
     )
+    lines.append(markdown_table(["claim (paper)", "measure", *claims["methods"]], rows))
     return "\n".join(lines) + "\n"
 
 

@@ -26,6 +26,8 @@ from typing import Any
 
 import numpy as np
 
+from scripts.tables import markdown_table, write_csv
+
 __all__ = ["build_table", "main"]
 
 TRAINING_SCENARIO = "paper"
@@ -193,23 +195,37 @@ def build_table(
 
 
 def _markdown(rows: Sequence[Mapping[str, Any]], reference: str = RECOMMENDED) -> str:
-    head = (
-        "| agent | filter | tasks | seeds | RMSE outside conflict, last iteration: mean "
-        "[min, max] (rad) | best iteration's RMSE (at iteration) | evaluated iterations | "
-        f"training decisions | training iterations | iterations to {reference}'s mean | "
-        "max violation (rad) |"
-    )
-    lines = [head, "|" + "---|" * 11]
-    for r in rows:
-        spread = f" [{r['rmse_out_min']:.2e}, {r['rmse_out_max']:.2e}]" if r["seeds"] > 1 else ""
-        lines.append(
-            f"| {r['agent']} | {r['filter']} | {r['tasks']} | {r['seeds']} | "
-            f"{r['rmse_out_mean']:.2e}{spread} | {r['best_rmse_out_mean']:.2e} "
-            f"({r['best_iteration_mean'] + 1:.0f}) | {r['eval_iterations']} | "
-            f"{r['training_decisions']:,.0f} | {r['training_iterations']:,.0f} | "
-            f"{r['iterations_to_reference'] or '-'} | {r['max_violation']:.1e} |"
-        )
-    return "\n".join(lines)
+    header = [
+        "agent",
+        "filter",
+        "tasks",
+        "seeds",
+        "RMSE outside conflict, last iteration: mean [min, max] (rad)",
+        "best iteration's RMSE (at iteration)",
+        "evaluated iterations",
+        "training decisions",
+        "training iterations",
+        f"iterations to {reference}'s mean",
+        "max violation (rad)",
+    ]
+    return markdown_table(header, (_row_cells(r) for r in rows))
+
+
+def _row_cells(r: Mapping[str, Any]) -> list[Any]:
+    spread = f" [{r['rmse_out_min']:.2e}, {r['rmse_out_max']:.2e}]" if r["seeds"] > 1 else ""
+    return [
+        r["agent"],
+        r["filter"],
+        r["tasks"],
+        r["seeds"],
+        f"{r['rmse_out_mean']:.2e}{spread}",
+        f"{r['best_rmse_out_mean']:.2e} ({r['best_iteration_mean'] + 1:.0f})",
+        r["eval_iterations"],
+        f"{r['training_decisions']:,.0f}",
+        f"{r['training_iterations']:,.0f}",
+        r["iterations_to_reference"] or "-",
+        f"{r['max_violation']:.1e}",
+    ]
 
 
 def compact(rows: Sequence[Mapping[str, Any]], reference: str = RECOMMENDED) -> str:
@@ -221,12 +237,15 @@ def compact(rows: Sequence[Mapping[str, Any]], reference: str = RECOMMENDED) -> 
     tsets = list(dict.fromkeys(r["tasks"] for r in rows))
     idx = {(r["agent"], r["filter"], r["tasks"]): r for r in rows}
     cols = [(f, t) for f in filters for t in tsets]
-    head = (
-        "| agent | seeds | "
-        + " | ".join(f"{'plain' if f == 'none' else f} · {t}" for f, t in cols)
-        + " | training decisions | training iterations | max violation behind the filter (rad) |"
-    )
-    lines = [head, "|" + "---|" * (len(cols) + 5)]
+    header = [
+        "agent",
+        "seeds",
+        *(f"{'plain' if f == 'none' else f} · {t}" for f, t in cols),
+        "training decisions",
+        "training iterations",
+        "max violation behind the filter (rad)",
+    ]
+    body = []
     for a in agents:
         cells = []
         first = next(r for r in rows if r["agent"] == a)
@@ -248,10 +267,8 @@ def compact(rows: Sequence[Mapping[str, Any]], reference: str = RECOMMENDED) -> 
         viol = f"{max(r['max_violation'] for r in filt):.1e}" if filt else "-"
         dec = f"{first['training_decisions']:,.0f}" if first["training_decisions"] else "-"
         its = f"{first['training_iterations']:,.0f}" if first["training_iterations"] else "-"
-        lines.append(
-            f"| {a} | {first['seeds']} | " + " | ".join(cells) + f" | {dec} | {its} | {viol} |"
-        )
-    return "\n".join(lines)
+        body.append([a, first["seeds"], *cells, dec, its, viol])
+    return markdown_table(header, body)
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -288,10 +305,7 @@ def main(argv: Sequence[str] | None = None) -> int:
     args.out.mkdir(parents=True, exist_ok=True)
     (args.out / "table.md").write_text(md)
     (args.out / "compact.md").write_text(short)
-    with (args.out / "table.csv").open("w", newline="") as fh:
-        w = csv.DictWriter(fh, fieldnames=list(rows[0]))
-        w.writeheader()
-        w.writerows(rows)
+    write_csv(args.out / "table.csv", rows)
     started["command"] = cmd
     (args.out / "meta.json").write_text(json.dumps({**started, **meta}, indent=2) + "\n")
     print(short)

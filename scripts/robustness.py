@@ -41,6 +41,7 @@ from numpy.typing import NDArray
 
 from safety_filter import DHICBFFilter, SafetyFilterWarning
 from safety_filter.testing import JointPlant, SensorModel, run_filtered
+from scripts.tables import markdown_table, write_csv
 
 __all__ = ["FILTERS", "NOMINALS", "PERTURBATIONS", "Perturbation", "main", "run_cell"]
 
@@ -482,10 +483,7 @@ def main(args: argparse.Namespace) -> int:
         rows += _run_all(_star_mj, mj_cells, args.jobs)
     out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
-    with open(out / "robustness.csv", "w", newline="") as fh:
-        w = csv.DictWriter(fh, fieldnames=list(rows[0]))
-        w.writeheader()
-        w.writerows(rows)
+    write_csv(out / "robustness.csv", rows)
     meta["wall_s"] = time.perf_counter() - t0
     meta["cells"] = len(rows)
     (out / "robustness.json").write_text(json.dumps(meta, indent=2) + "\n")
@@ -508,8 +506,7 @@ def summary_table(rows: list[dict[str, Any]]) -> str:
         fam = r["perturbation"] if r["family"] == "mujoco" else r["family"]
         if fam not in fams:
             fams.append(fam)
-    head = "| perturbation | " + " | ".join(filters) + " |"
-    lines = [head, "|---" * (len(filters) + 1) + "|"]
+    body = []
     for fam in fams:
         cells = []
         for f in filters:
@@ -525,8 +522,8 @@ def summary_table(rows: list[dict[str, Any]]) -> str:
             bad = sum(int(r["viol"]) > 0 for r in sel)
             worst = max(float(r["max_violation"]) for r in sel)
             cells.append(f"{bad}/{len(sel)}, {worst:.1e}" if worst > 0 else f"{bad}/{len(sel)}, 0")
-        lines.append(f"| {fam} | " + " | ".join(cells) + " |")
-    return "\n".join(lines)
+        body.append([fam, *cells])
+    return markdown_table(["perturbation", *filters], body)
 
 
 def _write_summary(out: Path, meta: dict[str, Any], rows: list[dict[str, Any]]) -> None:
