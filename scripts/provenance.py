@@ -81,7 +81,7 @@ def machine_description() -> str:
 
 def provenance(command: Sequence[str]) -> dict[str, Any]:
     """What a committed result file must say about how it was made."""
-    versions = {}
+    versions: dict[str, str | None] = {}
     for name in _PACKAGES:
         try:
             versions[name] = metadata.version(name)
