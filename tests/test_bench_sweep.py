@@ -11,7 +11,7 @@ import numpy as np
 import pytest
 
 from scripts import sweep
-from scripts.compare import build_configs, run_cell
+from scripts.cell import build_configs, run_cell
 
 
 class Counter:
