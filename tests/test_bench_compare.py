@@ -31,23 +31,21 @@ def _zero_run_metrics(scenario: str, iterations: int, duration: float) -> list[d
     return out
 
 
+# One zero-torque cell without a filter on paper; the iteration count follows.
+_ZERO_CELL = [
+    "compare",
+    "--agents",
+    "zero",
+    "--filters",
+    "none",
+    "--scenarios",
+    "paper",
+    "--iterations",
+]
+
+
 def test_smoke_compare_one_cell_end_to_end(tmp_path: Path, in_tmp_dir: Path) -> None:
-    args = [
-        "compare",
-        "--agents",
-        "zero",
-        "--filters",
-        "none",
-        "--scenarios",
-        "paper",
-        "--iterations",
-        "2",
-        "--duration",
-        "0.5",
-        "--out",
-        str(tmp_path),
-        "--no-progress",
-    ]
+    args = [*_ZERO_CELL, "2", "--duration", "0.5", "--out", str(tmp_path), "--no-progress"]
     assert main(args) == 0
     rows = list(csv.DictReader((tmp_path / "comparison.csv").read_text().splitlines()))
     assert len(rows) == 1
@@ -222,22 +220,7 @@ def test_cli_ray_without_ray_is_a_clear_error_not_a_traceback(
 
 
 def test_table_only_with_code_tabulates_cells_of_an_earlier_code_version(tmp_path: Path) -> None:
-    base = [
-        "compare",
-        "--agents",
-        "zero",
-        "--filters",
-        "none",
-        "--scenarios",
-        "paper",
-        "--iterations",
-        "1",
-        "--duration",
-        "0.05",
-        "--out",
-        str(tmp_path),
-        "--no-progress",
-    ]
+    base = [*_ZERO_CELL, "1", "--duration", "0.05", "--out", str(tmp_path), "--no-progress"]
     old = "0123456789ab"
     (cfg,) = cell.build_configs(["zero"], ["none"], ["paper"], [0], 1, duration=0.05, code=old)
     run_sweep(cell.run_cell, [cfg], tmp_path / "cells", show_progress=False)
