@@ -211,3 +211,11 @@ def main(args: argparse.Namespace) -> int:
     )
     print_summary(summary, table, skipped, out)
     return 1 if summary.count("error") else 0
+
+
+if __name__ == "__main__":
+    import sys
+
+    from scripts.cli import main as cli_main
+
+    sys.exit(cli_main(["compare", *sys.argv[1:]]))
