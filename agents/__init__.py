@@ -2,11 +2,12 @@
 
 from __future__ import annotations
 
-from agents.base import Agent, run_iteration
-from agents.callable import CallableAgent
+from agents.base import Agent, StepRecord, run_iteration
+from agents.callable import CallableAgent, ZeroAgent
 from agents.errors import AgentError, InvalidAgentConfigError, UnsupportedEnvError
 from agents.ilc import ILCAgent
 from agents.mfipc import MFIPCAgent
+from agents.options import IterativeOptions, PDOptions
 from agents.pd import PDAgent
 from agents.sb3 import PolicyAgent, SB3Agent
 
@@ -16,10 +17,14 @@ __all__ = [
     "CallableAgent",
     "ILCAgent",
     "InvalidAgentConfigError",
+    "IterativeOptions",
     "MFIPCAgent",
     "PDAgent",
+    "PDOptions",
     "PolicyAgent",
     "SB3Agent",
+    "StepRecord",
     "UnsupportedEnvError",
+    "ZeroAgent",
     "run_iteration",
 ]

@@ -32,8 +32,10 @@ __all__ = [
     "IDENTIFICATION_WINDOW",
     "INERTIA_PRIOR",
     "MAX_RELATIVE_ERROR",
+    "InertiaFollower",
     "InertiaSource",
     "JointDynamicsEstimate",
+    "check_inertia_choice",
     "identify_joint_dynamics",
 ]
 
@@ -155,6 +157,16 @@ def identify_joint_dynamics(
     )
 
 
+def check_inertia_choice(inertia: object) -> None:
+    """Raise :class:`InvalidAgentConfigError` if ``inertia`` is a string other than
+    ``"identify"`` (numbers are checked per joint by :class:`InertiaSource`)."""
+    if isinstance(inertia, str) and inertia != "identify":
+        raise InvalidAgentConfigError(
+            "inertia must be 'identify' or a joint inertia in kg·m² (one number or one "
+            f"per joint), got {inertia!r}"
+        )
+
+
 class InertiaSource:
     """The joint inertia an agent designs its gains from.
 
@@ -169,12 +181,8 @@ class InertiaSource:
     def __init__(
         self, inertia: float | Sequence[float] | str, prior: float | Sequence[float], n: int
     ) -> None:
+        check_inertia_choice(inertia)
         if isinstance(inertia, str):
-            if inertia != "identify":
-                raise InvalidAgentConfigError(
-                    "inertia must be 'identify' or a joint inertia in kg·m² (one number or one "
-                    f"per joint), got {inertia!r}"
-                )
             self.identify = True
             self.initial = per_joint(prior, n, "inertia_prior", positive=True)
         else:
@@ -205,3 +213,20 @@ class InertiaSource:
         changed = not np.array_equal(self.estimate.inertia, self.current)
         self.current = self.estimate.inertia.copy()
         return changed
+
+
+class InertiaFollower:
+    """Mixin of the agents whose gains follow an :class:`InertiaSource` (``self.inertia_source``):
+    the J in use and the estimate behind it, read-only."""
+
+    inertia_source: InertiaSource
+
+    @property
+    def inertia(self) -> NDArray[np.float64]:
+        """The joint inertia (kg·m², per joint) the current gains and derived constants use."""
+        return self.inertia_source.current
+
+    @property
+    def identification(self) -> JointDynamicsEstimate | None:
+        """The estimate from iteration 0 of this trial (``None`` before it, or if J was given)."""
+        return self.inertia_source.estimate

@@ -23,7 +23,7 @@ import csv
 import json
 import sys
 import time
-from collections.abc import Callable, Sequence
+from collections.abc import Callable, Mapping, Sequence
 from pathlib import Path
 from typing import Any
 
@@ -32,9 +32,11 @@ import numpy as np
 
 import panda_ilc_env  # noqa: F401  (registers PandaILC-v0)
 from agents.base import Agent, run_iteration
+from agents.registry import get, make_agent
 from agents.sb3 import FILTERS, SB3Agent, wrap_filter
 from panda_ilc_env.errors import InvalidTaskError
 from panda_ilc_env.wrappers import random_task
+from scripts.tables import markdown_table, write_csv
 
 __all__ = ["SAFE_TOLERANCE", "evaluate", "main", "make_eval_env", "provenance", "summarise"]
 
@@ -70,19 +72,9 @@ AgentFactory = Callable[[gym.Env[Any, Any]], Agent]
 
 
 def _baseline_factory(name: str) -> AgentFactory:
-    if name == "mfipc":
-        from agents.mfipc import MFIPCAgent
-
-        return lambda env: MFIPCAgent(env)
-    if name == "pd":
-        from agents.pd import PDAgent
-
-        return lambda env: PDAgent(env)
-    if name == "ilc":
-        from agents.ilc import ILCAgent
-
-        return lambda env: ILCAgent(env)
-    raise SystemExit(f"unknown baseline {name!r}; valid: mfipc, pd, ilc")
+    """The registry agent ``name`` as a factory of one env (raises UnknownComponentError now)."""
+    get("agent", name)
+    return lambda env: make_agent(name, env)
 
 
 def make_eval_env(scenario: str, duration: float | None = None) -> gym.Env[Any, Any]:
@@ -102,7 +94,7 @@ def make_eval_env(scenario: str, duration: float | None = None) -> gym.Env[Any, 
 
 def provenance(argv: Sequence[str]) -> dict[str, Any]:
     """Command, git commit, clean-tree flag, machine and package versions of this run."""
-    from scripts.compare import git_describe, machine_description
+    from scripts.provenance import git_describe, machine_description
     from scripts.train_rl import _versions
 
     commit = git_describe()
@@ -191,19 +183,19 @@ def summarise(rows: Sequence[dict[str, Any]]) -> list[dict[str, Any]]:
 
 
 def _markdown(summary: Sequence[dict[str, Any]]) -> str:
-    head = (
-        "| agent | trained | filter | scenario | its | RMSE first (rad) | RMSE last (rad) | "
-        "RMSE out. conflict last (rad) | violations | max violation (rad) | torque range (N·m) |"
-    )
-    lines = [head, "|" + "---|" * 11]
-    for s in summary:
-        lines.append(
-            f"| {s['agent']} | {s['trained_with']} | {s['filter']} | {s['scenario']} | "
-            f"{s['iterations']} | {s['rmse_first']:.4f} | {s['rmse_last']:.4f} | "
-            f"{s['rmse_out_last']:.4f} | {s['violations']} | {s['max_violation']:.2e} | "
-            f"[{s['u_min']:.3f}, {s['u_max']:.3f}] |"
-        )
-    return "\n".join(lines)
+    header = [
+        "agent", "trained", "filter", "scenario", "its", "RMSE first (rad)", "RMSE last (rad)",
+        "RMSE out. conflict last (rad)", "violations", "max violation (rad)", "torque range (N·m)",
+    ]  # fmt: skip
+    return markdown_table(header, (_summary_cells(s) for s in summary))
+
+
+def _summary_cells(s: Mapping[str, Any]) -> list[Any]:
+    return [
+        s["agent"], s["trained_with"], s["filter"], s["scenario"], s["iterations"],
+        f"{s['rmse_first']:.4f}", f"{s['rmse_last']:.4f}", f"{s['rmse_out_last']:.4f}",
+        s["violations"], f"{s['max_violation']:.2e}", f"[{s['u_min']:.3f}, {s['u_max']:.3f}]",
+    ]  # fmt: skip
 
 
 def _compact(summary: Sequence[dict[str, Any]]) -> str:
@@ -211,21 +203,15 @@ def _compact(summary: Sequence[dict[str, Any]]) -> str:
     scen = list(dict.fromkeys(s["scenario"] for s in summary))
     agents = list(dict.fromkeys(s["agent"] for s in summary))
     idx = {(s["agent"], s["filter"], s["scenario"]): s for s in summary}
-    head = "| agent | " + " | ".join(scen) + " |\n|" + "---|" * (len(scen) + 1)
-    out = [
-        "Last-iteration RMSE outside conflict / overall RMSE (rad), mean over seeds:",
-        "",
-        head,
-    ]
+    tracking = []
     for filt in FILTERS:
         for a in agents:
             cells = []
             for sc in scen:
                 r = idx.get((a, filt, sc))
                 cells.append(f"{r['rmse_out_last']:.2e} / {r['rmse_last']:.2e}" if r else "-")
-            out.append(f"| {a} ({filt}) | " + " | ".join(cells) + " |")
-    out += ["", "Violating samples (max violation, rad) over all iterations: raw -> filtered:", ""]
-    out.append(head)
+            tracking.append([f"{a} ({filt})", *cells])
+    safety = []
     for a in agents:
         cells = []
         for sc in scen:
@@ -237,8 +223,18 @@ def _compact(summary: Sequence[dict[str, Any]]) -> str:
                 )
             else:
                 cells.append("-")
-        out.append(f"| {a} | " + " | ".join(cells) + " |")
-    return "\n".join(out)
+        safety.append([a, *cells])
+    return "\n".join(
+        [
+            "Last-iteration RMSE outside conflict / overall RMSE (rad), mean over seeds:",
+            "",
+            markdown_table(["agent", *scen], tracking),
+            "",
+            "Violating samples (max violation, rad) over all iterations: raw -> filtered:",
+            "",
+            markdown_table(["agent", *scen], safety),
+        ]
+    )
 
 
 def _verdict(summary: Sequence[dict[str, Any]], rl_names: Sequence[str]) -> list[str]:
@@ -256,15 +252,6 @@ def _verdict(summary: Sequence[dict[str, Any]], rl_names: Sequence[str]) -> list
             f"-> within {SAFE_TOLERANCE:g} rad: {ok}"
         )
     return lines
-
-
-def _write_csv(path: Path, rows: Sequence[dict[str, Any]]) -> None:
-    if not rows:
-        return
-    with path.open("w", newline="") as fh:
-        w = csv.DictWriter(fh, fieldnames=list(rows[0]))
-        w.writeheader()
-        w.writerows(rows)
 
 
 def _find_checkpoints(paths: Sequence[str] | None) -> list[Path]:
@@ -289,7 +276,12 @@ def build_parser() -> argparse.ArgumentParser:
         help="iterations for iteration_residual checkpoints (default: --iterations)",
     )
     p.add_argument("--filters", nargs="+", choices=FILTERS, default=list(FILTERS))
-    p.add_argument("--baselines", nargs="*", default=["mfipc", "pd"])
+    p.add_argument(
+        "--baselines",
+        nargs="*",
+        default=["mfipc", "pd"],
+        help="agents of `panda-ilc list` evaluated beside the checkpoints (default mfipc pd)",
+    )
     p.add_argument("--baseline-iterations", type=int, default=20)
     p.add_argument("--baseline-seeds", nargs="+", type=int, default=[0])
     p.add_argument("--duration", type=float, default=None, help="override the iteration length")
@@ -380,8 +372,9 @@ def main(argv: Sequence[str] | None = None) -> int:
             )
     summary = summarise(rows)
     args.out.mkdir(parents=True, exist_ok=True)
-    _write_csv(args.out / "rows.csv", rows)
-    _write_csv(args.out / "summary.csv", summary)
+    if rows:
+        write_csv(args.out / "rows.csv", rows)
+        write_csv(args.out / "summary.csv", summary)
     verdict = _verdict(summary, rl_names)
     md = "\n".join(
         [
