@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 from agents.base import Agent, StepRecord, run_iteration
+from agents.loop import IterationTrace, loop_backend
 from agents.callable import CallableAgent, ZeroAgent
 from agents.errors import AgentError, InvalidAgentConfigError, UnsupportedEnvError
 from agents.ilc import ILCAgent
@@ -17,6 +18,7 @@ __all__ = [
     "CallableAgent",
     "ILCAgent",
     "InvalidAgentConfigError",
+    "IterationTrace",
     "IterativeOptions",
     "MFIPCAgent",
     "PDAgent",
@@ -24,6 +26,7 @@ __all__ = [
     "PolicyAgent",
     "SB3Agent",
     "StepRecord",
+    "loop_backend",
     "UnsupportedEnvError",
     "ZeroAgent",
     "run_iteration",

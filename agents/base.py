@@ -21,7 +21,7 @@ import numpy as np
 from numpy.typing import NDArray
 
 from agents.errors import AgentError
-from agents.loop import LoopBackend, loop_backend, run_fused
+from agents.loop import IterationTrace, LoopBackend, loop_backend, run_fused
 
 __all__ = ["Agent", "StepCallback", "StepRecord", "run_iteration"]
 
@@ -69,6 +69,7 @@ def run_iteration(
     options: dict[str, Any] | None = None,
     callback: StepCallback | None = None,
     backend: LoopBackend = "auto",
+    trace: IterationTrace | None = None,
 ) -> dict[str, float]:
     """Run one ILC iteration of ``agent`` on ``env`` and return ``info["episode_metrics"]``.
 
@@ -80,19 +81,30 @@ def run_iteration(
     has a compiled part and no callback is given (:mod:`agents.loop`; the same numbers, no
     per-step ``info``), else in Python; "python" always in Python; "numba" compiled or
     :class:`~agents.errors.AgentError`. :func:`agents.loop.loop_backend` says which path a pair
-    takes.
+    takes. ``trace``, an :class:`agents.loop.IterationTrace`, is cleared and filled with the
+    iteration's nominal actions and what the filter did, on either path.
     """
     if callback is not None and backend == "numba":
         raise AgentError('a per-step callback needs the Python loop: use backend="auto" or "python"')
     choice = loop_backend(env, agent, "python" if callback is not None else backend)
     obs, _ = env.reset(seed=seed, options=options)
     agent.start_iteration(env)
+    if trace is not None:
+        trace.clear()
     if choice.backend == "numba":
-        fused = run_fused(env, agent)
+        fused = run_fused(env, agent, trace)
         if fused is not None:
             return fused
         if backend == "numba":
             raise AgentError("the compiled loop declined this iteration (a component has no stage)")
+    if trace is not None:
+        user, tr = callback, trace
+
+        def callback(r: StepRecord) -> None:
+            tr.record(r.step, r.action, r.info)
+            if user is not None:
+                user(r)
+
     info = _steps(env, agent, obs, callback)
     metrics: dict[str, float] = dict(info["episode_metrics"])
     agent.end_iteration(env, metrics)

@@ -31,7 +31,14 @@ import numpy as np
 
 from agents.errors import AgentError
 
-__all__ = ["LOOP_BACKENDS", "LoopBackend", "LoopChoice", "loop_backend", "run_fused"]
+__all__ = [
+    "LOOP_BACKENDS",
+    "IterationTrace",
+    "LoopBackend",
+    "LoopChoice",
+    "loop_backend",
+    "run_fused",
+]
 
 LoopBackend = Literal["auto", "python", "numba"]
 LOOP_BACKENDS: tuple[str, ...] = ("auto", "python", "numba")
@@ -39,6 +46,49 @@ LOOP_BACKENDS: tuple[str, ...] = ("auto", "python", "numba")
 _TRANSPARENT = ("OrderEnforcing", "PassiveEnvChecker")
 _kernel: Any = None
 _kernel_error: str | None = None
+
+
+class IterationTrace:
+    """Per-step quantities of one iteration that the env's memory does not keep, filled by
+    :func:`~agents.base.run_iteration` (``trace=``) on either path, for benchmarks that report
+    what the filter did without a per-step callback (which would force the Python loop).
+
+    Arrays (T steps, n joints; step k's row; rows after an early end keep their defaults):
+    ``nominal`` (T, n) the agent's action (N·m, NaN until set); ``correction`` (T, n) the
+    filter's ``u - Ξ`` (N·m, 0 without a filter); ``active`` (T,) a barrier row was active;
+    ``fallback`` (T,) the filter's fallback (infeasible rows); ``violation`` (T,) the env's
+    violation of sample k + 1 (rad); ``steps`` the steps taken.
+    """
+
+    def __init__(self, horizon: int, n_joints: int) -> None:
+        self.nominal = np.full((horizon, n_joints), np.nan)
+        self.correction = np.zeros((horizon, n_joints))
+        self.active = np.zeros(horizon, dtype=np.bool_)
+        self.fallback = np.zeros(horizon, dtype=np.bool_)
+        self.violation = np.zeros(horizon)
+        self.steps = 0
+
+    def clear(self) -> None:
+        """Back to the defaults (done by run_iteration before each iteration)."""
+        self.nominal[:] = np.nan
+        self.correction[:] = 0.0
+        self.active[:] = False
+        self.fallback[:] = False
+        self.violation[:] = 0.0
+        self.steps = 0
+
+    def record(self, step: int, action: Any, info: Mapping[str, Any]) -> None:
+        """The Python path's entry for one step (its action and the env's info)."""
+        if step >= self.nominal.shape[0]:
+            return
+        self.nominal[step] = action
+        self.violation[step] = info["violation"]
+        sf = info.get("safety_filter")
+        if sf is not None:
+            self.correction[step] = sf["correction"]
+            self.active[step] = bool(np.any(sf["active"]))
+            self.fallback[step] = bool(np.any(sf["fallback"]))
+        self.steps = step + 1
 
 
 class LoopChoice(NamedTuple):
@@ -111,9 +161,12 @@ def loop_backend(env: gym.Env[Any, Any], agent: Any, backend: LoopBackend = "aut
     return LoopChoice("python", reason)
 
 
-def run_fused(env: gym.Env[Any, Any], agent: Any) -> dict[str, float] | None:
+def run_fused(
+    env: gym.Env[Any, Any], agent: Any, trace: IterationTrace | None = None
+) -> dict[str, float] | None:
     """Run the current iteration (``env`` just reset, ``agent.start_iteration`` done) on the
-    compiled path; None, with nothing run, when a component declines this iteration."""
+    compiled path, filling ``trace`` if given; None, with nothing run, when a component
+    declines this iteration."""
     filters, base, reason = _chain(env)
     if reason is not None or _load_kernel() is not None:
         return None
@@ -137,6 +190,12 @@ def run_fused(env: gym.Env[Any, Any], agent: Any) -> dict[str, float] | None:
     else:
         fq, fqd, has_vs = fs.q_columns, fs.qd_columns, fs.core.measured_velocity
         flat = np.zeros(9 * n)
+    if trace is None:
+        tr: tuple[Any, ...] = (
+            np.zeros((1, n)), np.zeros((1, n)), np.zeros(1, np.bool_), np.zeros(1, np.bool_)
+        )
+    else:
+        tr = (trace.nominal, trace.correction, trace.active, trace.fallback)
     k, pending, infeasible = 0, False, 0
     while True:
         if fs is not None:
@@ -150,7 +209,7 @@ def run_fused(env: gym.Env[Any, Any], agent: Any) -> dict[str, float] | None:
             es.observation_high, es.q_columns, es.qd_columns,
             law.mode, law.plan, law.reference, law.reference_velocity, law.kp, law.kd,
             law.torque_limit, law.log, law.q_columns, law.qd_columns,
-            fs is not None, has_vs, fq, fqd, *farr,
+            fs is not None, has_vs, fq, fqd, *farr, *tr,
         )  # fmt: skip
         infeasible += bad
         if fs is not None:
@@ -166,6 +225,9 @@ def run_fused(env: gym.Env[Any, Any], agent: Any) -> dict[str, float] | None:
             if fs is not None:
                 fs.resume(k, obs, infeasible)
                 fs.stepped(k, obs, terminated or truncated)
+            if trace is not None:  # the diverged step's sample is not kept: violation 0
+                trace.violation[: k - 1] = es.violation[1:k]
+                trace.steps = k
             return _end(env, agent, info)
         if why == K.EXIT_FILTER:
             pending = False
@@ -175,8 +237,13 @@ def run_fused(env: gym.Env[Any, Any], agent: Any) -> dict[str, float] | None:
     obs = es.observation[k].copy()
     if fs is not None:
         fs.resume(k, obs.copy(), infeasible)
+    if trace is not None:
+        trace.violation[:k] = es.violation[1 : k + 1]
     while True:  # the last step (or the non-finite one, which raises in the env's step)
-        obs, _, terminated, truncated, info = env.step(agent.act(obs, k))
+        action = agent.act(obs, k)
+        obs, _, terminated, truncated, info = env.step(action)
+        if trace is not None:
+            trace.record(k, action, info)
         k += 1
         if terminated or truncated:
             return _end(env, agent, info)

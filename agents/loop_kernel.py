@@ -20,7 +20,7 @@ import numpy as np
 
 from agents.law import FEEDBACK_ONLY, PLAN_ONLY
 from panda_ilc_env.kernel import apply_input, physics_step, record_sample
-from safety_filter.kernel import I_K, VM, XI, Y, step_kernel
+from safety_filter.kernel import I_K, N_INTS, VM, XI, Y, step_kernel
 
 __all__ = ["EXIT_DIVERGED", "EXIT_FILTER", "EXIT_FIRST", "EXIT_NONFINITE", "EXIT_STOP", "run_steps"]
 
@@ -44,11 +44,14 @@ def run_steps(  # noqa: PLR0913 - the flat state of three components
     upper, lower, violation, applied, obs, obs_low, obs_high, q_cols, qd_cols,
     mode, plan, reference, reference_velocity, kp, kd, law_limit, log, law_q, law_qd,
     has_filter, has_vs, filter_q, filter_qd, S, sent, tables, R, iv, C, flat,
+    tr_nominal, tr_correction, tr_active, tr_fallback,
 ):  # fmt: skip  # pragma: no cover - jitted
     """Control steps ``k, k+1, ...`` up to ``stop``; returns ``(k, exit, code, infeasible,
     excess)``: the next step, why it returned (``EXIT_*``), the filter's code of the last step
     (-1: none ran), the infeasible filter steps and the last step's excess over the box (N·m).
-    ``pending``: sample k is not recorded yet (the physics of step k - 1 ran)."""
+    ``pending``: sample k is not recorded yet (the physics of step k - 1 ran). ``tr_*``: the
+    trace of :class:`agents.loop.IterationTrace` (rows of shape (1, ...) when none is kept)."""
+    trace = tr_nominal.shape[0] > 1
     n = joint_index.shape[0]
     infeasible = 0
     code = -1
@@ -86,14 +89,27 @@ def run_steps(  # noqa: PLR0913 - the flat state of three components
                     S[VM, j] = np.float64(row[filter_qd[j]])
             iv[I_K] = k
             code = step_kernel(S, sent, tables, R, iv, C, flat)
-            if ((code >> 2) % 3) == 2:
+            worst = (code >> 2) % 3
+            if worst == 2:
                 infeasible += 1
             u = flat[:n]
+            if trace:
+                on = False
+                for j in range(2 * n):
+                    if iv[N_INTS + j] != 0:
+                        on = True
+                tr_active[k] = on
+                tr_fallback[k] = worst == 2
+                for j in range(n):
+                    tr_correction[k, j] = flat[2 * n + j]
         else:
             for j in range(n):
                 if not np.isfinite(u_nom[j]):
                     return k, EXIT_NONFINITE, code, infeasible, excess
             u = u_nom
+        if trace:
+            for j in range(n):
+                tr_nominal[k, j] = u_nom[j]
         excess = apply_input(
             k, u, torque_limit, joint_index, ctrl, qfrc, disturbance, disturbed, applied
         )

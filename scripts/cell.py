@@ -34,11 +34,16 @@ from scripts.sweep import ARRAYS_KEY, CellUnavailable, progress
 
 __all__ = [
     "RMSE_TARGET",
+    "TIMINGS",
     "ComponentIncompatible",
     "build_configs",
     "run_cell",
     "summarise_cell",
 ]
+
+TIMINGS = ("steps", "iteration")
+"""What a cell times: every step (agent and filter apart; the Python loop) or whole iterations
+(the loop may run compiled)."""
 
 RMSE_TARGET = 1e-3
 """The tracking target (rad) of the "iterations to reach" column."""
@@ -61,12 +66,17 @@ def build_configs(
     env_kwargs: Mapping[str, float] | None = None,
     trajectory: bool = False,
     code: str | None = None,
+    timing: str = "steps",
 ) -> list[dict[str, Any]]:
     """The cell configs of a grid, in table order (scenario, agent, filter, seed).
 
-    ``code`` is the source fingerprint to key the cells with (default: the current code's).
+    ``code`` is the source fingerprint to key the cells with (default: the current code's);
+    ``timing`` "steps" or "iteration" (see :func:`run_cell`; only "iteration" enters the key).
     """
+    if timing not in TIMINGS:
+        raise ValueError(f"unknown timing {timing!r}; valid: {', '.join(TIMINGS)}")
     code = code or code_fingerprint()
+    extra = {"timing": timing} if timing != "steps" else {}
     return [
         {
             "agent": a,
@@ -78,6 +88,7 @@ def build_configs(
             "env": dict(env_kwargs or {}),
             "trajectory": trajectory,
             "code": code,
+            **extra,
         }
         for sc in scenarios
         for a in agents
@@ -110,8 +121,9 @@ def _median(a: NDArray[Any]) -> float:
     return float(np.median(a)) if a.size else float("nan")
 
 
-def _build(config: Mapping[str, Any]) -> tuple[Any, Any, Any, Any]:
-    """The cell's bare env, its step timer, the filtered-and-timed env and the agent."""
+def _build(config: Mapping[str, Any], timed: bool = True) -> tuple[Any, Any, Any, Any]:
+    """The cell's bare env, its step timer, the filtered-and-timed env and the agent (without
+    ``timed``: no step timers, the timer is None)."""
     from panda_ilc_env import PandaILCEnv
     from panda_ilc_env.wrappers import StepTimer
 
@@ -127,9 +139,11 @@ def _build(config: Mapping[str, Any]) -> tuple[Any, Any, Any, Any]:
     base = PandaILCEnv(
         config["scenario"], duration=config.get("duration"), **dict(config.get("env") or {})
     )
-    bare = StepTimer(base)
+    bare = StepTimer(base) if timed else None
     try:
-        env = StepTimer(filter_spec.build(bare, seed))
+        env = (
+            StepTimer(filter_spec.build(bare, seed)) if timed else filter_spec.build(base, seed)
+        )
         agent = agent_spec.build(env, seed)
     except (ComponentIncompatible, IncompatibleComponentError) as exc:
         # the only build failure that is not an error
@@ -147,10 +161,14 @@ def run_cell(config: Mapping[str, Any], *, show_progress: bool = False) -> dict[
     scenario's), env (extra PandaILCEnv keyword arguments), trajectory (store the last
     iteration's arrays), code (the source fingerprint, only part of the key).
     ``show_progress`` draws an iteration progress bar (not part of the config: it does not
-    change the result).
+    change the result). ``timing``: "steps" (default: every step timed, agent and filter apart,
+    on run_iteration's Python loop) or "iteration" (only whole iterations timed, so the loop may
+    run compiled, :mod:`agents.loop`; the per-step cost columns are then empty).
     """
     started = time.perf_counter()
     commit = git_describe()  # at the start: the code this cell imports, not what lands during it
+    if config.get("timing", "steps") == "iteration":
+        return _run_cell_untimed(config, started, commit, show_progress)
     base, bare, env, agent = _build(config)
     timed = _TimedAgent(agent)
     seed = int(config["seed"])
@@ -205,12 +223,7 @@ def run_cell(config: Mapping[str, Any], *, show_progress: bool = False) -> dict[
             cycle = act_ns[:n] + overhead
             metrics["steps"] = k
             metrics["unstable"] = bool(last[0].info.get("unstable", False))
-            metrics["filter_active_steps"] = int(np.count_nonzero(active[:n]))
-            metrics["filter_fallback_steps"] = int(np.count_nonzero(fallback[:n]))
-            metrics["filter_mean_correction_outside_conflict"] = (
-                float(np.mean(correction[:n][outside[:n]])) if outside[:n].any() else 0.0
-            )
-            metrics["filter_max_correction"] = float(np.max(correction[:n], initial=0.0))
+            _filter_stats(metrics, active, fallback, correction, outside, n)
             per_iter.append(metrics)
             timing.append(
                 {
@@ -260,6 +273,84 @@ def run_cell(config: Mapping[str, Any], *, show_progress: bool = False) -> dict[
     return result
 
 
+def _filter_stats(
+    metrics: dict[str, Any], active: Any, fallback: Any, correction: Any, outside: Any, n: int
+) -> None:
+    """The filter's bookkeeping of one iteration's first ``n`` steps into ``metrics``."""
+    metrics["filter_active_steps"] = int(np.count_nonzero(active[:n]))
+    metrics["filter_fallback_steps"] = int(np.count_nonzero(fallback[:n]))
+    metrics["filter_mean_correction_outside_conflict"] = (
+        float(np.mean(correction[:n][outside[:n]])) if outside[:n].any() else 0.0
+    )
+    metrics["filter_max_correction"] = float(np.max(correction[:n], initial=0.0))
+
+
+def _run_cell_untimed(
+    config: Mapping[str, Any], started: float, commit: str, show_progress: bool
+) -> dict[str, Any]:
+    """:func:`run_cell` with ``timing="iteration"``: the same metrics and filter bookkeeping
+    (from an :class:`agents.loop.IterationTrace`), whole iterations timed."""
+    from agents.loop import IterationTrace, loop_backend
+
+    base, _, env, agent = _build(config, timed=False)
+    seed = int(config["seed"])
+    iterations = int(config["iterations"])
+    T = base.horizon
+    trace = IterationTrace(T, base.n_joints)
+    outside = ~np.asarray(base.task.conflict[1:], dtype=bool)
+    per_iter: list[dict[str, Any]] = []
+    timing: list[dict[str, float]] = []
+    label = f"{config['agent']}/{config['filter']}/{config['scenario']}/s{seed}"
+    loop = loop_backend(env, agent)
+    with progress(iterations, label, enabled=show_progress, leave=False) as bar:
+        for i in range(iterations):
+            t0 = time.perf_counter()
+            metrics: dict[str, Any] = run_iteration(
+                env, agent, seed=seed if i == 0 else None, trace=trace
+            )
+            elapsed = time.perf_counter() - t0
+            n = min(trace.steps, T)
+            metrics["steps"] = trace.steps
+            metrics["unstable"] = base.memory.last(complete_only=False).status == "unstable"
+            _filter_stats(metrics, trace.active, trace.fallback, np.abs(trace.correction),
+                          outside, n)  # fmt: skip
+            per_iter.append(metrics)
+            timing.append({"iteration_s": elapsed, "loop": loop.backend})
+            bar.update()
+            bar.set_postfix_str(f"rmse {metrics['rmse_outside_conflict']:.2e}")
+    result: dict[str, Any] = {
+        "iterations": per_iter,
+        "timing": timing,
+        "summary": summarise_cell(per_iter, timing),
+        "conflict_windows": base.task.conflict_windows(),
+        "violation_tolerance": base.violation_tolerance,
+        "machine": machine_description(),
+        "cell_seconds": time.perf_counter() - started,
+        "loop": loop.backend,
+        "loop_reason": loop.reason,
+        "git": commit,
+        "finished_utc": _dt.datetime.now(_dt.timezone.utc).isoformat(timespec="seconds"),
+    }
+    if config.get("trajectory"):
+        traj = base.trajectory()
+        n = min(trace.steps, T)
+        result[ARRAYS_KEY] = {
+            "time": traj["time"],
+            "output": traj["output_true"],
+            "output_measured": traj["output"],
+            "reference": traj["reference"],
+            "upper": traj["upper"],
+            "lower": traj["lower"],
+            "input": traj["input"],
+            "nominal": trace.nominal[:n].copy(),
+            "conflict": base.task.conflict[: n + 1].copy(),
+            "violation": trace.violation[:n].copy(),
+            "torque_limit": base.torque_limit.copy(),
+        }
+    env.close()
+    return result
+
+
 def _finite(x: Any) -> float:
     return float(x) if x is not None and math.isfinite(float(x)) else float("nan")
 
@@ -297,8 +388,9 @@ def summarise_cell(
         "max_abs_torque": max((_finite(m.get("max_abs_torque")) for m in per_iter), default=0.0),
         "unstable_iterations": int(sum(bool(m.get("unstable")) for m in per_iter)),
         "filter_cost_ratio": float(np.median(ratios)) if ratios else float("nan"),
-        "bare_step_us": float(np.median([_finite(t["bare_step_us"]) for t in timing])),
-        "filter_us": float(np.median([_finite(t["filter_us"]) for t in timing])),
-        "filter_p99_us": float(np.max([_finite(t["filter_p99_us"]) for t in timing])),
-        "cycle_us": float(np.median([_finite(t["cycle_us"]) for t in timing])),
+        "bare_step_us": float(np.median([_finite(t.get("bare_step_us")) for t in timing])),
+        "filter_us": float(np.median([_finite(t.get("filter_us")) for t in timing])),
+        "filter_p99_us": float(np.max([_finite(t.get("filter_p99_us")) for t in timing])),
+        "cycle_us": float(np.median([_finite(t.get("cycle_us")) for t in timing])),
+        "iteration_s": float(np.median([_finite(t.get("iteration_s")) for t in timing])),
     }

@@ -27,7 +27,7 @@ from pathlib import Path
 from typing import Any
 
 from agents.registry import AGENTS, FILTERS, available, get
-from scripts.cell import build_configs, run_cell
+from scripts.cell import TIMINGS, build_configs, run_cell
 from scripts.comparison import (
     cell_name,
     failures_markdown,
@@ -93,6 +93,14 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
         choices=list(NOISE_PRESETS),
         default="none",
         help="environment noise preset (seeds only matter with noise)",
+    )
+    p.add_argument(
+        "--timing",
+        choices=TIMINGS,
+        default="steps",
+        help="steps (default): time every step, agent and filter apart, on the Python loop; "
+        "iteration: time whole iterations only, so the loop runs compiled where it can "
+        "(agents.loop; same numbers, no per-step cost columns)",
     )
     p.add_argument("--workers", type=int, default=1, help="local worker processes (default 1)")
     p.add_argument("--ray", action="store_true", help="run cells on Ray (pip install .[sweep])")
@@ -160,6 +168,7 @@ def main(args: argparse.Namespace) -> int:
         duration=args.duration,
         env_kwargs=NOISE_PRESETS[args.noise],
         code=args.code,
+        timing=args.timing,
     )
     inner_bars = not args.no_progress and args.workers == 1 and not args.ray
     code_at_start = git_describe()  # the commit the cells run with, not the one at the end

@@ -257,3 +257,31 @@ def test_rl_agents_are_available_when_sb3_is_importable() -> None:
         pytest.skip("stable-baselines3 is not installed here")
     rl = [s for n, s in registry.AGENTS.items() if n.startswith("rl-")]
     assert rl and all(registry.available(s) == (True, "") for s in rl)
+
+
+@pytest.mark.parametrize("filter_name", ["dhi-cbf", "none"])
+def test_iteration_timing_gives_the_same_cell_as_step_timing(
+    tmp_path: Path, filter_name: str
+) -> None:
+    # timing="iteration" may run the compiled loop; the cell's numbers must not change
+    pytest.importorskip("numba", reason="the compiled loop needs the optional extra [fast]")
+    results = {}
+    for timing in cell.TIMINGS:
+        configs = cell.build_configs(
+            ["mfipc"], [filter_name], ["paper"], [0], 2, duration=2.0, trajectory=True,
+            timing=timing,
+        )  # fmt: skip
+        (out,) = run_sweep(
+            cell.run_cell, configs, tmp_path / timing, need_arrays=True, show_progress=False
+        ).outcomes
+        assert out.status == "ok", out
+        results[timing] = out.result
+    steps, it = results["steps"], results["iteration"]
+    assert it["loop"] == "numba", it["loop_reason"]
+    for a, b in zip(steps["iterations"], it["iterations"], strict=True):
+        assert a == b
+    for key in ("nominal", "violation", "input", "output"):
+        assert np.array_equal(steps["_arrays"][key], it["_arrays"][key]), key
+    assert np.isfinite(it["summary"]["iteration_s"]) and np.isnan(it["summary"]["cycle_us"])
+    with pytest.raises(ValueError, match="valid: steps, iteration"):
+        cell.build_configs(["mfipc"], ["none"], ["paper"], [0], 1, timing="fast")

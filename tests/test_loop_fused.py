@@ -15,7 +15,7 @@ import numpy as np
 import pytest
 
 import panda_ilc_env  # noqa: F401  (registers PandaILC-v0)
-from agents import ILCAgent, MFIPCAgent, PDAgent, run_iteration
+from agents import ILCAgent, IterationTrace, MFIPCAgent, PDAgent, run_iteration
 from agents.errors import AgentError
 from agents.loop import loop_backend
 from panda_ilc_env import InvalidActionError
@@ -60,11 +60,12 @@ def _run(task: dict[str, Any], agent: str, filtered: bool, backend: str, iterati
         env = DHICBFSafetyFilter(env)
     ag = AGENTS[agent](env)
     choice = loop_backend(env, ag, backend)
+    trace = IterationTrace(env.unwrapped.horizon, env.unwrapped.n_joints)
     metrics = [
-        run_iteration(env, ag, seed=3 if i == 0 else None, backend=backend)
+        run_iteration(env, ag, seed=3 if i == 0 else None, backend=backend, trace=trace)
         for i in range(iterations)
     ]
-    return env, ag, choice, metrics
+    return env, ag, choice, metrics, trace
 
 
 def _same(a: Any, b: Any) -> bool:
@@ -72,8 +73,11 @@ def _same(a: Any, b: Any) -> bool:
 
 
 def _compare(task: dict[str, Any], agent: str, filtered: bool, iterations: int = 3) -> None:
-    ep, ap, cp, mp = _run(task, agent, filtered, "python", iterations)
-    en, an, cn, mn = _run(task, agent, filtered, "numba", iterations)
+    ep, ap, cp, mp, tp = _run(task, agent, filtered, "python", iterations)
+    en, an, cn, mn, tn = _run(task, agent, filtered, "numba", iterations)
+    for name in ("nominal", "correction", "active", "fallback", "violation", "steps"):
+        assert _same(getattr(tp, name), getattr(tn, name)), name
+    assert tp.steps == ep.unwrapped.horizon and np.isfinite(tp.nominal).all()
     assert cp.backend == "python" and cn.backend == "numba", cn.reason
     for a, b in zip(mp, mn, strict=True):
         assert a.keys() == b.keys()
@@ -115,19 +119,24 @@ def test_seven_joints_filtered_same_numbers() -> None:
     _compare({"scenario": "seven_joints", "duration": 2.0}, "mfipc", filtered=True, iterations=2)
 
 
+@pytest.mark.usefixtures("in_tmp_dir")  # MuJoCo logs the divergence to MUJOCO_LOG.TXT
 def test_divergence_is_handled_as_in_python() -> None:
     out = []
     for backend in ("python", "numba"):
         env: Any = DHICBFSafetyFilter(gym.make("PandaILC-v0", duration=1.0))
         env.unwrapped.model.dof_damping[0] = -1e6  # the integration blows up within steps
         ag = PDAgent(env, inertia=0.3)
-        m = run_iteration(env, ag, seed=0, backend=backend)
+        tr = IterationTrace(env.unwrapped.horizon, 1)
+        m = run_iteration(env, ag, seed=0, backend=backend, trace=tr)
         rec = env.unwrapped.memory.last(complete_only=False)
         assert rec.status == "unstable" and rec.length < env.unwrapped.horizon
-        out.append((m, rec, env.core.iteration))
+        assert tr.steps == rec.length
+        out.append((m, rec, env.core.iteration, tr))
         run_iteration(env, ag, backend=backend)  # the next iteration starts normally
-    (ma, ra, ia), (mb, rb, ib) = out
+    (ma, ra, ia, ta), (mb, rb, ib, tb) = out
     assert all(_same(ma[k], mb[k]) for k in ma) and ia == ib
+    for name in ("nominal", "correction", "active", "fallback", "violation"):
+        assert _same(getattr(ta, name), getattr(tb, name)), name
     assert ra.length == rb.length and _same(ra.output, rb.output) and _same(ra.input, rb.input)
 
 
