@@ -198,6 +198,12 @@ class PandaILCEnv(gym.Env[NDArray[np.float32], NDArray[np.float32]]):
         width, height: rendered frame size in pixels.
     """
 
+    one_joint_fast_path: bool = True
+    """Step one controlled joint on Python floats (:meth:`_step1`) rather than the general
+    array path: the same numbers (``tests/test_env_determinism.py``), faster (the README's
+    environment table, from ``scripts/bench_env_step.py``). Set False on an instance to run the
+    general path."""
+
     metadata: dict[str, Any] = {"render_modes": ["rgb_array"], "render_fps": 50}  # noqa: RUF012
 
     input_delay: int = 0
@@ -506,7 +512,7 @@ class PandaILCEnv(gym.Env[NDArray[np.float32], NDArray[np.float32]]):
                     f"{self.joint_ids}), got shape {a.shape}"
                 )
             a = a.reshape(self._u_buf.shape)
-        if self.n_joints == 1:
+        if self.n_joints == 1 and self.one_joint_fast_path:
             return self._step1(float(a[0]))
         return self._step_n(a)
 

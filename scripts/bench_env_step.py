@@ -3,11 +3,14 @@
 Three loops run interleaved in every repeat (their order rotates), so that they share the machine's
 load: the unwrapped env, the env through ``gym.make`` (OrderEnforcing + PassiveEnvChecker), and
 ``mj_step`` on a copy of the env's own model (holding controller included) with the same
-torques written to ``data.ctrl``. Reported: the median per-step time of each loop and the median
-of the per-repeat ratios env / bare (target: at most 3)::
+torques written to ``data.ctrl``; for one joint also the unwrapped env on its general array path
+(``one_joint_fast_path = False``), the measurement behind keeping the one-joint float path.
+Reported: the median per-step time of each loop and the median of the per-repeat ratios
+env / bare (target: at most 3)::
 
     python -m scripts.bench_env_step                      # paper scenario, 1 joint
     python -m scripts.bench_env_step --scenario seven_joints --check
+    python -m scripts.bench_env_step --out docs/benchmarks/env/paper.json
 """
 
 from __future__ import annotations
@@ -19,6 +22,7 @@ import statistics
 import sys
 import time
 from collections.abc import Callable
+from pathlib import Path
 from typing import Any
 
 import gymnasium as gym
@@ -89,10 +93,14 @@ def measure(
         "env.step (unwrapped)": _env_loop(unwrapped, actions),
         "env.step (gym.make)": _env_loop(made, actions),
     }
+    if n == 1:  # the one-joint float path against the general array path it shortcuts
+        general = panda_ilc_env.PandaILCEnv(scenario=scenario)
+        general.one_joint_fast_path = False
+        loops["env.step (unwrapped, general path)"] = _env_loop(general, actions)
     names = list(loops)
     times: dict[str, list[float]] = {k: [] for k in names}
     for r in range(warmup + repeats):
-        order = names[r % 3 :] + names[: r % 3]
+        order = names[r % len(names) :] + names[: r % len(names)]
         for name in order:
             t = loops[name]()
             if r >= warmup:
@@ -118,7 +126,7 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--scenario", default="paper", choices=sorted(panda_ilc_env.SCENARIOS))
     p.add_argument("--steps", type=int, default=2000, help="steps per timed block")
     p.add_argument("--repeats", type=int, default=15, help="timed blocks per loop")
-    p.add_argument("--json", help="also write the result to this JSON file")
+    p.add_argument("--json", "--out", dest="json", help="also write the result (with its provenance) to this JSON file")
     p.add_argument("--check", action="store_true", help=f"exit 1 if a ratio > {TARGET_RATIO}")
     args = p.parse_args(argv)
     res = measure(args.scenario, args.steps, args.repeats)
@@ -129,13 +137,20 @@ def main(argv: list[str] | None = None) -> int:
     for name, us in res["median_us"].items():
         ratio = res["ratio_median"].get(name)
         extra = f"   ratio to bare: {ratio:.2f}x" if ratio is not None else ""
-        print(f"  {name:<22} median {us:7.2f} µs/step{extra}")
+        print(f"  {name:<36} median {us:7.2f} µs/step{extra}")
     worst = max(res["ratio_median"].values())
     verdict = "PASS" if worst <= TARGET_RATIO else "FAIL"
     print(f"  target <= {TARGET_RATIO:.0f}x bare mj_step: {verdict} (worst {worst:.2f}x)")
     if args.json:
+        from scripts.provenance import provenance
+
+        args_used = list(argv) if argv is not None else sys.argv[1:]
+        meta = provenance(["python", "-m", "scripts.bench_env_step", *args_used])
+        out = {**meta, "provenance": meta, **res}
+        Path(args.json).parent.mkdir(parents=True, exist_ok=True)
         with open(args.json, "w", encoding="utf-8") as fh:
-            json.dump(res, fh, indent=2)
+            json.dump(out, fh, indent=2)
+            fh.write("\n")
     return 1 if args.check and worst > TARGET_RATIO else 0
 
 

@@ -25,14 +25,18 @@ def _run(tmp_path: Path, *extra: str) -> dict:
 def test_bench_loop_writes_both_backends_with_provenance(tmp_path: Path) -> None:
     pytest.importorskip("numba", reason="the numba backend needs panda-ilc[fast] (numba)")
     data = _run(tmp_path)
-    assert [r["backend"] for r in data["results"]] == ["python", "numba"]
+    assert [r["backend"] for r in data["results"]] == ["python", "numba", "fused"]
     for r in data["results"]:
         assert r["scenario"] == "paper" and r["n_joints"] == 1
         assert r["steps_per_iteration"] == 300 and len(r["per_iteration"]["loop_s"]) == 2
-        # the bare loop replayed the very trajectory the filtered loop produced
+        # both bare loops replayed the very trajectory the filtered loop produced
         assert r["replay_max_abs_diff_rad"] == 0.0
-        assert r["ratio_median"] > 1.0 and math.isfinite(r["ratio_total"])
-        assert r["filter_us_per_step_median"] > 0.0
+        assert len(r["per_iteration"]["compiled_bare_s"]) == 2
+        assert math.isfinite(r["ratio_median"]) and math.isfinite(r["ratio_total"])
+        assert math.isfinite(r["ratio_to_compiled_bare_median"])
+        # the filter is timed per step only on the Python loop
+        fu = r["filter_us_per_step_median"]
+        assert (fu is None) == (r["backend"] == "fused") and (fu is None or fu > 0.0)
     prov = data["provenance"]
     assert prov["command"].startswith("python -m scripts.bench_loop --iterations 2")
     assert prov["versions"]["numba"] and prov["versions"]["mujoco"]
@@ -43,6 +47,7 @@ def test_bench_loop_without_numba_skips_it_with_the_reason(tmp_path: Path, monke
     monkeypatch.setattr(bench_loop, "numba_available", lambda: False)
     data = _run(tmp_path)
     assert [r["backend"] for r in data["results"]] == ["python"]
+    reason = "numba is not installed (extra panda-ilc[fast])"
     assert data["skipped"] == [
-        {"backend": "numba", "reason": "numba is not installed (extra panda-ilc[fast])"}
+        {"backend": "numba", "reason": reason}, {"backend": "fused", "reason": reason}
     ]
