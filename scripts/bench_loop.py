@@ -52,8 +52,8 @@ from safety_filter.backends import FAST_EXTRA, numba_available
 
 __all__ = ["BACKENDS", "SCENARIOS", "main", "measure"]
 
-SCENARIOS = ("paper", "seven_joints")
-"""Default scenarios: one joint and seven."""
+SCENARIOS = ("paper", "multi_joint", "seven_joints")
+"""Default scenarios: one joint, two and seven."""
 BACKENDS = ("python", "numba", "fused")
 """The paths timed: ``python`` (the filter's Python step, the Python loop), ``numba`` (the
 filter's compiled step inside the Python loop) and ``fused`` (the whole control step in one

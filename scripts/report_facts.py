@@ -214,29 +214,42 @@ for n in (1, 7):
     )
 
 # The whole filtered learning loop against bare mj_step (filter/loop/bench_loop.json)
-for scen, key in (("paper", "paper"), ("seven_joints", "seven")):
-    for backend in ("python", "numba"):
+for scen, key in (("paper", "paper"), ("multi_joint", "two"), ("seven_joints", "seven")):
+    for backend in ("python", "numba", "fused"):
         row = {"scenario": scen, "backend": backend}
         _fact(f"loop.{key}.{backend}.ratio", "loop", ("results", row, "ratio_median"), fixed(2))
         _fact(
             f"loop.{key}.{backend}.us", "loop", ("results", row, "loop_us_per_step_median"), sig(3)
         )
         _fact(
-            f"loop.{key}.{backend}.filter_us",
+            f"loop.{key}.{backend}.cratio",
             "loop",
-            ("results", row, "filter_us_per_step_median"),
-            sig(2),
+            ("results", row, "ratio_to_compiled_bare_median"),
+            fixed(2),
         )
+        if backend != "fused":
+            _fact(
+                f"loop.{key}.{backend}.filter_us",
+                "loop",
+                ("results", row, "filter_us_per_step_median"),
+                sig(2),
+            )
     _fact(
         f"loop.{key}.bare_us",
         "loop",
-        ("results", {"scenario": scen, "backend": "numba"}, "bare_us_per_step_median"),
+        ("results", {"scenario": scen, "backend": "fused"}, "bare_us_per_step_median"),
+        sig(2),
+    )
+    _fact(
+        f"loop.{key}.cbare_us",
+        "loop",
+        ("results", {"scenario": scen, "backend": "fused"}, "compiled_bare_us_per_step_median"),
         sig(2),
     )
     _fact(
         f"loop.{key}.verdict",
         "loop",
-        ("results", {"scenario": scen, "backend": "numba"}, "ratio_median"),
+        ("results", {"scenario": scen, "backend": "fused"}, "ratio_median"),
         verdict(lambda v, t=2.0 if key == "paper" else 3.0: v <= t, "met", "not met"),
     )
 _fact("loop.iterations", "loop", ("settings", "iterations"), count)
