@@ -43,17 +43,19 @@ def _load_kernel() -> str | None:
     return None
 
 
-def resolve_backend(backend: object, default_model: bool) -> str:
+def resolve_backend(backend: object, default_model: bool, python_only: str | None = None) -> str:
     """The backend a filter runs on: "python" or "numba".
 
     Args:
         backend: "auto", "python" or "numba".
         default_model: whether the filter builds its own DataDrivenModel (the only model the
             kernel implements).
+        python_only: why the filter's options need the Python reference (options the kernel
+            does not implement, e.g. ``order=1``), or None; "auto" then picks python.
 
     Raises:
         ConfigurationError: unknown backend; "numba" without numba installed (or with a numba
-            that fails to import), or with a model the kernel does not implement.
+            that fails to import), with a model or with options the kernel does not implement.
 
     "auto" with a numba that is installed but fails to import runs python and says why
     (:class:`~safety_filter.errors.SafetyFilterWarning`).
@@ -73,11 +75,16 @@ def resolve_backend(backend: object, default_model: bool) -> str:
                 'backend="numba" implements the default DataDrivenModel only (model=None); '
                 'a custom model runs on backend="python"'
             )
+        if python_only is not None:
+            raise ConfigurationError(
+                f'backend="numba" implements the default barrier only: {python_only} runs on '
+                'backend="python" (or "auto", which picks it)'
+            )
         reason = _load_kernel()
         if reason is not None:
             raise ConfigurationError(f'backend="numba": numba is installed but fails: {reason}')
         return "numba"
-    if not (default_model and numba_available()):
+    if not (default_model and numba_available()) or python_only is not None:
         return "python"
     reason = _load_kernel()
     if reason is not None:

@@ -41,6 +41,7 @@ __all__ = [
     "BrakingClassK",
     "BrakingCurve",
     "Form",
+    "LinearCurve",
     "braking_alpha",
     "braking_inverse",
     "evaluate_affine",
@@ -316,3 +317,29 @@ class BrakingCurve(NamedTuple):
         # s = sqrt(|h| + h_0) solves s²/dt + sqrt(2a)·s = qq: the cancellation-free root
         s = 2.0 * qq / (self.sqrt_two_a + math.sqrt(self.two_a + 4.0 * qq / dt))
         return s * s - self.h0 if q >= 0.0 else self.h0 - s * s
+
+
+class LinearCurve(NamedTuple):
+    """A constant class-K α_1 of one row, with :class:`BrakingCurve`'s per-step interface:
+    ``α_1(h) = c·h`` (rad/s for h in rad, c in 1/s).
+
+    Attributes:
+        a: NaN (a constant gain plans no deceleration; kept so that both curves read alike).
+        c: the gain (1/s).
+    """
+
+    a: float
+    c: float
+
+    @classmethod
+    def make(cls, c: float) -> LinearCurve:
+        """The linear class-K function of gain ``c`` (1/s, > 0)."""
+        return cls(math.nan, c)
+
+    def alpha(self, h: float) -> float:
+        """α_1(h) = c·h (rad/s) for h in rad."""
+        return self.c * h
+
+    def inverse(self, q: float, dt: float) -> float:
+        """The h solving ``h/dt + c·h = q``."""
+        return q / (1.0 / dt + self.c)

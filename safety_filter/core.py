@@ -49,7 +49,7 @@ import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
 from safety_filter.backends import Backend, resolve_backend
-from safety_filter.barrier import BrakingCurve
+from safety_filter.barrier import BrakingCurve, LinearCurve
 from safety_filter.envelope import StartCheck, check_start
 from safety_filter.errors import (
     ConfigurationError,
@@ -62,6 +62,8 @@ from safety_filter.planning import EnvelopeCache
 from safety_filter.qp import balance_rows, project_interval
 
 __all__ = [
+    "ALPHA1_CHOICES",
+    "ORDERS",
     "VELOCITY_SOURCES",
     "DHICBFFilter",
     "FilterFactory",
@@ -72,6 +74,10 @@ __all__ = [
 
 VelocitySource = Literal["auto", "measured", "estimated"]
 VELOCITY_SOURCES: tuple[str, ...] = ("auto", "measured", "estimated")
+ORDERS: tuple[int, ...] = (1, 2)
+"""Valid ``order`` of :class:`DHICBFFilter`: 1 (first-order CBF) or 2 (the default)."""
+ALPHA1_CHOICES = '"braking" (the default) or a constant gain > 0 in 1/s'
+"""What ``alpha1`` of :class:`DHICBFFilter` accepts."""
 
 _STATUS = ("unconstrained", "optimal", "infeasible")
 
@@ -86,7 +92,9 @@ class FilterRecord(NamedTuple):
         gammas: ``(m+1, 2, n)``: Γ_0 = h (rad; for the default filter to the envelope, at the
             worst-case state), Γ_1 … Γ_{m-1} and the enforced Γ_m at the applied input (Γ_j in
             rad/s^j; per sample in the literal readings of :mod:`safety_filter.v1`); row 0 the
-            upper bounds, row 1 the lower ones (NaN where there is no bound). m = 2 here.
+            upper bounds, row 1 the lower ones (NaN where there is no bound). m = 2 here; with
+            ``order=1`` the array keeps its shape (3, 2, n) and its last entry is the enforced
+            first-order value Γ_1(k+1) (rad/s) at the applied input.
         active: ``(2, n)`` whether each row binds.
         status: "optimal" (a row binds), "unconstrained" or "infeasible" (fallback applied).
         fallback: True when the max-min fallback was applied (barrier and torque box conflict).
@@ -244,7 +252,20 @@ class DHICBFFilter:
         envelope_fraction: share of the capacity the look-ahead envelope may use to follow a
             moving bound (braking + envelope ≤ 1 leaves the rest for model error).
         slope: κ, the slope of α_1 at the bound (1/s).
-        alpha2: α_2 (1/s), the constant class-K gain of the second order.
+        alpha2: α_2 (1/s), the constant class-K gain of the second order (unused with
+            ``order=1``).
+        order: 2 (the default) enforces ``Γ_2(k) = (Γ_1(k+1) − Γ_1(k))/dt + α_2 Γ_1(k) ≥ 0``;
+            1 enforces the first-order CBF ``Γ_1(k+1) = (h(k+1) − h(k))/dt + α_1(h(k+1)) ≥ 0``
+            on the same data model, i.e. with a constant α_1 = c,
+            ``h(k+1) ≥ h(k)/(1 + c·dt)``.
+        alpha1: the class-K function α_1: "braking" (the default, the braking curve planned
+            with ``braking_fraction`` of the capacity and slope κ = ``slope`` at the bound) or a
+            constant gain c > 0 (1/s), ``α_1(h) = c·h`` (no braking curve; ``slope`` and
+            ``braking_fraction`` unused).
+        look_ahead: True (the default) replaces each bound by its envelope
+            (:func:`~safety_filter.envelope.upper_envelope`, curvature ``envelope_fraction`` of
+            the capacity), which anticipates a bound that falls faster than the joint can brake;
+            False puts the rows on the bound itself (``envelope_fraction`` unused).
         confidence: standard deviations in every margin and confidence bound.
         input_delay: steps between sending an input and the plant applying it, or "auto"
             (estimated from the record in ``0 … max_input_delay``; 0 until estimated).
@@ -266,8 +287,9 @@ class DHICBFFilter:
             None builds the data-driven one from the options above (the privileged MuJoCo
             oracle is :class:`~safety_filter.comparators.OracleModel`).
         backend: "python" (the reference, on Python floats), "numba" (one compiled call per
-            step, :mod:`safety_filter.kernel`; needs the extra ``panda-ilc[fast]`` and
-            ``model=None``) or "auto" (numba when installed and ``model`` is None, else
+            step, :mod:`safety_filter.kernel`; needs the extra ``panda-ilc[fast]``,
+            ``model=None`` and the default ``order``, ``alpha1`` and ``look_ahead``) or "auto"
+            (numba when installed, ``model`` is None and those three are their defaults, else
             python); the one in use is :attr:`backend` (:mod:`safety_filter.backends`).
     """
 
@@ -283,6 +305,9 @@ class DHICBFFilter:
         envelope_fraction: float = 0.3,
         slope: float = 30.0,
         alpha2: float = 30.0,
+        order: Literal[1, 2] = 2,
+        alpha1: Literal["braking"] | float = "braking",
+        look_ahead: bool = True,
         confidence: float = 3.0,
         input_delay: int | Literal["auto"] = "auto",
         max_input_delay: int = 5,
@@ -328,6 +353,26 @@ class DHICBFFilter:
             )
         self.slope = _positive("slope", slope)
         self.alpha2 = _positive("alpha2", alpha2, upper=1.0 / self.dt)
+        if isinstance(order, bool) or order not in ORDERS:
+            raise ConfigurationError(
+                f"order must be one of {', '.join(map(str, ORDERS))}, got {order!r}"
+            )
+        self.order = int(order)
+        if isinstance(alpha1, str):
+            if alpha1 != "braking":
+                raise ConfigurationError(f"alpha1 must be {ALPHA1_CHOICES}, got {alpha1!r}")
+            self.alpha1: str | float = "braking"
+        else:
+            try:
+                self.alpha1 = _positive("alpha1", alpha1, upper=1.0 / self.dt)
+            except ConfigurationError:
+                raise ConfigurationError(
+                    f"alpha1 must be {ALPHA1_CHOICES} (at most 1/dt = {1.0 / self.dt:g}), "
+                    f"got {alpha1!r}"
+                ) from None
+        if not isinstance(look_ahead, bool):
+            raise ConfigurationError(f"look_ahead must be True or False, got {look_ahead!r}")
+        self.look_ahead = look_ahead
         self.confidence = _positive("confidence", confidence)
         if not (
             input_delay == "auto"
@@ -371,7 +416,18 @@ class DHICBFFilter:
             )
         self.refit_interval = int(refit_interval)
         self.deceleration_floor = _positive("deceleration_floor", deceleration_floor)
-        self._backend = resolve_backend(backend, model is None)
+        python_only = [
+            text
+            for text, default in (
+                (f"order={self.order}", self.order == 2),
+                (f"alpha1={self.alpha1!r}", self.alpha1 == "braking"),
+                ("look_ahead=False", self.look_ahead),
+            )
+            if not default
+        ]
+        self._backend = resolve_backend(
+            backend, model is None, ", ".join(python_only) if python_only else None
+        )
         model_class: type[DataDrivenModel] = DataDrivenModel
         if self._backend == "numba":
             from safety_filter.kernel import CompiledModel
@@ -506,12 +562,25 @@ class DHICBFFilter:
             cap[1][j] = brake_dn + min(m.c_min[j], 0.0)
         floor = self.deceleration_floor
         self._cap = cap
-        self._curve = [
-            [BrakingCurve.make(max(floor, self.braking_fraction * c), self.slope) for c in row]
-            for row in cap
-        ]
+        alpha1 = self.alpha1
+        self._curve: list[list[BrakingCurve]] | list[list[LinearCurve]]
+        if isinstance(alpha1, float):
+            self._curve = [[LinearCurve.make(alpha1) for _ in row] for row in cap]
+        else:
+            self._curve = [
+                [BrakingCurve.make(max(floor, self.braking_fraction * c), self.slope) for c in row]
+                for row in cap
+            ]
         self._a_env = [[max(floor, self.envelope_fraction * c) for c in row] for row in cap]
-        e_up, e_lo, changed = self._envelopes.envelopes(self._upper, self._lower, self._a_env, dt)
+        if self.look_ahead:
+            e_up, e_lo, changed = self._envelopes.envelopes(
+                self._upper, self._lower, self._a_env, dt
+            )
+        else:  # the rows on the bounds themselves
+            e_up, e_lo = self._upper, self._lower
+            changed = e_up is not getattr(self, "envelope_upper", None) or e_lo is not getattr(
+                self, "envelope_lower", None
+            )
         self.envelope_upper, self.envelope_lower = e_up, e_lo
         if not changed:  # the cache's first answer is always "changed": these tables exist
             if self._compiled is not None:  # the curves and gains may have moved
@@ -617,6 +686,7 @@ class DHICBFFilter:
         model = self.model
         model.observe(ys, vs, self._sent)
         dt, dt2, a2, alpha2 = self.dt, self.dt * self.dt, 1.0 - self.alpha2 * self.dt, self.alpha2
+        first = self.order == 1  # Γ_1(k+1) >= 0 instead of Γ_2(k) >= 0
         d = model.delay
         last = self._last
         i0 = k + d if k + d < last else last
@@ -671,11 +741,14 @@ class DHICBFFilter:
                 g1u = L_seu[j][i0] - vh_ + cvu.alpha(hu)
                 baseu = qh + dt * vh_ + dt2 * ah
                 e1u = eu[i1]
-                room_u = (
-                    e1u
-                    - cvu.inverse((a2 * g1u if g1u > 0.0 or d > 1 else 0.0) + hu / dt, dt)
-                    - baseu
-                ) / dt2
+                if first:
+                    room_u = (e1u - cvu.inverse(hu / dt, dt) - baseu) / dt2
+                else:
+                    room_u = (
+                        e1u
+                        - cvu.inverse((a2 * g1u if g1u > 0.0 or d > 1 else 0.0) + hu / dt, dt)
+                        - baseu
+                    ) / dt2
                 hi_u = u_last + (room_u / bhi if room_u >= 0.0 else room_u / blo)
                 rv[o] = hu
                 rv[o + n2] = g1u
@@ -697,11 +770,14 @@ class DHICBFFilter:
                 g1l = vl - L_sel[j][i0] + cvl.alpha(hl)
                 basel = ql + dt * vl + dt2 * al
                 e1l = el[i1]
-                room_l = (
-                    basel
-                    - e1l
-                    - cvl.inverse((a2 * g1l if g1l > 0.0 or d > 1 else 0.0) + hl / dt, dt)
-                ) / dt2
+                if first:
+                    room_l = (basel - e1l - cvl.inverse(hl / dt, dt)) / dt2
+                else:
+                    room_l = (
+                        basel
+                        - e1l
+                        - cvl.inverse((a2 * g1l if g1l > 0.0 or d > 1 else 0.0) + hl / dt, dt)
+                    ) / dt2
                 # B(Δu) >= -room
                 lo_u = u_last + (-room_l / blo if room_l <= 0.0 else -room_l / bhi)
                 rv[o + n] = hl
@@ -720,14 +796,21 @@ class DHICBFFilter:
                     worst = code
                 act[j] = u >= hi_u - 1e-12 or (code == 2 and lo_u > hi_u)
                 act[n + j] = u <= lo_u + 1e-12 or (code == 2 and lo_u > hi_u)
-            # Γ_2 at the applied input (the record): exact on the same prediction
+            # Γ_2 at the applied input (the record): exact on the same prediction (order 1: the
+            # enforced Γ_1(k+1))
             du = u - u_last
             if has_up:
                 hn = e1u - baseu - dt2 * (bhi if du > 0.0 else blo) * du
-                rv[o + 2 * n2] = ((hn - hu) / dt + cvu.alpha(hn) - g1u) / dt + alpha2 * g1u
+                if first:
+                    rv[o + 2 * n2] = (hn - hu) / dt + cvu.alpha(hn)
+                else:
+                    rv[o + 2 * n2] = ((hn - hu) / dt + cvu.alpha(hn) - g1u) / dt + alpha2 * g1u
             if has_lo:
                 hn = basel + dt2 * (blo if du > 0.0 else bhi) * du - e1l
-                rv[o + 2 * n2 + n] = ((hn - hl) / dt + cvl.alpha(hn) - g1l) / dt + alpha2 * g1l
+                if first:
+                    rv[o + 2 * n2 + n] = (hn - hl) / dt + cvl.alpha(hn)
+                else:
+                    rv[o + 2 * n2 + n] = ((hn - hl) / dt + cvl.alpha(hn) - g1l) / dt + alpha2 * g1l
             sent.insert(0, u)
             sent.pop()
         if worst == 2:
