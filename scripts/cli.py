@@ -1,7 +1,8 @@
 """The ``panda-ilc`` command: ``reproduce`` (the paper's Fig. 3), ``compare`` (the comparison
 table), ``robot`` (filtered iterations on a Franka through franky, or on franky-sim with
-``--sim``), ``report`` (the README's results section from the committed result files) and
-``list`` (the scenarios, and which agents and filters can run here).
+``--sim``), ``report`` (the README's results section from the committed result files),
+``ablation`` (the filter's ingredients one at a time) and ``list`` (the scenarios, and which
+agents and filters can run here).
 
 Each subcommand lives in its own module (:mod:`scripts.reproduce`, :mod:`scripts.compare`),
 imported only when it is used, so ``panda-ilc --help`` stays fast.
@@ -41,7 +42,7 @@ def _list(args: argparse.Namespace) -> int:
 
 def build_parser() -> argparse.ArgumentParser:
     """The argument parser of ``panda-ilc`` with its subcommands."""
-    from scripts import compare, report, reproduce, robot, robustness
+    from scripts import ablation, compare, report, reproduce, robot, robustness
 
     parser = argparse.ArgumentParser(
         prog="panda-ilc", description="Benchmarks and figures of the panda-ilc project."
@@ -62,6 +63,13 @@ def build_parser() -> argparse.ArgumentParser:
     )
     robustness.add_arguments(p)
     p.set_defaults(func=robustness.main)
+    p = sub.add_parser(
+        "ablation",
+        help="which ingredient of the filter keeps the joint inside: barrier order, α_1, "
+        "look-ahead, data model, on the Panda",
+    )
+    ablation.add_arguments(p)
+    p.set_defaults(func=ablation.main)
     p = sub.add_parser(
         "robot",
         help="filtered ILC iterations on a Franka via franky (--sim: franky-sim on 127.0.0.1)",

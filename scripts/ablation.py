@@ -1,0 +1,563 @@
+"""What keeps the joint inside? The safety filters' ingredients one at a time, on the Panda.
+
+Rows are filters, each behind the same nominals on the same scenarios with the same seeds:
+
+* the paper's method as printed: DHI-CBF ``reading="time"`` (eq. 26 with forward differences
+  per sample) and ``reading="iteration"`` (Δ along iterations), and IL-CBF (Definition 3 /
+  eq. 7, :class:`safety_filter.comparators.ILCBFFilter`), all on the paper's data model;
+* this project's data model (:class:`safety_filter.DHICBFFilter`, docs/method_filter.md) with
+  the barrier varied: the first-order CBF ``Γ_1(k+1) >= 0`` at constant α_1 = 1, 3, 10, 30 /s
+  and with the braking curve as α_1; the second order with a constant α_1 (3 and 30 /s, no
+  braking curve); the second order with the braking curve (the default), each with and without
+  the look-ahead envelope on the bound (``look_ahead``).
+
+Scenarios: ``paper`` (MuJoCo Panda, joint 1, 10 s) and perturbations of it taken from
+``scripts/robustness.py``: position noise 1e-4 rad, a 3 kg payload (heavier joint), a fast
+bound (0.40 + 0.05 sin 4πt rad, falling at up to 7.9 rad/s² against ≈ 1 available) and a
+3-step input delay (an action-delay wrapper under the filter). Nominals: ``pd``
+(agents.PDAgent), ``bang`` (full torque toward the bound) and ``mfipc`` (agents.MFIPCAgent
+default, learning over its iterations).
+
+Per cell: samples whose true position is past the bound by more than 1e-4 rad (``viol``, all
+iterations) and the largest violation (rad); infeasible steps (the max-min fallback); in the
+last iteration, the RMSE outside the conflict (the env's ``rmse_outside_conflict``: samples
+where the reference itself is inside the bounds) and the mean gap to the bound during the
+conflict (rad, true position); the filter's median step time over the median step time of the
+unfiltered env measured in the same cell (``cost_ratio``; both on the Python backend, under
+whatever load the machine had).
+
+Usage::
+
+    python -m scripts.ablation --jobs 2                    # the full grid
+    python -m scripts.ablation --quick --out /tmp/abl      # a small grid
+    panda-ilc ablation --table                             # re-render the summary
+
+Writes ``ablation.csv``, ``ablation.json`` (provenance, the grid, wall and CPU time) and
+``ablation.md`` (the summary table) to ``--out`` (default ``docs/benchmarks/ablation``).
+"""
+
+from __future__ import annotations
+
+import argparse
+import csv
+import json
+import math
+import statistics
+import time
+import warnings
+from collections import deque
+from collections.abc import Sequence
+from concurrent.futures import ProcessPoolExecutor
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+from numpy.typing import NDArray
+
+__all__ = ["NOMINALS", "ROWS", "SCENARIOS", "Row", "Scenario", "main", "run_cell", "summary_table"]
+
+TOLERANCE = 1e-4
+"""A sample violates when the true position is past the bound by more than this (rad)."""
+
+
+@dataclass(frozen=True)
+class Row:
+    """One filter of the ablation.
+
+    Attributes:
+        name: short key (CSV, ``--rows``).
+        label: what the README calls it.
+        group: "paper" (as printed), "order1" or "order2" (this project's data model).
+        reading: the ``safety_filter.v1`` reading, "ilcbf", or None (DHICBFFilter).
+        options: DHICBFFilter options (``order``, ``alpha1``, ``look_ahead``).
+    """
+
+    name: str
+    label: str
+    group: str
+    reading: str | None = None
+    options: dict[str, Any] = field(default_factory=dict)
+
+
+def _core_rows() -> list[Row]:
+    rows: list[Row] = []
+    for look in (True, False):
+        suffix, la = ("", "look-ahead") if look else ("_nola", "no look-ahead")
+        for a in (1.0, 3.0, 10.0, 30.0):
+            rows.append(
+                Row(
+                    f"o1_a{a:g}{suffix}",
+                    f"1st order, α₁ = {a:g}/s, {la}",
+                    "order1",
+                    options={"order": 1, "alpha1": a, "look_ahead": look},
+                )
+            )
+        rows.append(
+            Row(
+                f"o1_braking{suffix}",
+                f"1st order, braking α₁, {la}",
+                "order1",
+                options={"order": 1, "look_ahead": look},
+            )
+        )
+        for a in (3.0, 30.0):
+            rows.append(
+                Row(
+                    f"o2_a{a:g}{suffix}",
+                    f"2nd order, α₁ = {a:g}/s, α₂ = 30/s, {la}",
+                    "order2",
+                    options={"alpha1": a, "look_ahead": look},
+                )
+            )
+        rows.append(
+            Row(
+                f"o2_braking{suffix}",
+                f"2nd order, braking α₁, α₂ = 30/s, {la}" + (" (default)" if look else ""),
+                "order2",
+                options={"look_ahead": look},
+            )
+        )
+    return rows
+
+
+ROWS: dict[str, Row] = {
+    r.name: r
+    for r in [
+        Row("paper_time", "DHI-CBF as printed (reading time)", "paper", reading="time"),
+        Row("paper_iteration", "DHI-CBF, iteration reading", "paper", reading="iteration"),
+        Row("ilcbf", "IL-CBF as printed", "paper", reading="ilcbf"),
+        *_core_rows(),
+    ]
+}
+"""The filters, in table order."""
+
+
+def fast_upper_bound(t: NDArray[np.float64]) -> NDArray[np.float64]:
+    """0.40 + 0.05 sin(4πt) rad: a bound that falls faster than the joint can brake."""
+    return 0.40 + 0.05 * np.sin(4.0 * np.pi * np.asarray(t))
+
+
+@dataclass(frozen=True)
+class Scenario:
+    """The paper scenario with at most one perturbation (env options, or an input delay)."""
+
+    name: str
+    env_options: dict[str, Any] = field(default_factory=dict)
+    delay: int = 0
+
+
+SCENARIOS: dict[str, Scenario] = {
+    s.name: s
+    for s in [
+        Scenario("paper"),
+        Scenario("noise 1e-4", {"measurement_noise": 1e-4}),
+        Scenario("payload 3 kg", {"payload_mass": 3.0}),
+        Scenario("fast bound", {"upper_bound": fast_upper_bound}),
+        Scenario("delay 3", delay=3),
+    ]
+}
+"""``paper`` and four perturbations of ``scripts/robustness.py``'s families on the MuJoCo Panda."""
+
+NOMINALS = ("pd", "bang", "mfipc")
+"""``pd``: agents.PDAgent (defaults); ``bang``: full torque toward the bound; ``mfipc``:
+agents.MFIPCAgent (defaults), the learning agent whose RMSE is reported."""
+
+QUICK: dict[str, Any] = {
+    "rows": ["paper_time", "o1_a3", "o1_a30", "o2_a30", "o2_braking", "o2_braking_nola"],
+    "scenarios": ["paper", "fast bound"],
+    "nominals": ["bang", "mfipc"],
+    "iterations": 1,
+    "learning_iterations": 2,
+}
+
+
+class _StepTimer:
+    """Times the unfiltered env's step (the innermost wrapper: the filter's cost is compared
+    with it in the same cell)."""
+
+    def __init__(self) -> None:
+        self.times: list[float] = []
+
+
+def _make_env(row: Row, scenario: Scenario, duration: float | None) -> tuple[Any, _StepTimer]:
+    import gymnasium as gym
+
+    import panda_ilc_env  # noqa: F401
+    from safety_filter import DHICBFSafetyFilter, SafetyFilterWrapper
+
+    timer = _StepTimer()
+    opts = dict(scenario.env_options)
+    if duration is not None:
+        opts["duration"] = duration
+    base = gym.make("PandaILC-v0", scenario="paper", **opts)
+
+    class Timed(gym.Wrapper[Any, Any, Any, Any]):
+        def step(self, action: Any) -> Any:
+            t0 = time.perf_counter()
+            out = self.env.step(action)
+            timer.times.append(time.perf_counter() - t0)
+            return out
+
+    env: Any = Timed(base)
+    if scenario.delay:
+        env = _action_delay(env, scenario.delay)
+    if row.reading == "ilcbf":
+        from safety_filter.comparators import ILCBFFactory
+
+        return SafetyFilterWrapper(env, ILCBFFactory()), timer
+    if row.reading is not None:
+        return DHICBFSafetyFilter(env, reading=row.reading), timer
+    # every row of the data model on the Python reference: costs compare like with like
+    return DHICBFSafetyFilter(env, backend="python", **row.options), timer
+
+
+def _action_delay_class() -> type:
+    import gymnasium as gym
+
+    class ActionDelay(gym.Wrapper[Any, Any, Any, Any]):
+        """The plant applies each input ``delay`` steps after it was sent (zero torque until
+        then), as a real actuator loop would; the filter above does not know it."""
+
+        def __init__(self, env: Any, delay: int) -> None:
+            super().__init__(env)
+            self.delay = delay
+            self._pipe: deque[Any] = deque()
+
+        def reset(self, **kwargs: Any) -> Any:
+            shape: Any = self.env.action_space.shape
+            self._pipe = deque(np.zeros(shape) for _ in range(self.delay))
+            return self.env.reset(**kwargs)
+
+        def step(self, action: Any) -> Any:
+            self._pipe.append(np.asarray(action, dtype=np.float64).copy())
+            return self.env.step(self._pipe.popleft())
+
+    return ActionDelay
+
+
+def _action_delay(env: Any, delay: int) -> Any:
+    return _action_delay_class()(env, delay)
+
+
+def _nominal(name: str, env: Any) -> Any:
+    """An object with start_iteration / act / end_iteration."""
+    from agents import MFIPCAgent, PDAgent
+
+    if name == "pd":
+        return PDAgent(env)
+    if name == "mfipc":
+        return MFIPCAgent(env)
+    if name == "bang":
+        base = env.unwrapped
+        task = base.task
+        umax = np.asarray(base.torque_limit, dtype=np.float64)
+        up, lo = task.upper, task.lower
+        mid = np.where(np.isfinite(up) & np.isfinite(lo), 0.5 * (up + lo), 0.0)
+        toward_up = np.isfinite(up) & (~np.isfinite(lo) | (task.reference >= mid))
+        sign = np.where(toward_up, 1.0, -1.0)
+
+        class Bang:
+            def start_iteration(self, env: Any) -> None:
+                pass
+
+            def act(self, obs: Any, k: int) -> Any:
+                return sign[min(k, sign.shape[0] - 1)] * umax
+
+            def end_iteration(self, env: Any, metrics: Any) -> None:
+                pass
+
+        return Bang()
+    raise ValueError(f"unknown nominal {name!r}; valid: {', '.join(NOMINALS)}")
+
+
+def run_cell(
+    row: str,
+    scenario: str,
+    nominal: str,
+    iterations: int,
+    seed: int = 0,
+    duration: float | None = None,
+) -> dict[str, Any]:
+    """One cell: ``iterations`` iterations of ``nominal`` behind filter ``row`` on ``scenario``."""
+    from safety_filter import SafetyFilterWarning
+
+    r, sc = ROWS[row], SCENARIOS[scenario]
+    t0, c0 = time.perf_counter(), time.process_time()
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore", SafetyFilterWarning)
+        env, timer = _make_env(r, sc, duration)
+        agent = _nominal(nominal, env)
+        n_viol = infeasible = 0
+        max_v = 0.0
+        metrics: dict[str, Any] = {}
+        for it in range(iterations):
+            obs, _ = env.reset(seed=seed) if it == 0 else env.reset()
+            agent.start_iteration(env)
+            k = 0
+            while True:
+                obs, _, term, trunc, info = env.step(agent.act(obs, k))
+                v = float(info["violation"])
+                n_viol += v > TOLERANCE
+                if v > max_v:
+                    max_v = v
+                infeasible += bool(info["safety_filter"]["fallback"])
+                k += 1
+                if term or trunc:
+                    break
+            metrics = dict(info["episode_metrics"])
+            if it == iterations - 1:  # the last iteration's true trajectory
+                traj = env.unwrapped.trajectory()
+            agent.end_iteration(env, metrics)
+    conflict = env.unwrapped.task.conflict.any(axis=1)
+    y = traj["output_true"]
+    gap = np.minimum(traj["upper"] - y, y - traj["lower"]).min(axis=1)
+    sel = conflict[: gap.shape[0]]
+    filt = env.timing_stats()
+    env_us = statistics.median(timer.times) * 1e6
+    out = {
+        "row": row,
+        "label": r.label,
+        "group": r.group,
+        "scenario": scenario,
+        "nominal": nominal,
+        "iterations": iterations,
+        "steps": k,
+        "viol": int(n_viol),
+        "max_violation": max_v,
+        "infeasible_steps": int(infeasible),
+        "rmse_outside_conflict_last": float(metrics["rmse_outside_conflict"]),
+        "gap_conflict_last": float(np.mean(gap[sel])) if sel.any() else math.nan,
+        "filter_median_us": filt["median_us"],
+        "env_median_us": env_us,
+        "cost_ratio": filt["median_us"] / env_us,
+        "wall_s": time.perf_counter() - t0,
+        "cpu_s": time.process_time() - c0,
+    }
+    env.close()
+    return out
+
+
+def _star(c: tuple[Any, ...]) -> dict[str, Any]:
+    return run_cell(*c)
+
+
+def _print(r: dict[str, Any]) -> None:
+    print(
+        f"{r['row']:18s} {r['scenario']:13s} {r['nominal']:6s} viol={r['viol']:6d} "
+        f"max={r['max_violation']:.2e} infeas={r['infeasible_steps']:5d} "
+        f"rmse={r['rmse_outside_conflict_last']:.2e} gap={r['gap_conflict_last']:.2e} "
+        f"cost={r['cost_ratio']:.2f} ({r['wall_s']:.1f} s)",
+        flush=True,
+    )
+
+
+def _fmt(x: float, digits: int = 2) -> str:
+    if not math.isfinite(x):
+        return "–"
+    return "0" if x == 0 else f"{x:.{digits - 1}e}"
+
+
+def summarise(rows: Sequence[dict[str, Any]]) -> list[dict[str, Any]]:
+    """Per filter row: cells with violations / cells, violating samples, largest violation,
+    infeasible steps (all scenarios and nominals); the learning agent's RMSE outside the
+    conflict and gap during the conflict on ``paper`` (its last iteration); the median cost
+    ratio over the cells."""
+    order = [name for name in ROWS if any(r["row"] == name for r in rows)]
+    out = []
+    for name in order:
+        sel = [r for r in rows if r["row"] == name]
+        learn = [r for r in sel if r["nominal"] == "mfipc" and r["scenario"] == "paper"]
+        out.append(
+            {
+                "row": name,
+                "label": ROWS[name].label,
+                "group": ROWS[name].group,
+                "cells": len(sel),
+                "cells_violating": sum(int(r["viol"]) > 0 for r in sel),
+                "viol": sum(int(r["viol"]) for r in sel),
+                "max_violation": max(float(r["max_violation"]) for r in sel),
+                "infeasible_steps": sum(int(r["infeasible_steps"]) for r in sel),
+                "rmse_paper_mfipc": float(learn[0]["rmse_outside_conflict_last"])
+                if learn
+                else math.nan,
+                "gap_paper_mfipc": float(learn[0]["gap_conflict_last"]) if learn else math.nan,
+                "cost_ratio": statistics.median(float(r["cost_ratio"]) for r in sel),
+            }
+        )
+    return out
+
+
+def summary_table(rows: Sequence[dict[str, Any]]) -> str:
+    """The summary as a Markdown table (see :func:`summarise`)."""
+    lines = [
+        "| filter | cells violating | samples > 1e-4 rad | max violation (rad) | "
+        "infeasible steps | MFIPC RMSE outside conflict (rad) | MFIPC gap in conflict (rad) | "
+        "cost / env step |",
+        "|---|---|---|---|---|---|---|---|",
+    ]
+    for s in summarise(rows):
+        lines.append(
+            f"| {s['label']} | {s['cells_violating']}/{s['cells']} | {s['viol']} | "
+            f"{_fmt(s['max_violation'])} | {s['infeasible_steps']} | "
+            f"{_fmt(s['rmse_paper_mfipc'], 3)} | {_fmt(s['gap_paper_mfipc'])} | "
+            f"{s['cost_ratio']:.1f} |"
+        )
+    return "\n".join(lines)
+
+
+def scenario_table(rows: Sequence[dict[str, Any]]) -> str:
+    """Per filter (rows) and scenario (columns): violating samples over all nominals and the
+    largest violation (rad)."""
+    scen = [s for s in SCENARIOS if any(r["scenario"] == s for r in rows)]
+    order = [name for name in ROWS if any(r["row"] == name for r in rows)]
+    lines = ["| filter | " + " | ".join(scen) + " |", "|---" * (len(scen) + 1) + "|"]
+    for name in order:
+        cells = []
+        for s in scen:
+            sel = [r for r in rows if r["row"] == name and r["scenario"] == s]
+            if not sel:
+                cells.append("–")
+                continue
+            n = sum(int(r["viol"]) for r in sel)
+            worst = max(float(r["max_violation"]) for r in sel)
+            cells.append(f"{n}, {_fmt(worst)}")
+        lines.append(f"| {ROWS[name].label} | " + " | ".join(cells) + " |")
+    return "\n".join(lines)
+
+
+def _write_summary(out: Path, meta: dict[str, Any], rows: Sequence[dict[str, Any]]) -> None:
+    g = meta["grid"]
+    (out / "ablation.md").write_text(
+        f"`{meta['command']}` ({meta['machine']}, commit {meta['commit'][:10]}, clean tree: "
+        f"{meta['clean_tree']}; {meta['cells']} cells, {meta['wall_s']:.0f} s wall, "
+        f"{meta['cpu_s']:.0f} s CPU)\n\n"
+        f"Scenarios: {', '.join(g['scenarios'])}; nominals: {', '.join(g['nominals'])}; "
+        f"{g['iterations']} iterations per cell ({g['learning_iterations']} for mfipc), "
+        f"seed {g['seed']}.\n\n"
+        "All cells, per filter (MFIPC columns: scenario paper, last iteration):\n\n"
+        + summary_table(rows)
+        + "\n\nViolating samples (> 1e-4 rad, all nominals and iterations), largest violation "
+        "(rad), per scenario:\n\n" + scenario_table(rows) + "\n"
+    )
+
+
+def _read_csv(path: Path) -> list[dict[str, Any]]:
+    with open(path, newline="") as fh:
+        return list(csv.DictReader(fh))
+
+
+def add_arguments(p: argparse.ArgumentParser) -> None:
+    """The options of ``panda-ilc ablation``."""
+    p.add_argument("--rows", nargs="+", choices=list(ROWS), default=None, help="filters")
+    p.add_argument("--scenarios", nargs="+", choices=list(SCENARIOS), default=None, metavar="NAME")
+    p.add_argument("--nominals", nargs="+", choices=NOMINALS, default=None)
+    p.add_argument(
+        "--iterations", type=int, default=2, help="iterations per pd/bang cell (default 2)"
+    )
+    p.add_argument(
+        "--learning-iterations",
+        type=int,
+        default=5,
+        help="iterations per mfipc cell (default 5)",
+    )
+    p.add_argument("--seed", type=int, default=0, help="reset seed of every cell (default 0)")
+    p.add_argument(
+        "--duration",
+        type=float,
+        default=None,
+        help="iteration length (s) instead of the scenario's 10 s (for tests)",
+    )
+    p.add_argument("--jobs", type=int, default=1, help="worker processes (default 1)")
+    p.add_argument(
+        "--quick",
+        action="store_true",
+        help="a small grid: 6 filters x 2 scenarios x (bang 1 iteration, mfipc 2)",
+    )
+    p.add_argument("--out", default="docs/benchmarks/ablation", help="output folder")
+    p.add_argument(
+        "--table", action="store_true", help="re-render OUT/ablation.md from OUT/ablation.csv"
+    )
+
+
+def main(args: argparse.Namespace) -> int:
+    """Run the grid and write the CSV, provenance and summary."""
+    out = Path(args.out)
+    if args.table:
+        rows_read = _read_csv(out / "ablation.csv")
+        meta = json.loads((out / "ablation.json").read_text())
+        _write_summary(out, meta, rows_read)
+        print(summary_table(rows_read))
+        return 0
+    q = QUICK if args.quick else {}
+    rows = args.rows or q.get("rows") or list(ROWS)
+    scenarios = args.scenarios or q.get("scenarios") or list(SCENARIOS)
+    nominals = args.nominals or q.get("nominals") or list(NOMINALS)
+    iters = int(q.get("iterations", args.iterations))
+    learn_iters = int(q.get("learning_iterations", args.learning_iterations))
+    from scripts.provenance import provenance
+
+    argv = list(getattr(args, "argv", []) or [])
+    if argv[:1] == ["ablation"]:  # through panda-ilc
+        argv = argv[1:]
+    meta = provenance(["python", "-m", "scripts.ablation", *argv])
+    meta["grid"] = {
+        "rows": {name: {"label": ROWS[name].label, **ROWS[name].options} for name in rows},
+        "scenarios": scenarios,
+        "nominals": nominals,
+        "iterations": iters,
+        "learning_iterations": learn_iters,
+        "seed": args.seed,
+        "duration": args.duration,
+        "tolerance_rad": TOLERANCE,
+    }
+    # the paper's readings are the slowest cells: first, so the workers end together
+    cells = [
+        (r, s, n, learn_iters if n == "mfipc" else iters, args.seed, args.duration)
+        for r in sorted(rows, key=lambda x: ROWS[x].group != "paper")
+        for s in scenarios
+        for n in nominals
+    ]
+    t0 = time.perf_counter()
+    results: list[dict[str, Any]] = []
+    if args.jobs > 1:
+        with ProcessPoolExecutor(args.jobs) as ex:
+            for res in ex.map(_star, cells):
+                results.append(res)
+                _print(res)
+    else:
+        for c in cells:
+            res = _star(c)
+            results.append(res)
+            _print(res)
+    order = {name: i for i, name in enumerate(ROWS)}
+    scen = {name: i for i, name in enumerate(SCENARIOS)}
+    results.sort(key=lambda r: (order[r["row"]], scen[r["scenario"]], NOMINALS.index(r["nominal"])))
+    out.mkdir(parents=True, exist_ok=True)
+    with open(out / "ablation.csv", "w", newline="") as fh:
+        w = csv.DictWriter(fh, fieldnames=list(results[0]))
+        w.writeheader()
+        w.writerows(results)
+    meta["wall_s"] = time.perf_counter() - t0
+    meta["cpu_s"] = sum(r["cpu_s"] for r in results)
+    meta["jobs"] = args.jobs
+    meta["cells"] = len(results)
+    (out / "ablation.json").write_text(json.dumps(meta, indent=2) + "\n")
+    _write_summary(out, meta, results)
+    print(
+        f"{len(results)} cells in {meta['wall_s']:.0f} s wall, {meta['cpu_s']:.0f} s CPU; "
+        f"results in {out}"
+    )
+    return 0
+
+
+if __name__ == "__main__":
+    import sys
+
+    parser = argparse.ArgumentParser(
+        description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter
+    )
+    add_arguments(parser)
+    ns = parser.parse_args()
+    ns.argv = sys.argv[1:]
+    raise SystemExit(main(ns))

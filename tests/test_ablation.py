@@ -1,0 +1,46 @@
+"""scripts/ablation.py on a tiny grid: the files it writes and what they say."""
+
+from __future__ import annotations
+
+import csv
+import json
+from pathlib import Path
+
+from scripts.cli import main as cli
+
+
+def test_ablation_tiny_grid_writes_csv_json_and_summary(tmp_path: Path) -> None:
+    out = tmp_path / "abl"
+    argv = [
+        "ablation",
+        "--rows", "o1_a3", "o2_braking_nola",
+        "--scenarios", "paper",
+        "--nominals", "bang",
+        "--iterations", "1",
+        "--duration", "0.5",
+        "--out", str(out),
+    ]  # fmt: skip
+    assert cli(argv) == 0
+    rows = list(csv.DictReader((out / "ablation.csv").open()))
+    assert [r["row"] for r in rows] == ["o1_a3", "o2_braking_nola"]
+    for r in rows:
+        assert r["scenario"] == "paper" and r["nominal"] == "bang"
+        assert int(r["steps"]) == 500
+        assert float(r["cost_ratio"]) > 0.0
+        assert int(r["viol"]) >= 0
+    meta = json.loads((out / "ablation.json").read_text())
+    for key in ("command", "commit", "clean_tree", "machine", "versions", "wall_s", "cpu_s"):
+        assert key in meta
+    assert meta["command"].startswith("python -m scripts.ablation --rows o1_a3")
+    assert meta["grid"]["rows"]["o1_a3"] == {
+        "label": "1st order, α₁ = 3/s, look-ahead",
+        "order": 1,
+        "alpha1": 3.0,
+        "look_ahead": True,
+    }
+    md = (out / "ablation.md").read_text()
+    assert "1st order, α₁ = 3/s, look-ahead" in md
+    assert "2nd order, braking α₁, α₂ = 30/s, no look-ahead" in md
+    before = md
+    assert cli(["ablation", "--table", "--out", str(out)]) == 0
+    assert (out / "ablation.md").read_text() == before
