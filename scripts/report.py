@@ -371,7 +371,7 @@ def _format(fact: Fact, value: Any, where: str) -> str:
         if isinstance(value, tuple):
             lo, hi = (fact.fmt(v * fact.scale) for v in value)
             return lo if lo == hi else f"{lo}–{hi}"
-        if isinstance(value, list):
+        if isinstance(value, list) and fact.agg != "raw":  # "raw": the selection to the format
             return ", ".join(fact.fmt(v * fact.scale) for v in value)
         if isinstance(value, int | float) and not isinstance(value, bool):
             if isinstance(value, float) and math.isnan(value):

@@ -98,6 +98,9 @@ SOURCES: dict[str, Source] = {
         Source("fuzz", _B + "robustness/fuzz.json"),
         Source("fuzz_light", _B + "robustness/fuzz_light.json"),
         Source("loop", _B + "filter/loop/bench_loop.json"),
+        # the ablation block (see "The ablation" below)
+        Source("ablation", _B + "ablation/ablation.csv", _B + "ablation/ablation.json"),
+        Source("ablation_run", _B + "ablation/ablation.json"),
     )
 }
 
@@ -398,6 +401,147 @@ for key in ("fuzz", "fuzz_light"):
 _fact("fuzz.worst", "fuzz", ("worst", 0, "excess"), sig(2))
 _fact("fuzz_light.worst", "fuzz_light", ("worst", 0, "excess"), sig(2))
 
+
+# --------------------------------------------------------------------------- the ablation
+# (ablation/ablation.csv: one row per filter x scenario x nominal, scripts/ablation.py)
+def _ablation_facts() -> None:
+    from scripts.ablation import ROWS, SCENARIOS
+
+    _fact("abl.cells", "ablation_run", ("cells",), count)
+    _fact("abl.wall_min", "ablation_run", ("wall_s",), sig(2), scale=1 / 60)
+    _fact("abl.cpu_min", "ablation_run", ("cpu_s",), sig(2), scale=1 / 60)
+    _fact("abl.jobs", "ablation_run", ("jobs",), count)
+    _fact("abl.iterations", "ablation_run", ("grid", "iterations"), count)
+    _fact("abl.learning_iterations", "ablation_run", ("grid", "learning_iterations"), count)
+    keys = {"paper": "paper", "noise 1e-4": "noise", "payload 3 kg": "payload"}
+    keys |= {"fast bound": "fast", "delay 3": "delay"}
+    for name in ROWS:
+        sel = {"row": name}
+        base = f"abl.{name}"
+        _fact(f"{base}.viol", "ablation", (sel, "viol"), count, "sum")
+        _fact(f"{base}.bad", "ablation", (sel, "viol"), count, "positive")
+        _fact(f"{base}.cells", "ablation", (sel, "viol"), count, "count")
+        _fact(f"{base}.max", "ablation", (sel, "max_violation"), sig(2), "max")
+        _fact(f"{base}.infeasible", "ablation", (sel, "infeasible_steps"), count, "sum")
+        _fact(
+            f"{base}.safe", "ablation", (sel, "viol"), verdict(lambda v: v == 0, "safe", "unsafe"),
+            "sum",
+        )  # fmt: skip
+        learn = {"row": name, "scenario": "paper", "nominal": "mfipc"}
+        _fact(f"{base}.rmse", "ablation", (learn, "rmse_outside_conflict_last"), sci(2))
+        _fact(f"{base}.gap_mrad", "ablation", (learn, "gap_conflict_last"), sig(2), scale=1e3)
+        _fact(f"{base}.gap", "ablation", (learn, "gap_conflict_last"), sig(2))
+        _fact(f"{base}.filter_us", "ablation", (learn, "filter_median_us"), sig(2))
+        _fact(f"{base}.cost", "ablation", (sel, "cost_ratio"), sig(2), "max")
+        for scen in SCENARIOS:
+            ss = {"row": name, "scenario": scen}
+            _fact(f"{base}.{keys[scen]}.viol", "ablation", (ss, "viol"), count, "sum")
+            _fact(f"{base}.{keys[scen]}.max", "ablation", (ss, "max_violation"), sig(2), "max")
+            _fact(
+                f"{base}.{keys[scen]}.infeasible", "ablation", (ss, "infeasible_steps"), count,
+                "sum",
+            )  # fmt: skip
+    # the paper's DHI-CBF as printed against its comparator, same learner, same cells
+    paper_mfipc = ({"scenario": "paper", "nominal": "mfipc"},)
+    _fact(
+        "abl.claim.time.tracking_verdict",
+        "ablation",
+        paper_mfipc,
+        _compare_rows("rmse_outside_conflict_last", "paper_time", "ilcbf"),
+        "raw",
+    )
+    _fact(
+        "abl.claim.time.safety_verdict",
+        "ablation",
+        ({"row": "paper_time", "scenario": "paper"}, "viol"),
+        verdict(lambda v: v == 0),
+        "sum",
+    )
+    _fact(
+        "abl.claim.time.riding_verdict",
+        "ablation",
+        ({"row": "paper_time", "scenario": "paper", "nominal": "mfipc"}, "gap_conflict_last"),
+        verdict(lambda v: v >= 0.0),
+    )
+    _fact(
+        "abl.claim.time.cycle_verdict",
+        "ablation",
+        ({"row": "paper_time", "scenario": "paper", "nominal": "mfipc"}, "filter_median_us"),
+        verdict(lambda v: v <= 500.0),
+    )
+
+
+def _compare_rows(column: str, ours: str, theirs: str) -> Callable[[Any], str]:
+    """The verdict "holds" when row ``ours`` has a smaller ``column`` than ``theirs``."""
+
+    def f(rows: Any) -> str:
+        by = {r["row"]: float(r[column]) for r in rows}
+        return "holds" if by[ours] < by[theirs] else "fails"
+
+    return f
+
+
+_ablation_facts()
+_fact(
+    "rob.paper_time.max_u",
+    "robustness",
+    ({"filter": "paper_time"}, "max_abs_u"),
+    fixed(2),
+    "max",
+)
+_fact(
+    "rob.paper_time.torque_verdict",
+    "robustness",
+    ({"filter": "paper_time"}, "max_abs_u"),
+    verdict(lambda v: v <= 0.7 + 1e-9),
+    "max",
+)
+
+
+# this project's method against IL-CBF in the claims file (reproduce/claims.json)
+def _claims_verdict(test: Callable[[Mapping[str, Any], Mapping[str, Any]], bool]) -> Any:
+    def f(methods: Any) -> str:
+        return "holds" if test(methods["DHI-CBF + MFIPC"], methods["IL-CBF + MFIPC"]) else "fails"
+
+    return f
+
+
+def _recovers_faster(d: Mapping[str, Any], il: Mapping[str, Any]) -> bool:
+    td, ti = d["recovery"][0]["recovery_time_s"], il["recovery"][0]["recovery_time_s"]
+    return td is not None and (ti is None or td < ti)
+
+
+_fact(
+    "claims.dhi.riding_verdict",
+    "claims",
+    ("methods",),
+    _claims_verdict(
+        lambda d, il: (
+            d["violations_in_conflict"] == 0
+            and d["torque_increment_rms_in_conflict"] < il["torque_increment_rms_in_conflict"]
+        )
+    ),
+    "raw",
+)
+_fact(
+    "claims.dhi.recovery_verdict", "claims", ("methods",), _claims_verdict(_recovers_faster), "raw"
+)
+_fact(
+    "claims.dhi.tracking_verdict",
+    "claims",
+    ("methods",),
+    _claims_verdict(lambda d, il: d["rmse_outside_conflict_rad"] < il["rmse_outside_conflict_rad"]),
+    "raw",
+)
+_fact("claims.dhi.violations_in_conflict", "claims", (*_DHI, "violations_in_conflict"), count)
+_fact(
+    "claims.il.violations_in_conflict",
+    "claims",
+    ("methods", "IL-CBF + MFIPC", "violations_in_conflict"),
+    count,
+)
+# --------------------------------------------------------------------------- end of the ablation
+
 FACTS: dict[str, Fact] = {f.name: f for f in _F}
 if len(FACTS) != len(_F):  # pragma: no cover - a registry typo
     raise RuntimeError("two facts share a name")
@@ -437,11 +581,25 @@ def _robustness(rows: list[Mapping[str, Any]]) -> str:
     return summary_table([dict(r) for r in rows])
 
 
+def _ablation(rows: list[Mapping[str, Any]]) -> str:
+    from scripts.ablation import summary_table
+
+    return summary_table([dict(r) for r in rows])
+
+
+def _ablation_scenarios(rows: list[Mapping[str, Any]]) -> str:
+    from scripts.ablation import scenario_table
+
+    return scenario_table([dict(r) for r in rows])
+
+
 TABLES: dict[str, Table] = {
     t.name: t
     for t in (
         Table("comparison", "compare", _comparison),
         Table("rl", "rl", _rl),
         Table("robustness", "robustness", _robustness),
+        Table("ablation", "ablation", _ablation),
+        Table("ablation_scenarios", "ablation", _ablation_scenarios),
     )
 }
