@@ -44,3 +44,25 @@ def test_ablation_tiny_grid_writes_csv_json_and_summary(tmp_path: Path) -> None:
     before = md
     assert cli(["ablation", "--table", "--out", str(out)]) == 0
     assert (out / "ablation.md").read_text() == before
+
+
+def test_claims_table_gives_two_verdicts_each_with_a_number_from_a_file() -> None:
+    """Both verdict columns of the README's claims table are computed from committed files,
+    each cell with at least one number besides the verdict."""
+    root = Path(__file__).resolve().parents[1]
+    template = (root / "docs/templates/results.md").read_text().splitlines()
+    head = next(i for i, line in enumerate(template) if line.startswith("| the paper claims |"))
+    cols = [c.strip() for c in template[head].strip("|").split("|")]
+    assert cols[-2:] == ["verdict, paper's method as printed", "verdict, this project's method"]
+    rows = []
+    for line in template[head + 2 :]:
+        if not line.startswith("|"):
+            break
+        rows.append([c.strip() for c in line.strip("|").split("|")])
+    assert len(rows) == 6
+    for cells in rows:
+        for verdict in cells[-2:]:
+            placeholders = verdict.count("{{")
+            assert placeholders >= 2 or (
+                placeholders == 1 and verdict.startswith("not measurable")
+            ), verdict
