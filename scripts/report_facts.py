@@ -98,6 +98,8 @@ SOURCES: dict[str, Source] = {
         Source("fuzz", _B + "robustness/fuzz.json"),
         Source("fuzz_light", _B + "robustness/fuzz_light.json"),
         Source("loop", _B + "filter/loop/bench_loop.json"),
+        Source("env_paper", _B + "env/paper.json"),
+        Source("env_seven", _B + "env/seven_joints.json"),
         # the ablation block (see "The ablation" below)
         Source("ablation", _B + "ablation/ablation.csv", _B + "ablation/ablation.json"),
         Source("ablation_run", _B + "ablation/ablation.json"),
@@ -215,6 +217,22 @@ for n in (1, 7):
         ({"case": f"infeasible inputs, n={n}, solver=exact"}, "filter_cpu_p99_us"),
         sig(2),
     )
+
+# The env's step against a bare mj_step (env/*.json, scripts/bench_env_step.py)
+for src in ("env_paper", "env_seven"):
+    key = src.split("_")[1]
+    _fact(f"env.{key}.bare_us", src, ("median_us", "bare mj_step"), sig(2))
+    for name, loop in (("unwrapped", "env.step (unwrapped)"), ("made", "env.step (gym.make)")):
+        _fact(f"env.{key}.{name}.us", src, ("median_us", loop), sig(2))
+        _fact(f"env.{key}.{name}.ratio", src, ("ratio_median", loop), fixed(2))
+    _fact(f"env.{key}.repeats", src, ("repeats",), count)
+_fact("env.paper.general.us", "env_paper", ("median_us", "env.step (unwrapped, general path)"), sig(2))
+_fact(
+    "env.paper.general.ratio",
+    "env_paper",
+    ("ratio_median", "env.step (unwrapped, general path)"),
+    fixed(2),
+)
 
 # The whole filtered learning loop against bare mj_step (filter/loop/bench_loop.json)
 for scen, key in (("paper", "paper"), ("multi_joint", "two"), ("seven_joints", "seven")):
