@@ -3,10 +3,10 @@
 from __future__ import annotations
 
 from agents.base import Agent, StepRecord, run_iteration
-from agents.loop import IterationTrace, loop_backend
 from agents.callable import CallableAgent, ZeroAgent
 from agents.errors import AgentError, InvalidAgentConfigError, UnsupportedEnvError
 from agents.ilc import ILCAgent
+from agents.loop import IterationTrace, loop_backend
 from agents.mfipc import MFIPCAgent
 from agents.options import IterativeOptions, PDOptions
 from agents.pd import PDAgent
@@ -26,8 +26,8 @@ __all__ = [
     "PolicyAgent",
     "SB3Agent",
     "StepRecord",
-    "loop_backend",
     "UnsupportedEnvError",
     "ZeroAgent",
+    "loop_backend",
     "run_iteration",
 ]

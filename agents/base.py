@@ -85,7 +85,9 @@ def run_iteration(
     iteration's nominal actions and what the filter did, on either path.
     """
     if callback is not None and backend == "numba":
-        raise AgentError('a per-step callback needs the Python loop: use backend="auto" or "python"')
+        raise AgentError(
+            'a per-step callback needs the Python loop: use backend="auto" or "python"'
+        )
     choice = loop_backend(env, agent, "python" if callback is not None else backend)
     obs, _ = env.reset(seed=seed, options=options)
     agent.start_iteration(env)

@@ -123,7 +123,9 @@ def _chain(env: gym.Env[Any, Any]) -> tuple[list[Any], Any, str | None]:
     while isinstance(e, gym.Wrapper):
         if isinstance(e, SafetyFilterWrapper):
             filters.append(e)
-        elif type(e).__name__ not in _TRANSPARENT or type(e).__module__.split(".")[0] != "gymnasium":
+        elif (
+            type(e).__name__ not in _TRANSPARENT or type(e).__module__.split(".")[0] != "gymnasium"
+        ):
             return filters, None, f"wrapper {type(e).__name__} has no compiled step"
         e = e.env
     if type(e) is not PandaILCEnv:
@@ -144,7 +146,7 @@ def loop_backend(env: gym.Env[Any, Any], agent: Any, backend: LoopBackend = "aut
         return LoopChoice("python", 'backend="python" was asked for')
     reason = _load_kernel()
     if reason is None:
-        filters, base, reason = _chain(env)
+        filters, _, reason = _chain(env)
         if reason is None and not callable(getattr(agent, "feedback_law", None)):
             reason = f"agent {type(agent).__name__} has no feedback_law()"
         if reason is None and filters and filters[0].filter_backend != "numba":
@@ -183,7 +185,13 @@ def run_fused(
     if fs is None:
         dummy2, dummy1, dummy_i = np.zeros((1, 1)), np.zeros(1), np.zeros(1, dtype=np.int64)
         farr: tuple[Any, ...] = (
-            dummy2, dummy2, np.zeros((1, 1, 1)), dummy2, dummy_i, dummy1, np.zeros(9 * n)
+            dummy2,
+            dummy2,
+            np.zeros((1, 1, 1)),
+            dummy2,
+            dummy_i,
+            dummy1,
+            np.zeros(9 * n),
         )
         fq = fqd = es.q_columns
         has_vs = False
@@ -192,7 +200,10 @@ def run_fused(
         flat = np.zeros(9 * n)
     if trace is None:
         tr: tuple[Any, ...] = (
-            np.zeros((1, n)), np.zeros((1, n)), np.zeros(1, np.bool_), np.zeros(1, np.bool_)
+            np.zeros((1, n)),
+            np.zeros((1, n)),
+            np.zeros(1, np.bool_),
+            np.zeros(1, np.bool_),
         )
     else:
         tr = (trace.nominal, trace.correction, trace.active, trace.fallback)

@@ -2,9 +2,11 @@
 ``mj_step`` for many control steps in one call (the optional extra ``[fast]``).
 
 Each part is its component's own compiled arithmetic: the law of :mod:`agents.law`, the
-filter's :func:`safety_filter.kernel.step_kernel`, the env's :func:`panda_ilc_env.kernel.apply_input`
+filter's :func:`safety_filter.kernel.step_kernel`, the env's
+:func:`panda_ilc_env.kernel.apply_input`
 and :func:`~panda_ilc_env.kernel.record_sample`; this module only sequences them, with the env's
-:func:`~panda_ilc_env.kernel.physics_step` (MuJoCo's C ``mj_step``) between the input and the sample.
+:func:`~panda_ilc_env.kernel.physics_step` (MuJoCo's C ``mj_step``) between the input and the
+sample.
 
 :func:`run_steps` returns to Python when the loop reaches ``stop`` or a component needs Python:
 the filter asks for a refit or an observer re-tune, the first step (MuJoCo's warning counters are
@@ -37,7 +39,7 @@ EXIT_NONFINITE = 4
 
 
 @numba.njit(cache=True, nogil=True)
-def run_steps(  # noqa: PLR0913 - the flat state of three components
+def run_steps(
     k, stop, pending, m, d, dt, scratch, u_nom,
     joint_index, torque_limit, qpos, qvel, ctrl, qfrc, disturbance, disturbed,
     position, measured_position, measured_velocity, position_noise, velocity_noise, noisy,

@@ -86,7 +86,8 @@ _STATUS = ("unconstrained", "optimal", "infeasible")
 
 class FilterStage(NamedTuple):
     """The hooks a compiled control loop needs from a filter on the numba backend (see
-    :meth:`DHICBFFilter.fusion_stage`; the step itself is :func:`safety_filter.kernel.step_kernel`)."""
+    :meth:`DHICBFFilter.fusion_stage`; the step itself is
+    :func:`safety_filter.kernel.step_kernel`)."""
 
     n: int
     """Joints."""

@@ -525,7 +525,6 @@ class CompiledStep:
         vs: list[float] | None,
     ) -> tuple[NDArray[np.float64], FilterRecord]:
         """One control step on validated inputs; the core's filter() returns its result."""
-        model = self.model
         has_vs = vs is not None
         S, sent, tables, R, iv, C = self.prepare(has_vs)
         S[XI] = xi

@@ -126,7 +126,9 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--scenario", default="paper", choices=sorted(panda_ilc_env.SCENARIOS))
     p.add_argument("--steps", type=int, default=2000, help="steps per timed block")
     p.add_argument("--repeats", type=int, default=15, help="timed blocks per loop")
-    p.add_argument("--json", "--out", dest="json", help="also write the result (with its provenance) to this JSON file")
+    p.add_argument(
+        "--json", "--out", dest="json", help="also write the result (with provenance) to this JSON"
+    )
     p.add_argument("--check", action="store_true", help=f"exit 1 if a ratio > {TARGET_RATIO}")
     args = p.parse_args(argv)
     res = measure(args.scenario, args.steps, args.repeats)

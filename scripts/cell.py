@@ -141,9 +141,7 @@ def _build(config: Mapping[str, Any], timed: bool = True) -> tuple[Any, Any, Any
     )
     bare = StepTimer(base) if timed else None
     try:
-        env = (
-            StepTimer(filter_spec.build(bare, seed)) if timed else filter_spec.build(base, seed)
-        )
+        env = StepTimer(filter_spec.build(bare, seed)) if timed else filter_spec.build(base, seed)
         agent = agent_spec.build(env, seed)
     except (ComponentIncompatible, IncompatibleComponentError) as exc:
         # the only build failure that is not an error

@@ -226,7 +226,9 @@ for src in ("env_paper", "env_seven"):
         _fact(f"env.{key}.{name}.us", src, ("median_us", loop), sig(2))
         _fact(f"env.{key}.{name}.ratio", src, ("ratio_median", loop), fixed(2))
     _fact(f"env.{key}.repeats", src, ("repeats",), count)
-_fact("env.paper.general.us", "env_paper", ("median_us", "env.step (unwrapped, general path)"), sig(2))
+_fact(
+    "env.paper.general.us", "env_paper", ("median_us", "env.step (unwrapped, general path)"), sig(2)
+)
 _fact(
     "env.paper.general.ratio",
     "env_paper",

@@ -11,7 +11,10 @@ import pkgutil
 import pytest
 
 PACKAGES = ("panda_ilc_env", "safety_filter", "agents")
-OPTIONAL = {"torch", "stable_baselines3", "matplotlib", "imageio", "ray", "tensorboard", "numba"}
+OPTIONAL = {
+    "torch", "stable_baselines3", "matplotlib", "imageio", "ray", "tensorboard", "numba",
+    "llvmlite",
+}  # fmt: skip
 """Optional dependencies (extras): a module that needs a missing one is skipped, not failed."""
 
 

@@ -49,5 +49,6 @@ def test_bench_loop_without_numba_skips_it_with_the_reason(tmp_path: Path, monke
     assert [r["backend"] for r in data["results"]] == ["python"]
     reason = "numba is not installed (extra panda-ilc[fast])"
     assert data["skipped"] == [
-        {"backend": "numba", "reason": reason}, {"backend": "fused", "reason": reason}
+        {"backend": "numba", "reason": reason},
+        {"backend": "fused", "reason": reason},
     ]

@@ -138,7 +138,7 @@ def test_one_joint_fast_path_gives_the_general_paths_numbers() -> None:
             obs, _ = env.reset(seed=1 if it == 0 else None)
             for _ in range(env.horizon):
                 a = rng.uniform(-1.5, 1.5, 1).astype(np.float32)  # some outside the box
-                obs, r, term, trunc, info = env.step(a)
+                obs, r, _, _, info = env.step(a)
                 info.pop("episode_metrics", None)
                 steps.append((obs, r, info))
         out.append((steps, [(m.output, m.velocity, m.input, m.metrics) for m in env.memory]))
@@ -146,4 +146,4 @@ def test_one_joint_fast_path_gives_the_general_paths_numbers() -> None:
     for (oa, ra, ia), (ob, rb, ib) in zip(sa, sb, strict=True):
         assert np.array_equal(oa, ob) and ra == rb and ia == ib
     for a, b in zip(ma, mb, strict=True):
-        assert all(np.array_equal(x, y) for x, y in zip(a[:3], b[:3])) and a[3] == b[3]
+        assert all(np.array_equal(x, y) for x, y in zip(a[:3], b[:3], strict=True)) and a[3] == b[3]

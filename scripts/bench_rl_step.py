@@ -1,0 +1,133 @@
+"""Where the time of RL training goes: the env chain's steps against the learner's own work.
+
+Trains SB3 on the project's RL env (:func:`agents.sb3.make_rl_env`: features → normalised
+action → decision rate → [log-error reward] → [residual PD] → filter → PandaILC-v0, in a
+``DummyVecEnv`` of ``--n-envs`` envs) for ``--timesteps`` decisions and times every
+``VecEnv.step`` (all envs, all held plant steps, the filter included) against the whole
+``learn`` call, in the same run. The share of the env in training bounds what any faster env
+path (a compiled or batched vector env) can save there: a share s saves at most a fraction s.
+Also times the same chain stepped with random actions alone (decisions per second, per env).
+
+Usage::
+
+    python -m scripts.bench_rl_step --out docs/benchmarks/rl/step_share.json
+    python -m scripts.bench_rl_step --algo ppo --n-envs 4 --timesteps 4000
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+import time
+from collections.abc import Sequence
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+__all__ = ["main", "measure"]
+
+
+def measure(
+    algo: str, n_envs: int, timesteps: int, repeat: int, learning_starts: int, seed: int
+) -> dict[str, Any]:
+    """Train ``algo`` for ``timesteps`` decisions and time the env's steps inside it (s)."""
+    import torch
+    from stable_baselines3.common.env_util import make_vec_env
+    from stable_baselines3.common.vec_env import DummyVecEnv
+
+    from agents.sb3 import RLEnvConfig, algorithm_class, make_rl_env
+
+    torch.set_num_threads(1)
+    cfg = RLEnvConfig(
+        scenario="paper", filter="dhi-cbf", repeat=repeat, formulation="residual_pd",
+        reward="log_error",
+    )  # fmt: skip  # the chain of the README's best RL agent
+    venv = make_vec_env(
+        make_rl_env, n_envs=n_envs, seed=seed, vec_env_cls=DummyVecEnv, env_kwargs={"config": cfg}
+    )
+    spent = [0.0]
+    calls = [0]
+    inner = venv.step_wait
+
+    def timed_step_wait() -> Any:
+        t0 = time.perf_counter()
+        out = inner()
+        spent[0] += time.perf_counter() - t0
+        calls[0] += 1
+        return out
+
+    venv.step_wait = timed_step_wait  # type: ignore[method-assign]
+    kwargs: dict[str, Any] = {"seed": seed, "device": "cpu", "verbose": 0}
+    if algo in ("sac", "td3"):
+        kwargs["learning_starts"] = learning_starts
+    else:
+        kwargs["n_steps"] = max(64, timesteps // (2 * n_envs))
+        kwargs["batch_size"] = 64
+    model = algorithm_class(algo)("MlpPolicy", venv, **kwargs)
+    t0 = time.perf_counter()
+    model.learn(total_timesteps=timesteps)
+    learn_s = time.perf_counter() - t0
+    # the chain alone, random actions
+    venv.reset()
+    rng = np.random.default_rng(seed)
+    steps = 200
+    t0 = time.perf_counter()
+    for _ in range(steps):
+        venv.step(rng.uniform(-1.0, 1.0, (n_envs, *venv.action_space.shape)).astype(np.float32))
+    alone_s = time.perf_counter() - t0
+    venv.close()
+    return {
+        "algo": algo,
+        "n_envs": n_envs,
+        "timesteps": timesteps,
+        "repeat": repeat,
+        "learning_starts": learning_starts if algo in ("sac", "td3") else None,
+        "learn_s": learn_s,
+        "env_step_s": spent[0],
+        "env_step_calls": calls[0],
+        "env_share": spent[0] / learn_s,
+        "env_alone_ms_per_vec_step": alone_s / steps * 1e3,
+        "env_alone_us_per_plant_step": alone_s / (steps * n_envs * repeat) * 1e6,
+    }
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+    """Run the measurement, print it and write the JSON (with provenance)."""
+    p = argparse.ArgumentParser(
+        prog="python -m scripts.bench_rl_step",
+        description=__doc__,
+        formatter_class=argparse.RawDescriptionHelpFormatter,
+    )
+    p.add_argument("--algo", nargs="+", default=["sac", "ppo"], choices=("ppo", "sac", "td3"))
+    p.add_argument("--n-envs", type=int, default=4)
+    p.add_argument("--timesteps", type=int, default=3000, help="decisions per algorithm")
+    p.add_argument("--repeat", type=int, default=20, help="plant steps per decision")
+    p.add_argument("--learning-starts", type=int, default=500, help="SAC/TD3 random steps")
+    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--out", type=Path, default=Path("results") / "rl_step_share.json")
+    a = p.parse_args(argv)
+    if a.n_envs < 1 or a.timesteps < 1:
+        p.error("--n-envs and --timesteps must be >= 1")
+    from scripts.provenance import provenance
+
+    meta = provenance(["python", "-m", "scripts.bench_rl_step", *(argv or sys.argv[1:])])
+    results = [
+        measure(algo, a.n_envs, a.timesteps, a.repeat, a.learning_starts, a.seed) for algo in a.algo
+    ]
+    out = {**meta, "provenance": meta, "results": results}
+    a.out.parent.mkdir(parents=True, exist_ok=True)
+    a.out.write_text(json.dumps(out, indent=2) + "\n")
+    for r in results:
+        print(
+            f"{r['algo']}: learn {r['learn_s']:.1f} s, env steps {r['env_step_s']:.1f} s "
+            f"({100 * r['env_share']:.0f} %), chain alone {r['env_alone_us_per_plant_step']:.1f} "
+            "µs per plant step"
+        )
+    print(f"wrote {a.out}")
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
