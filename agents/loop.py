@@ -23,16 +23,20 @@ Panda model raises none in normal use (instabilities are warnings and auto-reset
 from __future__ import annotations
 
 import importlib
+import math
 from collections.abc import Mapping
-from typing import Any, Literal, NamedTuple
+from typing import Any, Literal, NamedTuple, SupportsFloat
 
 import gymnasium as gym
 import numpy as np
 
 from agents.errors import AgentError
+from agents.law import PLAN_ONLY, FeedbackLaw
+from panda_ilc_env.wrappers import DecisionRate
 
 __all__ = [
     "LOOP_BACKENDS",
+    "CompiledDecisionRate",
     "IterationTrace",
     "LoopBackend",
     "LoopChoice",
@@ -163,6 +167,74 @@ def loop_backend(env: gym.Env[Any, Any], agent: Any, backend: LoopBackend = "aut
     return LoopChoice("python", reason)
 
 
+class _Run:
+    """One compiled run over the stages of an env, an agent's law and maybe a filter: the
+    kernel's arguments, and the Python work between its calls (the filter's refits and
+    re-tunes, the first step's warning check)."""
+
+    def __init__(
+        self, es: Any, law: FeedbackLaw, fs: Any, trace: IterationTrace | None = None
+    ) -> None:
+        n = es.joint_index.shape[0]
+        self.es, self.law, self.fs = es, law, fs
+        self.scratch = np.zeros(1)
+        self.u_nom = np.zeros(n)
+        self.flat = np.zeros(9 * n)
+        if fs is None:
+            d2, d1, di = np.zeros((1, 1)), np.zeros(1), np.zeros(1, dtype=np.int64)
+            self.farr: tuple[Any, ...] = (d2, d2, np.zeros((1, 1, 1)), d2, di, d1, self.flat)
+            self.cols: tuple[Any, ...] = (False, False, es.q_columns, es.q_columns)
+        else:
+            self.cols = (True, fs.core.measured_velocity, fs.q_columns, fs.qd_columns)
+        if trace is None:
+            self.tr: tuple[Any, ...] = (
+                np.zeros((1, n)), np.zeros((1, n)), np.zeros(1, np.bool_), np.zeros(1, np.bool_)
+            )  # fmt: skip
+        else:
+            self.tr = (trace.nominal, trace.correction, trace.active, trace.fallback)
+        self.infeasible = 0
+        self.code = -1  # the filter's code of the last step run
+        self.excess = 0.0  # the last step's excess over the box (N·m)
+
+    def until(self, k: int, stop: int, pending: bool = False) -> tuple[int, int]:
+        """Run from step k to sample ``stop`` (``pending``: sample k is not recorded yet);
+        ``(k, exit)`` on EXIT_STOP, EXIT_DIVERGED or EXIT_NONFINITE."""
+        K, es, law, fs = _kernel, self.es, self.law, self.fs
+        while True:
+            if fs is not None:
+                self.farr = (*fs.core.prepare(), self.flat)
+            k_in = k
+            k, why, code, bad, excess = K.run_steps(
+                k, stop, pending, es.model_address, es.data_address, es.dt, self.scratch,
+                self.u_nom, es.joint_index, es.torque_limit, es.qpos, es.qvel, es.ctrl,
+                es.qfrc_applied, es.disturbance, es.disturbed, es.position,
+                es.measured_position, es.measured_velocity, es.position_noise,
+                es.velocity_noise, es.noisy, es.upper, es.lower, es.violation, es.applied,
+                es.observation, es.observation_low, es.observation_high, es.q_columns,
+                es.qd_columns, law.mode, law.plan, law.reference, law.reference_velocity,
+                law.kp, law.kd, law.torque_limit, law.log, law.q_columns, law.qd_columns,
+                *self.cols, *self.farr, *self.tr,
+            )  # fmt: skip
+            self.infeasible += bad
+            if k > k_in:  # a step ran in this call: its code and excess are the last ones
+                self.code, self.excess = code, excess
+            if fs is not None:
+                fs.core.absorb(code)
+            if why == K.EXIT_FIRST:
+                if es.did_diverge(k):
+                    return k, K.EXIT_DIVERGED
+                pending = True
+                continue
+            if why == K.EXIT_FILTER:
+                pending = False
+                continue
+            return k, why
+
+    def record(self) -> dict[str, Any]:
+        """The filter's ``info`` entry of the last step run (as the wrapper's)."""
+        return self.fs.core.record(self.flat.copy(), self.code).as_info()
+
+
 def run_fused(
     env: gym.Env[Any, Any], agent: Any, trace: IterationTrace | None = None
 ) -> dict[str, float] | None:
@@ -177,77 +249,22 @@ def run_fused(
     fs = filters[0].fusion_stage() if filters else None
     if es is None or law is None or (filters and fs is None):
         return None
-    K = _kernel
-    T = es.horizon
-    n = es.joint_index.shape[0]
-    scratch = np.zeros(1)
-    u_nom = np.zeros(n)
-    if fs is None:
-        dummy2, dummy1, dummy_i = np.zeros((1, 1)), np.zeros(1), np.zeros(1, dtype=np.int64)
-        farr: tuple[Any, ...] = (
-            dummy2,
-            dummy2,
-            np.zeros((1, 1, 1)),
-            dummy2,
-            dummy_i,
-            dummy1,
-            np.zeros(9 * n),
-        )
-        fq = fqd = es.q_columns
-        has_vs = False
-    else:
-        fq, fqd, has_vs = fs.q_columns, fs.qd_columns, fs.core.measured_velocity
-        flat = np.zeros(9 * n)
-    if trace is None:
-        tr: tuple[Any, ...] = (
-            np.zeros((1, n)),
-            np.zeros((1, n)),
-            np.zeros(1, np.bool_),
-            np.zeros(1, np.bool_),
-        )
-    else:
-        tr = (trace.nominal, trace.correction, trace.active, trace.fallback)
-    k, pending, infeasible = 0, False, 0
-    while True:
+    run = _Run(es, law, fs, trace)
+    k, why = run.until(0, es.horizon - 1)
+    if why == _kernel.EXIT_DIVERGED:
+        obs, _, terminated, truncated, info = es.diverged(k, run.excess)
         if fs is not None:
-            farr = (*fs.core.prepare(), flat)
-        k, why, code, bad, excess = K.run_steps(
-            k, T - 1, pending, es.model_address, es.data_address, es.dt, scratch, u_nom,
-            es.joint_index, es.torque_limit, es.qpos, es.qvel, es.ctrl, es.qfrc_applied,
-            es.disturbance, es.disturbed, es.position, es.measured_position,
-            es.measured_velocity, es.position_noise, es.velocity_noise, es.noisy, es.upper,
-            es.lower, es.violation, es.applied, es.observation, es.observation_low,
-            es.observation_high, es.q_columns, es.qd_columns,
-            law.mode, law.plan, law.reference, law.reference_velocity, law.kp, law.kd,
-            law.torque_limit, law.log, law.q_columns, law.qd_columns,
-            fs is not None, has_vs, fq, fqd, *farr, *tr,
-        )  # fmt: skip
-        infeasible += bad
-        if fs is not None:
-            fs.core.absorb(code)
-        if why == K.EXIT_FIRST:
-            if es.did_diverge(k):
-                why = K.EXIT_DIVERGED
-            else:
-                pending = True
-                continue
-        if why == K.EXIT_DIVERGED:
-            obs, _, terminated, truncated, info = es.diverged(k, excess)
-            if fs is not None:
-                fs.resume(k, obs, infeasible)
-                fs.stepped(k, obs, terminated or truncated)
-            if trace is not None:  # the diverged step's sample is not kept: violation 0
-                trace.violation[: k - 1] = es.violation[1:k]
-                trace.steps = k
-            return _end(env, agent, info)
-        if why == K.EXIT_FILTER:
-            pending = False
-            continue
-        break  # EXIT_STOP at T - 1, or EXIT_NONFINITE at k: the components' own step takes over
+            fs.resume(k, obs, run.infeasible)
+            fs.stepped(k, obs, terminated or truncated)
+        if trace is not None:  # the diverged step's sample is not kept: violation 0
+            trace.violation[: k - 1] = es.violation[1:k]
+            trace.steps = k
+        return _end(env, agent, info)
+    # EXIT_STOP at T - 1, or EXIT_NONFINITE at k: the components' own step takes over
     es.resume(k)
     obs = es.observation[k].copy()
     if fs is not None:
-        fs.resume(k, obs.copy(), infeasible)
+        fs.resume(k, obs.copy(), run.infeasible)
     if trace is not None:
         trace.violation[:k] = es.violation[1 : k + 1]
     while True:  # the last step (or the non-finite one, which raises in the env's step)
@@ -264,3 +281,134 @@ def _end(env: gym.Env[Any, Any], agent: Any, info: Mapping[str, Any]) -> dict[st
     metrics: dict[str, float] = dict(info["episode_metrics"])
     agent.end_iteration(env, metrics)
     return metrics
+
+
+class CompiledDecisionRate(DecisionRate):
+    """:class:`~panda_ilc_env.wrappers.DecisionRate` whose held plant steps run as one compiled
+    loop when the chain under it allows: an optional
+    :class:`~panda_ilc_env.wrappers.TrackingReward`, an optional
+    :class:`~agents.residual.ResidualAction` of the ``"residual_pd"`` formulation, at most one
+    safety filter on its numba backend, step-transparent gymnasium wrappers and a
+    :class:`~panda_ilc_env.env.PandaILCEnv`. It returns what :class:`DecisionRate` returns
+    (observation, summed reward, flags, the last plant step's ``info`` with the aggregates),
+    bit for bit (``tests/test_loop_fused.py``); the iteration's last plant step, and any chain
+    it cannot compile, run through the wrappers' own ``step``. :attr:`compiled_steps` counts the
+    plant steps it ran compiled; ``use_compiled = False`` runs :class:`DecisionRate`'s loop.
+    """
+
+    def __init__(self, env: gym.Env[Any, Any], repeat: int = 20) -> None:
+        super().__init__(env, repeat)
+        self.compiled_steps = 0
+        self.use_compiled = True
+        self._plan: Any = None
+
+    def _layers(self) -> tuple[Any, Any, list[Any], Any] | None:
+        from agents.residual import ResidualAction
+        from panda_ilc_env.wrappers import TrackingReward
+
+        e: Any = self.env
+        reward = residual = None
+        if type(e) is TrackingReward:
+            reward, e = e, e.env
+        if type(e) is ResidualAction:
+            residual, e = e, e.env
+        filters, base, why = _chain(e)
+        if why is not None or _load_kernel() is not None:
+            return None
+        if filters and filters[0].filter_backend != "numba":
+            return None
+        return reward, residual, filters, base
+
+    def step(self, action: Any) -> tuple[Any, SupportsFloat, bool, bool, dict[str, Any]]:
+        """Apply ``action`` for up to ``repeat`` plant steps (compiled where it can)."""
+        held = np.array(action, copy=True)
+        ok = self.use_compiled and np.isfinite(held).all()
+        layers = self._layers() if ok else None
+        es = layers[3].fusion_stage() if layers is not None else None
+        if layers is None or es is None:
+            return super().step(action)
+        reward_w, residual, filters, _ = layers
+        k0 = es.step_index
+        m = min(self.repeat, es.horizon - 1 - k0)  # the iteration's last step: the env's own
+        fs = filters[0].fusion_stage() if filters else None
+        n = es.joint_index.shape[0]
+        if residual is not None:
+            law = residual.law.feedback_law(held, k0, m) if m > 0 else None
+        else:
+            if self._plan is None or self._plan.shape != (es.horizon, n):
+                self._plan = np.zeros((es.horizon, n))
+            self._plan[k0 : k0 + max(m, 0)] = held.astype(np.float64).reshape(n)
+            law = FeedbackLaw(
+                PLAN_ONLY, self._plan, self._plan, self._plan, es.torque_limit, es.torque_limit,
+                es.torque_limit, self._plan, es.q_columns, es.qd_columns,
+            )  # fmt: skip
+        if m <= 0 or law is None or (filters and (fs is None or fs.k != k0)):
+            return super().step(action)
+        run = _Run(es, law, fs)
+        k, why = run.until(k0, k0 + m)
+        total = r_track = r_effort = cost = violation = 0.0
+        steps = 0
+        info: dict[str, Any] = {}
+        obs: Any = None
+        terminated = truncated = False
+        w = float(layers[3].tracking_weight) if reward_w is not None else 1.0
+        for k1 in range(k0 + 1, k + (0 if why == _kernel.EXIT_DIVERGED else 1)):
+            last = k1 == k
+            env_r, rt, re, info = es.step_info(k1, run.excess if last else 0.0)
+            if reward_w is not None:
+                r = -math.log1p(max(0.0, -rt / w) / reward_w.scale**2)
+                info["reward_env"] = env_r
+            else:
+                r = env_r
+            total += float(r)
+            r_track += rt
+            r_effort += re
+            cost += info["cost"]
+            violation = max(violation, info["violation"])
+            steps += 1
+        self.compiled_steps += steps
+        if why == _kernel.EXIT_DIVERGED:
+            obs, env_r, terminated, truncated, info = es.diverged(k, run.excess)
+            if fs is not None:
+                fs.resume(k, obs, run.infeasible)
+                fs.stepped(k, obs, terminated or truncated)
+                info["safety_filter"] = run.record()
+            info = dict(info)
+            if reward_w is not None:
+                info["reward_env"] = float(env_r)
+                env_r = -math.log1p(max(0.0, -info["reward_tracking"] / w) / reward_w.scale**2)
+            if residual is not None:
+                residual.resume(k, obs)
+            total += float(env_r)
+            r_track += info["reward_tracking"]
+            r_effort += info["reward_effort"]
+            cost += info["cost"]
+            violation = max(violation, info["violation"])
+            steps += 1
+        else:
+            es.resume(k)
+            obs = es.observation[k].copy()
+            if fs is not None:
+                fs.resume(k, obs.copy(), run.infeasible)
+                info["safety_filter"] = run.record()
+            if residual is not None:
+                residual.resume(k, obs)
+            while steps < self.repeat:  # the rest through the wrappers' own step
+                obs, r, terminated, truncated, info = self.env.step(held)
+                steps += 1
+                total += float(r)
+                r_track += float(info.get("reward_tracking", 0.0))
+                r_effort += float(info.get("reward_effort", 0.0))
+                cost += float(info.get("cost", 0.0))
+                violation = max(violation, float(info.get("violation", 0.0)))
+                if terminated or truncated:
+                    break
+        info = dict(info)
+        info.update(
+            reward_tracking=r_track,
+            reward_effort=r_effort,
+            cost=cost,
+            violation=violation,
+            plant_steps=steps,
+        )
+        return obs, total, terminated, truncated, info

@@ -30,6 +30,7 @@ from numpy.typing import NDArray
 
 from agents.errors import InvalidAgentConfigError
 from agents.identification import INERTIA_PRIOR
+from agents.law import PLAN_AND_FEEDBACK, FeedbackLaw
 from agents.pd import PDFeedback
 from agents.plant import base_env
 
@@ -114,6 +115,18 @@ class ResidualLaw:
             u = obs[self._prev_input] + u + a * self.pd.kp * obs[self._prev_error_ahead]
         return np.clip(u, -self._limit, self._limit)
 
+    def feedback_law(self, action: NDArray[np.floating[Any]], k: int, m: int) -> FeedbackLaw | None:
+        """This law at steps k .. k+m-1 with ``action`` held, as a :class:`~agents.law.FeedbackLaw`
+        (``"residual_pd"``: the PD plus the held residual; None for ``"iteration_residual"``)."""
+        if self.pd is None or self.formulation != "residual_pd":
+            return None
+        T, n = self.pd.reference.shape[0], int(np.size(self._limit))
+        if getattr(self, "_plan", None) is None or self._plan.shape != (T, n):
+            self._plan = np.zeros((T, n))
+            self._log = np.zeros((T, n))
+        self._plan[k : k + m] = np.asarray(action, dtype=np.float64)
+        return self.pd.law(PLAN_AND_FEEDBACK, self._plan, self._log, self._limit)
+
 
 class ResidualAction(gym.Wrapper[Any, Any, Any, Any]):
     """Apply a :class:`ResidualLaw` at the plant rate: the action is the residual, not a torque.
@@ -137,6 +150,10 @@ class ResidualAction(gym.Wrapper[Any, Any, Any, Any]):
         self.law.start(self.env)
         self._obs, self._k = obs, 0
         return obs, info
+
+    def resume(self, k: int, obs: Any) -> None:
+        """Continue at step ``k`` with observation ``obs`` (after a compiled run of steps)."""
+        self._obs, self._k = obs, k
 
     def step(self, action: Any) -> tuple[Any, SupportsFloat, bool, bool, dict[str, Any]]:
         """One plant step with torque ``law(obs, k, action)``."""

@@ -29,12 +29,12 @@ import gymnasium as gym
 import numpy as np
 from numpy.typing import NDArray
 
+from agents.loop import CompiledDecisionRate
 from agents.residual import FORMULATIONS, ResidualAction, ResidualLaw
 from panda_ilc_env.env import PandaILCEnv
 from panda_ilc_env.errors import PandaILCError
 from panda_ilc_env.wrappers import (
     REWARDS,
-    DecisionRate,
     FeatureMap,
     NormalizedAction,
     TaskSampler,
@@ -232,7 +232,8 @@ def make_rl_env(config: RLEnvConfig, seed: int = 0) -> gym.Env[Any, Any]:
         env = ResidualAction(env, law)
     if config.reward == "log_error":
         env = TrackingReward(env)
-    env = DecisionRate(env, config.repeat)
+    # the held plant steps run compiled where the chain allows (the same numbers)
+    env = CompiledDecisionRate(env, config.repeat)
     env = NormalizedAction(env)
     if config.features:
         env = TrackingFeatures(env, memory=config.memory_features)

@@ -6,7 +6,10 @@ action → decision rate → [log-error reward] → [residual PD] → filter →
 ``VecEnv.step`` (all envs, all held plant steps, the filter included) against the whole
 ``learn`` call, in the same run. The share of the env in training bounds what any faster env
 path (a compiled or batched vector env) can save there: a share s saves at most a fraction s.
-Also times the same chain stepped with random actions alone (decisions per second, per env).
+Also times the same chain stepped with random actions alone (per plant step). Each algorithm
+runs twice in the same run, with the held plant steps in Python (``DecisionRate``) and on the
+compiled loop (:class:`agents.loop.CompiledDecisionRate`, the default of
+:func:`agents.sb3.make_rl_env`; the same numbers).
 
 Usage::
 
@@ -30,13 +33,22 @@ __all__ = ["main", "measure"]
 
 
 def measure(
-    algo: str, n_envs: int, timesteps: int, repeat: int, learning_starts: int, seed: int
+    algo: str,
+    n_envs: int,
+    timesteps: int,
+    repeat: int,
+    learning_starts: int,
+    seed: int,
+    compiled: bool = True,
 ) -> dict[str, Any]:
-    """Train ``algo`` for ``timesteps`` decisions and time the env's steps inside it (s)."""
+    """Train ``algo`` for ``timesteps`` decisions and time the env's steps inside it (s);
+    ``compiled``: the held plant steps on the compiled loop
+    (:class:`agents.loop.CompiledDecisionRate`), else in Python."""
     import torch
     from stable_baselines3.common.env_util import make_vec_env
     from stable_baselines3.common.vec_env import DummyVecEnv
 
+    from agents.loop import CompiledDecisionRate
     from agents.sb3 import RLEnvConfig, algorithm_class, make_rl_env
 
     torch.set_num_threads(1)
@@ -47,6 +59,11 @@ def measure(
     venv = make_vec_env(
         make_rl_env, n_envs=n_envs, seed=seed, vec_env_cls=DummyVecEnv, env_kwargs={"config": cfg}
     )
+    for e in venv.envs:
+        w: Any = e
+        while not isinstance(w, CompiledDecisionRate):
+            w = w.env
+        w.use_compiled = compiled
     spent = [0.0]
     calls = [0]
     inner = venv.step_wait
@@ -64,11 +81,12 @@ def measure(
         kwargs["learning_starts"] = learning_starts
     else:
         kwargs["n_steps"] = max(64, timesteps // (2 * n_envs))
-        kwargs["batch_size"] = 64
+        kwargs["batch_size"] = kwargs["n_steps"]  # a factor of n_steps * n_envs
     model = algorithm_class(algo)("MlpPolicy", venv, **kwargs)
     t0 = time.perf_counter()
     model.learn(total_timesteps=timesteps)
     learn_s = time.perf_counter() - t0
+    env_s, env_calls = spent[0], calls[0]
     # the chain alone, random actions
     venv.reset()
     rng = np.random.default_rng(seed)
@@ -80,14 +98,15 @@ def measure(
     venv.close()
     return {
         "algo": algo,
+        "decision_rate": "compiled" if compiled else "python",
         "n_envs": n_envs,
         "timesteps": timesteps,
         "repeat": repeat,
         "learning_starts": learning_starts if algo in ("sac", "td3") else None,
         "learn_s": learn_s,
-        "env_step_s": spent[0],
-        "env_step_calls": calls[0],
-        "env_share": spent[0] / learn_s,
+        "env_step_s": env_s,
+        "env_step_calls": env_calls,
+        "env_share": env_s / learn_s,
         "env_alone_ms_per_vec_step": alone_s / steps * 1e3,
         "env_alone_us_per_plant_step": alone_s / (steps * n_envs * repeat) * 1e6,
     }
@@ -114,14 +133,17 @@ def main(argv: Sequence[str] | None = None) -> int:
 
     meta = provenance(["python", "-m", "scripts.bench_rl_step", *(argv or sys.argv[1:])])
     results = [
-        measure(algo, a.n_envs, a.timesteps, a.repeat, a.learning_starts, a.seed) for algo in a.algo
+        measure(algo, a.n_envs, a.timesteps, a.repeat, a.learning_starts, a.seed, compiled)
+        for algo in a.algo
+        for compiled in (False, True)
     ]
     out = {**meta, "provenance": meta, "results": results}
     a.out.parent.mkdir(parents=True, exist_ok=True)
     a.out.write_text(json.dumps(out, indent=2) + "\n")
     for r in results:
         print(
-            f"{r['algo']}: learn {r['learn_s']:.1f} s, env steps {r['env_step_s']:.1f} s "
+            f"{r['algo']} ({r['decision_rate']} decision rate): learn {r['learn_s']:.1f} s, "
+            f"env steps {r['env_step_s']:.1f} s "
             f"({100 * r['env_share']:.0f} %), chain alone {r['env_alone_us_per_plant_step']:.1f} "
             "µs per plant step"
         )

@@ -14,7 +14,7 @@ import gymnasium as gym
 import numpy as np
 import pytest
 
-import panda_ilc_env  # noqa: F401  (registers PandaILC-v0)
+import panda_ilc_env
 from agents import ILCAgent, IterationTrace, MFIPCAgent, PDAgent, run_iteration
 from agents.errors import AgentError
 from agents.loop import loop_backend
@@ -181,3 +181,90 @@ def test_a_wrapper_that_is_not_fusable_runs_the_python_path_unchanged() -> None:
     ref = gym.make("PandaILC-v0", duration=0.2)
     assert _same(m["rmse"], run_iteration(ref, PDAgent(ref), seed=0, backend="python")["rmse"])
     assert env.episode_count == 1  # the wrapper saw every step
+
+
+def _deep_equal(a: Any, b: Any) -> bool:
+    if isinstance(a, dict):
+        return (
+            isinstance(b, dict) and a.keys() == b.keys() and all(_deep_equal(a[k], b[k]) for k in a)
+        )
+    if isinstance(a, np.ndarray) or isinstance(b, np.ndarray):
+        return _same(a, b) and np.shape(a) == np.shape(b)
+    if isinstance(a, list | tuple):
+        return (
+            isinstance(b, list | tuple)
+            and len(a) == len(b)
+            and all(_deep_equal(x, y) for x, y in zip(a, b, strict=True))
+        )
+    if isinstance(a, float) and isinstance(b, float) and np.isnan(a) and np.isnan(b):
+        return True
+    return bool(a == b)
+
+
+def _rl_chain(compiled: bool, formulation: str, filter_name: str, reward: str, duration: float):
+    from agents.loop import CompiledDecisionRate
+    from agents.residual import ResidualAction, ResidualLaw
+    from agents.sb3 import wrap_filter
+    from panda_ilc_env.wrappers import DecisionRate, NormalizedAction, TrackingReward
+
+    env: Any = panda_ilc_env.PandaILCEnv("moving_boundary", duration=duration)
+    env = wrap_filter(env, filter_name, {})
+    if formulation != "torque":
+        env = ResidualAction(env, ResidualLaw(formulation))
+    if reward == "log_error":
+        env = TrackingReward(env)
+    rate = (CompiledDecisionRate if compiled else DecisionRate)(env, 20)
+    return NormalizedAction(rate), rate
+
+
+@pytest.mark.parametrize("formulation", ["torque", "residual_pd", "iteration_residual"])
+@pytest.mark.parametrize("filter_name", ["dhi-cbf", "none"])
+@pytest.mark.parametrize("reward", ["log_error", "env"])
+def test_compiled_decision_rate_returns_what_decision_rate_returns(
+    formulation: str, filter_name: str, reward: str
+) -> None:
+    runs = []
+    for compiled in (False, True):
+        env, rate = _rl_chain(compiled, formulation, filter_name, reward, duration=0.51)
+        rng = np.random.default_rng(7)
+        out = []
+        for it in range(2):  # 510 steps: the last decision holds 10 plant steps
+            out.append(env.reset(seed=2 if it == 0 else None))
+            while True:
+                a = rng.uniform(-1.0, 1.0, 1).astype(np.float32)
+                step = env.step(a)
+                out.append(step)
+                if step[2] or step[3]:
+                    break
+        mem = [(r.output, r.input, r.velocity, r.metrics) for r in env.unwrapped.memory]
+        runs.append((out, mem, rate))
+    (a, ma, _), (b, mb, rate) = runs
+    assert len(a) == len(b)
+    for x, y in zip(a, b, strict=True):
+        assert _deep_equal(list(x), list(y)), (x, y)
+    for x, y in zip(ma, mb, strict=True):
+        assert all(_same(p, q) for p, q in zip(x[:3], y[:3], strict=True)) and x[3] == y[3]
+    if formulation == "iteration_residual":  # no compiled law: every step ran in Python
+        assert rate.compiled_steps == 0
+    else:  # all but each iteration's last plant step
+        assert rate.compiled_steps == 2 * (510 - 1)
+
+
+@pytest.mark.usefixtures("in_tmp_dir")
+def test_compiled_decision_rate_after_a_divergence_matches() -> None:
+    outs = []
+    for compiled in (False, True):
+        env, _ = _rl_chain(compiled, "residual_pd", "dhi-cbf", "log_error", duration=1.0)
+        env.unwrapped.model.dof_damping[0] = -1e6
+        env.reset(seed=0)
+        steps = []
+        while True:
+            step = env.step(np.array([0.3], dtype=np.float32))
+            steps.append(step)
+            if step[2] or step[3]:
+                break
+        outs.append(steps)
+    assert len(outs[0]) == len(outs[1])
+    for x, y in zip(*outs, strict=True):
+        assert _deep_equal(list(x), list(y))
+    assert outs[1][-1][4]["unstable"] is True
