@@ -679,10 +679,41 @@ class PandaILCEnv(gym.Env[NDArray[np.float32], NDArray[np.float32]]):
             resume=self._resume_at,
             did_diverge=self._did_diverge,
             diverged=self._diverged_at,
+            step_info=self._step_info,
+            step_index=self.step_index,
         )
 
     def _resume_at(self, k: int) -> None:
         self.step_index = k
+
+    def _step_info(self, k1: int, clip: float) -> tuple[float, float, float, dict[str, Any]]:
+        """Reward, its two terms and ``info`` of the step that led to sample ``k1`` (already
+        recorded; not the last of the iteration), as :meth:`step` computes them."""
+        if self.n_joints == 1 and self.one_joint_fast_path:
+            q = float(self._y1[k1])
+            e = self._ref1[k1] - q
+            u = float(self._u1[k1 - 1])
+            r_track = -self.tracking_weight * (e * e)
+            r_effort = -self.effort_weight * (u * u * self._inv_umax2_1)
+        else:
+            e = np.subtract(self._ref[k1], self._y[k1], out=self._e_buf)
+            u_n = self._u[k1 - 1]
+            r_track = -self.tracking_weight * float(np.dot(e, e))
+            r_effort = -self.effort_weight * float(
+                np.dot(np.multiply(u_n, u_n, out=self._sq_buf), self._inv_umax2)
+            )
+        viol = float(self._violation[k1])
+        info: dict[str, Any] = {
+            "iteration": self.iteration,
+            "step": k1,
+            "cost": 1.0 if viol > self.violation_tolerance else 0.0,
+            "violation": viol,
+            "reward_tracking": r_track,
+            "reward_effort": r_effort,
+            "action_clipped": clip > 0.0,
+            "action_excess": clip,
+        }
+        return r_track + r_effort, r_track, r_effort, info
 
     def _diverged_at(
         self, k1: int, clip: float

@@ -74,3 +74,8 @@ class EnvStage(NamedTuple):
     """The env's own divergence test after step k-1 (time jump or MuJoCo's warning counters)."""
     diverged: Callable[[int, float], tuple[Any, float, bool, bool, dict[str, Any]]]
     """End the iteration as diverged after step k-1 (the env's step result for it)."""
+    step_info: Callable[[int, float], tuple[float, float, float, dict[str, Any]]]
+    """(reward, tracking term, effort term, info) of the step to sample k from its recorded
+    sample and the step's excess over the box, as ``step`` returns them."""
+    step_index: int
+    """The next step of the iteration (samples 0..step_index are written)."""

@@ -91,12 +91,16 @@ class FilterStage(NamedTuple):
 
     n: int
     """Joints."""
+    k: int
+    """The next step the filter expects."""
     measured_velocity: bool
     """Whether the step reads the measured velocity (else it estimates it)."""
     prepare: Callable[[], tuple[Any, ...]]
     """Before a run of kernel steps: re-tune when due; the arrays (S, sent, tables, R, iv, C)."""
     absorb: Callable[[int], None]
     """After one: the refit / re-plan / re-tune its last step's code asks for (< 0: none ran)."""
+    record: Callable[[Any, int], FilterRecord]
+    """The :class:`FilterRecord` of a kernel step from its flat output and code."""
     resume: Callable[[int, int], None]
     """Hand back at step k with the count of infeasible steps the kernel ran."""
 
@@ -851,12 +855,13 @@ class DHICBFFilter:
         return applied, rec
 
     def fusion_stage(self) -> FilterStage | None:
-        """The compiled step's hooks for a compiled control loop (:mod:`agents.loop`) at the
-        start of an iteration, or None (backend "python", or not at step 0 of an iteration).
+        """The compiled step's hooks for a compiled control loop (:mod:`agents.loop`) from the
+        next step of the running iteration on (``FilterStage.k``), or None (backend "python",
+        no iteration running, a subclass with its own step).
 
         The loop calls the kernel's step itself with the velocity as the wrapper passes it
         (``velocity != "estimated"``: measured, else estimated from positions)."""
-        if self._compiled is None or not self._running or self._k_next != 0:
+        if self._compiled is None or not self._running:
             return None
         if type(self).filter is not DHICBFFilter.filter:  # a subclass with its own step
             return None
@@ -869,9 +874,11 @@ class DHICBFFilter:
 
         return FilterStage(
             n=self.n,
+            k=int(self._k_next),
             measured_velocity=has_vs,
             prepare=lambda: compiled.prepare(has_vs),
             absorb=lambda code: compiled.absorb(self, code),
+            record=compiled.record,
             resume=resume,
         )
 

@@ -536,10 +536,18 @@ class CompiledStep:
         flat = np.empty(9 * n)
         code = step_kernel(S, sent, tables, R, iv, C, flat)
         self.absorb(core, code)
+        if (code >> 2) % 3 == 2:
+            core.infeasible_steps += 1
+        rec = self.record(flat, code)
+        return rec.applied, rec
+
+    def record(self, flat: NDArray[np.float64], code: int) -> FilterRecord:
+        """The record of the step whose flat output is ``flat`` and whose code is ``code``
+        (read the model's active flags before the next step overwrites them)."""
+        n = self.n
+        iv = self.model._I
         code >>= 2
         worst = code % 3
-        if worst == 2:
-            core.infeasible_steps += 1
         if 2 * n <= 62:
             mask = code // 3
             active = self._masks.get(mask)
@@ -564,4 +572,4 @@ class CompiledStep:
                 "exact",
             ),
         )
-        return applied, rec
+        return rec

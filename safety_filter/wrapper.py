@@ -32,6 +32,8 @@ CoreFactory = Callable[[gym.Env[Any, Any]], Any]
 class WrapperStage(NamedTuple):
     """:meth:`SafetyFilterWrapper.fusion_stage`: the core's stage and the wrapper's hooks."""
 
+    k: int
+    """The next step of the wrapper (and of its core)."""
     core: FilterStage
     q_columns: NDArray[np.intp]
     """(n,) observation columns of the measured position the filter reads."""
@@ -145,17 +147,17 @@ class SafetyFilterWrapper(gym.Wrapper[Any, Any, Any, Any]):
         return getattr(self, "_probe_backend", None)
 
     def fusion_stage(self) -> WrapperStage | None:
-        """This wrapper's part of a compiled control loop (:mod:`agents.loop`) at the start of an
-        iteration: the core's compiled step and the wrapper's own bookkeeping, or None (a core
-        on the Python backend or of another class, a subclass with its own ``step``).
+        """This wrapper's part of a compiled control loop (:mod:`agents.loop`) from its next step
+        on (``stage.k``): the core's compiled step and the wrapper's own bookkeeping, or None (a
+        core on the Python backend or of another class, a subclass with its own ``step``).
 
         The loop's steps are not timed (:meth:`timing_stats` counts the steps this wrapper ran)
         and carry no ``info``."""
-        if type(self).step is not SafetyFilterWrapper.step or not self._in_iteration or self._k:
+        if type(self).step is not SafetyFilterWrapper.step or not self._in_iteration:
             return None
         stage_of = getattr(self.core, "fusion_stage", None)
         core_stage = stage_of() if callable(stage_of) else None
-        if core_stage is None:
+        if core_stage is None or core_stage.k != self._k:
             return None
         lay = self.env.unwrapped.observation_layout
         q0, qd0, n = lay["q"].start, lay["qd"].start, core_stage.n
@@ -166,6 +168,7 @@ class SafetyFilterWrapper(gym.Wrapper[Any, Any, Any, Any]):
             self._obs = obs
 
         return WrapperStage(
+            self._k,
             core_stage,
             np.arange(q0, q0 + n, dtype=np.intp),
             np.arange(qd0, qd0 + n, dtype=np.intp),

@@ -14,7 +14,7 @@ from typing import Any
 
 from scripts.report import Fact, Source, Table
 
-__all__ = ["FACTS", "SOURCES", "TABLES", "count", "fixed", "sci", "sig", "verdict"]
+__all__ = ["FACTS", "SOURCES", "TABLES", "count", "fixed", "percent", "sci", "sig", "verdict"]
 
 
 # --------------------------------------------------------------------------- formats
@@ -47,6 +47,11 @@ def sig(digits: int) -> Callable[[Any], str]:
 def fixed(decimals: int) -> Callable[[Any], str]:
     """``decimals`` digits after the point."""
     return lambda v: f"{float(v):.{decimals}f}"
+
+
+def percent(decimals: int) -> Callable[[Any], str]:
+    """A fraction as a percentage (``0.27`` -> ``27 %``)."""
+    return lambda v: f"{100.0 * float(v):.{decimals}f} %"
 
 
 def count(v: Any) -> str:
@@ -99,6 +104,7 @@ SOURCES: dict[str, Source] = {
         Source("fuzz_light", _B + "robustness/fuzz_light.json"),
         Source("loop", _B + "filter/loop/bench_loop.json"),
         Source("env_paper", _B + "env/paper.json"),
+        Source("rlstep", _B + "rl/step_share/step_share.json"),
         Source("env_seven", _B + "env/seven_joints.json"),
         # the ablation block (see "The ablation" below)
         Source("ablation", _B + "ablation/ablation.csv", _B + "ablation/ablation.json"),
@@ -234,6 +240,31 @@ _fact(
     "env_paper",
     ("ratio_median", "env.step (unwrapped, general path)"),
     fixed(2),
+)
+
+# The env chain's share of SB3 training (rl/step_share/step_share.json)
+for algo in ("sac", "ppo"):
+    for path in ("python", "compiled"):
+        row = {"algo": algo, "decision_rate": path}
+        _fact(f"rlstep.{algo}.{path}.share", "rlstep", ("results", row, "env_share"), percent(0))
+        _fact(f"rlstep.{algo}.{path}.learn_s", "rlstep", ("results", row, "learn_s"), sig(2))
+        _fact(
+            f"rlstep.{algo}.{path}.plant_us",
+            "rlstep",
+            ("results", row, "env_alone_us_per_plant_step"),
+            sig(2),
+        )
+_fact(
+    "rlstep.n_envs",
+    "rlstep",
+    ("results", {"algo": "sac", "decision_rate": "compiled"}, "n_envs"),
+    count,
+)
+_fact(
+    "rlstep.timesteps",
+    "rlstep",
+    ("results", {"algo": "sac", "decision_rate": "compiled"}, "timesteps"),
+    count,
 )
 
 # The whole filtered learning loop against bare mj_step (filter/loop/bench_loop.json)
