@@ -1,16 +1,23 @@
-"""``panda-ilc report``: render the README's results section from the committed result files.
+"""``panda-ilc report``: render the README's results section and the blocks of docs/ from the
+committed result files.
 
-    panda-ilc report                  # rewrite README.md between the results markers
-    panda-ilc report --check          # exit 1 if README.md differs from what the files say
+    panda-ilc report                  # rewrite every block of README.md and docs/
+    panda-ilc report --check          # exit 1 if a block differs from what the files say
     panda-ilc report --allow-dirty    # accept result files made from a dirty tree
 
-Every number of the section is a *fact* (:mod:`scripts.report_facts`): a name bound to one
+A *block* is a region of a Markdown page rendered from a template: README.md's results section
+(between ``<!-- results:start -->`` and ``<!-- results:end -->``, template
+``docs/templates/results.md``) and, in README.md or any page of docs/, a region between
+``<!-- report:begin NAME -->`` and ``<!-- report:end NAME -->`` (template
+``docs/templates/NAME.md``). One renderer fills them all.
+
+Every number of a block is a *fact* (:mod:`scripts.report_facts`): a name bound to one
 committed result file, a selector into it (a JSON path, or CSV rows filtered by column values
 and one column), an aggregation and a format. The template (``docs/templates/results.md``) is
 Markdown with ``{{fact}}`` placeholders, ``{{table:NAME}}`` blocks (tables rendered by the
 project's own table code from a CSV) and ``{{source:NAME}}`` lines (the command, the file and
 its provenance). Nothing is computed: the renderer only reads the files, so after a benchmark
-is re-run ``panda-ilc report`` brings the README up to date.
+is re-run ``panda-ilc report`` brings the README and docs/ up to date.
 
 Result files whose provenance says ``clean_tree: false`` (or a commit ending in ``+dirty``) are
 refused unless ``--allow-dirty``; files without a command, commit, clean-tree flag, machine or
@@ -36,6 +43,7 @@ from scripts.errors import DirtyResultError, ReportError
 __all__ = [
     "MARK_END",
     "MARK_START",
+    "Block",
     "Fact",
     "Mismatch",
     "Provenance",
@@ -43,11 +51,14 @@ __all__ = [
     "Source",
     "Table",
     "add_arguments",
+    "blocks",
     "check",
     "main",
+    "pages",
     "read_provenance",
     "render",
     "select",
+    "templates",
     "write",
 ]
 
@@ -55,6 +66,8 @@ REPO_ROOT = Path(__file__).resolve().parents[1]
 MARK_START = "<!-- results:start -->"
 MARK_END = "<!-- results:end -->"
 PROVENANCE_KEYS = ("command", "commit", "clean_tree", "machine", "versions")
+_BEGIN = re.compile(r"<!-- report:begin ([\w.-]+) -->")
+_END = re.compile(r"<!-- report:end ([\w.-]+) -->")
 _PLACEHOLDER = re.compile(r"\{\{\s*([^{}]+?)\s*\}\}")
 _NUMBER = re.compile(r"[-+−]?\d[\d,]*(?:\.\d+)?(?:[eE][-+]?\d+)?")
 
@@ -123,24 +136,27 @@ class Rendered:
 
 @dataclass(frozen=True)
 class Mismatch:
-    """A line of the README's section that differs from the rendering."""
+    """A line of a rendered block that differs from the rendering."""
 
     line: int
     expected: str
     found: str
     facts: tuple[tuple[str, str, str, str], ...]
-    """(fact name, value from the file, value found in the README, file) on that line."""
+    """(fact name, value from the file, value found in the page, file) on that line."""
+    file: str = "README.md"
+    block: str = "results"
 
-    def describe(self, readme: str) -> str:
+    def describe(self) -> str:
         """One message per differing fact, or the whole line when no fact differs."""
+        where = f"{self.file}: block '{self.block}' line {self.line}"
+        says = "the README says" if self.file == "README.md" else f"{self.file} says"
         if self.facts:
             return "\n".join(
-                f"{readme}: results line {self.line}: fact '{name}' is {value} in {file} "
-                f"but the README says {found}"
+                f"{where}: fact '{name}' is {value} in {file} but {says} {found}"
                 for name, value, found, file in self.facts
             )
         return (
-            f"{readme}: results line {self.line} differs from the template:\n"
+            f"{where} differs from docs/templates/{self.block}.md:\n"
             f"  expected: {self.expected}\n  found:    {self.found}"
         )
 
@@ -382,41 +398,128 @@ def _format(fact: Fact, value: Any, where: str) -> str:
         raise ReportError(f"{where}: cannot format {value!r}: {exc}") from exc
 
 
-# --------------------------------------------------------------------------- README
-def _split(text: str, readme: str) -> tuple[str, str, str]:
-    start, end = text.find(MARK_START), text.find(MARK_END)
-    if start < 0 or end < start or text.count(MARK_START) != 1 or text.count(MARK_END) != 1:
-        raise ReportError(f"{readme}: needs exactly one '{MARK_START}' ... '{MARK_END}' region")
-    head = text[: start + len(MARK_START)]
-    return head, text[len(head) : end], text[end:]
+# --------------------------------------------------------------------------- blocks
+@dataclass(frozen=True)
+class Block:
+    """A rendered region of a Markdown page: the text between the end of its begin marker
+    (``start``) and its end marker (``end``), filled from ``docs/templates/NAME.md``."""
+
+    file: str
+    name: str
+    start: int
+    end: int
+    line: int
+    """Line number (1-based) of the begin marker in ``file``."""
+
+
+def pages(root: Path) -> list[Path]:
+    """The Markdown pages that may hold blocks: README.md and docs/ (templates and the result
+    files' own READMEs under docs/benchmarks/ excepted)."""
+    skip = (root / "docs" / "templates", root / "docs" / "benchmarks")
+    docs = sorted(p for p in (root / "docs").rglob("*.md") if not any(d in p.parents for d in skip))
+    return [p for p in [root / "README.md", *docs] if p.is_file()]
+
+
+def templates(root: Path) -> dict[str, Path]:
+    """Block name -> template file (``docs/templates/NAME.md``)."""
+    return {p.stem: p for p in sorted((root / "docs" / "templates").glob("*.md"))}
+
+
+def blocks(text: str, file: str) -> list[Block]:
+    """The blocks of one page, in order. README.md's results section (``MARK_START`` ...
+    ``MARK_END``, exactly one) is the block ``results``; any page may hold
+    ``<!-- report:begin NAME -->`` ... ``<!-- report:end NAME -->`` blocks (not nested)."""
+    found: list[Block] = []
+    if file == "README.md":
+        start, end = text.find(MARK_START), text.find(MARK_END)
+        if start < 0 or end < start or text.count(MARK_START) != 1 or text.count(MARK_END) != 1:
+            raise ReportError(f"{file}: needs exactly one '{MARK_START}' ... '{MARK_END}' region")
+        line = text[:start].count("\n") + 1
+        found.append(Block(file, "results", start + len(MARK_START), end, line))
+    marks = sorted([(m.start(), "begin", m) for m in _BEGIN.finditer(text)]
+                   + [(m.start(), "end", m) for m in _END.finditer(text)])  # fmt: skip
+    open_: re.Match[str] | None = None
+    for _, kind, m in marks:
+        line = text[: m.start()].count("\n") + 1
+        if kind == "begin":
+            if open_ is not None:
+                raise ReportError(
+                    f"{file}:{line}: block '{m.group(1)}' begins inside block '{open_.group(1)}'"
+                )
+            open_ = m
+        elif open_ is None or open_.group(1) != m.group(1):
+            raise ReportError(f"{file}:{line}: '{m.group(0)}' without its begin marker")
+        else:
+            found.append(Block(file, m.group(1), open_.end(), m.start(),
+                               text[: open_.start()].count("\n") + 1))  # fmt: skip
+            open_ = None
+    if open_ is not None:
+        line = text[: open_.start()].count("\n") + 1
+        raise ReportError(f"{file}:{line}: block '{open_.group(1)}' has no end marker")
+    return sorted(found, key=lambda b: b.start)
 
 
 def _body(rendered: Rendered) -> str:
     return "\n" + rendered.text.strip("\n") + "\n\n"
 
 
-def _template(root: Path) -> str:
-    path = root / "docs" / "templates" / "results.md"
-    if not path.is_file():
-        raise ReportError(f"template not found: {path}")
-    return path.read_text()
+def _render_block(root: Path, block: Block, allow_dirty: bool) -> Rendered:
+    known = templates(root)
+    if block.name not in known:
+        raise ReportError(
+            f"{block.file}:{block.line}: unknown block '{block.name}'; the templates in "
+            f"docs/templates/ are: {', '.join(sorted(known)) or 'none'}"
+        )
+    return render(known[block.name].read_text(), root=root, allow_dirty=allow_dirty)
+
+
+def _merge(parts: Sequence[Rendered]) -> Rendered:
+    out = Rendered(text="")
+    for r in parts:
+        out.facts.extend(r.facts)
+        out.sources.update(r.sources)
+    return out
+
+
+def _all_blocks(root: Path) -> list[tuple[Path, str, list[Block]]]:
+    found = []
+    for page in pages(root):
+        rel = page.relative_to(root).as_posix()
+        text = page.read_text()
+        found.append((page, text, blocks(text, rel)))
+    return found
 
 
 def write(root: Path = REPO_ROOT, *, allow_dirty: bool = False) -> Rendered:
-    """Rewrite ``README.md`` under ``root`` between the results markers."""
-    readme = root / "README.md"
-    head, _, tail = _split(readme.read_text(), str(readme))
-    rendered = render(_template(root), root=root, allow_dirty=allow_dirty)
-    readme.write_text(head + _body(rendered) + tail)
-    return rendered
+    """Rewrite every block of README.md and docs/ under ``root`` from its template; returns
+    the facts and sources of all blocks together."""
+    parts: list[Rendered] = []
+    for page, text, found in _all_blocks(root):
+        pieces, pos = [], 0
+        for block in found:
+            rendered = _render_block(root, block, allow_dirty)
+            parts.append(rendered)
+            pieces += [text[pos : block.start], _body(rendered)]
+            pos = block.end
+        if found:
+            page.write_text("".join(pieces) + text[pos:])
+    return _merge(parts)
 
 
 def check(root: Path = REPO_ROOT, *, allow_dirty: bool = False) -> tuple[list[Mismatch], Rendered]:
-    """The lines of README.md's results section that differ from a fresh rendering (and the
-    rendering itself)."""
-    readme = root / "README.md"
-    _, current, _ = _split(readme.read_text(), str(readme))
-    rendered = render(_template(root), root=root, allow_dirty=allow_dirty)
+    """The lines of every block of README.md and docs/ that differ from a fresh rendering (and
+    the renderings, merged)."""
+    out: list[Mismatch] = []
+    parts: list[Rendered] = []
+    for _, text, found in _all_blocks(root):
+        for block in found:
+            rendered = _render_block(root, block, allow_dirty)
+            parts.append(rendered)
+            out.extend(_compare(block, text[block.start : block.end], rendered))
+    return out, _merge(parts)
+
+
+def _compare(block: Block, current: str, rendered: Rendered) -> list[Mismatch]:
     want = _body(rendered).split("\n")
     have = current.split("\n")
     lead = len(rendered.text) - len(rendered.text.lstrip("\n"))
@@ -424,7 +527,6 @@ def check(root: Path = REPO_ROOT, *, allow_dirty: bool = False) -> tuple[list[Mi
     for line, name, value, file in rendered.facts:
         by_line.setdefault(line - lead, []).append((name, value, file))  # index into want
     out: list[Mismatch] = []
-    offset = _first_line(root)
     matcher = difflib.SequenceMatcher(a=want, b=have, autojunk=False)
     for tag, a0, a1, b0, b1 in matcher.get_opcodes():
         if tag == "equal":
@@ -438,14 +540,9 @@ def check(root: Path = REPO_ROOT, *, allow_dirty: bool = False) -> tuple[list[Mi
                 for name, value, file in (by_line.get(i, []) if i < a1 else [])
                 if not _contains(found, value)
             ]
-            out.append(Mismatch(offset + min(j, b1), expected, found, tuple(facts)))
-    return out, rendered
-
-
-def _first_line(root: Path) -> int:
-    """Line number (1-based) of the results start marker in README.md."""
-    text = (root / "README.md").read_text()
-    return text[: text.find(MARK_START)].count("\n") + 1
+            out.append(Mismatch(block.line + min(j, b1), expected, found, tuple(facts),
+                                block.file, block.name))  # fmt: skip
+    return out
 
 
 def _contains(line: str, value: str) -> bool:
@@ -463,7 +560,9 @@ def _differing(expected: str, found: str) -> str:
 # --------------------------------------------------------------------------- command line
 def add_arguments(p: argparse.ArgumentParser) -> None:
     """The options of ``panda-ilc report``."""
-    p.add_argument("--check", action="store_true", help="exit 1 when README.md is out of date")
+    p.add_argument(
+        "--check", action="store_true", help="exit 1 when a block of README.md or docs/ is stale"
+    )
     p.add_argument(
         "--allow-dirty", action="store_true", help="accept result files made from a dirty tree"
     )
@@ -483,24 +582,26 @@ def _warn_missing(rendered_sources: Mapping[str, Provenance]) -> None:
 
 
 def main(args: argparse.Namespace) -> int:
-    """Rewrite README.md's results section, or with ``--check`` compare it; 1 on a difference."""
+    """Rewrite every block of README.md and docs/, or with ``--check`` compare them; 1 on a
+    difference."""
     root: Path = args.root
     if args.check:
         mismatches, rendered = check(root, allow_dirty=args.allow_dirty)
         _warn_missing(rendered.sources)
         if mismatches:
             for m in mismatches:
-                print(m.describe("README.md"), file=sys.stderr)
+                print(m.describe(), file=sys.stderr)
+            files = sorted({m.file for m in mismatches})
             print(
-                f"panda-ilc report --check: {len(mismatches)} line(s) of README.md's results "
-                "section differ from the result files; run `panda-ilc report`",
+                f"panda-ilc report --check: {len(mismatches)} line(s) of the rendered blocks of "
+                f"{', '.join(files)} differ from the result files; run `panda-ilc report`",
                 file=sys.stderr,
             )
             return 1
-        print("README.md's results section matches the committed result files")
+        print("the rendered blocks of README.md and docs/ match the committed result files")
         return 0
     rendered = write(root, allow_dirty=args.allow_dirty)
     _warn_missing(rendered.sources)
-    print(f"rewrote {root / 'README.md'}: {len(rendered.facts)} facts from "
-          f"{len(rendered.sources)} result files")  # fmt: skip
+    print(f"rewrote the blocks of README.md and docs/ under {root}: {len(rendered.facts)} facts "
+          f"from {len(rendered.sources)} result files")  # fmt: skip
     return 0
