@@ -603,3 +603,196 @@ TABLES: dict[str, Table] = {
         Table("ablation_scenarios", "ablation", _ablation_scenarios),
     )
 }
+
+
+# --------------------------------------------------------------------------- the docs' blocks
+# Facts and sources of the rendered blocks of docs/ (templates docs/templates/<block>.md other
+# than results.md): the reference pages quote only numbers read from committed files.
+def _round_count(digits: int) -> Callable[[Any], str]:
+    """``digits`` significant digits, as an integer with thousands separators (``-143,000``)."""
+
+    def f(v: Any) -> str:
+        v = float(v)
+        if v == 0:
+            return "0"
+        return count(round(v, digits - 1 - math.floor(math.log10(abs(v)))))
+
+    return f
+
+
+def _mean_of(column: str, keep: Callable[[Mapping[str, Any]], bool], fmt: Callable[[Any], str]):
+    """The mean of ``column`` over the rows that ``keep`` accepts (for an ``agg="raw"`` fact)."""
+
+    def f(rows: Any) -> str:
+        vals = [float(r[column]) for r in rows if keep(r)]
+        if not vals:
+            raise ValueError(f"no rows to average for {column!r}")
+        return fmt(sum(vals) / len(vals))
+
+    return f
+
+
+def _best_row(column: str, show: str | None, fmt: Callable[[Any], str]) -> Callable[[Any], str]:
+    """The row with the smallest ``column``: its ``show`` column, or the value itself."""
+
+    def f(rows: Any) -> str:
+        best = min(rows, key=lambda r: float(r[column]))
+        return str(best[show]) if show else fmt(best[column])
+
+    return f
+
+
+def _returns(
+    fn: Callable[[Mapping[str, Any]], float], fmt: Callable[[Any], str]
+) -> Callable[[Any], str]:
+    return lambda returns: fmt(fn(returns))
+
+
+def _docs_blocks() -> tuple[list[Source], list[Fact]]:
+    sources = [
+        Source("probe", _B + "rl/probe/rows.csv", _B + "rl/probe/meta.json"),
+        Source("probe_run", _B + "rl/probe/meta.json"),
+        *(
+            Source(f"design_shipped{s}", _B + f"robustness/design/shipped_seed{s}.json")
+            for s in (5, 7, 9)
+        ),
+    ]
+    facts: list[Fact] = []
+
+    def fact(
+        name: str,
+        source: str,
+        path: tuple[Any, ...],
+        fmt: Any,
+        agg: str = "one",
+        scale: float = 1.0,
+    ) -> None:
+        facts.append(Fact(name, source, path, fmt, agg, scale))
+
+    # docs/method_mfipc.md, "Measured" (filter/mfipc_50*, per-iteration curves)
+    for agent, src in (
+        ("mfipc", "mfipc50"),
+        ("ilc", "mfipc50"),
+        ("pd", "mfipc50"),
+        ("mfipc-feasible", "variants"),
+        ("ilc-feasible", "variants"),
+        ("mfipc-paper", "variants"),
+    ):
+        sel = {"agent": agent, "scenario": "paper", "filter": "default"}
+        base = f"doc.mfipc.{agent}"
+        for it in (0, 1):
+            fact(
+                f"{base}.rmse{it}", src, ({**sel, "iteration": it}, "rmse_outside_conflict"), sci(3)
+            )
+        fact(f"{base}.rmse_last", src, (sel, "rmse_outside_conflict"), sci(3), "last")
+        fact(f"{base}.exit_lead_mrad", src, (sel, "exit_lead"), sig(3), "last", 1e3)
+        fact(f"{base}.overshoot", src, (sel, "overshoot"), sci(3), "last")
+        fact(f"{base}.pre_share", src, (sel, "pre_conflict_share"), sig(2), "last")
+        fact(f"{base}.rises", src, (sel, "rmse_outside_conflict"), count, "rises")
+        fact(f"{base}.violations", src, (sel, "violation_count"), count, "sum")
+        fact(f"{base}.max_u", src, (sel, "max_abs_torque"), sig(3), "max")
+
+    # docs/method_rl.md, the reward's scale (rl/reward_scale/reward_scale.json)
+    ret = ("returns",)
+    for key, row, tracking in (
+        ("pd", "PD (residual 0)", sig(2)),
+        ("ilc", "ILC, iteration 21", sci(2)),
+    ):
+        fact(f"doc.reward.{key}.tracking", "reward_scale", (*ret, row, "env_tracking"), tracking)
+        fact(f"doc.reward.{key}.effort", "reward_scale", (*ret, row, "env_effort"), sig(3))
+    for key, row in (
+        ("zero", "zero torque"),
+        ("pd", "PD (residual 0)"),
+        ("ilc", "ILC, iteration 21"),
+    ):
+        fact(f"doc.reward.{key}.log", "reward_scale", (*ret, row, "log_error"), _round_count(3))
+    fact("doc.reward.zero.env", "reward_scale", (*ret, "zero torque", "env_total"), count)
+    pd_, ilc_ = "PD (residual 0)", "ILC, iteration 21"
+    fact(
+        "doc.reward.rmse_ratio",
+        "reward_scale",
+        ret,
+        _returns(
+            lambda r: r[pd_]["rmse_outside_conflict"] / r[ilc_]["rmse_outside_conflict"],
+            _round_count(1),
+        ),
+        "raw",
+    )
+    fact(
+        "doc.reward.return_change_pct",
+        "reward_scale",
+        ret,
+        _returns(lambda r: 100 * (1 - r[ilc_]["env_total"] / r[pd_]["env_total"]), fixed(0)),
+        "raw",
+    )
+
+    # docs/method_rl.md, the probe (rl/probe/rows.csv, meta.json)
+    for key in ("sac_log_error", "td3_log_error", "sac_env"):
+        for it in (0, 1):
+            rows = ({"agent": key, "iteration": it},)
+            fact(
+                f"doc.probe.{key}.paper{it}",
+                "probe",
+                ({"agent": key, "iteration": it, "scenario": "paper"}, "rmse_outside_conflict"),
+                sci(2),
+            )
+            fact(
+                f"doc.probe.{key}.random{it}",
+                "probe",
+                rows,
+                _mean_of(
+                    "rmse_outside_conflict",
+                    lambda r: str(r["scenario"]).startswith("random"),
+                    sci(2),
+                ),
+                "raw",
+            )
+        fact(
+            f"doc.probe.{key}.decisions",
+            "probe_run",
+            ("checkpoints", key, "training_decisions"),
+            count,
+        )
+
+    # docs/method_rl.md, the full-torque formulation (rl/table/table.csv)
+    def torque_rows(rows: Any) -> Any:
+        return [r for r in rows if str(r["agent"]).startswith("torque /")]
+
+    plain = ({"filter": "none", "tasks": "paper"},)
+    fact(
+        "doc.rl.torque.best_paper",
+        "rl",
+        plain,
+        lambda rows: _best_row("rmse_out_mean", None, sig(2))(torque_rows(rows)),
+        "raw",
+    )
+    fact(
+        "doc.rl.torque.best_agent",
+        "rl",
+        plain,
+        lambda rows: _best_row("rmse_out_mean", "agent", str)(torque_rows(rows)),
+        "raw",
+    )
+    fact("doc.rl.torque.rows", "rl", plain, lambda rows: count(len(torque_rows(rows))), "raw")
+
+    # docs/method_filter.md, the fuzz of the shipped step (robustness/design/shipped_seed*.json)
+    for s in (5, 7, 9):
+        src = f"design_shipped{s}"
+        fact(f"doc.design.s{s}.cases", src, ("cases",), count)
+        fact(f"doc.design.s{s}.failures", src, ("failures",), count)
+        fact(f"doc.design.s{s}.worst", src, ("worst", 0, "excess"), sig(2))
+        for d in ("1", "2"):
+            fact(f"doc.design.s{s}.delay{d}", src, ("by_delay", d, "failures"), count)
+    return sources, facts
+
+
+_DOC_SOURCES, _DOC_FACTS = _docs_blocks()
+for _s in _DOC_SOURCES:
+    if _s.name in SOURCES:  # pragma: no cover - a registry typo
+        raise RuntimeError(f"two sources share the name {_s.name!r}")
+    SOURCES[_s.name] = _s
+for _f in _DOC_FACTS:
+    if _f.name in FACTS:  # pragma: no cover - a registry typo
+        raise RuntimeError(f"two facts share the name {_f.name!r}")
+    FACTS[_f.name] = _f
+# ------------------------------------------------------------------------ end of the docs' blocks
