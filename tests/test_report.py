@@ -17,11 +17,11 @@ ROOT = report.REPO_ROOT
 
 
 def _copy(tmp_path: Path) -> Path:
-    """README, template and every result file the registry reads, in a fresh tree."""
+    """README, the pages of docs/, the templates and every result file the registry reads, in a
+    fresh tree."""
     shutil.copy(ROOT / "README.md", tmp_path / "README.md")
-    (tmp_path / "docs" / "templates").mkdir(parents=True)
-    shutil.copy(ROOT / "docs/templates/results.md", tmp_path / "docs/templates/results.md")
-    files: set[str] = set()
+    files: set[str] = {str(p.relative_to(ROOT)) for p in report.pages(ROOT)}
+    files |= {str(p.relative_to(ROOT)) for p in report.templates(ROOT).values()}
     for s in report_facts.SOURCES.values():
         files.update(p for p in (s.path, s.provenance) if p)
         if s.commits is not None:
@@ -42,12 +42,94 @@ def test_readme_results_match_the_committed_result_files(
     assert len(rendered.facts) > 100
 
 
-def test_the_template_uses_every_table_and_only_registered_facts() -> None:
-    template = (ROOT / "docs/templates/results.md").read_text()
-    used = set(re.findall(r"\{\{\s*([^{}]+?)\s*\}\}", template))
-    facts = {u for u in used if ":" not in u}
-    assert facts and facts <= set(report_facts.FACTS)
+def test_the_templates_use_every_table_and_only_registered_facts() -> None:
+    used: set[str] = set()
+    for path in report.templates(ROOT).values():
+        found = set(re.findall(r"\{\{\s*([^{}]+?)\s*\}\}", path.read_text()))
+        facts = {u for u in found if ":" not in u}
+        assert facts <= set(report_facts.FACTS), (path, facts - set(report_facts.FACTS))
+        used |= found
     assert {f"table:{t}" for t in report_facts.TABLES} <= used
+
+
+def test_every_template_is_rendered_in_exactly_one_place() -> None:
+    # one figure per quantity, in one place: a template fills one block of one page
+    places: dict[str, list[str]] = {}
+    for page in report.pages(ROOT):
+        rel = page.relative_to(ROOT).as_posix()
+        for block in report.blocks(page.read_text(), rel):
+            places.setdefault(block.name, []).append(rel)
+    assert {n: len(p) for n, p in places.items()} == {n: 1 for n in report.templates(ROOT)}
+    assert places["results"] == ["README.md"]
+    assert len(places) > 1  # docs/ has blocks of its own
+
+
+def test_a_hand_edited_number_in_a_docs_block_fails_the_check_naming_file_and_fact(
+    tmp_path: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
+    root = _copy(tmp_path)
+    page = root / "docs/method_mfipc.md"
+    text = page.read_text()
+    rendered = report.render(report.templates(root)["mfipc_measured"].read_text(), root=root)
+    shown = next(f for f in rendered.facts if f[1] == "doc.mfipc.mfipc-paper.rises")[2]
+    row = next(line for line in text.splitlines() if line.startswith("| MFIPC paper |"))
+    cells = row.split(" | ")
+    cells[7] = "99"  # the rises column
+    assert row.split(" | ")[7] == shown
+    edited = text.replace(row, " | ".join(cells), 1)
+    assert edited != text
+    page.write_text(edited)
+    status = main(["report", "--check", "--root", str(root)])
+    err = capsys.readouterr().err
+    assert status == 1
+    line = text[: text.index(row)].count("\n") + 1
+    assert (
+        f"docs/method_mfipc.md: block 'mfipc_measured' line {line}: fact "
+        f"'doc.mfipc.mfipc-paper.rises' is {shown} in "
+        "docs/benchmarks/filter/mfipc_50_variants/bench_mfipc_curves.csv but "
+        "docs/method_mfipc.md says 99"
+    ) in err
+    mismatches, _ = report.check(root)
+    assert {(m.file, m.block) for m in mismatches} == {("docs/method_mfipc.md", "mfipc_measured")}
+    # panda-ilc report rewrites it back, and the check passes again
+    assert main(["report", "--root", str(root)]) == 0
+    assert page.read_text() == text
+    assert main(["report", "--check", "--root", str(root)]) == 0
+
+
+def test_an_unknown_block_name_is_an_error_listing_the_templates(tmp_path: Path) -> None:
+    root = _copy(tmp_path)
+    page = root / "docs/method_env.md"
+    page.write_text(
+        page.read_text()
+        + "\n<!-- report:begin no_such_block -->\n<!-- report:end no_such_block -->\n"
+    )
+    names = sorted(report.templates(root))
+    with pytest.raises(ReportError) as info:
+        report.check(root)
+    message = str(info.value)
+    assert "docs/method_env.md" in message and "unknown block 'no_such_block'" in message
+    assert ", ".join(names) in message
+    with pytest.raises(ReportError, match="no_such_block"):
+        report.write(root)
+    assert main(["report", "--check", "--root", str(root)]) == 2
+
+
+@pytest.mark.parametrize(
+    ("text", "error"),
+    [
+        ("<!-- report:begin a -->\n", "block 'a' has no end marker"),
+        ("<!-- report:end a -->\n", "without its begin marker"),
+        ("<!-- report:begin a -->\n<!-- report:end b -->\n", "without its begin marker"),
+        (
+            "<!-- report:begin a -->\n<!-- report:begin b -->\n<!-- report:end b -->\n",
+            "block 'b' begins inside block 'a'",
+        ),
+    ],
+)
+def test_unpaired_block_markers_are_errors(text: str, error: str) -> None:
+    with pytest.raises(ReportError, match=error):
+        report.blocks("x\n" + text, "docs/page.md")
 
 
 def test_a_hand_edited_number_fails_the_check_naming_file_and_fact(
