@@ -66,8 +66,8 @@ REPO_ROOT = Path(__file__).resolve().parents[1]
 MARK_START = "<!-- results:start -->"
 MARK_END = "<!-- results:end -->"
 PROVENANCE_KEYS = ("command", "commit", "clean_tree", "machine", "versions")
-_BEGIN = re.compile(r"<!-- report:begin ([\w.-]+) -->")
-_END = re.compile(r"<!-- report:end ([\w.-]+) -->")
+_BEGIN = re.compile(r"^<!-- report:begin ([\w.-]+) -->[ \t]*$", re.M)  # a line of its own
+_END = re.compile(r"^<!-- report:end ([\w.-]+) -->[ \t]*$", re.M)
 _PLACEHOLDER = re.compile(r"\{\{\s*([^{}]+?)\s*\}\}")
 _NUMBER = re.compile(r"[-+−]?\d[\d,]*(?:\.\d+)?(?:[eE][-+]?\d+)?")
 
@@ -428,7 +428,8 @@ def templates(root: Path) -> dict[str, Path]:
 def blocks(text: str, file: str) -> list[Block]:
     """The blocks of one page, in order. README.md's results section (``MARK_START`` ...
     ``MARK_END``, exactly one) is the block ``results``; any page may hold
-    ``<!-- report:begin NAME -->`` ... ``<!-- report:end NAME -->`` blocks (not nested)."""
+    ``<!-- report:begin NAME -->`` ... ``<!-- report:end NAME -->`` blocks, each marker on a
+    line of its own (a marker quoted inside a line is text), not nested."""
     found: list[Block] = []
     if file == "README.md":
         start, end = text.find(MARK_START), text.find(MARK_END)

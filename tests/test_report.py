@@ -132,6 +132,10 @@ def test_unpaired_block_markers_are_errors(text: str, error: str) -> None:
         report.blocks("x\n" + text, "docs/page.md")
 
 
+def test_a_marker_quoted_inside_a_line_is_text() -> None:
+    assert report.blocks("write `<!-- report:begin NAME -->` on a line of its own\n", "d.md") == []
+
+
 def test_a_hand_edited_number_fails_the_check_naming_file_and_fact(
     tmp_path: Path, capsys: pytest.CaptureFixture[str]
 ) -> None:
