@@ -220,6 +220,12 @@ AGENTS: dict[str, ComponentSpec] = {
         ),
         # Ablations (docs/method_mfipc.md): the targets named explicitly whatever the default is
         _agent("mfipc-ff", "MFIPC's lead without the PD loop", "MFIPCAgent", feedback=False),
+        _agent(
+            "mfipc-frozen",
+            "MFIPC (converging variant) with the PPD estimator frozen at Ψ̂_1",
+            "MFIPCAgent",
+            estimator="frozen",
+        ),
         _agent("mfipc-desired", "MFIPC learning y_d itself", "MFIPCAgent", target="desired"),
         _agent(
             "mfipc-feasible-noff",

@@ -102,3 +102,15 @@ def test_step_timer_times_the_inner_step_and_changes_nothing(make_env: Any) -> N
     np.testing.assert_array_equal(out[0], reference.step(np.zeros(reference.action_space.shape))[0])
     # wrappers above it still reach the PandaILC env
     assert isinstance(DHICBFSafetyFilter(timed).unwrapped, panda_ilc_env.PandaILCEnv)
+
+
+def test_the_estimator_ablation_is_the_default_mfipc_with_the_estimator_frozen(
+    make_env: Any,
+) -> None:
+    from agents import MFIPCAgent
+
+    env = make_env(duration=1.0)
+    frozen, default = make_agent("mfipc-frozen", env), make_agent("mfipc", env)
+    assert isinstance(frozen, MFIPCAgent) and isinstance(default, MFIPCAgent)
+    assert (frozen.estimator, frozen.variant) == ("frozen", default.variant)
+    assert default.estimator == "adaptive"
