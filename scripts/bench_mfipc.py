@@ -27,7 +27,16 @@ iterations from a seeded reset. Per iteration: the env's metrics plus, clearly l
   of any output that stays inside the bound and rejoins the reference (largest over the
   conflict ends),
 * ``bound_gap``: mean distance (rad) of the output from the active bound during the conflict
-  (0 = riding the boundary).
+  (0 = riding the boundary),
+* ``psi_rel_change`` / ``psi_rel_change_mean`` (MFIPC only, empty for the other agents): the
+  largest and the mean of ``|Ψ̂_i/Ψ̂_1 − 1|`` over samples and joints, with ``Ψ̂_i`` the PPD
+  estimate the agent planned iteration ``i`` with (``MFIPCAgent.psi_history[0]``) and ``Ψ̂_1``
+  its initial value (``MFIPCAgent.psi_init``; with an identified inertia it is re-derived once
+  after iteration 0, so iteration 0's value is 0 by construction): how far the estimator moved.
+
+The estimator ablation (``--agent-set estimator``): paper-literal MFIPC, the converging variant
+(default), the same with the PPD estimator frozen at ``Ψ̂_1`` (``mfipc-frozen``) and P-type ILC;
+``--noise`` adds the environment noise presets of ``scripts.compare`` (one set of rows each).
 
 Identification (``--identification``): per scenario and joint, the inertia the agents identify
 from iteration 0 (:mod:`agents.identification`) against the true joint-space inertia at the start
@@ -38,9 +47,12 @@ Usage::
     python -m scripts.bench_mfipc                       # 50 iterations, filter on and off
     python -m scripts.bench_mfipc --quick               # 5 iterations, paper scenario only
     python -m scripts.bench_mfipc --no-filter --scenarios paper two_sided multi_joint
+    python -m scripts.bench_mfipc --agent-set estimator --filter-only --no-cost --jobs 2 \
+        --scenarios paper moving_boundary two_sided --noise none realistic
 
-Writes ``results/bench_mfipc_curves.csv``, ``results/bench_mfipc_cost.csv`` and
-``results/bench_mfipc.md`` (``--out`` to change the directory) and prints the tables.
+Writes ``results/bench_mfipc_curves.csv``, ``results/bench_mfipc_cost.csv``,
+``results/bench_mfipc.md`` and ``results/meta.json`` (provenance, :mod:`scripts.provenance`, with
+the run's wall and CPU time) (``--out`` to change the directory) and prints the tables.
 """
 
 from __future__ import annotations
@@ -61,9 +73,11 @@ from agents import MFIPCAgent, run_iteration
 from agents.base import Agent
 from agents.plant import base_env
 from agents.registry import AGENTS, make_agent, make_filter
+from scripts.compare import NOISE_PRESETS
 from scripts.tables import markdown_records, write_csv
 
 __all__ = [
+    "AGENT_SETS",
     "DEFAULT_AGENTS",
     "ENV_OPTIONS",
     "cost_benchmark",
@@ -71,12 +85,20 @@ __all__ = [
     "extra_metrics",
     "identification_table",
     "main",
+    "psi_movement",
     "true_inertia",
 ]
 
 DEFAULT_AGENTS = ("mfipc-paper", "mfipc", "ilc", "pd")
 """The agents of :data:`agents.registry.AGENTS` the default run compares (``--agents`` takes any
 other, e.g. the ablations ``mfipc-ff`` or ``pd-fixed`` cited in docs/method_mfipc.md)."""
+
+AGENT_SETS: dict[str, tuple[str, ...]] = {
+    "default": DEFAULT_AGENTS,
+    # what the PPD estimator contributes: the same converging MFIPC with it frozen at Ψ̂_1
+    "estimator": ("mfipc-paper", "mfipc", "mfipc-frozen", "ilc"),
+}
+"""Named agent lists for ``--agent-set`` (it replaces ``--agents``)."""
 
 
 ENV_OPTIONS: dict[str, float] = {}
@@ -88,8 +110,13 @@ BRAKING_OPTIONS: dict[str, float] = {}
 ``braking_fraction=0.7``."""
 
 
-def _make_env(scenario: str, use_filter: bool, alpha: float | None = None) -> gym.Env[Any, Any]:
-    options: dict[str, Any] = dict(ENV_OPTIONS)
+def _make_env(
+    scenario: str,
+    use_filter: bool,
+    alpha: float | None = None,
+    env_options: dict[str, float] | None = None,
+) -> gym.Env[Any, Any]:
+    options: dict[str, Any] = dict(ENV_OPTIONS if env_options is None else env_options)
     env = gym.make(panda_ilc_env.ENV_ID, scenario=scenario, **options)
     if use_filter:
         if alpha is not None:  # constant class-K gains: the previous design's barrier
@@ -169,10 +196,27 @@ def extra_metrics(env: gym.Env[Any, Any], settle: float) -> dict[str, float]:
     }
 
 
-def curve(args: tuple[str, str, bool, int, float, int, float | None]) -> list[dict[str, Any]]:
-    """One learning curve: ``(agent, scenario, filter, iterations, settle, seed, alpha)``."""
-    name, scenario, use_filter, iterations, settle, seed, alpha = args
-    env = _make_env(scenario, use_filter, alpha)
+def psi_movement(agent: Any) -> tuple[float | None, float | None]:
+    """Largest and mean ``|Ψ̂_i/Ψ̂_1 − 1|`` over samples and joints of an MFIPC agent's current
+    PPD estimate (``psi_history[0]``, the one it planned the latest iteration with) against its
+    initial value ``psi_init``; ``(None, None)`` for an agent without a PPD estimate."""
+    history, init = getattr(agent, "psi_history", None), getattr(agent, "psi_init", None)
+    if history is None or init is None:
+        return None, None
+    rel = np.abs(np.asarray(history[0]) / np.asarray(init) - 1.0)
+    return float(rel.max()), float(rel.mean())
+
+
+def curve(
+    args: tuple[Any, ...],
+) -> list[dict[str, Any]]:
+    """One learning curve: ``(agent, scenario, filter, iterations, settle, seed, alpha)``,
+    optionally followed by ``noise`` (a label) and ``env_options`` (PandaILC-v0 keyword
+    arguments; default :data:`ENV_OPTIONS`)."""
+    name, scenario, use_filter, iterations, settle, seed, alpha = args[:7]
+    noise: str = args[7] if len(args) > 7 else "none"
+    env_options: dict[str, float] | None = args[8] if len(args) > 8 else None
+    env = _make_env(scenario, use_filter, alpha, env_options)
     agent = make_agent(name, env)
     floor = exit_floor(env)
     rows = []
@@ -180,13 +224,17 @@ def curve(args: tuple[str, str, bool, int, float, int, float | None]) -> list[di
         t0 = time.perf_counter()
         m = run_iteration(env, agent, seed=seed if i == 0 else None)
         wall = time.perf_counter() - t0
+        psi_max, psi_mean = psi_movement(agent)
         row: dict[str, Any] = {
             "agent": name,
             "scenario": scenario,
             "filter": _filter_label(use_filter, alpha),
+            "noise": noise,
             "iteration": i,
             **m,
             **extra_metrics(env, settle),
+            "psi_rel_change": psi_max,
+            "psi_rel_change_mean": psi_mean,
             "exit_floor": floor,
             "torque_limit": float(np.max(base_env(env).torque_limit)),
             "wall_s": wall,
@@ -339,14 +387,21 @@ def cost_benchmark(
 
 def _summary(rows: list[dict[str, Any]], marks: Sequence[int]) -> list[dict[str, Any]]:
     out = []
-    keys = sorted({(r["scenario"], r["filter"], r["agent"]) for r in rows})
-    for scenario, filt, name in keys:
-        c = [r for r in rows if (r["scenario"], r["filter"], r["agent"]) == (scenario, filt, name)]
+
+    def key(r: dict[str, Any]) -> tuple[str, str, str, str]:
+        return (r.get("noise", "none"), r["scenario"], r["filter"], r["agent"])
+
+    keys = sorted({key(r) for r in rows})
+    noisy = any(k[0] != "none" for k in keys)
+    for k in keys:
+        noise, scenario, filt, name = k
+        c = [r for r in rows if key(r) == k]
         c.sort(key=lambda r: r["iteration"])
         last = c[-1]
         ro = [r["rmse_outside_conflict"] for r in c]
         rises = sum(1 for i in range(5, len(ro)) if ro[i] > 1.02 * ro[i - 1])
-        row = {"scenario": scenario, "filter": filt, "agent": name}
+        row: dict[str, Any] = {"noise": noise} if noisy else {}
+        row.update({"scenario": scenario, "filter": filt, "agent": name})
         for m in marks:
             if m < len(c):
                 row[f"rmse_out@{m}"] = c[m]["rmse_outside_conflict"]
@@ -364,6 +419,7 @@ def _summary(rows: list[dict[str, Any]], marks: Sequence[int]) -> list[dict[str,
                 "violations(last)": int(last["violation_count"]),
                 "max_viol(all)": max(r["max_violation"] for r in c),
                 "max|u|(all)": max(r["max_abs_torque"] for r in c),
+                "psi_move(it>=1)": _psi_move(c),
                 "s/iter": statistics.median(r["wall_s"] for r in c),
             }
         )
@@ -371,7 +427,16 @@ def _summary(rows: list[dict[str, Any]], marks: Sequence[int]) -> list[dict[str,
     return out
 
 
+def _psi_move(curve_rows: Sequence[dict[str, Any]]) -> float | None:
+    """max ``psi_rel_change`` from iteration 1 on (None for an agent without a PPD estimate)."""
+    vals = [r.get("psi_rel_change") for r in curve_rows if r["iteration"] >= 1]
+    nums = [float(v) for v in vals if v is not None]
+    return max(nums) if nums else None
+
+
 def _fmt(v: Any) -> str:
+    if v is None:
+        return "—"
     if isinstance(v, float):
         return f"{v:.3g}" if abs(v) >= 1e-3 or v == 0 else f"{v:.2e}"
     return str(v)
@@ -387,6 +452,20 @@ def main(argv: Sequence[str] | None = None) -> int:
     p.add_argument("--iterations", type=int, default=50)
     p.add_argument("--scenarios", nargs="+", default=["paper"])
     p.add_argument("--agents", nargs="+", default=list(DEFAULT_AGENTS), choices=list(AGENTS))
+    p.add_argument(
+        "--agent-set",
+        choices=list(AGENT_SETS),
+        default=None,
+        help="a named list of agents (replaces --agents): 'estimator' = mfipc-paper, mfipc, "
+        "mfipc-frozen, ilc",
+    )
+    p.add_argument(
+        "--noise",
+        nargs="+",
+        choices=list(NOISE_PRESETS),
+        default=["none"],
+        help="environment noise presets of scripts.compare, one set of curves each",
+    )
     p.add_argument("--no-filter", action="store_true", help="skip the filtered runs")
     p.add_argument("--filter-only", action="store_true", help="skip the unfiltered runs")
     p.add_argument("--no-cost", action="store_true", help="skip the cost benchmark")
@@ -428,6 +507,7 @@ def main(argv: Sequence[str] | None = None) -> int:
     # provenance at the start: the run rewrites its own (tracked) result files
     args_used = list(argv) if argv is not None else sys.argv[1:]
     start_meta = provenance(["python", "-m", "scripts.bench_mfipc", *args_used])
+    t_run = time.perf_counter()
     if a.quick:
         a.iterations, a.scenarios = 5, ["paper"]
     for item in a.env:
@@ -440,11 +520,12 @@ def main(argv: Sequence[str] | None = None) -> int:
         if not sep:
             p.error(f"--filter-option takes KEY=VALUE pairs, got {item!r}")
         BRAKING_OPTIONS[key] = float(value)
-    if (a.env or a.filter_option) and a.jobs > 1:
+    if a.filter_option and a.jobs > 1:
         p.error(
-            "--env and --filter-option work with --jobs 1 only (worker processes do not see "
-            "the options)"
+            "--filter-option works with --jobs 1 only (worker processes do not see the options)"
         )
+    if a.agent_set is not None:
+        a.agents = list(AGENT_SETS[a.agent_set])
     if a.identification:
         ident = identification_table(a.scenarios, a.seed)
         write_csv(a.out / "bench_mfipc_identification.csv", ident)
@@ -468,11 +549,15 @@ def main(argv: Sequence[str] | None = None) -> int:
     else:
         cost = []
     jobs = [
-        (name, sc, f, a.iterations, a.settle, a.seed, a.filter_alpha)
+        (
+            name, sc, f, a.iterations, a.settle, a.seed, a.filter_alpha,
+            noise, {**NOISE_PRESETS[noise], **ENV_OPTIONS},
+        )
+        for noise in a.noise
         for f in filters
         for sc in a.scenarios
         for name in a.agents
-    ]
+    ]  # fmt: skip
     rows: list[dict[str, Any]] = []
     if a.jobs > 1:
         with ProcessPoolExecutor(a.jobs) as pool:
@@ -481,7 +566,17 @@ def main(argv: Sequence[str] | None = None) -> int:
     else:
         for job in jobs:
             rows += curve(job)
-            print(f"done {job[0]} {job[1]} filter={job[2]}", flush=True)
+            print(f"done {job[0]} {job[1]} filter={job[2]} noise={job[7]}", flush=True)
+    wall_s = time.perf_counter() - t_run
+    import resource
+
+    cpu_s = sum(
+        u.ru_utime + u.ru_stime
+        for u in (
+            resource.getrusage(resource.RUSAGE_SELF),
+            resource.getrusage(resource.RUSAGE_CHILDREN),
+        )
+    )
     write_csv(a.out / "bench_mfipc_curves.csv", rows)
     marks = [m for m in (0, 1, 5, 10, 20, 49) if m < a.iterations] + [a.iterations - 1]
     summary = _summary(rows, sorted(set(marks)))
@@ -497,7 +592,8 @@ def main(argv: Sequence[str] | None = None) -> int:
     (a.out / "bench_mfipc.md").write_text(text)
     import json
 
-    (a.out / "meta.json").write_text(json.dumps(start_meta, indent=2) + "\n")
+    run = {"curves": len(jobs), "jobs": a.jobs, "wall_s": wall_s, "cpu_s": cpu_s}
+    (a.out / "meta.json").write_text(json.dumps({**start_meta, **run}, indent=2) + "\n")
     print(_markdown(summary))
     print(f"wrote {a.out / 'bench_mfipc.md'}")
     return 0

@@ -95,3 +95,24 @@ def test_identification_table_compares_with_the_true_inertia(tmp_path: Path) -> 
     row = next(line for line in text.splitlines() if line.startswith("| paper | 1 |"))
     ratio = float(row.split("|")[5])
     assert abs(ratio - 1.0) < 0.05 and "| ok |" in row
+
+
+def test_the_estimator_columns_show_a_frozen_estimate_and_a_moving_one(tmp_path: Path) -> None:
+    import csv
+    import json
+
+    from scripts.bench_mfipc import AGENT_SETS
+
+    assert AGENT_SETS["estimator"] == ("mfipc-paper", "mfipc", "mfipc-frozen", "ilc")
+    args = ["--iterations", "4", "--no-filter", "--no-cost", "--noise", "realistic"]
+    assert main([*args, "--agents", "mfipc", "mfipc-frozen", "ilc", "--out", str(tmp_path)]) == 0
+    with (tmp_path / "bench_mfipc_curves.csv").open(newline="") as fh:
+        rows = list(csv.DictReader(fh))
+    assert {r["noise"] for r in rows} == {"realistic"}
+    last = {r["agent"]: r for r in rows if r["iteration"] == "3"}
+    # the first PPD update (eq. 17) plans iteration 3: the gains changed after iteration 0
+    assert float(last["mfipc"]["psi_rel_change"]) > 0.0
+    assert float(last["mfipc-frozen"]["psi_rel_change"]) == 0.0
+    assert last["ilc"]["psi_rel_change"] == ""  # no PPD estimate
+    meta = json.loads((tmp_path / "meta.json").read_text())
+    assert meta["curves"] == 3 and meta["cpu_s"] > 0 and "--noise" in meta["command"]
