@@ -60,7 +60,7 @@ from __future__ import annotations
 import argparse
 import statistics
 import time
-from collections.abc import Callable, Sequence
+from collections.abc import Callable, Mapping, Sequence
 from concurrent.futures import ProcessPoolExecutor
 from pathlib import Path
 from typing import Any
@@ -80,8 +80,10 @@ __all__ = [
     "AGENT_SETS",
     "DEFAULT_AGENTS",
     "ENV_OPTIONS",
+    "ESTIMATOR_LABELS",
     "cost_benchmark",
     "curve",
+    "estimator_table",
     "extra_metrics",
     "identification_table",
     "main",
@@ -427,10 +429,10 @@ def _summary(rows: list[dict[str, Any]], marks: Sequence[int]) -> list[dict[str,
     return out
 
 
-def _psi_move(curve_rows: Sequence[dict[str, Any]]) -> float | None:
+def _psi_move(curve_rows: Sequence[Mapping[str, Any]]) -> float | None:
     """max ``psi_rel_change`` from iteration 1 on (None for an agent without a PPD estimate)."""
-    vals = [r.get("psi_rel_change") for r in curve_rows if r["iteration"] >= 1]
-    nums = [float(v) for v in vals if v is not None]
+    vals = [r.get("psi_rel_change") for r in curve_rows if int(r["iteration"]) >= 1]
+    nums = [float(v) for v in vals if v not in (None, "")]
     return max(nums) if nums else None
 
 
@@ -444,6 +446,62 @@ def _fmt(v: Any) -> str:
 
 def _markdown(rows: list[dict[str, Any]]) -> str:
     return markdown_records(rows, _fmt)
+
+
+ESTIMATOR_LABELS: dict[str, str] = {
+    "mfipc-paper": "MFIPC, paper-literal",
+    "mfipc": "MFIPC, converging variant",
+    "mfipc-frozen": "MFIPC, converging variant, Ψ̂ frozen at Ψ̂_1",
+    "ilc": "P-type ILC",
+}
+"""Row labels of :func:`estimator_table`, in its order."""
+
+
+def _sci(v: Any) -> str:
+    mant, exp = f"{float(v):.2e}".split("e")
+    return f"{mant}e{int(exp)}"
+
+
+def _pct(v: Any) -> str:
+    if v is None:
+        return "—"
+    v = 100.0 * float(v)
+    return "0 %" if v == 0 else f"{v:.2g} %" if v < 10 else f"{v:.0f} %"
+
+
+def estimator_table(
+    rows: Sequence[Mapping[str, Any]], marks: Sequence[int] = (1, 10, 20, 49)
+) -> str:
+    """The estimator ablation (``--agent-set estimator``) as a Markdown table, from the curves
+    CSV's rows: per noise preset, scenario and agent, the RMSE outside the conflict (rad) at the
+    iterations ``marks``, the violating samples over all iterations and how far Ψ̂ moved:
+    ``max |Ψ̂_i/Ψ̂_1 − 1|`` over samples, joints and iterations ≥ 1, and the mean over samples
+    and joints at the last iteration ("—": the agent has no PPD estimate)."""
+    noises = list(dict.fromkeys(str(r.get("noise") or "none") for r in rows))
+    scenarios = list(dict.fromkeys(str(r["scenario"]) for r in rows))
+    head = ["noise", "scenario", "agent", *[f"RMSE @{m}" for m in marks]]
+    head += ["violating samples", "Ψ̂ moved: max", "Ψ̂ moved: mean, last it."]
+    lines = ["| " + " | ".join(head) + " |", "|" + "---|" * len(head)]
+    for noise in noises:
+        for scenario in scenarios:
+            for agent, label in ESTIMATOR_LABELS.items():
+                c = [
+                    r for r in rows
+                    if str(r.get("noise") or "none") == noise
+                    and r["scenario"] == scenario and r["agent"] == agent
+                ]  # fmt: skip
+                if not c:
+                    continue
+                by = {int(r["iteration"]): r for r in c}
+                last = by[max(by)]
+                cells = [noise, scenario, label]
+                cells += [_sci(by[m]["rmse_outside_conflict"]) if m in by else "—" for m in marks]
+                cells.append(f"{sum(int(r['violation_count']) for r in c):,}")
+                cells.append(_pct(_psi_move(c)))
+                mean = last.get("psi_rel_change_mean")
+                cells.append(_pct(None if mean in (None, "") else mean))
+                lines.append("| " + " | ".join(cells) + " |")
+    return "\n".join(lines)
 
 
 def main(argv: Sequence[str] | None = None) -> int:

@@ -116,3 +116,24 @@ def test_the_estimator_columns_show_a_frozen_estimate_and_a_moving_one(tmp_path:
     assert last["ilc"]["psi_rel_change"] == ""  # no PPD estimate
     meta = json.loads((tmp_path / "meta.json").read_text())
     assert meta["curves"] == 3 and meta["cpu_s"] > 0 and "--noise" in meta["command"]
+
+
+def test_the_estimator_table_reads_the_marks_and_the_largest_movement_after_iteration_0() -> None:
+    from scripts.bench_mfipc import estimator_table
+
+    def row(agent: str, it: int, rmse: float, psi: float | None) -> dict[str, Any]:
+        mean = None if psi is None else psi / 10
+        return {"agent": agent, "scenario": "paper", "noise": "none", "iteration": it,
+                "rmse_outside_conflict": rmse, "violation_count": it,
+                "psi_rel_change": psi, "psi_rel_change_mean": mean}  # fmt: skip
+
+    rows = [row("mfipc", i, 1e-3 / (i + 1), [0.0, 0.02, 0.005][i]) for i in range(3)]
+    rows += [row("ilc", i, 2e-3, None) for i in range(3)]
+    text = estimator_table(rows, marks=(1, 2))
+    lines = text.splitlines()
+    assert lines[0].startswith("| noise | scenario | agent | RMSE @1 | RMSE @2 | violating")
+    assert (
+        lines[2]
+        == "| none | paper | MFIPC, converging variant | 5.00e-4 | 3.33e-4 | 3 | 2 % | 0.05 % |"
+    )
+    assert lines[3] == "| none | paper | P-type ILC | 2.00e-3 | 2.00e-3 | 3 | — | — |"
