@@ -603,3 +603,169 @@ TABLES: dict[str, Table] = {
         Table("ablation_scenarios", "ablation", _ablation_scenarios),
     )
 }
+
+
+# --------------------------------------------------------------------------- the MFIPC estimator
+# (filter/mfipc_estimator: `scripts/bench_mfipc.py --agent-set estimator`, per-iteration curves
+# of paper-literal MFIPC, the converging variant, it with Ψ̂ frozen at Ψ̂_1, and P-type ILC, behind
+# the default filter, without noise and with the "realistic" preset of scripts/compare.py)
+_MFEST_FIRST = len(_F)
+_MFEST = _B + "filter/mfipc_estimator/"
+SOURCES["mfest"] = Source(
+    "mfest", _MFEST + "bench_mfipc_curves.csv", _MFEST + "meta.json"
+)  # fmt: skip
+SOURCES["mfest_run"] = Source("mfest_run", _MFEST + "meta.json")
+_MFEST_SCENARIOS = ("paper", "moving_boundary", "two_sided")
+_MFEST_NOISES = ("none", "realistic")
+
+
+def _signed_pct(v: Any) -> str:
+    """A signed percentage with two significant digits: ``+0.32 %``, ``-6.1 %``, ``+122 %``."""
+    v = float(v)
+    return f"{v:+.0f} %" if abs(v) >= 100 else f"{v:+.2g} %"
+
+
+def _pct(v: Any) -> str:
+    """A percentage (of a value already scaled by 100) with two significant digits."""
+    return f"{sig(2)(v)} %"
+
+
+def _rmse_by(rows: Any) -> dict[tuple[str, str, str, int], float]:
+    return {
+        (str(r["noise"]), str(r["scenario"]), str(r["agent"]), int(r["iteration"])): float(
+            r["rmse_outside_conflict"]
+        )
+        for r in rows
+    }
+
+
+def _rel(agent: str, base: str) -> Callable[[Any], str]:
+    """100·(RMSE of ``agent`` / RMSE of ``base`` − 1) on rows of one noise, scenario, iteration."""
+
+    def f(rows: Any) -> str:
+        by = {str(r["agent"]): float(r["rmse_outside_conflict"]) for r in rows}
+        return _signed_pct(100.0 * (by[agent] / by[base] - 1.0))
+
+    return f
+
+
+def _rel_range(agent: str, base: str) -> Callable[[Any], str]:
+    """The smallest and largest 100·(RMSE of ``agent`` / RMSE of ``base`` − 1) over the
+    scenarios and iterations ≥ 1 of the rows."""
+
+    def f(rows: Any) -> str:
+        by = _rmse_by(rows)
+        vals = [
+            100.0 * (v / by[(n, s, base, i)] - 1.0)
+            for (n, s, a, i), v in by.items()
+            if a == agent and i >= 1
+        ]
+        return f"{_signed_pct(min(vals))} to {_signed_pct(max(vals))}"
+
+    return f
+
+
+def _converges(rows: Any, yes: str = "holds", no: str = "fails") -> str:
+    """``yes`` when one curve's RMSE outside the conflict ends below its iteration-1 value and
+    never rises by more than 2 % from one iteration to the next from iteration 5 on."""
+    c = sorted(rows, key=lambda r: int(r["iteration"]))
+    ro = [float(r["rmse_outside_conflict"]) for r in c]
+    rises = sum(1 for i in range(5, len(ro)) if ro[i] > 1.02 * ro[i - 1])
+    return yes if ro[-1] < ro[1] and rises == 0 else no
+
+
+def _frozen_worst(rows: Any) -> float:
+    """The largest RMSE(frozen) / RMSE(adaptive) − 1 at the last iteration over the scenarios and
+    noise presets of the rows."""
+    by = _rmse_by(rows)
+    last = max(k[3] for k in by)
+    return max(
+        v / by[(n, s, "mfipc", i)] - 1.0
+        for (n, s, a, i), v in by.items()
+        if a == "mfipc-frozen" and i == last
+    )
+
+
+def _estimator_matters(rows: Any) -> str:
+    """The verdict "holds" when freezing Ψ̂ worsens the last iteration's RMSE by more than 2 % in
+    some scenario and noise preset of the rows, else "fails"."""
+    return "holds" if _frozen_worst(rows) > 0.02 else "fails"
+
+
+def _estimator_facts() -> None:
+    _fact("mfest.last_iteration", "mfest", ("iteration",), count, "max")
+    _fact("mfest.violations", "mfest", ("violation_count",), count, "sum")
+    _fact("mfest.curves", "mfest_run", ("curves",), count)
+    _fact("mfest.jobs", "mfest_run", ("jobs",), count)
+    _fact("mfest.wall_min", "mfest_run", ("wall_s",), sig(2), scale=1 / 60)
+    _fact("mfest.cpu_min", "mfest_run", ("cpu_s",), sig(2), scale=1 / 60)
+    for noise in _MFEST_NOISES:
+        for scen in _MFEST_SCENARIOS:
+            cur = {"noise": noise, "scenario": scen}
+            base = f"mfest.{noise}.{scen}"
+            for it in (10, 49):
+                at = ({**cur, "iteration": it},)
+                _fact(f"{base}.frozen_pct{it}", "mfest", at, _rel("mfipc-frozen", "mfipc"), "raw")
+                _fact(f"{base}.ilc_pct{it}", "mfest", at, _rel("mfipc", "ilc"), "raw")
+            for agent in ("mfipc-paper", "mfipc", "mfipc-frozen", "ilc"):
+                sel = {**cur, "agent": agent}
+                for it in (1, 10, 49):
+                    _fact(
+                        f"{base}.{agent}.rmse{it}", "mfest",
+                        ({**sel, "iteration": it}, "rmse_outside_conflict"), sci(3),
+                    )  # fmt: skip
+                _fact(f"{base}.{agent}.rises", "mfest", (sel, "rmse_outside_conflict"), count,
+                      "rises")  # fmt: skip
+            for agent in ("mfipc-paper", "mfipc"):
+                sel = {**cur, "agent": agent}
+                _fact(
+                    f"{base}.{agent}.psi_max_pct", "mfest", (sel, "psi_rel_change"), _pct, "max",
+                    100.0,
+                )  # fmt: skip
+                _fact(
+                    f"{base}.{agent}.psi_mean_pct", "mfest", (sel, "psi_rel_change_mean"), _pct,
+                    "last", 100.0,
+                )  # fmt: skip
+        _fact(
+            f"mfest.{noise}.frozen_range", "mfest", ({"noise": noise},),
+            _rel_range("mfipc-frozen", "mfipc"), "raw",
+        )  # fmt: skip
+        _fact(
+            f"mfest.{noise}.ilc_range", "mfest", ({"noise": noise},), _rel_range("mfipc", "ilc"),
+            "raw",
+        )  # fmt: skip
+    # the two-verdict rows of the MFIPC claims (paper scenario, no noise)
+    for key, agent in (("paper", "mfipc-paper"), ("project", "mfipc")):
+        one = ({"noise": "none", "scenario": "paper", "agent": agent},)
+        _fact(f"mfest.claim.learns.{key}", "mfest", one, _converges, "raw")
+    _fact(
+        "mfest.claim.estimator.paper",
+        "mfest",
+        ({"noise": "none", "scenario": "paper", "agent": "mfipc-paper"},),
+        lambda rows: _converges(
+            rows, "not measured (no frozen paper-literal run)", "not measurable"
+        ),
+        "raw",
+    )
+    _fact("mfest.claim.estimator.project", "mfest", (), _estimator_matters, "raw")
+    _fact(
+        "mfest.frozen_worst_pct49", "mfest", (),
+        lambda rows: _signed_pct(100.0 * _frozen_worst(rows)), "raw",
+    )  # fmt: skip
+
+
+_estimator_facts()
+for _f in _F[_MFEST_FIRST:]:
+    if _f.name in FACTS:  # pragma: no cover - a registry typo
+        raise RuntimeError(f"two facts share the name {_f.name!r}")
+    FACTS[_f.name] = _f
+
+
+def _estimator_table(rows: list[Mapping[str, Any]]) -> str:
+    from scripts.bench_mfipc import estimator_table
+
+    return estimator_table([dict(r) for r in rows])
+
+
+TABLES["mfipc_estimator"] = Table("mfipc_estimator", "mfest", _estimator_table)
+# --------------------------------------------------------------------------- end of the estimator

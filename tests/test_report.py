@@ -155,3 +155,26 @@ def test_a_run_with_failed_cells_is_not_rendered(tmp_path: Path) -> None:
     run.write_text(json.dumps(data))
     with pytest.raises(ReportError, match="1 failed cell"):
         report.check(root, allow_dirty=True)
+
+
+def test_the_estimator_verdict_and_ranges_follow_the_rows() -> None:
+    from scripts.report_facts import _converges, _estimator_matters, _rel_range
+
+    def rows(frozen_factor: float) -> list[dict[str, object]]:
+        out: list[dict[str, object]] = []
+        for i in range(3):
+            for agent, v in (("mfipc", 1.0), ("mfipc-frozen", frozen_factor), ("ilc", 0.5)):
+                out.append({"noise": "none", "scenario": "paper", "agent": agent, "iteration": i,
+                            "rmse_outside_conflict": v * 1e-3 / (i + 1)})  # fmt: skip
+        return out
+
+    assert _estimator_matters(rows(1.01)) == "fails"  # 1 % worse frozen: not a contribution
+    assert _estimator_matters(rows(1.05)) == "holds"
+    assert _rel_range("mfipc", "ilc")(rows(1.0)) == "+100 % to +100 %"
+    assert _rel_range("mfipc-frozen", "mfipc")(rows(1.05)) == "+5 % to +5 %"
+    curve: list[dict[str, float]] = [
+        {"iteration": i, "rmse_outside_conflict": 1.0 / (i + 1)} for i in range(8)
+    ]
+    assert _converges(curve) == "holds"
+    curve[6]["rmse_outside_conflict"] = 1.0  # a rise after iteration 5
+    assert _converges(curve) == "fails"
