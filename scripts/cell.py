@@ -212,9 +212,11 @@ def run_cell(config: Mapping[str, Any], *, show_progress: bool = False) -> dict[
             violation[:] = 0.0
             active[:] = False
             fallback[:] = False
+            t_it = time.perf_counter()
             metrics: dict[str, Any] = run_iteration(
                 env, timed, seed=seed if i == 0 else None, callback=record
             )
+            t_it = time.perf_counter() - t_it
             k = last[0].step + 1
             n = min(k, T)
             overhead = step_ns[:n] - inner_ns[:n]
@@ -232,6 +234,7 @@ def run_cell(config: Mapping[str, Any], *, show_progress: bool = False) -> dict[
                     "act_us": _median(act_ns[:n]) / 1e3,
                     "cycle_us": _median(cycle) / 1e3,
                     "cycle_p99_us": float(np.percentile(cycle, 99)) / 1e3,
+                    "iteration_s": t_it,
                 }
             )
             bar.update()

@@ -81,7 +81,12 @@ FULL: dict[str, Any] = {
 
 def add_arguments(p: argparse.ArgumentParser) -> None:
     """The ``compare`` command's options."""
-    p.add_argument("--quick", action="store_true", help="the small CI grid (a couple of minutes)")
+    p.add_argument(
+        "--quick",
+        action="store_true",
+        help="the small CI grid: agents pd, mfipc x filters none, dhi-cbf, il-cbf on paper, "
+        "5 iterations (its measured wall time: README, 'Comparison table')",
+    )
     p.add_argument("--agents", nargs="+", help=f"agents (known: {', '.join(AGENTS)})")
     p.add_argument("--filters", nargs="+", help=f"filters (known: {', '.join(FILTERS)})")
     p.add_argument("--scenarios", nargs="+", help="scenarios of panda_ilc_env.SCENARIOS")

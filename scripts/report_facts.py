@@ -105,6 +105,7 @@ SOURCES: dict[str, Source] = {
         Source("loop", _B + "filter/loop/bench_loop.json"),
         Source("env_paper", _B + "env/paper.json"),
         Source("rlstep", _B + "rl/step_share/step_share.json"),
+        Source("gridtime", _B + "compare/grid_time.json"),
         Source("env_seven", _B + "env/seven_joints.json"),
         # the ablation block (see "The ablation" below)
         Source("ablation", _B + "ablation/ablation.csv", _B + "ablation/ablation.json"),
@@ -241,6 +242,16 @@ _fact(
     ("ratio_median", "env.step (unwrapped, general path)"),
     fixed(2),
 )
+
+# The comparison grid's wall time, extrapolated from measured cells (compare/grid_time.json)
+for timing in ("steps", "iteration"):
+    _fact(f"grid.{timing}.h", "gridtime", ("extrapolated_grid_s", timing), sig(2), scale=1 / 3600)
+    _fact(f"grid.quick.{timing}.s", "gridtime", ("quick", timing, "wall_s"), sig(2))
+_fact("grid.cells", "gridtime", ("grid_cells",), count)
+_fact("grid.iterations", "gridtime", ("grid_iterations",), count)
+_fact("grid.sample_cells", "gridtime", ("measured",), lambda v: count(len(v)), agg="raw")
+_fact("grid.sample_iterations", "gridtime", ("settings", "iterations_per_measured_cell"), count)
+_fact("grid.ratio", "gridtime", ("extrapolated_ratio_steps_to_iteration",), fixed(1))
 
 # The env chain's share of SB3 training (rl/step_share/step_share.json)
 for algo in ("sac", "ppo"):
