@@ -64,6 +64,7 @@ from safety_filter.qp import balance_rows, project_interval
 
 __all__ = [
     "ALPHA1_CHOICES",
+    "AXES",
     "ORDERS",
     "VELOCITY_SOURCES",
     "DHICBFFilter",
@@ -76,6 +77,8 @@ __all__ = [
 
 VelocitySource = Literal["auto", "measured", "estimated"]
 VELOCITY_SOURCES: tuple[str, ...] = ("auto", "measured", "estimated")
+AXES: tuple[str, ...] = ("time", "iteration")
+"""Valid ``axis`` of :class:`DHICBFFilter`: the barrier's difference along time or iterations."""
 ORDERS: tuple[int, ...] = (1, 2)
 """Valid ``order`` of :class:`DHICBFFilter`: 1 (first-order CBF) or 2 (the default)."""
 ALPHA1_CHOICES = '"braking" (the default) or a constant gain > 0 in 1/s'
@@ -285,6 +288,12 @@ class DHICBFFilter:
             with ``braking_fraction`` of the capacity and slope κ = ``slope`` at the bound) or a
             constant gain c > 0 (1/s), ``α_1(h) = c·h`` (no braking curve; ``slope`` and
             ``braking_fraction`` unused).
+        axis: "time" (the default): the barrier's difference is along time, as above;
+            "iteration" (``order=1`` with a constant ``alpha1`` only): the iteration-domain
+            first-order CBF of the paper's Definition 3 / eq. 7 on this data model,
+            ``h_i(k+1) ≥ (1 − α) h_{i−1}(k+1)`` with ``α = alpha1`` dimensionless in (0, 1] and
+            ``h_{i−1}`` from the positions this filter measured in the previous iteration
+            (``h(k+1) ≥ 0`` in a trial's first iteration).
         look_ahead: True (the default) replaces each bound by its envelope
             (:func:`~safety_filter.envelope.upper_envelope`, curvature ``envelope_fraction`` of
             the capacity), which anticipates a bound that falls faster than the joint can brake;
@@ -330,6 +339,7 @@ class DHICBFFilter:
         alpha2: float = 30.0,
         order: Literal[1, 2] = 2,
         alpha1: Literal["braking"] | float = "braking",
+        axis: Literal["time", "iteration"] = "time",
         look_ahead: bool = True,
         confidence: float = 3.0,
         input_delay: int | Literal["auto"] = "auto",
@@ -381,10 +391,25 @@ class DHICBFFilter:
                 f"order must be one of {', '.join(map(str, ORDERS))}, got {order!r}"
             )
         self.order = int(order)
-        if isinstance(alpha1, str):
+        if axis not in AXES:
+            raise ConfigurationError(f"axis must be one of {', '.join(AXES)}, got {axis!r}")
+        self.axis = axis
+        if axis == "iteration":
+            ok = self.order == 1 and not isinstance(alpha1, (str, bool))
+            try:
+                a_it = float(alpha1) if ok else math.nan
+            except (TypeError, ValueError):
+                a_it = math.nan
+            if not (0.0 < a_it <= 1.0):
+                raise ConfigurationError(
+                    'axis="iteration" needs order=1 and alpha1 a number in (0, 1] (α per '
+                    f"iteration, dimensionless), got order={order!r}, alpha1={alpha1!r}"
+                )
+            self.alpha1: str | float = a_it
+        elif isinstance(alpha1, str):
             if alpha1 != "braking":
                 raise ConfigurationError(f"alpha1 must be {ALPHA1_CHOICES}, got {alpha1!r}")
-            self.alpha1: str | float = "braking"
+            self.alpha1 = "braking"
         else:
             try:
                 self.alpha1 = _positive("alpha1", alpha1, upper=1.0 / self.dt)
@@ -444,6 +469,7 @@ class DHICBFFilter:
             for text, default in (
                 (f"order={self.order}", self.order == 2),
                 (f"alpha1={self.alpha1!r}", self.alpha1 == "braking"),
+                (f"axis={self.axis!r}", self.axis == "time"),
                 ("look_ahead=False", self.look_ahead),
             )
             if not default
@@ -481,6 +507,8 @@ class DHICBFFilter:
         self.start_checks: list[list[StartCheck]] = []
         self.infeasible_steps = 0
         self._running = False
+        self._y_prev: list[list[float]] = []  # positions measured, per step (axis="iteration")
+        self._y_this: list[list[float]] = []
         self._envelopes = EnvelopeCache()  # re-plans reuse what did not change
         self._compiled: Any = None
         if self._backend == "numba":
@@ -543,6 +571,7 @@ class DHICBFFilter:
         self._last = up.shape[0] - 1
         self.iteration += 1
         self._k_next = 0
+        self._y_this = []
         self._running = True
         self.model.start_iteration(up.shape[0] if up.shape[0] > 1 else 20000)
         d_max = max(self.max_input_delay, self.model.delay) + 2
@@ -631,6 +660,8 @@ class DHICBFFilter:
         if not self._running:
             return
         self._running = False
+        if self._y_this:  # the previous iteration of an iteration-domain barrier
+            self._y_prev, self._y_this = self._y_this, []
         if self.model.end_iteration():
             self._plan()
 
@@ -639,6 +670,7 @@ class DHICBFFilter:
         if self._running:
             self._running = False
             self.iteration -= 1
+            self._y_this = []
             self.model.abandon_iteration()
 
     @property
@@ -710,6 +742,12 @@ class DHICBFFilter:
         model.observe(ys, vs, self._sent)
         dt, dt2, a2, alpha2 = self.dt, self.dt * self.dt, 1.0 - self.alpha2 * self.dt, self.alpha2
         first = self.order == 1  # Γ_1(k+1) >= 0 instead of Γ_2(k) >= 0
+        # along iterations: h_i(k+1) >= keep · h_{i-1}(k+1), keep = 1 - α (h >= 0 without one)
+        along_it = self.axis == "iteration"
+        if along_it:
+            self._y_this.append(ys)
+            keep = 1.0 - float(self.alpha1)
+            prev = self._y_prev
         d = model.delay
         last = self._last
         i0 = k + d if k + d < last else last
@@ -764,7 +802,11 @@ class DHICBFFilter:
                 g1u = L_seu[j][i0] - vh_ + cvu.alpha(hu)
                 baseu = qh + dt * vh_ + dt2 * ah
                 e1u = eu[i1]
-                if first:
+                if along_it:
+                    yp = prev[i1 if i1 < len(prev) else -1][j] if prev else e1u
+                    h_next = e1u - baseu - (keep * (e1u - yp) if prev else 0.0)
+                    room_u = h_next / dt2
+                elif first:
                     room_u = (e1u - cvu.inverse(hu / dt, dt) - baseu) / dt2
                 else:
                     room_u = (
@@ -793,7 +835,10 @@ class DHICBFFilter:
                 g1l = vl - L_sel[j][i0] + cvl.alpha(hl)
                 basel = ql + dt * vl + dt2 * al
                 e1l = el[i1]
-                if first:
+                if along_it:
+                    yp = prev[i1 if i1 < len(prev) else -1][j] if prev else e1l
+                    room_l = (basel - e1l - (keep * (yp - e1l) if prev else 0.0)) / dt2
+                elif first:
                     room_l = (basel - e1l - cvl.inverse(hl / dt, dt)) / dt2
                 else:
                     room_l = (

@@ -70,7 +70,7 @@ class Row:
         label: what the README calls it.
         group: "paper" (as printed), "order1" or "order2" (this project's data model).
         reading: the ``safety_filter.v1`` reading, "ilcbf", or None (DHICBFFilter).
-        options: DHICBFFilter options (``order``, ``alpha1``, ``look_ahead``).
+        options: DHICBFFilter options (``order``, ``alpha1``, ``axis``, ``look_ahead``).
     """
 
     name: str
@@ -127,6 +127,15 @@ ROWS: dict[str, Row] = {
         Row("paper_time", "DHI-CBF as printed (reading time)", "paper", reading="time"),
         Row("paper_iteration", "DHI-CBF, iteration reading", "paper", reading="iteration"),
         Row("ilcbf", "IL-CBF as printed", "paper", reading="ilcbf"),
+        *(
+            Row(
+                f"ilcbf_dm_a{round(10 * a):02d}",
+                f"IL-CBF (1st order along iterations) on this data model, α = {a:g}",
+                "order1",
+                options={"order": 1, "alpha1": a, "axis": "iteration"},
+            )
+            for a in (0.1, 0.5)
+        ),
         *_core_rows(),
     ]
 }

@@ -65,6 +65,11 @@ def _run(
         ({"alpha1": math.nan}, '"braking" (the default) or a constant gain'),
         ({"alpha1": 2000.0}, "at most 1/dt"),
         ({"look_ahead": "no"}, "look_ahead must be True or False"),
+        ({"axis": "space"}, "axis must be one of time, iteration"),
+        ({"axis": "iteration"}, 'axis="iteration" needs order=1 and alpha1 a number in (0, 1]'),
+        ({"axis": "iteration", "order": 1}, "needs order=1 and alpha1 a number"),
+        ({"axis": "iteration", "order": 1, "alpha1": 3.0}, "needs order=1 and alpha1 a number"),
+        ({"axis": "iteration", "order": 2, "alpha1": 0.5}, "needs order=1 and alpha1 a number"),
     ],
 )
 def test_invalid_options_name_the_valid_choices(kw: dict[str, Any], words: str) -> None:
@@ -74,7 +79,14 @@ def test_invalid_options_name_the_valid_choices(kw: dict[str, Any], words: str) 
 
 
 @pytest.mark.parametrize(
-    "kw", [{"order": 1, "alpha1": 3.0}, {"alpha1": 30.0}, {"look_ahead": False}, {"order": 1}]
+    "kw",
+    [
+        {"order": 1, "alpha1": 3.0},
+        {"alpha1": 30.0},
+        {"look_ahead": False},
+        {"order": 1},
+        {"order": 1, "alpha1": 0.5, "axis": "iteration"},
+    ],
 )
 def test_non_default_options_run_on_python(kw: dict[str, Any]) -> None:
     assert _make(**kw).backend == "python"
@@ -137,3 +149,40 @@ def test_look_ahead_off_is_the_default_on_a_bound_that_does_not_fall_fast() -> N
     r_on = _run(_make(backend="python"), bound, steps)
     r_off = _run(_make(look_ahead=False), bound, steps)
     np.testing.assert_array_equal(r_on["u"], r_off["u"])
+
+
+@pytest.mark.parametrize("alpha", [0.2, 0.5])
+def test_iteration_axis_holds_the_joint_to_the_previous_iterations_barrier(alpha: float) -> None:
+    """axis="iteration": h_i(k+1) >= (1 - α) h_{i-1}(k+1). Iteration 0 pushes nothing (the joint
+    stays at 0 rad, h = 0.2 rad); in iteration 1 full torque toward the bound may then close
+    only the fraction α of that distance: q <= α · 0.2 rad, wherever the step was feasible."""
+    steps = 1500
+    bound = np.full((steps + 1, 1), 0.2)
+    core = _make(order=1, alpha1=alpha, axis="iteration", look_ahead=False, input_delay=0)
+    plant = JointPlant(np.array([0.63]), damping=0.1, friction=0.05, seed=0)
+    qs, feasible = [], []
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore", SafetyFilterWarning)
+        for push in (0.0, UMAX):
+            plant.reset(np.zeros(1))
+            y, v = plant.measure()
+            core.start_iteration(bound, None, position=y, velocity=v)
+            q, ok = [], []
+            for k in range(steps):
+                _, rec = core.filter(k, np.array([push]), y, v)
+                plant.step(rec.applied)
+                q.append(plant.q[0])
+                ok.append(rec.status != "infeasible")
+                y, v = plant.measure()
+            core.observe_next(y)
+            core.end_iteration()
+            qs.append(np.array(q))
+            feasible.append(np.array(ok))
+    assert np.abs(qs[0]).max() < 1e-3  # iteration 0 did not move
+    # on every step the row could keep: h_1(k+1) >= (1 - α) h_0(k+1), i.e. q <= α · 0.2 rad
+    # (near that limit the one-step row cannot brake a moving joint: the fallback brakes)
+    ok = feasible[1]
+    assert ok.mean() > 0.1
+    h0, h1 = 0.2 - qs[0], 0.2 - qs[1]
+    assert (h1[ok] >= (1.0 - alpha) * h0[ok] - 1e-6).all()
+    assert qs[1][ok].max() > 0.5 * alpha * 0.2  # the push gets close: the row is not over-tight
