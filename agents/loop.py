@@ -32,7 +32,7 @@ import numpy as np
 
 from agents.errors import AgentError
 from agents.law import PLAN_ONLY, FeedbackLaw
-from panda_ilc_env.wrappers import DecisionRate
+from panda_ilc_env.wrappers import DecisionRate, DecisionTotals
 
 __all__ = [
     "LOOP_BACKENDS",
@@ -346,27 +346,20 @@ class CompiledDecisionRate(DecisionRate):
             return super().step(action)
         run = _Run(es, law, fs)
         k, why = run.until(k0, k0 + m)
-        total = r_track = r_effort = cost = violation = 0.0
-        steps = 0
-        info: dict[str, Any] = {}
-        obs: Any = None
-        terminated = truncated = False
+        totals = DecisionTotals()
         w = float(layers[3].tracking_weight) if reward_w is not None else 1.0
+
+        def reward_of(env_r: float, info: dict[str, Any]) -> float:
+            if reward_w is None:
+                return env_r
+            info["reward_env"] = float(env_r)  # as TrackingReward
+            return -math.log1p(max(0.0, -float(info["reward_tracking"]) / w) / reward_w.scale**2)
+
+        info: dict[str, Any] = {}
         for k1 in range(k0 + 1, k + (0 if why == _kernel.EXIT_DIVERGED else 1)):
-            last = k1 == k
-            env_r, rt, re, info = es.step_info(k1, run.excess if last else 0.0)
-            if reward_w is not None:
-                r = -math.log1p(max(0.0, -rt / w) / reward_w.scale**2)
-                info["reward_env"] = env_r
-            else:
-                r = env_r
-            total += float(r)
-            r_track += rt
-            r_effort += re
-            cost += info["cost"]
-            violation = max(violation, info["violation"])
-            steps += 1
-        self.compiled_steps += steps
+            env_r, _, _, info = es.step_info(k1, run.excess if k1 == k else 0.0)
+            totals.add(reward_of(env_r, info), info)
+        self.compiled_steps += totals.steps
         if why == _kernel.EXIT_DIVERGED:
             obs, env_r, terminated, truncated, info = es.diverged(k, run.excess)
             if fs is not None:
@@ -374,41 +367,15 @@ class CompiledDecisionRate(DecisionRate):
                 fs.stepped(k, obs, terminated or truncated)
                 info["safety_filter"] = run.record()
             info = dict(info)
-            if reward_w is not None:
-                info["reward_env"] = float(env_r)
-                env_r = -math.log1p(max(0.0, -info["reward_tracking"] / w) / reward_w.scale**2)
             if residual is not None:
                 residual.resume(k, obs)
-            total += float(env_r)
-            r_track += info["reward_tracking"]
-            r_effort += info["reward_effort"]
-            cost += info["cost"]
-            violation = max(violation, info["violation"])
-            steps += 1
-        else:
-            es.resume(k)
-            obs = es.observation[k].copy()
-            if fs is not None:
-                fs.resume(k, obs.copy(), run.infeasible)
-                info["safety_filter"] = run.record()
-            if residual is not None:
-                residual.resume(k, obs)
-            while steps < self.repeat:  # the rest through the wrappers' own step
-                obs, r, terminated, truncated, info = self.env.step(held)
-                steps += 1
-                total += float(r)
-                r_track += float(info.get("reward_tracking", 0.0))
-                r_effort += float(info.get("reward_effort", 0.0))
-                cost += float(info.get("cost", 0.0))
-                violation = max(violation, float(info.get("violation", 0.0)))
-                if terminated or truncated:
-                    break
-        info = dict(info)
-        info.update(
-            reward_tracking=r_track,
-            reward_effort=r_effort,
-            cost=cost,
-            violation=violation,
-            plant_steps=steps,
-        )
-        return obs, total, terminated, truncated, info
+            totals.add(reward_of(float(env_r), info), info)
+            return obs, totals.total, terminated, truncated, totals.info(info)
+        es.resume(k)
+        obs = es.observation[k].copy()
+        if fs is not None:
+            fs.resume(k, obs.copy(), run.infeasible)
+            info["safety_filter"] = run.record()
+        if residual is not None:
+            residual.resume(k, obs)
+        return self.hold(held, totals, obs, info)  # the rest through the wrappers' own step

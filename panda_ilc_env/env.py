@@ -624,16 +624,7 @@ class PandaILCEnv(gym.Env[NDArray[np.float32], NDArray[np.float32]]):
         clip: float,
     ) -> tuple[NDArray[np.float32], float, bool, bool, dict[str, Any]]:
         truncated = k1 >= self.horizon
-        info: dict[str, Any] = {
-            "iteration": self.iteration,
-            "step": k1,
-            "cost": 1.0 if viol > self.violation_tolerance else 0.0,
-            "violation": viol,
-            "reward_tracking": r_track,
-            "reward_effort": r_effort,
-            "action_clipped": clip > 0.0,
-            "action_excess": clip,
-        }
+        info = self._step_info_dict(k1, viol, r_track, r_effort, clip)
         if truncated:
             info["episode_metrics"] = self._finish("complete", k1)
         return obs, r_track + r_effort, False, truncated, info
@@ -702,8 +693,19 @@ class PandaILCEnv(gym.Env[NDArray[np.float32], NDArray[np.float32]]):
             r_effort = -self.effort_weight * float(
                 np.dot(np.multiply(u_n, u_n, out=self._sq_buf), self._inv_umax2)
             )
-        viol = float(self._violation[k1])
-        info: dict[str, Any] = {
+        info = self._step_info_dict(k1, float(self._violation[k1]), r_track, r_effort, clip)
+        return r_track + r_effort, r_track, r_effort, info
+
+    def _diverged_at(
+        self, k1: int, clip: float
+    ) -> tuple[NDArray[np.float32], float, bool, bool, dict[str, Any]]:
+        self.step_index = k1
+        return self._diverged(k1, clip)
+
+    def _step_info_dict(
+        self, k1: int, viol: float, r_track: float, r_effort: float, clip: float
+    ) -> dict[str, Any]:
+        return {
             "iteration": self.iteration,
             "step": k1,
             "cost": 1.0 if viol > self.violation_tolerance else 0.0,
@@ -713,13 +715,6 @@ class PandaILCEnv(gym.Env[NDArray[np.float32], NDArray[np.float32]]):
             "action_clipped": clip > 0.0,
             "action_excess": clip,
         }
-        return r_track + r_effort, r_track, r_effort, info
-
-    def _diverged_at(
-        self, k1: int, clip: float
-    ) -> tuple[NDArray[np.float32], float, bool, bool, dict[str, Any]]:
-        self.step_index = k1
-        return self._diverged(k1, clip)
 
     def _did_diverge(self, k1: int) -> bool:
         """Whether MuJoCo flagged this step as unstable (it then resets mjData itself)."""

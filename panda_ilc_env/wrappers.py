@@ -35,6 +35,7 @@ __all__ = [
     "BoundFunction",
     "CosineReference",
     "DecisionRate",
+    "DecisionTotals",
     "FeatureMap",
     "NormalizedAction",
     "RewardName",
@@ -84,33 +85,57 @@ class DecisionRate(gym.Wrapper[Any, Any, Any, Any]):
     def step(self, action: Any) -> tuple[Any, SupportsFloat, bool, bool, dict[str, Any]]:
         """Apply ``action`` for up to ``repeat`` plant steps (each 1 ms)."""
         held = np.array(action, copy=True)  # inner wrappers must not see a mutated action
-        total = 0.0
-        r_track = r_effort = 0.0
-        cost = 0.0
-        violation = 0.0
-        n = 0
-        obs: Any = None
+        return self.hold(held, DecisionTotals())
+
+    def hold(
+        self, held: Any, totals: DecisionTotals, obs: Any = None, info: dict[str, Any] | None = None
+    ) -> tuple[Any, SupportsFloat, bool, bool, dict[str, Any]]:
+        """Step the inner env with ``held`` until ``repeat`` steps are in ``totals`` (or the
+        episode ends); the decision's result. ``obs``, ``info``: of the last step already in
+        ``totals`` (returned as they are if no step is left)."""
         terminated = truncated = False
-        info: dict[str, Any] = {}
-        while n < self.repeat:
+        info = info if info is not None else {}
+        while totals.steps < self.repeat:
             obs, reward, terminated, truncated, info = self.env.step(held)
-            n += 1
-            total += float(reward)
-            r_track += float(info.get("reward_tracking", 0.0))
-            r_effort += float(info.get("reward_effort", 0.0))
-            cost += float(info.get("cost", 0.0))
-            violation = max(violation, float(info.get("violation", 0.0)))
+            totals.add(reward, info)
             if terminated or truncated:
                 break
-        info = dict(info)
+        return obs, totals.total, terminated, truncated, totals.info(info)
+
+
+class DecisionTotals:
+    """What :class:`DecisionRate` adds up over the held plant steps of one decision: the
+    reward, its tracking and effort terms and the cost (sums), the largest violation (rad)
+    and the number of steps."""
+
+    def __init__(self) -> None:
+        self.total = 0.0
+        self.r_track = 0.0
+        self.r_effort = 0.0
+        self.cost = 0.0
+        self.violation = 0.0
+        self.steps = 0
+
+    def add(self, reward: SupportsFloat, info: Mapping[str, Any]) -> None:
+        """One plant step's reward and ``info``."""
+        self.steps += 1
+        self.total += float(reward)
+        self.r_track += float(info.get("reward_tracking", 0.0))
+        self.r_effort += float(info.get("reward_effort", 0.0))
+        self.cost += float(info.get("cost", 0.0))
+        self.violation = max(self.violation, float(info.get("violation", 0.0)))
+
+    def info(self, last: Mapping[str, Any]) -> dict[str, Any]:
+        """The decision's ``info``: the last step's, with the aggregates."""
+        info = dict(last)
         info.update(
-            reward_tracking=r_track,
-            reward_effort=r_effort,
-            cost=cost,
-            violation=violation,
-            plant_steps=n,
+            reward_tracking=self.r_track,
+            reward_effort=self.r_effort,
+            cost=self.cost,
+            violation=self.violation,
+            plant_steps=self.steps,
         )
-        return obs, total, terminated, truncated, info
+        return info
 
 
 def action_to_torque(

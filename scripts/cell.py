@@ -240,7 +240,27 @@ def run_cell(config: Mapping[str, Any], *, show_progress: bool = False) -> dict[
             bar.update()
             bar.set_postfix_str(f"rmse {metrics['rmse_outside_conflict']:.2e}")
 
-    result: dict[str, Any] = {
+    n = min(last[0].step + 1, T)
+    result = _result(base, per_iter, timing, started, commit)
+    if config.get("trajectory"):
+        result[ARRAYS_KEY] = _arrays(base, n, nominal, violation)
+        result[ARRAYS_KEY].update(
+            act_ns=act_ns[:n].copy(), step_ns=step_ns[:n].copy(), bare_step_ns=inner_ns[:n].copy()
+        )
+    env.close()
+    return result
+
+
+def _result(
+    base: Any,
+    per_iter: list[dict[str, Any]],
+    timing: list[dict[str, Any]],
+    started: float,
+    commit: str,
+    **extra: Any,
+) -> dict[str, Any]:
+    """A cell's result from its per-iteration metrics and timings."""
+    return {
         "iterations": per_iter,
         "timing": timing,
         "summary": summarise_cell(per_iter, timing),
@@ -248,30 +268,28 @@ def run_cell(config: Mapping[str, Any], *, show_progress: bool = False) -> dict[
         "violation_tolerance": base.violation_tolerance,
         "machine": machine_description(),
         "cell_seconds": time.perf_counter() - started,
+        **extra,
         "git": commit,
         "finished_utc": _dt.datetime.now(_dt.timezone.utc).isoformat(timespec="seconds"),
     }
-    if config.get("trajectory"):
-        traj = base.trajectory()
-        n = min(last[0].step + 1, T)
-        result[ARRAYS_KEY] = {
-            "time": traj["time"],
-            "output": traj["output_true"],
-            "output_measured": traj["output"],
-            "reference": traj["reference"],
-            "upper": traj["upper"],
-            "lower": traj["lower"],
-            "input": traj["input"],
-            "nominal": nominal[:n].copy(),
-            "conflict": base.task.conflict[: n + 1].copy(),
-            "violation": violation[:n].copy(),
-            "torque_limit": base.torque_limit.copy(),
-            "act_ns": act_ns[:n].copy(),
-            "step_ns": step_ns[:n].copy(),
-            "bare_step_ns": inner_ns[:n].copy(),
-        }
-    env.close()
-    return result
+
+
+def _arrays(base: Any, n: int, nominal: Any, violation: Any) -> dict[str, Any]:
+    """The last iteration's arrays of its first ``n`` steps."""
+    traj = base.trajectory()
+    return {
+        "time": traj["time"],
+        "output": traj["output_true"],
+        "output_measured": traj["output"],
+        "reference": traj["reference"],
+        "upper": traj["upper"],
+        "lower": traj["lower"],
+        "input": traj["input"],
+        "nominal": nominal[:n].copy(),
+        "conflict": base.task.conflict[: n + 1].copy(),
+        "violation": violation[:n].copy(),
+        "torque_limit": base.torque_limit.copy(),
+    }
 
 
 def _filter_stats(
@@ -319,35 +337,12 @@ def _run_cell_untimed(
             timing.append({"iteration_s": elapsed, "loop": loop.backend})
             bar.update()
             bar.set_postfix_str(f"rmse {metrics['rmse_outside_conflict']:.2e}")
-    result: dict[str, Any] = {
-        "iterations": per_iter,
-        "timing": timing,
-        "summary": summarise_cell(per_iter, timing),
-        "conflict_windows": base.task.conflict_windows(),
-        "violation_tolerance": base.violation_tolerance,
-        "machine": machine_description(),
-        "cell_seconds": time.perf_counter() - started,
-        "loop": loop.backend,
-        "loop_reason": loop.reason,
-        "git": commit,
-        "finished_utc": _dt.datetime.now(_dt.timezone.utc).isoformat(timespec="seconds"),
-    }
+    result = _result(
+        base, per_iter, timing, started, commit, loop=loop.backend, loop_reason=loop.reason
+    )
     if config.get("trajectory"):
-        traj = base.trajectory()
         n = min(trace.steps, T)
-        result[ARRAYS_KEY] = {
-            "time": traj["time"],
-            "output": traj["output_true"],
-            "output_measured": traj["output"],
-            "reference": traj["reference"],
-            "upper": traj["upper"],
-            "lower": traj["lower"],
-            "input": traj["input"],
-            "nominal": trace.nominal[:n].copy(),
-            "conflict": base.task.conflict[: n + 1].copy(),
-            "violation": trace.violation[:n].copy(),
-            "torque_limit": base.torque_limit.copy(),
-        }
+        result[ARRAYS_KEY] = _arrays(base, n, trace.nominal, trace.violation)
     env.close()
     return result
 
