@@ -22,17 +22,21 @@ def _pd_policy(features: np.ndarray) -> np.ndarray:
 
 def test_callable_policy_holds_and_tracks() -> None:
     env = gym.make("PandaILC-v0", scenario="no_conflict", duration=2.0)
-    calls: list[int] = []
+    calls: list[float] = []
 
     def policy(x: np.ndarray) -> np.ndarray:
-        calls.append(1)
-        return _pd_policy(x)
+        a = _pd_policy(x)
+        calls.append(float(a[0]))
+        return a
 
     agent = PolicyAgent(policy, repeat=25, torque_low=-0.7, torque_high=0.7)
-    m = run_iteration(env, agent, seed=0)
-    u = env.unwrapped.memory.last().input[:, 0]
+    # The agent's own torques, before the env clips them (the env's record is always in the box).
+    m, asked = run_recording_actions(env, agent, seed=0)
+    u = asked[:, 0]
     assert len(calls) == agent.decisions == 2000 // 25
     assert (u.reshape(-1, 25) == u.reshape(-1, 25)[:, :1]).all()
+    # The policy's action a in [-1, 1] mapped onto [-0.7, 0.7] by hand: -0.7 + (a + 1) 0.7.
+    np.testing.assert_allclose(u[::25], 0.7 * np.array(calls), rtol=0, atol=1e-12)
     assert np.abs(u).max() <= 0.7
     zero = PolicyAgent(lambda x: np.zeros(1), repeat=25, torque_low=-0.7, torque_high=0.7)
     m0 = run_iteration(env, zero, seed=0)
