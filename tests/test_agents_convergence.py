@@ -208,9 +208,16 @@ def test_learning_from_the_applied_input_does_not_wind_up(variant: str) -> None:
     # Each update restarts from the applied (clamped) torque, so the plan settles (after a
     # transient while the gains switch from the prior to the identified inertia).
     assert abs(peaks[-1] - peaks[-4]) < 0.01, peaks
-    assert env.unwrapped.memory.last().input.max() <= 0.05 + 1e-12
-    if variant == "paper":
-        assert peaks[-1] < 0.65, peaks  # one increment above the cap, not the torque limit
+    # The clamp did act: the agent asked for more than the cap (the applied record is at most
+    # the cap by the wrapper's construction, so it is not what is checked here).
+    assert max(env.requests) > 2 * env.cap, max(env.requests)
+
+
+def test_paper_variant_plan_settles_one_increment_above_the_cap() -> None:
+    peaks, env = _plan_peaks("paper", naive=False)
+    # Its plan is the last applied torque (<= the cap) plus one increment, not the torque limit.
+    assert peaks[-1] < 0.65, peaks
+    assert max(env.requests) < 0.65, max(env.requests)  # what it asked for, before the clamp
 
 
 def test_the_wind_up_check_catches_a_learner_that_ignores_the_filter() -> None:
