@@ -6,7 +6,7 @@ from __future__ import annotations
 
 import numpy as np
 import pytest
-from hypothesis import HealthCheck, assume, given, settings
+from hypothesis import HealthCheck, assume, example, given, settings
 from hypothesis import strategies as st
 
 from safety_filter import (
@@ -17,24 +17,26 @@ from safety_filter import (
 from safety_filter.barrier import node_coefficients
 from safety_filter.qp import ProxQPSolver, solve_separable
 from safety_filter.v1 import DHICBFFilterV1 as DHICBFFilter
+from safety_filter.v1 import FilterRecord
 
 DT = 1e-3
 
 
 def run_double_integrator(
     f: DHICBFFilter, y0: float, v0: float, b: float, nominal: list[float], c: float = 0.0
-) -> tuple[np.ndarray, np.ndarray, list[bool]]:
-    """Semi-implicit Euler double integrator y'' = b u + c: the predictive model is exact."""
+) -> tuple[np.ndarray, np.ndarray, list[FilterRecord]]:
+    """Semi-implicit Euler double integrator y'' = b u + c: the predictive model is exact.
+    Returns the positions (T+1,), the applied inputs (T,) and the filter's records."""
     y, v = np.array([y0]), np.array([v0])
-    ys, us, fbs = [y0], [], []
+    ys, us, recs = [y0], [], []
     for k, un in enumerate(nominal):
         u, rec = f.filter(k, np.array([un]), y, v)
         v = v + DT * (b * u + c)
         y = y + DT * v
         ys.append(float(y[0]))
         us.append(float(u[0]))
-        fbs.append(rec.fallback)
-    return np.array(ys), np.array(us), fbs
+        recs.append(rec)
+    return np.array(ys), np.array(us), recs
 
 
 @settings(max_examples=40, deadline=None, suppress_health_check=[HealthCheck.too_slow])
@@ -45,20 +47,36 @@ def run_double_integrator(
     nominal=st.lists(st.floats(-3.0, 3.0), min_size=50, max_size=400),
     order=st.sampled_from([2, 3]),
 )
+# On the edge of C_1 moving at 0.3 rad/s with the weakest gain: the box cannot hold Γ_m >= 0,
+# the fallback from the first step (order 2) or after a few feasible steps (order 3).
+@example(y0=0.0, v0=0.3, b=0.5, nominal=[3.0] * 200, order=2)
+@example(y0=0.0, v0=0.3, b=0.5, nominal=[-3.0] * 200, order=3)
 def test_forward_invariance_on_exact_plant(y0, v0, b, nominal, order):
     upper, lower, a1 = 0.1, -0.3, 3.0
-    # Start inside C_0 ∩ C_1 for both rows (Γ_1 = ḣ + α_1 h ≥ 0).
+    # The theorem's premise, not a filter on outcomes: start inside C_0 ∩ C_1 for both rows
+    # (Γ_1 = ḣ + α_1 h ≥ 0); about a tenth of the draws are outside and rejected.
     assume(-v0 + a1 * (upper - y0) >= 0 and v0 + a1 * (y0 - lower) >= 0)
     f = DHICBFFilter(
         1, DT, -0.7, 0.7, order=order, alpha=a1, model_options={"b_prior": b, "identify": False}
     )
     T = len(nominal)
     f.start_iteration(np.full((T + 1, 1), upper), np.full((T + 1, 1), lower))
-    ys, us, fbs = run_double_integrator(f, y0, v0, b, nominal)
-    assert np.all(np.abs(us) <= 0.7)
-    assume(not any(fbs))  # the theorem holds while the QP is feasible
-    assert ys.max() <= upper + 1e-9
-    assert ys.min() >= lower - 1e-9
+    ys, us, recs = run_double_integrator(f, y0, v0, b, nominal)
+    fb = np.array([r.fallback for r in recs])
+    enforced = np.array([np.nanmin(r.gammas[-1]) for r in recs])  # Γ_m at the applied input
+    free = np.array([r.status == "unconstrained" for r in recs])
+    # Every example counts (no example is discarded for hitting the fallback). The theorem holds
+    # while the QP is feasible: positions 0..first (the first fallback step's input not yet
+    # applied) are inside the bounds.
+    first = int(np.concatenate([np.flatnonzero(fb), [T]])[0])
+    assert ys[: first + 1].max() <= upper + 1e-9
+    assert ys[: first + 1].min() >= lower - 1e-9
+    # The filter's record: a step it solved enforces Γ_m >= 0; it falls back only when no input
+    # in the box does (the max-min input leaves a row negative); and a step where no row binds
+    # forwards the nominal (clipped into the box by hand), not some other input in the box.
+    assert (enforced[~fb] >= -1e-9).all()
+    assert (enforced[fb] < 0).all()
+    np.testing.assert_array_equal(us[free], np.clip(nominal, -0.7, 0.7)[free])
 
 
 def test_infeasible_start_uses_fallback_and_brakes():
@@ -123,7 +141,9 @@ def test_proxsuite_infeasible_is_capped_and_verified():
     )
     assert sol.fallback and sol.solver == "exact-diag"
     assert sol.u[0] == pytest.approx(-0.7)  # max-min of -u-5 and u: crossing -2.5, clipped
-    assert np.all(np.abs(sol.u) <= 0.7)
+    # joint 1 (rows -u >= 0 and u >= 0, so u = 0 only) is solved, not just kept in the box
+    assert sol.u[1] == pytest.approx(0.0, abs=1e-9)
+    np.testing.assert_allclose(sol.residual, [[-4.3, 0.0], [-0.7, 0.0]], atol=1e-9)  # a u + b
 
 
 def test_safe_nominal_passes_unchanged():
@@ -219,18 +239,35 @@ def test_bad_bounds_and_steps():
 
 
 @pytest.mark.parametrize("reading", ["time", "iteration"])
-def test_literal_readings_output_stays_in_box(reading):
+def test_literal_readings_do_what_their_record_says(reading):
+    """Not "the output is in the box" (the filter clamps it there whatever it computed): the
+    record's Γ_m at the applied input is >= 0 on every step it solved, negative on every
+    fallback step (no input in the box met the rows), and a step where no row binds forwards
+    the nominal clipped into the box."""
     f = DHICBFFilter(1, DT, -0.7, 0.7, reading=reading)
     rng = np.random.default_rng(0)
+    noms, us, recs = [], [], []
     for _ in range(3):
         f.start_iteration(np.full((101, 1), 0.05), np.full((101, 1), -0.05))
         y, v = np.zeros(1), np.zeros(1)
         for k in range(100):
-            u, _ = f.filter(k, rng.uniform(-5, 5, 1), y, v)
-            assert np.isfinite(u).all() and abs(u[0]) <= 0.7
+            nom = rng.uniform(-5, 5, 1)
+            u, rec = f.filter(k, nom, y, v)
+            noms.append(nom[0])
+            us.append(u[0])
+            recs.append(rec)
             v = v + DT * 1.5 * u
             y = y + DT * v
         f.end_iteration()
+    u, nom = np.array(us), np.array(noms)
+    fb = np.array([r.fallback for r in recs])
+    enforced = np.array([np.nanmin(r.gammas[-1]) for r in recs])
+    free = np.array([r.status == "unconstrained" for r in recs])
+    assert np.isfinite(u).all()
+    assert (enforced[~fb] >= -1e-12).all()
+    assert (enforced[fb] < 0).all()
+    assert free.any() and (~free).any()  # both kinds of step occur
+    np.testing.assert_array_equal(u[free], np.clip(nom, -0.7, 0.7)[free])
 
 
 def test_callable_alpha_matches_constant():
