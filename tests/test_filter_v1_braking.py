@@ -200,7 +200,6 @@ def test_fast_and_general_braking_paths_agree(n):
         np.testing.assert_array_equal(r1.nominal, nom)
         assert r1.status == r2.status and r1.fallback == r2.fallback
         np.testing.assert_array_equal(r1.active, r2.active)
-        assert (np.abs(u1) <= 0.7).all()
         active += int(r1.active.any())
         fallbacks += int(r1.fallback)
         v = v + DT * (1.5 * u1 - 0.02)

@@ -35,10 +35,16 @@ def test_info_and_box():
     assert sf["gamma"].shape == (3, 2, 1)
     for info in infos:
         u = info["safety_filter"]["applied"]
-        assert np.isfinite(u).all() and np.all(np.abs(u) <= 0.7)
+        # (Not |u| <= 0.7: the filter clamps its output into the box whatever it computed.)
+        assert np.isfinite(u).all()
         np.testing.assert_allclose(
             info["safety_filter"]["correction"], u - info["safety_filter"]["nominal"]
         )
+    # The random in-box nominals far from the bound pass untouched on every unconstrained step.
+    free = [i["safety_filter"] for i in infos if i["safety_filter"]["status"] == "unconstrained"]
+    assert free
+    for sf_k in free:
+        np.testing.assert_array_equal(sf_k["applied"], sf_k["nominal"])
     stats = env.timing_stats()
     assert stats["count"] == 50 and stats["median_us"] > 0
     assert "time" not in str(sorted(sf))  # no wall-clock timing in info
@@ -173,7 +179,10 @@ def test_sb3_dummy_vec_env():
     for _ in range(5):
         _, _, _, infos = venv.step(np.full((2, 1), 0.7, dtype=np.float32))
     assert all("safety_filter" in i for i in infos)
-    assert all(np.abs(i["safety_filter"]["applied"]).max() <= 0.7 for i in infos)
+    # Each sub-env's filter got the action sent through the vector env (its applied torque is
+    # clamped into the box by the filter itself, so that is not what is checked).
+    for i in infos:
+        np.testing.assert_allclose(i["safety_filter"]["nominal"], [0.7], rtol=0, atol=1e-6)
 
 
 @pytest.mark.parametrize("factory", [ILCBFFactory(), OracleFactory()], ids=["ilcbf", "oracle"])
@@ -186,8 +195,9 @@ def test_comparators_wrap_the_same_way(factory):
     env.reset(seed=0)
     infos = _bang_infos(env, env.unwrapped.horizon)
     applied = np.array([i["safety_filter"]["applied"] for i in infos])
-    assert np.abs(applied).max() <= 0.7
     assert np.abs(applied - 0.7).max() > 0.1
+    # The env recorded exactly the comparator's torques: so the env did not have to clip them
+    # (a check on the comparator's output, unlike |applied| <= 0.7, which its clamp gives).
     np.testing.assert_array_equal(env.unwrapped.memory.last().input, applied.astype(np.float64))
 
 

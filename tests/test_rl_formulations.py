@@ -12,6 +12,7 @@ from typing import Any
 import gymnasium as gym
 import numpy as np
 import pytest
+from conftest import run_recording_actions
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
@@ -306,7 +307,8 @@ def test_shipped_residual_checkpoints_load_offline_and_record_their_training(mon
         seeds.add(cfg["args"]["seed"])
         agent = SB3Agent.load(path)
         env = gym.make("PandaILC-v0", duration=0.5)
-        m = run_iteration(env, agent, seed=0)
-        assert np.abs(env.unwrapped.memory.last().input).max() <= 0.7
+        # The agent's own torques (the law's clip), before the env clips into the box.
+        m, asked = run_recording_actions(env, agent, seed=0)
+        assert asked.shape == (500, 1) and np.abs(asked).max() <= 0.7
         assert math.isfinite(m["rmse"])
     assert len(seeds) >= 3

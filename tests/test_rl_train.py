@@ -144,7 +144,8 @@ def test_eval_script_on_tiny_checkpoint(trained, tmp_path: Path) -> None:
     rows = list(csv.DictReader((out / "rows.csv").read_text().splitlines()))
     assert [(r["agent"], r["iteration"]) for r in rows] == [("ppo", "0"), ("ppo", "1"), ("pd", "0")]
     for r in rows:
-        assert float(r["u_min"]) >= -0.7 and float(r["u_max"]) <= 0.7
+        # (Not u_min >= -0.7 and u_max <= 0.7: the columns come from the env's clipped record.)
+        assert float(r["u_min"]) < float(r["u_max"])  # a real, varying torque was recorded
         assert float(r["rmse"]) > 0
     md = (out / "summary.md").read_text()
     assert "| ppo | none | none | paper | 2 |" in md
