@@ -294,7 +294,8 @@ def test_core_imports_without_gymnasium_mujoco_or_proxsuite():
         "f = DHICBFFilter(1, 1e-3, -0.7, 0.7)\n"
         "f.start_iteration(np.full((11, 1), 0.3), None)\n"
         "u, rec = f.filter(0, [0.7], [0.0], [0.0])\n"
-        "assert abs(u[0]) <= 0.7\n"
+        # it computed a correction (|u| <= 0.7 alone is the box clamp, true whatever it did)
+        "assert rec.status == 'optimal' and 0.0 < u[0] < 0.69, (u, rec.status)\n"
         "print('ok')\n"
     )
     out = subprocess.run(
@@ -304,7 +305,9 @@ def test_core_imports_without_gymnasium_mujoco_or_proxsuite():
 
 
 def test_only_the_oracle_touches_mujoco():
-    for path in sorted((ROOT / "safety_filter").glob("*.py")):
+    paths = sorted((ROOT / "safety_filter").glob("*.py"))
+    assert ROOT / "safety_filter" / "comparators.py" in paths
+    for path in [p for p in paths if p.name != "comparators.py"]:  # the oracle may use MuJoCo
         tree = ast.parse(path.read_text())
         names = set()
         for node in ast.walk(tree):
@@ -312,8 +315,7 @@ def test_only_the_oracle_touches_mujoco():
                 names |= {a.name.split(".")[0] for a in node.names}
             elif isinstance(node, ast.ImportFrom) and node.module:
                 names.add(node.module.split(".")[0])
-        if path.name != "comparators.py":
-            assert "mujoco" not in names, path.name
+        assert "mujoco" not in names, path.name
 
 
 def test_oracle_model_is_the_same_core_on_the_true_state():

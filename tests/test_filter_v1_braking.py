@@ -323,8 +323,12 @@ def test_iteration_fit_rejects_what_it_cannot_fit():
     np.testing.assert_array_equal(m.b, [1.0, 1.0])
 
 
-@pytest.mark.parametrize("synchronous", [False, True])
-def test_iteration_fit_keeps_coupling_out_of_b(synchronous):
+@pytest.mark.parametrize(
+    ("synchronous", "accepted", "b_expected"),
+    [(False, True, [2.0, 3.0]), (True, False, [1.0, 1.0])],  # diag(B); the prior
+    ids=["independent", "synchronous"],
+)
+def test_iteration_fit_keeps_coupling_out_of_b(synchronous, accepted, b_expected):
     """Two coupled joints, a = B·u - friction: the fit regresses on both impulses, so b̂_j is
     B_jj (a fit on the own torque alone would credit joint j with B_jk·u_k). Identical torques
     on both joints cannot tell B_jj from B_jk: the fit is refused, the prior stays."""
@@ -334,8 +338,7 @@ def test_iteration_fit_keeps_coupling_out_of_b(synchronous):
     T = 10_000
     t = np.arange(T) * DT
     u = np.stack([0.3 * np.sin(2 * np.pi * 0.5 * t), 0.25 * np.sin(2 * np.pi * 1.3 * t + 1.0)], 1)
-    if synchronous:
-        u[:, 1] = u[:, 0]
+    u[:, 1] = u[:, 0] if synchronous else u[:, 1]
     y = np.zeros((T + 1, 2))
     v = np.zeros(2)
     for k in range(T):
@@ -343,9 +346,5 @@ def test_iteration_fit_keeps_coupling_out_of_b(synchronous):
         y[k + 1] = y[k] + DT * v
     m = AccelerationDataModel(2, DT, iteration_fit=True)
     ok = m.refit(y, u)
-    if synchronous:
-        assert not ok.any()
-        np.testing.assert_array_equal(m.b, [1.0, 1.0])
-    else:
-        assert ok.all()
-        np.testing.assert_allclose(m.b, np.diag(B), rtol=0.02)
+    np.testing.assert_array_equal(ok, [accepted, accepted])
+    np.testing.assert_allclose(m.b, b_expected, rtol=0.02)  # the refused fit keeps the prior

@@ -224,9 +224,10 @@ def test_random_tasks_start_at_rest_stay_smooth_and_meet_their_bounds(seed: int)
     v = np.gradient(y, t)
     assert np.abs(y).max() <= 0.5 + 1e-9 and np.abs(v).max() <= 0.3 + 1e-3
     assert np.abs(np.gradient(v, t)).max() <= 0.15 + 1e-3
-    for side in ("upper", "lower"):
-        if not kw[f"no_{side}_bound"]:
-            assert env.task.conflict.any()  # a bound is there to be crossed
+    # A bound that is there is crossed by y_d (the conflict to learn), one that is not is not.
+    assert bool((y > env.task.upper[:, 0]).any()) == (not kw["no_upper_bound"])
+    assert bool((y < env.task.lower[:, 0]).any()) == (not kw["no_lower_bound"])
+    assert env.task.conflict.any() == (not (kw["no_upper_bound"] and kw["no_lower_bound"]))
 
 
 def test_bad_formulation_options_are_clear_errors() -> None:
