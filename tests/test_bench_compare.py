@@ -101,14 +101,14 @@ def test_summary_counts_iterations_to_target_and_aggregates_over_iterations() ->
             "rmse": 4e-3,
             "violation_count": 2,
             "max_violation": 1e-4,
-            "max_abs_torque": 0.7,
+            "max_abs_torque": 0.2,
         },
         {
             "rmse_outside_conflict": 9e-4,
             "rmse": 2e-3,
             "violation_count": 0,
             "max_violation": 0.0,
-            "max_abs_torque": 0.2,
+            "max_abs_torque": 0.7,
         },
         {
             "rmse_outside_conflict": 5e-4,
@@ -136,6 +136,10 @@ def test_summary_counts_iterations_to_target_and_aggregates_over_iterations() ->
     assert never["iterations_to_target"] is None
     left = cell.summarise_cell([per_iter[1], per_iter[0]], timing[:2])
     assert left["iterations_to_target"] is None  # touched the target, then left it
+    # The maxima are over the iterations (the largest is the middle or the last one here), not
+    # a copy of the first or the last iteration's value.
+    assert left["max_violation"] == 1e-4 and left["violation_count"] == 2
+    assert left["max_abs_torque"] == 0.7 and never["max_abs_torque"] == 0.2
     assert "never" in comparison.markdown_table(
         [{**never, "agent": "a", "filter": "f", "scenario": "s", "seed": 0}]
     )
