@@ -65,5 +65,10 @@ def test_agent_and_filter_estimate_the_same_psi_on_the_same_data() -> None:
     est.update(y2, u2, y1, u1)
     np.testing.assert_array_equal(agent.psi_history[0], est.psi)
     assert est.psi[9, 0] == 0.1 and est.psi[20, 0] == 0.1 and (est.psi[:5] == 0.1).all()
+    # Both now call the same ppd_update, so their agreement alone would pass for a wrong (17):
+    # one ordinary sample by hand, from Ψ̂_1 = 0.1 with Δu(k) paired with Δy(k+1).
+    k = 30
+    du, dy = u2[k, 0] - u1[k, 0], y2[k + 1, 0] - y1[k + 1, 0]
+    assert est.psi[k, 0] == pytest.approx(0.1 + 0.65 * du / (0.1 + du**2) * (dy - 0.1 * du))
     assert np.isfinite(est.psi).all()
     env.close()
