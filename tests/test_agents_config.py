@@ -135,6 +135,31 @@ def test_every_agent_follows_the_protocol(env: Any) -> None:
         assert set(m) >= {"rmse", "rmse_outside_conflict", "violation_count"}
 
 
+@pytest.mark.parametrize(
+    "make_agent",
+    [
+        pytest.param(PDAgent, id="pd"),
+        pytest.param(ILCAgent, id="ilc"),
+        pytest.param(MFIPCAgent, id="mfipc-lead"),
+        pytest.param(lambda e: MFIPCAgent(e, variant="paper"), id="mfipc-paper"),
+    ],
+)
+def test_agents_clip_their_own_torque_into_the_box(make_agent: Any) -> None:
+    # y_d = 0.2 sin(4πt) needs ~20 N·m: every agent asks for the limit, so "inside the box" is
+    # the agent's own clipping (its output before the env), not the env's.
+    env = gym.make(
+        "PandaILC-v0", duration=0.5, reference=lambda t: 0.2 * np.sin(4 * np.pi * t),
+        no_upper_bound=True, no_lower_bound=True,
+    )  # fmt: skip
+    agent = make_agent(env)
+    peak = 0.0
+    for i in range(3):  # the paper variant (feedforward only) reaches the limit in iteration 2
+        _, asked = run_recording_actions(env, agent, seed=0 if i == 0 else None)
+        peak = max(peak, float(np.abs(asked).max()))
+    assert peak == pytest.approx(0.7, abs=1e-12)
+    env.close()
+
+
 def test_callable_agent_calls_hooks(env: Any) -> None:
     seen: list[str] = []
     agent = CallableAgent(
