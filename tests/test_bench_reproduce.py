@@ -65,9 +65,14 @@ def test_claims_measure_the_gap_to_the_bound_and_the_recovery_time() -> None:
 
 def test_claims_count_violations_past_the_bound() -> None:
     arrays, windows = _synthetic(gap=-5e-3, settle_steps=0)
+    # Five more samples 1 mrad past the bound before the window (50..54, y_d below the bound
+    # there): the env counts them, the in-window count must not.
+    arrays["output"][50:55, 0] = 0.2 + 1e-3
+    arrays["violation"] = np.maximum(arrays["output"][:, 0] - 0.2, 0.0)[1:]
     c = conflict_claims(arrays, windows, _metrics(arrays))
     # Computed by conflict_claims (violations / max_violation_rad are copied from the metrics):
-    # the 100 samples past the bound, 5 mrad above it, all inside the window.
+    # the 100 samples past the bound, 5 mrad above it, inside the window; not the 105 in all.
+    assert c["violations"] == 105
     assert c["violations_in_conflict"] == 100
     assert c["gap_to_bound_max_rad"] == pytest.approx(-5e-3)
     assert c["gap_to_bound_mean_rad"] == pytest.approx(-5e-3)
