@@ -244,8 +244,8 @@ class IterativeFeedforwardAgent(InertiaFollower):
     def feedback_law(self) -> FeedbackLaw | None:
         """This iteration's law (:mod:`agents.law`): the plan, plus the logged PD feedback when
         enabled; valid after :meth:`start_iteration`. None for a subclass with its own act."""
-        if type(self).act is not IterativeFeedforwardAgent.act:
-            return None
+        if type(self).act is not IterativeFeedforwardAgent.act or "act" in vars(self):
+            return None  # an act of its own (a subclass's, or one set on the instance)
         mode = PLAN_AND_FEEDBACK if self.use_feedback else PLAN_ONLY
         return self.pd.law(mode, self.plan, self._fb_log, self._hi)
 

@@ -125,6 +125,8 @@ def _chain(env: gym.Env[Any, Any]) -> tuple[list[Any], Any, str | None]:
     filters: list[Any] = []
     e: Any = env
     while isinstance(e, gym.Wrapper):
+        if "step" in vars(e):  # a step set on the instance: it must run
+            return filters, None, f"wrapper {type(e).__name__} has a step of its own"
         if isinstance(e, SafetyFilterWrapper):
             filters.append(e)
         elif (
@@ -134,6 +136,8 @@ def _chain(env: gym.Env[Any, Any]) -> tuple[list[Any], Any, str | None]:
         e = e.env
     if type(e) is not PandaILCEnv:
         return filters, None, f"env {type(e).__name__} has no compiled step"
+    if {"step", "_step1", "_step_n"} & vars(e).keys():
+        return filters, None, "the env has a step set on the instance"
     if len(filters) > 1:
         return filters, None, "more than one safety filter in the chain"
     return filters, e, None
@@ -153,6 +157,8 @@ def loop_backend(env: gym.Env[Any, Any], agent: Any, backend: LoopBackend = "aut
         filters, _, reason = _chain(env)
         if reason is None and not callable(getattr(agent, "feedback_law", None)):
             reason = f"agent {type(agent).__name__} has no feedback_law()"
+        if reason is None and "act" in vars(agent):
+            reason = f"agent {type(agent).__name__} has an act set on the instance"
         if reason is None and filters and filters[0].filter_backend != "numba":
             fb = filters[0].filter_backend
             reason = (

@@ -253,8 +253,8 @@ class PDAgent(InertiaFollower):
     def feedback_law(self) -> FeedbackLaw | None:
         """This iteration's law (:mod:`agents.law`): PD feedback, clipped, nothing logged.
         None for a subclass with its own act."""
-        if type(self).act is not PDAgent.act:
-            return None
+        if type(self).act is not PDAgent.act or "act" in vars(self):
+            return None  # an act of its own (a subclass's, or one set on the instance)
         return self.feedback.law(FEEDBACK_ONLY, self._no_plan, self._no_plan, self._hi)
 
     def end_iteration(self, env: gym.Env[Any, Any], metrics: Mapping[str, float]) -> None:

@@ -120,6 +120,8 @@ class ResidualLaw:
         (``"residual_pd"``: the PD plus the held residual; None for ``"iteration_residual"``)."""
         if self.pd is None or self.formulation != "residual_pd":
             return None
+        if type(self).__call__ is not ResidualLaw.__call__:
+            return None  # a law of its own
         T, n = self.pd.reference.shape[0], int(np.size(self._limit))
         if getattr(self, "_plan", None) is None or self._plan.shape != (T, n):
             self._plan = np.zeros((T, n))

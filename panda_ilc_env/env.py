@@ -635,6 +635,8 @@ class PandaILCEnv(gym.Env[NDArray[np.float32], NDArray[np.float32]]):
         such as the robot env) or no iteration is running."""
         if type(self)._step_n is not PandaILCEnv._step_n or self._finished:
             return None
+        if {"step", "_step1", "_step_n"} & vars(self).keys():  # a step set on the instance
+            return None
         if type(self)._step1 is not PandaILCEnv._step1 or type(self).step is not PandaILCEnv.step:
             return None
         lay = self.observation_layout

@@ -155,6 +155,8 @@ class SafetyFilterWrapper(gym.Wrapper[Any, Any, Any, Any]):
         and carry no ``info``."""
         if type(self).step is not SafetyFilterWrapper.step or not self._in_iteration:
             return None
+        if "step" in vars(self):  # a step set on the instance
+            return None
         stage_of = getattr(self.core, "fusion_stage", None)
         core_stage = stage_of() if callable(stage_of) else None
         if core_stage is None or core_stage.k != self._k:

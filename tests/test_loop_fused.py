@@ -268,3 +268,25 @@ def test_compiled_decision_rate_after_a_divergence_matches() -> None:
     for x, y in zip(*outs, strict=True):
         assert _deep_equal(list(x), list(y))
     assert outs[1][-1][4]["unstable"] is True
+
+
+def test_an_act_or_step_set_on_the_instance_runs_the_python_loop() -> None:
+    # a monkeypatched act or step must be called (e.g. a test recording the agent's actions)
+    env: Any = gym.make("PandaILC-v0", duration=0.2)
+    ag = PDAgent(env)
+    calls = []
+    act = ag.act
+    ag.act = lambda obs, k: calls.append(k) or act(obs, k)  # type: ignore[method-assign]
+    choice = loop_backend(env, ag)
+    assert choice.backend == "python" and "act set on the instance" in choice.reason
+    run_iteration(env, ag, seed=0)
+    assert calls == list(range(env.unwrapped.horizon))
+    del ag.act
+    base = env.unwrapped
+    step = base.step
+    base.step = lambda a: step(a)  # type: ignore[method-assign]
+    assert "step set on the instance" in loop_backend(env, ag).reason
+    filt = DHICBFSafetyFilter(gym.make("PandaILC-v0", duration=0.2))
+    fstep = filt.step
+    filt.step = lambda a: fstep(a)  # type: ignore[method-assign]
+    assert "step of its own" in loop_backend(filt, PDAgent(filt)).reason
