@@ -15,7 +15,7 @@ are not available (an RL policy on a task it was not trained for) count as 0.
 
 Usage::
 
-    python -m scripts.grid_time --out docs/benchmarks/compare/grid_time.json
+    python -m scripts.grid_time --out docs/benchmarks/compare/grid_wall_time.json
     python -m scripts.grid_time --iterations 2 --agents pd mfipc --filters none dhi-cbf
 """
 

@@ -105,7 +105,7 @@ SOURCES: dict[str, Source] = {
         Source("loop", _B + "filter/loop/bench_loop.json"),
         Source("env_paper", _B + "env/paper.json"),
         Source("rlstep", _B + "rl/step_share/step_share.json"),
-        Source("gridtime", _B + "compare/grid_time.json"),
+        Source("gridtime", _B + "compare/grid_wall_time.json"),
         Source("env_seven", _B + "env/seven_joints.json"),
         # the ablation block (see "The ablation" below)
         Source("ablation", _B + "ablation/ablation.csv", _B + "ablation/ablation.json"),
@@ -243,7 +243,7 @@ _fact(
     fixed(2),
 )
 
-# The comparison grid's wall time, extrapolated from measured cells (compare/grid_time.json)
+# The comparison grid's wall time, extrapolated from measured cells (compare/grid_wall_time.json)
 for timing in ("steps", "iteration"):
     _fact(f"grid.{timing}.h", "gridtime", ("extrapolated_grid_s", timing), sig(2), scale=1 / 3600)
     _fact(f"grid.quick.{timing}.s", "gridtime", ("quick", timing, "wall_s"), sig(2))
