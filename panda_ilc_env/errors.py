@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 __all__ = [
+    "BestSafeSolverError",
     "InvalidActionError",
     "InvalidOptionError",
     "InvalidTaskError",
@@ -46,3 +47,8 @@ class RobotUnavailableError(PandaILCError, ImportError):
 class RobotError(PandaILCError, RuntimeError):
     """The robot could not be reached, recovered or brought to the start pose (raised by the
     robot env's constructor and ``reset``; errors during an iteration end it instead)."""
+
+
+class BestSafeSolverError(PandaILCError, RuntimeError):
+    """The QP of the best safe trajectory (:mod:`panda_ilc_env.best_safe`) returned no answer
+    that passes its residual checks."""

@@ -1,0 +1,224 @@
+"""Tracking against the best safe trajectory: what a learner behind the filter still gains.
+
+Per scenario, agent and iteration this runs the agent behind the default filter
+(``safety_filter.DHICBFSafetyFilter``) and reads two numbers off each iteration's record
+(:func:`panda_ilc_env.best_safe.tracking_metrics`):
+
+* ``rmse_outside_conflict`` (rad): the env's metric, error to the reference where the reference
+  is inside the bounds; it includes the error no safe controller can avoid;
+* ``rmse_to_best_safe`` (rad): error to the best safe trajectory under the torque box
+  (PRIVILEGED / true model: computed from the MuJoCo model, for evaluation only).
+
+It also writes each scenario's floor, ``best_safe_rmse_outside_conflict``: the first reading for
+the best safe trajectory itself. Results: ``<out>/tracking_gap.json`` (provenance, floors, every
+iteration) and ``<out>/tracking_gap.csv`` (one row per iteration).
+
+``--time-cells N`` instead times N cells of ``panda-ilc compare``'s full default grid (spread
+over it, run one after the other with the grid's iteration count) and writes
+``<out>/grid_time.json`` so the full grid's wall time can be extrapolated from them.
+
+    python -m scripts.tracking_gap --out docs/benchmarks/tracking
+    python -m scripts.tracking_gap --time-cells 3 --out docs/benchmarks/compare
+"""
+
+from __future__ import annotations
+
+import argparse
+import csv
+import json
+import sys
+import time
+from collections.abc import Sequence
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+__all__ = ["AGENT_NAMES", "SCENARIOS", "main", "run_scenario", "time_cells"]
+
+SCENARIOS = ("paper", "two_sided", "moving_boundary")
+"""``paper`` and two scenarios the agents were not tuned on."""
+
+AGENT_NAMES = ("mfipc", "ilc", "pd")
+"""MFIPC (default variant), P-type ILC, and PD (no learning: the reference of a flat line)."""
+
+
+def _agent(name: str, env: Any) -> Any:
+    import agents
+
+    if name == "mfipc":
+        return agents.MFIPCAgent(env)
+    if name == "ilc":
+        return agents.ILCAgent(env)
+    if name == "pd":
+        return agents.PDAgent(env)
+    raise SystemExit(f"unknown agent {name!r}; known: {', '.join(AGENT_NAMES)}")
+
+
+def run_scenario(
+    scenario: str, agent_names: Sequence[str], iterations: int, seed: int = 0
+) -> dict[str, Any]:
+    """Run each agent behind the default filter on ``scenario``; both readings per iteration."""
+    import gymnasium as gym
+
+    import panda_ilc_env  # noqa: F401  (registers PandaILC-v0)
+    import safety_filter
+    from agents.base import run_iteration
+    from panda_ilc_env.best_safe import best_safe_for_env, tracking_metrics
+
+    started = time.perf_counter()
+    best = best_safe_for_env(gym.make("PandaILC-v0", scenario=scenario))
+    solve_s = time.perf_counter() - started
+    rows: list[dict[str, Any]] = []
+    for name in agent_names:
+        env = safety_filter.DHICBFSafetyFilter(gym.make("PandaILC-v0", scenario=scenario))
+        agent = _agent(name, env)
+        for i in range(iterations):
+            metrics = run_iteration(env, agent, seed=seed if i == 0 else None)
+            record = env.unwrapped.memory.last()
+            m = tracking_metrics(record, best)
+            rows.append(
+                {
+                    "scenario": scenario,
+                    "agent": name,
+                    "iteration": i,
+                    "rmse_outside_conflict": m["rmse_outside_conflict"],
+                    "rmse_to_best_safe": m["rmse_to_best_safe"],
+                    "violation_count": int(metrics["violation_count"]),
+                    "max_violation": float(metrics["max_violation"]),
+                }
+            )
+        env.close()
+    return {
+        "scenario": scenario,
+        "best_safe": {
+            "rmse_outside_conflict": best.rmse_outside_conflict,
+            "rmse_to_reference": best.rmse_to_reference,
+            "max_bound_violation": best.max_bound_violation,
+            "max_torque_excess": best.max_torque_excess,
+            "max_primal_residual": best.max_primal_residual,
+            "max_dual_residual": best.max_dual_residual,
+            "solver_iterations": list(best.iterations),
+            "solve_seconds": solve_s,
+            "plants": [vars(p) for p in best.plants],
+        },
+        "rows": rows,
+    }
+
+
+def time_cells(n: int) -> dict[str, Any]:
+    """Wall time of ``n`` cells spread over compare's full default grid, run one by one."""
+    from scripts.compare import AGENTS, FILTERS, FULL, available, build_configs, run_cell
+    from scripts.sweep import CellUnavailable
+
+    configs = build_configs(
+        FULL["agents"], FULL["filters"], FULL["scenarios"], FULL["seeds"], FULL["iterations"]
+    )
+    usable = [
+        c
+        for c in configs
+        if available(AGENTS[c["agent"]])[0] and available(FILTERS[c["filter"]])[0]
+    ]
+    picks = [usable[round(i * (len(usable) - 1) / max(1, n - 1))] for i in range(n)]
+    cells = []
+    for c in picks:
+        t0 = time.perf_counter()
+        try:
+            run_cell(c)
+            status = "ok"
+        except CellUnavailable as exc:
+            status = f"unavailable: {exc}"
+        cells.append(
+            {
+                "agent": c["agent"],
+                "filter": c["filter"],
+                "scenario": c["scenario"],
+                "iterations": c["iterations"],
+                "status": status,
+                "wall_seconds": time.perf_counter() - t0,
+            }
+        )
+    ok = [c["wall_seconds"] for c in cells if c["status"] == "ok"]
+    mean = float(np.mean(ok)) if ok else float("nan")
+    return {
+        "grid_cells": len(configs),
+        "grid_cells_available": len(usable),
+        "iterations_per_cell": FULL["iterations"],
+        "timed_cells": cells,
+        "mean_cell_seconds": mean,
+        "extrapolated_serial_seconds": mean * len(usable),
+        "note": "extrapolated: mean of the timed cells x available cells, one process",
+    }
+
+
+def _write_csv(path: Path, rows: list[dict[str, Any]]) -> None:
+    with path.open("w", newline="") as fh:
+        w = csv.DictWriter(fh, fieldnames=list(rows[0]))
+        w.writeheader()
+        for r in rows:
+            w.writerow({k: (f"{v:.6e}" if isinstance(v, float) else v) for k, v in r.items()})
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+    """Command line."""
+    from scripts.provenance import provenance
+
+    p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    p.add_argument("--quick", action="store_true", help="paper only, 3 iterations (~1 min)")
+    p.add_argument("--iterations", type=int, default=20, help="iterations per agent (20)")
+    p.add_argument("--scenarios", nargs="+", default=list(SCENARIOS))
+    p.add_argument("--agents", nargs="+", default=list(AGENT_NAMES), choices=AGENT_NAMES)
+    p.add_argument("--seed", type=int, default=0)
+    p.add_argument(
+        "--time-cells",
+        type=int,
+        default=0,
+        metavar="N",
+        help="time N cells of compare's full grid instead (writes grid_time.json)",
+    )
+    p.add_argument("--out", type=Path, default=Path("results/tracking"))
+    args = p.parse_args(argv)
+    args.out.mkdir(parents=True, exist_ok=True)
+    command = ["python", "-m", "scripts.tracking_gap", *(sys.argv[1:] if argv is None else argv)]
+    started = time.perf_counter()
+    if args.time_cells > 0:
+        result = {"provenance": provenance(command), **time_cells(args.time_cells)}
+        result["wall_seconds"] = time.perf_counter() - started
+        (args.out / "grid_time.json").write_text(json.dumps(result, indent=2) + "\n")
+        print(json.dumps({k: v for k, v in result.items() if k != "provenance"}, indent=2))
+        return 0
+    scenarios = ["paper"] if args.quick else args.scenarios
+    iterations = 3 if args.quick else args.iterations
+    per = []
+    for sc in scenarios:
+        res = run_scenario(sc, args.agents, iterations, args.seed)
+        per.append(res)
+        for r in res["rows"]:
+            if r["iteration"] in (0, iterations - 1):
+                print(
+                    f"{sc:>16} {r['agent']:>6} it {r['iteration']:2d}  outside "
+                    f"{r['rmse_outside_conflict']:.3e}  to best safe {r['rmse_to_best_safe']:.3e}"
+                )
+        print(
+            f"{sc:>16} floor (best safe, outside conflict) "
+            f"{res['best_safe']['rmse_outside_conflict']:.3e}",
+            flush=True,
+        )
+    out = {
+        "provenance": provenance(command),
+        "label": "rmse_to_best_safe and the floors use the PRIVILEGED true model (evaluation only)",
+        "filter": "safety_filter.DHICBFSafetyFilter (default options)",
+        "iterations": iterations,
+        "seed": args.seed,
+        "wall_seconds": time.perf_counter() - started,
+        "scenarios": {r["scenario"]: r["best_safe"] for r in per},
+        "rows": [row for r in per for row in r["rows"]],
+    }
+    (args.out / "tracking_gap.json").write_text(json.dumps(out, indent=2) + "\n")
+    _write_csv(args.out / "tracking_gap.csv", out["rows"])
+    print(f"results: {args.out / 'tracking_gap.json'}, {args.out / 'tracking_gap.csv'}")
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
