@@ -119,9 +119,14 @@ def time_cells(n: int) -> dict[str, Any]:
         for c in configs
         if available(AGENTS[c["agent"]])[0] and available(FILTERS[c["filter"]])[0]
     ]
-    picks = [usable[round(i * (len(usable) - 1) / max(1, n - 1))] for i in range(n)]
-    cells = []
-    for c in picks:
+    # Spread over the grid (table order: scenario, agent, filter); a cell whose component
+    # cannot serve the scenario (an SB3 checkpoint for another joint count) is skipped.
+    stride = max(1, len(usable) // max(1, n))
+    order = [usable[(i * stride + s) % len(usable)] for s in range(stride) for i in range(n)]
+    cells: list[dict[str, Any]] = []
+    for c in order:
+        if sum(1 for x in cells if x["status"] == "ok") >= n:
+            break
         t0 = time.perf_counter()
         try:
             run_cell(c)
@@ -147,7 +152,8 @@ def time_cells(n: int) -> dict[str, Any]:
         "timed_cells": cells,
         "mean_cell_seconds": mean,
         "extrapolated_serial_seconds": mean * len(usable),
-        "note": "extrapolated: mean of the timed cells x available cells, one process",
+        "note": "extrapolated: mean of the timed ok cells x cells of the grid, one process; cells "
+        "that turn out unavailable take about the build time only",
     }
 
 
