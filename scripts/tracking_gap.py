@@ -119,10 +119,19 @@ def time_cells(n: int) -> dict[str, Any]:
         for c in configs
         if available(AGENTS[c["agent"]])[0] and available(FILTERS[c["filter"]])[0]
     ]
-    # Spread over the grid (table order: scenario, agent, filter); a cell whose component
-    # cannot serve the scenario (an SB3 checkpoint for another joint count) is skipped.
-    stride = max(1, len(usable) // max(1, n))
-    order = [usable[(i * stride + s) % len(usable)] for s in range(stride) for i in range(n)]
+    # Spread over the grid: cell i takes the i-th filter, scenario and (every third) agent, so
+    # every filter is timed once when n >= 6; a cell whose component cannot serve the scenario
+    # (an SB3 checkpoint for another joint count) is replaced by the next agent's.
+    agents_, filters_, scen_ = FULL["agents"], FULL["filters"], FULL["scenarios"]
+    order = []
+    for i in range(n):
+        for shift in range(len(agents_)):
+            want = (
+                agents_[(3 * i + shift) % len(agents_)],
+                filters_[i % len(filters_)],
+                scen_[i % len(scen_)],
+            )
+            order += [c for c in usable if (c["agent"], c["filter"], c["scenario"]) == want]
     cells: list[dict[str, Any]] = []
     for c in order:
         if sum(1 for x in cells if x["status"] == "ok") >= n:
@@ -187,8 +196,9 @@ def main(argv: Sequence[str] | None = None) -> int:
     args.out.mkdir(parents=True, exist_ok=True)
     command = ["python", "-m", "scripts.tracking_gap", *(sys.argv[1:] if argv is None else argv)]
     started = time.perf_counter()
+    prov = provenance(command)  # at the start: the code that runs, whatever lands meanwhile
     if args.time_cells > 0:
-        result = {"provenance": provenance(command), **time_cells(args.time_cells)}
+        result = {"provenance": prov, **time_cells(args.time_cells)}
         result["wall_seconds"] = time.perf_counter() - started
         (args.out / "grid_time.json").write_text(json.dumps(result, indent=2) + "\n")
         print(json.dumps({k: v for k, v in result.items() if k != "provenance"}, indent=2))
@@ -211,7 +221,7 @@ def main(argv: Sequence[str] | None = None) -> int:
             flush=True,
         )
     out = {
-        "provenance": provenance(command),
+        "provenance": prov,
         "label": "rmse_to_best_safe and the floors use the PRIVILEGED true model (evaluation only)",
         "filter": "safety_filter.DHICBFSafetyFilter (default options)",
         "iterations": iterations,
