@@ -198,10 +198,10 @@ def main(argv: Sequence[str] | None = None) -> int:
     started = time.perf_counter()
     prov = provenance(command)  # at the start: the code that runs, whatever lands meanwhile
     if args.time_cells > 0:
-        result = {"provenance": prov, **time_cells(args.time_cells)}
+        result = {**prov, **time_cells(args.time_cells)}
         result["wall_seconds"] = time.perf_counter() - started
         (args.out / "grid_time.json").write_text(json.dumps(result, indent=2) + "\n")
-        print(json.dumps({k: v for k, v in result.items() if k != "provenance"}, indent=2))
+        print(json.dumps({k: v for k, v in result.items() if k not in prov}, indent=2))
         return 0
     scenarios = ["paper"] if args.quick else args.scenarios
     iterations = 3 if args.quick else args.iterations
@@ -221,7 +221,7 @@ def main(argv: Sequence[str] | None = None) -> int:
             flush=True,
         )
     out = {
-        "provenance": prov,
+        **prov,
         "label": "rmse_to_best_safe and the floors use the PRIVILEGED true model (evaluation only)",
         "filter": "safety_filter.DHICBFSafetyFilter (default options)",
         "iterations": iterations,
