@@ -123,7 +123,7 @@ def time_cells(n: int) -> dict[str, Any]:
     # every filter is timed once when n >= 6; a cell whose component cannot serve the scenario
     # (an SB3 checkpoint for another joint count) is replaced by the next agent's.
     agents_, filters_, scen_ = FULL["agents"], FULL["filters"], FULL["scenarios"]
-    order = []
+    cells: list[dict[str, Any]] = []
     for i in range(n):
         for shift in range(len(agents_)):
             want = (
@@ -131,27 +131,28 @@ def time_cells(n: int) -> dict[str, Any]:
                 filters_[i % len(filters_)],
                 scen_[i % len(scen_)],
             )
-            order += [c for c in usable if (c["agent"], c["filter"], c["scenario"]) == want]
-    cells: list[dict[str, Any]] = []
-    for c in order:
-        if sum(1 for x in cells if x["status"] == "ok") >= n:
-            break
-        t0 = time.perf_counter()
-        try:
-            run_cell(c)
-            status = "ok"
-        except CellUnavailable as exc:
-            status = f"unavailable: {exc}"
-        cells.append(
-            {
-                "agent": c["agent"],
-                "filter": c["filter"],
-                "scenario": c["scenario"],
-                "iterations": c["iterations"],
-                "status": status,
-                "wall_seconds": time.perf_counter() - t0,
-            }
-        )
+            found = [c for c in usable if (c["agent"], c["filter"], c["scenario"]) == want]
+            if not found:
+                continue
+            c = found[0]
+            t0 = time.perf_counter()
+            try:
+                run_cell(c)
+                status = "ok"
+            except CellUnavailable as exc:
+                status = f"unavailable: {exc}"
+            cells.append(
+                {
+                    "agent": c["agent"],
+                    "filter": c["filter"],
+                    "scenario": c["scenario"],
+                    "iterations": c["iterations"],
+                    "status": status,
+                    "wall_seconds": time.perf_counter() - t0,
+                }
+            )
+            if status == "ok":
+                break
     ok = [c["wall_seconds"] for c in cells if c["status"] == "ok"]
     mean = float(np.mean(ok)) if ok else float("nan")
     return {
