@@ -98,6 +98,7 @@ SOURCES: dict[str, Source] = {
         Source("fuzz", _B + "robustness/fuzz.json"),
         Source("fuzz_light", _B + "robustness/fuzz_light.json"),
         Source("loop", _B + "filter/loop/bench_loop.json"),
+        Source("tracking", _B + "tracking/tracking_gap.json"),
     )
 }
 
@@ -397,6 +398,23 @@ for key in ("fuzz", "fuzz_light"):
         _fact(f"{key}.delay{d}.failures", key, ("by_delay", d, "failures"), count)
 _fact("fuzz.worst", "fuzz", ("worst", 0, "excess"), sig(2))
 _fact("fuzz_light.worst", "fuzz_light", ("worst", 0, "excess"), sig(2))
+
+# Tracking against the best safe trajectory (tracking/tracking_gap.json; privileged / true model)
+_fact("tracking.iterations", "tracking", ("iterations",), count)
+for sc in ("paper", "two_sided"):
+    _fact(f"tracking.{sc}.floor", "tracking", ("scenarios", sc, "rmse_outside_conflict"), sci(2))
+    for ag in ("mfipc", "ilc", "pd"):
+        rows = ("rows", {"scenario": sc, "agent": ag})
+        for col, short in (("rmse_outside_conflict", "out"), ("rmse_to_best_safe", "best")):
+            for agg in ("first", "last"):
+                _fact(f"tracking.{sc}.{ag}.{short}.{agg}", "tracking", (*rows, col), sci(2), agg)
+        _fact(
+            f"tracking.{sc}.{ag}.best.it9",
+            "tracking",
+            ("rows", {"scenario": sc, "agent": ag, "iteration": 9}, "rmse_to_best_safe"),
+            sci(2),
+        )
+        _fact(f"tracking.{sc}.{ag}.violations", "tracking", (*rows, "violation_count"), count, "sum")
 
 FACTS: dict[str, Fact] = {f.name: f for f in _F}
 if len(FACTS) != len(_F):  # pragma: no cover - a registry typo
