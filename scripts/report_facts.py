@@ -414,7 +414,9 @@ for sc in ("paper", "two_sided"):
             ("rows", {"scenario": sc, "agent": ag, "iteration": 9}, "rmse_to_best_safe"),
             sci(2),
         )
-        _fact(f"tracking.{sc}.{ag}.violations", "tracking", (*rows, "violation_count"), count, "sum")
+        _fact(
+            f"tracking.{sc}.{ag}.violations", "tracking", (*rows, "violation_count"), count, "sum"
+        )
 
 FACTS: dict[str, Fact] = {f.name: f for f in _F}
 if len(FACTS) != len(_F):  # pragma: no cover - a registry typo
