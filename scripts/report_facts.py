@@ -101,6 +101,7 @@ SOURCES: dict[str, Source] = {
         # the ablation block (see "The ablation" below)
         Source("ablation", _B + "ablation/ablation.csv", _B + "ablation/ablation.json"),
         Source("ablation_run", _B + "ablation/ablation.json"),
+        Source("tracking", _B + "tracking/tracking_gap.json"),
     )
 }
 
@@ -541,6 +542,25 @@ _fact(
     count,
 )
 # --------------------------------------------------------------------------- end of the ablation
+
+# Tracking against the best safe trajectory (tracking/tracking_gap.json; privileged / true model)
+_fact("tracking.iterations", "tracking", ("iterations",), count)
+for sc in ("paper", "two_sided"):
+    _fact(f"tracking.{sc}.floor", "tracking", ("scenarios", sc, "rmse_outside_conflict"), sci(2))
+    for ag in ("mfipc", "ilc", "pd"):
+        rows = ("rows", {"scenario": sc, "agent": ag})
+        for col, short in (("rmse_outside_conflict", "out"), ("rmse_to_best_safe", "best")):
+            for agg in ("first", "last"):
+                _fact(f"tracking.{sc}.{ag}.{short}.{agg}", "tracking", (*rows, col), sci(2), agg)
+        _fact(
+            f"tracking.{sc}.{ag}.best.it9",
+            "tracking",
+            ("rows", {"scenario": sc, "agent": ag, "iteration": 9}, "rmse_to_best_safe"),
+            sci(2),
+        )
+        _fact(
+            f"tracking.{sc}.{ag}.violations", "tracking", (*rows, "violation_count"), count, "sum"
+        )
 
 FACTS: dict[str, Fact] = {f.name: f for f in _F}
 if len(FACTS) != len(_F):  # pragma: no cover - a registry typo
