@@ -23,7 +23,6 @@ Panda model raises none in normal use (instabilities are warnings and auto-reset
 from __future__ import annotations
 
 import importlib
-import math
 from collections.abc import Mapping
 from typing import Any, Literal, NamedTuple, SupportsFloat
 
@@ -33,6 +32,7 @@ import numpy as np
 from agents.errors import AgentError
 from agents.law import PLAN_ONLY, FeedbackLaw
 from panda_ilc_env.wrappers import DecisionRate, DecisionTotals
+from safety_filter.backends import FAST_EXTRA, numba_available
 
 __all__ = [
     "LOOP_BACKENDS",
@@ -107,8 +107,8 @@ class LoopChoice(NamedTuple):
 def _load_kernel() -> str | None:
     global _kernel, _kernel_error
     if _kernel is None and _kernel_error is None:
-        if importlib.util.find_spec("numba") is None:
-            _kernel_error = "numba is not installed (the optional extra panda-ilc[fast])"
+        if not numba_available():
+            _kernel_error = f"numba is not installed (the optional extra {FAST_EXTRA})"
         else:
             try:
                 _kernel = importlib.import_module("agents.loop_kernel")
@@ -118,10 +118,14 @@ def _load_kernel() -> str | None:
 
 
 def _chain(env: gym.Env[Any, Any]) -> tuple[list[Any], Any, str | None]:
-    """The filter wrappers of ``env`` (outermost first), its base env, or why it is not fusable."""
+    """The filter wrappers of ``env`` (outermost first), its base env, or why the chain has no
+    compiled loop (the kernel, a wrapper, the env or the filter's backend)."""
     from panda_ilc_env.env import PandaILCEnv
     from safety_filter.wrapper import SafetyFilterWrapper
 
+    reason = _load_kernel()
+    if reason is not None:
+        return [], None, reason
     filters: list[Any] = []
     e: Any = env
     while isinstance(e, gym.Wrapper):
@@ -140,6 +144,11 @@ def _chain(env: gym.Env[Any, Any]) -> tuple[list[Any], Any, str | None]:
         return filters, None, "the env has a step set on the instance"
     if len(filters) > 1:
         return filters, None, "more than one safety filter in the chain"
+    if filters and filters[0].filter_backend != "numba":
+        fb = filters[0].filter_backend
+        if fb is None:
+            return filters, None, "the safety filter's core has no compiled step"
+        return filters, None, f"the safety filter runs on its {fb} backend"
     return filters, e, None
 
 
@@ -152,20 +161,11 @@ def loop_backend(env: gym.Env[Any, Any], agent: Any, backend: LoopBackend = "aut
         raise AgentError(f"unknown loop backend {backend!r}; valid: {', '.join(LOOP_BACKENDS)}")
     if backend == "python":
         return LoopChoice("python", 'backend="python" was asked for')
-    reason = _load_kernel()
-    if reason is None:
-        filters, _, reason = _chain(env)
-        if reason is None and not callable(getattr(agent, "feedback_law", None)):
-            reason = f"agent {type(agent).__name__} has no feedback_law()"
-        if reason is None and "act" in vars(agent):
-            reason = f"agent {type(agent).__name__} has an act set on the instance"
-        if reason is None and filters and filters[0].filter_backend != "numba":
-            fb = filters[0].filter_backend
-            reason = (
-                "the safety filter's core has no compiled step"
-                if fb is None
-                else f"the safety filter runs on its {fb} backend"
-            )
+    _, _, reason = _chain(env)
+    if reason is None and not callable(getattr(agent, "feedback_law", None)):
+        reason = f"agent {type(agent).__name__} has no feedback_law()"
+    if reason is None and "act" in vars(agent):
+        reason = f"agent {type(agent).__name__} has an act set on the instance"
     if reason is None:
         return LoopChoice("numba", "every component has a compiled part")
     if backend == "numba":
@@ -191,7 +191,8 @@ class _Run:
             self.farr: tuple[Any, ...] = (d2, d2, np.zeros((1, 1, 1)), d2, di, d1, self.flat)
             self.cols: tuple[Any, ...] = (False, False, es.q_columns, es.q_columns)
         else:
-            self.cols = (True, fs.core.measured_velocity, fs.q_columns, fs.qd_columns)
+            # the wrappers in between are step-transparent: the filter sees the env's observation
+            self.cols = (True, fs.core.measured_velocity, es.q_columns, es.qd_columns)
         if trace is None:
             self.tr: tuple[Any, ...] = (
                 np.zeros((1, n)), np.zeros((1, n)), np.zeros(1, np.bool_), np.zeros(1, np.bool_)
@@ -226,19 +227,33 @@ class _Run:
                 self.code, self.excess = code, excess
             if fs is not None:
                 fs.core.absorb(code)
-            if why == K.EXIT_FIRST:
-                if es.did_diverge(k):
-                    return k, K.EXIT_DIVERGED
-                pending = True
-                continue
-            if why == K.EXIT_FILTER:
-                pending = False
+            if why == K.EXIT_FIRST and es.did_diverge(k):
+                return k, K.EXIT_DIVERGED
+            if why in (K.EXIT_FIRST, K.EXIT_FILTER):
+                pending = True  # sample k is recorded when the kernel goes on
                 continue
             return k, why
 
     def record(self) -> dict[str, Any]:
         """The filter's ``info`` entry of the last step run (as the wrapper's)."""
         return self.fs.core.record(self.flat.copy(), self.code).as_info()
+
+    def hand_back(self, k: int) -> Any:
+        """Return the components to their own steps from step k; the observation there."""
+        self.es.resume(k)
+        obs = self.es.observation[k].copy()
+        if self.fs is not None:
+            self.fs.resume(k, obs.copy(), self.infeasible)
+        return obs
+
+    def end_diverged(self, k: int) -> tuple[Any, float, bool, bool, dict[str, Any]]:
+        """End the iteration that diverged in step k - 1, as the components' steps would; that
+        step's result."""
+        obs, reward, terminated, truncated, info = self.es.diverged(k, self.excess)
+        if self.fs is not None:
+            self.fs.resume(k, obs, self.infeasible)
+            self.fs.stepped(k, obs, terminated or truncated)
+        return obs, reward, terminated, truncated, info
 
 
 def run_fused(
@@ -248,7 +263,7 @@ def run_fused(
     compiled path, filling ``trace`` if given; None, with nothing run, when a component
     declines this iteration."""
     filters, base, reason = _chain(env)
-    if reason is not None or _load_kernel() is not None:
+    if reason is not None:
         return None
     es = base.fusion_stage()
     law = agent.feedback_law()
@@ -258,19 +273,13 @@ def run_fused(
     run = _Run(es, law, fs, trace)
     k, why = run.until(0, es.horizon - 1)
     if why == _kernel.EXIT_DIVERGED:
-        obs, _, terminated, truncated, info = es.diverged(k, run.excess)
-        if fs is not None:
-            fs.resume(k, obs, run.infeasible)
-            fs.stepped(k, obs, terminated or truncated)
+        info = run.end_diverged(k)[4]
         if trace is not None:  # the diverged step's sample is not kept: violation 0
             trace.violation[: k - 1] = es.violation[1:k]
             trace.steps = k
         return _end(env, agent, info)
     # EXIT_STOP at T - 1, or EXIT_NONFINITE at k: the components' own step takes over
-    es.resume(k)
-    obs = es.observation[k].copy()
-    if fs is not None:
-        fs.resume(k, obs.copy(), run.infeasible)
+    obs = run.hand_back(k)
     if trace is not None:
         trace.violation[:k] = es.violation[1 : k + 1]
     while True:  # the last step (or the non-finite one, which raises in the env's step)
@@ -319,11 +328,7 @@ class CompiledDecisionRate(DecisionRate):
         if type(e) is ResidualAction:
             residual, e = e, e.env
         filters, base, why = _chain(e)
-        if why is not None or _load_kernel() is not None:
-            return None
-        if filters and filters[0].filter_backend != "numba":
-            return None
-        return reward, residual, filters, base
+        return None if why is not None else (reward, residual, filters, base)
 
     def step(self, action: Any) -> tuple[Any, SupportsFloat, bool, bool, dict[str, Any]]:
         """Apply ``action`` for up to ``repeat`` plant steps (compiled where it can)."""
@@ -344,6 +349,8 @@ class CompiledDecisionRate(DecisionRate):
             if self._plan is None or self._plan.shape != (es.horizon, n):
                 self._plan = np.zeros((es.horizon, n))
             self._plan[k0 : k0 + max(m, 0)] = held.astype(np.float64).reshape(n)
+            # the held torque as a plan (PLAN_ONLY reads nothing else: the other fields are fillers
+            # of the right types)
             law = FeedbackLaw(
                 PLAN_ONLY, self._plan, self._plan, self._plan, es.torque_limit, es.torque_limit,
                 es.torque_limit, self._plan, es.q_columns, es.qd_columns,
@@ -353,13 +360,9 @@ class CompiledDecisionRate(DecisionRate):
         run = _Run(es, law, fs)
         k, why = run.until(k0, k0 + m)
         totals = DecisionTotals()
-        w = float(layers[3].tracking_weight) if reward_w is not None else 1.0
 
         def reward_of(env_r: float, info: dict[str, Any]) -> float:
-            if reward_w is None:
-                return env_r
-            info["reward_env"] = float(env_r)  # as TrackingReward
-            return -math.log1p(max(0.0, -float(info["reward_tracking"]) / w) / reward_w.scale**2)
+            return env_r if reward_w is None else reward_w.rewrite(env_r, info)
 
         info: dict[str, Any] = {}
         for k1 in range(k0 + 1, k + (0 if why == _kernel.EXIT_DIVERGED else 1)):
@@ -367,20 +370,16 @@ class CompiledDecisionRate(DecisionRate):
             totals.add(reward_of(env_r, info), info)
         self.compiled_steps += totals.steps
         if why == _kernel.EXIT_DIVERGED:
-            obs, env_r, terminated, truncated, info = es.diverged(k, run.excess)
+            obs, env_r, terminated, truncated, info = run.end_diverged(k)
             if fs is not None:
-                fs.resume(k, obs, run.infeasible)
-                fs.stepped(k, obs, terminated or truncated)
                 info["safety_filter"] = run.record()
             info = dict(info)
             if residual is not None:
                 residual.resume(k, obs)
             totals.add(reward_of(float(env_r), info), info)
             return obs, totals.total, terminated, truncated, totals.info(info)
-        es.resume(k)
-        obs = es.observation[k].copy()
+        obs = run.hand_back(k)
         if fs is not None:
-            fs.resume(k, obs.copy(), run.infeasible)
             info["safety_filter"] = run.record()
         if residual is not None:
             residual.resume(k, obs)

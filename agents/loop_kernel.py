@@ -29,7 +29,8 @@ __all__ = ["EXIT_DIVERGED", "EXIT_FILTER", "EXIT_FIRST", "EXIT_NONFINITE", "EXIT
 EXIT_STOP = 0
 """Reached ``stop`` (sample ``stop`` recorded)."""
 EXIT_FILTER = 1
-"""The filter asks for Python (refit / re-tune) after the returned step."""
+"""The filter asks for Python (refit / re-tune) after the returned step; its sample is not
+recorded yet."""
 EXIT_FIRST = 2
 """After the first step, before its sample (the caller reads MuJoCo's warning counters)."""
 EXIT_DIVERGED = 3
@@ -122,9 +123,4 @@ def run_steps(
         if k == 1:
             return k, EXIT_FIRST, code, infeasible, excess
         if has_filter and (code & 3) != 0:
-            record_sample(
-                k, qpos, qvel, joint_index, position, measured_position, measured_velocity,
-                position_noise, velocity_noise, noisy, upper, lower, violation, obs, obs_low,
-                obs_high, q_cols, qd_cols,
-            )  # fmt: skip
             return k, EXIT_FILTER, code, infeasible, excess

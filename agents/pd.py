@@ -82,6 +82,7 @@ class PDFeedback:
         self.velocity_feedforward = bool(velocity_feedforward)
         lay = u.observation_layout
         self._q, self._qd = lay["q"], lay["qd"]
+        self._cols = [np.arange(s.start, s.stop, dtype=np.intp) for s in (self._q, self._qd)]
         self.target_deceleration: NDArray[np.float64] | None = None
         """``(2, n)`` corner decelerations (rad/s², rows: entry, exit) of the feasible target."""
         self.target_corners: NDArray[np.int8] | None = None
@@ -168,10 +169,10 @@ class PDFeedback:
         torque_limit: NDArray[np.float64],
     ) -> FeedbackLaw:
         """This law with a feedforward ``plan`` (N·m) as a :class:`~agents.law.FeedbackLaw`."""
-        cols = [np.arange(s.start, s.stop, dtype=np.intp) for s in (self._q, self._qd)]
+        q_cols, qd_cols = self._cols
         return FeedbackLaw(
             mode, plan, self.reference, self.reference_velocity, self.kp, self.kd,
-            torque_limit, log, cols[0], cols[1],
+            torque_limit, log, q_cols, qd_cols,
         )  # fmt: skip
 
     def on_record(

@@ -413,6 +413,10 @@ class PandaILCEnv(gym.Env[NDArray[np.float32], NDArray[np.float32]]):
         # Box of the measured part (q, qd) of an observation row (float32, as the rows).
         self._head_lo = self._obs_box.low[: 2 * n].copy()
         self._head_hi = self._obs_box.high[: 2 * n].copy()
+        # observation columns of q and qd (a compiled loop's stage hands them over)
+        lay = self.observation_layout
+        self._q_cols = np.arange(lay["q"].start, lay["q"].stop, dtype=np.intp)
+        self._qd_cols = np.arange(lay["qd"].start, lay["qd"].stop, dtype=np.intp)
         self._lo = -self.torque_limit
         self._hi = self.torque_limit.copy()
         self._ref = np.asarray(self.task.reference)
@@ -542,8 +546,7 @@ class PandaILCEnv(gym.Env[NDArray[np.float32], NDArray[np.float32]]):
         e = self._ref1[k1] - q
         viol = max(q - self._up1[k1], self._low1[k1] - q, 0.0)
         self._violation[k1] = viol
-        r_track = -self.tracking_weight * (e * e)
-        r_effort = -self.effort_weight * (u * u * self._inv_umax2_1)
+        r_track, r_effort = self._rewards1(e, u)
         obs = self._obs_rows[k1]
         # Clipped into the observation box; the conditional keeps the common case to two tests.
         obs[0] = ym if -_P32 <= ym <= _P32 else math.copysign(_P32, ym)
@@ -602,10 +605,7 @@ class PandaILCEnv(gym.Env[NDArray[np.float32], NDArray[np.float32]]):
             0.0,
         )
         self._violation[k1] = viol
-        r_track = -self.tracking_weight * float(np.dot(e, e))
-        r_effort = -self.effort_weight * float(
-            np.dot(np.multiply(u, u, out=self._sq_buf), self._inv_umax2)
-        )
+        r_track, r_effort = self._rewards_n(e, u)
         obs = self._obs_rows[k1]
         obs[:n] = ym
         obs[n : 2 * n] = vm
@@ -639,8 +639,6 @@ class PandaILCEnv(gym.Env[NDArray[np.float32], NDArray[np.float32]]):
             return None
         if type(self)._step1 is not PandaILCEnv._step1 or type(self).step is not PandaILCEnv.step:
             return None
-        lay = self.observation_layout
-        n = self.n_joints
         return EnvStage(
             model_address=int(self.model._address),
             data_address=int(self.data._address),
@@ -667,8 +665,8 @@ class PandaILCEnv(gym.Env[NDArray[np.float32], NDArray[np.float32]]):
             observation=self._obs_rows,
             observation_low=self._head_lo,
             observation_high=self._head_hi,
-            q_columns=np.arange(lay["q"].start, lay["q"].start + n, dtype=np.intp),
-            qd_columns=np.arange(lay["qd"].start, lay["qd"].start + n, dtype=np.intp),
+            q_columns=self._q_cols,
+            qd_columns=self._qd_cols,
             resume=self._resume_at,
             did_diverge=self._did_diverge,
             diverged=self._diverged_at,
@@ -683,18 +681,12 @@ class PandaILCEnv(gym.Env[NDArray[np.float32], NDArray[np.float32]]):
         """Reward, its two terms and ``info`` of the step that led to sample ``k1`` (already
         recorded; not the last of the iteration), as :meth:`step` computes them."""
         if self.n_joints == 1 and self.one_joint_fast_path:
-            q = float(self._y1[k1])
-            e = self._ref1[k1] - q
-            u = float(self._u1[k1 - 1])
-            r_track = -self.tracking_weight * (e * e)
-            r_effort = -self.effort_weight * (u * u * self._inv_umax2_1)
+            r_track, r_effort = self._rewards1(
+                self._ref1[k1] - float(self._y1[k1]), float(self._u1[k1 - 1])
+            )
         else:
             e = np.subtract(self._ref[k1], self._y[k1], out=self._e_buf)
-            u_n = self._u[k1 - 1]
-            r_track = -self.tracking_weight * float(np.dot(e, e))
-            r_effort = -self.effort_weight * float(
-                np.dot(np.multiply(u_n, u_n, out=self._sq_buf), self._inv_umax2)
-            )
+            r_track, r_effort = self._rewards_n(e, self._u[k1 - 1])
         info = self._step_info_dict(k1, float(self._violation[k1]), r_track, r_effort, clip)
         return r_track + r_effort, r_track, r_effort, info
 
@@ -703,6 +695,16 @@ class PandaILCEnv(gym.Env[NDArray[np.float32], NDArray[np.float32]]):
     ) -> tuple[NDArray[np.float32], float, bool, bool, dict[str, Any]]:
         self.step_index = k1
         return self._diverged(k1, clip)
+
+    def _rewards1(self, e: float, u: float) -> tuple[float, float]:
+        """Tracking and effort reward of one joint's error e (rad) and torque u (N·m)."""
+        return -self.tracking_weight * (e * e), -self.effort_weight * (u * u * self._inv_umax2_1)
+
+    def _rewards_n(self, e: NDArray[np.float64], u: NDArray[np.float64]) -> tuple[float, float]:
+        """Tracking and effort reward of the errors e (rad) and torques u (N·m) of n joints."""
+        return -self.tracking_weight * float(np.dot(e, e)), -self.effort_weight * float(
+            np.dot(np.multiply(u, u, out=self._sq_buf), self._inv_umax2)
+        )
 
     def _step_info_dict(
         self, k1: int, viol: float, r_track: float, r_effort: float, clip: float

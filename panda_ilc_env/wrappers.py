@@ -320,11 +320,16 @@ class TrackingReward(gym.Wrapper[Any, Any, Any, Any]):
     def step(self, action: Any) -> tuple[Any, SupportsFloat, bool, bool, dict[str, Any]]:
         """One plant step with the log-error reward."""
         obs, reward, terminated, truncated, info = self.env.step(action)
+        info = dict(info)
+        return obs, self.rewrite(reward, info), terminated, truncated, info
+
+    def rewrite(self, reward: SupportsFloat, info: dict[str, Any]) -> float:
+        """The log-error reward of a plant step from the env's ``reward`` and ``info`` (its
+        ``reward_tracking``); puts the env's reward in ``info["reward_env"]``."""
         w = float(self.env.unwrapped.tracking_weight)  # type: ignore[attr-defined]
         e2 = max(0.0, -float(info.get("reward_tracking", 0.0)) / w)
-        info = dict(info)
         info["reward_env"] = float(reward)
-        return obs, -math.log1p(e2 / self.scale**2), terminated, truncated, info
+        return -math.log1p(e2 / self.scale**2)
 
 
 # --------------------------------------------------------------------------- task distribution

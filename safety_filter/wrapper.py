@@ -30,15 +30,13 @@ CoreFactory = Callable[[gym.Env[Any, Any]], Any]
 
 
 class WrapperStage(NamedTuple):
-    """:meth:`SafetyFilterWrapper.fusion_stage`: the core's stage and the wrapper's hooks."""
+    """:meth:`SafetyFilterWrapper.fusion_stage`: the core's stage and the wrapper's hooks. The
+    filter reads q and qd from the observation as the env lays it out (the env's stage has the
+    columns)."""
 
     k: int
     """The next step of the wrapper (and of its core)."""
     core: FilterStage
-    q_columns: NDArray[np.intp]
-    """(n,) observation columns of the measured position the filter reads."""
-    qd_columns: NDArray[np.intp]
-    """(n,) columns of the measured velocity."""
     resume: Callable[[int, Any, int], None]
     """Hand back at step k with observation ``obs`` and the kernel's infeasible-step count."""
     stepped: Callable[[int, Any, bool], None]
@@ -161,22 +159,13 @@ class SafetyFilterWrapper(gym.Wrapper[Any, Any, Any, Any]):
         core_stage = stage_of() if callable(stage_of) else None
         if core_stage is None or core_stage.k != self._k:
             return None
-        lay = self.env.unwrapped.observation_layout
-        q0, qd0, n = lay["q"].start, lay["qd"].start, core_stage.n
 
         def resume(k: int, obs: Any, infeasible: int) -> None:
             core_stage.resume(k, infeasible)
             self._k = k
             self._obs = obs
 
-        return WrapperStage(
-            self._k,
-            core_stage,
-            np.arange(q0, q0 + n, dtype=np.intp),
-            np.arange(qd0, qd0 + n, dtype=np.intp),
-            resume,
-            self._stepped,
-        )
+        return WrapperStage(self._k, core_stage, resume, self._stepped)
 
     def timing_stats(self, reset: bool = False) -> dict[str, float]:
         """Per-step filter wall time: count (all steps so far), median, p99, max (µs) over the
