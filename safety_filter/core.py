@@ -120,7 +120,8 @@ class FilterRecord(NamedTuple):
             rad/s^j; per sample in the literal readings of :mod:`safety_filter.v1`); row 0 the
             upper bounds, row 1 the lower ones (NaN where there is no bound). m = 2 here; with
             ``order=1`` the array keeps its shape (3, 2, n) and its last entry is the enforced
-            first-order value Γ_1(k+1) (rad/s) at the applied input.
+            first-order value Γ_1(k+1) (rad/s) at the applied input; with ``axis="iteration"``
+            the enforced margin h(k+1) − (1 − α) h_{i−1}(k+1) (rad) there.
         active: ``(2, n)`` whether each row binds.
         status: "optimal" (a row binds), "unconstrained" or "infeasible" (fallback applied).
         fallback: True when the max-min fallback was applied (barrier and torque box conflict).
@@ -802,10 +803,9 @@ class DHICBFFilter:
                 g1u = L_seu[j][i0] - vh_ + cvu.alpha(hu)
                 baseu = qh + dt * vh_ + dt2 * ah
                 e1u = eu[i1]
-                if along_it:
-                    yp = prev[i1 if i1 < len(prev) else -1][j] if prev else e1u
-                    h_next = e1u - baseu - (keep * (e1u - yp) if prev else 0.0)
-                    room_u = h_next / dt2
+                if along_it:  # h(k+1) >= need_u = keep · h_{i-1}(k+1) (0 without one)
+                    need_u = keep * (e1u - prev[min(i1, len(prev) - 1)][j]) if prev else 0.0
+                    room_u = (e1u - baseu - need_u) / dt2
                 elif first:
                     room_u = (e1u - cvu.inverse(hu / dt, dt) - baseu) / dt2
                 else:
@@ -836,8 +836,8 @@ class DHICBFFilter:
                 basel = ql + dt * vl + dt2 * al
                 e1l = el[i1]
                 if along_it:
-                    yp = prev[i1 if i1 < len(prev) else -1][j] if prev else e1l
-                    room_l = (basel - e1l - (keep * (yp - e1l) if prev else 0.0)) / dt2
+                    need_l = keep * (prev[min(i1, len(prev) - 1)][j] - e1l) if prev else 0.0
+                    room_l = (basel - e1l - need_l) / dt2
                 elif first:
                     room_l = (basel - e1l - cvl.inverse(hl / dt, dt)) / dt2
                 else:
@@ -869,13 +869,17 @@ class DHICBFFilter:
             du = u - u_last
             if has_up:
                 hn = e1u - baseu - dt2 * (bhi if du > 0.0 else blo) * du
-                if first:
+                if along_it:  # the enforced margin h(k+1) - keep · h_{i-1}(k+1) (rad)
+                    rv[o + 2 * n2] = hn - need_u
+                elif first:
                     rv[o + 2 * n2] = (hn - hu) / dt + cvu.alpha(hn)
                 else:
                     rv[o + 2 * n2] = ((hn - hu) / dt + cvu.alpha(hn) - g1u) / dt + alpha2 * g1u
             if has_lo:
                 hn = basel + dt2 * (blo if du > 0.0 else bhi) * du - e1l
-                if first:
+                if along_it:
+                    rv[o + 2 * n2 + n] = hn - need_l
+                elif first:
                     rv[o + 2 * n2 + n] = (hn - hl) / dt + cvl.alpha(hn)
                 else:
                     rv[o + 2 * n2 + n] = ((hn - hl) / dt + cvl.alpha(hn) - g1l) / dt + alpha2 * g1l

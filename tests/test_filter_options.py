@@ -167,12 +167,13 @@ def test_iteration_axis_holds_the_joint_to_the_previous_iterations_barrier(alpha
             plant.reset(np.zeros(1))
             y, v = plant.measure()
             core.start_iteration(bound, None, position=y, velocity=v)
-            q, ok = [], []
+            q, ok, margin = [], [], []
             for k in range(steps):
                 _, rec = core.filter(k, np.array([push]), y, v)
                 plant.step(rec.applied)
                 q.append(plant.q[0])
                 ok.append(rec.status != "infeasible")
+                margin.append(rec.gammas[2, 0, 0])
                 y, v = plant.measure()
             core.observe_next(y)
             core.end_iteration()
@@ -186,3 +187,5 @@ def test_iteration_axis_holds_the_joint_to_the_previous_iterations_barrier(alpha
     h0, h1 = 0.2 - qs[0], 0.2 - qs[1]
     assert (h1[ok] >= (1.0 - alpha) * h0[ok] - 1e-6).all()
     assert qs[1][ok].max() > 0.5 * alpha * 0.2  # the push gets close: the row is not over-tight
+    # the record's enforced margin h(k+1) - (1 - α) h_0(k+1) on the data model's prediction
+    assert (np.array(margin)[ok] >= -1e-12).all()
