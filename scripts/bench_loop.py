@@ -32,6 +32,7 @@ from __future__ import annotations
 
 import argparse
 import copy
+import functools
 import json
 import statistics
 import sys
@@ -103,8 +104,10 @@ def _bare_replay(
     return elapsed, data.qpos[idx].copy()
 
 
+@functools.cache
 def _compiled_replay() -> Any:
-    """The bare replay with mj_step called from compiled code (as the fused loop calls it)."""
+    """The bare replay with mj_step called from compiled code (as the fused loop calls it);
+    built and compiled once per process."""
     import numba
 
     from panda_ilc_env.kernel import physics_step

@@ -74,6 +74,7 @@ def _time_quick() -> dict[str, Any]:
 def main(argv: Sequence[str] | None = None) -> int:
     """Measure the sample, extrapolate the full grid, print and write the JSON."""
     from agents.registry import AGENTS, available
+    from panda_ilc_env import get_scenario
     from scripts.cell import TIMINGS
     from scripts.compare import FULL
     from scripts.provenance import provenance
@@ -95,8 +96,11 @@ def main(argv: Sequence[str] | None = None) -> int:
     grid_agents = list(a.agents or FULL["agents"])
     grid_filters = list(a.filters or FULL["filters"])
     grid_its = int(FULL["iterations"])
-    joints_of = {"paper": 1, "moving_boundary": 1, "two_sided": 1, "multi_joint": 2}
-    probe_scenario = {1: "paper", 2: "multi_joint"}
+    # one measured scenario per joint count of the grid's scenarios (the first of each)
+    joints_of = {sc: len(get_scenario(sc).joints) for sc in FULL["scenarios"]}
+    probe_scenario: dict[int, str] = {}
+    for sc, nj in joints_of.items():
+        probe_scenario.setdefault(nj, sc)
     rl = [x for x in grid_agents if x.startswith("rl-") and available(AGENTS[x])[0]]
     rl_probe = "rl-residual_pd_sac_s0" if "rl-residual_pd_sac_s0" in rl else (rl[0] if rl else None)
     measured: list[dict[str, Any]] = []
