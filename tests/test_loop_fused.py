@@ -290,3 +290,13 @@ def test_an_act_or_step_set_on_the_instance_runs_the_python_loop() -> None:
     fstep = filt.step
     filt.step = lambda a: fstep(a)  # type: ignore[method-assign]
     assert "step of its own" in loop_backend(filt, PDAgent(filt)).reason
+
+
+def test_a_callback_runs_the_python_loop_and_cannot_be_compiled() -> None:
+    env: Any = gym.make("PandaILC-v0", duration=0.1)
+    ag = PDAgent(env)
+    seen: list[int] = []
+    run_iteration(env, ag, seed=0, callback=lambda r: seen.append(r.step))
+    assert seen == list(range(env.unwrapped.horizon))  # every step seen: the Python loop ran
+    with pytest.raises(AgentError, match="callback needs the Python loop"):
+        run_iteration(env, ag, callback=lambda r: None, backend="numba")
