@@ -365,9 +365,15 @@ class CompiledDecisionRate(DecisionRate):
             return env_r if reward_w is None else reward_w.rewrite(env_r, info)
 
         info: dict[str, Any] = {}
-        for k1 in range(k0 + 1, k + (0 if why == _kernel.EXIT_DIVERGED else 1)):
-            env_r, _, _, info = es.step_info(k1, run.excess if k1 == k else 0.0)
-            totals.add(reward_of(env_r, info), info)
+        last = k - (1 if why == _kernel.EXIT_DIVERGED else 0)  # the last sample kept
+        if last > k0:
+            # the held steps' terms at once; the last one's info as the env's step gives it
+            terms = es.span_terms(k0 + 1, last)
+            env_r = terms.reward_tracking + terms.reward_effort
+            rewards = env_r if reward_w is None else reward_w.rewards(terms.reward_tracking)
+            totals.add_span(rewards, terms)
+            r_last, _, _, info = es.step_info(last, run.excess if last == k else 0.0)
+            reward_of(r_last, info)  # its info["reward_env"]
         self.compiled_steps += totals.steps
         if why == _kernel.EXIT_DIVERGED:
             obs, env_r, terminated, truncated, info = run.end_diverged(k)

@@ -88,7 +88,7 @@ from panda_ilc_env.errors import (
 )
 from panda_ilc_env.memory import IterationMemory, IterationRecord, make_record
 from panda_ilc_env.rendering import FrameRecorder
-from panda_ilc_env.stage import EnvStage
+from panda_ilc_env.stage import EnvStage, SpanTerms
 from panda_ilc_env.task import (
     JOINT_LIMITS,
     START_QPOS,
@@ -671,6 +671,7 @@ class PandaILCEnv(gym.Env[NDArray[np.float32], NDArray[np.float32]]):
             did_diverge=self._did_diverge,
             diverged=self._diverged_at,
             step_info=self._step_info,
+            span_terms=self._span_terms,
             step_index=self.step_index,
         )
 
@@ -689,6 +690,20 @@ class PandaILCEnv(gym.Env[NDArray[np.float32], NDArray[np.float32]]):
             r_track, r_effort = self._rewards_n(e, self._u[k1 - 1])
         info = self._step_info_dict(k1, float(self._violation[k1]), r_track, r_effort, clip)
         return r_track + r_effort, r_track, r_effort, info
+
+    def _span_terms(self, k_from: int, k_to: int) -> SpanTerms:
+        """The reward terms, costs and violations of the steps to samples ``k_from..k_to``
+        (recorded; none the last of the iteration) at once: :meth:`_step_info`'s per-step
+        values, vectorised (equal to them to rounding: ``tests/test_vec_env.py``)."""
+        e = self._ref[k_from : k_to + 1] - self._y[k_from : k_to + 1]
+        u = self._u[k_from - 1 : k_to]
+        viol = self._violation[k_from : k_to + 1].copy()
+        return SpanTerms(
+            -self.tracking_weight * np.einsum("ij,ij->i", e, e),
+            -self.effort_weight * ((u * u) @ self._inv_umax2),
+            (viol > self.violation_tolerance).astype(np.float64),
+            viol,
+        )
 
     def _diverged_at(
         self, k1: int, clip: float

@@ -16,7 +16,19 @@ from typing import Any, NamedTuple
 import numpy as np
 from numpy.typing import NDArray
 
-__all__ = ["EnvStage"]
+__all__ = ["EnvStage", "SpanTerms"]
+
+
+class SpanTerms(NamedTuple):
+    """Per-step terms of consecutive steps (arrays of one entry per step), as the env's
+    ``info`` gives them one step at a time."""
+
+    reward_tracking: NDArray[np.float64]
+    reward_effort: NDArray[np.float64]
+    cost: NDArray[np.float64]
+    """1.0 where the sample violates a bound by more than the env's tolerance."""
+    violation: NDArray[np.float64]
+    """Largest bound violation of each sample (rad)."""
 
 
 class EnvStage(NamedTuple):
@@ -77,5 +89,7 @@ class EnvStage(NamedTuple):
     step_info: Callable[[int, float], tuple[float, float, float, dict[str, Any]]]
     """(reward, tracking term, effort term, info) of the step to sample k from its recorded
     sample and the step's excess over the box, as ``step`` returns them."""
+    span_terms: Callable[[int, int], SpanTerms]
+    """:class:`SpanTerms` of the steps to samples ``k_from..k_to`` (recorded), at once."""
     step_index: int
     """The next step of the iteration (samples 0..step_index are written)."""

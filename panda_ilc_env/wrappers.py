@@ -27,6 +27,7 @@ from gymnasium import spaces
 from numpy.typing import NDArray
 
 from panda_ilc_env.errors import InvalidOptionError
+from panda_ilc_env.stage import SpanTerms
 
 __all__ = [
     "FEATURE_SCALES",
@@ -124,6 +125,21 @@ class DecisionTotals:
         self.r_effort += float(info.get("reward_effort", 0.0))
         self.cost += float(info.get("cost", 0.0))
         self.violation = max(self.violation, float(info.get("violation", 0.0)))
+
+    def add_span(self, rewards: NDArray[np.float64], terms: SpanTerms) -> None:
+        """Several plant steps at once (their rewards and :class:`~panda_ilc_env.stage.SpanTerms`),
+        adding in step order as :meth:`add` does one step at a time (the same sums)."""
+        m = rewards.shape[0]
+        if m == 0:
+            return
+        rows = np.empty((4, m + 1))
+        rows[:, 0] = (self.total, self.r_track, self.r_effort, self.cost)
+        rows[0, 1:], rows[1, 1:], rows[2, 1:], rows[3, 1:] = (
+            rewards, terms.reward_tracking, terms.reward_effort, terms.cost
+        )  # fmt: skip
+        self.total, self.r_track, self.r_effort, self.cost = np.cumsum(rows, axis=1)[:, -1].tolist()
+        self.violation = max(self.violation, float(np.max(terms.violation)))
+        self.steps += m
 
     def info(self, last: Mapping[str, Any]) -> dict[str, Any]:
         """The decision's ``info``: the last step's, with the aggregates."""
@@ -232,38 +248,40 @@ class FeatureMap:
         )
 
     def __call__(self, obs: NDArray[np.floating[Any]]) -> NDArray[np.float32]:
-        """Features (float32, shape ``(size,)``) of one observation."""
+        """Features (float32, shape ``(size,)``) of one observation, or ``(N, size)`` of N
+        stacked ones (``obs`` of shape ``(N, m)``: a vector env's, in one call)."""
         o = np.asarray(obs, dtype=np.float64)
         lay, n = self.layout, self.n
-        q = o[lay["q"]]
-        qp = np.tile(q, len(self.preview_steps))  # previews are joint-major per preview step
-        ref = o[lay["reference"]]
-        ref_prev = o[lay["reference_preview"]]
+        q = o[..., lay["q"]]
+        # previews are joint-major per preview step
+        qp = np.tile(q, (1,) * (q.ndim - 1) + (len(self.preview_steps),))
+        ref = o[..., lay["reference"]]
+        ref_prev = o[..., lay["reference_preview"]]
         s_e, s_v, s_m = (
             FEATURE_SCALES["error"],
             FEATURE_SCALES["velocity"],
             FEATURE_SCALES["margin"],
         )
-        slope = (ref_prev[:n] - ref) / (self.preview_steps[0] * self.dt)
+        slope = (ref_prev[..., :n] - ref) / (self.preview_steps[0] * self.dt)
         clip = _MARGIN_CLIP
         parts = [
             (ref - q) / s_e,
             (ref_prev - qp) / s_e,
-            o[lay["qd"]] / s_v,
+            o[..., lay["qd"]] / s_v,
             slope / s_v,
-            np.clip(o[lay["upper"]] - q, -clip, clip) / s_m,
-            np.clip(q - o[lay["lower"]], -clip, clip) / s_m,
-            np.clip(o[lay["upper_preview"]] - qp, -clip, clip) / s_m,
-            np.clip(qp - o[lay["lower_preview"]], -clip, clip) / s_m,
-            o[lay["phase"]],
+            np.clip(o[..., lay["upper"]] - q, -clip, clip) / s_m,
+            np.clip(q - o[..., lay["lower"]], -clip, clip) / s_m,
+            np.clip(o[..., lay["upper_preview"]] - qp, -clip, clip) / s_m,
+            np.clip(qp - o[..., lay["lower_preview"]], -clip, clip) / s_m,
+            o[..., lay["phase"]],
         ]
         if self.memory:
             parts += [
-                o[lay["prev_input"]] / self.torque_limit,
-                o[lay["prev_error"]] / s_e,
-                o[lay["prev_error_preview"]] / s_e,
+                o[..., lay["prev_input"]] / self.torque_limit,
+                o[..., lay["prev_error"]] / s_e,
+                o[..., lay["prev_error_preview"]] / s_e,
             ]
-        return np.concatenate(parts).astype(np.float32)
+        return np.concatenate(parts, axis=-1).astype(np.float32)
 
 
 class TrackingFeatures(gym.ObservationWrapper[Any, Any, Any]):
@@ -326,10 +344,19 @@ class TrackingReward(gym.Wrapper[Any, Any, Any, Any]):
     def rewrite(self, reward: SupportsFloat, info: dict[str, Any]) -> float:
         """The log-error reward of a plant step from the env's ``reward`` and ``info`` (its
         ``reward_tracking``); puts the env's reward in ``info["reward_env"]``."""
-        w = float(self.env.unwrapped.tracking_weight)  # type: ignore[attr-defined]
-        e2 = max(0.0, -float(info.get("reward_tracking", 0.0)) / w)
         info["reward_env"] = float(reward)
-        return -math.log1p(e2 / self.scale**2)
+        return float(self.rewards(np.float64(info.get("reward_tracking", 0.0))))
+
+    def rewards(self, reward_tracking: Any) -> Any:
+        """The log-error rewards of plant steps from the env's tracking terms ``-w e²`` (a
+        float or an array: one formula for one step and many)."""
+        w = float(self.env.unwrapped.tracking_weight)  # type: ignore[attr-defined]
+        # fmax keeps max(0, .)'s answer for a NaN term; math's log1p (libm), not numpy's own
+        e2 = np.fmax(0.0, -np.asarray(reward_tracking, dtype=np.float64) / w) / self.scale**2
+        return -np.asarray(_LOG1P(e2), dtype=np.float64)
+
+
+_LOG1P = np.frompyfunc(math.log1p, 1, 1)
 
 
 # --------------------------------------------------------------------------- task distribution
