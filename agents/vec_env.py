@@ -1,0 +1,214 @@
+"""A vector env for RL training and seed sweeps that steps N RL chains in one call.
+
+:class:`BatchedRLVecEnv` is stable-baselines3's ``DummyVecEnv`` over chains built by
+:func:`agents.sb3.make_rl_env` (features → normalised action → decision rate → ...), with the
+per-env Python work of a decision moved out of the envs and done once for all of them: the
+normalised actions are mapped onto torques for all envs in one numpy call, each env's held plant
+steps run on its :class:`~agents.loop.CompiledDecisionRate` (one compiled call per env and
+decision, where the chain allows), the features of all envs' observations are computed in one
+call, and the ``info`` dicts, which the compiled path builds fresh, are not deep-copied (SB3's
+``DummyVecEnv`` copies every step's). An env whose chain has any other shape (another wrapper, a
+``Monitor``, a step set on an instance) steps through its own wrappers, as in ``DummyVecEnv``.
+
+It returns what ``DummyVecEnv`` over the same chains returns: observations and dones exactly,
+rewards and ``info`` entries to rounding (one joint: exactly; ``tests/test_vec_env.py``).
+``scripts/bench_vec_env.py`` measures it against N separate envs in a ``DummyVecEnv``.
+
+The held plant steps of different envs are not fused into one compiled call: the kernel call of
+one env and decision costs a few µs against the ~100 µs of its 20 plant steps
+(``bench_vec_env.json``'s ``kernel_call_us``), so a call across envs would save little more.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Callable, Sequence
+from copy import deepcopy
+from typing import Any, NamedTuple, cast
+
+import gymnasium as gym
+import numpy as np
+from numpy.typing import NDArray
+from stable_baselines3.common.vec_env import DummyVecEnv, VecEnv, VecMonitor
+from stable_baselines3.common.vec_env.base_vec_env import VecEnvStepReturn
+
+from agents.errors import AgentError
+from panda_ilc_env.wrappers import (
+    DecisionRate,
+    FeatureMap,
+    NormalizedAction,
+    TrackingFeatures,
+    action_to_torque,
+)
+
+__all__ = ["BatchedRLVecEnv", "make_rl_vec_env"]
+
+
+class _Lane(NamedTuple):
+    """The parts of one env's chain that the vector env runs itself."""
+
+    features: FeatureMap | None
+    low: NDArray[np.float64]
+    high: NDArray[np.float64]
+    rate: DecisionRate
+
+
+def _lane(env: gym.Env[Any, Any]) -> _Lane | None:
+    """The lane of ``[TrackingFeatures](NormalizedAction(DecisionRate(...)))``, or None."""
+
+    def plain(w: Any, cls: type) -> bool:
+        return type(w) is cls and "step" not in vars(w)
+
+    e: Any = env
+    features = None
+    if plain(e, TrackingFeatures):
+        features, e = e.feature_map, e.env
+    if not plain(e, NormalizedAction):
+        return None
+    low, high, e = e.torque_low, e.torque_high, e.env
+    if not isinstance(e, DecisionRate) or "step" in vars(e):
+        return None
+    return _Lane(features, low, high, e)
+
+
+def _feature_key(fm: FeatureMap) -> tuple[Any, ...]:
+    layout = tuple((k, v.start, v.stop) for k, v in sorted(fm.layout.items()))
+    return (layout, fm.n, fm.torque_limit.tobytes(), fm.preview_steps, fm.dt, fm.memory)
+
+
+class BatchedRLVecEnv(DummyVecEnv):
+    """``DummyVecEnv`` over RL chains whose decision work runs once for all envs (see the module).
+
+    Args:
+        env_fns: factories of the envs, each a :func:`agents.sb3.make_rl_env` chain (any other
+            env is stepped through its own wrappers).
+    """
+
+    def __init__(self, env_fns: Sequence[Callable[[], gym.Env[Any, Any]]]) -> None:
+        super().__init__(list(env_fns))
+        self._lanes = [_lane(e) for e in self.envs]
+        batched = [i for i, lane in enumerate(self._lanes) if lane is not None]
+        self._batched = np.array(batched, dtype=np.intp)
+        if batched:
+            self._low = np.stack([self._lanes[i].low for i in batched])  # type: ignore[union-attr]
+            self._high = np.stack([self._lanes[i].high for i in batched])  # type: ignore[union-attr]
+        maps = [self._lanes[i].features for i in batched]  # type: ignore[union-attr]
+        # one feature call for all lanes when their maps agree (the same task layout and box)
+        self._one_map = (
+            maps[0]
+            if maps and all(m is not None for m in maps)
+            and len({_feature_key(m) for m in maps}) == 1  # type: ignore[arg-type]
+            else None
+        )  # fmt: skip
+
+    @property
+    def batched_envs(self) -> int:
+        """How many of the envs step by the batched path (the rest through their wrappers)."""
+        return int(self._batched.shape[0])
+
+    def step_wait(self) -> VecEnvStepReturn:
+        """One decision of every env (SB3's ``VecEnv`` contract: auto-reset, the final
+        observation in ``info["terminal_observation"]``)."""
+        actions = np.asarray(self.actions)
+        if actions.shape[0] != self.num_envs:
+            raise AgentError(
+                f"expected actions for {self.num_envs} envs, got an array of shape {actions.shape}"
+            )
+        torques = (
+            action_to_torque(actions[self._batched], self._low, self._high)
+            if self.batched_envs
+            else None
+        )
+        raw: list[Any] = []
+        done_envs: list[int] = []
+        for j, i in enumerate(self._batched):
+            lane = cast(_Lane, self._lanes[i])
+            rate: Any = lane.rate
+            before = getattr(rate, "compiled_steps", None)
+            obs, reward, terminated, truncated, info = rate.step(cast(Any, torques)[j])
+            if before is None or rate.compiled_steps - before != info.get("plant_steps"):
+                info = deepcopy(info)  # a step ran through the wrappers: its objects may be kept
+            self._finish(i, reward, terminated, truncated, info, done_envs)
+            raw.append(obs)
+        if raw:
+            self._features(raw, done_envs)
+        for i, env in enumerate(self.envs):
+            if self._lanes[i] is None:
+                obs, reward, terminated, truncated, info = env.step(self.actions[i])
+                info = deepcopy(info)
+                if self._finish(i, reward, terminated, truncated, info, []):
+                    info["terminal_observation"] = obs
+                    obs, self.reset_infos[i] = env.reset()
+                self._save_obs(i, obs)
+        return (
+            self._obs_from_buf(), np.copy(self.buf_rews), np.copy(self.buf_dones),
+            list(self.buf_infos),
+        )  # fmt: skip
+
+    def _finish(
+        self,
+        i: int,
+        reward: Any,
+        terminated: bool,
+        truncated: bool,
+        info: dict[str, Any],
+        done_envs: list[int],
+    ) -> bool:
+        self.buf_rews[i] = reward
+        self.buf_dones[i] = done = terminated or truncated
+        info["TimeLimit.truncated"] = truncated and not terminated
+        self.buf_infos[i] = info
+        if done:
+            done_envs.append(int(i))
+        return bool(done)
+
+    def _features(self, raw: list[Any], done_envs: list[int]) -> None:
+        """Observations of the batched envs into the buffer; the done ones reset."""
+        if self._one_map is not None:
+            featured: Any = self._one_map(np.stack(raw))
+        else:
+            lanes = [cast(_Lane, self._lanes[i]) for i in self._batched]
+            featured = [
+                lane.features(o) if lane.features is not None else o
+                for lane, o in zip(lanes, raw, strict=True)
+            ]
+        buf = self.buf_obs[None]  # type: ignore[index]  # SB3 keys a Box space's buffer by None
+        for j, i in enumerate(self._batched):
+            buf[i] = featured[j]
+        for i in done_envs:
+            j = int(np.flatnonzero(self._batched == i)[0])
+            self.buf_infos[i]["terminal_observation"] = np.array(featured[j], copy=True)
+            obs, self.reset_infos[i] = self.envs[i].reset()
+            self._save_obs(i, obs)
+
+
+def make_rl_vec_env(
+    config: Any,
+    n_envs: int,
+    seed: int = 0,
+    *,
+    batched: bool = True,
+    monitor: bool = True,
+) -> VecEnv:
+    """N training envs of ``config`` (:class:`~agents.sb3.RLEnvConfig`) as SB3 seeds them in
+    ``make_vec_env`` (env i's action space and first reset from ``seed + i``).
+
+    ``batched``: a :class:`BatchedRLVecEnv` (else a ``DummyVecEnv``); ``monitor``: episode
+    returns and lengths in ``info["episode"]`` (``VecMonitor``), which SB3's logger reads.
+    """
+    from agents.sb3 import make_rl_env
+
+    if isinstance(n_envs, bool) or not isinstance(n_envs, int | np.integer) or n_envs < 1:
+        raise AgentError(f"n_envs must be an integer >= 1, got {n_envs!r}")
+
+    def factory(rank: int) -> Callable[[], gym.Env[Any, Any]]:
+        def make() -> gym.Env[Any, Any]:
+            env = make_rl_env(config, seed=seed + rank)
+            env.action_space.seed(seed + rank)
+            return env
+
+        return make
+
+    fns = [factory(i) for i in range(int(n_envs))]
+    venv: VecEnv = BatchedRLVecEnv(fns) if batched else DummyVecEnv(fns)
+    venv.seed(seed)
+    return VecMonitor(venv) if monitor else venv

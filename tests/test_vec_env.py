@@ -1,0 +1,194 @@
+"""The batched vector env (agents.vec_env) against SB3's DummyVecEnv over the same chains, and
+the vectorised per-step terms it relies on (EnvStage.span_terms, DecisionTotals.add_span,
+TrackingReward.rewards) against their one-step forms."""
+
+from __future__ import annotations
+
+from typing import Any
+
+import numpy as np
+import pytest
+
+pytest.importorskip("stable_baselines3", reason="the vector env needs the optional extra [rl]")
+
+from stable_baselines3.common.monitor import Monitor
+from stable_baselines3.common.vec_env import DummyVecEnv
+
+from agents.errors import AgentError
+from agents.sb3 import RLEnvConfig, make_rl_env
+from agents.vec_env import BatchedRLVecEnv, make_rl_vec_env
+from panda_ilc_env import PandaILCEnv
+from panda_ilc_env.wrappers import DecisionTotals, TrackingReward
+
+
+def _same(a: Any, b: Any) -> bool:
+    if isinstance(a, dict):
+        return isinstance(b, dict) and a.keys() == b.keys() and all(_same(a[k], b[k]) for k in a)
+    if isinstance(a, np.ndarray | np.generic) or isinstance(b, np.ndarray | np.generic):
+        x, y = np.asarray(a), np.asarray(b)
+        if x.dtype.kind in "fc" and y.dtype.kind in "fc":
+            return x.shape == y.shape and bool(np.array_equal(x, y, equal_nan=True))
+        return x.shape == y.shape and bool(np.all(x == y))
+    if isinstance(a, float) and isinstance(b, float) and np.isnan(a) and np.isnan(b):
+        return True
+    return bool(a == b)
+
+
+def _run(venv: Any, steps: int, seed: int) -> list[Any]:
+    rng = np.random.default_rng(seed)
+    out = [venv.reset()]
+    for _ in range(steps):
+        a = rng.uniform(-1.0, 1.0, (venv.num_envs, *venv.action_space.shape)).astype(np.float32)
+        out.append(venv.step(a))
+    return out
+
+
+def _compare(a: list[Any], b: list[Any]) -> None:
+    assert _same(a[0], b[0])
+    for t, (x, y) in enumerate(zip(a[1:], b[1:], strict=True)):
+        assert _same(x[0], y[0]), f"observations differ at vector step {t}"
+        assert _same(x[1], y[1]), f"rewards differ at vector step {t}"
+        assert _same(x[2], y[2]), f"dones differ at vector step {t}"
+        for i, (p, q) in enumerate(zip(x[3], y[3], strict=True)):
+            p, q = dict(p), dict(q)
+            # Monitor rounds its episode return, VecMonitor does not: compare the lengths
+            ep_p, ep_q = p.pop("episode", None), q.pop("episode", None)
+            assert (ep_p is None) == (ep_q is None)
+            if ep_p is not None:
+                assert ep_p["l"] == ep_q["l"] and ep_p["r"] == pytest.approx(ep_q["r"], rel=1e-5)
+            assert _same(p, q), f"info of env {i} differs at vector step {t}"
+
+
+CHAINS = [
+    ("paper", "residual_pd", "dhi-cbf", "log_error"),
+    ("paper", "torque", "none", "env"),
+    ("moving_boundary", "torque", "dhi-cbf", "env"),
+    ("multi_joint", "residual_pd", "dhi-cbf", "log_error"),
+    ("seven_joints", "residual_pd", "dhi-cbf", "log_error"),
+    ("paper", "iteration_residual", "dhi-cbf", "log_error"),
+]
+
+
+@pytest.mark.parametrize(("scenario", "formulation", "filter_name", "reward"), CHAINS)
+def test_batched_returns_what_dummy_vec_env_returns(
+    scenario: str, formulation: str, filter_name: str, reward: str
+) -> None:
+    """Two and more episodes per env (auto-reset, terminal observations), three envs."""
+    cfg = RLEnvConfig(
+        scenario=scenario, env_kwargs={"duration": 0.51}, filter=filter_name, repeat=20,
+        formulation=formulation, reward=reward,
+    )  # fmt: skip
+    ref = _run(make_rl_vec_env(cfg, 3, seed=4, batched=False), 60, seed=1)
+    venv = make_rl_vec_env(cfg, 3, seed=4, batched=True)
+    got = _run(venv, 60, seed=1)
+    assert venv.venv.batched_envs == 3  # type: ignore[attr-defined]
+    _compare(ref, got)
+    assert any(bool(np.any(s[2])) for s in got[1:])  # episodes ended in the run
+
+
+def test_an_env_of_another_shape_steps_through_its_wrappers() -> None:
+    cfg = RLEnvConfig(scenario="paper", env_kwargs={"duration": 0.31}, filter="dhi-cbf")
+
+    def plain() -> Any:
+        return make_rl_env(cfg)
+
+    def monitored() -> Any:
+        return Monitor(make_rl_env(cfg))
+
+    ref = DummyVecEnv([plain, monitored, plain])
+    venv = BatchedRLVecEnv([plain, monitored, plain])
+    assert venv.batched_envs == 2
+    for v in (ref, venv):
+        v.seed(3)
+    _compare(_run(ref, 40, seed=2), _run(venv, 40, seed=2))
+
+
+def test_returned_infos_are_the_callers_own() -> None:
+    """Mutating what one step returned changes nothing the envs keep."""
+    cfg = RLEnvConfig(scenario="paper", env_kwargs={"duration": 0.31}, filter="dhi-cbf")
+    venvs = [make_rl_vec_env(cfg, 2, seed=0, batched=b, monitor=False) for b in (False, True)]
+    rng = np.random.default_rng(0)
+    for v in venvs:
+        v.reset()
+    outs: list[list[Any]] = [[], []]
+    for _ in range(20):
+        a = rng.uniform(-1, 1, (2, 1)).astype(np.float32)
+        for j, v in enumerate(venvs):
+            step = v.step(a)
+            outs[j].append(step)
+            if j == 1:  # vandalise the batched env's infos
+                for info in step[3]:
+                    info["safety_filter"]["applied"][:] = 99.0
+                    info["violation"] = -1.0
+                    info.clear()
+    for x, y in zip(outs[0][1:], outs[1][1:], strict=True):
+        assert _same(x[0], y[0]) and _same(x[1], y[1])
+    mem = [v.get_attr("unwrapped")[0].memory for v in venvs]
+    for r0, r1 in zip(mem[0], mem[1], strict=True):
+        assert np.array_equal(r0.input, r1.input, equal_nan=True)
+
+
+def test_bad_actions_and_sizes_are_agent_errors() -> None:
+    cfg = RLEnvConfig(scenario="paper", env_kwargs={"duration": 0.11})
+    with pytest.raises(AgentError, match="n_envs"):
+        make_rl_vec_env(cfg, 0)
+    venv = make_rl_vec_env(cfg, 2, monitor=False)
+    venv.reset()
+    with pytest.raises(AgentError, match="actions for 2 envs"):
+        venv.step(np.zeros((3, 1), dtype=np.float32))
+
+
+@pytest.mark.parametrize("scenario", ["paper", "multi_joint", "seven_joints"])
+def test_span_terms_are_the_steps_terms(scenario: str) -> None:
+    """EnvStage.span_terms against the env's per-step info: exact for one joint, to rounding
+    (1e-12 relative) for several (a vectorised dot product may add in another order)."""
+    env = PandaILCEnv(scenario, duration=0.3, measurement_noise=1e-4)
+    env.reset(seed=0)
+    rng = np.random.default_rng(0)
+    infos = []
+    for _ in range(200):
+        _, r, _, _, info = env.step(rng.uniform(-0.5, 0.5, env.n_joints).astype(np.float32))
+        infos.append((r, info))
+    es = env.fusion_stage()
+    assert es is not None
+    terms = es.span_terms(1, 200)
+    exact = env.n_joints == 1
+    for name in ("reward_tracking", "reward_effort", "cost", "violation"):
+        want = np.array([i[name] for _, i in infos])
+        got = getattr(terms, name)
+        if exact or name in ("cost", "violation"):
+            assert np.array_equal(got, want), name
+        else:
+            np.testing.assert_allclose(got, want, rtol=1e-12, atol=0.0, err_msg=name)
+    np.testing.assert_allclose(
+        terms.reward_tracking + terms.reward_effort, [r for r, _ in infos], rtol=1e-12, atol=0.0
+    )
+
+
+def test_add_span_adds_as_add_does() -> None:
+    rng = np.random.default_rng(3)
+    for m in (0, 1, 7, 20):
+        rows = rng.normal(size=(4, m)) * 10.0 ** rng.integers(-8, 3, size=(4, m))
+        viol = np.abs(rng.normal(size=m))
+        one, many = DecisionTotals(), DecisionTotals()
+        one.total = many.total = 0.3  # a decision already under way
+        for k in range(m):
+            one.add(
+                rows[0, k],
+                {"reward_tracking": rows[1, k], "reward_effort": rows[2, k], "cost": rows[3, k],
+                 "violation": viol[k]},
+            )  # fmt: skip
+        from panda_ilc_env.stage import SpanTerms
+
+        many.add_span(rows[0], SpanTerms(rows[1], rows[2], rows[3], viol))
+        assert one.info({}) == many.info({}) and one.total == many.total
+
+
+def test_log_error_rewards_are_rewrites() -> None:
+    env = TrackingReward(PandaILCEnv("paper", duration=0.1))
+    rng = np.random.default_rng(5)
+    r = -np.abs(rng.normal(size=50)) * 10.0 ** rng.integers(-14, 2, size=50)
+    r[:3] = (0.0, -0.0, 1e-300)
+    many = env.rewards(r)
+    one = [env.rewrite(0.0, {"reward_tracking": x}) for x in r]
+    assert many.tolist() == one
