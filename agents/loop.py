@@ -316,6 +316,27 @@ class CompiledDecisionRate(DecisionRate):
         self.compiled_steps = 0
         self.use_compiled = True
         self._plan: Any = None
+        self._ready: tuple[Any, Any, int] | None = None
+
+    def reset(self, **kwargs: Any) -> tuple[Any, dict[str, Any]]:
+        """The inner reset; the chain is looked at again at the next decision."""
+        self._ready = None
+        return super().reset(**kwargs)
+
+    def _stage(self) -> tuple[Any, Any] | None:
+        """The chain's layers and the env's stage of this iteration (found at its first
+        decision and kept while the env's iteration is the same; its ``step_index`` is stale:
+        read the env's)."""
+        ready = self._ready
+        if ready is not None and ready[0][3].iteration == ready[2]:
+            return ready[0], ready[1]
+        layers = self._layers()
+        es = layers[3].fusion_stage() if layers is not None else None
+        if layers is None or es is None:
+            self._ready = None
+            return None
+        self._ready = (layers, es, layers[3].iteration)
+        return layers, es
 
     def _layers(self) -> tuple[Any, Any, list[Any], Any] | None:
         from agents.residual import ResidualAction
@@ -334,12 +355,12 @@ class CompiledDecisionRate(DecisionRate):
         """Apply ``action`` for up to ``repeat`` plant steps (compiled where it can)."""
         held = np.array(action, copy=True)
         ok = self.use_compiled and np.isfinite(held).all()
-        layers = self._layers() if ok else None
-        es = layers[3].fusion_stage() if layers is not None else None
-        if layers is None or es is None:
+        ready = self._stage() if ok else None
+        if ready is None:
             return super().step(action)
-        reward_w, residual, filters, _ = layers
-        k0 = es.step_index
+        layers, es = ready
+        reward_w, residual, filters, base = layers
+        k0 = base.step_index
         m = min(self.repeat, es.horizon - 1 - k0)  # the iteration's last step: the env's own
         fs = filters[0].fusion_stage() if filters else None
         n = es.joint_index.shape[0]
@@ -373,7 +394,8 @@ class CompiledDecisionRate(DecisionRate):
             rewards = env_r if reward_w is None else reward_w.rewards(terms.reward_tracking)
             totals.add_span(rewards, terms)
             r_last, _, _, info = es.step_info(last, run.excess if last == k else 0.0)
-            reward_of(r_last, info)  # its info["reward_env"]
+            if reward_w is not None:
+                reward_w.annotate(r_last, info)
         self.compiled_steps += totals.steps
         if why == _kernel.EXIT_DIVERGED:
             obs, env_r, terminated, truncated, info = run.end_diverged(k)

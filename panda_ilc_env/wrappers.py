@@ -344,19 +344,25 @@ class TrackingReward(gym.Wrapper[Any, Any, Any, Any]):
     def rewrite(self, reward: SupportsFloat, info: dict[str, Any]) -> float:
         """The log-error reward of a plant step from the env's ``reward`` and ``info`` (its
         ``reward_tracking``); puts the env's reward in ``info["reward_env"]``."""
-        info["reward_env"] = float(reward)
-        return float(self.rewards(np.float64(info.get("reward_tracking", 0.0))))
-
-    def rewards(self, reward_tracking: Any) -> Any:
-        """The log-error rewards of plant steps from the env's tracking terms ``-w e²`` (a
-        float or an array: one formula for one step and many)."""
+        self.annotate(reward, info)
         w = float(self.env.unwrapped.tracking_weight)  # type: ignore[attr-defined]
-        # fmax keeps max(0, .)'s answer for a NaN term; math's log1p (libm), not numpy's own
-        e2 = np.fmax(0.0, -np.asarray(reward_tracking, dtype=np.float64) / w) / self.scale**2
-        return -np.asarray(_LOG1P(e2), dtype=np.float64)
+        return _log_error(float(info.get("reward_tracking", 0.0)), w, self.scale**2)
+
+    def annotate(self, reward: SupportsFloat, info: dict[str, Any]) -> None:
+        """Put the env's reward of a plant step in its ``info["reward_env"]``."""
+        info["reward_env"] = float(reward)
+
+    def rewards(self, reward_tracking: NDArray[np.float64]) -> NDArray[np.float64]:
+        """The log-error rewards of several plant steps from the env's tracking terms (the
+        same numbers as :meth:`rewrite` one step at a time)."""
+        w, s2 = float(self.env.unwrapped.tracking_weight), self.scale**2  # type: ignore[attr-defined]
+        one = np.frompyfunc(lambda r: _log_error(r, w, s2), 1, 1)
+        return np.asarray(one(reward_tracking), dtype=np.float64)
 
 
-_LOG1P = np.frompyfunc(math.log1p, 1, 1)
+def _log_error(reward_tracking: float, tracking_weight: float, scale2: float) -> float:
+    """``-log(1 + e²/e_0²)`` from the env's tracking term ``-w e²`` (e_0² = ``scale2``)."""
+    return -math.log1p(max(0.0, -reward_tracking / tracking_weight) / scale2)
 
 
 # --------------------------------------------------------------------------- task distribution

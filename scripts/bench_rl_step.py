@@ -7,9 +7,10 @@ action → decision rate → [log-error reward] → [residual PD] → filter →
 ``learn`` call, in the same run. The share of the env in training bounds what any faster env
 path (a compiled or batched vector env) can save there: a share s saves at most a fraction s.
 Also times the same chain stepped with random actions alone (per plant step). Each algorithm
-runs twice in the same run, with the held plant steps in Python (``DecisionRate``) and on the
-compiled loop (:class:`agents.loop.CompiledDecisionRate`, the default of
-:func:`agents.sb3.make_rl_env`; the same numbers).
+runs three times in the same run: in SB3's ``DummyVecEnv`` with the held plant steps in Python
+(``DecisionRate``) and on the compiled loop (:class:`agents.loop.CompiledDecisionRate`, the
+default of :func:`agents.sb3.make_rl_env`), and in :class:`agents.vec_env.BatchedRLVecEnv`
+(the same numbers in all three).
 
 Usage::
 
@@ -29,7 +30,10 @@ from typing import Any
 
 import numpy as np
 
-__all__ = ["main", "measure"]
+__all__ = ["VARIANTS", "main", "measure"]
+
+VARIANTS = ((False, "dummy"), (True, "dummy"), (True, "batched"))
+"""(compiled decision rate, vector env) of the measured runs."""
 
 
 def measure(
@@ -40,26 +44,25 @@ def measure(
     learning_starts: int,
     seed: int,
     compiled: bool = True,
+    vec_env: str = "dummy",
 ) -> dict[str, Any]:
     """Train ``algo`` for ``timesteps`` decisions and time the env's steps inside it (s);
     ``compiled``: the held plant steps on the compiled loop
-    (:class:`agents.loop.CompiledDecisionRate`), else in Python."""
+    (:class:`agents.loop.CompiledDecisionRate`), else in Python; ``vec_env``: "dummy" (SB3's
+    ``DummyVecEnv``) or "batched" (:class:`agents.vec_env.BatchedRLVecEnv`)."""
     import torch
-    from stable_baselines3.common.env_util import make_vec_env
-    from stable_baselines3.common.vec_env import DummyVecEnv
 
     from agents.loop import CompiledDecisionRate
-    from agents.sb3 import RLEnvConfig, algorithm_class, make_rl_env
+    from agents.sb3 import RLEnvConfig, algorithm_class
+    from agents.vec_env import make_rl_vec_env
 
     torch.set_num_threads(1)
     cfg = RLEnvConfig(
         scenario="paper", filter="dhi-cbf", repeat=repeat, formulation="residual_pd",
         reward="log_error",
     )  # fmt: skip  # the chain of the README's best RL agent
-    venv = make_vec_env(
-        make_rl_env, n_envs=n_envs, seed=seed, vec_env_cls=DummyVecEnv, env_kwargs={"config": cfg}
-    )
-    for e in venv.envs:
+    venv = make_rl_vec_env(cfg, n_envs, seed=seed, batched=vec_env == "batched")
+    for e in venv.get_attr("env"):
         w: Any = e
         while not isinstance(w, CompiledDecisionRate):
             w = w.env
@@ -99,6 +102,7 @@ def measure(
     return {
         "algo": algo,
         "decision_rate": "compiled" if compiled else "python",
+        "vec_env": vec_env,
         "n_envs": n_envs,
         "timesteps": timesteps,
         "repeat": repeat,
@@ -133,16 +137,17 @@ def main(argv: Sequence[str] | None = None) -> int:
 
     meta = provenance(["python", "-m", "scripts.bench_rl_step", *(argv or sys.argv[1:])])
     results = [
-        measure(algo, a.n_envs, a.timesteps, a.repeat, a.learning_starts, a.seed, compiled)
+        measure(algo, a.n_envs, a.timesteps, a.repeat, a.learning_starts, a.seed, compiled, vec)
         for algo in a.algo
-        for compiled in (False, True)
+        for compiled, vec in VARIANTS
     ]
     out = {**meta, "provenance": meta, "results": results}
     a.out.parent.mkdir(parents=True, exist_ok=True)
     a.out.write_text(json.dumps(out, indent=2) + "\n")
     for r in results:
         print(
-            f"{r['algo']} ({r['decision_rate']} decision rate): learn {r['learn_s']:.1f} s, "
+            f"{r['algo']} ({r['decision_rate']} decision rate, {r['vec_env']}): "
+            f"learn {r['learn_s']:.1f} s, "
             f"env steps {r['env_step_s']:.1f} s "
             f"({100 * r['env_share']:.0f} %), chain alone {r['env_alone_us_per_plant_step']:.1f} "
             "µs per plant step"

@@ -73,7 +73,13 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--repeat", type=int, default=20, help="plant steps (1 ms) per decision")
     p.add_argument("--n-envs", type=int, default=1)
-    p.add_argument("--subproc", action="store_true", help="SubprocVecEnv instead of Dummy")
+    p.add_argument(
+        "--vec-env",
+        choices=("batched", "dummy", "subproc"),
+        default="batched",
+        help="agents.vec_env.BatchedRLVecEnv, SB3's DummyVecEnv or SubprocVecEnv (same numbers)",
+    )
+    p.add_argument("--subproc", action="store_true", help="the same as --vec-env subproc")
     p.add_argument("--out", type=Path, required=True)
     p.add_argument("--scenario", default="paper")
     p.add_argument("--duration", type=float, default=None, help="iteration length (s)")
@@ -184,7 +190,9 @@ def train(
     from stable_baselines3.common.env_util import make_vec_env
     from stable_baselines3.common.logger import configure
     from stable_baselines3.common.utils import set_random_seed
-    from stable_baselines3.common.vec_env import DummyVecEnv, SubprocVecEnv, VecNormalize
+    from stable_baselines3.common.vec_env import SubprocVecEnv, VecNormalize
+
+    from agents.vec_env import make_rl_vec_env
 
     if args.timesteps < 1 or args.n_envs < 1:
         raise SystemExit("--timesteps and --n-envs must be >= 1")
@@ -209,14 +217,18 @@ def train(
         iterations_per_task=args.iterations_per_task,
         memory_features=not args.no_memory_features,
     )
-    vec_cls = SubprocVecEnv if args.subproc else DummyVecEnv
-    venv = make_vec_env(
-        make_rl_env,
-        n_envs=args.n_envs,
-        seed=args.seed,
-        vec_env_cls=vec_cls,
-        env_kwargs={"config": env_cfg},
-    )
+    vec_env = "subproc" if args.subproc else args.vec_env
+    venv: Any
+    if vec_env == "subproc":
+        venv = make_vec_env(
+            make_rl_env,
+            n_envs=args.n_envs,
+            seed=args.seed,
+            vec_env_cls=SubprocVecEnv,
+            env_kwargs={"config": env_cfg},
+        )
+    else:
+        venv = make_rl_vec_env(env_cfg, args.n_envs, seed=args.seed, batched=vec_env == "batched")
     normalize = not args.no_normalize
     if normalize:
         venv = VecNormalize(venv, norm_obs=True, norm_reward=True, gamma=args.gamma)

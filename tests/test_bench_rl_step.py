@@ -1,4 +1,5 @@
-"""scripts/bench_rl_step.py on a tiny run: both decision-rate paths, shares in (0, 1]."""
+"""scripts/bench_rl_step.py on a tiny run: both decision-rate paths and the batched vector env,
+shares in (0, 1]."""
 
 from __future__ import annotations
 
@@ -20,7 +21,11 @@ def test_bench_rl_step_times_both_paths_with_provenance(tmp_path: Path) -> None:
     data = json.loads(out.read_text())
     assert data["command"].startswith("python -m scripts.bench_rl_step --algo ppo")
     rows = data["results"]
-    assert [r["decision_rate"] for r in rows] == ["python", "compiled"]
+    assert [(r["decision_rate"], r["vec_env"]) for r in rows] == [
+        ("python", "dummy"),
+        ("compiled", "dummy"),
+        ("compiled", "batched"),
+    ]
     for r in rows:
         # the env's steps are part of learn: a share, whatever the machine's speed
         assert 0.0 < r["env_share"] <= 1.0 and r["env_step_calls"] >= 64

@@ -1,0 +1,195 @@
+"""N RL training envs stepped together against N separate envs: time per plant step.
+
+Three vector envs over the same N chains (:func:`agents.sb3.make_rl_env` of ``--scenario`` with
+the DHI-CBF filter, the residual-PD formulation and the log-error reward: the chain of the
+README's best RL agent), given the same random actions:
+
+- ``python``: SB3's ``DummyVecEnv``, the held plant steps in Python (``DecisionRate``);
+- ``compiled``: ``DummyVecEnv``, each env's held steps on its compiled loop
+  (:class:`agents.loop.CompiledDecisionRate`, the default chain);
+- ``batched``: :class:`agents.vec_env.BatchedRLVecEnv` (the action map and the features once for
+  all envs, no deep copy of the infos),
+
+and a bare ``mj_step`` loop on a copy of one env's model writing torques to ``ctrl`` (the floor
+per plant step). Every repeat runs one block of each, in rotating order, each block from the
+start of an iteration (``--decisions`` vector steps, fewer than an iteration has, so no reset is
+timed); reported: medians over the repeats of the time per vector step and per plant step, and
+of the per-repeat ratios (``batched`` against ``compiled`` and ``python``, each against the bare
+step)::
+
+    python -m scripts.bench_vec_env --out docs/benchmarks/rl/vec_env/bench_vec_env.json
+    python -m scripts.bench_vec_env --scenario seven_joints --n-envs 4 --repeats 3
+"""
+
+from __future__ import annotations
+
+import argparse
+import copy
+import json
+import statistics
+import sys
+import time
+from collections.abc import Callable, Sequence
+from pathlib import Path
+from typing import Any
+
+import mujoco
+import numpy as np
+
+__all__ = ["VEC_ENVS", "main", "measure"]
+
+VEC_ENVS = ("python", "compiled", "batched")
+
+
+def _vec_env(kind: str, scenario: str, n_envs: int, repeat: int) -> Any:
+    from agents.loop import CompiledDecisionRate
+    from agents.sb3 import RLEnvConfig
+    from agents.vec_env import make_rl_vec_env
+
+    cfg = RLEnvConfig(
+        scenario=scenario, filter="dhi-cbf", repeat=repeat, formulation="residual_pd",
+        reward="log_error",
+    )  # fmt: skip
+    venv = make_rl_vec_env(cfg, n_envs, seed=0, batched=kind == "batched", monitor=True)
+    if kind == "python":
+        for rate in venv.get_attr("env"):  # NormalizedAction.env: the decision rate
+            while not isinstance(rate, CompiledDecisionRate):
+                rate = rate.env
+            rate.use_compiled = False
+    return venv
+
+
+def _vec_block(venv: Any, actions: list[np.ndarray]) -> Callable[[], float]:
+    def block() -> float:
+        venv.reset()
+        step = venv.step
+        t0 = time.perf_counter()
+        for a in actions:
+            step(a)
+        return (time.perf_counter() - t0) / len(actions)
+
+    return block
+
+
+def _bare_block(venv: Any, steps: int) -> Callable[[], float]:
+    """mj_step on a copy of env 0's model from its start pose, writing seeded torques."""
+    env = venv.get_attr("unwrapped", indices=[0])[0]
+    model = copy.deepcopy(env.model)
+    data = mujoco.MjData(model)
+    idx = np.asarray(env.joint_ids, dtype=np.intp) - 1  # joint j (1-7) is qpos/ctrl j - 1
+    rng = np.random.default_rng(0)
+    lim = np.asarray(env.torque_limit, dtype=np.float64)
+    torques = [rng.uniform(-lim, lim) for _ in range(steps)]
+    start = env.initial_qpos.copy()
+
+    def block() -> float:
+        mujoco.mj_resetData(model, data)
+        data.qpos[:] = start
+        ctrl, step = data.ctrl, mujoco.mj_step
+        t0 = time.perf_counter()
+        for u in torques:
+            ctrl[idx] = u
+            step(model, data)
+        return (time.perf_counter() - t0) / steps
+
+    return block
+
+
+def measure(
+    scenario: str, n_envs: int, decisions: int, repeats: int, repeat: int, seed: int
+) -> list[dict[str, Any]]:
+    """One row per vector env (and the bare step) for ``n_envs`` envs of ``scenario``."""
+    venvs = {kind: _vec_env(kind, scenario, n_envs, repeat) for kind in VEC_ENVS}
+    horizon = venvs["compiled"].get_attr("unwrapped", indices=[0])[0].horizon
+    if decisions * repeat >= horizon:
+        raise SystemExit(f"--decisions must be below {horizon // repeat} (one iteration)")
+    rng = np.random.default_rng(seed)
+    shape = (n_envs, *venvs["compiled"].action_space.shape)
+    actions = [rng.uniform(-1.0, 1.0, shape).astype(np.float32) for _ in range(decisions)]
+    blocks: dict[str, Callable[[], float]] = {k: _vec_block(v, actions) for k, v in venvs.items()}
+    blocks["bare"] = _bare_block(venvs["compiled"], 2000)
+    for b in blocks.values():  # compile and warm up
+        b()
+    names = list(blocks)
+    times: dict[str, list[float]] = {k: [] for k in names}
+    for r in range(repeats):
+        for k in names[r % len(names) :] + names[: r % len(names)]:
+            times[k].append(blocks[k]())
+    for v in venvs.values():
+        v.close()
+    plant = {k: [t / (n_envs * repeat) for t in times[k]] for k in VEC_ENVS}
+    bare = times["bare"]
+    rows: list[dict[str, Any]] = []
+    for k in VEC_ENVS:
+        row: dict[str, Any] = {
+            "scenario": scenario,
+            "n_envs": n_envs,
+            "vec_env": k,
+            "ms_per_vec_step_median": statistics.median(times[k]) * 1e3,
+            "us_per_plant_step_median": statistics.median(plant[k]) * 1e6,
+            "ratio_to_bare_median": statistics.median(
+                p / b for p, b in zip(plant[k], bare, strict=True)
+            ),
+            "repeats": repeats,
+            "decisions": decisions,
+            "repeat": repeat,
+        }
+        if k == "batched":
+            for other in ("compiled", "python"):
+                row[f"speedup_vs_{other}_median"] = statistics.median(
+                    o / t for o, t in zip(times[other], times[k], strict=True)
+                )
+        rows.append(row)
+    rows.append(
+        {
+            "scenario": scenario,
+            "n_envs": n_envs,
+            "vec_env": "bare_mj_step",
+            "us_per_plant_step_median": statistics.median(bare) * 1e6,
+            "repeats": repeats,
+        }
+    )
+    return rows
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+    """Run the measurement, print it and write the JSON (with provenance)."""
+    p = argparse.ArgumentParser(
+        prog="python -m scripts.bench_vec_env",
+        description=__doc__,
+        formatter_class=argparse.RawDescriptionHelpFormatter,
+    )
+    p.add_argument("--scenario", nargs="+", default=["paper", "seven_joints"])
+    p.add_argument("--n-envs", type=int, nargs="+", default=[1, 2, 4, 8])
+    p.add_argument("--decisions", type=int, default=200, help="vector steps per block")
+    p.add_argument("--repeats", type=int, default=5)
+    p.add_argument("--repeat", type=int, default=20, help="plant steps per decision")
+    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--out", type=Path, default=Path("results") / "bench_vec_env.json")
+    a = p.parse_args(argv)
+    if min(a.n_envs) < 1 or a.decisions < 1 or a.repeats < 1 or a.repeat < 1:
+        p.error("--n-envs, --decisions, --repeats and --repeat must be >= 1")
+    from scripts.provenance import provenance
+
+    meta = provenance(["python", "-m", "scripts.bench_vec_env", *(argv or sys.argv[1:])])
+    results: list[dict[str, Any]] = []
+    for scenario in a.scenario:
+        for n in a.n_envs:
+            rows = measure(scenario, n, a.decisions, a.repeats, a.repeat, a.seed)
+            results += rows
+            by = {r["vec_env"]: r for r in rows}
+            print(
+                f"{scenario}, {n} envs, µs per plant step: "
+                + ", ".join(f"{k} {by[k]['us_per_plant_step_median']:.1f}" for k in by)
+                + f"; batched {by['batched']['speedup_vs_compiled_median']:.2f}x compiled, "
+                f"{by['batched']['speedup_vs_python_median']:.2f}x python"
+            )
+    out = {**meta, "provenance": meta, "results": results}
+    a.out.parent.mkdir(parents=True, exist_ok=True)
+    a.out.write_text(json.dumps(out, indent=2) + "\n")
+    print(f"wrote {a.out}")
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
