@@ -105,6 +105,7 @@ SOURCES: dict[str, Source] = {
         Source("loop", _B + "filter/loop/bench_loop.json"),
         Source("env_paper", _B + "env/paper.json"),
         Source("rlstep", _B + "rl/step_share/step_share.json"),
+        Source("vecenv", _B + "rl/vec_env/bench_vec_env.json"),
         Source("gridtime", _B + "compare/grid_wall_time.json"),
         Source("env_seven", _B + "env/seven_joints.json"),
         # the ablation block (see "The ablation" below)
@@ -256,8 +257,9 @@ _fact("grid.ratio", "gridtime", ("extrapolated_ratio_steps_to_iteration",), fixe
 
 # The env chain's share of SB3 training (rl/step_share/step_share.json)
 for algo in ("sac", "ppo"):
-    for path in ("python", "compiled"):
-        row = {"algo": algo, "decision_rate": path}
+    for path, vec in (("python", "dummy"), ("compiled", "dummy"), ("batched", "batched")):
+        row = {"algo": algo, "decision_rate": "python" if path == "python" else "compiled"}
+        row["vec_env"] = vec
         _fact(f"rlstep.{algo}.{path}.share", "rlstep", ("results", row, "env_share"), percent(0))
         _fact(f"rlstep.{algo}.{path}.learn_s", "rlstep", ("results", row, "learn_s"), sig(2))
         _fact(
@@ -269,15 +271,41 @@ for algo in ("sac", "ppo"):
 _fact(
     "rlstep.n_envs",
     "rlstep",
-    ("results", {"algo": "sac", "decision_rate": "compiled"}, "n_envs"),
+    ("results", {"algo": "sac", "decision_rate": "compiled", "vec_env": "dummy"}, "n_envs"),
     count,
 )
 _fact(
     "rlstep.timesteps",
     "rlstep",
-    ("results", {"algo": "sac", "decision_rate": "compiled"}, "timesteps"),
+    ("results", {"algo": "sac", "decision_rate": "compiled", "vec_env": "dummy"}, "timesteps"),
     count,
 )
+
+# N RL envs stepped together against N separate envs (rl/vec_env/bench_vec_env.json)
+for scen, key in (("paper", "one"), ("seven_joints", "seven")):
+    for n in (1, 2, 4, 8):
+        for vec in ("python", "compiled", "batched"):
+            row = {"scenario": scen, "n_envs": n, "vec_env": vec}
+            _fact(
+                f"vec.{key}.{n}.{vec}.us",
+                "vecenv",
+                ("results", row, "us_per_plant_step_median"),
+                sig(2),
+            )
+            _fact(
+                f"vec.{key}.{n}.{vec}.ratio",
+                "vecenv",
+                ("results", row, "ratio_to_bare_median"),
+                fixed(1),
+            )
+        row = {"scenario": scen, "n_envs": n, "vec_env": "batched"}
+        for other in ("compiled", "python"):
+            _fact(
+                f"vec.{key}.{n}.speedup_{other}",
+                "vecenv",
+                ("results", row, f"speedup_vs_{other}_median"),
+                fixed(2),
+            )
 
 # The whole filtered learning loop against bare mj_step (filter/loop/bench_loop.json)
 for scen, key in (("paper", "paper"), ("multi_joint", "two"), ("seven_joints", "seven")):
