@@ -87,16 +87,19 @@ def observer_gains(
     gmat = hmat.T @ np.diag(1.0 / np.array(rv)) @ hmat
     a_k, g_k, h_k = fs.T.copy(), gmat.copy(), qn.copy()
     eye = np.eye(3)
+    solve, concatenate, absolute = np.linalg.solve, np.concatenate, np.abs
     for _ in range(60):
-        w = np.linalg.solve(eye + g_k @ h_k, np.hstack([a_k, g_k]))
+        w = solve(eye + g_k @ h_k, concatenate((a_k, g_k), axis=1))
         wa, wg = w[:, :3], w[:, 3:]
         h_new = h_k + a_k.T @ h_k @ wa
         g_k = g_k + a_k @ wg @ a_k.T
         a_k = a_k @ wa
-        if np.allclose(h_new, h_k, rtol=1e-12, atol=1e-14):
-            h_k = h_new
-            break
+        # np.allclose(h_new, h_k, rtol=1e-12, atol=1e-14) on finite entries, without its
+        # Python overhead (a re-tune's solve runs inside a control step)
+        done = bool((absolute(h_new - h_k) <= 1e-14 + 1e-12 * absolute(h_k)).all())
         h_k = h_new
+        if done:
+            break
     p = s @ h_k @ s  # a-priori covariance in the original units
     p = 0.5 * (p + p.T)
     k_pos = p[:, 0] / (p[0, 0] + position_std**2)
