@@ -23,6 +23,7 @@ Panda model raises none in normal use (instabilities are warnings and auto-reset
 from __future__ import annotations
 
 import importlib
+import time
 from collections.abc import Mapping
 from typing import Any, Literal, NamedTuple, SupportsFloat
 
@@ -202,6 +203,7 @@ class _Run:
         self.infeasible = 0
         self.code = -1  # the filter's code of the last step run
         self.excess = 0.0  # the last step's excess over the box (N·m)
+        self.compiled_ns = 0  # wall time inside the kernel's calls
 
     def until(self, k: int, stop: int, pending: bool = False) -> tuple[int, int]:
         """Run from step k to sample ``stop`` (``pending``: sample k is not recorded yet);
@@ -211,6 +213,7 @@ class _Run:
             if fs is not None:
                 self.farr = (*fs.core.prepare(), self.flat)
             k_in = k
+            t0 = time.perf_counter_ns()
             k, why, code, bad, excess = K.run_steps(
                 k, stop, pending, es.model_address, es.data_address, es.dt, self.scratch,
                 self.u_nom, es.joint_index, es.torque_limit, es.qpos, es.qvel, es.ctrl,
@@ -222,6 +225,7 @@ class _Run:
                 law.kp, law.kd, law.torque_limit, law.log, law.q_columns, law.qd_columns,
                 *self.cols, *self.farr, *self.tr,
             )  # fmt: skip
+            self.compiled_ns += time.perf_counter_ns() - t0
             self.infeasible += bad
             if k > k_in:  # a step ran in this call: its code and excess are the last ones
                 self.code, self.excess = code, excess
@@ -300,20 +304,23 @@ def _end(env: gym.Env[Any, Any], agent: Any, info: Mapping[str, Any]) -> dict[st
 
 class CompiledDecisionRate(DecisionRate):
     """:class:`~panda_ilc_env.wrappers.DecisionRate` whose held plant steps run as one compiled
-    loop when the chain under it allows: an optional
-    :class:`~panda_ilc_env.wrappers.TrackingReward`, an optional
-    :class:`~agents.residual.ResidualAction` of the ``"residual_pd"`` formulation, at most one
-    safety filter on its numba backend, step-transparent gymnasium wrappers and a
-    :class:`~panda_ilc_env.env.PandaILCEnv`. It returns what :class:`DecisionRate` returns
-    (observation, summed reward, flags, the last plant step's ``info`` with the aggregates),
-    bit for bit (``tests/test_loop_fused.py``); the iteration's last plant step, and any chain
-    it cannot compile, run through the wrappers' own ``step``. :attr:`compiled_steps` counts the
-    plant steps it ran compiled; ``use_compiled = False`` runs :class:`DecisionRate`'s loop.
+        loop when the chain under it allows: an optional
+        :class:`~panda_ilc_env.wrappers.TrackingReward`, an optional
+        :class:`~agents.residual.ResidualAction` of the ``"residual_pd"`` formulation, at most one
+        safety filter on its numba backend, step-transparent gymnasium wrappers and a
+        :class:`~panda_ilc_env.env.PandaILCEnv`. It returns what :class:`DecisionRate` returns
+        (observation, summed reward, flags, the last plant step's ``info`` with the aggregates),
+        bit for bit (``tests/test_loop_fused.py``); the iteration's last plant step, and any chain
+        it cannot compile, run through the wrappers' own ``step``. :attr:`compiled_steps` counts the
+        plant steps it ran compiled and :attr:`compiled_ns` the wall time (ns) of the compiled calls
+    that ran them (the rest of a decision is Python: the filter's re-tunes and refits, the reward
+    terms, the records); ``use_compiled = False`` runs :class:`DecisionRate`'s loop.
     """
 
     def __init__(self, env: gym.Env[Any, Any], repeat: int = 20) -> None:
         super().__init__(env, repeat)
         self.compiled_steps = 0
+        self.compiled_ns = 0
         self.use_compiled = True
         self._plan: Any = None
         self._ready: tuple[Any, Any, int] | None = None
@@ -397,6 +404,7 @@ class CompiledDecisionRate(DecisionRate):
             if reward_w is not None:
                 reward_w.annotate(r_last, info)
         self.compiled_steps += totals.steps
+        self.compiled_ns += run.compiled_ns
         if why == _kernel.EXIT_DIVERGED:
             obs, env_r, terminated, truncated, info = run.end_diverged(k)
             if fs is not None:

@@ -15,7 +15,9 @@ per plant step). Every repeat runs one block of each, in rotating order, each bl
 start of an iteration (``--decisions`` vector steps, fewer than an iteration has, so no reset is
 timed); reported: medians over the repeats of the time per vector step and per plant step, and
 of the per-repeat ratios (``batched`` against ``compiled`` and ``python``, each against the bare
-step)::
+step), and the share of a vector step spent inside the compiled calls
+(:attr:`agents.loop.CompiledDecisionRate.compiled_ns`: the physics, the filter's step and the
+law; the rest is Python)::
 
     python -m scripts.bench_vec_env --out docs/benchmarks/rl/vec_env/bench_vec_env.json
     python -m scripts.bench_vec_env --scenario seven_joints --n-envs 4 --repeats 3
@@ -52,21 +54,37 @@ def _vec_env(kind: str, scenario: str, n_envs: int, repeat: int) -> Any:
     )  # fmt: skip
     venv = make_rl_vec_env(cfg, n_envs, seed=0, batched=kind == "batched", monitor=True)
     if kind == "python":
-        for rate in venv.get_attr("env"):  # NormalizedAction.env: the decision rate
-            while not isinstance(rate, CompiledDecisionRate):
-                rate = rate.env
+        for rate in _rates(venv, CompiledDecisionRate):
             rate.use_compiled = False
     return venv
 
 
-def _vec_block(venv: Any, actions: list[np.ndarray]) -> Callable[[], float]:
+def _rates(venv: Any, cls: type) -> list[Any]:
+    """The decision-rate wrapper of each env (under NormalizedAction)."""
+    out = []
+    for rate in venv.get_attr("env"):  # TrackingFeatures.env: NormalizedAction
+        while not isinstance(rate, cls):
+            rate = rate.env
+        out.append(rate)
+    return out
+
+
+def _vec_block(venv: Any, actions: list[np.ndarray], spent: list[float]) -> Callable[[], float]:
+    """One timed block; appends to ``spent`` the share of it inside the compiled calls."""
+    from agents.loop import CompiledDecisionRate
+
+    rates = _rates(venv, CompiledDecisionRate)
+
     def block() -> float:
         venv.reset()
         step = venv.step
+        ns0 = sum(r.compiled_ns for r in rates)
         t0 = time.perf_counter()
         for a in actions:
             step(a)
-        return (time.perf_counter() - t0) / len(actions)
+        wall = time.perf_counter() - t0
+        spent.append((sum(r.compiled_ns for r in rates) - ns0) * 1e-9 / wall)
+        return wall / len(actions)
 
     return block
 
@@ -106,7 +124,10 @@ def measure(
     rng = np.random.default_rng(seed)
     shape = (n_envs, *venvs["compiled"].action_space.shape)
     actions = [rng.uniform(-1.0, 1.0, shape).astype(np.float32) for _ in range(decisions)]
-    blocks: dict[str, Callable[[], float]] = {k: _vec_block(v, actions) for k, v in venvs.items()}
+    shares: dict[str, list[float]] = {k: [] for k in venvs}
+    blocks: dict[str, Callable[[], float]] = {
+        k: _vec_block(v, actions, shares[k]) for k, v in venvs.items()
+    }
     blocks["bare"] = _bare_block(venvs["compiled"], 2000)
     for b in blocks.values():  # compile and warm up
         b()
@@ -130,6 +151,8 @@ def measure(
             "ratio_to_bare_median": statistics.median(
                 p / b for p, b in zip(plant[k], bare, strict=True)
             ),
+            # the share of the vector step inside the compiled calls (physics, filter, law)
+            "compiled_share_median": statistics.median(shares[k][1:]),
             "repeats": repeats,
             "decisions": decisions,
             "repeat": repeat,

@@ -192,3 +192,22 @@ def test_log_error_rewards_are_rewrites() -> None:
     many = env.rewards(r)
     one = [env.rewrite(0.0, {"reward_tracking": x}) for x in r]
     assert many.tolist() == one
+
+
+def test_compiled_time_is_counted_and_within_the_wall_time() -> None:
+    pytest.importorskip("numba", reason="the compiled decision rate needs the fast extra")
+    import time
+
+    from agents.loop import CompiledDecisionRate
+
+    env = make_rl_env(RLEnvConfig(scenario="paper", env_kwargs={"duration": 0.51}))
+    rate = env
+    while not isinstance(rate, CompiledDecisionRate):
+        rate = rate.env  # type: ignore[attr-defined]
+    env.reset(seed=0)
+    t0 = time.perf_counter_ns()
+    for _ in range(20):
+        env.step(np.zeros(1, dtype=np.float32))
+    wall = time.perf_counter_ns() - t0
+    assert rate.compiled_steps == 20 * 20
+    assert 0 < rate.compiled_ns < wall
