@@ -299,6 +299,12 @@ for scen, key in (("paper", "one"), ("seven_joints", "seven")):
                 fixed(1),
             )
         row = {"scenario": scen, "n_envs": n, "vec_env": "batched"}
+        _fact(
+            f"vec.{key}.{n}.compiled_share",
+            "vecenv",
+            ("results", row, "compiled_share_median"),
+            percent(0),
+        )
         for other in ("compiled", "python"):
             _fact(
                 f"vec.{key}.{n}.speedup_{other}",
