@@ -3,7 +3,9 @@ steps when every component of the chain provides its compiled part.
 
 A chain is fusable when the env is a :class:`~panda_ilc_env.env.PandaILCEnv` (its own step),
 every wrapper between the caller and it is step-transparent (gymnasium's ``OrderEnforcing`` and
-``PassiveEnvChecker``) or is the safety filter on the numba backend
+``PassiveEnvChecker``, or a wrapper class that declares ``step_transparent = True`` and has an
+``episode_ended()`` hook, such as :class:`~panda_ilc_env.wrappers.TaskSampler`) or is the safety
+filter on the numba backend
 (:meth:`~safety_filter.wrapper.SafetyFilterWrapper.fusion_stage`), and the agent acts by a
 :class:`~agents.law.FeedbackLaw` (the iterative agents and :class:`~agents.pd.PDAgent`).
 Otherwise the Python path runs, unchanged. :func:`loop_backend` says which path a pair takes and
@@ -118,39 +120,56 @@ def _load_kernel() -> str | None:
     return _kernel_error
 
 
-def _chain(env: gym.Env[Any, Any]) -> tuple[list[Any], Any, str | None]:
-    """The filter wrappers of ``env`` (outermost first), its base env, or why the chain has no
+class _Chain(NamedTuple):
+    filters: list[Any]
+    """The safety-filter wrappers, outermost first."""
+    base: Any
+    """The PandaILCEnv (None when the chain has no compiled loop)."""
+    observers: list[Any]
+    """Step-transparent wrappers (``step_transparent = True``): told of an episode that ends
+    inside compiled code (``episode_ended()``)."""
+    why: str | None
+    """Why the chain has no compiled loop (None: it has one)."""
+
+
+def _chain(env: gym.Env[Any, Any]) -> _Chain:
+    """The filter wrappers of ``env``, its base env and observers, or why the chain has no
     compiled loop (the kernel, a wrapper, the env or the filter's backend)."""
     from panda_ilc_env.env import PandaILCEnv
     from safety_filter.wrapper import SafetyFilterWrapper
 
     reason = _load_kernel()
     if reason is not None:
-        return [], None, reason
+        return _Chain([], None, [], reason)
     filters: list[Any] = []
+    observers: list[Any] = []
     e: Any = env
     while isinstance(e, gym.Wrapper):
         if "step" in vars(e):  # a step set on the instance: it must run
-            return filters, None, f"wrapper {type(e).__name__} has a step of its own"
+            return _Chain(filters, None, [], f"wrapper {type(e).__name__} has a step of its own")
         if isinstance(e, SafetyFilterWrapper):
             filters.append(e)
+        elif getattr(type(e), "step_transparent", False) is True and callable(
+            getattr(e, "episode_ended", None)
+        ):
+            observers.append(e)
         elif (
             type(e).__name__ not in _TRANSPARENT or type(e).__module__.split(".")[0] != "gymnasium"
         ):
-            return filters, None, f"wrapper {type(e).__name__} has no compiled step"
+            return _Chain(filters, None, [], f"wrapper {type(e).__name__} has no compiled step")
         e = e.env
     if type(e) is not PandaILCEnv:
-        return filters, None, f"env {type(e).__name__} has no compiled step"
+        return _Chain(filters, None, [], f"env {type(e).__name__} has no compiled step")
     if {"step", "_step1", "_step_n"} & vars(e).keys():
-        return filters, None, "the env has a step set on the instance"
+        return _Chain(filters, None, [], "the env has a step set on the instance")
     if len(filters) > 1:
-        return filters, None, "more than one safety filter in the chain"
+        return _Chain(filters, None, [], "more than one safety filter in the chain")
     if filters and filters[0].filter_backend != "numba":
         fb = filters[0].filter_backend
         if fb is None:
-            return filters, None, "the safety filter's core has no compiled step"
-        return filters, None, f"the safety filter runs on its {fb} backend"
-    return filters, e, None
+            return _Chain(filters, None, [], "the safety filter's core has no compiled step")
+        return _Chain(filters, None, [], f"the safety filter runs on its {fb} backend")
+    return _Chain(filters, e, observers, None)
 
 
 def loop_backend(env: gym.Env[Any, Any], agent: Any, backend: LoopBackend = "auto") -> LoopChoice:
@@ -162,7 +181,7 @@ def loop_backend(env: gym.Env[Any, Any], agent: Any, backend: LoopBackend = "aut
         raise AgentError(f"unknown loop backend {backend!r}; valid: {', '.join(LOOP_BACKENDS)}")
     if backend == "python":
         return LoopChoice("python", 'backend="python" was asked for')
-    _, _, reason = _chain(env)
+    reason = _chain(env).why
     if reason is None and not callable(getattr(agent, "feedback_law", None)):
         reason = f"agent {type(agent).__name__} has no feedback_law()"
     if reason is None and "act" in vars(agent):
@@ -180,10 +199,16 @@ class _Run:
     re-tunes, the first step's warning check)."""
 
     def __init__(
-        self, es: Any, law: FeedbackLaw, fs: Any, trace: IterationTrace | None = None
+        self,
+        es: Any,
+        law: FeedbackLaw,
+        fs: Any,
+        trace: IterationTrace | None = None,
+        observers: list[Any] | tuple[Any, ...] = (),
     ) -> None:
         n = es.joint_index.shape[0]
         self.es, self.law, self.fs = es, law, fs
+        self.observers = observers
         self.scratch = np.zeros(1)
         self.u_nom = np.zeros(n)
         self.flat = np.zeros(9 * n)
@@ -257,6 +282,9 @@ class _Run:
         if self.fs is not None:
             self.fs.resume(k, obs, self.infeasible)
             self.fs.stepped(k, obs, terminated or truncated)
+        if terminated or truncated:
+            for w in self.observers:
+                w.episode_ended()
         return obs, reward, terminated, truncated, info
 
 
@@ -266,7 +294,7 @@ def run_fused(
     """Run the current iteration (``env`` just reset, ``agent.start_iteration`` done) on the
     compiled path, filling ``trace`` if given; None, with nothing run, when a component
     declines this iteration."""
-    filters, base, reason = _chain(env)
+    filters, base, observers, reason = _chain(env)
     if reason is not None:
         return None
     es = base.fusion_stage()
@@ -274,7 +302,7 @@ def run_fused(
     fs = filters[0].fusion_stage() if filters else None
     if es is None or law is None or (filters and fs is None):
         return None
-    run = _Run(es, law, fs, trace)
+    run = _Run(es, law, fs, trace, observers)
     k, why = run.until(0, es.horizon - 1)
     if why == _kernel.EXIT_DIVERGED:
         info = run.end_diverged(k)[4]
@@ -304,17 +332,19 @@ def _end(env: gym.Env[Any, Any], agent: Any, info: Mapping[str, Any]) -> dict[st
 
 class CompiledDecisionRate(DecisionRate):
     """:class:`~panda_ilc_env.wrappers.DecisionRate` whose held plant steps run as one compiled
-        loop when the chain under it allows: an optional
-        :class:`~panda_ilc_env.wrappers.TrackingReward`, an optional
-        :class:`~agents.residual.ResidualAction` of the ``"residual_pd"`` formulation, at most one
-        safety filter on its numba backend, step-transparent gymnasium wrappers and a
-        :class:`~panda_ilc_env.env.PandaILCEnv`. It returns what :class:`DecisionRate` returns
-        (observation, summed reward, flags, the last plant step's ``info`` with the aggregates),
-        bit for bit (``tests/test_loop_fused.py``); the iteration's last plant step, and any chain
-        it cannot compile, run through the wrappers' own ``step``. :attr:`compiled_steps` counts the
-        plant steps it ran compiled and :attr:`compiled_ns` the wall time (ns) of the compiled calls
-    that ran them (the rest of a decision is Python: the filter's re-tunes and refits, the reward
-    terms, the records); ``use_compiled = False`` runs :class:`DecisionRate`'s loop.
+    loop when the chain under it allows: an optional
+    :class:`~panda_ilc_env.wrappers.TrackingReward`, an optional
+    :class:`~agents.residual.ResidualAction` of the ``"residual_pd"`` formulation, at most one
+    safety filter on its numba backend, step-transparent wrappers (gymnasium's checkers, a
+    :class:`~panda_ilc_env.wrappers.TaskSampler`) and a :class:`~panda_ilc_env.env.PandaILCEnv`.
+    It returns what :class:`DecisionRate` returns (observation, summed reward, flags, the last
+    plant step's ``info`` with the aggregates), bit for bit for one joint
+    (``tests/test_loop_fused.py``, ``tests/test_vec_env.py``); the iteration's last plant step,
+    and any chain it cannot compile, run through the wrappers' own ``step``. The chain is looked
+    at once per iteration. :attr:`compiled_steps` counts the plant steps it ran compiled and
+    :attr:`compiled_ns` the wall time (ns) of the compiled calls that ran them (the rest of a
+    decision is Python: the filter's re-tunes and refits, the reward terms, the records);
+    ``use_compiled = False`` runs :class:`DecisionRate`'s loop.
     """
 
     def __init__(self, env: gym.Env[Any, Any], repeat: int = 20) -> None:
@@ -345,7 +375,7 @@ class CompiledDecisionRate(DecisionRate):
         self._ready = (layers, es, layers[3].iteration)
         return layers, es
 
-    def _layers(self) -> tuple[Any, Any, list[Any], Any] | None:
+    def _layers(self) -> tuple[Any, Any, list[Any], Any, list[Any]] | None:
         from agents.residual import ResidualAction
         from panda_ilc_env.wrappers import TrackingReward
 
@@ -355,8 +385,8 @@ class CompiledDecisionRate(DecisionRate):
             reward, e = e, e.env
         if type(e) is ResidualAction:
             residual, e = e, e.env
-        filters, base, why = _chain(e)
-        return None if why is not None else (reward, residual, filters, base)
+        filters, base, observers, why = _chain(e)
+        return None if why is not None else (reward, residual, filters, base, observers)
 
     def step(self, action: Any) -> tuple[Any, SupportsFloat, bool, bool, dict[str, Any]]:
         """Apply ``action`` for up to ``repeat`` plant steps (compiled where it can)."""
@@ -366,7 +396,7 @@ class CompiledDecisionRate(DecisionRate):
         if ready is None:
             return super().step(action)
         layers, es = ready
-        reward_w, residual, filters, base = layers
+        reward_w, residual, filters, base, observers = layers
         k0 = base.step_index
         m = min(self.repeat, es.horizon - 1 - k0)  # the iteration's last step: the env's own
         fs = filters[0].fusion_stage() if filters else None
@@ -385,7 +415,7 @@ class CompiledDecisionRate(DecisionRate):
             )  # fmt: skip
         if m <= 0 or law is None or (filters and (fs is None or fs.k != k0)):
             return super().step(action)
-        run = _Run(es, law, fs)
+        run = _Run(es, law, fs, observers=observers)
         k, why = run.until(k0, k0 + m)
         totals = DecisionTotals()
 

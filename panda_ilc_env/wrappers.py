@@ -19,7 +19,7 @@ import math
 import time
 from collections.abc import Callable, Mapping
 from dataclasses import dataclass
-from typing import Any, Literal, SupportsFloat
+from typing import Any, ClassVar, Literal, SupportsFloat
 
 import gymnasium as gym
 import numpy as np
@@ -509,12 +509,21 @@ class TaskSampler(gym.Wrapper[Any, Any, Any, Any]):
             return self.env.reset(seed=int(self._rng.integers(2**31)), options=options)
         return self.env.reset(options=options)
 
+    step_transparent: ClassVar[bool] = True
+    """Its step returns the inner step's values unchanged and only counts episode ends: a
+    compiled loop may step the env under it directly, calling :meth:`episode_ended` when an
+    episode ends inside compiled code (:mod:`agents.loop`)."""
+
     def step(self, action: Any) -> tuple[Any, SupportsFloat, bool, bool, dict[str, Any]]:
         """One step of the current task's env; counts finished iterations."""
         obs, reward, terminated, truncated, info = self.env.step(action)
         if terminated or truncated:
-            self._done_on_task += 1
+            self.episode_ended()
         return obs, reward, terminated, truncated, info
+
+    def episode_ended(self) -> None:
+        """Count one finished iteration of the current task."""
+        self._done_on_task += 1
 
 
 class StepTimer(gym.Wrapper[Any, Any, Any, Any], gym.utils.RecordConstructorArgs):

@@ -211,3 +211,69 @@ def test_compiled_time_is_counted_and_within_the_wall_time() -> None:
     wall = time.perf_counter_ns() - t0
     assert rate.compiled_steps == 20 * 20
     assert 0 < rate.compiled_ns < wall
+
+
+def _python_rates(venv: Any) -> None:
+    from agents.loop import CompiledDecisionRate
+
+    for rate in venv.get_attr("env"):
+        while not isinstance(rate, CompiledDecisionRate):
+            rate = rate.env
+        rate.use_compiled = False
+
+
+@pytest.mark.parametrize("filter_name", ["none", "dhi-cbf"])
+def test_mixed_tasks_compile_and_match_the_python_decision_rate(filter_name: str) -> None:
+    """The shipped checkpoints' training chain (a TaskSampler drawing a task per iteration)
+    runs its held steps compiled, with the numbers of the Python decision rate."""
+    pytest.importorskip("numba", reason="the compiled decision rate needs the fast extra")
+    cfg = RLEnvConfig(
+        scenario="paper", env_kwargs={"duration": 0.51}, filter=filter_name,
+        formulation="residual_pd", reward="log_error", tasks="mixed", iterations_per_task=1,
+    )  # fmt: skip
+    ref_env = make_rl_vec_env(cfg, 2, seed=6, batched=False)
+    _python_rates(ref_env)
+    ref = _run(ref_env, 80, seed=3)
+    venv = make_rl_vec_env(cfg, 2, seed=6, batched=True)
+    got = _run(venv, 80, seed=3)
+    _compare(ref, got)
+    assert venv.get_attr("tasks_drawn") == ref_env.get_attr("tasks_drawn")
+    assert min(venv.get_attr("tasks_drawn")) >= 3  # tasks were swapped
+    from agents.loop import CompiledDecisionRate
+
+    for rate in venv.get_attr("env"):
+        while not isinstance(rate, CompiledDecisionRate):
+            rate = rate.env
+        assert rate.compiled_steps > 0
+
+
+def test_a_task_sampler_counts_an_iteration_that_diverged_in_compiled_code() -> None:
+    pytest.importorskip("numba", reason="the compiled decision rate needs the fast extra")
+    from agents.loop import CompiledDecisionRate
+    from agents.residual import ResidualAction, ResidualLaw
+    from panda_ilc_env.wrappers import NormalizedAction, TaskSampler
+
+    def unstable(rng: np.random.Generator) -> Any:
+        env = PandaILCEnv("paper", duration=1.0)
+        env.model.dof_damping[0] = -1e6
+        return env
+
+    drawn = []
+    for compiled in (False, True):
+        sampler = TaskSampler(unstable, iterations_per_task=2, seed=0)
+        rate = CompiledDecisionRate(ResidualAction(sampler, ResidualLaw("residual_pd")), 20)
+        rate.use_compiled = compiled
+        env = NormalizedAction(rate)
+        env.reset(seed=0)
+        seen = []
+        for _ in range(5):  # five diverged iterations: a new task after every second one
+            while True:
+                step = env.step(np.array([0.3], dtype=np.float32))
+                if step[2] or step[3]:
+                    assert step[4]["unstable"] is True
+                    break
+            env.reset()
+            seen.append(sampler.tasks_drawn)
+        drawn.append(seen)
+        assert (rate.compiled_steps > 0) == compiled
+    assert drawn[0] == drawn[1] == [2, 3, 3, 4, 4]  # the seeded reset draws the second
