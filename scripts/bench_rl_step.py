@@ -1,8 +1,10 @@
 """Where the time of RL training goes: the env chain's steps against the learner's own work.
 
 Trains SB3 on the project's RL env (:func:`agents.sb3.make_rl_env`: features → normalised
-action → decision rate → [log-error reward] → [residual PD] → filter → PandaILC-v0, in a
-``DummyVecEnv`` of ``--n-envs`` envs) for ``--timesteps`` decisions and times every
+action → decision rate → [log-error reward] → [residual PD] → [filter] → PandaILC-v0, in a
+vector env of ``--n-envs`` envs; the chains of ``scripts.bench_vec_env``: ``filtered``, the
+paper task behind the DHI-CBF filter, and ``shipped``, the chain of the shipped checkpoint
+``residual_pd_sac_s0``, mixed tasks without a filter) for ``--timesteps`` decisions and times every
 ``VecEnv.step`` (all envs, all held plant steps, the filter included) against the whole
 ``learn`` call, in the same run. The share of the env in training bounds what any faster env
 path (a compiled or batched vector env) can save there: a share s saves at most a fraction s.
@@ -14,7 +16,7 @@ default of :func:`agents.sb3.make_rl_env`), and in :class:`agents.vec_env.Batche
 
 Usage::
 
-    python -m scripts.bench_rl_step --out docs/benchmarks/rl/step_share.json
+    python -m scripts.bench_rl_step --out docs/benchmarks/rl/step_share/step_share.json
     python -m scripts.bench_rl_step --algo ppo --n-envs 4 --timesteps 4000
 """
 
@@ -45,22 +47,22 @@ def measure(
     seed: int,
     compiled: bool = True,
     vec_env: str = "dummy",
+    chain: str = "filtered",
 ) -> dict[str, Any]:
     """Train ``algo`` for ``timesteps`` decisions and time the env's steps inside it (s);
     ``compiled``: the held plant steps on the compiled loop
     (:class:`agents.loop.CompiledDecisionRate`), else in Python; ``vec_env``: "dummy" (SB3's
-    ``DummyVecEnv``) or "batched" (:class:`agents.vec_env.BatchedRLVecEnv`)."""
+    ``DummyVecEnv``) or "batched" (:class:`agents.vec_env.BatchedRLVecEnv`); ``chain``: one of
+    :data:`scripts.bench_vec_env.CHAINS`."""
     import torch
 
     from agents.loop import CompiledDecisionRate
-    from agents.sb3 import RLEnvConfig, algorithm_class
+    from agents.sb3 import algorithm_class
     from agents.vec_env import make_rl_vec_env
+    from scripts.bench_vec_env import chain_config
 
     torch.set_num_threads(1)
-    cfg = RLEnvConfig(
-        scenario="paper", filter="dhi-cbf", repeat=repeat, formulation="residual_pd",
-        reward="log_error",
-    )  # fmt: skip  # the chain of the README's best RL agent
+    cfg = chain_config(chain, "paper", repeat)
     venv = make_rl_vec_env(cfg, n_envs, seed=seed, batched=vec_env == "batched")
     for e in venv.get_attr("env"):
         w: Any = e
@@ -101,6 +103,7 @@ def measure(
     venv.close()
     return {
         "algo": algo,
+        "chain": chain,
         "decision_rate": "compiled" if compiled else "python",
         "vec_env": vec_env,
         "n_envs": n_envs,
@@ -125,6 +128,13 @@ def main(argv: Sequence[str] | None = None) -> int:
     )
     p.add_argument("--algo", nargs="+", default=["sac", "ppo"], choices=("ppo", "sac", "td3"))
     p.add_argument("--n-envs", type=int, default=4)
+    p.add_argument(
+        "--chains",
+        nargs="+",
+        choices=("filtered", "shipped"),
+        default=["filtered", "shipped"],
+        help="the training chains (scripts.bench_vec_env.CHAINS)",
+    )
     p.add_argument("--timesteps", type=int, default=3000, help="decisions per algorithm")
     p.add_argument("--repeat", type=int, default=20, help="plant steps per decision")
     p.add_argument("--learning-starts", type=int, default=500, help="SAC/TD3 random steps")
@@ -137,7 +147,10 @@ def main(argv: Sequence[str] | None = None) -> int:
 
     meta = provenance(["python", "-m", "scripts.bench_rl_step", *(argv or sys.argv[1:])])
     results = [
-        measure(algo, a.n_envs, a.timesteps, a.repeat, a.learning_starts, a.seed, compiled, vec)
+        measure(
+            algo, a.n_envs, a.timesteps, a.repeat, a.learning_starts, a.seed, compiled, vec, chain
+        )
+        for chain in a.chains
         for algo in a.algo
         for compiled, vec in VARIANTS
     ]
@@ -146,7 +159,7 @@ def main(argv: Sequence[str] | None = None) -> int:
     a.out.write_text(json.dumps(out, indent=2) + "\n")
     for r in results:
         print(
-            f"{r['algo']} ({r['decision_rate']} decision rate, {r['vec_env']}): "
+            f"{r['chain']} {r['algo']} ({r['decision_rate']} decision rate, {r['vec_env']}): "
             f"learn {r['learn_s']:.1f} s, "
             f"env steps {r['env_step_s']:.1f} s "
             f"({100 * r['env_share']:.0f} %), chain alone {r['env_alone_us_per_plant_step']:.1f} "

@@ -1,8 +1,10 @@
 """N RL training envs stepped together against N separate envs: time per plant step.
 
-Three vector envs over the same N chains (:func:`agents.sb3.make_rl_env` of ``--scenario`` with
-the DHI-CBF filter, the residual-PD formulation and the log-error reward: the chain of the
-README's best RL agent), given the same random actions:
+Two training chains (:func:`agents.sb3.make_rl_env`): ``filtered``, ``--scenario`` behind the
+DHI-CBF filter with the residual-PD formulation and the log-error reward; ``shipped``, the chain
+the shipped checkpoint ``checkpoints/residual_pd_sac_s0`` was trained on (its ``config.json``:
+residual PD, log-error reward, no filter, a task drawn per iteration from the mixed set). Three
+vector envs over the same N chains, given the same random actions:
 
 - ``python``: SB3's ``DummyVecEnv``, the held plant steps in Python (``DecisionRate``);
 - ``compiled``: ``DummyVecEnv``, each env's held steps on its compiled loop
@@ -20,7 +22,7 @@ step), and the share of a vector step spent inside the compiled calls
 law; the rest is Python)::
 
     python -m scripts.bench_vec_env --out docs/benchmarks/rl/vec_env/bench_vec_env.json
-    python -m scripts.bench_vec_env --scenario seven_joints --n-envs 4 --repeats 3
+    python -m scripts.bench_vec_env --chains filtered --scenario seven_joints --n-envs 4
 """
 
 from __future__ import annotations
@@ -38,20 +40,34 @@ from typing import Any
 import mujoco
 import numpy as np
 
-__all__ = ["VEC_ENVS", "main", "measure"]
+__all__ = ["CHAINS", "VEC_ENVS", "chain_config", "main", "measure"]
 
 VEC_ENVS = ("python", "compiled", "batched")
 
 
-def _vec_env(kind: str, scenario: str, n_envs: int, repeat: int) -> Any:
-    from agents.loop import CompiledDecisionRate
+CHAINS = ("filtered", "shipped")
+SHIPPED = Path(__file__).resolve().parent.parent / "checkpoints" / "residual_pd_sac_s0"
+
+
+def chain_config(chain: str, scenario: str, repeat: int) -> Any:
+    """The :class:`~agents.sb3.RLEnvConfig` of a chain (``scenario``: the filtered chain's)."""
     from agents.sb3 import RLEnvConfig
+
+    if chain == "filtered":
+        return RLEnvConfig(
+            scenario=scenario, filter="dhi-cbf", repeat=repeat, formulation="residual_pd",
+            reward="log_error",
+        )  # fmt: skip
+    if chain == "shipped":
+        env = json.loads((SHIPPED / "config.json").read_text())["env"]
+        return RLEnvConfig.from_dict({**env, "repeat": repeat})
+    raise SystemExit(f"unknown chain {chain!r}; valid: {', '.join(CHAINS)}")
+
+
+def _vec_env(kind: str, cfg: Any, n_envs: int) -> Any:
+    from agents.loop import CompiledDecisionRate
     from agents.vec_env import make_rl_vec_env
 
-    cfg = RLEnvConfig(
-        scenario=scenario, filter="dhi-cbf", repeat=repeat, formulation="residual_pd",
-        reward="log_error",
-    )  # fmt: skip
     venv = make_rl_vec_env(cfg, n_envs, seed=0, batched=kind == "batched", monitor=True)
     if kind == "python":
         for rate in _rates(venv, CompiledDecisionRate):
@@ -114,10 +130,13 @@ def _bare_block(venv: Any, steps: int) -> Callable[[], float]:
 
 
 def measure(
-    scenario: str, n_envs: int, decisions: int, repeats: int, repeat: int, seed: int
+    chain: str, scenario: str, n_envs: int, decisions: int, repeats: int, repeat: int, seed: int
 ) -> list[dict[str, Any]]:
-    """One row per vector env (and the bare step) for ``n_envs`` envs of ``scenario``."""
-    venvs = {kind: _vec_env(kind, scenario, n_envs, repeat) for kind in VEC_ENVS}
+    """One row per vector env (and the bare step) for ``n_envs`` envs of a chain."""
+    cfg = chain_config(chain, scenario, repeat)
+    if cfg.tasks == "mixed":
+        scenario = "mixed"
+    venvs = {kind: _vec_env(kind, cfg, n_envs) for kind in VEC_ENVS}
     horizon = venvs["compiled"].get_attr("unwrapped", indices=[0])[0].horizon
     if decisions * repeat >= horizon:
         raise SystemExit(f"--decisions must be below {horizon // repeat} (one iteration)")
@@ -143,6 +162,7 @@ def measure(
     rows: list[dict[str, Any]] = []
     for k in VEC_ENVS:
         row: dict[str, Any] = {
+            "chain": chain,
             "scenario": scenario,
             "n_envs": n_envs,
             "vec_env": k,
@@ -165,6 +185,7 @@ def measure(
         rows.append(row)
     rows.append(
         {
+            "chain": chain,
             "scenario": scenario,
             "n_envs": n_envs,
             "vec_env": "bare_mj_step",
@@ -182,7 +203,10 @@ def main(argv: Sequence[str] | None = None) -> int:
         description=__doc__,
         formatter_class=argparse.RawDescriptionHelpFormatter,
     )
-    p.add_argument("--scenario", nargs="+", default=["paper", "seven_joints"])
+    p.add_argument("--chains", nargs="+", choices=CHAINS, default=list(CHAINS))
+    p.add_argument(
+        "--scenario", nargs="+", default=["paper", "seven_joints"], help="of the filtered chain"
+    )
     p.add_argument("--n-envs", type=int, nargs="+", default=[1, 2, 4, 8])
     p.add_argument("--decisions", type=int, default=200, help="vector steps per block")
     p.add_argument("--repeats", type=int, default=5)
@@ -196,13 +220,14 @@ def main(argv: Sequence[str] | None = None) -> int:
 
     meta = provenance(["python", "-m", "scripts.bench_vec_env", *(argv or sys.argv[1:])])
     results: list[dict[str, Any]] = []
-    for scenario in a.scenario:
+    runs = [(c, s) for c in a.chains for s in (a.scenario if c == "filtered" else ["paper"])]
+    for chain, scenario in runs:
         for n in a.n_envs:
-            rows = measure(scenario, n, a.decisions, a.repeats, a.repeat, a.seed)
+            rows = measure(chain, scenario, n, a.decisions, a.repeats, a.repeat, a.seed)
             results += rows
             by = {r["vec_env"]: r for r in rows}
             print(
-                f"{scenario}, {n} envs, µs per plant step: "
+                f"{chain} {rows[0]['scenario']}, {n} envs, µs per plant step: "
                 + ", ".join(f"{k} {by[k]['us_per_plant_step_median']:.1f}" for k in by)
                 + f"; batched {by['batched']['speedup_vs_compiled_median']:.2f}x compiled, "
                 f"{by['batched']['speedup_vs_python_median']:.2f}x python"

@@ -17,6 +17,7 @@ def test_bench_rl_step_times_both_paths_with_provenance(tmp_path: Path) -> None:
 
     out = tmp_path / "share.json"
     args = ["--algo", "ppo", "--n-envs", "1", "--timesteps", "64", "--repeat", "5"]
+    args += ["--chains", "shipped"]
     assert bench_rl_step.main([*args, "--out", str(out)]) == 0
     data = json.loads(out.read_text())
     assert data["command"].startswith("python -m scripts.bench_rl_step --algo ppo")

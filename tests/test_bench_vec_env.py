@@ -15,17 +15,21 @@ def test_bench_vec_env_times_every_vector_env(tmp_path: Path) -> None:
 
     out = tmp_path / "vec.json"
     args = ["--scenario", "paper", "--n-envs", "2", "--decisions", "5", "--repeats", "2"]
+    args += ["--chains", "filtered", "shipped"]
     assert bench_vec_env.main([*args, "--out", str(out)]) == 0
     data = json.loads(out.read_text())
     assert data["command"].startswith("python -m scripts.bench_vec_env --scenario paper")
-    rows = {r["vec_env"]: r for r in data["results"]}
-    assert list(rows) == ["python", "compiled", "batched", "bare_mj_step"]
-    for k in ("python", "compiled", "batched"):
-        r = rows[k]
-        assert r["n_envs"] == 2 and r["decisions"] == 5
-        # per plant step against the same-run bare step: whatever the machine's speed
-        assert r["us_per_plant_step_median"] > 0.0 and r["ratio_to_bare_median"] > 0.0
-    assert rows["batched"]["speedup_vs_python_median"] > 0.0
+    for chain, scenario in (("filtered", "paper"), ("shipped", "mixed")):
+        rows = {r["vec_env"]: r for r in data["results"] if r["chain"] == chain}
+        assert list(rows) == ["python", "compiled", "batched", "bare_mj_step"]
+        for k in ("python", "compiled", "batched"):
+            r = rows[k]
+            assert r["n_envs"] == 2 and r["decisions"] == 5 and r["scenario"] == scenario
+            # per plant step against the same-run bare step: whatever the machine's speed
+            assert r["us_per_plant_step_median"] > 0.0 and r["ratio_to_bare_median"] > 0.0
+        # the python rows run no compiled step; the others do
+        assert rows["python"]["compiled_share_median"] == 0.0
+        assert 0.0 < rows["batched"]["compiled_share_median"] < 1.0
 
 
 def test_bench_vec_env_refuses_a_block_longer_than_an_iteration(tmp_path: Path) -> None:

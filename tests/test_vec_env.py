@@ -247,6 +247,7 @@ def test_mixed_tasks_compile_and_match_the_python_decision_rate(filter_name: str
         assert rate.compiled_steps > 0
 
 
+@pytest.mark.usefixtures("in_tmp_dir")  # MuJoCo writes its warning log to the working directory
 def test_a_task_sampler_counts_an_iteration_that_diverged_in_compiled_code() -> None:
     pytest.importorskip("numba", reason="the compiled decision rate needs the fast extra")
     from agents.loop import CompiledDecisionRate
