@@ -256,36 +256,30 @@ _fact("grid.sample_iterations", "gridtime", ("settings", "iterations_per_measure
 _fact("grid.ratio", "gridtime", ("extrapolated_ratio_steps_to_iteration",), fixed(1))
 
 # The env chain's share of SB3 training (rl/step_share/step_share.json)
-for algo in ("sac", "ppo"):
-    for path, vec in (("python", "dummy"), ("compiled", "dummy"), ("batched", "batched")):
-        row = {"algo": algo, "decision_rate": "python" if path == "python" else "compiled"}
-        row["vec_env"] = vec
-        _fact(f"rlstep.{algo}.{path}.share", "rlstep", ("results", row, "env_share"), percent(0))
-        _fact(f"rlstep.{algo}.{path}.learn_s", "rlstep", ("results", row, "learn_s"), sig(2))
-        _fact(
-            f"rlstep.{algo}.{path}.plant_us",
-            "rlstep",
-            ("results", row, "env_alone_us_per_plant_step"),
-            sig(2),
-        )
-_fact(
-    "rlstep.n_envs",
-    "rlstep",
-    ("results", {"algo": "sac", "decision_rate": "compiled", "vec_env": "dummy"}, "n_envs"),
-    count,
-)
-_fact(
-    "rlstep.timesteps",
-    "rlstep",
-    ("results", {"algo": "sac", "decision_rate": "compiled", "vec_env": "dummy"}, "timesteps"),
-    count,
-)
+for chain in ("filtered", "shipped"):
+    for algo in ("sac", "ppo"):
+        for path, vec in (("python", "dummy"), ("compiled", "dummy"), ("batched", "batched")):
+            row = {"chain": chain, "algo": algo, "vec_env": vec}
+            row["decision_rate"] = "python" if path == "python" else "compiled"
+            key = f"rlstep.{chain}.{algo}.{path}"
+            _fact(f"{key}.share", "rlstep", ("results", row, "env_share"), percent(0))
+            _fact(f"{key}.learn_s", "rlstep", ("results", row, "learn_s"), sig(2))
+            _fact(
+                f"{key}.plant_us", "rlstep", ("results", row, "env_alone_us_per_plant_step"), sig(2)
+            )
+_RL0 = {"chain": "filtered", "algo": "sac", "decision_rate": "compiled", "vec_env": "dummy"}
+_fact("rlstep.n_envs", "rlstep", ("results", _RL0, "n_envs"), count)
+_fact("rlstep.timesteps", "rlstep", ("results", _RL0, "timesteps"), count)
 
 # N RL envs stepped together against N separate envs (rl/vec_env/bench_vec_env.json)
-for scen, key in (("paper", "one"), ("seven_joints", "seven")):
+for chain, scen, key in (
+    ("filtered", "paper", "one"),
+    ("filtered", "seven_joints", "seven"),
+    ("shipped", "mixed", "shipped"),
+):
     for n in (1, 2, 4, 8):
         for vec in ("python", "compiled", "batched"):
-            row = {"scenario": scen, "n_envs": n, "vec_env": vec}
+            row = {"chain": chain, "scenario": scen, "n_envs": n, "vec_env": vec}
             _fact(
                 f"vec.{key}.{n}.{vec}.us",
                 "vecenv",
@@ -298,7 +292,7 @@ for scen, key in (("paper", "one"), ("seven_joints", "seven")):
                 ("results", row, "ratio_to_bare_median"),
                 fixed(1),
             )
-        row = {"scenario": scen, "n_envs": n, "vec_env": "batched"}
+        row = {"chain": chain, "scenario": scen, "n_envs": n, "vec_env": "batched"}
         _fact(
             f"vec.{key}.{n}.compiled_share",
             "vecenv",
