@@ -7,6 +7,8 @@ from pathlib import Path
 
 import pytest
 
+from safety_filter.backends import numba_available
+
 pytest.importorskip("stable_baselines3", reason="needs the rl extra")
 
 
@@ -27,9 +29,10 @@ def test_bench_vec_env_times_every_vector_env(tmp_path: Path) -> None:
             assert r["n_envs"] == 2 and r["decisions"] == 5 and r["scenario"] == scenario
             # per plant step against the same-run bare step: whatever the machine's speed
             assert r["us_per_plant_step_median"] > 0.0 and r["ratio_to_bare_median"] > 0.0
-        # the python rows run no compiled step; the others do
+        # the python rows run no compiled step; the others do when numba is there
         assert rows["python"]["compiled_share_median"] == 0.0
-        assert 0.0 < rows["batched"]["compiled_share_median"] < 1.0
+        share = rows["batched"]["compiled_share_median"]
+        assert (0.0 < share < 1.0) if numba_available() else share == 0.0
 
 
 def test_bench_vec_env_refuses_a_block_longer_than_an_iteration(tmp_path: Path) -> None:
