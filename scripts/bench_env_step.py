@@ -31,7 +31,7 @@ import numpy as np
 
 import panda_ilc_env
 
-__all__ = ["TARGET_RATIO", "main", "measure"]
+__all__ = ["TARGET_RATIO", "bare_block", "main", "measure"]
 
 TARGET_RATIO = 3.0
 """The issue's bound on env.step / bare mj_step."""
@@ -57,13 +57,18 @@ def _env_loop(env: gym.Env[Any, Any], actions: list[np.ndarray]) -> Callable[[],
 
 def _bare_loop(env: panda_ilc_env.PandaILCEnv, actions: list[np.ndarray]) -> Callable[[], float]:
     """The same torques through a bare mj_step on a copy of the env's model and start state."""
-    model = copy.deepcopy(env.model)
-    data = mujoco.MjData(model)
-    idx = env._idx
-    start = env.initial_qpos.copy()
     # The torques the env applies after clipping: both loops integrate the same trajectory.
     lim = env.torque_limit
-    torques = [np.clip(a.astype(np.float64), -lim, lim) for a in actions]
+    return bare_block(env, [np.clip(a.astype(np.float64), -lim, lim) for a in actions])
+
+
+def bare_block(env: panda_ilc_env.PandaILCEnv, torques: list[np.ndarray]) -> Callable[[], float]:
+    """A timed block (s per step) of bare ``mj_step`` calls on a copy of ``env``'s model from its
+    start pose, writing ``torques`` (N·m, one row per step) to the controlled joints' ``ctrl``."""
+    model = copy.deepcopy(env.model)
+    data = mujoco.MjData(model)
+    idx = np.asarray(env.joint_ids, dtype=np.intp) - 1  # joint j (1-7) is qpos/ctrl j - 1
+    start = env.initial_qpos.copy()
 
     def block() -> float:
         mujoco.mj_resetData(model, data)

@@ -28,7 +28,6 @@ law; the rest is Python)::
 from __future__ import annotations
 
 import argparse
-import copy
 import json
 import statistics
 import sys
@@ -37,7 +36,6 @@ from collections.abc import Callable, Sequence
 from pathlib import Path
 from typing import Any
 
-import mujoco
 import numpy as np
 
 __all__ = ["CHAINS", "VEC_ENVS", "chain_config", "main", "measure"]
@@ -107,26 +105,12 @@ def _vec_block(venv: Any, actions: list[np.ndarray], spent: list[float]) -> Call
 
 def _bare_block(venv: Any, steps: int) -> Callable[[], float]:
     """mj_step on a copy of env 0's model from its start pose, writing seeded torques."""
+    from scripts.bench_env_step import bare_block
+
     env = venv.get_attr("unwrapped", indices=[0])[0]
-    model = copy.deepcopy(env.model)
-    data = mujoco.MjData(model)
-    idx = np.asarray(env.joint_ids, dtype=np.intp) - 1  # joint j (1-7) is qpos/ctrl j - 1
     rng = np.random.default_rng(0)
     lim = np.asarray(env.torque_limit, dtype=np.float64)
-    torques = [rng.uniform(-lim, lim) for _ in range(steps)]
-    start = env.initial_qpos.copy()
-
-    def block() -> float:
-        mujoco.mj_resetData(model, data)
-        data.qpos[:] = start
-        ctrl, step = data.ctrl, mujoco.mj_step
-        t0 = time.perf_counter()
-        for u in torques:
-            ctrl[idx] = u
-            step(model, data)
-        return (time.perf_counter() - t0) / steps
-
-    return block
+    return bare_block(env, [rng.uniform(-lim, lim) for _ in range(steps)])
 
 
 def measure(
