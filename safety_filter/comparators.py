@@ -241,6 +241,9 @@ class OracleModel(JointLists):
         """The residual bounds of the next plan: the largest residuals seen."""
         self.c_max[:] = self._seen_max
         self.c_min[:] = self._seen_min
+        # the residuals seen in either direction of motion bound both
+        self.c_max_receding[:] = self._seen_max
+        self.c_min_receding[:] = self._seen_min
         return True
 
     def abandon_iteration(self) -> None:

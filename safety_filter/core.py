@@ -158,9 +158,10 @@ class PlantEstimate(NamedTuple):
     Attributes:
         b: point estimate of the input gain (rad/s² per N·m).
         b_low, b_high: its confidence interval (the prior range until identified).
-        capacity: deceleration the joint can rely on (rad/s²), (2, n).
+        capacity: deceleration the joint can rely on braking toward each bound (rad/s²), (2, n).
         braking: deceleration the braking curve plans with (rad/s²), (2, n).
-        envelope: curvature the look-ahead envelope allows (rad/s²), (2, n).
+        envelope: curvature the look-ahead envelope allows (rad/s²), (2, n); its capacity also
+            counts the residual met moving away from the bound (following a falling one).
         noise: position noise σ used (rad).
         resolution: encoder resolution seen (rad; 0 for a continuous sensor).
         delay: input delay assumed (steps).
@@ -177,6 +178,16 @@ class PlantEstimate(NamedTuple):
     resolution: NDArray[np.float64]
     delay: int
     identified: NDArray[np.bool_]
+
+
+def _recedes(bound: NDArray[np.float64] | None, sign: float, n: int) -> list[bool]:
+    """Per joint: whether the bound table (T+1, n) moves in direction ``sign`` (-1: falls, for
+    an upper bound; +1: rises, for a lower one) anywhere, so the joint must move away from it."""
+    if bound is None:
+        return [False] * n
+    with np.errstate(invalid="ignore"):
+        step = sign * np.diff(bound, axis=0)
+    return np.any(step > 0.0, axis=0).tolist()
 
 
 def _positive(name: str, value: Any, *, upper: float | None = None) -> float:
@@ -606,13 +617,22 @@ class DHICBFFilter:
         n, dt = self.n, self.dt
         cap = [[0.0] * n, [0.0] * n]
         m = self.model
+        # a model without receding intervals (a custom JointModel) gives one interval for both
+        rec_max = getattr(m, "c_max_receding", m.c_max)
+        rec_min = getattr(m, "c_min_receding", m.c_min)
+        falls, rises = _recedes(self._upper, -1.0, n), _recedes(self._lower, 1.0, n)
         for j in range(n):
             blo, bhi = m.b_low[j], m.b_high[j]
             umin, umax = self.u_min[j], self.u_max[j]
             brake_up = -(blo * umin if umin < 0 else bhi * umin)  # decel from u_min
             brake_dn = blo * umax if umax > 0 else bhi * umax
-            cap[0][j] = brake_up - max(m.c_max[j], 0.0)
-            cap[1][j] = brake_dn + min(m.c_min[j], 0.0)
+            # Braking toward a bound meets the motion's own friction, which helps; following a
+            # bound that falls (rises) moves the joint away from it, against friction that
+            # points the other way: where the bound recedes, the plan relies on the worse.
+            c_up = max(m.c_max[j], rec_max[j]) if falls[j] else m.c_max[j]
+            c_lo = min(m.c_min[j], rec_min[j]) if rises[j] else m.c_min[j]
+            cap[0][j] = brake_up - max(c_up, 0.0)
+            cap[1][j] = brake_dn + min(c_lo, 0.0)
         floor = self.deceleration_floor
         self._cap = cap
         alpha1 = self.alpha1

@@ -131,8 +131,16 @@ class GainEstimate(NamedTuple):
         residual_rms: RMS of the fit residual (rad) over the informative windows.
         c_max: upper confidence bound of the residual acceleration (rad/s², input-independent
             part: gravity error, friction, coupling, disturbance) over the windows, with
-            ``confidence`` standard errors of the fit and of b̂.
+            ``confidence`` standard errors of the fit and of b̂ (what braking toward an upper
+            bound plans with).
         c_min: the matching lower confidence bound.
+        c_max_receding: the upper bound over the windows that move down, away from an upper
+            bound (what following a falling upper bound faces).
+        c_min_receding: the lower bound over the windows that move up, away from a lower bound.
+
+    Dry friction turns with the motion: a direction of motion without informative windows gets
+    the other direction's interval mirrored (its residual taken as friction, the worst case the
+    data allow).
     """
 
     b: float
@@ -141,9 +149,11 @@ class GainEstimate(NamedTuple):
     residual_rms: float
     c_max: float
     c_min: float
+    c_max_receding: float
+    c_min_receding: float
 
 
-_NO_ESTIMATE = GainEstimate(math.nan, math.nan, 0, math.nan, math.nan, math.nan)
+_NO_ESTIMATE = GainEstimate(math.nan, math.nan, 0, math.nan, math.nan, math.nan, math.nan, math.nan)
 
 
 def _windows(
@@ -232,6 +242,7 @@ def identify_gain(
     if good.sum() < 3:
         return _NO_ESTIMATE._replace(windows=int(good.sum()))
     yy, ua, umax = yy[good], ua[good], umax[good]
+    moving_up = (vmin_w > v_min)[good]
     w = yy.shape[1]
     # position response to the applied input from rest: semi-implicit Euler, v += dt·u, q += dt·v
     pos = np.cumsum(np.cumsum(ua, axis=1), axis=1) * (dt * dt)
@@ -291,9 +302,25 @@ def identify_gain(
     # toward each bound: a high quantile over the windows, not their maximum (the maximum of
     # many noisy estimates is mostly noise; the braking curve plans with a fraction of the
     # capacity, and the rows use the observed acceleration at every step)
-    c_max = float(np.percentile(np.maximum(c0, c1) + spread, 90))
-    c_min = float(np.percentile(np.minimum(c0, c1) - spread, 10))
-    return GainEstimate(b, se_b, mm, float(np.sqrt(np.mean(res * res))), c_max, c_min)
+    hi, lo = np.maximum(c0, c1) + spread, np.minimum(c0, c1) - spread
+    up = moving_up[ok]
+    # per direction of motion: (upper, lower) end of the residual while moving up / down
+    ranges: dict[bool, tuple[float, float]] = {
+        d: (float(np.percentile(hi[m], 90)), float(np.percentile(lo[m], 10)))
+        for d, m in ((True, up), (False, ~up))
+        if m.any()
+    }
+    for d in (True, False):
+        if d not in ranges:  # unseen: the seen direction's residual as friction, mirrored
+            seen_hi, seen_lo = ranges[not d]
+            ranges[d] = (-seen_lo, -seen_hi)
+    # toward a bound: all windows, as braking has always planned (the motion's own friction
+    # helps braking, and the capacity never counts a helping residual); away from it: the
+    # direction that moves away, whose friction points the other way
+    c_max = float(np.percentile(hi, 90))
+    c_min = float(np.percentile(lo, 10))
+    rms = float(np.sqrt(np.mean(res * res)))
+    return GainEstimate(b, se_b, mm, rms, c_max, c_min, ranges[False][0], ranges[True][1])
 
 
 def identify_delay(

@@ -36,7 +36,11 @@ class JointModel(Protocol):
         margin_q, margin_v: how far the true position / velocity may lie from q, v (rad, rad/s).
         margin_y: how far the true position may lie from the measurement (rad).
         b_low, b_high: the input gain's interval (rad/s² per N·m).
-        c_max, c_min: residual acceleration toward the upper / lower bound the plan may face.
+        c_max, c_min: residual acceleration (rad/s²) toward the upper / lower bound the plan may
+            face braking before it.
+        c_max_receding, c_min_receding: the same while the joint moves away from that bound
+            (following a bound that falls / rises); dry friction then points the other way.
+            Optional: a model without them has its c_max / c_min used for both.
         delay: input delay assumed (steps).
     """
 
@@ -87,6 +91,7 @@ class JointLists:
         self.margin_q, self.margin_v, self.margin_y = [0.0] * n, [0.0] * n, [0.0] * n
         self.b_low, self.b_high = [b_low] * n, [b_high] * n
         self.c_max, self.c_min = [0.0] * n, [0.0] * n
+        self.c_max_receding, self.c_min_receding = [0.0] * n, [0.0] * n
 
 
 _GAINS: dict[tuple[float, int, float, int | None], Any] = {}
@@ -443,6 +448,7 @@ class DataDrivenModel(JointLists):
             self.b_low[j] = min(max(fit.b - k * fit.std, lo_p), b)
             self.b_high[j] = max(min(fit.b + k * fit.std, hi_p), b)
             self.c_max[j], self.c_min[j] = fit.c_max, fit.c_min
+            self.c_max_receding[j], self.c_min_receding[j] = fit.c_max_receding, fit.c_min_receding
             self.identified[j] = True
             changed = True
         self.last_fit = fits

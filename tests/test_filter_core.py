@@ -162,6 +162,68 @@ def test_identification_is_not_biased_by_the_filters_own_corrections():
     assert abs(fit.b - b_true) <= 3 * fit.std + 0.05
 
 
+def _friction_run(u: np.ndarray, v0: float, b: float = 1.6, friction: float = 0.4):
+    """A joint with dry friction (N·m) under inputs u from velocity v0: (y, u)."""
+    q, v = 0.0, v0
+    y = np.zeros(u.shape[0] + 1)
+    for k in range(u.shape[0]):
+        v += DT * b * (u[k] - friction * np.sign(v))
+        q += DT * v
+        y[k + 1] = q
+    return y, u
+
+
+def test_a_residual_seen_moving_one_way_is_mirrored_for_the_other():
+    """Dry friction turns with the motion: from data moving up only, the residual the joint may
+    meet moving down (friction pointing up) is not bounded by what was seen; the receding
+    interval of that direction is the seen one mirrored."""
+    k = np.arange(6000)
+    u = 0.45 + 0.3 * np.sin(2 * np.pi * k / 700.0)  # always above the friction: moving up
+    y, u = _friction_run(u, v0=0.05)
+    assert np.all(np.diff(y) > 0)
+    fit = identify_gain([(y, u)], DT)
+    fa = 1.6 * 0.4  # friction as an acceleration (rad/s²)
+    assert fit.windows >= 4 and abs(fit.b - 1.6) < 0.1
+    assert fit.c_max < -0.5 * fa  # seen moving up: friction points down
+    assert fit.c_min_receding <= -0.9 * fa  # moving up, away from a lower bound: the same
+    assert fit.c_max_receding >= 0.9 * fa  # not seen: moving down, friction would point up
+
+
+def test_each_direction_of_motion_gives_its_own_residual_interval():
+    k = np.arange(12000)
+    # a slow swing both ways, with excitation on top: windows of each direction
+    u = 1.2 * np.sin(2 * np.pi * k / 4000.0) + 0.2 * np.sin(2 * np.pi * k / 230.0)
+    y, u = _friction_run(u, v0=0.0)
+    fit = identify_gain([(y, u)], DT, window=200)
+    fa = 1.6 * 0.4
+    # moving away from a bound, friction points back toward it
+    assert fit.c_max_receding >= 0.9 * fa and fit.c_min_receding <= -0.9 * fa
+
+
+@pytest.mark.parametrize(
+    ("inertia", "umax", "friction", "freq"),
+    [(1.0, 3.0, 2.4, 1.5), (1.6, 4.5, 3.8, 1.7), (0.5, 2.0, 1.6, 1.0), (2.0, 3.0, 2.5, 2.0)],
+)
+def test_a_friction_bound_joint_follows_a_falling_bound(
+    inertia: float, umax: float, friction: float, freq: float
+) -> None:
+    """Dry friction at 0.8 of the box, pushed up into a sine bound: to follow the bound down the
+    joint must move against friction it only ever saw pointing down. Planned with the residual
+    seen moving up, this crossed by 5-30 mm; with the receding interval where the bound falls it
+    stays within 2 mm (not within the fuzz's 1e-4 rad: what is left is open,
+    docs/method_filter.md "Limits")."""
+    steps = 2000
+    t = np.arange(steps + 1) * DT
+    plant = JointPlant(np.array([inertia]), damping=0.05, friction=friction, seed=0)
+    up = (0.1 + 0.05 * np.sin(2 * np.pi * freq * t))[:, None]
+    f = DHICBFFilter(1, DT, -umax, umax)
+    r = run_filtered(
+        plant, f, lambda k, y, v: np.full(1, umax), up, np.full((steps + 1, 1), -0.1), steps,
+        np.zeros(1), iterations=3,
+    )  # fmt: skip
+    assert float((r["q"] - up[None]).max()) < 2e-3
+
+
 def test_identification_refuses_a_constant_input():
     y = 0.5 * 1.6 * 0.2 * (np.arange(3001) * DT) ** 2
     fit = identify_gain([(y, np.full(3000, 0.2))], DT)
@@ -448,7 +510,9 @@ def test_an_estimate_whose_interval_reaches_zero_is_not_used(monkeypatch):
     from safety_filter.estimation import GainEstimate
 
     monkeypatch.setattr(
-        model_mod, "identify_gain", lambda *a, **k: GainEstimate(0.2, 0.3, 10, 1e-6, 0.0, 0.0)
+        model_mod,
+        "identify_gain",
+        lambda *a, **k: GainEstimate(0.2, 0.3, 10, 1e-6, 0.0, 0.0, 0.0, 0.0),
     )
     plant = JointPlant(np.array([1.0]), sensor=SensorModel(1e-6))
     f = DHICBFFilter(1, DT, -0.7, 0.7, input_delay=0)
@@ -458,7 +522,9 @@ def test_an_estimate_whose_interval_reaches_zero_is_not_used(monkeypatch):
     assert est.b_high[0] == f.gain_range[1] and est.b_low[0] == f.gain_range[0]
     # the same fit with a tight interval is used
     monkeypatch.setattr(
-        model_mod, "identify_gain", lambda *a, **k: GainEstimate(1.0, 0.02, 10, 1e-6, 0.0, 0.0)
+        model_mod,
+        "identify_gain",
+        lambda *a, **k: GainEstimate(1.0, 0.02, 10, 1e-6, 0.0, 0.0, 0.0, 0.0),
     )
     run_filtered(plant, f, _square(0.7, 100), np.full((1001, 1), 0.5), None, 1000, np.zeros(1))
     assert f.estimate.identified[0] and abs(f.estimate.b_high[0] - 1.06) < 1e-9
