@@ -580,6 +580,8 @@ class DHICBFFilter:
             else _as_vector(velocity, n, "start velocity", InvalidMeasurementError)
         )
         self._upper, self._lower = up, lo
+        # fixed for the iteration: not recomputed by the re-plans after refits
+        self._recedes = (_recedes(up, -1.0, n), _recedes(lo, 1.0, n))
         self._last = up.shape[0] - 1
         self.iteration += 1
         self._k_next = 0
@@ -620,7 +622,7 @@ class DHICBFFilter:
         # a model without receding intervals (a custom JointModel) gives one interval for both
         rec_max = getattr(m, "c_max_receding", m.c_max)
         rec_min = getattr(m, "c_min_receding", m.c_min)
-        falls, rises = _recedes(self._upper, -1.0, n), _recedes(self._lower, 1.0, n)
+        falls, rises = self._recedes
         for j in range(n):
             blo, bhi = m.b_low[j], m.b_high[j]
             umin, umax = self.u_min[j], self.u_max[j]
