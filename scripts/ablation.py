@@ -504,12 +504,9 @@ def main(args: argparse.Namespace) -> int:
     nominals = args.nominals or q.get("nominals") or list(NOMINALS)
     iters = int(q.get("iterations", args.iterations))
     learn_iters = int(q.get("learning_iterations", args.learning_iterations))
-    from scripts.provenance import provenance
+    from scripts.provenance import provenance, script_arguments
 
-    argv = list(getattr(args, "argv", []) or [])
-    if argv[:1] == ["ablation"]:  # through panda-ilc
-        argv = argv[1:]
-    meta = provenance(["python", "-m", "scripts.ablation", *argv])
+    meta = provenance(["python", "-m", "scripts.ablation", *script_arguments(args, "ablation")])
     meta["grid"] = {
         "rows": {name: {"label": ROWS[name].label, **ROWS[name].options} for name in rows},
         "scenarios": scenarios,
@@ -563,10 +560,6 @@ def main(args: argparse.Namespace) -> int:
 if __name__ == "__main__":
     import sys
 
-    parser = argparse.ArgumentParser(
-        description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter
-    )
-    add_arguments(parser)
-    ns = parser.parse_args()
-    ns.argv = sys.argv[1:]
-    raise SystemExit(main(ns))
+    from scripts.cli import main as cli_main
+
+    sys.exit(cli_main(["ablation", *sys.argv[1:]]))

@@ -13,7 +13,13 @@ from importlib import metadata
 from pathlib import Path
 from typing import Any
 
-__all__ = ["code_fingerprint", "git_describe", "machine_description", "provenance"]
+__all__ = [
+    "code_fingerprint",
+    "git_describe",
+    "machine_description",
+    "provenance",
+    "script_arguments",
+]
 
 REPO_ROOT = Path(__file__).resolve().parents[1]
 _PACKAGES = ("numpy", "mujoco", "gymnasium", "proxsuite", "stable-baselines3", "torch")
@@ -77,6 +83,14 @@ def machine_description() -> str:
         f"{cpu}, {os.cpu_count()} cores, {platform.system()} {platform.release()}, "
         f"Python {platform.python_version()}, MuJoCo {mj}"
     )
+
+
+def script_arguments(args: Any, subcommand: str) -> list[str]:
+    """The command-line arguments of a run of ``subcommand``, whether it came through
+    ``panda-ilc SUBCOMMAND ...`` (whose ``args.argv`` starts with the subcommand) or through
+    ``python -m scripts.SUBCOMMAND ...``."""
+    argv = list(getattr(args, "argv", None) or [])
+    return argv[1:] if argv[:1] == [subcommand] else argv
 
 
 def provenance(command: Sequence[str]) -> dict[str, Any]:

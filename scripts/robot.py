@@ -286,9 +286,9 @@ def main(args: argparse.Namespace) -> int:
     import panda_ilc_env
     from panda_ilc_env.franka_sim import FrankaSimulator
     from safety_filter import DHICBFSafetyFilter
+    from scripts.provenance import script_arguments
 
-    argv = list(getattr(args, "argv", []))
-    argv = argv[1:] if argv and argv[0] == "robot" else argv
+    argv = script_arguments(args, "robot")
     if args.iterations < 1 or args.push_iterations < 0 or args.unfiltered_iterations < 0:
         print(
             "panda-ilc robot: need --iterations >= 1, --push-iterations >= 0 and "

@@ -30,7 +30,7 @@ import json
 import math
 import time
 import warnings
-from collections.abc import Callable, Sequence
+from collections.abc import Callable
 from concurrent.futures import ProcessPoolExecutor
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -351,12 +351,6 @@ def run_mujoco_cell(filter_name: str, case: str, nominal: str, iterations: int) 
     }
 
 
-def _provenance(argv: Sequence[str]) -> dict[str, Any]:
-    from scripts.provenance import provenance
-
-    return provenance(["python", "-m", "scripts.robustness", *argv])
-
-
 def figure(rows: list[dict[str, Any]], path: Path) -> None:
     """Max violation against noise level and against inertia scale, one line per filter."""
     try:
@@ -460,7 +454,9 @@ def main(args: argparse.Namespace) -> int:
     )
     iters, steps = (2, 1500) if args.quick else (args.iterations, args.steps)
     # provenance at the start: the run rewrites its own (tracked) result files
-    meta = _provenance(getattr(args, "argv", []) or [])
+    from scripts.provenance import provenance, script_arguments
+
+    meta = provenance(["python", "-m", "scripts.robustness", *script_arguments(args, "robustness")])
     cells = [
         (f, p, n, iters, steps)
         for f in filters
@@ -578,10 +574,6 @@ def _print(r: dict[str, Any]) -> None:
 if __name__ == "__main__":
     import sys
 
-    parser = argparse.ArgumentParser(
-        description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter
-    )
-    add_arguments(parser)
-    ns = parser.parse_args()
-    ns.argv = sys.argv[1:]
-    raise SystemExit(main(ns))
+    from scripts.cli import main as cli_main
+
+    sys.exit(cli_main(["robustness", *sys.argv[1:]]))
