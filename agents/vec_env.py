@@ -40,7 +40,7 @@ from panda_ilc_env.wrappers import (
     action_to_torque,
 )
 
-__all__ = ["BatchedRLVecEnv", "make_rl_vec_env"]
+__all__ = ["BatchedRLVecEnv", "decision_rates", "make_rl_vec_env"]
 
 
 class _Lane(NamedTuple):
@@ -119,23 +119,23 @@ class BatchedRLVecEnv(DummyVecEnv):
             else None
         )
         raw: list[Any] = []
-        done_envs: list[int] = []
+        done: list[int] = []  # positions in self._batched
         for j, i in enumerate(self._batched):
-            lane = cast(_Lane, self._lanes[i])
-            rate: Any = lane.rate
+            rate: Any = cast(_Lane, self._lanes[i]).rate
             before = getattr(rate, "compiled_steps", None)
             obs, reward, terminated, truncated, info = rate.step(cast(Any, torques)[j])
             if before is None or rate.compiled_steps - before != info.get("plant_steps"):
                 info = deepcopy(info)  # a step ran through the wrappers: its objects may be kept
-            self._finish(i, reward, terminated, truncated, info, done_envs)
+            if self._finish(i, reward, terminated, truncated, info):
+                done.append(j)
             raw.append(obs)
         if raw:
-            self._features(raw, done_envs)
+            self._features(raw, done)
         for i, env in enumerate(self.envs):
             if self._lanes[i] is None:
                 obs, reward, terminated, truncated, info = env.step(self.actions[i])
                 info = deepcopy(info)
-                if self._finish(i, reward, terminated, truncated, info, []):
+                if self._finish(i, reward, terminated, truncated, info):
                     info["terminal_observation"] = obs
                     obs, self.reset_infos[i] = env.reset()
                 self._save_obs(i, obs)
@@ -151,18 +151,17 @@ class BatchedRLVecEnv(DummyVecEnv):
         terminated: bool,
         truncated: bool,
         info: dict[str, Any],
-        done_envs: list[int],
     ) -> bool:
+        """Env i's step into the buffers (SB3's conventions); whether its episode ended."""
         self.buf_rews[i] = reward
         self.buf_dones[i] = done = terminated or truncated
         info["TimeLimit.truncated"] = truncated and not terminated
         self.buf_infos[i] = info
-        if done:
-            done_envs.append(int(i))
         return bool(done)
 
-    def _features(self, raw: list[Any], done_envs: list[int]) -> None:
-        """Observations of the batched envs into the buffer; the done ones reset."""
+    def _features(self, raw: list[Any], done: list[int]) -> None:
+        """Observations of the batched envs into the buffer; those at positions ``done`` of
+        the batched envs reset."""
         if self._one_map is not None:
             featured: Any = self._one_map(np.stack(raw))
         else:
@@ -174,11 +173,36 @@ class BatchedRLVecEnv(DummyVecEnv):
         buf = self.buf_obs[None]  # type: ignore[index]  # SB3 keys a Box space's buffer by None
         for j, i in enumerate(self._batched):
             buf[i] = featured[j]
-        for i in done_envs:
-            j = int(np.flatnonzero(self._batched == i)[0])
+        for j in done:
+            i = int(self._batched[j])
             self.buf_infos[i]["terminal_observation"] = np.array(featured[j], copy=True)
             obs, self.reset_infos[i] = self.envs[i].reset()
             self._save_obs(i, obs)
+
+
+def decision_rates(venv: VecEnv) -> list[DecisionRate]:
+    """The decision-rate wrapper of each env of ``venv`` (a vector env whose envs live in this
+    process: a ``DummyVecEnv``, a :class:`BatchedRLVecEnv`, either under ``VecEnvWrapper``s), to
+    read its counters or set ``use_compiled``.
+
+    Raises:
+        AgentError: an env without a :class:`~panda_ilc_env.wrappers.DecisionRate`.
+    """
+    envs = getattr(venv.unwrapped, "envs", None)
+    if envs is None:
+        raise AgentError(
+            f"{type(venv.unwrapped).__name__} keeps its envs in other processes: "
+            "use a DummyVecEnv or a BatchedRLVecEnv"
+        )
+    rates = []
+    for i, env in enumerate(envs):
+        w: Any = env
+        while not isinstance(w, DecisionRate):
+            if not isinstance(w, gym.Wrapper):
+                raise AgentError(f"env {i} of the vector env has no DecisionRate wrapper")
+            w = w.env
+        rates.append(w)
+    return rates
 
 
 def make_rl_vec_env(

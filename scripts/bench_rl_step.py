@@ -56,19 +56,15 @@ def measure(
     :data:`scripts.bench_vec_env.CHAINS`."""
     import torch
 
-    from agents.loop import CompiledDecisionRate
     from agents.sb3 import algorithm_class
-    from agents.vec_env import make_rl_vec_env
+    from agents.vec_env import decision_rates, make_rl_vec_env
     from scripts.bench_vec_env import chain_config
 
     torch.set_num_threads(1)
     cfg = chain_config(chain, "paper", repeat)
     venv = make_rl_vec_env(cfg, n_envs, seed=seed, batched=vec_env == "batched")
-    for e in venv.get_attr("env"):
-        w: Any = e
-        while not isinstance(w, CompiledDecisionRate):
-            w = w.env
-        w.use_compiled = compiled
+    for rate in decision_rates(venv):
+        rate.use_compiled = compiled
     spent = [0.0]
     calls = [0]
     inner = venv.step_wait

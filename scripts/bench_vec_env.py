@@ -63,31 +63,20 @@ def chain_config(chain: str, scenario: str, repeat: int) -> Any:
 
 
 def _vec_env(kind: str, cfg: Any, n_envs: int) -> Any:
-    from agents.loop import CompiledDecisionRate
-    from agents.vec_env import make_rl_vec_env
+    from agents.vec_env import decision_rates, make_rl_vec_env
 
     venv = make_rl_vec_env(cfg, n_envs, seed=0, batched=kind == "batched", monitor=True)
     if kind == "python":
-        for rate in _rates(venv, CompiledDecisionRate):
+        for rate in decision_rates(venv):
             rate.use_compiled = False
     return venv
 
 
-def _rates(venv: Any, cls: type) -> list[Any]:
-    """The decision-rate wrapper of each env (under NormalizedAction)."""
-    out = []
-    for rate in venv.get_attr("env"):  # TrackingFeatures.env: NormalizedAction
-        while not isinstance(rate, cls):
-            rate = rate.env
-        out.append(rate)
-    return out
-
-
 def _vec_block(venv: Any, actions: list[np.ndarray], spent: list[float]) -> Callable[[], float]:
     """One timed block; appends to ``spent`` the share of it inside the compiled calls."""
-    from agents.loop import CompiledDecisionRate
+    from agents.vec_env import decision_rates
 
-    rates = _rates(venv, CompiledDecisionRate)
+    rates = decision_rates(venv)
 
     def block() -> float:
         venv.reset()

@@ -16,7 +16,7 @@ from stable_baselines3.common.vec_env import DummyVecEnv
 
 from agents.errors import AgentError
 from agents.sb3 import RLEnvConfig, make_rl_env
-from agents.vec_env import BatchedRLVecEnv, make_rl_vec_env
+from agents.vec_env import BatchedRLVecEnv, decision_rates, make_rl_vec_env
 from panda_ilc_env import PandaILCEnv
 from panda_ilc_env.wrappers import DecisionTotals, TrackingReward
 
@@ -213,15 +213,6 @@ def test_compiled_time_is_counted_and_within_the_wall_time() -> None:
     assert 0 < rate.compiled_ns < wall
 
 
-def _python_rates(venv: Any) -> None:
-    from agents.loop import CompiledDecisionRate
-
-    for rate in venv.get_attr("env"):
-        while not isinstance(rate, CompiledDecisionRate):
-            rate = rate.env
-        rate.use_compiled = False
-
-
 @pytest.mark.parametrize("filter_name", ["none", "dhi-cbf"])
 def test_mixed_tasks_compile_and_match_the_python_decision_rate(filter_name: str) -> None:
     """The shipped checkpoints' training chain (a TaskSampler drawing a task per iteration)
@@ -232,19 +223,15 @@ def test_mixed_tasks_compile_and_match_the_python_decision_rate(filter_name: str
         formulation="residual_pd", reward="log_error", tasks="mixed", iterations_per_task=1,
     )  # fmt: skip
     ref_env = make_rl_vec_env(cfg, 2, seed=6, batched=False)
-    _python_rates(ref_env)
+    for rate in decision_rates(ref_env):
+        rate.use_compiled = False
     ref = _run(ref_env, 80, seed=3)
     venv = make_rl_vec_env(cfg, 2, seed=6, batched=True)
     got = _run(venv, 80, seed=3)
     _compare(ref, got)
     assert venv.get_attr("tasks_drawn") == ref_env.get_attr("tasks_drawn")
     assert min(venv.get_attr("tasks_drawn")) >= 3  # tasks were swapped
-    from agents.loop import CompiledDecisionRate
-
-    for rate in venv.get_attr("env"):
-        while not isinstance(rate, CompiledDecisionRate):
-            rate = rate.env
-        assert rate.compiled_steps > 0
+    assert all(rate.compiled_steps > 0 for rate in decision_rates(venv))
 
 
 @pytest.mark.usefixtures("in_tmp_dir")  # MuJoCo writes its warning log to the working directory
@@ -278,3 +265,21 @@ def test_a_task_sampler_counts_an_iteration_that_diverged_in_compiled_code() -> 
         drawn.append(seen)
         assert (rate.compiled_steps > 0) == compiled
     assert drawn[0] == drawn[1] == [2, 3, 3, 4, 4]  # the seeded reset draws the second
+
+
+def test_decision_rates_reach_each_env_or_say_why_not() -> None:
+    from stable_baselines3.common.vec_env import SubprocVecEnv
+
+    cfg = RLEnvConfig(scenario="paper", env_kwargs={"duration": 0.11})
+    venv = make_rl_vec_env(cfg, 2)  # under a VecMonitor
+    rates = decision_rates(venv)
+    assert len(rates) == 2 and rates[0] is not rates[1]
+    plain = DummyVecEnv([lambda: PandaILCEnv("paper", duration=0.11)])
+    with pytest.raises(AgentError, match="no DecisionRate"):
+        decision_rates(plain)
+    remote = SubprocVecEnv([lambda: make_rl_env(cfg)], start_method="spawn")
+    try:
+        with pytest.raises(AgentError, match="other processes"):
+            decision_rates(remote)
+    finally:
+        remote.close()
