@@ -1,5 +1,7 @@
-"""The default iterative agents reproduce, bit for bit, values recorded from the code before the
-options dataclass and the shared PPD equations (a guard against refactoring drift).
+"""The default iterative agents reproduce values recorded from the code before the options
+dataclass and the shared PPD equations (a guard against refactoring drift), to 1e-9 relative:
+MuJoCo releases differ in the last bits (4.1 and 4.2 by about 1e-13 relative after three
+iterations), while a change of the agents' arithmetic moves these numbers far more.
 
 The reference numbers were produced by running these exact cases on the earlier code path; they
 are literals here so that the code under test cannot compute its own expectation.
@@ -108,7 +110,7 @@ REFERENCE["mfipc_options"] = REFERENCE["mfipc_feasible"]
 
 
 @pytest.mark.parametrize("name", sorted(CASES))
-def test_three_iterations_match_the_recorded_values_exactly(name: str) -> None:
+def test_three_iterations_match_the_recorded_values(name: str) -> None:
     make, env_kwargs = CASES[name]
     env = gym.make("PandaILC-v0", **env_kwargs)
     agent = make(env)
@@ -123,5 +125,6 @@ def test_three_iterations_match_the_recorded_values_exactly(name: str) -> None:
         extra += [float(np.sum(agent.psi_history)), float(np.sum(agent.theta))]
     env.close()
     want_errors, want_extra = REFERENCE[name]
-    assert errors == want_errors
-    assert extra == want_extra
+    # rel 1e-9: the physics library's rounding, not a tolerance for the agents' arithmetic
+    assert np.asarray(errors) == pytest.approx(np.asarray(want_errors), rel=1e-9, abs=0.0)
+    assert np.asarray(extra) == pytest.approx(np.asarray(want_extra), rel=1e-9, abs=0.0)
