@@ -20,7 +20,7 @@ from numpy.typing import NDArray
 
 from agents.errors import InvalidAgentConfigError
 from agents.identification import InertiaFollower, InertiaSource
-from agents.law import PLAN_AND_FEEDBACK, PLAN_ONLY, FeedbackLaw
+from agents.law import PLAN_AND_FEEDBACK, PLAN_ONLY, FeedbackLaw, law_input
 from agents.options import FEEDFORWARD_CUTOFF, INERTIAL_FEEDFORWARD, IterativeOptions, build_options
 from agents.pd import PDFeedback
 from agents.plant import EXIT, base_env
@@ -120,7 +120,7 @@ class IterativeFeedforwardAgent(InertiaFollower):
         self._fb_iteration = -1
         self._learned_from = -1
         self.update_count = 0
-        self._refresh_fast_path()
+        self._law = self._make_law()
 
     # ------------------------------------------------------------------ inertia
     @property
@@ -156,7 +156,7 @@ class IterativeFeedforwardAgent(InertiaFollower):
     def _identify(self, rec: Any) -> None:
         if self.inertia_source.update(rec, self.dt):
             self._apply_inertia()
-            self._refresh_fast_path()
+            self._law = self._make_law()
 
     # ------------------------------------------------------------------ to override
     def on_inertia_changed(self) -> None:
@@ -210,44 +210,34 @@ class IterativeFeedforwardAgent(InertiaFollower):
             self._learned_from = rec.iteration
             self.update_count += 1
         self._fb_iteration = int(u.iteration)
-        self._refresh_fast_path()
-
-    def _refresh_fast_path(self) -> None:
-        # One joint (the paper's case): Python floats are several times faster than tiny arrays.
-        self._fast = self.use_feedback and self.n_joints == 1
-        if self._fast:
-            pd = self.pd
-            self._f_plan = self.plan[:, 0].tolist()
-            self._f_ref = pd.reference[:, 0].tolist()
-            self._f_vref = pd.reference_velocity[:, 0].tolist()
-            self._f_gains = (float(pd.kp[0]), float(pd.kd[0]), float(self._hi[0]))
-            self._f_iq = pd.q_slice.start
-            self._f_iqd = pd.qd_slice.start
-            self._f_log = self._fb_log[:, 0]
+        self._law = self._make_law()
 
     def act(self, observation: NDArray[np.float32], step: int) -> NDArray[np.float64]:
-        """Planned feedforward at ``step`` (N·m), plus the PD feedback if enabled, clipped."""
-        if not self.use_feedback:
-            return self.plan[step]
-        if self._fast:
-            kp, kd, hi = self._f_gains
-            fb = kp * (self._f_ref[step] - float(observation[self._f_iq])) + kd * (
-                self._f_vref[step] - float(observation[self._f_iqd])
-            )
-            self._f_log[step] = fb
-            u = self._f_plan[step] + fb
-            return np.array([hi if u > hi else (-hi if u < -hi else u)])
-        fb = self.pd(observation, step)
-        self._fb_log[step] = fb
-        return np.clip(self.plan[step] + fb, self._lo, self._hi)
+        """Planned feedforward at ``step`` (N·m), plus the PD feedback if enabled, clipped
+        (:func:`agents.law.law_input`, the compiled loop's law too)."""
+        out = np.empty(self.n_joints)
+        law_input(self._current_law(), observation, step, out)
+        return out
+
+    def _make_law(self) -> FeedbackLaw:
+        mode = PLAN_AND_FEEDBACK if self.use_feedback else PLAN_ONLY
+        return self.pd.law(mode, self.plan, self._fb_log, self._hi)
+
+    def _current_law(self) -> FeedbackLaw:
+        """The law over the agent's current arrays (rebuilt when the plan or the gains were
+        replaced, e.g. by a subclass after ``start_iteration``)."""
+        law = self._law
+        pd = self.pd
+        if law.plan is not self.plan or law.kp is not pd.kp or law.reference is not pd.reference:
+            law = self._law = self._make_law()
+        return law
 
     def feedback_law(self) -> FeedbackLaw | None:
         """This iteration's law (:mod:`agents.law`): the plan, plus the logged PD feedback when
         enabled; valid after :meth:`start_iteration`. None for a subclass with its own act."""
         if type(self).act is not IterativeFeedforwardAgent.act or "act" in vars(self):
             return None  # an act of its own (a subclass's, or one set on the instance)
-        mode = PLAN_AND_FEEDBACK if self.use_feedback else PLAN_ONLY
-        return self.pd.law(mode, self.plan, self._fb_log, self._hi)
+        return self._current_law()
 
     def end_iteration(self, env: gym.Env[Any, Any], metrics: Mapping[str, float]) -> None:
         """After iteration 0 of a trial: identify the inertia and re-derive what follows from it.

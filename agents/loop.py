@@ -36,6 +36,7 @@ from agents.errors import AgentError
 from agents.law import PLAN_ONLY, FeedbackLaw
 from panda_ilc_env.wrappers import DecisionRate, DecisionTotals
 from safety_filter.backends import FAST_EXTRA, numba_available
+from safety_filter.step import StepResult
 
 __all__ = [
     "LOOP_BACKENDS",
@@ -160,7 +161,7 @@ def _chain(env: gym.Env[Any, Any]) -> _Chain:
         e = e.env
     if type(e) is not PandaILCEnv:
         return _Chain(filters, None, [], f"env {type(e).__name__} has no compiled step")
-    if {"step", "_step1", "_step_n"} & vars(e).keys():
+    if {"step", "_advance"} & vars(e).keys():
         return _Chain(filters, None, [], "the env has a step set on the instance")
     if len(filters) > 1:
         return _Chain(filters, None, [], "more than one safety filter in the chain")
@@ -206,71 +207,78 @@ class _Run:
         trace: IterationTrace | None = None,
         observers: list[Any] | tuple[Any, ...] = (),
     ) -> None:
-        n = es.joint_index.shape[0]
+        K = _kernel
+        arr = es.arrays
+        n = arr.joint_index.shape[0]
         self.es, self.law, self.fs = es, law, fs
         self.observers = observers
-        self.scratch = np.zeros(1)
+        self.sim = K.Physics(es.model_address, es.data_address, es.dt, np.zeros(1))
         self.u_nom = np.zeros(n)
         self.flat = np.zeros(9 * n)
-        if fs is None:
-            d2, d1, di = np.zeros((1, 1)), np.zeros(1), np.zeros(1, dtype=np.int64)
-            self.farr: tuple[Any, ...] = (d2, d2, np.zeros((1, 1, 1)), d2, di, d1, self.flat)
-            self.cols: tuple[Any, ...] = (False, False, es.q_columns, es.q_columns)
-        else:
-            # the wrappers in between are step-transparent: the filter sees the env's observation
-            self.cols = (True, fs.core.measured_velocity, es.q_columns, es.qd_columns)
+        self.active = np.zeros((2, n), dtype=np.bool_)
         if trace is None:
-            self.tr: tuple[Any, ...] = (
-                np.zeros((1, n)), np.zeros((1, n)), np.zeros(1, np.bool_), np.zeros(1, np.bool_)
+            self.trace = K.TraceArrays(
+                False, np.zeros((1, n)), np.zeros((1, n)), np.zeros(1, np.bool_),
+                np.zeros(1, np.bool_),
             )  # fmt: skip
         else:
-            self.tr = (trace.nominal, trace.correction, trace.active, trace.fallback)
+            self.trace = K.TraceArrays(
+                True, trace.nominal, trace.correction, trace.active, trace.fallback
+            )
         self.infeasible = 0
-        self.code = -1  # the filter's code of the last step run
+        self.last: Any = None  # the filter's StepResult of the last step run
         self.excess = 0.0  # the last step's excess over the box (N·m)
         self.compiled_ns = 0  # wall time inside the kernel's calls
 
+    def _filter_args(self) -> Any:
+        K, es, fs = _kernel, self.es, self.fs
+        cols = es.arrays.q_columns, es.arrays.qd_columns
+        if fs is None:
+            d2, d1 = np.zeros((1, 1)), np.zeros(1)
+            d3 = np.zeros((1, 1, 1))
+            return K.FilterArgs(
+                False, False, *cols, d2, np.zeros(8, np.int64), d2, d3, d3, d2, d2, d1,
+                self.flat, self.active,
+            )  # fmt: skip
+        # the wrappers in between are step-transparent: the filter sees the env's observation
+        return K.FilterArgs(
+            True, fs.core.measured_velocity, *cols, *fs.core.prepare(), self.flat, self.active
+        )
+
     def until(self, k: int, stop: int, pending: bool = False) -> tuple[int, int]:
         """Run from step k to sample ``stop`` (``pending``: sample k is not recorded yet);
-        ``(k, exit)`` on EXIT_STOP, EXIT_DIVERGED or EXIT_NONFINITE."""
-        K, es, law, fs = _kernel, self.es, self.law, self.fs
+        ``(k, exit)`` on EXITS.stop, EXITS.diverged or EXITS.nonfinite."""
+        K, es, fs = _kernel, self.es, self.fs
         while True:
-            if fs is not None:
-                self.farr = (*fs.core.prepare(), self.flat)
+            args = self._filter_args()
             k_in = k
             t0 = time.perf_counter_ns()
-            k, why, code, bad, excess = K.run_steps(
-                k, stop, pending, es.model_address, es.data_address, es.dt, self.scratch,
-                self.u_nom, es.joint_index, es.torque_limit, es.qpos, es.qvel, es.ctrl,
-                es.qfrc_applied, es.disturbance, es.disturbed, es.position,
-                es.measured_position, es.measured_velocity, es.position_noise,
-                es.velocity_noise, es.noisy, es.upper, es.lower, es.violation, es.applied,
-                es.observation, es.observation_low, es.observation_high, es.q_columns,
-                es.qd_columns, law.mode, law.plan, law.reference, law.reference_velocity,
-                law.kp, law.kd, law.torque_limit, law.log, law.q_columns, law.qd_columns,
-                *self.cols, *self.farr, *self.tr,
-            )  # fmt: skip
+            out = K.run_steps_compiled(
+                k, stop, pending, self.sim, es.arrays, self.law, args, self.trace, self.u_nom
+            )
             self.compiled_ns += time.perf_counter_ns() - t0
-            self.infeasible += bad
-            if k > k_in:  # a step ran in this call: its code and excess are the last ones
-                self.code, self.excess = code, excess
-            if fs is not None:
-                fs.core.absorb(code)
-            if why == K.EXIT_FIRST and es.did_diverge(k):
-                return k, K.EXIT_DIVERGED
-            if why in (K.EXIT_FIRST, K.EXIT_FILTER):
+            k, why = int(out.k), int(out.reason)
+            self.infeasible += out.infeasible
+            if k > k_in:  # a step ran in this call: its result and excess are the last ones
+                self.excess = out.excess
+                if out.worst >= 0:
+                    self.last = StepResult(out.worst, out.tune_due, out.refit_due)
+                    fs.core.absorb(self.last)
+            if why == K.EXITS.first and es.did_diverge(k):
+                return k, K.EXITS.diverged
+            if why in (K.EXITS.first, K.EXITS.filter):
                 pending = True  # sample k is recorded when the kernel goes on
                 continue
             return k, why
 
     def record(self) -> dict[str, Any]:
         """The filter's ``info`` entry of the last step run (as the wrapper's)."""
-        return self.fs.core.record(self.flat.copy(), self.code).as_info()
+        return self.fs.core.record(self.flat.copy(), self.active.copy(), self.last).as_info()
 
     def hand_back(self, k: int) -> Any:
         """Return the components to their own steps from step k; the observation there."""
         self.es.resume(k)
-        obs = self.es.observation[k].copy()
+        obs = self.es.arrays.observation[k].copy()
         if self.fs is not None:
             self.fs.resume(k, obs.copy(), self.infeasible)
         return obs
@@ -304,16 +312,16 @@ def run_fused(
         return None
     run = _Run(es, law, fs, trace, observers)
     k, why = run.until(0, es.horizon - 1)
-    if why == _kernel.EXIT_DIVERGED:
+    if why == _kernel.EXITS.diverged:
         info = run.end_diverged(k)[4]
         if trace is not None:  # the diverged step's sample is not kept: violation 0
-            trace.violation[: k - 1] = es.violation[1:k]
+            trace.violation[: k - 1] = es.arrays.violation[1:k]
             trace.steps = k
         return _end(env, agent, info)
     # EXIT_STOP at T - 1, or EXIT_NONFINITE at k: the components' own step takes over
     obs = run.hand_back(k)
     if trace is not None:
-        trace.violation[:k] = es.violation[1 : k + 1]
+        trace.violation[:k] = es.arrays.violation[1 : k + 1]
     while True:  # the last step (or the non-finite one, which raises in the env's step)
         action = agent.act(obs, k)
         obs, _, terminated, truncated, info = env.step(action)
@@ -400,7 +408,7 @@ class CompiledDecisionRate(DecisionRate):
         k0 = base.step_index
         m = min(self.repeat, es.horizon - 1 - k0)  # the iteration's last step: the env's own
         fs = filters[0].fusion_stage() if filters else None
-        n = es.joint_index.shape[0]
+        n = es.arrays.joint_index.shape[0]
         if residual is not None:
             law = residual.law.feedback_law(held, k0, m) if m > 0 else None
         else:
@@ -409,9 +417,10 @@ class CompiledDecisionRate(DecisionRate):
             self._plan[k0 : k0 + max(m, 0)] = held.astype(np.float64).reshape(n)
             # the held torque as a plan (PLAN_ONLY reads nothing else: the other fields are fillers
             # of the right types)
+            a = es.arrays
             law = FeedbackLaw(
-                PLAN_ONLY, self._plan, self._plan, self._plan, es.torque_limit, es.torque_limit,
-                es.torque_limit, self._plan, es.q_columns, es.qd_columns,
+                PLAN_ONLY, self._plan, self._plan, self._plan, a.torque_limit, a.torque_limit,
+                a.torque_limit, self._plan, a.q_columns, a.qd_columns,
             )  # fmt: skip
         if m <= 0 or law is None or (filters and (fs is None or fs.k != k0)):
             return super().step(action)
@@ -423,7 +432,7 @@ class CompiledDecisionRate(DecisionRate):
             return env_r if reward_w is None else reward_w.rewrite(env_r, info)
 
         info: dict[str, Any] = {}
-        last = k - (1 if why == _kernel.EXIT_DIVERGED else 0)  # the last sample kept
+        last = k - (1 if why == _kernel.EXITS.diverged else 0)  # the last sample kept
         if last > k0:
             # the held steps' terms at once; the last one's info as the env's step gives it
             terms = es.span_terms(k0 + 1, last)
@@ -435,7 +444,7 @@ class CompiledDecisionRate(DecisionRate):
                 reward_w.annotate(r_last, info)
         self.compiled_steps += totals.steps
         self.compiled_ns += run.compiled_ns
-        if why == _kernel.EXIT_DIVERGED:
+        if why == _kernel.EXITS.diverged:
             obs, env_r, terminated, truncated, info = run.end_diverged(k)
             if fs is not None:
                 info["safety_filter"] = run.record()

@@ -1,126 +1,190 @@
 """The compiled control loop (:mod:`agents.loop`): agent law, filter step, env step and
 ``mj_step`` for many control steps in one call (the optional extra ``[fast]``).
 
-Each part is its component's own compiled arithmetic: the law of :mod:`agents.law`, the
-filter's :func:`safety_filter.kernel.step_kernel`, the env's
-:func:`panda_ilc_env.kernel.apply_input`
-and :func:`~panda_ilc_env.kernel.record_sample`; this module only sequences them, with the env's
-:func:`~panda_ilc_env.kernel.physics_step` (MuJoCo's C ``mj_step``) between the input and the
-sample.
+:func:`run_steps` only composes the components' own steps, by name: the law
+(:func:`agents.law.law_input`), the filter (:func:`safety_filter.step.filter_step`), the env
+(:func:`panda_ilc_env.steps.apply_input`, :func:`~panda_ilc_env.steps.record_sample`), each
+written once and run as written by the components' Python ``step``/``act``; here they are
+compiled with it (:func:`safety_filter.compilation.compiled`). Between the input and the sample
+it calls MuJoCo's C ``mj_step`` (:func:`panda_ilc_env.physics.physics_step`).
 
-:func:`run_steps` returns to Python when the loop reaches ``stop`` or a component needs Python:
-the filter asks for a refit or an observer re-tune, the first step (MuJoCo's warning counters are
-read in Python), a divergence (MuJoCo reset its time), or a non-finite input without a filter.
+It returns to Python when the loop reaches ``stop`` or a component needs Python: the filter
+asks for a refit or an observer re-tune, the first step (MuJoCo's warning counters are read in
+Python), a divergence (MuJoCo reset its time), or a non-finite input without a filter.
 
-Importing this module imports numba (and :mod:`panda_ilc_env.kernel`).
+Importing this module imports numba (through :mod:`panda_ilc_env.physics`).
 """
 
 from __future__ import annotations
 
-import numba
+from typing import Any, NamedTuple
+
 import numpy as np
+from numpy.typing import NDArray
 
-from agents.law import FEEDBACK_ONLY, PLAN_ONLY
-from panda_ilc_env.kernel import apply_input, physics_step, record_sample
-from safety_filter.kernel import I_K, N_INTS, VM, XI, Y, step_kernel
+from agents.law import FeedbackLaw, law_input
+from panda_ilc_env.physics import Physics, physics_step
+from panda_ilc_env.stage import EnvArrays
+from panda_ilc_env.steps import apply_input, finite, record_sample
+from safety_filter.compilation import compiled
+from safety_filter.step import COUNTERS, config_of, filter_step, joint_views, output_views
 
-__all__ = ["EXIT_DIVERGED", "EXIT_FILTER", "EXIT_FIRST", "EXIT_NONFINITE", "EXIT_STOP", "run_steps"]
-
-EXIT_STOP = 0
-"""Reached ``stop`` (sample ``stop`` recorded)."""
-EXIT_FILTER = 1
-"""The filter asks for Python (refit / re-tune) after the returned step; its sample is not
-recorded yet."""
-EXIT_FIRST = 2
-"""After the first step, before its sample (the caller reads MuJoCo's warning counters)."""
-EXIT_DIVERGED = 3
-"""MuJoCo reset itself in the step (its time jumped); the sample is not recorded."""
-EXIT_NONFINITE = 4
-"""The step's input is not finite (no filter); nothing was applied."""
+__all__ = [
+    "EXITS",
+    "Exits",
+    "FilterArgs",
+    "LoopExit",
+    "TraceArrays",
+    "run_steps",
+    "run_steps_compiled",
+]
 
 
-@numba.njit(cache=True, nogil=True)
+class Exits(NamedTuple):
+    """Why :func:`run_steps` returned."""
+
+    stop: int
+    """Reached ``stop`` (sample ``stop`` recorded)."""
+    filter: int
+    """The filter asks for Python (refit / re-tune) after the returned step; its sample is not
+    recorded yet."""
+    first: int
+    """After the first step, before its sample (the caller reads MuJoCo's warning counters)."""
+    diverged: int
+    """MuJoCo reset itself in the step (its time jumped); the sample is not recorded."""
+    nonfinite: int
+    """The step's input is not finite (no filter); nothing was applied."""
+
+
+EXITS = Exits(0, 1, 2, 3, 4)
+
+
+class FilterArgs(NamedTuple):
+    """The filter's part of the loop: its step's arrays (:meth:`safety_filter.model.StepArrays
+    .arrays`), where it reads q and q̇ in the observation, and its output buffers."""
+
+    enabled: bool
+    measured_velocity: bool
+    q_columns: NDArray[np.intp]
+    qd_columns: NDArray[np.intp]
+    block: NDArray[np.float64]
+    counters: NDArray[np.int64]
+    sent: NDArray[np.float64]
+    envelope: NDArray[np.float64]
+    slope: NDArray[np.float64]
+    previous: NDArray[np.float64]
+    record: NDArray[np.float64]
+    config: NDArray[np.float64]
+    flat: NDArray[np.float64]
+    """9n: the last step's record numbers (:class:`safety_filter.step.StepOutput`)."""
+    active: NDArray[np.bool_]
+    """(2, n) the last step's active rows."""
+
+
+class TraceArrays(NamedTuple):
+    """:class:`agents.loop.IterationTrace`'s arrays (rows of shape (1, ...) when none is kept)."""
+
+    enabled: bool
+    nominal: NDArray[np.float64]
+    correction: NDArray[np.float64]
+    active: NDArray[np.bool_]
+    fallback: NDArray[np.bool_]
+
+
+class LoopExit(NamedTuple):
+    """What :func:`run_steps` returns."""
+
+    k: int
+    """The next step."""
+    reason: int
+    """One of :data:`EXITS`."""
+    worst: int
+    """The filter's worst QP code of the last step (-1: no filter step ran)."""
+    tune_due: bool
+    """The filter's observer is re-tuned before its next step."""
+    refit_due: bool
+    """The filter's identification is due."""
+    infeasible: int
+    """Filter steps with the max-min fallback in this call."""
+    excess: float
+    """The last step's excess over the box (N·m)."""
+
+
+def _filtered(
+    filt: FilterArgs, row: NDArray[np.float32], u_nom: NDArray[np.float64], k: int
+) -> Any:
+    """The filter's step on the law's input ``u_nom`` and the measurement in ``row``."""
+    st = joint_views(filt.block)
+    for j in range(u_nom.shape[0]):
+        st.nominal[j] = u_nom[j]
+        st.position[j] = np.float64(row[filt.q_columns[j]])
+        if filt.measured_velocity:
+            st.velocity[j] = np.float64(row[filt.qd_columns[j]])
+    filt.counters[COUNTERS.step] = k
+    return filter_step(
+        st, filt.counters, filt.sent, filt.envelope, filt.slope, filt.previous, filt.record,
+        config_of(filt.config), output_views(filt.flat, filt.active),
+    )  # fmt: skip
+
+
 def run_steps(
-    k, stop, pending, m, d, dt, scratch, u_nom,
-    joint_index, torque_limit, qpos, qvel, ctrl, qfrc, disturbance, disturbed,
-    position, measured_position, measured_velocity, position_noise, velocity_noise, noisy,
-    upper, lower, violation, applied, obs, obs_low, obs_high, q_cols, qd_cols,
-    mode, plan, reference, reference_velocity, kp, kd, law_limit, log, law_q, law_qd,
-    has_filter, has_vs, filter_q, filter_qd, S, sent, tables, R, iv, C, flat,
-    tr_nominal, tr_correction, tr_active, tr_fallback,
-):  # fmt: skip  # pragma: no cover - jitted
-    """Control steps ``k, k+1, ...`` up to ``stop``; returns ``(k, exit, code, infeasible,
-    excess)``: the next step, why it returned (``EXIT_*``), the filter's code of the last step
-    (-1: none ran), the infeasible filter steps and the last step's excess over the box (N·m).
-    ``pending``: sample k is not recorded yet (the physics of step k - 1 ran). ``tr_*``: the
-    trace of :class:`agents.loop.IterationTrace` (rows of shape (1, ...) when none is kept)."""
-    trace = tr_nominal.shape[0] > 1
-    n = joint_index.shape[0]
+    k: int,
+    stop: int,
+    pending: bool,
+    sim: Physics,
+    env: EnvArrays,
+    law: FeedbackLaw,
+    filt: FilterArgs,
+    trace: TraceArrays,
+    u_nom: NDArray[np.float64],
+) -> LoopExit:  # pragma: no cover - compiled only
+    """Control steps ``k, k+1, ...`` up to ``stop``. ``pending``: sample k is not recorded yet
+    (the physics of step k - 1 ran). ``u_nom`` (n,) is scratch for the law's input."""
+    n = u_nom.shape[0]
     infeasible = 0
-    code = -1
+    worst, tune_due, refit_due = -1, False, False
     excess = 0.0
     while True:
         if pending:
-            record_sample(
-                k, qpos, qvel, joint_index, position, measured_position, measured_velocity,
-                position_noise, velocity_noise, noisy, upper, lower, violation, obs, obs_low,
-                obs_high, q_cols, qd_cols,
-            )  # fmt: skip
+            record_sample(env, k)
             pending = False
         if k >= stop:
-            return k, EXIT_STOP, code, infeasible, excess
-        row = obs[k]
-        for j in range(n):  # the agent's law (agents.law)
-            if mode == PLAN_ONLY:
-                u_nom[j] = plan[k, j]
-                continue
-            fb = kp[j] * (reference[k, j] - np.float64(row[law_q[j]])) + kd[j] * (
-                reference_velocity[k, j] - np.float64(row[law_qd[j]])
-            )
-            if mode == FEEDBACK_ONLY:
-                x = fb
-            else:
-                log[k, j] = fb
-                x = plan[k, j] + fb
-            h = law_limit[j]
-            u_nom[j] = h if x > h else (-h if x < -h else x)
-        if has_filter:
-            for j in range(n):
-                S[XI, j] = u_nom[j]
-                S[Y, j] = np.float64(row[filter_q[j]])
-                if has_vs:
-                    S[VM, j] = np.float64(row[filter_qd[j]])
-            iv[I_K] = k
-            code = step_kernel(S, sent, tables, R, iv, C, flat)
-            worst = (code >> 2) % 3
+            return LoopExit(k, EXITS.stop, worst, tune_due, refit_due, infeasible, excess)
+        row = env.observation[k]
+        law_input(law, row, k, u_nom)
+        if filt.enabled:
+            res = _filtered(filt, row, u_nom, k)
+            worst, tune_due, refit_due = res.worst, res.tune_due, res.refit_due
             if worst == 2:
                 infeasible += 1
-            u = flat[:n]
-            if trace:
+            u = filt.flat[:n]
+            if trace.enabled:
                 on = False
-                for j in range(2 * n):
-                    if iv[N_INTS + j] != 0:
-                        on = True
-                tr_active[k] = on
-                tr_fallback[k] = worst == 2
+                for r in range(2):
+                    for j in range(n):
+                        if filt.active[r, j]:
+                            on = True
+                trace.active[k] = on
+                trace.fallback[k] = worst == 2
                 for j in range(n):
-                    tr_correction[k, j] = flat[2 * n + j]
+                    trace.correction[k, j] = filt.flat[2 * n + j]
         else:
-            for j in range(n):
-                if not np.isfinite(u_nom[j]):
-                    return k, EXIT_NONFINITE, code, infeasible, excess
+            if not finite(u_nom):
+                return LoopExit(k, EXITS.nonfinite, worst, tune_due, refit_due, infeasible, excess)
             u = u_nom
-        if trace:
+        if trace.enabled:
             for j in range(n):
-                tr_nominal[k, j] = u_nom[j]
-        excess = apply_input(
-            k, u, torque_limit, joint_index, ctrl, qfrc, disturbance, disturbed, applied
-        )
+                trace.nominal[k, j] = u_nom[j]
+        excess = apply_input(env, k, u)
         k += 1
-        if physics_step(m, d, k, dt, scratch):
-            return k, EXIT_DIVERGED, code, infeasible, excess
+        if physics_step(sim, k):
+            return LoopExit(k, EXITS.diverged, worst, tune_due, refit_due, infeasible, excess)
         pending = True
         if k == 1:
-            return k, EXIT_FIRST, code, infeasible, excess
-        if has_filter and (code & 3) != 0:
-            return k, EXIT_FILTER, code, infeasible, excess
+            return LoopExit(k, EXITS.first, worst, tune_due, refit_due, infeasible, excess)
+        if filt.enabled and (tune_due or refit_due):
+            return LoopExit(k, EXITS.filter, worst, tune_due, refit_due, infeasible, excess)
+
+
+run_steps_compiled = compiled(run_steps)
+"""numba's compilation of :func:`run_steps` (and of every step it composes)."""

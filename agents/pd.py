@@ -17,7 +17,7 @@ from agents.identification import (
     InertiaFollower,
     InertiaSource,
 )
-from agents.law import FEEDBACK_ONLY, FeedbackLaw
+from agents.law import FEEDBACK_ONLY, FeedbackLaw, feedback, law_input
 from agents.options import PDOptions, build_options
 from agents.plant import (
     DEFAULT_TARGET_FRACTION,
@@ -156,10 +156,10 @@ class PDFeedback:
         self.reference_velocity = vref if self.velocity_feedforward else np.zeros_like(vref)
 
     def __call__(self, observation: NDArray[np.float32], step: int) -> NDArray[np.float64]:
-        """Feedback torque (N·m) at ``step`` from the measured q, qd in ``observation``."""
-        q = observation[self._q]
-        qd = observation[self._qd]
-        return self.kp * (self.reference[step] - q) + self.kd * (self.reference_velocity[step] - qd)
+        """Feedback torque (N·m, unclipped) at ``step`` from the measured q, qd in
+        ``observation`` (:func:`agents.law.feedback`)."""
+        law = self.law(FEEDBACK_ONLY, self.reference, self.reference, self.kp)
+        return np.array([feedback(law, observation, step, j) for j in range(self.kp.shape[0])])
 
     def law(
         self,
@@ -233,10 +233,15 @@ class PDAgent(InertiaFollower):
         self._hi = np.asarray(base_env(env).torque_limit, dtype=np.float64)
         self._lo = -self._hi
         self._no_plan = np.zeros((1, int(u.n_joints)))
+        self._law = self._make_law()
+
+    def _make_law(self) -> FeedbackLaw:
+        return self.feedback.law(FEEDBACK_ONLY, self._no_plan, self._no_plan, self._hi)
 
     def _set_gains(self) -> None:
         self.feedback.set_inertia(self.inertia_source.current, self.inertia_source.estimate)
         self.kp, self.kd = self.feedback.kp, self.feedback.kd
+        self._law = self._make_law()
 
     def start_iteration(self, env: gym.Env[Any, Any]) -> None:
         """A new trial goes back to the prior gains; otherwise identify if still pending."""
@@ -248,15 +253,18 @@ class PDAgent(InertiaFollower):
             self._set_gains()
 
     def act(self, observation: NDArray[np.float32], step: int) -> NDArray[np.float64]:
-        """PD torque (N·m) at step ``step`` from the measured q, qd in ``observation``."""
-        return np.clip(self.feedback(observation, step), self._lo, self._hi)
+        """PD torque (N·m) at step ``step`` from the measured q, qd in ``observation``, clipped
+        (:func:`agents.law.law_input`, the compiled loop's law too)."""
+        out = np.empty(self._hi.shape[0])
+        law_input(self._law, observation, step, out)
+        return out
 
     def feedback_law(self) -> FeedbackLaw | None:
         """This iteration's law (:mod:`agents.law`): PD feedback, clipped, nothing logged.
         None for a subclass with its own act."""
         if type(self).act is not PDAgent.act or "act" in vars(self):
             return None  # an act of its own (a subclass's, or one set on the instance)
-        return self.feedback.law(FEEDBACK_ONLY, self._no_plan, self._no_plan, self._hi)
+        return self._law
 
     def end_iteration(self, env: gym.Env[Any, Any], metrics: Mapping[str, float]) -> None:
         """After iteration 0: identify the inertia and re-derive the gains (nothing else)."""

@@ -109,20 +109,14 @@ def _wrapper(name: str, description: str, **fixed: Any) -> ComponentSpec:
     return ComponentSpec(name, description, build, _probe("safety_filter", "DHICBFSafetyFilter"))
 
 
-def _core(name: str, description: str, factory: str) -> ComponentSpec:
-    """A filter core of :mod:`safety_filter.comparators` behind the generic wrapper."""
+def _core(name: str, description: str, module: str, factory: str, **fixed: Any) -> ComponentSpec:
+    """A filter core made by ``module.factory(**fixed, **options)`` behind the generic wrapper."""
 
     def build(env: gym.Env[Any, Any], seed: int | None = None, **options: Any) -> Any:
-        core = _attr("safety_filter.comparators", factory)(**options)
+        core = _attr(module, factory)(**{**fixed, **options})
         return _attr("safety_filter", "SafetyFilterWrapper")(env, core)
 
-    return ComponentSpec(name, description, build, _probe("safety_filter.comparators", factory))
-
-
-def _v1_constant(env: gym.Env[Any, Any], seed: int | None = None, **options: Any) -> Any:
-    alpha = options.pop("alpha", None) or _attr("safety_filter.v1", "CONSTANT_ALPHA")
-    wrapper = _attr("safety_filter", "DHICBFSafetyFilter")
-    return wrapper(env, reading="predictive", alpha=alpha, **options)
+    return ComponentSpec(name, description, build, _probe(module, factory))
 
 
 def _checkpoint(ckpt: Path) -> ComponentSpec:
@@ -279,32 +273,32 @@ FILTERS: dict[str, ComponentSpec] = {
             identify=False,
         ),
         _wrapper(
-            "dhi-cbf-v1",
-            "DHI-CBF, the previous design (braking curve, noiseless model)",
-            reading="predictive",
+            "dhi-cbf-time", "DHI-CBF as printed: eq. 26 along time, α per sample", reading="time"
         ),
-        ComponentSpec(
-            "dhi-cbf-v1-const",
-            "DHI-CBF, the previous design with constant class-K gains α = (3, 3)/s",
-            _v1_constant,
-            _probe("safety_filter.v1", "CONSTANT_ALPHA"),
-        ),
-        _wrapper("dhi-cbf-time", "DHI-CBF, paper-literal: differences along time", reading="time"),
         _wrapper(
             "dhi-cbf-iteration",
-            "DHI-CBF, differences along the iteration axis",
+            "DHI-CBF as printed, differences along the iteration axis",
             reading="iteration",
         ),
-        _core("il-cbf", "IL-CBF comparator (iteration-domain first-order CBF)", "ILCBFFactory"),
+        _core(
+            "il-cbf",
+            "IL-CBF as printed (iteration-domain first-order CBF on eq. 3)",
+            "safety_filter.paper",
+            "PaperFilterFactory",
+            il_cbf=True,
+        ),
+        _wrapper(
+            "il-cbf-data-model",
+            "IL-CBF (first order along iterations, α = 0.5) on the default filter's data model",
+            order=1,
+            axis="iteration",
+            alpha1=0.5,
+        ),
         _core(
             "oracle",
             "the default filter on the true MuJoCo state and gain (privileged)",
+            "safety_filter.comparators",
             "OracleModelFactory",
-        ),
-        _core(
-            "oracle-v1",
-            "the previous design's coupled HOCBF on the true dynamics (privileged)",
-            "OracleFactory",
         ),
     )
 }

@@ -123,7 +123,8 @@ class ResidualLaw:
         if type(self).__call__ is not ResidualLaw.__call__:
             return None  # a law of its own
         T, n = self.pd.reference.shape[0], int(np.size(self._limit))
-        if getattr(self, "_plan", None) is None or self._plan.shape != (T, n):
+        plan: NDArray[np.float64] | None = getattr(self, "_plan", None)
+        if plan is None or plan.shape != (T, n):
             self._plan = np.zeros((T, n))
             self._log = np.zeros((T, n))
         self._plan[k : k + m] = np.asarray(action, dtype=np.float64)

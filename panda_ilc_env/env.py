@@ -34,30 +34,8 @@ that it runs inside ``mj_step`` and is integrated implicitly.
 
 Observation (float32, flat; ``env.unwrapped.observation_layout`` maps names to slices)
 ----------------------------------------------------------------------------------------
-For ``n`` controlled joints and ``P = len(preview_steps)``, at step ``k`` (before action u(k)):
-
-==================== ======== ==============================================================
-name                 size     meaning
-==================== ======== ==============================================================
-q                    n        measured joint position y(k) (rad)
-qd                   n        measured joint velocity (rad/s)
-reference            n        y_d(k) (rad)
-upper                n        upper bound w_d(k) (rad); the joint's upper range limit if none
-lower                n        lower bound (rad); the joint's lower range limit if none
-reference_preview    P·n      y_d(k + p) for p in preview_steps (rad), joint-major per p
-upper_preview        P·n      upper bound at k + p (rad)
-lower_preview        P·n      lower bound at k + p (rad)
-phase                1        k / T
-prev_output          n        y_{i-1}(k) of the previous iteration (rad)
-prev_input           n        u_{i-1}(k) (N·m)
-prev_error           n        e_{i-1}(k) = y_d(k) - y_{i-1}(k) (rad)
-prev_error_preview   P·n      e_{i-1}(k + p) (rad)
-==================== ======== ==============================================================
-
-Previews past t = T repeat the last sample. In iteration 0 the "previous iteration" is the
-start pose held with zero input: prev_output = start pose, prev_input = 0. Every entry lies in
-``observation_space``: q and qd are clipped to +-2 pi rad and +-20 rad/s there (reachable only
-with torque limits far above the paper's 0.7 N·m); the memory keeps the unclipped measurement.
+The measured q and qd, the task around step k (reference, bounds, their previews, the phase)
+and the previous iteration (output, input, error): :mod:`panda_ilc_env.observation`.
 
 Reward
 ------
@@ -69,7 +47,6 @@ Reward
 from __future__ import annotations
 
 import math
-import operator
 from collections.abc import Sequence
 from pathlib import Path
 from typing import Any, SupportsFloat
@@ -87,8 +64,10 @@ from panda_ilc_env.errors import (
     IterationEndedError,
 )
 from panda_ilc_env.memory import IterationMemory, IterationRecord, make_record
+from panda_ilc_env.observation import TaskRows, fill_task_rows, observation_layout
 from panda_ilc_env.rendering import FrameRecorder
-from panda_ilc_env.stage import EnvStage, SpanTerms
+from panda_ilc_env.stage import EnvArrays, EnvStage, SpanTerms
+from panda_ilc_env.steps import apply_input, finite, record_sample
 from panda_ilc_env.task import (
     JOINT_LIMITS,
     START_QPOS,
@@ -133,11 +112,6 @@ METRIC_KEYS = (
 )
 """Keys of ``info["episode_metrics"]``, given at the end of every iteration."""
 
-_OBS_POS_LIMIT = 2.0 * np.pi
-_OBS_VEL_LIMIT = 20.0
-# float32 of the limits: a clipped entry must compare <= the (float32) observation box.
-_P32 = float(np.float32(_OBS_POS_LIMIT))
-_V32 = float(np.float32(_OBS_VEL_LIMIT))
 
 # MuJoCo resets mjData on these warnings (mj_checkPos/Vel/Acc): treat them as divergence.
 _DIVERGENCE_WARNINGS = (
@@ -197,12 +171,6 @@ class PandaILCEnv(gym.Env[NDArray[np.float32], NDArray[np.float32]]):
         render_mode: ``None`` or ``"rgb_array"``.
         width, height: rendered frame size in pixels.
     """
-
-    one_joint_fast_path: bool = True
-    """Step one controlled joint on Python floats (:meth:`_step1`) rather than the general
-    array path: the same numbers (``tests/test_env_determinism.py``), faster (the README's
-    environment table, from ``scripts/bench_env_step.py``). Set False on an instance to run the
-    general path."""
 
     metadata: dict[str, Any] = {"render_modes": ["rgb_array"], "render_fps": 50}  # noqa: RUF012
 
@@ -368,25 +336,8 @@ class PandaILCEnv(gym.Env[NDArray[np.float32], NDArray[np.float32]]):
         self.model.dof_damping[held] = HOLD_DAMPING[held]
 
     def _build_observation_space(self) -> None:
-        n, p = self.n_joints, len(self.preview_steps)
-        sizes = [
-            ("q", n), ("qd", n), ("reference", n), ("upper", n), ("lower", n),
-            ("reference_preview", p * n), ("upper_preview", p * n), ("lower_preview", p * n),
-            ("phase", 1), ("prev_output", n), ("prev_input", n), ("prev_error", n),
-            ("prev_error_preview", p * n),
-        ]  # fmt: skip
-        layout: dict[str, slice] = {}
-        start = 0
-        for name, size in sizes:
-            layout[name] = slice(start, start + size)
-            start += size
-        self.observation_layout = layout
-        low = np.full(start, -_OBS_POS_LIMIT, dtype=np.float32)
-        high = np.full(start, _OBS_POS_LIMIT, dtype=np.float32)
-        low[layout["qd"]], high[layout["qd"]] = -_OBS_VEL_LIMIT, _OBS_VEL_LIMIT
-        low[layout["phase"]], high[layout["phase"]] = 0.0, 1.0
-        tl = self.torque_limit.astype(np.float32)
-        low[layout["prev_input"]], high[layout["prev_input"]] = -tl, tl
+        lay, low, high = observation_layout(self.n_joints, self.preview_steps, self.torque_limit)
+        self.observation_layout = lay
         self._obs_box = spaces.Box(low=low, high=high, dtype=np.float32)
         self.observation_space = self._obs_box
         # Bounds in the observation: where a bound is absent, the joint's range limit.
@@ -423,18 +374,6 @@ class PandaILCEnv(gym.Env[NDArray[np.float32], NDArray[np.float32]]):
         self._up = np.asarray(self.task.upper)
         self._low = np.asarray(self.task.lower)
         self._inv_umax2 = 1.0 / self.torque_limit**2
-        # One-joint fast path (the paper's case): Python floats are several times faster than
-        # numpy scalars, so the per-step lookups are lists and the buffers 1-D views.
-        self._up_rows = self._up.tolist()  # for the several-joint violation test
-        self._low_rows = self._low.tolist()
-        self._ref1 = self._ref[:, 0].tolist()
-        self._up1 = self._up[:, 0].tolist()
-        self._low1 = self._low[:, 0].tolist()
-        self._hi1 = float(self.torque_limit[0])
-        self._inv_umax2_1 = float(self._inv_umax2[0])
-        self._pn1: list[float] = [0.0] * (T + 1)
-        self._vn1: list[float] = [0.0] * (T + 1)
-        self._dist1: list[float] = [0.0] * T
         self._metrics: dict[str, float] | None = None
         self._unstable = False
 
@@ -443,15 +382,7 @@ class PandaILCEnv(gym.Env[NDArray[np.float32], NDArray[np.float32]]):
         d = self.data
         self._qpos, self._qvel = d.qpos, d.qvel
         self._ctrl, self._qfrc = d.ctrl, d.qfrc_applied
-        self._j1 = int(self._idx[0])
-        self._y1, self._ym1, self._vm1 = self._y[:, 0], self._y_meas[:, 0], self._v_meas[:, 0]
-        self._u1 = self._u[:, 0]
-        idx = self._idx
-        # Consecutive joints (e.g. all seven): slice views copy several times faster than take().
-        self._contiguous = bool(np.all(np.diff(idx) == 1))
-        sel = slice(int(idx[0]), int(idx[-1]) + 1) if self._contiguous else idx
-        self._q_view = d.qpos[sel] if self._contiguous else None
-        self._v_view = d.qvel[sel] if self._contiguous else None
+        self._arrays = self._env_arrays()
 
     # ------------------------------------------------------------------ gymnasium API
     def reset(
@@ -516,134 +447,40 @@ class PandaILCEnv(gym.Env[NDArray[np.float32], NDArray[np.float32]]):
                     f"{self.joint_ids}), got shape {a.shape}"
                 )
             a = a.reshape(self._u_buf.shape)
-        if self.n_joints == 1 and self.one_joint_fast_path:
-            return self._step1(float(a[0]))
-        return self._step_n(a)
+        return self._advance(a.reshape(self._u_buf.shape))
 
-    def _step1(self, x: float) -> tuple[NDArray[np.float32], float, bool, bool, dict[str, Any]]:
-        """``step`` for one controlled joint, in Python floats."""
-        if not math.isfinite(x):
-            raise InvalidActionError(f"action must be finite, got [{x}]: it was not applied")
-        hi = self._hi1
-        u = hi if x > hi else (-hi if x < -hi else x)
-        clip = abs(x - u)
-        k, d, j = self.step_index, self.data, self._j1
-        self._ctrl[j] = u
-        if self.disturbance > 0.0:
-            self._qfrc[j] = self._dist1[k]
-        mujoco.mj_step(self.model, d)
-        k1 = k + 1
-        self.step_index = k1
-        self._u1[k] = u
-        if self._did_diverge(k1):
-            return self._diverged(k1, clip)
-        q = float(self._qpos[j])
-        ym = q + self._pn1[k1]
-        vm = float(self._qvel[j]) + self._vn1[k1]
-        self._y1[k1] = q
-        self._ym1[k1] = ym
-        self._vm1[k1] = vm
-        e = self._ref1[k1] - q
-        viol = max(q - self._up1[k1], self._low1[k1] - q, 0.0)
-        self._violation[k1] = viol
-        r_track, r_effort = self._rewards1(e, u)
-        obs = self._obs_rows[k1]
-        # Clipped into the observation box; the conditional keeps the common case to two tests.
-        obs[0] = ym if -_P32 <= ym <= _P32 else math.copysign(_P32, ym)
-        obs[1] = vm if -_V32 <= vm <= _V32 else math.copysign(_V32, vm)
-        return self._finish_step(obs.copy(), k1, viol, r_track, r_effort, clip)
-
-    def _step_n(
+    def _advance(
         self, a: NDArray[np.floating[Any]]
     ) -> tuple[NDArray[np.float32], float, bool, bool, dict[str, Any]]:
-        """``step`` for several controlled joints, into preallocated buffers.
-
-        Tiny numpy reductions cost ~1 µs each, so the finite test and the violation use Python
-        floats; the rest are ufuncs writing into preallocated buffers.
-        """
-        if not all(map(math.isfinite, a.tolist())):
+        """The step of ``n_joints`` torques (N·m): :func:`~panda_ilc_env.steps.apply_input`,
+        ``mj_step``, :func:`~panda_ilc_env.steps.record_sample` (the arithmetic a compiled loop
+        runs too), then the reward and ``info`` from the recorded sample."""
+        if not finite(a):
             raise InvalidActionError(f"action must be finite, got {a}: it was not applied")
-        u = np.minimum(a, self._hi, out=self._u_buf)
-        np.maximum(u, self._lo, out=u)
-        clip = max(map(abs, map(operator.sub, a.tolist(), u.tolist())))
-        k, d, idx = self.step_index, self.data, self._idx
-        self._ctrl[idx] = u
-        if self.disturbance > 0.0:
-            self._qfrc[idx] = self._dist[k]
-        mujoco.mj_step(self.model, d)
+        arrays = self._arrays
+        k = self.step_index
+        clip = apply_input(arrays, k, a)
+        mujoco.mj_step(self.model, self.data)
         k1 = k + 1
         self.step_index = k1
-        self._u[k] = u
         if self._did_diverge(k1):
             return self._diverged(k1, clip)
-        q, vm = self._y[k1], self._v_meas[k1]
-        if self._contiguous:
-            q[:] = self._q_view
-            vm[:] = self._v_view
-        else:
-            self._qpos.take(idx, out=q)
-            self._qvel.take(idx, out=vm)
-        return self._record_n(k1, u, clip)
-
-    def _record_n(
-        self, k1: int, u: NDArray[np.float64], clip: float
-    ) -> tuple[NDArray[np.float32], float, bool, bool, dict[str, Any]]:
-        """Sample ``k1`` from the true position ``self._y[k1]`` and the velocity already in
-        ``self._v_meas[k1]``: noise, violation, reward and observation (shared with the robot
-        env, whose plant is not MuJoCo); ``clip`` is the action's excess over the box (N·m)."""
-        q, ym, vm, n = self._y[k1], self._y_meas[k1], self._v_meas[k1], self.n_joints
-        if self.measurement_noise > 0.0:
-            np.add(q, self._pos_noise[k1], out=ym)
-            vm += self._vel_noise[k1]
-        else:
-            ym[:] = q
-        e = np.subtract(self._ref[k1], q, out=self._e_buf)
-        qs = q.tolist()
-        viol = max(
-            max(map(operator.sub, qs, self._up_rows[k1])),
-            max(map(operator.sub, self._low_rows[k1], qs)),
-            0.0,
-        )
-        self._violation[k1] = viol
-        r_track, r_effort = self._rewards_n(e, u)
-        obs = self._obs_rows[k1]
-        obs[:n] = ym
-        obs[n : 2 * n] = vm
-        head = obs[: 2 * n]
-        np.minimum(head, self._head_hi, out=head)  # into the observation box (see the docstring)
-        np.maximum(head, self._head_lo, out=head)
-        return self._finish_step(obs.copy(), k1, viol, r_track, r_effort, clip)
+        record_sample(arrays, k1)
+        return self._finish_step(k1, clip)
 
     def _finish_step(
-        self,
-        obs: NDArray[np.float32],
-        k1: int,
-        viol: float,
-        r_track: float,
-        r_effort: float,
-        clip: float,
+        self, k1: int, clip: float
     ) -> tuple[NDArray[np.float32], float, bool, bool, dict[str, Any]]:
+        """The step's result from sample ``k1`` (recorded) and its excess over the box (N·m)."""
+        reward, _, _, info = self._step_info(k1, clip)
         truncated = k1 >= self.horizon
-        info = self._step_info_dict(k1, viol, r_track, r_effort, clip)
         if truncated:
             info["episode_metrics"] = self._finish("complete", k1)
-        return obs, r_track + r_effort, False, truncated, info
+        return self._obs_rows[k1].copy(), reward, False, truncated, info
 
-    def fusion_stage(self) -> EnvStage | None:
-        """This iteration's buffers and hooks for a compiled control loop (:mod:`agents.loop`),
-        or None when the step is not this class's MuJoCo step (a subclass that overrides it,
-        such as the robot env) or no iteration is running."""
-        if type(self)._step_n is not PandaILCEnv._step_n or self._finished:
-            return None
-        if {"step", "_step1", "_step_n"} & vars(self).keys():  # a step set on the instance
-            return None
-        if type(self)._step1 is not PandaILCEnv._step1 or type(self).step is not PandaILCEnv.step:
-            return None
-        return EnvStage(
-            model_address=int(self.model._address),
-            data_address=int(self.data._address),
-            dt=self.dt,
-            horizon=self.horizon,
+    def _env_arrays(self) -> EnvArrays:
+        """This iteration's :class:`~panda_ilc_env.stage.EnvArrays` (views of the buffers)."""
+        return EnvArrays(
             joint_index=self._idx,
             torque_limit=self._hi,
             qpos=self._qpos,
@@ -667,6 +504,25 @@ class PandaILCEnv(gym.Env[NDArray[np.float32], NDArray[np.float32]]):
             observation_high=self._head_hi,
             q_columns=self._q_cols,
             qd_columns=self._qd_cols,
+        )
+
+    def fusion_stage(self) -> EnvStage | None:
+        """This iteration's buffers and hooks for a compiled control loop (:mod:`agents.loop`),
+        or None when the step is not this class's MuJoCo step (a subclass that overrides it,
+        such as the robot env) or no iteration is running."""
+        if self._finished or {"step", "_advance"} & vars(self).keys():
+            return None
+        if (
+            type(self)._advance is not PandaILCEnv._advance
+            or type(self).step is not PandaILCEnv.step
+        ):
+            return None
+        return EnvStage(
+            arrays=self._arrays,
+            model_address=int(self.model._address),
+            data_address=int(self.data._address),
+            dt=self.dt,
+            horizon=self.horizon,
             resume=self._resume_at,
             did_diverge=self._did_diverge,
             diverged=self._diverged_at,
@@ -681,14 +537,21 @@ class PandaILCEnv(gym.Env[NDArray[np.float32], NDArray[np.float32]]):
     def _step_info(self, k1: int, clip: float) -> tuple[float, float, float, dict[str, Any]]:
         """Reward, its two terms and ``info`` of the step that led to sample ``k1`` (already
         recorded; not the last of the iteration), as :meth:`step` computes them."""
-        if self.n_joints == 1 and self.one_joint_fast_path:
-            r_track, r_effort = self._rewards1(
-                self._ref1[k1] - float(self._y1[k1]), float(self._u1[k1 - 1])
-            )
-        else:
-            e = np.subtract(self._ref[k1], self._y[k1], out=self._e_buf)
-            r_track, r_effort = self._rewards_n(e, self._u[k1 - 1])
-        info = self._step_info_dict(k1, float(self._violation[k1]), r_track, r_effort, clip)
+        e = np.subtract(self._ref[k1], self._y[k1], out=self._e_buf)
+        u = np.multiply(self._u[k1 - 1], self._u[k1 - 1], out=self._sq_buf)
+        r_track = -self.tracking_weight * float(np.dot(e, e))
+        r_effort = -self.effort_weight * float(np.dot(u, self._inv_umax2))
+        viol = float(self._violation[k1])
+        info = {
+            "iteration": self.iteration,
+            "step": k1,
+            "cost": 1.0 if viol > self.violation_tolerance else 0.0,
+            "violation": viol,
+            "reward_tracking": r_track,
+            "reward_effort": r_effort,
+            "action_clipped": bool(clip > 0.0),
+            "action_excess": float(clip),
+        }
         return r_track + r_effort, r_track, r_effort, info
 
     def _span_terms(self, k_from: int, k_to: int) -> SpanTerms:
@@ -710,30 +573,6 @@ class PandaILCEnv(gym.Env[NDArray[np.float32], NDArray[np.float32]]):
     ) -> tuple[NDArray[np.float32], float, bool, bool, dict[str, Any]]:
         self.step_index = k1
         return self._diverged(k1, clip)
-
-    def _rewards1(self, e: float, u: float) -> tuple[float, float]:
-        """Tracking and effort reward of one joint's error e (rad) and torque u (N·m)."""
-        return -self.tracking_weight * (e * e), -self.effort_weight * (u * u * self._inv_umax2_1)
-
-    def _rewards_n(self, e: NDArray[np.float64], u: NDArray[np.float64]) -> tuple[float, float]:
-        """Tracking and effort reward of the errors e (rad) and torques u (N·m) of n joints."""
-        return -self.tracking_weight * float(np.dot(e, e)), -self.effort_weight * float(
-            np.dot(np.multiply(u, u, out=self._sq_buf), self._inv_umax2)
-        )
-
-    def _step_info_dict(
-        self, k1: int, viol: float, r_track: float, r_effort: float, clip: float
-    ) -> dict[str, Any]:
-        return {
-            "iteration": self.iteration,
-            "step": k1,
-            "cost": 1.0 if viol > self.violation_tolerance else 0.0,
-            "violation": viol,
-            "reward_tracking": r_track,
-            "reward_effort": r_effort,
-            "action_clipped": clip > 0.0,
-            "action_excess": clip,
-        }
 
     def _did_diverge(self, k1: int) -> bool:
         """Whether MuJoCo flagged this step as unstable (it then resets mjData itself)."""
@@ -782,15 +621,12 @@ class PandaILCEnv(gym.Env[NDArray[np.float32], NDArray[np.float32]]):
         if self.measurement_noise > 0.0:
             self._pos_noise[:] = rng.normal(0.0, self.measurement_noise, (T + 1, n))
             self._vel_noise[:] = rng.normal(0.0, self.measurement_noise * 10.0, (T + 1, n))
-            self._pn1 = self._pos_noise[:, 0].tolist()
-            self._vn1 = self._vel_noise[:, 0].tolist()
         if self.disturbance > 0.0:
             amp = rng.uniform(0.0, self.disturbance, n)
             freq = rng.uniform(0.1, 0.5, n)
             phase = rng.uniform(0.0, 2 * np.pi, n)
             t = self.task.time[:T, None]
             self._dist[:] = amp * np.sin(2 * np.pi * freq * t + phase)
-            self._dist1 = self._dist[:, 0].tolist()
         mujoco.mj_forward(m, d)
         self._begin_samples(d.qpos[self._idx], d.qvel[self._idx])
 
@@ -833,39 +669,16 @@ class PandaILCEnv(gym.Env[NDArray[np.float32], NDArray[np.float32]]):
 
     def _fill_task_observation(self, prev: IterationRecord | None) -> None:
         """Precompute the task part of every observation of this iteration."""
-        lay, T = self.observation_layout, self.horizon
-        off = 2 * self.n_joints
-        buf = self._obs_rows[:, off:]
-        k = np.arange(T + 1)
-        ahead = [np.minimum(k + p, T) for p in self.preview_steps]
-
-        def put(name: str, values: NDArray[np.float64]) -> None:
-            s = lay[name]
-            buf[:, s.start - off : s.stop - off] = values
-
-        ref = self.task.reference
-        put("reference", ref)
-        put("upper", self._obs_upper)
-        put("lower", self._obs_lower)
-        put("reference_preview", np.concatenate([ref[a] for a in ahead], axis=1))
-        put("upper_preview", np.concatenate([self._obs_upper[a] for a in ahead], axis=1))
-        put("lower_preview", np.concatenate([self._obs_lower[a] for a in ahead], axis=1))
-        put("phase", (k / T)[:, None])
-        if prev is None:
-            y_prev = np.broadcast_to(self.initial_qpos[self._idx], ref.shape)
-            u_prev = np.zeros((T + 1, self.n_joints))
-        else:
-            y_prev = np.where(np.isfinite(prev.output), prev.output, self.initial_qpos[self._idx])
-            u_prev = np.zeros((T + 1, self.n_joints))
-            u_prev[:T] = np.nan_to_num(prev.input)
-            u_prev[T] = u_prev[T - 1]
-        e_prev = ref - y_prev
-        put("prev_output", y_prev)
-        put("prev_input", u_prev)
-        put("prev_error", e_prev)
-        put("prev_error_preview", np.concatenate([e_prev[a] for a in ahead], axis=1))
-        np.clip(buf, self._obs_box.low[off:], self._obs_box.high[off:], out=buf)
-        self._obs_rows[:, :off] = 0.0
+        start = self.initial_qpos[self._idx]
+        y_prev = u_prev = None
+        if prev is not None:
+            y_prev = np.where(np.isfinite(prev.output), prev.output, start)
+            u_prev = prev.input
+        fill_task_rows(
+            self._obs_rows, self.observation_layout, self._obs_box, self.preview_steps,
+            TaskRows(self.task.reference, self._obs_upper, self._obs_lower, start),
+            y_prev, u_prev,
+        )  # fmt: skip
 
     def _observation(self) -> NDArray[np.float32]:
         """A copy of the observation at the current step (rows are filled as the steps run)."""
@@ -899,8 +712,8 @@ class PandaILCEnv(gym.Env[NDArray[np.float32], NDArray[np.float32]]):
             "violation": 0.0,
             "reward_tracking": 0.0,
             "reward_effort": 0.0,
-            "action_clipped": clip > 0.0,
-            "action_excess": clip,
+            "action_clipped": bool(clip > 0.0),
+            "action_excess": float(clip),
             "unstable": True,
             "mujoco_warnings": warnings,
             "episode_metrics": metrics,
@@ -975,7 +788,7 @@ class PandaILCEnv(gym.Env[NDArray[np.float32], NDArray[np.float32]]):
     def __getstate__(self) -> dict[str, Any]:
         state = self.__dict__.copy()
         state["_renderer"] = None
-        for name in ("_qpos", "_qvel", "_ctrl", "_qfrc", "_y1", "_ym1", "_vm1", "_u1"):
+        for name in ("_qpos", "_qvel", "_ctrl", "_qfrc", "_arrays"):
             del state[name]  # views: rebound to the unpickled arrays in __setstate__
         return state
 

@@ -58,6 +58,7 @@ from panda_ilc_env.errors import (
     RobotError,
     RobotUnavailableError,
 )
+from panda_ilc_env.steps import apply_input, finite, record_sample
 
 __all__ = ["DEFAULT_HOST", "FRANKA_ENV_ID", "PandaILCFrankaEnv"]
 
@@ -189,6 +190,12 @@ class PandaILCFrankaEnv(PandaILCEnv):
         self.robot_error: str | None = None
         """The robot error that ended the current iteration (type: message), else None."""
         self._tau = np.zeros(7)
+        # the env's step arithmetic on the robot's buffers: the torque goes to _tau, the state
+        # read back lands in _q_read / _dq_read (panda_ilc_env.steps)
+        self._q_read, self._dq_read = np.zeros(7), np.zeros(7)
+        self._robot_arrays = self._arrays._replace(
+            qpos=self._q_read, qvel=self._dq_read, ctrl=self._tau, disturbed=False
+        )
         self._last_ms = 0
         self._franky = _import_franky()
         fr = self._franky
@@ -273,26 +280,18 @@ class PandaILCFrankaEnv(PandaILCEnv):
         return info
 
     # ------------------------------------------------------------------ step
-    def _step1(self, x: float) -> StepResult:
-        if not math.isfinite(x):
-            raise InvalidActionError(f"action must be finite, got [{x}]: it was not applied")
-        return self._robot_step(np.array([x]))
-
-    def _step_n(self, a: NDArray[np.floating[Any]]) -> StepResult:
-        if not all(map(math.isfinite, a.tolist())):
+    def _advance(self, a: NDArray[np.floating[Any]]) -> StepResult:
+        """Publish the torques (the action on the controlled joints, the holding impedance on
+        the others) and record the next robot state (:mod:`panda_ilc_env.steps`)."""
+        if not finite(a):
             raise InvalidActionError(f"action must be finite, got {a}: it was not applied")
-        return self._robot_step(np.asarray(a, dtype=np.float64))
-
-    def _robot_step(self, a: NDArray[np.float64]) -> StepResult:
-        u = np.clip(a, self._lo, self._hi)
-        clip = float(np.max(np.abs(a - u)))
         k = self.step_index
         tau = self._tau
         held = self._held
         tau[held] = self._kp_hold * (self._q_hold - self._state_q[held]) - (
             self._kd_hold * self._state_dq[held]
         )
-        tau[self._idx] = u
+        clip = apply_input(self._robot_arrays, k, np.asarray(a, dtype=np.float64))
         extra: dict[str, Any] = {}
         first = self._motion is None
         before = self._last_ms
@@ -314,13 +313,12 @@ class PandaILCFrankaEnv(PandaILCEnv):
             self._missed += gap - 1
         q, dq = np.asarray(state.q, float), np.asarray(state.dq, float)
         self._state_q, self._state_dq = q, dq
+        self._q_read[:], self._dq_read[:] = q, dq
         k1 = k + 1
         self.step_index = k1
-        self._u[k] = u
-        self._y[k1] = q[self._idx]
-        self._v_meas[k1] = dq[self._idx]
         self._robot_time[k1] = now * 1e-3
-        obs, reward, terminated, truncated, info = self._record_n(k1, u, clip)
+        record_sample(self._robot_arrays, k1)
+        obs, reward, terminated, truncated, info = self._finish_step(k1, clip)
         info.update(
             robot_time=now * 1e-3,
             cycle_gap=gap,

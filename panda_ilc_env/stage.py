@@ -1,11 +1,10 @@
-"""What :class:`~panda_ilc_env.env.PandaILCEnv` hands a compiled control loop (no numba here).
+"""The env's step state as named arrays, and what it hands a compiled control loop (no numba).
 
-A compiled loop (:mod:`agents.loop`) runs many control steps in one call over flat arrays. The
-env gives it, per iteration, :class:`EnvStage`: views of its own buffers (writing into them *is*
-the env's step), the MuJoCo pointers, and the hooks that keep the iteration's life cycle in the
-env's own code (the end of an iteration, a divergence). The arithmetic of a step over these
-arrays is :mod:`panda_ilc_env.kernel`, tested against :meth:`PandaILCEnv.step` over whole
-iterations (``tests/test_loop_fused.py``).
+:class:`EnvArrays` are views of the env's own buffers: the step's arithmetic
+(:mod:`panda_ilc_env.steps`) reads and writes them, both in :meth:`PandaILCEnv.step` and in a
+compiled loop (:mod:`agents.loop`), which also gets, per iteration, :class:`EnvStage`: the arrays,
+the MuJoCo pointers and the hooks that keep the iteration's life cycle in the env's own code (the
+end of an iteration, a divergence); ``tests/test_loop_fused.py`` compares whole iterations.
 """
 
 from __future__ import annotations
@@ -16,7 +15,7 @@ from typing import Any, NamedTuple
 import numpy as np
 from numpy.typing import NDArray
 
-__all__ = ["EnvStage", "SpanTerms"]
+__all__ = ["EnvArrays", "EnvStage", "SpanTerms"]
 
 
 class SpanTerms(NamedTuple):
@@ -31,20 +30,12 @@ class SpanTerms(NamedTuple):
     """Largest bound violation of each sample (rad)."""
 
 
-class EnvStage(NamedTuple):
-    """One iteration of one env, as arrays (all views of the env's own buffers).
+class EnvArrays(NamedTuple):
+    """One iteration of the env's step state (views of its buffers and of MuJoCo's).
 
     Shapes: ``T`` the horizon, ``n`` controlled joints, ``m`` the observation size.
     """
 
-    model_address: int
-    """``mjModel*`` of the env (``MjModel._address``)."""
-    data_address: int
-    """``mjData*`` of the env."""
-    dt: float
-    """Control period (s); MuJoCo's time must be ``k dt`` after step k (else it reset itself)."""
-    horizon: int
-    """T: steps in the iteration."""
     joint_index: NDArray[np.intp]
     """(n,) qpos/qvel/ctrl index of each controlled joint."""
     torque_limit: NDArray[np.float64]
@@ -80,6 +71,22 @@ class EnvStage(NamedTuple):
     """(n,) columns of q in an observation row."""
     qd_columns: NDArray[np.intp]
     """(n,) columns of qd."""
+
+
+class EnvStage(NamedTuple):
+    """One iteration of one env for a compiled loop: its :class:`EnvArrays`, the MuJoCo pointers
+    and the hooks that keep the life cycle in the env's code."""
+
+    arrays: EnvArrays
+    """The step's arrays."""
+    model_address: int
+    """``mjModel*`` of the env (``MjModel._address``)."""
+    data_address: int
+    """``mjData*`` of the env."""
+    dt: float
+    """Control period (s); MuJoCo's time must be ``k dt`` after step k (else it reset itself)."""
+    horizon: int
+    """T: steps in the iteration."""
     resume: Callable[[int], None]
     """Hand the iteration back at step k (samples 0..k written): the env's step goes on from k."""
     did_diverge: Callable[[int], bool]

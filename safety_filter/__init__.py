@@ -10,7 +10,7 @@ from __future__ import annotations
 
 from typing import Any
 
-from safety_filter.barrier import BrakingClassK, BrakingCurve
+from safety_filter.barrier import BrakingCurve
 from safety_filter.core import (
     VELOCITY_SOURCES,
     DHICBFFilter,
@@ -26,16 +26,17 @@ from safety_filter.errors import (
     SafetyFilterError,
     SafetyFilterWarning,
 )
+from safety_filter.options import FilterOptions
 from safety_filter.qp import QPSolution
 
 __all__ = [
     "VELOCITY_SOURCES",
-    "BrakingClassK",
     "BrakingCurve",
     "ConfigurationError",
     "DHICBFFilter",
     "DHICBFSafetyFilter",
     "FilterFactory",
+    "FilterOptions",
     "FilterRecord",
     "InvalidMeasurementError",
     "InvalidNominalError",

@@ -7,11 +7,8 @@ Two solvers, and a fallback when the rows and the box cannot both hold:
   data-driven models are diagonal): per joint the feasible set is an interval, the answer is
   the nominal clipped to it. Infeasible joints get the input in the box that maximises their
   worst row (a 1-D max-min of lines: a box end or the crossing of the upper and lower rows).
-* :class:`ProxQPSolver` -- proxsuite's dense backend for coupled rows (the oracle), built once
-  and updated each step. proxsuite 0.8.0 returns inaccurate points with default settings and
-  never reports infeasibility on these problems (it runs to ``max_iter``), so the gap check is
-  on, iterations are capped, and every returned point is verified against the constraints; a
-  point that fails falls back to the separable max-min on the diagonal of ``A``.
+* :func:`project_interval` / :func:`balance_rows` -- one joint of the same QP on floats, for the
+  filter's step (:mod:`safety_filter.step`), with the max-min fallback when the rows cross.
 """
 
 from __future__ import annotations
@@ -21,9 +18,10 @@ from dataclasses import dataclass
 import numpy as np
 from numpy.typing import NDArray
 
+from safety_filter.compilation import kernel
+
 __all__ = [
     "FEAS_TOL",
-    "ProxQPSolver",
     "QPSolution",
     "balance_rows",
     "maxmin_separable",
@@ -119,101 +117,7 @@ def solve_separable(
     return QPSolution(u, status, active, residual, "exact", fallback)
 
 
-class ProxQPSolver:
-    """proxsuite dense QP for coupled rows ``A u + b ≥ 0`` with the box, built once.
-
-    Args:
-        n: number of inputs (the QP has 2n barrier rows: an upper and a lower one per joint).
-        max_iter: iteration cap (proxsuite never reports infeasibility here; it runs to the cap).
-        max_iter_in: cap of the inner (proximal) iterations.
-        eps_abs: absolute tolerance.
-    """
-
-    def __init__(
-        self, n: int, *, max_iter: int = 50, max_iter_in: int = 20, eps_abs: float = 1e-9
-    ) -> None:
-        import proxsuite  # only the coupled (oracle) rows need it: the core imports without it
-
-        self._proxsuite = proxsuite
-        self.n, self.n_rows = int(n), 2 * int(n)
-        self._qp = proxsuite.proxqp.dense.QP(self.n, 0, self.n_rows, True)
-        s = self._qp.settings
-        s.eps_abs = eps_abs
-        s.eps_rel = 0.0
-        s.max_iter = int(max_iter)
-        s.max_iter_in = int(max_iter_in)
-        s.check_duality_gap = True
-        s.verbose = False
-        s.initial_guess = proxsuite.proxqp.InitialGuess.NO_INITIAL_GUESS
-        self._initialised = False
-        self._h = np.eye(self.n)
-
-    def solve(
-        self,
-        nominal: NDArray[np.float64],
-        a: NDArray[np.float64],
-        b: NDArray[np.float64],
-        u_min: NDArray[np.float64],
-        u_max: NDArray[np.float64],
-        enabled: NDArray[np.bool_],
-    ) -> QPSolution:
-        """Solve with rows ``a`` ``(2, n, n)`` (row [r, j] is the constraint of bound r of joint
-        j, a vector over all inputs), ``b`` ``(2, n)``; rows not ``enabled`` are relaxed."""
-        n = self.n
-        a2 = a.reshape(2 * n, n)
-        b2 = b.reshape(2 * n)
-        en = enabled.reshape(2 * n)
-        # A row that cannot hold anywhere in the box makes the QP infeasible; proxsuite would
-        # only find out after max_iter iterations (milliseconds), so check it exactly first.
-        best_row = b2 + np.maximum(a2 * u_min, a2 * u_max).sum(axis=1)
-        if (en & (best_row < 0)).any():
-            return self._fallback(nominal, a, b, u_min, u_max, enabled, 0)
-        norm = np.linalg.norm(a2, axis=1)
-        ok = en & (norm > 0)
-        scale = np.where(ok, norm, 1.0)
-        c = np.where(ok[:, None], a2 / scale[:, None], 0.0)
-        lower = np.where(ok, -np.where(ok, b2, 0.0) / scale, -1e20)
-        upper = np.full(self.n_rows, 1e20)
-        g = -np.asarray(nominal, dtype=np.float64)
-        if not self._initialised:
-            self._qp.init(self._h, g, None, None, c, lower, upper, u_min, u_max)
-            self._initialised = True
-        else:
-            self._qp.update(g=g, C=c, l=lower, u=upper, l_box=u_min, u_box=u_max)
-        self._qp.solve()
-        res = self._qp.results
-        x = np.asarray(res.x, dtype=np.float64).copy()
-        iters = int(res.info.iter)
-        solved = res.info.status == self._proxsuite.proxqp.PROXQP_SOLVED and np.isfinite(x).all()
-        flat_bad = bool((en & (norm == 0) & (b2 < 0)).any())
-        if solved and not flat_bad:
-            x = np.minimum(np.maximum(x, u_min), u_max)
-            slack = np.where(ok, c @ x - lower, np.inf)
-            if slack.min() >= -FEAS_TOL * 100:
-                residual = np.where(en, a2 @ x + b2, np.inf).reshape(2, n)
-                active = (ok & (slack <= 1e-7)).reshape(2, n)
-                status = "optimal" if active.any() else "unconstrained"
-                return QPSolution(x, status, active, residual, "proxsuite", False, iters)
-        return self._fallback(nominal, a, b, u_min, u_max, enabled, iters)
-
-    def _fallback(
-        self,
-        nominal: NDArray[np.float64],
-        a: NDArray[np.float64],
-        b: NDArray[np.float64],
-        u_min: NDArray[np.float64],
-        u_max: NDArray[np.float64],
-        enabled: NDArray[np.bool_],
-        iters: int,
-    ) -> QPSolution:
-        """Not solved, not verified or infeasible: the closed form (max-min when infeasible) on
-        the diagonal of the coupled rows."""
-        diag = np.arange(self.n)
-        fb = solve_separable(nominal, a[:, diag, diag], b, u_min, u_max, enabled)
-        residual = np.where(enabled, a @ fb.u + b, np.inf)
-        return QPSolution(fb.u, "infeasible", fb.active, residual, "exact-diag", True, iters)
-
-
+@kernel
 def project_interval(
     nominal: float,
     lo: float,
@@ -246,6 +150,7 @@ def project_interval(
     return (u_min if hi < u_min else u_max), 2
 
 
+@kernel
 def balance_rows(
     u_ref: float, room_up: float, room_low: float, b_low: float, b_high: float
 ) -> float:

@@ -1,8 +1,8 @@
 """Gymnasium wrappers that put a safety filter between any policy and PandaILC-v0.
 
 ``DHICBFSafetyFilter(env)`` filters every action with :class:`~safety_filter.core.DHICBFFilter`
-(safe "predictive" reading by default); :class:`SafetyFilterWrapper` does the same for any core
-with the same interface (the IL-CBF comparator, the privileged oracle). The measurement is read
+and :class:`SafetyFilterWrapper` does the same for any core with the same interface (the
+paper's method as printed and IL-CBF, the privileged oracle). The measurement is read
 from the observation (``q``, ``qd``), the bounds from ``env.unwrapped.task``; the safe action goes
 to ``env.step`` and ``info["safety_filter"]`` says what the filter did. Wall-clock timings are kept
 out of ``info`` (determinism) and exposed by :meth:`SafetyFilterWrapper.timing_stats`.
@@ -104,7 +104,7 @@ class SafetyFilterWrapper(gym.Wrapper[Any, Any, Any, Any]):
         else:
             self.core.start_iteration(base.task.upper, base.task.lower)
         self._in_iteration = True
-        self._iteration_started = env_it
+        self._iteration_started = -1 if env_it is None else int(env_it)
         self._obs = obs
         self._k = 0
         return obs, info
@@ -199,10 +199,10 @@ class DHICBFSafetyFilter(SafetyFilterWrapper, gym.utils.RecordConstructorArgs):
     Args:
         env: a PandaILC-v0 env (possibly wrapped).
         reading: None (default) for :class:`~safety_filter.core.DHICBFFilter`; "time"
-            (paper-literal), "iteration" (Δ along iterations) or "predictive" (the previous
-            design) for :class:`~safety_filter.v1.DHICBFFilterV1`, kept for comparison.
+            (eq. 26 as printed) or "iteration" (Δ along iterations) for the paper's method as
+            printed, :class:`~safety_filter.paper.PaperFilter`, kept for comparison.
         **kwargs: options of the chosen core (see their docstrings); unknown ones raise
-            :class:`~safety_filter.errors.ConfigurationError`.
+            :class:`~safety_filter.errors.ConfigurationError` listing the valid ones.
     """
 
     def __init__(
@@ -214,19 +214,21 @@ class DHICBFSafetyFilter(SafetyFilterWrapper, gym.utils.RecordConstructorArgs):
     ) -> None:
         gym.utils.RecordConstructorArgs.__init__(self, reading=reading, **kwargs)
         if reading is None:
-            try:
-                factory: Any = FilterFactory(DHICBFFilter, **kwargs)
-            except TypeError as exc:
-                raise ConfigurationError(f"DHICBFSafetyFilter: {exc}") from None
+            factory: Any = FilterFactory(DHICBFFilter, **kwargs)
         else:
-            from safety_filter.v1 import READINGS, FilterFactoryV1
+            from safety_filter.paper import READINGS, PaperFilterFactory
 
             if reading not in READINGS:
                 raise ConfigurationError(
                     f"unknown reading {reading!r}; valid readings: None (the default filter), "
                     + ", ".join(READINGS)
                 )
-            factory = FilterFactoryV1(reading=reading, **kwargs)
+            try:
+                factory = PaperFilterFactory(reading=reading, **kwargs)
+            except TypeError as exc:
+                raise ConfigurationError(
+                    f"DHICBFSafetyFilter(reading={reading!r}): {exc}"
+                ) from None
         super().__init__(env, factory)
         # Validate against this env too (joints, box) so mistakes surface here.
         self._probe_backend = getattr(factory(env.unwrapped), "backend", None)

@@ -4,7 +4,7 @@ Rows are filters, each behind the same nominals on the same scenarios with the s
 
 * the paper's method as printed: DHI-CBF ``reading="time"`` (eq. 26 with forward differences
   per sample) and ``reading="iteration"`` (Δ along iterations), and IL-CBF (Definition 3 /
-  eq. 7, :class:`safety_filter.comparators.ILCBFFilter`), all on the paper's data model;
+  eq. 7, :func:`safety_filter.paper.il_cbf`), all on the paper's data model;
 * this project's data model (:class:`safety_filter.DHICBFFilter`, docs/method_filter.md) with
   the barrier varied: the first-order CBF ``Γ_1(k+1) >= 0`` at constant α_1 = 1, 3, 10, 30 /s
   and with the braking curve as α_1; the second order with a constant α_1 (3 and 30 /s, no
@@ -69,7 +69,8 @@ class Row:
         name: short key (CSV, ``--rows``).
         label: what the README calls it.
         group: "paper" (as printed), "order1" or "order2" (this project's data model).
-        reading: the ``safety_filter.v1`` reading, "ilcbf", or None (DHICBFFilter).
+        reading: the :mod:`safety_filter.paper` reading ("time", "iteration"), "ilcbf", or None
+            (DHICBFFilter).
         options: DHICBFFilter options (``order``, ``alpha1``, ``axis``, ``look_ahead``).
     """
 
@@ -212,9 +213,9 @@ def _make_env(row: Row, scenario: Scenario, duration: float | None) -> tuple[Any
     if scenario.delay:
         env = _action_delay(env, scenario.delay)
     if row.reading == "ilcbf":
-        from safety_filter.comparators import ILCBFFactory
+        from safety_filter.paper import PaperFilterFactory
 
-        return SafetyFilterWrapper(env, ILCBFFactory()), timer
+        return SafetyFilterWrapper(env, PaperFilterFactory(il_cbf=True)), timer
     if row.reading is not None:
         return DHICBFSafetyFilter(env, reading=row.reading), timer
     # every row of the data model on the Python reference: costs compare like with like

@@ -37,7 +37,6 @@ import numpy as np
 import panda_ilc_env  # noqa: F401  (registers PandaILC-v0)
 from agents.registry import make_filter
 from safety_filter import DHICBFFilter
-from safety_filter.v1 import CONSTANT_ALPHA
 from scripts.tables import columns_of, markdown_records, write_csv
 
 __all__ = ["FILTERS", "POLICIES", "SCENARIOS", "cost_benchmark", "main", "safety_cell"]
@@ -57,30 +56,25 @@ FILTERS = (
     "dhi-cbf-no-identify",
     "dhi-cbf-time",
     "dhi-cbf-iteration",
-    "dhi-cbf-v1",
-    "dhi-cbf-v1-const",
     "il-cbf",
+    "il-cbf-data-model",
     "oracle",
-    "oracle-v1",
 )
 """The filters of :data:`agents.registry.FILTERS` the safety part can run (``--filters``):
 ``dhi-cbf`` is the filter this package recommends, ``dhi-cbf-no-identify`` the same with the
-prior range throughout, ``dhi-cbf-time`` / ``dhi-cbf-iteration`` the paper-literal readings,
-``dhi-cbf-v1`` the previous design (braking curve) and ``dhi-cbf-v1-const`` it with the constant
-α = (3, 3)/s, ``il-cbf`` the paper's comparator, ``oracle`` / ``oracle-v1`` privileged."""
-_ABLATIONS = ("dhi-cbf-v1-const", "dhi-cbf-no-identify", "oracle-v1")
+prior range throughout, ``dhi-cbf-time`` / ``dhi-cbf-iteration`` the paper's method as printed,
+``il-cbf`` the paper's comparator as printed, ``il-cbf-data-model`` it on the default filter's
+data model, ``oracle`` privileged."""
+_ABLATIONS = ("dhi-cbf-no-identify", "il-cbf-data-model")
 POLICIES = ("pd", "bang", "random", "pdagent")
 """``pd``: a soft PD (kp = 20, kd = 2); ``pdagent``: agents.PDAgent with its defaults (the
 stiff tracker the learners are compared with); ``bang``: full torque toward the bound;
 ``random``: seeded uniform in the box."""
 
 
-def make_env(scenario: str, filter_name: str, alpha: Any = None) -> gym.Env[Any, Any]:
-    """``PandaILC-v0`` of ``scenario`` behind the registry filter ``filter_name``; ``alpha`` (the
-    class-K gains, 1/s) overrides the default of the ``dhi-cbf-time``, ``-iteration`` and ``-v1``
-    readings."""
-    env = gym.make("PandaILC-v0", scenario=scenario)
-    return make_filter(filter_name, env, **({} if alpha is None else {"alpha": alpha}))
+def make_env(scenario: str, filter_name: str) -> gym.Env[Any, Any]:
+    """``PandaILC-v0`` of ``scenario`` behind the registry filter ``filter_name``."""
+    return make_filter(filter_name, gym.make("PandaILC-v0", scenario=scenario))
 
 
 def make_policy(name: str, env: gym.Env[Any, Any], seed: int) -> Callable[[Any, int], Any]:
@@ -128,10 +122,11 @@ def make_policy(name: str, env: gym.Env[Any, Any], seed: int) -> Callable[[Any, 
 
 
 def safety_cell(
-    scenario: str, filter_name: str, policy: str, iterations: int, seed: int = 0, alpha: Any = None
+    scenario: str, filter_name: str, policy: str, iterations: int, seed: int = 0, **options: Any
 ) -> dict[str, Any]:
-    """Run ``iterations`` iterations of one cell and return its metrics."""
-    env = make_env(scenario, filter_name, alpha)
+    """Run ``iterations`` iterations of one cell and return its metrics (``options``: of the
+    filter)."""
+    env = make_filter(filter_name, gym.make("PandaILC-v0", scenario=scenario), **options)
     base = env.unwrapped
     umax = np.asarray(base.torque_limit, dtype=np.float64)
     act = make_policy(policy, env, seed)
@@ -237,17 +232,14 @@ def cost_benchmark(rounds: int = 10, steps: int = 2000) -> list[dict[str, Any]]:
         py_env = make_filter(
             "dhi-cbf", gym.make("PandaILC-v0", scenario=scenario), backend="python"
         )
-        const_env = make_filter("dhi-cbf-v1", gym.make("PandaILC-v0", scenario=scenario))
-        bare, filt, py, const = [], [], [], []
+        bare, filt, py = [], [], []
         for r in range(rounds):
             bare.append(_timed_steps(bare_env, steps, r))
             filt.append(_timed_steps(filt_env, steps, r))
             py.append(_timed_steps(py_env, steps, r))
-            const.append(_timed_steps(const_env, steps, r))
         mb = float(np.median(np.concatenate(bare)) * 1e6)
         mf = float(np.median(np.concatenate(filt)) * 1e6)
         mp = float(np.median(np.concatenate(py)) * 1e6)
-        mc = float(np.median(np.concatenate(const)) * 1e6)
         rows.append(
             {
                 "case": f"{scenario}: filtered/bare step",
@@ -259,8 +251,6 @@ def cost_benchmark(rounds: int = 10, steps: int = 2000) -> list[dict[str, Any]]:
                 "python_median_us": mp,
                 "python_ratio": mp / mb,
                 "python_filter_p99_us": py_env.timing_stats()["p99_us"],
-                "v1_median_us": mc,
-                "v1_ratio": mc / mb,
             }
         )
     # Infeasible inputs: the joint past the bound and moving away from the safe set.
@@ -302,13 +292,13 @@ def cost_benchmark(rounds: int = 10, steps: int = 2000) -> list[dict[str, Any]]:
 
 def rl_case(iterations: int = 3, checkpoint: str = "checkpoints/td3_raw") -> list[dict[str, Any]]:
     """The fast-nominal case found by the RL engineer: the td3_raw policy behind the filter on
-    moving_boundary (seeded first iteration), with the braking default and the constant α."""
+    moving_boundary (seeded first iteration), with the braking default and a constant α_1."""
     from agents import run_iteration
     from agents.sb3 import SB3Agent
 
     rows = []
-    for name, alpha in (("braking (default)", None), ("constant (3, 3)/s", CONSTANT_ALPHA)):
-        env = make_env("moving_boundary", "dhi-cbf", alpha)
+    for name, opts in (("braking (default)", {}), ("constant α_1 = 3/s", {"alpha1": 3.0})):
+        env = make_filter("dhi-cbf", gym.make("PandaILC-v0", scenario="moving_boundary"), **opts)
         agent = SB3Agent.load(checkpoint)
         for it in range(iterations):
             m = run_iteration(env, agent, seed=0 if it == 0 else None)
@@ -326,7 +316,7 @@ def ride_figure(path: Path, scenario: str = "paper", policy: str = "pd") -> None
 
     fig, (ax, axu) = plt.subplots(2, 1, figsize=(8, 6), sharex=True)
     task = None
-    for reading, style in (("none", ":"), ("dhi-cbf-v1", "-"), ("oracle", "--")):
+    for reading, style in (("none", ":"), ("dhi-cbf", "-"), ("oracle", "--")):
         env = make_env(scenario, reading)
         act = make_policy(policy, env, 0)
         obs, _ = env.reset(seed=0)
@@ -366,11 +356,9 @@ def main(argv: Sequence[str] | None = None) -> None:
     p.add_argument(
         "--filters",
         nargs="+",
-        default=[
-            f for f in FILTERS if f not in ("dhi-cbf-v1-const", "dhi-cbf-no-identify", "oracle-v1")
-        ],
+        default=[f for f in FILTERS if f not in _ABLATIONS],
         choices=FILTERS,
-        help="filters of `panda-ilc list` to run (default: all but the three ablations)",
+        help="filters of `panda-ilc list` to run (default: all but the ablations)",
     )
     p.add_argument("--scenarios", nargs="+", default=list(SCENARIOS), choices=SCENARIOS)
     p.add_argument("--policies", nargs="+", default=["pd", "bang", "random"], choices=POLICIES)
@@ -379,7 +367,7 @@ def main(argv: Sequence[str] | None = None) -> None:
     p.add_argument(
         "--alpha-sweep",
         action="store_true",
-        help="sweep α (1/s) of the predictive reading on paper and moving_boundary",
+        help="sweep a constant α_1 (1/s) of the default filter on paper and moving_boundary",
     )
     p.add_argument("--figure", action="store_true", help="also draw results/filter_ride.png")
     p.add_argument(
@@ -407,10 +395,10 @@ def main(argv: Sequence[str] | None = None) -> None:
         return
     if a.alpha_sweep:
         sweep = []
-        for alpha in ((0.4, 0.35), (1.0, 1.0), (3.0, 3.0), (5.0, 5.0), (10.0, 10.0), (30.0, 30.0)):
+        for alpha in (1.0, 3.0, 5.0, 10.0, 30.0):
             for sc in ("paper", "moving_boundary"):
                 for po in ("pd", "bang"):
-                    r = safety_cell(sc, "dhi-cbf-v1", po, iters, alpha=alpha)
+                    r = safety_cell(sc, "dhi-cbf", po, iters, alpha1=alpha)
                     r["alpha"] = str(alpha)
                     sweep.append(r)
                     print(

@@ -110,15 +110,18 @@ def _compiled_replay() -> Any:
     built and compiled once per process."""
     import numba
 
-    from panda_ilc_env.kernel import physics_step
+    from panda_ilc_env.physics import Physics, physics_step
+
+    step = numba.njit(cache=False)(physics_step)
 
     @numba.njit(cache=False)
     def replay(m: int, d: int, ctrl: Any, idx: Any, torques: Any, dt: float, scratch: Any) -> int:
+        sim = Physics(m, d, dt, scratch)
         bad = 0
         for k in range(torques.shape[0]):
             for j in range(idx.shape[0]):
                 ctrl[idx[j]] = torques[k, j]
-            if physics_step(m, d, k + 1, dt, scratch):
+            if step(sim, k + 1):
                 bad += 1
         return bad
 

@@ -121,8 +121,8 @@ def _make_env(
     options: dict[str, Any] = dict(ENV_OPTIONS if env_options is None else env_options)
     env = gym.make(panda_ilc_env.ENV_ID, scenario=scenario, **options)
     if use_filter:
-        if alpha is not None:  # constant class-K gains: the previous design's barrier
-            return make_filter("dhi-cbf-v1", env, alpha=(alpha, alpha))
+        if alpha is not None:  # a constant class-K α_1 (1/s) instead of the braking curve
+            return make_filter("dhi-cbf", env, alpha1=alpha, **BRAKING_OPTIONS)
         env = make_filter("dhi-cbf", env, **BRAKING_OPTIONS)
     return env
 
@@ -132,7 +132,7 @@ def _filter_label(use_filter: bool, alpha: float | None) -> str:
         return "off"
     if BRAKING_OPTIONS:
         return "default(" + ",".join(f"{k}={v:g}" for k, v in BRAKING_OPTIONS.items()) + ")"
-    return f"v1 alpha={alpha:g}" if alpha is not None else "default"
+    return f"alpha1={alpha:g}" if alpha is not None else "default"
 
 
 def extra_metrics(env: gym.Env[Any, Any], settle: float) -> dict[str, float]:

@@ -61,35 +61,27 @@ def _known_delay(n: int, delay: int) -> Any:
     return DHICBFFilter(n, DT, -UMAX, UMAX, input_delay=delay)
 
 
-def _v1(reading: str, **kw: Any) -> Callable[[int, int], Any]:
+def _paper(reading: str) -> Callable[[int, int], Any]:
     def build(n: int, delay: int) -> Any:
-        from safety_filter.v1 import DHICBFFilterV1
+        from safety_filter.paper import PaperFilter
 
-        return DHICBFFilterV1(n, DT, -UMAX, UMAX, reading=reading, **kw)
+        return PaperFilter(n, DT, -UMAX, UMAX, reading=reading)
 
     return build
-
-
-def _v1_const(n: int, delay: int) -> Any:
-    from safety_filter.v1 import CONSTANT_ALPHA, DHICBFFilterV1
-
-    return DHICBFFilterV1(n, DT, -UMAX, UMAX, reading="predictive", alpha=CONSTANT_ALPHA)
 
 
 FILTERS: dict[str, Callable[[int, int], Any]] = {
     "default": _default,
     "no_identify": _no_identify,
     "known_delay": _known_delay,
-    "v1": _v1("predictive"),
-    "v1_const_alpha": _v1_const,
-    "paper_time": _v1("time"),
-    "paper_iteration": _v1("iteration"),
+    "paper_time": _paper("time"),
+    "paper_iteration": _paper("iteration"),
 }
 """``default``: DHICBFFilter as shipped; ``no_identify``: identify=False (the prior range
-throughout); ``known_delay``: told the plant's input delay; ``v1``: the previous design
-(braking curve, least-squares b̂, no noise model); ``v1_const_alpha``: the previous design with
-α = (3, 3)/s; ``paper_time`` / ``paper_iteration``: the paper-literal readings. The privileged
-oracle needs the MuJoCo model and is measured by ``scripts.bench_filter``."""
+throughout); ``known_delay``: told the plant's input delay; ``paper_time`` /
+``paper_iteration``: the paper's method as printed (:mod:`safety_filter.paper`). The privileged
+oracle needs the MuJoCo model and is measured on the MuJoCo cells. The previous design's
+columns are in the committed results of tag ``filter-v1-last``."""
 
 
 @dataclass(frozen=True)
@@ -135,7 +127,7 @@ NOMINALS = ("push", "square", "random", "pd", "learning")
 box, seeded; ``pd``: a high-gain PD (kp 200, kd 20) on a reference beyond the bound;
 ``learning``: a P-type ILC with PD feedback learning that reference (its RMSE is reported)."""
 
-QUICK_FILTERS = ("default", "v1")
+QUICK_FILTERS = ("default", "paper_time")
 SLOW_FILTERS = ("paper_time", "paper_iteration")
 QUICK_PERTURBATIONS = (
     "nominal",
@@ -273,7 +265,7 @@ MUJOCO_CASES: dict[str, dict[str, Any]] = {
 """Cells on the shipped MuJoCo Panda (scenario ``paper``): what the plant family cannot show
 (coupling, the real inertia map, the env's own noise model)."""
 
-MUJOCO_FILTERS = ("default", "no_identify", "oracle", "v1", "paper_time")
+MUJOCO_FILTERS = ("default", "no_identify", "oracle", "paper_time")
 MUJOCO_NOMINALS = ("push", "mfipc")
 
 
@@ -292,7 +284,7 @@ def run_mujoco_cell(filter_name: str, case: str, nominal: str, iterations: int) 
 
         env = SafetyFilterWrapper(env, OracleModelFactory())
     else:
-        reading = {"default": None, "no_identify": None, "v1": "predictive", "paper_time": "time"}
+        reading = {"default": None, "no_identify": None, "paper_time": "time"}
         extra = {"identify": False} if filter_name == "no_identify" else {}
         env = DHICBFSafetyFilter(env, reading=reading[filter_name], **extra)
     agent = None
@@ -395,7 +387,7 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
         nargs="+",
         choices=list(FILTERS),
         default=None,
-        help="filters (default: all; --quick: default and v1)",
+        help="filters (default: all; --quick: default and paper_time)",
     )
     p.add_argument(
         "--perturbations",
@@ -496,7 +488,9 @@ def main(args: argparse.Namespace) -> int:
 def summary_table(rows: list[dict[str, Any]]) -> str:
     """Markdown: per filter (columns) and perturbation family (rows), the cells with samples past
     1e-4 rad + 3σ out of those run, and the largest violation (rad)."""
-    filters = [f for f in [*FILTERS, "oracle"] if any(r["filter"] == f for r in rows)]
+    # the retired design's columns (v1, v1_const_alpha) appear in results made before its tag
+    order = ["default", "no_identify", "known_delay", "v1", "v1_const_alpha", *FILTERS, "oracle"]
+    filters = [f for f in dict.fromkeys(order) if any(r["filter"] == f for r in rows)]
     fams: list[str] = []
     for r in rows:
         fam = r["perturbation"] if r["family"] == "mujoco" else r["family"]

@@ -120,30 +120,3 @@ def test_pickled_memory_stays_read_only(make_env) -> None:
     assert not twin.task.reference.flags.writeable
     with pytest.raises(TypeError):
         rec.metrics["rmse"] = 0.0  # type: ignore[index]
-
-
-def test_one_joint_fast_path_gives_the_general_paths_numbers() -> None:
-    # the one-joint float copy of the step must not drift from the array path it shortcuts
-    import panda_ilc_env as pe
-
-    out = []
-    for fast in (True, False):
-        env = pe.PandaILCEnv(
-            "moving_boundary", duration=0.5, measurement_noise=2e-5, disturbance=0.05
-        )
-        env.one_joint_fast_path = fast
-        rng = np.random.default_rng(4)
-        steps = []
-        for it in range(2):
-            obs, _ = env.reset(seed=1 if it == 0 else None)
-            for _ in range(env.horizon):
-                a = rng.uniform(-1.5, 1.5, 1).astype(np.float32)  # some outside the box
-                obs, r, _, _, info = env.step(a)
-                info.pop("episode_metrics", None)
-                steps.append((obs, r, info))
-        out.append((steps, [(m.output, m.velocity, m.input, m.metrics) for m in env.memory]))
-    (sa, ma), (sb, mb) = out
-    for (oa, ra, ia), (ob, rb, ib) in zip(sa, sb, strict=True):
-        assert np.array_equal(oa, ob) and ra == rb and ia == ib
-    for a, b in zip(ma, mb, strict=True):
-        assert all(np.array_equal(x, y) for x, y in zip(a[:3], b[:3], strict=True)) and a[3] == b[3]

@@ -332,7 +332,7 @@ def test_wrapper_rebuilds_from_its_spec_and_rejects_unknown_options():
     again = gym.make(env.spec)
     assert isinstance(again, DHICBFSafetyFilter)
     again.reset(seed=0)
-    assert again.core.confidence == 2.5
+    assert again.core.options.confidence == 2.5
     with pytest.raises(ConfigurationError):
         DHICBFSafetyFilter(gym.make("PandaILC-v0"), no_such_option=1)
 
@@ -396,29 +396,32 @@ def test_oracle_model_is_the_same_core_on_the_true_state():
 
 
 def test_a_custom_joint_model_plugs_in():
-    """The rows read only the model's public lists: a known-plant model gives the exact
-    double-integrator filter."""
+    """The rows read only the state a model fills: a known-plant model (the true state and
+    gain, written before each step) gives the exact double-integrator filter."""
     from safety_filter.model import JointModel
 
     class Known:
-        n, delay = 1, 0
+        n, delay, observes = 1, 0, False
 
-        def __init__(self):
-            self.q, self.v, self.a = [0.0], [0.0], [0.0]
-            self.margin_q = [0.0]
-            self.margin_v = [0.0]
-            self.margin_y = [0.0]
-            self.b_low, self.b_high = [2.0], [2.0]
-            self.c_max, self.c_min = [0.0], [0.0]
+        def __init__(self, plant):
+            self.plant = plant
+            self.c_max, self.c_min = np.zeros(1), np.zeros(1)
+            self.c_max_receding, self.c_min_receding = np.zeros(1), np.zeros(1)
+
+        def bind(self, arrays):
+            self.arrays = arrays
+            st = arrays.joint
+            st.b_low[:], st.b_high[:] = 2.0, 2.0
 
         def start_iteration(self, record_length):
             pass
 
-        def observe(self, ys, vs, sent):
-            self.q[0], self.v[0] = ys[0], vs[0]
-            self.a[0] = 2.0 * sent[0][0]
+        def before_step(self, has_velocity):
+            st = self.arrays.joint
+            st.q[:], st.v[:] = self.plant.q, self.plant.v
+            st.a[:] = 2.0 * self.arrays.sent[:, 0]
 
-        def record(self, ys, u):
+        def after_step(self, result):
             return False
 
         def observe_next(self, ys):
@@ -433,9 +436,9 @@ def test_a_custom_joint_model_plugs_in():
         def summary(self):
             return {}
 
-    model: JointModel = Known()
-    f = DHICBFFilter(1, DT, -0.7, 0.7, model=model)
     plant = JointPlant(np.array([0.5]), damping=0.0, friction=0.0)
+    model: JointModel = Known(plant)
+    f = DHICBFFilter(1, DT, -0.7, 0.7, model=model)
     r = run_filtered(plant, f, _push(0.7), np.full((2001, 1), 0.1), None, 2000, np.zeros(1))
     assert r["q"][0, :, 0].max() <= 0.1 + 1e-9
     assert f.estimate.capacity[0, 0] == pytest.approx(1.4)
@@ -519,7 +522,7 @@ def test_an_estimate_whose_interval_reaches_zero_is_not_used(monkeypatch):
     run_filtered(plant, f, _square(0.7, 100), np.full((1001, 1), 0.5), None, 1000, np.zeros(1))
     est = f.estimate
     assert not est.identified[0]
-    assert est.b_high[0] == f.gain_range[1] and est.b_low[0] == f.gain_range[0]
+    assert est.b_high[0] == f.options.gain_range[1] and est.b_low[0] == f.options.gain_range[0]
     # the same fit with a tight interval is used
     monkeypatch.setattr(
         model_mod,

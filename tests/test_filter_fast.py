@@ -1,7 +1,8 @@
-"""The compiled control step (DHICBFFilter(backend="numba"), safety_filter.kernel) against the
-Python reference: same plants, same iterations, the applied torques and every record field equal
-to ``RTOL`` (relative) / ``ATOL`` (absolute, for values near zero), with identification refits
-inside the iterations. The backend option itself is tested with and without numba."""
+"""The compiled control step (DHICBFFilter(backend="numba")) against the Python backend: both run
+the one source of the step (safety_filter.step.filter_step), so on the same plants and
+iterations the applied torques, every record field and the filter's whole state (observer,
+statistics, gains, gain interval, curves, record) are equal bit for bit, with identification
+refits inside the iterations. The backend option itself is tested with and without numba."""
 
 from __future__ import annotations
 
@@ -16,14 +17,9 @@ import pytest
 from safety_filter import ConfigurationError, DHICBFFilter, SafetyFilterWarning
 from safety_filter import backends as backends_module
 from safety_filter import model as model_module
-from safety_filter.model import DataDrivenModel
 from safety_filter.testing import JointPlant, SensorModel
 
 DT = 1e-3
-RTOL = 1e-9
-"""Stated tolerance of the kernel against the reference (relative). The kernel does the same
-IEEE operations in the same order without fast-math, so in practice the results are identical."""
-ATOL = 1e-12
 
 
 # ---------------------------------------------------------------- the option (numba or not)
@@ -34,22 +30,6 @@ def test_backend_option_is_validated_and_reported():
         f.backend = "numba"  # type: ignore[misc]
     with pytest.raises(ConfigurationError, match="unknown backend"):
         DHICBFFilter(1, DT, -1.0, 1.0, backend="cuda")  # type: ignore[arg-type]
-    custom = DataDrivenModel(
-        1,
-        DT,
-        gain_range=(0.1, 100.0),
-        confidence=3.0,
-        input_delay=0,
-        max_input_delay=5,
-        noise_prior=1e-4,
-        noise_floor=1e-9,
-        jerk=0.5,
-        input_noise=0.02,
-        identify=True,
-        refit_interval=500,
-    )
-    # "auto" with a model the kernel does not own runs the reference
-    assert DHICBFFilter(1, DT, -1.0, 1.0, model=custom).backend == "python"
 
 
 def test_without_numba_numba_raises_naming_the_extra_and_auto_is_python(monkeypatch):
@@ -63,7 +43,7 @@ def test_a_numba_that_fails_to_import_is_an_error_or_the_reference(monkeypatch):
     """numba installed but broken (e.g. built for another numpy): "numba" is a configuration
     error saying why, "auto" warns and runs the reference."""
     monkeypatch.setattr(backends_module, "numba_available", lambda: True)
-    monkeypatch.setitem(sys.modules, "safety_filter.kernel", None)  # import raises ImportError
+    monkeypatch.setitem(sys.modules, "numba", None)  # import raises ImportError
     with pytest.raises(ConfigurationError, match="fails"):
         DHICBFFilter(1, DT, -1.0, 1.0, backend="numba")
     with pytest.warns(SafetyFilterWarning, match="numba is installed but fails"):
@@ -78,22 +58,15 @@ def _numba() -> Any:
     )
 
 
-def test_numba_with_a_custom_model_raises():
+def test_auto_picks_numba_when_installed():
     _numba()
-    model = DHICBFFilter(1, DT, -1.0, 1.0, backend="python").model
-    with pytest.raises(ConfigurationError, match="default DataDrivenModel"):
-        DHICBFFilter(1, DT, -1.0, 1.0, model=model, backend="numba")
-    assert DHICBFFilter(1, DT, -1.0, 1.0).backend == "numba"  # "auto" picks it
+    assert DHICBFFilter(1, DT, -1.0, 1.0).backend == "numba"
 
 
 def _close(a: Any, b: Any, what: str) -> None:
-    np.testing.assert_allclose(
-        np.asarray(a, dtype=np.float64),
-        np.asarray(b, dtype=np.float64),
-        rtol=RTOL,
-        atol=ATOL,
-        equal_nan=True,
-        err_msg=what,
+    """Bit for bit: both backends run the same source."""
+    np.testing.assert_array_equal(
+        np.asarray(a, dtype=np.float64), np.asarray(b, dtype=np.float64), err_msg=what
     )
 
 
@@ -113,18 +86,6 @@ def _same_records(rps: list[Any], rns: list[Any]) -> None:
         assert [getattr(r, field) for r in rps] == [getattr(r, field) for r in rns], field
 
 
-_MODEL_LISTS = ("q", "v", "a", "margin_q", "margin_v", "margin_y", "b_low", "b_high")
-
-
-def _same_model(mp: Any, mn: Any, where: str) -> None:
-    for name in _MODEL_LISTS:
-        vp, vn = getattr(mp, name), getattr(mn, name)
-        assert isinstance(vn, list), f"model.{name} must stay a list"
-        _close(vp, vn, f"model.{name} at {where}")
-    assert mp.delay == mn.delay, where
-    assert mp.identified == mn.identified, where
-
-
 def _plant(rng: np.random.Generator, n: int, delay: int, velocity: str) -> JointPlant:
     noise = float(rng.choice([0.0, 1e-6, 2e-5]))
     resolution = float(rng.choice([0.0, 1e-6, 1e-5]))
@@ -138,21 +99,15 @@ def _plant(rng: np.random.Generator, n: int, delay: int, velocity: str) -> Joint
     )
 
 
-_MODEL_STATISTICS = ("_ms", "_ms_n", "_res", "_em", "_vs")
-"""The model's private running statistics (arrays in the kernel's model): compared too, since
-they reach the records only through the observer's gain grid, often invisibly."""
+_STATE = ("block", "counters", "sent", "envelope", "slope", "previous", "record", "config")
 
 
-def _snapshot(model: Any) -> dict[str, list[float]]:
-    """Copies of the model's public lists (the reference mutates its lists in place) and of its
-    running statistics."""
-    out = {}
-    for name in _MODEL_LISTS:
-        value = getattr(model, name)
-        assert isinstance(value, list), f"model.{name} must stay a list"
-        out[name] = list(value)
-    for name in _MODEL_STATISTICS:
-        out[name] = [float(x) for x in getattr(model, name)]
+def _snapshot(f: Any) -> dict[str, Any]:
+    """Copies of the filter's whole step state (the arrays the step reads and writes) and of
+    the model's plan inputs."""
+    out = {name: a.copy() for name, a in zip(_STATE, f.arrays.arrays(), strict=True)}
+    for name in ("c_max", "c_min", "c_max_receding", "c_min_receding", "identified"):
+        out[name] = np.array(getattr(f.model, name), dtype=np.float64)
     return out
 
 
@@ -188,8 +143,8 @@ def _trace(
             u, rec = f.filter(k, nominal(k, y), y, v)
             assert u is rec.applied
             records.append(rec)
-            if k % 97 == 0:  # the model's public lists are current whenever they are read
-                models.append(_snapshot(f.model))
+            if k % 97 == 0:  # the state as it is between steps
+                models.append(_snapshot(f))
             if abandon_at is not None and it == 0 and k == abandon_at:
                 break
             plant.step(u)
@@ -199,7 +154,7 @@ def _trace(
             continue
         f.observe_next(y)
         f.end_iteration()
-        models.append(_snapshot(f.model))
+        models.append(_snapshot(f))
     return {"filter": f, "records": records, "models": models, "checks": checks}
 
 
@@ -221,10 +176,11 @@ def _run_both(
     assert len(tp["models"]) == len(tn["models"])
     for i, (mp, mn) in enumerate(zip(tp["models"], tn["models"], strict=True)):
         for name in mp:
-            _close(mp[name], mn[name], f"model.{name}, snapshot {i}")
+            _close(mp[name], mn[name], f"{name}, snapshot {i}")
     assert tp["checks"] == tn["checks"]
     fp, fn = tp["filter"], tn["filter"]
-    assert (fp.model.delay, fp.model.identified) == (fn.model.delay, fn.model.identified)
+    assert fp.model.delay == fn.model.delay
+    assert np.array_equal(fp.model.identified, fn.model.identified)
     ep, en = fp.estimate, fn.estimate
     for field in ep._fields:
         _close(getattr(ep, field), getattr(en, field), f"estimate.{field}")
@@ -300,7 +256,7 @@ def test_kernel_matches_reference_when_identification_changes_the_plan(n):
     fp, fn = r["python"], r["numba"]
     assert all(fn.model.identified)
     assert fn.estimate.capacity[0, 0] > 5 * 0.07  # the plan grew from the prior's
-    assert fp.model.b_low == fn.model.b_low
+    assert np.array_equal(fp.estimate.b_low, fn.estimate.b_low)
 
 
 def test_kernel_matches_reference_through_conflict_abandon_and_constant_bounds():
@@ -331,41 +287,58 @@ def test_kernel_matches_reference_through_conflict_abandon_and_constant_bounds()
     assert r["numba"].iteration == 1  # the abandoned one is not counted
 
 
-def test_compiled_model_observe_matches_reference_model():
-    """The kernel's model also implements the JointModel protocol (observe with lists)."""
+def test_a_model_that_writes_the_state_runs_on_both_backends():
+    """A model that fills the state before each step (observes = False, as the oracle) gives
+    the same records on both backends."""
     _numba()
-    from safety_filter.kernel import CompiledModel
+    from safety_filter.step import StepResult
 
-    kw: dict[str, Any] = {
-        "gain_range": (0.1, 100.0),
-        "confidence": 3.0,
-        "input_delay": 1,
-        "max_input_delay": 3,
-        "noise_prior": 1e-4,
-        "noise_floor": 1e-9,
-        "jerk": 0.5,
-        "input_noise": 0.02,
-        "identify": True,
-        "refit_interval": 100,
-    }
+    class Scripted:
+        observes = False
+        delay = 0
 
-    def run(model_class: type) -> tuple[DHICBFFilter, list[Any]]:
-        model_module._GAINS.clear()  # as in a fresh process (see _trace)
-        f = DHICBFFilter(2, DT, -0.7, 0.7, model=model_class(2, DT, **kw))
-        assert f.backend == "python"
-        rng = np.random.default_rng(0)
-        f.start_iteration(0.1, -0.1)
-        recs = []
-        for k in range(300):
-            y = 1e-4 * rng.standard_normal(2) + 1e-3 * np.sin(0.01 * k)
-            v = rng.standard_normal(2) * 1e-3 if k > 150 else None  # the source changes
-            recs.append(f.filter(k, np.array([0.5, -0.5]), y, v)[1])
-        return f, recs
+        def __init__(self, n: int) -> None:
+            self.n = n
+            z = np.zeros(n)
+            self.c_max, self.c_min, self.c_max_receding, self.c_min_receding = z, z, z, z
+            self.k = 0
 
-    fp, rps = run(DataDrivenModel)
-    fc, rcs = run(CompiledModel)
-    _same_records(rps, rcs)
-    _same_model(fp.model, fc.model, "end")
+        def bind(self, arrays: Any) -> None:
+            self.arrays = arrays
+            st = arrays.joint
+            st.b[:], st.b_low[:], st.b_high[:] = 1.0, 0.8, 1.2
+
+        def start_iteration(self, record_length: int) -> None:
+            self.k = 0
+
+        def before_step(self, has_velocity: bool) -> None:
+            st = self.arrays.joint
+            st.q[:] = 1e-4 * self.k * np.arange(1, self.n + 1)
+            st.v[:] = 0.1
+            st.a[:] = 0.0
+            st.margin_q[:] = 1e-5
+            self.k += 1
+
+        def after_step(self, result: StepResult) -> bool:
+            return False
+
+        def observe_next(self, ys: Any) -> None: ...
+
+        def end_iteration(self) -> bool:
+            return False
+
+        def abandon_iteration(self) -> None: ...
+
+        def summary(self) -> dict[str, Any]:
+            return {}
+
+    recs = {}
+    for backend in ("python", "numba"):
+        f = DHICBFFilter(2, DT, -0.7, 0.7, model=Scripted(2), backend=backend)
+        f.start_iteration(0.05, -0.05)
+        recs[backend] = [f.filter(k, np.array([0.5, -0.5]), np.zeros(2))[1] for k in range(400)]
+    _same_records(recs["python"], recs["numba"])
+    assert "optimal" in {r.status for r in recs["numba"]}
 
 
 def test_wrapper_on_the_env_matches():
@@ -413,7 +386,8 @@ def test_a_replan_hands_new_gains_to_the_kernel():
         f.start_iteration(0.3, None)
         f.filter(0, np.array([0.7]), np.zeros(1))
         if change:  # as an identification would
-            f.model.b_low[0], f.model.b_high[0] = 2.0, 2.5
+            st = f.arrays.joint
+            st.b_low[0], st.b_high[0] = 2.0, 2.5
             f._plan()
         gammas[f"{backend} {change}"] = np.array(
             [f.filter(k, np.array([0.7]), np.array([1e-3 * k]))[1].gammas for k in range(1, 20)]
@@ -438,7 +412,9 @@ def test_a_pickled_filter_continues_the_iteration_identically():
         _, rg = g.filter(k, np.array([0.7, -0.7]), y)
         np.testing.assert_array_equal(rf.gammas, rg.gammas)
         np.testing.assert_array_equal(rf.applied, rg.applied)
-    assert f.model.q == g.model.q and f.model.margin_q == g.model.margin_q
+    for a, b in zip(f.arrays.arrays(), g.arrays.arrays(), strict=True):
+        np.testing.assert_array_equal(a, b)
+    assert np.shares_memory(g.arrays.joint.q, g.arrays.block)  # the views are the copy's own
 
 
 def test_velocity_source_switching_across_iterations_matches():
@@ -458,7 +434,7 @@ def test_velocity_source_switching_across_iterations_matches():
                 v = 2e-3 * np.cos(0.01 * k + it) * 10.0 + 1e-4 * rng.standard_normal(2)
                 recs.append(f.filter(k, np.array([0.5, -0.5]), y, v if with_v else None)[1])
             f.end_iteration()
-        out[backend] = (recs, _snapshot(f.model))
+        out[backend] = (recs, _snapshot(f))
     _same_records(out["python"][0], out["numba"][0])
     for name, value in out["python"][1].items():
         _close(value, out["numba"][1][name], f"model.{name}")

@@ -1,4 +1,5 @@
-"""The barrier options of DHICBFFilter: order, alpha1, look_ahead (Python backend only)."""
+"""The barrier options of DHICBFFilter: order, alpha1, axis, look_ahead (both backends run them:
+they are options of the one step)."""
 
 from __future__ import annotations
 
@@ -88,17 +89,26 @@ def test_invalid_options_name_the_valid_choices(kw: dict[str, Any], words: str) 
         {"order": 1, "alpha1": 0.5, "axis": "iteration"},
     ],
 )
-def test_non_default_options_run_on_python(kw: dict[str, Any]) -> None:
-    assert _make(**kw).backend == "python"
-    if numba_available():
-        with pytest.raises(ConfigurationError, match='backend="numba" implements the default'):
-            _make(backend="numba", **kw)
+def test_non_default_options_run_on_both_backends_bit_for_bit(kw: dict[str, Any]) -> None:
+    """Each variant of the barrier is an option of the one step: the compiled backend runs it
+    too and gives the Python backend's numbers exactly (two iterations, so the iteration axis
+    has a previous iteration)."""
+    assert _make(**kw).backend == ("numba" if numba_available() else "python")
+    if not numba_available():
+        pytest.skip("the compiled backend needs the optional extra panda-ilc[fast] (numba)")
+    bound = np.full((801, 1), 0.05)
+    runs = {b: _run(_make(backend=b, **kw), bound, 800, iterations=2) for b in ("python", "numba")}
+    for key in ("q", "u", "enforced"):
+        np.testing.assert_array_equal(runs["python"][key], runs["numba"][key], err_msg=key)
+    assert list(runs["python"]["status"]) == list(runs["numba"]["status"])
+    assert set(runs["numba"]["status"]) - {"unconstrained"}  # the rows acted
 
 
-def test_defaults_keep_their_backend() -> None:
-    f = _make(order=2, alpha1="braking", look_ahead=True)
+def test_defaults_are_the_options_defaults() -> None:
+    f = _make()
     assert f.backend == ("numba" if numba_available() else "python")
-    assert (f.order, f.alpha1, f.look_ahead) == (2, "braking", True)
+    o = f.options
+    assert (o.order, o.alpha1, o.axis, o.look_ahead) == (2, "braking", "time", True)
 
 
 def test_first_order_small_alpha_enforces_its_row_and_stays_inside() -> None:

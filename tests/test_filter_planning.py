@@ -58,7 +58,7 @@ def test_start_iteration_with_unchanged_bounds_builds_nothing_again():
         warnings.simplefilter("ignore", SafetyFilterWarning)
         f.start_iteration(up, None, position=np.zeros(n))
     first = f.envelope_upper
-    tables = f._eu
+    tables = f.arrays.envelope
     f.end_iteration()
     computed = f._envelopes.recomputed
     gc.collect()
@@ -68,7 +68,7 @@ def test_start_iteration_with_unchanged_bounds_builds_nothing_again():
         f.start_iteration(up.copy(), None, position=np.zeros(n))
     assert len(gc.get_objects()) - before < 50  # no per-step tables are rebuilt
     assert f._envelopes.recomputed == computed
-    assert f.envelope_upper is first and f._eu is tables
+    assert f.envelope_upper is first and f.arrays.envelope is tables
     f.end_iteration()
     # new bounds: new envelopes, equal to those of a fresh filter
     up2 = _bounds(steps, n, shift=0.05)
@@ -76,6 +76,7 @@ def test_start_iteration_with_unchanged_bounds_builds_nothing_again():
     for g in (f, fresh):
         g.start_iteration(up2, None)
     np.testing.assert_array_equal(f.envelope_upper, fresh.envelope_upper)
-    assert f._eu == fresh._eu and f._seu == fresh._seu
+    np.testing.assert_array_equal(f.arrays.envelope, fresh.arrays.envelope)
+    np.testing.assert_array_equal(f.arrays.slope, fresh.arrays.slope)
     k_rec = [g.filter(0, np.full(n, 0.5), np.zeros(n))[1].gammas for g in (f, fresh)]
     np.testing.assert_array_equal(k_rec[0], k_rec[1])

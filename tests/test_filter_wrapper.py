@@ -10,7 +10,8 @@ import pytest
 
 import panda_ilc_env  # noqa: F401
 from safety_filter import ConfigurationError, DHICBFSafetyFilter, SafetyFilterWrapper
-from safety_filter.comparators import ILCBFFactory, OracleFactory
+from safety_filter.comparators import OracleModelFactory
+from safety_filter.paper import PaperFilterFactory
 
 INFO_KEYS = {"nominal", "applied", "correction", "gamma", "active", "status", "fallback", "solver"}
 
@@ -185,7 +186,9 @@ def test_sb3_dummy_vec_env():
         np.testing.assert_allclose(i["safety_filter"]["nominal"], [0.7], rtol=0, atol=1e-6)
 
 
-@pytest.mark.parametrize("factory", [ILCBFFactory(), OracleFactory()], ids=["ilcbf", "oracle"])
+@pytest.mark.parametrize(
+    "factory", [PaperFilterFactory(il_cbf=True), OracleModelFactory()], ids=["ilcbf", "oracle"]
+)
 def test_comparators_wrap_the_same_way(factory):
     # Full torque into the bound that starts 1 mrad above the joint: each comparator acts
     # (its applied input differs from the nominal), stays in the box, and the env receives it.
@@ -202,19 +205,19 @@ def test_comparators_wrap_the_same_way(factory):
 
 
 def test_comparator_factories_validate_at_construction():
-    with pytest.raises(ConfigurationError, match="valid keys"):
-        ILCBFFactory(ppd_options={"etaa": 0.5})
-    with pytest.raises(ConfigurationError):
-        ILCBFFactory(alpha=-1.0)
-    with pytest.raises(ConfigurationError, match="delta"):
-        OracleFactory(delta=0.0)
-    with pytest.raises(ConfigurationError, match="reading"):
-        OracleFactory(reading="nope")
+    with pytest.raises(ConfigurationError, match="valid: eta, mu, phi, psi_initial"):
+        PaperFilterFactory(il_cbf=True, ppd_options={"etaa": 0.5})
+    with pytest.raises(ConfigurationError, match="positive constant"):
+        PaperFilterFactory(il_cbf=True, alpha=-1.0)
+    with pytest.raises(ConfigurationError, match="unknown reading"):
+        PaperFilterFactory(reading="nope")
+    with pytest.raises(ConfigurationError, match="valid: gain_range"):
+        OracleModelFactory(delta=0.0)
 
 
 def test_oracle_is_safe_under_bang_bang():
     env = SafetyFilterWrapper(
-        gym.make("PandaILC-v0", scenario="conflict_at_start"), OracleFactory()
+        gym.make("PandaILC-v0", scenario="conflict_at_start"), OracleModelFactory()
     )
     infos = _run(env, 1000, 0, policy="bang")
     assert max(i["violation"] for i in infos) < 1e-4

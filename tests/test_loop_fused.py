@@ -97,9 +97,11 @@ def _compare(task: dict[str, Any], agent: str, filtered: bool, iterations: int =
         fp, fn = ep.core, en.core
         assert fp.infeasible_steps == fn.infeasible_steps
         assert fp.iteration == fn.iteration
-        for name in ("b", "b_low", "b_high"):
+        # the filter's whole state: observer, statistics, gains, gain interval, curves, record
+        for a, b in zip(fp.arrays.arrays(), fn.arrays.arrays(), strict=True):
+            assert _same(a, b)
+        for name in ("c_max", "c_min", "c_max_receding", "c_min_receding", "identified"):
             assert _same(getattr(fp.model, name), getattr(fn.model, name)), name
-        assert _same(fp.model._S, fn.model._S)
 
 
 @pytest.mark.parametrize("agent", sorted(AGENTS))

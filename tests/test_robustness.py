@@ -29,8 +29,8 @@ def test_quick_grid_runs_and_the_default_filter_has_no_violation(tmp_path):
     assert {r["filter"] for r in rows} == set(robustness.QUICK_FILTERS)
     default = [r for r in rows if r["filter"] == "default"]
     assert default and all(int(r["viol"]) == 0 for r in default)
-    # the previous design is not safe on these cases: the grid can tell the difference
-    assert any(int(r["viol"]) > 0 for r in rows if r["filter"] == "v1")
+    # the paper's method as printed is not safe on these cases: the grid can tell the difference
+    assert any(int(r["viol"]) > 0 for r in rows if r["filter"] == "paper_time")
     assert status == 0
     meta = json.loads((tmp_path / "robustness.json").read_text())
     assert {"command", "commit", "clean_tree", "machine", "versions"} <= set(meta)

@@ -1,0 +1,139 @@
+"""One source for each control step, run by both backends.
+
+A control step (the filter's, the env's, an agent's law) is written once as a plain Python
+function over numpy arrays and named tuples, in the subset of Python that numba compiles, and
+marked :func:`kernel`. The Python backend calls that function itself; the compiled backend
+calls :func:`compiled` of it: numba's compilation of the *same code object*, whose calls to
+other kernels are bound to their compiled versions. Parity between the backends therefore holds
+by construction (numba without fast-math does the same IEEE operations in the same order), and
+the tests check it bit for bit.
+
+This module does not import numba until :func:`compiled` is called.
+
+Caching: numba caches each compiled function on disk next to its source (or under
+``NUMBA_CACHE_DIR``), keyed by that function's own file and bytecode only, so a change to a
+kernel it calls in *another* file would leave a stale cache. :func:`compiled` therefore puts the
+cache of each function in a folder named by a fingerprint of the source of every kernel it
+reaches, so an edit anywhere in a step's call tree compiles it afresh.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import inspect
+import os
+import sys
+import types
+from collections.abc import Callable
+from typing import Any, TypeVar
+
+from safety_filter.cache import cache_root
+
+__all__ = ["compiled", "is_kernel", "kernel", "kernel_sources"]
+
+F = TypeVar("F", bound=Callable[..., Any])
+
+_KERNELS: dict[tuple[str, str], types.FunctionType] = {}
+_COMPILED: dict[tuple[str, str], Any] = {}
+
+
+def _key(f: types.FunctionType) -> tuple[str, str]:
+    return f.__module__, f.__qualname__
+
+
+def kernel(f: F) -> F:
+    """Mark ``f`` as a control-step function that both backends run (returns ``f`` itself).
+
+    ``f`` must be a module-level function in numba's nopython subset; the kernels it calls are
+    found by name in its module's globals."""
+    if not isinstance(f, types.FunctionType):
+        raise TypeError(f"kernel() needs a plain function, got {f!r}")
+    _KERNELS[_key(f)] = f
+    return f
+
+
+_PROJECT = ("safety_filter", "panda_ilc_env", "agents")
+"""Packages whose plain functions a compiled step may call (they are compiled with it)."""
+
+
+def is_kernel(f: object) -> bool:
+    """Whether ``f`` can be compiled as a step: marked with :func:`kernel`, or a plain
+    module-level function of this project's packages (the env's and the agents' steps, which do
+    not import this module)."""
+    if not isinstance(f, types.FunctionType) or f.__name__ == "<lambda>":
+        return False
+    return _KERNELS.get(_key(f)) is f or f.__module__.split(".")[0] in _PROJECT
+
+
+def _callees(f: types.FunctionType) -> dict[str, types.FunctionType]:
+    """The steps ``f`` calls by a global name (the names its code reads)."""
+    out: dict[str, types.FunctionType] = {}
+    for name in f.__code__.co_names:
+        g = f.__globals__.get(name)
+        if g is not f and isinstance(g, types.FunctionType) and is_kernel(g):
+            out[name] = g
+    return out
+
+
+def kernel_sources(f: types.FunctionType) -> list[types.FunctionType]:
+    """``f`` and every kernel it reaches, in a stable order."""
+    seen: dict[tuple[str, str], types.FunctionType] = {}
+    todo = [f]
+    while todo:
+        g = todo.pop()
+        if _key(g) in seen:
+            continue
+        seen[_key(g)] = g
+        todo.extend(_callees(g).values())
+    return [seen[k] for k in sorted(seen)]
+
+
+def _fingerprint(f: types.FunctionType) -> str:
+    """A hash of the source of ``f``'s call tree, numba's and Python's versions."""
+    import numba
+
+    h = hashlib.sha256(f"{numba.__version__} {sys.version}".encode())
+    for g in kernel_sources(f):
+        h.update(f"{g.__module__}.{g.__qualname__}\n".encode())
+        h.update(inspect.getsource(g).encode())
+    return h.hexdigest()[:16]
+
+
+def compiled(f: F) -> F:
+    """numba's compilation of kernel ``f`` (nopython, ``nogil``, cached on disk), with the
+    kernels it calls bound to their own compiled versions; built once per process.
+
+    Raises:
+        ImportError: numba is not installed.
+        TypeError: ``f`` is not a :func:`kernel`.
+    """
+    if not isinstance(f, types.FunctionType) or not is_kernel(f):
+        raise TypeError(f"{f!r} is not a step function (a kernel)")
+    fn = f
+    key = _key(fn)
+    done = _COMPILED.get(key)
+    if done is not None:
+        return done
+    import numba
+
+    config: Any = numba.config  # CACHE_DIR is set from the environment at import
+    namespace = dict(fn.__globals__)
+    for name, callee in _callees(fn).items():
+        namespace[name] = compiled(callee)
+    clone = types.FunctionType(fn.__code__, namespace, fn.__name__, fn.__defaults__)
+    clone.__qualname__, clone.__module__ = fn.__qualname__, fn.__module__
+    clone.__doc__ = fn.__doc__
+    base = cache_root()
+    saved = config.CACHE_DIR
+    try:
+        if base is not None:
+            # one folder per call-tree fingerprint: a stale tree is never loaded
+            config.CACHE_DIR = os.path.join(base, _fingerprint(fn))
+            dispatcher = numba.njit(cache=True, nogil=True)(clone)
+        else:  # nowhere to write a cache: compile in memory only
+            dispatcher = numba.njit(cache=False, nogil=True)(clone)
+    finally:
+        config.CACHE_DIR = saved
+    _COMPILED[key] = dispatcher
+    result: Any = dispatcher
+    return result
