@@ -4,6 +4,8 @@ from __future__ import annotations
 
 from collections.abc import Sequence
 
+from panda_ilc_env.errors import unknown_name_message
+
 __all__ = [
     "AgentError",
     "ComponentUnavailableError",
@@ -29,11 +31,11 @@ class UnsupportedEnvError(AgentError, TypeError):
 
 class UnknownComponentError(AgentError, LookupError):
     """A component name (agent, filter, scenario) that the registry does not hold; the message
-    lists the valid names."""
+    gives the closest valid name and lists them all."""
 
     def __init__(self, kind: str, name: str, valid: Sequence[str]) -> None:
         self.kind, self.name, self.valid = kind, name, list(valid)
-        super().__init__(f"unknown {kind} {name!r}; valid: {', '.join(self.valid)}")
+        super().__init__(unknown_name_message(kind, name, self.valid))
 
     def __str__(self) -> str:
         return str(self.args[0])

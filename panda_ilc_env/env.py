@@ -127,11 +127,24 @@ METRIC_KEYS = (
     "rmse",
     "rmse_outside_conflict",
     "max_abs_error",
+    "true_violation_count",
+    "true_max_violation",
+    "measured_violation_count",
+    "measured_max_violation",
     "violation_count",
     "max_violation",
     "max_abs_torque",
 )
-"""Keys of ``info["episode_metrics"]``, given at the end of every iteration."""
+"""Keys of ``info["episode_metrics"]``, given at the end of every iteration.
+
+Violations are named by the position they are measured on (docs/method_env.md, "Words"):
+``true_*`` on the plant's true position (MuJoCo's state; NaN on a robot, where the env has no
+such thing), ``measured_*`` on the measured one (what the observation, the agent and the filter
+see: the true position plus ``measurement_noise``, or the robot's joint sensors). A count is the
+number of samples past a bound by more than ``violation_tolerance`` (rad); a max is the largest
+distance past a bound (rad, 0 if none). ``violation_count`` and ``max_violation`` are the names
+the committed result files use: the violations of the position the env records as its output,
+the true one in ``PandaILC-v0`` (= ``true_*``) and the measured one in ``PandaILCFranka-v0``."""
 
 _OBS_POS_LIMIT = 2.0 * np.pi
 _OBS_VEL_LIMIT = 20.0
@@ -205,6 +218,11 @@ class PandaILCEnv(gym.Env[NDArray[np.float32], NDArray[np.float32]]):
     general path."""
 
     metadata: dict[str, Any] = {"render_modes": ["rgb_array"], "render_fps": 50}  # noqa: RUF012
+
+    records_true_position: bool = True
+    """Whether the position this env records as its output (``trajectory()["output_true"]``,
+    ``info["violation"]``, ``cost``) is the plant's true state (MuJoCo here) or a measurement
+    (the robot env: its joint sensors are all it has), which decides what ``true_*`` says."""
 
     input_delay: int = 0
     """Control cycles between a step's action and the first sample it moves: u(k) acts on
@@ -350,6 +368,7 @@ class PandaILCEnv(gym.Env[NDArray[np.float32], NDArray[np.float32]]):
         """The extra mass (kg) at the hand in the current iteration (0 unless ``payload_mass``)."""
         self._allocate_buffers()
         self._bind_views()
+        self._build_constraints()
 
     # ------------------------------------------------------------------ set-up helpers
     def _check_model(self) -> None:
@@ -437,6 +456,33 @@ class PandaILCEnv(gym.Env[NDArray[np.float32], NDArray[np.float32]]):
         self._dist1: list[float] = [0.0] * T
         self._metrics: dict[str, float] | None = None
         self._unstable = False
+
+    def _build_constraints(self) -> None:
+        """The rows of ``info["constraint_values"]``: one per bound a joint has (upper rows
+        first), as ``g = sign * y[joint] - bound_row[k]`` so that ``g <= 0`` inside."""
+        up, low = self.task.upper, self.task.lower
+        ups = [j for j in range(self.n_joints) if np.isfinite(up[:, j]).any()]
+        lows = [j for j in range(self.n_joints) if np.isfinite(low[:, j]).any()]
+        self.constraint_names: tuple[str, ...] = tuple(
+            [f"joint{self.joint_ids[j]} - upper" for j in ups]
+            + [f"lower - joint{self.joint_ids[j]}" for j in lows]
+        )
+        """What each entry of ``info["constraint_values"]`` is (rad; ``<= 0`` inside)."""
+        self._g_joint = np.asarray(ups + lows, dtype=np.intp)
+        self._g_sign = np.asarray([1.0] * len(ups) + [-1.0] * len(lows))
+        self._g_bound = np.concatenate((up[:, ups], -low[:, lows]), axis=1)
+        self._g_scalar = self.n_joints == 1 and len(ups) + len(lows) == 1
+        if self._g_scalar:  # Python floats: a step's info costs a few hundred ns less
+            self._g_sign1 = float(self._g_sign[0])
+            self._g_bound1 = self._g_bound[:, 0].tolist()
+
+    def _constraint_values(self, k1: int) -> NDArray[np.float64]:
+        """``info["constraint_values"]`` of sample ``k1`` (rad, on the recorded position): ``g
+        <= 0`` inside each bound, ``-inf`` where a bound is absent at that time."""
+        if self._g_scalar:  # the paper's case: one joint, one bound
+            return np.array((self._g_sign1 * float(self._y1[k1]) - self._g_bound1[k1],))
+        y = self._y[k1]
+        return np.multiply(y[self._g_joint], self._g_sign) - self._g_bound[k1]
 
     def _bind_views(self) -> None:
         """Cache views of the MuJoCo buffers used every step (they survive ``mj_resetData``)."""
@@ -724,16 +770,30 @@ class PandaILCEnv(gym.Env[NDArray[np.float32], NDArray[np.float32]]):
     def _step_info_dict(
         self, k1: int, viol: float, r_track: float, r_effort: float, clip: float
     ) -> dict[str, Any]:
+        """A step's ``info`` (docs/method_env.md, "Words"): ``viol`` (rad) is sample ``k1``'s
+        distance past a bound of the recorded position (0 inside)."""
+        true = self.records_true_position
         return {
             "iteration": self.iteration,
             "step": k1,
             "cost": 1.0 if viol > self.violation_tolerance else 0.0,
+            "constraint_values": self._constraint_values(k1),
             "violation": viol,
+            "true_violation": viol if true else math.nan,
+            "measured_violation": (
+                self._measured_violation(k1) if true and self.measurement_noise > 0.0 else viol
+            ),
             "reward_tracking": r_track,
             "reward_effort": r_effort,
             "action_clipped": clip > 0.0,
             "action_excess": clip,
         }
+
+    def _measured_violation(self, k1: int) -> float:
+        """How far (rad, 0 inside) the measured position of sample ``k1`` is past a bound (the
+        recorded position's distance when the two are the same: no noise, or a robot)."""
+        y = self._y_meas[k1]
+        return max(float((y - self._up[k1]).max()), float((self._low[k1] - y).max()), 0.0)
 
     def _did_diverge(self, k1: int) -> bool:
         """Whether MuJoCo flagged this step as unstable (it then resets mjData itself)."""
@@ -872,7 +932,16 @@ class PandaILCEnv(gym.Env[NDArray[np.float32], NDArray[np.float32]]):
         return self._obs_rows[self.step_index].copy()
 
     def _reset_info(self) -> dict[str, Any]:
-        return {"iteration": self.iteration, "step": 0, "cost": 0.0, "violation": 0.0}
+        # the start pose is inside the bounds (build_profile checks it): no cost, no violation
+        return {
+            "iteration": self.iteration,
+            "step": 0,
+            "cost": 0.0,
+            "constraint_values": self._constraint_values(0),
+            "violation": 0.0,
+            "true_violation": 0.0 if self.records_true_position else math.nan,
+            "measured_violation": 0.0,
+        }
 
     def _diverged(
         self, k1: int, clip: float
@@ -896,7 +965,11 @@ class PandaILCEnv(gym.Env[NDArray[np.float32], NDArray[np.float32]]):
             "iteration": self.iteration,
             "step": k1,
             "cost": 0.0,
+            # no sample: the state MuJoCo reset itself to is not the plant's
+            "constraint_values": np.full(len(self.constraint_names), math.nan),
             "violation": 0.0,
+            "true_violation": math.nan,
+            "measured_violation": math.nan,
             "reward_tracking": 0.0,
             "reward_effort": 0.0,
             "action_clipped": clip > 0.0,
@@ -929,7 +1002,9 @@ class PandaILCEnv(gym.Env[NDArray[np.float32], NDArray[np.float32]]):
         return metrics
 
     def compute_metrics(self, length: int | None = None) -> dict[str, float]:
-        """Metrics of the current iteration over samples 1..length (true outputs)."""
+        """Metrics of the current iteration over samples 1..length (:data:`METRIC_KEYS`): errors
+        and ``violation_count`` on the recorded position (the true one here), ``measured_*`` on
+        the measured one."""
         L = self.step_index if length is None else length
         if L < 1:
             raise RuntimeError("no step has been taken in this iteration")
@@ -941,14 +1016,29 @@ class PandaILCEnv(gym.Env[NDArray[np.float32], NDArray[np.float32]]):
         outside = ~self.task.conflict[1 : L + 1][ok]
         viol = self._violation[1 : L + 1][ok]
         u = self._u[:L]
+        tol = self.violation_tolerance
+        count = int(np.count_nonzero(viol > tol))
+        largest = float(viol.max()) if viol.size else 0.0
+        if self.records_true_position and self.measurement_noise > 0.0:
+            ym = self._y_meas[1 : L + 1][ok]
+            up, low = self.task.upper[1 : L + 1][ok], self.task.lower[1 : L + 1][ok]
+            mv = np.maximum(np.maximum(ym - up, low - ym).max(axis=1, initial=0.0), 0.0)
+            measured = (int(np.count_nonzero(mv > tol)), float(mv.max()) if mv.size else 0.0)
+        else:  # the measured position is the recorded one
+            measured = (count, largest)
+        true = (count, largest) if self.records_true_position else (math.nan, math.nan)
         return {
             "rmse": float(np.sqrt(np.mean(e**2))) if e.size else float("nan"),
             "rmse_outside_conflict": (
                 float(np.sqrt(np.mean(e[outside] ** 2))) if outside.any() else float("nan")
             ),
             "max_abs_error": float(np.abs(e).max()) if e.size else float("nan"),
-            "violation_count": int(np.count_nonzero(viol > self.violation_tolerance)),
-            "max_violation": float(viol.max()) if viol.size else 0.0,
+            "true_violation_count": true[0],
+            "true_max_violation": true[1],
+            "measured_violation_count": measured[0],
+            "measured_max_violation": measured[1],
+            "violation_count": count,
+            "max_violation": largest,
             "max_abs_torque": float(np.abs(u).max()),
         }
 

@@ -2,6 +2,9 @@
 
 from __future__ import annotations
 
+import difflib
+from collections.abc import Iterable
+
 __all__ = [
     "BestSafeSolverError",
     "InvalidActionError",
@@ -12,7 +15,26 @@ __all__ = [
     "RenderingUnavailableError",
     "RobotError",
     "RobotUnavailableError",
+    "closest_name",
+    "unknown_name_message",
 ]
+
+
+def closest_name(name: str, valid: Iterable[str]) -> str | None:
+    """The valid name closest to ``name`` (difflib's ratio, at least 0.6), or None."""
+    matches = difflib.get_close_matches(str(name), list(valid), n=1, cutoff=0.6)
+    return matches[0] if matches else None
+
+
+def unknown_name_message(kind: str, name: str, valid: Iterable[str]) -> str:
+    """The one-line message for a name the user typed that is not one of ``valid``: the closest
+    match, if any, then every valid name, e.g. ``unknown scenario 'papr'; did you mean 'paper'?
+    valid: paper, two_sided``. Every "unknown name" error of the packages and the CLI says it
+    this way."""
+    names = list(valid)
+    near = closest_name(name, names)
+    hint = f"; did you mean {near!r}?" if near is not None else ";"
+    return f"unknown {kind} {name!r}{hint} valid: {', '.join(names)}"
 
 
 class PandaILCError(Exception):

@@ -118,6 +118,10 @@ class PandaILCFrankaEnv(PandaILCEnv):
 
     metadata: dict[str, Any] = {"render_modes": []}  # noqa: RUF012
 
+    records_true_position: bool = False
+    """The position this env records is the robot's own measurement: ``true_*`` metrics are NaN
+    (franky-sim's true position is checked outside the env, by ``panda-ilc robot --sim``)."""
+
     input_delay: int = 1
     """u(k) first moves y(k+2): libfranka picks a torque published from this thread up in the
     cycle after (measured on franky-sim: tests/test_franka.py)."""
@@ -383,15 +387,20 @@ class PandaILCFrankaEnv(PandaILCEnv):
             metrics = self._finish("robot_error", k)
         else:
             metrics = {key: float("nan") for key in METRIC_KEYS}
-            metrics["violation_count"] = 0
-            metrics["max_violation"] = 0.0
+            for key in ("violation_count", "measured_violation_count"):
+                metrics[key] = 0
+            for key in ("max_violation", "measured_max_violation"):
+                metrics[key] = 0.0
             self._finished = True
             self._metrics = metrics
         info: dict[str, Any] = {
             "iteration": self.iteration,
             "step": k,
             "cost": 0.0,
+            "constraint_values": np.full(len(self.constraint_names), math.nan),
             "violation": 0.0,
+            "true_violation": math.nan,
+            "measured_violation": math.nan,
             "reward_tracking": 0.0,
             "reward_effort": 0.0,
             "robot_error": message,

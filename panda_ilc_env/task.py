@@ -12,13 +12,14 @@ steps.
 
 from __future__ import annotations
 
+import reprlib
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass, field
 
 import numpy as np
 from numpy.typing import NDArray
 
-from panda_ilc_env.errors import InvalidTaskError
+from panda_ilc_env.errors import InvalidTaskError, unknown_name_message
 
 __all__ = [
     "JOINT_LIMITS",
@@ -119,6 +120,19 @@ class TaskProfile:
         ]
 
 
+def _is_text(raw: object) -> bool:
+    """Whether ``raw`` is a string or holds one (numpy would parse it as a number)."""
+    if isinstance(raw, str | bytes):
+        return True
+    try:
+        arr = np.asarray(raw)
+    except (TypeError, ValueError):  # ragged: the conversion below reports it
+        return False
+    if arr.dtype.kind in "US":
+        return True
+    return arr.dtype.kind == "O" and any(isinstance(x, str | bytes) for x in arr.flat)
+
+
 def _evaluate(
     fn: TimeFunction | None, t: NDArray[np.float64], n_joints: int, what: str, fill: float
 ) -> NDArray[np.float64]:
@@ -136,6 +150,13 @@ def _evaluate(
             ) from exc
     else:
         raw = fn
+    # numpy turns "0.3" into 0.3 without a word: a string here is a mistake (a value read from a
+    # config file or a command line and never converted), so it is refused, not parsed.
+    if _is_text(raw):
+        raise InvalidTaskError(
+            f"{what}: got {reprlib.repr(raw)}; give a number (rad), one number per joint, an "
+            "array over time, or a function of time (s) returning those, not text"
+        )
     try:
         values = np.asarray(raw, dtype=np.float64)
     except (TypeError, ValueError) as exc:
@@ -409,6 +430,4 @@ def get_scenario(name: str) -> Scenario:
     try:
         return SCENARIOS[name]
     except KeyError:
-        raise InvalidTaskError(
-            f"unknown scenario {name!r}; valid scenarios: {', '.join(sorted(SCENARIOS))}"
-        ) from None
+        raise InvalidTaskError(unknown_name_message("scenario", name, sorted(SCENARIOS))) from None

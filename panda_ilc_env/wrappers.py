@@ -40,6 +40,7 @@ __all__ = [
     "FeatureMap",
     "NormalizedAction",
     "RewardName",
+    "SafetyGymnasiumStep",
     "StepTimer",
     "TaskSampler",
     "TrackingFeatures",
@@ -548,3 +549,35 @@ class StepTimer(gym.Wrapper[Any, Any, Any, Any], gym.utils.RecordConstructorArgs
         out = self.env.step(action)
         self.last_ns = time.perf_counter_ns() - t0
         return out
+
+
+class SafetyGymnasiumStep(gym.Wrapper[Any, Any, Any, Any]):
+    """The safety-gymnasium step convention on any PandaILC env (or a wrapper of one):
+    ``step`` returns ``(obs, reward, cost, terminated, truncated, info)``.
+
+    The cost is ``info["cost"]`` as the env gives it on every step (1.0 when the step's sample is
+    past a bound by more than ``violation_tolerance``, else 0.0; behind a safety filter that
+    holds, 0.0 throughout), which is where safety-gymnasium's own bridge from a gymnasium env
+    (``safety_gymnasium.wrappers.Gymnasium2SafetyGymnasium``) reads it, so either works. This
+    class is for constrained-RL code that expects the 6-tuple and does not install
+    safety-gymnasium; ``info["constraint_values"]`` (``g <= 0`` inside, one entry per bound,
+    ``env.unwrapped.constraint_names``) is the safe-control-gym view of the same bounds.
+
+    Raises:
+        InvalidOptionError: ``env`` is not a PandaILC env (nothing else promises the cost).
+    """
+
+    def __init__(self, env: gym.Env[Any, Any]) -> None:
+        if not hasattr(env.unwrapped, "constraint_names"):
+            raise InvalidOptionError(
+                f"SafetyGymnasiumStep needs a PandaILC-v0 or PandaILCFranka-v0 env (their info "
+                f"holds the cost), got {env.unwrapped!r}"
+            )
+        super().__init__(env)
+
+    def step(  # type: ignore[override]
+        self, action: Any
+    ) -> tuple[Any, SupportsFloat, float, bool, bool, dict[str, Any]]:
+        """One step of the wrapped env with its cost pulled out of ``info``."""
+        obs, reward, terminated, truncated, info = self.env.step(action)
+        return obs, reward, float(info["cost"]), terminated, truncated, info

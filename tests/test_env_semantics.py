@@ -187,7 +187,16 @@ def test_reward_sum_for_several_joints(make_env) -> None:
 def test_info_on_every_step(make_env) -> None:
     env = make_env()
     _, info = env.reset(seed=0)
-    assert info == {"iteration": 0, "step": 0, "cost": 0.0, "violation": 0.0}
+    g0 = info.pop("constraint_values")
+    np.testing.assert_array_equal(g0, [env.initial_qpos[0] - env.task.upper[0, 0]])
+    assert info == {
+        "iteration": 0,
+        "step": 0,
+        "cost": 0.0,
+        "violation": 0.0,
+        "true_violation": 0.0,
+        "measured_violation": 0.0,
+    }
     for k in range(1, env.horizon + 1):
         _, _, terminated, truncated, info = env.step(np.zeros(1, dtype=np.float32))
         assert not terminated
@@ -223,7 +232,7 @@ def test_episode_metrics_keys_and_values(make_env) -> None:
     env.reset(seed=0)
     info = _run(env, torque=0.1)
     m = info["episode_metrics"]
-    assert tuple(m) == METRIC_KEYS and len(m) == 6
+    assert tuple(m) == METRIC_KEYS and len(m) == 10
     rec = env.memory.last()
     e = (rec.reference - rec.output)[1:, 0]  # no measurement noise: measured = true output
     outside = ~env.task.conflict[1:, 0]

@@ -98,7 +98,12 @@ def test_unknown_scenario_lists_valid_names() -> None:
         ({"lower_bound": np.inf, "no_upper_bound": True}, r"\+inf"),
         ({"reference": lambda t: np.zeros((t.size, 3))}, "shape"),
         ({"reference": lambda t: np.zeros(5)}, "shape"),
-        ({"reference": "zero"}, "not numbers"),
+        ({"reference": "zero"}, "not text"),
+        # numpy would read "0.3" as 0.3: text is refused, not parsed
+        ({"upper_bound": "0.3"}, r"upper_bound: got '0.3'; give a number"),
+        ({"lower_bound": ["-0.1"]}, "not text"),
+        ({"upper_bound": lambda t: np.full(t.shape, "0.3")}, "not text"),
+        ({"reference": [object()]}, "not numbers"),
         ({"reference": lambda t: [__import__("math").sin(x) for x in t] + 1}, "vectorised"),
         ({"upper_bound": 0.1, "lower_bound": 0.2}, "lower_bound > upper_bound"),
         ({"upper_bound": -0.1}, "outside the safe set"),

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import pickle
+import re
 import sys
 from typing import Any
 
@@ -30,17 +31,20 @@ def test_every_library_scenario_is_registered_and_builds_its_env() -> None:
 
 
 @pytest.mark.parametrize(
-    ("kind", "name", "valid"),
+    ("kind", "name", "hint", "valid"),
     [
-        ("agent", "nope", "zero, pd, mfipc-paper"),
-        ("filter", "dhi", "none, dhi-cbf"),
-        ("scenario", "x", "paper"),
+        ("agent", "nope", "", "zero, pd, mfipc-paper"),
+        ("agent", "mfipx", " did you mean 'mfipc'?", "zero, pd, mfipc-paper"),
+        ("filter", "dhi", " did you mean 'dhi-cbf'?", "none, dhi-cbf"),
+        ("scenario", "x", "", "paper"),
+        ("scenario", "papr", " did you mean 'paper'?", "paper"),
     ],
 )
-def test_unknown_names_raise_the_typed_error_with_the_valid_names(
-    kind: Any, name: str, valid: str
+def test_unknown_names_raise_the_typed_error_with_the_closest_and_the_valid_names(
+    kind: Any, name: str, hint: str, valid: str
 ) -> None:
-    with pytest.raises(UnknownComponentError, match=f"unknown {kind} '{name}'; valid: {valid}"):
+    expected = f"unknown {kind} '{name}';{hint} valid: {valid}"
+    with pytest.raises(UnknownComponentError, match=re.escape(expected)):
         get(kind, name)
     err = UnknownComponentError(kind, name, ["a", "b"])
     assert str(pickle.loads(pickle.dumps(err))) == str(err)  # crosses worker processes
