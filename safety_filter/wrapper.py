@@ -10,8 +10,10 @@ out of ``info`` (determinism) and exposed by :meth:`SafetyFilterWrapper.timing_s
 
 from __future__ import annotations
 
+import difflib
+import inspect
 import time
-from collections.abc import Callable
+from collections.abc import Callable, Mapping
 from typing import Any, NamedTuple, SupportsFloat
 
 import gymnasium as gym
@@ -20,7 +22,7 @@ from gymnasium import spaces
 from numpy.typing import NDArray
 
 from safety_filter.core import DHICBFFilter, FilterFactory, FilterStage
-from safety_filter.errors import ConfigurationError
+from safety_filter.errors import ConfigurationError, InvalidNominalError
 
 __all__ = ["DHICBFSafetyFilter", "SafetyFilterWrapper", "WrapperStage"]
 
@@ -116,7 +118,10 @@ class SafetyFilterWrapper(gym.Wrapper[Any, Any, Any, Any]):
             raise RuntimeError("call reset() before step()")
         k = self._k
         t0 = _perf_counter()
-        u, rec = self.core.filter(k, action, obs[self._q], obs[self._qd])
+        try:
+            u, rec = self.core.filter(k, action, obs[self._q], obs[self._qd])
+        except InvalidNominalError as exc:
+            raise InvalidNominalError(self._action_error(action, exc)) from None
         t1 = _perf_counter()
         n = self._n_times
         self._times[n % self.TIMING_WINDOW] = t1 - t0
@@ -125,6 +130,28 @@ class SafetyFilterWrapper(gym.Wrapper[Any, Any, Any, Any]):
         info["safety_filter"] = rec.as_info()
         self._stepped(k + 1, obs, terminated or truncated)
         return obs, reward, terminated, truncated, info
+
+    def _action_error(self, action: Any, exc: Exception) -> str:
+        """The core's complaint about its nominal input in the words of the one who called
+        ``step``: it is the action they passed (nothing was applied)."""
+        base: Any = self.env.unwrapped
+        n = int(base.n_joints)
+        joints = getattr(base, "joint_ids", None)
+        which = ""
+        if joints is not None:
+            ids = tuple(int(j) for j in joints)
+            which = f" for joint {ids[0]}" if len(ids) == 1 else f" for joints {ids}"
+        try:
+            shape: Any = np.shape(action)
+        except Exception:  # a ragged sequence has no shape: the core's words say what it is
+            shape = None
+        if shape is not None and shape not in ((n,), ()) and not (n == 1 and shape == ()):
+            return (
+                f"action must have shape ({n},) (torques in N·m{which}), got shape {shape}; "
+                "nothing was applied"
+            )
+        words = str(exc).replace("nominal action", "action").replace("nominal", "action")
+        return f"{words}; nothing was applied"
 
     def _stepped(self, k1: int, obs: Any, ended: bool) -> None:
         """The env has taken step k1 - 1 and observes ``obs``; ``ended``: the iteration is over."""
@@ -214,19 +241,65 @@ class DHICBFSafetyFilter(SafetyFilterWrapper, gym.utils.RecordConstructorArgs):
     ) -> None:
         gym.utils.RecordConstructorArgs.__init__(self, reading=reading, **kwargs)
         if reading is None:
+            _check_options(DHICBFFilter, kwargs, env)
             try:
                 factory: Any = FilterFactory(DHICBFFilter, **kwargs)
             except TypeError as exc:
                 raise ConfigurationError(f"DHICBFSafetyFilter: {exc}") from None
         else:
-            from safety_filter.v1 import READINGS, FilterFactoryV1
+            from safety_filter.v1 import READINGS, DHICBFFilterV1, FilterFactoryV1
 
             if reading not in READINGS:
                 raise ConfigurationError(
                     f"unknown reading {reading!r}; valid readings: None (the default filter), "
                     + ", ".join(READINGS)
                 )
+            _check_options(DHICBFFilterV1, kwargs, env, fixed=("reading",))
             factory = FilterFactoryV1(reading=reading, **kwargs)
         super().__init__(env, factory)
         # Validate against this env too (joints, box) so mistakes surface here.
         self._probe_backend = getattr(factory(env.unwrapped), "backend", None)
+
+
+_SIZED = ("n_joints", "dt", "u_min", "u_max")
+"""Arguments of a core that the wrapper takes from the env (joints, period, torque box)."""
+
+
+def _filter_options(core_class: type, fixed: tuple[str, ...] = ()) -> tuple[str, ...]:
+    """The keyword options ``DHICBFSafetyFilter`` passes to ``core_class`` (its constructor's
+    arguments less those the wrapper fills from the env and ``fixed``)."""
+    params = inspect.signature(core_class.__init__).parameters
+    skip = {"self", *_SIZED, *fixed}
+    return tuple(p for p in params if p not in skip)
+
+
+def _check_options(
+    core_class: type,
+    options: Mapping[str, Any],
+    env: gym.Env[Any, Any],
+    fixed: tuple[str, ...] = (),
+) -> None:
+    """Refuse options the filter does not have, saying where a bound or another env option goes
+    and what the filter's options are (:class:`ConfigurationError`)."""
+    valid = _filter_options(core_class, fixed)
+    unknown = [k for k in options if k not in valid]
+    if not unknown:
+        return
+    name = unknown[0]
+    env_class = type(env.unwrapped)
+    env_options = [
+        p for p in inspect.signature(env_class.__init__).parameters if p not in ("self", "scenario")
+    ]
+    listed = ", ".join(valid)
+    if name in env_options:
+        env_id = getattr(getattr(env.unwrapped, "spec", None), "id", None) or "PandaILC-v0"
+        raise ConfigurationError(
+            f"{name!r} is an option of the env, not of the filter: give it to the env, "
+            f'env = gym.make("{env_id}", {name}=...), then DHICBFSafetyFilter(env); the '
+            f"filter's options: {listed}"
+        )
+    near = difflib.get_close_matches(name, valid, n=1, cutoff=0.6)
+    hint = f"; did you mean {near[0]!r}?" if near else ";"
+    raise ConfigurationError(
+        f"DHICBFSafetyFilter has no option {name!r}{hint} the filter's options: {listed}"
+    )

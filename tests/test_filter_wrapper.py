@@ -9,7 +9,12 @@ import numpy as np
 import pytest
 
 import panda_ilc_env  # noqa: F401
-from safety_filter import ConfigurationError, DHICBFSafetyFilter, SafetyFilterWrapper
+from safety_filter import (
+    ConfigurationError,
+    DHICBFSafetyFilter,
+    InvalidNominalError,
+    SafetyFilterWrapper,
+)
 from safety_filter.comparators import ILCBFFactory, OracleFactory
 
 INFO_KEYS = {"nominal", "applied", "correction", "gamma", "active", "status", "fallback", "solver"}
@@ -76,6 +81,59 @@ def test_non_box_action_space_rejected():
 def test_bad_option_fails_at_construction():
     with pytest.raises(ConfigurationError, match="valid readings"):
         DHICBFSafetyFilter(gym.make("PandaILC-v0"), reading="nope")
+
+
+@pytest.mark.parametrize("reading", [None, "time"])
+@pytest.mark.parametrize("option", ["upper_bound", "torque_limit", "measurement_noise"])
+def test_an_env_option_given_to_the_filter_says_where_it_goes(reading, option):
+    with pytest.raises(ConfigurationError) as err:
+        DHICBFSafetyFilter(gym.make("PandaILC-v0"), reading=reading, **{option: 0.3})
+    msg = str(err.value)
+    assert f"{option!r} is an option of the env" in msg
+    assert f'gym.make("PandaILC-v0", {option}=...)' in msg
+    # and it lists what the filter does take
+    assert ("braking_fraction" if reading is None else "margin_cap") in msg
+
+
+def test_a_misspelt_filter_option_gets_the_closest_and_the_valid_ones():
+    with pytest.raises(ConfigurationError) as err:
+        DHICBFSafetyFilter(gym.make("PandaILC-v0"), braking_fractoin=0.5)
+    msg = str(err.value)
+    assert "no option 'braking_fractoin'; did you mean 'braking_fraction'?" in msg
+    assert "look_ahead" in msg and "backend" in msg
+
+
+@pytest.mark.parametrize(
+    ("action", "match"),
+    [
+        (
+            np.zeros(7),
+            r"action must have shape \(1,\) \(torques in N·m for joint 1\), got shape \(7,\)",
+        ),
+        (np.zeros((1, 2)), r"action must have shape \(1,\).*got shape \(1, 2\)"),
+        (np.array([np.nan]), r"^action must be finite"),
+        ("x", r"^action must be 1 real numbers"),
+    ],
+)
+def test_a_bad_action_behind_the_filter_is_named_as_the_callers_action(action, match):
+    env = DHICBFSafetyFilter(gym.make("PandaILC-v0"))
+    env.reset(seed=0)
+    with pytest.raises(InvalidNominalError, match=match) as err:
+        env.step(action)
+    assert "nominal" not in str(err.value) and "nothing was applied" in str(err.value)
+    assert env.unwrapped.step_index == 0  # nothing reached the env
+    env.step(np.zeros(1))  # and the iteration goes on
+    assert env.unwrapped.step_index == 1
+
+
+def test_a_bad_action_on_several_joints_names_them():
+    env = DHICBFSafetyFilter(gym.make("PandaILC-v0", scenario="multi_joint"))
+    env.reset(seed=0)
+    with pytest.raises(
+        InvalidNominalError,
+        match=r"\(2,\) \(torques in N·m for joints \(1, 4\)\), got shape \(7,\)",
+    ):
+        env.step(np.zeros(7))
 
 
 def _bang_infos(env: gym.Env, steps: int) -> list[dict]:
