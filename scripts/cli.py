@@ -1,11 +1,13 @@
-"""The ``panda-ilc`` command: ``reproduce`` (the paper's Fig. 3), ``compare`` (the comparison
-table), ``robot`` (filtered iterations on a Franka through franky, or on franky-sim with
-``--sim``), ``report`` (the README's results section from the committed result files),
-``ablation`` (the filter's ingredients one at a time) and ``list`` (the scenarios, and which
-agents and filters can run here).
+"""The ``panda-ilc`` command: ``demo`` (the main job: a learning agent without and behind the
+filter, one figure), ``reproduce`` (the paper's Fig. 3), ``compare`` (the comparison table),
+``robustness`` and ``ablation`` (the filter's grids), ``robot`` (filtered iterations on a Franka
+through franky, or on franky-sim with ``--sim``), ``report`` (the rendered results from the
+committed result files) and ``list`` (the scenarios, and which agents and filters can run here).
 
-Each subcommand lives in its own module (:mod:`scripts.reproduce`, :mod:`scripts.compare`),
-imported only when it is used, so ``panda-ilc --help`` stays fast.
+Each subcommand lives in its own module (:mod:`scripts.demo`, :mod:`scripts.compare`, ...).
+Every mistake in what the user typed (an unknown command, option or name, an option the env or
+an agent refuses) is one line on stderr and exit status 2, with the closest valid name and the
+list of valid ones; a traceback means a bug.
 """
 
 from __future__ import annotations
@@ -14,10 +16,15 @@ import argparse
 import sys
 from collections.abc import Sequence
 
+from panda_ilc_env.errors import unknown_name_message
+from scripts.arguments import ArgumentParser, fail
 from scripts.errors import ReportError
 from scripts.sweep import SweepError
 
-__all__ = ["build_parser", "main"]
+__all__ = ["COMMANDS", "build_parser", "main"]
+
+COMMANDS = ("demo", "reproduce", "compare", "robustness", "ablation", "robot", "report", "list")
+"""The subcommands, in the order ``panda-ilc --help`` lists them."""
 
 
 def _list(args: argparse.Namespace) -> int:
@@ -38,12 +45,19 @@ def _list(args: argparse.Namespace) -> int:
 
 def build_parser() -> argparse.ArgumentParser:
     """The argument parser of ``panda-ilc`` with its subcommands."""
-    from scripts import ablation, compare, report, reproduce, robot, robustness
+    from scripts import ablation, compare, demo, report, reproduce, robot, robustness
 
-    parser = argparse.ArgumentParser(
-        prog="panda-ilc", description="Benchmarks and figures of the panda-ilc project."
+    parser = ArgumentParser(
+        prog="panda-ilc", description="The main job, benchmarks and figures of panda-ilc."
     )
-    sub = parser.add_subparsers(dest="command", required=True)
+    sub = parser.add_subparsers(dest="command", required=True, metavar="COMMAND")
+    p = sub.add_parser(
+        "demo",
+        help="the main job: a learning agent without and behind the DHI-CBF filter, printed "
+        "per iteration, one figure",
+    )
+    demo.add_arguments(p)
+    p.set_defaults(func=demo.run)
     p = sub.add_parser(
         "reproduce",
         help="the paper's Fig. 3 (trajectory, torque, time per cycle) and the learning curve",
@@ -74,7 +88,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.set_defaults(func=robot.main)
     p = sub.add_parser(
         "report",
-        help="rewrite README.md's results section from docs/benchmarks (--check: only compare)",
+        help="rewrite the rendered results from docs/benchmarks (--check: only compare)",
     )
     report.add_arguments(p)
     p.set_defaults(func=report.main)
@@ -85,24 +99,51 @@ def build_parser() -> argparse.ArgumentParser:
     return parser
 
 
+def _user_errors() -> tuple[type[BaseException], ...]:
+    """The packages' errors that mean "what you asked for cannot be", not "a bug": an unknown
+    or unavailable component, an option the env, the filter or an agent refuses."""
+    # imported here, not at the top: agents.errors imports every agent
+    from agents.errors import (
+        ComponentUnavailableError,
+        IncompatibleComponentError,
+        InvalidAgentConfigError,
+        UnknownComponentError,
+    )
+    from panda_ilc_env.errors import InvalidOptionError, InvalidTaskError, RobotUnavailableError
+    from safety_filter.errors import ConfigurationError
+
+    return (
+        SweepError,
+        ReportError,
+        UnknownComponentError,
+        ComponentUnavailableError,
+        IncompatibleComponentError,
+        InvalidAgentConfigError,
+        InvalidOptionError,
+        InvalidTaskError,
+        RobotUnavailableError,
+        ConfigurationError,
+    )
+
+
 def main(argv: Sequence[str] | None = None) -> int:
     """Entry point of the ``panda-ilc`` console script; returns the exit status."""
     argv = list(sys.argv[1:] if argv is None else argv)
-    args = build_parser().parse_args(argv)
+    if argv and not argv[0].startswith("-") and argv[0] not in COMMANDS:
+        return fail("panda-ilc", unknown_name_message("command", argv[0], COMMANDS))
+    try:
+        args = build_parser().parse_args(argv)
+    except SystemExit as exc:  # argparse: --help (0) or the one-line error already printed (2)
+        return int(exc.code or 0)
     args.argv = argv
     try:
         status: int = args.func(args)
-    except (SweepError, ReportError) as exc:
-        print(f"panda-ilc: {exc}", file=sys.stderr)
-        return 2
-    except (LookupError, ImportError) as exc:
-        # agents.errors is imported here, not at the top: it imports every agent.
-        from agents.errors import ComponentUnavailableError, UnknownComponentError
-
-        if not isinstance(exc, UnknownComponentError | ComponentUnavailableError):
-            raise
-        print(f"panda-ilc: {exc}", file=sys.stderr)
-        return 2
+    except _user_errors() as exc:
+        return fail(f"panda-ilc {args.command}", str(exc))
+    except SystemExit as exc:  # a verb's own refusal, SystemExit("message"): one line too
+        if isinstance(exc.code, str):
+            return fail(f"panda-ilc {args.command}", exc.code)
+        raise
     except KeyboardInterrupt:
         # Every finished cell is already on disk: say so instead of printing a traceback.
         print(

@@ -26,7 +26,8 @@ from collections.abc import Mapping
 from pathlib import Path
 from typing import Any
 
-from agents.registry import AGENTS, FILTERS, available, get
+from agents.registry import AGENTS, FILTERS, SCENARIOS, available, get
+from scripts.arguments import name_of
 from scripts.cell import TIMINGS, build_configs, run_cell
 from scripts.comparison import (
     cell_name,
@@ -87,21 +88,30 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
         help="the small CI grid: agents pd, mfipc x filters none, dhi-cbf, il-cbf on paper, "
         "5 iterations (its measured wall time: README, 'Comparison table')",
     )
-    p.add_argument("--agents", nargs="+", help=f"agents (known: {', '.join(AGENTS)})")
-    p.add_argument("--filters", nargs="+", help=f"filters (known: {', '.join(FILTERS)})")
-    p.add_argument("--scenarios", nargs="+", help="scenarios of panda_ilc_env.SCENARIOS")
+    p.add_argument(
+        "--agents", nargs="+", type=name_of("agent", AGENTS), metavar="NAME",
+        help="agents, as `panda-ilc list` names them",
+    )  # fmt: skip
+    p.add_argument(
+        "--filters", nargs="+", type=name_of("filter", FILTERS), metavar="NAME",
+        help=f"filters (none: no filter; {', '.join(FILTERS)})",
+    )  # fmt: skip
+    p.add_argument(
+        "--scenarios", nargs="+", type=name_of("scenario", SCENARIOS), metavar="NAME",
+        help=f"scenarios ({', '.join(SCENARIOS)})",
+    )  # fmt: skip
     p.add_argument("--seeds", nargs="+", type=int, help="trial seeds")
     p.add_argument("--iterations", type=int, help="ILC iterations per cell")
     p.add_argument("--duration", type=float, help="iteration length in s (default: scenario's)")
     p.add_argument(
         "--noise",
-        choices=list(NOISE_PRESETS),
+        type=name_of("noise preset", NOISE_PRESETS),
         default="none",
         help="environment noise preset (seeds only matter with noise)",
     )
     p.add_argument(
         "--timing",
-        choices=TIMINGS,
+        type=name_of("timing", TIMINGS),
         default="steps",
         help="steps (default): time every step, agent and filter apart, on the Python loop; "
         "iteration: time whole iterations only, so the loop runs compiled where it can "
@@ -129,11 +139,10 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
 
 def _resolve(args: argparse.Namespace) -> dict[str, Any]:
     preset = QUICK if args.quick else FULL
-    grid = {k: getattr(args, k) or v for k, v in preset.items()}
-    import panda_ilc_env
-
+    # `is None`, not `or`: --iterations 0 must be refused, not replaced by the preset's 50
+    grid = {k: v if getattr(args, k) is None else getattr(args, k) for k, v in preset.items()}
     for sc in grid["scenarios"]:
-        panda_ilc_env.get_scenario(sc)  # raises InvalidTaskError listing the valid names
+        get("scenario", sc)  # raises UnknownComponentError listing the valid names
     for name in grid["agents"]:
         get("agent", name)  # raises UnknownComponentError listing the valid names
     for name in grid["filters"]:

@@ -1,19 +1,27 @@
-"""The main job: a few ILC iterations of an agent on PandaILC-v0, printed and plotted.
+"""``panda-ilc demo``, the main job: a learning agent on PandaILC-v0 without and behind the
+DHI-CBF safety filter, printed per iteration and drawn in one figure.
 
-    python -m scripts.demo [--agent NAME] [--iterations N]
-                           [--scenario paper] [--filter] [--out PATH]
+    panda-ilc demo [--scenario paper] [--agent mfipc] [--filter none dhi-cbf]
+                   [--iterations 10] [--noise none] [--seed 0] [--out results/demo.png]
 
-Prints per-iteration RMSE, RMSE outside the conflict window, violation count and largest
-violation, and saves the learning curve and the last iteration's trajectory against the
-reference and the bounds, with the samples past a bound marked, to ``results/demo.png``
-(``results/demo_filtered.png`` with ``--filter``, so the two runs do not overwrite each
-other). The figure needs matplotlib (the ``plot`` extra,
-``pip install -e '.[plot]'``); without it the demo prints the table and a hint, and exits 0.
+(``python -m scripts.demo`` takes the same arguments.) Each ``--filter`` (the names of
+``panda-ilc compare --filters``; ``none`` is no filter) is one run of ``--iterations`` iterations
+from a seeded reset. Per iteration it prints the RMSE outside the conflict, the samples past a
+bound of the **true** position (the joint, MuJoCo's state) and of the **measured** one (what the
+sensor reports, what the agent and the filter see: the same without ``--noise``), the largest
+true violation, and how many steps the filter **changed** the agent's action and by how much at
+most. The figure (``--out``) has the learning curve, the violations per iteration of every run
+and the last iteration of every run against the reference and the bounds, one panel per joint,
+the samples past a bound in red; every row of the table goes to the ``.json`` beside it, with
+the command, commit and package versions. The figure needs matplotlib (the ``plot`` extra);
+without it the demo prints the table and the pip command, and exits 0. Nothing here needs torch or
+stable-baselines3 (unless ``--agent`` names an ``rl-*`` checkpoint).
 """
 
 from __future__ import annotations
 
 import argparse
+import json
 import sys
 import time
 from collections.abc import Sequence
@@ -26,41 +34,84 @@ from numpy.typing import NDArray
 
 import panda_ilc_env
 from agents.base import run_iteration
-from agents.errors import UnknownComponentError
-from agents.registry import make_agent, make_filter
+from agents.loop import IterationTrace
+from agents.registry import AGENTS, FILTERS, SCENARIOS, make_agent, make_filter
+from scripts.arguments import name_of
 
 __all__ = [
-    "default_out",
-    "figure",
+    "DEFAULT_AGENT",
+    "DEFAULT_FILTERS",
+    "NOISE",
+    "PLOT_HINT",
+    "add_arguments",
     "filter_label",
     "main",
-    "make_env",
+    "run",
     "save_figure",
     "violation_mask",
 ]
 
-
 DEFAULT_AGENT = "mfipc"
+"""MFIPC, the paper's learning agent (the variant that converges on this plant)."""
 
+DEFAULT_FILTERS = ("none", "dhi-cbf")
+"""Without and behind the default filter: what the filter is for, in one figure."""
 
-def default_out(use_filter: bool) -> Path:
-    """Where the figure goes without ``--out``: one file per filter setting."""
-    return Path("results/demo_filtered.png" if use_filter else "results/demo.png")
-
-
-def filter_label(use_filter: bool) -> str:
-    """The filter setting as the figure's title and the header line name it."""
-    return "DHI-CBF filter" if use_filter else "no filter"
-
-
-def make_env(scenario: str, use_filter: bool) -> gym.Env[Any, Any]:
-    """``PandaILC-v0`` for ``scenario``, behind the DHI-CBF safety filter if ``use_filter``."""
-    env = gym.make(panda_ilc_env.ENV_ID, scenario=scenario)
-    return make_filter("dhi-cbf", env) if use_filter else env
-
+NOISE: dict[str, dict[str, float]] = {
+    "none": {},
+    # The comparison's "realistic" preset (scripts/compare.py): start error, sensor noise, torque
+    # disturbance; here it makes the measured position differ from the true one.
+    "realistic": {"initial_state_noise": 1e-4, "measurement_noise": 2e-5, "disturbance": 0.01},
+}
+"""``--noise`` presets: PandaILC-v0 keyword arguments."""
 
 PLOT_HINT = "no figure: matplotlib is not installed; pip install -e '.[plot]' for the figure"
 """The line printed instead of saving the figure on a core-only install."""
+
+_LABELS = {"none": "no filter", "dhi-cbf": "DHI-CBF filter"}
+
+
+def filter_label(name: str) -> str:
+    """The filter ``name`` as the table, the legend and the title call it."""
+    return _LABELS.get(name, name)
+
+
+def add_arguments(p: argparse.ArgumentParser) -> None:
+    """The options of ``panda-ilc demo``."""
+    p.add_argument(
+        "--scenario",
+        type=name_of("scenario", SCENARIOS),
+        default="paper",
+        help="the task (default paper, the paper's Fig. 3 task; `panda-ilc list` shows them)",
+    )
+    p.add_argument(
+        "--agent",
+        type=name_of("agent", AGENTS),
+        default=DEFAULT_AGENT,
+        help=f"the learning agent (default {DEFAULT_AGENT}; pd, ilc, mfipc-paper, ...: "
+        "`panda-ilc list`)",
+    )
+    p.add_argument(
+        "--filter",
+        nargs="+",
+        type=name_of("filter", FILTERS),
+        default=list(DEFAULT_FILTERS),
+        metavar="NAME",
+        help="one run per filter, as `panda-ilc compare --filters` names them; none: no filter "
+        f"(default: {' '.join(DEFAULT_FILTERS)})",
+    )
+    p.add_argument("--iterations", type=int, default=10, help="ILC iterations per run (default 10)")
+    p.add_argument(
+        "--noise",
+        type=name_of("noise preset", NOISE),
+        default="none",
+        help="env noise preset: none (default) or realistic (start error, sensor noise, torque "
+        "disturbance: the measured position is then not the true one)",
+    )
+    p.add_argument("--seed", type=int, default=0, help="seed of each run's first reset")
+    p.add_argument(
+        "--out", type=Path, default=Path("results/demo.png"), help="figure (default %(default)s)"
+    )
 
 
 def _have_matplotlib() -> bool:
@@ -73,154 +124,202 @@ def _have_matplotlib() -> bool:
 
 
 def violation_mask(env: gym.Env[Any, Any]) -> NDArray[np.bool_]:
-    """Samples of the last iteration past a bound by more than the env's violation tolerance
-    (rad), shape ``(T + 1, n)``: the samples the env counts in ``violation_count``.
-
-    Uses the recorded (measured) output; the demo's env is noise-free, so it is the true one.
-    """
+    """Samples of the last iteration whose recorded position is past a bound by more than the
+    env's violation tolerance, shape ``(T + 1, n)``: the samples counted in ``violation_count``
+    (the true position in simulation, the measured one on a robot)."""
     u: Any = env.unwrapped
-    rec = u.memory.last(complete_only=False)
-    y = np.asarray(rec.output)
-    past = np.maximum(y - np.asarray(rec.upper), np.asarray(rec.lower) - y)
+    tr = u.trajectory()
+    y = np.asarray(tr["output_true"])
+    past = np.maximum(y - np.asarray(tr["upper"]), np.asarray(tr["lower"]) - y)
     with np.errstate(invalid="ignore"):  # NaN samples after a divergence are not violations
         return np.asarray(past > u.violation_tolerance)
 
 
-def figure(env: gym.Env[Any, Any], history: list[dict[str, float]], title: str) -> Any:
-    """The demo's figure (a matplotlib ``Figure``): learning curve, last iteration's output
-    against reference and bounds with the violating samples marked, and tracking error."""
-    import matplotlib
-
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
+def _run_of(env: gym.Env[Any, Any], label: str, history: list[dict[str, float]]) -> Any:
+    from scripts.plotting import DemoRun
 
     u: Any = env.unwrapped
-    rec = u.memory.last(complete_only=False)
+    tr = u.trajectory()
+    return DemoRun(label, list(history), np.asarray(tr["output_true"]), violation_mask(env))
+
+
+def _plot(env: gym.Env[Any, Any], runs: Sequence[Any], title: str, caption: str, out: Path) -> None:
+    from scripts.plotting import plot_demo
+
+    u: Any = env.unwrapped
     task = u.task
-    fig, (ax0, ax1, ax2) = plt.subplots(1, 3, figsize=(16, 4.2))
-    it = np.arange(len(history))
-    for key, label in (("rmse", "RMSE"), ("rmse_outside_conflict", "RMSE outside conflict")):
-        ax0.semilogy(it, [max(h[key], 1e-12) for h in history], marker=".", label=label)
-    ax0.set_xlabel("iteration")
-    ax0.set_ylabel("rad")
-    ax0.set_title("learning curve")
-    ax0.grid(True, which="both", alpha=0.3)
-    ax0.legend()
-    t = task.time
-    past = violation_mask(env)
-    for j, jid in enumerate(u.joint_ids):
-        ax1.plot(t, task.reference[:, j], "--", lw=1, label=f"y_d joint {jid}")
-        ax1.plot(t, rec.output[:, j], lw=1.2, label=f"y joint {jid}")
-        for bound, name in ((task.upper[:, j], "upper"), (task.lower[:, j], "lower")):
-            if np.isfinite(bound).any():
-                ax1.plot(t, bound, ":", color="k", lw=1, label=f"{name} bound {jid}")
-        if past[:, j].any():
-            # Red dots on the offending samples: without a filter the violations are the point
-            # of the figure, and a thin line a few mrad above a dotted bound hides them.
-            ax1.scatter(
-                t[past[:, j]],
-                rec.output[past[:, j], j],
-                s=4,
-                color="red",
-                zorder=3,
-                label=f"past the bound, joint {jid} ({int(past[:, j].sum())} samples)",
-            )
-    ax1.set_xlabel("t (s)")
-    ax1.set_ylabel("rad")
-    n_past = int(past.any(axis=1).sum())
-    ax1.set_title(f"iteration {rec.iteration}: {n_past} samples past a bound")
-    ax1.grid(True, alpha=0.3)
-    ax1.legend(fontsize=7)
-    err = np.abs(np.asarray(task.reference) - np.asarray(rec.output))
-    for j, jid in enumerate(u.joint_ids):
-        ax2.semilogy(t, np.maximum(err[:, j], 1e-9), lw=0.8, label=f"joint {jid}")
-    conflict = np.asarray(task.conflict).any(axis=1)
-    if conflict.any():
-        ax2.fill_between(t, 1e-9, 1.0, where=conflict, color="0.85", label="conflict")
-    ax2.set_ylim(1e-9, 1.0)
-    ax2.set_xlabel("t (s)")
-    ax2.set_ylabel("|y_d - y| (rad)")
-    ax2.set_title(f"tracking error, iteration {rec.iteration}")
-    ax2.grid(True, which="both", alpha=0.3)
-    ax2.legend(fontsize=7)
-    fig.suptitle(title)
-    fig.tight_layout()
-    return fig
-
-
-def _save(fig: Any, out: Path) -> None:
-    import matplotlib.pyplot as plt
-
     out.parent.mkdir(parents=True, exist_ok=True)
-    fig.savefig(out, dpi=120)
-    plt.close(fig)
+    plot_demo(
+        out,
+        np.asarray(task.time),
+        np.asarray(task.reference),
+        np.asarray(task.upper),
+        np.asarray(task.lower),
+        np.asarray(task.conflict),
+        u.joint_ids,
+        runs,
+        title=title,
+        caption=caption,
+    )
 
 
 def save_figure(
     env: gym.Env[Any, Any], history: list[dict[str, float]], title: str, out: Path
 ) -> None:
-    """Write :func:`figure` to ``out`` (PNG; parent directories are created). Needs matplotlib."""
-    _save(figure(env, history, title), out)
+    """The demo's figure of one run that has just ended on ``env`` (``history``: its metrics per
+    iteration) to ``out`` (PNG; parent directories are created). Needs matplotlib."""
+    label = "DHI-CBF filter" if hasattr(env, "timing_stats") else "no filter"
+    _plot(env, [_run_of(env, label, history)], title, "", out)
+
+
+def _rises_after_identification(runs: Sequence[Any], inertia: Any) -> bool:
+    """Whether an agent that identified its inertia after iteration 0 had a larger error in
+    iteration 1 than in iteration 0 in some run (the gains changed in between)."""
+    if inertia is None:
+        return False
+    return any(
+        len(r.history) > 1
+        and r.history[1]["rmse_outside_conflict"] > r.history[0]["rmse_outside_conflict"]
+        for r in runs
+    )
+
+
+def _caption(runs: Sequence[Any], joint_ids: Sequence[int], inertia: Any) -> str:
+    """What the figure cannot say by itself: the words, and why an error rises after
+    iteration 0 when it does."""
+    words = [
+        "True position: the joint (MuJoCo's state); measured: what the sensor reports, what the "
+        "agent and the filter see. A sample is past a bound beyond 1e-6 rad."
+    ]
+    if _rises_after_identification(runs, inertia):
+        from agents.identification import INERTIA_PRIOR
+
+        est = ", ".join(f"joint {jid} {J:.2f}" for jid, J in zip(joint_ids, inertia, strict=True))
+        words.append(
+            f"Iteration 0 runs on gains designed for a {INERTIA_PRIOR:g} kg·m² prior inertia; "
+            f"from iteration 1 on they follow the inertia identified from iteration 0 ({est} "
+            "kg·m²). Where that is below the prior the gains get softer, so iteration 1 tracks "
+            "worse than iteration 0 before learning brings the error down "
+            "(docs/method_mfipc.md, 'Where J comes from')."
+        )
+    return " ".join(words)
+
+
+def _header() -> str:
+    return (
+        f"{'filter':>16} {'iter':>4} {'rmse_out (rad)':>14} {'true viol':>9} {'meas viol':>9} "
+        f"{'true max (rad)':>14} {'changed':>7} {'max|Δu| N·m':>11}"
+    )
+
+
+def _filter_changes(trace: IterationTrace) -> tuple[int, float]:
+    """Steps at which the filter changed the action, and the largest change (N·m)."""
+    corr = np.abs(trace.correction[: trace.steps])
+    return int((corr > 0).any(axis=1).sum()), float(corr.max(initial=0.0))
+
+
+def _row(label: str, i: int, m: dict[str, Any], filtered: bool) -> str:
+    changed = f"{m['filter_changed_steps']:7d}" if filtered else f"{'-':>7}"
+    largest = f"{m['filter_max_correction']:11.3f}" if filtered else f"{'-':>11}"
+    return (
+        f"{label:>16} {i:4d} {m['rmse_outside_conflict']:14.3e} "
+        f"{int(m['true_violation_count']):9d} {int(m['measured_violation_count']):9d} "
+        f"{m['true_max_violation']:14.2e} {changed} {largest}"
+    )
+
+
+def _record(
+    args: argparse.Namespace, filters: Sequence[str], runs: Sequence[Any], elapsed: float
+) -> dict[str, Any]:
+    """What the demo writes next to its figure: every row of the table, and how it was made
+    (command, commit, clean tree, machine, package versions)."""
+    from scripts.provenance import provenance
+
+    return {
+        **provenance(["panda-ilc", *getattr(args, "argv", ["demo"])]),
+        "scenario": args.scenario,
+        "agent": args.agent,
+        "noise": args.noise,
+        "seed": args.seed,
+        "wall_s": elapsed,
+        "rows": [
+            {"filter": name, "iteration": i, **m}
+            for name, r in zip(filters, runs, strict=True)
+            for i, m in enumerate(r.history)
+        ],
+    }
+
+
+def run(args: argparse.Namespace) -> int:
+    """Run ``panda-ilc demo``; returns the exit status."""
+    if args.iterations < 1:
+        print("panda-ilc demo: --iterations must be at least 1", file=sys.stderr)
+        return 2
+    filters = list(dict.fromkeys(args.filter))  # each once, in the order given
+    scenario = panda_ilc_env.SCENARIOS[args.scenario]
+    joints = ", ".join(str(j) for j in scenario.joints)
+    names = " and ".join(filter_label(f) for f in filters)
+    print(
+        f"{args.agent} on {args.scenario} (joint{'s' if len(scenario.joints) > 1 else ''} "
+        f"{joints}, {scenario.duration:g} s), {args.iterations} iterations, {names}"
+        + ("" if args.noise == "none" else f", noise {args.noise}")
+    )
+    print(
+        "  true viol / meas viol: samples past a bound of the true / the measured position; "
+        "changed: steps the filter changed the action"
+    )
+    print(_header())
+    runs, env, inertia = [], None, None
+    start = time.perf_counter()
+    for name in filters:
+        if env is not None:
+            env.close()
+        env = make_filter(name, gym.make(panda_ilc_env.ENV_ID, scenario=args.scenario,
+                                         **NOISE[args.noise]))  # fmt: skip
+        agent = make_agent(args.agent, env)
+        base: Any = env.unwrapped
+        trace = IterationTrace(base.horizon, base.n_joints)
+        history: list[dict[str, float]] = []
+        for i in range(args.iterations):
+            m: dict[str, Any] = run_iteration(
+                env, agent, seed=args.seed if i == 0 else None, trace=trace
+            )
+            m["filter_changed_steps"], m["filter_max_correction"] = _filter_changes(trace)
+            history.append(m)
+            print(_row(filter_label(name), i, m, name != "none"), flush=True)
+        runs.append(_run_of(env, filter_label(name), history))
+        est = getattr(agent, "identification", None)
+        if est is not None and inertia is None:
+            inertia = np.asarray(est.inertia)
+            joints_j = ", ".join(
+                f"joint {jid}: {J:.3f} kg·m² ({why})"
+                for jid, J, why in zip(base.joint_ids, est.inertia, est.reasons, strict=True)
+            )
+            print(f"  inertia identified from iteration 0 (gains re-derived): {joints_j}")
+    elapsed = time.perf_counter() - start
+    assert env is not None  # at least one filter: argparse's nargs="+"
+    title = f"{args.agent} on {args.scenario}: {names}"
+    record = _record(args, filters, runs, elapsed)
+    args.out.parent.mkdir(parents=True, exist_ok=True)
+    data = args.out.with_suffix(".json")
+    data.write_text(json.dumps(record, indent=1) + "\n")
+    if _have_matplotlib():
+        caption = _caption(runs, env.unwrapped.joint_ids, inertia)
+        _plot(env, runs, title, caption, args.out)
+        print(f"{len(filters)} x {args.iterations} iterations in {elapsed:.1f} s; "
+              f"figure saved to {args.out}, numbers to {data}")  # fmt: skip
+    else:
+        print(f"{len(filters)} x {args.iterations} iterations in {elapsed:.1f} s; numbers saved "
+              f"to {data}; {PLOT_HINT}")  # fmt: skip
+    env.close()
+    return 0
 
 
 def main(argv: Sequence[str] | None = None) -> int:
-    """Run the demo; returns the process exit code."""
-    p = argparse.ArgumentParser(prog="python -m scripts.demo", description=__doc__.split("\n")[0])
-    p.add_argument(
-        "--agent",
-        default=DEFAULT_AGENT,
-        help=f"an agent of `panda-ilc list` (default {DEFAULT_AGENT}; pd, ilc, mfipc-paper, ...)",
-    )
-    p.add_argument("--iterations", type=int, default=10, help="ILC iterations (default 10)")
-    p.add_argument("--scenario", default="paper", choices=sorted(panda_ilc_env.SCENARIOS))
-    p.add_argument("--filter", action="store_true", help="put the DHI-CBF safety filter in front")
-    p.add_argument("--seed", type=int, default=0, help="seed of the trial")
-    p.add_argument(
-        "--out",
-        type=Path,
-        default=None,
-        help="figure file (default: results/demo.png, or results/demo_filtered.png with --filter)",
-    )
-    args = p.parse_args(argv)
-    if args.iterations < 1:
-        p.error("--iterations must be at least 1")
+    """``python -m scripts.demo ARGS``: the same as ``panda-ilc demo ARGS``."""
+    from scripts.cli import main as cli_main
 
-    env = make_env(args.scenario, args.filter)
-    try:
-        agent = make_agent(args.agent, env)
-    except UnknownComponentError as exc:
-        env.close()
-        p.error(str(exc))
-    out: Path = args.out if args.out is not None else default_out(args.filter)
-    title = f"{args.agent}, {filter_label(args.filter)}, scenario {args.scenario}"
-    print(f"{title}, {args.iterations} iterations")
-    print(f"{'iter':>4} {'rmse':>11} {'rmse_out':>11} {'viol':>6} {'max_viol':>10} {'|u|max':>7}")
-    history: list[dict[str, float]] = []
-    start = time.perf_counter()
-    for i in range(args.iterations):
-        m = run_iteration(env, agent, seed=args.seed if i == 0 else None)
-        history.append(m)
-        print(
-            f"{i:4d} {m['rmse']:11.3e} {m['rmse_outside_conflict']:11.3e} "
-            f"{int(m['violation_count']):6d} {m['max_violation']:10.2e} {m['max_abs_torque']:7.3f}"
-        )
-        est = getattr(agent, "identification", None)
-        if i == 0 and est is not None:
-            base: Any = env.unwrapped
-            ids = base.joint_ids
-            joints = ", ".join(
-                f"joint {jid}: {J:.3f} kg·m² ({why})"
-                for jid, J, why in zip(ids, est.inertia, est.reasons, strict=True)
-            )
-            print(f"     inertia identified from iteration 0 (gains re-derived): {joints}")
-    elapsed = time.perf_counter() - start
-    if _have_matplotlib():
-        _save(figure(env, history, title), out)
-        print(f"{args.iterations} iterations in {elapsed:.1f} s; plot saved to {out}")
-    else:
-        print(f"{args.iterations} iterations in {elapsed:.1f} s; {PLOT_HINT}")
-    env.close()
-    return 0
+    return cli_main(["demo", *(sys.argv[1:] if argv is None else argv)])
 
 
 if __name__ == "__main__":

@@ -28,6 +28,7 @@ from numpy.typing import NDArray
 from agents.registry import AGENTS, FILTERS, available, get
 from panda_ilc_env import METRIC_KEYS, SCENARIOS
 from scripts import plotting
+from scripts.arguments import name_of
 from scripts.cell import RMSE_TARGET, build_configs, run_cell
 from scripts.provenance import git_describe, machine_description
 from scripts.sweep import ARRAYS_KEY, run_sweep
@@ -43,13 +44,22 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     """The ``reproduce`` command's options."""
     p.add_argument("--quick", action="store_true", help="5 iterations (about a minute)")
     p.add_argument("--iterations", type=int, default=None, help="ILC iterations (default 50)")
-    p.add_argument("--agent", default="mfipc", help=f"agent (known: {', '.join(AGENTS)})")
-    p.add_argument("--filter", default="dhi-cbf", help=f"filter (known: {', '.join(FILTERS)})")
-    p.add_argument("--comparator", default="il-cbf", help="the comparator filter")
+    p.add_argument(
+        "--agent", default="mfipc", type=name_of("agent", AGENTS),
+        help="agent (default mfipc; `panda-ilc list` names them)",
+    )  # fmt: skip
+    p.add_argument(
+        "--filter", default="dhi-cbf", type=name_of("filter", FILTERS),
+        help=f"filter (default dhi-cbf; {', '.join(FILTERS)})",
+    )  # fmt: skip
+    p.add_argument(
+        "--comparator", default="il-cbf", type=name_of("filter", FILTERS),
+        help="the comparator filter (default il-cbf)",
+    )  # fmt: skip
     p.add_argument(
         "--scenario",
         default="paper",
-        choices=sorted(SCENARIOS),
+        type=name_of("scenario", SCENARIOS),
         help="the task (default: paper, the paper's Fig. 3 task; `panda-ilc list` describes each)",
     )
     p.add_argument(

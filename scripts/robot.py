@@ -45,6 +45,9 @@ TRUE_TOLERANCE = 1e-4
 """A physics step counts as past a bound when its true position is past it by more than this
 (rad)."""
 
+AGENTS = ("mfipc", "ilc", "pd")
+"""The learning agents ``--agent`` takes."""
+
 _PACKAGES = ("numpy", "mujoco", "gymnasium", "proxsuite", "franky-control", "franky-sim", "pin")
 
 
@@ -53,8 +56,16 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     where = p.add_mutually_exclusive_group(required=True)
     where.add_argument("--sim", action="store_true", help="franky-sim on 127.0.0.1, in-process")
     where.add_argument("--host", help="address of a real Franka (asks for confirmation)")
-    p.add_argument("--scenario", default="paper", help="task scenario (default paper)")
-    p.add_argument("--agent", default="mfipc", choices=["mfipc", "ilc", "pd"])
+    from panda_ilc_env.task import SCENARIOS
+    from scripts.arguments import name_of
+
+    p.add_argument(
+        "--scenario", default="paper", type=name_of("scenario", SCENARIOS),
+        help="task scenario (default paper)",
+    )  # fmt: skip
+    p.add_argument(
+        "--agent", default="mfipc", type=name_of("agent", AGENTS), help="mfipc, ilc or pd"
+    )
     p.add_argument("--iterations", type=int, default=6, help="learning-agent iterations")
     p.add_argument("--push-iterations", type=int, default=1, help="iterations of the constant push")
     p.add_argument(
@@ -156,10 +167,13 @@ def _row(
     stats = getattr(env, "timing_stats", None)
     nan = float("nan")
     timing = stats(reset=True) if stats is not None else {"median_us": nan, "p99_us": nan}
+    # the robot env cannot see the true position (its true_* metrics are NaN): the row's true_*
+    # are franky-sim's, below, or absent
+    known = {k: v for k, v in metrics.items() if not k.startswith("true_")}
     row: dict[str, Any] = {
         "phase": phase,
         "iteration": i,
-        **{k: float(v) for k, v in metrics.items()},
+        **{k: float(v) for k, v in known.items()},
         "late_cycles": int(info.get("late_cycles", 0)),
         "missed_cycles": int(info.get("missed_cycles", 0)),
         "steps": int(info.get("step", 0)),
@@ -177,9 +191,12 @@ def _row(
 
 
 def _print_header(with_truth: bool) -> None:
+    # "meas": the robot's measured joint position (what the env and the filter see, samples past
+    # a bound by more than the env's 1e-6 rad); "true": franky-sim's own physics state at every
+    # physics step, past by more than TRUE_TOLERANCE: two positions, two names
     truth = f" {'true_max':>10} {'true>1e-4':>9}" if with_truth else ""
     print(
-        f"{'phase':>14} {'it':>3} {'rmse_out':>10} {'viol':>5} {'max_viol':>9}{truth} "
+        f"{'phase':>14} {'it':>3} {'rmse_out':>10} {'meas>1e-6':>9} {'meas_max':>9}{truth} "
         f"{'late':>5} {'missed':>6} {'filter µs':>10} {'error'}"
     )
 
@@ -187,12 +204,14 @@ def _print_header(with_truth: bool) -> None:
 def _print_row(r: dict[str, Any]) -> None:
     truth = (
         f" {r['true_max_violation']:10.2e} {r['true_samples_past_1e-4']:9d}"
-        if "true_max_violation" in r
+        if "true_samples_past_1e-4" in r
         else ""
     )
+    measured = int(r.get("measured_violation_count", r["violation_count"]))
+    largest = r.get("measured_max_violation", r["max_violation"])
     print(
         f"{r['phase']:>14} {r['iteration']:3d} {r['rmse_outside_conflict']:10.3e} "
-        f"{int(r['violation_count']):5d} {r['max_violation']:9.2e}{truth} {r['late_cycles']:5d} "
+        f"{measured:9d} {largest:9.2e}{truth} {r['late_cycles']:5d} "
         f"{r['missed_cycles']:6d} {r['filter_median_us']:10.1f} {r['robot_error'] or ''}",
         flush=True,
     )
@@ -427,7 +446,7 @@ def main(args: argparse.Namespace) -> int:
                 if not sel:
                     continue
                 print(
-                    f"  delay {delay}, friction {friction or 'model'}, {phase:>6}: violations "
+                    f"  delay {delay}, friction {friction or 'model'}, {phase:>6}: true violations "
                     f"{[int(r['violation_count']) for r in sel]}, max "
                     f"{max(r['max_violation'] for r in sel):.2e} rad, rmse_out "
                     f"{sel[0]['rmse_outside_conflict']:.2e} -> "

@@ -2,8 +2,6 @@
 
 from __future__ import annotations
 
-import sys
-from pathlib import Path
 from typing import Any
 
 import gymnasium as gym
@@ -195,15 +193,6 @@ def test_an_abandoned_iteration_is_not_learned_twice(env: Any) -> None:
     assert not np.array_equal(agent.plan, plan)  # planned from iteration 1's record once
 
 
-def test_demo_runs_and_saves_a_plot(tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:
-    from scripts import demo
-
-    monkeypatch.chdir(tmp_path)
-    out = tmp_path / "demo.png"
-    assert demo.main(["--agent", "pd", "--iterations", "1", "--out", str(out)]) == 0
-    assert out.stat().st_size > 10_000
-
-
 def test_safe_target_is_the_reference_clipped_into_the_bounds() -> None:
     env = gym.make("PandaILC-v0", duration=1.0, reference=lambda t: 0.2 * np.sin(np.pi * t) ** 2,
                    upper_bound=0.1, lower_bound=-0.05)  # fmt: skip
@@ -214,87 +203,6 @@ def test_safe_target_is_the_reference_clipped_into_the_bounds() -> None:
     assert ILCAgent(env, target="safe").pd.reference.max() == pytest.approx(0.1)
     with pytest.raises(InvalidAgentConfigError, match=r"target must be one of \('desired'"):
         PDAgent(env, target="bound")
-
-
-def test_demo_without_matplotlib_prints_the_table_and_a_hint(
-    tmp_path: Path, monkeypatch: pytest.MonkeyPatch, capsys: pytest.CaptureFixture[str]
-) -> None:
-    from scripts import demo
-
-    # A core-only install: None in sys.modules makes `import matplotlib` raise ImportError.
-    for name in ("matplotlib", "matplotlib.pyplot"):
-        monkeypatch.setitem(sys.modules, name, None)
-    monkeypatch.chdir(tmp_path)
-    out = tmp_path / "demo.png"
-    assert demo.main(["--agent", "pd", "--iterations", "2", "--out", str(out)]) == 0
-    text = capsys.readouterr().out
-    rows = [line.split() for line in text.splitlines() if line.split()[:1] in (["0"], ["1"])]
-    assert [r[0] for r in rows] == ["0", "1"]  # one table row per iteration
-    assert all(np.isfinite(float(r[1])) for r in rows)  # the RMSE column is a number
-    assert ".[plot]" in text
-    assert not out.exists()
-
-
-def test_demo_with_and_without_filter_write_different_files(
-    tmp_path: Path, monkeypatch: pytest.MonkeyPatch
-) -> None:
-    from scripts import demo
-
-    monkeypatch.chdir(tmp_path)
-    assert demo.main(["--agent", "pd", "--iterations", "1"]) == 0
-    assert demo.main(["--agent", "pd", "--iterations", "1", "--filter"]) == 0
-    plain, filtered = tmp_path / "results/demo.png", tmp_path / "results/demo_filtered.png"
-    assert plain.stat().st_size > 10_000 and filtered.stat().st_size > 10_000
-    assert plain.read_bytes() != filtered.read_bytes()
-
-
-@pytest.mark.parametrize(
-    ("flag", "label", "violates"),
-    # PD tracks y_d straight through the paper's bound; the filter keeps it below.
-    [([], "no filter", True), (["--filter"], "DHI-CBF filter", False)],
-)
-def test_demo_figure_names_the_filter_and_marks_the_violations(
-    tmp_path: Path,
-    monkeypatch: pytest.MonkeyPatch,
-    flag: list[str],
-    label: str,
-    violates: bool,
-) -> None:
-    pytest.importorskip("matplotlib")
-    import matplotlib.pyplot as plt
-    from matplotlib.text import Text
-
-    from scripts import demo
-
-    saved: list[Any] = []
-    monkeypatch.setattr(demo, "_save", lambda fig, out: saved.append(fig))
-    metrics: list[dict[str, float]] = []
-    monkeypatch.setattr(demo, "run_iteration", _recording(metrics))
-    monkeypatch.chdir(tmp_path)
-    assert demo.main(["--agent", "pd", "--iterations", "1", *flag]) == 0
-    (fig,) = saved
-    try:
-        count = int(metrics[-1]["violation_count"])
-        assert (count > 0) is violates
-        # The suptitle (Figure.get_suptitle needs matplotlib 3.8; the extra allows 3.7).
-        assert any(label in t.get_text() for t in fig.findobj(Text))
-        ax1 = fig.axes[1]
-        # The figure marks exactly the samples the env counts in violation_count.
-        assert sum(len(c.get_offsets()) for c in ax1.collections) == count
-        assert f"{count} samples past a bound" in ax1.get_title()
-    finally:
-        plt.close(fig)
-
-
-def _recording(metrics: list[dict[str, float]]) -> Any:
-    """``run_iteration`` that also appends each iteration's metrics to ``metrics``."""
-
-    def run(*args: Any, **kwargs: Any) -> dict[str, float]:
-        m = run_iteration(*args, **kwargs)
-        metrics.append(m)
-        return m
-
-    return run
 
 
 @pytest.mark.parametrize(

@@ -167,8 +167,8 @@ def test_unknown_names_fail_with_the_valid_choices(
 ) -> None:
     assert main(["compare", "--agents", "nope", "--out", str(tmp_path)]) == 2
     assert "unknown agent 'nope'; valid: zero, pd" in capsys.readouterr().err
-    with pytest.raises(panda_ilc_env.InvalidTaskError, match="valid scenarios"):
-        main(["compare", "--agents", "zero", "--scenarios", "nope", "--out", str(tmp_path)])
+    assert main(["compare", "--agents", "zero", "--scenarios", "nope", "--out", str(tmp_path)]) == 2
+    assert "unknown scenario 'nope'; valid: " in capsys.readouterr().err
 
 
 def test_code_fingerprint_is_part_of_the_cell_config() -> None:
@@ -223,7 +223,9 @@ def test_cli_ray_without_ray_is_a_clear_error_not_a_traceback(
     assert not list(tmp_path.rglob("*.json"))
 
 
-def test_table_only_with_code_tabulates_cells_of_an_earlier_code_version(tmp_path: Path) -> None:
+def test_table_only_with_code_tabulates_cells_of_an_earlier_code_version(
+    tmp_path: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
     base = [*_ZERO_CELL, "1", "--duration", "0.05", "--out", str(tmp_path), "--no-progress"]
     old = "0123456789ab"
     (cfg,) = cell.build_configs(["zero"], ["none"], ["paper"], [0], 1, duration=0.05, code=old)
@@ -233,8 +235,8 @@ def test_table_only_with_code_tabulates_cells_of_an_earlier_code_version(tmp_pat
     assert main([*base, "--table-only", "--code", old]) == 0
     (row,) = csv.DictReader((tmp_path / "comparison.csv").read_text().splitlines())
     assert row["agent"] == "zero" and old in (tmp_path / "comparison.md").read_text()
-    with pytest.raises(SystemExit, match="--code only goes with --table-only"):
-        main([*base, "--code", old])
+    assert main([*base, "--code", old]) == 2
+    assert "--code only goes with --table-only" in capsys.readouterr().err
 
 
 def test_list_shows_scenarios_and_marks_rl_agents_unavailable_without_sb3(

@@ -177,11 +177,9 @@ def test_quick_reproduce(tmp_path: Path, in_tmp_dir: Path) -> None:
 def test_reproduce_help_explains_scenario_seed_and_out(
     capsys: pytest.CaptureFixture[str],
 ) -> None:
-    with pytest.raises(SystemExit) as exc:
-        main(["reproduce", "--help"])
-    assert exc.value.code == 0
+    assert main(["reproduce", "--help"]) == 0
     text = " ".join(capsys.readouterr().out.split())  # argparse wraps lines at the terminal width
-    assert "{" + ",".join(sorted(panda_ilc_env.SCENARIOS)) + "}" in text
+    assert "`panda-ilc list`" in text  # where the scenarios are described
     assert "noise-free" in text  # --seed says when it matters
     assert "default: results/reproduce" in text
 
@@ -189,7 +187,5 @@ def test_reproduce_help_explains_scenario_seed_and_out(
 def test_reproduce_rejects_an_unknown_scenario_before_running(
     capsys: pytest.CaptureFixture[str],
 ) -> None:
-    with pytest.raises(SystemExit) as exc:
-        main(["reproduce", "--scenario", "papr"])
-    assert exc.value.code == 2
-    assert "invalid choice: 'papr'" in capsys.readouterr().err
+    assert main(["reproduce", "--scenario", "papr"]) == 2
+    assert "unknown scenario 'papr'; did you mean 'paper'?" in capsys.readouterr().err
