@@ -55,7 +55,19 @@ from typing import Any
 import numpy as np
 from numpy.typing import NDArray
 
-__all__ = ["NOMINALS", "ROWS", "SCENARIOS", "Row", "Scenario", "main", "run_cell", "summary_table"]
+__all__ = [
+    "NOMINALS",
+    "RENAMED_SCENARIOS",
+    "ROWS",
+    "SCENARIOS",
+    "Row",
+    "Scenario",
+    "main",
+    "names_in_files",
+    "run_cell",
+    "scenario_of",
+    "summary_table",
+]
 
 TOLERANCE = 1e-4
 """A sample violates when the true position is past the bound by more than this (rad)."""
@@ -152,6 +164,9 @@ class Scenario:
     """The paper scenario with at most one perturbation (env options, or an input delay)."""
 
     name: str
+    """The slug (``--scenarios``, the CSV's ``scenario`` column)."""
+    label: str
+    """What the tables call it."""
     env_options: dict[str, Any] = field(default_factory=dict)
     delay: int = 0
 
@@ -159,14 +174,32 @@ class Scenario:
 SCENARIOS: dict[str, Scenario] = {
     s.name: s
     for s in [
-        Scenario("paper"),
-        Scenario("noise 1e-4", {"measurement_noise": 1e-4}),
-        Scenario("payload 3 kg", {"payload_mass": 3.0}),
-        Scenario("fast bound", {"upper_bound": fast_upper_bound}),
-        Scenario("delay 3", delay=3),
+        Scenario("paper", "paper"),
+        Scenario("noise_1e-4", "noise 1e-4", {"measurement_noise": 1e-4}),
+        Scenario("payload_3kg", "payload 3 kg", {"payload_mass": 3.0}),
+        Scenario("fast_bound", "fast bound", {"upper_bound": fast_upper_bound}),
+        Scenario("delay_3", "delay 3", delay=3),
     ]
 }
 """``paper`` and four perturbations of ``scripts/robustness.py``'s families on the MuJoCo Panda."""
+
+RENAMED_SCENARIOS: dict[str, str] = {
+    s.label: s.name for s in SCENARIOS.values() if s.label != s.name
+}
+"""Former scenario names (with spaces), as result files written before the slugs hold them: read
+from files through :func:`scenario_of`; on the command line they are refused with the slug."""
+
+
+def scenario_of(name: str) -> Scenario:
+    """The scenario a result file's ``scenario`` column names (a slug, or a former name)."""
+    return SCENARIOS[RENAMED_SCENARIOS.get(name, name)]
+
+
+def names_in_files(slug: str) -> tuple[str, ...]:
+    """Every name a result file may hold for scenario ``slug`` (the slug, then its former
+    name): a selector that matches either (``scripts.report_facts``)."""
+    return (slug, *[old for old, new in RENAMED_SCENARIOS.items() if new == slug])
+
 
 NOMINALS = ("pd", "bang", "mfipc")
 """``pd``: agents.PDAgent (defaults); ``bang``: full torque toward the bound; ``mfipc``:
@@ -174,7 +207,7 @@ agents.MFIPCAgent (defaults), the learning agent whose RMSE is reported."""
 
 QUICK: dict[str, Any] = {
     "rows": ["paper_time", "o1_a3", "o1_a30", "o2_a30", "o2_braking", "o2_braking_nola"],
-    "scenarios": ["paper", "fast bound"],
+    "scenarios": ["paper", "fast_bound"],
     "nominals": ["bang", "mfipc"],
     "iterations": 1,
     "learning_iterations": 2,
@@ -277,7 +310,9 @@ def _nominal(name: str, env: Any) -> Any:
                 pass
 
         return Bang()
-    raise ValueError(f"unknown nominal {name!r}; valid: {', '.join(NOMINALS)}")
+    from agents.errors import UnknownComponentError
+
+    raise UnknownComponentError("nominal", name, NOMINALS)
 
 
 def run_cell(
@@ -289,8 +324,13 @@ def run_cell(
     duration: float | None = None,
 ) -> dict[str, Any]:
     """One cell: ``iterations`` iterations of ``nominal`` behind filter ``row`` on ``scenario``."""
+    from agents.errors import UnknownComponentError
     from safety_filter import SafetyFilterWarning
 
+    if row not in ROWS:
+        raise UnknownComponentError("filter row", row, list(ROWS))
+    if scenario not in SCENARIOS:
+        raise UnknownComponentError("scenario", scenario, list(SCENARIOS))
     r, sc = ROWS[row], SCENARIOS[scenario]
     t0, c0 = time.perf_counter(), time.process_time()
     with warnings.catch_warnings():
@@ -418,13 +458,14 @@ def summary_table(rows: Sequence[dict[str, Any]]) -> str:
 def scenario_table(rows: Sequence[dict[str, Any]]) -> str:
     """Per filter (rows) and scenario (columns): violating samples over all nominals and the
     largest violation (rad)."""
-    scen = [s for s in SCENARIOS if any(r["scenario"] == s for r in rows)]
+    scen = [s for s in SCENARIOS if any(scenario_of(r["scenario"]).name == s for r in rows)]
     order = [name for name in ROWS if any(r["row"] == name for r in rows)]
-    lines = ["| filter | " + " | ".join(scen) + " |", "|---" * (len(scen) + 1) + "|"]
+    labels = [SCENARIOS[s].label for s in scen]
+    lines = ["| filter | " + " | ".join(labels) + " |", "|---" * (len(scen) + 1) + "|"]
     for name in order:
         cells = []
         for s in scen:
-            sel = [r for r in rows if r["row"] == name and r["scenario"] == s]
+            sel = [r for r in rows if r["row"] == name and scenario_of(r["scenario"]).name == s]
             if not sel:
                 cells.append("–")
                 continue
@@ -458,9 +499,20 @@ def _read_csv(path: Path) -> list[dict[str, Any]]:
 
 def add_arguments(p: argparse.ArgumentParser) -> None:
     """The options of ``panda-ilc ablation``."""
-    p.add_argument("--rows", nargs="+", choices=list(ROWS), default=None, help="filters")
-    p.add_argument("--scenarios", nargs="+", choices=list(SCENARIOS), default=None, metavar="NAME")
-    p.add_argument("--nominals", nargs="+", choices=NOMINALS, default=None)
+    from scripts.arguments import name_of
+
+    p.add_argument(
+        "--rows", nargs="+", type=name_of("filter row", ROWS), default=None, metavar="ROW",
+        help=f"filters ({', '.join(ROWS)})",
+    )  # fmt: skip
+    p.add_argument(
+        "--scenarios", nargs="+", type=name_of("scenario", SCENARIOS, RENAMED_SCENARIOS),
+        default=None, metavar="NAME", help=f"scenarios ({', '.join(SCENARIOS)})",
+    )  # fmt: skip
+    p.add_argument(
+        "--nominals", nargs="+", type=name_of("nominal", NOMINALS), default=None, metavar="NAME",
+        help=f"nominals ({', '.join(NOMINALS)})",
+    )  # fmt: skip
     p.add_argument(
         "--iterations", type=int, default=2, help="iterations per pd/bang cell (default 2)"
     )

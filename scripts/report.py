@@ -190,7 +190,10 @@ def _matches(row: Any, where: Mapping[str, Any]) -> bool:
         return False
     for key, want in where.items():
         have = row.get(key)
-        if isinstance(want, float | int) and isinstance(have, float | int):
+        if isinstance(want, tuple):  # any of these (a name and its former spellings)
+            if have not in want:
+                return False
+        elif isinstance(want, float | int) and isinstance(have, float | int):
             if float(have) != float(want):
                 return False
         elif have != want:

@@ -13,6 +13,7 @@ from collections.abc import Callable, Mapping
 from typing import Any
 
 from scripts.report import Fact, Source, Table
+from scripts.robustness import names_in_files as robustness_names
 
 __all__ = ["FACTS", "SOURCES", "TABLES", "count", "fixed", "percent", "sci", "sig", "verdict"]
 
@@ -166,7 +167,8 @@ _PT = {"filter": "paper_time", "family": "nominal"}
 _fact("rob.paper_time.nominal.bad", "robustness", (_PT, "viol"), count, "positive")
 _fact("rob.paper_time.nominal.cells", "robustness", (_PT, "viol"), count, "count")
 _fact("rob.paper_time.nominal.max", "robustness", (_PT, "max_violation"), sig(2), "max")
-_NOISE = "panda noise 1e-4"
+# the slug, or the name a file written before the slugs holds
+_NOISE = robustness_names("panda_noise_1e-4")
 for filt in ("default", "oracle", "v1"):
     sel = {"filter": filt, "perturbation": _NOISE, "nominal": "mfipc"}
     _fact(f"rob.noise4.mfipc.{filt}", "robustness", (sel, "rmse_last"), sci(2))
@@ -509,7 +511,7 @@ _fact("fuzz_light.worst", "fuzz_light", ("worst", 0, "excess"), sig(2))
 # --------------------------------------------------------------------------- the ablation
 # (ablation/ablation.csv: one row per filter x scenario x nominal, scripts/ablation.py)
 def _ablation_facts() -> None:
-    from scripts.ablation import ROWS, SCENARIOS
+    from scripts.ablation import ROWS, SCENARIOS, names_in_files
 
     _fact("abl.cells", "ablation_run", ("cells",), count)
     _fact("abl.wall_min", "ablation_run", ("wall_s",), sig(2), scale=1 / 60)
@@ -517,8 +519,8 @@ def _ablation_facts() -> None:
     _fact("abl.jobs", "ablation_run", ("jobs",), count)
     _fact("abl.iterations", "ablation_run", ("grid", "iterations"), count)
     _fact("abl.learning_iterations", "ablation_run", ("grid", "learning_iterations"), count)
-    keys = {"paper": "paper", "noise 1e-4": "noise", "payload 3 kg": "payload"}
-    keys |= {"fast bound": "fast", "delay 3": "delay"}
+    keys = {"paper": "paper", "noise_1e-4": "noise", "payload_3kg": "payload"}
+    keys |= {"fast_bound": "fast", "delay_3": "delay"}
     for name in ROWS:
         sel = {"row": name}
         base = f"abl.{name}"
@@ -538,7 +540,8 @@ def _ablation_facts() -> None:
         _fact(f"{base}.filter_us", "ablation", (learn, "filter_median_us"), sig(2))
         _fact(f"{base}.cost", "ablation", (sel, "cost_ratio"), sig(2), "max")
         for scen in SCENARIOS:
-            ss = {"row": name, "scenario": scen}
+            # the slug, or the name a file written before the slugs holds
+            ss = {"row": name, "scenario": names_in_files(scen)}
             _fact(f"{base}.{keys[scen]}.viol", "ablation", (ss, "viol"), count, "sum")
             _fact(f"{base}.{keys[scen]}.max", "ablation", (ss, "max_violation"), sig(2), "max")
             _fact(

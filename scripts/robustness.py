@@ -43,7 +43,19 @@ from safety_filter import DHICBFFilter, SafetyFilterWarning
 from safety_filter.testing import JointPlant, SensorModel, run_filtered
 from scripts.tables import markdown_table, write_csv
 
-__all__ = ["FILTERS", "NOMINALS", "PERTURBATIONS", "Perturbation", "main", "run_cell"]
+__all__ = [
+    "FILTERS",
+    "MUJOCO_CASES",
+    "MUJOCO_LABELS",
+    "NOMINALS",
+    "PERTURBATIONS",
+    "RENAMED_PERTURBATIONS",
+    "Perturbation",
+    "main",
+    "names_in_files",
+    "perturbation_of",
+    "run_cell",
+]
 
 DT = 1e-3
 J0, UMAX, DAMPING, FRICTION = 0.63, 0.7, 0.1, 0.05
@@ -114,21 +126,36 @@ class Perturbation:
 PERTURBATIONS: list[Perturbation] = [
     Perturbation("nominal", "nominal", 0.0),
     *[
-        Perturbation(f"noise {s:g}", "noise", s, noise=s, velocity="difference")
+        Perturbation(f"noise_{s:g}", "noise", s, noise=s, velocity="difference")
         for s in (1e-6, 1e-5, 2e-5, 5e-5, 1e-4)
     ],
-    Perturbation("noise 1e-4, noisy velocity", "noise_measured_v", 1e-4, noise=1e-4),
+    Perturbation("noise_1e-4_noisy_velocity", "noise_measured_v", 1e-4, noise=1e-4),
     *[
-        Perturbation(f"encoder {r:g}", "quantisation", r, resolution=r, velocity="difference")
+        Perturbation(f"encoder_{r:g}", "quantisation", r, resolution=r, velocity="difference")
         for r in (1e-6, 1e-5)
     ],
-    *[Perturbation(f"delay {d}", "delay", d, delay=d) for d in (1, 3, 5)],
-    *[Perturbation(f"inertia x{s:g}", "inertia", s, inertia=J0 * s) for s in (0.1, 0.3, 3.0, 10.0)],
-    *[Perturbation(f"friction {f:g} N·m", "friction", f, friction=f) for f in (0.35, 0.7, 1.0)],
-    Perturbation("payload (inertia x1-x3 per iteration)", "payload", 3.0, payload=3.0),
-    Perturbation("disturbance 0.2 N·m, 2 Hz", "disturbance", 0.2, disturbance=0.2),
-    Perturbation("fast bound 0.1+0.05 sin 4πt", "fast_bound", 1.0, fast_bound=True),
+    *[Perturbation(f"delay_{d}", "delay", d, delay=d) for d in (1, 3, 5)],
+    *[Perturbation(f"inertia_x{s:g}", "inertia", s, inertia=J0 * s) for s in (0.1, 0.3, 3.0, 10.0)],
+    *[Perturbation(f"friction_{f:g}", "friction", f, friction=f) for f in (0.35, 0.7, 1.0)],
+    Perturbation("payload_x1-x3", "payload", 3.0, payload=3.0),
+    Perturbation("disturbance_0.2_2hz", "disturbance", 0.2, disturbance=0.2),
+    Perturbation("fast_bound", "fast_bound", 1.0, fast_bound=True),
 ]
+"""The plant family's perturbations; the names are slugs (``--perturbations``, the CSV)."""
+
+RENAMED_PERTURBATIONS: dict[str, str] = {
+    **{f"noise {s:g}": f"noise_{s:g}" for s in (1e-6, 1e-5, 2e-5, 5e-5, 1e-4)},
+    "noise 1e-4, noisy velocity": "noise_1e-4_noisy_velocity",
+    **{f"encoder {r:g}": f"encoder_{r:g}" for r in (1e-6, 1e-5)},
+    **{f"delay {d}": f"delay_{d}" for d in (1, 3, 5)},
+    **{f"inertia x{s:g}": f"inertia_x{s:g}" for s in (0.1, 0.3, 3.0, 10.0)},
+    **{f"friction {f:g} N·m": f"friction_{f:g}" for f in (0.35, 0.7, 1.0)},
+    "payload (inertia x1-x3 per iteration)": "payload_x1-x3",
+    "disturbance 0.2 N·m, 2 Hz": "disturbance_0.2_2hz",
+    "fast bound 0.1+0.05 sin 4πt": "fast_bound",
+}
+"""Former names (spaces, units, unicode) as result files written before the slugs hold them;
+refused on the command line with the slug."""
 
 NOMINALS = ("push", "square", "random", "pd", "learning")
 """``push``: +|u|max toward the bound; ``square``: ±|u|max at 5 Hz; ``random``: uniform in the
@@ -139,13 +166,13 @@ QUICK_FILTERS = ("default", "v1")
 SLOW_FILTERS = ("paper_time", "paper_iteration")
 QUICK_PERTURBATIONS = (
     "nominal",
-    "noise 2e-05",
-    "noise 0.0001",
-    "encoder 1e-05",
-    "delay 3",
-    "inertia x10",
-    "friction 1 N·m",
-    "fast bound 0.1+0.05 sin 4πt",
+    "noise_2e-05",
+    "noise_0.0001",
+    "encoder_1e-05",
+    "delay_3",
+    "inertia_x10",
+    "friction_1",
+    "fast_bound",
 )
 
 
@@ -184,7 +211,7 @@ def run_cell(
     filter_name: str, perturbation: str, nominal: str, iterations: int, steps: int, seed: int = 0
 ) -> dict[str, Any]:
     """One cell of the grid; returns its row."""
-    p = next(x for x in PERTURBATIONS if x.name == perturbation)
+    p = perturbation_of(perturbation)
     rng = np.random.default_rng(seed)
 
     def disturbance(t: float) -> NDArray[np.float64]:
@@ -260,18 +287,53 @@ def run_cell(
 
 
 MUJOCO_CASES: dict[str, dict[str, Any]] = {
-    "panda nominal": {},
-    "panda realistic preset": {
+    "panda_nominal": {},
+    "panda_realistic": {
         "initial_state_noise": 1e-4,
         "measurement_noise": 2e-5,
         "disturbance": 0.01,
     },
-    "panda noise 1e-4": {"measurement_noise": 1e-4},
-    "panda stretched pose (M11 3.5)": {"initial_qpos": [0.0, 1.2, 0.0, -0.3, 0.0, 1.57, 0.785]},
-    "panda payload 3 kg": {"payload_mass": 3.0},
+    "panda_noise_1e-4": {"measurement_noise": 1e-4},
+    "panda_stretched_pose": {"initial_qpos": [0.0, 1.2, 0.0, -0.3, 0.0, 1.57, 0.785]},
+    "panda_payload_3kg": {"payload_mass": 3.0},
 }
 """Cells on the shipped MuJoCo Panda (scenario ``paper``): what the plant family cannot show
 (coupling, the real inertia map, the env's own noise model)."""
+
+MUJOCO_LABELS: dict[str, str] = {
+    "panda_nominal": "panda nominal",
+    "panda_realistic": "panda realistic preset",
+    "panda_noise_1e-4": "panda noise 1e-4",
+    "panda_stretched_pose": "panda stretched pose (M11 3.5)",
+    "panda_payload_3kg": "panda payload 3 kg",
+}
+"""What the summary table calls each MuJoCo case (also their names in files written before the
+slugs)."""
+
+RENAMED_CASES: dict[str, str] = {label: slug for slug, label in MUJOCO_LABELS.items()}
+
+
+def perturbation_of(name: str) -> Perturbation:
+    """The perturbation ``name`` (a slug).
+
+    Raises:
+        UnknownComponentError: no such perturbation (a former name is not one: the CLI says
+            which slug replaced it).
+    """
+    from agents.errors import UnknownComponentError
+
+    for x in PERTURBATIONS:
+        if x.name == name:
+            return x
+    raise UnknownComponentError("perturbation", name, [x.name for x in PERTURBATIONS])
+
+
+def names_in_files(slug: str) -> tuple[str, ...]:
+    """Every name a result file may hold for the perturbation or MuJoCo case ``slug``: the slug,
+    then its former name (a selector of ``scripts.report_facts`` that matches either)."""
+    former = {**RENAMED_PERTURBATIONS, **RENAMED_CASES}
+    return (slug, *[old for old, new in former.items() if new == slug])
+
 
 MUJOCO_FILTERS = ("default", "no_identify", "oracle", "v1", "paper_time")
 MUJOCO_NOMINALS = ("push", "mfipc")
@@ -284,6 +346,10 @@ def run_mujoco_cell(filter_name: str, case: str, nominal: str, iterations: int) 
     import panda_ilc_env  # noqa: F401
     from safety_filter import DHICBFSafetyFilter
 
+    if case not in MUJOCO_CASES:
+        from agents.errors import UnknownComponentError
+
+        raise UnknownComponentError("MuJoCo case", case, list(MUJOCO_CASES))
     kwargs = MUJOCO_CASES[case]
     env = gym.make("PandaILC-v0", scenario="paper", **kwargs)
     if filter_name == "oracle":
@@ -390,22 +456,32 @@ def figure(rows: list[dict[str, Any]], path: Path) -> None:
 
 def add_arguments(p: argparse.ArgumentParser) -> None:
     """The options of ``panda-ilc robustness``."""
+    from scripts.arguments import name_of
+
     p.add_argument(
         "--filters",
         nargs="+",
-        choices=list(FILTERS),
+        type=name_of("filter", FILTERS),
         default=None,
-        help="filters (default: all; --quick: default and v1)",
+        metavar="NAME",
+        help=f"filters ({', '.join(FILTERS)}; default: all; --quick: default and v1)",
     )
     p.add_argument(
         "--perturbations",
         nargs="+",
         default=None,
-        choices=[x.name for x in PERTURBATIONS],
+        type=name_of("perturbation", [x.name for x in PERTURBATIONS], RENAMED_PERTURBATIONS),
         metavar="NAME",
-        help="perturbations by name (default: all)",
+        help=f"perturbations ({', '.join(x.name for x in PERTURBATIONS)}; default: all)",
     )
-    p.add_argument("--nominals", nargs="+", choices=NOMINALS, default=list(NOMINALS))
+    p.add_argument(
+        "--nominals",
+        nargs="+",
+        type=name_of("nominal", NOMINALS),
+        default=list(NOMINALS),
+        metavar="NAME",
+        help=f"nominals ({', '.join(NOMINALS)}; default: all)",
+    )
     p.add_argument("--iterations", type=int, default=3, help="iterations per cell (default 3)")
     p.add_argument("--steps", type=int, default=3000, help="steps per iteration (default 3000)")
     p.add_argument("--jobs", type=int, default=1, help="worker processes (default 1)")
@@ -498,20 +574,21 @@ def summary_table(rows: list[dict[str, Any]]) -> str:
     1e-4 rad + 3σ out of those run, and the largest violation (rad)."""
     filters = [f for f in [*FILTERS, "oracle"] if any(r["filter"] == f for r in rows)]
     fams: list[str] = []
+
+    def family(r: dict[str, Any]) -> str:
+        # a MuJoCo case is its own row, under its label (files before the slugs hold the label)
+        p = str(r["perturbation"])
+        return MUJOCO_LABELS.get(p, p) if r["family"] == "mujoco" else str(r["family"])
+
     for r in rows:
-        fam = r["perturbation"] if r["family"] == "mujoco" else r["family"]
+        fam = family(r)
         if fam not in fams:
             fams.append(fam)
     body = []
     for fam in fams:
         cells = []
         for f in filters:
-            sel = [
-                r
-                for r in rows
-                if r["filter"] == f
-                and (r["perturbation"] if r["family"] == "mujoco" else r["family"]) == fam
-            ]
+            sel = [r for r in rows if r["filter"] == f and family(r) == fam]
             if not sel:
                 cells.append("–")
                 continue
