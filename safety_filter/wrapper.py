@@ -268,8 +268,8 @@ _SIZED = ("n_joints", "dt", "u_min", "u_max")
 def _filter_options(core_class: type, fixed: tuple[str, ...] = ()) -> tuple[str, ...]:
     """The keyword options ``DHICBFSafetyFilter`` passes to ``core_class`` (its constructor's
     arguments less those the wrapper fills from the env and ``fixed``)."""
-    params = inspect.signature(core_class.__init__).parameters
-    skip = {"self", *_SIZED, *fixed}
+    params = inspect.signature(core_class).parameters
+    skip = {*_SIZED, *fixed}
     return tuple(p for p in params if p not in skip)
 
 
@@ -287,9 +287,7 @@ def _check_options(
         return
     name = unknown[0]
     env_class = type(env.unwrapped)
-    env_options = [
-        p for p in inspect.signature(env_class.__init__).parameters if p not in ("self", "scenario")
-    ]
+    env_options = [p for p in inspect.signature(env_class).parameters if p != "scenario"]
     listed = ", ".join(valid)
     if name in env_options:
         env_id = getattr(getattr(env.unwrapped, "spec", None), "id", None) or "PandaILC-v0"

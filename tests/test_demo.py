@@ -202,3 +202,16 @@ def test_the_figure_marks_exactly_the_samples_the_env_counts(
     # the caption says why, with the identified inertia
     assert plain.history[1]["rmse_outside_conflict"] > plain.history[0]["rmse_outside_conflict"]
     assert "prior inertia" in seen["caption"] and "joint 1 0.6" in seen["caption"]
+
+
+def test_the_readmes_python_snippets_compile_and_the_first_runs() -> None:
+    text = (REPO / "README.md").read_text()
+    blocks = [b.split("```", 1)[0] for b in text.split("```python\n")[1:]]
+    assert len(blocks) >= 2
+    for b in blocks:
+        compile(b, "README.md", "exec")
+    first = blocks[0].replace("range(50)", "range(2)")
+    assert first != blocks[0]  # the snippet still has its 50 iterations to shorten
+    scope: dict[str, Any] = {}
+    exec(first, scope)
+    assert scope["metrics"]["true_violation_count"] == 0  # the filter is in front
