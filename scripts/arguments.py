@@ -20,7 +20,7 @@ from typing import NoReturn
 
 from panda_ilc_env.errors import unknown_name_message
 
-__all__ = ["ArgumentParser", "name_of", "renamed_message"]
+__all__ = ["ArgumentParser", "fail", "name_of", "renamed_message"]
 
 
 class ArgumentParser(argparse.ArgumentParser):

@@ -34,7 +34,7 @@ from typing import Any
 import gymnasium as gym
 import numpy as np
 
-__all__ = ["DEFAULT_TORQUE_LIMIT", "add_arguments", "main"]
+__all__ = ["AGENTS", "DEFAULT_TORQUE_LIMIT", "add_arguments", "main"]
 
 DEFAULT_TORQUE_LIMIT = 3.0
 """Torque box (N·m) of the simulated run: franky-sim's FR3 has 1.137 N·m of dry friction on

@@ -49,6 +49,7 @@ __all__ = [
     "MUJOCO_LABELS",
     "NOMINALS",
     "PERTURBATIONS",
+    "RENAMED_CASES",
     "RENAMED_PERTURBATIONS",
     "Perturbation",
     "main",
@@ -311,6 +312,7 @@ MUJOCO_LABELS: dict[str, str] = {
 slugs)."""
 
 RENAMED_CASES: dict[str, str] = {label: slug for slug, label in MUJOCO_LABELS.items()}
+"""Former MuJoCo case names (their labels), as files written before the slugs hold them."""
 
 
 def perturbation_of(name: str) -> Perturbation:
