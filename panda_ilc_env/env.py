@@ -37,11 +37,7 @@ Observation (float32, flat; ``env.unwrapped.observation_layout`` maps names to s
 The measured q and qd, the task around step k (reference, bounds, their previews, the phase)
 and the previous iteration (output, input, error): :mod:`panda_ilc_env.observation`.
 
-Reward
-------
-``reward = reward_tracking + reward_effort`` with
-``reward_tracking = -tracking_weight * ||y_d(k+1) - y(k+1)||²`` (rad², true output) and
-``reward_effort = -effort_weight * ||u(k) / u_max||²``; both terms are in ``info``.
+Reward: ``reward_tracking + reward_effort`` (both in ``info``), :mod:`panda_ilc_env.reward`.
 """
 
 from __future__ import annotations
@@ -64,8 +60,15 @@ from panda_ilc_env.errors import (
     IterationEndedError,
 )
 from panda_ilc_env.memory import IterationMemory, IterationRecord, make_record
+from panda_ilc_env.metrics import (
+    METRIC_KEYS,
+    ConstraintRows,
+    iteration_metrics,
+    measured_violation,
+)
 from panda_ilc_env.observation import TaskRows, fill_task_rows, observation_layout
 from panda_ilc_env.rendering import FrameRecorder
+from panda_ilc_env.reward import RewardSpec, span_terms, step_rewards
 from panda_ilc_env.stage import EnvArrays, EnvStage, SpanTerms
 from panda_ilc_env.steps import apply_input, finite, record_sample
 from panda_ilc_env.task import (
@@ -101,17 +104,6 @@ HOLD_STIFFNESS = np.array([600.0, 600.0, 600.0, 600.0, 250.0, 150.0, 50.0])
 
 HOLD_DAMPING = np.array([50.0, 50.0, 50.0, 50.0, 30.0, 25.0, 15.0])
 """Damping (N·m·s/rad) of the PD that holds uncontrolled joints (libfranka's example gains)."""
-
-METRIC_KEYS = (
-    "rmse",
-    "rmse_outside_conflict",
-    "max_abs_error",
-    "violation_count",
-    "max_violation",
-    "max_abs_torque",
-)
-"""Keys of ``info["episode_metrics"]``, given at the end of every iteration."""
-
 
 # MuJoCo resets mjData on these warnings (mj_checkPos/Vel/Acc): treat them as divergence.
 _DIVERGENCE_WARNINGS = (
@@ -173,6 +165,11 @@ class PandaILCEnv(gym.Env[NDArray[np.float32], NDArray[np.float32]]):
     """
 
     metadata: dict[str, Any] = {"render_modes": ["rgb_array"], "render_fps": 50}  # noqa: RUF012
+
+    records_true_position: bool = True
+    """Whether the position this env records as its output (``trajectory()["output_true"]``,
+    ``info["violation"]``, ``cost``) is the plant's true state (MuJoCo here) or a measurement
+    (the robot env: its joint sensors are all it has), which decides what ``true_*`` says."""
 
     input_delay: int = 0
     """Control cycles between a step's action and the first sample it moves: u(k) acts on
@@ -318,6 +315,9 @@ class PandaILCEnv(gym.Env[NDArray[np.float32], NDArray[np.float32]]):
         """The extra mass (kg) at the hand in the current iteration (0 unless ``payload_mass``)."""
         self._allocate_buffers()
         self._bind_views()
+        self._constraints = ConstraintRows.of(self.task.upper, self.task.lower, self.joint_ids)
+        self.constraint_names: tuple[str, ...] = self._constraints.names
+        """What each entry of ``info["constraint_values"]`` is (rad; ``<= 0`` inside)."""
 
     # ------------------------------------------------------------------ set-up helpers
     def _check_model(self) -> None:
@@ -359,8 +359,6 @@ class PandaILCEnv(gym.Env[NDArray[np.float32], NDArray[np.float32]]):
         # writes y(k+1) and its velocity into row k+1 and returns a copy of that row.
         self._obs_rows = np.zeros((T + 1, self._obs_box.shape[0]), dtype=np.float32)
         self._u_buf = np.zeros(n)
-        self._e_buf = np.zeros(n)
-        self._sq_buf = np.zeros(n)
         # Box of the measured part (q, qd) of an observation row (float32, as the rows).
         self._head_lo = self._obs_box.low[: 2 * n].copy()
         self._head_hi = self._obs_box.high[: 2 * n].copy()
@@ -373,7 +371,10 @@ class PandaILCEnv(gym.Env[NDArray[np.float32], NDArray[np.float32]]):
         self._ref = np.asarray(self.task.reference)
         self._up = np.asarray(self.task.upper)
         self._low = np.asarray(self.task.lower)
-        self._inv_umax2 = 1.0 / self.torque_limit**2
+        self._reward = RewardSpec(
+            self.tracking_weight, self.effort_weight, 1.0 / self.torque_limit**2,
+            self.violation_tolerance,
+        )  # fmt: skip
         self._metrics: dict[str, float] | None = None
         self._unstable = False
 
@@ -537,42 +538,42 @@ class PandaILCEnv(gym.Env[NDArray[np.float32], NDArray[np.float32]]):
     def _step_info(self, k1: int, clip: float) -> tuple[float, float, float, dict[str, Any]]:
         """Reward, its two terms and ``info`` of the step that led to sample ``k1`` (already
         recorded; not the last of the iteration), as :meth:`step` computes them."""
-        e = np.subtract(self._ref[k1], self._y[k1], out=self._e_buf)
-        u = np.multiply(self._u[k1 - 1], self._u[k1 - 1], out=self._sq_buf)
-        r_track = -self.tracking_weight * float(np.dot(e, e))
-        r_effort = -self.effort_weight * float(np.dot(u, self._inv_umax2))
-        viol = float(self._violation[k1])
-        info = {
-            "iteration": self.iteration,
-            "step": k1,
-            "cost": 1.0 if viol > self.violation_tolerance else 0.0,
-            "violation": viol,
-            "reward_tracking": r_track,
-            "reward_effort": r_effort,
-            "action_clipped": bool(clip > 0.0),
-            "action_excess": float(clip),
-        }
+        r_track, r_effort = step_rewards(self._reward, self._arrays, self._ref, k1)
+        info = self._step_info_dict(k1, float(self._violation[k1]), r_track, r_effort, clip)
         return r_track + r_effort, r_track, r_effort, info
 
     def _span_terms(self, k_from: int, k_to: int) -> SpanTerms:
-        """The reward terms, costs and violations of the steps to samples ``k_from..k_to``
-        (recorded; none the last of the iteration) at once: :meth:`_step_info`'s per-step
-        values, vectorised (equal to them to rounding: ``tests/test_vec_env.py``)."""
-        e = self._ref[k_from : k_to + 1] - self._y[k_from : k_to + 1]
-        u = self._u[k_from - 1 : k_to]
-        viol = self._violation[k_from : k_to + 1].copy()
-        return SpanTerms(
-            -self.tracking_weight * np.einsum("ij,ij->i", e, e),
-            -self.effort_weight * ((u * u) @ self._inv_umax2),
-            (viol > self.violation_tolerance).astype(np.float64),
-            viol,
-        )
+        """The reward terms, costs and violations of the steps to samples ``k_from..k_to`` at
+        once (:func:`~panda_ilc_env.reward.span_terms`)."""
+        return span_terms(self._reward, self._arrays, self._ref, k_from, k_to)
 
     def _diverged_at(
         self, k1: int, clip: float
     ) -> tuple[NDArray[np.float32], float, bool, bool, dict[str, Any]]:
         self.step_index = k1
         return self._diverged(k1, clip)
+
+    def _step_info_dict(
+        self, k1: int, viol: float, r_track: float, r_effort: float, clip: float
+    ) -> dict[str, Any]:
+        """A step's ``info`` (docs/method_env.md, "Words"): ``viol`` (rad) is sample ``k1``'s
+        distance past a bound of the recorded position (0 inside)."""
+        true = self.records_true_position
+        return {
+            "iteration": self.iteration,
+            "step": k1,
+            "cost": 1.0 if viol > self.violation_tolerance else 0.0,
+            "constraint_values": self._constraints.values(self._y[k1], k1),
+            "violation": viol,
+            "true_violation": viol if true else math.nan,
+            "measured_violation": (
+                measured_violation(self._arrays, k1) if true and self.measurement_noise else viol
+            ),
+            "reward_tracking": r_track,
+            "reward_effort": r_effort,
+            "action_clipped": bool(clip > 0.0),
+            "action_excess": float(clip),
+        }
 
     def _did_diverge(self, k1: int) -> bool:
         """Whether MuJoCo flagged this step as unstable (it then resets mjData itself)."""
@@ -685,7 +686,16 @@ class PandaILCEnv(gym.Env[NDArray[np.float32], NDArray[np.float32]]):
         return self._obs_rows[self.step_index].copy()
 
     def _reset_info(self) -> dict[str, Any]:
-        return {"iteration": self.iteration, "step": 0, "cost": 0.0, "violation": 0.0}
+        # the start pose is inside the bounds (build_profile checks it): no cost, no violation
+        return {
+            "iteration": self.iteration,
+            "step": 0,
+            "cost": 0.0,
+            "constraint_values": self._constraints.values(self._y[0], 0),
+            "violation": 0.0,
+            "true_violation": 0.0 if self.records_true_position else math.nan,
+            "measured_violation": 0.0,
+        }
 
     def _diverged(
         self, k1: int, clip: float
@@ -709,7 +719,11 @@ class PandaILCEnv(gym.Env[NDArray[np.float32], NDArray[np.float32]]):
             "iteration": self.iteration,
             "step": k1,
             "cost": 0.0,
+            # no sample: the state MuJoCo reset itself to is not the plant's
+            "constraint_values": np.full(len(self.constraint_names), math.nan),
             "violation": 0.0,
+            "true_violation": math.nan,
+            "measured_violation": math.nan,
             "reward_tracking": 0.0,
             "reward_effort": 0.0,
             "action_clipped": bool(clip > 0.0),
@@ -742,28 +756,15 @@ class PandaILCEnv(gym.Env[NDArray[np.float32], NDArray[np.float32]]):
         return metrics
 
     def compute_metrics(self, length: int | None = None) -> dict[str, float]:
-        """Metrics of the current iteration over samples 1..length (true outputs)."""
+        """Metrics of the current iteration over samples 1..length (:data:`METRIC_KEYS`, on the
+        recorded and the measured position: :func:`~panda_ilc_env.metrics.iteration_metrics`)."""
         L = self.step_index if length is None else length
         if L < 1:
             raise RuntimeError("no step has been taken in this iteration")
-        y = self._y[1 : L + 1]
-        ok = np.isfinite(y).all(axis=1)
-        y = y[ok]
-        ref = self._ref[1 : L + 1][ok]
-        e = ref - y
-        outside = ~self.task.conflict[1 : L + 1][ok]
-        viol = self._violation[1 : L + 1][ok]
-        u = self._u[:L]
-        return {
-            "rmse": float(np.sqrt(np.mean(e**2))) if e.size else float("nan"),
-            "rmse_outside_conflict": (
-                float(np.sqrt(np.mean(e[outside] ** 2))) if outside.any() else float("nan")
-            ),
-            "max_abs_error": float(np.abs(e).max()) if e.size else float("nan"),
-            "violation_count": int(np.count_nonzero(viol > self.violation_tolerance)),
-            "max_violation": float(viol.max()) if viol.size else 0.0,
-            "max_abs_torque": float(np.abs(u).max()),
-        }
+        return iteration_metrics(
+            self._arrays, self._ref, self.task.conflict, L, self.violation_tolerance,
+            self.records_true_position,
+        )  # fmt: skip
 
     # ------------------------------------------------------------------ conveniences
     @property

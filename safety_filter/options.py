@@ -23,6 +23,7 @@ __all__ = [
     "ALPHA1_CHOICES",
     "AXES",
     "BACKENDS",
+    "OPTION_NAMES",
     "ORDERS",
     "VELOCITY_SOURCES",
     "Axis",
@@ -228,16 +229,17 @@ class FilterOptions:
         return options_from(dataclasses.asdict(self) | changes)
 
 
-_NAMES = tuple(f.name for f in dataclasses.fields(FilterOptions))
+OPTION_NAMES: tuple[str, ...] = tuple(f.name for f in dataclasses.fields(FilterOptions))
+"""The names of the filter's options, in the order of :class:`FilterOptions`."""
 
 
 def options_from(kwargs: dict[str, Any]) -> FilterOptions:
     """:class:`FilterOptions` from keyword arguments; an unknown one raises
     :class:`~safety_filter.errors.ConfigurationError` listing the valid ones."""
-    unknown = sorted(set(kwargs) - set(_NAMES))
+    unknown = sorted(set(kwargs) - set(OPTION_NAMES))
     if unknown:
         raise ConfigurationError(
             f"unknown filter option{'s' if len(unknown) > 1 else ''} {', '.join(unknown)}; "
-            f"valid: {', '.join(_NAMES)}"
+            f"valid: {', '.join(OPTION_NAMES)}"
         )
     return FilterOptions(**kwargs)
