@@ -67,7 +67,7 @@ from panda_ilc_env.task import TaskProfile
 __all__ = [
     "BOUND_MARGIN",
     "BestSafeTrajectory",
-    "JointPlant",
+    "JointDynamics",
     "best_safe_for_env",
     "clear_cache",
     "plants_from_env",
@@ -86,8 +86,9 @@ _TORQUE_TOL = 1e-9  # N·m: the verified torque rows hold to this
 
 
 @dataclass(frozen=True)
-class JointPlant:
-    """The true model of one controlled joint (privileged: read from the MuJoCo model).
+class JointDynamics:
+    """The true dynamics of one controlled joint (privileged: read from the MuJoCo model; the
+    simulated plant of the filter's tests is :class:`safety_filter.testing.JointPlant`).
 
     Attributes:
         inertia_min: smallest joint inertia J in kg·m² (no payload).
@@ -144,7 +145,7 @@ class BestSafeTrajectory:
     net_torque: NDArray[np.float64]
     reference: NDArray[np.float64]
     conflict: NDArray[np.bool_]
-    plants: tuple[JointPlant, ...]
+    plants: tuple[JointDynamics, ...]
     max_bound_violation: float
     max_torque_excess: float
     max_primal_residual: float
@@ -168,7 +169,7 @@ class BestSafeTrajectory:
 
 
 # ------------------------------------------------------------------------------- plant
-def plants_from_env(env: Any) -> tuple[JointPlant, ...]:
+def plants_from_env(env: Any) -> tuple[JointDynamics, ...]:
     """The true joint models of a PandaILC-v0 env (privileged): inertia from ``mj_fullM`` at the
     start pose (and with the heaviest payload if ``payload_mass > 0``), damping and friction from
     the model's ``dof_damping`` / ``dof_frictionloss`` as they are now, torque box and
@@ -207,7 +208,7 @@ def plants_from_env(env: Any) -> tuple[JointPlant, ...]:
     tl = np.broadcast_to(np.asarray(base.torque_limit, dtype=np.float64), idx.shape)
     dist = float(getattr(base, "disturbance", 0.0))
     return tuple(
-        JointPlant(
+        JointDynamics(
             inertia_min=float(min(j_min[j], j_max[j])),
             inertia_max=float(max(j_min[j], j_max[j])),
             damping=float(model.dof_damping[idx[j]]),
@@ -228,7 +229,7 @@ def clear_cache() -> None:
     _CACHE.clear()
 
 
-def _key(task: TaskProfile, plants: Sequence[JointPlant], start: NDArray[np.float64]) -> str:
+def _key(task: TaskProfile, plants: Sequence[JointDynamics], start: NDArray[np.float64]) -> str:
     h = hashlib.sha256()
     for a in (task.reference, task.upper, task.lower, start):
         h.update(np.ascontiguousarray(a, dtype=np.float64).tobytes())
@@ -238,7 +239,7 @@ def _key(task: TaskProfile, plants: Sequence[JointPlant], start: NDArray[np.floa
 
 def solve_best_safe(
     task: TaskProfile,
-    plants: Sequence[JointPlant],
+    plants: Sequence[JointDynamics],
     start_position: Sequence[float] | NDArray[np.float64],
     *,
     padding: float = DEFAULT_PADDING,
@@ -310,7 +311,7 @@ def _windows(need: NDArray[np.bool_], pad: int, T: int) -> list[tuple[int, int]]
 
 
 def _solve_joint(
-    task: TaskProfile, j: int, p: JointPlant, y0: float, padding: float
+    task: TaskProfile, j: int, p: JointDynamics, y0: float, padding: float
 ) -> dict[str, Any]:
     T, dt = task.horizon, task.dt
     r = np.asarray(task.reference[:, j], dtype=np.float64).copy()
@@ -366,7 +367,7 @@ def _solve_window(
     r: NDArray[np.float64],
     up: NDArray[np.float64],
     lo: NDArray[np.float64],
-    p: JointPlant,
+    p: JointDynamics,
     dt: float,
     k0: int,
     k1: int,
