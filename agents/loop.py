@@ -36,7 +36,7 @@ from agents.errors import AgentError
 from agents.law import PLAN_ONLY, FeedbackLaw
 from panda_ilc_env.wrappers import DecisionRate, DecisionTotals
 from safety_filter.backends import FAST_EXTRA, numba_available
-from safety_filter.step import StepResult
+from safety_filter.step import N_COUNTERS, StepResult
 
 __all__ = [
     "LOOP_BACKENDS",
@@ -237,7 +237,7 @@ class _Run:
             d2, d1 = np.zeros((1, 1)), np.zeros(1)
             d3 = np.zeros((1, 1, 1))
             return K.FilterArgs(
-                False, False, *cols, d2, np.zeros(8, np.int64), d2, d3, d3, d2, d2, d1,
+                False, False, *cols, d2, np.zeros(N_COUNTERS, np.int64), d2, d3, d3, d2, d2, d1,
                 self.flat, self.active,
             )  # fmt: skip
         # the wrappers in between are step-transparent: the filter sees the env's observation
@@ -262,7 +262,7 @@ class _Run:
             if k > k_in:  # a step ran in this call: its result and excess are the last ones
                 self.excess = out.excess
                 if out.worst >= 0:
-                    self.last = StepResult(out.worst, out.tune_due, out.refit_due)
+                    self.last = StepResult(out.worst, out.tune_due, out.refit_due, out.changed)
                     fs.core.absorb(self.last)
             if why == K.EXITS.first and es.did_diverge(k):
                 return k, K.EXITS.diverged

@@ -104,6 +104,8 @@ class LoopExit(NamedTuple):
     """The filter's observer is re-tuned before its next step."""
     refit_due: bool
     """The filter's identification is due."""
+    changed: bool
+    """The filter saw its plant change (its model widens)."""
     infeasible: int
     """Filter steps with the max-min fallback in this call."""
     excess: float
@@ -142,19 +144,21 @@ def run_steps(
     (the physics of step k - 1 ran). ``u_nom`` (n,) is scratch for the law's input."""
     n = u_nom.shape[0]
     infeasible = 0
-    worst, tune_due, refit_due = -1, False, False
+    worst, tune_due, refit_due, changed = -1, False, False, False
     excess = 0.0
+    reason = EXITS.stop
     while True:
         if pending:
             record_sample(env, k)
             pending = False
         if k >= stop:
-            return LoopExit(k, EXITS.stop, worst, tune_due, refit_due, infeasible, excess)
+            reason = EXITS.stop
+            break
         row = env.observation[k]
         law_input(law, row, k, u_nom)
         if filt.enabled:
             res = _filtered(filt, row, u_nom, k)
-            worst, tune_due, refit_due = res.worst, res.tune_due, res.refit_due
+            worst, tune_due, refit_due, changed = res
             if worst == 2:
                 infeasible += 1
             u = filt.flat[:n]
@@ -170,7 +174,8 @@ def run_steps(
                     trace.correction[k, j] = filt.flat[2 * n + j]
         else:
             if not finite(u_nom):
-                return LoopExit(k, EXITS.nonfinite, worst, tune_due, refit_due, infeasible, excess)
+                reason = EXITS.nonfinite
+                break
             u = u_nom
         if trace.enabled:
             for j in range(n):
@@ -178,12 +183,16 @@ def run_steps(
         excess = apply_input(env, k, u)
         k += 1
         if physics_step(sim, k):
-            return LoopExit(k, EXITS.diverged, worst, tune_due, refit_due, infeasible, excess)
+            reason = EXITS.diverged
+            break
         pending = True
         if k == 1:
-            return LoopExit(k, EXITS.first, worst, tune_due, refit_due, infeasible, excess)
-        if filt.enabled and (tune_due or refit_due):
-            return LoopExit(k, EXITS.filter, worst, tune_due, refit_due, infeasible, excess)
+            reason = EXITS.first
+            break
+        if filt.enabled and (tune_due or refit_due or changed):
+            reason = EXITS.filter
+            break
+    return LoopExit(k, reason, worst, tune_due, refit_due, changed, infeasible, excess)
 
 
 run_steps_compiled = compiled(run_steps)

@@ -35,7 +35,7 @@ import numpy as np
 from numpy.typing import NDArray
 
 from safety_filter.errors import ConfigurationError
-from safety_filter.step import CURVE_BRAKING, alpha, inverse
+from safety_filter.step import CURVE_BRAKING, Curve, alpha, inverse
 
 __all__ = ["FORMS", "BrakingCurve", "Form", "evaluate_affine", "node_coefficients"]
 
@@ -116,10 +116,14 @@ class BrakingCurve(NamedTuple):
         h0 = a / (2.0 * slope * slope)
         return cls(a, h0, 2.0 * a, math.sqrt(2.0 * a * h0), math.sqrt(2.0 * a))
 
+    def curve(self, ret: float = 1.0) -> Curve:
+        """The step's :class:`~safety_filter.step.Curve`, with the return branch's factor."""
+        return Curve(CURVE_BRAKING, self.h0, self.two_a, self.c0, self.sqrt_two_a, ret)
+
     def alpha(self, h: float) -> float:
         """α_1(h) (rad/s) for h in rad (:func:`safety_filter.step.alpha`)."""
-        return alpha(CURVE_BRAKING, h, self.h0, self.two_a, self.c0)
+        return alpha(self.curve(), h)
 
     def inverse(self, q: float, dt: float) -> float:
         """The h solving ``h/dt + α_1(h) = q`` (:func:`safety_filter.step.inverse`)."""
-        return inverse(CURVE_BRAKING, q, self.h0, self.two_a, self.c0, self.sqrt_two_a, dt)
+        return inverse(self.curve(), q, dt)

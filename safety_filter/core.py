@@ -332,6 +332,9 @@ class DHICBFFilter:
             along_iterations=along,
             keep=1.0 - float(opts.alpha1) if along else 0.0,
             observes=True if model is None else bool(model.observes),
+            return_factor=1.0 / opts.braking_fraction,
+            max_hold=opts.max_hold,
+            change_steps=opts.change_steps if model is None or model.observes else 0,
         )
         self.arrays = StepArrays(n, config)
         st = self.arrays.joint
@@ -351,6 +354,7 @@ class DHICBFFilter:
         self.infeasible_steps = 0
         self._running = False
         self._k_next = 0
+        self._time = 0  # control periods from the iteration's start to the last step
         self._y_this: list[list[float]] = []  # positions measured, per step (axis="iteration")
         self._envelopes = EnvelopeCache()  # re-plans reuse what did not change
         self._upper = self._lower = np.zeros((1, n))
@@ -420,6 +424,7 @@ class DHICBFFilter:
         self._recedes = (_recedes(up, -1.0), _recedes(lo, 1.0))
         self.iteration += 1
         self._k_next = 0
+        self._time = 0
         self._y_this = []
         self._running = True
         self.model.start_iteration(up.shape[0] if up.shape[0] > 1 else 20000)
@@ -541,6 +546,8 @@ class DHICBFFilter:
         nominal: ArrayLike,
         position: ArrayLike,
         velocity: ArrayLike | None = None,
+        *,
+        elapsed: int = 1,
     ) -> tuple[NDArray[np.float64], FilterRecord]:
         """The safe input for step k.
 
@@ -549,6 +556,10 @@ class DHICBFFilter:
             nominal: Ξ (N·m), the action of any policy, shape (n,).
             position: measured joint positions y(k) (rad), shape (n,).
             velocity: measured joint velocities (rad/s), or None (estimated from positions).
+            elapsed: control periods since the previous step (1; more after late or missed
+                cycles of a robot loop, during which the plant held the last input). The
+                bound is read at the time since the iteration began, and the observer
+                predicts through the missed periods.
 
         Returns:
             ``(u, record)``: u finite and inside the box, never the unchecked nominal.
@@ -566,6 +577,10 @@ class DHICBFFilter:
                 raise ConfigurationError(f"k must be an integer step index, got {k!r}")
             raise RuntimeError(f"steps must be consecutive: expected k={self._k_next}, got {k}")
         n = self.n
+        if isinstance(elapsed, bool) or not isinstance(elapsed, int | np.integer) or elapsed < 1:
+            raise ConfigurationError(f"elapsed must be an integer >= 1 (periods), got {elapsed!r}")
+        if k == 0 and elapsed != 1:
+            raise ConfigurationError("the first step of an iteration has elapsed=1")
         # every input is checked before anything is absorbed: a bad call changes nothing
         xi = as_vector(nominal, n, "nominal", InvalidNominalError)
         ys = as_vector(position, n, "position", InvalidMeasurementError)
@@ -577,12 +592,16 @@ class DHICBFFilter:
         else:
             vs = None
         self._k_next = k + 1
+        self._time = 0 if k == 0 else self._time + int(elapsed)
         st, counters = self.arrays.joint, self.arrays.counters
         st.nominal[:], st.position[:] = xi, ys
         if vs is not None:
             st.velocity[:] = vs
-        counters[COUNTERS.step] = k
+        counters[COUNTERS.step] = self._time
+        counters[COUNTERS.elapsed] = int(elapsed)
         counters[COUNTERS.has_velocity] = vs is not None
+        if elapsed > 1 and hasattr(self.model, "note_gap"):
+            self.model.note_gap()
         if self.options.axis == "iteration":
             self._y_this.append(ys)
         self.model.before_step(vs is not None)
@@ -601,6 +620,7 @@ class DHICBFFilter:
         )  # fmt: skip
 
     def _numba_step(self, flat: NDArray[np.float64], active: NDArray[np.bool_]) -> StepResult:
+        # the compiled entry returns the result's fields as a plain tuple
         step: Any = self._compiled_step
         return _RESULT(StepResult, step(*self.arrays.arrays(), flat, active))
 
@@ -630,7 +650,9 @@ class DHICBFFilter:
 
         def prepare() -> tuple[Any, ...]:
             self.model.before_step(has_vs)
-            self.arrays.counters[COUNTERS.has_velocity] = has_vs
+            c = self.arrays.counters
+            c[COUNTERS.has_velocity] = has_vs
+            c[COUNTERS.elapsed] = 1  # a simulated loop never misses a cycle
             return self.arrays.arrays()
 
         def absorb(result: StepResult) -> None:
@@ -640,6 +662,7 @@ class DHICBFFilter:
 
         def resume(k: int, infeasible: int) -> None:
             self._k_next = k
+            self._time = k - 1  # the time of the last step taken (a simulated loop: k steps)
             self.infeasible_steps += infeasible
 
         return FilterStage(

@@ -137,6 +137,10 @@ class GainEstimate(NamedTuple):
         c_max_receding: the upper bound over the windows that move down, away from an upper
             bound (what following a falling upper bound faces).
         c_min_receding: the lower bound over the windows that move up, away from a lower bound.
+        c_lowest, c_highest: the lowest and highest residual over every window (with the same
+            spread), each direction of motion, an unseen direction the seen one's mirrored: the
+            band the data put the residual in, which the change monitor holds the observed
+            acceleration to.
 
     Dry friction turns with the motion: a direction of motion without informative windows gets
     the other direction's interval mirrored (its residual taken as friction, the worst case the
@@ -151,9 +155,11 @@ class GainEstimate(NamedTuple):
     c_min: float
     c_max_receding: float
     c_min_receding: float
+    c_lowest: float
+    c_highest: float
 
 
-_NO_ESTIMATE = GainEstimate(math.nan, math.nan, 0, math.nan, math.nan, math.nan, math.nan, math.nan)
+_NO_ESTIMATE = GainEstimate(*(math.nan, math.nan, 0), *(math.nan,) * 7)
 
 
 def _windows(
@@ -320,7 +326,22 @@ def identify_gain(
     c_max = float(np.percentile(hi, 90))
     c_min = float(np.percentile(lo, 10))
     rms = float(np.sqrt(np.mean(res * res)))
-    return GainEstimate(b, se_b, mm, rms, c_max, c_min, ranges[False][0], ranges[True][1])
+    # the band the residual may take: every window's extremes, each direction of motion, an
+    # unseen direction the seen one's mirrored (friction turns with the motion)
+    extremes = {
+        d: (float(hi[m].max()), float(lo[m].min()))
+        for d, m in ((True, up), (False, ~up))
+        if m.any()
+    }
+    for d in (True, False):
+        if d not in extremes:
+            seen_hi, seen_lo = extremes[not d]
+            extremes[d] = (-seen_lo, -seen_hi)
+    band_lo = min(extremes[True][1], extremes[False][1])
+    band_hi = max(extremes[True][0], extremes[False][0])
+    return GainEstimate(
+        b, se_b, mm, rms, c_max, c_min, ranges[False][0], ranges[True][1], band_lo, band_hi
+    )
 
 
 def identify_delay(

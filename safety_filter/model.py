@@ -12,6 +12,7 @@ identification from the filter's record (docs/method_filter.md). The privileged 
 
 from __future__ import annotations
 
+import itertools
 import math
 from typing import Any, Protocol
 
@@ -198,7 +199,17 @@ class DataDrivenModel:
         self.options = options
         self.gain_range = options.gain_range
         self.confidence = options.confidence
+        # the rows replay the whole loop's delay; the bound is read where the input first acts
+        sensing = options.sensing_delay
+        self._sensing = 0 if sensing == "unknown" else int(sensing)
+        self._split_known = sensing != "unknown"
         self.delay = 0 if options.input_delay == "auto" else int(options.input_delay)
+        if options.input_delay != "auto":
+            self.delay += self._sensing  # given apart: the loop's delay is their sum
+        self.changes: list[tuple[int, int, int]] = []
+        """(iteration, step, joint) of every change of the plant seen (the model widened)."""
+        self._fresh_from = [0] * n  # record index from which each joint's data are current
+        self._gaps: list[int] = []  # record indices after which a cycle was missed
         self.identified = np.zeros(n, dtype=bool)
         self.c_max, self.c_min = np.zeros(n), np.zeros(n)
         self.c_max_receding, self.c_min_receding = np.zeros(n), np.zeros(n)
@@ -227,6 +238,8 @@ class DataDrivenModel:
         st.b[:] = math.sqrt(b_lo * b_hi)
         st.b_low[:] = b_lo
         st.b_high[:] = b_hi
+        st.residual_low[:] = -math.inf  # no claim on the residual until identified
+        st.residual_high[:] = math.inf
 
     @property
     def state(self) -> JointState:
@@ -252,9 +265,11 @@ class DataDrivenModel:
             row[:] = 0.0  # the histories restart with the iteration
         self._has_next = False
         self._tune_next = True
+        self._fresh_from = [0] * self.n
+        self._gaps = []
         # within an iteration, refit only until every joint is identified (the first trial)
         self._refit_in_iteration = not bool(self.identified.all())
-        c[COUNTERS.delay] = self.delay
+        self._set_delay(self.delay)
         o = self.options
         c[COUNTERS.refit_every] = o.refit_interval if o.identify and self._refit_in_iteration else 0
 
@@ -266,12 +281,59 @@ class DataDrivenModel:
             self._tune_next = False
 
     def after_step(self, result: StepResult) -> bool:
-        """The refit the step asks for (inside the first trial, every ``refit_interval``
-        steps); True when the estimates changed."""
+        """The widening after a change of the plant and the refit the step asks for (inside the
+        first trial, and after a change, every ``refit_interval`` steps); True when the
+        estimates changed."""
         self._tune_next = bool(result.tune_due)
+        changed = False
+        if result.changed:
+            changed = self._widen_changed()
         if result.refit_due:
-            return self._refit(partial=True)
-        return False
+            changed = self._refit(partial=True) or changed
+        return changed
+
+    def note_gap(self) -> None:
+        """The next step follows missed control periods: identification windows must not
+        straddle it."""
+        assert self.arrays is not None
+        self._gaps.append(int(self.arrays.counters[COUNTERS.recorded]))
+
+    def _set_delay(self, delay: int) -> None:
+        assert self.arrays is not None
+        c = self.arrays.counters
+        c[COUNTERS.delay] = delay
+        c[COUNTERS.bound_lead] = max(delay - self._sensing, 0) if self._split_known else 0
+
+    def _widen_changed(self) -> bool:
+        """The joints whose motion the model stopped explaining go back to the prior (gain range,
+        no residual claim) and are identified afresh from now on: nothing from before the
+        change is used again."""
+        assert self.arrays is not None
+        st, c = self.state, self.arrays.counters
+        steps = self.options.change_steps
+        b_lo, b_hi = self.gain_range
+        now = int(c[COUNTERS.recorded])
+        any_joint = False
+        for j in range(self.n):
+            if st.mismatch[j] < steps:
+                continue
+            any_joint = True
+            st.mismatch[j] = 0.0
+            st.b[j] = math.sqrt(b_lo * b_hi)
+            st.b_low[j], st.b_high[j] = b_lo, b_hi
+            st.residual_low[j], st.residual_high[j] = -math.inf, math.inf
+            self.c_max[j] = self.c_min[j] = 0.0
+            self.c_max_receding[j] = self.c_min_receding[j] = 0.0
+            self.identified[j] = False
+            self._segments[j] = []
+            self._fresh_from[j] = now
+            self._gain_keys[j] = None  # the observer follows the prior's gain
+            self.changes.append((self.iteration, int(c[COUNTERS.step]), j))
+        if any_joint:
+            self._tune_next = True
+            self._refit_in_iteration = True
+            c[COUNTERS.refit_every] = self.options.refit_interval if self.options.identify else 0
+        return any_joint
 
     def end_iteration(self) -> bool:
         """Store the iteration's record and identify from it."""
@@ -363,6 +425,7 @@ class DataDrivenModel:
             st.innovation_gate[j] = (
                 kappa * eff / math.sqrt(max(1.0 - og.position[0], 1e-12)) + 0.5 * res
             )
+            st.base_margin_a[j] = kappa * og.std[2]
             if og.velocity is not None:
                 st.vgain_q[j], st.vgain_v[j], st.vgain_a[j] = og.velocity
 
@@ -375,6 +438,17 @@ class DataDrivenModel:
         u = ar.record[1, : m * n].reshape(m, n).copy()
         return y, u
 
+    def _pieces(self, m: int, j: int) -> list[tuple[NDArray[np.float64], NDArray[np.float64]]]:
+        """Joint j's current data in the record's first m steps: from its last change on, cut
+        at missed cycles (a window never straddles one)."""
+        y, u = self._record(m)
+        cuts = [self._fresh_from[j], *[g for g in self._gaps if g > self._fresh_from[j]], m]
+        out = []
+        for a, b in itertools.pairwise(cuts):
+            if b - a >= 2:
+                out.append((y[a : b + 1, j].copy(), u[a:b, j].copy()))
+        return out
+
     def _store_segment(self) -> None:
         assert self.arrays is not None
         m = int(self.arrays.counters[COUNTERS.recorded])
@@ -382,11 +456,10 @@ class DataDrivenModel:
             return
         if not self._has_next:  # no measurement after the last input: drop that input
             m -= 1
-        y, u = self._record(m)
         for j in range(self.n):
             seg = self._segments[j]
-            seg.append((y[:, j], u[:, j]))
-            del seg[:-2]  # the last two iterations are enough and keep the fit current
+            seg.extend(self._pieces(m, j))
+            del seg[:-2]  # the last two pieces are enough and keep the fit current
 
     def _min_motion(self, j: int) -> float:
         return 10.0 * self.sigma(j) + 2.0 * float(self.state.resolution[j])
@@ -402,9 +475,8 @@ class DataDrivenModel:
         m = int(self.arrays.counters[COUNTERS.recorded])
         if partial and m > 2:
             # the current iteration so far (its last output is the measurement of this step)
-            yc, uc = self._record(m - 1)
             for j in range(n):
-                segs_all[j].append((yc[:, j], uc[:, j]))
+                segs_all[j].extend(self._pieces(m - 1, j))
         changed = False
         # the delay is searched on whole iterations, in the first three (then kept)
         if o.input_delay == "auto" and o.max_input_delay > 0 and not partial and self.iteration < 3:
@@ -424,7 +496,7 @@ class DataDrivenModel:
                 d_new = max(set(votes), key=votes.count)
                 if d_new != self.delay:
                     self.delay = d_new
-                    self.arrays.counters[COUNTERS.delay] = d_new
+                    self._set_delay(d_new)
                     changed = True
         fits = []
         lo_p, hi_p = self.gain_range
@@ -453,6 +525,8 @@ class DataDrivenModel:
             st.b_high[j] = max(min(fit.b + k * fit.std, hi_p), b)
             self.c_max[j], self.c_min[j] = fit.c_max, fit.c_min
             self.c_max_receding[j], self.c_min_receding[j] = fit.c_max_receding, fit.c_min_receding
+            # the band the change monitor holds the observed acceleration to
+            st.residual_low[j], st.residual_high[j] = fit.c_lowest, fit.c_highest
             self.identified[j] = True
             changed = True
         self.last_fit = fits

@@ -90,7 +90,18 @@ class FilterOptions:
         look_ahead: rows on the bound's envelope (True) or on the bound itself.
         confidence: standard deviations in every margin and confidence bound.
         input_delay: steps between sending an input and the plant applying it (0…100), or
-            "auto" (estimated in 0…``max_input_delay``).
+            "auto" (the whole loop delay, estimated in 0…``max_input_delay``).
+        sensing_delay: steps by which a measurement is old when it arrives (0…100), or
+            "unknown". The rows replay the inputs of both delays; the bound is taken where the
+            new input first acts, which needs the split: with "unknown" the tightest bound
+            over the possible times is used.
+        max_hold: control periods an input may be held before the next one replaces it (a
+            late cycle: franky holds the last torque up to its 50 ms watchdog); the rows keep
+            the barrier for that long under the held input (1…200; 1: the next period only).
+        change_steps: consecutive moving steps in which the observed acceleration leaves what
+            the identified model explains (gain interval, residual band) that mean the plant
+            changed: the joint's model widens to the prior and is identified afresh from then
+            on (0: no change detection; 1…10000).
         max_input_delay: largest delay "auto" considers (0…100 steps).
         velocity: "measured", "estimated" or "auto".
         noise_prior: position noise (rad) assumed before the data tell.
@@ -115,6 +126,9 @@ class FilterOptions:
     confidence: float = 3.0
     input_delay: int | Literal["auto"] = "auto"
     max_input_delay: int = 5
+    sensing_delay: int | Literal["unknown"] = 0
+    max_hold: int = 1
+    change_steps: int = 20
     velocity: VelocitySource = "auto"
     noise_prior: float = 1e-4
     noise_floor: float = 1e-9
@@ -166,6 +180,16 @@ class FilterOptions:
                     f"{self.input_delay!r}"
                 ) from None
         put(self, "max_input_delay", _steps("max_input_delay", self.max_input_delay, 0, 100))
+        if self.sensing_delay != "unknown":
+            try:
+                put(self, "sensing_delay", _steps("sensing_delay", self.sensing_delay, 0, 100))
+            except ConfigurationError:
+                raise ConfigurationError(
+                    'sensing_delay must be "unknown" or an integer number of steps in 0…100, got '
+                    f"{self.sensing_delay!r}"
+                ) from None
+        put(self, "max_hold", _steps("max_hold", self.max_hold, 1, 200))
+        put(self, "change_steps", _steps("change_steps", self.change_steps, 0, 10000))
         if self.velocity not in VELOCITY_SOURCES:
             raise ConfigurationError(
                 f"unknown velocity source {self.velocity!r}; valid: {', '.join(VELOCITY_SOURCES)}"

@@ -515,7 +515,7 @@ def test_an_estimate_whose_interval_reaches_zero_is_not_used(monkeypatch):
     monkeypatch.setattr(
         model_mod,
         "identify_gain",
-        lambda *a, **k: GainEstimate(0.2, 0.3, 10, 1e-6, 0.0, 0.0, 0.0, 0.0),
+        lambda *a, **k: GainEstimate(0.2, 0.3, 10, 1e-6, 0.0, 0.0, 0.0, 0.0, -0.5, 0.5),
     )
     plant = JointPlant(np.array([1.0]), sensor=SensorModel(1e-6))
     f = DHICBFFilter(1, DT, -0.7, 0.7, input_delay=0)
@@ -527,7 +527,7 @@ def test_an_estimate_whose_interval_reaches_zero_is_not_used(monkeypatch):
     monkeypatch.setattr(
         model_mod,
         "identify_gain",
-        lambda *a, **k: GainEstimate(1.0, 0.02, 10, 1e-6, 0.0, 0.0, 0.0, 0.0),
+        lambda *a, **k: GainEstimate(1.0, 0.02, 10, 1e-6, 0.0, 0.0, 0.0, 0.0, -0.5, 0.5),
     )
     run_filtered(plant, f, _square(0.7, 100), np.full((1001, 1), 0.5), None, 1000, np.zeros(1))
     assert f.estimate.identified[0] and abs(f.estimate.b_high[0] - 1.06) < 1e-9

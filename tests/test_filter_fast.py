@@ -438,3 +438,21 @@ def test_velocity_source_switching_across_iterations_matches():
     _same_records(out["python"][0], out["numba"][0])
     for name, value in out["python"][1].items():
         _close(value, out["numba"][1][name], f"model.{name}")
+
+
+def test_the_state_views_cover_the_block_once():
+    """Every row of the state block belongs to exactly one named view (the layout is written
+    once, in joint_views)."""
+    from safety_filter.step import N_JOINT_ROWS, joint_views
+
+    block = np.zeros((N_JOINT_ROWS, 3))
+    owner = np.zeros(N_JOINT_ROWS, dtype=int)
+    for view in joint_views(block):
+        assert np.shares_memory(view, block)
+        rows = np.atleast_2d(view)
+        for r in rows:
+            i = (r.__array_interface__["data"][0] - block.__array_interface__["data"][0]) // (
+                block.strides[0]
+            )
+            owner[i] += 1
+    assert (owner == 1).all(), owner
