@@ -14,13 +14,14 @@ Caching: numba caches each compiled function on disk next to its source (or unde
 ``NUMBA_CACHE_DIR``), keyed by that function's own file and bytecode only, so a change to a
 kernel it calls in *another* file would leave a stale cache. :func:`compiled` therefore puts the
 cache of each function in a folder named by a fingerprint of the source of every kernel it
-reaches, so an edit anywhere in a step's call tree compiles it afresh.
+reaches (their code objects as loaded), so an edit anywhere in a step's call tree compiles it
+afresh, and a process that still runs older code never shares a cache with newer code.
 """
 
 from __future__ import annotations
 
 import hashlib
-import inspect
+import marshal
 import os
 import sys
 import types
@@ -89,13 +90,23 @@ def kernel_sources(f: types.FunctionType) -> list[types.FunctionType]:
 
 
 def _fingerprint(f: types.FunctionType) -> str:
-    """A hash of the source of ``f``'s call tree, numba's and Python's versions."""
+    """A hash of the code of ``f``'s call tree (the code objects in memory, not the files on
+    disk, which may have been edited since they were imported), numba's and Python's versions."""
     import numba
 
     h = hashlib.sha256(f"{numba.__version__} {sys.version}".encode())
     for g in kernel_sources(f):
         h.update(f"{g.__module__}.{g.__qualname__}\n".encode())
-        h.update(inspect.getsource(g).encode())
+        h.update(marshal.dumps(g.__code__))
+        h.update(repr(g.__defaults__).encode())
+        # numba freezes the global constants a function reads (index tuples, flags) into its
+        # code, and the named tuples it builds are types of its signature: both go in
+        for name in g.__code__.co_names:
+            v = g.__globals__.get(name)
+            if isinstance(v, int | float | bool | str | tuple):
+                h.update(f"{name}={v!r}".encode())
+            elif isinstance(v, type) and hasattr(v, "_fields"):
+                h.update(f"{name}{v._fields!r}".encode())
     return h.hexdigest()[:16]
 
 
