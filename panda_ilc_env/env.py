@@ -175,6 +175,10 @@ class PandaILCEnv(gym.Env[NDArray[np.float32], NDArray[np.float32]]):
     """Control cycles between a step's action and the first sample it moves: u(k) acts on
     y(k+1) here (the robot env, :class:`~panda_ilc_env.franka.PandaILCFrankaEnv`, has 1)."""
 
+    max_hold: int = 1
+    """Control periods an action may act before the next one replaces it: one here; the robot
+    env's loop may be late (franky holds the last torque up to its 50 ms watchdog)."""
+
     def __init__(
         self,
         scenario: str = "paper",

@@ -127,6 +127,10 @@ class PandaILCFrankaEnv(PandaILCEnv):
     """u(k) first moves y(k+2): libfranka picks a torque published from this thread up in the
     cycle after (measured on franky-sim: tests/test_franka.py)."""
 
+    max_hold: int = 50
+    """Control periods a published torque may act: franky holds the last one until the next
+    arrives, up to its 50 ms watchdog (a late cycle of a loop without a real-time kernel)."""
+
     def __init__(
         self,
         scenario: str = "paper",
@@ -197,9 +201,15 @@ class PandaILCFrankaEnv(PandaILCEnv):
         # the env's step arithmetic on the robot's buffers: the torque goes to _tau, the state
         # read back lands in _q_read / _dq_read (panda_ilc_env.steps)
         self._q_read, self._dq_read = np.zeros(7), np.zeros(7)
-        self._robot_arrays = self._arrays._replace(
-            qpos=self._q_read, qvel=self._dq_read, ctrl=self._tau, disturbed=False
-        )
+        # the bound each sample is held to: the task's at the robot's clock (a late cycle moves
+        # the robot on while the step index waits), filled as the samples come
+        self._up_t, self._low_t = self._up.copy(), self._low.copy()
+        self._t_index = 0
+        # (the metrics read the same arrays: violations against the bound at the robot's time)
+        self._arrays = self._robot_arrays = self._arrays._replace(
+            qpos=self._q_read, qvel=self._dq_read, ctrl=self._tau, disturbed=False,
+            upper=self._up_t, lower=self._low_t,
+        )  # fmt: skip
         self._last_ms = 0
         self._franky = _import_franky()
         fr = self._franky
@@ -214,6 +224,8 @@ class PandaILCFrankaEnv(PandaILCEnv):
     def _start_iteration(self) -> None:
         self._reset_extra: dict[str, Any] = {}
         self.robot_error = None
+        self._up_t[:], self._low_t[:] = self._up, self._low
+        self._t_index = 0
         self._end_motion()
         robot, fr = self.robot, self._franky
         try:
@@ -321,6 +333,9 @@ class PandaILCFrankaEnv(PandaILCEnv):
         k1 = k + 1
         self.step_index = k1
         self._robot_time[k1] = now * 1e-3
+        self._t_index = 1 if first else self._t_index + gap
+        t = min(self._t_index, self.horizon)
+        self._up_t[k1], self._low_t[k1] = self._up[t], self._low[t]
         record_sample(self._robot_arrays, k1)
         obs, reward, terminated, truncated, info = self._finish_step(k1, clip)
         info.update(

@@ -683,8 +683,8 @@ class DHICBFFilter:
 
 class FilterFactory:
     """Picklable factory of a filter core from an unwrapped PandaILC-v0 env (n joints, dt, the
-    box ``±torque_limit``, and the env's ``input_delay`` when it has one and none is given);
-    options are validated at construction.
+    box ``±torque_limit``, and the env's ``input_delay`` and ``max_hold`` when it has them and
+    they are not given); options are validated at construction.
 
     Args:
         core_class: the core to build (:class:`DHICBFFilter` or a class with its signature).
@@ -705,13 +705,15 @@ class FilterFactory:
         if self.options is None:
             return self.core_class(base.n_joints, base.dt, -tl, tl, **self.kwargs)
         opts = self.options
-        # an env that knows its input delay (a robot through libfranka: one cycle) says so
-        delay = getattr(base, "input_delay", None)
-        if (
-            "input_delay" not in self.kwargs
-            and isinstance(delay, int | np.integer)
-            and not isinstance(delay, bool)
-            and delay > 0
-        ):
-            opts = opts.replace(input_delay=int(delay))
+        # an env that knows its loop says so: its input delay (a robot through libfranka: one
+        # cycle) and how long an action may be held (franky's watchdog: 50 cycles)
+        for name in ("input_delay", "max_hold"):
+            value = getattr(base, name, None)
+            if (
+                name not in self.kwargs
+                and isinstance(value, int | np.integer)
+                and not isinstance(value, bool)
+                and value > (0 if name == "input_delay" else 1)
+            ):
+                opts = opts.replace(**{name: int(value)})
         return DHICBFFilter(base.n_joints, base.dt, -tl, tl, options=opts)

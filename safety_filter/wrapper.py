@@ -79,6 +79,7 @@ class SafetyFilterWrapper(gym.Wrapper[Any, Any, Any, Any]):
         self._q, self._qd = lay["q"], lay["qd"]
         self._obs: NDArray[Any] | None = None
         self._k = 0
+        self._elapsed = 1
         self._in_iteration = False
         self._iteration_started = -1
         self._times = np.zeros(self.TIMING_WINDOW)
@@ -110,6 +111,7 @@ class SafetyFilterWrapper(gym.Wrapper[Any, Any, Any, Any]):
         self._iteration_started = -1 if env_it is None else int(env_it)
         self._obs = obs
         self._k = 0
+        self._elapsed = 1
         return obs, info
 
     def step(self, action: Any) -> tuple[Any, SupportsFloat, bool, bool, dict[str, Any]]:
@@ -120,7 +122,12 @@ class SafetyFilterWrapper(gym.Wrapper[Any, Any, Any, Any]):
         k = self._k
         t0 = _perf_counter()
         try:
-            u, rec = self.core.filter(k, action, obs[self._q], obs[self._qd])
+            if self._elapsed > 1:
+                u, rec = self.core.filter(
+                    k, action, obs[self._q], obs[self._qd], elapsed=self._elapsed
+                )
+            else:
+                u, rec = self.core.filter(k, action, obs[self._q], obs[self._qd])
         except InvalidNominalError as exc:
             raise InvalidNominalError(self._action_error(action, exc)) from None
         t1 = _perf_counter()
@@ -129,6 +136,10 @@ class SafetyFilterWrapper(gym.Wrapper[Any, Any, Any, Any]):
         self._n_times = n + 1
         obs, reward, terminated, truncated, info = self.env.step(u)
         info["safety_filter"] = rec.as_info()
+        # a robot loop's late cycle: the state came that many periods after the last one, the
+        # torque held meanwhile (the first step's gap is the start of the motion, not a hold)
+        gap = info.get("cycle_gap", 1)
+        self._elapsed = int(gap) if self._pass_state and "start_cycles" not in info else 1
         self._stepped(k + 1, obs, terminated or truncated)
         return obs, reward, terminated, truncated, info
 
