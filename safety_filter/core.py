@@ -355,6 +355,7 @@ class DHICBFFilter:
         self._running = False
         self._k_next = 0
         self._time = 0  # control periods from the iteration's start to the last step
+        self._held_past = False  # said that the bound table ran out in this iteration
         self._y_this: list[list[float]] = []  # positions measured, per step (axis="iteration")
         self._envelopes = EnvelopeCache()  # re-plans reuse what did not change
         self._upper = self._lower = np.zeros((1, n))
@@ -380,6 +381,8 @@ class DHICBFFilter:
         lower: Any = None,
         position: ArrayLike | None = None,
         velocity: ArrayLike | None = None,
+        *,
+        horizon: int | None = None,
     ) -> None:
         """Begin an iteration.
 
@@ -390,7 +393,14 @@ class DHICBFFilter:
             position, velocity: the start state (rad, rad/s), when known: the filter then
                 checks that a safe path exists and warns (:class:`SafetyFilterWarning`) with
                 when and by how much it expects the bound to be passed if not
-                (:attr:`start_checks`).
+                (:attr:`start_checks`); without them the first measurement is checked.
+            horizon: T, the iteration's steps, when known: bound samples that end before it
+                are refused (without it, a table that runs out has its last sample held, and
+                the filter says so once).
+
+        Raises:
+            ConfigurationError: bad bounds (shapes, NaN, lower above upper, shorter than
+                ``horizon``).
         """
         n = self.n
         up = _bounds_array(upper, n, "upper", math.inf)
@@ -409,6 +419,12 @@ class DHICBFFilter:
             raise ConfigurationError(
                 "lower bound above upper bound somewhere: the safe set is empty"
             )
+        if horizon is not None and 1 < up.shape[0] < int(horizon) + 1:
+            raise ConfigurationError(
+                f"the bounds have {up.shape[0]} samples, the iteration {int(horizon) + 1} "
+                f"(T = {int(horizon)} steps): give the bound at every sample"
+            )
+        self._held_past = False
         q0 = (
             None
             if position is None
@@ -431,9 +447,35 @@ class DHICBFFilter:
         ar = self.arrays
         ar.new_pipe(max(self.options.max_input_delay, self.model.delay) + 2)
         self._plan()
+        self._warn_about_capacity()
         self.start_checks = []
         if q0 is not None:
             self._check_start(q0, v0 if v0 is not None else [0.0] * n)
+
+    def _warn_about_capacity(self) -> None:
+        """Say when a bound cannot be held: the box leaves no deceleration toward it, or the
+        deceleration floor plans with more than the joint can give."""
+        msgs = []
+        floor = self.options.deceleration_floor
+        for r, side, bound in ((0, "upper", self._upper), (1, "lower", self._lower)):
+            for j in range(self.n):
+                if not np.isfinite(bound[:, j]).any():
+                    continue
+                cap = float(self._cap[r, j])
+                if cap <= 0.0:
+                    msgs.append(
+                        f"joint {j}: the box [{self.u_min[j]:g}, {self.u_max[j]:g}] N·m leaves no "
+                        f"deceleration toward the {side} bound ({cap:.3g} rad/s² at the gain "
+                        "and residual relied on): no input can hold it there"
+                    )
+                elif floor > cap:
+                    msgs.append(
+                        f"joint {j}: deceleration_floor={floor:g} rad/s² is above the "
+                        f"{cap:.3g} rad/s² the joint can rely on toward the {side} bound: the "
+                        "braking curve plans with more than it can give"
+                    )
+        if msgs:
+            warnings.warn("; ".join(msgs), SafetyFilterWarning, stacklevel=3)
 
     def _check_start(self, q0: list[float], v0: list[float]) -> None:
         msgs = []
@@ -599,6 +641,17 @@ class DHICBFFilter:
             st.velocity[:] = vs
         counters[COUNTERS.step] = self._time
         counters[COUNTERS.elapsed] = int(elapsed)
+        if k == 0 and not self.start_checks:  # no start state was given: the first measurement
+            self._check_start(ys, vs if vs is not None else [0.0] * n)
+        last = self._upper.shape[0] - 1
+        if 0 < last < self._time + 1 and not self._held_past:
+            self._held_past = True
+            warnings.warn(
+                f"the bounds cover {last + 1} samples and step {k} reaches past them: their last "
+                "sample is held (give the bound at every sample of the iteration)",
+                SafetyFilterWarning,
+                stacklevel=2,
+            )
         counters[COUNTERS.has_velocity] = vs is not None
         if elapsed > 1 and hasattr(self.model, "note_gap"):
             self.model.note_gap()

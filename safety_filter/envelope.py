@@ -89,12 +89,11 @@ class StartCheck(NamedTuple):
 def check_start(w: NDArray[np.float64], q0: float, v0: float, a: float, dt: float) -> StartCheck:
     """Brake at ``a`` (rad/s²) from ``(q0, v0)`` toward an upper bound ``w`` (T+1,) and report the
     largest excess over ``w`` along the way (the joint moves away at ``a`` once stopped, as the
-    envelope allows)."""
+    envelope allows; with ``a <= 0`` no input decelerates it: it keeps its speed, or speeds up
+    toward the bound)."""
     w = np.asarray(w, dtype=np.float64)
     t = np.arange(w.size, dtype=np.float64) * dt
-    q = q0 + v0 * t - 0.5 * max(a, 0.0) * t * t
-    if a <= 0.0 and v0 > 0.0:
-        q = q0 + v0 * t
+    q = q0 + v0 * t - 0.5 * a * t * t
     excess = np.where(np.isfinite(w), q - w, -np.inf)
     k = int(np.argmax(excess))
     worst = float(excess[k])

@@ -11,13 +11,14 @@ from __future__ import annotations
 
 import dataclasses
 import math
+import warnings
 from dataclasses import dataclass
 from typing import Any, Literal
 
 import numpy as np
 
 from safety_filter.backends import BACKENDS, Backend
-from safety_filter.errors import ConfigurationError
+from safety_filter.errors import ConfigurationError, SafetyFilterWarning
 
 __all__ = [
     "ALPHA1_CHOICES",
@@ -208,6 +209,29 @@ class FilterOptions:
             raise ConfigurationError(
                 f"unknown backend {self.backend!r}; valid: {', '.join(BACKENDS)}"
             )
+        self._warn_if_implausible()
+
+    def _warn_if_implausible(self) -> None:
+        """Valid but probably not meant: said once, as :class:`SafetyFilterWarning`."""
+        notes = []
+        if self.confidence < 1.0:
+            notes.append(
+                f"confidence={self.confidence:g}: the margins and intervals cover less than one "
+                "standard deviation of what the data allow (3 is the default)"
+            )
+        b_lo, b_hi = self.gain_range
+        if b_hi / b_lo > 1e5 or b_lo < 1e-3 or b_hi > 1e4:
+            notes.append(
+                f"gain_range={self.gain_range}: inertias from {1 / b_hi:.3g} to {1 / b_lo:.3g} "
+                "kg·m²; the first iteration plans with the lower end and brakes almost at once"
+            )
+        if self.noise_prior > 1e-2:
+            notes.append(
+                f"noise_prior={self.noise_prior:g} rad: the first margins are that wide "
+                "(1e-4 is the default)"
+            )
+        if notes:
+            warnings.warn("; ".join(notes), SafetyFilterWarning, stacklevel=4)
 
     def _check_alpha1(self, put: Any) -> None:
         alpha1 = self.alpha1

@@ -103,7 +103,11 @@ class SafetyFilterWrapper(gym.Wrapper[Any, Any, Any, Any]):
                 self.core.end_iteration()
         if self._pass_state:
             self.core.start_iteration(
-                base.task.upper, base.task.lower, position=obs[self._q], velocity=obs[self._qd]
+                base.task.upper,
+                base.task.lower,
+                position=obs[self._q],
+                velocity=obs[self._qd],
+                horizon=base.horizon,
             )
         else:
             self.core.start_iteration(base.task.upper, base.task.lower)
