@@ -31,11 +31,16 @@ Confidence, honestly:
 * G is symmetric: the intervals of G_ij (from joint i's regression) and G_ji (from joint j's)
   are intersected (their hull when they do not overlap: the data then contradict the model).
 
-Prior (before an output row is identified): ``G_ii`` in ``gain_range`` (the joint filter's
-prior), ``|G_ij| ≤ sqrt(G_ii,hi·G_jj,hi)`` (true of every positive definite matrix), no
-residual. With that prior no task-space row has a direction it can brake along with certainty
-(every entry of ``cᵀG`` can have either sign); :mod:`safety_filter.task_space` therefore holds
-task-space constraints through a joint box until the rows' capacity is identified.
+Prior (until every output row is identified): G is symmetric positive definite with its
+eigenvalues in ``gain_range`` = [γ_lo, γ_hi] (the joint filter's prior on 1/inertia, for every
+direction: inertias from 0.01 to 10 kg·m²), no residual. Elementwise, that set says only
+``|G_ij| ≤ sqrt(G_ii G_jj)``: every entry of a task row's ``cᵀG`` may then have either sign and
+no input change brakes the row for certain. The spectral set says more: ``G = γ_mid I + D`` with
+``‖D‖₂ ≤ ρ = (γ_hi − γ_lo)/2``, so ``max_G g·Δu = γ_mid c·Δu + ρ‖c‖‖Δu‖₂`` (exact: the nuclear
+norm of the symmetric part of ``cΔuᵀ``), and braking along −c is certain at ``γ_lo‖c‖`` per N·m.
+In an orthonormal basis Q whose first axis is ĉ (``z = QᵀΔu``) it is contained in the interval
+vector ``γ_mid Qᵀc ± ρ‖c‖`` (ℓ∞ ≤ ℓ2): exact along ĉ, conservative across it. That is the prior
+row (:meth:`CoupledGainModel.row_model` with the basis of the most critical row).
 """
 
 from __future__ import annotations
@@ -48,7 +53,12 @@ from numpy.typing import NDArray
 
 from safety_filter.errors import ConfigurationError
 
-__all__ = ["CoupledGainEstimate", "CoupledGainModel", "identify_coupled_gain"]
+__all__ = [
+    "CoupledGainEstimate",
+    "CoupledGainModel",
+    "certain_deceleration",
+    "identify_coupled_gain",
+]
 
 _NO_INFO = 1e30  # variance of a direction the data do not inform
 
@@ -71,6 +81,20 @@ class CoupledGainEstimate(NamedTuple):
     c_max: NDArray[np.float64]
     c_min: NDArray[np.float64]
     residual_rms: NDArray[np.float64]
+
+
+def certain_deceleration(
+    g_lo: NDArray[np.float64],
+    g_hi: NDArray[np.float64],
+    u_min: NDArray[np.float64],
+    u_max: NDArray[np.float64],
+) -> NDArray[np.float64]:
+    """Per row, the deceleration (row units/s²) the box [u_min, u_max] gives for every g in
+    the interval vector [g_lo, g_hi] (R, n): ``Σ_j max(0, g_lo,j·|u_min,j|, −g_hi,j·u_max,j)``
+    (each joint at the box end whose worst-case effect lowers the row; for a joint row c = e_j
+    the joint filter's ``b_lo·|u_min|``)."""
+    per = np.maximum(np.maximum(g_lo * (-u_min), -g_hi * u_max), 0.0)
+    return per.sum(axis=1)
 
 
 def _segment_windows(
@@ -310,6 +334,52 @@ class CoupledGainModel:
         self.g_mid = 0.5 * (lo + hi)
         self.g_rad = 0.5 * (hi - lo)
         self.version += 1
+
+    @property
+    def at_prior(self) -> bool:
+        """True until every output row of G is identified (the rows then use the spectral
+        prior)."""
+        return not bool(self.identified.all())
+
+    def row_model(
+        self,
+        c: NDArray[np.float64],
+        u_min: NDArray[np.float64],
+        u_max: NDArray[np.float64],
+        critical: int | None = None,
+    ) -> tuple[NDArray[np.float64], NDArray[np.float64], NDArray[np.float64] | None, NDArray[np.float64]]:
+        """What the rows c (R, n) can rely on.
+
+        G lies both in its elementwise interval (identified rows, the prior's PD bound
+        elsewhere) and in the spectral prior; either set gives sound rows, and the one whose
+        rows can brake harder for certain (the larger total certain deceleration) is used.
+
+        Returns:
+            ``(g_lo, g_hi, basis, decel)``: the interval vector of the rows' coefficients on
+            ``z = basisᵀΔu`` (basis None: on Δu itself, the elementwise model; the spectral
+            prior: the Householder basis whose first axis is the ``critical`` row's ĉ), and
+            per row the deceleration (row units/s²) the box [u_min, u_max] gives for certain.
+        """
+        g_lo, g_hi = self.row_interval(c)
+        d_elem = certain_deceleration(g_lo, g_hi, u_min, u_max)
+        lo, hi = self.gain_range
+        mid, rho = 0.5 * (lo + hi), 0.5 * (hi - lo)
+        norm = np.linalg.norm(c, axis=1)
+        unit = c / np.maximum(norm, 1e-300)[:, None]
+        # braking along −ĉ within the box: t ≤ −u_min_j/ĉ_j (ĉ_j > 0), u_max_j/(−ĉ_j) (ĉ_j < 0)
+        with np.errstate(divide="ignore"):
+            t = np.where(unit > 0, -u_min / unit, np.where(unit < 0, u_max / -unit, np.inf))
+        decel = lo * norm * np.where(norm > 0, t.min(axis=1), 0.0)
+        if d_elem.sum() >= decel.sum():
+            return g_lo, g_hi, None, d_elem
+        k = 0 if critical is None else int(critical)
+        w = unit[k].copy()
+        w[0] -= 1.0
+        ww = float(w @ w)
+        basis = np.eye(self.n) if ww < 1e-24 else np.eye(self.n) - 2.0 * np.outer(w, w) / ww
+        g_mid = mid * (c @ basis)
+        rad = (rho * norm)[:, None]
+        return g_mid - rad, g_mid + rad, basis, decel
 
     def row_interval(
         self, c: NDArray[np.float64]

@@ -69,7 +69,10 @@ SOLUTION_SOLVERS: tuple[str, ...] = ("exact", "proxsuite", "maxmin")
 _EPS_REG = 1e-6
 _BIG = 1e20
 ROW_TOL = 1e-9
-"""Tolerance (row units, m/s² or rad/s²) of the exact check of a robust row."""
+"""Tolerance of the exact check of a robust row, relative to the row's scale (the sum of its
+largest coefficients' magnitudes, so in N·m of input)."""
+_TIGHTEN = 1e-7  # the solver sees each room tightened by this (× scale): its answer, accurate
+# to eps_abs, then passes the exact check
 
 
 def worst_case(
@@ -125,7 +128,7 @@ def project_one_row(
     # F is linear between consecutive breakpoints
     lam = lam_hi if f_lo == f_hi else lam_lo + (f_lo - room) / (f_lo - f_hi) * (lam_hi - lam_lo)
     x, f = at(np.array([min(lam, lam_hi)]))
-    return x[0] if f[0] <= room + ROW_TOL else xs[i]
+    return x[0] if f[0] <= room else xs[i]
 
 
 @dataclass(frozen=True)
@@ -189,6 +192,7 @@ class CoupledQP:
         self._lp = self._make(n2 + 1, self.max_rows + self.n)
         self._h_lp = _EPS_REG * np.eye(n2 + 1)
         self._init = [False, False]
+        self._eye = eye
         self.solves = 0
         """proxsuite calls so far (for tests and benchmarks)."""
 
@@ -213,6 +217,7 @@ class CoupledQP:
         g_lo: NDArray[np.float64],
         g_hi: NDArray[np.float64],
         room: NDArray[np.float64],
+        basis: NDArray[np.float64] | None = None,
     ) -> CoupledSolution:
         """The robust projection of ``nominal`` (N·m, (n,)).
 
@@ -223,45 +228,51 @@ class CoupledQP:
                 box, ``lo ≤ hi``.
             g_lo, g_hi: (R, n) coefficient intervals of the coupled rows, R ≤ ``max_rows``.
             room: (R,) the rows' right-hand sides (row units).
+            basis: an orthonormal Q (n, n) when the intervals are on ``z = Qᵀ Δu`` instead of
+                Δu (the data model's prior is an interval vector only in a basis aligned with
+                a row); None: the joint axes.
         """
         r = room.shape[0]
         if r > self.max_rows:
             raise ConfigurationError(f"{r} coupled rows, the QP was built for {self.max_rows}")
+        q = self._eye if basis is None else basis
         u0 = np.minimum(np.maximum(nominal, lo), hi)
-        slack0 = room - worst_case(g_lo, g_hi, u0 - u_ref)
+        slack0 = room - worst_case(g_lo, g_hi, (u0 - u_ref) @ q)
         scale = np.maximum(np.abs(g_lo), np.abs(g_hi)).sum(axis=1) + 1e-12
-        if (slack0 >= -ROW_TOL).all():
+        tol = ROW_TOL * scale
+        if (slack0 >= -tol).all():
             return CoupledSolution(
                 u0, "unconstrained", "exact", slack0, slack0 <= 1e-7 * scale, 0.0,
                 math.nan, math.nan, math.nan, 0, 0.0, False,
             )  # fmt: skip
         t0 = time.perf_counter()
-        violated = np.flatnonzero(slack0 < -ROW_TOL)
-        if violated.size == 1:
+        violated = np.flatnonzero(slack0 < -tol)
+        if violated.size == 1 and basis is None:
             k = int(violated[0])
             x1 = project_one_row(nominal - u_ref, lo - u_ref, hi - u_ref, g_lo[k], g_hi[k], float(room[k]))
             if x1 is not None:
                 u = np.minimum(np.maximum(u_ref + x1, lo), hi)
                 slack = room - worst_case(g_lo, g_hi, u - u_ref)
-                if (slack >= -ROW_TOL).all():
+                if (slack >= -tol).all():
                     return CoupledSolution(
                         u, "optimal", "exact", slack, slack <= 1e-7 * scale, 0.0,
                         math.nan, math.nan, math.nan, 0, time.perf_counter() - t0, False,
                     )  # fmt: skip
         # a row that no input in the intervals can satisfy: infeasible, no QP needed
-        best = self._best_rows(g_lo, g_hi, u_ref, lo, hi)
-        if (best - room > ROW_TOL).any():
-            return self._fallback(nominal, u_ref, lo, hi, g_lo, g_hi, room, scale, t0, 0)
-        x, info, iters = self._solve_qp(nominal, u_ref, lo, hi, g_lo, g_hi, room)
+        if basis is None:
+            best = self._best_rows(g_lo, g_hi, u_ref, lo, hi)
+            if (best - room > tol).any():
+                return self._fallback(nominal, u_ref, lo, hi, g_lo, g_hi, room, scale, t0, 0, q)
+        x, info, iters = self._solve_qp(nominal, u_ref, lo, hi, g_lo, g_hi, room - _TIGHTEN * scale, q)
         if x is not None:
-            u = np.minimum(np.maximum(u_ref + self._split @ x, lo), hi)
-            slack = room - worst_case(g_lo, g_hi, u - u_ref)
-            if (slack >= -ROW_TOL).all():
+            u = np.minimum(np.maximum(u_ref + q @ (self._split @ x), lo), hi)
+            slack = room - worst_case(g_lo, g_hi, (u - u_ref) @ q)
+            if (slack >= -tol).all():
                 return CoupledSolution(
                     u, "optimal", "proxsuite", slack, slack <= 1e-7 * scale, 0.0, *info,
                     iters, time.perf_counter() - t0, False,
                 )  # fmt: skip
-        return self._fallback(nominal, u_ref, lo, hi, g_lo, g_hi, room, scale, t0, iters)
+        return self._fallback(nominal, u_ref, lo, hi, g_lo, g_hi, room, scale, t0, iters, q)
 
     @staticmethod
     def _best_rows(
@@ -291,6 +302,7 @@ class CoupledQP:
         room: NDArray[np.float64],
         extra: int,
         scale: NDArray[np.float64] | None,
+        q: NDArray[np.float64],
     ) -> tuple[NDArray[np.float64], ...]:
         n, r, m = self.n, room.shape[0], self.max_rows
         nv = 2 * n + extra
@@ -303,10 +315,13 @@ class CoupledQP:
             c[:r] /= scale[:, None]
             up[:r] = room / scale
             c[:r, 2 * n] = -1.0
-        c[m:, : 2 * n] = self._split
+        c[m:, : 2 * n] = q @ self._split  # Δu = Q (z⁺ − z⁻)
         low[m:], up[m:] = lo - u_ref, hi - u_ref
         bl = np.zeros(nv)
-        bu = np.concatenate([np.maximum(hi - u_ref, 0.0), np.maximum(u_ref - lo, 0.0)])
+        if q is self._eye:
+            bu = np.concatenate([np.maximum(hi - u_ref, 0.0), np.maximum(u_ref - lo, 0.0)])
+        else:  # |z_i| ≤ ‖Δu‖₂ ≤ ‖hi − lo‖₂
+            bu = np.full(2 * n, float(np.linalg.norm(hi - lo)) + 1e-9)
         if extra:
             bl = np.concatenate([bl[: 2 * n], [-_BIG]])
             bu = np.concatenate([bu, [_BIG]])
@@ -338,10 +353,11 @@ class CoupledQP:
         g_lo: NDArray[np.float64],
         g_hi: NDArray[np.float64],
         room: NDArray[np.float64],
+        q: NDArray[np.float64],
     ) -> tuple[NDArray[np.float64] | None, tuple[float, float, float], int]:
-        d = nominal - u_ref
+        d = (nominal - u_ref) @ q  # ‖Q z − Δξ‖ = ‖z − QᵀΔξ‖
         g = np.concatenate([-d, d])
-        cons = self._constraints(u_ref, lo, hi, g_lo, g_hi, room, 0, None)
+        cons = self._constraints(u_ref, lo, hi, g_lo, g_hi, room, 0, None, q)
         return self._run(0, self._h, g, cons)
 
     def _fallback(
@@ -356,32 +372,41 @@ class CoupledQP:
         scale: NDArray[np.float64],
         t0: float,
         iters: int,
+        q: NDArray[np.float64],
     ) -> CoupledSolution:
         """The candidate with the smallest verified largest scaled violation."""
         n = self.n
         cands = [np.minimum(np.maximum(u_ref, lo), hi)]  # hold the last input
         dlo, dhi = lo - u_ref, hi - u_ref
-        for r in range(room.shape[0]):  # full braking against row r: each joint's best end
-            at_lo = np.maximum(g_lo[r] * dlo, g_hi[r] * dlo)
-            at_hi = np.maximum(g_lo[r] * dhi, g_hi[r] * dhi)
-            du = np.where(at_lo < at_hi, dlo, dhi)
-            du = np.where(np.minimum(at_lo, at_hi) < 0.0, du, 0.0)
+        for r in range(room.shape[0]):
+            if q is self._eye:  # full braking against row r: each joint's best end
+                at_lo = np.maximum(g_lo[r] * dlo, g_hi[r] * dlo)
+                at_hi = np.maximum(g_lo[r] * dhi, g_hi[r] * dhi)
+                du = np.where(at_lo < at_hi, dlo, dhi)
+                du = np.where(np.minimum(at_lo, at_hi) < 0.0, du, 0.0)
+            else:  # along the basis axis whose coefficient is sign-definite for row r
+                axis = int(np.argmax(np.where(g_lo[r] > 0, g_lo[r], np.where(g_hi[r] < 0, -g_hi[r], 0.0))))
+                sign = -1.0 if g_lo[r, axis] > 0 else 1.0
+                step = sign * q[:, axis]
+                with np.errstate(divide="ignore", invalid="ignore"):
+                    t = np.where(step > 0, dhi / step, np.where(step < 0, dlo / step, np.inf))
+                du = max(float(t.min()), 0.0) * step
             cands.append(np.minimum(np.maximum(u_ref + du, lo), hi))
         g = np.zeros(2 * n + 1)
         g[-1] = 1.0
-        cons = self._constraints(u_ref, lo, hi, g_lo, g_hi, room, 1, scale)
+        cons = self._constraints(u_ref, lo, hi, g_lo, g_hi, room - _TIGHTEN * scale, 1, scale, q)
         x, info, it = self._run(1, self._h_lp, g, cons)
         iters += it
         if x is not None:
-            cands.append(np.minimum(np.maximum(u_ref + self._split @ x[: 2 * n], lo), hi))
-        best_u, best_v, best_k = cands[0], math.inf, 0
-        for k, u in enumerate(cands):
-            v = float(np.max((worst_case(g_lo, g_hi, u - u_ref) - room) / scale))
+            cands.append(np.minimum(np.maximum(u_ref + q @ (self._split @ x[: 2 * n]), lo), hi))
+        best_u, best_v = cands[0], math.inf
+        for u in cands:
+            v = float(np.max((worst_case(g_lo, g_hi, (u - u_ref) @ q) - room) / scale))
             if v < best_v - 1e-12:
-                best_u, best_v, best_k = u, v, k
-        slack = room - worst_case(g_lo, g_hi, best_u - u_ref)
+                best_u, best_v = u, v
+        slack = room - worst_case(g_lo, g_hi, (best_u - u_ref) @ q)
         # a feasible candidate (the QP's answer could not be verified) is not "infeasible"
-        status: SolutionStatus = "infeasible" if best_v > 0.0 else "optimal"
+        status: SolutionStatus = "infeasible" if best_v > ROW_TOL else "optimal"
         return CoupledSolution(
             best_u, status, "maxmin", slack, slack <= 1e-7 * scale, max(best_v, 0.0),
             *info, iters, time.perf_counter() - t0, True,
