@@ -33,7 +33,7 @@ from __future__ import annotations
 import math
 from collections.abc import Callable
 from dataclasses import dataclass, field
-from typing import Literal, NamedTuple, Union
+from typing import Literal, NamedTuple
 
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
@@ -57,7 +57,7 @@ SphereKeep = Literal["outside", "inside"]
 SPHERE_KEEPS: tuple[str, ...] = ("outside", "inside")
 """Valid ``keep`` of :class:`Sphere`."""
 
-Offset = Union[float, Callable[[NDArray[np.float64]], ArrayLike]]
+Offset = float | Callable[[NDArray[np.float64]], ArrayLike]
 """A bound in metres: a number, or a callable of time t (s) returning metres (vectorised over
 an array of t, or called once per sample when it is not)."""
 
@@ -117,7 +117,7 @@ def _evaluate_offset(offset: Offset, times: NDArray[np.float64], owner: str) -> 
         return np.full(times.shape, float(offset))
     try:
         out = np.asarray(offset(times), dtype=np.float64)
-    except Exception:  # noqa: BLE001 - a scalar-only callable: evaluate it per sample below
+    except Exception:
         out = None
     if out is None or out.shape != times.shape:
         try:
@@ -148,7 +148,9 @@ class Constraint:
     site: str
     n_rows: int
 
-    def geometry(self, p: NDArray[np.float64], pdot: NDArray[np.float64], pdot_margin: float) -> RowGeometry:
+    def geometry(
+        self, p: NDArray[np.float64], pdot: NDArray[np.float64], pdot_margin: float
+    ) -> RowGeometry:
         """φ, ∇φ and the curvature bound at site position p (m) and velocity ṗ̂ (m/s), the true
         velocity being within ``pdot_margin`` (m/s) of ṗ̂."""
         raise NotImplementedError
@@ -209,7 +211,9 @@ class HalfSpace(Constraint):
         nv = _vector3(self.normal, "normal", owner)
         length = float(np.linalg.norm(nv))
         if not length > 1e-12:
-            raise ConfigurationError(f"{owner}: normal must have a non-zero length, got {self.normal!r}")
+            raise ConfigurationError(
+                f"{owner}: normal must have a non-zero length, got {self.normal!r}"
+            )
         unit = nv / length
         unit.flags.writeable = False
         object.__setattr__(self, "normal", unit)
@@ -218,7 +222,9 @@ class HalfSpace(Constraint):
             object.__setattr__(self, "offset", _number(self.offset, "offset", owner))
         object.__setattr__(self, "site", _site(self.site, owner))
 
-    def geometry(self, p: NDArray[np.float64], pdot: NDArray[np.float64], pdot_margin: float) -> RowGeometry:
+    def geometry(
+        self, p: NDArray[np.float64], pdot: NDArray[np.float64], pdot_margin: float
+    ) -> RowGeometry:
         n = self.normal  # type: ignore[assignment]
         return RowGeometry(np.array([float(n @ p)]), n[None, :], np.zeros(1))
 
@@ -228,7 +234,9 @@ class HalfSpace(Constraint):
 
     def __repr__(self) -> str:
         off = "<callable>" if callable(self.offset) else f"{self.offset!r}"
-        return f"HalfSpace(normal={tuple(np.round(self.normal, 6))}, offset={off}, site={self.site!r})"  # type: ignore[arg-type]
+        return (
+            f"HalfSpace(normal={tuple(np.round(self.normal, 6))}, offset={off}, site={self.site!r})"  # type: ignore[arg-type]
+        )
 
 
 @dataclass(frozen=True, eq=False)
@@ -265,7 +273,9 @@ class Sphere(Constraint):
             )
         object.__setattr__(self, "site", _site(self.site, owner))
 
-    def geometry(self, p: NDArray[np.float64], pdot: NDArray[np.float64], pdot_margin: float) -> RowGeometry:
+    def geometry(
+        self, p: NDArray[np.float64], pdot: NDArray[np.float64], pdot_margin: float
+    ) -> RowGeometry:
         d = p - self.center  # type: ignore[operator]
         dist = float(math.sqrt(d @ d))
         if dist < 1e-9:  # at the centre every direction is a normal: take one, curvature worst
@@ -316,7 +326,9 @@ class Box(Constraint):
             try:
                 a = np.array(value, dtype=np.float64).reshape(-1)
             except (TypeError, ValueError):
-                raise ConfigurationError(f"{owner}: {what} must be 3 numbers (m), got {value!r}") from None
+                raise ConfigurationError(
+                    f"{owner}: {what} must be 3 numbers (m), got {value!r}"
+                ) from None
             if a.shape != (3,) or np.isnan(a).any() or isinstance(value, str | bytes):
                 raise ConfigurationError(f"{owner}: {what} must be 3 numbers (m), got {value!r}")
             a.flags.writeable = False
@@ -343,7 +355,9 @@ class Box(Constraint):
         object.__setattr__(self, "_beta", np.array([r[1] for r in rows]))
         object.__setattr__(self, "n_rows", len(rows))
 
-    def geometry(self, p: NDArray[np.float64], pdot: NDArray[np.float64], pdot_margin: float) -> RowGeometry:
+    def geometry(
+        self, p: NDArray[np.float64], pdot: NDArray[np.float64], pdot_margin: float
+    ) -> RowGeometry:
         g = self._grad  # type: ignore[attr-defined]
         return RowGeometry(g @ p, g, np.zeros(self.n_rows))
 
@@ -355,7 +369,7 @@ class Box(Constraint):
         return f"Box(lower={tuple(self.lower)}, upper={tuple(self.upper)}, site={self.site!r})"  # type: ignore[arg-type]
 
 
-TaskConstraint = Union[HalfSpace, Sphere, Box]
+TaskConstraint = HalfSpace | Sphere | Box
 """The task-space constraints of this module."""
 
 

@@ -12,10 +12,12 @@ Identification (:func:`identify_coupled_gain`) extends the joint filter's output
 regression (:func:`safety_filter.estimation.identify_gain`) to all joints' inputs: per output
 joint i and window, the measured position of joint i is regressed on the double integrals of
 *every* joint's applied input and a cubic in time (start position, velocity, a linearly
-drifting residual acceleration). Only inputs are regressors, so the filter's corrections, which
-depend on past noise, do not bias the estimate (closed-loop identification); the input effect
-is measured beyond the cubic (Frisch–Waugh), and windows are used only where joint i keeps
-moving one way (dry friction is then a constant the cubic absorbs).
+drifting residual acceleration) and the double integral of sign(v_i) (joint i's dry friction,
+which turns with the motion). The inputs are the regressors whose coefficients are kept, so the
+filter's corrections, which depend on past noise, do not bias them (closed-loop
+identification); the input effect is measured beyond the cubic (Frisch–Waugh), and windows are
+used only where joint i moves (beyond ``min_speed``) in at least 80 % of the samples: a stuck
+joint hides the inputs' effect behind stiction.
 
 Confidence, honestly:
 
@@ -199,39 +201,52 @@ def identify_coupled_gain(
     for i in range(n):
         v_min = max(min_speed, 5.0 * math.sqrt(2.0) * sig[i] / (10.0 * dt))
         vi = va[:, :, i]
-        one_way = (vi.min(axis=1) > v_min) | (vi.max(axis=1) < -v_min)
-        sel = np.flatnonzero(one_way)
+        # joint i moving (beyond v_min) in at least 80 % of the window: a reversal is allowed,
+        # its dry friction is a regressor (the double integral of sign(v_i)); a joint stuck for
+        # longer hides the inputs' effect behind stiction
+        slow = (np.abs(vi) <= v_min).mean(axis=1)
+        sel = np.flatnonzero(slow <= 0.2)
         if sel.size < min_windows:
             wins[i] = sel.size
             continue
-        nm = nmat[sel]
+        fr = np.cumsum(np.cumsum(np.sign(vi[sel]), axis=1), axis=1) * (dt * dt)
+        rf = fr - np.einsum("st,wt->ws", proj, fr)
+        # the friction column informs only where the sign changes (else it is in the cubic)
+        f_live = np.einsum("wt,wt->w", rf, rf) > 1e-12 * np.einsum("wt,wt->w", fr, fr)
+        rf = rf * f_live[:, None]
+        x = np.concatenate([ru[sel], rf[:, :, None]], axis=2)  # (m, w, n + 1)
+        nm = np.einsum("wti,wtj->wij", x, x)
         # an input whose response is rounding beyond the cubic informs nothing in this window
-        live = np.einsum("wii->wi", nm) > 1e-12 * scale[sel]
+        live = np.concatenate(
+            [np.einsum("wii->wi", nmat[sel]) > 1e-12 * scale[sel], f_live[:, None]], axis=1
+        )
         nm = nm * live[:, :, None] * live[:, None, :]
-        rhs = np.einsum("wti,wt->wi", ru[sel], ry[sel, :, i]) * live
+        x = x * live[:, None, :]
+        rhs = np.einsum("wti,wt->wi", x, ry[sel, :, i])
         # two passes: unweighted, then weighted by each window's residual variance
         s2 = np.ones(sel.size)
         for _ in range(2):
             a_inf = np.einsum("w,wij->ij", 1.0 / s2, nm)
             a_inv = _inverse_information(a_inf)
-            gi = a_inv @ np.einsum("w,wi->i", 1.0 / s2, rhs)
-            res = ry[sel, :, i] - np.einsum("wtj,j->wt", ru[sel] * live[:, None, :], gi)
-            s2 = np.maximum(np.einsum("wt,wt->w", res, res) / max(w - 4 - n, 1), 1e-300)
+            theta = a_inv @ np.einsum("w,wi->i", 1.0 / s2, rhs)
+            res = ry[sel, :, i] - np.einsum("wtj,j->wt", x, theta)
+            s2 = np.maximum(np.einsum("wt,wt->w", res, res) / max(w - 5 - n, 1), 1e-300)
         m = sel.size
-        score = (rhs - np.einsum("wij,j->wi", nm, gi)) / s2[:, None]
+        score = (rhs - np.einsum("wij,j->wi", nm, theta)) / s2[:, None]
         meat = score.T @ score * (m / (m - 1))
         v_rob = a_inv @ meat @ a_inv
-        d_model = np.diag(a_inv)
-        d_rob = np.maximum(np.diag(v_rob), d_model)
+        d_model = np.diag(a_inv)[:n]
+        d_rob = np.maximum(np.diag(v_rob)[:n], d_model)
         # G varies with q: the between-window variance beyond the noise, so the interval
         # covers the G of a new window, not only the mean's
         d_pred = d_rob + m * np.maximum(d_rob - d_model, 0.0)
         uninformed = d_model >= 0.1 * _NO_INFO
+        gi = theta[:n]
         g[i] = gi
         se[i] = np.where(uninformed, np.inf, np.sqrt(d_pred))
         wins[i] = m
         # the residual acceleration of each window: the cubic of y - ĝ·response, at either end
-        coef = (yy[sel, :, i] - np.einsum("wtj,j->wt", pos[sel] * live[:, None, :], gi)) @ pinv.T
+        coef = (yy[sel, :, i] - np.einsum("wtj,j->wt", pos[sel] * live[:, None, :n], gi)) @ pinv.T
         c0 = 2.0 * coef[:, 2] * acc_scale
         c1 = (2.0 * coef[:, 2] + 6.0 * coef[:, 3]) * acc_scale
         spread = confidence * c_prec * np.sqrt(s2)
@@ -269,6 +284,8 @@ class CoupledGainModel:
         refit_interval: steps between refits in the first iteration.
         window: samples per window (``window // 2`` for the refits inside an iteration).
         delay: input delay (steps).
+        min_speed: see :func:`identify_coupled_gain` (rad/s).
+        history: how many past iterations the refits pool.
     """
 
     def __init__(
@@ -281,6 +298,8 @@ class CoupledGainModel:
         refit_interval: int = 500,
         window: int = 400,
         delay: int = 0,
+        min_speed: float = 0.02,
+        history: int = 2,
     ) -> None:
         lo, hi = (float(x) for x in gain_range)
         if not 0.0 < lo < hi < math.inf:
@@ -288,13 +307,16 @@ class CoupledGainModel:
         if isinstance(refit_interval, bool) or not (
             isinstance(refit_interval, int | np.integer) and refit_interval >= 50
         ):
-            raise ConfigurationError(f"refit_interval must be an integer >= 50, got {refit_interval!r}")
+            raise ConfigurationError(
+                f"refit_interval must be an integer >= 50, got {refit_interval!r}"
+            )
         if isinstance(window, bool) or not (isinstance(window, int | np.integer) and window >= 20):
             raise ConfigurationError(f"window must be an integer >= 20 samples, got {window!r}")
         self.n, self.dt = int(n), float(dt)
         self.gain_range = (lo, hi)
         self.confidence = float(confidence)
         self.refit_interval, self.window, self.delay = int(refit_interval), int(window), int(delay)
+        self.min_speed, self.history = float(min_speed), int(history)
         self.identified = np.zeros(self.n, dtype=bool)
         self.c_max, self.c_min = np.zeros(self.n), np.zeros(self.n)
         self._g_lo = np.full((self.n, self.n), -np.inf)
@@ -347,7 +369,9 @@ class CoupledGainModel:
         u_min: NDArray[np.float64],
         u_max: NDArray[np.float64],
         critical: int | None = None,
-    ) -> tuple[NDArray[np.float64], NDArray[np.float64], NDArray[np.float64] | None, NDArray[np.float64]]:
+    ) -> tuple[
+        NDArray[np.float64], NDArray[np.float64], NDArray[np.float64] | None, NDArray[np.float64]
+    ]:
         """What the rows c (R, n) can rely on.
 
         G lies both in its elementwise interval (identified rows, the prior's PD bound
@@ -401,7 +425,9 @@ class CoupledGainModel:
         self._has_next = False
         self._steps = 0
 
-    def record(self, position: list[float] | NDArray[np.float64], u: list[float] | NDArray[np.float64]) -> bool:
+    def record(
+        self, position: list[float] | NDArray[np.float64], u: list[float] | NDArray[np.float64]
+    ) -> bool:
         """Step k's measured positions (rad) and the input sent (N·m); True when a refit changed
         the estimates."""
         self._rec_y.append(list(position))
@@ -421,7 +447,7 @@ class CoupledGainModel:
         seg = self._current_segment()
         if seg is not None:
             self._segments.append(seg)
-            del self._segments[:-2]
+            del self._segments[: -self.history]
         self._rec_y, self._rec_u = [], []
         return self._refit(partial=False)
 
@@ -448,6 +474,7 @@ class CoupledGainModel:
             window=self.window // 2 if partial else self.window,
             noise=self.noise,
             confidence=self.confidence,
+            min_speed=self.min_speed,
         )
         self.last_fit = fit
         k = self.confidence

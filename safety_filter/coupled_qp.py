@@ -113,7 +113,14 @@ def project_one_row(
         return x0[0]
     with np.errstate(divide="ignore", invalid="ignore"):
         cand = np.concatenate(
-            [d / g_hi, d / g_lo, (d - dlo) / g_hi, (d - dlo) / g_lo, (d - dhi) / g_hi, (d - dhi) / g_lo]
+            [
+                d / g_hi,
+                d / g_lo,
+                (d - dlo) / g_hi,
+                (d - dlo) / g_lo,
+                (d - dhi) / g_hi,
+                (d - dhi) / g_lo,
+            ]
         )
     cand = np.unique(cand[np.isfinite(cand) & (cand > 0.0)])
     if cand.size == 0:
@@ -128,7 +135,10 @@ def project_one_row(
     # F is linear between consecutive breakpoints
     lam = lam_hi if f_lo == f_hi else lam_lo + (f_lo - room) / (f_lo - f_hi) * (lam_hi - lam_lo)
     x, f = at(np.array([min(lam, lam_hi)]))
-    return x[0] if f[0] <= room else xs[i]
+    # the interpolated λ meets the row up to rounding; the caller's exact check has the same
+    # relative tolerance
+    tol = 1e-12 * (abs(room) + float(np.abs(g_hi).sum() + np.abs(g_lo).sum()))
+    return x[0] if f[0] <= room + tol else xs[i]
 
 
 @dataclass(frozen=True)
@@ -174,10 +184,14 @@ class CoupledQP:
         eps_abs: proxsuite's absolute tolerance.
     """
 
-    def __init__(self, n: int, max_rows: int, *, max_iter: int = 200, eps_abs: float = 1e-9) -> None:
+    def __init__(
+        self, n: int, max_rows: int, *, max_iter: int = 200, eps_abs: float = 1e-9
+    ) -> None:
         if isinstance(n, bool) or not (isinstance(n, int | np.integer) and n >= 1):
             raise ConfigurationError(f"n must be a positive integer, got {n!r}")
-        if isinstance(max_rows, bool) or not (isinstance(max_rows, int | np.integer) and max_rows >= 1):
+        if isinstance(max_rows, bool) or not (
+            isinstance(max_rows, int | np.integer) and max_rows >= 1
+        ):
             raise ConfigurationError(f"max_rows must be a positive integer, got {max_rows!r}")
         import proxsuite  # the coupled rows need it; the separable core does not
 
@@ -249,7 +263,9 @@ class CoupledQP:
         violated = np.flatnonzero(slack0 < -tol)
         if violated.size == 1 and basis is None:
             k = int(violated[0])
-            x1 = project_one_row(nominal - u_ref, lo - u_ref, hi - u_ref, g_lo[k], g_hi[k], float(room[k]))
+            x1 = project_one_row(
+                nominal - u_ref, lo - u_ref, hi - u_ref, g_lo[k], g_hi[k], float(room[k])
+            )
             if x1 is not None:
                 u = np.minimum(np.maximum(u_ref + x1, lo), hi)
                 slack = room - worst_case(g_lo, g_hi, u - u_ref)
@@ -263,7 +279,9 @@ class CoupledQP:
             best = self._best_rows(g_lo, g_hi, u_ref, lo, hi)
             if (best - room > tol).any():
                 return self._fallback(nominal, u_ref, lo, hi, g_lo, g_hi, room, scale, t0, 0, q)
-        x, info, iters = self._solve_qp(nominal, u_ref, lo, hi, g_lo, g_hi, room - _TIGHTEN * scale, q)
+        x, info, iters = self._solve_qp(
+            nominal, u_ref, lo, hi, g_lo, g_hi, room - _TIGHTEN * scale, q
+        )
         if x is not None:
             u = np.minimum(np.maximum(u_ref + q @ (self._split @ x), lo), hi)
             slack = room - worst_case(g_lo, g_hi, (u - u_ref) @ q)
@@ -289,7 +307,9 @@ class CoupledQP:
         zero_in = (dlo <= 0.0) & (dhi >= 0.0)
         at_lo = np.maximum(g_lo * dlo, g_hi * dlo)
         at_hi = np.maximum(g_lo * dhi, g_hi * dhi)
-        per = np.where(zero_in[None, :], np.minimum(0.0, np.minimum(at_lo, at_hi)), np.minimum(at_lo, at_hi))
+        per = np.where(
+            zero_in[None, :], np.minimum(0.0, np.minimum(at_lo, at_hi)), np.minimum(at_lo, at_hi)
+        )
         return per.sum(axis=1)
 
     def _constraints(
@@ -327,7 +347,13 @@ class CoupledQP:
             bu = np.concatenate([bu, [_BIG]])
         return c, low, up, bl, bu
 
-    def _run(self, which: int, h: NDArray[np.float64], g: NDArray[np.float64], cons: tuple[NDArray[np.float64], ...]) -> tuple[NDArray[np.float64] | None, tuple[float, float, float], int]:
+    def _run(
+        self,
+        which: int,
+        h: NDArray[np.float64],
+        g: NDArray[np.float64],
+        cons: tuple[NDArray[np.float64], ...],
+    ) -> tuple[NDArray[np.float64] | None, tuple[float, float, float], int]:
         qp = self._qp if which == 0 else self._lp
         c, low, up, bl, bu = cons
         if not self._init[which]:
@@ -385,7 +411,9 @@ class CoupledQP:
                 du = np.where(at_lo < at_hi, dlo, dhi)
                 du = np.where(np.minimum(at_lo, at_hi) < 0.0, du, 0.0)
             else:  # along the basis axis whose coefficient is sign-definite for row r
-                axis = int(np.argmax(np.where(g_lo[r] > 0, g_lo[r], np.where(g_hi[r] < 0, -g_hi[r], 0.0))))
+                axis = int(
+                    np.argmax(np.where(g_lo[r] > 0, g_lo[r], np.where(g_hi[r] < 0, -g_hi[r], 0.0)))
+                )
                 sign = -1.0 if g_lo[r, axis] > 0 else 1.0
                 step = sign * q[:, axis]
                 with np.errstate(divide="ignore", invalid="ignore"):

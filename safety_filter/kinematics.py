@@ -96,7 +96,9 @@ class FiniteDifferenceKinematics:
         missing = [s for s in self.sites if s not in reach]
         if missing:
             raise ConfigurationError(f"reach is missing the sites {missing}; sites: {self.sites}")
-        self._reach = {s: np.asarray(reach[s], dtype=np.float64).reshape(self.n) for s in self.sites}
+        self._reach = {
+            s: np.asarray(reach[s], dtype=np.float64).reshape(self.n) for s in self.sites
+        }
         self._fk = fk
         self.step = float(step)
 
@@ -111,9 +113,9 @@ class FiniteDifferenceKinematics:
             if s not in here:
                 raise ConfigurationError(f"unknown site {s!r}; sites: {', '.join(self.sites)}")
             p, jac = (np.asarray(x, dtype=np.float64) for x in here[s])
-            jd = (np.asarray(plus[s][1], dtype=np.float64) - np.asarray(minus[s][1], dtype=np.float64)) / (
-                2.0 * self.step
-            )
+            jd = (
+                np.asarray(plus[s][1], dtype=np.float64) - np.asarray(minus[s][1], dtype=np.float64)
+            ) / (2.0 * self.step)
             out[s] = SitePoint(p, jac, jd @ v)
         return out
 
@@ -161,10 +163,14 @@ class MujocoKinematics:
                 if j not in names:
                     raise ConfigurationError(f"unknown joint {j!r}; the model's joints: {names}")
                 ids.append(names.index(j))
-            elif isinstance(j, int | np.integer) and not isinstance(j, bool) and 0 <= j < len(names):
+            elif (
+                isinstance(j, int | np.integer) and not isinstance(j, bool) and 0 <= j < len(names)
+            ):
                 ids.append(int(j))
             else:
-                raise ConfigurationError(f"joint {j!r} is not a joint of the model; joints: {names}")
+                raise ConfigurationError(
+                    f"joint {j!r} is not a joint of the model; joints: {names}"
+                )
         hinge, slide = mujoco.mjtJoint.mjJNT_HINGE, mujoco.mjtJoint.mjJNT_SLIDE
         for i in ids:
             if int(m.jnt_type[i]) not in (int(hinge), int(slide)):  # type: ignore[attr-defined]

@@ -31,7 +31,9 @@ class MujocoOracleGain:
         relative: the interval's half-width relative to |G| per entry.
     """
 
-    def __init__(self, model: Any, data: Any, dofs: NDArray[np.intp], relative: float = 0.01) -> None:
+    def __init__(
+        self, model: Any, data: Any, dofs: NDArray[np.intp], relative: float = 0.01
+    ) -> None:
         import mujoco
 
         self._mj = mujoco
@@ -63,7 +65,9 @@ class MujocoOracleGain:
         fric = np.abs(g) @ np.asarray(self.model.dof_frictionloss)[self.dofs]
         self.c_max, self.c_min = r + fric, r - fric
 
-    def row_interval(self, c: NDArray[np.float64]) -> tuple[NDArray[np.float64], NDArray[np.float64]]:
+    def row_interval(
+        self, c: NDArray[np.float64]
+    ) -> tuple[NDArray[np.float64], NDArray[np.float64]]:
         """``(g_lo, g_hi)`` of ``g = cᵀ M(q)⁻¹`` for rows c (R, n)."""
         self._update()
         mid, rad = c @ self.g_mid, np.abs(c) @ self.g_rad

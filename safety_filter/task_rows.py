@@ -30,7 +30,7 @@ At the data model's prior the rows' coefficient intervals are on a rotated input
 
 from __future__ import annotations
 
-import math
+import itertools
 from collections.abc import Sequence
 from typing import NamedTuple, Protocol
 
@@ -56,7 +56,9 @@ class GainBounds(Protocol):
         u_min: NDArray[np.float64],
         u_max: NDArray[np.float64],
         critical: int | None = None,
-    ) -> tuple[NDArray[np.float64], NDArray[np.float64], NDArray[np.float64] | None, NDArray[np.float64]]:
+    ) -> tuple[
+        NDArray[np.float64], NDArray[np.float64], NDArray[np.float64] | None, NDArray[np.float64]
+    ]:
         """``(g_lo, g_hi, basis, decel)`` for rows c (R, n): the coefficient intervals (on
         ``basisᵀΔu``, or Δu when basis is None) and the certain deceleration per row."""
         ...
@@ -174,7 +176,10 @@ class TaskSpaceRows:
                 raise ConfigurationError(
                     f"{c!r}: unknown site {c.site!r}; the kinematics' sites: {', '.join(served)}"
                 )
-        for name, val in (("braking_fraction", braking_fraction), ("envelope_fraction", envelope_fraction)):
+        for name, val in (
+            ("braking_fraction", braking_fraction),
+            ("envelope_fraction", envelope_fraction),
+        ):
             if not 0.0 < val <= 1.0:
                 raise ConfigurationError(f"{name} must be in (0, 1], got {val!r}")
         if braking_fraction + envelope_fraction > 1.0:
@@ -184,7 +189,10 @@ class TaskSpaceRows:
         self.dt = float(dt)
         self.u_min = np.asarray(u_min, dtype=np.float64).reshape(self.n)
         self.u_max = np.asarray(u_max, dtype=np.float64).reshape(self.n)
-        self.braking_fraction, self.envelope_fraction = float(braking_fraction), float(envelope_fraction)
+        self.braking_fraction, self.envelope_fraction = (
+            float(braking_fraction),
+            float(envelope_fraction),
+        )
         self.slope, self.alpha2, self.floor = float(slope), float(alpha2), float(deceleration_floor)
         self.sites = tuple(dict.fromkeys(c.site for c in self.constraints))
         counts = [c.n_rows for c in self.constraints]
@@ -192,7 +200,7 @@ class TaskSpaceRows:
         self.row_of = np.repeat(np.arange(len(self.constraints)), counts)
         """The constraint index of each row."""
         starts = np.concatenate([[0], np.cumsum(counts)])
-        self._slices = [slice(int(a), int(b)) for a, b in zip(starts[:-1], starts[1:], strict=True)]
+        self._slices = [slice(int(a), int(b)) for a, b in itertools.pairwise(starts)]
         self._beta = np.zeros((self.n_rows, 1))
         self._env = self._beta
         self._env_slope = np.zeros_like(self._beta)
@@ -238,7 +246,7 @@ class TaskSpaceRows:
         (None: all)."""
         sel = np.ones(len(self.constraints), dtype=bool) if rows is None else rows
         pts = self.kinematics(y, v, self.sites)
-        phi_l, grad_l, curv_l, c_l, jd_l, margin_l = [], [], [], [], [], []
+        phi_l, curv_l, c_l, jd_l, margin_l = [], [], [], [], []
         i0 = min(k, self._last)
         for i, con in enumerate(self.constraints):
             if not sel[i]:

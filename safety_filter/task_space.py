@@ -131,7 +131,9 @@ class TaskSpaceFilter:
         refit_interval: int = 500,
         gain_model: Any = None,
     ) -> None:
-        if isinstance(n_joints, bool) or not (isinstance(n_joints, int | np.integer) and n_joints >= 1):
+        if isinstance(n_joints, bool) or not (
+            isinstance(n_joints, int | np.integer) and n_joints >= 1
+        ):
             raise ConfigurationError(f"n_joints must be a positive integer, got {n_joints!r}")
         n = int(n_joints)
         if not (isinstance(dt, int | float) and math.isfinite(dt) and dt > 0):
@@ -139,16 +141,22 @@ class TaskSpaceFilter:
         self.n, self.dt = n, float(dt)
         self.u_min = np.broadcast_to(np.asarray(u_min, dtype=np.float64), (n,)).copy()
         self.u_max = np.broadcast_to(np.asarray(u_max, dtype=np.float64), (n,)).copy()
-        if not (np.isfinite(self.u_min).all() and np.isfinite(self.u_max).all()) or (
-            self.u_min >= self.u_max
-        ).any():
+        if (
+            not (np.isfinite(self.u_min).all() and np.isfinite(self.u_max).all())
+            or (self.u_min >= self.u_max).any()
+        ):
             raise ConfigurationError(f"need finite u_min < u_max per joint, got {u_min}, {u_max}")
         if getattr(kinematics, "n", n) != n:
-            raise ConfigurationError(f"the kinematics is for {kinematics.n} joints, the filter for {n}")
+            raise ConfigurationError(
+                f"the kinematics is for {kinematics.n} joints, the filter for {n}"
+            )
         self.constraints = validate_constraints(constraints)
         self.confidence = float(confidence)
         self.alpha2, self.slope = float(alpha2), float(slope)
-        self.braking_fraction, self.envelope_fraction = float(braking_fraction), float(envelope_fraction)
+        self.braking_fraction, self.envelope_fraction = (
+            float(braking_fraction),
+            float(envelope_fraction),
+        )
         self.floor = float(deceleration_floor)
         self.refit_interval = int(refit_interval)
         self.rows = TaskSpaceRows(
@@ -163,9 +171,12 @@ class TaskSpaceFilter:
         )  # fmt: skip
         self.gains: Any = (
             CoupledGainModel(
-                n, self.dt, gain_range=gain_range, confidence=self.confidence,
+                n,
+                self.dt,
+                gain_range=gain_range,
+                confidence=self.confidence,
                 refit_interval=self.refit_interval,
-            )  # fmt: skip
+            )
             if gain_model is None
             else gain_model
         )
@@ -175,10 +186,14 @@ class TaskSpaceFilter:
         self._running = False
 
     # ------------------------------------------------------------------ iteration life cycle
-    def start_iteration(self, horizon: int, position: ArrayLike, velocity: ArrayLike | None = None) -> None:
+    def start_iteration(
+        self, horizon: int, position: ArrayLike, velocity: ArrayLike | None = None
+    ) -> None:
         """Begin an iteration of ``horizon`` steps from the start state (rad, rad/s): the
         bounds are sampled on t_k = k·dt and their envelopes planned."""
-        if isinstance(horizon, bool) or not (isinstance(horizon, int | np.integer) and horizon >= 1):
+        if isinstance(horizon, bool) or not (
+            isinstance(horizon, int | np.integer) and horizon >= 1
+        ):
             raise ConfigurationError(f"horizon must be a positive number of steps, got {horizon!r}")
         _vector(position, self.n, "start position", InvalidMeasurementError)
         self.iteration += 1
@@ -239,8 +254,16 @@ class TaskSpaceFilter:
         xi = _vector(nominal, n, "nominal", InvalidNominalError)
         y = _vector(position, n, "position", InvalidMeasurementError)
         vs = None if velocity is None else _vector(velocity, n, "velocity", InvalidMeasurementError)
-        lo = self.u_min if lower is None else np.maximum(self.u_min, _vector(lower, n, "lower", ConfigurationError))
-        hi = self.u_max if upper is None else np.minimum(self.u_max, _vector(upper, n, "upper", ConfigurationError))
+        lo = (
+            self.u_min
+            if lower is None
+            else np.maximum(self.u_min, _vector(lower, n, "lower", ConfigurationError))
+        )
+        hi = (
+            self.u_max
+            if upper is None
+            else np.minimum(self.u_max, _vector(upper, n, "upper", ConfigurationError))
+        )
         if (lo > hi).any():
             raise ConfigurationError(f"the joint intervals are empty: lower {lo} > upper {hi}")
         self._k_next = k + 1

@@ -20,7 +20,8 @@ called proxsuite.
 
 Usage::
 
-    python -m scripts.bench_task_space --cases 12 --iterations 3 --out docs/benchmarks/task_space/safety.json
+    python -m scripts.bench_task_space --cases 12 --iterations 3 \
+        --out docs/benchmarks/task_space/safety.json
     python -m scripts.bench_task_space --cost --out docs/benchmarks/task_space/cost.json
 """
 
@@ -41,10 +42,10 @@ from numpy.typing import NDArray
 
 import panda_ilc_env  # noqa: F401  (registers PandaILC-v0)
 from safety_filter.constraints import Box, Constraint, HalfSpace, Sphere
+from safety_filter.errors import ConfigurationError
 from safety_filter.kinematics import MujocoKinematics
 from safety_filter.task_oracle import MujocoOracleGain
 from safety_filter.task_space import TaskSpaceFilter
-from safety_filter.errors import ConfigurationError
 
 __all__ = [
     "CONSTRAINT_KINDS",
@@ -58,7 +59,7 @@ __all__ = [
 
 CONSTRAINT_KINDS: tuple[str, ...] = ("wall", "moving", "sphere")
 POLICIES: tuple[str, ...] = ("pd", "push", "bang")
-KP, KD = 5.0, 1.0
+KP, KD = 2.0, 0.4
 """The PD tracker's gains (N·m/rad, N·m·s/rad), per joint, clipped to the box by the env."""
 
 
@@ -69,12 +70,16 @@ def make_env(duration: float) -> Any:
 
 def tool_path(env: Any) -> NDArray[np.float64]:
     """The tcp position (T+1, 3) along the reference (its forward kinematics)."""
-    kin = MujocoKinematics(env.model, [f"joint{j}" for j in env.joint_ids], env.initial_qpos, ("tcp",))
+    kin = MujocoKinematics(
+        env.model, [f"joint{j}" for j in env.joint_ids], env.initial_qpos, ("tcp",)
+    )
     zero = np.zeros(env.n_joints)
     return np.array([kin(q, zero, ("tcp",))["tcp"].p for q in np.asarray(env.task.reference)])
 
 
-def draw_constraint(rng: np.random.Generator, kind: str, path: NDArray[np.float64], dt: float) -> Constraint:
+def draw_constraint(
+    rng: np.random.Generator, kind: str, path: NDArray[np.float64], dt: float
+) -> Constraint:
     """A random constraint the reference's tool path crosses (the start at least 1 cm inside)."""
     p0 = path[0]
     for _ in range(1000):
@@ -90,7 +95,10 @@ def draw_constraint(rng: np.random.Generator, kind: str, path: NDArray[np.float6
                 return HalfSpace(normal=tuple(nrm), offset=off)
             speed = float(rng.uniform(0.005, 0.03))
             floor = float(s[0] + 0.01)
-            return HalfSpace(normal=tuple(nrm), offset=lambda t, o=off, v=speed, f=floor: np.maximum(o - v * t, f))
+            return HalfSpace(
+                normal=tuple(nrm),
+                offset=lambda t, o=off, v=speed, f=floor: np.maximum(o - v * t, f),
+            )
         if kind == "sphere":
             r = float(rng.uniform(0.03, 0.08))
             k = int(rng.integers(path.shape[0] // 4, path.shape[0]))
@@ -98,7 +106,9 @@ def draw_constraint(rng: np.random.Generator, kind: str, path: NDArray[np.float6
             if np.linalg.norm(p0 - c) > r + 0.01:
                 return Sphere(center=tuple(c), radius=r, keep="outside")
             continue
-        raise ConfigurationError(f"unknown constraint kind {kind!r}; valid: {', '.join(CONSTRAINT_KINDS)}")
+        raise ConfigurationError(
+            f"unknown constraint kind {kind!r}; valid: {', '.join(CONSTRAINT_KINDS)}"
+        )
     raise ConfigurationError(f"no {kind} found that the tool path crosses")
 
 
@@ -106,30 +116,45 @@ def make_filter(env: Any, constraints: Sequence[Constraint], oracle: bool) -> Ta
     """The task-space filter on the env's kinematics; ``oracle``: MuJoCo's M(q) as its model."""
     kin = MujocoKinematics(env.model, [f"joint{j}" for j in env.joint_ids], env.initial_qpos)
     tl = np.asarray(env.torque_limit, dtype=np.float64)
-    gain = MujocoOracleGain(env.model, env.data, env.model.jnt_dofadr[np.asarray(env.joint_ids) - 1]) if oracle else None
+    gain = (
+        MujocoOracleGain(env.model, env.data, env.model.jnt_dofadr[np.asarray(env.joint_ids) - 1])
+        if oracle
+        else None
+    )
     return TaskSpaceFilter(env.n_joints, env.dt, -tl, tl, constraints, kin, gain_model=gain)
 
 
-def _policy(name: str, env: Any, rng: np.random.Generator, push_dir: NDArray[np.float64]) -> Callable[[int, NDArray[np.float64], NDArray[np.float64]], NDArray[np.float64]]:
+def _policy(
+    name: str, env: Any, rng: np.random.Generator, push_dir: NDArray[np.float64]
+) -> Callable[[int, NDArray[np.float64], NDArray[np.float64]], NDArray[np.float64]]:
     tl = np.asarray(env.torque_limit, dtype=np.float64)
     ref = np.asarray(env.task.reference)
     dt = env.dt
     if name == "pd":
+
         def pd(k: int, q: NDArray[np.float64], v: NDArray[np.float64]) -> NDArray[np.float64]:
             k1 = min(k + 1, ref.shape[0] - 1)
             return np.clip(KP * (ref[k] - q) + KD * ((ref[k1] - ref[k]) / dt - v), -tl, tl)
+
         return pd
     if name == "push":
         u = tl * np.sign(push_dir)
         return lambda k, q, v: u
     if name == "bang":
-        state = {"u": tl * rng.choice([-1.0, 1.0], size=tl.size), "next": rng.exponential(150, size=tl.size)}
+        state = {
+            "u": tl * rng.choice([-1.0, 1.0], size=tl.size),
+            "next": rng.exponential(150, size=tl.size),
+        }
+
         def bang(k: int, q: NDArray[np.float64], v: NDArray[np.float64]) -> NDArray[np.float64]:
             flip = k >= state["next"]
             if flip.any():
                 state["u"] = np.where(flip, -state["u"], state["u"])
-                state["next"] = np.where(flip, k + rng.exponential(150, size=tl.size), state["next"])
+                state["next"] = np.where(
+                    flip, k + rng.exponential(150, size=tl.size), state["next"]
+                )
             return state["u"].copy()
+
         return bang
     raise ConfigurationError(f"unknown policy {name!r}; valid: {', '.join(POLICIES)}")
 
@@ -160,8 +185,18 @@ def run_case(
     geo = con.geometry(sp.p, np.zeros(3), 0.0)
     push_dir = geo.grad[0] @ sp.jac  # φ grows toward the constraint: push along c = ∇φ·J
     pol = _policy(policy, env, rng, push_dir)
-    beyond = (con.bound(np.arange(path.shape[0]) * env.dt)[0] - np.array([con.geometry(p, np.zeros(3), 0.0).phi[0] for p in path])) < 0
-    out: dict[str, Any] = {"kind": kind, "policy": policy, "seed": seed, "oracle": oracle, "constraint": repr(con), "iterations": []}
+    beyond = (
+        con.bound(np.arange(path.shape[0]) * env.dt)[0]
+        - np.array([con.geometry(p, np.zeros(3), 0.0).phi[0] for p in path])
+    ) < 0
+    out: dict[str, Any] = {
+        "kind": kind,
+        "policy": policy,
+        "seed": seed,
+        "oracle": oracle,
+        "constraint": repr(con),
+        "iterations": [],
+    }
     idx = np.asarray(env.joint_ids) - 1
     for it in range(iterations):
         if it > 0:
@@ -183,7 +218,10 @@ def run_case(
             truth.qpos[:] = env.data.qpos
             mujoco.mj_kinematics(env.model, truth)
             p = truth.site_xpos[sid]
-            margins[k] = float(con.bound(np.array([(k + 1) * env.dt]))[0, 0] - con.geometry(p, np.zeros(3), 0.0).phi[0])
+            margins[k] = float(
+                con.bound(np.array([(k + 1) * env.dt]))[0, 0]
+                - con.geometry(p, np.zeros(3), 0.0).phi[0]
+            )
             q = env.data.qpos[idx].copy()
             v = env.data.qvel[idx].copy()
         filt.observe_next(q)
@@ -210,9 +248,13 @@ def cost_benchmark(steps: int = 3000, seed: int = 0) -> dict[str, Any]:
     env = make_env(steps * 1e-3)
     env.reset(seed=seed)
     idx = np.asarray(env.joint_ids) - 1
-    kin = MujocoKinematics(env.model, [f"joint{j}" for j in env.joint_ids], env.initial_qpos, ("tcp",))
+    kin = MujocoKinematics(
+        env.model, [f"joint{j}" for j in env.joint_ids], env.initial_qpos, ("tcp",)
+    )
     p0 = kin(env.initial_qpos[idx], np.zeros(7), ("tcp",))["tcp"].p
-    box = Box(lower=(p0[0] - 0.05, p0[1] - 0.05, -np.inf), upper=(p0[0] + 0.05, p0[1] + 0.05, np.inf))
+    box = Box(
+        lower=(p0[0] - 0.05, p0[1] - 0.05, -np.inf), upper=(p0[0] + 0.05, p0[1] + 0.05, np.inf)
+    )
     filt = make_filter(env, [box], oracle=False)
     rng = np.random.default_rng(seed)
     wall: list[float] = []
@@ -247,7 +289,11 @@ def cost_benchmark(steps: int = 3000, seed: int = 0) -> dict[str, Any]:
         "steps": len(wall),
         "rows": box.n_rows,
         "joints": 7,
-        "wall_us": {"median": float(np.median(w)), "p99": float(np.percentile(w, 99)), "max": float(w.max())},
+        "wall_us": {
+            "median": float(np.median(w)),
+            "p99": float(np.percentile(w, 99)),
+            "max": float(w.max()),
+        },
         "cpu_us": {"median": float(np.median(c)), "p99": float(np.percentile(c, 99))},
         "proxsuite_solves": int(qp_steps),
         "steps_at_prior": int(held),
@@ -267,19 +313,33 @@ def main(argv: Sequence[str] | None = None) -> int:
     args = parser.parse_args(argv)
     from scripts.provenance import provenance
 
-    result: dict[str, Any] = {"provenance": provenance(["-m", "scripts.bench_task_space", *(argv or [])])}
+    result: dict[str, Any] = {
+        "provenance": provenance(["-m", "scripts.bench_task_space", *(argv or [])])
+    }
     if args.cases:
         cases = []
         for i in range(args.cases):
             for kind in CONSTRAINT_KINDS:
                 for pol in POLICIES:
                     for orc in (False, True) if args.oracle else (False,):
-                        r = run_case(kind, pol, args.seed + i, iterations=args.iterations, duration=args.duration, oracle=orc)
-                        last = r["iterations"][-1]
+                        r = run_case(
+                            kind,
+                            pol,
+                            args.seed + i,
+                            iterations=args.iterations,
+                            duration=args.duration,
+                            oracle=orc,
+                        )
+                        its = r["iterations"]
+                        past = sum(x["past_1e-4"] for x in its)
+                        worst = max(x["worst"] for x in its)
+                        closest = its[-1]["closest_where_reference_beyond"]
+                        prior = [x["prior_steps"] for x in its]
+                        fallback = [x["fallback_steps"] for x in its]
                         print(
-                            f"{kind:7s} {pol:5s} seed {args.seed + i} oracle={orc!s:5s} past={sum(x['past_1e-4'] for x in r['iterations'])} "
-                            f"worst={max(x['worst'] for x in r['iterations']):+.2e} closest(last)={last['closest_where_reference_beyond']:.4f} "
-                            f"prior={[x['prior_steps'] for x in r['iterations']]} fallback={[x['fallback_steps'] for x in r['iterations']]}",
+                            f"{kind:7s} {pol:5s} seed {args.seed + i} oracle={orc!s:5s} "
+                            f"past={past} worst={worst:+.2e} closest(last)={closest:.4f} "
+                            f"prior={prior} fallback={fallback}",
                             flush=True,
                         )
                         cases.append(r)
