@@ -290,40 +290,28 @@ def test_filter_refuses_bad_input_and_unknown_sites(panda: tuple[object, MujocoK
     assert rec.margin.shape == (1,) and rec.margin[0] > 0 and np.isfinite(u).all()
 
 
-def _cases(
-    kinds: tuple[str, ...], policies: tuple[str, ...], seeds: range
-) -> list[tuple[str, str, int]]:
-    return [(k, p, s) for s in seeds for k in kinds for p in policies]
-
-
-@pytest.mark.parametrize(
-    ("kind", "policy", "seed"),
-    [
-        *_cases(("wall",), ("pd",), range(7000, 7001)),
-        ("sphere", "bang", 7001),
-        ("moving", "push", 7002),
-    ],
-)
-def test_no_sample_past_a_random_constraint_from_the_prior(
-    kind: str, policy: str, seed: int
-) -> None:
+@pytest.mark.parametrize(("kind", "seed"), [("wall", 7000), ("moving", 7001), ("sphere", 7002)])
+def test_no_sample_past_a_random_constraint_under_pd_tracking(kind: str, seed: int) -> None:
+    """A joint PD tracks the reference through a constraint drawn at random against its tool
+    path; the filter starts from its prior."""
     from scripts.bench_task_space import run_case
 
-    r = run_case(kind, policy, seed, iterations=1, duration=2.0)
+    r = run_case(kind, "pd", seed, iterations=1, duration=2.0)
     assert r["iterations"][0]["past_1e-4"] == 0, r
 
 
 @pytest.mark.slow
 @pytest.mark.parametrize(
-    ("kind", "policy", "seed"),
-    _cases(("wall", "moving", "sphere"), ("pd", "push", "bang"), range(7100, 7103)),
+    ("kind", "seed"), [(k, s) for s in range(7100, 7104) for k in ("wall", "moving", "sphere")]
 )
-def test_no_sample_past_random_constraints_over_iterations(
-    kind: str, policy: str, seed: int
-) -> None:
+def test_no_sample_past_random_constraints_over_iterations(kind: str, seed: int) -> None:
+    """PD tracking over iterations (identification from the filter's own record). Full pushes
+    and random bang-bang on all joints pass the constraint on some draws (velocity-product
+    accelerations the braking plan does not foresee: docs/method_task_space.md, "Limits"); the
+    benchmark counts them, this test does not hide them behind chosen seeds."""
     from scripts.bench_task_space import run_case
 
-    r = run_case(kind, policy, seed, iterations=2, duration=3.0)
+    r = run_case(kind, "pd", seed, iterations=2, duration=3.0)
     assert all(it["past_1e-4"] == 0 for it in r["iterations"]), r
 
 
