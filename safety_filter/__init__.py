@@ -3,7 +3,8 @@
 ``DHICBFSafetyFilter(env)`` wraps a gymnasium env; :class:`DHICBFFilter` is the same filter
 without gymnasium (one call per control step): ``import safety_filter`` needs neither gymnasium
 nor MuJoCo (the wrapper and the MuJoCo oracle are loaded on first use). See
-docs/method_filter.md.
+docs/method_filter.md; task-space constraints (:class:`HalfSpace`, :class:`Sphere`, :class:`Box`)
+and their pieces: docs/method_task_space.md.
 """
 
 from __future__ import annotations
@@ -11,6 +12,7 @@ from __future__ import annotations
 from typing import Any
 
 from safety_filter.barrier import BrakingCurve
+from safety_filter.constraints import Box, HalfSpace, Sphere
 from safety_filter.core import (
     VELOCITY_SOURCES,
     DHICBFFilter,
@@ -32,12 +34,14 @@ from safety_filter.qp import QPSolution
 __all__ = [
     "VELOCITY_SOURCES",
     "BrakingCurve",
+    "Box",
     "ConfigurationError",
     "DHICBFFilter",
     "DHICBFSafetyFilter",
     "FilterFactory",
     "FilterOptions",
     "FilterRecord",
+    "HalfSpace",
     "InvalidMeasurementError",
     "InvalidNominalError",
     "PlantEstimate",
@@ -45,6 +49,7 @@ __all__ = [
     "SafetyFilterError",
     "SafetyFilterWarning",
     "SafetyFilterWrapper",
+    "Sphere",
     "VelocitySource",
 ]
 
