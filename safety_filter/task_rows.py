@@ -37,7 +37,7 @@ from typing import NamedTuple, Protocol
 import numpy as np
 from numpy.typing import NDArray
 
-from safety_filter.barrier import braking_alpha, braking_inverse
+from safety_filter.barrier import BrakingCurve
 from safety_filter.constraints import Constraint, validate_constraints
 from safety_filter.envelope import upper_envelope
 from safety_filter.errors import ConfigurationError
@@ -94,13 +94,17 @@ def barrier_room(
     Returns:
         ``(h, Γ_1, room)``: h = e0 − φ_w, Γ_1, and the room (units/s²) for ``g·Δu``.
     """
-    h0 = a_brake / (2.0 * kappa * kappa)
     h = e0 - phi_w
-    g1 = slope0 - phid_w + braking_alpha(h, a_brake, h0)
     base = phi_w + dt * phid_w + dt * dt * phidd
-    # inside the safe set the exponential decay of Γ_1; outside it Γ_1(k+1) >= 0 at once
-    target = np.where(g1 > 0.0, (1.0 - alpha2 * dt) * g1, 0.0) + h / dt
-    need = braking_inverse(target, a_brake, h0, dt)
+    g1 = np.empty_like(h)
+    need = np.empty_like(h)
+    a2 = 1.0 - alpha2 * dt
+    for r in range(h.shape[0]):  # a few rows: the joint filter's scalar curve, one source
+        curve = BrakingCurve.make(float(a_brake[r]), kappa)
+        g = float(slope0[r] - phid_w[r]) + curve.alpha(float(h[r]))
+        g1[r] = g
+        # inside the safe set the exponential decay of Γ_1; outside it Γ_1(k+1) >= 0 at once
+        need[r] = curve.inverse((a2 * g if g > 0.0 else 0.0) + float(h[r]) / dt, dt)
     return h, g1, (e1 - need - base) / (dt * dt)
 
 

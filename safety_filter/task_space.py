@@ -36,7 +36,9 @@ from safety_filter.coupled_model import CoupledGainModel
 from safety_filter.coupled_qp import CoupledQP
 from safety_filter.errors import ConfigurationError, InvalidMeasurementError, InvalidNominalError
 from safety_filter.kinematics import Kinematics
-from safety_filter.model import DataDrivenModel
+from safety_filter.model import DataDrivenModel, StepArrays
+from safety_filter.options import FilterOptions
+from safety_filter.step import COUNTERS, CURVE_BRAKING, StepConfig, StepResult, observe
 from safety_filter.task_rows import RowSet, TaskSpaceRows
 
 __all__ = ["TaskSpaceFilter", "TaskSpaceRecord"]
@@ -164,11 +166,19 @@ class TaskSpaceFilter:
             braking_fraction=braking_fraction, envelope_fraction=envelope_fraction, slope=slope,
             alpha2=alpha2, deceleration_floor=deceleration_floor,
         )  # fmt: skip
-        self.observer = DataDrivenModel(
-            n, self.dt, gain_range=gain_range, confidence=self.confidence, input_delay=0,
-            max_input_delay=0, noise_prior=noise_prior, noise_floor=1e-9, jerk=0.5,
-            input_noise=0.02, identify=True, refit_interval=self.refit_interval,
+        # the joint filter's observer (its state, margins, re-tuning and per-joint gains) on
+        # arrays of its own; the rows read its state after each observe()
+        opts = FilterOptions(
+            gain_range=gain_range, confidence=self.confidence, input_delay=0, max_input_delay=0,
+            noise_prior=noise_prior, refit_interval=self.refit_interval, alpha2=self.alpha2,
         )  # fmt: skip
+        config = StepConfig(
+            self.dt, self.alpha2, self.confidence, 2, CURVE_BRAKING, False, 0.0, True
+        )
+        self._arrays = StepArrays(n, config)
+        self._arrays.joint.u_min[:], self._arrays.joint.u_max[:] = self.u_min, self.u_max
+        self.observer = DataDrivenModel(n, self.dt, opts)
+        self.observer.bind(self._arrays)
         self.gains: Any = (
             CoupledGainModel(
                 n,
@@ -200,8 +210,8 @@ class TaskSpaceFilter:
         self.rows.start_iteration(int(horizon))
         self._last = int(horizon)
         self.observer.start_iteration(int(horizon))
+        self._arrays.new_pipe(2)
         self.gains.start_iteration()
-        self._sent = [[0.0, 0.0, 0.0] for _ in range(self.n)]
         self._u_last = np.zeros(self.n)
         self._k_next = 0
         self._plan = True  # the envelopes are planned at step 0 with the capacities then
@@ -267,11 +277,18 @@ class TaskSpaceFilter:
         if (lo > hi).any():
             raise ConfigurationError(f"the joint intervals are empty: lower {lo} > upper {hi}")
         self._k_next = k + 1
-        ob = self.observer
-        ob.observe(y.tolist(), None if vs is None else vs.tolist(), self._sent)
+        ob, ar = self.observer, self._arrays
+        st, counters = ar.joint, ar.counters
+        st.position[:] = y
+        if vs is not None:
+            st.velocity[:] = vs
+        counters[COUNTERS.step] = k
+        counters[COUNTERS.has_velocity] = vs is not None
+        ob.before_step(vs is not None)
+        observe(st, counters, ar.sent, self.dt, self.confidence, vs is not None)
         state = (
-            np.array(ob.q), np.array(ob.v), np.array(ob.a), np.array(ob.margin_q),
-            np.array(ob.margin_v), np.array(ob.margin_y),
+            st.q.copy(), st.v.copy(), st.a.copy(), st.margin_q.copy(), st.margin_v.copy(),
+            st.margin_y.copy(),
         )  # fmt: skip
         if self._plan:  # the moving rows' envelopes with the capacities of this state
             self._plan = False
@@ -282,12 +299,24 @@ class TaskSpaceFilter:
         if sol.status == "infeasible":
             self.infeasible_steps += 1
         self._u_last = u
-        ul = u.tolist()
-        for j in range(n):
-            s = self._sent[j]
-            s.insert(0, ul[j])
-            s.pop()
-        ob.record(y.tolist(), ul)
+        ar.sent[:, 1:] = ar.sent[:, :-1]
+        ar.sent[:, 0] = u
+        # the observer's record and counters, as the joint filter's step keeps them
+        i = int(counters[COUNTERS.recorded])
+        if i + 1 < counters[COUNTERS.capacity]:
+            ar.record[0, i * n : (i + 1) * n] = y
+            ar.record[1, i * n : (i + 1) * n] = u
+            counters[COUNTERS.recorded] = i + 1
+        observed = int(counters[COUNTERS.observed]) + 1
+        counters[COUNTERS.observed] = observed
+        every = int(counters[COUNTERS.refit_every])
+        ob.after_step(
+            StepResult(
+                2 if sol.status == "infeasible" else 0,
+                (observed & 63) == 0,
+                every > 0 and observed % every == 0,
+            )
+        )
         if (k + 1) % self.refit_interval == 0:
             self.gains.noise = np.array([ob.sigma(j) for j in range(n)])
         if self.gains.record(y, u):
