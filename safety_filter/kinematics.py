@@ -7,7 +7,7 @@ observer's joint velocities v (rad/s) and gets, for each constrained site,
 * p (3,): the site position (m),
 * J (3, n): the position Jacobian ∂p/∂q with respect to the n controlled joints (m/rad),
 * J̇v (3,): the velocity-product part of the site acceleration (m/s²), so that
-  ``p̈ = J a + J̇ v`` with a the joint acceleration.
+  ``p̈ = J a + J̇ v`` with a the joint acceleration, and J̇ itself (3, n).
 
 and, once, :meth:`Kinematics.reach`: per controlled joint an upper bound of ‖∂p/∂q_j‖ over all
 configurations (m/rad), which bounds how far the site can move while each joint stays in a box
@@ -39,11 +39,14 @@ class SitePoint(NamedTuple):
         p: position (m), (3,).
         jac: position Jacobian w.r.t. the controlled joints (m/rad), (3, n).
         jdot_v: J̇v (m/s²), (3,).
+        jdot: J̇ (m/(rad·s)), (3, n): the time derivative of J along v (J̇v is quadratic in v,
+            so its gradient in v is 2J̇).
     """
 
     p: NDArray[np.float64]
     jac: NDArray[np.float64]
     jdot_v: NDArray[np.float64]
+    jdot: NDArray[np.float64]
 
 
 @runtime_checkable
@@ -116,7 +119,7 @@ class FiniteDifferenceKinematics:
             jd = (
                 np.asarray(plus[s][1], dtype=np.float64) - np.asarray(minus[s][1], dtype=np.float64)
             ) / (2.0 * self.step)
-            out[s] = SitePoint(p, jac, jd @ v)
+            out[s] = SitePoint(p, jac, jd @ v, jd)
         return out
 
     def reach(self, site: str) -> NDArray[np.float64]:
@@ -228,7 +231,8 @@ class MujocoKinematics:
             mj.mj_jacSite(m, d, self._jacp, None, sid)
             mj.mj_jacDot(m, d, self._jdot, None, d.site_xpos[sid], int(m.site_bodyid[sid]))
             jac = self._jacp[:, dof]
-            out[s] = SitePoint(d.site_xpos[sid].copy(), jac, self._jdot[:, dof] @ v)
+            jdot = self._jdot[:, dof]
+            out[s] = SitePoint(d.site_xpos[sid].copy(), jac, jdot @ v, jdot)
         return out
 
     def reach(self, site: str) -> NDArray[np.float64]:

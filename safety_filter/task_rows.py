@@ -21,7 +21,14 @@ applied last) and its margins:
 * the capacity the row can rely on: the worst-case deceleration of φ the torque box gives along
   the row, ``Σ_j max(0, g_lo,j·|u_min,j|, −g_hi,j·u_max,j)``, less the residual that may push
   toward the bound (the identified joint residual mapped through c, J̇v and the curvature term).
-  For a joint row (c = e_j) it is the joint filter's ``b_lo·|u_min| − c_max``.
+  For a joint row (c = e_j) it is the joint filter's ``b_lo·|u_min| − c_max``;
+* the pull row: the velocity-product acceleration ``P = ∇φ·J̇v + ṗᵀ∇²φṗ`` grows with the speed
+  (quadratically) and, toward the constraint, eats the capacity the braking curve was planned
+  with; the row keeps ``P ≤ P_max`` (the spare share ``1 − braking − envelope`` of the certain
+  deceleration) as a first-order barrier, ``dP/dt ≤ α_2 (P_max − P)`` with
+  ``dP/dt ≈ c_P·(a + GΔu)``, ``c_P = 2∇φ·J̇`` (the gradient of J̇v in v). It neglects the change of
+  P with the configuration at fixed v and the curvature term's own gradient: a mitigation, not
+  a proof.
 
 At the data model's prior the rows' coefficient intervals are on a rotated input change
 ``z = QᵀΔu`` whose first axis is the most critical row's ĉ
@@ -109,12 +116,15 @@ def barrier_room(
 
 
 class RowSet(NamedTuple):
-    """The rows of one step (R rows of the active constraints, constraint-major).
+    """The rows of one step: R barrier rows of the active constraints (constraint-major), and
+    for the QP those R rows followed by their R pull rows.
 
     Attributes:
         c: (R, n) ``∇φ·J`` (m/rad).
-        g_lo, g_hi: (R, n) the coefficient interval of ``g = cᵀG`` (m/s² per N·m).
-        room: (R,) the rows' right-hand side (m/s²).
+        g_lo, g_hi: (2R, n) the coefficient intervals of the QP's rows on Δu (or z = QᵀΔu):
+            ``cᵀG`` (m/s² per N·m) for the barrier rows, ``c_Pᵀ G`` (m/s³ per N·m) for the pull
+            rows.
+        room: (2R,) their right-hand sides (m/s², m/s³).
         h: (R,) the envelope minus φ at the worst state (m).
         gamma1: (R,) Γ_1 (m/s).
         capacity: (R,) the deceleration relied on (m/s²).
@@ -250,7 +260,7 @@ class TaskSpaceRows:
         (None: all)."""
         sel = np.ones(len(self.constraints), dtype=bool) if rows is None else rows
         pts = self.kinematics(y, v, self.sites)
-        phi_l, curv_l, c_l, jd_l, margin_l = [], [], [], [], []
+        phi_l, curv_l, c_l, jd_l, margin_l, cp_l = [], [], [], [], [], []
         i0 = min(k, self._last)
         for i, con in enumerate(self.constraints):
             if not sel[i]:
@@ -264,6 +274,7 @@ class TaskSpaceRows:
             curv_l.append(geo.curvature)
             c_l.append(geo.grad @ jac)
             jd_l.append(geo.grad @ sp.jdot_v)
+            cp_l.append(2.0 * (geo.grad @ sp.jdot))
             margin_l.append(self._beta[self._slices[i], i0] - geo.phi)
         if not phi_l:
             z = np.zeros(0)
@@ -288,5 +299,14 @@ class TaskSpaceRows:
             phi_w, phid_w, phidd, self._env[idx, i0], self._env[idx, i1], self._env_slope[idx, i0],
             a_brake, self.slope, self.alpha2, self.dt,
         )  # fmt: skip
-        g_lo, g_hi, basis, _d = model.row_model(c, self.u_min, self.u_max, int(np.argmin(room)))
-        return RowSet(c, g_lo, g_hi, room, h, g1, cap, np.concatenate(margin_l), basis)
+        # the pull rows: P = J̇v + curvature term toward the bound, kept below the spare share
+        c_p = np.vstack(cp_l)
+        pull = jd + curv
+        spare = 1.0 - self.braking_fraction - self.envelope_fraction
+        room_p = self.alpha2 * (spare * np.maximum(decel, 0.0) - pull) - c_p @ a
+        c_all = np.vstack([c, c_p])
+        room_all = np.concatenate([room, room_p])
+        # the critical row: the smallest room per unit of its coefficients
+        critical = int(np.argmin(room_all / (np.linalg.norm(c_all, axis=1) + 1e-12)))
+        g_lo, g_hi, basis, _d = model.row_model(c_all, self.u_min, self.u_max, critical)
+        return RowSet(c, g_lo, g_hi, room_all, h, g1, cap, np.concatenate(margin_l), basis)

@@ -53,9 +53,10 @@ class TaskSpaceRecord(NamedTuple):
         solver: "exact" (closed forms), "proxsuite" or "maxmin".
         margin: (R,) each task row's β(t_k) − φ at the measured position (m; < 0: past it).
         gamma1: (R,) Γ_1 of each task row (m/s).
-        slack: (R,) room − worst case of the row at u (m/s²; ≥ 0: it holds).
+        slack: (2R,) room − worst case at u of each barrier row, then each pull row (m/s²,
+            m/s³; ≥ 0: it holds).
         capacity: (R,) the deceleration each row relies on (m/s²).
-        active: (R,) whether each task row binds.
+        active: (2R,) whether each barrier row, then each pull row, binds.
         prior: whether the rows used the data model's prior (G not identified yet).
         solve_time: the QP's wall time (s; 0 when no QP ran).
     """
@@ -190,7 +191,7 @@ class TaskSpaceFilter:
             if gain_model is None
             else gain_model
         )
-        self.qp = CoupledQP(n, max(self.rows.n_rows, 1))
+        self.qp = CoupledQP(n, max(2 * self.rows.n_rows, 1))
         self.iteration = -1
         self.infeasible_steps = 0
         self._running = False

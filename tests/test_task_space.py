@@ -129,6 +129,25 @@ def test_mujoco_kinematics_jacobian_jdot_and_reach(panda: tuple[object, MujocoKi
         MujocoKinematics(env.model, ["elbow"])  # type: ignore[attr-defined]
 
 
+def test_jdot_v_is_quadratic_in_v_with_gradient_twice_jdot(
+    panda: tuple[object, MujocoKinematics],
+) -> None:
+    """The pull row's coefficient c_P = 2∇φ·J̇ is the gradient of ∇φ·J̇v in v."""
+    env, kin = panda
+    rng = _rng(9)
+    q = env.initial_qpos + rng.uniform(-0.3, 0.3, 7)  # type: ignore[attr-defined]
+    v = rng.normal(size=7)
+    sp = kin(q, v, ("tcp",))["tcp"]
+    assert np.allclose(sp.jdot @ v, sp.jdot_v)
+    eps = 1e-5
+    for e in np.eye(7):
+        fd = (
+            kin(q, v + eps * e, ("tcp",))["tcp"].jdot_v
+            - kin(q, v - eps * e, ("tcp",))["tcp"].jdot_v
+        ) / (2 * eps)
+        assert np.allclose(fd, 2.0 * sp.jdot @ e, atol=1e-6)
+
+
 def test_finite_difference_kinematics_matches_mujoco(
     panda: tuple[object, MujocoKinematics],
 ) -> None:
