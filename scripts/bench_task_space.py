@@ -14,9 +14,10 @@ iteration where the reference goes beyond the constraint (m; "not frozen" is ≤
 held by the joint box, fallbacks.
 
 Cost (``--cost``): one filter step with seven joints and four task-space rows (a box's four
-sides), timed on recorded states (the median and p99 of wall time, and of thread CPU time: on
-a shared machine the wall-clock tail is set by the scheduler), with the share of steps that
-called proxsuite.
+vertical sides, each with its pull row), timed in a PD-tracking run after an identification
+iteration (the median and p99 of the step's wall time, the mean, and the loop's thread CPU
+time per step, env included, for comparison: on a shared machine the wall-clock tail is set by
+the scheduler), with the number of steps that called proxsuite.
 
 Usage::
 
@@ -258,7 +259,7 @@ def cost_benchmark(steps: int = 3000, seed: int = 0) -> dict[str, Any]:
     filt = make_filter(env, [box], oracle=False)
     rng = np.random.default_rng(seed)
     wall: list[float] = []
-    cpu: list[float] = []
+    cpu = 0.0
     qp_steps = 0
     held = 0
     for it in range(2):
@@ -268,22 +269,23 @@ def cost_benchmark(steps: int = 3000, seed: int = 0) -> dict[str, Any]:
         q, v = env.data.qpos[idx].copy(), env.data.qvel[idx].copy()
         filt.start_iteration(env.horizon, q, v)
         solves0 = filt.qp.solves
+        c0 = time.thread_time()  # per iteration, not per step: a call costs about a ms here
         for k in range(env.horizon):
             nominal = pol(k, q, v)
-            t0, c0 = time.perf_counter(), time.thread_time()
+            t0 = time.perf_counter()
             u, rec = filt.filter(k, nominal, q, v)
-            t1, c1 = time.perf_counter(), time.thread_time()
+            t1 = time.perf_counter()
             if it == 1:
                 wall.append(t1 - t0)
-                cpu.append(c1 - c0)
                 held += rec.prior
             env.step(u.astype(np.float32))
             q, v = env.data.qpos[idx].copy(), env.data.qvel[idx].copy()
+        if it == 1:
+            cpu = time.thread_time() - c0  # the whole loop's thread CPU time (env included)
+            qp_steps = filt.qp.solves - solves0
         filt.observe_next(q)
         filt.end_iteration()
-        if it == 1:
-            qp_steps = filt.qp.solves - solves0
-    w, c = np.array(wall) * 1e6, np.array(cpu) * 1e6
+    w = np.array(wall) * 1e6
     env.close()
     return {
         "steps": len(wall),
@@ -294,7 +296,8 @@ def cost_benchmark(steps: int = 3000, seed: int = 0) -> dict[str, Any]:
             "p99": float(np.percentile(w, 99)),
             "max": float(w.max()),
         },
-        "cpu_us": {"median": float(np.median(c)), "p99": float(np.percentile(c, 99))},
+        "loop_cpu_us_per_step": cpu * 1e6 / max(len(wall), 1),
+        "wall_us_sum_per_step": float(w.mean()),
         "proxsuite_solves": int(qp_steps),
         "steps_at_prior": int(held),
         "target_p99_us": 100.0,
