@@ -42,15 +42,16 @@ import numpy as np
 from numpy.typing import NDArray
 
 import panda_ilc_env  # noqa: F401  (registers PandaILC-v0)
+from panda_ilc_env.kinematics import MujocoKinematics
 from safety_filter.constraints import Box, Constraint, HalfSpace, Sphere
+from safety_filter.coupled_model import certain_deceleration
 from safety_filter.errors import ConfigurationError
-from safety_filter.kinematics import MujocoKinematics
-from safety_filter.task_oracle import MujocoOracleGain
 from safety_filter.task_space import TaskSpaceFilter
 
 __all__ = [
     "CONSTRAINT_KINDS",
     "POLICIES",
+    "MujocoOracleGain",
     "cost_benchmark",
     "draw_constraint",
     "main",
@@ -62,6 +63,93 @@ CONSTRAINT_KINDS: tuple[str, ...] = ("wall", "moving", "sphere")
 POLICIES: tuple[str, ...] = ("pd", "push", "bang")
 KP, KD = 2.0, 0.4
 """The PD tracker's gains (N·m/rad, N·m·s/rad), per joint, clipped to the box by the env."""
+
+
+class MujocoOracleGain:
+    """The privileged comparison: G = M(q)⁻¹ read from the running simulation every step
+    (``mj_fullM`` on a private ``MjData``), as a model-based filter (OSCBF-like) would use the
+    dynamics from a URDF; the interface of
+    :class:`~safety_filter.coupled_model.CoupledGainModel` (``row_model``, ``row_interval``,
+    ``residual_upper``, ``record``, ...). The interval is 1 % of |G| per entry (the one-step
+    change of q), the residual ``M⁻¹(qfrc_passive − qfrc_bias)`` ± the dry friction
+    ``|M⁻¹|·frictionloss``. Not a data model: it shows what identification costs.
+
+    Args:
+        model, data: the simulator's ``MjModel`` and the ``MjData`` it steps (read only).
+        dofs: the controlled joints' dof indices.
+        relative: the interval's half-width relative to |G| per entry.
+    """
+
+    def __init__(
+        self, model: Any, data: Any, dofs: NDArray[np.intp], relative: float = 0.01
+    ) -> None:
+        self._mj = mujoco
+        self.model, self.data = model, data
+        self._own = mujoco.MjData(model)
+        self.dofs = np.asarray(dofs, dtype=np.intp)
+        self.n = int(self.dofs.size)
+        self.relative = float(relative)
+        self.identified = np.ones(self.n, dtype=bool)
+        self.noise = np.zeros(self.n)
+        self.version = 0
+        self._m = np.zeros((model.nv, model.nv))
+        self._stamp = -1.0
+
+    def _update(self) -> None:
+        d = self.data
+        if d.time == self._stamp:
+            return
+        self._stamp = d.time
+        own, mj = self._own, self._mj
+        own.qpos[:], own.qvel[:] = d.qpos, d.qvel
+        mj.mj_forward(self.model, own)
+        mj.mj_fullM(self.model, own, self._m)
+        sel = np.ix_(self.dofs, self.dofs)
+        g = np.linalg.inv(self._m)[sel]
+        self.g_mid = g
+        self.g_rad = self.relative * np.abs(g) + 1e-9
+        r = (np.linalg.inv(self._m) @ (own.qfrc_passive - own.qfrc_bias))[self.dofs]
+        fric = np.abs(g) @ np.asarray(self.model.dof_frictionloss)[self.dofs]
+        self.c_max, self.c_min = r + fric, r - fric
+
+    def row_interval(
+        self, c: NDArray[np.float64]
+    ) -> tuple[NDArray[np.float64], NDArray[np.float64]]:
+        """``(g_lo, g_hi)`` of ``g = cᵀ M(q)⁻¹`` for rows c (R, n)."""
+        self._update()
+        mid, rad = c @ self.g_mid, np.abs(c) @ self.g_rad
+        return mid - rad, mid + rad
+
+    def row_model(
+        self,
+        c: NDArray[np.float64],
+        u_min: NDArray[np.float64],
+        u_max: NDArray[np.float64],
+        critical: int | None = None,
+    ) -> tuple[NDArray[np.float64], NDArray[np.float64], None, NDArray[np.float64]]:
+        """As :meth:`safety_filter.coupled_model.CoupledGainModel.row_model`, from M(q)."""
+        g_lo, g_hi = self.row_interval(c)
+        return g_lo, g_hi, None, certain_deceleration(g_lo, g_hi, u_min, u_max)
+
+    def residual_upper(self, c: NDArray[np.float64]) -> NDArray[np.float64]:
+        """Upper bound of ``c·r`` (R,)."""
+        self._update()
+        return np.maximum(c * self.c_max, c * self.c_min).sum(axis=1)
+
+    # the data model's life cycle: nothing to learn
+    def start_iteration(self) -> None:
+        """Nothing to do (no record)."""
+
+    def record(self, position: Any, u: Any) -> bool:
+        """Nothing to learn; False."""
+        return False
+
+    def observe_next(self, position: Any) -> None:
+        """Nothing to do."""
+
+    def end_iteration(self) -> bool:
+        """Nothing to learn; False."""
+        return False
 
 
 def make_env(duration: float) -> Any:

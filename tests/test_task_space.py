@@ -11,11 +11,13 @@ import numpy as np
 import pytest
 
 import panda_ilc_env  # noqa: F401
+from panda_ilc_env.errors import InvalidOptionError
+from panda_ilc_env.kinematics import MujocoKinematics
 from safety_filter.constraints import Box, HalfSpace, Sphere
 from safety_filter.coupled_model import CoupledGainModel, identify_coupled_gain
 from safety_filter.coupled_qp import CoupledQP, project_one_row, worst_case
 from safety_filter.errors import ConfigurationError, InvalidMeasurementError, InvalidNominalError
-from safety_filter.kinematics import FiniteDifferenceKinematics, MujocoKinematics
+from safety_filter.kinematics import FiniteDifferenceKinematics
 from safety_filter.task_space import TaskSpaceFilter
 
 
@@ -121,11 +123,11 @@ def test_mujoco_kinematics_jacobian_jdot_and_reach(panda: tuple[object, MujocoKi
         )
         assert np.allclose(sp.jdot_v, jd_fd, atol=1e-6)
         assert (np.linalg.norm(sp.jac, axis=0) <= kin.reach("tcp") + 1e-12).all()
-    with pytest.raises(ConfigurationError, match="flange, tcp"):
+    with pytest.raises(InvalidOptionError, match="flange, tcp"):
         kin(q0, np.zeros(7), ("gripper",))
-    with pytest.raises(ConfigurationError, match="the model's sites: flange, tcp"):
+    with pytest.raises(InvalidOptionError, match="the model's sites: flange, tcp"):
         MujocoKinematics(env.model, ["joint1"], sites=["nope"])  # type: ignore[attr-defined]
-    with pytest.raises(ConfigurationError, match="joint1"):
+    with pytest.raises(InvalidOptionError, match="joint1"):
         MujocoKinematics(env.model, ["elbow"])  # type: ignore[attr-defined]
 
 
