@@ -6,9 +6,10 @@ of the ``seven_joints`` reference (a wall whose plane the path crosses, a plane 
 keep-out sphere on the path), and three nominal policies that ignore it (a joint PD tracking
 the reference, a full push toward the constraint, random bang-bang on all joints), run
 ``--iterations`` iterations of :class:`safety_filter.task_space.TaskSpaceFilter` (from its prior,
-identifying from its own record) and of the oracle variant (MuJoCo's true M(q)). The filter
-sees the measured joint positions and velocities only; the constraint's margin is read from
-MuJoCo's true state after every step (a private ``MjData``, ``mj_kinematics``). Reported per
+identifying from its own record), of the oracle variant (``--oracle``: MuJoCo's true M(q)) and
+of the nominal alone (``--unfiltered``: how far the policy itself goes past the constraint).
+The filter sees the measured joint positions and velocities only; the constraint's margin is
+read from MuJoCo's true state after every step (a private ``MjData``, ``mj_kinematics``). Reported per
 case: samples past 1e-4 m, the largest excursion (m), the closest approach in the last
 iteration where the reference goes beyond the constraint (m; "not frozen" is ≤ 5 mm), steps
 held by the joint box, fallbacks.
@@ -257,9 +258,11 @@ def run_case(
     duration: float = 4.0,
     oracle: bool = False,
     timings: list[float] | None = None,
+    filtered: bool = True,
 ) -> dict[str, Any]:
     """One constraint draw under one policy for ``iterations`` iterations; the true margin
-    (m, the tcp to the constraint, negative past it) read from MuJoCo after every step."""
+    (m, the tcp to the constraint, negative past it) read from MuJoCo after every step.
+    ``filtered=False``: the nominal alone (how far the policy would go past the constraint)."""
     rng = np.random.default_rng(seed)
     env = make_env(duration)
     env.reset(seed=seed)
@@ -283,6 +286,7 @@ def run_case(
         "policy": policy,
         "seed": seed,
         "oracle": oracle,
+        "filtered": filtered,
         "constraint": repr(con),
         "iterations": [],
     }
@@ -292,17 +296,21 @@ def run_case(
             env.reset()
         q = env.data.qpos[idx].copy()
         v = env.data.qvel[idx].copy()
-        filt.start_iteration(env.horizon, q, v)
+        if filtered:
+            filt.start_iteration(env.horizon, q, v)
         margins = np.empty(env.horizon)
         held = fallback = 0
         for k in range(env.horizon):
             nominal = pol(k, q, v)
-            t0 = time.perf_counter()
-            u, rec = filt.filter(k, nominal, q, v)
-            if timings is not None:
-                timings.append(time.perf_counter() - t0)
-            held += rec.prior
-            fallback += rec.status == "infeasible"
+            if filtered:
+                t0 = time.perf_counter()
+                u, rec = filt.filter(k, nominal, q, v)
+                if timings is not None:
+                    timings.append(time.perf_counter() - t0)
+                held += rec.prior
+                fallback += rec.status == "infeasible"
+            else:
+                u = np.asarray(nominal, dtype=np.float64)
             env.step(u.astype(np.float32))
             truth.qpos[:] = env.data.qpos
             mujoco.mj_kinematics(env.model, truth)
@@ -313,8 +321,9 @@ def run_case(
             )
             q = env.data.qpos[idx].copy()
             v = env.data.qvel[idx].copy()
-        filt.observe_next(q)
-        filt.end_iteration()
+        if filtered:
+            filt.observe_next(q)
+            filt.end_iteration()
         closest = float(margins[beyond[1:]].min()) if beyond[1:].any() else math.nan
         out["iterations"].append(
             {
@@ -399,6 +408,9 @@ def main(argv: Sequence[str] | None = None) -> int:
     parser.add_argument("--iterations", type=int, default=2)
     parser.add_argument("--duration", type=float, default=4.0, help="iteration length (s)")
     parser.add_argument("--oracle", action="store_true", help="also run the MuJoCo M(q) oracle")
+    parser.add_argument(
+        "--unfiltered", action="store_true", help="also run each nominal policy without a filter"
+    )
     parser.add_argument("--cost", action="store_true", help="time one step (7 joints, 4 rows)")
     parser.add_argument("--out", type=Path, default=None, help="JSON result file")
     args = parser.parse_args(argv)
@@ -412,7 +424,11 @@ def main(argv: Sequence[str] | None = None) -> int:
         for i in range(args.cases):
             for kind in CONSTRAINT_KINDS:
                 for pol in POLICIES:
-                    for orc in (False, True) if args.oracle else (False,):
+                    variants = [("data", True)]
+                    variants += [("oracle", True)] if args.oracle else []
+                    variants += [("none", False)] if args.unfiltered else []
+                    for name, filtered in variants:
+                        orc = name == "oracle"
                         r = run_case(
                             kind,
                             pol,
@@ -420,6 +436,7 @@ def main(argv: Sequence[str] | None = None) -> int:
                             iterations=args.iterations,
                             duration=args.duration,
                             oracle=orc,
+                            filtered=filtered,
                         )
                         its = r["iterations"]
                         past = sum(x["past_1e-4"] for x in its)
@@ -428,17 +445,22 @@ def main(argv: Sequence[str] | None = None) -> int:
                         prior = [x["prior_steps"] for x in its]
                         fallback = [x["fallback_steps"] for x in its]
                         print(
-                            f"{kind:7s} {pol:5s} seed {args.seed + i} oracle={orc!s:5s} "
+                            f"{kind:7s} {pol:5s} seed {args.seed + i} {name:6s} "
                             f"past={past} worst={worst:+.2e} closest(last)={closest:.4f} "
                             f"prior={prior} fallback={fallback}",
                             flush=True,
                         )
                         cases.append(r)
         result["cases"] = cases
+        filtered_cases = [r for r in cases if r["filtered"]]
         result["summary"] = {
-            "cases": len(cases),
-            "cases_past_1e-4": sum(any(x["past_1e-4"] for x in r["iterations"]) for r in cases),
-            "samples_past_1e-4": sum(x["past_1e-4"] for r in cases for x in r["iterations"]),
+            "cases": len(filtered_cases),
+            "cases_past_1e-4": sum(
+                any(x["past_1e-4"] for x in r["iterations"]) for r in filtered_cases
+            ),
+            "samples_past_1e-4": sum(
+                x["past_1e-4"] for r in filtered_cases for x in r["iterations"]
+            ),
         }
     if args.cost:
         result["cost"] = cost_benchmark()
