@@ -9,10 +9,10 @@ the reference, a full push toward the constraint, random bang-bang on all joints
 identifying from its own record), of the oracle variant (``--oracle``: MuJoCo's true M(q)) and
 of the nominal alone (``--unfiltered``: how far the policy itself goes past the constraint).
 The filter sees the measured joint positions and velocities only; the constraint's margin is
-read from MuJoCo's true state after every step (a private ``MjData``, ``mj_kinematics``). Reported per
-case: samples past 1e-4 m, the largest excursion (m), the closest approach in the last
-iteration where the reference goes beyond the constraint (m; "not frozen" is ≤ 5 mm), steps
-held by the joint box, fallbacks.
+read from MuJoCo's true state after every step (a private ``MjData``, ``mj_kinematics``).
+Reported per case and iteration: samples past 1e-4 m, the largest excursion (m; negative: the
+closest approach), the closest approach where the reference goes beyond the constraint (m;
+"not frozen" is ≤ 5 mm), steps on the data model's prior, fallbacks.
 
 Cost (``--cost``): one filter step with seven joints and four task-space rows (a box's four
 vertical sides, each with its pull row), timed in a PD-tracking run after an identification
