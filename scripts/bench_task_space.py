@@ -6,8 +6,9 @@ of the ``seven_joints`` reference (a wall whose plane the path crosses, a plane 
 keep-out sphere on the path), and three nominal policies that ignore it (a joint PD tracking
 the reference, a full push toward the constraint, random bang-bang on all joints), run
 ``--iterations`` iterations of :class:`safety_filter.task_space.TaskSpaceFilter` (from its prior,
-identifying from its own record), of the oracle variant (``--oracle``: MuJoCo's true M(q)) and
-of the nominal alone (``--unfiltered``: how far the policy itself goes past the constraint).
+identifying from its own record), of the oracle variant (``--variants oracle``: MuJoCo's true
+M(q)) and of the nominal alone (``--variants none``: how far the policy itself goes past the
+constraint).
 The filter sees the measured joint positions and velocities only; the constraint's margin is
 read from MuJoCo's true state after every step (a private ``MjData``, ``mj_kinematics``).
 Reported per case and iteration: samples past 1e-4 m, the largest excursion (m; negative: the
@@ -22,8 +23,8 @@ the scheduler), with the number of steps that called proxsuite.
 
 Usage::
 
-    python -m scripts.bench_task_space --cases 12 --iterations 3 \
-        --out docs/benchmarks/task_space/safety.json
+    python -m scripts.bench_task_space --cases 2 --seed 2000 --iterations 2 --duration 3.0 \
+        --variants data oracle --out docs/benchmarks/task_space/safety.json
     python -m scripts.bench_task_space --cost --out docs/benchmarks/task_space/cost.json
 """
 
@@ -52,6 +53,7 @@ from safety_filter.task_space import TaskSpaceFilter
 __all__ = [
     "CONSTRAINT_KINDS",
     "POLICIES",
+    "VARIANTS",
     "MujocoOracleGain",
     "cost_benchmark",
     "draw_constraint",
@@ -62,6 +64,8 @@ __all__ = [
 
 CONSTRAINT_KINDS: tuple[str, ...] = ("wall", "moving", "sphere")
 POLICIES: tuple[str, ...] = ("pd", "push", "bang")
+VARIANTS: tuple[str, ...] = ("data", "oracle", "none")
+"""What runs each draw: the data-driven filter, the MuJoCo M(q) oracle, no filter."""
 KP, KD = 2.0, 0.4
 """The PD tracker's gains (N·m/rad, N·m·s/rad), per joint, clipped to the box by the env."""
 
@@ -407,9 +411,12 @@ def main(argv: Sequence[str] | None = None) -> int:
     parser.add_argument("--seed", type=int, default=1000, help="first seed of the draws")
     parser.add_argument("--iterations", type=int, default=2)
     parser.add_argument("--duration", type=float, default=4.0, help="iteration length (s)")
-    parser.add_argument("--oracle", action="store_true", help="also run the MuJoCo M(q) oracle")
     parser.add_argument(
-        "--unfiltered", action="store_true", help="also run each nominal policy without a filter"
+        "--variants",
+        nargs="+",
+        choices=VARIANTS,
+        default=["data"],
+        help="data: the data-driven filter; oracle: MuJoCo's M(q); none: the nominal alone",
     )
     parser.add_argument("--cost", action="store_true", help="time one step (7 joints, 4 rows)")
     parser.add_argument("--out", type=Path, default=None, help="JSON result file")
@@ -424,11 +431,8 @@ def main(argv: Sequence[str] | None = None) -> int:
         for i in range(args.cases):
             for kind in CONSTRAINT_KINDS:
                 for pol in POLICIES:
-                    variants = [("data", True)]
-                    variants += [("oracle", True)] if args.oracle else []
-                    variants += [("none", False)] if args.unfiltered else []
-                    for name, filtered in variants:
-                        orc = name == "oracle"
+                    for name in args.variants:
+                        orc, filtered = name == "oracle", name != "none"
                         r = run_case(
                             kind,
                             pol,
