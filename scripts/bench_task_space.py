@@ -424,9 +424,8 @@ def main(argv: Sequence[str] | None = None) -> int:
     args = parser.parse_args(argv)
     from scripts.provenance import provenance
 
-    result: dict[str, Any] = {
-        "provenance": provenance(["-m", "scripts.bench_task_space", *(argv or [])])
-    }
+    given = list(sys.argv[1:] if argv is None else argv)
+    result: dict[str, Any] = {"provenance": provenance(["-m", "scripts.bench_task_space", *given])}
     if args.cases:
         cases = []
         for i in range(args.cases):
