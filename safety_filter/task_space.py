@@ -174,8 +174,11 @@ class TaskSpaceFilter:
             noise_prior=noise_prior, refit_interval=self.refit_interval, alpha2=self.alpha2,
         )  # fmt: skip
         config = StepConfig(
-            self.dt, self.alpha2, self.confidence, 2, CURVE_BRAKING, False, 0.0, True
-        )
+            dt=self.dt, alpha2=self.alpha2, confidence=self.confidence, order=2,
+            curve=CURVE_BRAKING, along_iterations=False, keep=0.0, observes=True,
+            return_factor=1.0 / self.braking_fraction, max_hold=opts.max_hold,
+            change_steps=opts.change_steps,
+        )  # fmt: skip
         self._arrays = StepArrays(n, config)
         self._arrays.joint.u_min[:], self._arrays.joint.u_max[:] = self.u_min, self.u_max
         self.observer = DataDrivenModel(n, self.dt, opts)
@@ -284,9 +287,10 @@ class TaskSpaceFilter:
         if vs is not None:
             st.velocity[:] = vs
         counters[COUNTERS.step] = k
+        counters[COUNTERS.elapsed] = 1  # one control period per step (no late cycles here)
         counters[COUNTERS.has_velocity] = vs is not None
         ob.before_step(vs is not None)
-        observe(st, counters, ar.sent, self.dt, self.confidence, vs is not None)
+        changed = observe(st, counters, ar.sent, ar.step_config, vs is not None)
         state = (
             st.q.copy(), st.v.copy(), st.a.copy(), st.margin_q.copy(), st.margin_v.copy(),
             st.margin_y.copy(),
@@ -316,6 +320,7 @@ class TaskSpaceFilter:
                 2 if sol.status == "infeasible" else 0,
                 (observed & 63) == 0,
                 every > 0 and observed % every == 0,
+                changed,
             )
         )
         if (k + 1) % self.refit_interval == 0:
