@@ -371,7 +371,7 @@ def cost_benchmark(steps: int = 3000, seed: int = 0) -> dict[str, Any]:
         q, v = env.data.qpos[idx].copy(), env.data.qvel[idx].copy()
         filt.start_iteration(env.horizon, q, v)
         solves0 = filt.qp.solves
-        c0 = time.thread_time()  # per iteration, not per step: a call costs about a ms here
+        c0 = time.thread_time()  # per iteration: a call costs µs here (ms under profiling)
         for k in range(env.horizon):
             nominal = pol(k, q, v)
             t0 = time.perf_counter()
