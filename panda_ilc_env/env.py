@@ -126,10 +126,6 @@ def _as_joint_array(value: float | Sequence[float], n: int, what: str) -> NDArra
     return arr
 
 
-def _override(value: TimeFunction | None, default: TimeFunction | None) -> TimeFunction | None:
-    return default if value is None else value
-
-
 class PandaILCEnv(gym.Env[NDArray[np.float32], NDArray[np.float32]]):
     """Franka Panda joint-tracking task in which each episode is one ILC iteration.
 
