@@ -8,7 +8,7 @@ and identifies the dynamics. See docs/method_task_space.md.
 from __future__ import annotations
 
 from collections.abc import Sequence
-from typing import NamedTuple
+from typing import Any, NamedTuple
 
 import mujoco
 import numpy as np
@@ -124,7 +124,8 @@ class MujocoKinematics:
     def __call__(
         self, q: NDArray[np.float64], v: NDArray[np.float64], sites: Sequence[str]
     ) -> dict[str, SiteKinematics]:
-        mj, m, d = self._mj, self.model, self._data
+        mj, d = self._mj, self._data
+        m: Any = self.model
         d.qpos[self._qadr] = q
         d.qvel[self._dof] = v
         mj.mj_kinematics(m, d)

@@ -33,8 +33,8 @@ from safety_filter.qp import QPSolution
 
 __all__ = [
     "VELOCITY_SOURCES",
-    "BrakingCurve",
     "Box",
+    "BrakingCurve",
     "ConfigurationError",
     "DHICBFFilter",
     "DHICBFSafetyFilter",

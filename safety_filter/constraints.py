@@ -33,7 +33,7 @@ from __future__ import annotations
 import math
 from collections.abc import Callable
 from dataclasses import dataclass, field
-from typing import Literal, NamedTuple
+from typing import Any, Literal, NamedTuple
 
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
@@ -121,7 +121,8 @@ def _evaluate_offset(offset: Offset, times: NDArray[np.float64], owner: str) -> 
         out = None
     if out is None or out.shape != times.shape:
         try:
-            out = np.array([float(offset(float(t))) for t in times.reshape(-1)]).reshape(
+            call: Any = offset  # a scalar callable of t (s)
+            out = np.array([float(call(float(t))) for t in times.reshape(-1)]).reshape(
                 times.shape
             )
         except (TypeError, ValueError) as exc:
@@ -225,7 +226,7 @@ class HalfSpace(Constraint):
     def geometry(
         self, p: NDArray[np.float64], pdot: NDArray[np.float64], pdot_margin: float
     ) -> RowGeometry:
-        n = self.normal  # type: ignore[assignment]
+        n: NDArray[np.float64] = np.asarray(self.normal, dtype=np.float64)
         return RowGeometry(np.array([float(n @ p)]), n[None, :], np.zeros(1))
 
     def bound(self, times: ArrayLike) -> NDArray[np.float64]:
@@ -382,7 +383,7 @@ def validate_constraints(constraints: object) -> tuple[Constraint, ...]:
         raise ConfigurationError(
             f"constraints must be a list of HalfSpace, Sphere or Box, got {constraints!r}"
         )
-    out = tuple(constraints)  # type: ignore[arg-type]
+    out = tuple(constraints)
     for c in out:
         if not isinstance(c, Constraint):
             raise ConfigurationError(
