@@ -148,7 +148,9 @@ class TaskSpaceFilter:
             not (np.isfinite(self.u_min).all() and np.isfinite(self.u_max).all())
             or (self.u_min >= self.u_max).any()
         ):
-            raise ConfigurationError(f"need finite u_min < u_max per joint, got {self.u_min}, {self.u_max}")
+            raise ConfigurationError(
+                f"need finite u_min < u_max per joint, got {self.u_min}, {self.u_max}"
+            )
         if getattr(kinematics, "n", n) != n:
             raise ConfigurationError(
                 f"the kinematics is for {kinematics.n} joints, the filter for {n}"
