@@ -36,7 +36,7 @@ from agents.errors import AgentError
 from agents.law import PLAN_ONLY, FeedbackLaw
 from panda_ilc_env.wrappers import DecisionRate, DecisionTotals
 from safety_filter.backends import FAST_EXTRA, numba_available
-from safety_filter.step import N_COUNTERS, StepResult
+from safety_filter.state import N_COUNTERS, PLAN_FIELDS, StepResult, StepTables
 
 __all__ = [
     "LOOP_BACKENDS",
@@ -236,8 +236,9 @@ class _Run:
         if fs is None:
             d2, d1 = np.zeros((1, 1)), np.zeros(1)
             d3 = np.zeros((1, 1, 1))
+            tables = StepTables(d3, d3, d2, np.zeros((2, PLAN_FIELDS, 1)), np.zeros(1, np.int64))
             return K.FilterArgs(
-                False, False, *cols, d2, np.zeros(N_COUNTERS, np.int64), d2, d3, d3, d2, d2, d1,
+                False, False, *cols, d2, np.zeros(N_COUNTERS, np.int64), d2, tables, d2, d1,
                 self.flat, self.active,
             )  # fmt: skip
         # the wrappers in between are step-transparent: the filter sees the env's observation

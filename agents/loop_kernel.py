@@ -27,7 +27,8 @@ from panda_ilc_env.physics import Physics, physics_step
 from panda_ilc_env.stage import EnvArrays
 from panda_ilc_env.steps import apply_input, finite, record_sample
 from safety_filter.compilation import compiled
-from safety_filter.step import COUNTERS, config_of, filter_step, joint_views, output_views
+from safety_filter.state import COUNTERS, StepTables, config_of, joint_views, output_views
+from safety_filter.step import filter_step
 
 __all__ = [
     "EXITS",
@@ -70,9 +71,7 @@ class FilterArgs(NamedTuple):
     block: NDArray[np.float64]
     counters: NDArray[np.int64]
     sent: NDArray[np.float64]
-    envelope: NDArray[np.float64]
-    slope: NDArray[np.float64]
-    previous: NDArray[np.float64]
+    tables: StepTables
     record: NDArray[np.float64]
     config: NDArray[np.float64]
     flat: NDArray[np.float64]
@@ -124,8 +123,8 @@ def _filtered(
             st.velocity[j] = np.float64(row[filt.qd_columns[j]])
     filt.counters[COUNTERS.step] = k
     return filter_step(
-        st, filt.counters, filt.sent, filt.envelope, filt.slope, filt.previous, filt.record,
-        config_of(filt.config), output_views(filt.flat, filt.active),
+        st, filt.counters, filt.sent, filt.tables, filt.record, config_of(filt.config),
+        output_views(filt.flat, filt.active),
     )  # fmt: skip
 
 

@@ -35,7 +35,8 @@ import numpy as np
 from numpy.typing import NDArray
 
 from safety_filter.errors import ConfigurationError
-from safety_filter.step import CURVE_BRAKING, Curve, alpha, inverse
+from safety_filter.state import CURVE_BRAKING, Curve
+from safety_filter.step import alpha, inverse
 
 __all__ = ["FORMS", "BrakingCurve", "Form", "evaluate_affine", "node_coefficients"]
 

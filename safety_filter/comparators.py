@@ -19,7 +19,7 @@ import numpy as np
 from safety_filter.core import DHICBFFilter
 from safety_filter.model import StepArrays
 from safety_filter.options import options_from
-from safety_filter.step import COUNTERS, StepResult
+from safety_filter.state import COUNTERS, StepResult
 
 __all__ = ["OracleModel", "OracleModelFactory"]
 

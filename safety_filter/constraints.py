@@ -122,9 +122,7 @@ def _evaluate_offset(offset: Offset, times: NDArray[np.float64], owner: str) -> 
     if out is None or out.shape != times.shape:
         try:
             call: Any = offset  # a scalar callable of t (s)
-            out = np.array([float(call(float(t))) for t in times.reshape(-1)]).reshape(
-                times.shape
-            )
+            out = np.array([float(call(float(t))) for t in times.reshape(-1)]).reshape(times.shape)
         except (TypeError, ValueError) as exc:
             raise ConfigurationError(
                 f"{owner}: offset must be a number or a callable of t (s) returning metres; "

@@ -56,16 +56,15 @@ from safety_filter.options import (
     options_from,
 )
 from safety_filter.planning import EnvelopeCache
-from safety_filter.step import (
+from safety_filter.state import (
     COUNTERS,
     CURVE_BRAKING,
     CURVE_LINEAR,
     StepConfig,
     StepResult,
-    filter_step,
-    filter_step_arrays,
     output_views,
 )
+from safety_filter.step import filter_step, filter_step_arrays
 
 __all__ = [
     "ALPHA1_CHOICES",
@@ -668,8 +667,8 @@ class DHICBFFilter:
     def _python_step(self, flat: NDArray[np.float64], active: NDArray[np.bool_]) -> StepResult:
         ar = self.arrays
         return filter_step(
-            ar.joint, ar.counters, ar.sent, ar.envelope, ar.slope, ar.previous, ar.record,
-            ar.step_config, output_views(flat, active),
+            ar.joint, ar.counters, ar.sent, ar.tables, ar.record, ar.step_config,
+            output_views(flat, active),
         )  # fmt: skip
 
     def _numba_step(self, flat: NDArray[np.float64], active: NDArray[np.bool_]) -> StepResult:

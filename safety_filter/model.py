@@ -27,14 +27,16 @@ from safety_filter.estimation import (
     observer_gains,
 )
 from safety_filter.options import FilterOptions
-from safety_filter.step import (
+from safety_filter.state import (
     COUNTERS,
     N_CONFIG,
     N_COUNTERS,
     N_JOINT_ROWS,
+    PLAN_FIELDS,
     JointState,
     StepConfig,
     StepResult,
+    StepTables,
     joint_views,
 )
 
@@ -67,18 +69,29 @@ class StepArrays:
         self.envelope = np.zeros((2, 1, n))
         self.slope = np.zeros((2, 1, n))
         self.previous = np.zeros((1, n))
+        self.plans = np.zeros((2, PLAN_FIELDS, n))
+        self.codes = np.zeros(n, dtype=np.int64)
         self.record = np.zeros((2, 0))
         self.step_config = config
         self.config = np.array([float(x) for x in config], dtype=np.float64)
         assert self.config.shape == (N_CONFIG,)  # the layout is StepConfig's fields
 
-    def arrays(self) -> tuple[NDArray[Any], ...]:
-        """``(block, counters, sent, envelope, slope, previous, record, config)``: the
-        compiled step's arguments as they are now (a re-plan may replace the tables)."""
-        return (
-            self.block, self.counters, self.sent, self.envelope, self.slope, self.previous,
-            self.record, self.config,
-        )  # fmt: skip
+    @property
+    def tables(self) -> StepTables:
+        """The step's tables and scratch as they are now (a re-plan may replace them)."""
+        return StepTables(self.envelope, self.slope, self.previous, self.plans, self.codes)
+
+    def arrays(self) -> tuple[Any, ...]:
+        """``(block, counters, sent, tables, record, config)``: the compiled step's arguments
+        as they are now."""
+        return self.block, self.counters, self.sent, self.tables, self.record, self.config
+
+    def snapshot(self) -> dict[str, NDArray[Any]]:
+        """Copies of every array of the step's state, by name (to compare or keep)."""
+        names = ("block", "counters", "sent", "envelope", "slope", "previous", "plans", "codes")
+        out = {name: getattr(self, name).copy() for name in names}
+        out["record"], out["config"] = self.record.copy(), self.config.copy()
+        return out
 
     def new_pipe(self, depth: int) -> None:
         """An empty pipe of ``depth`` sent inputs per joint (a new iteration)."""

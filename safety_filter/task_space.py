@@ -38,7 +38,8 @@ from safety_filter.errors import ConfigurationError, InvalidMeasurementError, In
 from safety_filter.kinematics import Kinematics
 from safety_filter.model import DataDrivenModel, StepArrays
 from safety_filter.options import FilterOptions
-from safety_filter.step import COUNTERS, CURVE_BRAKING, StepConfig, StepResult, observe
+from safety_filter.state import COUNTERS, CURVE_BRAKING, StepConfig, StepResult
+from safety_filter.step import observe
 from safety_filter.task_rows import RowSet, TaskSpaceRows
 
 __all__ = ["TaskSpaceFilter", "TaskSpaceRecord"]

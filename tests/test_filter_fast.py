@@ -99,13 +99,10 @@ def _plant(rng: np.random.Generator, n: int, delay: int, velocity: str) -> Joint
     )
 
 
-_STATE = ("block", "counters", "sent", "envelope", "slope", "previous", "record", "config")
-
-
 def _snapshot(f: Any) -> dict[str, Any]:
     """Copies of the filter's whole step state (the arrays the step reads and writes) and of
     the model's plan inputs."""
-    out = {name: a.copy() for name, a in zip(_STATE, f.arrays.arrays(), strict=True)}
+    out = f.arrays.snapshot()
     for name in ("c_max", "c_min", "c_max_receding", "c_min_receding", "identified"):
         out[name] = np.array(getattr(f.model, name), dtype=np.float64)
     return out
@@ -291,7 +288,7 @@ def test_a_model_that_writes_the_state_runs_on_both_backends():
     """A model that fills the state before each step (observes = False, as the oracle) gives
     the same records on both backends."""
     _numba()
-    from safety_filter.step import StepResult
+    from safety_filter.state import StepResult
 
     class Scripted:
         observes = False
@@ -412,8 +409,9 @@ def test_a_pickled_filter_continues_the_iteration_identically():
         _, rg = g.filter(k, np.array([0.7, -0.7]), y)
         np.testing.assert_array_equal(rf.gammas, rg.gammas)
         np.testing.assert_array_equal(rf.applied, rg.applied)
-    for a, b in zip(f.arrays.arrays(), g.arrays.arrays(), strict=True):
-        np.testing.assert_array_equal(a, b)
+    sf, sg = f.arrays.snapshot(), g.arrays.snapshot()
+    for name in sf:
+        np.testing.assert_array_equal(sf[name], sg[name], err_msg=name)
     assert np.shares_memory(g.arrays.joint.q, g.arrays.block)  # the views are the copy's own
 
 
@@ -443,7 +441,7 @@ def test_velocity_source_switching_across_iterations_matches():
 def test_the_state_views_cover_the_block_once():
     """Every row of the state block belongs to exactly one named view (the layout is written
     once, in joint_views)."""
-    from safety_filter.step import N_JOINT_ROWS, joint_views
+    from safety_filter.state import N_JOINT_ROWS, joint_views
 
     block = np.zeros((N_JOINT_ROWS, 3))
     owner = np.zeros(N_JOINT_ROWS, dtype=int)

@@ -98,8 +98,9 @@ def _compare(task: dict[str, Any], agent: str, filtered: bool, iterations: int =
         assert fp.infeasible_steps == fn.infeasible_steps
         assert fp.iteration == fn.iteration
         # the filter's whole state: observer, statistics, gains, gain interval, curves, record
-        for a, b in zip(fp.arrays.arrays(), fn.arrays.arrays(), strict=True):
-            assert _same(a, b)
+        sp, sn = fp.arrays.snapshot(), fn.arrays.snapshot()
+        for name in sp:
+            assert _same(sp[name], sn[name]), name
         for name in ("c_max", "c_min", "c_max_receding", "c_min_receding", "identified"):
             assert _same(getattr(fp.model, name), getattr(fn.model, name)), name
 

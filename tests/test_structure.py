@@ -103,6 +103,8 @@ def test_modules_stay_readable(name: str) -> None:
     [
         ("safety_filter.step", "filter_step"),
         ("safety_filter.step", "observe"),
+        ("safety_filter.step", "filter_rows"),
+        ("safety_filter.step", "filter_commit"),
         ("safety_filter.step", "row_plan"),
         ("panda_ilc_env.steps", "apply_input"),
         ("panda_ilc_env.steps", "record_sample"),
