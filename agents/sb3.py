@@ -7,9 +7,11 @@ A policy is trained on a lower decision rate (see :mod:`panda_ilc_env.wrappers`)
 
 and run by :class:`SB3Agent` directly on the 1 kHz env (plain or filtered), the way MFIPC runs:
 every ``repeat`` plant steps the agent maps the current observation through the same features and
-the same frozen normalisation statistics, asks the model for a deterministic action in [-1, 1],
-maps it onto the torque box it was trained with, and holds that torque until the next decision.
-Its torques at 1 kHz therefore equal those of the training chain in evaluation mode.
+the same frozen normalisation statistics, asks the model for a deterministic action in [-1, 1]
+(a numpy forward pass of its weights where :mod:`agents.numpy_policy` covers the policy, else
+``model.predict``), maps it onto the torque box it was trained with, and holds that torque until
+the next decision. Its torques at 1 kHz therefore equal those of the training chain in evaluation
+mode (to float32 rounding with the numpy pass).
 
 A checkpoint directory holds ``model.zip`` (SB3), ``config.json`` (the algorithm, the env and
 wrapper settings, the exact command, seed and package versions) and, when normalisation was on,
@@ -23,13 +25,14 @@ import pickle
 from collections.abc import Callable, Mapping
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
-from typing import Any
+from typing import Any, Literal
 
 import gymnasium as gym
 import numpy as np
 from numpy.typing import NDArray
 
 from agents.loop import CompiledDecisionRate
+from agents.numpy_policy import numpy_policy
 from agents.residual import FORMULATIONS, ResidualAction, ResidualLaw
 from panda_ilc_env.env import PandaILCEnv
 from panda_ilc_env.errors import PandaILCError
@@ -48,11 +51,13 @@ __all__ = [
     "ALGORITHMS",
     "CONFIG_NAME",
     "FILTERS",
+    "FORWARDS",
     "MODEL_NAME",
     "NORMALIZER_NAME",
     "TASK_SETS",
     "TRAIN_SCENARIOS",
     "CheckpointError",
+    "Forward",
     "PolicyAgent",
     "RLEnvConfig",
     "SB3Agent",
@@ -73,6 +78,12 @@ TASK_SETS = ("fixed", "mixed")
 
 TRAIN_SCENARIOS = ("paper", "moving_boundary", "conflict_at_start", "no_conflict")
 """Library scenarios of the ``"mixed"`` task set (``two_sided`` is kept for evaluation)."""
+
+Forward = Literal["auto", "numpy", "predict"]
+FORWARDS: tuple[str, ...] = ("auto", "numpy", "predict")
+"""How :class:`SB3Agent` runs the network: ``"numpy"`` (:mod:`agents.numpy_policy`, the same
+action to float32 rounding, about 30x faster per decision), ``"predict"`` (``model.predict``),
+``"auto"`` (numpy where it covers the policy, else predict)."""
 
 MODEL_NAME = "model.zip"
 CONFIG_NAME = "config.json"
@@ -350,6 +361,12 @@ class SB3Agent(PolicyAgent):
         normalizer: frozen ``VecNormalize`` whose observation statistics are applied, or None.
         deterministic: use the policy's mean action (True) or sample from it.
         metadata: the checkpoint's ``config.json`` contents.
+        forward: how the network runs (:data:`FORWARDS`); :attr:`forward` and
+            :attr:`forward_reason` say which and why.
+
+    Raises:
+        CheckpointError: ``forward="numpy"`` for a policy the numpy pass does not cover, or an
+            unknown ``forward``.
     """
 
     def __init__(
@@ -362,14 +379,26 @@ class SB3Agent(PolicyAgent):
         normalizer: Any = None,
         deterministic: bool = True,
         metadata: Mapping[str, Any] | None = None,
+        forward: Forward = "auto",
     ) -> None:
         self.model = model
         self.config = config
         self.normalizer = normalizer
         self.deterministic = bool(deterministic)
         self.metadata = dict(metadata or {})
+        if forward not in FORWARDS:
+            raise CheckpointError(f"unknown forward {forward!r}; valid: {', '.join(FORWARDS)}")
+        fast, why = (None, "model.predict was asked for")
+        if forward != "predict":
+            fast, why = numpy_policy(model, self.deterministic)
+            if fast is None and forward == "numpy":
+                raise CheckpointError(f'forward="numpy": {why}; use forward="auto" or "predict"')
+        self.forward: str = "numpy" if fast is not None else "predict"
+        """How the network runs: ``"numpy"`` or ``"predict"``."""
+        self.forward_reason: str = why
+        """What runs it, or why not the numpy pass."""
         super().__init__(
-            self._predict,
+            self._predict if fast is None else fast,
             repeat=config.repeat,
             torque_low=torque_low,
             torque_high=torque_high,
@@ -390,8 +419,16 @@ class SB3Agent(PolicyAgent):
         return str(self.metadata.get("algo", type(self.model).__name__.lower()))
 
     @classmethod
-    def load(cls, path: str | Path, *, deterministic: bool = True, device: str = "cpu") -> SB3Agent:
-        """Load a checkpoint directory (or its ``model.zip``) written by ``scripts.train_rl``.
+    def load(
+        cls,
+        path: str | Path,
+        *,
+        deterministic: bool = True,
+        device: str = "cpu",
+        forward: Forward = "auto",
+    ) -> SB3Agent:
+        """Load a checkpoint directory (or its ``model.zip``) written by ``scripts.train_rl``
+        (``forward``: how the network runs, :data:`FORWARDS`).
 
         Raises:
             CheckpointError: missing files, an unknown algorithm, or an inconsistent config.
@@ -435,4 +472,5 @@ class SB3Agent(PolicyAgent):
             normalizer=normalizer,
             deterministic=deterministic,
             metadata=meta,
+            forward=forward,
         )
