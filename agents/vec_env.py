@@ -1,4 +1,4 @@
-"""A vector env for RL training and seed sweeps that steps N RL chains in one call.
+"""Vector envs for SB3: N RL chains stepped in one call, and SB3's view of the native vector env.
 
 :class:`BatchedRLVecEnv` is stable-baselines3's ``DummyVecEnv`` over chains built by
 :func:`agents.sb3.make_rl_env` (features → normalised action → decision rate → ...), with the
@@ -14,6 +14,10 @@ It returns what ``DummyVecEnv`` over the same chains returns: observations and d
 rewards and ``info`` entries to rounding (one joint: exactly; ``tests/test_vec_env.py``).
 ``scripts/bench_vec_env.py`` measures it against N separate envs in a ``DummyVecEnv``.
 
+:class:`NativeVecEnv` is SB3's ``VecEnv`` over :class:`panda_ilc_env.vector.PandaILCVectorEnv`
+(the 1 kHz env, N at a time, each optionally behind its own filter): what ``DummyVecEnv`` over N
+such envs returns, from one vector step.
+
 The held plant steps of different envs are not fused into one compiled call: the kernel call of
 one env and decision costs a few µs against the ~100 µs of its 20 plant steps
 (``bench_vec_env.json``'s ``kernel_call_us``), so a call across envs would save little more.
@@ -21,7 +25,7 @@ one env and decision costs a few µs against the ~100 µs of its 20 plant steps
 
 from __future__ import annotations
 
-from collections.abc import Callable, Sequence
+from collections.abc import Callable, Mapping, Sequence
 from copy import deepcopy
 from typing import Any, NamedTuple, cast
 
@@ -40,7 +44,13 @@ from panda_ilc_env.wrappers import (
     action_to_torque,
 )
 
-__all__ = ["BatchedRLVecEnv", "decision_rates", "make_rl_vec_env"]
+__all__ = [
+    "BatchedRLVecEnv",
+    "NativeVecEnv",
+    "decision_rates",
+    "make_native_vec_env",
+    "make_rl_vec_env",
+]
 
 
 class _Lane(NamedTuple):
@@ -236,3 +246,106 @@ def make_rl_vec_env(
     venv: VecEnv = BatchedRLVecEnv(fns) if batched else DummyVecEnv(fns)
     venv.seed(seed)
     return VecMonitor(venv) if monitor else venv
+
+
+class NativeVecEnv(VecEnv):
+    """SB3's ``VecEnv`` over a :class:`~panda_ilc_env.vector.PandaILCVectorEnv` (built with
+    SAME_STEP autoreset): the observations, rewards, dones and per-env infos (with
+    ``terminal_observation`` and ``TimeLimit.truncated``) that ``DummyVecEnv`` over the same
+    envs returns; seeds and options as SB3 hands them to ``reset``.
+
+    Args:
+        venv: the vector env; its autoreset mode must be SAME_STEP (SB3 resets an ended env in
+            the step that ended it).
+
+    Raises:
+        AgentError: another autoreset mode.
+    """
+
+    def __init__(self, venv: Any) -> None:
+        from gymnasium.vector import AutoresetMode
+
+        if venv.autoreset_mode is not AutoresetMode.SAME_STEP:
+            raise AgentError(
+                f"NativeVecEnv needs autoreset_mode SAME_STEP, got {venv.autoreset_mode}: build "
+                "it with make_native_vec_env"
+            )
+        self.venv = venv
+        super().__init__(venv.num_envs, venv.single_observation_space, venv.single_action_space)
+        self._actions: Any = None
+
+    def reset(self) -> Any:
+        """Reset every env (the seeds and options set by ``seed`` / ``set_options``)."""
+        rows = []
+        for i in range(self.num_envs):  # each env its own seed and options
+            o, self.reset_infos[i] = self.venv.reset_env(
+                i, seed=self._seeds[i], options=self._options[i] or None
+            )
+            rows.append(o)
+        self._reset_seeds()
+        self._reset_options()
+        return np.stack(rows)
+
+    def step_async(self, actions: np.ndarray) -> None:
+        self._actions = actions
+
+    def step_wait(self) -> VecEnvStepReturn:
+        """One step of every env (SB3's contract: auto-reset in the step, the final observation
+        in ``info["terminal_observation"]``)."""
+        step = self.venv.step_unbatched(self._actions)
+        dones = step.terminated | step.truncated
+        infos: list[dict[str, Any]] = []
+        for i in range(self.num_envs):
+            final = step.finals[i]
+            if final is None:
+                info = dict(step.infos[i])
+            else:  # the ended step's info, as DummyVecEnv keeps it; the reset's aside
+                info = dict(final[1])
+                info["terminal_observation"] = final[0]
+                self.reset_infos[i] = step.infos[i]
+            info["TimeLimit.truncated"] = bool(step.truncated[i] and not step.terminated[i])
+            infos.append(info)
+        # float32 rewards, as DummyVecEnv keeps them
+        return step.observation, step.reward.astype(np.float32), dones, infos
+
+    def close(self) -> None:
+        self.venv.close()
+
+    def get_attr(self, attr_name: str, indices: Any = None) -> list[Any]:
+        return [self.venv.envs[i].get_wrapper_attr(attr_name) for i in self._get_indices(indices)]
+
+    def set_attr(self, attr_name: str, value: Any, indices: Any = None) -> None:
+        for i in self._get_indices(indices):
+            self.venv.envs[i].set_wrapper_attr(attr_name, value)
+
+    def env_method(
+        self, method_name: str, *method_args: Any, indices: Any = None, **method_kwargs: Any
+    ) -> list[Any]:
+        return [
+            self.venv.envs[i].get_wrapper_attr(method_name)(*method_args, **method_kwargs)
+            for i in self._get_indices(indices)
+        ]
+
+    def env_is_wrapped(self, wrapper_class: type[gym.Wrapper], indices: Any = None) -> list[bool]:
+        from stable_baselines3.common import env_util
+
+        return [
+            env_util.is_wrapped(self.venv.envs[i], wrapper_class)
+            for i in self._get_indices(indices)
+        ]
+
+
+def make_native_vec_env(
+    num_envs: int, *, safety_filter: bool | Mapping[str, Any] = False, **env_kwargs: Any
+) -> NativeVecEnv:
+    """SB3's ``VecEnv`` of ``num_envs`` PandaILC-v0 envs (``env_kwargs``), each behind its own
+    DHI-CBF filter when ``safety_filter`` is True or a mapping of its options: one native vector
+    step per SB3 step (:class:`NativeVecEnv`)."""
+    from gymnasium.vector import AutoresetMode
+
+    from panda_ilc_env.vector import PandaILCVectorEnv
+
+    venv = PandaILCVectorEnv(
+        num_envs, safety_filter=safety_filter, autoreset_mode=AutoresetMode.SAME_STEP, **env_kwargs
+    )
+    return NativeVecEnv(venv)

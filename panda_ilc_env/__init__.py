@@ -77,7 +77,12 @@ def register_envs() -> None:
     """Register ``PandaILC-v0`` and ``PandaILCFranka-v0`` with gymnasium (idempotent)."""
     # No max_episode_steps: the envs truncate themselves at t = T, which depends on the task.
     if ENV_ID not in gym.registry:
-        gym.register(id=ENV_ID, entry_point="panda_ilc_env.env:PandaILCEnv")
+        # gym.make_vec builds the native vector env (N envs stepped in one call) by default
+        gym.register(
+            id=ENV_ID,
+            entry_point="panda_ilc_env.env:PandaILCEnv",
+            vector_entry_point="panda_ilc_env.vector:PandaILCVectorEnv",
+        )
     if FRANKA_ENV_ID not in gym.registry:
         # The entry point is a string, so franky is imported only when this env is made.
         gym.register(id=FRANKA_ENV_ID, entry_point="panda_ilc_env.franka:PandaILCFrankaEnv")

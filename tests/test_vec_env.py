@@ -283,3 +283,51 @@ def test_decision_rates_reach_each_env_or_say_why_not() -> None:
             decision_rates(remote)
     finally:
         remote.close()
+
+
+def test_native_vec_env_equals_dummy_vec_env_over_the_same_envs() -> None:
+    """SB3's view of the native vector env: the observations, rewards, dones and per-env infos
+    (terminal observation, TimeLimit.truncated) of a DummyVecEnv over the same filtered envs,
+    across iterations, seeded as SB3 seeds."""
+    from stable_baselines3.common.vec_env import DummyVecEnv
+
+    from agents.vec_env import make_native_vec_env
+    from panda_ilc_env.env import PandaILCEnv
+    from safety_filter import DHICBFSafetyFilter
+
+    kw = {"duration": 0.02, "measurement_noise": 1e-4, "initial_state_noise": 1e-3}
+    n = 3
+    native = make_native_vec_env(n, safety_filter=True, **kw)
+    dummy = DummyVecEnv([lambda: DHICBFSafetyFilter(PandaILCEnv(**kw))] * n)
+    try:
+        for v in (native, dummy):
+            v.seed(7)
+        np.testing.assert_array_equal(native.reset(), dummy.reset())
+        rng = np.random.default_rng(0)
+        dones_seen = 0
+        for k in range(2 * 20 + 5):
+            a = rng.uniform(-3, 3, (n, 1)).astype(np.float32)
+            o1, r1, d1, i1 = native.step(a)
+            o2, r2, d2, i2 = dummy.step(a)
+            np.testing.assert_array_equal(o1, o2)
+            np.testing.assert_array_equal(r1, r2)
+            np.testing.assert_array_equal(d1, d2)
+            for x, y in zip(i1, i2, strict=True):
+                assert set(x) == set(y), k
+                for key in y:
+                    if key in ("terminal_observation", "safety_filter"):
+                        continue
+                    assert x[key] == y[key], (k, key)
+                if "terminal_observation" in y:
+                    np.testing.assert_array_equal(
+                        x["terminal_observation"], y["terminal_observation"]
+                    )
+                if "safety_filter" in y:
+                    for key, value in y["safety_filter"].items():
+                        np.testing.assert_array_equal(x["safety_filter"][key], value)
+            dones_seen += int(d1.sum())
+        assert dones_seen == 2 * n
+        assert native.get_attr("iteration") == dummy.get_attr("iteration")
+    finally:
+        native.close()
+        dummy.close()
