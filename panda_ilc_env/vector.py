@@ -241,6 +241,7 @@ class PandaILCVectorEnv(SyncVectorEnv):
         )
         self.safety_filter = safety_filter is not False
         """Whether each env is behind its own safety filter."""
+        self._pending = False  # whether some env ended at the last step (NEXT_STEP, DISABLED)
 
     @staticmethod
     def _factory(
@@ -273,7 +274,9 @@ class PandaILCVectorEnv(SyncVectorEnv):
         """SyncVectorEnv's reset (``seed`` int: env i gets ``seed + i``; ``options`` may hold a
         ``reset_mask``)."""
         self._own_buffers()
-        return super().reset(seed=seed, options=options)
+        out = super().reset(seed=seed, options=options)
+        self._pending = bool(self._autoreset_envs.any())
+        return out
 
     def reset_env(
         self, index: int, *, seed: int | None = None, options: dict[str, Any] | None = None
@@ -285,6 +288,7 @@ class PandaILCVectorEnv(SyncVectorEnv):
         self._env_obs[index] = obs
         self._autoreset_envs[index] = False
         self._terminations[index] = self._truncations[index] = False
+        self._pending = bool(self._autoreset_envs.any())
         return obs, info
 
     def step(self, actions: Any) -> tuple[Any, np.ndarray, np.ndarray, np.ndarray, dict[str, Any]]:
@@ -310,39 +314,47 @@ class PandaILCVectorEnv(SyncVectorEnv):
             raise InvalidOptionError(
                 f"expected actions for {n} envs (shape ({n}, ...)), got shape {acts.shape}"
             )
-        same_step = self.autoreset_mode is AutoresetMode.SAME_STEP
-        pending = self._autoreset_envs.tolist() if self._autoreset_envs.any() else None
-        infos: list[Any] = [None] * n
-        rows: list[Any] = [None] * n
-        rewards: list[Any] = [0.0] * n
-        terminated = [False] * n
-        truncated = [False] * n
+        mode = self.autoreset_mode
         finals: list[Any] = [None] * n
-        for i, env in enumerate(self.envs):
-            if pending is not None and pending[i]:
-                if self.autoreset_mode is AutoresetMode.NEXT_STEP:
+        if self._pending:
+            results = self._step_pending(acts, mode)
+        else:  # the common step: every env steps
+            results = [env.step(a) for env, a in zip(self.envs, acts, strict=True)]
+        obs_t, rew_t, term_t, trunc_t, info_t = zip(*results, strict=True)
+        infos = list(info_t)
+        rows = list(obs_t)
+        ended = any(term_t) or any(trunc_t)
+        if ended and mode is AutoresetMode.SAME_STEP:
+            for i, env in enumerate(self.envs):
+                if term_t[i] or trunc_t[i]:
+                    finals[i] = (rows[i], infos[i])
                     rows[i], infos[i] = env.reset()
-                    continue
-                if not same_step:
-                    raise InvalidOptionError(
-                        f"env {i} ended its episode: reset it (options={{'reset_mask': ...}}) "
-                        "before stepping it (autoreset_mode DISABLED)"
-                    )
-            o, rewards[i], te, tr, info = env.step(acts[i])
-            terminated[i], truncated[i] = te, tr
-            if same_step and (te or tr):
-                finals[i] = (o, info)
-                o, info = env.reset()
-            rows[i], infos[i] = o, info
-        obs = np.stack(rows)
+        obs = np.array(rows)
+        flags = np.array((term_t, trunc_t), dtype=np.bool_)
         self._observations = obs
-        self._rewards = np.array(rewards, dtype=np.float64)
-        self._terminations = np.array(terminated, dtype=np.bool_)
-        self._truncations = np.array(truncated, dtype=np.bool_)
+        self._rewards = np.array(rew_t, dtype=np.float64)
+        self._terminations, self._truncations = flags[0], flags[1]
         # NEXT_STEP: the ended envs reset at the next step; SAME_STEP: they were reset here
-        ended = self._terminations | self._truncations
-        self._autoreset_envs = np.zeros(n, dtype=np.bool_) if same_step else ended
+        self._pending = ended and mode is not AutoresetMode.SAME_STEP
+        self._autoreset_envs = flags.any(axis=0) if self._pending else np.zeros(n, np.bool_)
         # fresh arrays every step: nothing the caller keeps is written again (copy=True's aim)
         return UnbatchedStep(
             obs, self._rewards, self._terminations, self._truncations, infos, finals
         )
+
+    def _step_pending(self, acts: NDArray[Any], mode: AutoresetMode) -> list[tuple[Any, ...]]:
+        """A step where some envs ended at the last one: NEXT_STEP resets them (reward 0, no
+        flags, the reset's info); DISABLED refuses to step them."""
+        out: list[tuple[Any, ...]] = []
+        for i, (env, a) in enumerate(zip(self.envs, acts, strict=True)):
+            if self._autoreset_envs[i]:
+                if mode is AutoresetMode.NEXT_STEP:
+                    o, info = env.reset()
+                    out.append((o, 0.0, False, False, info))
+                    continue
+                raise InvalidOptionError(
+                    f"env {i} ended its episode: reset it (options={{'reset_mask': ...}}) "
+                    "before stepping it (autoreset_mode DISABLED)"
+                )
+            out.append(env.step(a))
+        return out
