@@ -17,6 +17,7 @@ Usage::
 
     python -m scripts.grid_time --out docs/benchmarks/compare/grid_wall_time.json
     python -m scripts.grid_time --iterations 2 --agents pd mfipc --filters none dhi-cbf
+    python -m scripts.grid_time --timings iteration    # today's timing only
 """
 
 from __future__ import annotations
@@ -56,14 +57,14 @@ def measure_cell(
     }
 
 
-def _time_quick() -> dict[str, Any]:
-    """Wall time (s) of ``panda-ilc compare --quick`` (both timings) into a temporary folder."""
+def _time_quick(timings: Sequence[str] = ("steps", "iteration")) -> dict[str, Any]:
+    """Wall time (s) of ``panda-ilc compare --quick`` (each timing) into a temporary folder."""
     import tempfile
 
     from scripts.cli import main as cli
 
     out: dict[str, Any] = {}
-    for timing in ("steps", "iteration"):
+    for timing in timings:
         with tempfile.TemporaryDirectory() as tmp:
             t0 = time.perf_counter()
             code = cli(["compare", "--quick", "--timing", timing, "--no-progress", "--out", tmp])
@@ -89,7 +90,12 @@ def main(argv: Sequence[str] | None = None) -> int:
     p.add_argument("--filters", nargs="+", default=None, help="default: the full grid's")
     p.add_argument("--out", type=Path, default=Path("results") / "grid_time.json")
     p.add_argument("--no-quick", action="store_true", help="do not time `compare --quick`")
+    p.add_argument(
+        "--timings", nargs="+", default=list(TIMINGS), choices=TIMINGS,
+        help="the cell timings to measure (default: both)",
+    )  # fmt: skip
     a = p.parse_args(argv)
+    timings = list(a.timings)
     if a.iterations < 2:
         p.error("--iterations must be >= 2 (the first one carries the trial's set-up)")
     meta = provenance(["python", "-m", "scripts.grid_time", *(argv or sys.argv[1:])])
@@ -112,7 +118,7 @@ def main(argv: Sequence[str] | None = None) -> int:
             continue
         for f in grid_filters:
             for nj, sc in probe_scenario.items():
-                for timing in TIMINGS:
+                for timing in timings:
                     key = (probe_agent, f, nj, timing)
                     if key not in cache:
                         cache[key] = measure_cell(probe_agent, f, sc, a.iterations, timing)
@@ -124,15 +130,15 @@ def main(argv: Sequence[str] | None = None) -> int:
                             + (f"{row['wall_s']:8.1f} s" if row["available"] else "  n/a")
                         )
     sample_s = time.perf_counter() - started
-    quick = _time_quick() if not a.no_quick else None
-    totals = {t: 0.0 for t in TIMINGS}
+    quick = _time_quick(timings) if not a.no_quick else None
+    totals = {t: 0.0 for t in timings}
     cells = 0
     for agent in grid_agents:
         probe_agent = rl_probe if agent.startswith("rl-") else agent
         for f in grid_filters:
             for sc in FULL["scenarios"]:
                 cells += 1
-                for timing in TIMINGS:
+                for timing in timings:
                     m = cache.get((probe_agent or "", f, joints_of[sc], timing))
                     if not m or not m["available"]:
                         continue
@@ -148,6 +154,7 @@ def main(argv: Sequence[str] | None = None) -> int:
             "iterations_per_measured_cell": a.iterations,
             "grid": {**FULL, "agents": grid_agents, "filters": grid_filters},
             "rl_probe": rl_probe,
+            "timings": timings,
         },
         "measured": measured,
         "sample_wall_s": sample_s,
@@ -155,7 +162,7 @@ def main(argv: Sequence[str] | None = None) -> int:
         "grid_iterations": grid_its,
         "extrapolated_grid_s": totals,
         "extrapolated_ratio_steps_to_iteration": totals["steps"] / totals["iteration"]
-        if totals["iteration"] > 0
+        if totals.get("iteration", 0.0) > 0 and "steps" in totals
         else None,
         "quick": quick,
     }
@@ -164,8 +171,8 @@ def main(argv: Sequence[str] | None = None) -> int:
     h = {k: v / 3600 for k, v in totals.items()}
     print(
         f"full grid ({cells} cells × {grid_its} iterations), extrapolated: "
-        f"{h['steps']:.2f} h with per-step timing, {h['iteration']:.2f} h with --timing iteration "
-        f"(sample of {len(measured)} cells in {sample_s:.0f} s)"
+        + ", ".join(f"{v:.2f} h with --timing {k}" for k, v in h.items())
+        + f" (sample of {len(measured)} cells in {sample_s:.0f} s)"
     )
     if quick:
         print("compare --quick: " + ", ".join(f"{t} {v['wall_s']:.0f} s" for t, v in quick.items()))

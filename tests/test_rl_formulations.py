@@ -72,14 +72,15 @@ def test_short_training_saves_reloads_and_predicts_identically(trained, form: st
 
 
 def _replay_chain(agent: SB3Agent, seed: int, iterations: int, filt: str = "none") -> list:
-    """Inputs of the training chain (on the fixed evaluation task) in evaluation mode."""
+    """Inputs of the training chain (on the fixed evaluation task) in evaluation mode, the
+    network run by the agent's own forward pass."""
     cfg = dataclasses.replace(agent.config, tasks="fixed", filter=filt)
     env = make_rl_env(cfg)
     inputs = []
     for i in range(iterations):
         obs, _ = env.reset(seed=seed) if i == 0 else env.reset()
         while True:
-            a, _ = agent.model.predict(agent.normalizer.normalize_obs(obs), deterministic=True)
+            a = agent.policy(agent.normalizer.normalize_obs(obs))
             obs, _, te, tr, _ = env.step(a)
             if te or tr:
                 break

@@ -46,12 +46,13 @@ def trained(tmp_path_factory: pytest.TempPathFactory):
 
 
 def _replay_training_chain(agent: SB3Agent, seed: int) -> tuple[np.ndarray, dict]:
-    """Run the training wrapper chain in evaluation mode (frozen stats, mean action)."""
+    """Run the training wrapper chain in evaluation mode (frozen stats, mean action by the
+    agent's own forward pass: the numpy one or model.predict)."""
     env = make_rl_env(agent.config)
     obs, _ = env.reset(seed=seed)
     while True:
         x = agent.normalizer.normalize_obs(obs) if agent.normalizer is not None else obs
-        a, _ = agent.model.predict(x, deterministic=True)
+        a = agent.policy(x)
         obs, _, te, tr, info = env.step(a)
         if te or tr:
             return env.unwrapped.memory.last().input.copy(), info["episode_metrics"]
@@ -81,8 +82,10 @@ def test_tiny_training_saves_reloads_and_predicts_identically(trained, algo: str
     assert agent.model is not model
 
 
-def test_agent_on_1khz_env_equals_training_chain(trained) -> None:
-    agent = SB3Agent.load(trained("td3")[0])
+@pytest.mark.parametrize("forward", ["numpy", "predict"])
+def test_agent_on_1khz_env_equals_training_chain(trained, forward: str) -> None:
+    agent = SB3Agent.load(trained("td3")[0], forward=forward)  # type: ignore[arg-type]
+    assert agent.forward == forward
     u_chain, m_chain = _replay_training_chain(agent, seed=5)
     env = gym.make("PandaILC-v0", duration=0.5)
     metrics = run_iteration(env, agent, seed=5)
