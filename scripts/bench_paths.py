@@ -82,6 +82,12 @@ COMPARATORS = ("dhi-cbf", "dhi-cbf-time", "dhi-cbf-iteration", "il-cbf", "oracle
 """The default filter first (the ratios' denominator), then the comparators of the grid."""
 
 ROOT = Path(__file__).resolve().parent.parent
+CLOCKS = ("wall", "cpu")
+"""``wall``: ``time.perf_counter`` (what a user waits); ``cpu``: ``time.thread_time``, the CPU
+time of the benchmark's thread (every timed loop here is single-threaded): robust to other
+processes' load, equal to the wall time on a quiet machine."""
+_now: Callable[[], float] = time.perf_counter
+
 GOALS = {
     "loop_one_joint": 1.1,
     "loop_seven_joints": 1.2,
@@ -122,9 +128,9 @@ def rollout_floor(model: Any, qpos0: Any, idx: Any, torques: Any) -> tuple[float
     control = np.zeros((1, steps, model.nu))
     control[0][:, idx] = torques
     states = np.empty((1, steps, state0.size))
-    t0 = time.perf_counter()
+    t0 = _now()
     rollout.rollout(model, data, state0[None], control, state=states, nstep=steps)
-    elapsed = time.perf_counter() - t0
+    elapsed = _now() - t0
     qpos = states[0, -1, 1 : 1 + model.nq]  # FULLPHYSICS: time, qpos, qvel, ...
     return elapsed, qpos[idx].copy()
 
@@ -145,9 +151,9 @@ def _ensure_compiled() -> dict[str, Any]:
     """Compile (or load) the kernels outside every clock; where and how long."""
     from safety_filter import compilation
 
-    t0 = time.perf_counter()
+    t0 = _now()
     loc = compilation.compile_now()
-    return {"cache": loc.describe(), "kind": loc.kind, "seconds": time.perf_counter() - t0}
+    return {"cache": loc.describe(), "kind": loc.kind, "seconds": _now() - t0}
 
 
 # ---------------------------------------------------------------------------- rows
@@ -166,9 +172,9 @@ def row_loop(scenario: str, iterations: int, duration: float | None) -> dict[str
     choice = loop_backend(env, agent)
     steps = 0
     for i in range(iterations + 1):
-        t0 = time.perf_counter()
+        t0 = _now()
         run_iteration(env, agent, seed=0 if i == 0 else None)
-        elapsed = time.perf_counter() - t0
+        elapsed = _now() - t0
         rec = base.memory.last()
         steps = int(rec.length)
         f_s, q_end = rollout_floor(model, base.initial_qpos, idx, rec.input[:steps])
@@ -212,11 +218,11 @@ class _Clock:
 
         def timed(*a: Any, **k: Any) -> Any:
             self.inside.add(label)
-            t0 = time.perf_counter()
+            t0 = _now()
             try:
                 return f(*a, **k)
             finally:
-                self.s[label] += time.perf_counter() - t0
+                self.s[label] += _now() - t0
                 self.n[label] += 1
                 self.inside.discard(label)
 
@@ -251,9 +257,9 @@ def row_breakdown(iterations: int, duration: float | None) -> dict[str, Any]:
 
     env = _filtered_env("seven_joints", duration)
     agent = MFIPCAgent(env)
-    t0 = time.perf_counter()
+    t0 = _now()
     run_iteration(env, agent, seed=0)
-    first = time.perf_counter() - t0
+    first = _now() - t0
     parts: dict[str, list[float]] = defaultdict(list)
     calls: list[int] = []
     timed_kernel = []
@@ -276,20 +282,20 @@ def row_breakdown(iterations: int, duration: float | None) -> dict[str, Any]:
                     if _c.inside & {"filter end (with its refit)"}
                     else ("refits inside the iteration")
                 )
-                t = time.perf_counter()
+                t = _now()
                 try:
                     return _f(*a, **k)
                 finally:
-                    _c.s[label] += time.perf_counter() - t
+                    _c.s[label] += _now() - t
                     _c.n[label] += 1
 
             model._refit = refit
             undo.append(lambda m=model: delattr(m, "_refit"))
         with _timed_kernel(clock) as kernel_is_timed:
             timed_kernel.append(kernel_is_timed)
-            t0 = time.perf_counter()
+            t0 = _now()
             run_iteration(env, agent)
-            total = time.perf_counter() - t0
+            total = _now() - t0
         for u in undo:
             u()
         parts["total"].append(total)
@@ -331,11 +337,11 @@ def row_filter_step(duration: float | None) -> dict[str, Any]:
         f = getattr(obj, name)
 
         def g(*a: Any, **k: Any) -> Any:
-            t = time.perf_counter()
+            t = _now()
             try:
                 return f(*a, **k)
             finally:
-                times[label].append(time.perf_counter() - t)
+                times[label].append(_now() - t)
 
         setattr(obj, name, g)
 
@@ -540,9 +546,9 @@ def row_policy(checkpoints: Sequence[str], decisions: int, iterations: int) -> d
         run_iteration(env, agent, seed=0)
         ts = []
         for _ in range(iterations):
-            t0 = time.perf_counter()
+            t0 = _now()
             run_iteration(env, agent)
-            ts.append(time.perf_counter() - t0)
+            ts.append(_now() - t0)
         env.close()
         return statistics.median(ts)
 
@@ -560,10 +566,10 @@ def row_policy(checkpoints: Sequence[str], decisions: int, iterations: int) -> d
         per = {"numpy": [], "predict": []}
         for _ in range(5):  # interleaved blocks
             for label, agent in (("numpy", fast), ("predict", slow)):
-                t0 = time.perf_counter()
+                t0 = _now()
                 for row in x:
                     agent.policy(row)
-                per[label].append((time.perf_counter() - t0) / decisions)
+                per[label].append((_now() - t0) / decisions)
         entry = {
             "forward": fast.forward,
             "forward_reason": fast.forward_reason,
@@ -607,15 +613,15 @@ def row_vec_env(num_envs: int, steps: int, rounds: int) -> dict[str, Any]:
                 for e in (single, sync, native):
                     e.reset()
                 done = 0
-            t0 = time.perf_counter()
+            t0 = _now()
             for _ in range(steps):
                 single.step(a)
-            per["single"].append((time.perf_counter() - t0) / steps)
+            per["single"].append((_now() - t0) / steps)
             for label, v in (("sync", sync), ("native", native)):
-                t0 = time.perf_counter()
+                t0 = _now()
                 for _ in range(steps):
                     v.step(batch)
-                per[label].append((time.perf_counter() - t0) / steps / num_envs)
+                per[label].append((_now() - t0) / steps / num_envs)
             done += steps
         for e in (single, sync, native):
             e.close()
@@ -684,10 +690,10 @@ def _goals(rows: dict[str, Any]) -> list[dict[str, Any]]:
             if "ratio_to_mfipc_numpy" in c:
                 add(f"RL iteration ({name}) / MFIPC iteration", c["ratio_to_mfipc_numpy"],
                     GOALS["rl_iteration_ratio"])  # fmt: skip
-    if "vec_env" in rows:
+    for n, r in rows.get("vec_env", {}).items():
         for kind in ("plain", "filtered"):
-            add(f"make_vec per-env throughput / single env ({kind})",
-                rows["vec_env"][kind]["native_ratio"], GOALS["vec_env_ratio"], True)  # fmt: skip
+            add(f"make_vec(num_envs={n}) per-env throughput / single env ({kind})",
+                r[kind]["native_ratio"], GOALS["vec_env_ratio"], True)  # fmt: skip
     if "grid" in rows:
         add("full grid on 2 cores (s, estimated)",
             rows["grid"]["full_grid_estimated_s_on_two_cores"],
@@ -717,8 +723,15 @@ def main(argv: Sequence[str] | None = None) -> int:
     p.add_argument("--vec-rounds", type=int, default=15)
     p.add_argument("--follow", type=float, default=60.0, help="s to follow a cold process")
     p.add_argument("--grid-iterations", type=int, default=2)
+    p.add_argument(
+        "--clock", choices=CLOCKS, default="wall",
+        help="wall time (default) or the thread's CPU time (robust to a loaded machine)",
+    )  # fmt: skip
+    p.add_argument("--num-envs", type=int, nargs="+", default=[4, 16])
     p.add_argument("--out", type=Path, default=Path("results") / "bench_paths.json")
     a = p.parse_args(argv)
+    global _now
+    _now = time.perf_counter if a.clock == "wall" else time.thread_time
     if a.iterations < 1 or a.cell_iterations < 1:
         p.error("--iterations and --cell-iterations must be at least 1")
     from scripts.provenance import provenance
@@ -745,7 +758,7 @@ def main(argv: Sequence[str] | None = None) -> int:
         elif row == "policy":
             rows[row] = row_policy(a.checkpoints, a.decisions, a.cell_iterations)
         elif row == "vec_env":
-            rows[row] = row_vec_env(4, a.vec_steps, a.vec_rounds)
+            rows[row] = {str(n): row_vec_env(n, a.vec_steps, a.vec_rounds) for n in a.num_envs}
         elif row == "grid":
             rows[row] = row_grid(a.grid_iterations)
         print(f"{row}: {time.perf_counter() - t0:.1f} s", file=sys.stderr)

@@ -23,7 +23,8 @@ def test_bench_paths_writes_every_cheap_row_with_its_goal(tmp_path: Path) -> Non
         ["--rows", "loop", "breakdown", "filter_step", "comparators", "policy", "vec_env",
          "--iterations", "2", "--duration", "0.3", "--cell-iterations", "1",
          "--comparators", "dhi-cbf", "il-cbf", "--checkpoints", "td3_raw",
-         "--decisions", "20", "--vec-steps", "20", "--vec-rounds", "2", "--out", str(out)]
+         "--decisions", "20", "--vec-steps", "20", "--vec-rounds", "2", "--num-envs", "4",
+         "--clock", "cpu", "--out", str(out)]
     )  # fmt: skip
     assert code == 0
     data = json.loads(out.read_text())
@@ -45,8 +46,9 @@ def test_bench_paths_writes_every_cheap_row_with_its_goal(tmp_path: Path) -> Non
     assert cells["dhi-cbf"]["ratio_to_default"] == 1.0 and cells["il-cbf"]["available"]
     pol = data["rows"]["policy"]["checkpoints"]["td3_raw"]
     assert pol["forward"] == "numpy" and pol["decision_us_numpy"] > 0
-    vec = data["rows"]["vec_env"]
+    vec = data["rows"]["vec_env"]["4"]
     assert vec["num_envs"] == 4 and vec["filtered"]["native_ratio"] > 0
+    assert data["settings"]["clock"] == "cpu"
     whats = [g["what"] for g in data["goals"]]
     assert any("C rollout, seven_joints" in w for w in whats)
     assert any("make_vec" in w for w in whats) and any("RL iteration" in w for w in whats)
