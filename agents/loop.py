@@ -35,6 +35,7 @@ import numpy as np
 from agents.errors import AgentError
 from agents.law import PLAN_ONLY, FeedbackLaw
 from panda_ilc_env.wrappers import DecisionRate, DecisionTotals
+from safety_filter import fastpath
 from safety_filter.backends import FAST_EXTRA, numba_available
 from safety_filter.step import N_COUNTERS, StepResult
 
@@ -108,16 +109,25 @@ class LoopChoice(NamedTuple):
     """Why (for "python": the first component that has no compiled part)."""
 
 
-def _load_kernel() -> str | None:
+def _load_kernel(explicit: bool = False) -> str | None:
     global _kernel, _kernel_error
-    if _kernel is None and _kernel_error is None:
+    if _kernel is None and (_kernel_error is None or explicit):
+        _kernel_error = None
         if not numba_available():
             _kernel_error = f"numba is not installed (the optional extra {FAST_EXTRA})"
-        else:
-            try:
-                _kernel = importlib.import_module("agents.loop_kernel")
-            except ImportError as exc:
-                _kernel_error = f"the compiled loop fails to load: {type(exc).__name__}: {exc}"
+            return _kernel_error
+        # fastpath hook: a cold cache is compiled in the background; until it is ready the
+        # reason does not last (asked again at the next iteration)
+        ready = fastpath.gate(explicit)
+        if not ready.ok and not ready.lasting:
+            return f"the compiled loop is not ready: {ready.reason}"
+        if not ready.ok:
+            _kernel_error = f"the compiled loop is not used: {ready.reason}"
+            return _kernel_error
+        try:
+            _kernel = importlib.import_module("agents.loop_kernel")
+        except ImportError as exc:
+            _kernel_error = f"the compiled loop fails to load: {type(exc).__name__}: {exc}"
     return _kernel_error
 
 
@@ -182,6 +192,8 @@ def loop_backend(env: gym.Env[Any, Any], agent: Any, backend: LoopBackend = "aut
         raise AgentError(f"unknown loop backend {backend!r}; valid: {', '.join(LOOP_BACKENDS)}")
     if backend == "python":
         return LoopChoice("python", 'backend="python" was asked for')
+    if backend == "numba":  # fastpath hook: compiled here if the cache is cold
+        _load_kernel(explicit=True)
     reason = _chain(env).why
     if reason is None and not callable(getattr(agent, "feedback_law", None)):
         reason = f"agent {type(agent).__name__} has no feedback_law()"

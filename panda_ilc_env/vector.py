@@ -336,7 +336,7 @@ class PandaILCVectorEnv(SyncVectorEnv):
         self._terminations, self._truncations = flags[0], flags[1]
         # NEXT_STEP: the ended envs reset at the next step; SAME_STEP: they were reset here
         self._pending = ended and mode is not AutoresetMode.SAME_STEP
-        self._autoreset_envs = flags.any(axis=0) if self._pending else np.zeros(n, np.bool_)
+        self._autoreset_envs = flags[0] | flags[1] if self._pending else np.zeros(n, np.bool_)
         # fresh arrays every step: nothing the caller keeps is written again (copy=True's aim)
         return UnbatchedStep(
             obs, self._rewards, self._terminations, self._truncations, infos, finals

@@ -3,7 +3,10 @@
 Both run the one source of the step, :func:`safety_filter.step.filter_step`: ``"python"`` as
 written, ``"numba"`` compiled (:func:`safety_filter.compilation.compiled`, the optional extra
 ``panda-ilc[fast]``), so their results agree bit for bit (``tests/test_filter_fast.py``).
-``"auto"`` picks numba when it is installed.
+``"auto"`` picks numba when it is installed and its compiled code is ready; while
+:mod:`safety_filter.fastpath` compiles it in the background, "auto" runs python and such a
+filter takes the compiled step from the first iteration start after it is ready
+(:func:`awaits_compiled`, :func:`compiled_state`).
 
 This module does not import numba (importing it costs about half a second): the check is
 :func:`numba_available`.
@@ -16,9 +19,18 @@ import importlib.util
 import warnings
 from typing import Literal
 
+from safety_filter import fastpath
 from safety_filter.errors import ConfigurationError, SafetyFilterWarning
 
-__all__ = ["BACKENDS", "FAST_EXTRA", "Backend", "numba_available", "resolve_backend"]
+__all__ = [
+    "BACKENDS",
+    "FAST_EXTRA",
+    "Backend",
+    "awaits_compiled",
+    "compiled_state",
+    "numba_available",
+    "resolve_backend",
+]
 
 Backend = Literal["auto", "python", "numba"]
 BACKENDS: tuple[str, ...] = ("auto", "python", "numba")
@@ -67,10 +79,18 @@ def resolve_backend(backend: object) -> str:
         reason = _load_kernel()
         if reason is not None:
             raise ConfigurationError(f'backend="numba": numba is installed but fails: {reason}')
+        # fastpath hook: a cold cache is compiled here (said once)
+        ready = fastpath.gate(explicit=True)
+        if not ready.ok:
+            raise ConfigurationError(f'backend="numba": compiling failed: {ready.reason}')
         return "numba"
     if not numba_available():
         return "python"
-    reason = _load_kernel()
+    # fastpath hook: a cold cache is compiled in the background (said once); python meanwhile
+    ready = fastpath.gate(explicit=False)
+    if not ready.ok and not ready.broken:
+        return "python"
+    reason = ready.reason if not ready.ok else _load_kernel()
     if reason is not None:
         warnings.warn(
             f'backend="auto" runs the Python reference: numba is installed but fails ({reason})',
@@ -79,3 +99,19 @@ def resolve_backend(backend: object) -> str:
         )
         return "python"
     return "numba"
+
+
+def compiled_state() -> Literal["ready", "pending", "never"]:
+    """For a filter that ``backend="auto"`` put on python while the steps compile in the
+    background: "ready" (its compiled step can run now), "pending" (ask again later) or
+    "never" (the compilation failed or was not allowed: stay on python)."""
+    ready = fastpath.gate(explicit=False)
+    if ready.ok:
+        return "ready" if _load_kernel() is None else "never"
+    return "never" if ready.lasting else "pending"
+
+
+def awaits_compiled(backend: object) -> bool:
+    """Whether a filter that :func:`resolve_backend` put on python runs compiled once the
+    background compilation ends (``backend="auto"``, numba installed, the cache compiling)."""
+    return backend == "auto" and numba_available() and compiled_state() == "pending"

@@ -36,7 +36,7 @@ from typing import Any, NamedTuple
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
-from safety_filter.backends import resolve_backend
+from safety_filter.backends import awaits_compiled, compiled_state, resolve_backend
 from safety_filter.barrier import BrakingCurve
 from safety_filter.envelope import StartCheck, check_start
 from safety_filter.errors import (
@@ -322,6 +322,9 @@ class DHICBFFilter:
                 f"need u_min < u_max per joint, got {self.u_min}, {self.u_max}"
             )
         self._backend = resolve_backend(opts.backend)
+        # fastpath hook: compiling in the background; the compiled step from the first
+        # iteration start after it is ready (_take_compiled_step)
+        self._awaits_compiled = self._backend == "python" and awaits_compiled(opts.backend)
         along = opts.axis == "iteration"
         config = StepConfig(
             dt=self.dt,
@@ -345,10 +348,7 @@ class DHICBFFilter:
         self.model.bind(self.arrays)
         self._step: Callable[..., StepResult] = self._python_step
         if self._backend == "numba":
-            from safety_filter.compilation import compiled
-
-            self._compiled_step = compiled(filter_step_arrays)
-            self._step = self._numba_step
+            self._use_compiled_step()
         self.iteration = -1
         self.start_checks: list[list[StartCheck]] = []
         self.infeasible_steps = 0
@@ -366,8 +366,27 @@ class DHICBFFilter:
 
     @property
     def backend(self) -> str:
-        """The implementation of :meth:`filter` in use: "python" or "numba" (read-only)."""
+        """The implementation of :meth:`filter` in use: "python" or "numba" (read-only; a
+        ``backend="auto"`` filter built while the steps compiled in the background changes from
+        "python" to "numba" at an iteration start once they are ready)."""
         return self._backend
+
+    def _use_compiled_step(self) -> None:
+        from safety_filter.compilation import compiled
+
+        self._compiled_step = compiled(filter_step_arrays)
+        self._step = self._numba_step
+        self._backend = "numba"
+
+    def _take_compiled_step(self) -> None:
+        """fastpath hook: the compiled step from now on if the background compilation is done
+        (the same arrays, the same numbers)."""
+        state = compiled_state()
+        if state == "pending":
+            return
+        self._awaits_compiled = False
+        if state == "ready":
+            self._use_compiled_step()
 
     @property
     def velocity(self) -> VelocitySource:
@@ -435,6 +454,8 @@ class DHICBFFilter:
             if velocity is None
             else as_vector(velocity, n, "start velocity", InvalidMeasurementError)
         )
+        if self._awaits_compiled:  # fastpath hook: between iterations, never within one
+            self._take_compiled_step()
         self._upper, self._lower = up, lo
         # fixed for the iteration: not recomputed by the re-plans after refits
         self._recedes = (_recedes(up, -1.0), _recedes(lo, 1.0))

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 __all__ = [
+    "CompilationWarning",
     "ConfigurationError",
     "InvalidMeasurementError",
     "InvalidNominalError",
@@ -30,3 +31,8 @@ class InvalidMeasurementError(SafetyFilterError, ValueError):
 
 class SafetyFilterWarning(UserWarning):
     """Something the filter cannot guarantee: e.g. no safe path from the start state."""
+
+
+class CompilationWarning(SafetyFilterWarning):
+    """About the compiled steps (:mod:`safety_filter.fastpath`): compiling them now, or running
+    the Python path because they cannot be compiled or cached here."""

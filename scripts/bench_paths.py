@@ -148,12 +148,12 @@ def _filtered_env(scenario: str, duration: float | None, **filter_kwargs: Any) -
 
 
 def _ensure_compiled() -> dict[str, Any]:
-    """Compile (or load) the kernels outside every clock; where and how long."""
-    from safety_filter import compilation
+    """Compile (or load) the steps outside every clock; where and how long."""
+    from safety_filter import fastpath
 
-    t0 = _now()
-    loc = compilation.compile_now()
-    return {"cache": loc.describe(), "kind": loc.kind, "seconds": _now() - t0}
+    t0 = time.perf_counter()
+    where = fastpath.compile_now()
+    return {"cache": str(where), "seconds": time.perf_counter() - t0}
 
 
 # ---------------------------------------------------------------------------- rows
@@ -233,17 +233,18 @@ class _Clock:
 @contextlib.contextmanager
 def _timed_kernel(clock: _Clock) -> Iterator[bool]:
     """The compiled loop's kernel calls timed (True), or False where the loop has no
-    ``_kernel`` module attribute to time."""
+    ``_kernel`` module attribute with a compiled ``run_steps`` to time."""
     import types
 
     import agents.loop as loop_module
 
     kernel = getattr(loop_module, "_kernel", None)
-    if kernel is None or not hasattr(kernel, "run_steps"):
+    name = next((n for n in ("run_steps_compiled", "run_steps") if hasattr(kernel, n)), None)
+    if kernel is None or name is None:
         yield False
         return
     proxy = types.SimpleNamespace(**{k: getattr(kernel, k) for k in dir(kernel)})
-    clock.wrap(proxy, "run_steps", "kernel")
+    clock.wrap(proxy, name, "kernel")
     loop_module._kernel = proxy
     try:
         yield True
@@ -425,7 +426,7 @@ def _child_env(**extra: str) -> dict[str, str]:
 def row_cold_start(follow_s: float) -> dict[str, Any]:
     """Fresh processes: an empty cache (the default mode), the same cache once warm, and an
     empty cache compiled before the first iteration (``inline``)."""
-    from safety_filter import compilation
+    from safety_filter import fastpath
 
     out: dict[str, Any] = {}
     with tempfile.TemporaryDirectory() as cold, tempfile.TemporaryDirectory() as inline:
@@ -439,7 +440,7 @@ def row_cold_start(follow_s: float) -> dict[str, Any]:
         out["background_log"] = log.read_text().strip().splitlines()[-1:] if log.is_file() else []
         out["warm"] = _fresh_process(_child_env(NUMBA_CACHE_DIR=cold), 0.0)
         out["inline"] = _fresh_process(
-            _child_env(NUMBA_CACHE_DIR=inline, **{compilation.ENV_VAR: "inline"}), 0.0
+            _child_env(NUMBA_CACHE_DIR=inline, **{fastpath.ENV_VAR: "inline"}), 0.0
         )
     return out
 

@@ -7,6 +7,9 @@ import os
 # MuJoCo picks its OpenGL backend when it is first imported; make that EGL (headless) whatever
 # the test modules import first.
 os.environ.setdefault("MUJOCO_GL", "egl")
+# A cold compile cache is compiled in the test process (the first compiled test waits), not in
+# the background: which backend "auto" picks must not depend on a race
+os.environ.setdefault("PANDA_ILC_COMPILE", "inline")
 
 from collections.abc import Callable, Iterator
 from typing import Any
