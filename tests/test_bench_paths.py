@@ -1,7 +1,7 @@
 """scripts/bench_paths.py on tiny sizes: every cheap row runs and lands in the result file with
 its goal; the C rollout replays the very trajectory the loop produced. (The cold-start,
 no-cache and grid rows run whole processes and grids: their mechanisms are tested in
-tests/test_compilation.py and tests/test_grid_time.py.)"""
+tests/test_fastpath.py and tests/test_grid_time.py.)"""
 
 from __future__ import annotations
 
