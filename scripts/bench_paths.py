@@ -78,8 +78,9 @@ ROWS = (
     "vec_env",
     "grid",
 )
-COMPARATORS = ("dhi-cbf", "dhi-cbf-time", "dhi-cbf-iteration", "il-cbf", "oracle", "oracle-v1")
-"""The default filter first (the ratios' denominator), then the comparators of the grid."""
+COMPARATORS = ("dhi-cbf", "dhi-cbf-time", "dhi-cbf-iteration", "il-cbf", "oracle")
+"""The default filter first (the ratios' denominator), then the comparators of the grid
+(:data:`scripts.compare.FULL`)."""
 
 ROOT = Path(__file__).resolve().parent.parent
 CLOCKS = ("wall", "cpu")
@@ -640,15 +641,21 @@ def row_vec_env(num_envs: int, steps: int, rounds: int) -> dict[str, Any]:
     return out
 
 
-def row_grid(iterations: int) -> dict[str, Any]:
-    """``compare --quick`` measured and the full grid estimated (``scripts.grid_time``)."""
+def row_grid(
+    iterations: int, agents: Sequence[str] | None = None, filters: Sequence[str] | None = None
+) -> dict[str, Any]:
+    """``compare --quick`` measured and the full grid estimated (``scripts.grid_time``; the
+    full grid's agents and filters unless given)."""
     from scripts import grid_time
 
     with tempfile.TemporaryDirectory() as tmp:
         out = Path(tmp) / "grid_time.json"
-        grid_time.main(
-            ["--iterations", str(iterations), "--timings", "iteration", "--out", str(out)]
-        )
+        argv = ["--iterations", str(iterations), "--timings", "iteration", "--out", str(out)]
+        if agents:
+            argv += ["--agents", *agents]
+        if filters:
+            argv += ["--filters", *filters]
+        grid_time.main(argv)
         data = json.loads(out.read_text())
     full = data["extrapolated_grid_s"]["iteration"]
     return {
@@ -659,6 +666,8 @@ def row_grid(iterations: int) -> dict[str, Any]:
         "grid_iterations": data["grid_iterations"],
         "measured_cells": len(data["measured"]),
         "iterations_per_measured_cell": iterations,
+        "agents": list(agents) if agents else "the full grid's",
+        "filters": list(filters) if filters else "the full grid's",
     }
 
 
@@ -696,8 +705,10 @@ def _goals(rows: dict[str, Any]) -> list[dict[str, Any]]:
             add(f"make_vec(num_envs={n}) per-env throughput / single env ({kind})",
                 r[kind]["native_ratio"], GOALS["vec_env_ratio"], True)  # fmt: skip
     if "grid" in rows:
-        add("full grid on 2 cores (s, estimated)",
-            rows["grid"]["full_grid_estimated_s_on_two_cores"],
+        g = rows["grid"]
+        full = g["agents"] == g["filters"] == "the full grid's"
+        add("full grid on 2 cores (s, estimated)" + ("" if full else ": a partial grid"),
+            g["full_grid_estimated_s_on_two_cores"] if full else None,
             GOALS["full_grid_s_on_two_cores"])  # fmt: skip
     if "no_cache" in rows and "skipped" not in rows["no_cache"]:
         ok = rows["no_cache"]["falls_back_and_says_so"]
@@ -717,13 +728,15 @@ def main(argv: Sequence[str] | None = None) -> int:
     p.add_argument("--iterations", type=int, default=10, help="steady iterations per loop row")
     p.add_argument("--duration", type=float, default=None, help="iteration length (s) override")
     p.add_argument("--cell-iterations", type=int, default=3, help="steady iterations per cell")
-    p.add_argument("--comparators", nargs="+", default=list(COMPARATORS))
+    p.add_argument("--comparators", nargs="+", default=list(COMPARATORS), metavar="FILTER")
     p.add_argument("--checkpoints", nargs="+", default=["ppo_raw", "sac_raw", "td3_raw"])
     p.add_argument("--decisions", type=int, default=500, help="decisions per timed block")
     p.add_argument("--vec-steps", type=int, default=300, help="steps per timed vector block")
     p.add_argument("--vec-rounds", type=int, default=15)
     p.add_argument("--follow", type=float, default=60.0, help="s to follow a cold process")
     p.add_argument("--grid-iterations", type=int, default=2)
+    p.add_argument("--grid-agents", nargs="+", default=None, help="default: the full grid's")
+    p.add_argument("--grid-filters", nargs="+", default=None, help="default: the full grid's")
     p.add_argument(
         "--clock", choices=CLOCKS, default="wall",
         help="wall time (default) or the thread's CPU time (robust to a loaded machine)",
@@ -735,6 +748,11 @@ def main(argv: Sequence[str] | None = None) -> int:
     _now = time.perf_counter if a.clock == "wall" else time.thread_time
     if a.iterations < 1 or a.cell_iterations < 1:
         p.error("--iterations and --cell-iterations must be at least 1")
+    from agents.registry import FILTERS
+
+    unknown = [f for f in a.comparators if f not in FILTERS]
+    if unknown:
+        p.error(f"unknown filter {unknown[0]!r}; valid: {', '.join(FILTERS)}")
     from scripts.provenance import provenance
 
     args_used = list(argv) if argv is not None else sys.argv[1:]
@@ -761,7 +779,7 @@ def main(argv: Sequence[str] | None = None) -> int:
         elif row == "vec_env":
             rows[row] = {str(n): row_vec_env(n, a.vec_steps, a.vec_rounds) for n in a.num_envs}
         elif row == "grid":
-            rows[row] = row_grid(a.grid_iterations)
+            rows[row] = row_grid(a.grid_iterations, a.grid_agents, a.grid_filters)
         print(f"{row}: {time.perf_counter() - t0:.1f} s", file=sys.stderr)
     goals = _goals(rows)
     out = {
