@@ -183,9 +183,11 @@ def status() -> Status:
 
 
 def _write_marker(where: Path) -> None:
+    # other sources' markers stay (another install may share the cache); month-old ones go
     for old in where.glob(_MARKER.format(key="*")):
         with contextlib.suppress(OSError):
-            old.unlink()
+            if time.time() - old.stat().st_mtime > 30 * 86400:
+                old.unlink()
     versions = {}
     for name in ("numba", "llvmlite"):
         with contextlib.suppress(importlib.metadata.PackageNotFoundError):
