@@ -290,6 +290,13 @@ def gate(explicit: bool = False) -> Gate:
         return Gate(False, "the compiled code is being built in the background", False)
 
 
+def _log(where: Path) -> IO[bytes]:
+    """The compile log, appended to (started afresh past 1 MB)."""
+    path = where / _LOG
+    big = path.is_file() and path.stat().st_size > 1_000_000
+    return open(path, "wb" if big else "ab")
+
+
 def _child_env() -> dict[str, str]:
     env = dict(os.environ)
     env[_WARMING] = "1"
@@ -304,7 +311,7 @@ def _spawn(where: Path) -> None:
     global _background
     if _background is not None:
         return
-    log = open(where / _LOG, "ab")
+    log = _log(where)
     try:
         _background = subprocess.Popen(
             [sys.executable, "-m", WARM_UP_MODULE, "--background"],
@@ -326,7 +333,7 @@ def _compile_here(where: Path) -> str | None:
     with _file_lock(where, blocking=False) as free:
         if free:
             _notify("inline", f"panda-ilc: compiling the fast path once, ~10 s; cached in {where}")
-            with open(where / _LOG, "ab") as log:
+            with _log(where) as log:
                 done = subprocess.run(
                     [sys.executable, "-m", WARM_UP_MODULE],
                     stdin=subprocess.DEVNULL,
