@@ -97,7 +97,9 @@ def _fingerprint(f: types.FunctionType) -> str:
     h = hashlib.sha256(f"{numba.__version__} {sys.version}".encode())
     for g in kernel_sources(f):
         h.update(f"{g.__module__}.{g.__qualname__}\n".encode())
-        h.update(marshal.dumps(g.__code__))
+        # version 2: no back-references, whose use depends on reference counts (a key that
+        # changed with what the process ran before, so another process missed the cache)
+        h.update(marshal.dumps(g.__code__, 2))
         h.update(repr(g.__defaults__).encode())
         # numba freezes the global constants a function reads (index tuples, flags) into its
         # code, and the named tuples it builds are types of its signature: both go in
