@@ -34,14 +34,19 @@ def run() -> None:
     for k in range(3):
         f.filter(k, np.zeros(1), np.zeros(1), np.zeros(1))
     f.end_iteration()
+    # two iterations of each: the first iteration's law reads the task's (read-only) arrays,
+    # later ones the agent's own, another argument type
     env = DHICBFSafetyFilter(gym.make(panda_ilc_env.ENV_ID, duration=0.2), backend="numba")
     agent = MFIPCAgent(env)
-    run_iteration(env, agent, seed=0, backend="numba")
+    for i in range(2):
+        run_iteration(env, agent, seed=0 if i == 0 else None, backend="numba")
     run_iteration(env, agent, backend="python")
     env.close()
     plain = gym.make(panda_ilc_env.ENV_ID, duration=0.2)
-    run_iteration(plain, MFIPCAgent(plain), seed=0, backend="numba")
-    run_iteration(plain, PDAgent(plain), seed=0, backend="numba")
+    for make in (MFIPCAgent, PDAgent):
+        a = make(plain)
+        for i in range(2):
+            run_iteration(plain, a, seed=0 if i == 0 else None, backend="numba")
     plain.close()
     for config in (
         RLEnvConfig(env_kwargs={"duration": 0.2}, filter="dhi-cbf"),
