@@ -46,6 +46,7 @@ __all__ = [
     "cell_paths",
     "load_cell",
     "progress",
+    "prune",
     "run_sweep",
     "write_cell",
 ]
@@ -166,6 +167,22 @@ def load_cell(
         except Exception:  # zipfile.BadZipFile and friends: a partial file is not trusted
             return None
     return result
+
+
+def prune(out_dir: Path, keep: Callable[[Mapping[str, Any]], bool]) -> list[Path]:
+    """Delete the stored cells of ``out_dir`` whose config ``keep`` rejects (cells of older
+    code), JSON and NPZ together; returns the deleted JSON files."""
+    gone = []
+    for path in sorted(Path(out_dir).glob("*.json")):
+        try:
+            config = json.loads(path.read_text()).get("config", {})
+        except (OSError, ValueError, AttributeError):
+            continue  # not a cell of ours: leave it
+        if not keep(config):
+            path.unlink()
+            path.with_suffix(".npz").unlink(missing_ok=True)
+            gone.append(path)
+    return gone
 
 
 @dataclass

@@ -14,7 +14,15 @@ from collections.abc import Callable, Iterable, Mapping, Sequence
 from pathlib import Path
 from typing import Any
 
-__all__ = ["columns_of", "markdown_records", "markdown_table", "write_csv", "write_text"]
+__all__ = [
+    "columns_of",
+    "markdown_records",
+    "markdown_table",
+    "read_csv",
+    "where",
+    "write_csv",
+    "write_text",
+]
 
 
 def write_text(path: Path, text: str) -> None:
@@ -61,3 +69,37 @@ def markdown_records(rows: Sequence[Mapping[str, Any]], fmt: Callable[[Any], str
         return ""
     keys = columns_of(rows)
     return markdown_table(keys, ([fmt(r.get(k, "")) for k in keys] for r in rows))
+
+
+def _cell(value: str) -> Any:
+    if value == "":
+        return None
+    for cast in (int, float):
+        try:
+            return cast(value)
+        except ValueError:
+            pass
+    return {"True": True, "False": False}.get(value, value)
+
+
+def read_csv(path: Path) -> list[dict[str, Any]]:
+    """The rows of a CSV file written by :func:`write_csv`, numbers and booleans converted back
+    (an empty cell is None)."""
+    with open(path, newline="") as fh:
+        return [{k: _cell(v) for k, v in row.items()} for row in csv.DictReader(fh)]
+
+
+def where(rows: Iterable[Mapping[str, Any]], **match: Any) -> list[Mapping[str, Any]]:
+    """The rows whose columns equal ``match`` (numbers compared as floats)."""
+
+    def ok(r: Mapping[str, Any]) -> bool:
+        for k, want in match.items():
+            have = r.get(k)
+            if isinstance(want, int | float) and isinstance(have, int | float):
+                if float(want) != float(have):
+                    return False
+            elif have != want:
+                return False
+        return True
+
+    return [r for r in rows if ok(r)]
