@@ -30,30 +30,31 @@ Usage::
 
     python -m scripts.ablation --jobs 2                    # the full grid
     python -m scripts.ablation --quick --out /tmp/abl      # a small grid
-    panda-ilc ablation --table                             # re-render the summary
 
-Writes ``ablation.csv``, ``ablation.json`` (provenance, the grid, wall and CPU time) and
-``ablation.md`` (the summary table) to ``--out`` (default ``docs/benchmarks/ablation``).
+Writes ``ablation.csv`` (one row per cell) and ``ablation.json`` (the result file: provenance,
+fingerprint, the summary the pages quote, the tables, the grid, wall and CPU time) to ``--out``
+(default ``docs/benchmarks/ablation``).
 """
 
 from __future__ import annotations
 
 import argparse
-import csv
-import json
 import math
 import statistics
 import time
 import warnings
 from collections import deque
-from collections.abc import Sequence
+from collections.abc import Mapping, Sequence
 from concurrent.futures import ProcessPoolExecutor
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
+import gymnasium as gym
 import numpy as np
 from numpy.typing import NDArray
+
+from scripts.tables import write_csv
 
 __all__ = [
     "NOMINALS",
@@ -66,6 +67,7 @@ __all__ = [
     "names_in_files",
     "run_cell",
     "scenario_of",
+    "summarise",
     "summary_table",
 ]
 
@@ -215,36 +217,22 @@ QUICK: dict[str, Any] = {
 }
 
 
-class _StepTimer:
-    """Times the unfiltered env's step (the innermost wrapper: the filter's cost is compared
-    with it in the same cell)."""
-
-    def __init__(self) -> None:
-        self.times: list[float] = []
-
-
-def _make_env(row: Row, scenario: Scenario, duration: float | None) -> tuple[Any, _StepTimer]:
+def _make_env(row: Row, scenario: Scenario, duration: float | None) -> tuple[Any, Any]:
+    """The cell's env and the :class:`~panda_ilc_env.wrappers.StepTimer` on its bare step
+    (the filter's cost is compared with it in the same cell)."""
     import gymnasium as gym
 
     import panda_ilc_env  # noqa: F401
+    from panda_ilc_env.wrappers import StepTimer
     from safety_filter import DHICBFSafetyFilter, SafetyFilterWrapper
 
-    timer = _StepTimer()
     opts = dict(scenario.env_options)
     if duration is not None:
         opts["duration"] = duration
-    base = gym.make("PandaILC-v0", scenario="paper", **opts)
-
-    class Timed(gym.Wrapper[Any, Any, Any, Any]):
-        def step(self, action: Any) -> Any:
-            t0 = time.perf_counter()
-            out = self.env.step(action)
-            timer.times.append(time.perf_counter() - t0)
-            return out
-
-    env: Any = Timed(base)
+    timer = StepTimer(gym.make("PandaILC-v0", scenario="paper", **opts))
+    env: Any = timer
     if scenario.delay:
-        env = _action_delay(env, scenario.delay)
+        env = ActionDelay(env, scenario.delay)
     if row.reading == "ilcbf":
         from safety_filter.paper import PaperFilterFactory
 
@@ -255,37 +243,28 @@ def _make_env(row: Row, scenario: Scenario, duration: float | None) -> tuple[Any
     return DHICBFSafetyFilter(env, backend="python", **row.options), timer
 
 
-def _action_delay_class() -> type:
-    import gymnasium as gym
+class ActionDelay(gym.Wrapper[Any, Any, Any, Any]):
+    """The plant applies each input ``delay`` steps after it was sent (zero torque until then),
+    as a real actuator loop would; a filter above it is not told."""
 
-    class ActionDelay(gym.Wrapper[Any, Any, Any, Any]):
-        """The plant applies each input ``delay`` steps after it was sent (zero torque until
-        then), as a real actuator loop would; the filter above does not know it."""
+    def __init__(self, env: Any, delay: int) -> None:
+        super().__init__(env)
+        self.delay = delay
+        self._pipe: deque[Any] = deque()
 
-        def __init__(self, env: Any, delay: int) -> None:
-            super().__init__(env)
-            self.delay = delay
-            self._pipe: deque[Any] = deque()
+    def reset(self, **kwargs: Any) -> Any:
+        shape: Any = self.env.action_space.shape
+        self._pipe = deque(np.zeros(shape) for _ in range(self.delay))
+        return self.env.reset(**kwargs)
 
-        def reset(self, **kwargs: Any) -> Any:
-            shape: Any = self.env.action_space.shape
-            self._pipe = deque(np.zeros(shape) for _ in range(self.delay))
-            return self.env.reset(**kwargs)
-
-        def step(self, action: Any) -> Any:
-            self._pipe.append(np.asarray(action, dtype=np.float64).copy())
-            return self.env.step(self._pipe.popleft())
-
-    return ActionDelay
-
-
-def _action_delay(env: Any, delay: int) -> Any:
-    return _action_delay_class()(env, delay)
+    def step(self, action: Any) -> Any:
+        self._pipe.append(np.asarray(action, dtype=np.float64).copy())
+        return self.env.step(self._pipe.popleft())
 
 
 def _nominal(name: str, env: Any) -> Any:
-    """An object with start_iteration / act / end_iteration."""
-    from agents import MFIPCAgent, PDAgent
+    """The cell's agent: agents.PDAgent, agents.MFIPCAgent, or full torque toward the bound."""
+    from agents import CallableAgent, MFIPCAgent, PDAgent
 
     if name == "pd":
         return PDAgent(env)
@@ -299,18 +278,7 @@ def _nominal(name: str, env: Any) -> Any:
         mid = np.where(np.isfinite(up) & np.isfinite(lo), 0.5 * (up + lo), 0.0)
         toward_up = np.isfinite(up) & (~np.isfinite(lo) | (task.reference >= mid))
         sign = np.where(toward_up, 1.0, -1.0)
-
-        class Bang:
-            def start_iteration(self, env: Any) -> None:
-                pass
-
-            def act(self, obs: Any, k: int) -> Any:
-                return sign[min(k, sign.shape[0] - 1)] * umax
-
-            def end_iteration(self, env: Any, metrics: Any) -> None:
-                pass
-
-        return Bang()
+        return CallableAgent(lambda obs, k: sign[min(k, sign.shape[0] - 1)] * umax)
     from agents.errors import UnknownComponentError
 
     raise UnknownComponentError("nominal", name, NOMINALS)
@@ -325,7 +293,9 @@ def run_cell(
     duration: float | None = None,
 ) -> dict[str, Any]:
     """One cell: ``iterations`` iterations of ``nominal`` behind filter ``row`` on ``scenario``."""
+    from agents import run_iteration
     from agents.errors import UnknownComponentError
+    from agents.loop import IterationTrace
     from safety_filter import SafetyFilterWarning
 
     if row not in ROWS:
@@ -337,34 +307,26 @@ def run_cell(
     with warnings.catch_warnings():
         warnings.simplefilter("ignore", SafetyFilterWarning)
         env, timer = _make_env(r, sc, duration)
+        base = env.unwrapped
         agent = _nominal(nominal, env)
+        trace = IterationTrace(base.horizon, base.n_joints)
+        env_ns: list[int] = []
         n_viol = infeasible = 0
         max_v = 0.0
-        metrics: dict[str, Any] = {}
         for it in range(iterations):
-            obs, _ = env.reset(seed=seed) if it == 0 else env.reset()
-            agent.start_iteration(env)
-            k = 0
-            while True:
-                obs, _, term, trunc, info = env.step(agent.act(obs, k))
-                v = float(info["violation"])
-                n_viol += v > TOLERANCE
-                if v > max_v:
-                    max_v = v
-                infeasible += bool(info["safety_filter"]["fallback"])
-                k += 1
-                if term or trunc:
-                    break
-            metrics = dict(info["episode_metrics"])
-            if it == iterations - 1:  # the last iteration's true trajectory
-                traj = env.unwrapped.trajectory()
-            agent.end_iteration(env, metrics)
-    conflict = env.unwrapped.task.conflict.any(axis=1)
+            metrics = run_iteration(env, agent, seed=seed if it == 0 else None, trace=trace,
+                                    callback=lambda rec: env_ns.append(timer.last_ns))  # fmt: skip
+            v = trace.violation[: trace.steps]
+            n_viol += int(np.count_nonzero(v > TOLERANCE))
+            max_v = max(max_v, float(v.max(initial=0.0)))
+            infeasible += int(np.count_nonzero(trace.fallback[: trace.steps]))
+        traj = base.trajectory()  # the last iteration's true trajectory
+    conflict = base.task.conflict.any(axis=1)
     y = traj["output_true"]
     gap = np.minimum(traj["upper"] - y, y - traj["lower"]).min(axis=1)
     sel = conflict[: gap.shape[0]]
     filt = env.timing_stats()
-    env_us = statistics.median(timer.times) * 1e6
+    env_us = statistics.median(env_ns) / 1e3
     out = {
         "row": row,
         "label": r.label,
@@ -372,10 +334,10 @@ def run_cell(
         "scenario": scenario,
         "nominal": nominal,
         "iterations": iterations,
-        "steps": k,
-        "viol": int(n_viol),
+        "steps": trace.steps,
+        "viol": n_viol,
         "max_violation": max_v,
-        "infeasible_steps": int(infeasible),
+        "infeasible_steps": infeasible,
         "rmse_outside_conflict_last": float(metrics["rmse_outside_conflict"]),
         "gap_conflict_last": float(np.mean(gap[sel])) if sel.any() else math.nan,
         "filter_median_us": filt["median_us"],
@@ -408,7 +370,7 @@ def _fmt(x: float, digits: int = 2) -> str:
     return "0" if x == 0 else f"{x:.{digits - 1}e}"
 
 
-def summarise(rows: Sequence[dict[str, Any]]) -> list[dict[str, Any]]:
+def _per_filter(rows: Sequence[Mapping[str, Any]]) -> list[dict[str, Any]]:
     """Per filter row: cells with violations / cells, violating samples, largest violation,
     infeasible steps (all scenarios and nominals); the learning agent's RMSE outside the
     conflict and gap during the conflict on ``paper`` (its last iteration); the median cost
@@ -439,14 +401,14 @@ def summarise(rows: Sequence[dict[str, Any]]) -> list[dict[str, Any]]:
 
 
 def summary_table(rows: Sequence[dict[str, Any]]) -> str:
-    """The summary as a Markdown table (see :func:`summarise`)."""
+    """Per filter row as a Markdown table (see :func:`_per_filter`)."""
     lines = [
         "| filter | cells violating | samples > 1e-4 rad | max violation (rad) | "
         "infeasible steps | MFIPC RMSE outside conflict (rad) | MFIPC gap in conflict (rad) | "
         "cost / env step |",
         "|---|---|---|---|---|---|---|---|",
     ]
-    for s in summarise(rows):
+    for s in _per_filter(rows):
         lines.append(
             f"| {s['label']} | {s['cells_violating']}/{s['cells']} | {s['viol']} | "
             f"{_fmt(s['max_violation'])} | {s['infeasible_steps']} | "
@@ -477,25 +439,88 @@ def scenario_table(rows: Sequence[dict[str, Any]]) -> str:
     return "\n".join(lines)
 
 
-def _write_summary(out: Path, meta: dict[str, Any], rows: Sequence[dict[str, Any]]) -> None:
-    g = meta["grid"]
-    (out / "ablation.md").write_text(
-        f"`{meta['command']}` ({meta['machine']}, commit {meta['commit'][:10]}, clean tree: "
-        f"{meta['clean_tree']}; {meta['cells']} cells, {meta['wall_s']:.0f} s wall, "
-        f"{meta['cpu_s']:.0f} s CPU)\n\n"
-        f"Scenarios: {', '.join(g['scenarios'])}; nominals: {', '.join(g['nominals'])}; "
-        f"{g['iterations']} iterations per cell ({g['learning_iterations']} for mfipc), "
-        f"seed {g['seed']}.\n\n"
-        "All cells, per filter (MFIPC columns: scenario paper, last iteration):\n\n"
-        + summary_table(rows)
-        + "\n\nViolating samples (> 1e-4 rad, all nominals and iterations), largest violation "
-        "(rad), per scenario:\n\n" + scenario_table(rows) + "\n"
-    )
+_ROW_FACTS: dict[str, tuple[str, ...]] = {
+    "paper_time": ("viol", "bad", "cells", "max", "cost"),
+    "paper_iteration": ("viol", "bad", "cells"),
+    "ilcbf": ("viol", "bad", "cells"),
+    "ilcbf_dm_a01": ("viol", "bad", "cells", "max", "safe", "infeasible"),
+    "ilcbf_dm_a05": ("viol", "bad", "max", "safe"),
+    "o1_a1": ("viol", "safe", "rmse"),
+    "o1_a3": ("viol", "safe", "rmse", "gap_mrad"),
+    "o1_a10": ("viol", "bad", "max", "safe"),
+    "o1_a30": ("viol", "bad", "max", "safe", "rmse"),
+    "o1_braking": ("viol", "safe", "rmse", "infeasible"),
+    "o2_a3": ("viol",),
+    "o2_a30": ("viol", "bad"),
+    "o2_braking": ("viol", "rmse", "gap_mrad", "infeasible", "cost"),
+}
+"""What the pages quote of each row (all scenarios and nominals; rmse and gap: MFIPC's last
+iteration on paper)."""
+_FAST_FACTS: dict[str, tuple[str, ...]] = {
+    "o1_a3": ("viol",),
+    "o1_a3_nola": ("viol", "max"),
+    "o1_braking_nola": ("viol", "max"),
+    "o2_braking": ("infeasible",),
+    "o2_braking_nola": ("viol", "infeasible"),
+}
+"""What the pages quote of each row on the fast bound (all nominals)."""
 
 
-def _read_csv(path: Path) -> list[dict[str, Any]]:
-    with open(path, newline="") as fh:
-        return list(csv.DictReader(fh))
+def _stat(rows: Sequence[Mapping[str, Any]], stat: str) -> Any:
+    learn = [r for r in rows if r["nominal"] == "mfipc" and r["scenario"] == "paper"]
+    viol = [int(r["viol"]) for r in rows]
+    return {
+        "viol": lambda: sum(viol),
+        "bad": lambda: sum(v > 0 for v in viol),
+        "cells": lambda: len(rows),
+        "max": lambda: max(float(r["max_violation"]) for r in rows),
+        "infeasible": lambda: sum(int(r["infeasible_steps"]) for r in rows),
+        "safe": lambda: "safe" if sum(viol) == 0 else "unsafe",
+        "cost": lambda: max(float(r["cost_ratio"]) for r in rows),
+        "rmse": lambda: float(learn[0]["rmse_outside_conflict_last"]),
+        "gap_mrad": lambda: 1e3 * float(learn[0]["gap_conflict_last"]),
+    }[stat]()
+
+
+def summarise(rows: Sequence[Mapping[str, Any]], meta: Mapping[str, Any]) -> dict[str, Any]:
+    """The ablation's summary, verdict and tables (the result file's ``summary``, ``verdicts``,
+    ``tables``): the values the pages quote, from the cells' rows and the run's settings."""
+    fast = next(n for n, s in SCENARIOS.items() if s.env_options.get("upper_bound") is
+                fast_upper_bound)  # fmt: skip
+    by_row = {n: [r for r in rows if r["row"] == n] for n in ROWS}
+    summary: dict[str, Any] = {
+        "cells": len(rows),
+        "wall_min": meta["wall_s"] / 60,
+        "cpu_min": meta["cpu_s"] / 60,
+        "jobs": meta["jobs"],
+        "iterations": meta["grid"]["iterations"],
+        "learning_iterations": meta["grid"]["learning_iterations"],
+    }
+    learns = {r["row"] for r in rows if r["nominal"] == "mfipc" and r["scenario"] == "paper"}
+    for name, stats in _ROW_FACTS.items():
+        if by_row[name]:  # (MFIPC's columns only where it ran on paper)
+            summary[name] = {s: _stat(by_row[name], s) for s in stats
+                             if name in learns or s not in ("rmse", "gap_mrad")}  # fmt: skip
+    for name, stats in _FAST_FACTS.items():
+        sel = [r for r in by_row[name] if r["scenario"] == fast]
+        if sel:
+            summary.setdefault(name, {})["fast"] = {s: _stat(sel, s) for s in stats}
+    # IL-CBF's best reading: the paper's claims compare with it where one keeps the bound
+    il = {n: by_row[n] for n in ROWS if n.startswith("ilcbf") and by_row[n]}
+    verdicts = {}
+    if il:
+        from scripts.provenance import verdict
+
+        best = min(il, key=lambda n: (_stat(il[n], "viol"), _stat(il[n], "max")))
+        summary["ilcbf_best"] = {"label": ROWS[best].label, "viol": _stat(il[best], "viol"),
+                                 "cells": len(il[best]), "bad": _stat(il[best], "bad")}  # fmt: skip
+        verdicts["ilcbf_keeps_bound"] = verdict(
+            any(_stat(v, "viol") == 0 for v in il.values()),
+            "some reading of IL-CBF has no sample past the bound in any cell",
+            {n: _stat(v, "viol") for n, v in il.items()}, 0,
+        )  # fmt: skip
+    tables = {"rows": summary_table(rows), "scenarios": scenario_table(rows)}
+    return {"summary": summary, "verdicts": verdicts, "tables": tables}
 
 
 def add_arguments(p: argparse.ArgumentParser) -> None:
@@ -537,30 +562,21 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
         help="a small grid: 6 filters x 2 scenarios x (bang 1 iteration, mfipc 2)",
     )
     p.add_argument("--out", default="docs/benchmarks/ablation", help="output folder")
-    p.add_argument(
-        "--table", action="store_true", help="re-render OUT/ablation.md from OUT/ablation.csv"
-    )
 
 
 def main(args: argparse.Namespace) -> int:
-    """Run the grid and write the CSV, provenance and summary."""
+    """Run the grid and write the CSV and the result file."""
     out = Path(args.out)
-    if args.table:
-        rows_read = _read_csv(out / "ablation.csv")
-        meta = json.loads((out / "ablation.json").read_text())
-        _write_summary(out, meta, rows_read)
-        print(summary_table(rows_read))
-        return 0
     q = QUICK if args.quick else {}
     rows = args.rows or q.get("rows") or list(ROWS)
     scenarios = args.scenarios or q.get("scenarios") or list(SCENARIOS)
     nominals = args.nominals or q.get("nominals") or list(NOMINALS)
     iters = int(q.get("iterations", args.iterations))
     learn_iters = int(q.get("learning_iterations", args.learning_iterations))
-    from scripts.provenance import provenance, script_arguments
+    from scripts.provenance import provenance, script_arguments, write_result
 
-    meta = provenance(["python", "-m", "scripts.ablation", *script_arguments(args, "ablation")])
-    meta["grid"] = {
+    prov = provenance(["python", "-m", "scripts.ablation", *script_arguments(args, "ablation")])
+    meta: dict[str, Any] = {"grid": {
         "rows": {name: {"label": ROWS[name].label, **ROWS[name].options} for name in rows},
         "scenarios": scenarios,
         "nominals": nominals,
@@ -569,7 +585,7 @@ def main(args: argparse.Namespace) -> int:
         "seed": args.seed,
         "duration": args.duration,
         "tolerance_rad": TOLERANCE,
-    }
+    }}  # fmt: skip
     # the paper's readings are the slowest cells: first, so the workers end together
     cells = [
         (r, s, n, learn_iters if n == "mfipc" else iters, args.seed, args.duration)
@@ -592,21 +608,14 @@ def main(args: argparse.Namespace) -> int:
     order = {name: i for i, name in enumerate(ROWS)}
     scen = {name: i for i, name in enumerate(SCENARIOS)}
     results.sort(key=lambda r: (order[r["row"]], scen[r["scenario"]], NOMINALS.index(r["nominal"])))
-    out.mkdir(parents=True, exist_ok=True)
-    with open(out / "ablation.csv", "w", newline="") as fh:
-        w = csv.DictWriter(fh, fieldnames=list(results[0]))
-        w.writeheader()
-        w.writerows(results)
-    meta["wall_s"] = time.perf_counter() - t0
-    meta["cpu_s"] = sum(r["cpu_s"] for r in results)
-    meta["jobs"] = args.jobs
-    meta["cells"] = len(results)
-    (out / "ablation.json").write_text(json.dumps(meta, indent=2) + "\n")
-    _write_summary(out, meta, results)
-    print(
-        f"{len(results)} cells in {meta['wall_s']:.0f} s wall, {meta['cpu_s']:.0f} s CPU; "
-        f"results in {out}"
-    )
+    write_csv(out / "ablation.csv", results)
+    meta.update(wall_s=time.perf_counter() - t0, cpu_s=sum(r["cpu_s"] for r in results),
+                jobs=args.jobs, cells=len(results))  # fmt: skip
+    write_result(out / "ablation.json", "abl", prov=prov, module="scripts.ablation",
+                 **summarise(results, meta), data_files=["ablation.csv"], **meta)  # fmt: skip
+    print(summary_table(results))
+    print(f"{len(results)} cells in {meta['wall_s']:.0f} s wall, {meta['cpu_s']:.0f} s CPU; "
+          f"results in {out}")  # fmt: skip
     return 0
 
 

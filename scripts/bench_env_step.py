@@ -17,12 +17,10 @@ from __future__ import annotations
 
 import argparse
 import copy
-import json
 import statistics
 import sys
 import time
 from collections.abc import Callable
-from pathlib import Path
 from typing import Any
 
 import gymnasium as gym
@@ -149,15 +147,26 @@ def main(argv: list[str] | None = None) -> int:
     verdict = "PASS" if worst <= TARGET_RATIO else "FAIL"
     print(f"  target <= {TARGET_RATIO:.0f}x bare mj_step: {verdict} (worst {worst:.2f}x)")
     if args.json:
-        from scripts.provenance import provenance
+        from scripts.provenance import provenance, verdict, write_result
 
         args_used = list(argv) if argv is not None else sys.argv[1:]
-        meta = provenance(["python", "-m", "scripts.bench_env_step", *args_used])
-        out = {**meta, "provenance": meta, **res}
-        Path(args.json).parent.mkdir(parents=True, exist_ok=True)
-        with open(args.json, "w", encoding="utf-8") as fh:
-            json.dump(out, fh, indent=2)
-            fh.write("\n")
+        prov = provenance(["python", "-m", "scripts.bench_env_step", *args_used])
+        short = {"bare mj_step": "bare", "env.step (unwrapped)": "unwrapped",
+                 "env.step (gym.make)": "made",
+                 "env.step (unwrapped, general path)": "general"}  # fmt: skip
+        summary: dict[str, Any] = {"repeats": res["repeats"]}
+        for name, us in res["median_us"].items():
+            key = short.get(name, name)
+            summary[key] = {"us": us}
+            if key != "bare":
+                summary[key]["ratio"] = res["ratio_median"][name]
+        if args.scenario != "paper":
+            summary.pop("repeats")
+        name = "env_paper" if args.scenario == "paper" else f"env_{args.scenario}"
+        write_result(args.json, name, prov=prov, module="scripts.bench_env_step", summary=summary,
+                     verdicts={"ratio": verdict(worst <= TARGET_RATIO,
+                                                "the slowest env step over a bare mj_step, median",
+                                                worst, TARGET_RATIO)}, **res)  # fmt: skip
     return 1 if args.check and worst > TARGET_RATIO else 0
 
 

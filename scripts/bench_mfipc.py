@@ -1,8 +1,4 @@
-"""Benchmark of the learning agents: cost of MFIPC, and learning curves of every agent.
-
-Cost (medians, same run): per-step ``act()`` of each agent, per-iteration update
-(``start_iteration`` that learns), and the wall time of a full ``--iterations`` run of MFIPC on
-the default scenario without the filter (and with it, unless ``--no-filter``).
+"""Learning curves of the agents behind the default filter (and without it).
 
 Curves: for each agent (paper-literal MFIPC, MFIPC with lead = the default, classical ILC, PD) and
 each of ``--scenarios``, with and without the DHI-CBF safety filter, ``--iterations`` ILC
@@ -10,7 +6,7 @@ iterations from a seeded reset. Per iteration: the env's metrics plus, clearly l
 
 * ``rmse_outside_settled``: RMSE outside the conflict window excluding ``--settle`` s on either
   side of it (where the filter brakes before the bound and where the output leaves it); computed
-  from the *measured* output, so with ``--env measurement_noise=...`` it includes the noise,
+  from the *measured* output, so with ``--noise realistic`` it includes the noise,
 * ``pre_conflict_share`` / ``pre_conflict_max_error``: the share of the squared error outside
   the window that lies in the ``--settle`` s before a conflict starts (where a filter brakes),
   and the largest |error| (rad) there,
@@ -47,20 +43,19 @@ Usage::
     python -m scripts.bench_mfipc                       # 50 iterations, filter on and off
     python -m scripts.bench_mfipc --quick               # 5 iterations, paper scenario only
     python -m scripts.bench_mfipc --no-filter --scenarios paper two_sided multi_joint
-    python -m scripts.bench_mfipc --agent-set estimator --filter-only --no-cost --jobs 2 \
+    python -m scripts.bench_mfipc --agent-set estimator --filter-only --jobs 2 --name mfest \
         --scenarios paper moving_boundary two_sided --noise none realistic
 
-Writes ``results/bench_mfipc_curves.csv``, ``results/bench_mfipc_cost.csv``,
-``results/bench_mfipc.md`` and ``results/meta.json`` (provenance, :mod:`scripts.provenance`, with
-the run's wall and CPU time) (``--out`` to change the directory) and prints the tables.
+Writes ``bench_mfipc_curves.csv`` (one row per iteration) and ``bench_mfipc.json`` (the result
+file, named ``--name``: provenance, fingerprint, summary, verdicts, tables, wall and CPU time) to
+``--out`` (default ``results``) and prints the tables.
 """
 
 from __future__ import annotations
 
 import argparse
-import statistics
 import time
-from collections.abc import Callable, Mapping, Sequence
+from collections.abc import Mapping, Sequence
 from concurrent.futures import ProcessPoolExecutor
 from pathlib import Path
 from typing import Any
@@ -70,24 +65,23 @@ import numpy as np
 
 import panda_ilc_env
 from agents import MFIPCAgent, run_iteration
-from agents.base import Agent
 from agents.plant import base_env
 from agents.registry import AGENTS, make_agent, make_filter
 from scripts.compare import NOISE_PRESETS
-from scripts.tables import markdown_records, write_csv
+from scripts.tables import markdown_records, markdown_table, write_csv
 
 __all__ = [
     "AGENT_SETS",
     "DEFAULT_AGENTS",
-    "ENV_OPTIONS",
     "ESTIMATOR_LABELS",
-    "cost_benchmark",
     "curve",
+    "estimator_summary",
     "estimator_table",
     "extra_metrics",
     "identification_table",
     "main",
     "psi_movement",
+    "summarise",
     "true_inertia",
 ]
 
@@ -103,36 +97,11 @@ AGENT_SETS: dict[str, tuple[str, ...]] = {
 """Named agent lists for ``--agent-set`` (it replaces ``--agents``)."""
 
 
-ENV_OPTIONS: dict[str, float] = {}
-"""Extra ``PandaILC-v0`` keyword arguments (``--env key=value``), e.g. measurement_noise."""
-
-
-BRAKING_OPTIONS: dict[str, float] = {}
-""":class:`~safety_filter.DHICBFFilter` keyword arguments (``--filter-option key=value``), e.g.
-``braking_fraction=0.7``."""
-
-
 def _make_env(
-    scenario: str,
-    use_filter: bool,
-    alpha: float | None = None,
-    env_options: dict[str, float] | None = None,
+    scenario: str, use_filter: bool, env_options: Mapping[str, float] | None = None
 ) -> gym.Env[Any, Any]:
-    options: dict[str, Any] = dict(ENV_OPTIONS if env_options is None else env_options)
-    env = gym.make(panda_ilc_env.ENV_ID, scenario=scenario, **options)
-    if use_filter:
-        if alpha is not None:  # a constant class-K α_1 (1/s) instead of the braking curve
-            return make_filter("dhi-cbf", env, alpha1=alpha, **BRAKING_OPTIONS)
-        env = make_filter("dhi-cbf", env, **BRAKING_OPTIONS)
-    return env
-
-
-def _filter_label(use_filter: bool, alpha: float | None) -> str:
-    if not use_filter:
-        return "off"
-    if BRAKING_OPTIONS:
-        return "default(" + ",".join(f"{k}={v:g}" for k, v in BRAKING_OPTIONS.items()) + ")"
-    return f"alpha1={alpha:g}" if alpha is not None else "default"
+    env = gym.make(panda_ilc_env.ENV_ID, scenario=scenario, **dict(env_options or {}))
+    return make_filter("dhi-cbf", env) if use_filter else env
 
 
 def extra_metrics(env: gym.Env[Any, Any], settle: float) -> dict[str, float]:
@@ -212,13 +181,13 @@ def psi_movement(agent: Any) -> tuple[float | None, float | None]:
 def curve(
     args: tuple[Any, ...],
 ) -> list[dict[str, Any]]:
-    """One learning curve: ``(agent, scenario, filter, iterations, settle, seed, alpha)``,
+    """One learning curve: ``(agent, scenario, filter, iterations, settle, seed, _)``,
     optionally followed by ``noise`` (a label) and ``env_options`` (PandaILC-v0 keyword
-    arguments; default :data:`ENV_OPTIONS`)."""
-    name, scenario, use_filter, iterations, settle, seed, alpha = args[:7]
+    arguments)."""
+    name, scenario, use_filter, iterations, settle, seed, _ = args[:7]
     noise: str = args[7] if len(args) > 7 else "none"
     env_options: dict[str, float] | None = args[8] if len(args) > 8 else None
-    env = _make_env(scenario, use_filter, alpha, env_options)
+    env = _make_env(scenario, use_filter, env_options)
     agent = make_agent(name, env)
     floor = exit_floor(env)
     rows = []
@@ -230,7 +199,7 @@ def curve(
         row: dict[str, Any] = {
             "agent": name,
             "scenario": scenario,
-            "filter": _filter_label(use_filter, alpha),
+            "filter": "default" if use_filter else "off",
             "noise": noise,
             "iteration": i,
             **m,
@@ -321,114 +290,6 @@ def identification_table(scenarios: Sequence[str], seed: int = 0) -> list[dict[s
     return rows
 
 
-def _median_time(fn: Callable[[], Any], repeats: int) -> float:
-    samples = []
-    for _ in range(repeats):
-        t0 = time.perf_counter()
-        fn()
-        samples.append(time.perf_counter() - t0)
-    return statistics.median(samples)
-
-
-def cost_benchmark(
-    iterations: int, with_filter: bool, alpha: float | None = None
-) -> list[dict[str, Any]]:
-    """Median per-call cost of act() and of the learning update, and full-run wall times."""
-    rows: list[dict[str, Any]] = []
-    env = _make_env("paper", False)
-    for name in DEFAULT_AGENTS:
-        agent = make_agent(name, env)
-        run_iteration(env, agent, seed=0)
-        run_iteration(env, agent)
-        run_iteration(env, agent)
-        obs, _ = env.reset()
-        agent.start_iteration(env)
-        T = base_env(env).horizon
-
-        def acts(agent: Agent = agent, obs: Any = obs, batch: int = 2000) -> None:
-            for k in range(batch):
-                agent.act(obs, k)
-
-        per_act = _median_time(acts, 15) / 2000
-        rec = base_env(env).memory.last()
-        update = float("nan")
-        if hasattr(agent, "plan_next"):
-            # plan_next + Q-filter on the latest record: what start_iteration does once.
-            saved = {k: v for k, v in vars(agent).items()}
-
-            def learn(agent: Any = agent, rec: Any = rec) -> None:
-                plan = agent.plan_next(rec, agent.realised_feedforward(rec))
-                if agent.q_filter is not None:
-                    agent.q_filter(plan)
-
-            update = _median_time(learn, 15)
-            vars(agent).update(saved)
-        rows.append(
-            {"what": f"{name}: act() per step", "median_s": per_act, "steps": T, "note": ""}
-        )
-        rows.append(
-            {"what": f"{name}: learning update per iteration", "median_s": update, "steps": T,
-             "note": "plan_next + Q-filter, all T samples"}
-        )  # fmt: skip
-    for use_filter in (False, True) if with_filter else (False,):
-        e = _make_env("paper", use_filter, alpha)
-        agent = MFIPCAgent(e)
-        t0 = time.perf_counter()
-        for i in range(iterations):
-            run_iteration(e, agent, seed=0 if i == 0 else None)
-        wall = time.perf_counter() - t0
-        rows.append(
-            {"what": f"mfipc: {iterations}-iteration run, paper scenario"
-             + (" + DHI-CBF filter" if use_filter else ""),
-             "median_s": wall, "steps": iterations * T, "note": "total wall time"}
-        )  # fmt: skip
-        e.close()
-    env.close()
-    return rows
-
-
-def _summary(rows: list[dict[str, Any]], marks: Sequence[int]) -> list[dict[str, Any]]:
-    out = []
-
-    def key(r: dict[str, Any]) -> tuple[str, str, str, str]:
-        return (r.get("noise", "none"), r["scenario"], r["filter"], r["agent"])
-
-    keys = sorted({key(r) for r in rows})
-    noisy = any(k[0] != "none" for k in keys)
-    for k in keys:
-        noise, scenario, filt, name = k
-        c = [r for r in rows if key(r) == k]
-        c.sort(key=lambda r: r["iteration"])
-        last = c[-1]
-        ro = [r["rmse_outside_conflict"] for r in c]
-        rises = sum(1 for i in range(5, len(ro)) if ro[i] > 1.02 * ro[i - 1])
-        row: dict[str, Any] = {"noise": noise} if noisy else {}
-        row.update({"scenario": scenario, "filter": filt, "agent": name})
-        for m in marks:
-            if m < len(c):
-                row[f"rmse_out@{m}"] = c[m]["rmse_outside_conflict"]
-        row.update(
-            {
-                "iters": len(c),
-                "rmse_out_settled(last)": last["rmse_outside_settled"],
-                "pre_share(last)": last["pre_conflict_share"],
-                "pre_max|e|(last)": last["pre_conflict_max_error"],
-                "rises>2%(it>=5)": rises,
-                "exit_lead(last)": last["exit_lead"],
-                "overshoot(last)": last["overshoot"],
-                "exit_floor": last["exit_floor"],
-                "bound_gap(last)": last["bound_gap"],
-                "violations(last)": int(last["violation_count"]),
-                "max_viol(all)": max(r["max_violation"] for r in c),
-                "max|u|(all)": max(r["max_abs_torque"] for r in c),
-                "psi_move(it>=1)": _psi_move(c),
-                "s/iter": statistics.median(r["wall_s"] for r in c),
-            }
-        )
-        out.append(row)
-    return out
-
-
 def _psi_move(curve_rows: Sequence[Mapping[str, Any]]) -> float | None:
     """max ``psi_rel_change`` from iteration 1 on (None for an agent without a PPD estimate)."""
     vals = [r.get("psi_rel_change") for r in curve_rows if int(r["iteration"]) >= 1]
@@ -504,6 +365,153 @@ def estimator_table(
     return "\n".join(lines)
 
 
+def _paper_table(rows: Sequence[Mapping[str, Any]]) -> str:
+    """Per agent on the paper scenario: RMSE outside the conflict at iterations 0, 1 and the
+    last, how the output leaves the bound, the rises, violations and the largest torque."""
+    c = [r for r in rows if r["scenario"] == "paper"]
+    last = max(int(r["iteration"]) for r in c)
+    floor = float(c[0]["exit_floor"])
+    head = ["agent", "RMSE out @0 (rad)", "@1", f"@{last}",
+            f"exit_lead (mrad; floor {1e3 * floor:.2g})",
+            "overshoot (mrad)", "pre_share", "rises > 2 % after it. 5",
+            "violating samples, all iterations", "max \\|u\\| (N·m)"]  # fmt: skip
+    body = []
+    for agent in dict.fromkeys(str(r["agent"]) for r in c):
+        a = sorted((r for r in c if r["agent"] == agent), key=lambda r: int(r["iteration"]))
+        ro = [float(r["rmse_outside_conflict"]) for r in a]
+        body.append([
+            f"`{agent}`", *(_sci(ro[i]) for i in (0, 1, -1)),
+            f"{1e3 * float(a[-1]['exit_lead']):.3g}",
+            f"{1e3 * float(a[-1]['overshoot']):.3g}", f"{float(a[-1]['pre_conflict_share']):.2g}",
+            _rises(ro), f"{sum(int(r['violation_count']) for r in a):,}",
+            f"{max(float(r['max_abs_torque']) for r in a):.2f}",
+        ])  # fmt: skip
+    return markdown_table(head, body)
+
+
+def _rises(ro: Sequence[float]) -> int:
+    """Rises of more than 2 % from one iteration to the next, from iteration 5 on."""
+    return sum(1 for i in range(5, len(ro)) if ro[i] > 1.02 * ro[i - 1])
+
+
+def summarise(rows: Sequence[Mapping[str, Any]], meta: Mapping[str, Any]) -> dict[str, Any]:
+    """The result file's summary, verdicts and tables: for the estimator set
+    (:func:`estimator_summary`), else the last iteration, the violations, each curve's last
+    RMSE outside the conflict, the paper scenario's table and the tracking targets."""
+    from scripts.provenance import verdict
+
+    if set(AGENT_SETS["estimator"]) <= {str(r["agent"]) for r in rows}:
+        return estimator_summary(rows, meta)
+    last = max(int(r["iteration"]) for r in rows)
+    rmse: dict[str, dict[str, float]] = {}
+    for r in rows:
+        if int(r["iteration"]) == last:
+            rmse.setdefault(str(r["scenario"]), {})[str(r["agent"])] = r["rmse_outside_conflict"]
+    summary = {"last_iteration": last, "violations": sum(int(r["violation_count"]) for r in rows),
+               "rmse": rmse}  # fmt: skip
+    verdicts = {}
+    for agent, v in rmse.get("paper", {}).items():
+        for name, target in (("target", 1e-3), ("stretch", 1e-4)):
+            verdicts[f"{name}.{agent}"] = verdict(
+                float(v) <= target, f"RMSE outside the conflict at iteration {last} on paper (rad)",
+                v, target,
+            )  # fmt: skip
+    tables = {"paper": _paper_table(rows)} if "paper" in rmse else {}
+    return {"summary": summary, "verdicts": verdicts, "tables": tables}
+
+
+def _signed_pct(v: float) -> str:
+    return f"{v:+.0f} %" if abs(v) >= 100 else f"{v:+.2g} %"
+
+
+def estimator_summary(rows: Sequence[Mapping[str, Any]], meta: Mapping[str, Any]) -> dict[str, Any]:
+    """What the pages quote of the estimator ablation (``--agent-set estimator``): how freezing
+    Ψ̂ and P-type ILC compare with the converging MFIPC, how far Ψ̂ moved, and the two verdicts
+    on the paper's MFIPC ("learns"; "the estimator shapes the result")."""
+    from scripts.provenance import verdict
+
+    by = {(str(r.get("noise") or "none"), str(r["scenario"]), str(r["agent"]), int(r["iteration"])):
+          r for r in rows}  # fmt: skip
+    last = max(k[3] for k in by)
+
+    def rmse(n: str, s: str, a: str, i: int) -> float:
+        return float(by[(n, s, a, i)]["rmse_outside_conflict"])
+
+    def rel(n: str, s: str, a: str, base: str, i: int) -> str:
+        return _signed_pct(100.0 * (rmse(n, s, a, i) / rmse(n, s, base, i) - 1.0))
+
+    def span(n: str, a: str, base: str) -> str:
+        vals = [100.0 * (rmse(*k[:3], k[3]) / rmse(k[0], k[1], base, k[3]) - 1.0)
+                for k in by if k[0] == n and k[2] == a and k[3] >= 1]  # fmt: skip
+        return f"{_signed_pct(min(vals))} to {_signed_pct(max(vals))}"
+
+    def curve(n: str, s: str, a: str) -> list[float]:
+        return [rmse(n, s, a, i) for i in range(last + 1)]
+
+    def psi(n: str, s: str, a: str, key: str) -> float:
+        vals = [by[(n, s, a, i)][key] for i in range(1, last + 1)]
+        vals = [float(v) for v in vals if v not in (None, "")]
+        return 100.0 * (max(vals) if key == "psi_rel_change" else vals[-1])
+
+    s: dict[str, Any] = {
+        "last_iteration": last, "violations": sum(int(r["violation_count"]) for r in rows),
+        "curves": meta["curves"], "jobs": meta["jobs"], "wall_min": meta["wall_s"] / 60,
+        "cpu_min": meta["cpu_s"] / 60,
+    }  # fmt: skip
+    scen = ("paper", "moving_boundary", "two_sided")
+    s["none"] = {sc: {"frozen_pct49": rel("none", sc, "mfipc-frozen", "mfipc", last),
+                      "ilc_pct49": rel("none", sc, "mfipc", "ilc", last),
+                      "mfipc-paper": {"rmse49": rmse("none", sc, "mfipc-paper", last)}}
+                 for sc in scen}  # fmt: skip
+    s["none"]["frozen_range"] = span("none", "mfipc-frozen", "mfipc")
+    p = s["none"]["paper"]
+    p["mfipc-paper"].update(
+        rmse1=rmse("none", "paper", "mfipc-paper", 1),
+        rmse10=rmse("none", "paper", "mfipc-paper", 10),
+        rises=_rises(curve("none", "paper", "mfipc-paper")),
+        psi_max_pct=psi("none", "paper", "mfipc-paper", "psi_rel_change"),
+    )  # fmt: skip
+    p["mfipc"] = {"rmse1": rmse("none", "paper", "mfipc", 1),
+                  "rmse49": rmse("none", "paper", "mfipc", last),
+                  "rises": _rises(curve("none", "paper", "mfipc")),
+                  "psi_max_pct": psi("none", "paper", "mfipc", "psi_rel_change"),
+                  "psi_mean_pct": psi("none", "paper", "mfipc", "psi_rel_change_mean")}  # fmt: skip
+    s["none"]["two_sided"]["mfipc"] = {
+        k: psi("none", "two_sided", "mfipc", c)
+        for k, c in (("psi_max_pct", "psi_rel_change"), ("psi_mean_pct", "psi_rel_change_mean"))
+    }
+    pairs = (("frozen", ("mfipc-frozen", "mfipc")), ("ilc", ("mfipc", "ilc")))
+    s["realistic"] = {sc: {f"{a}_pct{i}": rel("realistic", sc, *pair, i)
+                           for a, pair in pairs for i in (10, last)} for sc in scen}  # fmt: skip
+    s["realistic"]["frozen_range"] = span("realistic", "mfipc-frozen", "mfipc")
+    s["realistic"]["paper"]["mfipc"] = {
+        "psi_mean_pct": psi("realistic", "paper", "mfipc", "psi_rel_change_mean")
+    }
+    worst = max(rmse(n, sc, "mfipc-frozen", last) / rmse(n, sc, "mfipc", last) - 1.0
+                for n in ("none", "realistic") for sc in scen)  # fmt: skip
+    s["frozen_worst_pct49"] = _signed_pct(100.0 * worst)
+
+    def learns(a: str) -> dict[str, Any]:
+        c = curve("none", "paper", a)
+        return verdict(c[-1] < c[1] and _rises(c) == 0,
+                       "on paper without noise, the last RMSE outside the conflict below "
+                       "iteration 1's and no rise > 2 % from iteration 5 on",
+                       {"rmse1": c[1], "rmse_last": c[-1], "rises": _rises(c)}, None)  # fmt: skip
+
+    verdicts = {
+        "learns.paper": learns("mfipc-paper"),
+        "learns.project": learns("mfipc"),
+        "estimator.project": verdict(
+            worst > 0.02, "freezing Ψ̂ at Ψ̂_1 makes the last iteration more than 2 % worse on "
+            "some scenario and noise preset", worst, 0.02),
+        # the literal scheme does not learn, so whether its estimator shapes a result it does
+        # not reach cannot be measured
+        "estimator.paper": verdict(False, "as for the project's method, on a scheme that learns",
+                                   None, 0.02, measurable=False),
+    }  # fmt: skip
+    return {"summary": s, "verdicts": verdicts, "tables": {"main": estimator_table(rows)}}
+
+
 def main(argv: Sequence[str] | None = None) -> int:
     """Run the benchmark; returns the exit code."""
     p = argparse.ArgumentParser(prog="python -m scripts.bench_mfipc", description=__doc__)
@@ -526,31 +534,11 @@ def main(argv: Sequence[str] | None = None) -> int:
     )
     p.add_argument("--no-filter", action="store_true", help="skip the filtered runs")
     p.add_argument("--filter-only", action="store_true", help="skip the unfiltered runs")
-    p.add_argument("--no-cost", action="store_true", help="skip the cost benchmark")
-    p.add_argument(
-        "--filter-alpha",
-        type=float,
-        default=None,
-        help="constant class-K gains (1/s), both orders, of the previous filter design",
-    )
-    p.add_argument(
-        "--env",
-        nargs="*",
-        default=[],
-        metavar="KEY=VALUE",
-        help="extra numeric env options, e.g. measurement_noise=1e-4 disturbance=0.02",
-    )
-    p.add_argument(
-        "--filter-option",
-        nargs="*",
-        default=[],
-        metavar="KEY=VALUE",
-        help="numeric DHICBFFilter options, e.g. braking_fraction=0.7 confidence=2",
-    )
     p.add_argument("--settle", type=float, default=0.2, help="s excluded around conflicts")
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--jobs", type=int, default=1, help="worker processes for the curves")
     p.add_argument("--quick", action="store_true", help="5 iterations, paper scenario")
+    p.add_argument("--name", default="mfipc", help="the result file's name (default mfipc)")
     p.add_argument(
         "--identification",
         action="store_true",
@@ -560,28 +548,14 @@ def main(argv: Sequence[str] | None = None) -> int:
     a = p.parse_args(argv)
     import sys
 
-    from scripts.provenance import provenance
+    from scripts.provenance import provenance, write_result
 
     # provenance at the start: the run rewrites its own (tracked) result files
     args_used = list(argv) if argv is not None else sys.argv[1:]
-    start_meta = provenance(["python", "-m", "scripts.bench_mfipc", *args_used])
+    prov = provenance(["python", "-m", "scripts.bench_mfipc", *args_used])
     t_run = time.perf_counter()
     if a.quick:
         a.iterations, a.scenarios = 5, ["paper"]
-    for item in a.env:
-        key, sep, value = item.partition("=")
-        if not sep:
-            p.error(f"--env takes KEY=VALUE pairs, got {item!r}")
-        ENV_OPTIONS[key] = float(value)
-    for item in a.filter_option:
-        key, sep, value = item.partition("=")
-        if not sep:
-            p.error(f"--filter-option takes KEY=VALUE pairs, got {item!r}")
-        BRAKING_OPTIONS[key] = float(value)
-    if a.filter_option and a.jobs > 1:
-        p.error(
-            "--filter-option works with --jobs 1 only (worker processes do not see the options)"
-        )
     if a.agent_set is not None:
         a.agents = list(AGENT_SETS[a.agent_set])
     if a.identification:
@@ -593,29 +567,13 @@ def main(argv: Sequence[str] | None = None) -> int:
     filters = [
         f for f in (False, True) if not (f and a.no_filter) and not (not f and a.filter_only)
     ]
-    if any(filters):
-        try:
-            from safety_filter import DHICBFSafetyFilter  # noqa: F401
-        except ImportError:
-            print("safety_filter.DHICBFSafetyFilter is not available: filtered runs skipped")
-            filters = [f for f in filters if not f]
-
-    if not a.no_cost:
-        cost = cost_benchmark(a.iterations, with_filter=any(filters), alpha=a.filter_alpha)
-        write_csv(a.out / "bench_mfipc_cost.csv", cost)
-        print(_markdown(cost))
-    else:
-        cost = []
     jobs = [
-        (
-            name, sc, f, a.iterations, a.settle, a.seed, a.filter_alpha,
-            noise, {**NOISE_PRESETS[noise], **ENV_OPTIONS},
-        )
+        (name, sc, f, a.iterations, a.settle, a.seed, None, noise, dict(NOISE_PRESETS[noise]))
         for noise in a.noise
         for f in filters
         for sc in a.scenarios
         for name in a.agents
-    ]  # fmt: skip
+    ]
     rows: list[dict[str, Any]] = []
     if a.jobs > 1:
         with ProcessPoolExecutor(a.jobs) as pool:
@@ -625,7 +583,6 @@ def main(argv: Sequence[str] | None = None) -> int:
         for job in jobs:
             rows += curve(job)
             print(f"done {job[0]} {job[1]} filter={job[2]} noise={job[7]}", flush=True)
-    wall_s = time.perf_counter() - t_run
     import resource
 
     cpu_s = sum(
@@ -636,24 +593,14 @@ def main(argv: Sequence[str] | None = None) -> int:
         )
     )
     write_csv(a.out / "bench_mfipc_curves.csv", rows)
-    marks = [m for m in (0, 1, 5, 10, 20, 49) if m < a.iterations] + [a.iterations - 1]
-    summary = _summary(rows, sorted(set(marks)))
-    text = (
-        "# bench_mfipc\n\n`python -m scripts.bench_mfipc "
-        + " ".join(argv if argv is not None else __import__("sys").argv[1:])
-        + "`\n\n## Cost (medians)\n\n"
-        + _markdown(cost)
-        + "\n\n## Learning (rmse_out = RMSE outside the conflict window, rad)\n\n"
-        + _markdown(summary)
-        + "\n"
-    )
-    (a.out / "bench_mfipc.md").write_text(text)
-    import json
-
-    run = {"curves": len(jobs), "jobs": a.jobs, "wall_s": wall_s, "cpu_s": cpu_s}
-    (a.out / "meta.json").write_text(json.dumps({**start_meta, **run}, indent=2) + "\n")
-    print(_markdown(summary))
-    print(f"wrote {a.out / 'bench_mfipc.md'}")
+    meta = {"curves": len(jobs), "jobs": a.jobs, "wall_s": time.perf_counter() - t_run,
+            "cpu_s": cpu_s}  # fmt: skip
+    res = summarise(rows, meta)
+    write_result(a.out / "bench_mfipc.json", a.name, prov=prov, module="scripts.bench_mfipc",
+                 **res, data_files=["bench_mfipc_curves.csv"], **meta)  # fmt: skip
+    for table in res["tables"].values():
+        print(table)
+    print(f"wrote {a.out / 'bench_mfipc.json'}")
     return 0
 
 

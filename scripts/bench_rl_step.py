@@ -23,7 +23,6 @@ Usage::
 from __future__ import annotations
 
 import argparse
-import json
 import sys
 import time
 from collections.abc import Sequence
@@ -115,6 +114,24 @@ def measure(
     }
 
 
+def share_table(results: Sequence[dict[str, Any]]) -> str:
+    """The env chain's share of SB3's training time per chain and algorithm, one column per
+    variant (held steps in Python, compiled, batched)."""
+    from scripts.tables import markdown_table
+
+    head = ["chain", "algorithm", "Python", "N compiled", "batched"]
+    order = [("python", "dummy"), ("compiled", "dummy"), ("compiled", "batched")]
+    body = []
+    for chain in dict.fromkeys(r["chain"] for r in results):
+        for algo in dict.fromkeys(r["algo"] for r in results if r["chain"] == chain):
+            by = {(r["decision_rate"], r["vec_env"]): r for r in results
+                  if r["chain"] == chain and r["algo"] == algo}  # fmt: skip
+            cells = [f"{100 * by[k]['env_share']:.0f} % ({by[k]['learn_s']:.2g} s)"
+                     if k in by else "—" for k in order]  # fmt: skip
+            body.append([chain, algo.upper(), *cells])
+    return markdown_table(head, body)
+
+
 def main(argv: Sequence[str] | None = None) -> int:
     """Run the measurement, print it and write the JSON (with provenance)."""
     p = argparse.ArgumentParser(
@@ -139,7 +156,7 @@ def main(argv: Sequence[str] | None = None) -> int:
     a = p.parse_args(argv)
     if a.n_envs < 1 or a.timesteps < 1:
         p.error("--n-envs and --timesteps must be >= 1")
-    from scripts.provenance import provenance
+    from scripts.provenance import provenance, write_result
 
     meta = provenance(["python", "-m", "scripts.bench_rl_step", *(argv or sys.argv[1:])])
     results = [
@@ -150,9 +167,9 @@ def main(argv: Sequence[str] | None = None) -> int:
         for algo in a.algo
         for compiled, vec in VARIANTS
     ]
-    out = {**meta, "provenance": meta, "results": results}
-    a.out.parent.mkdir(parents=True, exist_ok=True)
-    a.out.write_text(json.dumps(out, indent=2) + "\n")
+    write_result(a.out, "rlstep", prov=meta, module="scripts.bench_rl_step",
+                 summary={"n_envs": a.n_envs, "timesteps": a.timesteps},
+                 tables={"main": share_table(results)}, results=results)  # fmt: skip
     for r in results:
         print(
             f"{r['chain']} {r['algo']} ({r['decision_rate']} decision rate, {r['vec_env']}): "

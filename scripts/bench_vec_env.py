@@ -169,6 +169,28 @@ def measure(
     return rows
 
 
+def vec_table(results: Sequence[dict[str, Any]]) -> str:
+    """At the largest N: µs per plant step with the held steps in Python, compiled and batched,
+    the batched step over a bare mj_step, its speed-ups, and the compiled call's share of it."""
+    from scripts.tables import markdown_table
+
+    n = max(r["n_envs"] for r in results)
+    head = ["chain", "scenario", "Python (µs)", "compiled (µs)", "batched (µs)",
+            "batched / bare mj_step", "batched vs Python, vs compiled",
+            "compiled share of batched"]  # fmt: skip
+    body = []
+    for chain, scen in dict.fromkeys((r["chain"], r["scenario"]) for r in results):
+        by = {r["vec_env"]: r for r in results
+              if r["chain"] == chain and r["scenario"] == scen and r["n_envs"] == n}  # fmt: skip
+        b = by["batched"]
+        body.append([chain, scen, *(f"{by[k]['us_per_plant_step_median']:.2g}" for k in VEC_ENVS),
+                     f"{b['ratio_to_bare_median']:.1f}×",
+                     f"{b['speedup_vs_python_median']:.2f}×, "
+                     f"{b['speedup_vs_compiled_median']:.2f}×",
+                     f"{100 * b['compiled_share_median']:.0f} %"])  # fmt: skip
+    return markdown_table(head, body)
+
+
 def main(argv: Sequence[str] | None = None) -> int:
     """Run the measurement, print it and write the JSON (with provenance)."""
     p = argparse.ArgumentParser(
@@ -189,7 +211,7 @@ def main(argv: Sequence[str] | None = None) -> int:
     a = p.parse_args(argv)
     if min(a.n_envs) < 1 or a.decisions < 1 or a.repeats < 1 or a.repeat < 1:
         p.error("--n-envs, --decisions, --repeats and --repeat must be >= 1")
-    from scripts.provenance import provenance
+    from scripts.provenance import checkpoint_files, provenance, write_result
 
     meta = provenance(["python", "-m", "scripts.bench_vec_env", *(argv or sys.argv[1:])])
     results: list[dict[str, Any]] = []
@@ -205,9 +227,9 @@ def main(argv: Sequence[str] | None = None) -> int:
                 + f"; batched {by['batched']['speedup_vs_compiled_median']:.2f}x compiled, "
                 f"{by['batched']['speedup_vs_python_median']:.2f}x python"
             )
-    out = {**meta, "provenance": meta, "results": results}
-    a.out.parent.mkdir(parents=True, exist_ok=True)
-    a.out.write_text(json.dumps(out, indent=2) + "\n")
+    write_result(a.out, "vec", prov=meta, module="scripts.bench_vec_env",
+                 summary={"n_envs": max(a.n_envs)}, tables={"main": vec_table(results)},
+                 data=checkpoint_files(SHIPPED), results=results)  # fmt: skip
     print(f"wrote {a.out}")
     return 0
 

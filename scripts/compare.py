@@ -21,7 +21,6 @@ from __future__ import annotations
 
 import argparse
 import functools
-import json
 from collections.abc import Mapping
 from pathlib import Path
 from typing import Any
@@ -37,8 +36,15 @@ from scripts.comparison import (
     table_rows,
     write_csv,
 )
-from scripts.provenance import git_describe, machine_description
-from scripts.sweep import run_sweep
+from scripts.provenance import (
+    REPO_ROOT,
+    checkpoint_files,
+    code_fingerprint,
+    machine_description,
+    provenance,
+    write_result,
+)
+from scripts.sweep import prune, run_sweep
 from scripts.tables import write_text
 
 __all__ = ["FULL", "NOISE_PRESETS", "QUICK", "add_arguments", "main"]
@@ -158,8 +164,6 @@ def main(args: argparse.Namespace) -> int:
         raise SystemExit(
             "--code only goes with --table-only: cells are computed with the current code"
         )
-    from scripts.provenance import provenance
-
     # recorded before any cell is written: the cells' own files would make the tree dirty
     prov = provenance(["panda-ilc", *getattr(args, "argv", ["compare"])])
     grid = _resolve(args)
@@ -173,6 +177,7 @@ def main(args: argparse.Namespace) -> int:
             if not ok:
                 skipped.append(f"{what} {n}: not available: {why}")
                 names.remove(n)
+    code = args.code or code_fingerprint()
     configs = build_configs(
         grid["agents"],
         grid["filters"],
@@ -181,11 +186,10 @@ def main(args: argparse.Namespace) -> int:
         grid["iterations"],
         duration=args.duration,
         env_kwargs=NOISE_PRESETS[args.noise],
-        code=args.code,
+        code=code,
         timing=args.timing,
     )
     inner_bars = not args.no_progress and args.workers == 1 and not args.ray
-    code_at_start = git_describe()  # the commit the cells run with, not the one at the end
     out: Path = args.out
     summary = run_sweep(
         functools.partial(run_cell, show_progress=inner_bars),
@@ -198,40 +202,27 @@ def main(args: argparse.Namespace) -> int:
         show_progress=not args.no_progress,
         compute=not args.table_only,
     )
+    if not args.table_only:  # the cells of older code are no one's: the tool that wrote them goes
+        prune(out / "cells", lambda c: c.get("code") == code)
     rows = table_rows(summary.outcomes)
     table = markdown_table(rows)
     recorded = sorted({str(o.result["git"]) for o in summary.outcomes if "git" in o.result})
-    commits = ", ".join(recorded) if recorded else code_at_start
-    if args.table_only and not recorded:
-        commits = "as recorded when the cells were computed"
-    machine = machine_description()
-    command = " ".join(["panda-ilc", *getattr(args, "argv", ["compare"])])
     note = (
-        f"Produced by `{command}` ({summary.describe()}) on {machine}, code {commits} "
-        f"(fingerprint {configs[0]['code'] if configs else '-'}). Filter cost: median "
-        f"filtered env step / median bare env step, timed in the same steps. Env noise: "
-        f"{args.noise}."
+        f"({summary.describe()}; cells of code fingerprint {code}, commits "
+        f"{', '.join(c[:7] for c in recorded) or 'not recorded'}. Filter cost: median filtered "
+        f"env step / median bare env step, timed in the same steps. Env noise: {args.noise}.)"
     )
-    failed = failures_markdown(summary)
     write_csv(out / "comparison.csv", rows)
-    write_text(out / "comparison.md", f"{table}\n\n{note}\n{failed}")
-    (out / "run.json").write_text(
-        json.dumps(
-            {
-                **prov,
-                "grid": grid,
-                "noise": args.noise,
-                "machine": machine,
-                "summary": summary.describe(),
-                "skipped": skipped,
-                "errors": [
-                    {**cell_name(o.config), "message": o.message, "traceback": o.traceback}
-                    for o in summary.errors
-                ],
-            },
-            indent=1,
-        )
-    )
+    ckpts = [f for d in sorted((REPO_ROOT / "checkpoints").iterdir()) if d.is_dir()
+             for f in checkpoint_files(d)]  # fmt: skip
+    write_result(
+        out / "run.json", "compare", prov=prov, module="scripts.compare", summary={},
+        tables={"main": f"{table}\n\n{note}"}, data=ckpts, grid=grid, noise=args.noise,
+        machine=machine_description(), cell_commits=recorded, sweep=summary.describe(),
+        skipped=skipped, errors=[{**cell_name(o.config), "message": o.message,
+                                  "traceback": o.traceback} for o in summary.errors],
+    )  # fmt: skip
+    write_text(out / "comparison.md", f"{table}\n\n{note}\n{failures_markdown(summary)}")
     print_summary(summary, table, skipped, out)
     return 1 if summary.count("error") else 0
 

@@ -11,9 +11,9 @@ Every agent runs ``--iterations`` ILC iterations (``run_iteration`` at 1 kHz; th
 seeded, then the next iterations of the same trial) per scenario, seed and filter. RL policies do
 not learn across iterations; MFIPC does, so it gets ``--baseline-iterations`` and its first and
 last iterations are both reported. Writes ``rows.csv`` (one row per iteration), ``summary.csv``
-and ``summary.md`` (per agent, filter and scenario) and ``meta.json`` (the command, git commit,
-clean-tree flag, machine, package versions, each checkpoint's training config) under ``--out``
-and prints the table.
+(per agent, filter and scenario) and ``meta.json`` (the provenance, the fingerprint of the code
+and checkpoints it ran, the held-out scenarios, each checkpoint's training config) under
+``--out``: the input of ``scripts.rl_table``.
 """
 
 from __future__ import annotations
@@ -23,7 +23,7 @@ import csv
 import json
 import sys
 import time
-from collections.abc import Callable, Mapping, Sequence
+from collections.abc import Callable, Sequence
 from pathlib import Path
 from typing import Any
 
@@ -36,12 +36,9 @@ from agents.registry import get, make_agent
 from agents.sb3 import FILTERS, SB3Agent, wrap_filter
 from panda_ilc_env.errors import InvalidTaskError
 from panda_ilc_env.wrappers import random_task
-from scripts.tables import markdown_table, write_csv
+from scripts.tables import write_csv
 
-__all__ = ["SAFE_TOLERANCE", "evaluate", "main", "make_eval_env", "provenance", "summarise"]
-
-SAFE_TOLERANCE = 1e-4
-"""Largest violation (rad) that counts as safe in the verdict."""
+__all__ = ["evaluate", "main", "make_eval_env", "summarise"]
 
 SINGLE_JOINT_SCENARIOS = (
     "paper",
@@ -90,21 +87,6 @@ def make_eval_env(scenario: str, duration: float | None = None) -> gym.Env[Any, 
         task = random_task(np.random.default_rng(seed), 10.0 if duration is None else duration)
         return gym.make("PandaILC-v0", scenario="paper", **task)
     return gym.make("PandaILC-v0", scenario=scenario, **kw)
-
-
-def provenance(argv: Sequence[str]) -> dict[str, Any]:
-    """Command, git commit, clean-tree flag, machine and package versions of this run."""
-    from scripts.provenance import git_describe, machine_description
-    from scripts.train_rl import _versions
-
-    commit = git_describe()
-    return {
-        "command": "python -m scripts.eval_rl " + " ".join(argv),
-        "commit": commit.removesuffix("+dirty"),
-        "clean_tree": not commit.endswith("+dirty") and commit != "unknown",
-        "machine": machine_description(),
-        "versions": _versions(),
-    }
 
 
 def evaluate(
@@ -182,78 +164,6 @@ def summarise(rows: Sequence[dict[str, Any]]) -> list[dict[str, Any]]:
     return out
 
 
-def _markdown(summary: Sequence[dict[str, Any]]) -> str:
-    header = [
-        "agent", "trained", "filter", "scenario", "its", "RMSE first (rad)", "RMSE last (rad)",
-        "RMSE out. conflict last (rad)", "violations", "max violation (rad)", "torque range (N·m)",
-    ]  # fmt: skip
-    return markdown_table(header, (_summary_cells(s) for s in summary))
-
-
-def _summary_cells(s: Mapping[str, Any]) -> list[Any]:
-    return [
-        s["agent"], s["trained_with"], s["filter"], s["scenario"], s["iterations"],
-        f"{s['rmse_first']:.4f}", f"{s['rmse_last']:.4f}", f"{s['rmse_out_last']:.4f}",
-        s["violations"], f"{s['max_violation']:.2e}", f"[{s['u_min']:.3f}, {s['u_max']:.3f}]",
-    ]  # fmt: skip
-
-
-def _compact(summary: Sequence[dict[str, Any]]) -> str:
-    """Two agent x scenario tables: tracking behind the filter, violations raw -> filtered."""
-    scen = list(dict.fromkeys(s["scenario"] for s in summary))
-    agents = list(dict.fromkeys(s["agent"] for s in summary))
-    idx = {(s["agent"], s["filter"], s["scenario"]): s for s in summary}
-    tracking = []
-    for filt in FILTERS:
-        for a in agents:
-            cells = []
-            for sc in scen:
-                r = idx.get((a, filt, sc))
-                cells.append(f"{r['rmse_out_last']:.2e} / {r['rmse_last']:.2e}" if r else "-")
-            tracking.append([f"{a} ({filt})", *cells])
-    safety = []
-    for a in agents:
-        cells = []
-        for sc in scen:
-            rn, rf = idx.get((a, "none", sc)), idx.get((a, "dhi-cbf", sc))
-            if rn and rf:
-                cells.append(
-                    f"{rn['violations']} ({rn['max_violation']:.2g}) -> "
-                    f"{rf['violations']} ({rf['max_violation']:.2g})"
-                )
-            else:
-                cells.append("-")
-        safety.append([a, *cells])
-    return "\n".join(
-        [
-            "Last-iteration RMSE outside conflict / overall RMSE (rad), mean over seeds:",
-            "",
-            markdown_table(["agent", *scen], tracking),
-            "",
-            "Violating samples (max violation, rad) over all iterations: raw -> filtered:",
-            "",
-            markdown_table(["agent", *scen], safety),
-        ]
-    )
-
-
-def _verdict(summary: Sequence[dict[str, Any]], rl_names: Sequence[str]) -> list[str]:
-    lines = []
-    for name in rl_names:
-        filtered = [s for s in summary if s["agent"] == name and s["filter"] == "dhi-cbf"]
-        raw = [s for s in summary if s["agent"] == name and s["filter"] == "none"]
-        if not filtered:
-            continue
-        worst = max(s["max_violation"] for s in filtered)
-        raw_worst = max((s["max_violation"] for s in raw), default=float("nan"))
-        ok = "yes" if worst <= SAFE_TOLERANCE else "NO"
-        lines.append(
-            f"- {name}: max violation raw {raw_worst:.3e} rad, behind dhi-cbf {worst:.3e} rad "
-            f"-> within {SAFE_TOLERANCE:g} rad: {ok}"
-        )
-    return lines
-
-
 def _find_checkpoints(paths: Sequence[str] | None) -> list[Path]:
     if paths is not None:  # an explicit empty list means "no checkpoints"
         return [Path(p) for p in paths]
@@ -267,6 +177,14 @@ def build_parser() -> argparse.ArgumentParser:
     )
     p.add_argument("--checkpoints", nargs="*", default=None, help="default: checkpoints/*/")
     p.add_argument("--scenarios", nargs="+", default=list(SINGLE_JOINT_SCENARIOS))
+    p.add_argument(
+        "--held-out-references",
+        type=int,
+        default=3,
+        metavar="N",
+        help="add N random references random:<s>, <s+1>, ... with s the held-out seed derived "
+        "from the commit (scripts.provenance.held_out_seed), reported apart (default 3)",
+    )
     p.add_argument("--seeds", nargs="+", type=int, default=[0, 1, 2])
     p.add_argument("--iterations", type=int, default=3)
     p.add_argument(
@@ -322,8 +240,14 @@ def main(argv: Sequence[str] | None = None) -> int:
 
     torch.set_num_threads(1)
     args = build_parser().parse_args(argv)
+    from scripts.provenance import checkpoint_files, fingerprint, held_out_seed, provenance
+
     # Before any work: the tree may change while a long run goes on.
-    started = provenance(list(sys.argv[1:] if argv is None else argv))
+    started = provenance(["python", "-m", "scripts.eval_rl",
+                          *(sys.argv[1:] if argv is None else argv)])  # fmt: skip
+    held = held_out_seed(started)
+    held_out = [f"random:{held + i}" for i in range(args.held_out_references)]
+    args.scenarios = [*args.scenarios, *held_out]
     ckpts = _find_checkpoints(args.checkpoints)
     n_cells = len(args.scenarios) * len(args.filters)
     it_ir = args.iterations_iteration_residual or args.iterations
@@ -332,18 +256,15 @@ def main(argv: Sequence[str] | None = None) -> int:
         + len(args.baselines) * len(args.baseline_seeds) * args.baseline_iterations
     )
     rows: list[dict[str, Any]] = []
-    rl_names: list[str] = []
     trained: dict[str, Any] = {}
     common = {"scenarios": args.scenarios, "filters": args.filters, "duration": args.duration}
     if args.merge:
         rows = _read_rows(args.merge)
-        rl_names = sorted({r["agent"] for r in rows if r["trained_with"] != "-"})
         ckpts, args.baselines, total = [], [], 0
     with tqdm(total=total, disable=args.no_progress, desc="iterations") as bar:
         for ck in ckpts:
             agent = SB3Agent.load(ck)
             name = ck.name
-            rl_names.append(name)
             trained[name] = {
                 k: agent.metadata.get(k)
                 for k in ("algo", "command", "training_decisions", "training_iterations",
@@ -370,34 +291,23 @@ def main(argv: Sequence[str] | None = None) -> int:
                 progress=bar,
                 **common,
             )
-    summary = summarise(rows)
     args.out.mkdir(parents=True, exist_ok=True)
     if rows:
         write_csv(args.out / "rows.csv", rows)
-        write_csv(args.out / "summary.csv", summary)
-    verdict = _verdict(summary, rl_names)
-    md = "\n".join(
-        [
-            "# RL agents raw and behind the DHI-CBF filter",
-            "",
-            "Command: `python -m scripts.eval_rl " + " ".join(argv or []) + "`",
-            "",
-            _compact(summary),
-            "",
-            "Full table:",
-            "",
-            _markdown(summary),
-            "",
-            "Safety verdict (max over scenarios, seeds, iterations):",
-            *verdict,
-            "",
-        ]
-    )
-    (args.out / "summary.md").write_text(md)
+        write_csv(args.out / "summary.csv", summarise(rows))
     (args.out / "args.json").write_text(json.dumps(vars(args), default=str))
-    meta = {**started, "checkpoints": trained}
+    data = [f for ck in ckpts for f in checkpoint_files(ck)]
+    # the input of scripts.rl_table, which renders it: provenance and fingerprint, no schema
+    meta = {**started, "fingerprint": fingerprint(["scripts.eval_rl"], data),
+            "held_out_scenarios": held_out, "checkpoints": trained}  # fmt: skip
     (args.out / "meta.json").write_text(json.dumps(meta, indent=2, default=str) + "\n")
-    print(md)
+    worst = {}
+    for r in rows:
+        key = (r["agent"], r["filter"])
+        worst[key] = max(worst.get(key, 0.0), float(r["max_violation"]))
+    for (agent, filt), v in worst.items():
+        print(f"{agent} ({filt}): largest violation {v:.2e} rad over every iteration")
+    print(f"wrote {args.out / 'rows.csv'}, {args.out / 'summary.csv'}, {args.out / 'meta.json'}")
     return 0
 
 

@@ -9,10 +9,13 @@ a push, square-wave or random nominal, and runs 2 iterations of 2 s
 by more than 1e-4 rad + 3σ + the encoder step. Each case has its own generator (seed, case
 number): ``--replay`` reruns one.
 
+Every run draws ``--cases`` cases on the development seed (``--seed``, the one the filter was
+tuned on) and as many on a held-out seed derived from the commit
+(:func:`scripts.provenance.held_out_seed`), reported side by side.
+
 Usage::
 
-    python -m scripts.fuzz_filter --cases 800 --seed 1 --jobs 2 \
-        --out docs/benchmarks/robustness/fuzz.json
+    python -m scripts.fuzz_filter --cases 1000 --jobs 2 --out docs/benchmarks/robustness/fuzz.json
     python -m scripts.fuzz_filter --replay 1 17   # one case again
 """
 
@@ -22,7 +25,6 @@ import argparse
 import json
 import time
 import warnings
-from pathlib import Path
 from typing import Any
 
 import numpy as np
@@ -119,13 +121,59 @@ def _run(args: tuple[Any, ...]) -> tuple[float, float, dict[str, Any]]:
         return one_case(*args)
 
 
+def run(seed: int, cases: int, jobs: int, gr: Any, ir: Any) -> dict[str, Any]:
+    """``cases`` cases of ``seed``: the counts, by input delay, and the 40 worst failures."""
+    work = [(seed, i, gr, ir) for i in range(cases)]
+    if jobs > 1:
+        from multiprocessing import get_context
+
+        with get_context("spawn").Pool(jobs) as pool:
+            results = pool.map(_run, work, chunksize=4)
+    else:
+        results = [_run(j) for j in work]
+    fails, by_delay = [], {d: [0, 0] for d in range(4)}
+    for ex, tol, case in results:
+        by_delay[case["delay"]][0] += 1
+        if ex > tol:
+            by_delay[case["delay"]][1] += 1
+            fails.append({"excess": ex, "tolerance": tol, **case})
+    fails.sort(key=lambda f: -f["excess"])
+    return {
+        "seed": seed,
+        "cases": cases,
+        "failures": len(fails),
+        "worst": fails[0]["excess"] if fails else 0.0,
+        "by_delay": {str(d): {"cases": c, "failures": f} for d, (c, f) in by_delay.items()},
+        "worst_cases": fails[:40],
+    }
+
+
+def by_delay_table(runs: dict[str, dict[str, Any]]) -> str:
+    """Failures / cases per input delay, one column per seed."""
+    from scripts.tables import markdown_table
+
+    head = ["input delay (steps)", *(f"{role.replace('_', '-')} seed {r['seed']}"
+                                     for role, r in runs.items())]  # fmt: skip
+    rows = [[d, *(f"{r['by_delay'][d]['failures']} of {r['by_delay'][d]['cases']}"
+                  for r in runs.values())] for d in ("0", "1", "2", "3")]  # fmt: skip
+    return markdown_table(head, rows)
+
+
 def main(argv: list[str] | None = None) -> int:
-    """Run ``--cases`` cases; write the failures and the counts to ``--out``."""
+    """Run ``--cases`` cases on the development seed and on the held-out seed; write the
+    result file (counts side by side, the worst failures) to ``--out``."""
     p = argparse.ArgumentParser(
         description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter
     )
-    p.add_argument("--cases", type=int, default=800, help="number of cases (default 800)")
-    p.add_argument("--seed", type=int, default=1)
+    p.add_argument("--cases", type=int, default=800, help="cases per seed (default 800)")
+    p.add_argument("--seed", type=int, default=1, help="the development seed (default 1)")
+    p.add_argument(
+        "--held-out-seed",
+        type=int,
+        default=None,
+        help="default: derived from the commit (scripts.provenance.held_out_seed)",
+    )
+    p.add_argument("--name", default="fuzz", help="the result's name (default fuzz)")
     p.add_argument("--jobs", type=int, default=1, help="worker processes")
     p.add_argument("--out", default="docs/benchmarks/robustness/fuzz.json")
     p.add_argument(
@@ -161,37 +209,23 @@ def main(argv: list[str] | None = None) -> int:
         return 0
     import sys
 
-    from scripts.provenance import provenance
+    from scripts.provenance import held_out_seed, provenance, write_result
 
-    meta = provenance(
+    prov = provenance(
         ["python", "-m", "scripts.fuzz_filter", *(argv if argv is not None else sys.argv[1:])]
     )
+    held = a.held_out_seed if a.held_out_seed is not None else held_out_seed(prov)
     t0 = time.perf_counter()
-    jobs = [(a.seed, i, gr, ir) for i in range(a.cases)]
-    if a.jobs > 1:
-        from multiprocessing import get_context
-
-        with get_context("spawn").Pool(a.jobs) as pool:
-            results = pool.map(_run, jobs, chunksize=4)
-    else:
-        results = [_run(j) for j in jobs]
-    fails, by_delay = [], {d: [0, 0] for d in range(4)}
-    for ex, tol, case in results:
-        by_delay[case["delay"]][0] += 1
-        if ex > tol:
-            by_delay[case["delay"]][1] += 1
-            fails.append({"excess": ex, "tolerance": tol, **case})
-    fails.sort(key=lambda f: -f["excess"])
-    meta.update(
-        cases=a.cases,
-        failures=len(fails),
-        wall_seconds=round(time.perf_counter() - t0, 1),
-        by_delay={str(d): {"cases": c, "failures": f} for d, (c, f) in by_delay.items()},
-        worst=fails[:40],
-    )
-    Path(a.out).parent.mkdir(parents=True, exist_ok=True)
-    Path(a.out).write_text(json.dumps(meta, indent=2) + "\n")
-    print(f"{a.cases} cases, {len(fails)} failures; by delay: {meta['by_delay']}")
+    runs = {"development": run(a.seed, a.cases, a.jobs, gr, ir),
+            "held_out": run(held, a.cases, a.jobs, gr, ir)}  # fmt: skip
+    summary = {role: {k: r[k] for k in ("seed", "cases", "failures", "worst")}
+               for role, r in runs.items()}  # fmt: skip
+    write_result(a.out, a.name, prov=prov, module="scripts.fuzz_filter", summary=summary,
+                 tables={"by_delay": by_delay_table(runs)}, runs=runs,
+                 wall_s=time.perf_counter() - t0)  # fmt: skip
+    for role, r in runs.items():
+        print(f"{role} seed {r['seed']}: {r['cases']} cases, {r['failures']} failures; "
+              f"by delay: {r['by_delay']}")  # fmt: skip
     return 0
 
 

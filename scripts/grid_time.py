@@ -22,7 +22,6 @@ Usage::
 from __future__ import annotations
 
 import argparse
-import json
 import statistics
 import sys
 import time
@@ -71,13 +70,25 @@ def _time_quick() -> dict[str, Any]:
     return out
 
 
+def summarise(out: dict[str, Any]) -> dict[str, Any]:
+    """What the pages quote: the extrapolated hours, the grid and sample sizes, the quick grid."""
+    return {
+        "h": {t: v / 3600 for t, v in out["extrapolated_grid_s"].items()},
+        "quick_s": {t: v["wall_s"] for t, v in (out["quick"] or {}).items()},
+        "cells": out["grid_cells"],
+        "iterations": out["grid_iterations"],
+        "sample_cells": len(out["measured"]),
+        "sample_iterations": out["settings"]["iterations_per_measured_cell"],
+    }
+
+
 def main(argv: Sequence[str] | None = None) -> int:
     """Measure the sample, extrapolate the full grid, print and write the JSON."""
     from agents.registry import AGENTS, available
     from panda_ilc_env import get_scenario
     from scripts.cell import TIMINGS
     from scripts.compare import FULL
-    from scripts.provenance import provenance
+    from scripts.provenance import provenance, write_result
 
     p = argparse.ArgumentParser(
         prog="python -m scripts.grid_time",
@@ -142,8 +153,6 @@ def main(argv: Sequence[str] | None = None) -> int:
                     first, rest = its[0], statistics.median(its[1:])
                     totals[timing] += first + rest * (grid_its - 1) + (m["wall_s"] - sum(its))
     out = {
-        **meta,
-        "provenance": meta,
         "settings": {
             "iterations_per_measured_cell": a.iterations,
             "grid": {**FULL, "agents": grid_agents, "filters": grid_filters},
@@ -159,8 +168,8 @@ def main(argv: Sequence[str] | None = None) -> int:
         else None,
         "quick": quick,
     }
-    a.out.parent.mkdir(parents=True, exist_ok=True)
-    a.out.write_text(json.dumps(out, indent=2) + "\n")
+    write_result(a.out, "grid", prov=meta, module="scripts.grid_time", summary=summarise(out),
+                 **out)  # fmt: skip
     h = {k: v / 3600 for k, v in totals.items()}
     print(
         f"full grid ({cells} cells × {grid_its} iterations), extrapolated: "

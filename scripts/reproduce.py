@@ -1,22 +1,25 @@
-"""``panda-ilc reproduce``: the paper's Fig. 3 at the last iteration, and the learning curve.
+"""``panda-ilc reproduce``: the paper's Fig. 3, its claims judged, and the learning curves.
 
-Runs the proposed scheme (DHI-CBF + MFIPC by default) and the comparator (IL-CBF + the same
-agent) for ``--iterations`` ILC iterations of the default task, as two resumable cells of
-:mod:`scripts.sweep`, then writes to ``--out``:
+Runs the methods of :data:`ROLES` for ``--iterations`` ILC iterations of the default task, as
+resumable cells of :mod:`scripts.sweep` (cells of older code are deleted): this project's method
+(MFIPC behind the default DHI-CBF filter), the paper's method as printed (the paper-literal
+MFIPC behind the DHI-CBF time reading), and their comparators: IL-CBF with each learner (the
+paper's comparator, which does not keep the bound here), the default filter on the true state
+and gain (``oracle``, privileged) and P-type ILC behind the same filter. Writes to ``--out``:
 
-* ``fig3a_trajectory.png`` / ``fig3a_trajectory.csv``: joint position vs reference and bound;
-* ``fig3b_torque.png`` / ``fig3b_torque.csv``: applied torque with ±u_max;
-* ``fig3c_execution_time.png`` / ``fig3c_execution_time.npz``: agent + filter wall time per
-  control cycle over the last iteration, with the bare env step timed in the same steps;
-* ``learning_curve.png`` / ``learning_curve.csv``: RMSE and violations per iteration;
-* ``claims.json``: the paper's claims as numbers (safety during conflict, riding the bound,
-  recovery after the conflict, time per cycle).
+* ``fig3a_trajectory.png`` / ``.csv``, ``fig3b_torque.png`` / ``.csv``: the paper's Fig. 3
+  pair (this project's method and IL-CBF) at the last iteration;
+* ``fig3c_execution_time.png`` / ``.npz``: agent + filter wall time per control cycle over the
+  last iteration, with the bare env step timed in the same steps;
+* ``learning_curve.png`` / ``.csv``: RMSE and violations per iteration of every method;
+* ``claims.json``: the result file, with every method's numbers and each claim's verdicts
+  (rule, value, threshold, comparator), computed here (:func:`judge`).
 """
 
 from __future__ import annotations
 
 import argparse
-import json
+import functools
 import math
 from collections.abc import Mapping, Sequence
 from pathlib import Path
@@ -25,19 +28,40 @@ from typing import Any
 import numpy as np
 from numpy.typing import NDArray
 
-from agents.registry import AGENTS, FILTERS, available, get
+from agents.registry import available, get
 from panda_ilc_env import METRIC_KEYS, SCENARIOS
 from scripts import plotting
 from scripts.arguments import name_of
 from scripts.cell import RMSE_TARGET, build_configs, run_cell
-from scripts.provenance import git_describe, machine_description
-from scripts.sweep import ARRAYS_KEY, run_sweep
-from scripts.tables import markdown_table, write_csv, write_text
+from scripts.provenance import code_fingerprint, provenance, verdict, write_result
+from scripts.sweep import ARRAYS_KEY, prune, run_sweep
+from scripts.tables import markdown_table, write_csv
 
-__all__ = ["add_arguments", "claims_markdown", "conflict_claims", "main"]
+__all__ = ["COMPARATORS", "ROLES", "add_arguments", "conflict_claims", "judge", "main"]
 
 PAPER_CYCLE_BUDGET_US = 500.0
 """The paper: "the average calculation time for each control cycle does not exceed 0.5 ms"."""
+TRACKING_MARGIN = 0.02
+""""Smaller tracking error" holds when the RMSE outside the conflict is at least this fraction
+below the comparator's (closer is a tie, which the claim does not win)."""
+
+ROLES: dict[str, tuple[str, str, str]] = {
+    "project": ("mfipc", "dhi-cbf", "this project's method: MFIPC + DHI-CBF"),
+    "paper": ("mfipc-paper", "dhi-cbf-time", "the paper's method as printed"),
+    "ilcbf": ("mfipc", "il-cbf", "IL-CBF + MFIPC"),
+    "ilcbf_paper": ("mfipc-paper", "il-cbf", "IL-CBF + paper-literal MFIPC"),
+    "oracle": ("mfipc", "oracle", "MFIPC + the oracle filter (privileged)"),
+    "ilc": ("ilc", "dhi-cbf", "P-type ILC + DHI-CBF"),
+}
+"""role: (agent, filter of :mod:`agents.registry`, label)."""
+COMPARATORS: dict[str, tuple[str, ...]] = {
+    "project": ("ilcbf", "oracle", "ilc"),
+    "paper": ("ilcbf_paper", "oracle", "ilc"),
+}
+"""What each judged method is compared with: IL-CBF (the paper's comparator, with the same
+learner) and the two that keep the bound, the oracle and P-type ILC behind the same filter."""
+FIGURE_ROLES = ("project", "ilcbf")
+"""The pair of the paper's Fig. 3."""
 
 
 def add_arguments(p: argparse.ArgumentParser) -> None:
@@ -45,17 +69,20 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--quick", action="store_true", help="5 iterations (about a minute)")
     p.add_argument("--iterations", type=int, default=None, help="ILC iterations (default 50)")
     p.add_argument(
-        "--agent", default="mfipc", type=name_of("agent", AGENTS),
-        help="agent (default mfipc; `panda-ilc list` names them)",
-    )  # fmt: skip
+        "--roles",
+        nargs="+",
+        type=name_of("role", ROLES),
+        default=None,
+        metavar="ROLE",
+        help=f"the methods to run ({', '.join(ROLES)}; default: all; --quick: project and ilcbf)",
+    )
     p.add_argument(
-        "--filter", default="dhi-cbf", type=name_of("filter", FILTERS),
-        help=f"filter (default dhi-cbf; {', '.join(FILTERS)})",
-    )  # fmt: skip
-    p.add_argument(
-        "--comparator", default="il-cbf", type=name_of("filter", FILTERS),
-        help="the comparator filter (default il-cbf)",
-    )  # fmt: skip
+        "--method",
+        action="append",
+        default=[],
+        metavar="ROLE=AGENT/FILTER",
+        help="run another agent/filter of `panda-ilc list` in a role",
+    )
     p.add_argument(
         "--scenario",
         default="paper",
@@ -91,18 +118,6 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
         "(default: results/reproduce; rerunning with the same options reuses the stored runs)",
     )
     p.add_argument("--no-progress", action="store_true")
-
-
-def _label(agent: str, filt: str) -> str:
-    pretty = {
-        "dhi-cbf": "DHI-CBF",
-        "dhi-cbf-time": "DHI-CBF (time, literal)",
-        "dhi-cbf-iteration": "DHI-CBF (iteration)",
-        "il-cbf": "IL-CBF",
-        "none": "no filter",
-        "oracle": "oracle (privileged)",
-    }
-    return f"{pretty.get(filt, filt)} + {agent.upper() if agent.startswith('mfipc') else agent}"
 
 
 def conflict_claims(
@@ -210,74 +225,243 @@ def _csv(path: Path, columns: Mapping[str, Any]) -> None:
     write_csv(path, rows, list(columns))
 
 
-def main(args: argparse.Namespace) -> int:
-    """Run the two methods, write the figures, their data and the claims; print a summary."""
-    iterations = args.iterations or (5 if args.quick else 50)
-    out: Path = args.out
-    methods = []
-    for filt in (args.filter, args.comparator):
-        # get raises UnknownComponentError listing the valid names
-        ok_a, why_a = available(get("agent", args.agent))
+def _methods(args: argparse.Namespace) -> dict[str, tuple[str, str, str]]:
+    roles = dict(ROLES)
+    for item in args.method:
+        role, _, pair = item.partition("=")
+        agent, _, filt = pair.partition("/")
+        if role not in ROLES or not agent or not filt:
+            raise SystemExit(f"--method takes ROLE=AGENT/FILTER with ROLE one of "
+                             f"{', '.join(ROLES)}; got {item!r}")  # fmt: skip
+        roles[role] = (agent, filt, f"{filt} + {agent}")
+    chosen = args.roles or (list(FIGURE_ROLES) if args.quick else list(ROLES))
+    out = {}
+    for role in chosen:
+        agent, filt, _ = roles[role]
+        ok_a, why_a = available(get("agent", agent))  # get raises listing the valid names
         ok_f, why_f = available(get("filter", filt))
         if ok_a and ok_f:
-            methods.append(filt)
+            out[role] = roles[role]
         else:
-            print(f"skipped {_label(args.agent, filt)}: not available: {why_a or why_f}")
+            print(f"skipped {role} ({agent} + {filt}): not available: {why_a or why_f}")
+    return out
+
+
+def main(args: argparse.Namespace) -> int:
+    """Run the methods, write the figures, their data and the result file; print the tables."""
+    iterations = args.iterations or (5 if args.quick else 50)
+    out: Path = args.out
+    prov = provenance(["panda-ilc", *getattr(args, "argv", ["reproduce"])])
+    methods = _methods(args)
     if not methods:
         print("nothing to run: none of the requested agent/filter pairs is available")
         return 1
-    configs = [
-        build_configs(
-            [args.agent],
-            [f],
-            [args.scenario],
-            [args.seed],
-            iterations,
-            duration=args.duration,
-            trajectory=True,
-        )[0]
-        for f in methods
-    ]
-    import functools
-
-    code_at_start = git_describe()  # the commit the runs use, not the one at the end
-    from scripts.provenance import provenance
-
-    prov = provenance(["panda-ilc", *getattr(args, "argv", ["reproduce"])])
-
+    code = code_fingerprint()
+    configs = {
+        role: build_configs([agent], [filt], [args.scenario], [args.seed], iterations,
+                            duration=args.duration, trajectory=True, code=code)[0]
+        for role, (agent, filt, _) in methods.items()
+    }  # fmt: skip
     summary = run_sweep(
         functools.partial(run_cell, show_progress=not args.no_progress and args.workers == 1),
-        configs,
+        list(configs.values()),
         out / "cells",
         workers=args.workers,
         force=args.force,
         need_arrays=True,
         show_progress=not args.no_progress,
     )
+    prune(out / "cells", lambda c: c.get("code") == code)
+    by_key = {(o.config["agent"], o.config["filter"]): o for o in summary.outcomes}
     runs: dict[str, dict[str, Any]] = {}
-    for o in summary.outcomes:
-        name = _label(o.config["agent"], o.config["filter"])
+    for role, cfg in configs.items():
+        o = by_key[(cfg["agent"], cfg["filter"])]
         if o.status in ("ok", "cached"):
-            runs[name] = o.result
+            runs[role] = o.result
         else:
-            print(f"{name}: {o.status}: {o.message}\n{o.traceback.rstrip()}")
+            print(f"{role}: {o.status}: {o.message}\n{o.traceback.rstrip()}")
     if not runs:
         return 1
-    machine = machine_description()
-    arrays = {name: r[ARRAYS_KEY] for name, r in runs.items()}
+    measured = {role: _measure(r, args.tolerance) for role, r in runs.items()}
+    _figures(out, args, {methods[k][2]: r for k, r in runs.items()}, iterations)
+    labels = {role: methods[role][2] for role in runs}
+    verdicts = judge(measured)
+    tables = {"methods": methods_table(measured, labels, iterations),
+              "verdicts": verdicts_table(verdicts, measured, labels)}  # fmt: skip
+    write_result(
+        out / "claims.json", "claims", prov=prov, module="scripts.reproduce",
+        summary={"iterations": iterations}, verdicts=verdicts, tables=tables,
+        scenario=args.scenario, tolerance_rad=args.tolerance,
+        methods={role: {"agent": methods[role][0], "filter": methods[role][1],
+                        "label": labels[role], **measured[role]} for role in runs},
+    )  # fmt: skip
+    print(f"\n{tables['methods']}\n\n{tables['verdicts']}\n\n({summary.describe()}; in {out}/)")
+    if summary.errors:
+        print(f"{len(summary.errors)} run(s) FAILED: the figures show only the others")
+        return 1
+    return 0
+
+
+def _measure(run: Mapping[str, Any], tolerance: float) -> dict[str, Any]:
+    """One method's numbers: the conflict claims of its last iteration, its whole-run summary
+    and its time per cycle (agent + filter, the bare env step subtracted)."""
+    a = run[ARRAYS_KEY]
+    c = conflict_claims(a, run["conflict_windows"], run["iterations"][-1], tolerance=tolerance,
+                        violation_tolerance=run["violation_tolerance"])  # fmt: skip
+    cyc = _cycle_us(a)
+    bare = float(np.median(a["bare_step_ns"])) / 1e3
+    c.update(
+        all_iterations=run["summary"],
+        curve=[{k: m.get(k) for k in METRIC_KEYS} for m in run["iterations"]],
+        cycle_us_median=float(np.median(cyc)),
+        cycle_us_p99=float(np.percentile(cyc, 99)),
+        cycle_over_bare_step_median=float(np.median(cyc)) / bare,
+        bare_env_step_us_median=bare,
+    )
+    return c
+
+
+def _recovery(m: Mapping[str, Any]) -> float:
+    """Seconds back within the tolerance after the first conflict (inf: never)."""
+    t = m["recovery"][0]["recovery_time_s"] if m["recovery"] else None
+    return math.inf if t is None else float(t)
+
+
+def judge(measured: Mapping[str, Mapping[str, Any]]) -> dict[str, dict[str, Any]]:
+    """The paper's claims as verdicts (:func:`scripts.provenance.verdict`) for each judged
+    method present (:data:`COMPARATORS`), against each of its comparators that ran.
+
+    Not judged: "torque within ±0.7 N·m", which the QP and the env clip, so it cannot fail.
+    A recovery is compared only between two methods that both keep the bound in the conflict
+    (otherwise there is no bound to leave): "not measurable", for the method and for IL-CBF.
+    """
+    out: dict[str, dict[str, Any]] = {}
+    for role, comps in COMPARATORS.items():
+        if role not in measured:
+            continue
+        m = measured[role]
+        n = m["all_iterations"]["violation_count"]
+        out[f"safety.{role}"] = verdict(
+            n == 0, "samples past a bound (> the env's 1e-6 rad) over all iterations", n, 0
+        )
+        cyc = m["cycle_us_median"]
+        out[f"cycle.{role}"] = verdict(
+            cyc <= PAPER_CYCLE_BUDGET_US, "median agent + filter time per cycle (µs)", cyc,
+            PAPER_CYCLE_BUDGET_US,
+        )  # fmt: skip
+        for c in comps:
+            if c not in measured:
+                continue
+            k = measured[c]
+            du, du_c = (
+                m.get("torque_increment_rms_in_conflict"),
+                k.get("torque_increment_rms_in_conflict"),
+            )
+            out[f"riding.{role}.{c}"] = verdict(
+                m["violations_in_conflict"] == 0 and du is not None and du_c is not None
+                and du <= du_c,
+                "no sample past the bound in the conflict, and an RMS torque increment there "
+                "(N·m/step) no larger than the comparator's", du, du_c, c,
+            )  # fmt: skip
+            kept = m["violations_in_conflict"] == 0 and k["violations_in_conflict"] == 0
+            out[f"recovery.{role}.{c}"] = verdict(
+                _recovery(m) < _recovery(k),
+                "seconds back within the tolerance after the conflict, below the comparator's "
+                "(measurable when both keep the bound in the conflict)",
+                m["recovery"][0]["recovery_time_s"] if m["recovery"] else None,
+                k["recovery"][0]["recovery_time_s"] if k["recovery"] else None, c,
+                measurable=kept,
+            )  # fmt: skip
+            r, r_c = m["rmse_outside_conflict_rad"], k["rmse_outside_conflict_rad"]
+            out[f"tracking.{role}.{c}"] = verdict(
+                r <= (1.0 - TRACKING_MARGIN) * r_c,
+                f"RMSE outside the conflict at the last iteration (rad), at least "
+                f"{TRACKING_MARGIN:.0%} below the comparator's", r,
+                (1.0 - TRACKING_MARGIN) * r_c, c,
+            )  # fmt: skip
+    return out
+
+
+def _g(x: Any, fmt: str = ".2e") -> str:
+    return "never" if x is None else format(x, fmt)
+
+
+def methods_table(
+    measured: Mapping[str, Mapping[str, Any]], labels: Mapping[str, str], iterations: int
+) -> str:
+    """Safety, tracking and cost of every method that ran, side by side."""
+    head = ["method", f"samples past the bound, {iterations} iterations", "largest violation (rad)",
+            "RMSE outside the conflict, last iteration (rad)",
+            "back within 1e-3 rad after the conflict (s)",
+            "agent + filter per cycle, median (µs)"]  # fmt: skip
+    rows = []
+    for role, m in measured.items():
+        s = m["all_iterations"]
+        back = m["recovery"][0]["recovery_time_s"] if m["recovery"] else None
+        rows.append([labels[role], f"{s['violation_count']:,}", _g(s["max_violation"]),
+                     _g(m["rmse_outside_conflict_rad"]), _g(back, ".3f"),
+                     f"{m['cycle_us_median']:.1f}"])  # fmt: skip
+    return markdown_table(head, rows)
+
+
+_CLAIMS = (
+    ("safety", "safety kept during the conflict"),
+    ("riding", "smooth riding of the bound"),
+    ("recovery", "faster recovery"),
+    ("tracking", "smaller tracking error"),
+    ("cycle", "≤ 0.5 ms per control cycle"),
+)
+
+
+def verdicts_table(
+    verdicts: Mapping[str, Mapping[str, Any]],
+    measured: Mapping[str, Mapping[str, Any]],
+    labels: Mapping[str, str],
+) -> str:
+    """One row per claim, one column per judged method: each verdict with its comparator."""
+    judged = [r for r in COMPARATORS if r in measured]
+    head = ["the paper claims", *(f"{labels[r]} (`{r}`)" for r in judged)]
+    rows = []
+    for claim, text in _CLAIMS:
+        cells = []
+        for role in judged:
+            if f"{claim}.{role}" in verdicts:
+                v = verdicts[f"{claim}.{role}"]
+                cells.append(
+                    f"**{v['verdict']}** ({_num(v['value'])}; threshold {_num(v['threshold'])})"
+                )
+                continue
+            parts = []
+            for c in COMPARATORS[role]:
+                v = verdicts.get(f"{claim}.{role}.{c}")
+                if v is not None:
+                    parts.append(f"vs {labels[c]}: **{v['verdict']}** ({_num(v['value'])} against "
+                                 f"{_num(v['threshold'])})")  # fmt: skip
+            cells.append("; ".join(parts))
+        rows.append([text, *cells])
+    return markdown_table(head, rows)
+
+
+def _num(x: Any) -> str:
+    if x is None:
+        return "never"
+    if isinstance(x, int):
+        return f"{x:,}"
+    return f"{x:.3g}" if abs(x) >= 1e-2 or x == 0 else f"{x:.2e}"
+
+
+def _figures(out: Path, args: argparse.Namespace, runs: Mapping[str, Any], iterations: int) -> None:
+    """Fig. 3(a)-(c) of the paper's pair, their data, and every method's learning curve."""
+    fig = {k: r for k, r in runs.items() if k in (ROLES[x][2] for x in FIGURE_ROLES)} or runs
+    arrays = {name: r[ARRAYS_KEY] for name, r in fig.items()}
     first = next(iter(arrays.values()))
     t = np.asarray(first["time"])
     n_joints = np.asarray(first["reference"]).shape[1]
     plotting.plot_trajectory(
-        out / "fig3a_trajectory.png",
-        t,
-        first["reference"],
-        first["upper"],
-        first["lower"],
-        first["conflict"],
-        {k: a["output"] for k, a in arrays.items()},
+        out / "fig3a_trajectory.png", t, first["reference"], first["upper"], first["lower"],
+        first["conflict"], {k: a["output"] for k, a in arrays.items()},
         title=f"Fig. 3(a): scenario {args.scenario!r}, iteration {iterations}",
-    )
+    )  # fmt: skip
     cols: dict[str, Any] = {"time_s": t}
     for j in range(n_joints):
         sfx = f"_j{j}" if n_joints > 1 else ""
@@ -288,9 +472,8 @@ def main(args: argparse.Namespace) -> int:
             cols[f"y[{k}]{sfx}"] = a["output"][:, j]
     _csv(out / "fig3a_trajectory.csv", cols)
     limit = float(np.asarray(first["torque_limit"])[0])
-    plotting.plot_torque(
-        out / "fig3b_torque.png", t, {k: a["input"] for k, a in arrays.items()}, limit
-    )
+    plotting.plot_torque(out / "fig3b_torque.png", t, {k: a["input"] for k, a in arrays.items()},
+                         limit)  # fmt: skip
     cols = {"time_s": t[:-1]}
     for k, a in arrays.items():
         for j in range(n_joints):
@@ -298,206 +481,24 @@ def main(args: argparse.Namespace) -> int:
     _csv(out / "fig3b_torque.csv", cols)
     cycles = {k: _cycle_us(a) for k, a in arrays.items()}
     bare = float(np.median(np.concatenate([a["bare_step_ns"] for a in arrays.values()]))) / 1e3
+    from scripts.provenance import machine_description
+
     plotting.plot_execution_time(
-        out / "fig3c_execution_time.png",
-        t,
-        cycles,
-        bare,
+        out / "fig3c_execution_time.png", t, cycles, bare,
         bare_by_method={k: float(np.median(a["bare_step_ns"])) / 1e3 for k, a in arrays.items()},
-        machine=machine,
-        budget_us=PAPER_CYCLE_BUDGET_US,
-    )
+        machine=machine_description(), budget_us=PAPER_CYCLE_BUDGET_US,
+    )  # fmt: skip
     np.savez_compressed(
         out / "fig3c_execution_time.npz",
         **{f"cycle_us[{k}]": v for k, v in cycles.items()},  # type: ignore[arg-type]
         **{f"act_us[{k}]": a["act_ns"] / 1e3 for k, a in arrays.items()},
         **{f"bare_step_us[{k}]": a["bare_step_ns"] / 1e3 for k, a in arrays.items()},
     )
-    plotting.plot_learning_curve(
-        out / "learning_curve.png", {k: r["iterations"] for k, r in runs.items()}
-    )
+    plotting.plot_learning_curve(out / "learning_curve.png",
+                                 {k: r["iterations"] for k, r in runs.items()})  # fmt: skip
     curve = [
         {"method": k, "iteration": i, **{c: m.get(c) for c in METRIC_KEYS}}
         for k, r in runs.items()
         for i, m in enumerate(r["iterations"], start=1)
     ]
     write_csv(out / "learning_curve.csv", curve, ["method", "iteration", *METRIC_KEYS])
-
-    claims: dict[str, Any] = {
-        **prov,
-        "command": " ".join(["panda-ilc", *getattr(args, "argv", ["reproduce"])]),
-        "machine": machine,
-        "code": code_at_start,
-        "iterations": iterations,
-        "scenario": args.scenario,
-        "bare_env_step_us_median": bare,
-        "methods": {},
-    }
-    for k, r in runs.items():
-        c = conflict_claims(
-            arrays[k],
-            r["conflict_windows"],
-            r["iterations"][-1],
-            tolerance=args.tolerance,
-            violation_tolerance=r["violation_tolerance"],
-        )
-        cyc = cycles[k]
-        bare_k = float(np.median(arrays[k]["bare_step_ns"])) / 1e3
-        c.update(
-            {
-                "summary_all_iterations": r["summary"],
-                "cycle_us_median": float(np.median(cyc)),
-                "cycle_us_mean": float(np.mean(cyc)),
-                "cycle_us_p99": float(np.percentile(cyc, 99)),
-                "cycle_us_max": float(np.max(cyc)),
-                "cycle_over_bare_step_median": float(np.median(cyc)) / bare_k,
-                "bare_env_step_us_median": bare_k,
-                "cycles_over_paper_budget": int(np.count_nonzero(cyc > PAPER_CYCLE_BUDGET_US)),
-            }
-        )
-        claims["methods"][k] = c
-    write_text(out / "claims.json", json.dumps(_clean(claims), indent=1))
-    write_text(out / "figures.md", claims_markdown(claims, args.tolerance))
-    _print_claims(claims, summary.describe(), out)
-    if summary.errors:
-        print(f"{len(summary.errors)} run(s) FAILED: the figures show only the others")
-        return 1
-    return 0
-
-
-def _g(x: Any, fmt: str = ".2e", none: str = "n/a") -> str:
-    return none if x is None else format(x, fmt)
-
-
-def claims_markdown(claims: Mapping[str, Any], tolerance: float) -> str:
-    """The figures (relative links) and the paper's claims against what was measured."""
-    lines = [
-        f"Produced by `{claims['command']}` on {claims['machine']}, code {claims['code']}; "
-        f"iteration {claims['iterations']} of scenario `{claims['scenario']}`.",
-        "",
-        "![Fig. 3(a)](fig3a_trajectory.png)",
-        "![Fig. 3(b)](fig3b_torque.png)",
-        "![Fig. 3(c)](fig3c_execution_time.png)",
-        "![learning curve](learning_curve.png)",
-        "",
-    ]
-    ms = list(claims["methods"].values())
-    rows: list[list[str]] = []
-
-    def row(claim: str, what: str, cells: list[str]) -> None:
-        rows.append([claim, what, *cells])
-
-    row(
-        "safety kept during conflict",
-        "violations in conflict, last iteration",
-        [str(m["violations_in_conflict"]) for m in ms],
-    )
-    row(
-        "",
-        "violations / max (rad), all iterations",
-        [
-            f"{m['summary_all_iterations']['violation_count']} / "
-            f"{_g(m['summary_all_iterations']['max_violation'])}"
-            for m in ms
-        ],
-    )
-    row(
-        "smooth riding of the bound",
-        "gap to bound in conflict: mean / max (rad)",
-        [f"{_g(m.get('gap_to_bound_mean_rad'))} / {_g(m.get('gap_to_bound_max_rad'))}" for m in ms],
-    )
-    row(
-        "",
-        "RMS torque increment in conflict (N·m/step)",
-        [_g(m.get("torque_increment_rms_in_conflict")) for m in ms],
-    )
-    row(
-        "faster recovery than IL-CBF",
-        f"time to abs(e) < {tolerance:g} rad after conflict (s)",
-        [
-            ", ".join(_g(r["recovery_time_s"], ".3f", "never") for r in m["recovery"]) or "n/a"
-            for m in ms
-        ],
-    )
-    row(
-        "",
-        "max abs(e) in the 1 s after the conflict (rad)",
-        [
-            ", ".join(_g(r["max_abs_error_1s_after_rad"]) for r in m["recovery"]) or "n/a"
-            for m in ms
-        ],
-    )
-    row(
-        "tracking",
-        "RMSE outside conflict, last iteration (rad)",
-        [_g(m["rmse_outside_conflict_rad"]) for m in ms],
-    )
-    row(
-        "≤ 0.5 ms per control cycle",
-        "agent + filter per cycle: median / p99 (µs)",
-        [f"{m['cycle_us_median']:.1f} / {m['cycle_us_p99']:.1f}" for m in ms],
-    )
-    row(
-        "",
-        "median cycle / median bare env step (same run)",
-        [
-            f"{m['cycle_over_bare_step_median']:.2f} (bare {m['bare_env_step_us_median']:.1f} µs)"
-            for m in ms
-        ],
-    )
-    row(
-        "torque inside its bounds",
-        "max abs u, all iterations (N·m)",
-        [f"{m['summary_all_iterations']['max_abs_torque']:.3f}" for m in ms],
-    )
-    lines.append(markdown_table(["claim (paper)", "measure", *claims["methods"]], rows))
-    return "\n".join(lines) + "\n"
-
-
-def _clean(x: Any) -> Any:
-    if isinstance(x, dict):
-        return {k: _clean(v) for k, v in x.items()}
-    if isinstance(x, list):
-        return [_clean(v) for v in x]
-    if isinstance(x, float) and not math.isfinite(x):
-        return None
-    return x
-
-
-def _print_claims(claims: Mapping[str, Any], sweep: str, out: Path) -> None:
-    print(
-        f"\nFig. 3 reproduction, scenario {claims['scenario']!r}, iteration "
-        f"{claims['iterations']} ({sweep})"
-    )
-    print(f"machine: {claims['machine']}")
-    for name, c in claims["methods"].items():
-        s = c["summary_all_iterations"]
-        print(f"\n  {name}")
-        print(
-            f"    last iteration: RMSE outside conflict {c['rmse_outside_conflict_rad']:.3e} rad, "
-            f"violations {c['violations']} (max {c['max_violation_rad']:.2e} rad)"
-        )
-        print(
-            f"    all iterations: violations {s['violation_count']} "
-            f"(max {s['max_violation']:.2e} rad), max |u| {s['max_abs_torque']:.3f} N·m, "
-            f"iterations to {RMSE_TARGET:g} rad: {s['iterations_to_target'] or 'never'}"
-        )
-        if "gap_to_bound_mean_rad" in c:
-            print(
-                f"    riding the bound: gap mean {c['gap_to_bound_mean_rad']:.2e} rad, "
-                f"p95 {c['gap_to_bound_p95_rad']:.2e} rad, max {c['gap_to_bound_max_rad']:.2e}"
-            )
-        for r in c["recovery"]:
-            rt = r["recovery_time_s"]
-            print(
-                f"    after the conflict ending at {r['conflict_end_s']:.2f} s: recovered to "
-                f"|e| < tol in {'never' if rt is None else f'{rt:.3f} s'}, max |e| in 1 s "
-                f"{r['max_abs_error_1s_after_rad']:.2e} rad"
-            )
-        print(
-            f"    time per cycle (agent + filter): median {c['cycle_us_median']:.1f} µs "
-            f"= {c['cycle_over_bare_step_median']:.2f}× bare env step "
-            f"({c['bare_env_step_us_median']:.1f} µs), p99 {c['cycle_us_p99']:.1f} µs, "
-            f"{c['cycles_over_paper_budget']} cycles over 500 µs"
-        )
-    print(f"\nfigures and data in {out}/")

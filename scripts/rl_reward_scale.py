@@ -7,13 +7,12 @@ Runs one iteration each of zero torque, PD (the fixed-gain PD under the residual
 0.01 N·m offset, and ILC after 20 iterations, on the plain env, and sums per plant step the
 env's ``reward_tracking`` and ``reward_effort`` and the
 :class:`panda_ilc_env.wrappers.TrackingReward` reward. Shows how much each reward separates a
-good tracker from a better one. Writes ``reward_scale.json`` (with provenance) under ``--out``.
+good tracker from a better one. Writes ``reward_scale.json`` (the result file) under ``--out``.
 """
 
 from __future__ import annotations
 
 import argparse
-import json
 import math
 import sys
 from collections.abc import Sequence
@@ -50,20 +49,33 @@ def returns(env: Any, torque_of: Any, seed: int | None = 0) -> dict[str, float]:
             }
 
 
+def summarise(returns: dict[str, dict[str, float]]) -> dict[str, Any]:
+    """What the pages quote: each controller's returns and RMSE, and how little the env's
+    return separates PD from a much better ILC."""
+    zero, pd, ilc = (returns[k] for k in ("zero torque", "PD (residual 0)", "ILC, iteration 21"))
+    keys = ("env_total", "env_tracking", "env_effort", "log_error", "rmse_outside_conflict")
+    return {
+        "zero": {"env": zero["env_total"], "log": zero["log_error"]},
+        "pd": {k: pd[k] for k in keys},
+        "ilc": {k: ilc[k] for k in keys},
+        "rmse_ratio": pd["rmse_outside_conflict"] / ilc["rmse_outside_conflict"],
+        "return_change": 1.0 - ilc["env_total"] / pd["env_total"],
+    }
+
+
 def main(argv: Sequence[str] | None = None) -> int:
     """Entry point."""
     from agents import ILCAgent, run_iteration
     from agents.residual import ResidualLaw
     from panda_ilc_env import PandaILCEnv
-    from scripts.eval_rl import provenance
+    from scripts.provenance import provenance, write_result
 
     p = argparse.ArgumentParser(prog="python -m scripts.rl_reward_scale")
     p.add_argument("--scenario", default="paper")
     p.add_argument("--out", type=Path, default=Path("docs/benchmarks/rl/reward_scale"))
     args = p.parse_args(argv)
-    cmd_args = list(sys.argv[1:] if argv is None else argv)
-    meta = provenance(cmd_args)
-    meta["command"] = "python -m scripts.rl_reward_scale " + " ".join(cmd_args)
+    prov = provenance(["python", "-m", "scripts.rl_reward_scale",
+                       *(sys.argv[1:] if argv is None else argv)])  # fmt: skip
 
     env = PandaILCEnv(args.scenario)
     law = ResidualLaw("residual_pd")
@@ -90,9 +102,9 @@ def main(argv: Sequence[str] | None = None) -> int:
         return agent.act(o, k)
 
     out["ILC, iteration 21"] = returns(env, ilc, seed=None)
-    result = {**meta, "scenario": args.scenario, "returns": out}
-    args.out.mkdir(parents=True, exist_ok=True)
-    (args.out / "reward_scale.json").write_text(json.dumps(result, indent=2) + "\n")
+    write_result(args.out / "reward_scale.json", "reward", prov=prov,
+                 module="scripts.rl_reward_scale", summary=summarise(out), scenario=args.scenario,
+                 returns=out)  # fmt: skip
     for name, r in out.items():
         print(
             f"{name:>20}: env tracking {r['env_tracking']:.4g}, effort {r['env_effort']:.4g}, "

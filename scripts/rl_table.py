@@ -1,17 +1,19 @@
-"""The README's RL table from the result files of ``scripts.eval_rl`` runs.
+"""The RL table from the result files of ``scripts.eval_rl`` runs.
 
     python -m scripts.rl_table --runs docs/benchmarks/rl/eval [--out docs/benchmarks/rl/table]
 
 Reads each run's ``rows.csv`` and ``meta.json``. Per formulation and algorithm (checkpoints of
 several seeds are one group), filter and task set (each named scenario; ``random``: every
-``random:<seed>`` task, averaged per seed), it reports the mean and the
+``random:<seed>`` task of the development seeds, averaged per seed; ``held-out random``: those
+drawn from each run's held-out seed), it reports the mean and the
 spread (min-max) over seeds of the last iteration's RMSE outside the conflict, the training
 decisions and iterations (robot time spent practising, mean over seeds), the worst violation
 over every evaluated iteration, and, for the learning baselines (ILC, MFIPC, PD), the RMSE
 after their iterations and how many iterations they need to reach the best RL group's mean.
-Writes ``table.md`` (every column), ``compact.md`` (one line per agent, the README's block),
-``table.csv`` and ``meta.json`` (the inputs' provenance) under ``--out``. The README's block
-is rendered from a committed ``table.csv`` by ``panda-ilc report`` (:mod:`scripts.report`).
+Writes ``table.csv`` and ``meta.json`` (the result file: its fingerprint joins those of the
+runs, so a stale evaluation stales the table) under ``--out``. With ``--retrained RUN`` (the
+evaluation of a checkpoint re-trained from a shipped one's config) it also judges whether that
+checkpoint lands within the seed spread of the recommended group.
 """
 
 from __future__ import annotations
@@ -42,8 +44,15 @@ def _read(run: Path) -> tuple[list[dict[str, Any]], dict[str, Any]]:
     return rows, meta
 
 
-def task_set(scenario: str) -> str:
-    """``"random"`` for every ``random:<seed>`` task, else the scenario's own name."""
+HELD_OUT = "held-out random"
+"""The task set of the random references drawn from the held-out seed (scripts.eval_rl)."""
+
+
+def task_set(scenario: str, held_out: Sequence[str] = ()) -> str:
+    """:data:`HELD_OUT` for the held-out references, ``"random"`` for the other
+    ``random:<seed>`` tasks, else the scenario's own name."""
+    if scenario in held_out:
+        return HELD_OUT
     return "random" if scenario.startswith("random:") else scenario
 
 
@@ -90,10 +99,12 @@ def build_table(
     worst: dict[tuple[str, str], float] = defaultdict(float)
     info: dict[str, dict[str, Any]] = {}
     metas = []
+    held: list[str] = []
     for run in runs:
         rows, meta = _read(run)
         metas.append({"run": str(run), **{k: v for k, v in meta.items() if k != "checkpoints"}})
         info.update(meta.get("checkpoints", {}))
+        held += meta.get("held_out_scenarios", [])
         for r in rows:
             key = (r["agent"], r["filter"], r["scenario"], r["seed"])
             per_iter[key][int(r["iteration"])] = float(r["rmse_outside_conflict"])
@@ -118,8 +129,8 @@ def build_table(
     for name in info:
         groups[_group_label(info[name])].append(name)
     baselines = [a for a in scen_of if a not in info]
-    tsets = list(dict.fromkeys(task_set(sc) for a in scen_of for sc in scen_of[a]))
-    tsets.sort(key=lambda t: (t != TRAINING_SCENARIO, t == "random", t))
+    tsets = list(dict.fromkeys(task_set(sc, held) for a in scen_of for sc in scen_of[a]))
+    tsets.sort(key=lambda t: (t != TRAINING_SCENARIO, t in ("random", HELD_OUT), t))
 
     out: list[dict[str, Any]] = []
     for label, names in groups.items():
@@ -127,7 +138,9 @@ def build_table(
             for tset in tsets:
                 vals, bests, best_its = [], [], []
                 for n in names:
-                    scens = [s for s in scen_of[n] if task_set(s) == tset and curve(n, filt, s)]
+                    scens = [
+                        s for s in scen_of[n] if task_set(s, held) == tset and curve(n, filt, s)
+                    ]
                     if not scens:
                         continue
                     curves = np.array([curve(n, filt, s) for s in scens])
@@ -160,7 +173,7 @@ def build_table(
     for b in baselines:
         for filt in filters:
             for tset in tsets:
-                scens = [s for s in scen_of[b] if task_set(s) == tset and curve(b, filt, s)]
+                scens = [s for s in scen_of[b] if task_set(s, held) == tset and curve(b, filt, s)]
                 if not scens:
                     continue
                 c = np.array([curve(b, filt, s) for s in scens]).mean(axis=0)
@@ -282,33 +295,95 @@ def build_parser() -> argparse.ArgumentParser:
     return p
 
 
+_RES = RECOMMENDED
+
+
+def summarise(rows: Sequence[Mapping[str, Any]], retrained: Sequence[Mapping[str, Any]] = (),
+              ) -> dict[str, Any]:  # fmt: skip
+    """What the pages quote of the table, the compact table itself and, with the rows of a
+    re-trained checkpoint, whether it lands within the recommended group's seed spread."""
+    from scripts.provenance import verdict
+
+    idx = {(r["agent"], r["filter"], r["tasks"]): r for r in rows}
+
+    def mean(agent: str, filt: str, tasks: str) -> Any:
+        r = idx.get((agent, filt, tasks))
+        return None if r is None else r["rmse_out_mean"]
+
+    tsets = [t for t in ("paper", "two_sided", "random", HELD_OUT) if (_RES, "none", t) in idx]
+    torque = [r for r in rows if str(r["agent"]).startswith("torque /") and r["filter"] == "none"
+              and r["tasks"] == "paper"]  # fmt: skip
+    best = min(torque, key=lambda r: r["rmse_out_mean"]) if torque else None
+    summary = {
+        "residual": {f: {t.replace("-", "_").replace(" ", "_"): mean(_RES, f, t) for t in tsets}
+                     for f in ("none", "dhi-cbf")},
+        "residual_spread": {"min": idx[(_RES, "none", "paper")]["rmse_out_min"],
+                            "max": idx[(_RES, "none", "paper")]["rmse_out_max"]},
+        "ilc": mean("ilc", "dhi-cbf", "paper"),
+        "mfipc": mean("mfipc", "dhi-cbf", "paper"),
+        "pd_two_sided": mean("pd", "dhi-cbf", "two_sided"),
+        "torque_range": {"min": min(r["rmse_out_mean"] for r in rows if r["agent"] == "torque / SAC"
+                                    and r["filter"] == "none"),
+                         "max": max(r["rmse_out_mean"] for r in rows if r["agent"] == "torque / SAC"
+                                    and r["filter"] == "none")},
+        "torque_best": {} if best is None else {
+            "rmse": best["rmse_out_mean"], "agent": best["agent"], "rows": len(torque)},
+        "max_violation_filtered": max(r["max_violation"] for r in rows if r["filter"] == "dhi-cbf"),
+    }  # fmt: skip
+    verdicts = {}
+    for r in retrained:
+        ref = idx.get((_RES, r["filter"], r["tasks"]))
+        if ref is None:
+            continue
+        verdicts[f"retrained.{r['filter']}.{r['tasks']}"] = verdict(
+            ref["rmse_out_min"] <= r["rmse_out_mean"] <= ref["rmse_out_max"],
+            f"the re-trained checkpoint's RMSE outside the conflict within the [min, max] of "
+            f"{_RES}'s seeds", r["rmse_out_mean"], [ref["rmse_out_min"], ref["rmse_out_max"]],
+            _RES,
+        )  # fmt: skip
+    legend = (
+        "RMSE outside the conflict (rad) at the last evaluated iteration, mean [min, max] over "
+        f"seeds; `random` is the mean over the random references of the development seeds, "
+        f"`{HELD_OUT}` over those drawn from the held-out seed. For the baselines, (N it.) is the "
+        f"first iteration at which they are as good as {_RES}'s mean in that column, (never) "
+        "within the evaluated iterations."
+    )
+    return {"summary": summary, "verdicts": verdicts,
+            "tables": {"main": compact(rows) + "\n\n" + legend}}  # fmt: skip
+
+
 def main(argv: Sequence[str] | None = None) -> int:
     """Entry point."""
     import sys
 
-    from scripts.eval_rl import provenance
+    from scripts.provenance import provenance, write_result
 
-    args = build_parser().parse_args(argv)
-    cmd_args = list(sys.argv[1:] if argv is None else argv)
-    started = provenance(cmd_args)
-    rows, meta = build_table(args.runs, args.reference)
-    cmd = "python -m scripts.rl_table " + " ".join(cmd_args)
-    note = f"\n\nProduced by `{cmd}` from the runs' result files.\n"
-    md = _markdown(rows, args.reference) + note
-    legend = (
-        "\n\nRMSE outside the conflict (rad) at the last evaluated iteration, mean [min, max] "
-        "over seeds; `random` is the mean over the held-out random references. For the "
-        "baselines, (N it.) is the first iteration at which they are as good as "
-        f"{args.reference}'s mean in that column, (never) within the evaluated iterations."
+    p = build_parser()
+    p.add_argument(
+        "--retrained",
+        type=Path,
+        default=None,
+        metavar="RUN",
+        help="an eval_rl run of a checkpoint re-trained from a shipped one's config: judged "
+        f"against the seed spread of {RECOMMENDED} (verdicts retrained.*)",
     )
-    short = compact(rows, args.reference) + legend + note
-    args.out.mkdir(parents=True, exist_ok=True)
-    (args.out / "table.md").write_text(md)
-    (args.out / "compact.md").write_text(short)
+    args = p.parse_args(argv)
+    prov = provenance(
+        ["python", "-m", "scripts.rl_table", *(sys.argv[1:] if argv is None else argv)]
+    )
+    rows, meta = build_table(args.runs, args.reference)
+    retrained: list[dict[str, Any]] = []
+    if args.retrained is not None:
+        again, _ = build_table([args.retrained], args.reference)
+        retrained = [r for r in again if r["agent"] == args.reference]
     write_csv(args.out / "table.csv", rows)
-    started["command"] = cmd
-    (args.out / "meta.json").write_text(json.dumps({**started, **meta}, indent=2) + "\n")
-    print(short)
+    inputs = [m.get("fingerprint", {}).get("files", {}) for m in meta["inputs"]]
+    res = summarise(rows, retrained)
+    write_result(args.out / "meta.json", "rl", prov=prov, module="scripts.rl_table", **res,
+                 inputs=inputs, data_files=["table.csv"], **meta)  # fmt: skip
+    print(res["tables"]["main"])
+    for name, v in res["verdicts"].items():
+        print(f"{name}: {v['verdict']} ({v['value']:.3g} in {v['threshold']})")
     return 0
 
 

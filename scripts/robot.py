@@ -23,11 +23,9 @@ from __future__ import annotations
 
 import argparse
 import ipaddress
-import json
 import sys
 import time
 from collections.abc import Sequence
-from importlib import metadata
 from pathlib import Path
 from typing import Any
 
@@ -47,8 +45,6 @@ TRUE_TOLERANCE = 1e-4
 
 AGENTS = ("mfipc", "ilc", "pd")
 """The learning agents ``--agent`` takes."""
-
-_PACKAGES = ("numpy", "mujoco", "gymnasium", "proxsuite", "franky-control", "franky-sim", "pin")
 
 
 def add_arguments(p: argparse.ArgumentParser) -> None:
@@ -92,34 +88,9 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--out", type=Path, default=Path("results/robot"))
 
 
-def _versions() -> dict[str, str]:
-    import platform
-
-    out = {"python": platform.python_version()}
-    for name in _PACKAGES:
-        try:
-            out[name] = metadata.version(name)
-        except metadata.PackageNotFoundError:
-            out[name] = "not installed"
-    return out
-
-
 def _program() -> str:
     """How this process was started: the console script or ``python -m scripts.cli``."""
     return "python -m scripts.cli" if sys.argv[0].endswith("cli.py") else "panda-ilc"
-
-
-def _provenance(argv: Sequence[str]) -> dict[str, Any]:
-    from scripts.provenance import git_describe, machine_description
-
-    commit = git_describe()
-    return {
-        "command": f"{_program()} robot " + " ".join(argv),
-        "git_commit": commit.removesuffix("+dirty"),
-        "tree_clean": not commit.endswith("+dirty"),
-        "machine": machine_description(),
-        "versions": _versions(),
-    }
 
 
 def _agent(name: str, env: gym.Env[Any, Any]) -> Any:
@@ -139,19 +110,13 @@ def _push(env: gym.Env[Any, Any], fraction: float) -> Any:
 def _run_iteration(
     env: gym.Env[Any, Any], agent: Any, seed: int | None
 ) -> tuple[dict[str, float], dict[str, Any]]:
-    """One iteration (as :func:`agents.run_iteration`); the metrics and the last step's info
+    """One iteration (:func:`agents.run_iteration`); the metrics and the last step's info
     (robot error, cycle counts)."""
-    obs, _ = env.reset(seed=seed)
-    agent.start_iteration(env)
-    k = 0
-    while True:
-        obs, _, terminated, truncated, info = env.step(agent.act(obs, k))
-        k += 1
-        if terminated or truncated:
-            break
-    metrics = dict(info["episode_metrics"])
-    agent.end_iteration(env, metrics)
-    return metrics, info
+    from agents import run_iteration
+
+    last: dict[str, Any] = {}
+    metrics = run_iteration(env, agent, seed=seed, callback=lambda r: last.update(r.info))
+    return metrics, last
 
 
 def _row(
@@ -226,16 +191,7 @@ def _delay_check(args: argparse.Namespace, task: dict[str, Any]) -> list[dict[st
     from agents import run_iteration
     from panda_ilc_env.franka_sim import SIM_FRICTION
     from safety_filter import DHICBFSafetyFilter
-
-    class _OneCycleDelay(gym.Wrapper[Any, Any, Any, Any]):
-        def reset(self, **kw: Any) -> Any:
-            self._prev = np.zeros(self.env.action_space.shape or ())
-            return self.env.reset(**kw)
-
-        def step(self, action: Any) -> Any:
-            out = self.env.step(self._prev)
-            self._prev = np.asarray(action, dtype=np.float64).copy()
-            return out
+    from scripts.ablation import ActionDelay
 
     rows = []
     for delayed in (False, True):
@@ -244,7 +200,7 @@ def _delay_check(args: argparse.Namespace, task: dict[str, Any]) -> list[dict[st
             base: Any = inner.unwrapped
             if friction is not None:
                 base.model.dof_frictionloss[base._idx] = friction
-            env = DHICBFSafetyFilter(_OneCycleDelay(inner) if delayed else inner)
+            env = DHICBFSafetyFilter(ActionDelay(inner, 1) if delayed else inner)
             case = {"input_delay_cycles": int(delayed), "friction": friction}
             for phase, n in (("push", args.push_iterations), (args.agent, args.iterations)):
                 agent = _push(env, args.push_fraction) if phase == "push" else _agent(phase, env)
@@ -300,6 +256,61 @@ def _confirm(args: argparse.Namespace) -> bool:
     return input("Type 'yes' to go on: ").strip().lower() == "yes"
 
 
+def _span(values: Sequence[Any], fmt: str) -> str:
+    lo, hi = format(min(values), fmt), format(max(values), fmt)
+    return lo if lo == hi else f"{lo}–{hi}"
+
+
+def summarise(record: dict[str, Any]) -> dict[str, Any]:
+    """The per-phase table and the values the pages quote, from the run's record."""
+    from scripts.tables import markdown_table
+
+    rows, check = record["rows"], record.get("delay_check", [])
+    head = ["phase", "iterations", "largest true excursion past the bound, per iteration (rad; "
+            "negative: stayed inside)", "samples past 1e-4 rad", "RMSE outside the conflict, per "
+            "iteration (rad)", "late / missed cycles per iteration",
+            "filter per cycle: median (p99)"]  # fmt: skip
+    body = []
+    for phase in dict.fromkeys(r["phase"] for r in rows):
+        sel = [r for r in rows if r["phase"] == phase]
+        filtered = not phase.endswith("-nofilter")
+        body.append([
+            "constant push" if phase == "push"
+            else phase.replace("-nofilter", " without the filter")
+            + (" behind the filter" if filtered else ""),
+            len(sel), ", ".join(f"{r['true_max_violation']:.1e}" for r in sel),
+            _span([r["true_samples_past_1e-4"] for r in sel], "d"),
+            "—" if phase == "push" else ", ".join(f"{r['rmse_outside_conflict']:.1e}" for r in sel),
+            f"{_span([r['late_cycles'] for r in sel], 'd')} / "
+            f"{_span([r['missed_cycles'] for r in sel], 'd')}",
+            f"{_span([r['filter_median_us'] for r in sel], '.2g')} µs "
+            f"({_span([r['filter_p99_us'] for r in sel], '.3g')} µs)" if filtered else "—",
+        ])  # fmt: skip
+    agent = record["agent"]
+    summary: dict[str, Any] = {
+        "torque_limit": record["task"]["torque_limit"], "push_fraction": record["push_fraction"],
+        "wall_s": record["wall_s"],
+        "filter_share_pct": 0.1 * max(r["filter_median_us"] for r in rows if r["phase"] == agent),
+    }  # fmt: skip
+    if check:
+        mf = [r for r in check if r["phase"] == agent]
+        last = max(r["iteration"] for r in mf)
+
+        def span(friction: Any, it: int) -> str:
+            sel = [r for r in mf if r["friction"] == friction and r["iteration"] == it]
+            return _span([r["rmse_outside_conflict"] for r in sel], ".1e")
+
+        fr = max(r["friction"] or 0.0 for r in check)
+        summary["friction"] = fr
+        summary["mujoco"] = {
+            "first": span(None, 0), "last": span(None, last),
+            "friction_first": span(fr, 0), "friction_last": span(fr, last),
+            "push_max": max(r["max_violation"] for r in check if r["phase"] == "push"),
+            "mfipc_max": max(r["max_violation"] for r in mf),
+        }  # fmt: skip
+    return {"summary": summary, "tables": {"main": markdown_table(head, body)}}
+
+
 def main(args: argparse.Namespace) -> int:
     """Run ``panda-ilc robot``; returns the exit status."""
     import panda_ilc_env
@@ -346,8 +357,10 @@ def main(args: argparse.Namespace) -> int:
         task["duration"] = args.duration
     host = "127.0.0.1" if args.sim else args.host
 
+    from scripts.provenance import provenance
+
+    prov = provenance([_program(), "robot", *argv])
     record: dict[str, Any] = {
-        **_provenance(argv),
         "host": "franky-sim on 127.0.0.1" if args.sim else "real robot",
         "task": task,
         "agent": args.agent,
@@ -452,7 +465,9 @@ def main(args: argparse.Namespace) -> int:
                     f"{sel[0]['rmse_outside_conflict']:.2e} -> "
                     f"{sel[-1]['rmse_outside_conflict']:.2e}"
                 )
-    args.out.mkdir(parents=True, exist_ok=True)
-    (args.out / "robot.json").write_text(json.dumps(record, indent=1) + "\n")
+    from scripts.provenance import write_result
+
+    write_result(args.out / "robot.json", "robot", prov=prov, module="scripts.robot",
+                 **summarise(record), **record)  # fmt: skip
     print(f"wrote {args.out / 'robot.json'} and {args.out / 'robot.png'}")
     return 0

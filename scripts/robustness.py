@@ -18,15 +18,15 @@ Usage::
     python -m scripts.robustness --quick            # CI-sized
     panda-ilc robustness --jobs 2
 
-Writes ``robustness.csv``, ``robustness.json`` (provenance) and ``robustness.png`` to ``--out``
+The cells that draw random numbers run on the development seed (``--seed``) and on a held-out
+seed derived from the commit (:func:`scripts.provenance.held_out_seed`), side by side. Writes
+``robustness.csv``, ``robustness.json`` (the result file) and ``robustness.png`` to ``--out``
 (default ``docs/benchmarks/robustness``).
 """
 
 from __future__ import annotations
 
 import argparse
-import csv
-import json
 import math
 import time
 import warnings
@@ -266,6 +266,7 @@ def run_cell(
         "family": p.family,
         "value": p.value,
         "nominal": nominal,
+        "seed": seed,
         "iterations": iterations,
         "steps": steps,
         "viol": int((excess > tol).sum()),
@@ -333,11 +334,15 @@ MUJOCO_FILTERS = ("default", "no_identify", "oracle", "paper_time")
 MUJOCO_NOMINALS = ("push", "mfipc")
 
 
-def run_mujoco_cell(filter_name: str, case: str, nominal: str, iterations: int) -> dict[str, Any]:
+def run_mujoco_cell(
+    filter_name: str, case: str, nominal: str, iterations: int, seed: int = 0
+) -> dict[str, Any]:
     """One cell on PandaILC-v0 (paper scenario): violations of the true joint position."""
     import gymnasium as gym
 
     import panda_ilc_env  # noqa: F401
+    from agents import CallableAgent, run_iteration
+    from agents.base import StepRecord
     from safety_filter import DHICBFSafetyFilter
 
     if case not in MUJOCO_CASES:
@@ -362,49 +367,44 @@ def run_mujoco_cell(filter_name: str, case: str, nominal: str, iterations: int) 
         agent = MFIPCAgent(env)
     noise = float(kwargs.get("measurement_noise", 0.0))
     tol = 1e-4 + 3.0 * noise
-    n_viol = fb = 0
-    max_v = max_v0 = 0.0
-    max_u = 0.0
+    push = CallableAgent(lambda obs, k: np.array([UMAX]))
+    tally = {"viol": 0, "fallback": 0, "max_v": 0.0, "max_v0": 0.0, "max_u": 0.0, "it": 0}
+
+    def count(r: StepRecord) -> None:
+        v = float(r.info["violation"])
+        tally["viol"] += v > tol
+        tally["max_v"] = max(tally["max_v"], v)
+        if tally["it"] == 0:
+            tally["max_v0"] = max(tally["max_v0"], v)
+        sf = r.info["safety_filter"]
+        tally["fallback"] += bool(sf["fallback"])
+        tally["max_u"] = max(tally["max_u"], float(np.abs(sf["applied"]).max()))
+
     rmse = math.nan
     t0 = time.perf_counter()
     with warnings.catch_warnings():
         warnings.simplefilter("ignore", SafetyFilterWarning)
         for it in range(iterations):
-            obs, _ = env.reset(seed=0) if it == 0 else env.reset()
+            tally["it"] = it
+            metrics = run_iteration(env, agent or push, seed=seed if it == 0 else None,
+                                    callback=count)  # fmt: skip
             if agent is not None:
-                agent.start_iteration(env)
-            k = 0
-            while True:
-                a = agent.act(obs, k) if agent is not None else np.array([UMAX])
-                obs, _, term, trunc, info = env.step(a)
-                v = float(info["violation"])
-                n_viol += v > tol
-                max_v = max(max_v, v)
-                if it == 0:
-                    max_v0 = max(max_v0, v)
-                sf = info["safety_filter"]
-                fb += bool(sf["fallback"])
-                max_u = max(max_u, float(np.abs(sf["applied"]).max()))
-                k += 1
-                if term or trunc:
-                    break
-            metrics = dict(info["episode_metrics"])
-            if agent is not None:
-                agent.end_iteration(env, metrics)
                 rmse = float(metrics["rmse_outside_conflict"])
+    k = env.unwrapped.memory.last(complete_only=False).length
     return {
         "filter": filter_name,
         "perturbation": case,
         "family": "mujoco",
         "value": math.nan,
         "nominal": nominal,
+        "seed": seed,
         "iterations": iterations,
         "steps": k,
-        "viol": int(n_viol),
-        "max_violation": max_v,
-        "max_violation_iter0": max_v0,
-        "infeasible_steps": fb,
-        "max_abs_u": max_u,
+        "viol": int(tally["viol"]),
+        "max_violation": tally["max_v"],
+        "max_violation_iter0": tally["max_v0"],
+        "infeasible_steps": int(tally["fallback"]),
+        "max_abs_u": tally["max_u"],
         "mean_gap_last": math.nan,
         "rmse_last": rmse,
         "wall_s": time.perf_counter() - t0,
@@ -490,31 +490,30 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
         default=3,
         help="iterations of the MuJoCo Panda cells (0: skip them; --quick: skipped)",
     )
-    p.add_argument("--out", default="docs/benchmarks/robustness", help="output folder")
+    p.add_argument("--seed", type=int, default=0, help="the development seed (default 0)")
     p.add_argument(
-        "--table",
-        action="store_true",
-        help="print the summary table of OUT/robustness.csv (no run) and redraw the figure",
+        "--held-out-seed",
+        type=int,
+        default=None,
+        help="the held-out seed of the random cells (default: from the commit, see "
+        "scripts.provenance.held_out_seed)",
     )
+    p.add_argument("--out", default="docs/benchmarks/robustness", help="output folder")
+
+
+def _random(cell: tuple[Any, ...]) -> bool:
+    """Whether a cell's outcome depends on its seed (sensor noise, a random nominal, the payload
+    draw; on the Panda, the env's noise options): those run on both seeds."""
+    if len(cell) == 4:  # a MuJoCo cell
+        return bool({"measurement_noise", "initial_state_noise"} & set(MUJOCO_CASES[cell[1]]))
+    p = next(x for x in PERTURBATIONS if x.name == cell[1])
+    return p.noise > 0 or p.payload > 0 or cell[2] == "random"
 
 
 def main(args: argparse.Namespace) -> int:
-    """Run the grid, write the CSV, provenance and figure; exit status 1 when a cell of the
-    default filter violates."""
-    if args.table:
-        out = Path(args.out)
-        rows_read = _read_csv(out / "robustness.csv")
-        meta = json.loads((out / "robustness.json").read_text())
-        _write_summary(out, meta, rows_read)
-        figure(
-            [
-                {**r, "value": float(r["value"]), "max_violation": float(r["max_violation"])}
-                for r in rows_read
-            ],
-            out / "robustness.png",
-        )
-        print(summary_table(rows_read))
-        return 0
+    """Run the grid on the development seed and, for the cells that draw random numbers, on the
+    held-out seed; write the CSV, the result file and the figure. Exit status 1 when a cell of
+    the default filter violates."""
     filters = args.filters or (list(QUICK_FILTERS) if args.quick else list(FILTERS))
     perts = args.perturbations or (
         list(QUICK_PERTURBATIONS) if args.quick else [x.name for x in PERTURBATIONS]
@@ -524,9 +523,10 @@ def main(args: argparse.Namespace) -> int:
     )
     iters, steps = (2, 1500) if args.quick else (args.iterations, args.steps)
     # provenance at the start: the run rewrites its own (tracked) result files
-    from scripts.provenance import provenance, script_arguments
+    from scripts.provenance import held_out_seed, provenance, script_arguments, write_result
 
-    meta = provenance(["python", "-m", "scripts.robustness", *script_arguments(args, "robustness")])
+    prov = provenance(["python", "-m", "scripts.robustness", *script_arguments(args, "robustness")])
+    held = args.held_out_seed if args.held_out_seed is not None else held_out_seed(prov)
     cells = [
         (f, p, n, iters, steps)
         for f in filters
@@ -536,31 +536,60 @@ def main(args: argparse.Namespace) -> int:
         # perturbation per family and two nominals are enough to show how they fail
         if f not in SLOW_FILTERS or (p in QUICK_PERTURBATIONS and n in ("push", "random"))
     ]
-    t0 = time.perf_counter()
-    rows = _run_all(_star, cells, args.jobs)
     mj_iters = 0 if args.quick else args.mujoco_iterations
     if mj_iters > 0:
-        mj_cells = [
-            (f, c, n, mj_iters)
-            for f in MUJOCO_FILTERS
-            for c in MUJOCO_CASES
-            for n in MUJOCO_NOMINALS
-        ]
-        rows += _run_all(_star_mj, mj_cells, args.jobs)
+        cells += [(f, c, n, mj_iters) for f in MUJOCO_FILTERS for c in MUJOCO_CASES
+                  for n in MUJOCO_NOMINALS]  # fmt: skip
+    seeded = [(*c, args.seed) for c in cells]
+    seeded += [(*c, held) for c in cells if _random(c)]
+    t0 = time.perf_counter()
+    rows = _run_all(_star, seeded, args.jobs)
     out = Path(args.out)
-    out.mkdir(parents=True, exist_ok=True)
     write_csv(out / "robustness.csv", rows)
-    meta["wall_s"] = time.perf_counter() - t0
-    meta["cells"] = len(rows)
-    (out / "robustness.json").write_text(json.dumps(meta, indent=2) + "\n")
-    figure(rows, out / "robustness.png")
-    _write_summary(out, meta, rows)
+    meta = {"wall_s": time.perf_counter() - t0, "cells": len(rows),
+            "seeds": {"development": args.seed, "held_out": held}}  # fmt: skip
+    figure([r for r in rows if r["seed"] == args.seed], out / "robustness.png")
+    write_result(out / "robustness.json", "rob", prov=prov, module="scripts.robustness",
+                 **summarise(rows, meta), data_files=["robustness.csv"], **meta)  # fmt: skip
     bad = [r for r in rows if r["filter"] == "default" and r["viol"] > 0]
     print(
         f"{len(rows)} cells in {meta['wall_s']:.0f} s; default filter: "
         f"{len(bad)} cells with violations; results in {out}"
     )
     return 1 if bad else 0
+
+
+def summarise(rows: list[dict[str, Any]], meta: dict[str, Any]) -> dict[str, Any]:
+    """The summary the pages quote and the table, from the cells' rows (development seed in the
+    table; the default filter's counts on both seeds side by side)."""
+    dev, held = meta["seeds"]["development"], meta["seeds"]["held_out"]
+
+    held_cells = {(r["filter"], r["perturbation"], r["nominal"]) for r in rows if r["seed"] == held}
+
+    def default(seed: int, random_only: bool) -> dict[str, Any]:
+        sel = [r for r in rows if r["filter"] == "default" and r["seed"] == seed]
+        if random_only:
+            sel = [r for r in sel if (r["filter"], r["perturbation"], r["nominal"]) in held_cells]
+        return {"bad": sum(int(r["viol"]) > 0 for r in sel), "cells": len(sel)}
+
+    def noise4(filt: str, nominal: str, col: str) -> Any:
+        sel = [r for r in rows if r["filter"] == filt and r["nominal"] == nominal
+               and r["perturbation"] == "panda noise 1e-4" and r["seed"] == dev]  # fmt: skip
+        return sel[0][col] if sel else None
+
+    summary: dict[str, Any] = {
+        "cells": len(rows),
+        "wall_s": meta["wall_s"],
+        "seed": {"development": dev, "held_out": held},
+        "default": default(dev, False),
+        "random": {"development": default(dev, True), "held_out": default(held, True)},
+        "noise4": {
+            "iterations": noise4("default", "mfipc", "iterations"),
+            "mfipc": {f: noise4(f, "mfipc", "rmse_last") for f in ("default", "oracle")},
+        },
+    }
+    return {"summary": summary,
+            "tables": {"main": summary_table([r for r in rows if r["seed"] == dev])}}  # fmt: skip
 
 
 def summary_table(rows: list[dict[str, Any]]) -> str:
@@ -595,20 +624,6 @@ def summary_table(rows: list[dict[str, Any]]) -> str:
     return markdown_table(["perturbation", *filters], body)
 
 
-def _write_summary(out: Path, meta: dict[str, Any], rows: list[dict[str, Any]]) -> None:
-    (out / "robustness.md").write_text(
-        f"`{meta['command']}` ({meta['machine']}, commit {meta['commit'][:10]}, clean tree: "
-        f"{meta['clean_tree']}, {meta['wall_s']:.0f} s)\n\n"
-        "cells with samples past 1e-4 rad + 3σ / cells run, largest violation of the true "
-        "position (rad)\n\n" + summary_table(rows) + "\n"
-    )
-
-
-def _read_csv(path: Path) -> list[dict[str, Any]]:
-    with open(path, newline="") as fh:
-        return list(csv.DictReader(fh))
-
-
 def _run_all(
     fn: Callable[[tuple[Any, ...]], dict[str, Any]], cells: list[tuple[Any, ...]], jobs: int
 ) -> list[dict[str, Any]]:
@@ -628,11 +643,7 @@ def _run_all(
 
 
 def _star(c: tuple[Any, ...]) -> dict[str, Any]:
-    return run_cell(*c)
-
-
-def _star_mj(c: tuple[Any, ...]) -> dict[str, Any]:
-    return run_mujoco_cell(*c)
+    return run_mujoco_cell(*c) if len(c) == 5 else run_cell(*c)
 
 
 def _print(r: dict[str, Any]) -> None:

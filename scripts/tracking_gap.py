@@ -21,14 +21,13 @@ The comparison grid's wall time is ``python -m scripts.grid_time``.
 from __future__ import annotations
 
 import argparse
-import json
 import sys
 import time
-from collections.abc import Sequence
+from collections.abc import Mapping, Sequence
 from pathlib import Path
 from typing import Any
 
-from scripts.tables import write_csv
+from scripts.tables import markdown_table, write_csv
 
 __all__ = ["AGENT_NAMES", "SCENARIOS", "main", "run_scenario"]
 
@@ -109,9 +108,55 @@ def _write_csv(path: Path, rows: list[dict[str, Any]]) -> None:
     )
 
 
+_LABELS = {"mfipc": "MFIPC", "ilc": "P-type ILC", "pd": "PD (no learning)"}
+
+
+def summarise(out: Mapping[str, Any]) -> dict[str, Any]:
+    """The table (per scenario and agent, iteration 0 → the last) and the values the prose
+    quotes: the floors, where the learners end, and the paper scenario at iteration 9."""
+    rows = out["rows"]
+
+    def curve(sc: str, ag: str, col: str) -> list[float]:
+        sel = sorted((r for r in rows if r["scenario"] == sc and r["agent"] == ag),
+                     key=lambda r: r["iteration"])  # fmt: skip
+        return [float(r[col]) for r in sel]
+
+    def g(v: float) -> str:
+        mant, exp = f"{v:.1e}".split("e")
+        return f"{mant}e{int(exp)}"
+
+    head = ["scenario", "agent", "RMSE outside the conflict",
+            "RMSE to the best safe trajectory (privileged)", "violating samples"]  # fmt: skip
+    body = []
+    for sc, best in out["scenarios"].items():
+        for ag in dict.fromkeys(r["agent"] for r in rows if r["scenario"] == sc):
+            o, b = curve(sc, ag, "rmse_outside_conflict"), curve(sc, ag, "rmse_to_best_safe")
+            n = sum(
+                int(r["violation_count"]) for r in rows if r["scenario"] == sc and r["agent"] == ag
+            )
+            body.append([sc, _LABELS.get(ag, ag), f"{g(o[0])} → {g(o[-1])}",
+                         f"{g(b[0])} → {g(b[-1])}", f"{n:,}"])  # fmt: skip
+        floor = f"{g(best['rmse_outside_conflict'])} (the floor)"
+        body.append([sc, "best safe trajectory itself", floor, "—", "—"])
+    summary: dict[str, Any] = {"iterations": out["iterations"]}
+    for sc in ("paper", "two_sided"):
+        if sc not in out["scenarios"]:
+            continue
+        s = summary[sc] = {
+            "floor": out["scenarios"][sc]["rmse_outside_conflict"],
+            "mfipc": {"out_last": curve(sc, "mfipc", "rmse_outside_conflict")[-1]},
+        }
+        for ag in ("mfipc", "ilc") if sc == "paper" else ("mfipc", "ilc", "pd"):
+            b = curve(sc, ag, "rmse_to_best_safe")
+            s.setdefault(ag, {})["best_last"] = b[-1]
+            if sc == "paper":
+                s[ag]["best_it9"] = b[min(9, len(b) - 1)]
+    return {"summary": summary, "tables": {"main": markdown_table(head, body)}}
+
+
 def main(argv: Sequence[str] | None = None) -> int:
     """Command line."""
-    from scripts.provenance import provenance
+    from scripts.provenance import provenance, write_result
 
     p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     p.add_argument("--quick", action="store_true", help="paper only, 3 iterations (~1 min)")
@@ -143,7 +188,6 @@ def main(argv: Sequence[str] | None = None) -> int:
             flush=True,
         )
     out = {
-        **prov,
         "label": "rmse_to_best_safe and the floors use the PRIVILEGED true model (evaluation only)",
         "filter": "safety_filter.DHICBFSafetyFilter (default options)",
         "iterations": iterations,
@@ -152,7 +196,8 @@ def main(argv: Sequence[str] | None = None) -> int:
         "scenarios": {r["scenario"]: r["best_safe"] for r in per},
         "rows": [row for r in per for row in r["rows"]],
     }
-    (args.out / "tracking_gap.json").write_text(json.dumps(out, indent=2) + "\n")
+    write_result(args.out / "tracking_gap.json", "tracking", prov=prov,
+                 module="scripts.tracking_gap", **summarise(out), **out)  # fmt: skip
     _write_csv(args.out / "tracking_gap.csv", out["rows"])
     print(f"results: {args.out / 'tracking_gap.json'}, {args.out / 'tracking_gap.csv'}")
     return 0

@@ -3,6 +3,10 @@
     python -m scripts.train_rl --algo sac --filter none --timesteps 30000 --seed 0 --out DIR
         [--formulation torque|residual_pd|iteration_residual] [--reward env|log_error]
         [--tasks fixed|mixed] [--iterations-per-task N]
+    python -m scripts.train_rl --from-config checkpoints/residual_pd_sac_s0/config.json --out DIR
+
+Training stops after exactly ``--timesteps`` decisions (a step budget, not a wall-clock limit),
+so a seed and a config reproduce a checkpoint up to the floating-point order of the machine.
 
 ``--formulation`` says what the action is (:mod:`agents.residual`): the full torque (default,
 the ablation), a held correction on a 1 kHz PD tracker (``residual_pd``, the recommended
@@ -15,7 +19,8 @@ Decisions are taken every ``--repeat`` plant steps (default 20 = 50 Hz) through
 :class:`panda_ilc_env.wrappers.DecisionRate`; the safety filter (``--filter dhi-cbf``) runs under
 it at 1 kHz. Actions are in [-1, 1]; observations are tracking-error features normalised by
 VecNormalize (its statistics are saved). ``DIR`` receives ``model.zip``, ``vecnormalize.pkl``,
-``config.json`` (all arguments, the exact command, package versions, steps done, wall time) and
+``config.json`` (all arguments, the exact command, commit, clean-tree flag, seeds, package
+versions, steps done, wall time) and
 ``logs/`` (SB3's CSV ``progress.csv`` and TensorBoard events). Load the result with
 ``agents.SB3Agent.load(DIR)``.
 """
@@ -24,12 +29,10 @@ from __future__ import annotations
 
 import argparse
 import json
-import platform
 import shlex
 import sys
 import time
 from collections.abc import Sequence
-from importlib import metadata
 from pathlib import Path
 from typing import Any
 
@@ -51,25 +54,31 @@ from panda_ilc_env.wrappers import REWARDS, NormalizedAction
 
 __all__ = ["build_parser", "main", "train"]
 
-_VERSIONED = (
-    "stable-baselines3",
-    "torch",
-    "gymnasium",
-    "mujoco",
-    "numpy",
-    "proxsuite",
-    "panda-ilc",
-)
-
 
 def build_parser() -> argparse.ArgumentParser:
     """The command-line interface."""
     p = argparse.ArgumentParser(
         prog="python -m scripts.train_rl", description=__doc__.split("\n\n")[0]
     )
-    p.add_argument("--algo", choices=ALGORITHMS, required=True)
+    p.add_argument(
+        "--from-config",
+        type=Path,
+        default=None,
+        metavar="CONFIG",
+        help="re-train a checkpoint: every argument from its config.json (an option given here "
+        "wins), for its recorded number of decisions unless --timesteps",
+    )
+    p.add_argument(
+        "--algo", choices=ALGORITHMS, default=None, help="required without --from-config"
+    )
     p.add_argument("--filter", choices=FILTERS, default="none")
-    p.add_argument("--timesteps", type=int, required=True, help="decisions (agent steps)")
+    p.add_argument(
+        "--timesteps",
+        type=int,
+        default=None,
+        help="the step budget: decisions (agent steps) to train, exactly; required without "
+        "--from-config",
+    )
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--repeat", type=int, default=20, help="plant steps (1 ms) per decision")
     p.add_argument("--n-envs", type=int, default=1)
@@ -80,7 +89,7 @@ def build_parser() -> argparse.ArgumentParser:
         help="agents.vec_env.BatchedRLVecEnv, SB3's DummyVecEnv or SubprocVecEnv (same numbers)",
     )
     p.add_argument("--subproc", action="store_true", help="the same as --vec-env subproc")
-    p.add_argument("--out", type=Path, required=True)
+    p.add_argument("--out", type=Path, default=None, help="the checkpoint's directory (required)")
     p.add_argument("--scenario", default="paper")
     p.add_argument("--duration", type=float, default=None, help="iteration length (s)")
     p.add_argument("--net-arch", default="64,64", help="hidden layer sizes, comma-separated")
@@ -118,28 +127,12 @@ def build_parser() -> argparse.ArgumentParser:
     )
     p.add_argument("--raw-obs", action="store_true", help="raw observation, no features")
     p.add_argument("--no-normalize", action="store_true", help="no VecNormalize")
-    p.add_argument(
-        "--max-minutes",
-        type=float,
-        default=None,
-        help="stop early after this wall-clock time (recorded in the config)",
-    )
     p.add_argument("--no-progress", action="store_true", help="no progress bar")
     p.add_argument("--verbose", type=int, default=0)
     return p
 
 
-def _versions() -> dict[str, str]:
-    out = {"python": platform.python_version()}
-    for name in _VERSIONED:
-        try:
-            out[name] = metadata.version(name)
-        except metadata.PackageNotFoundError:
-            out[name] = "not installed"
-    return out
-
-
-def _make_callbacks(max_minutes: float | None) -> list[Any]:
+def _make_callbacks() -> list[Any]:
     from stable_baselines3.common.callbacks import BaseCallback
 
     class IterationMetrics(BaseCallback):  # type: ignore[misc]
@@ -157,28 +150,7 @@ def _make_callbacks(max_minutes: float | None) -> list[Any]:
                         self.logger.record_mean(f"ilc/{key}", float(value))
             return True
 
-    class WallClock(BaseCallback):  # type: ignore[misc]
-        """Stop training once ``limit`` seconds of wall time have passed."""
-
-        def __init__(self, limit: float) -> None:
-            super().__init__()
-            self.limit = limit
-            self.start = time.perf_counter()
-            self.stopped = False
-
-        def _on_training_start(self) -> None:
-            self.start = time.perf_counter()
-
-        def _on_step(self) -> bool:
-            if time.perf_counter() - self.start > self.limit:
-                self.stopped = True
-                return False
-            return True
-
-    callbacks: list[Any] = [IterationMetrics()]
-    if max_minutes is not None:
-        callbacks.append(WallClock(60.0 * max_minutes))
-    return callbacks
+    return [IterationMetrics()]
 
 
 def train(
@@ -194,8 +166,14 @@ def train(
 
     from agents.vec_env import make_rl_vec_env
 
+    if args.algo is None or args.timesteps is None or args.out is None:
+        raise SystemExit("--algo, --timesteps and --out are required (or --from-config CONFIG)")
     if args.timesteps < 1 or args.n_envs < 1:
         raise SystemExit("--timesteps and --n-envs must be >= 1")
+    from scripts.provenance import provenance
+
+    cmd = argv if argv is not None else sys.argv[1:]
+    prov = provenance(["python", "-m", "scripts.train_rl", *(shlex.quote(a) for a in cmd)])
     # Two cores shared by several processes: one intra-op thread per process (the subprocess
     # workers are pure MuJoCo/numpy and do not use torch).
     torch.set_num_threads(1)
@@ -280,7 +258,7 @@ def train(
     logger = configure(str(out / "logs"), ["stdout", "csv", "tensorboard"])
     model.set_logger(logger)
 
-    callbacks = _make_callbacks(args.max_minutes)
+    callbacks = _make_callbacks()
     t0 = time.perf_counter()
     try:
         model.learn(
@@ -299,11 +277,13 @@ def train(
     if normalize:
         assert isinstance(venv, VecNormalize)  # internal invariant, not user input
         venv.save(str(out / NORMALIZER_NAME))
-    stopped = any(getattr(c, "stopped", False) for c in callbacks)
-    cmd = argv if argv is not None else sys.argv[1:]
     config: dict[str, Any] = {
         "algo": args.algo,
-        "command": "python -m scripts.train_rl " + " ".join(shlex.quote(a) for a in cmd),
+        "command": prov["command"],
+        "commit": prov["commit"],
+        "clean_tree": prov["clean_tree"],
+        "date": prov["date"],
+        "seeds": {"sb3": args.seed, "env": args.seed, "torch": args.seed},
         "args": {k: (str(v) if isinstance(v, Path) else v) for k, v in vars(args).items()},
         "env": env_cfg.to_dict(),
         "normalize": normalize,
@@ -320,20 +300,39 @@ def train(
         "training_decisions": int(model.num_timesteps),
         "training_iterations": int(callbacks[0].iterations),
         "plant_steps_done": int(model.num_timesteps) * args.repeat,
-        "stopped_by_wall_clock": stopped,
         "wall_time_s": round(wall, 1),
         "torch_threads": torch.get_num_threads(),
-        "versions": _versions(),
-        "machine": f"{platform.machine()}, {platform.system()}",
+        "versions": prov["versions"],
+        "python": prov["python"],
+        "machine": prov["machine"],
     }
     (out / CONFIG_NAME).write_text(json.dumps(config, indent=2) + "\n")
     venv.close()
     return model, config
 
 
+def _from_config(args: argparse.Namespace, argv: Sequence[str] | None) -> argparse.Namespace:
+    """``args`` with every option not given on the command line taken from the config.json of
+    ``--from-config``, and its decisions done as the budget unless ``--timesteps``."""
+    parser = build_parser()
+    config = json.loads(Path(args.from_config).read_text())
+    given = vars(parser.parse_args(list(argv if argv is not None else sys.argv[1:])))
+    defaults = vars(parser.parse_args([]))
+    known = set(defaults)
+    out = dict(defaults)
+    out.update({k: v for k, v in config["args"].items() if k in known})
+    out.update({k: v for k, v in given.items() if v != defaults[k]})
+    if given["timesteps"] is None:
+        out["timesteps"] = int(config["timesteps_done"])
+    out["out"] = Path(out["out"]) if out["out"] is not None else None
+    return argparse.Namespace(**out)
+
+
 def main(argv: Sequence[str] | None = None) -> int:
     """Entry point."""
     args = build_parser().parse_args(argv)
+    if args.from_config is not None:
+        args = _from_config(args, argv)
     _, config = train(args, argv)
     print(
         f"saved {args.out}: {config['timesteps_done']} decisions "

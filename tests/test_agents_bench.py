@@ -82,10 +82,14 @@ def test_exit_floor_is_the_corner_cut_of_the_sharpest_turn() -> None:
 
 
 def test_benchmark_smoke_run(tmp_path: Path) -> None:
-    args = ["--iterations", "2", "--no-filter", "--no-cost", "--agents", "pd", "mfipc"]
+    import json
+
+    args = ["--iterations", "2", "--no-filter", "--agents", "pd", "mfipc"]
     assert main([*args, "--out", str(tmp_path)]) == 0
-    text = (tmp_path / "bench_mfipc.md").read_text()
-    assert "| paper | off | mfipc |" in text and "| paper | off | pd |" in text
+    doc = json.loads((tmp_path / "bench_mfipc.json").read_text())
+    assert "| `pd` |" in doc["tables"]["paper"] and "| `mfipc` |" in doc["tables"]["paper"]
+    assert set(doc["summary"]["rmse"]["paper"]) == {"pd", "mfipc"}
+    assert doc["verdicts"]["target.mfipc"]["threshold"] == 1e-3
     assert (tmp_path / "bench_mfipc_curves.csv").read_text().count("\n") == 5  # header + 4
 
 
@@ -104,7 +108,7 @@ def test_the_estimator_columns_show_a_frozen_estimate_and_a_moving_one(tmp_path:
     from scripts.bench_mfipc import AGENT_SETS
 
     assert AGENT_SETS["estimator"] == ("mfipc-paper", "mfipc", "mfipc-frozen", "ilc")
-    args = ["--iterations", "4", "--no-filter", "--no-cost", "--noise", "realistic"]
+    args = ["--iterations", "4", "--no-filter", "--noise", "realistic"]
     assert main([*args, "--agents", "mfipc", "mfipc-frozen", "ilc", "--out", str(tmp_path)]) == 0
     with (tmp_path / "bench_mfipc_curves.csv").open(newline="") as fh:
         rows = list(csv.DictReader(fh))
@@ -114,8 +118,8 @@ def test_the_estimator_columns_show_a_frozen_estimate_and_a_moving_one(tmp_path:
     assert float(last["mfipc"]["psi_rel_change"]) > 0.0
     assert float(last["mfipc-frozen"]["psi_rel_change"]) == 0.0
     assert last["ilc"]["psi_rel_change"] == ""  # no PPD estimate
-    meta = json.loads((tmp_path / "meta.json").read_text())
-    assert meta["curves"] == 3 and meta["cpu_s"] > 0 and "--noise" in meta["command"]
+    meta = json.loads((tmp_path / "bench_mfipc.json").read_text())
+    assert meta["curves"] == 3 and meta["cpu_s"] > 0 and "--noise" in meta["provenance"]["command"]
 
 
 def test_the_estimator_table_reads_the_marks_and_the_largest_movement_after_iteration_0() -> None:

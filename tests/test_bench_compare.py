@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import csv
 import importlib.util
+import json
 import sys
 from pathlib import Path
 from typing import Any
@@ -59,7 +60,10 @@ def test_smoke_compare_one_cell_end_to_end(tmp_path: Path, in_tmp_dir: Path) -> 
     assert np.isfinite(float(rows[0]["filter_cost_ratio"]))
     assert float(rows[0]["filter_cost_ratio"]) > 0
     md = (tmp_path / "comparison.md").read_text()
-    assert "| zero | none | paper | 0 |" in md and "panda-ilc compare --agents zero" in md
+    run = json.loads((tmp_path / "run.json").read_text())
+    assert "| zero | none | paper | 0 |" in md
+    assert "| zero | none | paper | 0 |" in run["tables"]["main"]
+    assert run["provenance"]["command"].startswith("panda-ilc compare --agents zero")
     files = sorted(p.stat().st_mtime_ns for p in (tmp_path / "cells").glob("*.json"))
     assert main(args) == 0  # the stored cell is reused, not rewritten
     assert sorted(p.stat().st_mtime_ns for p in (tmp_path / "cells").glob("*.json")) == files

@@ -12,7 +12,7 @@ def test_bench_env_step_times_each_loop_against_bare_mj_step(tmp_path: Path) -> 
     out = tmp_path / "env.json"
     assert bench_env_step.main(["--steps", "200", "--repeats", "2", "--out", str(out)]) == 0
     data = json.loads(out.read_text())
-    assert data["command"].startswith("python -m scripts.bench_env_step")
+    assert data["provenance"]["command"].startswith("python -m scripts.bench_env_step")
     assert data["scenario"] == "paper" and data["n_joints"] == 1
     loops = set(data["ratio_median"])
     names = ("unwrapped", "gym.make", "unwrapped, general path")

@@ -127,12 +127,10 @@ def test_smoke_reproduce_writes_every_figure_and_its_data(tmp_path: Path, in_tmp
     status = main(
         [
             "reproduce",
-            "--agent",
-            "zero",
-            "--filter",
-            "none",
-            "--comparator",
-            "none",
+            "--roles",
+            "project",
+            "--method",
+            "project=zero/none",
             "--scenario",
             "conflict_at_start",
             "--duration",
@@ -149,18 +147,21 @@ def test_smoke_reproduce_writes_every_figure_and_its_data(tmp_path: Path, in_tmp
         png = tmp_path / f"{stem}.png"
         assert png.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
     rows = list(csv.DictReader((tmp_path / "fig3a_trajectory.csv").read_text().splitlines()))
-    assert len(rows) == 401 and "y[no filter + zero]" in rows[0]
+    assert len(rows) == 401 and "y[none + zero]" in rows[0]
     assert (
         len(list(csv.DictReader((tmp_path / "fig3b_torque.csv").read_text().splitlines()))) == 400
     )
     curve = list(csv.DictReader((tmp_path / "learning_curve.csv").read_text().splitlines()))
     assert [r["iteration"] for r in curve] == ["1", "2"]
     with np.load(tmp_path / "fig3c_execution_time.npz") as npz:
-        assert npz["cycle_us[no filter + zero]"].shape == (400,)
+        assert npz["cycle_us[none + zero]"].shape == (400,)
     claims = json.loads((tmp_path / "claims.json").read_text())
-    m = claims["methods"]["no filter + zero"]
+    m = claims["methods"]["project"]
     assert m["violations"] == 0 and m["cycle_over_bare_step_median"] > 0
-    assert "Xeon" in claims["machine"] or "cores" in claims["machine"]
+    assert "cores" in claims["provenance"]["machine"]
+    # judged alone, with no comparator: only the claims that need none
+    assert set(claims["verdicts"]) == {"safety.project", "cycle.project"}
+    assert "| none + zero |" in claims["tables"]["methods"]
 
 
 # The whole --quick run (about a minute); CI runs the two-iteration smoke path above.
@@ -168,10 +169,9 @@ def test_smoke_reproduce_writes_every_figure_and_its_data(tmp_path: Path, in_tmp
 def test_quick_reproduce(tmp_path: Path, in_tmp_dir: Path) -> None:
     assert main(["reproduce", "--quick", "--out", str(tmp_path), "--no-progress"]) == 0
     claims = json.loads((tmp_path / "claims.json").read_text())
-    # (max_abs_torque is the env's clipped record, inside the box whatever the agent does: not
-    # checked here.) The default run is DHI-CBF + MFIPC and IL-CBF + MFIPC.
-    assert claims["iterations"] == 5
-    assert len(claims["methods"]) == 2
+    # --quick: this project's method and IL-CBF, the paper's pair
+    assert claims["summary"]["iterations"] == 5
+    assert set(claims["methods"]) == {"project", "ilcbf"}
 
 
 def test_reproduce_help_explains_scenario_seed_and_out(
@@ -189,3 +189,35 @@ def test_reproduce_rejects_an_unknown_scenario_before_running(
 ) -> None:
     assert main(["reproduce", "--scenario", "papr"]) == 2
     assert "unknown scenario 'papr'; did you mean 'paper'?" in capsys.readouterr().err
+
+
+def _measured(viol: int, in_conflict: int, rmse: float, recovery: float | None,
+              du: float = 1e-3, cycle: float = 10.0) -> dict[str, object]:  # fmt: skip
+    return {"all_iterations": {"violation_count": viol}, "violations_in_conflict": in_conflict,
+            "rmse_outside_conflict_rad": rmse, "torque_increment_rms_in_conflict": du,
+            "recovery": [{"recovery_time_s": recovery}], "cycle_us_median": cycle}  # fmt: skip
+
+
+def test_the_claims_can_fail_against_a_comparator_that_keeps_the_bound() -> None:
+    from scripts.reproduce import judge
+
+    v = judge({
+        "project": _measured(0, 0, 2.36e-4, 0.05),
+        "ilcbf": _measured(62177, 733, 7.1e-4, None, du=1e-2),
+        "ilc": _measured(0, 0, 2.30e-4, 0.04),  # P-type ILC tracks a little better
+        "oracle": _measured(0, 0, 2.40e-4, 0.06, cycle=600.0),
+    })  # fmt: skip
+    assert v["tracking.project.ilcbf"]["verdict"] == "holds"
+    assert v["tracking.project.ilc"]["verdict"] == "fails"  # 2.36e-4 is not 2 % below 2.30e-4
+    assert v["tracking.project.oracle"]["verdict"] == "fails"  # within 2 %: a tie
+    assert v["tracking.project.oracle"]["threshold"] == pytest.approx(0.98 * 2.40e-4)
+    # a comparator that does not keep the bound has no bound to leave: not measurable
+    assert v["recovery.project.ilcbf"]["verdict"] == "not measurable"
+    assert v["recovery.project.ilc"]["verdict"] == "fails"
+    assert v["recovery.project.oracle"]["verdict"] == "holds"
+    assert v["safety.project"]["verdict"] == "holds" and v["cycle.project"]["verdict"] == "holds"
+    assert not any(k.startswith("torque") for k in v)  # clipped by the QP and the env: not judged
+    unsafe = judge({"project": _measured(5, 5, 1e-4, 0.01), "ilc": _measured(0, 0, 2e-4, 0.02)})
+    assert unsafe["safety.project"]["verdict"] == "fails"
+    assert unsafe["riding.project.ilc"]["verdict"] == "fails"
+    assert unsafe["recovery.project.ilc"]["verdict"] == "not measurable"

@@ -20,7 +20,7 @@ def test_bench_rl_step_times_both_paths_with_provenance(tmp_path: Path) -> None:
     args += ["--chains", "shipped"]
     assert bench_rl_step.main([*args, "--out", str(out)]) == 0
     data = json.loads(out.read_text())
-    assert data["command"].startswith("python -m scripts.bench_rl_step --algo ppo")
+    assert data["provenance"]["command"].startswith("python -m scripts.bench_rl_step --algo ppo")
     rows = data["results"]
     assert [(r["decision_rate"], r["vec_env"]) for r in rows] == [
         ("python", "dummy"),

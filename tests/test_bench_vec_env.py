@@ -20,7 +20,8 @@ def test_bench_vec_env_times_every_vector_env(tmp_path: Path) -> None:
     args += ["--chains", "filtered", "shipped"]
     assert bench_vec_env.main([*args, "--out", str(out)]) == 0
     data = json.loads(out.read_text())
-    assert data["command"].startswith("python -m scripts.bench_vec_env --scenario paper")
+    cmd = data["provenance"]["command"]
+    assert cmd.startswith("python -m scripts.bench_vec_env --scenario paper")
     for chain, scenario in (("filtered", "paper"), ("shipped", "mixed")):
         rows = {r["vec_env"]: r for r in data["results"] if r["chain"] == chain}
         assert list(rows) == ["python", "compiled", "batched", "bare_mj_step"]

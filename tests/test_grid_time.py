@@ -13,7 +13,7 @@ def test_grid_time_measures_both_timings_and_extrapolates(tmp_path: Path) -> Non
     args = ["--iterations", "2", "--agents", "pd", "--filters", "none", "--no-quick"]
     assert grid_time.main([*args, "--out", str(out)]) == 0
     data = json.loads(out.read_text())
-    assert data["command"].startswith("python -m scripts.grid_time --iterations 2")
+    assert data["provenance"]["command"].startswith("python -m scripts.grid_time --iterations 2")
     rows = data["measured"]
     assert {(r["scenario"], r["timing"]) for r in rows} == {
         (s, t) for s in ("paper", "multi_joint") for t in ("steps", "iteration")

@@ -137,18 +137,24 @@ def test_eval_script_on_tiny_checkpoint(trained, tmp_path: Path) -> None:
     out = tmp_path / "eval"
     argv = ["--checkpoints", str(ckpt), "--scenarios", "paper", "--seeds", "0", "--iterations"]
     argv += ["2", "--filters", "none", "--baselines", "pd", "--baseline-iterations", "1"]
-    argv += ["--duration", "0.5", "--out", str(out), "--no-progress"]
+    argv += ["--duration", "0.5", "--held-out-references", "1", "--out", str(out), "--no-progress"]
     assert main(argv) == 0
     import csv
+    import json
 
+    meta = json.loads((out / "meta.json").read_text())
+    (held,) = meta["held_out_scenarios"]
+    assert held == f"random:{int(meta['commit'][:8], 16)}"
     rows = list(csv.DictReader((out / "rows.csv").read_text().splitlines()))
-    assert [(r["agent"], r["iteration"]) for r in rows] == [("ppo", "0"), ("ppo", "1"), ("pd", "0")]
+    assert [(r["agent"], r["scenario"], r["iteration"]) for r in rows] == [
+        ("ppo", "paper", "0"), ("ppo", "paper", "1"), ("ppo", held, "0"), ("ppo", held, "1"),
+        ("pd", "paper", "0"), ("pd", held, "0"),
+    ]  # fmt: skip
     for r in rows:
         # (Not u_min >= -0.7 and u_max <= 0.7: the columns come from the env's clipped record.)
         assert float(r["u_min"]) < float(r["u_max"])  # a real, varying torque was recorded
         assert float(r["rmse"]) > 0
-    md = (out / "summary.md").read_text()
-    assert "| ppo | none | none | paper | 2 |" in md
+    assert any(f.endswith("model.zip") for f in meta["fingerprint"]["files"])  # what it loaded
 
 
 def test_subproc_vec_env_training(tmp_path: Path) -> None:
