@@ -45,7 +45,6 @@ import time
 import warnings
 from collections import deque
 from collections.abc import Mapping, Sequence
-from concurrent.futures import ProcessPoolExecutor
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
@@ -594,17 +593,12 @@ def main(args: argparse.Namespace) -> int:
         for n in nominals
     ]
     t0 = time.perf_counter()
+    from scripts.sweep import map_jobs
+
     results: list[dict[str, Any]] = []
-    if args.jobs > 1:
-        with ProcessPoolExecutor(args.jobs) as ex:
-            for res in ex.map(_star, cells):
-                results.append(res)
-                _print(res)
-    else:
-        for c in cells:
-            res = _star(c)
-            results.append(res)
-            _print(res)
+    for res in map_jobs(_star, cells, args.jobs):
+        results.append(res)
+        _print(res)
     order = {name: i for i, name in enumerate(ROWS)}
     scen = {name: i for i, name in enumerate(SCENARIOS)}
     results.sort(key=lambda r: (order[r["row"]], scen[r["scenario"]], NOMINALS.index(r["nominal"])))

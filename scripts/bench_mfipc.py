@@ -34,10 +34,6 @@ The estimator ablation (``--agent-set estimator``): paper-literal MFIPC, the con
 (default), the same with the PPD estimator frozen at ``Ψ̂_1`` (``mfipc-frozen``) and P-type ILC;
 ``--noise`` adds the environment noise presets of ``scripts.compare`` (one set of rows each).
 
-Identification (``--identification``): per scenario and joint, the inertia the agents identify
-from iteration 0 (:mod:`agents.identification`) against the true joint-space inertia at the start
-pose read from the MuJoCo model (the bench may read the model; the agents never do).
-
 Usage::
 
     python -m scripts.bench_mfipc                       # 50 iterations, filter on and off
@@ -56,7 +52,6 @@ from __future__ import annotations
 import argparse
 import time
 from collections.abc import Mapping, Sequence
-from concurrent.futures import ProcessPoolExecutor
 from pathlib import Path
 from typing import Any
 
@@ -64,11 +59,11 @@ import gymnasium as gym
 import numpy as np
 
 import panda_ilc_env
-from agents import MFIPCAgent, run_iteration
+from agents import run_iteration
 from agents.plant import base_env
 from agents.registry import AGENTS, make_agent, make_filter
 from scripts.compare import NOISE_PRESETS
-from scripts.tables import markdown_records, markdown_table, write_csv
+from scripts.tables import markdown_table, write_csv
 
 __all__ = [
     "AGENT_SETS",
@@ -78,7 +73,6 @@ __all__ = [
     "estimator_summary",
     "estimator_table",
     "extra_metrics",
-    "identification_table",
     "main",
     "psi_movement",
     "summarise",
@@ -260,53 +254,11 @@ def exit_floor(env: gym.Env[Any, Any]) -> float:
     return floor
 
 
-def identification_table(scenarios: Sequence[str], seed: int = 0) -> list[dict[str, Any]]:
-    """Identified vs true inertia per scenario and joint (iteration 0 of the default MFIPC)."""
-    rows: list[dict[str, Any]] = []
-    for scenario in scenarios:
-        env = _make_env(scenario, False)
-        agent = MFIPCAgent(env)
-        run_iteration(env, agent, seed=seed)
-        est = agent.identification
-        truth = true_inertia(env)
-        if est is None:
-            raise RuntimeError("MFIPCAgent(env) did not identify the inertia after iteration 0")
-        for j, jid in enumerate(base_env(env).joint_ids):
-            rows.append(
-                {
-                    "scenario": scenario,
-                    "joint": jid,
-                    "J_true": float(truth[j]),
-                    "J_identified": float(est.estimate[j]),
-                    "ratio": float(est.estimate[j] / truth[j]),
-                    "rel_std_err": float(est.relative_error[j]),
-                    "b": float(est.damping[j]),
-                    "c": float(est.friction[j]),
-                    "J_used": float(est.inertia[j]),
-                    "status": est.reasons[j],
-                }
-            )
-        env.close()
-    return rows
-
-
 def _psi_move(curve_rows: Sequence[Mapping[str, Any]]) -> float | None:
     """max ``psi_rel_change`` from iteration 1 on (None for an agent without a PPD estimate)."""
     vals = [r.get("psi_rel_change") for r in curve_rows if int(r["iteration"]) >= 1]
     nums = [float(v) for v in vals if v not in (None, "")]
     return max(nums) if nums else None
-
-
-def _fmt(v: Any) -> str:
-    if v is None:
-        return "—"
-    if isinstance(v, float):
-        return f"{v:.3g}" if abs(v) >= 1e-3 or v == 0 else f"{v:.2e}"
-    return str(v)
-
-
-def _markdown(rows: list[dict[str, Any]]) -> str:
-    return markdown_records(rows, _fmt)
 
 
 ESTIMATOR_LABELS: dict[str, str] = {
@@ -539,11 +491,6 @@ def main(argv: Sequence[str] | None = None) -> int:
     p.add_argument("--jobs", type=int, default=1, help="worker processes for the curves")
     p.add_argument("--quick", action="store_true", help="5 iterations, paper scenario")
     p.add_argument("--name", default="mfipc", help="the result file's name (default mfipc)")
-    p.add_argument(
-        "--identification",
-        action="store_true",
-        help="only the identified-vs-true inertia table of --scenarios (then exit)",
-    )
     p.add_argument("--out", type=Path, default=Path("results"))
     a = p.parse_args(argv)
     import sys
@@ -558,12 +505,6 @@ def main(argv: Sequence[str] | None = None) -> int:
         a.iterations, a.scenarios = 5, ["paper"]
     if a.agent_set is not None:
         a.agents = list(AGENT_SETS[a.agent_set])
-    if a.identification:
-        ident = identification_table(a.scenarios, a.seed)
-        write_csv(a.out / "bench_mfipc_identification.csv", ident)
-        (a.out / "bench_mfipc_identification.md").write_text(_markdown(ident) + "\n")
-        print(_markdown(ident))
-        return 0
     filters = [
         f for f in (False, True) if not (f and a.no_filter) and not (not f and a.filter_only)
     ]
@@ -574,15 +515,12 @@ def main(argv: Sequence[str] | None = None) -> int:
         for sc in a.scenarios
         for name in a.agents
     ]
+    from scripts.sweep import map_jobs
+
     rows: list[dict[str, Any]] = []
-    if a.jobs > 1:
-        with ProcessPoolExecutor(a.jobs) as pool:
-            for r in pool.map(curve, jobs):
-                rows += r
-    else:
-        for job in jobs:
-            rows += curve(job)
-            print(f"done {job[0]} {job[1]} filter={job[2]} noise={job[7]}", flush=True)
+    for job, r in zip(jobs, map_jobs(curve, jobs, a.jobs), strict=True):
+        rows += r
+        print(f"done {job[0]} {job[1]} filter={job[2]} noise={job[7]}", flush=True)
     import resource
 
     cpu_s = sum(

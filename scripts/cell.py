@@ -163,90 +163,65 @@ def run_cell(config: Mapping[str, Any], *, show_progress: bool = False) -> dict[
     on run_iteration's Python loop) or "iteration" (only whole iterations timed, so the loop may
     run compiled, :mod:`agents.loop`; the per-step cost columns are then empty).
     """
+    from agents.loop import IterationTrace, loop_backend
+
     started = time.perf_counter()
     commit = git_describe()  # at the start: the code this cell imports, not what lands during it
-    if config.get("timing", "steps") == "iteration":
-        return _run_cell_untimed(config, started, commit, show_progress)
-    base, bare, env, agent = _build(config)
-    timed = _TimedAgent(agent)
-    seed = int(config["seed"])
-    iterations = int(config["iterations"])
-    T = base.horizon
-    act_ns = np.zeros(T, dtype=np.int64)
-    step_ns = np.zeros(T, dtype=np.int64)
-    inner_ns = np.zeros(T, dtype=np.int64)
-    nominal = np.zeros((T, base.n_joints))
-    correction = np.zeros((T, base.n_joints))  # |applied - nominal| per joint (N·m), filter's
-    violation = np.zeros(T)  # info["violation"] of each step (rad): the env's own definition
-    active = np.zeros(T, dtype=bool)
-    fallback = np.zeros(T, dtype=bool)
-    # "Outside conflict" as the env's rmse_outside_conflict: per sample and joint. u(k) acts
-    # on y(k+1), so step k is judged by sample k+1.
+    timed = config.get("timing", "steps") == "steps"
+    base, bare, env, agent = _build(config, timed)
+    seed, iterations, T = int(config["seed"]), int(config["iterations"]), base.horizon
+    # what the filter did, on either path; u(k) acts on y(k+1): step k is judged by sample k+1
+    trace = IterationTrace(T, base.n_joints)
     outside = ~np.asarray(base.task.conflict[1:], dtype=bool)
-    last: list[StepRecord] = []
+    ns = np.zeros((3, T), dtype=np.int64)  # act, filtered step, bare step (ns)
+    if timed:
+        agent = _TimedAgent(agent)
 
-    def record(r: StepRecord) -> None:
-        k = r.step
-        if k < T:
-            act_ns[k] = timed.last_ns
-            step_ns[k] = env.last_ns
-            inner_ns[k] = bare.last_ns
-            nominal[k] = r.action
-            violation[k] = r.info["violation"]
-            sf = r.info.get("safety_filter")
-            if sf is not None:
-                correction[k] = np.abs(sf["correction"])
-                active[k] = np.any(sf["active"])
-                fallback[k] = np.any(sf["fallback"])
-        last[:] = [r]
+        def record(r: StepRecord) -> None:
+            if r.step < T:
+                ns[:, r.step] = agent.last_ns, env.last_ns, bare.last_ns
 
+    loop = loop_backend(env, agent, "python" if timed else "auto")
     per_iter: list[dict[str, Any]] = []
-    timing: list[dict[str, float]] = []
+    timing: list[dict[str, Any]] = []
     label = f"{config['agent']}/{config['filter']}/{config['scenario']}/s{seed}"
     # No except here: an exception while the cell steps (an agent returning NaN, a filter
     # rejecting its nominal input, a bug) is an error of this cell, reported with its traceback.
     with progress(iterations, label, enabled=show_progress, leave=False) as bar:
         for i in range(iterations):
-            # Cleared at the start, so the last iteration's values stay for the arrays below.
-            correction[:] = 0.0
-            violation[:] = 0.0
-            active[:] = False
-            fallback[:] = False
             t_it = time.perf_counter()
-            metrics: dict[str, Any] = run_iteration(
-                env, timed, seed=seed if i == 0 else None, callback=record
-            )
+            metrics: dict[str, Any] = run_iteration(env, agent, seed=seed if i == 0 else None,
+                                                    callback=record if timed else None,
+                                                    trace=trace)  # fmt: skip
             t_it = time.perf_counter() - t_it
-            k = last[0].step + 1
-            n = min(k, T)
-            overhead = step_ns[:n] - inner_ns[:n]
-            cycle = act_ns[:n] + overhead
-            metrics["steps"] = k
-            metrics["unstable"] = bool(last[0].info.get("unstable", False))
-            _filter_stats(metrics, active, fallback, correction, outside, n)
+            n = min(trace.steps, T)
+            metrics["steps"] = trace.steps
+            metrics["unstable"] = base.memory.last(complete_only=False).status == "unstable"
+            _filter_stats(metrics, trace.active, trace.fallback, np.abs(trace.correction),
+                          outside, n)  # fmt: skip
             per_iter.append(metrics)
-            timing.append(
-                {
-                    "bare_step_us": _median(inner_ns[:n]) / 1e3,
-                    "filtered_step_us": _median(step_ns[:n]) / 1e3,
+            if timed:
+                act, step, inner = ns[0, :n], ns[1, :n], ns[2, :n]
+                overhead, cycle = step - inner, act + step - inner
+                timing.append({
+                    "bare_step_us": _median(inner) / 1e3, "filtered_step_us": _median(step) / 1e3,
                     "filter_us": _median(overhead) / 1e3,
                     "filter_p99_us": float(np.percentile(overhead, 99)) / 1e3,
-                    "act_us": _median(act_ns[:n]) / 1e3,
-                    "cycle_us": _median(cycle) / 1e3,
-                    "cycle_p99_us": float(np.percentile(cycle, 99)) / 1e3,
-                    "iteration_s": t_it,
-                }
-            )
+                    "act_us": _median(act) / 1e3, "cycle_us": _median(cycle) / 1e3,
+                    "cycle_p99_us": float(np.percentile(cycle, 99)) / 1e3, "iteration_s": t_it,
+                })  # fmt: skip
+            else:
+                timing.append({"iteration_s": t_it, "loop": loop.backend})
             bar.update()
             bar.set_postfix_str(f"rmse {metrics['rmse_outside_conflict']:.2e}")
-
-    n = min(last[0].step + 1, T)
-    result = _result(base, per_iter, timing, started, commit)
+    extra = {} if timed else {"loop": loop.backend, "loop_reason": loop.reason}
+    result = _result(base, per_iter, timing, started, commit, **extra)
     if config.get("trajectory"):
-        result[ARRAYS_KEY] = _arrays(base, n, nominal, violation)
-        result[ARRAYS_KEY].update(
-            act_ns=act_ns[:n].copy(), step_ns=step_ns[:n].copy(), bare_step_ns=inner_ns[:n].copy()
-        )
+        n = min(trace.steps, T)
+        result[ARRAYS_KEY] = _arrays(base, n, trace.nominal, trace.violation)
+        if timed:
+            result[ARRAYS_KEY].update(act_ns=ns[0, :n].copy(), step_ns=ns[1, :n].copy(),
+                                      bare_step_ns=ns[2, :n].copy())  # fmt: skip
     env.close()
     return result
 
@@ -302,49 +277,6 @@ def _filter_stats(
         float(np.mean(correction[:n][outside[:n]])) if outside[:n].any() else 0.0
     )
     metrics["filter_max_correction"] = float(np.max(correction[:n], initial=0.0))
-
-
-def _run_cell_untimed(
-    config: Mapping[str, Any], started: float, commit: str, show_progress: bool
-) -> dict[str, Any]:
-    """:func:`run_cell` with ``timing="iteration"``: the same metrics and filter bookkeeping
-    (from an :class:`agents.loop.IterationTrace`), whole iterations timed."""
-    from agents.loop import IterationTrace, loop_backend
-
-    base, _, env, agent = _build(config, timed=False)
-    seed = int(config["seed"])
-    iterations = int(config["iterations"])
-    T = base.horizon
-    trace = IterationTrace(T, base.n_joints)
-    outside = ~np.asarray(base.task.conflict[1:], dtype=bool)
-    per_iter: list[dict[str, Any]] = []
-    timing: list[dict[str, float]] = []
-    label = f"{config['agent']}/{config['filter']}/{config['scenario']}/s{seed}"
-    loop = loop_backend(env, agent)
-    with progress(iterations, label, enabled=show_progress, leave=False) as bar:
-        for i in range(iterations):
-            t0 = time.perf_counter()
-            metrics: dict[str, Any] = run_iteration(
-                env, agent, seed=seed if i == 0 else None, trace=trace
-            )
-            elapsed = time.perf_counter() - t0
-            n = min(trace.steps, T)
-            metrics["steps"] = trace.steps
-            metrics["unstable"] = base.memory.last(complete_only=False).status == "unstable"
-            _filter_stats(metrics, trace.active, trace.fallback, np.abs(trace.correction),
-                          outside, n)  # fmt: skip
-            per_iter.append(metrics)
-            timing.append({"iteration_s": elapsed, "loop": loop.backend})
-            bar.update()
-            bar.set_postfix_str(f"rmse {metrics['rmse_outside_conflict']:.2e}")
-    result = _result(
-        base, per_iter, timing, started, commit, loop=loop.backend, loop_reason=loop.reason
-    )
-    if config.get("trajectory"):
-        n = min(trace.steps, T)
-        result[ARRAYS_KEY] = _arrays(base, n, trace.nominal, trace.violation)
-    env.close()
-    return result
 
 
 def _finite(x: Any) -> float:

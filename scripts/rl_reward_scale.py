@@ -24,29 +24,23 @@ import numpy as np
 __all__ = ["main", "returns"]
 
 
-def returns(env: Any, torque_of: Any, seed: int | None = 0) -> dict[str, float]:
-    """Sums over one iteration of the env's reward terms and of the log-error reward."""
+def returns(env: Any, agent: Any, seed: int | None = 0) -> dict[str, float]:
+    """Sums over one iteration of ``agent`` (:func:`agents.run_iteration`) of the env's reward
+    terms and of the log-error reward."""
+    from agents import run_iteration
     from panda_ilc_env.wrappers import LOG_ERROR_SCALE
 
-    obs, _ = env.reset(seed=seed)
-    u: Any = env.unwrapped
-    track = effort = log_err = 0.0
-    k = 0
-    while True:
-        obs, _, _, tr, info = env.step(torque_of(obs, k))
-        track += info["reward_tracking"]
-        effort += info["reward_effort"]
-        e2 = -info["reward_tracking"] / u.tracking_weight
-        log_err += -math.log1p(e2 / LOG_ERROR_SCALE**2)
-        k += 1
-        if tr:
-            return {
-                "env_tracking": track,
-                "env_effort": effort,
-                "env_total": track + effort,
-                "log_error": log_err,
-                "rmse_outside_conflict": float(info["episode_metrics"]["rmse_outside_conflict"]),
-            }
+    sums = {"env_tracking": 0.0, "env_effort": 0.0, "log_error": 0.0}
+
+    def add(r: Any) -> None:
+        sums["env_tracking"] += r.info["reward_tracking"]
+        sums["env_effort"] += r.info["reward_effort"]
+        e2 = -r.info["reward_tracking"] / env.unwrapped.tracking_weight
+        sums["log_error"] += -math.log1p(e2 / LOG_ERROR_SCALE**2)
+
+    m = run_iteration(env, agent, seed=seed, callback=add)
+    return {**sums, "env_total": sums["env_tracking"] + sums["env_effort"],
+            "rmse_outside_conflict": float(m["rmse_outside_conflict"])}  # fmt: skip
 
 
 def summarise(returns: dict[str, dict[str, float]]) -> dict[str, Any]:
@@ -65,7 +59,7 @@ def summarise(returns: dict[str, dict[str, float]]) -> dict[str, Any]:
 
 def main(argv: Sequence[str] | None = None) -> int:
     """Entry point."""
-    from agents import ILCAgent, run_iteration
+    from agents import CallableAgent, ILCAgent, run_iteration
     from agents.residual import ResidualLaw
     from panda_ilc_env import PandaILCEnv
     from scripts.provenance import provenance, write_result
@@ -80,7 +74,7 @@ def main(argv: Sequence[str] | None = None) -> int:
     env = PandaILCEnv(args.scenario)
     law = ResidualLaw("residual_pd")
     out: dict[str, Any] = {}
-    out["zero torque"] = returns(env, lambda o, k: np.zeros(1))
+    out["zero torque"] = returns(env, CallableAgent(lambda o, k: np.zeros(1)))
 
     def pd(offset: float) -> Any:
         def f(o: Any, k: int) -> Any:
@@ -88,20 +82,14 @@ def main(argv: Sequence[str] | None = None) -> int:
                 law.start(env)
             return law(o, k, np.array([offset]))
 
-        return f
+        return CallableAgent(f)
 
     out["PD (residual 0)"] = returns(env, pd(0.0))
     out["PD + 0.01 N·m"] = returns(env, pd(0.01))
     agent = ILCAgent(env)
     for i in range(20):
         run_iteration(env, agent, seed=0 if i == 0 else None)
-
-    def ilc(o: Any, k: int) -> Any:
-        if k == 0:
-            agent.start_iteration(env)
-        return agent.act(o, k)
-
-    out["ILC, iteration 21"] = returns(env, ilc, seed=None)
+    out["ILC, iteration 21"] = returns(env, agent, seed=None)
     write_result(args.out / "reward_scale.json", "reward", prov=prov,
                  module="scripts.rl_reward_scale", summary=summarise(out), scenario=args.scenario,
                  returns=out)  # fmt: skip

@@ -207,40 +207,6 @@ def build_table(
     return out, {"inputs": metas}
 
 
-def _markdown(rows: Sequence[Mapping[str, Any]], reference: str = RECOMMENDED) -> str:
-    header = [
-        "agent",
-        "filter",
-        "tasks",
-        "seeds",
-        "RMSE outside conflict, last iteration: mean [min, max] (rad)",
-        "best iteration's RMSE (at iteration)",
-        "evaluated iterations",
-        "training decisions",
-        "training iterations",
-        f"iterations to {reference}'s mean",
-        "max violation (rad)",
-    ]
-    return markdown_table(header, (_row_cells(r) for r in rows))
-
-
-def _row_cells(r: Mapping[str, Any]) -> list[Any]:
-    spread = f" [{r['rmse_out_min']:.2e}, {r['rmse_out_max']:.2e}]" if r["seeds"] > 1 else ""
-    return [
-        r["agent"],
-        r["filter"],
-        r["tasks"],
-        r["seeds"],
-        f"{r['rmse_out_mean']:.2e}{spread}",
-        f"{r['best_rmse_out_mean']:.2e} ({r['best_iteration_mean'] + 1:.0f})",
-        r["eval_iterations"],
-        f"{r['training_decisions']:,.0f}",
-        f"{r['training_iterations']:,.0f}",
-        r["iterations_to_reference"] or "-",
-        f"{r['max_violation']:.1e}",
-    ]
-
-
 def compact(rows: Sequence[Mapping[str, Any]], reference: str = RECOMMENDED) -> str:
     """One line per agent: the last iteration's RMSE outside the conflict per filter and task
     set (mean [min, max] over seeds; for baselines also the iterations they need to reach the
@@ -310,7 +276,8 @@ def summarise(rows: Sequence[Mapping[str, Any]], retrained: Sequence[Mapping[str
         r = idx.get((agent, filt, tasks))
         return None if r is None else r["rmse_out_mean"]
 
-    tsets = [t for t in ("paper", "two_sided", "random", HELD_OUT) if (_RES, "none", t) in idx]
+    # (the held-out column is there, "n/a", for runs made before the evaluations drew it)
+    tsets = [t for t in ("paper", "two_sided", "random") if (_RES, "none", t) in idx] + [HELD_OUT]
     torque = [r for r in rows if str(r["agent"]).startswith("torque /") and r["filter"] == "none"
               and r["tasks"] == "paper"]  # fmt: skip
     best = min(torque, key=lambda r: r["rmse_out_mean"]) if torque else None

@@ -31,7 +31,6 @@ import math
 import time
 import warnings
 from collections.abc import Callable
-from concurrent.futures import ProcessPoolExecutor
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
@@ -543,7 +542,7 @@ def main(args: argparse.Namespace) -> int:
     seeded = [(*c, args.seed) for c in cells]
     seeded += [(*c, held) for c in cells if _random(c)]
     t0 = time.perf_counter()
-    rows = _run_all(_star, seeded, args.jobs)
+    rows = _run_all(seeded, args.jobs)
     out = Path(args.out)
     write_csv(out / "robustness.csv", rows)
     meta = {"wall_s": time.perf_counter() - t0, "cells": len(rows),
@@ -624,21 +623,14 @@ def summary_table(rows: list[dict[str, Any]]) -> str:
     return markdown_table(["perturbation", *filters], body)
 
 
-def _run_all(
-    fn: Callable[[tuple[Any, ...]], dict[str, Any]], cells: list[tuple[Any, ...]], jobs: int
-) -> list[dict[str, Any]]:
+def _run_all(cells: list[tuple[Any, ...]], jobs: int) -> list[dict[str, Any]]:
     """Run the cells (in ``jobs`` processes when > 1), printing each row as it comes."""
-    rows: list[dict[str, Any]] = []
-    if jobs > 1:
-        with ProcessPoolExecutor(jobs) as ex:
-            for row in ex.map(fn, cells):
-                rows.append(row)
-                _print(row)
-    else:
-        for c in cells:
-            row = fn(c)
-            rows.append(row)
-            _print(row)
+    from scripts.sweep import map_jobs
+
+    rows = []
+    for row in map_jobs(_star, cells, jobs):
+        rows.append(row)
+        _print(row)
     return rows
 
 

@@ -45,6 +45,7 @@ __all__ = [
     "cell_key",
     "cell_paths",
     "load_cell",
+    "map_jobs",
     "progress",
     "prune",
     "run_sweep",
@@ -167,6 +168,17 @@ def load_cell(
         except Exception:  # zipfile.BadZipFile and friends: a partial file is not trusted
             return None
     return result
+
+
+def map_jobs(fn: Callable[[Any], Any], items: Sequence[Any], jobs: int = 1) -> Iterator[Any]:
+    """``fn`` over ``items`` in order, in ``jobs`` worker processes when more than one (``fn``
+    must then be a module-level function): the benchmarks' plain parallel map, results yielded
+    as they come in order."""
+    if jobs <= 1:
+        yield from map(fn, items)
+        return
+    with ProcessPoolExecutor(max_workers=jobs) as pool:
+        yield from pool.map(fn, items)
 
 
 def prune(out_dir: Path, keep: Callable[[Mapping[str, Any]], bool]) -> list[Path]:

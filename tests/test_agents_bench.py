@@ -93,14 +93,6 @@ def test_benchmark_smoke_run(tmp_path: Path) -> None:
     assert (tmp_path / "bench_mfipc_curves.csv").read_text().count("\n") == 5  # header + 4
 
 
-def test_identification_table_compares_with_the_true_inertia(tmp_path: Path) -> None:
-    assert main(["--identification", "--scenarios", "paper", "--out", str(tmp_path)]) == 0
-    text = (tmp_path / "bench_mfipc_identification.md").read_text()
-    row = next(line for line in text.splitlines() if line.startswith("| paper | 1 |"))
-    ratio = float(row.split("|")[5])
-    assert abs(ratio - 1.0) < 0.05 and "| ok |" in row
-
-
 def test_the_estimator_columns_show_a_frozen_estimate_and_a_moving_one(tmp_path: Path) -> None:
     import csv
     import json

@@ -179,3 +179,29 @@ def test_training_closes_its_log_files(trained) -> None:
     assert csv_out[0].file.closed
     lines = (path / "logs" / "progress.csv").read_text().splitlines()
     assert len(lines) >= 2 and "time/total_timesteps" in lines[0]
+
+
+def test_a_checkpoint_re_trained_from_its_config_is_the_same_checkpoint(
+    trained, tmp_path: Path
+) -> None:
+    """The step budget and the recorded seeds reproduce the training: the same decisions, the
+    same weights."""
+    import torch
+
+    from scripts.train_rl import main
+
+    ckpt, model, config = trained("sac")
+    assert config["timesteps_done"] == 300 and config["seeds"]["sb3"] == 3
+    assert len(config["commit"]) == 40 and isinstance(config["clean_tree"], bool)
+    assert "stopped_by_wall_clock" not in config and "max_minutes" not in config["args"]
+    out = tmp_path / "again"
+    assert main(["--from-config", str(ckpt / "config.json"), "--out", str(out),
+                 "--no-progress"]) == 0  # fmt: skip
+    again = json.loads((out / "config.json").read_text())
+    assert again["timesteps_done"] == 300
+    assert {k: v for k, v in again["args"].items() if k not in ("out", "from_config")} == {
+        k: v for k, v in config["args"].items() if k not in ("out", "from_config")
+    }
+    first = SB3Agent.load(ckpt).model.policy.state_dict()
+    second = SB3Agent.load(out).model.policy.state_dict()
+    assert all(torch.equal(first[k], second[k]) for k in first)
