@@ -108,39 +108,41 @@ def test_a_value_that_no_page_renders_fails_the_check(
     )
 
 
+def _fresh(root: Path, name: str) -> None:
+    """Make the result file ``name`` under ``root`` match the tree (as a re-run would)."""
+    path, data = _result(root, name)
+    fp = data["fingerprint"]  # type: ignore[index]
+    fp["files"] = {rel: blob_hash((root / rel).read_bytes()) for rel in fp["files"]
+                   if (root / rel).is_file()}  # fmt: skip
+    path.write_text(json.dumps(data))
+
+
 def test_a_change_to_the_filter_stales_the_filter_results_and_marks_them(
     tmp_path: Path, capsys: pytest.CaptureFixture[str]
 ) -> None:
     root = _copy(tmp_path, code=True)
-    before = {r.name for r in report.stale(root)}
+    for name in ("cost", "env_paper"):
+        _fresh(root, name)
+    found = report.results(root)
+    assert not found["cost"].stale and not found["env_paper"].stale
     core = root / "safety_filter/core.py"
     core.write_text(core.read_text() + "\n# a change\n")
-    after = {r.name for r in report.stale(root)}
-    # every result that ran the filter's step now, and none that did not (the env's own step)
-    ran_core = {n for n, r in report.results(root).items() if r.changed is not None
-                and "safety_filter/core.py" in r.doc["fingerprint"]["files"]}  # fmt: skip
-    assert after - before == ran_core - before and "cost" in ran_core
-    assert "env_paper" not in after
+    found = report.results(root)
+    # the filter's cost ran the filter's step; the env's step did not
+    assert found["cost"].changed == ["safety_filter/core.py"]
+    assert not found["env_paper"].stale
     assert main(["report", "--stale", "--root", str(root)]) == 1
     out = capsys.readouterr().out
-    assert "docs/benchmarks/filter/cost/bench_filter.json (cost)" in out and "re-run:" in out
+    assert "docs/benchmarks/filter/cost/bench_filter.json (cost): 1 changed: " in out
+    assert "re-run: python -m scripts.bench_filter" in out
+    assert "docs/benchmarks/env/paper.json" not in out
     rendered = report.render("{{cost.paper.ratio:fix2}} {{source:cost}}", root=root,
                              allow_dirty=True)  # fmt: skip
     assert rendered.text.split()[0].endswith(report.STALE_MARK)
     assert f"**{report.STALE_MARK} stale**" in rendered.text
     assert "read from a result file whose code has changed" in rendered.text
-
-
-def test_an_untouched_tree_has_nothing_stale_among_fresh_files(tmp_path: Path) -> None:
-    root = _copy(tmp_path, code=True)
-    path, data = _result(root, "cost")
-    files = data["fingerprint"]["files"]  # type: ignore[index]
-    for rel in files:
-        files[rel] = blob_hash((root / rel).read_bytes())
-    path.write_text(json.dumps(data))
-    assert not report.results(root)["cost"].stale
-    (root / "safety_filter/core.py").write_text("changed")
-    assert report.results(root)["cost"].changed == ["safety_filter/core.py"]
+    fresh = report.render("{{env_paper.bare.us:sig2}}", root=root, allow_dirty=True)
+    assert report.STALE_MARK not in fresh.text
 
 
 def test_a_dirty_result_file_is_refused_without_allow_dirty(
