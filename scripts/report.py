@@ -184,10 +184,7 @@ def _source_line(r: Result) -> str:
     parts += [f"{k} {versions[k]}" for k in ("numpy", "gymnasium") if versions.get(k)]
     line = f"Produced by `{str(p.get('command', '')).strip()}`; " + ", ".join(parts) + "."
     if r.stale:
-        line += (
-            f" **{STALE_MARK} stale**: {len(r.changed or [])} of the files it exercised changed "
-            "since (`panda-ilc report --stale`)."
-        )
+        line += f" **{STALE_MARK} stale**: code it ran has changed (`panda-ilc report --stale`)."
     return line
 
 

@@ -17,9 +17,9 @@ from scripts.provenance import blob_hash
 ROOT = report.REPO_ROOT
 
 
-def _copy(tmp_path: Path, *, code: bool = False) -> Path:
-    """README, the pages of docs/, the templates and every result file in a fresh tree; with
-    ``code`` also every file the result files' fingerprints name (so nothing is stale)."""
+def _copy(tmp_path: Path, *, code: bool = True) -> Path:
+    """README, the pages of docs/, the templates, every result file and every file their
+    fingerprints name (so what is stale is what is stale in the tree) in a fresh tree."""
     shutil.copy(ROOT / "README.md", tmp_path / "README.md")
     shutil.copytree(ROOT / "docs", tmp_path / "docs")
     if code:
