@@ -315,21 +315,21 @@ def write_result(
     verdicts: Mapping[str, Any] | None = None,
     tables: Mapping[str, str] | None = None,
     data: Iterable[str | os.PathLike[str]] = (),
-    inputs: Iterable[Mapping[str, str]] = (),
+    upstream: Iterable[Mapping[str, str]] = (),
     **extra: Any,
 ) -> dict[str, Any]:
     """Write a result file of :data:`SCHEMA` (the module docstring) and return it: ``prov``
     from :func:`provenance` at the start of the run, ``module`` the benchmark's module
-    (``"scripts.ablation"``), ``data`` the checkpoints or other files it loaded, ``inputs`` the
+    (``"scripts.ablation"``), ``data`` the checkpoints or other files it loaded, ``upstream`` the
     fingerprint file tables of the runs it was computed from (they join its own), ``extra`` what
     else the file keeps. Non-finite floats become null."""
     fp = fingerprint([module], data)
-    inputs = list(inputs)
-    for table in inputs:
-        for path, blob in table.items():
+    upstream = list(upstream)
+    for table in upstream:
+        for rel, blob in table.items():
             # inputs run on different versions of a file: no tree matches them all
-            fp["files"][path] = blob if fp["files"].get(path, blob) == blob else "mixed"
-    if inputs:
+            fp["files"][rel] = blob if fp["files"].get(rel, blob) == blob else "mixed"
+    if upstream:
         fp["digest"] = hashlib.sha256(json.dumps(fp["files"], sort_keys=True).encode()).hexdigest()[
             :12
         ]

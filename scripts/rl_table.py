@@ -281,21 +281,22 @@ def summarise(rows: Sequence[Mapping[str, Any]], retrained: Sequence[Mapping[str
     torque = [r for r in rows if str(r["agent"]).startswith("torque /") and r["filter"] == "none"
               and r["tasks"] == "paper"]  # fmt: skip
     best = min(torque, key=lambda r: r["rmse_out_mean"]) if torque else None
+    res = idx.get((_RES, "none", "paper"), {})
+    plain_torque = [r["rmse_out_mean"] for r in rows
+                    if r["agent"] == "torque / SAC" and r["filter"] == "none"]  # fmt: skip
     summary = {
         "residual": {f: {t.replace("-", "_").replace(" ", "_"): mean(_RES, f, t) for t in tsets}
                      for f in ("none", "dhi-cbf")},
-        "residual_spread": {"min": idx[(_RES, "none", "paper")]["rmse_out_min"],
-                            "max": idx[(_RES, "none", "paper")]["rmse_out_max"]},
+        "residual_spread": {"min": res.get("rmse_out_min"), "max": res.get("rmse_out_max")},
         "ilc": mean("ilc", "dhi-cbf", "paper"),
         "mfipc": mean("mfipc", "dhi-cbf", "paper"),
         "pd_two_sided": mean("pd", "dhi-cbf", "two_sided"),
-        "torque_range": {"min": min(r["rmse_out_mean"] for r in rows if r["agent"] == "torque / SAC"
-                                    and r["filter"] == "none"),
-                         "max": max(r["rmse_out_mean"] for r in rows if r["agent"] == "torque / SAC"
-                                    and r["filter"] == "none")},
+        "torque_range": {"min": min(plain_torque, default=None),
+                         "max": max(plain_torque, default=None)},
         "torque_best": {} if best is None else {
             "rmse": best["rmse_out_mean"], "agent": best["agent"], "rows": len(torque)},
-        "max_violation_filtered": max(r["max_violation"] for r in rows if r["filter"] == "dhi-cbf"),
+        "max_violation_filtered": max((r["max_violation"] for r in rows
+                                       if r["filter"] == "dhi-cbf"), default=None),
     }  # fmt: skip
     verdicts = {}
     for r in retrained:
@@ -347,7 +348,7 @@ def main(argv: Sequence[str] | None = None) -> int:
     inputs = [m.get("fingerprint", {}).get("files", {}) for m in meta["inputs"]]
     res = summarise(rows, retrained)
     write_result(args.out / "meta.json", "rl", prov=prov, module="scripts.rl_table", **res,
-                 inputs=inputs, data_files=["table.csv"], **meta)  # fmt: skip
+                 upstream=inputs, data_files=["table.csv"], **meta)  # fmt: skip
     print(res["tables"]["main"])
     for name, v in res["verdicts"].items():
         print(f"{name}: {v['verdict']} ({v['value']:.3g} in {v['threshold']})")

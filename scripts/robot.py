@@ -23,6 +23,7 @@ from __future__ import annotations
 
 import argparse
 import ipaddress
+import math
 import sys
 import time
 from collections.abc import Sequence
@@ -278,8 +279,8 @@ def summarise(record: dict[str, Any]) -> dict[str, Any]:
             "constant push" if phase == "push"
             else phase.replace("-nofilter", " without the filter")
             + (" behind the filter" if filtered else ""),
-            len(sel), ", ".join(f"{r['true_max_violation']:.1e}" for r in sel),
-            _span([r["true_samples_past_1e-4"] for r in sel], "d"),
+            len(sel), ", ".join(f"{r.get('true_max_violation', math.nan):.1e}" for r in sel),
+            _span([r.get("true_samples_past_1e-4", -1) for r in sel], "d"),
             "—" if phase == "push" else ", ".join(f"{r['rmse_outside_conflict']:.1e}" for r in sel),
             f"{_span([r['late_cycles'] for r in sel], 'd')} / "
             f"{_span([r['missed_cycles'] for r in sel], 'd')}",

@@ -269,8 +269,9 @@ def test_cli_robot_host_path_against_the_simulator(sim: Any, tmp_path: Path) -> 
     assert [r["phase"] for r in record["rows"]] == ["push", "mfipc"]
     assert all(r["steps"] == 500 and r["robot_error"] is None for r in record["rows"])
     assert (tmp_path / "robot.png").exists()
-    for key in ("command", "git_commit", "tree_clean", "machine", "versions"):
-        assert key in record
+    for key in ("command", "commit", "clean_tree", "machine", "versions"):
+        assert key in record["provenance"]
+    assert "franky-control" in record["provenance"]["versions"]
     assert panda_ilc_env.FRANKA_ENV_ID == FRANKA_ENV_ID
 
 

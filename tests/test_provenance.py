@@ -4,6 +4,7 @@ clean-tree flag, the held-out seed; scripts.sweep.prune."""
 from __future__ import annotations
 
 import argparse
+import json
 import subprocess
 from pathlib import Path
 
@@ -106,3 +107,16 @@ def test_prune_deletes_the_cells_of_other_code_with_their_arrays(tmp_path: Path)
     assert old.with_suffix(".npz").is_file()
     assert prune(tmp_path, lambda c: c.get("code") == "new") == [old]
     assert not old.exists() and not old.with_suffix(".npz").exists() and new.exists()
+
+
+def test_a_result_computed_from_runs_inherits_their_fingerprints(tmp_path: Path) -> None:
+    from scripts.provenance import provenance, write_result
+
+    out = tmp_path / "r.json"
+    runs = [{"agents/x.py": "a" * 40}, {"agents/x.py": "b" * 40, "agents/y.py": "c" * 40}]
+    doc = write_result(out, "r", prov=provenance(["x"]), module="scripts.tables",
+                       summary={"v": 1}, upstream=runs)  # fmt: skip
+    assert out.is_file() and json.loads(out.read_text())["name"] == "r"
+    files = doc["fingerprint"]["files"]
+    assert files["agents/x.py"] == "mixed" and files["agents/y.py"] == "c" * 40
+    assert "scripts/tables.py" in files

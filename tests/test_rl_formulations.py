@@ -277,14 +277,16 @@ def test_eval_and_table_on_tiny_checkpoints(trained, tmp_path: Path) -> None:
         assert key in meta
     assert meta["checkpoints"]["residual_pd"]["training_iterations"] == 6
     assert table_main(["--runs", str(out), "--out", str(tmp_path / "t")]) == 0
-    assert "residual_pd / SAC" in (tmp_path / "t" / "compact.md").read_text()
+    table = json.loads((tmp_path / "t" / "meta.json").read_text())
+    assert "residual_pd / SAC" in table["tables"]["main"]
     rows = list(
         __import__("csv").DictReader((tmp_path / "t" / "table.csv").read_text().splitlines())
     )
     ir = [r for r in rows if r["agent"].startswith("iteration_residual") and r["tasks"] == "paper"]
     assert ir and ir[0]["eval_iterations"] == "2"
     ilc = [r for r in rows if r["agent"] == "ilc"]
-    assert {r["tasks"] for r in ilc} == {"paper", "random"}
+    # the random references of the development seed and those drawn from the held-out seed
+    assert {r["tasks"] for r in ilc} == {"paper", "random", "held-out random"}
 
 
 _SHIPPED = sorted(Path(__file__).resolve().parents[1].glob("checkpoints/residual_pd_sac_s*"))
