@@ -199,7 +199,7 @@ def scenario_of(name: str) -> Scenario:
 
 def names_in_files(slug: str) -> tuple[str, ...]:
     """Every name a result file may hold for scenario ``slug`` (the slug, then its former
-    name): a selector that matches either (``scripts.report_facts``)."""
+    name), for code that reads either."""
     return (slug, *[old for old, new in RENAMED_SCENARIOS.items() if new == slug])
 
 
@@ -501,7 +501,7 @@ def summarise(rows: Sequence[Mapping[str, Any]], meta: Mapping[str, Any]) -> dic
             summary[name] = {s: _stat(by_row[name], s) for s in stats
                              if name in learns or s not in ("rmse", "gap_mrad")}  # fmt: skip
     for name, stats in _FAST_FACTS.items():
-        sel = [r for r in by_row[name] if r["scenario"] == fast]
+        sel = [r for r in by_row[name] if r["scenario"] in names_in_files(fast)]
         if sel:
             summary.setdefault(name, {})["fast"] = {s: _stat(sel, s) for s in stats}
     # IL-CBF's best reading: the paper's claims compare with it where one keeps the bound

@@ -324,7 +324,7 @@ def perturbation_of(name: str) -> Perturbation:
 
 def names_in_files(slug: str) -> tuple[str, ...]:
     """Every name a result file may hold for the perturbation or MuJoCo case ``slug``: the slug,
-    then its former name (a selector of ``scripts.report_facts`` that matches either)."""
+    then its former name (a file written before the slugs holds that)."""
     former = {**RENAMED_PERTURBATIONS, **RENAMED_CASES}
     return (slug, *[old for old, new in former.items() if new == slug])
 
@@ -573,7 +573,8 @@ def summarise(rows: list[dict[str, Any]], meta: dict[str, Any]) -> dict[str, Any
 
     def noise4(filt: str, nominal: str, col: str) -> Any:
         sel = [r for r in rows if r["filter"] == filt and r["nominal"] == nominal
-               and r["perturbation"] == "panda noise 1e-4" and r["seed"] == dev]  # fmt: skip
+               and r["perturbation"] in names_in_files("panda_noise_1e-4")
+               and r["seed"] == dev]  # fmt: skip
         return sel[0][col] if sel else None
 
     summary: dict[str, Any] = {

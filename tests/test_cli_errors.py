@@ -8,7 +8,7 @@ from pathlib import Path
 
 import pytest
 
-from scripts import ablation, report, robustness
+from scripts import ablation, robustness
 from scripts.cli import COMMANDS, main
 
 REPO = Path(__file__).resolve().parent.parent
@@ -31,9 +31,9 @@ TYPOS = [
     (["compare", "--noise", "realistc"], "realistic", "none"),
     (["compare", "--timing", "iteratoin"], "iteration", "steps"),
     (["reproduce", "--scenario", "papr"], "paper", "seven_joints"),
-    (["reproduce", "--agent", "mfipcc"], "mfipc", "ilc"),
-    (["reproduce", "--filter", "dhi-cfb"], "dhi-cbf", "none"),
-    (["reproduce", "--comparator", "ilcbf"], "il-cbf", "oracle"),
+    (["reproduce", "--roles", "projct"], "project", "oracle"),
+    (["reproduce", "--method", "project=mfipcc/dhi-cbf"], "mfipc", "ilc"),
+    (["reproduce", "--method", "project=mfipc/dhi-cfb"], "dhi-cbf", "none"),
     (["robustness", "--filters", "defualt"], "default", "paper_time"),
     (["robustness", "--perturbations", "fast_bond"], "fast_bound", "nominal"),
     (["robustness", "--nominals", "pussh"], "push", "learning"),
@@ -133,7 +133,12 @@ def test_the_committed_result_files_render_the_same_with_the_slugs() -> None:
     names = {p.name for p in robustness.PERTURBATIONS} | set(robustness.MUJOCO_CASES)
     assert {r["perturbation"] for r in slugged} <= names
     assert robustness.summary_table(slugged) == robustness.summary_table(rob)
-    # a report selector matches a slug and its former name alike
-    sel = {"perturbation": robustness.names_in_files("panda_noise_1e-4"), "nominal": "mfipc"}
-    assert report.select(rob, [sel, "rmse_last"]) == report.select(slugged, [sel, "rmse_last"])
-    assert len(report.select(rob, [sel, "rmse_last"])) > 0
+    # the summary the pages quote reads a slug and its former name alike
+    from scripts.tables import read_csv
+
+    rows = [{**r, "seed": r.get("seed", 0)} for r in read_csv(path)]
+    meta = {"wall_s": 1.0, "seeds": {"development": 0, "held_out": None}}
+    again = [{**r, "perturbation": former.get(r["perturbation"], r["perturbation"])} for r in rows]
+    s_old = robustness.summarise(rows, meta)["summary"]["noise4"]
+    assert s_old == robustness.summarise(again, meta)["summary"]["noise4"]
+    assert s_old["mfipc"]["default"] is not None

@@ -190,7 +190,7 @@ def test_a_checkpoint_re_trained_from_its_config_is_the_same_checkpoint(
 
     from scripts.train_rl import main
 
-    ckpt, model, config = trained("sac")
+    ckpt, _, config = trained("sac")
     assert config["timesteps_done"] == 300 and config["seeds"]["sb3"] == 3
     assert len(config["commit"]) == 40 and isinstance(config["clean_tree"], bool)
     assert "stopped_by_wall_clock" not in config and "max_minutes" not in config["args"]
