@@ -140,18 +140,24 @@ def test_eval_script_on_tiny_checkpoint(trained, tmp_path: Path) -> None:
     out = tmp_path / "eval"
     argv = ["--checkpoints", str(ckpt), "--scenarios", "paper", "--seeds", "0", "--iterations"]
     argv += ["2", "--filters", "none", "--baselines", "pd", "--baseline-iterations", "1"]
-    argv += ["--duration", "0.5", "--out", str(out), "--no-progress"]
+    argv += ["--duration", "0.5", "--held-out-references", "1", "--out", str(out), "--no-progress"]
     assert main(argv) == 0
     import csv
+    import json
 
+    meta = json.loads((out / "meta.json").read_text())
+    (held,) = meta["held_out_scenarios"]
+    assert held == f"random:{int(meta['commit'][:8], 16)}"
     rows = list(csv.DictReader((out / "rows.csv").read_text().splitlines()))
-    assert [(r["agent"], r["iteration"]) for r in rows] == [("ppo", "0"), ("ppo", "1"), ("pd", "0")]
+    assert [(r["agent"], r["scenario"], r["iteration"]) for r in rows] == [
+        ("ppo", "paper", "0"), ("ppo", "paper", "1"), ("ppo", held, "0"), ("ppo", held, "1"),
+        ("pd", "paper", "0"), ("pd", held, "0"),
+    ]  # fmt: skip
     for r in rows:
         # (Not u_min >= -0.7 and u_max <= 0.7: the columns come from the env's clipped record.)
         assert float(r["u_min"]) < float(r["u_max"])  # a real, varying torque was recorded
         assert float(r["rmse"]) > 0
-    md = (out / "summary.md").read_text()
-    assert "| ppo | none | none | paper | 2 |" in md
+    assert any(f.endswith("model.zip") for f in meta["fingerprint"]["files"])  # what it loaded
 
 
 def test_subproc_vec_env_training(tmp_path: Path) -> None:
@@ -176,3 +182,29 @@ def test_training_closes_its_log_files(trained) -> None:
     assert csv_out[0].file.closed
     lines = (path / "logs" / "progress.csv").read_text().splitlines()
     assert len(lines) >= 2 and "time/total_timesteps" in lines[0]
+
+
+def test_a_checkpoint_re_trained_from_its_config_is_the_same_checkpoint(
+    trained, tmp_path: Path
+) -> None:
+    """The step budget and the recorded seeds reproduce the training: the same decisions, the
+    same weights."""
+    import torch
+
+    from scripts.train_rl import main
+
+    ckpt, _, config = trained("sac")
+    assert config["timesteps_done"] == 300 and config["seeds"]["sb3"] == 3
+    assert len(config["commit"]) == 40 and isinstance(config["clean_tree"], bool)
+    assert "stopped_by_wall_clock" not in config and "max_minutes" not in config["args"]
+    out = tmp_path / "again"
+    assert main(["--from-config", str(ckpt / "config.json"), "--out", str(out),
+                 "--no-progress"]) == 0  # fmt: skip
+    again = json.loads((out / "config.json").read_text())
+    assert again["timesteps_done"] == 300
+    assert {k: v for k, v in again["args"].items() if k not in ("out", "from_config")} == {
+        k: v for k, v in config["args"].items() if k not in ("out", "from_config")
+    }
+    first = SB3Agent.load(ckpt).model.policy.state_dict()
+    second = SB3Agent.load(out).model.policy.state_dict()
+    assert all(torch.equal(first[k], second[k]) for k in first)
