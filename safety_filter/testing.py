@@ -1,180 +1,313 @@
-"""A small family of joint plants and sensors for testing safety filters off the MuJoCo model.
+"""A zoo of joint plants, sensors, timing faults and bounds for testing safety filters off MuJoCo.
 
-Each joint is a rigid body with its own inertia, viscous damping, dry (Coulomb) friction with
-stiction, an input delay and an additive torque disturbance; the sensor adds white noise and
-encoder quantisation, and can report a velocity by differencing, a noisy measured velocity or
-none. The filter under test sees only the sensor; the true state stays here, so violations are
-measured on the true position. Used by the property tests and ``scripts/robustness.py``.
+The filter under test sees only the sensor; the true state stays here, so violations are
+measured on the true position. Used by the property tests, ``scripts/robustness.py``,
+``scripts/fuzz_filter.py`` and ``scripts/stress_filter.py``.
+
+Plants (both step with semi-implicit Euler at ``dt``):
+
+* :class:`JointPlant` -- n independent rigid joints: ``J q̈ = g·u(t − delay) + d(t) + loads
+  − β q̇ − friction`` with dry friction and stiction.
+* :class:`CoupledPlant` -- n joints with a configuration-dependent inertia matrix M(q), the
+  Coriolis and centrifugal torques that follow from it, gravity terms of which the controller
+  below the filter compensates a fraction, viscous and smoothed dry friction.
+
+What can change under the filter (each part is a parameter, never a fixed example):
+
+* the plant's parameters between iterations (:meth:`PlantBase.set`, from a
+  ``before_iteration`` hook) or at a time inside one (:meth:`PlantBase.change_at`): gain,
+  inertia, friction, damping, loads (:class:`Pull`, :class:`GravityLoad`);
+* the sensor (:class:`SensorModel`): white noise, encoder steps, a measured, differenced or
+  absent velocity, a sensing delay (the measurement is d steps old) and freezes
+  (:class:`SensorFreezes`: the reading held for a while);
+* the actuator: an input delay and held commands (:class:`CommandHolds`: the plant keeps
+  applying its previous input, as franky does on late cycles up to its 50 ms watchdog);
+* the bounds: :func:`narrowing_tube` (two bounds closing in) and :func:`falling_bound` (a bound
+  that starts below the joint or drops faster than it can brake).
+
+:func:`run_filtered` runs a filter on a plant; :func:`oracle_run` runs a privileged controller
+with the true state and model on the same plant: whether it stays inside tells whether a safe
+path exists.
 """
 
 from __future__ import annotations
 
+import math
 from collections.abc import Callable
-from dataclasses import dataclass, field
-from typing import Literal
+from typing import Any, NamedTuple
 
 import numpy as np
 from numpy.typing import NDArray
 
-__all__ = ["JointPlant", "SensorModel", "run_filtered"]
+from safety_filter.envelope import upper_envelope
+from safety_filter.errors import ConfigurationError
+from safety_filter.plants import (
+    HOLD_READINGS,
+    CommandHolds,
+    CoupledPlant,
+    GravityLoad,
+    GravityTerm,
+    HoldReading,
+    JointPlant,
+    Load,
+    PlantBase,
+    Pull,
+    SensorFreezes,
+    SensorModel,
+    VelocityReport,
+    random_inertia_matrix,
+)
 
-VelocityReport = Literal["none", "difference", "measured"]
+__all__ = [
+    "HOLD_READINGS",
+    "CommandHolds",
+    "CoupledPlant",
+    "DrivenJoints",
+    "GravityLoad",
+    "GravityTerm",
+    "HoldReading",
+    "JointPlant",
+    "Load",
+    "PlantBase",
+    "Pull",
+    "SensorFreezes",
+    "SensorModel",
+    "VelocityReport",
+    "falling_bound",
+    "narrowing_tube",
+    "oracle_run",
+    "random_inertia_matrix",
+    "run_filtered",
+]
+
+Array = NDArray[np.float64]
 
 
-@dataclass
-class SensorModel:
-    """What the filter is told about a joint.
+def narrowing_tube(
+    steps: int,
+    dt: float,
+    centre: float,
+    half_width: float,
+    amplitude: float,
+    frequency: float,
+    centre_amplitude: float = 0.0,
+    centre_frequency: float = 0.0,
+) -> tuple[Array, Array]:
+    """Two bounds closing in and opening again: ``w(t) ± (half_width + amplitude·sin(2π f t))``
+    around ``w(t) = centre + centre_amplitude·sin(2π f_c t)`` (rad, Hz), as (upper, lower),
+    each shape (steps+1,). The gap stays at least ``2(half_width − amplitude)`` > 0; a joint
+    can stay inside when it can follow the centre, i.e. ``centre_amplitude·(2π f_c)²`` is
+    below its braking capacity (rad/s²).
+
+    Raises:
+        ConfigurationError: ``amplitude ≥ half_width`` (the tube closes).
+    """
+    if not 0.0 <= amplitude < half_width:
+        raise ConfigurationError(f"need 0 <= amplitude < half_width, got {amplitude}, {half_width}")
+    t = np.arange(steps + 1) * dt
+    w = centre + centre_amplitude * np.sin(2.0 * math.pi * centre_frequency * t)
+    h = half_width + amplitude * np.sin(2.0 * math.pi * frequency * t)
+    return w + h, w - h
+
+
+def falling_bound(
+    steps: int, dt: float, start: float, drop: float = 0.0, at: float = 0.0, duration: float = 0.0
+) -> Array:
+    """An upper bound (rad, shape (steps+1,)) at ``start`` that falls by ``drop`` (rad) linearly
+    over ``duration`` (s; 0: a step) from time ``at`` (s). A start below the joint, or a fall
+    faster than the joint can brake, leaves no safe path: what a filter does then is recovery."""
+    t = np.arange(steps + 1) * dt
+    if duration <= 0.0:
+        frac = (t >= at).astype(np.float64)
+    else:
+        frac = np.clip((t - at) / duration, 0.0, 1.0)
+    return start - drop * frac
+
+
+class DrivenJoints(NamedTuple):
+    """Joints of the plant that the filter does not see: the policy drives them directly.
 
     Attributes:
-        noise: standard deviation of white position noise (rad).
-        resolution: encoder step (rad), 0 for none.
-        velocity: "none" (positions only), "difference" (backward difference of the reported
-            positions) or "measured" (true velocity plus white noise ``velocity_noise``).
-        velocity_noise: standard deviation of the measured velocity's noise (rad/s).
+        filtered: the plant's joints (0-based) the filter controls, in the filter's order.
+        policy: ``policy(k, y, v)`` -> the other joints' inputs (N·m, in the plant's order of the
+            joints not in ``filtered``) from the full measurement.
     """
 
-    noise: float = 0.0
-    resolution: float = 0.0
-    velocity: VelocityReport = "measured"
-    velocity_noise: float = 0.0
+    filtered: tuple[int, ...]
+    policy: Callable[[int, Array, Array | None], Array]
 
 
-@dataclass
-class JointPlant:
-    """n independent joints: ``J·q̈ = u(t - delay) + d(t) - β q̇ - friction``, semi-implicit Euler.
-
-    Attributes:
-        inertia: J per joint (kg·m²).
-        damping: β (N·m·s/rad).
-        friction: Coulomb friction (N·m); a joint at rest stays at rest while the net torque is
-            below it (stiction).
-        delay: input delay (steps).
-        disturbance: a torque ``d(t)`` (N·m), a function of time (s) returning (n,).
-        sensor: the sensor model.
-        dt: step (s).
-        seed: noise seed.
-    """
-
-    inertia: NDArray[np.float64]
-    damping: NDArray[np.float64] = field(default_factory=lambda: np.zeros(1))
-    friction: NDArray[np.float64] = field(default_factory=lambda: np.zeros(1))
-    delay: int = 0
-    disturbance: Callable[[float], NDArray[np.float64]] | None = None
-    sensor: SensorModel = field(default_factory=SensorModel)
-    dt: float = 1e-3
-    seed: int = 0
-
-    def __post_init__(self) -> None:
-        self.inertia = np.atleast_1d(np.asarray(self.inertia, dtype=np.float64))
-        n = self.inertia.size
-        self.damping = np.broadcast_to(np.asarray(self.damping, dtype=np.float64), (n,)).copy()
-        self.friction = np.broadcast_to(np.asarray(self.friction, dtype=np.float64), (n,)).copy()
-        self.n = n
-        self.reset(np.zeros(n))
-
-    def reset(self, q0: NDArray[np.float64], v0: NDArray[np.float64] | None = None) -> None:
-        """Start at ``q0`` (rad) with velocity ``v0`` (rad/s, default rest)."""
-        self.q = np.array(q0, dtype=np.float64).reshape(self.n)
-        self.v = np.zeros(self.n) if v0 is None else np.array(v0, dtype=np.float64)
-        self.t = 0.0
-        self._pipe = [np.zeros(self.n) for _ in range(self.delay)]
-        self._rng = np.random.default_rng(self.seed)
-        self._y_prev: NDArray[np.float64] | None = None
-
-    def measure(self) -> tuple[NDArray[np.float64], NDArray[np.float64] | None]:
-        """The sensor's position (rad) and velocity (rad/s, or None)."""
-        s = self.sensor
-        y = self.q + (self._rng.normal(0.0, s.noise, self.n) if s.noise > 0 else 0.0)
-        if s.resolution > 0:
-            y = np.round(y / s.resolution) * s.resolution
-        if s.velocity == "none":
-            v = None
-        elif s.velocity == "difference":
-            v = np.zeros(self.n) if self._y_prev is None else (y - self._y_prev) / self.dt
-        else:
-            v = self.v + (
-                self._rng.normal(0.0, s.velocity_noise, self.n) if s.velocity_noise > 0 else 0.0
-            )
-        self._y_prev = y
-        return y, v
-
-    def step(self, u: NDArray[np.float64]) -> None:
-        """Apply ``u`` (N·m; the plant uses it ``delay`` steps later) for one step."""
-        self._pipe.append(np.asarray(u, dtype=np.float64).copy())
-        ua = self._pipe.pop(0)
-        tau = ua + (self.disturbance(self.t) if self.disturbance is not None else 0.0)
-        net = tau - self.damping * self.v
-        fr = self.friction
-        moving = np.abs(self.v) > 1e-12
-        stuck = ~moving & (np.abs(net) <= fr)
-        f_dir = np.where(moving, np.sign(self.v), np.sign(net))
-        acc = (net - fr * f_dir) / self.inertia
-        v_new = self.v + self.dt * acc
-        # friction cannot reverse the motion within a step: it stops the joint instead
-        crossed = moving & (np.sign(v_new) != np.sign(self.v)) & (np.abs(net) <= fr)
-        v_new = np.where(stuck | crossed, 0.0, v_new)
-        self.v = v_new
-        self.q = self.q + self.dt * v_new
-        self.t += self.dt
+def _split(
+    plant: PlantBase, driven: DrivenJoints | None
+) -> tuple[NDArray[np.intp], NDArray[np.intp]]:
+    if driven is None:
+        return np.arange(plant.n), np.zeros(0, dtype=np.intp)
+    f = np.asarray(driven.filtered, dtype=np.intp)
+    return f, np.setdiff1d(np.arange(plant.n), f)
 
 
 def run_filtered(
-    plant: JointPlant,
+    plant: PlantBase,
     core: object,
-    nominal: Callable[[int, NDArray[np.float64], NDArray[np.float64] | None], NDArray[np.float64]],
-    upper: NDArray[np.float64] | None,
-    lower: NDArray[np.float64] | None,
+    nominal: Callable[[int, Array, Array | None], Array],
+    upper: Array | None,
+    lower: Array | None,
     steps: int,
-    q0: NDArray[np.float64],
+    q0: Array,
     iterations: int = 1,
     before_iteration: Callable[[int], None] | None = None,
-    after_iteration: Callable[[int, NDArray[np.float64], NDArray[np.float64]], None] | None = None,
-) -> dict[str, NDArray[np.float64]]:
-    """Run ``iterations`` iterations of ``steps`` steps of ``core`` (a DHICBFFilter-like object)
-    on ``plant`` and return true positions ``q`` (iterations, steps+1, n), applied inputs ``u``,
-    the nominals ``nominal``, whether each step was left ``unconstrained`` (iterations, steps)
-    and the per-iteration count of infeasible steps. ``before_iteration(i)`` may change the
-    plant (a payload), ``after_iteration(i, q, u)`` lets a learning nominal learn."""
+    after_iteration: Callable[[int, Array, Array], None] | None = None,
+    driven: DrivenJoints | None = None,
+) -> dict[str, NDArray[Any]]:
+    """Run ``iterations`` iterations of ``steps`` plant steps of ``core`` (a DHICBFFilter-like
+    object) on ``plant``.
+
+    Returns true positions ``q`` and velocities ``v`` (iterations, steps+1, n), the filter's
+    outputs ``u`` and the plant's ``applied`` inputs (iterations, steps, n), the nominals
+    ``nominal``, whether each step was left ``unconstrained`` and was ``held``
+    (iterations, steps), the per-iteration count of infeasible steps and of filter ``calls``
+    (fewer than ``steps`` with late cycles, :class:`CommandHolds` ``reading="late"``: the
+    filter's step index then falls behind the plant's clock, which indexes the arrays).
+    ``before_iteration(i)`` may change the plant (a payload), ``after_iteration(i, q, u)``
+    lets a learning nominal learn. With ``driven``, the filter sees only the joints
+    ``driven.filtered`` and the policy drives the others."""
     import inspect
 
     n = plant.n
+    fj, dj = _split(plant, driven)
+    late = plant.holds is not None and plant.holds.reading == "late"
     takes_state = "position" in inspect.signature(core.start_iteration).parameters  # type: ignore[attr-defined]
-    qs = np.zeros((iterations, steps + 1, n))
-    us = np.zeros((iterations, steps, n))
-    noms = np.zeros((iterations, steps, n))
+    qs, vs = np.zeros((iterations, steps + 1, n)), np.zeros((iterations, steps + 1, n))
+    us, applied = np.zeros((iterations, steps, n)), np.zeros((iterations, steps, n))
+    noms = np.zeros((iterations, steps, fj.size))
     unconstrained = np.zeros((iterations, steps), dtype=bool)
-    infeasible = np.zeros(iterations)
+    held = np.zeros((iterations, steps), dtype=bool)
+    infeasible, calls = np.zeros(iterations), np.zeros(iterations)
+
+    def seen(y: Array, v: Array | None) -> tuple[Array, Array | None]:
+        if driven is None:
+            return y, v
+        return y[fj], None if v is None else v[fj]
+
     for it in range(iterations):
         if before_iteration is not None:
             before_iteration(it)
         plant.reset(q0)
         y, v = plant.measure()
+        yf, vf = seen(y, v)
         if takes_state:
-            core.start_iteration(upper, lower, position=y, velocity=v)  # type: ignore[attr-defined]
+            core.start_iteration(upper, lower, position=yf, velocity=vf)  # type: ignore[attr-defined]
         else:  # a core of the previous design
             core.start_iteration(upper, lower)  # type: ignore[attr-defined]
-        qs[it, 0] = plant.q
-        bad = 0
-        for k in range(steps):
-            xi = nominal(k, y, v)
-            u, rec = core.filter(k, xi, y, v)  # type: ignore[attr-defined]
+        qs[it, 0], vs[it, 0] = plant.q, plant.v
+        bad = k = p = 0
+        while p < steps:
+            xi = nominal(k, yf, vf)
+            uf, rec = core.filter(k, xi, yf, vf)  # type: ignore[attr-defined]
             bad += rec.fallback
-            plant.step(u)
-            us[it, k] = u
-            noms[it, k] = xi
-            unconstrained[it, k] = rec.status == "unconstrained"
-            qs[it, k + 1] = plant.q
-            y, v = plant.measure()
+            u = np.zeros(n)
+            u[fj] = uf
+            if dj.size:
+                u[dj] = driven.policy(k, y, v)  # type: ignore[union-attr]
+            first = True
+            # a late cycle: no call while the plant holds; the late input acts after the hold
+            while p < steps and (first or (late and held[it, p - 1])):
+                first = False
+                plant.step(u)
+                us[it, p], applied[it, p], noms[it, p] = u, plant.applied, xi
+                unconstrained[it, p], held[it, p] = rec.status == "unconstrained", plant.held
+                qs[it, p + 1], vs[it, p + 1] = plant.q, plant.v
+                p += 1
+                y, v = plant.measure()
+            yf, vf = seen(y, v)
+            k += 1
         if hasattr(core, "observe_next"):
-            core.observe_next(y)
+            core.observe_next(yf)
         core.end_iteration()  # type: ignore[attr-defined]
-        infeasible[it] = bad
+        infeasible[it], calls[it] = bad, k
         if after_iteration is not None:
             after_iteration(it, qs[it], us[it])
     return {
         "q": qs,
+        "v": vs,
         "u": us,
+        "applied": applied,
         "nominal": noms,
         "unconstrained": unconstrained,
+        "held": held,
         "infeasible": infeasible,
+        "calls": calls,
     }
+
+
+def oracle_run(
+    plant: PlantBase,
+    upper: Array | None,
+    lower: Array | None,
+    steps: int,
+    q0: Array,
+    box: tuple[Array, Array],
+    deceleration: Array,
+    v0: Array | None = None,
+    driven: DrivenJoints | None = None,
+    bandwidth: float = 40.0,
+) -> dict[str, Array]:
+    """PRIVILEGED: one iteration of a saturated computed-torque controller on the TRUE state and
+    model of ``plant`` (its mass matrix, every torque but the input's, its changes as they
+    happen; command holds and the input delay act on it as on any controller). It tracks a
+    target inside the bounds: the start position clipped into the bounds' envelopes at
+    ``deceleration`` (rad/s², per filtered joint), 2 mm (or a quarter of the gap) inside, the
+    tube's middle where the envelopes cross; PD of ``bandwidth`` (rad/s) on top of the target's
+    own acceleration, clipped into ``box`` (N·m, (lower, upper) per filtered joint).
+
+    When it stays inside, a safe path exists (it is a witness; when it does not, a cleverer
+    controller might still). Returns ``q``, ``v`` (steps+1, n) and ``u`` (steps, n)."""
+    fj, dj = _split(plant, driven)
+    nf = fj.size
+    dt = plant.dt
+    rows = []
+    for bound, sign in ((upper, 1.0), (lower, -1.0)):
+        if bound is None:
+            rows.append(np.full((steps + 1, nf), sign * math.inf))
+            continue
+        b = np.broadcast_to(np.asarray(bound, dtype=np.float64).reshape(-1, nf), (steps + 1, nf))
+        env = np.stack(
+            [sign * upper_envelope(sign * b[:, j], float(deceleration[j]), dt) for j in range(nf)],
+            axis=1,
+        )
+        rows.append(env)
+    e_up, e_lo = rows
+    gap = e_up - e_lo
+    margin = np.minimum(2e-3, 0.25 * np.where(np.isfinite(gap), np.abs(gap), math.inf))
+    q_start = np.asarray(q0, dtype=np.float64).reshape(plant.n)[fj]
+    with np.errstate(invalid="ignore"):
+        r = np.clip(np.broadcast_to(q_start, e_up.shape), e_lo + margin, e_up - margin)
+        r = np.where(gap < 2 * margin, 0.5 * (e_up + e_lo), r)
+    r = np.where(np.isfinite(r), r, q_start)
+    rd = np.gradient(r, dt, axis=0)
+    rdd = np.gradient(rd, dt, axis=0)
+    kp, kd = bandwidth**2, 2.0 * bandwidth
+    lo_box, hi_box = (np.broadcast_to(np.asarray(x, dtype=np.float64), (nf,)) for x in box)
+    plant.reset(q0, v0)
+    qs, vs = np.zeros((steps + 1, plant.n)), np.zeros((steps + 1, plant.n))
+    us = np.zeros((steps, plant.n))
+    qs[0], vs[0] = plant.q, plant.v
+    for k in range(steps):
+        q, v = plant.q, plant.v
+        y, vm = plant.measure()  # keeps the sensor's clock; the controller reads the true state
+        m = plant.mass(q)
+        tau = plant.other_torque(plant.t, q, v)
+        a_f = rdd[k] + kp * (r[k] - q[fj]) + kd * (rd[k] - v[fj])
+        u = np.zeros(plant.n)
+        if dj.size:
+            u[dj] = driven.policy(k, y, vm)  # type: ignore[union-attr]
+            rhs = tau[dj] + plant.gain[dj] * u[dj] - m[np.ix_(dj, fj)] @ a_f
+            a_d = np.linalg.solve(m[np.ix_(dj, dj)], rhs)
+            need = m[np.ix_(fj, fj)] @ a_f + m[np.ix_(fj, dj)] @ a_d - tau[fj]
+        else:
+            need = m @ a_f - tau
+        u[fj] = np.clip(need / plant.gain[fj], lo_box, hi_box)
+        plant.step(u)
+        us[k] = u
+        qs[k + 1], vs[k + 1] = plant.q, plant.v
+    return {"q": qs, "v": vs, "u": us}
