@@ -228,6 +228,11 @@ class PlantBase:
         self._events.append((float(time), dict(values)))
         self._events.sort(key=lambda e: e[0])
 
+    def make_pending_changes(self) -> None:
+        """Make every pending timed change now (a copy of the plant after its changes)."""
+        while self._events:
+            self.set(**self._events.pop(0)[1])
+
     @property
     def pending_changes(self) -> list[tuple[float, dict[str, Any]]]:
         """The timed changes not yet made: (time in s, values)."""
@@ -303,11 +308,10 @@ class PlantBase:
         h = self.holds
         if h is not None and self.hold_left == 0:
             rng = self._hold_rng
-            if self._burst_left > 0:
-                if self._gap_left > 0:
-                    self._gap_left -= 1
-                else:
-                    self._start_hold(h)
+            if self._gap_left > 0:  # fresh inputs after every hold, within a burst or not
+                self._gap_left -= 1
+            elif self._burst_left > 0:
+                self._start_hold(h)
             elif h.rate > 0 and float(np.abs(self.applied).max()) >= h.threshold:
                 if rng.random() < h.rate * self.dt:
                     self._burst_left = int(rng.integers(h.burst[0], h.burst[1] + 1))
@@ -516,35 +520,44 @@ class CoupledPlant(PlantBase):
         self.gain = _vector(self.gain, n)
         self.gravity, self.loads = tuple(self.gravity), tuple(self.loads)
         self._has_variation = bool(np.any(s))
+        # the gravity terms as arrays: which joints each link's angle sums, weight, offset
+        self._links = np.zeros((len(self.gravity), n))
+        for i, g in enumerate(self.gravity):
+            self._links[i, list(g.joints)] = 1.0
+        self._weights = np.array([g.weight for g in self.gravity], dtype=np.float64)
+        self._angles = np.array([g.angle for g in self.gravity], dtype=np.float64)
 
     def mass(self, q: Array) -> Array:
         """M(q) (kg·m², (n, n))."""
         if not self._has_variation:
             return self.inertia
-        return self.inertia + np.tensordot(np.cos(q), self.variation, axes=1)
+        n = self.n
+        return self.inertia + (np.cos(q) @ self.variation.reshape(n, n * n)).reshape(n, n)
 
     def coriolis(self, q: Array, v: Array) -> Array:
-        """C(q, q̇) q̇ (N·m): ``Σ_k (∂M/∂q_k q̇) q̇_k − ½ (q̇ᵀ ∂M/∂q_i q̇)_i``."""
+        """C(q, q̇) q̇ (N·m): ``Σ_k (∂M/∂q_k q̇) q̇_k − ½ (q̇ᵀ ∂M/∂q_i q̇)_i`` with
+        ``∂M/∂q_k = −sin(q_k) S_k``."""
         if not self._has_variation:
             return np.zeros(self.n)
-        d = -np.sin(q)[:, None, None] * self.variation  # d[k] = ∂M/∂q_k
-        dv = d @ v  # (k, i): (∂M/∂q_k q̇)_i
-        return dv.T @ v - 0.5 * np.einsum("j,ijl,l->i", v, d, v)
+        ds = -np.sin(q)
+        sv = self.variation @ v  # (k, i): (S_k q̇)_i
+        return (ds * v) @ sv - 0.5 * ds * (sv @ v)
+
+    def _gravity_angles(self, q: Array) -> Array:
+        """The gravity terms' link angles from hanging down (rad)."""
+        return self._links @ q + self._angles
 
     def gravity_torque(self, q: Array) -> Array:
         """−∇V(q), before compensation (N·m)."""
-        tau = np.zeros(self.n)
-        for g in self.gravity:
-            idx = list(g.joints)
-            tau[idx] -= g.weight * math.sin(float(q[idx].sum()) + g.angle)
-        return tau
+        if not self.gravity:
+            return np.zeros(self.n)
+        return -(self._weights * np.sin(self._gravity_angles(q))) @ self._links
 
     def potential(self, q: Array) -> float:
         """(1 − c)·V(q) (J): the gravity the compensation leaves."""
-        v = sum(
-            g.weight * (1.0 - math.cos(float(q[list(g.joints)].sum()) + g.angle))
-            for g in self.gravity
-        )
+        if not self.gravity:
+            return 0.0
+        v = float(self._weights @ (1.0 - np.cos(self._gravity_angles(q))))
         return (1.0 - self.compensation) * v
 
     def energy(self) -> float:
