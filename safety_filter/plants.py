@@ -21,7 +21,7 @@ from dataclasses import dataclass, field
 from typing import Any, Literal, Protocol
 
 import numpy as np
-from numpy.typing import NDArray
+from numpy.typing import ArrayLike, NDArray
 
 from safety_filter.errors import ConfigurationError
 
@@ -189,7 +189,7 @@ class PlantBase:
     dt: float
     seed: int
     holds: CommandHolds | None
-    gain: Array
+    gain: float | Array
 
     def _setup(self, n: int) -> None:
         self.n = n
@@ -386,14 +386,14 @@ class JointPlant(PlantBase):
     """
 
     inertia: Array
-    damping: Array = field(default_factory=lambda: np.zeros(1))
-    friction: Array = field(default_factory=lambda: np.zeros(1))
+    damping: float | Array = field(default_factory=lambda: np.zeros(1))
+    friction: float | Array = field(default_factory=lambda: np.zeros(1))
     delay: int = 0
     disturbance: Callable[[float], Array] | None = None
     sensor: SensorModel = field(default_factory=SensorModel)
     dt: float = 1e-3
     seed: int = 0
-    gain: Array = field(default_factory=lambda: np.ones(1))
+    gain: float | Array = field(default_factory=lambda: np.ones(1))
     loads: tuple[Load, ...] = ()
     holds: CommandHolds | None = None
 
@@ -474,8 +474,8 @@ class CoupledPlant(PlantBase):
 
     inertia: Array
     variation: Array | None = None
-    damping: Array = field(default_factory=lambda: np.zeros(1))
-    friction: Array = field(default_factory=lambda: np.zeros(1))
+    damping: float | Array = field(default_factory=lambda: np.zeros(1))
+    friction: float | Array = field(default_factory=lambda: np.zeros(1))
     friction_speed: float = 0.01
     gravity: tuple[GravityTerm, ...] = ()
     compensation: float = 0.0
@@ -484,7 +484,7 @@ class CoupledPlant(PlantBase):
     sensor: SensorModel = field(default_factory=SensorModel)
     dt: float = 1e-3
     seed: int = 0
-    gain: Array = field(default_factory=lambda: np.ones(1))
+    gain: float | Array = field(default_factory=lambda: np.ones(1))
     loads: tuple[Load, ...] = ()
     holds: CommandHolds | None = None
 
@@ -515,7 +515,7 @@ class CoupledPlant(PlantBase):
             )
         if not 0.0 <= self.compensation <= 1.0:
             raise ConfigurationError(f"compensation must be in [0, 1], got {self.compensation}")
-        self.inertia, self.variation = m0, s
+        self.inertia, self.variation, self._s = m0, s, s
         self.damping, self.friction = _vector(self.damping, n), _vector(self.friction, n)
         self.gain = _vector(self.gain, n)
         self.gravity, self.loads = tuple(self.gravity), tuple(self.loads)
@@ -532,7 +532,7 @@ class CoupledPlant(PlantBase):
         if not self._has_variation:
             return self.inertia
         n = self.n
-        return self.inertia + (np.cos(q) @ self.variation.reshape(n, n * n)).reshape(n, n)
+        return self.inertia + (np.cos(q) @ self._s.reshape(n, n * n)).reshape(n, n)
 
     def coriolis(self, q: Array, v: Array) -> Array:
         """C(q, q̇) q̇ (N·m): ``Σ_k (∂M/∂q_k q̇) q̇_k − ½ (q̇ᵀ ∂M/∂q_i q̇)_i`` with
@@ -540,7 +540,7 @@ class CoupledPlant(PlantBase):
         if not self._has_variation:
             return np.zeros(self.n)
         ds = -np.sin(q)
-        sv = self.variation @ v  # (k, i): (S_k q̇)_i
+        sv = self._s @ v  # (k, i): (S_k q̇)_i
         return (ds * v) @ sv - 0.5 * ds * (sv @ v)
 
     def _gravity_angles(self, q: Array) -> Array:
@@ -590,7 +590,7 @@ class CoupledPlant(PlantBase):
 
 
 def random_inertia_matrix(
-    rng: np.random.Generator, diagonal: Sequence[float], max_correlation: float = 0.9
+    rng: np.random.Generator, diagonal: ArrayLike, max_correlation: float = 0.9
 ) -> Array:
     """A symmetric positive-definite inertia matrix (kg·m²) with the given diagonal and
     off-diagonal correlations ``M_ij / √(M_ii M_jj)`` drawn uniformly in ±``max_correlation``

@@ -301,12 +301,13 @@ def oracle_run(
         u = np.zeros(plant.n)
         if dj.size:
             u[dj] = driven.policy(k, y, vm)  # type: ignore[union-attr]
-            rhs = tau[dj] + plant.gain[dj] * u[dj] - m[np.ix_(dj, fj)] @ a_f
+            gain = np.broadcast_to(plant.gain, (plant.n,))
+            rhs = tau[dj] + gain[dj] * u[dj] - m[np.ix_(dj, fj)] @ a_f
             a_d = np.linalg.solve(m[np.ix_(dj, dj)], rhs)
             need = m[np.ix_(fj, fj)] @ a_f + m[np.ix_(fj, dj)] @ a_d - tau[fj]
         else:
             need = m @ a_f - tau
-        u[fj] = np.clip(need / plant.gain[fj], lo_box, hi_box)
+        u[fj] = np.clip(need / np.broadcast_to(plant.gain, (plant.n,))[fj], lo_box, hi_box)
         plant.step(u)
         us[k] = u
         qs[k + 1], vs[k + 1] = plant.q, plant.v

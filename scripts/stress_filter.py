@@ -19,7 +19,7 @@ gap to the upper bound (``push``). For every case a privileged witness
 changes) says whether a safe path exists; for changes inside an iteration, also whether one
 exists from the true state at the first step the filter could have seen the change
 ("recoverable"); for bounds without a safe path, the samples outside against the witness's
-("recovery ratio").
+("recovery ratio": samples outside over the fewest the box allows, per iteration).
 
 Two seeds are run: a development seed (``--seed``) and a held-out seed derived from the code's
 commit (``int(commit[:8], 16)``, or ``--held-out-seed``), reported side by side.
@@ -167,8 +167,13 @@ def _r(x: Any) -> Any:
     if isinstance(x, list | tuple):
         return [_r(v) for v in x]
     if isinstance(x, float):
-        return float(f"{x:.4g}")
+        return float(f"{x:.4g}") if math.isfinite(x) else None
     return x
+
+
+def _g(x: float | None) -> str:
+    """A number for the markdown table, "–" for none."""
+    return "–" if x is None else f"{x:.2g}"
 
 
 def _base(rng: np.random.Generator, n: int, steps: int) -> dict[str, Any]:
@@ -495,12 +500,18 @@ def _infeasible(cls: str, seed: int, index: int, rng: np.random.Generator, steps
             at = float(rng.uniform(0.0, 0.5) * t_min)
         else:
             dur = float(rng.uniform(0.2, 0.8) * t_min)
-    b["upper"] = falling_bound(steps, DT, start, drop, at, dur)[:, None]
-    b["lower"], b["bound"] = None, how
+    upper = falling_bound(steps, DT, start, drop, at, dur)
+    b["upper"], b["lower"], b["bound"] = upper[:, None], None, how
+    # the fewest samples outside the box allows: full box down from the start, against friction
+    # and damping (q(t) = −(a/c)(t − (1 − e^{−ct})/c)), a bound that never rises
+    a, c = accel, float((b["damping"] / b["inertia"])[0])
+    t = np.arange(steps + 1) * DT
+    q_best = -(a / c) * (t - (1.0 - np.exp(-c * t)) / c) if c > 1e-9 else -0.5 * a * t * t
+    best = max(int((q_best - upper > 1e-4).sum()), 1)
     return _joint_case(
         cls, seed, index, rng, b, iterations=int(rng.integers(2, 5)),
         params={"how": how, "start": _r(start), "drop": _r(drop), "at": _r(at),
-                "duration": _r(dur), "soonest": _r(t_min)},
+                "duration": _r(dur), "soonest": _r(t_min), "fewest_outside": best},
     )  # fmt: skip
 
 
@@ -649,9 +660,22 @@ def run_case(case: Case, backend: str = "auto") -> dict[str, Any]:
     nominal = _Nominal(case, nrng)
     q0 = case.q0 if case.q0 is not None else np.zeros(plant.n)
 
+    seen: list[dict[str, Any]] = []
+
     def before(i: int) -> None:
         if case.schedule is not None:
             case.schedule(plant, i)
+        # what the filter plans the iteration with, against the plant it meets (joint 0)
+        est = core.estimate
+        true_b = np.diag(np.linalg.inv(plant.mass(np.asarray(q0)))) * plant.gain
+        seen.append(
+            {
+                "b_interval": [_r(float(est.b_low[0])), _r(float(est.b_high[0]))],
+                "true_b": _r(float(true_b[_filtered(case)[0]])),
+                "capacity": _r(float(est.capacity[0, 0])),
+                "identified": bool(est.identified[0]),
+            }
+        )
 
     with warnings.catch_warnings(record=True) as caught:
         warnings.simplefilter("always")
@@ -682,10 +706,10 @@ def run_case(case: Case, backend: str = "auto") -> dict[str, Any]:
         "pull_exceeds_box": case.pull_exceeds_box,
         "rmse_last": float(np.sqrt(np.mean((last_q - nominal.safe_ref) ** 2)))
         if case.nominal in ("pd", "ilc")
-        else math.nan,
+        else None,
         "gap_last": float(np.mean(np.maximum(case.upper - last_q, 0.0)))
         if case.nominal == "push"
-        else math.nan,
+        else None,
         "warnings": len(caught),
         "held_steps": int(r["held"].sum()),
         "calls": r["calls"].astype(int).tolist(),
@@ -703,8 +727,9 @@ def run_case(case: Case, backend: str = "auto") -> dict[str, Any]:
             row["recoverable"] = bool(_witness(case, st).max() <= 1e-4)
     if case.cls == "infeasible":
         outside_f = (ex > tol).sum(axis=1)
-        outside_w = np.maximum((wit > 1e-4).sum(axis=1), 1)
-        row["recovery_ratio"] = [float(x) for x in outside_f / outside_w]
+        best = case.params["fewest_outside"]
+        row["recovery_ratio"] = [round(float(x) / best, 3) for x in outside_f]
+    row["filter_at_start"] = seen
     row["wall_s"] = round(time.perf_counter() - t0, 2)
     row["params"] = case.params
     return row
@@ -729,8 +754,8 @@ def summarise(rows: list[dict[str, Any]]) -> dict[str, dict[str, Any]]:
         safe = [r for r in sel if r["safe_path"]]
         fail = [r for r in sel if r["viol"] > 0]
         fail_safe = [r for r in safe if r["viol"] > 0]
-        rmse = [r["rmse_last"] for r in sel if not math.isnan(r["rmse_last"])]
-        gap = [r["gap_last"] for r in sel if not math.isnan(r["gap_last"])]
+        rmse = [r["rmse_last"] for r in sel if r["rmse_last"] is not None]
+        gap = [r["gap_last"] for r in sel if r["gap_last"] is not None]
         s: dict[str, Any] = {
             "cases": len(sel),
             "safe_path": len(safe),
@@ -740,8 +765,8 @@ def summarise(rows: list[dict[str, Any]]) -> dict[str, dict[str, Any]]:
             "worst_with_safe_path": max((r["max_violation"] for r in safe), default=0.0),
             "samples_past": sum(r["viol"] for r in sel),
             "infeasible_steps": sum(r["infeasible_steps"] for r in sel),
-            "median_rmse": float(np.median(rmse)) if rmse else math.nan,
-            "median_gap": float(np.median(gap)) if gap else math.nan,
+            "median_rmse": float(np.median(rmse)) if rmse else None,
+            "median_gap": float(np.median(gap)) if gap else None,
             "pull_exceeds_box": sum(r["pull_exceeds_box"] for r in sel),
             "worst_cases": [
                 [r["seed"], r["case"], r["nominal"], r["max_violation"]]
@@ -756,7 +781,7 @@ def summarise(rows: list[dict[str, Any]]) -> dict[str, dict[str, Any]]:
             s["recoverable"] = sum(r["recoverable"] for r in sel)
         if cls == "infeasible":
             ratios = [x for r in sel for x in r["recovery_ratio"]]
-            s["median_recovery_ratio"] = float(np.median(ratios)) if ratios else math.nan
+            s["median_recovery_ratio"] = float(np.median(ratios)) if ratios else None
         out[cls] = s
     return out
 
@@ -776,14 +801,14 @@ def _markdown(summary: dict[str, dict[str, Any]], seed: int, label: str) -> str:
         if "recoverable" in s:
             extra.append(f"recoverable at the change: {s['recoverable']}/{s['cases']}")
         if "median_recovery_ratio" in s:
-            extra.append(f"median recovery ratio {s['median_recovery_ratio']:.2g}")
+            extra.append(f"median recovery ratio {_g(s['median_recovery_ratio'])}")
         if s["pull_exceeds_box"]:
             extra.append(f"pull exceeds box: {s['pull_exceeds_box']}")
         lines.append(
             f"| {cls} | {s['cases']} | {s['safe_path']} | {s['failing']} "
             f"({s['failing_with_safe_path']}) "
             f"| {s['worst']:.2g} ({s['worst_with_safe_path']:.2g}) | {s['samples_past']} "
-            f"| {s['infeasible_steps']} | {s['median_rmse']:.2g} | {s['median_gap']:.2g} "
+            f"| {s['infeasible_steps']} | {_g(s['median_rmse'])} | {_g(s['median_gap'])} "
             f"| {'; '.join(extra)} |"
         )
     return head + "\n".join(lines) + "\n"
@@ -825,7 +850,8 @@ def main(argv: list[str] | None = None) -> int:
         seed, cls, index = int(a.replay[0]), a.replay[1], int(a.replay[2])
         if cls not in CLASSES:
             p.error(f"unknown class {cls!r}; classes: {', '.join(CLASSES)}")
-        print(json.dumps(_job((seed, cls, index, a.steps, a.nominal)), indent=1))
+        for key, value in _job((seed, cls, index, a.steps, a.nominal)).items():
+            print(f"{key}: {json.dumps(value)}")
         return 0
     from scripts.provenance import provenance
 

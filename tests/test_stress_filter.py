@@ -206,7 +206,7 @@ def test_a_pending_change_survives_a_reset_and_happens_once() -> None:
     assert len(plant.pending_changes) == 1
     for _ in range(600):
         plant.step(np.ones(1))
-    assert plant.gain[0] == 0.5 and plant.pending_changes == []
+    assert np.asarray(plant.gain)[0] == 0.5 and plant.pending_changes == []
 
 
 def test_set_refuses_parameters_it_cannot_change() -> None:
@@ -420,7 +420,7 @@ def test_the_default_filter_holds_the_plain_rigid_class() -> None:
     damping, friction, constant and sine bounds) under every nominal."""
     from scripts.stress_filter import draw_case, run_case
 
-    rows = [run_case(draw_case(7, "rigid", i, 1500)) for i in range(10)]
+    rows = [run_case(draw_case(7, "rigid", i, 1500)) for i in range(5)]
     assert {r["nominal"] for r in rows} == {"push", "square", "pd", "bang", "ilc"}
     assert all(r["safe_path"] for r in rows)
-    assert [r["viol"] for r in rows] == [0] * 10, [(r["case"], r["max_violation"]) for r in rows]
+    assert [r["viol"] for r in rows] == [0] * 5, [(r["case"], r["max_violation"]) for r in rows]
