@@ -167,7 +167,9 @@ def run_filtered(
     ``nominal``, whether each step was left ``unconstrained`` and was ``held``
     (iterations, steps), the per-iteration count of infeasible steps and of filter ``calls``
     (fewer than ``steps`` with late cycles, :class:`CommandHolds` ``reading="late"``: the
-    filter's step index then falls behind the plant's clock, which indexes the arrays).
+    filter's step index then falls behind the plant's clock, which indexes the arrays; a filter
+    whose ``filter`` takes ``elapsed`` is told the periods since its previous call, as a robot
+    loop reads them from the robot's clock).
     ``before_iteration(i)`` may change the plant (a payload), ``after_iteration(i, q, u)``
     lets a learning nominal learn. With ``driven``, the filter sees only the joints
     ``driven.filtered`` and the policy drives the others."""
@@ -177,6 +179,8 @@ def run_filtered(
     fj, dj = _split(plant, driven)
     late = plant.holds is not None and plant.holds.reading == "late"
     takes_state = "position" in inspect.signature(core.start_iteration).parameters  # type: ignore[attr-defined]
+    # a loop with a clock tells the filter how many periods passed (a late cycle)
+    tells_time = "elapsed" in inspect.signature(core.filter).parameters  # type: ignore[attr-defined]
     qs, vs = np.zeros((iterations, steps + 1, n)), np.zeros((iterations, steps + 1, n))
     us, applied = np.zeros((iterations, steps, n)), np.zeros((iterations, steps, n))
     noms = np.zeros((iterations, steps, fj.size))
@@ -200,10 +204,15 @@ def run_filtered(
         else:  # a core of the previous design
             core.start_iteration(upper, lower)  # type: ignore[attr-defined]
         qs[it, 0], vs[it, 0] = plant.q, plant.v
-        bad = k = p = 0
+        bad = k = p = last_call = 0
         while p < steps:
             xi = nominal(k, yf, vf)
-            uf, rec = core.filter(k, xi, yf, vf)  # type: ignore[attr-defined]
+            gap = p - last_call if k > 0 else 1
+            last_call = p
+            if tells_time and gap > 1:
+                uf, rec = core.filter(k, xi, yf, vf, elapsed=gap)  # type: ignore[attr-defined]
+            else:
+                uf, rec = core.filter(k, xi, yf, vf)  # type: ignore[attr-defined]
             bad += rec.fallback
             u = np.zeros(n)
             u[fj] = uf

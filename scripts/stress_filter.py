@@ -338,7 +338,13 @@ def _inside(kind: str) -> Callable[..., Case]:
     return draw
 
 
-def _sensing_delay(told: bool) -> Callable[..., Case]:
+def _sensing_delay(told: str) -> Callable[..., Case]:
+    """``told``: "no" (the defaults), "yes" (input_delay = sensing_delay = d: the whole loop
+    delay is on the sensing side) or "split unknown" (input_delay = d, sensing_delay
+    "unknown")."""
+    options = {"no": lambda d: {}, "yes": lambda d: {"input_delay": d, "sensing_delay": d}}
+    options["split unknown"] = lambda d: {"input_delay": d, "sensing_delay": "unknown"}
+
     def draw(cls: str, seed: int, index: int, rng: np.random.Generator, steps: int) -> Case:
         b = _base(rng, 1, steps)
         d = int(rng.integers(1, 11))
@@ -346,7 +352,7 @@ def _sensing_delay(told: bool) -> Callable[..., Case]:
         sensor = SensorModel(s.noise, s.resolution, s.velocity, s.velocity_noise, delay=d)
         return _joint_case(
             cls, seed, index, rng, b, iterations=int(rng.integers(2, 5)),
-            plant={"sensor": sensor}, options={"input_delay": d} if told else {},
+            plant={"sensor": sensor}, options=options[told](d),
             params={"sensing_delay": d, "told": told},
         )  # fmt: skip
 
@@ -368,7 +374,10 @@ def _freeze(cls: str, seed: int, index: int, rng: np.random.Generator, steps: in
     )  # fmt: skip
 
 
-def _hold(reading: str) -> Callable[..., Case]:
+def _hold(reading: str, told: bool) -> Callable[..., Case]:
+    """``told``: the filter gets max_hold=50 (franky's watchdog, as the robot env declares);
+    with ``reading="late"`` it is also told the periods each late cycle took (``elapsed``)."""
+
     def draw(cls: str, seed: int, index: int, rng: np.random.Generator, steps: int) -> Case:
         b = _base(rng, 1, steps)
         longest = int(rng.integers(5, 51))
@@ -381,8 +390,10 @@ def _hold(reading: str) -> Callable[..., Case]:
         )  # fmt: skip
         return _joint_case(
             cls, seed, index, rng, b, iterations=int(rng.integers(2, 5)), plant={"holds": holds},
+            options={"max_hold": 50} if told else {},
             params={"hold_rate": _r(holds.rate), "hold_ms": [1, longest], "burst": burst,
-                    "gap": holds.gap, "on_full_box": saturated, "reading": reading},
+                    "gap": holds.gap, "on_full_box": saturated, "reading": reading,
+                    "told": told},
         )  # fmt: skip
 
     return draw
@@ -531,11 +542,25 @@ CLASSES: dict[str, tuple[Callable[..., Case], str]] = {
         f"inside_{k}": (_inside(k), f"{k} changes at a random time inside an iteration, either way")
         for k in CHANGE_KINDS
     },
-    "sensing_delay": (_sensing_delay(False), "measurements 1-10 steps old, the filter not told"),
-    "sensing_delay_told": (_sensing_delay(True), "the same, input_delay=d given"),
+    "sensing_delay": (_sensing_delay("no"), "measurements 1-10 steps old, the filter not told"),
+    "sensing_delay_told": (
+        _sensing_delay("yes"),
+        "the same, input_delay = sensing_delay = d given",
+    ),
+    "sensing_delay_split_unknown": (
+        _sensing_delay("split unknown"),
+        'the same, input_delay = d, sensing_delay="unknown"',
+    ),
     "freeze": (_freeze, "the reading held 10-100 ms, at random and while approaching the bound"),
-    "hold": (_hold("dropped"), "held commands 1-50 ms, single or in bursts; inputs dropped"),
-    "hold_late": (_hold("late"), "the same as late cycles: no call during a hold"),
+    "hold": (
+        _hold("dropped", False),
+        "held commands 1-50 ms, single or in bursts; the inputs meanwhile dropped, not told",
+    ),
+    "hold_told": (_hold("dropped", True), "the same, max_hold=50 given"),
+    "hold_late": (
+        _hold("late", True),
+        "the same as late cycles (no call during a hold), elapsed and max_hold=50 given",
+    ),
     "coupled": (_coupled(False), "2-3 coupled joints filtered together (case 0: the Panda's M)"),
     "coupled_driven": (_coupled(True), "joint 0 filtered, the others spun by the policy"),
     "narrowing": (_narrowing, "two bounds closing in around a centre the joint can follow"),

@@ -47,14 +47,16 @@ class _Echo:
 
     def __init__(self) -> None:
         self.calls: list[int] = []
+        self.elapsed: list[int] = []
 
     def start_iteration(
         self, upper: Any, lower: Any, position: Any = None, velocity: Any = None
     ) -> None:
-        self.calls = []
+        self.calls, self.elapsed = [], []
 
-    def filter(self, k: int, xi: Any, y: Any, v: Any) -> tuple[Any, _Record]:
+    def filter(self, k: int, xi: Any, y: Any, v: Any, *, elapsed: int = 1) -> tuple[Any, _Record]:
         self.calls.append(k)
+        self.elapsed.append(elapsed)
         return np.asarray(xi, dtype=float), _Record(False, "optimal")
 
     def end_iteration(self) -> None:
@@ -121,12 +123,15 @@ def test_run_filtered_calls_the_filter_as_the_hold_reading_says(reading: str) ->
     assert runs
     assert core.calls == list(range(len(core.calls)))
     if reading == "dropped":
-        assert int(r["calls"][0]) == 1500
+        assert int(r["calls"][0]) == 1500 and set(core.elapsed) == {1}
         for _start, end in runs[:-1]:  # the input after a hold is fresh: that of its own step
             assert applied[end] == nominal[end] == end + 1.0
     else:
         # no call during a hold: the input computed before it acts when it ends
         assert int(r["calls"][0]) == 1500 - held.sum()
+        # each call after a late cycle is told the periods it took: the hold and the late input
+        assert sorted(set(core.elapsed)) == [1, 6]
+        assert core.elapsed.count(6) in (len(runs) - 1, len(runs))  # the last may end the run
         for start, end in runs[:-1]:
             assert np.all(nominal[start : end + 1] == nominal[start])
             assert applied[end] == nominal[start]
