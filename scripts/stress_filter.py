@@ -755,6 +755,9 @@ def run_case(case: Case, backend: str = "auto") -> dict[str, Any]:
         best = case.params["fewest_outside"]
         row["recovery_ratio"] = [round(float(x) / best, 3) for x in outside_f]
     row["filter_at_start"] = seen
+    row["changes_detected"] = [list(c) for c in getattr(core.model, "changes", [])]
+    past = ex > tol
+    row["first_violation_step"] = [int(np.argmax(x)) if x.any() else None for x in past]
     row["wall_s"] = round(time.perf_counter() - t0, 2)
     row["params"] = case.params
     return row
