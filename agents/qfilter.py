@@ -4,7 +4,11 @@ ILC applies the filter to a whole finished iteration, so it may be non-causal: t
 multiplies the spectrum by the real, positive Butterworth magnitude ``1 / (1 + (f/fc)^(2n))``
 (the same magnitude as a forward-backward ``filtfilt`` of an order-``n`` Butterworth), so it adds
 no phase. The signal is extended by odd reflection about both end points before the FFT, so the
-filtered signal keeps its end values and no wrap-around step is created.
+filtered signal keeps its end values and no wrap-around step is created. The extension is then
+padded up to a length whose only prime factors are 2, 3 and 5 (an FFT of a length with a large
+prime factor, 3·10000 − 2 = 2·53·283 for a 10-s iteration at 1 kHz, is three times slower); the
+padding, a linear ramp between the extension's two ends, sits a whole iteration away from the
+samples kept.
 """
 
 from __future__ import annotations
@@ -16,7 +20,25 @@ from numpy.typing import NDArray
 
 from agents.errors import InvalidAgentConfigError
 
-__all__ = ["ZeroPhaseLowPass"]
+__all__ = ["ZeroPhaseLowPass", "fast_length"]
+
+
+def fast_length(n: int) -> int:
+    """The smallest ``m >= n`` whose prime factors are 2, 3 and 5 (an FFT length numpy is fast at)."""
+    best = 1
+    while best < n:
+        best *= 2
+    p5 = 1
+    while p5 < best:
+        p35 = p5
+        while p35 < best:
+            m = p35
+            while m < n:
+                m *= 2
+            best = min(best, m)
+            p35 *= 3
+        p5 *= 5
+    return best
 
 
 class ZeroPhaseLowPass:
@@ -66,8 +88,12 @@ class ZeroPhaseLowPass:
         # Odd extension: [2 x0 - x reversed, x, 2 xT - x reversed] keeps value and slope at ends.
         head = 2.0 * a[0] - a[T - 1 : 0 : -1]
         tail = 2.0 * a[-1] - a[-2::-1]
-        ext = np.concatenate([head, a, tail], axis=0)
-        n_fft = ext.shape[0]
+        n_fft = fast_length(3 * T - 2)
+        # The padding ramps from the tail's last value to the head's first, so the periodic
+        # signal the FFT sees has no jump where it wraps around.
+        ramp = np.arange(1, n_fft - (3 * T - 2) + 1)[:, None] / (n_fft - (3 * T - 2) + 1)
+        pad = tail[-1] + (head[0] - tail[-1]) * ramp
+        ext = np.concatenate([head, a, tail, pad], axis=0)
         spec = np.fft.rfft(ext, axis=0) * self.gain(n_fft)[:, None]
         out = np.fft.irfft(spec, n=n_fft, axis=0)[T - 1 : 2 * T - 1]
         return out[:, 0] if flat else out

@@ -169,3 +169,20 @@ def test_lead_and_band_from_the_pd_loop() -> None:
     kp, kd = pd_gains(inertia, 12.0, 1.0)
     band = monotone_band_hz(inertia, kp, kd, 2.0 / 12.0)
     assert band == pytest.approx(1.87 * 12.0 / (2 * np.pi), rel=0.02)
+
+
+def test_q_filter_padding_to_a_fast_length_leaves_the_kept_samples():
+    """The padded FFT (a length of 2, 3 and 5 only) filters as the unpadded extension does."""
+    from agents.qfilter import ZeroPhaseLowPass, fast_length
+
+    rng = np.random.default_rng(3)
+    T = 2000  # 3T - 2 = 5998 = 2 * 2999: not a fast length, so the padding is exercised
+    assert fast_length(3 * T - 2) > 3 * T - 2
+    x = np.cumsum(rng.normal(size=(T, 3)), axis=0)
+    q = ZeroPhaseLowPass(5.0, 1e-3)
+    head = 2.0 * x[0] - x[T - 1 : 0 : -1]
+    tail = 2.0 * x[-1] - x[-2::-1]
+    ext = np.concatenate([head, x, tail])
+    spec = np.fft.rfft(ext, axis=0) * q.gain(ext.shape[0])[:, None]
+    unpadded = np.fft.irfft(spec, n=ext.shape[0], axis=0)[T - 1 : 2 * T - 1]
+    np.testing.assert_allclose(q(x), unpadded, rtol=0, atol=1e-9 * np.abs(x).max())

@@ -44,6 +44,8 @@ CASES: dict[str, tuple[Callable[[Any], Any], dict[str, Any]]] = {
     "ilc_two_joints": (lambda e: ILCAgent(e, target="safe"), TWO_JOINTS),
 }
 
+# The two-joint cases were re-recorded when the Q-filter's FFT was padded to a fast length
+# (a change of 1e-9 relative: the Q-filter's own approximation error at its ends).
 # (rmse, max_abs_error) of iterations 0-2, then sum(plan), sum(Ψ̂ history), sum(θ) where defined.
 REFERENCE: dict[str, tuple[list[tuple[float, float]], list[float]]] = {
     "mfipc": (
@@ -89,18 +91,18 @@ REFERENCE: dict[str, tuple[list[tuple[float, float]], list[float]]] = {
     "mfipc_two_joints": (
         [
             (0.006735357147686473, 0.016627169081192328),
-            (0.007821773802287098, 0.016616508074820846),
-            (0.007574256182641315, 0.01661939389967415),
+            (0.007821773793904538, 0.016616508074890124),
+            (0.007574256171613319, 0.016619393899814483),
         ],
-        [-867.7600732439454, 51.96378085254015, 2799.9999999999995],
+        [-867.7600729042389, 51.96378085254016, 2799.9999999999995],
     ),
     "ilc_two_joints": (
         [
             (0.007362674486214492, 0.016627169081192328),
-            (0.00787842934393132, 0.016618661858361694),
-            (0.007287605730252601, 0.016626658336252653),
+            (0.007878429336180253, 0.01661866185842964),
+            (0.007287605729648667, 0.016626658336388545),
         ],
-        [-713.5608657163018],
+        [-713.5608660722615],
     ),
 }
 # The explicit default estimator and the options object (same values as the keywords) are the
