@@ -24,7 +24,7 @@ __all__ = ["ZeroPhaseLowPass", "fast_length"]
 
 
 def fast_length(n: int) -> int:
-    """The smallest ``m >= n`` whose prime factors are 2, 3 and 5 (an FFT length numpy is fast at)."""
+    """The smallest ``m >= n`` whose prime factors are 2, 3 and 5 (FFT lengths numpy is fast at)."""
     best = 1
     while best < n:
         best *= 2
