@@ -5,12 +5,17 @@ friction 1.137 N·m on joints 1-4) behind the libfranka network protocol on a lo
 in a background thread of this process, and records the simulator's **true** joint positions
 (read from its MuJoCo data after every physics step, keyed by the robot time the state carries)
 so that safety can be checked on what the robot did rather than on what the controller saw.
+:class:`FrankaSimulatorProcess` serves the same simulator from a process of its own: in the
+controller's process the simulator shares the interpreter, so its clock slows with the
+controller and a busy machine shows few late cycles; in its own process it keeps the robot's
+time, as a real arm does, and the controller's late cycles are the machine's.
 franky-sim is imported when a simulator is built (``pip install 'panda-ilc[robot]'``).
 """
 
 from __future__ import annotations
 
 import ipaddress
+import multiprocessing
 import threading
 from collections.abc import Sequence
 from typing import Any
@@ -21,7 +26,7 @@ from numpy.typing import NDArray
 from panda_ilc_env.errors import InvalidOptionError, RobotUnavailableError
 from panda_ilc_env.task import START_QPOS
 
-__all__ = ["SIM_FRICTION", "FrankaSimulator"]
+__all__ = ["SIM_FRICTION", "FrankaSimulator", "FrankaSimulatorProcess"]
 
 SIM_FRICTION = 1.137
 """Dry friction (N·m) of joints 1-4 in franky-sim's FR3 model (``frictionloss``)."""
@@ -158,3 +163,121 @@ class FrankaSimulator:
         if self._sim is not None:
             self._sim.cleanup()
             self._sim = None
+
+
+def _serve(conn: Any, initial_qpos: NDArray[np.float64], host: str, realtime: bool) -> None:
+    """The child process of :class:`FrankaSimulatorProcess`: a simulator and its requests."""
+    sim = FrankaSimulator(initial_qpos.tolist(), host=host, realtime=realtime)
+    try:
+        sim.start()
+    except BaseException as exc:  # the parent re-raises it in its own words
+        conn.send(("error", f"{type(exc).__name__}: {exc}"))
+        return
+    conn.send(("ready", None))
+    try:
+        while True:
+            try:
+                request = conn.recv()
+            except EOFError:  # the parent is gone: nothing to serve
+                break
+            if request == "positions":
+                conn.send(("ok", sim.true_positions()))
+            elif request == "clear":
+                sim.clear_record()
+                conn.send(("ok", None))
+            elif request == "pause":
+                sim.pause()
+                conn.send(("ok", None))
+            else:  # "stop"
+                break
+    finally:
+        sim.stop()
+        conn.close()
+
+
+class FrankaSimulatorProcess(FrankaSimulator):
+    """:class:`FrankaSimulator` served from a process of its own (same arguments and methods).
+
+    The simulator's clock then does not slow with the controller: a controller that is late
+    misses the robot's cycles (franky holds the last torque, up to its 50 ms watchdog) as on a
+    real arm. The true positions are fetched from the child on request.
+    """
+
+    _START_TIMEOUT = 60.0
+    """Seconds the child may take to import franky-sim and bind its server."""
+
+    def __init__(
+        self,
+        initial_qpos: Sequence[float] | None = None,
+        *,
+        host: str = "127.0.0.1",
+        realtime: bool = True,
+    ) -> None:
+        super().__init__(initial_qpos, host=host, realtime=realtime)
+        self._conn: Any = None
+        self._proc: Any = None
+
+    def start(self) -> None:
+        """Spawn the simulator's process and wait until it serves."""
+        ctx = multiprocessing.get_context("spawn")  # no forked copy of this process's threads
+        self._conn, child = ctx.Pipe()
+        self._proc = ctx.Process(
+            target=_serve, args=(child, self.initial_qpos, self.host, self.realtime), daemon=True
+        )
+        self._proc.start()
+        child.close()
+        if not self._conn.poll(self._START_TIMEOUT):
+            self._kill()
+            raise RobotUnavailableError(
+                f"the simulator process did not start within {self._START_TIMEOUT:.0f} s"
+            )
+        try:
+            status, message = self._conn.recv()
+        except EOFError:  # the child died before it said anything (spawn runs __main__ again)
+            status, message = "error", (
+                "it exited at start-up (a script that starts it needs an "
+                "`if __name__ == '__main__':` guard)"
+            )
+        if status != "ready":
+            self._kill()
+            raise RobotUnavailableError(f"the simulator process failed to start: {message}")
+
+    def _ask(self, request: str) -> Any:
+        conn = self._conn
+        if conn is None:
+            raise RobotUnavailableError("the simulator process is not running (call start())")
+        conn.send(request)
+        _, value = conn.recv()
+        return value
+
+    def true_positions(self) -> tuple[NDArray[np.float64], NDArray[np.float64]]:
+        """Robot time (s) and true joint positions (rad, ``(N, 7)``), from the child."""
+        t, q = self._ask("positions")
+        return np.asarray(t, dtype=np.float64), np.asarray(q, dtype=np.float64).reshape(-1, 7)
+
+    def clear_record(self) -> None:
+        """Drop the child's recorded true positions."""
+        self._ask("clear")
+
+    def pause(self) -> None:
+        """Stop stepping and sending states (the robot goes silent, as on a lost link)."""
+        self._ask("pause")
+
+    def _kill(self) -> None:
+        proc = self._proc
+        if proc is not None:
+            proc.kill()
+            proc.join(5.0)
+        self._proc = None
+        self._conn = None
+
+    def stop(self) -> None:
+        """Stop the simulator and its process."""
+        conn = self._conn
+        if conn is not None:
+            try:
+                conn.send("stop")
+            except (BrokenPipeError, OSError):
+                pass
+            self._proc.join(10.0)
+        self._kill()

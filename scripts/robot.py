@@ -14,6 +14,11 @@ separates the effect of the robot loop's delay from franky-sim's friction. ``--h
 same iterations on a real arm after a confirmation prompt, with the user's own bound; it has no
 true-position check (the robot's own state is all there is).
 
+Timing faults: ``--sim-process`` serves the simulator from a process of its own (in this process
+it shares the interpreter, so its clock slows with the controller and a busy machine shows few
+late cycles), and ``--load N`` runs N busy processes beside the controller for the whole run;
+the late and missed cycles of each iteration are in the table.
+
 Prints the per-iteration table (RMSE, violations, late cycles, the filter's cost per cycle),
 saves the figure of the demo (``robot.png``) and writes ``robot.json`` (every row, the exact
 command, git commit, clean tree or not, machine, package versions) in ``--out``.
@@ -84,9 +89,35 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument(
         "--relative-dynamics-factor", type=float, default=0.2, help="speed of the reset motion"
     )
+    p.add_argument(
+        "--sim-process", action="store_true",
+        help="--sim only: serve the simulator from a process of its own (its clock then keeps "
+        "the robot's time while the controller is late, as on a real arm)",
+    )  # fmt: skip
+    p.add_argument(
+        "--load", type=int, default=0, metavar="N",
+        help="N busy processes competing for the CPU during the run (timing faults)",
+    )  # fmt: skip
     p.add_argument("--delay-check", action=argparse.BooleanOptionalAction, default=True)
     p.add_argument("--yes", action="store_true", help="skip the confirmation prompt (--host)")
     p.add_argument("--out", type=Path, default=Path("results/robot"))
+
+
+def _busy() -> None:  # pragma: no cover - runs in a child process
+    """Burn one core until terminated (``--load``)."""
+    while True:
+        pass
+
+
+def _start_load(n: int) -> list[Any]:
+    """``n`` busy processes at normal priority."""
+    import multiprocessing
+
+    ctx = multiprocessing.get_context("spawn")
+    procs = [ctx.Process(target=_busy, daemon=True) for _ in range(n)]
+    for p in procs:
+        p.start()
+    return procs
 
 
 def _program() -> str:
@@ -315,7 +346,7 @@ def summarise(record: dict[str, Any]) -> dict[str, Any]:
 def main(args: argparse.Namespace) -> int:
     """Run ``panda-ilc robot``; returns the exit status."""
     import panda_ilc_env
-    from panda_ilc_env.franka_sim import FrankaSimulator
+    from panda_ilc_env.franka_sim import FrankaSimulator, FrankaSimulatorProcess
     from safety_filter import DHICBFSafetyFilter
     from scripts.provenance import script_arguments
 
@@ -329,6 +360,12 @@ def main(args: argparse.Namespace) -> int:
         return 2
     if args.unfiltered_iterations and not args.sim:
         print("panda-ilc robot: --unfiltered-iterations is for --sim only", file=sys.stderr)
+        return 2
+    if args.sim_process and not args.sim:
+        print("panda-ilc robot: --sim-process is for --sim only", file=sys.stderr)
+        return 2
+    if args.load < 0:
+        print(f"panda-ilc robot: --load must be >= 0, got {args.load}", file=sys.stderr)
         return 2
     if args.host is not None:
         try:
@@ -367,12 +404,16 @@ def main(args: argparse.Namespace) -> int:
         "agent": args.agent,
         "push_fraction": args.push_fraction,
         "true_tolerance": TRUE_TOLERANCE,
+        "sim_process": bool(args.sim_process),
+        "load_processes": int(args.load),
     }
     rows: list[dict[str, Any]] = []
     history: list[dict[str, float]] = []
-    sim = FrankaSimulator(host=host) if args.sim else None
+    simulator = FrankaSimulatorProcess if args.sim_process else FrankaSimulator
+    sim = simulator(host=host) if args.sim else None
     if sim is not None:
         sim.start()
+    load = _start_load(args.load)
     start = time.perf_counter()
     try:
         inner = gym.make(
@@ -435,6 +476,8 @@ def main(args: argparse.Namespace) -> int:
                 )
         env.close()
     finally:
+        for p in load:
+            p.terminate()
         if sim is not None:
             sim.stop()
     record["rows"] = rows

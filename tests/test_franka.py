@@ -316,6 +316,47 @@ def test_cli_robot_sim_runs_its_own_simulator(tmp_path: Path) -> None:
 
 
 @needs_robot
+def test_cli_robot_sim_in_its_own_process_under_load_checks_the_true_position(
+    tmp_path: Path,
+) -> None:
+    """The simulator served from a child process (its clock keeps the robot's time) with a busy
+    process beside the controller: the true positions come back from the child and are
+    checked; the record says how it ran."""
+    import json
+
+    from scripts.cli import main
+
+    lock_path = Path(tempfile.gettempdir()) / "panda_ilc_franky_sim_127.0.0.1.lock"
+    argv = ["robot", "--sim", "--sim-process", "--load", "1", "--iterations", "1"]
+    argv += ["--push-iterations", "1", "--duration", "0.3", "--no-delay-check"]
+    argv += ["--out", str(tmp_path)]
+    with open(lock_path, "w") as lock:
+        fcntl.flock(lock, fcntl.LOCK_EX)
+        try:
+            assert main(argv) == 0
+        finally:
+            fcntl.flock(lock, fcntl.LOCK_UN)
+    record = json.loads((tmp_path / "robot.json").read_text())
+    assert record["sim_process"] is True and record["load_processes"] == 1
+    assert [r["phase"] for r in record["rows"]] == ["push", "mfipc"]
+    for row in record["rows"]:
+        # robot time runs on while the controller is late: at least one true sample per cycle
+        assert row["true_samples"] >= row["steps"] == 300
+
+
+def test_cli_robot_refuses_a_negative_load_and_sim_process_without_sim(
+    capsys: pytest.CaptureFixture[str],
+) -> None:
+    from scripts.cli import main
+
+    assert main(["robot", "--sim", "--load", "-1"]) == 2
+    assert "--load" in capsys.readouterr().err
+    argv = ["robot", "--host", "172.16.0.2", "--sim-process", "--torque-limit", "1"]
+    assert main([*argv, "--upper-bound", "0.1", "--yes"]) == 2
+    assert "--sim-process is for --sim only" in capsys.readouterr().err
+
+
+@needs_robot
 def test_abandoned_iteration_stops_the_motion_and_reruns_its_index(sim: Any) -> None:
     env = _make(duration=0.2)
     base = env.unwrapped
