@@ -355,12 +355,23 @@ def summarise(rows: Sequence[Mapping[str, Any]], meta: Mapping[str, Any]) -> dic
     if set(AGENT_SETS["estimator"]) <= {str(r["agent"]) for r in rows}:
         return estimator_summary(rows, meta)
     last = max(int(r["iteration"]) for r in rows)
+    # behind the filter ("rmse", "violations") and, when the run has both, without it
+    # ("unfiltered"); a run without the filter reports its own curves as "rmse"
+    filtered = [r for r in rows if r.get("filter") != "off"] or list(rows)
+    behind = {id(r) for r in filtered}
     rmse: dict[str, dict[str, float]] = {}
+    plain: dict[str, dict[str, float]] = {}
     for r in rows:
         if int(r["iteration"]) == last:
-            rmse.setdefault(str(r["scenario"]), {})[str(r["agent"])] = r["rmse_outside_conflict"]
-    summary = {"last_iteration": last, "violations": sum(int(r["violation_count"]) for r in rows),
-               "rmse": rmse}  # fmt: skip
+            into = rmse if id(r) in behind else plain
+            into.setdefault(str(r["scenario"]), {})[str(r["agent"])] = r["rmse_outside_conflict"]
+    summary: dict[str, Any] = {
+        "last_iteration": last,
+        "violations": sum(int(r["violation_count"]) for r in filtered),
+        "rmse": rmse,
+    }
+    if plain:
+        summary["unfiltered"] = plain
     verdicts = {}
     for agent, v in rmse.get("paper", {}).items():
         for name, target in (("target", 1e-3), ("stretch", 1e-4)):

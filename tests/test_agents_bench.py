@@ -133,3 +133,20 @@ def test_the_estimator_table_reads_the_marks_and_the_largest_movement_after_iter
         == "| none | paper | MFIPC, converging variant | 5.00e-4 | 3.33e-4 | 3 | 2 % | 0.05 % |"
     )
     assert lines[3] == "| none | paper | P-type ILC | 2.00e-3 | 2.00e-3 | 3 | — | — |"
+
+
+def test_the_summary_keeps_the_filtered_and_the_unfiltered_curves_apart() -> None:
+    from scripts.bench_mfipc import summarise
+
+    def row(filt: str, agent: str, it: int, rmse: float, viol: int) -> dict[str, object]:
+        return {"filter": filt, "agent": agent, "scenario": "seven_joints", "iteration": it,
+                "rmse_outside_conflict": rmse, "violation_count": viol}  # fmt: skip
+
+    rows = [row("off", "pd", 0, 1.0, 50), row("off", "pd", 1, 2.0, 50),
+            row("default", "pd", 0, 3.0, 0), row("default", "pd", 1, 4.0, 1)]  # fmt: skip
+    s = summarise(rows, {})["summary"]
+    assert s["rmse"] == {"seven_joints": {"pd": 4.0}}
+    assert s["unfiltered"] == {"seven_joints": {"pd": 2.0}}
+    assert s["violations"] == 1  # behind the filter only
+    alone = summarise(rows[:2], {})["summary"]  # a run without the filter: its own curves
+    assert alone["rmse"] == {"seven_joints": {"pd": 2.0}} and "unfiltered" not in alone
