@@ -37,6 +37,7 @@ from agents.law import PLAN_ONLY, FeedbackLaw
 from panda_ilc_env.wrappers import DecisionRate, DecisionTotals
 from safety_filter import fastpath
 from safety_filter.backends import FAST_EXTRA, numba_available
+from safety_filter.paper_step import PaperArrays
 from safety_filter.state import N_COUNTERS, PLAN_FIELDS, StepResult, StepTables
 
 __all__ = [
@@ -226,8 +227,14 @@ class _Run:
         self.observers = observers
         self.sim = K.Physics(es.model_address, es.data_address, es.dt, np.zeros(1))
         self.u_nom = np.zeros(n)
-        self.flat = np.zeros(9 * n)
-        self.active = np.zeros((2, n), dtype=np.bool_)
+        # the paper's readings (safety_filter.paper) run their own step on their own arrays
+        arrays = getattr(fs.core, "arrays", None) if fs is not None else None
+        self.paper = arrays if isinstance(arrays, PaperArrays) else None
+        if self.paper is not None:
+            self.flat, self.active = self.paper.flat, self.paper.active
+        else:
+            self.flat = np.zeros(9 * n)
+            self.active = np.zeros((2, n), dtype=np.bool_)
         if trace is None:
             self.trace = K.TraceArrays(
                 False, np.zeros((1, n)), np.zeros((1, n)), np.zeros(1, np.bool_),
@@ -254,6 +261,8 @@ class _Run:
                 self.flat, self.active,
             )  # fmt: skip
         # the wrappers in between are step-transparent: the filter sees the env's observation
+        if self.paper is not None:
+            return K.PaperFilterArgs(True, cols[0], fs.core.prepare(), self.flat, self.active)
         return K.FilterArgs(
             True, fs.core.measured_velocity, *cols, *fs.core.prepare(), self.flat, self.active
         )
@@ -266,7 +275,8 @@ class _Run:
             args = self._filter_args()
             k_in = k
             t0 = time.perf_counter_ns()
-            out = K.run_steps_compiled(
+            steps = K.run_steps_compiled if self.paper is None else K.run_steps_paper
+            out = steps(
                 k, stop, pending, self.sim, es.arrays, self.law, args, self.trace, self.u_nom
             )
             self.compiled_ns += time.perf_counter_ns() - t0

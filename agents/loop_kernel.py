@@ -12,6 +12,11 @@ It returns to Python when the loop reaches ``stop`` or a component needs Python:
 asks for a refit or an observer re-tune, the first step (MuJoCo's warning counters are read in
 Python), a divergence (MuJoCo reset its time), or a non-finite input without a filter.
 
+The same loop runs the paper's readings as printed (:mod:`safety_filter.paper`): compiled with
+its filter step bound to :func:`_paper_filtered`, over :class:`PaperFilterArgs`
+(:data:`run_steps_paper`, a variant of the one :func:`run_steps`,
+:func:`safety_filter.compilation.compiled` with ``bind``).
+
 Importing this module imports numba (through :mod:`panda_ilc_env.physics`).
 """
 
@@ -27,6 +32,7 @@ from panda_ilc_env.physics import Physics, physics_step
 from panda_ilc_env.stage import EnvArrays
 from panda_ilc_env.steps import apply_input, finite, record_sample
 from safety_filter.compilation import compiled
+from safety_filter.paper_step import PaperArrays, paper_step
 from safety_filter.state import COUNTERS, StepTables, config_of, joint_views, output_views
 from safety_filter.step import filter_step
 
@@ -35,9 +41,11 @@ __all__ = [
     "Exits",
     "FilterArgs",
     "LoopExit",
+    "PaperFilterArgs",
     "TraceArrays",
     "run_steps",
     "run_steps_compiled",
+    "run_steps_paper",
 ]
 
 
@@ -78,6 +86,18 @@ class FilterArgs(NamedTuple):
     """9n: the last step's record numbers (:class:`safety_filter.step.StepOutput`)."""
     active: NDArray[np.bool_]
     """(2, n) the last step's active rows."""
+
+
+class PaperFilterArgs(NamedTuple):
+    """The paper's readings' part of the loop (:data:`run_steps_paper`): the step's arrays
+    (:class:`safety_filter.paper_step.PaperArrays`) and where it reads q in the observation;
+    ``flat`` and ``active`` are the arrays' outputs (named as :class:`FilterArgs` names them)."""
+
+    enabled: bool
+    q_columns: NDArray[np.intp]
+    arrays: PaperArrays
+    flat: NDArray[np.float64]
+    active: NDArray[np.bool_]
 
 
 class TraceArrays(NamedTuple):
@@ -126,6 +146,18 @@ def _filtered(
         st, filt.counters, filt.sent, filt.tables, filt.record, config_of(filt.config),
         output_views(filt.flat, filt.active),
     )  # fmt: skip
+
+
+def _paper_filtered(
+    filt: PaperFilterArgs, row: NDArray[np.float32], u_nom: NDArray[np.float64], k: int
+) -> tuple[int, bool, bool, bool]:
+    """The paper's step on the law's input and the measured positions in ``row`` (nothing to
+    re-tune or refit within an iteration)."""
+    ar = filt.arrays
+    for j in range(u_nom.shape[0]):
+        ar.nominal[j] = u_nom[j]
+        ar.position[j] = np.float64(row[filt.q_columns[j]])
+    return paper_step(ar, k), False, False, False
 
 
 def run_steps(
@@ -196,3 +228,7 @@ def run_steps(
 
 run_steps_compiled = compiled(run_steps)
 """numba's compilation of :func:`run_steps` (and of every step it composes)."""
+
+run_steps_paper = compiled(run_steps, bind={"_filtered": _paper_filtered})
+""":func:`run_steps` compiled with the paper's step (:func:`_paper_filtered`, over
+:class:`PaperFilterArgs`) in place of the default filter's."""

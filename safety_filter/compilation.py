@@ -16,6 +16,11 @@ kernel it calls in *another* file would leave a stale cache. :func:`compiled` th
 cache of each function in a folder named by a fingerprint of the source of every kernel it
 reaches (their code objects as loaded), so an edit anywhere in a step's call tree compiles it
 afresh, and a process that still runs older code never shares a cache with newer code.
+
+Variants: ``compiled(f, bind={"name": g})`` compiles the same code object of ``f`` with its
+callee ``name`` bound to kernel ``g`` instead (for instance the fused loop with another filter's
+step): one more function, built and cached apart from ``compiled(f)`` (its own key in this
+process, its own fingerprint on disk).
 """
 
 from __future__ import annotations
@@ -25,7 +30,7 @@ import marshal
 import os
 import sys
 import types
-from collections.abc import Callable
+from collections.abc import Callable, Mapping
 from typing import Any, TypeVar
 
 from safety_filter.cache import cache_root
@@ -35,7 +40,7 @@ __all__ = ["compiled", "is_kernel", "kernel", "kernel_sources"]
 F = TypeVar("F", bound=Callable[..., Any])
 
 _KERNELS: dict[tuple[str, str], types.FunctionType] = {}
-_COMPILED: dict[tuple[str, str], Any] = {}
+_COMPILED: dict[tuple[Any, ...], Any] = {}
 
 
 def _key(f: types.FunctionType) -> tuple[str, str]:
@@ -66,20 +71,28 @@ def is_kernel(f: object) -> bool:
     return _KERNELS.get(_key(f)) is f or f.__module__.split(".")[0] in _PROJECT
 
 
-def _callees(f: types.FunctionType) -> dict[str, types.FunctionType]:
-    """The steps ``f`` calls by a global name (the names its code reads)."""
+def _callees(
+    f: types.FunctionType, bind: Mapping[str, types.FunctionType] | None = None
+) -> dict[str, types.FunctionType]:
+    """The steps ``f`` calls by a global name (the names its code reads), ``bind`` replacing
+    some of them."""
     out: dict[str, types.FunctionType] = {}
     for name in f.__code__.co_names:
         g = f.__globals__.get(name)
         if g is not f and isinstance(g, types.FunctionType) and is_kernel(g):
             out[name] = g
+    if bind:
+        out.update(bind)
     return out
 
 
-def kernel_sources(f: types.FunctionType) -> list[types.FunctionType]:
-    """``f`` and every kernel it reaches, in a stable order."""
-    seen: dict[tuple[str, str], types.FunctionType] = {}
-    todo = [f]
+def kernel_sources(
+    f: types.FunctionType, bind: Mapping[str, types.FunctionType] | None = None
+) -> list[types.FunctionType]:
+    """``f`` and every kernel it reaches (with ``f``'s callees replaced by ``bind``), in a
+    stable order."""
+    seen: dict[tuple[str, str], types.FunctionType] = {_key(f): f}
+    todo = list(_callees(f, bind).values())
     while todo:
         g = todo.pop()
         if _key(g) in seen:
@@ -89,13 +102,31 @@ def kernel_sources(f: types.FunctionType) -> list[types.FunctionType]:
     return [seen[k] for k in sorted(seen)]
 
 
-def _fingerprint(f: types.FunctionType) -> str:
+def _check_bind(f: types.FunctionType, bind: Mapping[str, Any]) -> dict[str, types.FunctionType]:
+    """``bind`` checked: each name a kernel ``f`` calls, each value a kernel."""
+    own = _callees(f)
+    for name, g in bind.items():
+        if name not in own:
+            raise TypeError(
+                f"{f.__qualname__} calls no kernel {name!r}; it calls: {', '.join(sorted(own))}"
+            )
+        if not isinstance(g, types.FunctionType) or not is_kernel(g):
+            raise TypeError(f"bind[{name!r}] = {g!r} is not a step function (a kernel)")
+    return dict(bind)
+
+
+def _fingerprint(
+    f: types.FunctionType, bind: Mapping[str, types.FunctionType] | None = None
+) -> str:
     """A hash of the code of ``f``'s call tree (the code objects in memory, not the files on
-    disk, which may have been edited since they were imported), numba's and Python's versions."""
+    disk, which may have been edited since they were imported), numba's and Python's versions;
+    a variant's bindings go in too."""
     import numba
 
     h = hashlib.sha256(f"{numba.__version__} {sys.version}".encode())
-    for g in kernel_sources(f):
+    for name, g in sorted((bind or {}).items()):
+        h.update(f"bind {name}={g.__module__}.{g.__qualname__}\n".encode())
+    for g in kernel_sources(f, bind):
         h.update(f"{g.__module__}.{g.__qualname__}\n".encode())
         # version 2: no back-references, whose use depends on reference counts (a key that
         # changed with what the process ran before, so another process missed the cache)
@@ -112,18 +143,25 @@ def _fingerprint(f: types.FunctionType) -> str:
     return h.hexdigest()[:16]
 
 
-def compiled(f: F) -> F:
+def compiled(f: F, bind: Mapping[str, Callable[..., Any]] | None = None) -> F:
     """numba's compilation of kernel ``f`` (nopython, ``nogil``, cached on disk), with the
     kernels it calls bound to their own compiled versions; built once per process.
 
+    Args:
+        f: the kernel.
+        bind: callee name -> kernel: a variant of ``f`` whose call of that name runs the other
+            kernel (compiled), keyed and cached apart from ``compiled(f)``.
+
     Raises:
         ImportError: numba is not installed.
-        TypeError: ``f`` is not a :func:`kernel`.
+        TypeError: ``f`` is not a :func:`kernel`; a name of ``bind`` is not a kernel ``f``
+            calls, or its value is not a kernel.
     """
     if not isinstance(f, types.FunctionType) or not is_kernel(f):
         raise TypeError(f"{f!r} is not a step function (a kernel)")
     fn = f
-    key = _key(fn)
+    binding = _check_bind(fn, bind) if bind else {}
+    key: tuple[Any, ...] = _key(fn) + tuple(sorted((name, *_key(g)) for name, g in binding.items()))
     done = _COMPILED.get(key)
     if done is not None:
         return done
@@ -131,7 +169,7 @@ def compiled(f: F) -> F:
 
     config: Any = numba.config  # CACHE_DIR is set from the environment at import
     namespace = dict(fn.__globals__)
-    for name, callee in _callees(fn).items():
+    for name, callee in _callees(fn, binding).items():
         namespace[name] = compiled(callee)
     clone = types.FunctionType(fn.__code__, namespace, fn.__name__, fn.__defaults__)
     clone.__qualname__, clone.__module__ = fn.__qualname__, fn.__module__
@@ -141,7 +179,7 @@ def compiled(f: F) -> F:
     try:
         if base is not None:
             # one folder per call-tree fingerprint: a stale tree is never loaded
-            config.CACHE_DIR = os.path.join(base, _fingerprint(fn))
+            config.CACHE_DIR = os.path.join(base, _fingerprint(fn, binding))
             dispatcher = numba.njit(cache=True, nogil=True)(clone)
         else:  # nowhere to write a cache: compile in memory only
             dispatcher = numba.njit(cache=False, nogil=True)(clone)

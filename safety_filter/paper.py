@@ -23,20 +23,35 @@ numbers and why); the project's filter is :class:`~safety_filter.core.DHICBFFilt
 
 from __future__ import annotations
 
-from collections import deque
-from collections.abc import Sequence
-from typing import Any
+from collections.abc import Callable, Sequence
+from typing import Any, NamedTuple
 
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
+from safety_filter.backends import awaits_compiled, compiled_state, resolve_backend
 from safety_filter.barrier import node_coefficients
-from safety_filter.core import FilterRecord, as_vector
+from safety_filter.core import STATUSES, FilterRecord, as_vector
 from safety_filter.data_model import IterationDataModel
 from safety_filter.errors import ConfigurationError, InvalidMeasurementError, InvalidNominalError
-from safety_filter.qp import solve_separable
+from safety_filter.paper_step import (
+    PAPER_STATE,
+    READING_ITERATION,
+    READING_TIME,
+    PaperArrays,
+    paper_step,
+    record_size,
+)
+from safety_filter.state import StepResult
 
-__all__ = ["PAPER_ALPHA", "READINGS", "PaperFilter", "PaperFilterFactory", "il_cbf"]
+__all__ = [
+    "PAPER_ALPHA",
+    "READINGS",
+    "PaperFilter",
+    "PaperFilterFactory",
+    "PaperStage",
+    "il_cbf",
+]
 
 READINGS: tuple[str, ...] = ("time", "iteration")
 """The readings of Δ in eq. 26: along the sample index or along iterations."""
@@ -77,6 +92,9 @@ class PaperFilter:
             :data:`PAPER_ALPHA` by default.
         ppd_options: keyword arguments of :class:`~safety_filter.data_model.PPDEstimator`
             (``psi_initial``, ``eta``, ``mu``, ``phi``; Table I by default).
+        backend: "auto", "python" or "numba" (:mod:`safety_filter.backends`): the step
+            (:func:`~safety_filter.paper_step.paper_step`) as written or compiled, the same
+            numbers bit for bit; on "numba" the fused loop (:mod:`agents.loop`) runs it too.
     """
 
     def __init__(
@@ -90,6 +108,7 @@ class PaperFilter:
         order: int = 2,
         alpha: float | Sequence[float] | None = None,
         ppd_options: dict[str, float] | None = None,
+        backend: str = "auto",
     ) -> None:
         if reading not in READINGS:
             raise ConfigurationError(
@@ -135,8 +154,20 @@ class PaperFilter:
                 f"unknown ppd_options {sorted(unknown)}; valid: eta, mu, phi, psi_initial"
             )
         IterationDataModel(1, 1, **self.ppd_options)  # validates the values now
+        self._backend = resolve_backend(backend)
+        # fastpath hook: compiling in the background; the compiled step from the first
+        # iteration start after it is ready
+        self._awaits_compiled = self._backend == "python" and awaits_compiled(backend)
+        self._step: Callable[[PaperArrays, int], int] = paper_step
+        if self._backend == "numba":
+            self._use_compiled_step()
         self.iteration_model: IterationDataModel | None = None
-        self._iter_y: deque[NDArray[np.float64]] = deque(maxlen=3)  # outputs of past iterations
+        self._state = np.zeros(len(PAPER_STATE), dtype=np.int64)
+        self._state[PAPER_STATE.reading] = READING_TIME if reading == "time" else READING_ITERATION
+        self._state[PAPER_STATE.order] = self.order
+        self._past = np.zeros((3, 1, n))  # outputs of past iterations, newest first
+        self._recorded = 0
+        self._fresh: tuple[NDArray[np.float64], NDArray[np.float64]] | None = None
         self.iteration = -1
         self.horizon: int | None = None
         self.infeasible_steps = 0
@@ -164,6 +195,12 @@ class PaperFilter:
             raise ConfigurationError(
                 "lower bound above upper bound somewhere: the safe set is empty"
             )
+        if self._awaits_compiled:  # fastpath hook: the compiled step once it is ready
+            state = compiled_state()
+            if state != "pending":
+                self._awaits_compiled = False
+                if state == "ready":
+                    self._use_compiled_step()
         self.iteration += 1
         self._running = True
         self._k_next = 0
@@ -171,6 +208,9 @@ class PaperFilter:
         self._traj_u = np.full((horizon, n), np.nan)
         if self.iteration_model is None:
             self.iteration_model = IterationDataModel(horizon, n, **self.ppd_options)
+            self._past = np.zeros((3, horizon + 1, n))
+            self._state[PAPER_STATE.horizon] = horizon
+        self._start_arrays()
 
     def end_iteration(self) -> None:
         """Store what was measured and applied: the data of eq. 17 and of the iteration axis."""
@@ -182,8 +222,14 @@ class PaperFilter:
         last = np.flatnonzero(np.isfinite(y).all(axis=1))
         if last.size:  # hold the last measurement to the end (an abandoned iteration)
             y[last[-1] + 1 :] = y[last[-1]]
-        self._iter_y.appendleft(y)
-        self.iteration_model.end_iteration(y, np.nan_to_num(self._traj_u, nan=0.0))
+        self._past[1:] = self._past[:-1].copy()
+        self._past[0] = y
+        self._recorded = min(self._recorded + 1, self._past.shape[0])
+        model = self.iteration_model
+        if model.y_prev is None and self._fresh is not None and not self._state[PAPER_STATE.fresh]:
+            # the first step filled the start pose at rest into the step's own tables
+            model.y_prev, model.u_prev = self._fresh[0].copy(), self._fresh[1].copy()
+        model.end_iteration(y, np.nan_to_num(self._traj_u, nan=0.0))
 
     def abandon_iteration(self) -> None:
         """Drop the running iteration: nothing of it is stored, the counter rolls back."""
@@ -191,24 +237,34 @@ class PaperFilter:
             self._running = False
             self.iteration -= 1
 
-    def _nodes(self, k: int, y: NDArray[np.float64]) -> tuple[NDArray[Any], ...]:
-        """The m+1 node outputs ``ys`` and their gains ``gs`` on u(k) (predicted ŷ = ys + gs u;
-        0 for recorded nodes) and the nodes' sample indices."""
+    def _start_arrays(self) -> None:
+        """The step's arrays for this iteration: eq. 3's tables (the model's, or before the first
+        iteration a table the first step fills with the start pose), the recorded iterations."""
         model = self.iteration_model
-        assert model is not None
-        model.start_iteration(y if k == 0 else self._traj_y[0])
-        m, n = self.order, self.n
-        ys, gs = np.empty((m + 1, n)), np.zeros((m + 1, n))
-        if self.reading == "time":
-            ys[0] = y
-            for p in range(1, m + 1):
-                ys[p], gs[p] = model.predict(k, p)
-            return ys, gs, k + np.arange(m + 1)
-        ys[0], gs[0] = model.predict(k, 1)
-        for p in range(1, m + 1):
-            # iteration i-p at k+1; before the first iteration: the start pose at rest
-            ys[p] = self._iter_y[p - 1][k + 1] if p - 1 < len(self._iter_y) else self._traj_y[0]
-        return ys, gs, np.full(m + 1, k + 1)
+        assert model is not None and self.horizon is not None
+        n, m, horizon = self.n, self.order, self.horizon
+        if self._fresh is None:
+            self._fresh = (np.empty((horizon + 1, n)), np.zeros((horizon, n)))
+            self._state[PAPER_STATE.fresh] = 1
+        y_prev, u_prev = (model.y_prev, model.u_prev) if model.y_prev is not None else self._fresh
+        assert u_prev is not None
+        self._state[PAPER_STATE.recorded] = self._recorded
+        c = np.ascontiguousarray
+        self.arrays = PaperArrays(
+            self._state, self._coef, self.u_min, self.u_max, c(self.upper), c(self.lower),
+            c(y_prev), c(u_prev), c(model.ppd.psi), self._past, self._traj_y, self._traj_u,
+            np.zeros(n), np.zeros(n), np.zeros((4, m + 1)), np.zeros(record_size(n, m)),
+            np.zeros((2, n), dtype=np.bool_),
+        )  # fmt: skip
+
+    def _record(self, flat: NDArray[np.float64], active: NDArray[np.bool_], worst: int) -> Any:
+        """The :class:`~safety_filter.core.FilterRecord` over a step's output arrays."""
+        n = self.n
+        return FilterRecord(
+            flat[n : 2 * n], flat[:n], flat[2 * n : 3 * n],
+            flat[3 * n :].reshape(self.order + 1, 2, n), active, STATUSES[worst], worst == 2,
+            "exact",
+        )  # fmt: skip
 
     def filter(
         self, k: int, nominal: ArrayLike, position: ArrayLike, velocity: ArrayLike | None = None
@@ -222,36 +278,86 @@ class PaperFilter:
         if k >= self.horizon:
             raise ConfigurationError(f"step k={k} is past the horizon T={self.horizon}")
         n = self.n
-        u_nom = np.array(as_vector(nominal, n, "nominal action", InvalidNominalError))
-        y = np.array(as_vector(position, n, "position", InvalidMeasurementError))
+        u_nom = as_vector(nominal, n, "nominal action", InvalidNominalError)
+        y = as_vector(position, n, "position", InvalidMeasurementError)
         if velocity is not None:
             as_vector(velocity, n, "velocity", InvalidMeasurementError)
-        self._traj_y[k] = y
-        ys, gs, idx = self._nodes(k, y)
-        i = np.clip(idx, 0, self.horizon)
-        up, lo = self.upper[i], self.lower[i]  # (m+1, n)
-        enabled = np.stack([np.isfinite(up).all(axis=0), np.isfinite(lo).all(axis=0)])
-        upf = np.where(np.isfinite(up), up, 0.0)
-        lof = np.where(np.isfinite(lo), lo, 0.0)
-        # node h affine in u: h_up = upf − (ys + gs u), h_lo = ys + gs u − lof; Γ_m = coef · h
-        hb = np.stack([upf - ys, ys - lof], axis=1)  # (m+1, 2, n)
-        b = np.tensordot(self._coef[-1], hb, axes=1)
-        gsum = np.tensordot(self._coef[-1], gs, axes=1)
-        sol = solve_separable(u_nom, np.stack([-gsum, gsum]), b, self.u_min, self.u_max, enabled)
-        u = sol.u
-        # Γ_0 … Γ_{m-1} at step k, the enforced Γ_m at the applied input
-        gu = gs * u
-        gam = np.tensordot(self._coef, np.stack([upf - ys - gu, ys + gu - lof], axis=1), axes=1)
-        gam[-1] = sol.residual
-        gam = np.where(enabled[None], gam, np.nan)
-        self._traj_u[k] = u
+        ar = self.arrays
+        ar.nominal[:], ar.position[:] = u_nom, y
+        worst = int(self._step(ar, k))
         self._k_next = k + 1
-        if sol.fallback:
+        if worst == 2:
             self.infeasible_steps += 1
-        rec = FilterRecord(
-            u_nom, u, u - u_nom, gam, sol.active, sol.status, sol.fallback, sol.solver
+        rec = self._record(ar.flat.copy(), ar.active.copy(), worst)
+        return rec.applied, rec
+
+    @property
+    def recorded_iterations(self) -> int:
+        """Earlier iterations whose outputs the iteration reading can use (0 … 3)."""
+        return self._recorded
+
+    @property
+    def backend(self) -> str:
+        """The implementation of the step in use: "python" or "numba" (a ``backend="auto"``
+        filter built while the steps compiled in the background changes to "numba" at an
+        iteration start once they are ready)."""
+        return self._backend
+
+    def _use_compiled_step(self) -> None:
+        from safety_filter.compilation import compiled
+
+        self._step = compiled(paper_step)
+        self._backend = "numba"
+
+    def fusion_stage(self) -> PaperStage | None:
+        """The step's hooks for a compiled control loop (:mod:`agents.loop`) from the next step
+        of the running iteration on, or None (backend "python", no iteration running, a
+        subclass with its own ``filter``). The loop runs :func:`paper_step` itself on
+        :attr:`arrays`."""
+        if self._backend != "numba" or not self._running:
+            return None
+        if type(self).filter is not PaperFilter.filter:
+            return None
+
+        def resume(k: int, infeasible: int) -> None:
+            self._k_next = k
+            self.infeasible_steps += infeasible
+
+        arrays = self.arrays
+        return PaperStage(
+            n=self.n,
+            k=int(self._k_next),
+            measured_velocity=False,
+            prepare=lambda: arrays,
+            absorb=lambda result: None,
+            record=lambda flat, active, result: self._record(flat, active, int(result.worst)),
+            resume=resume,
+            arrays=arrays,
         )
-        return u, rec
+
+
+class PaperStage(NamedTuple):
+    """What a compiled control loop needs from a :class:`PaperFilter` on the numba backend
+    (:meth:`PaperFilter.fusion_stage`; the fields of :class:`~safety_filter.core.FilterStage`
+    and the step's arrays)."""
+
+    n: int
+    """Joints."""
+    k: int
+    """The next step the filter expects."""
+    measured_velocity: bool
+    """False: eq. 3 reads positions only."""
+    prepare: Callable[[], PaperArrays]
+    """Before a run of compiled steps: the step's arrays."""
+    absorb: Callable[[StepResult], None]
+    """After one: nothing (the readings learn between iterations only)."""
+    record: Callable[[Any, Any, StepResult], FilterRecord]
+    """The :class:`FilterRecord` of a compiled step from its output arrays and result."""
+    resume: Callable[[int, int], None]
+    """Hand back at step k with the count of infeasible steps the compiled run took."""
+    arrays: PaperArrays
+    """:func:`~safety_filter.paper_step.paper_step`'s state (its ``flat`` and ``active`` are
+    the step's outputs)."""
 
 
 def il_cbf(
@@ -268,7 +374,9 @@ class PaperFilterFactory:
 
     def __init__(self, *, il_cbf: bool = False, **kwargs: Any) -> None:
         self.il_cbf, self.kwargs = il_cbf, kwargs
-        self(_Probe())  # validates the options now
+        self.backend: str = self(_Probe()).backend
+        """The backend of the filters it builds (read by the wrapper before its first reset);
+        validates the options now."""
 
     def __call__(self, base: Any) -> PaperFilter:
         tl = np.asarray(base.torque_limit, dtype=np.float64)

@@ -185,7 +185,7 @@ class SafetyFilterWrapper(gym.Wrapper[Any, Any, Any, Any]):
         does not say), known before the first reset builds the core."""
         if self.core is not None:
             return getattr(self.core, "backend", None)
-        return getattr(self, "_probe_backend", None)
+        return getattr(self, "_probe_backend", getattr(self._factory, "backend", None))
 
     def fusion_stage(self) -> WrapperStage | None:
         """This wrapper's part of a compiled control loop (:mod:`agents.loop`) from its next step

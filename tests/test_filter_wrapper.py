@@ -208,10 +208,10 @@ def test_filter_iteration_count_follows_the_env():
         _bang_infos(env, partial)  # iteration 1 abandoned
         assert env.core.iteration == env.unwrapped.iteration == 1
     psi_before = env.core.iteration_model.ppd.psi.copy()
-    y_stored = len(env.core._iter_y)
+    y_stored = env.core.recorded_iterations
     env.reset()
     assert env.core.iteration == env.unwrapped.iteration == 1
-    assert len(env.core._iter_y) == y_stored == 1  # only iteration 0 was stored
+    assert env.core.recorded_iterations == y_stored == 1  # only iteration 0 was stored
     np.testing.assert_array_equal(env.core.iteration_model.ppd.psi, psi_before)
     assert "episode_metrics" in _bang_infos(env, 50)[-1]  # iteration 1 complete
     assert not np.array_equal(env.core.iteration_model.ppd.psi, psi_before)  # eq. 17 ran
