@@ -27,8 +27,9 @@ __all__ = ["main", "run"]
 
 def run() -> None:
     """The filter's step alone, the fused loop with and without the filter (MFIPC, PD), the
-    filter's compiled step in the Python loop, and the RL env's compiled decision rate (plain
-    torque behind the filter, and the residual-PD law)."""
+    filter's compiled step in the Python loop, the fused loop with the paper's readings, and
+    the RL env's compiled decision rate (plain torque behind the filter, and the residual-PD
+    law)."""
     f = DHICBFFilter(1, 1e-3, -1.0, 1.0, backend="numba")
     f.start_iteration(1.0, -1.0)
     for k in range(3):
@@ -41,6 +42,15 @@ def run() -> None:
     for i in range(2):
         run_iteration(env, agent, seed=0 if i == 0 else None, backend="numba")
     run_iteration(env, agent, backend="python")
+    env.close()
+    # the paper's readings as printed (one step for every reading and order): the fused loop's
+    # variant and the step called from Python (the iteration's last step)
+    env = DHICBFSafetyFilter(
+        gym.make(panda_ilc_env.ENV_ID, duration=0.2), reading="time", backend="numba"
+    )
+    agent = MFIPCAgent(env)
+    for i in range(2):
+        run_iteration(env, agent, seed=0 if i == 0 else None, backend="numba")
     env.close()
     plain = gym.make(panda_ilc_env.ENV_ID, duration=0.2)
     for make in (MFIPCAgent, PDAgent):

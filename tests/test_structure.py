@@ -109,6 +109,7 @@ def test_modules_stay_readable(name: str) -> None:
         ("panda_ilc_env.steps", "apply_input"),
         ("panda_ilc_env.steps", "record_sample"),
         ("agents.law", "law_input"),
+        ("safety_filter.paper_step", "paper_step"),
     ],
 )
 def test_the_compiled_step_is_the_python_steps_own_code(module: str, function: str) -> None:
