@@ -62,9 +62,7 @@ def _synthetic(reading: str, order: int, backend: str, n: int = 2, iterations: i
     """Three iterations of 40 steps on a toy plant whose output moves with the input; random
     nominal inputs and measurement noise (seeded): rows bind, and the max-min fallback runs."""
     rng = np.random.default_rng(0)
-    f = PaperFilter(
-        n, 1e-3, -np.ones(n), np.ones(n), reading=reading, order=order, backend=backend
-    )
+    f = PaperFilter(n, 1e-3, -np.ones(n), np.ones(n), reading=reading, order=order, backend=backend)
     horizon = 40
     t = np.linspace(0, 1, horizon + 1)[:, None]
     up = 0.3 + 0.05 * np.sin(7 * t) + np.zeros((1, n))
