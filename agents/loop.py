@@ -230,6 +230,8 @@ class _Run:
         # the paper's readings (safety_filter.paper) run their own step on their own arrays
         arrays = getattr(fs.core, "arrays", None) if fs is not None else None
         self.paper = arrays if isinstance(arrays, PaperArrays) else None
+        # a filter model read before each step in compiled code (the oracle)
+        self.oracle = getattr(fs.core, "model_arrays", None) if fs is not None else None
         if self.paper is not None:
             self.flat, self.active = self.paper.flat, self.paper.active
         else:
@@ -263,9 +265,12 @@ class _Run:
         # the wrappers in between are step-transparent: the filter sees the env's observation
         if self.paper is not None:
             return K.PaperFilterArgs(True, cols[0], fs.core.prepare(), self.flat, self.active)
-        return K.FilterArgs(
+        args = K.FilterArgs(
             True, fs.core.measured_velocity, *cols, *fs.core.prepare(), self.flat, self.active
         )
+        if self.oracle is not None:
+            return K.OracleFilterArgs(True, args, self.oracle, self.flat, self.active)
+        return args
 
     def until(self, k: int, stop: int, pending: bool = False) -> tuple[int, int]:
         """Run from step k to sample ``stop`` (``pending``: sample k is not recorded yet);
@@ -275,7 +280,13 @@ class _Run:
             args = self._filter_args()
             k_in = k
             t0 = time.perf_counter_ns()
-            steps = K.run_steps_compiled if self.paper is None else K.run_steps_paper
+            steps = (
+                K.run_steps_paper
+                if self.paper is not None
+                else K.run_steps_oracle
+                if self.oracle is not None
+                else K.run_steps_compiled
+            )
             out = steps(
                 k, stop, pending, self.sim, es.arrays, self.law, args, self.trace, self.u_nom
             )

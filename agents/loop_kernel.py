@@ -15,7 +15,9 @@ Python), a divergence (MuJoCo reset its time), or a non-finite input without a f
 The same loop runs the paper's readings as printed (:mod:`safety_filter.paper`): compiled with
 its filter step bound to :func:`_paper_filtered`, over :class:`PaperFilterArgs`
 (:data:`run_steps_paper`, a variant of the one :func:`run_steps`,
-:func:`safety_filter.compilation.compiled` with ``bind``).
+:func:`safety_filter.compilation.compiled` with ``bind``), and the default filter on the
+privileged oracle, whose read of the live MuJoCo state runs before each step
+(:data:`run_steps_oracle`).
 
 Importing this module imports numba (through :mod:`panda_ilc_env.physics`).
 """
@@ -31,7 +33,9 @@ from agents.law import FeedbackLaw, law_input
 from panda_ilc_env.physics import Physics, physics_step
 from panda_ilc_env.stage import EnvArrays
 from panda_ilc_env.steps import apply_input, finite, record_sample
+from safety_filter.comparators import OracleArrays
 from safety_filter.compilation import compiled
+from safety_filter.oracle_step import oracle_read
 from safety_filter.paper_step import PaperArrays, paper_step
 from safety_filter.state import COUNTERS, StepTables, config_of, joint_views, output_views
 from safety_filter.step import filter_step
@@ -41,10 +45,12 @@ __all__ = [
     "Exits",
     "FilterArgs",
     "LoopExit",
+    "OracleFilterArgs",
     "PaperFilterArgs",
     "TraceArrays",
     "run_steps",
     "run_steps_compiled",
+    "run_steps_oracle",
     "run_steps_paper",
 ]
 
@@ -96,6 +102,18 @@ class PaperFilterArgs(NamedTuple):
     enabled: bool
     q_columns: NDArray[np.intp]
     arrays: PaperArrays
+    flat: NDArray[np.float64]
+    active: NDArray[np.bool_]
+
+
+class OracleFilterArgs(NamedTuple):
+    """The default filter on the privileged oracle (:data:`run_steps_oracle`): the filter's
+    arguments and the oracle's read (:class:`safety_filter.comparators.OracleArrays`), run
+    before each step; ``flat`` and ``active`` are the filter's."""
+
+    enabled: bool
+    base: FilterArgs
+    oracle: OracleArrays
     flat: NDArray[np.float64]
     active: NDArray[np.bool_]
 
@@ -158,6 +176,15 @@ def _paper_filtered(
         ar.nominal[j] = u_nom[j]
         ar.position[j] = np.float64(row[filt.q_columns[j]])
     return paper_step(ar, k), False, False, False
+
+
+def _oracle_filtered(
+    filt: OracleFilterArgs, row: NDArray[np.float32], u_nom: NDArray[np.float64], k: int
+) -> Any:
+    """The oracle's read of the live state, then the filter's step."""
+    base = filt.base
+    oracle_read(filt.oracle, joint_views(base.block), base.sent)
+    return _filtered(base, row, u_nom, k)
 
 
 def run_steps(
@@ -232,3 +259,7 @@ run_steps_compiled = compiled(run_steps)
 run_steps_paper = compiled(run_steps, bind={"_filtered": _paper_filtered})
 """:func:`run_steps` compiled with the paper's step (:func:`_paper_filtered`, over
 :class:`PaperFilterArgs`) in place of the default filter's."""
+
+run_steps_oracle = compiled(run_steps, bind={"_filtered": _oracle_filtered})
+""":func:`run_steps` compiled with the oracle's read before the default filter's step
+(:func:`_oracle_filtered`, over :class:`OracleFilterArgs`)."""

@@ -19,17 +19,18 @@ from agents.mfipc import MFIPCAgent
 from agents.pd import PDAgent
 from agents.sb3 import RLEnvConfig, make_rl_env
 from safety_filter import fastpath
+from safety_filter.comparators import OracleModelFactory
 from safety_filter.core import DHICBFFilter
-from safety_filter.wrapper import DHICBFSafetyFilter
+from safety_filter.wrapper import DHICBFSafetyFilter, SafetyFilterWrapper
 
 __all__ = ["main", "run"]
 
 
 def run() -> None:
     """The filter's step alone, the fused loop with and without the filter (MFIPC, PD), the
-    filter's compiled step in the Python loop, the fused loop with the paper's readings, and
-    the RL env's compiled decision rate (plain torque behind the filter, and the residual-PD
-    law)."""
+    filter's compiled step in the Python loop, the fused loop with the paper's readings and
+    with the oracle, and the RL env's compiled decision rate (plain torque behind the filter,
+    and the residual-PD law)."""
     f = DHICBFFilter(1, 1e-3, -1.0, 1.0, backend="numba")
     f.start_iteration(1.0, -1.0)
     for k in range(3):
@@ -47,6 +48,14 @@ def run() -> None:
     # variant and the step called from Python (the iteration's last step)
     env = DHICBFSafetyFilter(
         gym.make(panda_ilc_env.ENV_ID, duration=0.2), reading="time", backend="numba"
+    )
+    agent = MFIPCAgent(env)
+    for i in range(2):
+        run_iteration(env, agent, seed=0 if i == 0 else None, backend="numba")
+    env.close()
+    # the default filter on the privileged oracle: its read of MuJoCo before each step
+    env = SafetyFilterWrapper(
+        gym.make(panda_ilc_env.ENV_ID, duration=0.2), OracleModelFactory(backend="numba")
     )
     agent = MFIPCAgent(env)
     for i in range(2):

@@ -107,6 +107,9 @@ class FilterStage(NamedTuple):
     """The :class:`FilterRecord` of a compiled step from its output arrays and result."""
     resume: Callable[[int, int], None]
     """Hand back at step k with the count of infeasible steps the compiled run took."""
+    model_arrays: Any = None
+    """A model that reads its state before each step (``observes`` False) and can do so in
+    compiled code: its ``loop_arrays()`` (the oracle, :mod:`safety_filter.comparators`)."""
 
 
 class FilterRecord(NamedTuple):
@@ -715,7 +718,10 @@ class DHICBFFilter:
         wrapper passes it (``velocity != "estimated"``: measured, else estimated)."""
         if self._backend != "numba" or not self._running:
             return None
-        if type(self).filter is not DHICBFFilter.filter or not self.model.observes:
+        if type(self).filter is not DHICBFFilter.filter:
+            return None
+        loop_arrays = getattr(self.model, "loop_arrays", None)  # a model read compiled
+        if not self.model.observes and not callable(loop_arrays):
             return None
         if self.options.axis == "iteration":  # the step's positions are kept in Python
             return None
@@ -746,6 +752,7 @@ class DHICBFFilter:
             absorb=absorb,
             record=lambda flat, active, result: make_record(flat, active, int(result.worst)),
             resume=resume,
+            model_arrays=None if self.model.observes or loop_arrays is None else loop_arrays(),
         )
 
     def observe_next(self, position: ArrayLike) -> None:
