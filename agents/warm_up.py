@@ -54,13 +54,13 @@ def run() -> None:
         run_iteration(env, agent, seed=0 if i == 0 else None, backend="numba")
     env.close()
     # the default filter on the privileged oracle: its read of MuJoCo before each step
-    env = SafetyFilterWrapper(
+    oracle = SafetyFilterWrapper(
         gym.make(panda_ilc_env.ENV_ID, duration=0.2), OracleModelFactory(backend="numba")
     )
-    agent = MFIPCAgent(env)
+    agent = MFIPCAgent(oracle)
     for i in range(2):
-        run_iteration(env, agent, seed=0 if i == 0 else None, backend="numba")
-    env.close()
+        run_iteration(oracle, agent, seed=0 if i == 0 else None, backend="numba")
+    oracle.close()
     plain = gym.make(panda_ilc_env.ENV_ID, duration=0.2)
     for make in (MFIPCAgent, PDAgent):
         a = make(plain)
