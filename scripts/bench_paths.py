@@ -48,7 +48,6 @@ from __future__ import annotations
 
 import argparse
 import contextlib
-import copy
 import json
 import os
 import shutil
@@ -59,7 +58,6 @@ import tempfile
 import time
 from collections import defaultdict
 from collections.abc import Callable, Iterator, Sequence
-from importlib import metadata
 from pathlib import Path
 from typing import Any
 
@@ -101,41 +99,6 @@ GOALS = {
 }
 
 
-def _versions() -> dict[str, str | None]:
-    out: dict[str, str | None] = {}
-    for name in ("numba", "llvmlite", "stable-baselines3", "torch"):
-        try:
-            out[name] = metadata.version(name)
-        except metadata.PackageNotFoundError:
-            out[name] = None
-    return out
-
-
-# ---------------------------------------------------------------------------- the floor
-def rollout_floor(model: Any, qpos0: Any, idx: Any, torques: Any) -> tuple[float, Any]:
-    """The C rollout of ``torques`` (T, n) N·m on the controlled joints ``idx`` from rest at
-    ``qpos0``: (seconds, final qpos of those joints)."""
-    import mujoco
-    from mujoco import rollout
-
-    data = mujoco.MjData(model)
-    mujoco.mj_resetData(model, data)
-    data.qpos[:] = qpos0
-    mujoco.mj_forward(model, data)  # as the env's reset does
-    spec = mujoco.mjtState.mjSTATE_FULLPHYSICS
-    state0 = np.empty(mujoco.mj_stateSize(model, spec))
-    mujoco.mj_getState(model, data, state0, spec)
-    steps = torques.shape[0]
-    control = np.zeros((1, steps, model.nu))
-    control[0][:, idx] = torques
-    states = np.empty((1, steps, state0.size))
-    t0 = _now()
-    rollout.rollout(model, data, state0[None], control, state=states, nstep=steps)
-    elapsed = _now() - t0
-    qpos = states[0, -1, 1 : 1 + model.nq]  # FULLPHYSICS: time, qpos, qvel, ...
-    return elapsed, qpos[idx].copy()
-
-
 def _filtered_env(scenario: str, duration: float | None, **filter_kwargs: Any) -> Any:
     import gymnasium as gym
 
@@ -159,48 +122,27 @@ def _ensure_compiled() -> dict[str, Any]:
 
 # ---------------------------------------------------------------------------- rows
 def row_loop(scenario: str, iterations: int, duration: float | None) -> dict[str, Any]:
-    """Steady filtered MFIPC iterations against the C rollout of the same torques."""
-    from agents import MFIPCAgent, run_iteration
-    from agents.loop import loop_backend
+    """Steady filtered MFIPC iterations on the default path against the C rollout of the same
+    torques (:func:`scripts.bench_loop.measure` with the ``rollout`` floor, the first
+    iteration apart)."""
+    from scripts.bench_loop import measure
 
-    env = _filtered_env(scenario, duration)
-    base: Any = env.unwrapped
-    model = copy.deepcopy(base.model)
-    idx = np.asarray(base.joint_ids, dtype=np.intp) - 1
-    agent = MFIPCAgent(env)
-    loop_s, floor_s, diff = [], [], 0.0
-    first_s = None
-    choice = loop_backend(env, agent)
-    steps = 0
-    for i in range(iterations + 1):
-        t0 = _now()
-        run_iteration(env, agent, seed=0 if i == 0 else None)
-        elapsed = _now() - t0
-        rec = base.memory.last()
-        steps = int(rec.length)
-        f_s, q_end = rollout_floor(model, base.initial_qpos, idx, rec.input[:steps])
-        diff = max(diff, float(np.max(np.abs(q_end - rec.output[steps]))))
-        if i == 0:
-            first_s = elapsed  # the trial's first iteration (its set-up): reported apart
-            continue
-        loop_s.append(elapsed)
-        floor_s.append(f_s)
-    env.close()
-    ratios = [a / b for a, b in zip(loop_s, floor_s, strict=True)]
+    r = measure(scenario, "auto", iterations, duration, floors=("rollout",), warmup=1, now=_now)
+    loop_s, floor_s = r["per_iteration"]["loop_s"], r["per_iteration"]["rollout_s"]
     return {
         "scenario": scenario,
-        "n_joints": int(base.n_joints),
-        "loop": choice.backend,
-        "loop_reason": choice.reason,
-        "steps_per_iteration": steps,
-        "first_iteration_s": first_s,
-        "loop_s_median": statistics.median(loop_s),
-        "floor_s_median": statistics.median(floor_s),
-        "ratio_median": statistics.median(ratios),
+        "n_joints": r["n_joints"],
+        "loop": r["loop_backend"],
+        "loop_reason": r["loop_reason"],
+        "steps_per_iteration": r["steps_per_iteration"],
+        "first_iteration_s": r["first_iterations_s"][0],
+        "loop_s_median": r["loop_s_per_iteration_median"],
+        "floor_s_median": r["rollout_s_per_iteration_median"],
+        "ratio_median": r["ratio_to_rollout_median"],
         "above_floor_ms_per_joint": (statistics.median(loop_s) - statistics.median(floor_s))
         * 1e3
-        / int(base.n_joints),
-        "replay_max_abs_diff_rad": diff,
+        / r["n_joints"],
+        "replay_max_abs_diff_rad": r["replay_max_abs_diff_rad"],
         "per_iteration": {"loop_s": loop_s, "floor_s": floor_s},
     }
 
@@ -757,7 +699,6 @@ def main(argv: Sequence[str] | None = None) -> int:
 
     args_used = list(argv) if argv is not None else sys.argv[1:]
     meta = provenance(["python", "-m", "scripts.bench_paths", *args_used])
-    meta["versions"].update(_versions())
     rows: dict[str, Any] = {}
     compiled = _ensure_compiled()
     for row in a.rows:

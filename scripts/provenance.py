@@ -59,8 +59,8 @@ the command-line dispatcher): left out of the closure, so editing them stales no
 CODE_PATHS = (*PACKAGES, "checkpoints", "pyproject.toml")
 """What a clean tree means for a result: no change, staged or not, tracked or not, here."""
 _VERSIONED = (
-    "numpy", "mujoco", "gymnasium", "proxsuite", "numba", "stable-baselines3", "torch",
-    "franky-control", "franky-sim",
+    "numpy", "mujoco", "gymnasium", "proxsuite", "numba", "llvmlite", "stable-baselines3",
+    "torch", "franky-control", "franky-sim",
 )  # fmt: skip
 
 

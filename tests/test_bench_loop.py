@@ -1,5 +1,5 @@
-"""scripts/bench_loop.py on tiny sizes: the JSON it writes, the replay of the same torques, and
-the numba backend skipped with a reason when numba is absent."""
+"""scripts/bench_loop.py on tiny sizes: the result file it writes (what the pages render), the
+replays of the same torques, and the numba backend skipped with a reason when numba is absent."""
 
 from __future__ import annotations
 
@@ -32,6 +32,8 @@ def test_bench_loop_writes_both_backends_with_provenance(tmp_path: Path) -> None
         # both bare loops replayed the very trajectory the filtered loop produced
         assert r["replay_max_abs_diff_rad"] == 0.0
         assert len(r["per_iteration"]["compiled_bare_s"]) == 2
+        assert len(r["per_iteration"]["rollout_s"]) == 2  # MuJoCo's C rollout, the same torques
+        assert math.isfinite(r["ratio_to_rollout_median"])
         assert math.isfinite(r["ratio_median"]) and math.isfinite(r["ratio_total"])
         assert math.isfinite(r["ratio_to_compiled_bare_median"])
         # the filter is timed per step only on the Python loop
@@ -41,6 +43,18 @@ def test_bench_loop_writes_both_backends_with_provenance(tmp_path: Path) -> None
     assert prov["command"].startswith("python -m scripts.bench_loop --iterations 2")
     assert prov["versions"]["numba"] and prov["versions"]["mujoco"]
     assert data["numba_load_s"] is not None and data["skipped"] == []
+    # the result file the pages read: its name, the compiled loop's ratio and verdict, the table
+    assert data["schema"] == 1 and data["name"] == "loop"
+    fused = data["results"][2]["ratio_median"]
+    assert data["summary"] == {"iterations": 2, "numba": prov["versions"]["numba"],
+                               "ratio": {"paper": fused}}  # fmt: skip
+    assert data["verdicts"]["paper"]["threshold"] == 2.0
+    assert data["verdicts"]["paper"]["verdict"] == ("holds" if fused <= 2.0 else "fails")
+    table = data["tables"]["main"].splitlines()
+    assert table[0].startswith("| loop / bare `mj_step` | one joint (bare ")
+    assert [row.split(" | ")[0] for row in table[2:]] == [
+        "| Python step, Python loop", "| compiled step, Python loop", "| compiled loop"
+    ]  # fmt: skip
 
 
 def test_bench_loop_without_numba_skips_it_with_the_reason(tmp_path: Path, monkeypatch) -> None:
