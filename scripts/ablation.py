@@ -263,12 +263,11 @@ class ActionDelay(gym.Wrapper[Any, Any, Any, Any]):
 
 def _nominal(name: str, env: Any) -> Any:
     """The cell's agent: agents.PDAgent, agents.MFIPCAgent, or full torque toward the bound."""
-    from agents import CallableAgent, MFIPCAgent, PDAgent
+    from agents import CallableAgent
+    from agents.registry import make_agent
 
-    if name == "pd":
-        return PDAgent(env)
-    if name == "mfipc":
-        return MFIPCAgent(env)
+    if name in ("pd", "mfipc"):
+        return make_agent(name, env)
     if name == "bang":
         base = env.unwrapped
         task = base.task

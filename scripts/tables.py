@@ -10,13 +10,12 @@ from __future__ import annotations
 import csv
 import io
 import os
-from collections.abc import Callable, Iterable, Mapping, Sequence
+from collections.abc import Iterable, Mapping, Sequence
 from pathlib import Path
 from typing import Any
 
 __all__ = [
     "columns_of",
-    "markdown_records",
     "markdown_table",
     "read_csv",
     "where",
@@ -60,15 +59,6 @@ def markdown_table(header: Sequence[str], rows: Iterable[Sequence[Any]]) -> str:
     lines = ["| " + " | ".join(header) + " |", "|" + "---|" * len(header)]
     lines += ["| " + " | ".join(str(c) for c in r) + " |" for r in rows]
     return "\n".join(lines)
-
-
-def markdown_records(rows: Sequence[Mapping[str, Any]], fmt: Callable[[Any], str] = str) -> str:
-    """``rows`` (dicts) as a markdown table whose columns are every key (see :func:`columns_of`),
-    each value formatted by ``fmt`` (a missing one is empty); "" for no rows."""
-    if not rows:
-        return ""
-    keys = columns_of(rows)
-    return markdown_table(keys, ([fmt(r.get(k, "")) for k in keys] for r in rows))
 
 
 def _cell(value: str) -> Any:

@@ -38,27 +38,17 @@ AGENT_NAMES = ("mfipc", "ilc", "pd")
 """MFIPC (default variant), P-type ILC, and PD (no learning: the reference of a flat line)."""
 
 
-def _agent(name: str, env: Any) -> Any:
-    import agents
-
-    if name == "mfipc":
-        return agents.MFIPCAgent(env)
-    if name == "ilc":
-        return agents.ILCAgent(env)
-    if name == "pd":
-        return agents.PDAgent(env)
-    raise SystemExit(f"unknown agent {name!r}; known: {', '.join(AGENT_NAMES)}")
-
-
 def run_scenario(
     scenario: str, agent_names: Sequence[str], iterations: int, seed: int = 0
 ) -> dict[str, Any]:
-    """Run each agent behind the default filter on ``scenario``; both readings per iteration."""
+    """Run each agent (:func:`agents.registry.make_agent` names) behind the default filter on
+    ``scenario``; both readings per iteration."""
     import gymnasium as gym
 
     import panda_ilc_env  # noqa: F401  (registers PandaILC-v0)
     import safety_filter
     from agents.base import run_iteration
+    from agents.registry import make_agent
     from panda_ilc_env.best_safe import best_safe_for_env, tracking_metrics
 
     started = time.perf_counter()
@@ -67,7 +57,7 @@ def run_scenario(
     rows: list[dict[str, Any]] = []
     for name in agent_names:
         env = safety_filter.DHICBFSafetyFilter(gym.make("PandaILC-v0", scenario=scenario))
-        agent = _agent(name, env)
+        agent = make_agent(name, env)
         for i in range(iterations):
             metrics = run_iteration(env, agent, seed=seed if i == 0 else None)
             record = env.unwrapped.memory.last()
