@@ -51,7 +51,7 @@ import numpy as np
 
 import panda_ilc_env
 from agents import MFIPCAgent, run_iteration
-from safety_filter import DHICBFFilter, DHICBFSafetyFilter
+from safety_filter import DHICBFSafetyFilter
 from safety_filter.backends import FAST_EXTRA, numba_available
 
 __all__ = ["BACKENDS", "FLOORS", "SCENARIOS", "loop_table", "main", "measure", "rollout_floor"]
@@ -74,15 +74,12 @@ FLOORS = ("python", "compiled", "rollout")
 
 
 def _warm_numba() -> float:
-    """Load (or compile) the kernels outside the timed loops; seconds it took."""
+    """Load (or compile) every compiled path (:func:`agents.warm_up.run`, their one list) in this
+    process, outside the timed loops; seconds it took."""
+    from agents import warm_up
+
     t0 = time.perf_counter()
-    f = DHICBFFilter(1, 1e-3, -1.0, 1.0, backend="numba")
-    f.start_iteration(1.0, -1.0)
-    for k in range(3):
-        f.filter(k, np.zeros(1), np.zeros(1), np.zeros(1))
-    env = DHICBFSafetyFilter(gym.make(panda_ilc_env.ENV_ID, duration=0.5))
-    run_iteration(env, MFIPCAgent(env), seed=0, backend="numba")  # the fused loop's kernels
-    env.close()
+    warm_up.run()
     return time.perf_counter() - t0
 
 
