@@ -123,14 +123,9 @@ def _run(args: tuple[Any, ...]) -> tuple[float, float, dict[str, Any]]:
 
 def run(seed: int, cases: int, jobs: int, gr: Any, ir: Any) -> dict[str, Any]:
     """``cases`` cases of ``seed``: the counts, by input delay, and the 40 worst failures."""
-    work = [(seed, i, gr, ir) for i in range(cases)]
-    if jobs > 1:
-        from multiprocessing import get_context
+    from scripts.sweep import map_jobs
 
-        with get_context("spawn").Pool(jobs) as pool:
-            results = pool.map(_run, work, chunksize=4)
-    else:
-        results = [_run(j) for j in work]
+    results = list(map_jobs(_run, [(seed, i, gr, ir) for i in range(cases)], jobs))
     fails, by_delay = [], {d: [0, 0] for d in range(4)}
     for ex, tol, case in results:
         by_delay[case["delay"]][0] += 1

@@ -61,18 +61,6 @@ DT = 1e-3
 J0, UMAX, DAMPING, FRICTION = 0.63, 0.7, 0.1, 0.05
 
 
-def _default(n: int, delay: int) -> Any:
-    return DHICBFFilter(n, DT, -UMAX, UMAX)
-
-
-def _no_identify(n: int, delay: int) -> Any:
-    return DHICBFFilter(n, DT, -UMAX, UMAX, identify=False)
-
-
-def _known_delay(n: int, delay: int) -> Any:
-    return DHICBFFilter(n, DT, -UMAX, UMAX, input_delay=delay)
-
-
 def _paper(reading: str) -> Callable[[int, int], Any]:
     def build(n: int, delay: int) -> Any:
         from safety_filter.paper import PaperFilter
@@ -83,9 +71,9 @@ def _paper(reading: str) -> Callable[[int, int], Any]:
 
 
 FILTERS: dict[str, Callable[[int, int], Any]] = {
-    "default": _default,
-    "no_identify": _no_identify,
-    "known_delay": _known_delay,
+    "default": lambda n, delay: DHICBFFilter(n, DT, -UMAX, UMAX),
+    "no_identify": lambda n, delay: DHICBFFilter(n, DT, -UMAX, UMAX, identify=False),
+    "known_delay": lambda n, delay: DHICBFFilter(n, DT, -UMAX, UMAX, input_delay=delay),
     "paper_time": _paper("time"),
     "paper_iteration": _paper("iteration"),
 }
