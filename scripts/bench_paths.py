@@ -148,11 +148,13 @@ def row_loop(scenario: str, iterations: int, duration: float | None) -> dict[str
 
 
 class _Clock:
-    """Wall time and calls of methods wrapped on instances (benchmark instrumentation)."""
+    """Time (total and per call) and calls of methods wrapped on instances (benchmark
+    instrumentation)."""
 
     def __init__(self) -> None:
         self.s: dict[str, float] = defaultdict(float)
         self.n: dict[str, int] = defaultdict(int)
+        self.each: dict[str, list[float]] = defaultdict(list)
         self.inside: set[str] = set()
 
     def wrap(self, obj: Any, name: str, label: str) -> Callable[[], None]:
@@ -165,7 +167,8 @@ class _Clock:
             try:
                 return f(*a, **k)
             finally:
-                self.s[label] += _now() - t0
+                self.each[label].append(_now() - t0)
+                self.s[label] += self.each[label][-1]
                 self.n[label] += 1
                 self.inside.discard(label)
 
@@ -275,26 +278,13 @@ def row_filter_step(duration: float | None) -> dict[str, Any]:
     env = _filtered_env("seven_joints", duration)
     agent = MFIPCAgent(env)
     run_iteration(env, agent, seed=0, backend="python")
-    times: dict[str, list[float]] = {"filter": [], "env": []}
-
-    def timed(obj: Any, name: str, label: str) -> None:
-        f = getattr(obj, name)
-
-        def g(*a: Any, **k: Any) -> Any:
-            t = _now()
-            try:
-                return f(*a, **k)
-            finally:
-                times[label].append(_now() - t)
-
-        setattr(obj, name, g)
-
-    timed(env.core, "filter", "filter")
-    timed(env.env, "step", "env")
+    clock = _Clock()
+    clock.wrap(env.core, "filter", "filter")
+    clock.wrap(env.env, "step", "env")
     run_iteration(env, agent, backend="python")
     backend = env.core.backend
     env.close()
-    f, e = np.asarray(times["filter"]), np.asarray(times["env"])
+    f, e = np.asarray(clock.each["filter"]), np.asarray(clock.each["env"])
     return {
         "scenario": "seven_joints",
         "filter_backend": backend,
