@@ -284,6 +284,7 @@ class PandaILCEnv(gym.Env[NDArray[np.float32], NDArray[np.float32]]):
             joints=joint_ids,
             dt=self.dt,
             start_position=self.initial_qpos[self._idx],
+            constraints=base.constraints,
         )
         self.horizon = self.task.horizon
         self.preview_steps = previews

@@ -20,6 +20,7 @@ import numpy as np
 from numpy.typing import NDArray
 
 from panda_ilc_env.errors import InvalidTaskError, unknown_name_message
+from safety_filter.constraints import Constraint, HalfSpace
 
 __all__ = [
     "JOINT_LIMITS",
@@ -67,6 +68,9 @@ class Scenario:
     duration: float
     joints: tuple[int, ...]
     description: str = ""
+    constraints: tuple[Constraint, ...] = ()
+    """Task-space constraints on sites of the arm (:mod:`safety_filter.constraints`), kept by
+    ``DHICBFSafetyFilter`` beside the joint bounds."""
 
 
 @dataclass(frozen=True)
@@ -87,6 +91,8 @@ class TaskProfile:
     lower: NDArray[np.float64]
     conflict: NDArray[np.bool_] = field(repr=False)
     """True where the reference itself is outside the bounds (the paper's "conflict")."""
+    constraints: tuple[Constraint, ...] = ()
+    """The scenario's task-space constraints (:attr:`Scenario.constraints`)."""
 
     @property
     def n_joints(self) -> int:
@@ -192,6 +198,7 @@ def build_profile(
     joints: Sequence[int],
     dt: float,
     start_position: NDArray[np.float64],
+    constraints: Sequence[Constraint] = (),
 ) -> TaskProfile:
     """Sample and validate a task on the grid ``k * dt`` for ``k = 0 .. round(duration / dt)``.
 
@@ -204,6 +211,7 @@ def build_profile(
         joints: controlled joints, 1-based.
         dt: control period in s.
         start_position: start position of the controlled joints in rad, shape ``(n_joints,)``.
+        constraints: task-space constraints carried with the task (checked by the filter).
 
     Raises:
         InvalidTaskError: non-finite values, wrong shapes, ``lower > upper``, a reference that does
@@ -271,6 +279,7 @@ def build_profile(
         upper=up,
         lower=low,
         conflict=conflict,
+        constraints=tuple(constraints),
     )
 
 
@@ -349,6 +358,11 @@ class _PoseBound:
 
 _MULTI = (1, 4)
 _SEVEN = (1, 2, 3, 4, 5, 6, 7)
+_SEVEN_SWING = (0.5, 0.15, 0.3, 0.3, 0.4, 0.3, 0.5)
+"""The seven-joint swing (rad): its tool path (tcp) runs from (0.307, 0, 0.487) m at rest to
+(0.230, 0.373, 0.612) m at t = 5 s and back."""
+_SEVEN_WIDE_UP = _PoseBound(_SEVEN, tuple(a + 0.1 for a in _SEVEN_SWING))
+_SEVEN_WIDE_LOW = _PoseBound(_SEVEN, (-0.05,) * 7)
 
 SCENARIOS: dict[str, Scenario] = {
     s.name: s
@@ -412,13 +426,37 @@ SCENARIOS: dict[str, Scenario] = {
         ),
         Scenario(
             name="seven_joints",
-            reference=_pose_offsets(_SEVEN, (0.5, 0.15, 0.3, 0.3, 0.4, 0.3, 0.5)),
+            reference=_pose_offsets(_SEVEN, _SEVEN_SWING),
             upper_bound=_PoseBound(_SEVEN, (0.42, 0.12, 0.25, 0.25, 0.33, 0.25, 0.42)),
             lower_bound=_PoseBound(_SEVEN, (-0.05,) * 7),
             duration=10.0,
             joints=_SEVEN,
             description="All seven joints under torque control, each with an upper bound that cuts "
             "its swing and a lower bound 0.05 rad below the start.",
+        ),
+        Scenario(
+            name="wall",
+            reference=_pose_offsets(_SEVEN, _SEVEN_SWING),
+            upper_bound=_SEVEN_WIDE_UP,
+            lower_bound=_SEVEN_WIDE_LOW,
+            duration=10.0,
+            joints=_SEVEN,
+            description="The seven-joint swing with a wall at y = 0.25 m: the tool's path "
+            "passes it by up to 0.12 m from about 3.0 s to 7.0 s; the joint bounds (0.1 rad "
+            "beyond the swing, 0.05 rad below the start) do not cut the reference.",
+            constraints=(HalfSpace(normal=(0.0, 1.0, 0.0), offset=0.25, site="tcp"),),
+        ),
+        Scenario(
+            name="shelf",
+            reference=_pose_offsets(_SEVEN, _SEVEN_SWING),
+            upper_bound=_SEVEN_WIDE_UP,
+            lower_bound=_SEVEN_WIDE_LOW,
+            duration=10.0,
+            joints=_SEVEN,
+            description="The seven-joint swing under a shelf board at z = 0.56 m: the tool's "
+            "path rises past it by up to 0.05 m from about 2.8 s to 7.2 s; joint bounds as in "
+            '"wall".',
+            constraints=(HalfSpace(normal=(0.0, 0.0, 1.0), offset=0.56, site="tcp"),),
         ),
     ]
 }

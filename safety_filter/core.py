@@ -30,7 +30,7 @@ from __future__ import annotations
 
 import math
 import warnings
-from collections.abc import Callable
+from collections.abc import Callable, Sequence
 from typing import Any, NamedTuple
 
 import numpy as np
@@ -38,6 +38,7 @@ from numpy.typing import ArrayLike, NDArray
 
 from safety_filter.backends import awaits_compiled, compiled_state, resolve_backend
 from safety_filter.barrier import BrakingCurve
+from safety_filter.constraints import Constraint
 from safety_filter.envelope import StartCheck, check_start
 from safety_filter.errors import (
     ConfigurationError,
@@ -45,6 +46,7 @@ from safety_filter.errors import (
     InvalidNominalError,
     SafetyFilterWarning,
 )
+from safety_filter.kinematics import Kinematics
 from safety_filter.model import DataDrivenModel, JointModel, StepArrays
 from safety_filter.options import (
     ALPHA1_CHOICES,
@@ -55,7 +57,7 @@ from safety_filter.options import (
     VelocitySource,
     options_from,
 )
-from safety_filter.planning import EnvelopeCache
+from safety_filter.planning import EnvelopeCache, bounds_array, recedes, slope_table
 from safety_filter.state import (
     COUNTERS,
     CURVE_BRAKING,
@@ -65,6 +67,7 @@ from safety_filter.state import (
     output_views,
 )
 from safety_filter.step import filter_step, filter_step_arrays
+from safety_filter.task_stage import TaskSpaceInfo, make_stage
 
 __all__ = [
     "ALPHA1_CHOICES",
@@ -128,6 +131,8 @@ class FilterRecord(NamedTuple):
         status: "optimal" (a row binds), "unconstrained" or "infeasible" (fallback applied).
         fallback: True when the max-min fallback was applied (barrier and torque box conflict).
         solver: "exact" (the closed form; every row of this filter is separable).
+        task: what the task-space stage did (:class:`~safety_filter.task_stage.TaskSpaceInfo`:
+            each constraint's margin in m, the rows that acted), None without constraints.
     """
 
     nominal: NDArray[np.float64]
@@ -138,10 +143,12 @@ class FilterRecord(NamedTuple):
     status: str
     fallback: bool
     solver: str
+    task: TaskSpaceInfo | None = None
 
     def as_info(self) -> dict[str, Any]:
-        """The record as the ``info["safety_filter"]`` dict of the wrapper."""
-        return {
+        """The record as the ``info["safety_filter"]`` dict of the wrapper (with
+        ``"task_space"`` when the filter has constraints)."""
+        info = {
             "nominal": self.nominal,
             "applied": self.applied,
             "correction": self.correction,
@@ -151,6 +158,9 @@ class FilterRecord(NamedTuple):
             "fallback": self.fallback,
             "solver": self.solver,
         }
+        if self.task is not None:
+            info["task_space"] = self.task.as_info()
+        return info
 
 
 def make_record(flat: NDArray[np.float64], active: NDArray[np.bool_], worst: int) -> FilterRecord:
@@ -197,14 +207,6 @@ class PlantEstimate(NamedTuple):
     identified: NDArray[np.bool_]
 
 
-def _recedes(bound: NDArray[np.float64], sign: float) -> NDArray[np.bool_]:
-    """Per joint: whether the bound table (T+1, n) moves in direction ``sign`` (-1: falls, for
-    an upper bound; +1: rises, for a lower one) anywhere, so the joint must move away from it."""
-    with np.errstate(invalid="ignore"):
-        step = sign * np.diff(bound, axis=0)
-    return np.any(step > 0.0, axis=0)
-
-
 def as_vector(value: Any, n: int, what: str, error: type[Exception]) -> list[float]:
     """n finite real numbers as floats; anything else raises ``error`` naming the problem."""
     tv = type(value)
@@ -235,44 +237,6 @@ def as_vector(value: Any, n: int, what: str, error: type[Exception]) -> list[flo
     return [float(v) for v in x]
 
 
-def _bounds_array(value: Any, n: int, what: str, fill: float) -> NDArray[np.float64]:
-    """A bound as a (T+1, n) array (or (1, n) for constants)."""
-    if value is None:
-        return np.full((1, n), fill)
-    if isinstance(value, str | bytes | bool):
-        raise ConfigurationError(f"{what} must be None, numbers or an array, got {value!r}")
-    try:
-        arr = np.array(value, dtype=np.float64)
-    except (TypeError, ValueError):
-        raise ConfigurationError(
-            f"{what} must be None, a number, ({n},) constants or an array (T+1, {n}); got {value!r}"
-        ) from None
-    if arr.ndim == 0:
-        arr = np.full((1, n), float(arr))
-    elif arr.shape == (n,) and n > 1:
-        arr = arr[None, :]
-    elif arr.ndim == 1 and n == 1:
-        arr = arr[:, None]
-    if arr.ndim != 2 or arr.shape[1] != n or arr.shape[0] < 1:
-        raise ConfigurationError(
-            f"{what} must be None, a number, ({n},) constants or an array (T+1, {n}); got "
-            f"shape {arr.shape}"
-        )
-    if np.isnan(arr).any():
-        raise ConfigurationError(f"{what} contains NaN (use +inf/-inf for 'no bound')")
-    if (fill > 0 and np.isneginf(arr).any()) or (fill < 0 and np.isposinf(arr).any()):
-        raise ConfigurationError(f"{what} has an infinity of the wrong sign")
-    return arr
-
-
-def _slope_table(e: NDArray[np.float64], dt: float) -> NDArray[np.float64]:
-    """The backward slope (rad/s) of a bound table; 0 where it is not finite."""
-    with np.errstate(invalid="ignore"):
-        s = np.diff(e, axis=0, prepend=e[:1]) / dt
-    s[~np.isfinite(s)] = 0.0
-    return s
-
-
 class DHICBFFilter:
     """Model-free DHI-CBF safety filter (paper eqs. 26-30), safe under noisy, quantised and
     delayed sensing on plants it was not tuned for; gymnasium-free.
@@ -288,6 +252,10 @@ class DHICBFFilter:
         model: the joint model the rows are built on (:class:`~safety_filter.model.JointModel`);
             None builds the data-driven one from the options (the privileged MuJoCo oracle is
             :class:`~safety_filter.comparators.OracleModel`).
+        constraints: task-space constraints (:class:`~safety_filter.constraints.HalfSpace`,
+            ``Sphere``, ``Box``) kept beside the joint bounds (:mod:`safety_filter.task_stage`).
+        kinematics: with constraints, a :class:`~safety_filter.kinematics.Kinematics` (q, v ->
+            each site's p, J, J̇v, J̇) serving their sites.
     """
 
     def __init__(
@@ -299,6 +267,8 @@ class DHICBFFilter:
         *,
         options: FilterOptions | None = None,
         model: JointModel | None = None,
+        constraints: Sequence[Constraint] | None = None,
+        kinematics: Kinematics | None = None,
         **kwargs: Any,
     ) -> None:
         if isinstance(n_joints, bool) or not (
@@ -348,6 +318,7 @@ class DHICBFFilter:
         if getattr(self.model, "n", n) != n:
             raise ConfigurationError(f"model is for {self.model.n} joints, the filter for {n}")
         self.model.bind(self.arrays)
+        self.task_space = make_stage(constraints, kinematics, self.dt, self.u_min, self.u_max, opts)
         self._step: Callable[..., StepResult] = self._python_step
         if self._backend == "numba":
             self._use_compiled_step()
@@ -424,8 +395,8 @@ class DHICBFFilter:
                 ``horizon``).
         """
         n = self.n
-        up = _bounds_array(upper, n, "upper", math.inf)
-        lo = _bounds_array(lower, n, "lower", -math.inf)
+        up = bounds_array(upper, n, "upper", math.inf)
+        lo = bounds_array(lower, n, "lower", -math.inf)
         if up.shape[0] != lo.shape[0]:
             if up.shape[0] == 1:
                 up = np.broadcast_to(up, lo.shape).copy()
@@ -460,13 +431,15 @@ class DHICBFFilter:
             self._take_compiled_step()
         self._upper, self._lower = up, lo
         # fixed for the iteration: not recomputed by the re-plans after refits
-        self._recedes = (_recedes(up, -1.0), _recedes(lo, 1.0))
+        self._recedes = (recedes(up, -1.0), recedes(lo, 1.0))
         self.iteration += 1
         self._k_next = 0
         self._time = 0
         self._y_this = []
         self._running = True
         self.model.start_iteration(up.shape[0] if up.shape[0] > 1 else 20000)
+        if self.task_space is not None:  # the constraints sampled on the iteration's steps
+            self.task_space.start_iteration(horizon, up.shape[0])
         ar = self.arrays
         ar.new_pipe(max(self.options.max_input_delay, self.model.delay) + 2)
         self._plan()
@@ -562,7 +535,7 @@ class DHICBFFilter:
         self.envelope_upper, self.envelope_lower = e_up, e_lo
         if changed or self.arrays.envelope.shape[1] != e_up.shape[0]:
             self.arrays.set_tables(
-                e_up, _slope_table(e_up, self.dt), e_lo, _slope_table(e_lo, self.dt)
+                e_up, slope_table(e_up, self.dt), e_lo, slope_table(e_lo, self.dt)
             )
 
     def end_iteration(self) -> None:
@@ -575,6 +548,8 @@ class DHICBFFilter:
             self.arrays.previous = prev
             self.arrays.counters[COUNTERS.previous] = prev.shape[0]
             self._y_this = []
+        if self.task_space is not None:
+            self.task_space.end_iteration(self.model)
         if self.model.end_iteration():
             self._plan()
 
@@ -683,10 +658,13 @@ class DHICBFFilter:
         self.model.before_step(vs is not None)
         flat = np.empty(9 * n)
         active = np.empty((2, n), dtype=np.bool_)
-        result = self._step(flat, active)
+        if self.task_space is None:
+            result, task = self._step(flat, active), None
+        else:  # the joint rows' intervals, the task rows, one coupled QP
+            result, task = self.task_space.step(self.arrays, flat, active, self.model)
         self._absorb(result)
         rec = make_record(flat, active, int(result.worst))
-        return rec.applied, rec
+        return rec.applied, rec if task is None else rec._replace(task=task)
 
     def _python_step(self, flat: NDArray[np.float64], active: NDArray[np.bool_]) -> StepResult:
         ar = self.arrays
@@ -723,6 +701,8 @@ class DHICBFFilter:
         loop_arrays = getattr(self.model, "loop_arrays", None)  # a model read compiled
         if not self.model.observes and not callable(loop_arrays):
             return None
+        if self.task_space is not None:  # the task-space stage runs in Python
+            return None
         if self.options.axis == "iteration":  # the step's positions are kept in Python
             return None
         has_vs = self.options.velocity != "estimated"
@@ -758,7 +738,10 @@ class DHICBFFilter:
     def observe_next(self, position: ArrayLike) -> None:
         """Optional: the measurement after the last step of an iteration (completes the record
         used for identification; the wrapper passes it)."""
-        self.model.observe_next(as_vector(position, self.n, "position", InvalidMeasurementError))
+        y = as_vector(position, self.n, "position", InvalidMeasurementError)
+        self.model.observe_next(y)
+        if self.task_space is not None:
+            self.task_space.observe_next(y)
 
 
 class FilterFactory:
@@ -796,4 +779,9 @@ class FilterFactory:
                 and value > (0 if name == "input_delay" else 1)
             ):
                 opts = opts.replace(**{name: int(value)})
-        return DHICBFFilter(base.n_joints, base.dt, -tl, tl, options=opts)
+        return DHICBFFilter(base.n_joints, base.dt, -tl, tl, options=opts, **self.extra(base))
+
+    def extra(self, base: Any) -> dict[str, Any]:
+        """More arguments of the core built for ``base`` (a subclass: constraints and their
+        kinematics); none here."""
+        return {}

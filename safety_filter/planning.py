@@ -13,13 +13,15 @@ cached per joint and bound and recomputed only when the bound or the deceleratio
 from __future__ import annotations
 
 from collections.abc import Sequence
+from typing import Any
 
 import numpy as np
 from numpy.typing import NDArray
 
 from safety_filter.envelope import upper_envelope
+from safety_filter.errors import ConfigurationError
 
-__all__ = ["EnvelopeCache"]
+__all__ = ["EnvelopeCache", "bounds_array", "recedes", "slope_table"]
 
 
 class EnvelopeCache:
@@ -70,3 +72,50 @@ class EnvelopeCache:
         e_up, e_lo = np.stack(cols[0], axis=1), np.stack(cols[1], axis=1)
         self._last = (e_up, e_lo)
         return e_up, e_lo, True
+
+
+def recedes(bound: NDArray[np.float64], sign: float) -> NDArray[np.bool_]:
+    """Per joint: whether the bound table (T+1, n) moves in direction ``sign`` (-1: falls, for
+    an upper bound; +1: rises, for a lower one) anywhere, so the joint must move away from it."""
+    with np.errstate(invalid="ignore"):
+        step = sign * np.diff(bound, axis=0)
+    return np.any(step > 0.0, axis=0)
+
+
+def slope_table(e: NDArray[np.float64], dt: float) -> NDArray[np.float64]:
+    """The backward slope (rad/s) of a bound table; 0 where it is not finite."""
+    with np.errstate(invalid="ignore"):
+        s = np.diff(e, axis=0, prepend=e[:1]) / dt
+    s[~np.isfinite(s)] = 0.0
+    return s
+
+
+def bounds_array(value: Any, n: int, what: str, fill: float) -> NDArray[np.float64]:
+    """A bound as a (T+1, n) array (or (1, n) for constants); bad forms raise
+    :class:`~safety_filter.errors.ConfigurationError`."""
+    if value is None:
+        return np.full((1, n), fill)
+    if isinstance(value, str | bytes | bool):
+        raise ConfigurationError(f"{what} must be None, numbers or an array, got {value!r}")
+    try:
+        arr = np.array(value, dtype=np.float64)
+    except (TypeError, ValueError):
+        raise ConfigurationError(
+            f"{what} must be None, a number, ({n},) constants or an array (T+1, {n}); got {value!r}"
+        ) from None
+    if arr.ndim == 0:
+        arr = np.full((1, n), float(arr))
+    elif arr.shape == (n,) and n > 1:
+        arr = arr[None, :]
+    elif arr.ndim == 1 and n == 1:
+        arr = arr[:, None]
+    if arr.ndim != 2 or arr.shape[1] != n or arr.shape[0] < 1:
+        raise ConfigurationError(
+            f"{what} must be None, a number, ({n},) constants or an array (T+1, {n}); got "
+            f"shape {arr.shape}"
+        )
+    if np.isnan(arr).any():
+        raise ConfigurationError(f"{what} contains NaN (use +inf/-inf for 'no bound')")
+    if (fill > 0 and np.isneginf(arr).any()) or (fill < 0 and np.isposinf(arr).any()):
+        raise ConfigurationError(f"{what} has an infinity of the wrong sign")
+    return arr

@@ -21,11 +21,18 @@ import numpy as np
 from gymnasium import spaces
 from numpy.typing import NDArray
 
+from safety_filter.constraints import Constraint, validate_constraints
 from safety_filter.core import DHICBFFilter, FilterFactory, FilterStage
 from safety_filter.errors import ConfigurationError, InvalidNominalError
 from safety_filter.options import OPTION_NAMES
 
-__all__ = ["DHICBFSafetyFilter", "SafetyFilterWrapper", "WrapperStage"]
+__all__ = [
+    "ConstrainedFilterFactory",
+    "DHICBFSafetyFilter",
+    "SafetyFilterWrapper",
+    "WrapperStage",
+    "env_kinematics",
+]
 
 _perf_counter = time.perf_counter  # bound once: step() calls it twice per step
 
@@ -236,14 +243,77 @@ class SafetyFilterWrapper(gym.Wrapper[Any, Any, Any, Any]):
         self._n_times = 0
 
 
+def env_kinematics(base: Any, constraints: tuple[Constraint, ...]) -> Any:
+    """The kinematics of an unwrapped PandaILC env's MuJoCo model for the constraints' sites
+    (:class:`panda_ilc_env.kinematics.MujocoKinematics`; the joints the env does not control at
+    its holding pose ``initial_qpos``).
+
+    Raises:
+        ConfigurationError: a site the model does not have (the message lists the model's
+            sites), an env without a MuJoCo model.
+    """
+    model = getattr(base, "model", None)
+    if model is None or not hasattr(model, "nsite"):
+        raise ConfigurationError(
+            f"task-space constraints need the env's MuJoCo model; {type(base).__name__} has "
+            "none: build safety_filter.DHICBFFilter(..., constraints=..., kinematics=...) with "
+            "the arm's own kinematics"
+        )
+    sites = [model.site(i).name for i in range(model.nsite)]
+    for c in constraints:
+        if c.site not in sites:
+            raise ConfigurationError(
+                f"{c!r}: the env's model has no site {c.site!r}; its sites: "
+                + ", ".join(s for s in sites if s)
+            )
+    from panda_ilc_env.kinematics import MujocoKinematics
+
+    joints = [f"joint{j}" for j in base.joint_ids]
+    needed = tuple(dict.fromkeys(c.site for c in constraints))
+    return MujocoKinematics(model, joints, base.initial_qpos, needed)
+
+
+class ConstrainedFilterFactory(FilterFactory):
+    """:class:`~safety_filter.core.FilterFactory` of a :class:`DHICBFFilter` with task-space
+    constraints and the env's kinematics (:func:`env_kinematics`).
+
+    Args:
+        constraints: the constraints; None: the scenario's (``env.unwrapped.task.constraints``,
+            none for most scenarios); ``[]``: none, even where the scenario has some.
+        **kwargs: options of the core.
+    """
+
+    def __init__(self, constraints: Any = None, **kwargs: Any) -> None:
+        super().__init__(DHICBFFilter, **kwargs)
+        self.constraints = None if constraints is None else validate_constraints(constraints)
+
+    def constraints_of(self, base: Any) -> tuple[Constraint, ...]:
+        """The constraints a core for ``base`` keeps (given, else the scenario's)."""
+        if self.constraints is not None:
+            return self.constraints
+        return validate_constraints(getattr(getattr(base, "task", None), "constraints", ()) or ())
+
+    def extra(self, base: Any) -> dict[str, Any]:
+        cons = self.constraints_of(base)
+        if not cons:
+            return {}
+        return {"constraints": cons, "kinematics": env_kinematics(base, cons)}
+
+
 class DHICBFSafetyFilter(SafetyFilterWrapper, gym.utils.RecordConstructorArgs):
     """The DHI-CBF safety filter as a gymnasium wrapper; the box is the env's action space.
 
     Args:
         env: a PandaILC-v0 env (possibly wrapped).
+        constraints: task-space constraints kept beside the task's joint bounds
+            (:class:`~safety_filter.constraints.HalfSpace`, ``Sphere``, ``Box``; sites of the
+            env's MJCF, "tcp" by default); None: the scenario's (``"wall"``, ``"table"``), ``[]``:
+            none. ``info["safety_filter"]["task_space"]`` then reports each constraint's margin
+            (m) and which rows acted.
         reading: None (default) for :class:`~safety_filter.core.DHICBFFilter`; "time"
             (eq. 26 as printed) or "iteration" (Δ along iterations) for the paper's method as
-            printed, :class:`~safety_filter.paper.PaperFilter`, kept for comparison.
+            printed, :class:`~safety_filter.paper.PaperFilter`, kept for comparison (no
+            task-space constraints).
         **kwargs: options of the chosen core (see their docstrings); unknown ones raise
             :class:`~safety_filter.errors.ConfigurationError` listing the valid ones.
     """
@@ -251,15 +321,23 @@ class DHICBFSafetyFilter(SafetyFilterWrapper, gym.utils.RecordConstructorArgs):
     def __init__(
         self,
         env: gym.Env[Any, Any],
+        constraints: Any = None,
         *,
         reading: str | None = None,
         **kwargs: Any,
     ) -> None:
-        gym.utils.RecordConstructorArgs.__init__(self, reading=reading, **kwargs)
+        gym.utils.RecordConstructorArgs.__init__(
+            self, constraints=constraints, reading=reading, **kwargs
+        )
         if reading is None:
             _check_options(OPTION_NAMES, kwargs, env)
-            factory: Any = FilterFactory(DHICBFFilter, **kwargs)
+            factory: Any = ConstrainedFilterFactory(constraints, **kwargs)
         else:
+            if constraints:
+                raise ConfigurationError(
+                    "task-space constraints need the default filter (reading=None), not the "
+                    f"paper's method as printed (reading={reading!r})"
+                )
             from safety_filter.paper import READINGS, PaperFilter, PaperFilterFactory
 
             if reading not in READINGS:
