@@ -51,9 +51,9 @@ class TaskSpaceInfo(NamedTuple):
         margin: (C,) each constraint's distance β(t_k) − φ at the measured position (m; the
             smallest over a box's sides; negative: past it).
         acted: (C,) whether any row of the constraint (its barrier or its pull row) bound the
-            input at this step.
+            input at this step (moved it off the nominal clipped to the joint intervals).
         row_margin: (R,) every row's margin (m), constraint-major.
-        row_active: (R,) whether each row's barrier or pull row binds.
+        row_active: (R,) whether each row's barrier or pull row acted.
         status: the coupled QP's "unconstrained", "optimal" or "infeasible" (max-min fallback).
         solver: "exact" (closed forms), "proxsuite" or "maxmin".
         prior: whether the rows used the data model's prior (G not identified yet).
@@ -257,7 +257,15 @@ class TaskSpaceStage:
             self.rows.plan(self.rows.evaluate(k, y, *state, self.gains).capacity)
         rs = self.rows.evaluate(k, y, *state, self.gains)
         u_ref = sent[:, 0].copy()
-        sol = self.qp.solve(st.nominal.copy(), u_ref, lo, hi, rs.g_lo, rs.g_hi, rs.room, rs.basis)
+        # a row no input moves (zero coefficients: the site cannot move along it, e.g. a box's
+        # vertical sides for a planar arm) is reported, not enforced
+        live = np.abs(rs.g_lo).sum(axis=1) + np.abs(rs.g_hi).sum(axis=1) > 0.0
+        sol = self.qp.solve(
+            st.nominal.copy(), u_ref, lo, hi, rs.g_lo[live], rs.g_hi[live], rs.room[live],
+            rs.basis,
+        )  # fmt: skip
+        binds = np.zeros(live.shape[0], dtype=bool)
+        binds[live] = sol.active
         out = output_views(flat, active)
         out.applied[:] = sol.u
         moved = sol.u != self._u
@@ -276,7 +284,10 @@ class TaskSpaceStage:
         if self.gains.record(y, sol.u):
             self._plan = True
         r = self.rows.n_rows
-        row_active = sol.active[:r] | sol.active[r:]
+        # a row acted where it binds at an answer it moved off the nominal
+        if sol.status == "unconstrained":
+            binds[:] = False
+        row_active = binds[:r] | binds[r:]
         info = TaskSpaceInfo(
             np.minimum.reduceat(rs.margin, self._starts),
             np.logical_or.reduceat(row_active, self._starts),
