@@ -111,7 +111,7 @@ def test_a_random_draw_under_pd_tracking() -> None:
 
 def test_bad_constraints_and_kinematics_raise_the_packages_errors() -> None:
     base = gym.make("PandaILC-v0", scenario="seven_joints", duration=1.0)
-    with pytest.raises(ConfigurationError, match="its sites: .*flange.*tcp"):
+    with pytest.raises(ConfigurationError, match=r"its sites: .*flange.*tcp"):
         DHICBFSafetyFilter(base, constraints=[HalfSpace((1, 0, 0), 0.4, site="wrist")])
     with pytest.raises(ConfigurationError, match="HalfSpace, Sphere or Box"):
         DHICBFSafetyFilter(base, constraints=["a wall"])
@@ -126,7 +126,7 @@ def test_bad_constraints_and_kinematics_raise_the_packages_errors() -> None:
         DHICBFFilter(2, 1e-3, -1.0, 1.0, kinematics=kin)
     with pytest.raises(ConfigurationError, match="for 2 joints, the filter for 3"):
         DHICBFFilter(3, 1e-3, -1.0, 1.0, constraints=[HalfSpace((1, 0, 0), 0.4)], kinematics=kin)
-    with pytest.raises(ConfigurationError, match="unknown site 'tcp'.*kinematics' sites: tip"):
+    with pytest.raises(ConfigurationError, match=r"unknown site 'tcp'.*kinematics' sites: tip"):
         DHICBFFilter(2, 1e-3, -1.0, 1.0, constraints=[HalfSpace((1, 0, 0), 0.4)], kinematics=kin)
     with pytest.raises(ConfigurationError, match="empty"):
         DHICBFFilter(2, 1e-3, -1.0, 1.0, constraints=[], kinematics=kin)
