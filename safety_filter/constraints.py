@@ -233,9 +233,7 @@ class HalfSpace(Constraint):
 
     def __repr__(self) -> str:
         off = "<callable>" if callable(self.offset) else f"{self.offset!r}"
-        return (
-            f"HalfSpace(normal={tuple(np.round(self.normal, 6))}, offset={off}, site={self.site!r})"  # type: ignore[arg-type]
-        )
+        return f"HalfSpace(normal={_plain(self.normal)}, offset={off}, site={self.site!r})"
 
 
 @dataclass(frozen=True, eq=False)
@@ -298,7 +296,7 @@ class Sphere(Constraint):
 
     def __repr__(self) -> str:
         return (
-            f"Sphere(center={tuple(self.center)}, radius={self.radius!r}, site={self.site!r}, "  # type: ignore[arg-type]
+            f"Sphere(center={_plain(self.center)}, radius={self.radius!r}, site={self.site!r}, "
             f"keep={self.keep!r})"
         )
 
@@ -365,11 +363,16 @@ class Box(Constraint):
         return np.repeat(self._beta[:, None], t.size, axis=1)  # type: ignore[attr-defined]
 
     def __repr__(self) -> str:
-        return f"Box(lower={tuple(self.lower)}, upper={tuple(self.upper)}, site={self.site!r})"  # type: ignore[arg-type]
+        return f"Box(lower={_plain(self.lower)}, upper={_plain(self.upper)}, site={self.site!r})"
 
 
 TaskConstraint = HalfSpace | Sphere | Box
 """The task-space constraints of this module."""
+
+
+def _plain(v: ArrayLike) -> tuple[float, ...]:
+    """A vector as a tuple of plain floats rounded to 1e-6 (for the reprs)."""
+    return tuple(float(x) for x in np.round(np.asarray(v, dtype=np.float64), 6))
 
 
 def validate_constraints(constraints: object) -> tuple[Constraint, ...]:
