@@ -15,9 +15,11 @@ After every step the tcp's true position is read from the simulator's state (a p
 ``MjData`` at its ``qpos``, ``mj_kinematics``). Reported per iteration: samples past 1e-4 m of
 the constraint, the largest excursion (m; negative: the closest approach), the closest approach
 where the reference goes beyond the constraint (m; "not frozen" is ≤ 5 mm), samples past 1e-4
-rad of the joint bounds, the episode's RMS tracking error (rad) and the filter's fallback
-steps. The figure plots the tool's coordinate along the constraint's normal against time, for
-the reference, the first and the last iteration of each variant (first agent of the list).
+rad of the joint bounds, the episode's RMS tracking error (rad, the env's ``rmse``), the RMS
+joint error outside the task-space conflict (rad, over the steps where the reference's tool is
+inside the constraint) and the filter's fallback steps. The figure plots the tool's coordinate
+along the constraint's normal against time, for the reference, the first and the last
+iteration of each variant (first agent of the list).
 
 Usage::
 
@@ -100,6 +102,7 @@ def run_trial(
         margins = np.empty(u.horizon)
         joint = np.empty(u.horizon)
         phi = np.empty(u.horizon)
+        err = np.empty(u.horizon)
         fallback = [0]
 
         def cb(
@@ -107,6 +110,7 @@ def run_trial(
             margins: NDArray[np.float64] = margins,
             joint: NDArray[np.float64] = joint,
             phi: NDArray[np.float64] = phi,
+            err: NDArray[np.float64] = err,
             fallback: list[int] = fallback,
         ) -> None:
             k = r.step
@@ -116,6 +120,7 @@ def run_trial(
             margins[k] = _margins(con, p, (k + 1) * u.dt)
             phi[k] = float(con.geometry(p, np.zeros(3), 0.0).phi[0])
             qn = u.data.qpos[idx]
+            err[k] = float(np.sum((qn - u.task.reference[k + 1]) ** 2))
             joint[k] = max(np.max(qn - u.task.upper[k + 1]), np.max(u.task.lower[k + 1] - qn))
             sf = r.info.get("safety_filter")
             if sf is not None:
@@ -132,6 +137,9 @@ def run_trial(
                 "closest_where_reference_beyond_m": closest,
                 "joint_past_1e-4_rad": int((joint > 1e-4).sum()),
                 "rms_error_rad": float(metrics.get("rmse", math.nan)),
+                "rms_error_outside_task_conflict_rad": float(
+                    np.sqrt(np.mean(err[~beyond]) / idx.size)
+                ),
                 "fallback_steps": fallback[0],
                 "phi": phi[::10].tolist(),
             }
@@ -180,8 +188,8 @@ def _table(runs: list[dict[str, Any]]) -> str:
     rows = [
         "| scenario | agent | variant | iteration | past 1e-4 m | largest excursion (m) | "
         "closest where the reference is beyond (m) | joint past 1e-4 rad | RMS error (rad) | "
-        "fallbacks |",
-        "|---|---|---|---|---|---|---|---|---|---|",
+        "RMS error outside the conflict (rad) | fallbacks |",
+        "|---|---|---|---|---|---|---|---|---|---|---|",
     ]
     for r in runs:
         for i, it in enumerate(r["iterations"]):
@@ -189,6 +197,7 @@ def _table(runs: list[dict[str, Any]]) -> str:
                 f"| {r['scenario']} | {r['agent']} | {r['variant']} | {i} | {it['past_1e-4_m']} | "
                 f"{it['worst_m']:.4f} | {it['closest_where_reference_beyond_m']:.4f} | "
                 f"{it['joint_past_1e-4_rad']} | {it['rms_error_rad']:.4f} | "
+                f"{it['rms_error_outside_task_conflict_rad']:.4f} | "
                 f"{it['fallback_steps']} |"
             )
     return "\n".join(rows)
