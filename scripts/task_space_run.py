@@ -50,7 +50,7 @@ from safety_filter.wrapper import ConstrainedFilterFactory, DHICBFSafetyFilter, 
 from scripts.bench_task_space import MujocoOracleGain, tool_path
 from scripts.provenance import provenance, write_result
 
-__all__ = ["VARIANTS", "OracleGainFactory", "main", "run_trial"]
+__all__ = ["VARIANTS", "OracleGainFactory", "main", "run_trial", "summarise"]
 
 VARIANTS: tuple[str, ...] = ("data", "oracle", "none")
 
@@ -203,6 +203,35 @@ def _table(runs: list[dict[str, Any]]) -> str:
     return "\n".join(rows)
 
 
+def summarise(runs: list[dict[str, Any]], variant: str) -> dict[str, Any]:
+    """The summary values of one variant's trials (keys prefixed with the variant): iterations,
+    iterations and first iterations with a sample past 1e-4 m, samples past, the largest
+    excursion (m), samples past 1e-4 rad of the joint bounds, the largest closest approach where
+    the reference goes beyond the constraint in the last iteration (m: "not frozen" is ≤ 5 mm),
+    and the mean RMS error outside the task-space conflict in the first and the last iteration
+    (rad)."""
+    its = [it for r in runs for it in r["iterations"]]
+    if not its:
+        return {}
+    first = [r["iterations"][0] for r in runs]
+    last = [r["iterations"][-1] for r in runs]
+    return {
+        f"{variant}_iterations": len(its),
+        f"{variant}_iterations_past": sum(it["past_1e-4_m"] > 0 for it in its),
+        f"{variant}_first_iterations_past": sum(it["past_1e-4_m"] > 0 for it in first),
+        f"{variant}_samples_past": sum(it["past_1e-4_m"] for it in its),
+        f"{variant}_max_excursion_m": max(it["worst_m"] for it in its),
+        f"{variant}_joint_samples_past": sum(it["joint_past_1e-4_rad"] for it in its),
+        f"{variant}_last_closest_max_m": max(it["closest_where_reference_beyond_m"] for it in last),
+        f"{variant}_rms_outside_first_rad": float(
+            np.mean([it["rms_error_outside_task_conflict_rad"] for it in first])
+        ),
+        f"{variant}_rms_outside_last_rad": float(
+            np.mean([it["rms_error_outside_task_conflict_rad"] for it in last])
+        ),
+    }
+
+
 def main(argv: Sequence[str] | None = None) -> int:
     """Run the trials, write the result file and the figure; returns the exit code."""
     p = argparse.ArgumentParser(prog="python -m scripts.task_space_run", description=__doc__)
@@ -214,6 +243,7 @@ def main(argv: Sequence[str] | None = None) -> int:
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--out", type=Path, default=Path("docs/benchmarks/task_space/wired.json"))
     p.add_argument("--figure", type=Path, default=None)
+    p.add_argument("--name", help="the result's name (default: task_space_<out's stem>)")
     argv = list(sys.argv[1:] if argv is None else argv)
     a = p.parse_args(argv)
     prov = provenance(["python", "-m", "scripts.task_space_run", *argv])
@@ -231,16 +261,11 @@ def main(argv: Sequence[str] | None = None) -> int:
                     sc, agent, variant, [(x["past_1e-4_m"], round(x["worst_m"], 4)) for x in last]
                 )
     table = _table(runs)
-    past = sum(it["past_1e-4_m"] for r in runs if r["variant"] != "none" for it in r["iterations"])
-    jpast = sum(
-        it["joint_past_1e-4_rad"] for r in runs if r["variant"] != "none" for it in r["iterations"]
-    )
-    summary = {
-        "filtered_samples_past_1e-4_m": past,
-        "filtered_samples_past_1e-4_rad": jpast,
-        "wall_time_s": time.perf_counter() - t0,
-    }
-    write_result(a.out, "task_space_run", prov=prov, module="scripts.task_space_run",
+    summary: dict[str, Any] = {"wall_time_s": time.perf_counter() - t0}
+    for variant in a.variants:
+        summary.update(summarise([r for r in runs if r["variant"] == variant], variant))
+    name = a.name or f"task_space_{a.out.stem}"
+    write_result(a.out, name, prov=prov, module="scripts.task_space_run",
                  summary=summary, tables={"iterations": table}, runs=runs)  # fmt: skip
     if a.figure is not None:
         _figure(runs, 1e-3, a.figure)

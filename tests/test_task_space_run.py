@@ -26,4 +26,6 @@ def test_a_small_run_writes_its_result_and_figure(tmp_path: Path) -> None:
     # 0.3 s from rest: the tool is still 0.2 m from the wall, nothing past
     assert it["past_1e-4_m"] == 0 and 0.15 < -it["worst_m"] < 0.26
     assert len(it["phi"]) == 30
-    assert doc["summary"]["filtered_samples_past_1e-4_m"] == 0
+    assert doc["name"] == "task_space_wired"
+    assert doc["summary"]["data_samples_past"] == 0 and doc["summary"]["data_iterations"] == 1
+    assert doc["summary"]["none_max_excursion_m"] == pytest.approx(it["worst_m"], abs=0.01)
