@@ -234,9 +234,12 @@ class FrankaSimulatorProcess(FrankaSimulator):
         try:
             status, message = self._conn.recv()
         except EOFError:  # the child died before it said anything (spawn runs __main__ again)
-            status, message = "error", (
-                "it exited at start-up (a script that starts it needs an "
-                "`if __name__ == '__main__':` guard)"
+            status, message = (
+                "error",
+                (
+                    "it exited at start-up (a script that starts it needs an "
+                    "`if __name__ == '__main__':` guard)"
+                ),
             )
         if status != "ready":
             self._kill()
