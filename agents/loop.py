@@ -257,7 +257,10 @@ class _Run:
         if fs is None:
             d2, d1 = np.zeros((1, 1)), np.zeros(1)
             d3 = np.zeros((1, 1, 1))
-            tables = StepTables(d3, d3, d2, np.zeros((2, PLAN_FIELDS, 1)), np.zeros(1, np.int64))
+            tables = StepTables(
+                d3, d3, d2, np.zeros((2, PLAN_FIELDS, 1)), np.zeros(1, np.int64),
+                np.zeros((2, 1, 1, 1)),
+            )  # fmt: skip
             return K.FilterArgs(
                 False, False, *cols, d2, np.zeros(N_COUNTERS, np.int64), d2, tables, d2, d1,
                 self.flat, self.active,

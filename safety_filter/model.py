@@ -28,6 +28,7 @@ from safety_filter.estimation import (
 )
 from safety_filter.options import FilterOptions
 from safety_filter.state import (
+    AHEAD,
     COUNTERS,
     N_CONFIG,
     N_COUNTERS,
@@ -40,7 +41,35 @@ from safety_filter.state import (
     joint_views,
 )
 
-__all__ = ["DataDrivenModel", "JointModel", "StepArrays"]
+__all__ = ["DataDrivenModel", "JointModel", "StepArrays", "ahead_minima"]
+
+
+def _window_min(x: NDArray[np.float64], width: int) -> NDArray[np.float64]:
+    """``out[i] = min(x[i : i + width])`` along axis 0 for every i with a full window (van Herk /
+    Gil-Werman: prefix and suffix minima in blocks of ``width``, O(len) for any width)."""
+    m = x.shape[0]
+    blocks = -(-m // width)
+    pad = np.full((blocks * width - m, *x.shape[1:]), np.inf)
+    b = np.concatenate([x, pad]).reshape(blocks, width, *x.shape[1:])
+    pre = np.minimum.accumulate(b, axis=1).reshape(blocks * width, *x.shape[1:])
+    suf = np.minimum.accumulate(b[:, ::-1], axis=1)[:, ::-1].reshape(blocks * width, *x.shape[1:])
+    count = m - width + 1
+    return np.minimum(suf[:count], pre[width - 1 : width - 1 + count])
+
+
+def ahead_minima(bound: NDArray[np.float64]) -> NDArray[np.float64]:
+    """The look-ahead table of one row's bound ``(T+1, n)`` (rad): ``(len(AHEAD), T+1, n)``, at
+    interval g and sample i the smallest bound sample over ``i + AHEAD[g] … i + AHEAD[g+1]``
+    (the last interval: from ``i + AHEAD[-1]`` on), the last sample held beyond the table."""
+    rows = bound.shape[0]
+    ext = np.concatenate([bound, np.repeat(bound[-1:], AHEAD[-1] + 1, axis=0)])
+    out = np.empty((len(AHEAD), rows, bound.shape[1]))
+    for g in range(len(AHEAD) - 1):
+        lo, hi = AHEAD[g], AHEAD[g + 1]
+        out[g] = _window_min(ext[lo : lo + rows + hi - lo], hi - lo + 1)[:rows]
+    tail = np.minimum.accumulate(ext[::-1], axis=0)[::-1]
+    out[-1] = tail[AHEAD[-1] : AHEAD[-1] + rows]
+    return out
 
 
 class StepArrays:
@@ -71,6 +100,7 @@ class StepArrays:
         self.previous = np.zeros((1, n))
         self.plans = np.zeros((2, PLAN_FIELDS, n))
         self.codes = np.zeros(n, dtype=np.int64)
+        self.ahead = np.zeros((2, len(AHEAD), 1, n))
         self.record = np.zeros((2, 0))
         self.step_config = config
         self.config = np.array([float(x) for x in config], dtype=np.float64)
@@ -79,7 +109,9 @@ class StepArrays:
     @property
     def tables(self) -> StepTables:
         """The step's tables and scratch as they are now (a re-plan may replace them)."""
-        return StepTables(self.envelope, self.slope, self.previous, self.plans, self.codes)
+        return StepTables(
+            self.envelope, self.slope, self.previous, self.plans, self.codes, self.ahead
+        )
 
     def arrays(self) -> tuple[Any, ...]:
         """``(block, counters, sent, tables, record, config)``: the compiled step's arguments
@@ -88,7 +120,10 @@ class StepArrays:
 
     def snapshot(self) -> dict[str, NDArray[Any]]:
         """Copies of every array of the step's state, by name (to compare or keep)."""
-        names = ("block", "counters", "sent", "envelope", "slope", "previous", "plans", "codes")
+        names = (
+            "block", "counters", "sent", "envelope", "slope", "previous", "plans", "codes",
+            "ahead",
+        )  # fmt: skip
         out = {name: getattr(self, name).copy() for name in names}
         out["record"], out["config"] = self.record.copy(), self.config.copy()
         return out
@@ -113,6 +148,11 @@ class StepArrays:
         self.envelope[0], self.slope[0] = upper, upper_slope
         np.negative(lower, out=self.envelope[1])
         np.negative(lower_slope, out=self.slope[1])
+        ahead = (len(AHEAD), *shape[1:])
+        if self.ahead.shape[1:] != ahead:
+            self.ahead = np.empty((2, *ahead))
+        for r in range(2):
+            self.ahead[r] = ahead_minima(self.envelope[r])
 
     def __getstate__(self) -> dict[str, Any]:
         state = self.__dict__.copy()

@@ -27,6 +27,7 @@ from numpy.typing import NDArray
 from safety_filter.compilation import kernel
 
 __all__ = [
+    "AHEAD",
     "COUNTERS",
     "CURVE_BRAKING",
     "CURVE_LINEAR",
@@ -47,6 +48,12 @@ __all__ = [
     "output_views",
 ]
 
+
+AHEAD = (1, 2, 3, 5, 8, 13, 21, 34, 55, 89, 144, 233, 377, 610, 987, 1597, 2584)
+"""The look-ahead grid (steps) of the viability credit (:func:`safety_filter.step.viable_room`):
+interval g covers the leads ``AHEAD[g] … AHEAD[g+1]`` from the sample after the input acts, the
+last one every lead from ``AHEAD[-1]`` on; ``StepTables.ahead`` holds each row's smallest bound
+sample over each interval."""
 
 CURVE_BRAKING = 0
 """α_1 is the braking curve ``sqrt(2a(h + h_0)) − sqrt(2a h_0)``."""
@@ -264,6 +271,9 @@ class RowPlan(NamedTuple):
     """The acceleration change the row allows (rad/s²)."""
     limit: float
     """The bound on ``s·u`` (N·m) the row leaves (+inf: none)."""
+    credit: float
+    """The viability credit β (rad/s) in Γ_1: what the bound's known future adds to the
+    braking curve's straight-line extrapolation of it (0: none)."""
 
 
 @kernel
@@ -324,11 +334,12 @@ class StepTables(NamedTuple):
     """(2, PLAN_FIELDS, n) the rows' plans of the step."""
     codes: NDArray[np.int64]
     """(n,) each joint's QP code of the step."""
+    ahead: NDArray[np.float64]
+    """(2, len(AHEAD), T+1, n): per row (mirrored like ``envelope``) and look-ahead interval g,
+    the smallest bound sample over the leads ``AHEAD[g] … AHEAD[g+1]`` from each sample (the
+    last interval: every lead from ``AHEAD[-1]`` on; the last sample held beyond the table)."""
 
 
 PLAN_FIELDS = len(RowPlan._fields)
 """Entries of a row's plan in the ``plans`` array ``(2, PLAN_FIELDS, n)``."""
 
-
-PLAN_FIELDS = len(RowPlan._fields)
-"""Entries of a row's plan in the ``plans`` array ``(2, PLAN_FIELDS, n)``."""

@@ -27,6 +27,7 @@ from numpy.typing import NDArray
 from safety_filter.compilation import kernel
 from safety_filter.qp import balance_rows, project_interval
 from safety_filter.state import (
+    AHEAD,
     COUNTERS,
     CURVE_LINEAR,
     PLAN_FIELDS,
@@ -60,6 +61,7 @@ __all__ = [
     "plan_of",
     "row_plan",
     "uncertainty",
+    "viability_speed",
 ]
 
 
@@ -286,11 +288,13 @@ def held_room(
     g1: float,
     cfg: StepConfig,
     x_top: float,
+    credit: float,
 ) -> float:
     """The largest acceleration change x (rad/s², up to ``x_top``) after which the barrier
     still holds while the input is held for up to ``cfg.max_hold`` periods:
     ``Γ_1(j) ≥ (1 − α_2 dt)^j Γ_1(0)`` at the held steps j checked, with the state (q, v, a)
-    after the pipe, the bound ``e`` and its slope ``s`` at those steps (mirrored coordinates).
+    after the pipe, the bound ``e`` and its slope ``s`` at those steps (mirrored coordinates),
+    Γ_1 counting the step's viability ``credit`` (rad/s) throughout.
     Γ_1(j) falls as x grows, so each j is a bisection; j runs over 1, 2, 3, 5, 8, … and the
     longest hold, where the held motion turns."""
     dt = cfg.dt
@@ -300,7 +304,7 @@ def held_room(
     j = 1
     prev = 1
     while True:
-        need = g1 * rho**j if g1 > 0.0 else g1
+        need = (g1 * rho**j if g1 > 0.0 else g1) - credit
         lo_x, hi_x = x_lo, x_hi
         for _ in range(48):
             x = 0.5 * (lo_x + hi_x)
@@ -322,6 +326,56 @@ def held_room(
 
 
 @kernel
+def viability_speed(
+    ahead: NDArray[np.float64],
+    envelope: NDArray[np.float64],
+    r: int,
+    j: int,
+    i0: int,
+    q: float,
+    decel: float,
+    dt: float,
+) -> float:
+    """The largest speed (rad/s, mirrored: toward the bound) from which braking at ``decel``
+    (rad/s²) keeps the position ``q`` (rad) below row r's bound at every later sample:
+    ``min over τ > 0 of (e(i0 + τ) − q)/τ + ½·decel·τ``, a lower bound of it over the look-ahead
+    intervals (:data:`~safety_filter.state.AHEAD`, each interval's smallest bound sample from
+    ``ahead``; the first step from the samples i0 and i0 + 1). For a bound that moves in a
+    straight line it is ``ė + sqrt(2·decel·h)``; a bound whose known future turns away from
+    the joint (a tube's bound that stops closing in) gives more."""
+    last = envelope.shape[1] - 1
+    i = i0 if i0 < last else last
+    i1 = i0 + 1 if i0 + 1 < last else last
+    e0 = envelope[r, i, j]
+    e1 = envelope[r, i1, j]
+    dd = (e0 if e0 < e1 else e1) - q
+    if not dd > 0.0:
+        return -math.inf
+    t = math.sqrt(2.0 * dd / decel)
+    if t > dt:
+        t = dt
+    best = dd / t + 0.5 * decel * t
+    ng = len(AHEAD)
+    for g in range(ng):
+        dd = ahead[r, g, i, j] - q
+        if not dd < math.inf:
+            continue
+        t_lo = AHEAD[g] * dt
+        if dd > 0.0:
+            t = math.sqrt(2.0 * dd / decel)
+            if t < t_lo:
+                t = t_lo
+            elif g + 1 < ng and t > AHEAD[g + 1] * dt:
+                t = AHEAD[g + 1] * dt
+        else:  # increasing in τ: its smallest value at the interval's start
+            t = t_lo
+        f = dd / t + 0.5 * decel * t
+        if f < best:
+            best = f
+    return best
+
+
+@kernel
 def row_plan(
     st: JointState,
     cfg: StepConfig,
@@ -332,6 +386,7 @@ def row_plan(
     counters: NDArray[np.int64],
     j: int,
     r: int,
+    ahead: NDArray[np.float64],
 ) -> RowPlan:
     """Row r (0 upper, 1 lower) of joint j at the worst state the data allow, in the row's
     mirrored coordinates (``s·q ≤ e``, s = +1 or −1).
@@ -344,14 +399,21 @@ def row_plan(
     an input delay of two steps or more that is a deadbeat loop through the pipe, so there it
     asks for the exponential return ``Γ_1(k+1) ≥ (1 − α_2 dt) Γ_1(k)``. With
     ``cfg.max_hold > 1`` the input must also keep the barrier while it is held that long
-    (:func:`held_room`)."""
+    (:func:`held_room`).
+
+    Viability credit: the braking curve extrapolates the bound in a straight line. Where the
+    bound's known future turns away from the joint (the bound of a narrowing tube that stops
+    closing in), braking at the curve's deceleration keeps the joint inside from a higher speed
+    (:func:`viability_speed`); Γ_1 counts the difference β ≥ 0 (held over the step), and
+    h(k+1) ≥ 0 is kept whatever the credit. Only inside the safe set, with the braking curve,
+    along time, and where the time the input acts is known."""
     inf = math.inf
     d = counters[COUNTERS.delay]
     k = counters[COUNTERS.step]
     lead = counters[COUNTERS.bound_lead]
     e0 = bound_ahead(envelope, r, j, k + lead, k + d)
     if not e0 < inf:
-        return RowPlan(math.nan, math.nan, 0.0, 0.0, 0.0, 0.0, inf)
+        return RowPlan(math.nan, math.nan, 0.0, 0.0, 0.0, 0.0, inf, 0.0)
     e1 = bound_ahead(envelope, r, j, k + lead + 1, k + d + 1)
     sl = bound_ahead(slope, r, j, k + lead, k + d)
     s = 1.0 - 2.0 * r
@@ -378,6 +440,17 @@ def row_plan(
     g1 = sl - v + alpha(c, h)
     base = q + dt * v + dt2 * a
     need = 0.0
+    credit = 0.0
+    if (
+        h >= 0.0 and lead == d and c.kind != CURVE_LINEAR and not cfg.along_iterations
+        and envelope.shape[1] > 1 and c.two_a > 0.0
+    ):  # fmt: skip
+        decel = 0.5 * c.two_a
+        vs = viability_speed(ahead, envelope, r, j, k + d, q, decel, dt)
+        extra = vs - (sl + math.sqrt(c.two_a * h))
+        if extra > 0.0:
+            credit = extra
+            g1 += credit
     if cfg.along_iterations:  # h(k+1) ≥ keep · h_{i−1}(k+1) (≥ 0 without a previous one)
         n_prev = counters[COUNTERS.previous]
         if n_prev > 0:
@@ -387,11 +460,15 @@ def row_plan(
             need = cfg.keep * (e1 - s * previous[ip, j])
         room = (e1 - base - need) / dt2
     else:
-        target = h / dt
+        target = h / dt - credit
         if cfg.order == 2:
             a2 = 1.0 - cfg.alpha2 * dt
             target += a2 * g1 if (g1 > 0.0 or d > 1) else 0.0
         room = (e1 - inverse(c, target, dt) - base) / dt2
+        if credit > 0.0:  # h(k+1) ≥ 0 whatever the credit
+            floor = (e1 - base) / dt2
+            if floor < room:
+                room = floor
         if cfg.max_hold > 1:
             hold = cfg.max_hold
             eh = np.empty(hold)
@@ -400,11 +477,11 @@ def row_plan(
                 eh[i] = bound_ahead(envelope, r, j, k + lead + 1 + i, k + d + 1 + i)
                 sh[i] = bound_ahead(slope, r, j, k + lead + 1 + i, k + d + 1 + i)
             top = bhi * (st.u_max[j] - st.u_min[j]) + abs(a)
-            x = held_room(q, v, a, eh, sh, c, g1, cfg, top)
+            x = held_room(q, v, a, eh, sh, c, g1, cfg, top, credit)
             if x < room:
                 room = x
     limit = s * sent[j, 0] + (room / bhi if room >= 0.0 else room / blo)
-    return RowPlan(h, g1, base, e1, need, room, limit)
+    return RowPlan(h, g1, base, e1, need, room, limit, credit)
 
 
 @kernel
@@ -418,7 +495,7 @@ def enforced(p: RowPlan, cfg: StepConfig, st: JointState, j: int, r: int, du: fl
     hn = p.next_bound - p.base - dt * dt * (st.b_high[j] if x > 0.0 else st.b_low[j]) * x
     if cfg.along_iterations:
         return hn - p.need
-    g1n = (hn - p.h) / dt + alpha(curve_of(st, cfg, r, j), hn)
+    g1n = (hn - p.h) / dt + alpha(curve_of(st, cfg, r, j), hn) + p.credit
     if cfg.order == 1:
         return g1n
     return (g1n - p.g1) / dt + cfg.alpha2 * p.g1
@@ -429,8 +506,9 @@ def plan_of(plans: NDArray[np.float64], r: int, j: int) -> RowPlan:
     """Row r's plan of joint j, as :func:`filter_rows` stored it."""
     p = plans
     return RowPlan(
-        p[r, 0, j], p[r, 1, j], p[r, 2, j], p[r, 3, j], p[r, 4, j], p[r, 5, j], p[r, 6, j]
-    )
+        p[r, 0, j], p[r, 1, j], p[r, 2, j], p[r, 3, j], p[r, 4, j], p[r, 5, j], p[r, 6, j],
+        p[r, 7, j],
+    )  # fmt: skip
 
 
 @kernel
@@ -443,6 +521,7 @@ def filter_rows(
     previous: NDArray[np.float64],
     cfg: StepConfig,
     plans: NDArray[np.float64],
+    ahead: NDArray[np.float64],
 ) -> bool:
     """The first half of a step: absorb the measurement (:func:`observe`) and plan every row
     into ``plans`` (``(2, PLAN_FIELDS, n)``, a :class:`RowPlan` per row and joint); whether the
@@ -455,7 +534,7 @@ def filter_rows(
         changed = observe(st, counters, sent, cfg, counters[COUNTERS.has_velocity] != 0)
     for j in range(n):
         for r in range(2):
-            p = row_plan(st, cfg, sent, envelope, slope, previous, counters, j, r)
+            p = row_plan(st, cfg, sent, envelope, slope, previous, counters, j, r, ahead)
             for f in range(PLAN_FIELDS):
                 plans[r, f, j] = p[f]
     return changed
@@ -550,8 +629,9 @@ def filter_step(
     their max-min input (:func:`~safety_filter.qp.balance_rows`), in rad/s²."""
     n = st.q.shape[0]
     changed = filter_rows(
-        st, counters, sent, tables.envelope, tables.slope, tables.previous, cfg, tables.plans
-    )
+        st, counters, sent, tables.envelope, tables.slope, tables.previous, cfg, tables.plans,
+        tables.ahead,
+    )  # fmt: skip
     for j in range(n):
         lo_u, hi_u, split = joint_interval(st, sent, tables.plans, j)
         x = st.nominal[j]
