@@ -342,4 +342,3 @@ class StepTables(NamedTuple):
 
 PLAN_FIELDS = len(RowPlan._fields)
 """Entries of a row's plan in the ``plans`` array ``(2, PLAN_FIELDS, n)``."""
-
