@@ -93,6 +93,7 @@ class StepArrays:
         self.n = n
         self.block = np.zeros((N_JOINT_ROWS, n))
         self.joint: JointState = joint_views(self.block)
+        self.joint.margin_vm[:] = np.inf  # no measured velocity bounds the rows' until told
         self.counters = np.zeros(N_COUNTERS, dtype=np.int64)
         self.sent = np.zeros((n, 2))
         self.envelope = np.zeros((2, 1, n))
@@ -481,6 +482,14 @@ class DataDrivenModel:
             st.base_margin_a[j] = kappa * og.std[2]
             if og.velocity is not None:
                 st.vgain_q[j], st.vgain_v[j], st.vgain_a[j] = og.velocity
+            # the measured velocity bounds the true one too, whatever the observer's model
+            # says (its noise from the second differences, 25 % on top, as the position's)
+            # (after 100 samples of it, so that its mean square is within ~15 %)
+            st.margin_vm[j] = (
+                kappa * 1.25 * math.sqrt(float(st.velocity_ms_data[j]) / 6.0)
+                if with_velocity and st.noise_count[j] >= 150.0
+                else math.inf
+            )
 
     def _record(self, m: int) -> tuple[NDArray[np.float64], NDArray[np.float64]]:
         """Outputs (m+1, n) and inputs (m, n) of the record's first m steps."""

@@ -141,6 +141,13 @@ class JointState(NamedTuple):
     stale: NDArray[np.float64]
     """Steps since the measurement last changed while the joint should have moved (a frozen
     or late sensor)."""
+    velocity_ms_data: NDArray[np.float64]
+    """The same mean square from the data alone (no prior; rad²/s²): the measured velocity's
+    own noise, for :attr:`margin_vm`."""
+    margin_vm: NDArray[np.float64]
+    """How far the true velocity may lie from the measured one (rad/s: κ times its noise,
+    +inf when no velocity is measured): the rows' velocity is never below the measured one
+    less it."""
     u_min: NDArray[np.float64]
     """The box (N·m)."""
     u_max: NDArray[np.float64]
@@ -284,7 +291,7 @@ def joint_views(block: NDArray[np.float64]) -> JointState:
         b[0], b[1], b[2], b[3], b[4], b[5], b[6], b[7], b[8], b[9], b[10], b[11], b[12], b[13],
         b[14], b[15], b[16], b[17], b[18], b[19], b[20], b[21], b[22], b[23], b[24], b[25],
         b[26], b[27], b[28], b[29], b[30], b[31], b[32], b[33], b[34], b[35], b[36], b[37],
-        b[38], b[39:41], b[41:43], b[43:45], b[45:47],
+        b[38], b[39], b[40], b[41:43], b[43:45], b[45:47], b[47:49],
     )  # fmt: skip
 
 

@@ -231,6 +231,9 @@ def observe(
                     vm = st.velocity[j]
                     d2 = vm - 2.0 * st.vm1[j] + st.vm2[j]
                     st.velocity_ms[j] += (d2 * d2 - st.velocity_ms[j]) / (count + 1.0)
+                    # from the data alone: the count above starts at the prior's 50
+                    seen = count - 49.0 if count > 50.0 else 1.0
+                    st.velocity_ms_data[j] += (d2 * d2 - st.velocity_ms_data[j]) / seen
                     st.vm2[j] = st.vm1[j]
                     st.vm1[j] = vm
                     nv = vm - v_
@@ -427,6 +430,12 @@ def row_plan(
     y = s * st.position[j] + st.margin_y[j]
     if y > q:
         q = y
+    if counters[COUNTERS.has_velocity] != 0 and st.stale[j] == 0.0:
+        # the true velocity is at least the measured one less its noise: an observer that
+        # lags a sudden change of the plant (friction that lets go) cannot hide it
+        vm = s * st.velocity[j] - st.margin_vm[j]
+        if vm > v:
+            v = vm
     applied = s * sent[j, d]
     for p in range(d - 1, -1, -1):
         x = s * sent[j, p]
@@ -628,6 +637,7 @@ def filter_step(
     leave (:func:`~safety_filter.qp.project_interval`); when the two rows of a joint cross,
     their max-min input (:func:`~safety_filter.qp.balance_rows`), in rad/s²."""
     n = st.q.shape[0]
+    d = counters[COUNTERS.delay]
     changed = filter_rows(
         st, counters, sent, tables.envelope, tables.slope, tables.previous, cfg, tables.plans,
         tables.ahead,
@@ -636,6 +646,12 @@ def filter_step(
         lo_u, hi_u, split = joint_interval(st, sent, tables.plans, j)
         x = st.nominal[j]
         if lo_u > hi_u:  # only with both rows: their max-min point in rad/s²
+            if d > 0 and tables.plans[0, 1, j] >= 0.0 and tables.plans[1, 1, j] >= 0.0:
+                # inside both barriers only their rates conflict, and any change would enter
+                # the pipe, where both rows replay it at their worst gains ((b_high − b_low)·δ
+                # of spread between them, grown through v and q) for d steps: that feeds the
+                # crossing it answers; hold the input
+                split = sent[j, 0]
             u, code = project_interval(x, lo_u, hi_u, st.u_min[j], st.u_max[j], split)
         else:
             u, code = project_interval(x, lo_u, hi_u, st.u_min[j], st.u_max[j])
