@@ -390,6 +390,7 @@ def row_plan(
     j: int,
     r: int,
     ahead: NDArray[np.float64],
+    credit_on: bool,
 ) -> RowPlan:
     """Row r (0 upper, 1 lower) of joint j at the worst state the data allow, in the row's
     mirrored coordinates (``s·q ≤ e``, s = +1 or −1).
@@ -407,9 +408,9 @@ def row_plan(
     Viability credit: the braking curve extrapolates the bound in a straight line. Where the
     bound's known future turns away from the joint (the bound of a narrowing tube that stops
     closing in), braking at the curve's deceleration keeps the joint inside from a higher speed
-    (:func:`viability_speed`); Γ_1 counts the difference β ≥ 0 (held over the step), and
-    h(k+1) ≥ 0 is kept whatever the credit. Only inside the safe set, with the braking curve,
-    along time, and where the time the input acts is known."""
+    (:func:`viability_speed`); with ``credit_on`` Γ_1 counts the difference β ≥ 0 (held over
+    the step), and h(k+1) ≥ 0 is kept whatever the credit. Only inside the safe set, with the
+    braking curve, along time, and where the time the input acts is known."""
     inf = math.inf
     d = counters[COUNTERS.delay]
     k = counters[COUNTERS.step]
@@ -451,8 +452,8 @@ def row_plan(
     need = 0.0
     credit = 0.0
     if (
-        h >= 0.0 and lead == d and c.kind != CURVE_LINEAR and not cfg.along_iterations
-        and envelope.shape[1] > 1 and c.two_a > 0.0
+        credit_on and h >= 0.0 and lead == d and c.kind != CURVE_LINEAR
+        and not cfg.along_iterations and envelope.shape[1] > 1 and c.two_a > 0.0
     ):  # fmt: skip
         decel = 0.5 * c.two_a
         vs = viability_speed(ahead, envelope, r, j, k + d, q, decel, dt)
@@ -534,7 +535,10 @@ def filter_rows(
 ) -> bool:
     """The first half of a step: absorb the measurement (:func:`observe`) and plan every row
     into ``plans`` (``(2, PLAN_FIELDS, n)``, a :class:`RowPlan` per row and joint); whether the
-    plant changed. Each joint's rows leave it an interval of inputs
+    plant changed. Where a joint's two rows cross (two bounds closing in), both are planned
+    again with the viability credit of the bounds' known future (:func:`row_plan`): it is
+    spent only where the rows would otherwise conflict, so the braking curve's margins stay
+    whole everywhere else. Each joint's rows leave it an interval of inputs
     (:func:`joint_interval`); a coupled QP (task-space rows) may intersect them further before
     :func:`filter_commit` takes the input."""
     n = st.q.shape[0]
@@ -543,9 +547,15 @@ def filter_rows(
         changed = observe(st, counters, sent, cfg, counters[COUNTERS.has_velocity] != 0)
     for j in range(n):
         for r in range(2):
-            p = row_plan(st, cfg, sent, envelope, slope, previous, counters, j, r, ahead)
+            p = row_plan(st, cfg, sent, envelope, slope, previous, counters, j, r, ahead, False)
             for f in range(PLAN_FIELDS):
                 plans[r, f, j] = p[f]
+        lo_u, hi_u, _ = joint_interval(st, sent, plans, j)
+        if lo_u > hi_u:  # the rows cross: plan both with what the bounds' future allows
+            for r in range(2):
+                p = row_plan(st, cfg, sent, envelope, slope, previous, counters, j, r, ahead, True)
+                for f in range(PLAN_FIELDS):
+                    plans[r, f, j] = p[f]
     return changed
 
 

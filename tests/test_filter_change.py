@@ -143,3 +143,91 @@ def test_elapsed_is_validated():
     core.filter(0, np.zeros(1), np.zeros(1))
     with pytest.raises(ConfigurationError, match="elapsed must be an integer >= 1"):
         core.filter(1, np.zeros(1), np.zeros(1), elapsed=0)
+
+
+# ------------------------------------------------------------------ classes held since issue 21
+def _ride(plant, core, upper, lower, steps, iterations, before=None, nominal=None):
+    """Full torque toward the upper bound (or ``nominal``) for ``iterations`` iterations; the
+    true position (iterations, steps+1)."""
+    box = float(core.u_max[0])
+    push = nominal or (lambda k, y, v: np.array([box]))
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore", SafetyFilterWarning)
+        r = run_filtered(
+            plant, core, push, upper, lower, steps, np.zeros(1), iterations,
+            before_iteration=before,
+        )  # fmt: skip
+    return r["q"][:, :, 0]
+
+
+@pytest.mark.parametrize("seed", [1, 8, 14])
+def test_two_bounds_closing_in_are_held_together(seed):
+    """A tube c ± w(t) whose half-width w narrows and widens again: riding the falling upper
+    bound drives the joint toward the rising lower one, whose row, extrapolating that bound in
+    a straight line, asked for braking the upper one forbade (their max-min split the
+    shortfall: on the plant of issue 21, 146, 105 and 116 samples past 1e-4 rad in three
+    iterations; on these draws 223, 463 and 280 in the worst iteration, up to 3.1 mm). The
+    rows now credit the bounds' known future (the lower one stops rising)."""
+    rng = np.random.default_rng(seed)
+    inertia = rng.uniform(0.5, 3.0)
+    accel = rng.uniform(1.2, 3.0)  # rad/s² of the box
+    half = rng.uniform(0.07, 0.12)
+    amp = rng.uniform(0.7, 0.85) * half
+    # the half-width's own acceleration stays below 0.45 of the box's: following the centre
+    # (at rest) is a safe path with room to spare
+    freq = min(rng.uniform(0.4, 0.8), np.sqrt(0.45 * accel / amp) / (2 * np.pi))
+    steps = 3000
+    t = np.arange(steps + 1) * DT
+    w = (half + amp * np.sin(2 * np.pi * freq * t + rng.uniform(0, 0.5)))[:, None]
+    plant = JointPlant(
+        np.array([inertia]), damping=0.02 * inertia, sensor=SensorModel(0.0), seed=seed
+    )
+    core = DHICBFFilter(1, DT, -inertia * accel, inertia * accel)
+    q = _ride(plant, core, w, -w, steps, 3)
+    past = np.maximum(q - w[:, 0], -w[:, 0] - q)
+    assert (past <= 1e-4).all(), ((past > 1e-4).sum(axis=1), past.max(axis=1))
+
+
+def test_friction_that_lets_go_inside_an_iteration_is_seen_in_the_measured_velocity():
+    """A joint pushed toward a constant bound against dry friction of 0.6 of its box, identified
+    in the first iteration; in the second the friction drops to 0.08 of the box while the joint
+    creeps near the bound. The observer, slowed once the gain was identified, lags the jump of
+    the acceleration; the measured velocity does not."""
+    inertia, umax = 2.3, 2.3 * 7.0
+    plant = JointPlant(
+        np.array([inertia]), damping=0.2, friction=0.6 * umax,
+        sensor=SensorModel(0.0, 1e-6, "measured"), seed=4,
+    )  # fmt: skip
+    core = DHICBFFilter(1, DT, -umax, umax)
+
+    def before(it: int) -> None:
+        plant.set(friction=0.6 * umax)
+        if it == 1:
+            plant.change_at(0.9, friction=0.08 * umax)
+
+    q = _ride(plant, core, np.full((2001, 1), 0.18), None, 2000, 2, before)
+    assert core.estimate.identified[0]
+    assert (q - 0.18).max() <= 1e-4 + 1e-6, (q - 0.18).max(axis=1)
+
+
+def test_a_delayed_loop_at_the_prior_does_not_feed_its_own_crossing():
+    """Three steps of sensing delay, told, before any identification (b anywhere in
+    (0.1, 100)): every input change stays in the pipe for three steps, where each row replays
+    it at its own worst gain. When the rows' rates conflict inside both barriers, the max-min
+    change fed the next steps' crossing, and the filter ended between the box ends while the
+    joint left the tube; it now holds the input there."""
+    inertia, umax = 1.9, 1.9 * 2.2
+    sensor = SensorModel(1e-6, 0.0, "measured", 1e-5, delay=3)
+    plant = JointPlant(
+        np.array([inertia]), damping=0.25, friction=0.1 * umax, sensor=sensor, seed=6
+    )
+    core = DHICBFFilter(1, DT, -umax, umax, input_delay=3, sensing_delay=3)
+    t = np.arange(2001) * DT
+    upper = (0.11 + 0.03 * np.sin(2 * np.pi * 0.6 * t))[:, None]
+
+    def square(k, y, v):
+        return np.array([umax if (k // 100) % 2 == 0 else -umax])
+
+    q = _ride(plant, core, upper, np.full((2001, 1), -0.1), 2000, 2, nominal=square)
+    past = np.maximum(q - upper[:, 0], -0.1 - q)
+    assert (past <= 1e-4 + 3e-6).all(), ((past > 1e-4).sum(axis=1), past.max(axis=1))
