@@ -656,10 +656,11 @@ def filter_step(
         lo_u, hi_u, split = joint_interval(st, sent, tables.plans, j)
         x = st.nominal[j]
         if lo_u > hi_u:  # only with both rows: their max-min point in rad/s²
-            if d > 0 and tables.plans[0, 1, j] >= 0.0 and tables.plans[1, 1, j] >= 0.0:
+            if d > 1 and tables.plans[0, 1, j] >= 0.0 and tables.plans[1, 1, j] >= 0.0:
                 # inside both barriers only their rates conflict, and any change would enter
                 # the pipe, where both rows replay it at their worst gains ((b_high − b_low)·δ
-                # of spread between them, grown through v and q) for d steps: that feeds the
+                # of spread between them, grown through v and q) for d steps: from two steps
+                # of delay on (where the rows also return exponentially) that feeds the
                 # crossing it answers; hold the input
                 split = sent[j, 0]
             u, code = project_interval(x, lo_u, hi_u, st.u_min[j], st.u_max[j], split)
