@@ -30,8 +30,10 @@ Usage::
     python -m scripts.stress_filter --quick --out /tmp/stress                   # < 1 min
     python -m scripts.stress_filter --replay 1 between_inertia 3               # one case again
 
-Writes ``stress.json`` (provenance, the per-class summary, every case) and ``stress.md`` (the
-summary per class and seed) to ``--out``.
+Writes ``stress.json``, a result file of the project's schema (``scripts.provenance``:
+``write_result``; its summary the totals per seed, :func:`headline`; its tables the summary per
+class and seed; ``by_class`` and every case beside them) and ``stress.md`` (the tables) to
+``--out``.
 """
 
 from __future__ import annotations
@@ -76,6 +78,7 @@ __all__ = [
     "NOMINALS",
     "Case",
     "draw_case",
+    "headline",
     "held_out_seed",
     "main",
     "panda_inertia",
@@ -814,6 +817,21 @@ def summarise(rows: list[dict[str, Any]]) -> dict[str, dict[str, Any]]:
     return out
 
 
+def headline(summary: dict[str, dict[str, Any]], seed: int) -> dict[str, Any]:
+    """One seed's numbers over all classes (what the docs render): the seed, cases, cases with
+    a safe path, those of them failing, their samples past and worst violation (rad), and the
+    classes with a failing safe-path case."""
+    s = summary.values()
+    return {
+        "seed": seed,
+        "cases": sum(c["cases"] for c in s),
+        "safe_path": sum(c["safe_path"] for c in s),
+        "failing_with_safe_path": sum(c["failing_with_safe_path"] for c in s),
+        "worst_with_safe_path": max((c["worst_with_safe_path"] for c in s), default=0.0),
+        "classes_failing": sum(c["failing_with_safe_path"] > 0 for c in s),
+    }
+
+
 def _markdown(summary: dict[str, dict[str, Any]], seed: int, label: str) -> str:
     head = (
         f"### {label} seed {seed}\n\n"
@@ -881,7 +899,7 @@ def main(argv: list[str] | None = None) -> int:
         for key, value in _job((seed, cls, index, a.steps, a.nominal)).items():
             print(f"{key}: {json.dumps(value)}")
         return 0
-    from scripts.provenance import provenance
+    from scripts.provenance import provenance, write_result
 
     meta = provenance(
         ["python", "-m", "scripts.stress_filter", *(sys.argv[1:] if argv is None else argv)]
@@ -920,19 +938,24 @@ def main(argv: list[str] | None = None) -> int:
     summaries = {
         label: summarise([r for r in rows if r["seed"] == s]) for label, s in seeds.items()
     }
-    meta.update(
-        seeds=seeds, draws=draws, steps=steps, classes={c: CLASSES[c][1] for c in classes},
-        wall_seconds=round(wall, 1), summary=summaries, cases=rows,
-    )  # fmt: skip
     out = Path(a.out)
     out.mkdir(parents=True, exist_ok=True)
-    (out / "stress.json").write_text(json.dumps(meta, indent=1) + "\n")
+    tables = {label.replace("-", "_"): _markdown(summaries[label], s, label) for label, s in
+              seeds.items()}  # fmt: skip
+    write_result(
+        out / "stress.json", "stress", prov=meta, module="scripts.stress_filter",
+        summary={label.replace("-", "_"): headline(summaries[label], s)
+                 for label, s in seeds.items()},
+        tables=tables, seeds=seeds, draws=draws, steps=steps,
+        classes={c: CLASSES[c][1] for c in classes}, by_class=summaries,
+        wall_seconds=round(wall, 1), cases=rows,
+    )  # fmt: skip
     md = [
         f"`{meta['command']}` ({meta['machine']}, commit {meta['commit'][:10]}, clean tree: "
         f"{meta['clean_tree']}, {wall:.0f} s)\n",
         "Cases with samples past 1e-4 rad + 3σ + encoder step on the true position; in brackets, "
         "among the cases where the privileged witness stays inside (a safe path exists).\n",
-        *[_markdown(summaries[label], s, label) for label, s in seeds.items()],
+        *tables.values(),
         "Classes:\n",
         *[f"* `{c}`: {CLASSES[c][1]}" for c in classes],
     ]

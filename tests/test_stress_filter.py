@@ -393,12 +393,19 @@ def test_the_quick_harness_runs_and_writes_its_files(tmp_path: Any) -> None:
 
     assert stress_filter.main(["--quick", "--jobs", "1", "--out", str(tmp_path)]) == 0
     meta = json.loads((tmp_path / "stress.json").read_text())
-    for key in ("command", "commit", "clean_tree", "machine", "versions", "seeds", "summary"):
-        assert key in meta
-    if meta["commit"] != "unknown":
-        assert meta["seeds"]["held-out"] == int(meta["commit"][:8], 16)
-    assert set(meta["summary"]) == {"development", "held-out"}
-    assert set(meta["summary"]["development"]) == set(stress_filter.CLASSES)
+    from scripts.provenance import SCHEMA
+
+    assert meta["schema"] == SCHEMA and meta["name"] == "stress"
+    for key in ("command", "commit", "clean_tree", "machine", "versions"):
+        assert key in meta["provenance"]
+    if meta["provenance"]["commit"] != "unknown":
+        assert meta["seeds"]["held-out"] == int(meta["provenance"]["commit"][:8], 16)
+    assert set(meta["summary"]) == set(meta["tables"]) == {"development", "held_out"}
+    assert set(meta["by_class"]["development"]) == set(stress_filter.CLASSES)
+    dev = meta["by_class"]["development"]
+    assert meta["summary"]["development"]["failing_with_safe_path"] == sum(
+        c["failing_with_safe_path"] for c in dev.values()
+    )
     assert len(meta["cases"]) == 2 * len(stress_filter.CLASSES)
     assert {c["nominal"] for c in meta["cases"]} == set(stress_filter.NOMINALS)
     md = (tmp_path / "stress.md").read_text()
