@@ -647,7 +647,6 @@ def filter_step(
     leave (:func:`~safety_filter.qp.project_interval`); when the two rows of a joint cross,
     their max-min input (:func:`~safety_filter.qp.balance_rows`), in rad/s²."""
     n = st.q.shape[0]
-    d = counters[COUNTERS.delay]
     changed = filter_rows(
         st, counters, sent, tables.envelope, tables.slope, tables.previous, cfg, tables.plans,
         tables.ahead,
@@ -656,13 +655,6 @@ def filter_step(
         lo_u, hi_u, split = joint_interval(st, sent, tables.plans, j)
         x = st.nominal[j]
         if lo_u > hi_u:  # only with both rows: their max-min point in rad/s²
-            if d > 1 and tables.plans[0, 1, j] >= 0.0 and tables.plans[1, 1, j] >= 0.0:
-                # inside both barriers only their rates conflict, and any change would enter
-                # the pipe, where both rows replay it at their worst gains ((b_high − b_low)·δ
-                # of spread between them, grown through v and q) for d steps: from two steps
-                # of delay on (where the rows also return exponentially) that feeds the
-                # crossing it answers; hold the input
-                split = sent[j, 0]
             u, code = project_interval(x, lo_u, hi_u, st.u_min[j], st.u_max[j], split)
         else:
             u, code = project_interval(x, lo_u, hi_u, st.u_min[j], st.u_max[j])

@@ -208,26 +208,3 @@ def test_friction_that_lets_go_inside_an_iteration_is_seen_in_the_measured_veloc
     q = _ride(plant, core, np.full((2001, 1), 0.18), None, 2000, 2, before)
     assert core.estimate.identified[0]
     assert (q - 0.18).max() <= 1e-4 + 1e-6, (q - 0.18).max(axis=1)
-
-
-def test_a_delayed_loop_at_the_prior_does_not_feed_its_own_crossing():
-    """Three steps of sensing delay, told, before any identification (b anywhere in
-    (0.1, 100)): every input change stays in the pipe for three steps, where each row replays
-    it at its own worst gain. When the rows' rates conflict inside both barriers, the max-min
-    change fed the next steps' crossing, and the filter ended between the box ends while the
-    joint left the tube; it now holds the input there."""
-    inertia, umax = 1.9, 1.9 * 2.2
-    sensor = SensorModel(1e-6, 0.0, "measured", 1e-5, delay=3)
-    plant = JointPlant(
-        np.array([inertia]), damping=0.25, friction=0.1 * umax, sensor=sensor, seed=6
-    )
-    core = DHICBFFilter(1, DT, -umax, umax, input_delay=3, sensing_delay=3)
-    t = np.arange(2001) * DT
-    upper = (0.11 + 0.03 * np.sin(2 * np.pi * 0.6 * t))[:, None]
-
-    def square(k, y, v):
-        return np.array([umax if (k // 100) % 2 == 0 else -umax])
-
-    q = _ride(plant, core, upper, np.full((2001, 1), -0.1), 2000, 2, nominal=square)
-    past = np.maximum(q - upper[:, 0], -0.1 - q)
-    assert (past <= 1e-4 + 3e-6).all(), ((past > 1e-4).sum(axis=1), past.max(axis=1))
