@@ -535,12 +535,12 @@ def filter_rows(
 ) -> bool:
     """The first half of a step: absorb the measurement (:func:`observe`) and plan every row
     into ``plans`` (``(2, PLAN_FIELDS, n)``, a :class:`RowPlan` per row and joint); whether the
-    plant changed. Where a joint's two rows cross (two bounds closing in), both are planned
-    again with the viability credit of the bounds' known future (:func:`row_plan`): it is
-    spent only where the rows would otherwise conflict, so the braking curve's margins stay
-    whole everywhere else. Each joint's rows leave it an interval of inputs
-    (:func:`joint_interval`); a coupled QP (task-space rows) may intersect them further before
-    :func:`filter_commit` takes the input."""
+    plant changed. Where a joint's two rows cross while both bounds close in on it, both are
+    planned again with the viability credit of the bounds' known future (:func:`row_plan`):
+    it is spent only there, so the braking curve's margins stay whole everywhere else. Each
+    joint's rows leave it an interval of inputs (:func:`joint_interval`); a coupled QP
+    (task-space rows) may intersect them further before :func:`filter_commit` takes the
+    input."""
     n = st.q.shape[0]
     changed = False
     if cfg.observes:
@@ -551,7 +551,13 @@ def filter_rows(
             for f in range(PLAN_FIELDS):
                 plans[r, f, j] = p[f]
         lo_u, hi_u, _ = joint_interval(st, sent, plans, j)
-        if lo_u > hi_u:  # the rows cross: plan both with what the bounds' future allows
+        k = counters[COUNTERS.step]
+        d = counters[COUNTERS.delay]
+        closing = True  # both bounds move toward the joint (mirrored: both slopes negative)
+        for r in range(2):
+            if not bound_ahead(slope, r, j, k + d, k + d) < 0.0:
+                closing = False
+        if lo_u > hi_u and closing:  # the rows cross: plan both with the bounds' future
             for r in range(2):
                 p = row_plan(st, cfg, sent, envelope, slope, previous, counters, j, r, ahead, True)
                 for f in range(PLAN_FIELDS):
