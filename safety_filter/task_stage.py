@@ -229,8 +229,9 @@ class TaskSpaceStage:
         st, counters, sent, tables = ar.joint, ar.counters, ar.sent, ar.tables
         cfg = ar.step_config
         changed = filter_rows(
-            st, counters, sent, tables.envelope, tables.slope, tables.previous, cfg, tables.plans
-        )
+            st, counters, sent, tables.envelope, tables.slope, tables.previous, cfg, tables.plans,
+            tables.ahead,
+        )  # fmt: skip
         lo, hi, codes = self._lo, self._hi, self._codes
         for j in range(self.n):
             lo_u, hi_u, split = joint_interval(st, sent, tables.plans, j)
