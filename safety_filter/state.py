@@ -27,6 +27,7 @@ from numpy.typing import NDArray
 from safety_filter.compilation import kernel
 
 __all__ = [
+    "AHEAD",
     "COUNTERS",
     "CURVE_BRAKING",
     "CURVE_LINEAR",
@@ -47,6 +48,12 @@ __all__ = [
     "output_views",
 ]
 
+
+AHEAD = (1, 2, 3, 5, 8, 13, 21, 34, 55, 89, 144, 233, 377, 610, 987, 1597, 2584)
+"""The look-ahead grid (steps) of the viability credit (:func:`safety_filter.step.viable_room`):
+interval g covers the leads ``AHEAD[g] … AHEAD[g+1]`` from the sample after the input acts, the
+last one every lead from ``AHEAD[-1]`` on; ``StepTables.ahead`` holds each row's smallest bound
+sample over each interval."""
 
 CURVE_BRAKING = 0
 """α_1 is the braking curve ``sqrt(2a(h + h_0)) − sqrt(2a h_0)``."""
@@ -134,6 +141,13 @@ class JointState(NamedTuple):
     stale: NDArray[np.float64]
     """Steps since the measurement last changed while the joint should have moved (a frozen
     or late sensor)."""
+    velocity_ms_data: NDArray[np.float64]
+    """The same mean square from the data alone (no prior; rad²/s²): the measured velocity's
+    own noise, for :attr:`margin_vm`."""
+    margin_vm: NDArray[np.float64]
+    """How far the true velocity may lie from the measured one (rad/s: κ times its noise,
+    +inf when no velocity is measured): the rows' velocity is never below the measured one
+    less it."""
     u_min: NDArray[np.float64]
     """The box (N·m)."""
     u_max: NDArray[np.float64]
@@ -264,6 +278,9 @@ class RowPlan(NamedTuple):
     """The acceleration change the row allows (rad/s²)."""
     limit: float
     """The bound on ``s·u`` (N·m) the row leaves (+inf: none)."""
+    credit: float
+    """The viability credit β (rad/s) in Γ_1: what the bound's known future adds to the
+    braking curve's straight-line extrapolation of it (0: none)."""
 
 
 @kernel
@@ -274,7 +291,7 @@ def joint_views(block: NDArray[np.float64]) -> JointState:
         b[0], b[1], b[2], b[3], b[4], b[5], b[6], b[7], b[8], b[9], b[10], b[11], b[12], b[13],
         b[14], b[15], b[16], b[17], b[18], b[19], b[20], b[21], b[22], b[23], b[24], b[25],
         b[26], b[27], b[28], b[29], b[30], b[31], b[32], b[33], b[34], b[35], b[36], b[37],
-        b[38], b[39:41], b[41:43], b[43:45], b[45:47],
+        b[38], b[39], b[40], b[41:43], b[43:45], b[45:47], b[47:49],
     )  # fmt: skip
 
 
@@ -324,10 +341,10 @@ class StepTables(NamedTuple):
     """(2, PLAN_FIELDS, n) the rows' plans of the step."""
     codes: NDArray[np.int64]
     """(n,) each joint's QP code of the step."""
-
-
-PLAN_FIELDS = len(RowPlan._fields)
-"""Entries of a row's plan in the ``plans`` array ``(2, PLAN_FIELDS, n)``."""
+    ahead: NDArray[np.float64]
+    """(2, len(AHEAD), T+1, n): per row (mirrored like ``envelope``) and look-ahead interval g,
+    the smallest bound sample over the leads ``AHEAD[g] … AHEAD[g+1]`` from each sample (the
+    last interval: every lead from ``AHEAD[-1]`` on; the last sample held beyond the table)."""
 
 
 PLAN_FIELDS = len(RowPlan._fields)
