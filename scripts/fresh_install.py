@@ -113,13 +113,14 @@ def main(argv: list[str] | None = None) -> int:
             print(f"git clone failed (see {log})", file=sys.stderr)
             return 1
         py = sys.executable
-        install = f'{py} -m venv .venv && .venv/bin/pip install -q -e ".[plot]"'
+        # the README's commands as written (the interpreter running this script as `python`)
+        install = f'{py} -m venv .venv && .venv/bin/pip install -e ".[plot]"'
         wall, rc, _ = run_step(install, clone, log)
         summary["install"] = {"s": round(wall, 1), "venv_mb": round(_size_mb(clone / ".venv"))}
         details["install_ok"] = rc == 0
         print(f"main job install: {wall:.0f} s, rc {rc}, {summary['install']['venv_mb']} MB")
         if rc == 0:
-            demo = ".venv/bin/panda-ilc demo --out results/demo.png"
+            demo = ".venv/bin/panda-ilc demo"
             wall, rc, out = run_step(demo, clone, log)
             summary["demo_s"] = round(wall, 1)
             details["demo_ok"] = rc == 0
