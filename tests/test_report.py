@@ -123,6 +123,14 @@ def test_a_change_to_the_filter_stales_the_filter_results_and_marks_them(
     root = _copy(tmp_path, code=True)
     for name in ("cost", "env_paper"):
         _fresh(root, name)
+    # the negative control: a result whose code is the env's alone (the env step imports
+    # safety_filter's constraints for the task-space scenarios, so the real file's fingerprint
+    # holds the filter's modules too; here they are left out, as for a result that never ran them)
+    path, data = _result(root, "env_paper")
+    files = data["fingerprint"]["files"]  # type: ignore[index]
+    for rel in [r for r in files if r.startswith("safety_filter/")]:
+        del files[rel]
+    path.write_text(json.dumps(data))
     found = report.results(root)
     assert not found["cost"].stale and not found["env_paper"].stale
     core = root / "safety_filter/core.py"
